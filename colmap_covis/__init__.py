@@ -1,0 +1,1 @@
+"""colmap_covis"""

@@ -1,0 +1,292 @@
+"""One ``Sequence`` abstraction over image folders, videos, C3VD, EndoMapper and phantom sequences.
+
+Frames have integer ids in sequence order and are decoded lazily. ``frames=start:stop:step`` selects
+a subset (e.g. one frame in five for evaluation, or the entry/withdrawal split of a phantom video).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator, Sequence as TypingSequence
+
+import cv2
+import numpy as np
+
+from colonmapper.errors import ColonMapperError
+
+logger = logging.getLogger(__name__)
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".mpg", ".mpeg")
+FORMATS = ("auto", "folder", "video", "c3vd", "endomapper", "phantom")
+
+
+def natural_key(name: str) -> list:
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+def parse_frames(spec: str | slice | None, n: int) -> np.ndarray:
+    """Indices selected by ``start:stop:step`` (python slice semantics) out of ``n`` frames."""
+    if spec is None or spec == "" or spec == ":":
+        return np.arange(n)
+    if isinstance(spec, slice):
+        return np.arange(n)[spec]
+    parts = str(spec).split(":")
+    if len(parts) > 3:
+        raise ColonMapperError(f"frames='{spec}': expected start:stop:step")
+    try:
+        vals = [int(p) if p.strip() else None for p in parts]
+    except ValueError:
+        raise ColonMapperError(f"frames='{spec}': expected integers in start:stop:step") from None
+    if len(vals) == 1:
+        return np.arange(n)[vals[0]: vals[0] + 1] if vals[0] is not None else np.arange(n)
+    if len(vals) == 3 and vals[2] == 0:
+        raise ColonMapperError(f"frames='{spec}': step cannot be 0")
+    return np.arange(n)[slice(*vals)]
+
+
+@dataclass
+class Sequence:
+    """Ordered frames of one exploration.
+
+    ``frame_ids[k]`` is the integer id of the k-th selected frame. ``read(frame_id)`` returns an RGB uint8
+    array (resized when ``resize=(W, H)`` was given). C3VD-like sequences also expose ``depth`` and ``poses``.
+    """
+
+    root: Path
+    format: str
+    frame_ids: np.ndarray
+    paths: dict[int, Path] | None = None
+    video_path: Path | None = None
+    resize: tuple[int, int] | None = None
+    skip_unreadable: bool = False
+    poses: dict[int, np.ndarray] | None = None
+    intrinsics: dict | None = None
+    depth_paths: dict[int, Path] | None = None
+    sparse_dir: Path | None = None
+    unreadable: list[int] = field(default_factory=list)
+    _cap: object = field(default=None, repr=False)
+    _cap_pos: int = field(default=-1, repr=False)
+
+    @property
+    def name(self) -> str:
+        return self.root.name if self.video_path is None or self.format != "video" else self.video_path.stem
+
+    def __len__(self) -> int:
+        return len(self.frame_ids)
+
+    def subset(self, spec: str | slice | None) -> "Sequence":
+        idx = parse_frames(spec, len(self.frame_ids))
+        if len(idx) == 0:
+            raise ColonMapperError(f"{self.root}: frames='{spec}' selects no frame out of {len(self)}")
+        out = Sequence(**{k: getattr(self, k) for k in self.__dataclass_fields__ if not k.startswith("_")})
+        out.frame_ids = self.frame_ids[idx]
+        out.unreadable = []
+        return out
+
+    @property
+    def labels_path(self) -> Path | None:
+        p = self.root / "labels.csv"
+        return p if p.is_file() else None
+
+    def labels(self) -> dict[int, str] | None:
+        from .labels import read_labels
+
+        return read_labels(self.labels_path) if self.labels_path else None
+
+    @property
+    def image_shape(self) -> tuple[int, int]:
+        """(H, W) of frames as returned by ``read``."""
+        if self.resize is not None:
+            return (self.resize[1], self.resize[0])
+        img = self.read(int(self.frame_ids[0]))
+        return img.shape[:2]
+
+    def image_path(self, frame_id: int) -> Path | None:
+        return None if self.paths is None else self.paths[int(frame_id)]
+
+    def _read_raw(self, frame_id: int) -> np.ndarray | None:
+        if self.paths is not None:
+            img = cv2.imread(str(self.paths[frame_id]), cv2.IMREAD_COLOR)
+            return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        if self._cap is None:
+            self._cap = cv2.VideoCapture(str(self.video_path))
+            self._cap_pos = 0
+        cap = self._cap
+        if frame_id != self._cap_pos:  # seek only when not reading sequentially
+            cap.set(cv2.CAP_PROP_POS_FRAMES, frame_id)
+        ok, img = cap.read()
+        self._cap_pos = frame_id + 1 if ok else -1
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if ok else None
+
+    def read(self, frame_id: int) -> np.ndarray:
+        frame_id = int(frame_id)
+        img = self._read_raw(frame_id)
+        if img is None:
+            k = int(np.searchsorted(self.frame_ids, frame_id))
+            where = self.paths[frame_id] if self.paths is not None else f"{self.video_path} frame {frame_id}"
+            raise ColonMapperError(f"{where}: corrupt or unreadable image (frame {frame_id}, index {k})")
+        if self.resize is not None and (img.shape[1], img.shape[0]) != tuple(self.resize):
+            img = cv2.resize(img, tuple(self.resize), interpolation=cv2.INTER_AREA)
+        return img
+
+    def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
+        """Yield ``(frame_id, rgb)``; with ``skip_unreadable`` corrupt frames are skipped and counted."""
+        self.unreadable = []
+        for fid in self.frame_ids:
+            try:
+                yield int(fid), self.read(int(fid))
+            except ColonMapperError as e:
+                if not self.skip_unreadable:
+                    raise
+                logger.warning("skipping %s", e)
+                self.unreadable.append(int(fid))
+        if self.unreadable:
+            logger.warning("%s: skipped %d unreadable frame(s)", self.root, len(self.unreadable))
+
+    def depth(self, frame_id: int) -> np.ndarray:
+        """Depth in millimetres (C3VD encoding: uint16 over 0-100 mm)."""
+        if not self.depth_paths or int(frame_id) not in self.depth_paths:
+            raise ColonMapperError(f"{self.root}: no depth for frame {frame_id}")
+        import tifffile
+
+        raw = tifffile.imread(str(self.depth_paths[int(frame_id)]))
+        return raw.astype(np.float32) * (100.0 / 65535.0)
+
+    def close(self) -> None:
+        if self._cap is not None:
+            self._cap.release()
+            self._cap = None
+
+
+def read_c3vd_poses(path: Path) -> list[np.ndarray]:
+    """C3VD ``pose.txt``: 16 comma-separated values per line, camera-to-world; detect row/column-major."""
+    poses = []
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            vals = np.array([float(v) for v in re.split(r"[,\s]+", line.strip()) if v], dtype=np.float64)
+        except ValueError:
+            raise ColonMapperError(f"{path}:{lineno}: pose values are not numbers") from None
+        if vals.size != 16:
+            raise ColonMapperError(f"{path}:{lineno}: expected 16 values, got {vals.size}")
+        if np.allclose(vals[12:15], 0) and np.isclose(vals[15], 1):
+            m = vals.reshape(4, 4)  # row-major: last row 0,0,0,1
+        elif np.allclose(vals[[3, 7, 11]], 0) and np.isclose(vals[15], 1):
+            m = vals.reshape(4, 4).T  # column-major (C3VD v1)
+        else:
+            raise ColonMapperError(f"{path}:{lineno}: not a rigid 4x4 pose (no 0,0,0,1 row)")
+        poses.append(m)
+    return poses
+
+
+def _list_images(folder: Path) -> list[Path]:
+    return sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTS and p.is_file()),
+                  key=lambda p: natural_key(p.name))
+
+
+def detect_format(path: Path) -> str:
+    if path.is_file():
+        if path.suffix.lower() in VIDEO_EXTS:
+            return "video"
+        raise ColonMapperError(f"{path}: not a video file ({', '.join(VIDEO_EXTS)}) nor a sequence folder")
+    if (path / "sparse").is_dir():
+        return "endomapper"
+    has_color = any(path.glob("*_color.png"))
+    if has_color and (path / "intrinsics.json").is_file():
+        return "phantom"
+    if has_color:
+        return "c3vd"
+    return "folder"
+
+
+def open_sequence(path: str | Path, format: str = "auto", frames: str | None = None,
+                  resize: TypingSequence[int] | None = None, skip_unreadable: bool = False) -> Sequence:
+    """Open a sequence; ``format`` is one of ``auto, folder, video, c3vd, endomapper, phantom``."""
+    path = Path(path)
+    if format not in FORMATS:
+        raise ColonMapperError(f"format='{format}': expected one of {', '.join(FORMATS)}")
+    if not path.exists():
+        raise ColonMapperError(f"{path}: sequence not found")
+    fmt = detect_format(path) if format == "auto" else format
+    resize_t = tuple(int(v) for v in resize) if resize else None
+    kw = dict(resize=resize_t, skip_unreadable=skip_unreadable)
+    if fmt == "video":
+        seq = _open_video(path, **kw)
+    elif fmt in ("c3vd", "phantom"):
+        seq = _open_c3vd(path, fmt, **kw)
+    elif fmt == "endomapper":
+        seq = _open_endomapper(path, **kw)
+    else:
+        seq = _open_folder(path, **kw)
+    return seq.subset(frames) if frames else seq
+
+
+def _open_folder(path: Path, **kw) -> Sequence:
+    if not path.is_dir():
+        raise ColonMapperError(f"{path}: not a folder of images")
+    images = _list_images(path)
+    if not images:
+        raise ColonMapperError(f"{path}: folder holds no images ({', '.join(IMAGE_EXTS)})")
+    paths = {i: p for i, p in enumerate(images)}
+    return Sequence(root=path, format="folder", frame_ids=np.arange(len(images)), paths=paths, **kw)
+
+
+def _open_video(path: Path, **kw) -> Sequence:
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise ColonMapperError(f"{path}: video cannot be opened")
+    n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    if n <= 0:  # some containers do not store a count: decode to count
+        n = 0
+        while cap.grab():
+            n += 1
+    cap.release()
+    if n == 0:
+        raise ColonMapperError(f"{path}: video has no frames")
+    return Sequence(root=path.parent, format="video", frame_ids=np.arange(n), video_path=path, **kw)
+
+
+def _open_c3vd(path: Path, fmt: str, **kw) -> Sequence:
+    color = {}
+    for p in path.glob("*_color.png"):
+        m = re.fullmatch(r"(\d+)_color", p.stem)
+        if m:
+            color[int(m.group(1))] = p
+    if not color:
+        raise ColonMapperError(f"{path}: no '{{n}}_color.png' frames (C3VD layout)")
+    ids = np.array(sorted(color))
+    depth = {i: path / f"{p.stem.split('_')[0]}_depth.tiff" for i, p in color.items()}
+    depth = {i: p for i, p in depth.items() if p.is_file()}
+    poses = None
+    pose_file = path / "pose.txt"
+    if pose_file.is_file():
+        plist = read_c3vd_poses(pose_file)
+        if len(plist) < len(ids):
+            raise ColonMapperError(f"{pose_file}: {len(plist)} poses for {len(ids)} frames")
+        poses = {int(i): plist[k] for k, i in enumerate(ids)}
+    intr = None
+    if (path / "intrinsics.json").is_file():
+        intr = json.loads((path / "intrinsics.json").read_text())
+    return Sequence(root=path, format=fmt, frame_ids=ids, paths=color, depth_paths=depth or None,
+                    poses=poses, intrinsics=intr, **kw)
+
+
+def _open_endomapper(path: Path, **kw) -> Sequence:
+    videos = sorted(p for p in path.iterdir() if p.suffix.lower() in VIDEO_EXTS)
+    frames_dir = next((path / d for d in ("images", "frames") if (path / d).is_dir()), None)
+    if frames_dir is not None:
+        seq = _open_folder(frames_dir, **kw)
+    elif videos:
+        seq = _open_video(videos[0], **kw)
+    else:
+        raise ColonMapperError(f"{path}: EndoMapper layout needs a video or an images/ folder beside sparse/")
+    seq.root = path
+    seq.format = "endomapper"
+    seq.sparse_dir = path / "sparse"
+    return seq

@@ -1,0 +1,261 @@
+"""Write a phantom patient: explorations in the C3VD layout plus ground truth, a reject set, a contact sheet."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import logging
+import multiprocessing as mp
+import time
+from dataclasses import dataclass, field, asdict
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from colonmapper.utils import atomic_dir, progress, write_json_atomic, write_text_atomic, save_npz_atomic, check_output
+
+from .appearance import bake_atlas, make_appearance
+from .camera import make_intrinsics
+from .geometry import SEGMENTS, make_deformation, make_patient
+from .render import COVER_DS_MM, COVER_THETA_BINS, Renderer, camera_pose
+from .trajectory import NUISANCES, TrajectoryConfig, make_trajectory
+
+logger = logging.getLogger(__name__)
+
+default_conf = {
+    "patient": {"seed": 7, "length_mm": None},
+    "explorations": 2,
+    "image_size": 256,
+    "frames_per_phase": 600,
+    "camera": {"model": "fisheye", "fov_deg": 140.0},
+    "trajectory": {},
+    "nuisances": {k: True for k in NUISANCES},
+    "nuisance_rate": 1.0,
+    "deformation": {"enabled": True, "amplitude_mm": 5.0, "peristalsis": 0.04},
+    "appearance": {"vary": True},
+    "fluid_pools": 3,
+    "reject": {"count": 25, "seed_offset": 1000},
+    "workers": 2,
+    "fps": 10.0,
+    "frames": None,  # optional start:stop:step of each exploration to render (snippets for tests)
+}
+
+
+@dataclass
+class ExplorationSpec:
+    patient_seed: int
+    index: int
+    image_size: int
+    frames_per_phase: int
+    camera: dict
+    trajectory: dict
+    nuisances: dict
+    nuisance_rate: float
+    deformation: dict
+    appearance: dict
+    fluid_pools: int
+    fps: float
+    length_mm: float | None = None
+    frames: str | None = None
+    extra: dict = field(default_factory=dict)
+
+
+def _build(spec: ExplorationSpec):
+    """Everything a worker needs, rebuilt deterministically from the spec (cheap: ~1 s)."""
+    patient = make_patient(spec.patient_seed, spec.length_mm)
+    atlas = bake_atlas(np.random.default_rng([spec.patient_seed, 1]), patient.length)
+    rng = np.random.default_rng([spec.patient_seed, 2, spec.index])
+    deform = make_deformation(rng, **spec.deformation)
+    app = make_appearance(rng, **spec.appearance)
+    intr = make_intrinsics(spec.camera.get("model", "fisheye"), spec.image_size, spec.image_size,
+                           spec.camera.get("fov_deg", 140.0))
+    pools = np.zeros((0, 2))
+    if spec.nuisances.get("fluid", True) and spec.fluid_pools > 0:
+        pools = np.stack([rng.uniform(200, patient.length - 120, spec.fluid_pools),
+                          rng.uniform(15, 30, spec.fluid_pools)], 1)
+    tcfg = TrajectoryConfig(**{**spec.trajectory, "nuisances": spec.nuisances, "nuisance_rate": spec.nuisance_rate})
+    traj = make_trajectory(rng, patient.length, spec.frames_per_phase, tcfg, fps=spec.fps)
+    renderer = Renderer(patient, deform, atlas, app, intr, fluid_pools=pools)
+    return patient, deform, intr, traj, renderer, pools
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(spec: ExplorationSpec, out_dir: str) -> None:
+    cv2.setNumThreads(1)
+    _WORKER["built"] = _build(spec)
+    _WORKER["spec"], _WORKER["out"] = spec, Path(out_dir)
+
+
+def _render_frame(k: int):
+    patient, deform, intr, traj, renderer, pools = _WORKER["built"]
+    spec, out = _WORKER["spec"], _WORKER["out"]
+    rng = np.random.default_rng([spec.patient_seed, 3, spec.index, k])
+    flags = {n: bool(v[k]) for n, v in traj.flags.items()}
+    near_pool = bool(len(pools)) and bool(np.any(np.abs(traj.s[k] - pools[:, 0]) < pools[:, 1] + 20))
+    flags["bubbles"] = near_pool and rng.random() < 0.5
+    pose = camera_pose(patient, deform, traj.s[k], traj.offset[k], traj.yaw[k], traj.pitch[k], traj.roll[k],
+                       traj.retro[k])
+    fr = renderer.render(pose, traj.s[k], traj.time[k], flags, rng)
+    cv2.imwrite(str(out / f"{k:04d}_color.png"), cv2.cvtColor(fr.rgb, cv2.COLOR_RGB2BGR))
+    depth16 = np.clip(fr.depth_mm / 100.0 * 65535.0, 0, 65535).astype(np.uint16)
+    cv2.imwrite(str(out / f"{k:04d}_depth.tiff"), depth16)
+    fluid = flags["bubbles"] or fr.fluid_fraction > 0.05
+    return k, pose, fr.coverage, fluid, fr.fluid_fraction
+
+
+def frame_label(region: str, flags: dict, retro: float, fluid_fraction: float) -> str:
+    if flags.get("redout") or flags.get("wall_closeup") or fluid_fraction > 0.5:
+        return "none"
+    if retro > np.pi / 2:
+        return "retroflexure"
+    return region
+
+
+def write_exploration(spec: ExplorationSpec, out: Path, workers: int = 2, overwrite: bool = False) -> dict:
+    t0 = time.time()
+    patient, deform, intr, traj, renderer, pools = _build(spec)
+    n_total = len(traj.s)
+    from colonmapper.data.sequence import parse_frames
+
+    ids = parse_frames(spec.frames, n_total)
+    n = len(ids)
+    with atomic_dir(out, overwrite=overwrite) as tmp:
+        results = [None] * n_total
+        if workers > 1:
+            ctx = mp.get_context("spawn")  # fork deadlocks on threads the parent holds (cv2, Embree)
+            with ctx.Pool(workers, initializer=_init_worker, initargs=(spec, str(tmp))) as pool:
+                for r in progress(pool.imap_unordered(_render_frame, ids.tolist(), chunksize=8), total=n,
+                                  desc=f"render {out.name}"):
+                    results[r[0]] = r
+        else:
+            _init_worker(spec, str(tmp))
+            for k in progress(ids.tolist(), desc=f"render {out.name}"):
+                results[k] = _render_frame(k)
+        results = [results[k] for k in ids]
+        poses = np.stack([r[1] for r in results])
+        coverage = np.stack([r[2] for r in results])
+        # pose.txt: 16 comma-separated values per frame, column-major camera-to-world (C3VD v1)
+        write_text_atomic(tmp / "pose.txt", "".join(
+            ",".join(f"{v:.6f}" for v in p.T.ravel()) + "\n" for p in poses))
+        write_json_atomic(tmp / "intrinsics.json", {**intr, "depth_scale_mm": 100.0 / 65535.0})
+        regions = patient.region_of(traj.s)
+        labels, rows = {}, io.StringIO()
+        w = csv.writer(rows, lineterminator="\n")
+        w.writerow(["frame", "phase", "s_mm", *NUISANCES, "bubbles_or_fluid"])
+        for j, k in enumerate(ids):
+            flags = {name: bool(traj.flags[name][k]) for name in NUISANCES}
+            flags["fluid"] = bool(results[j][3])
+            labels[int(k)] = frame_label(SEGMENTS[regions[k]], flags, traj.retro[k], results[j][4])
+            w.writerow([int(k), "entry" if traj.phase[k] == 0 else "withdrawal", f"{traj.s[k]:.2f}",
+                        *[int(flags[name]) for name in NUISANCES], int(results[j][3])])
+        write_text_atomic(tmp / "nuisances.csv", rows.getvalue())
+        from colonmapper.data.labels import write_labels
+
+        write_labels(tmp / "labels.csv", labels)
+        save_npz_atomic(tmp / "coverage.npz", frame_ids=ids, counts=coverage,
+                        s_bin_mm=np.float32(COVER_DS_MM), theta_bins=np.int32(COVER_THETA_BINS))
+        mask = renderer.fov.astype(np.uint8) * 255
+        cv2.imwrite(str(tmp / "mask.png"), mask)
+        nf = spec.frames_per_phase
+        # phases as start:stop slices of this sequence's (rendered) frames, by frame id
+        phases = {"entry": f"0:{int(np.searchsorted(ids, nf))}", "withdrawal": f"{int(np.searchsorted(ids, nf))}:{n}"}
+        meta = {"patient_seed": spec.patient_seed, "exploration": spec.index, "frames": n, "phases": phases,
+                "length_mm": patient.length, "segment_boundaries_mm": patient.boundaries.tolist(),
+                "segments": list(SEGMENTS), "fluid_pools_mm": pools.tolist(), "spec": asdict(spec)}
+        write_json_atomic(tmp / "phantom.json", meta)
+    secs = time.time() - t0
+    logger.info("%s: %d frames in %.1f s (%.1f frames/s)", out, n, secs, n / secs)
+    return {"path": str(out), "frames": n, "phases": phases, "seconds": secs}
+
+
+def write_reject_set(seed: int, count: int, image_size: int, out: Path, camera: dict, overwrite: bool = False) -> dict:
+    """Wall close-ups, red-outs and fluid of another patient, for the localization reject node."""
+    patient = make_patient(seed)
+    atlas = bake_atlas(np.random.default_rng([seed, 1]), patient.length)
+    rng = np.random.default_rng([seed, 4])
+    deform = make_deformation(rng)
+    app = make_appearance(rng)
+    intr = make_intrinsics(camera.get("model", "fisheye"), image_size, image_size, camera.get("fov_deg", 140.0))
+    pools = np.stack([np.linspace(200, patient.length - 150, 8), np.full(8, 30.0)], 1)
+    renderer = Renderer(patient, deform, atlas, app, intr, fluid_pools=pools)
+    with atomic_dir(out, overwrite=overwrite) as tmp:
+        kinds = []
+        for k in range(count):
+            kind = ("wall", "redout", "fluid")[k % 3]
+            if kind == "fluid":
+                s = float(pools[rng.integers(len(pools)), 0]) - rng.uniform(5, 25)
+                ang = rng.uniform(-0.3, 0.3)
+                pose = camera_pose(patient, deform, s, np.array([0.0, 0.0]), ang, -1.0, 0.0, 0.0)
+                flags = {"bubbles": True}
+            else:
+                s = float(rng.uniform(80, patient.length - 80))
+                d = rng.uniform(0, 2 * np.pi)
+                pose = camera_pose(patient, deform, s, 0.7 * np.array([np.sin(d), -np.cos(d)]),
+                                   1.45 * np.cos(d), 1.45 * np.sin(d), rng.uniform(0, 6.28), 0.0)
+                flags = {"redout": kind == "redout", "motion_blur": bool(rng.random() < 0.3)}
+            fr = renderer.render(pose, s, 0.0, flags, rng)
+            cv2.imwrite(str(tmp / f"reject_{k:03d}.png"), cv2.cvtColor(fr.rgb, cv2.COLOR_RGB2BGR))
+            kinds.append(kind)
+        write_json_atomic(tmp / "reject.json", {"patient_seed": seed, "kinds": kinds})
+    return {"path": str(out), "frames": count}
+
+
+def contact_sheet(seq_dir: Path, out_png: Path, count: int = 24, cols: int = 6, thumb: int = 160) -> Path:
+    from colonmapper.data.labels import read_labels
+
+    labels = read_labels(seq_dir / "labels.csv")
+    ids = sorted(labels)
+    pick = [ids[i] for i in np.linspace(0, len(ids) - 1, count).astype(int)]
+    tiles = []
+    for fid in pick:
+        img = cv2.imread(str(seq_dir / f"{fid:04d}_color.png"))
+        img = cv2.resize(img, (thumb, thumb), interpolation=cv2.INTER_AREA)
+        cv2.rectangle(img, (0, thumb - 18), (thumb, thumb), (0, 0, 0), -1)
+        cv2.putText(img, f"{fid} {labels[fid]}", (3, thumb - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1,
+                    cv2.LINE_AA)
+        tiles.append(img)
+    while len(tiles) % cols:
+        tiles.append(np.zeros_like(tiles[0]))
+    sheet = np.concatenate([np.concatenate(tiles[i:i + cols], 1) for i in range(0, len(tiles), cols)], 0)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out_png), sheet)
+    return out_png
+
+
+def generate(conf: dict, out: str | Path, overwrite: bool = False) -> dict:
+    """Render a patient's explorations and a reject set under ``out``; returns (and writes) the summary."""
+    conf = {**default_conf, **{k: v for k, v in conf.items() if v is not None or k == "length_mm"}}
+    out = Path(out)
+    t0 = time.time()
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        check_output(out / "summary.json", overwrite)
+    out.mkdir(parents=True, exist_ok=True)
+    seed = int(conf["patient"]["seed"])
+    size = int(conf["image_size"])
+    sequences = []
+    for e in range(int(conf["explorations"])):
+        spec = ExplorationSpec(patient_seed=seed, index=e, image_size=size,
+                               frames_per_phase=int(conf["frames_per_phase"]), camera=dict(conf["camera"]),
+                               trajectory=dict(conf["trajectory"]), nuisances=dict(conf["nuisances"]),
+                               nuisance_rate=float(conf["nuisance_rate"]), deformation=dict(conf["deformation"]),
+                               appearance=dict(conf["appearance"]), fluid_pools=int(conf["fluid_pools"]),
+                               fps=float(conf["fps"]), length_mm=conf["patient"].get("length_mm"),
+                               frames=conf.get("frames"))
+        info = write_exploration(spec, out / f"exploration_{e:02d}", int(conf["workers"]), overwrite)
+        sequences.append({"name": f"exploration_{e:02d}", **info})
+    rej = None
+    if int(conf["reject"]["count"]) > 0:
+        rej = write_reject_set(seed + int(conf["reject"]["seed_offset"]), int(conf["reject"]["count"]), size,
+                               out / "reject", dict(conf["camera"]), overwrite)
+    if sequences:
+        contact_sheet(out / sequences[0]["name"], out / "contact_sheet.png")
+    total_frames = sum(s["frames"] for s in sequences)
+    secs = time.time() - t0
+    summary = {"patient_seed": seed, "image_size": size, "sequences": sequences, "reject": rej,
+               "frames": total_frames, "seconds": secs, "frames_per_second": total_frames / max(secs, 1e-9)}
+    write_json_atomic(out / "summary.json", summary)
+    return summary
