@@ -1,1 +1,1 @@
-"""conf"""
+"""Hydra configs shipped inside the package (pkg://colonmapper.conf)."""

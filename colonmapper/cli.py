@@ -1,0 +1,105 @@
+"""``colonmapper <command> [key=value ...]``: one console script, every command a Hydra app."""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import sys
+
+from . import __version__
+from .errors import ColonMapperError
+
+# command -> (module, function, config name, one-line help)
+COMMANDS: dict[str, tuple[str, str, str, str]] = {
+    "phantom": ("colonmapper.phantom.cli", "run", "phantom", "render a procedural colon patient with ground truth"),
+    "covis": ("colonmapper.colmap_covis.cli", "run", "covis", "reconstruct sequences with COLMAP and mine covisibility"),
+    "covis_suggest": ("colonmapper.colmap_covis.cli", "suggest", "covis_suggest",
+                      "rank candidate cluster links for manual labelling (colonmapper covis suggest)"),
+    "extract": ("colonmapper.models.cli", "extract", "extract", "extract global descriptors into a store"),
+    "convert": ("colonmapper.models.cli", "convert", "convert", "import a published ColonMapper checkpoint"),
+    "export": ("colonmapper.models.cli", "export", "export", "export a descriptor to TorchScript"),
+    "train": ("colonmapper.train.cli", "run", "train", "train a descriptor with triplet loss and mining"),
+    "eval": ("colonmapper.evaluation.cli", "run", "eval", "retrieval mAP / recall@k of checkpoints on benchmarks"),
+    "benchmark": ("colonmapper.evaluation.cli", "build", "benchmark", "build a retrieval benchmark file"),
+    "map": ("colonmapper.mapping.cli", "run", "map", "build a topological map from a sequence"),
+    "localize": ("colonmapper.localization.cli", "run", "localize", "localize a sequence in a map, with P/R curves"),
+    "demo": ("colonmapper.demo", "run", "demo", "the whole pipeline on a phantom, with a report"),
+}
+
+
+def _usage() -> str:
+    lines = [f"colonmapper {__version__}", "usage: colonmapper <command> [key=value ...] [--help] [--cfg job] [-m]",
+             "", "commands:"]
+    for name, (_, _, _, doc) in COMMANDS.items():
+        if name == "covis_suggest":
+            name = "covis suggest"
+        lines.append(f"  {name:<14} {doc}")
+    lines += ["", "common keys: device=auto|cpu|cuda|cuda:N|mps  overwrite=false  verbose=false",
+              "'colonmapper <command> --help' lists a command's config groups and defaults."]
+    return "\n".join(lines)
+
+
+def _one_line(e: BaseException) -> str:
+    msg = str(e).strip().splitlines()
+    return msg[0] if msg else type(e).__name__
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0
+    if argv[0] in ("--version", "-V"):
+        print(f"colonmapper {__version__}")
+        return 0
+    cmd, rest = argv[0], argv[1:]
+    if cmd == "covis" and rest[:1] == ["suggest"]:
+        cmd, rest = "covis_suggest", rest[1:]
+    if cmd not in COMMANDS:
+        print(f"colonmapper: unknown command '{cmd}' (see 'colonmapper --help')", file=sys.stderr)
+        return 2
+    module, fn, config_name, _ = COMMANDS[cmd]
+    verbose = any(a in ("verbose=true", "verbose=True", "+verbose=true") for a in rest)
+
+    import hydra
+    from omegaconf import DictConfig, OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    from .utils import setup_logging
+
+    def task(cfg: DictConfig) -> None:
+        setup_logging(bool(cfg.get("verbose", False)))
+        missing = sorted(OmegaConf.missing_keys(cfg))
+        if missing:
+            print(f"colonmapper {cmd.replace('_', ' ')}: error: missing required key '{missing[0]}' "
+                  f"(pass {missing[0]}=...)", file=sys.stderr)
+            sys.exit(2)
+        try:
+            func = getattr(importlib.import_module(module), fn)
+            func(cfg)
+        except (ColonMapperError, OmegaConfBaseException, FileNotFoundError) as e:
+            if verbose:
+                raise
+            print(f"colonmapper {cmd.replace('_', ' ')}: error: {_one_line(e)}", file=sys.stderr)
+            sys.exit(2)
+        except KeyboardInterrupt:
+            print(f"colonmapper {cmd}: interrupted", file=sys.stderr)
+            sys.exit(130)
+
+    task.__name__ = cmd
+    app = hydra.main(version_base=None, config_path="pkg://colonmapper.conf", config_name=config_name)(task)
+    saved = sys.argv
+    sys.argv = [f"colonmapper {cmd}"] + rest
+    try:
+        app()
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
+        return 2 if code == 1 else code  # Hydra reports bad overrides with 1: that is bad usage
+    finally:
+        sys.argv = saved
+
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

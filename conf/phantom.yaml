@@ -1,0 +1,45 @@
+# colonmapper phantom out=DIR patient.seed=7 explorations=2 image_size=256 frames_per_phase=600
+defaults:
+  - common
+  - _self_
+out: ???
+patient:
+  seed: 7
+  length_mm: null
+explorations: 2
+image_size: 256
+frames_per_phase: 600
+frames: null          # optional start:stop:step snippet of each exploration
+camera:
+  model: fisheye      # fisheye (equidistant) | pinhole
+  fov_deg: 140.0
+trajectory:
+  entry_speed: 1.0
+  withdrawal_speed: 1.0
+  jitter_deg: 6.0
+  look_around_deg: 18.0
+  roll_deg: 25.0
+  lateral_offset: 0.3
+  pauses: true
+  back_and_forth: true
+  retroflexion: true
+nuisances:
+  wall_closeup: true
+  redout: true
+  fluid: true
+  motion_blur: true
+  overexposed: true
+  underexposed: true
+nuisance_rate: 1.0
+deformation:
+  enabled: true
+  amplitude_mm: 5.0
+  peristalsis: 0.04
+appearance:
+  vary: true
+fluid_pools: 3
+reject:
+  count: 25
+  seed_offset: 1000
+workers: 2
+fps: 10.0
