@@ -1,0 +1,10 @@
+defaults:
+  - common
+  - _self_
+checkpoint: ???
+sequence: ???        # a path or a list of paths
+format: auto
+frames: null
+out: ???             # a .npz store (one sequence) or a folder of stores
+batch_size: 32
+num_workers: 2

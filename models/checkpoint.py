@@ -1,0 +1,171 @@
+"""Self-describing, versioned checkpoints (never pickled code) and import of published ColonMapper weights."""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from colonmapper import __version__
+from colonmapper.errors import ColonMapperError
+from colonmapper.utils import atomic_path
+
+from .networks import DescriptorNet
+
+logger = logging.getLogger(__name__)
+
+FORMAT = "colonmapper-descriptor"
+VERSION = 1
+
+
+def fingerprint(state_dict: dict[str, torch.Tensor]) -> str:
+    """Hash of the weights (names, shapes, values): maps and stores record it to refuse another model."""
+    h = hashlib.sha256()
+    for k in sorted(state_dict):
+        t = state_dict[k].detach().cpu().contiguous()
+        h.update(k.encode())
+        h.update(str(tuple(t.shape)).encode())
+        h.update(t.numpy().tobytes() if t.dtype != torch.bfloat16 else t.float().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def model_fingerprint(model: torch.nn.Module) -> str:
+    return fingerprint(model.state_dict())
+
+
+def _plain(obj: Any) -> Any:
+    """Only plain containers and scalars go into a checkpoint (weights_only loading accepts them)."""
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, (str, int, float, bool)) or obj is None:
+        return obj
+    if hasattr(obj, "item"):
+        return obj.item() if getattr(obj, "ndim", 0) == 0 else _plain(obj.tolist())
+    return str(obj)
+
+
+def save_checkpoint(model: DescriptorNet, path: str | Path, provenance: dict | None = None,
+                    extra: dict | None = None, overwrite: bool = True) -> Path:
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    config = {k: v for k, v in model.config.items() if k != "mask"}
+    payload = {
+        "format": FORMAT,
+        "version": VERSION,
+        "config": _plain(config),
+        "preprocessing": {"input_size": list(model.input_size), "mean": _plain(config.get("mean", [0.485, 0.456, 0.406])),
+                          "std": _plain(config.get("std", [0.229, 0.224, 0.225])), "range": "rgb [0, 1]",
+                          "mask": model.mask is not None},
+        "mask": None if model.mask is None else model.mask[0, 0].cpu(),
+        "descriptor_dim": int(model.dim),
+        "fingerprint": fingerprint(state),
+        "provenance": _plain({"code_version": __version__, **(provenance or {})}),
+        "state_dict": state,
+    }
+    if extra:
+        payload["extra"] = extra
+    with atomic_path(path, overwrite=overwrite) as tmp:
+        torch.save(payload, tmp)
+    return Path(path)
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ColonMapperError(f"{path}: checkpoint not found")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise ColonMapperError(f"{path}: not a loadable checkpoint ({str(e).splitlines()[0][:200]})") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        if isinstance(payload, dict) and "model_state_dict" in payload:
+            raise ColonMapperError(f"{path}: a published ColonMapper checkpoint; import it first with "
+                                   f"'colonmapper convert src={path} out=model.pt'")
+        raise ColonMapperError(f"{path}: not a colonmapper descriptor checkpoint")
+    if int(payload.get("version", 0)) > VERSION:
+        raise ColonMapperError(f"{path}: checkpoint version {payload['version']} is newer than this code ({VERSION})")
+    return payload
+
+
+def load_descriptor(path: str | Path, device: str | torch.device = "cpu") -> DescriptorNet:
+    """A ready extractor: RGB [0, 1] (B, 3, H, W) -> (B, D) L2-normalised, in eval mode on ``device``."""
+    from colonmapper.utils import resolve_device
+
+    payload = read_checkpoint(path)
+    config = dict(payload["config"])
+    config["pretrained"] = "none"  # weights come from the checkpoint
+    if payload.get("mask") is not None:
+        config["mask"] = payload["mask"].numpy()
+    model = DescriptorNet(config)
+    missing, unexpected = model.load_state_dict(payload["state_dict"], strict=False)
+    if missing or unexpected:
+        raise ColonMapperError(f"{path}: weights do not fit the architecture (missing {missing[:3]}, "
+                               f"unexpected {unexpected[:3]})")
+    if isinstance(model.aggregation, torch.nn.Module) and hasattr(model.aggregation, "alpha"):
+        model.aggregation.alpha = float(payload["config"].get("netvlad_alpha", model.aggregation.alpha))
+    model.fingerprint = payload["fingerprint"]
+    model.provenance = payload.get("provenance", {})
+    dev = resolve_device(str(device)) if not isinstance(device, torch.device) else device
+    return model.to(dev).eval()
+
+
+def convert_legacy(src: str | Path, out: str | Path, arch: str = "resnet50", input_size=(480, 640),
+                   overwrite: bool = False) -> Path:
+    """Import a deep-visual-geo-localization-benchmark checkpoint (``model_state_dict`` with
+    ``backbone.<i>.*`` and ``aggregation.*``), as published with ColonMapper, for GeM or NetVLAD."""
+    src = Path(src)
+    if not src.is_file():
+        raise ColonMapperError(f"{src}: checkpoint not found")
+    try:
+        payload = torch.load(src, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise ColonMapperError(f"{src}: not a loadable checkpoint ({str(e).splitlines()[0][:200]})") from None
+    sd = payload.get("model_state_dict", payload) if isinstance(payload, dict) else None
+    if not isinstance(sd, dict):
+        raise ColonMapperError(f"{src}: no 'model_state_dict' in the checkpoint")
+    sd = {k[7:] if k.startswith("module.") else k: v for k, v in sd.items()}
+    if not any(k.startswith("backbone.") for k in sd):
+        raise ColonMapperError(f"{src}: no 'backbone.*' keys; not the published ColonMapper layout")
+    agg = {k[len("aggregation."):]: v for k, v in sd.items() if k.startswith("aggregation.")}
+    top = max(int(k.split(".")[1]) for k in sd if k.startswith("backbone."))
+    crop = {6: "layer3", 7: "layer4"}.get(top)
+    if crop is None:
+        raise ColonMapperError(f"{src}: backbone ends at child {top}; expected layer3 (6) or layer4 (7)")
+    # layer3 of resnet18 has 256 channels, resnet50 1024: infer from the last conv
+    last_bn = [v for k, v in sd.items() if k.startswith(f"backbone.{top}.") and k.endswith("bn2.weight")]
+    if last_bn and last_bn[-1].numel() in (256, 512) and arch == "resnet50" and not any(".conv3." in k for k in sd):
+        arch = "resnet18"
+    config = {"arch": arch, "crop": crop, "pretrained": "none", "freeze": "layer1", "input_size": list(input_size)}
+    state = {k: v for k, v in sd.items() if k.startswith("backbone.")}
+    if "centroids" in agg:
+        k_, d_ = agg["centroids"].shape
+        config.update(aggregation="netvlad", num_clusters=int(k_))
+        state["aggregation.centroids"] = agg["centroids"]
+        state["aggregation.conv.weight"] = agg["conv.weight"]
+    else:
+        p = agg.get("p", agg.get("1.p"))
+        if p is None:
+            raise ColonMapperError(f"{src}: aggregation is neither NetVLAD (centroids) nor GeM (p)")
+        config.update(aggregation="gem")
+        state["aggregation.p"] = p.reshape(1)
+    model = DescriptorNet(config)
+    model.load_state_dict(state, strict=True)
+    return save_checkpoint(model, out, provenance={"imported_from": str(src), "layout": "dvgl-benchmark"},
+                           overwrite=overwrite)
+
+
+def export_torchscript(model: DescriptorNet, path: str | Path, example: torch.Tensor | None = None,
+                       overwrite: bool = False) -> Path:
+    """Trace the extractor (preprocessing included) for deployment."""
+    model = model.eval()
+    if example is None:
+        example = torch.rand(1, 3, *model.input_size)
+    with torch.no_grad():
+        traced = torch.jit.trace(model, example, check_trace=False)
+    with atomic_path(path, overwrite=overwrite) as tmp:
+        traced.save(str(tmp))
+    return Path(path)

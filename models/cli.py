@@ -1,0 +1,36 @@
+"""CLI of ``colonmapper extract``, ``convert`` and ``export``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from omegaconf import DictConfig
+
+from colonmapper.data import open_sequence
+from colonmapper.utils import check_output
+
+from .checkpoint import convert_legacy, export_torchscript, load_descriptor
+from .extract import cached_descriptors
+
+
+def extract(cfg: DictConfig) -> None:
+    model = load_descriptor(cfg.checkpoint, device=cfg.device)
+    seqs = cfg.sequence if not isinstance(cfg.sequence, str) else [cfg.sequence]
+    out = Path(cfg.out)
+    for s in seqs:
+        seq = open_sequence(s, format=cfg.format, frames=cfg.frames)
+        store = out / f"{Path(s).name}.npz" if len(seqs) > 1 or out.suffix != ".npz" else out
+        ids, desc = cached_descriptors(model, seq, store, int(cfg.batch_size), int(cfg.num_workers))
+        print(f"{s}: {len(ids)} descriptors of dim {desc.shape[1]} -> {store}")
+
+
+def convert(cfg: DictConfig) -> None:
+    check_output(cfg.out, bool(cfg.overwrite))
+    out = convert_legacy(cfg.src, cfg.out, arch=cfg.arch, input_size=tuple(cfg.input_size), overwrite=bool(cfg.overwrite))
+    print(f"wrote {out}")
+
+
+def export(cfg: DictConfig) -> None:
+    model = load_descriptor(cfg.checkpoint, device="cpu")
+    out = export_torchscript(model, cfg.out, overwrite=bool(cfg.overwrite))
+    print(f"wrote {out}")

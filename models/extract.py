@@ -1,0 +1,96 @@
+"""Batched descriptor extraction over sequences into a reusable per-sequence store."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from colonmapper.errors import ColonMapperError
+from colonmapper.utils import load_npz, progress, save_npz_atomic
+
+logger = logging.getLogger(__name__)
+
+
+class FrameDataset(Dataset):
+    """(frame_id, uint8 CHW tensor) for each selected frame; decoding and resizing run in loader workers."""
+
+    def __init__(self, sequence, size: tuple[int, int] | None = None):
+        self.sequence, self.size = sequence, size  # size = (H, W) to resize to while decoding
+
+    def __len__(self) -> int:
+        return len(self.sequence)
+
+    def __getitem__(self, i: int):
+        import cv2
+
+        fid = int(self.sequence.frame_ids[i])
+        img = self.sequence.read(fid)
+        if self.size is not None and img.shape[:2] != tuple(self.size):
+            img = cv2.resize(img, (self.size[1], self.size[0]), interpolation=cv2.INTER_AREA)
+        return fid, torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)
+
+
+def describe_images(model: torch.nn.Module, images: torch.Tensor | np.ndarray, batch_size: int = 32) -> np.ndarray:
+    """Descriptors of uint8 (N, H, W, 3) arrays or float (N, 3, H, W) tensors in [0, 1]."""
+    if isinstance(images, np.ndarray):
+        images = torch.from_numpy(images).permute(0, 3, 1, 2)
+    dev = next(model.parameters()).device
+    out = []
+    with torch.inference_mode():
+        for i in range(0, len(images), batch_size):
+            b = images[i: i + batch_size].to(dev)
+            b = b.float() / 255.0 if b.dtype == torch.uint8 else b.float()
+            out.append(model(b).float().cpu().numpy())
+    return np.concatenate(out) if out else np.zeros((0, getattr(model, "dim", 0)), np.float32)
+
+
+def extract_sequence(model: torch.nn.Module, sequence, batch_size: int = 32, num_workers: int = 2,
+                     amp: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """(frame_ids, descriptors) of every selected frame; AMP and channels_last on CUDA."""
+    dev = next(model.parameters()).device
+    cuda = dev.type == "cuda"
+    if cuda:
+        model = model.to(memory_format=torch.channels_last)
+    workers = num_workers if sequence.video_path is None else 0  # a video decodes sequentially in one process
+    loader = DataLoader(FrameDataset(sequence, getattr(model, "input_size", None)), batch_size=batch_size,
+                        num_workers=workers, pin_memory=cuda, persistent_workers=False)
+    ids, descs = [], []
+    with torch.inference_mode(), torch.autocast("cuda", enabled=cuda and amp):
+        for fid, img in progress(loader, desc=f"extract {sequence.name}", total=len(loader)):
+            x = img.to(dev, non_blocking=True).float().div_(255.0)
+            if cuda:
+                x = x.contiguous(memory_format=torch.channels_last)
+            descs.append(model(x).float().cpu().numpy())
+            ids.append(fid.numpy())
+    return np.concatenate(ids).astype(np.int64), np.concatenate(descs).astype(np.float32)
+
+
+def load_store(path: str | Path, fingerprint: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    z = load_npz(path)
+    if fingerprint is not None and str(z["fingerprint"]) != fingerprint:
+        raise ColonMapperError(f"{path}: descriptors were made by model {z['fingerprint']}, not {fingerprint}")
+    return z["frame_ids"], z["descriptors"].astype(np.float32)
+
+
+def cached_descriptors(model: torch.nn.Module, sequence, store: str | Path, batch_size: int = 32,
+                       num_workers: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Reuse ``store`` when it holds this model's descriptors of these frames; else extract and write it."""
+    from .checkpoint import model_fingerprint
+
+    fp = getattr(model, "fingerprint", None) or model_fingerprint(model)
+    store = Path(store)
+    if store.is_file():
+        z = load_npz(store)
+        if str(z["fingerprint"]) == fp and set(sequence.frame_ids.tolist()) <= set(z["frame_ids"].tolist()):
+            pos = {int(f): i for i, f in enumerate(z["frame_ids"])}
+            sel = np.array([pos[int(f)] for f in sequence.frame_ids])
+            logger.info("reusing %s (%d descriptors)", store, len(sel))
+            return sequence.frame_ids.astype(np.int64), z["descriptors"][sel].astype(np.float32)
+    ids, desc = extract_sequence(model, sequence, batch_size, num_workers)
+    save_npz_atomic(store, frame_ids=ids, descriptors=desc, fingerprint=np.array(fp),
+                    sequence=np.array(str(sequence.root)))
+    return ids, desc

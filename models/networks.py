@@ -1,0 +1,201 @@
+"""Backbones (torchvision ResNets cropped at conv4/conv5), GeM and NetVLAD aggregation, the descriptor net."""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from colonmapper.errors import ColonMapperError
+
+logger = logging.getLogger(__name__)
+
+ARCHS = {"resnet18": (256, 512), "resnet50": (1024, 2048)}  # channels after layer3, layer4
+LAYER_INDEX = {"conv1": 0, "layer1": 4, "layer2": 5, "layer3": 6, "layer4": 7}  # index among ResNet children
+
+
+def torch_cache_dir() -> Path:
+    return Path(torch.hub.get_dir()) / "checkpoints"
+
+
+def _imagenet_state_dict(arch: str) -> dict:
+    import torchvision
+
+    weights = {"resnet18": torchvision.models.ResNet18_Weights.IMAGENET1K_V1,
+               "resnet50": torchvision.models.ResNet50_Weights.IMAGENET1K_V1}[arch]
+    fname = os.path.basename(weights.url)
+    path = torch_cache_dir() / fname
+    if not path.is_file():
+        try:
+            return weights.get_state_dict(progress=False)
+        except Exception:  # offline: name the file a user must place
+            raise ColonMapperError(
+                f"ImageNet weights for {arch} not found: put {fname} in {torch_cache_dir()} "
+                f"(or use pretrained=none)") from None
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def build_backbone(arch: str = "resnet50", crop: str = "layer3", pretrained: str = "imagenet") -> tuple[nn.Sequential, int]:
+    """ResNet children up to ``crop`` as ``nn.Sequential`` (keys ``<i>.*``, the legacy layout); returns channels."""
+    import torchvision
+
+    if arch not in ARCHS:
+        raise ColonMapperError(f"arch '{arch}': expected one of {', '.join(ARCHS)}")
+    if crop not in ("layer3", "layer4"):
+        raise ColonMapperError(f"crop '{crop}': expected layer3 (conv4) or layer4 (conv5)")
+    net = getattr(torchvision.models, arch)(weights=None)
+    if pretrained == "imagenet":
+        net.load_state_dict(_imagenet_state_dict(arch))
+    elif pretrained not in ("none", None):
+        path = Path(pretrained)
+        if not path.is_file():
+            raise ColonMapperError(f"{path}: backbone weights file not found")
+        net.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+    children = list(net.children())[: LAYER_INDEX[crop] + 1]
+    return nn.Sequential(*children), ARCHS[arch][0 if crop == "layer3" else 1]
+
+
+def freeze_backbone(backbone: nn.Sequential, up_to: str | None = "layer1", freeze_bn: bool = False) -> None:
+    """Freeze children up to and including ``up_to`` (paper: layer1); optionally fix their BN statistics."""
+    if not up_to or up_to == "none":
+        return
+    last = LAYER_INDEX[up_to]
+    for i, child in enumerate(backbone.children()):
+        if i <= last:
+            for p in child.parameters():
+                p.requires_grad_(False)
+            if freeze_bn:
+                for m in child.modules():
+                    if isinstance(m, nn.BatchNorm2d):
+                        m.frozen_stats = True  # DescriptorNet.train keeps these in eval mode
+
+
+class GeM(nn.Module):
+    """Generalized-mean pooling with a learnable exponent p."""
+
+    def __init__(self, p: float = 3.0, eps: float = 1e-6):
+        super().__init__()
+        self.p = nn.Parameter(torch.ones(1) * p)
+        self.eps = eps
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = F.normalize(x, dim=1)  # channel-wise L2 first, as the reference implementation does
+        return F.avg_pool2d(x.clamp(min=self.eps).pow(self.p), x.shape[-2:]).pow(1.0 / self.p).flatten(1)
+
+
+class NetVLAD(nn.Module):
+    """NetVLAD without a Python loop over clusters: soft-assignment, then one einsum for all residuals."""
+
+    def __init__(self, num_clusters: int = 64, dim: int = 1024, alpha: float = 100.0):
+        super().__init__()
+        self.num_clusters, self.dim, self.alpha = num_clusters, dim, alpha
+        self.conv = nn.Conv2d(dim, num_clusters, kernel_size=1, bias=False)
+        self.centroids = nn.Parameter(torch.rand(num_clusters, dim))
+
+    def init_params(self, centroids: np.ndarray, descriptors: np.ndarray) -> None:
+        """Set centroids and the soft-assignment scale alpha from the centroid similarities (the usual recipe)."""
+        c = centroids / np.linalg.norm(centroids, axis=1, keepdims=True)
+        d = descriptors / np.linalg.norm(descriptors, axis=1, keepdims=True)
+        dots = np.sort(c @ d.T, axis=0)[::-1]
+        self.alpha = float(-np.log(0.01) / np.mean(dots[0] - dots[1]))
+        self.centroids.data.copy_(torch.from_numpy(centroids).float())
+        self.conv.weight.data.copy_(torch.from_numpy(self.alpha * c).float()[:, :, None, None])
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = F.normalize(x, dim=1)
+        soft = F.softmax(self.conv(x).flatten(2), dim=1)  # (B, K, HW)
+        feats = x.flatten(2)  # (B, D, HW)
+        # sum_n a_kn (x_n - c_k) = sum_n a_kn x_n - c_k sum_n a_kn
+        vlad = torch.einsum("bkn,bdn->bkd", soft, feats) - self.centroids[None] * soft.sum(-1)[..., None]
+        vlad = F.normalize(vlad, dim=2)  # intra-normalisation
+        return vlad.flatten(1)
+
+
+class DescriptorNet(nn.Module):
+    """RGB in [0, 1] (B, 3, H, W) -> (B, D) L2-normalised descriptors, with the checkpoint's own preprocessing."""
+
+    def __init__(self, config: dict):
+        super().__init__()
+        self.config = dict(config)
+        c = self.config
+        self.backbone, channels = build_backbone(c["arch"], c.get("crop", "layer3"), c.get("pretrained", "none"))
+        freeze_backbone(self.backbone, c.get("freeze", "layer1"), bool(c.get("freeze_bn", False)))
+        if c["aggregation"] == "gem":
+            self.aggregation = GeM(float(c.get("gem_p", 3.0)))
+            dim = channels
+        elif c["aggregation"] == "netvlad":
+            self.aggregation = NetVLAD(int(c.get("num_clusters", 64)), channels)
+            dim = channels * int(c.get("num_clusters", 64))
+        else:
+            raise ColonMapperError(f"aggregation '{c['aggregation']}': expected gem or netvlad")
+        self.projection = None
+        if c.get("projection", "none") == "linear":
+            self.projection = nn.Linear(dim, int(c["out_dim"]))
+            dim = int(c["out_dim"])
+        self.channels, self.dim = channels, dim
+        size = c.get("input_size", [480, 640])
+        self.input_size = (int(size[0]), int(size[1]))
+        self.register_buffer("mean", torch.tensor(c.get("mean", [0.485, 0.456, 0.406])).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(c.get("std", [0.229, 0.224, 0.225])).view(1, 3, 1, 1), persistent=False)
+        mask = c.get("mask")
+        self.register_buffer("mask", None if mask is None else torch.tensor(np.asarray(mask, np.float32))[None, None],
+                             persistent=False)
+
+    def train(self, mode: bool = True) -> "DescriptorNet":
+        super().train(mode)
+        for m in self.backbone.modules():
+            if getattr(m, "frozen_stats", False):
+                m.eval()
+        return self
+
+    def preprocess(self, images: torch.Tensor) -> torch.Tensor:
+        if images.ndim != 4 or images.shape[1] != 3:
+            raise ColonMapperError(f"expected images of shape (B, 3, H, W), got {tuple(images.shape)}")
+        x = images.float()
+        if tuple(x.shape[-2:]) != self.input_size:
+            x = F.interpolate(x, size=self.input_size, mode="bilinear", align_corners=False, antialias=True)
+        if self.mask is not None:
+            x = x * F.interpolate(self.mask, size=self.input_size, mode="nearest")
+        return (x - self.mean) / self.std
+
+    def features(self, images: torch.Tensor) -> torch.Tensor:
+        return self.backbone(self.preprocess(images))
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        d = self.aggregation(self.features(images))
+        if self.projection is not None:
+            d = self.projection(d)
+        return F.normalize(d, dim=1)
+
+
+def init_netvlad(model: DescriptorNet, images: torch.Tensor | list, num_descriptors: int = 50000, seed: int = 0,
+                 batch_size: int = 16) -> None:
+    """k-means (faiss) on backbone features of training images, then NetVLAD.init_params."""
+    import faiss
+
+    if not isinstance(model.aggregation, NetVLAD):
+        raise ColonMapperError("init_netvlad: model does not use NetVLAD")
+    model.eval()
+    feats = []
+    with torch.no_grad():
+        for i in range(0, len(images), batch_size):
+            batch = images[i: i + batch_size]
+            batch = torch.stack(list(batch)) if isinstance(batch, list) else batch
+            f = F.normalize(model.features(batch.to(next(model.parameters()).device)), dim=1)
+            feats.append(f.permute(0, 2, 3, 1).reshape(-1, f.shape[1]).cpu().numpy())
+    x = np.concatenate(feats).astype(np.float32)
+    rng = np.random.default_rng(seed)
+    if len(x) > num_descriptors:
+        x = x[rng.choice(len(x), num_descriptors, replace=False)]
+    k = model.aggregation.num_clusters
+    if len(x) < k:
+        raise ColonMapperError(f"init_netvlad: {len(x)} local features for {k} clusters; give more images")
+    km = faiss.Kmeans(x.shape[1], k, niter=50, verbose=False, seed=seed)
+    km.train(x)
+    model.aggregation.init_params(km.centroids, x)
