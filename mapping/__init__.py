@@ -1,1 +1,9 @@
-"""mapping"""
+"""Topological mapping: node creation, matchers, the map file and its figure."""
+
+from .builder import MapBuilder, MapperConfig, Node
+from .build import build_map, reextract
+from .mapfile import TopoMap, load_map, node_labels_by_majority
+from .matchers import LoFTRMatcher, SiftMatcher, build_matcher
+
+__all__ = ["MapBuilder", "MapperConfig", "Node", "build_map", "reextract", "TopoMap", "load_map",
+           "node_labels_by_majority", "LoFTRMatcher", "SiftMatcher", "build_matcher"]

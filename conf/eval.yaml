@@ -1,0 +1,10 @@
+# colonmapper eval benchmark=[intra.json,cross.json] checkpoints=[a.pt,b.pt] out=DIR
+defaults:
+  - common
+  - _self_
+benchmark: ???
+checkpoints: []
+names: null            # display names of the checkpoints (default: file stems)
+baselines: [untrained, handcrafted]
+image_size: null       # resize frames when decoding (the model resizes anyway)
+out: ???

@@ -1,0 +1,147 @@
+"""Retrieval benchmark files: queries, a database and each query's ground-truth positives.
+
+Format (JSON, ``format: colonmapper-benchmark``, ``version: 1``)::
+
+    {"name": str, "kind": "intra" | "cross", "protocol": "paper" | "groundtruth",
+     "sequences": [path, ...],                 # sequence roots, referenced by index below
+     "database": [[seq, frame], ...],
+     "queries": [[seq, frame], ...],
+     "positives": [[db_index, ...], ...]}      # one list per query
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from colonmapper.errors import ColonMapperError
+from colonmapper.utils import write_json_atomic
+
+FORMAT, VERSION = "colonmapper-benchmark", 1
+
+
+def save_benchmark(path: str | Path, bench: dict, overwrite: bool = True) -> Path:
+    bench = {"format": FORMAT, "version": VERSION, **bench}
+    if len(bench["queries"]) != len(bench["positives"]):
+        raise ColonMapperError(f"{path}: {len(bench['queries'])} queries but {len(bench['positives'])} positive lists")
+    return write_json_atomic(path, bench, overwrite=overwrite)
+
+
+def load_benchmark(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ColonMapperError(f"{path}: benchmark file not found")
+    try:
+        bench = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ColonMapperError(f"{path}: not JSON ({e})") from None
+    if bench.get("format") != FORMAT:
+        raise ColonMapperError(f"{path}: not a colonmapper benchmark file")
+    if int(bench.get("version", 0)) > VERSION:
+        raise ColonMapperError(f"{path}: benchmark version {bench['version']} is newer than this code")
+    n_db = len(bench["database"])
+    for q, pos in enumerate(bench["positives"]):
+        if any(p < 0 or p >= n_db for p in pos):
+            raise ColonMapperError(f"{path}: query {q} has a positive outside the database")
+    return bench
+
+
+def build_groundtruth_benchmark(name: str, query_seq: str | Path, query_frames: np.ndarray, db_seq: str | Path,
+                                db_frames: np.ndarray, overlap: float = 0.5, min_frame_gap: int = 50,
+                                exclude_labels: tuple[str, ...] = ("none",)) -> dict:
+    """Positives from ground-truth covisibility (phantom coverage) with an overlap threshold.
+
+    Within one sequence, database frames closer than ``min_frame_gap`` to the query are left out of its
+    positives and of its ranking (they would be trivial near-duplicates): they are removed from the database
+    only for that query by never being positives and by ``ignore`` lists.
+    """
+    from colonmapper.phantom.covisibility import covisibility, load_coverage
+    from colonmapper.data.labels import read_labels
+
+    q_ids, q_occ = load_coverage(query_seq)
+    d_ids, d_occ = load_coverage(db_seq)
+    qpos = {int(f): i for i, f in enumerate(q_ids)}
+    dpos = {int(f): i for i, f in enumerate(d_ids)}
+    labels_q = read_labels(Path(query_seq) / "labels.csv") if (Path(query_seq) / "labels.csv").is_file() else {}
+    query_frames = [int(f) for f in query_frames if int(f) in qpos and labels_q.get(int(f)) not in exclude_labels]
+    db_frames = [int(f) for f in db_frames if int(f) in dpos]
+    ov = covisibility(q_occ[[qpos[f] for f in query_frames]], d_occ[[dpos[f] for f in db_frames]])
+    same = Path(query_seq).resolve() == Path(db_seq).resolve()
+    db_arr = np.array(db_frames)
+    positives, ignore = [], []
+    for i, f in enumerate(query_frames):
+        pos = ov[i] >= overlap
+        near = np.abs(db_arr - f) < min_frame_gap if same else np.zeros(len(db_arr), bool)
+        positives.append(np.flatnonzero(pos & ~near).tolist())
+        ignore.append(np.flatnonzero(near).tolist())
+    sequences = [str(query_seq)] if same else [str(db_seq), str(query_seq)]
+    qs = 0 if same else 1
+    return {"name": name, "kind": "intra" if same else "cross", "protocol": "groundtruth",
+            "overlap": overlap, "min_frame_gap": min_frame_gap if same else None, "sequences": sequences,
+            "database": [[0, f] for f in db_frames], "queries": [[qs, f] for f in query_frames],
+            "positives": positives, "ignore": ignore}
+
+
+def build_paper_benchmark(name: str, db_covis: str | Path, query_covis: str | Path | None = None,
+                          positives_csv: str | Path | None = None, queries_per_cluster: int = 3, seed: int = 0) -> dict:
+    """The paper's protocol: 3 queries per COLMAP cluster; positives are the covisible images in *other*
+    clusters, given by the manual links (cluster links and/or manual positive pairs).
+
+    intra: ``query_covis`` is None (queries and database from one sequence, database = other clusters).
+    cross: queries from ``query_covis``'s clusters, database = clusters of ``db_covis``; positives from
+    ``positives_csv`` with columns ``query_frame,positive_frame`` (query in B, positive in A).
+    """
+    from colonmapper.colmap_covis.covisibility import load_covis, read_cluster_links, read_positive_pairs
+
+    rng = np.random.default_rng(seed)
+    A = load_covis(db_covis)
+    a_root = A["sequence"]
+    reg = A["cluster"] >= 0
+    db_frames = A["frame_ids"][reg]
+    db_cluster = A["cluster"][reg]
+    db_index = {int(f): i for i, f in enumerate(db_frames)}
+    if query_covis is None:
+        links = read_cluster_links(Path(db_covis).with_name(Path(db_covis).stem + "_cluster_links.csv"), missing_ok=True)
+        pairs = read_positive_pairs(positives_csv, missing_ok=True) if positives_csv else []
+        linked = {}
+        for a, b in links:
+            linked.setdefault(a, set()).add(b)
+            linked.setdefault(b, set()).add(a)
+        queries, positives = [], []
+        manual = {}
+        for q, p in pairs:
+            manual.setdefault(q, set()).add(p)
+        for c in np.unique(db_cluster):
+            members = db_frames[db_cluster == c]
+            cand = [f for f in members if int(f) in manual] or (list(members) if c in linked else [])
+            if not cand:
+                continue
+            for f in rng.choice(cand, min(queries_per_cluster, len(cand)), replace=False):
+                pos = {db_index[p] for p in manual.get(int(f), ()) if p in db_index and db_cluster[db_index[p]] != c}
+                for lc in linked.get(int(c), ()):
+                    pos |= {i for i in np.flatnonzero(db_cluster == lc)}
+                if pos:
+                    queries.append([0, int(f)])
+                    positives.append(sorted(int(i) for i in pos))
+        ignore = [np.flatnonzero(db_cluster == db_cluster[db_index[q[1]]]).tolist() for q in queries]
+        return {"name": name, "kind": "intra", "protocol": "paper", "sequences": [a_root],
+                "database": [[0, int(f)] for f in db_frames], "queries": queries, "positives": positives,
+                "ignore": ignore}
+    B = load_covis(query_covis)
+    pairs = read_positive_pairs(positives_csv) if positives_csv else []
+    manual = {}
+    for q, p in pairs:
+        manual.setdefault(q, set()).add(p)
+    queries, positives = [], []
+    b_reg = B["cluster"] >= 0
+    for c in np.unique(B["cluster"][b_reg]):
+        members = [int(f) for f in B["frame_ids"][b_reg][B["cluster"][b_reg] == c] if int(f) in manual]
+        for f in (rng.choice(members, min(queries_per_cluster, len(members)), replace=False) if members else []):
+            pos = sorted(db_index[p] for p in manual[int(f)] if p in db_index)
+            if pos:
+                queries.append([1, int(f)])
+                positives.append(pos)
+    return {"name": name, "kind": "cross", "protocol": "paper", "sequences": [a_root, B["sequence"]],
+            "database": [[0, int(f)] for f in db_frames], "queries": queries, "positives": positives}

@@ -1,0 +1,53 @@
+"""Precision/recall of localization against region labels, swept over the acceptance threshold.
+
+A frame is correct when the region label of its accepted node equals the frame's label. Precision =
+TP / accepted; recall = TP / frames whose label is not ``none``. ``none`` frames are processed but
+excluded from both P and R (the paper's protocol).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def pr_curve(pred_labels: np.ndarray, confidence: np.ndarray, true_labels: np.ndarray,
+             rejected: np.ndarray | None = None) -> dict:
+    """Sweep the threshold over every confidence value (the whole range: nothing truncates the curve).
+
+    Returns recall and precision arrays (by decreasing threshold), thresholds, and the area under the
+    curve (step-wise, precision at each recall increment; the standard AP integration).
+    """
+    pred_labels = np.asarray(pred_labels)
+    true_labels = np.asarray(true_labels)
+    conf = np.asarray(confidence, dtype=np.float64).copy()
+    keep = true_labels != "none"
+    if rejected is not None:
+        conf[np.asarray(rejected, bool)] = -np.inf  # a rejected frame is never accepted
+    conf, pred, true = conf[keep], pred_labels[keep], true_labels[keep]
+    n_pos = len(true)
+    if n_pos == 0:
+        return {"recall": np.zeros(0), "precision": np.zeros(0), "thresholds": np.zeros(0), "area": float("nan")}
+    order = np.argsort(-conf, kind="stable")
+    correct = (pred[order] == true[order]) & np.isfinite(conf[order])
+    accepted = np.isfinite(conf[order])
+    tp = np.cumsum(correct)
+    acc = np.cumsum(accepted)
+    # one point per distinct threshold: the last index of each run of equal confidences
+    c_sorted = conf[order]
+    last = np.r_[np.flatnonzero(np.diff(c_sorted) != 0), len(c_sorted) - 1]
+    last = last[accepted[last]]
+    recall = tp[last] / n_pos
+    precision = np.where(acc[last] > 0, tp[last] / np.maximum(acc[last], 1), 1.0)
+    area = float(np.sum(np.diff(np.r_[0.0, recall]) * precision))
+    return {"recall": recall, "precision": precision, "thresholds": c_sorted[last], "area": area}
+
+
+def precision_recall_at(pred_labels, accepted, true_labels) -> tuple[float, float]:
+    """P and R of one operating point (the run-time decisions)."""
+    pred_labels, true_labels = np.asarray(pred_labels), np.asarray(true_labels)
+    accepted = np.asarray(accepted, bool)
+    keep = true_labels != "none"
+    acc = accepted & keep
+    tp = int(np.sum(acc & (pred_labels == true_labels)))
+    n_acc = int(acc.sum())
+    return (tp / n_acc if n_acc else 1.0), (tp / int(keep.sum()) if keep.any() else float("nan"))

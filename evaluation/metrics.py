@@ -1,0 +1,68 @@
+"""Retrieval metrics: average precision over the full ranking, mAP, recall@k.
+
+Rules (documented for reproducibility):
+- Ties are broken pessimistically: among equal similarities, non-positives rank before positives, so a
+  model gets no credit from ties (a constant descriptor scores the lowest possible AP).
+- Queries without positives have AP = NaN and are excluded from mAP and recall@k; their count is returned.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+
+def _ranks_of_positives(sim_row: np.ndarray, positives: np.ndarray) -> np.ndarray:
+    """0-based ranks of the positives in the ranking by descending similarity, ties pessimistic."""
+    is_pos = np.zeros(len(sim_row), bool)
+    is_pos[positives] = True
+    order = np.lexsort((is_pos, -sim_row))  # primary: -sim ascending; secondary: negatives (False) first
+    return np.flatnonzero(is_pos[order])
+
+
+def average_precision(sim_row: np.ndarray, positives: Sequence[int]) -> float:
+    pos = np.unique(np.asarray(positives, dtype=np.int64))
+    if len(pos) == 0:
+        return float("nan")
+    ranks = _ranks_of_positives(np.asarray(sim_row, dtype=np.float64), pos)
+    precisions = np.arange(1, len(ranks) + 1) / (ranks + 1)
+    return float(precisions.mean())
+
+
+def mean_average_precision(similarity: np.ndarray, positives: Sequence[Sequence[int]]) -> tuple[float, np.ndarray]:
+    """mAP over queries with positives and the per-query AP (NaN where a query has none).
+
+    ``similarity`` is (Q, N); ``positives[q]`` holds the database indices of query q's positives.
+    """
+    similarity = np.asarray(similarity)
+    if similarity.ndim != 2 or similarity.shape[0] != len(positives):
+        raise ValueError(f"similarity {similarity.shape} does not match {len(positives)} queries")
+    ap = np.array([average_precision(similarity[q], positives[q]) for q in range(len(positives))])
+    valid = ~np.isnan(ap)
+    return (float(ap[valid].mean()) if valid.any() else float("nan")), ap
+
+
+def recall_at_k(similarity: np.ndarray, positives: Sequence[Sequence[int]], ks: Sequence[int] = (1, 5, 10)) -> dict[int, float]:
+    """Fraction of queries (with positives) that have a positive among their top-k, for each k."""
+    similarity = np.asarray(similarity, dtype=np.float64)
+    hits = {k: [] for k in ks}
+    for q, pos in enumerate(positives):
+        pos = np.unique(np.asarray(pos, dtype=np.int64))
+        if len(pos) == 0:
+            continue
+        first = _ranks_of_positives(similarity[q], pos)[0]
+        for k in ks:
+            hits[k].append(first < k)
+    return {k: (float(np.mean(v)) if v else float("nan")) for k, v in hits.items()}
+
+
+def similarity_matrix(queries: np.ndarray, database: np.ndarray, device: str = "cpu") -> np.ndarray:
+    """Exact dot-product similarities (Q, N), on CPU (numpy matmul) or a torch device."""
+    if device == "cpu":
+        return np.asarray(queries, np.float32) @ np.asarray(database, np.float32).T
+    import torch
+
+    q = torch.as_tensor(queries, device=device)
+    d = torch.as_tensor(database, device=device)
+    return (q @ d.T).cpu().numpy()

@@ -1,0 +1,75 @@
+"""Evaluate descriptors on retrieval benchmarks and write the paper-style table."""
+
+from __future__ import annotations
+
+import csv
+import io
+import logging
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from colonmapper.utils import write_text_atomic
+
+from .metrics import mean_average_precision, recall_at_k, similarity_matrix
+
+logger = logging.getLogger(__name__)
+
+DescribeFn = Callable[[str, list[int]], np.ndarray]  # (sequence root, frame ids) -> (N, D) descriptors
+
+
+def evaluate_benchmark(bench: dict, describe: DescribeFn, device: str = "cpu") -> dict:
+    """mAP and R@1/5/10 of one descriptor on one benchmark (ignored database entries are removed per query)."""
+    seqs = bench["sequences"]
+
+    def gather(entries):
+        out = np.zeros((len(entries), 0), np.float32)
+        by_seq: dict[int, list[int]] = {}
+        for i, (s, f) in enumerate(entries):
+            by_seq.setdefault(int(s), []).append(i)
+        parts = {}
+        for s, idx in by_seq.items():
+            parts[s] = (idx, describe(seqs[s], [int(entries[i][1]) for i in idx]))
+        dim = next(iter(parts.values()))[1].shape[1]
+        out = np.zeros((len(entries), dim), np.float32)
+        for idx, d in parts.values():
+            out[idx] = d
+        return out
+
+    db = gather(bench["database"])
+    q = gather(bench["queries"])
+    sim = similarity_matrix(q, db, device=device).astype(np.float64)
+    for i, ign in enumerate(bench.get("ignore") or []):
+        keep = set(bench["positives"][i])
+        drop = [j for j in ign if j not in keep]
+        sim[i, drop] = -np.inf
+    mAP, ap = mean_average_precision(sim, bench["positives"])
+    rec = recall_at_k(sim, bench["positives"], (1, 5, 10))
+    return {"mAP": mAP, "R@1": rec[1], "R@5": rec[5], "R@10": rec[10],
+            "queries": int((~np.isnan(ap)).sum()), "queries_without_positives": int(np.isnan(ap).sum()),
+            "database": len(bench["database"])}
+
+
+def write_table(rows: list[dict], out_dir: str | Path, overwrite: bool = True) -> tuple[Path, Path]:
+    """CSV (``model, benchmark, mAP, R@1, R@5, R@10``) and a markdown table with mAP per benchmark and their sum."""
+    out_dir = Path(out_dir)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["model", "benchmark", "mAP", "R@1", "R@5", "R@10"])
+    for r in rows:
+        w.writerow([r["model"], r["benchmark"]] + [f"{r[k]:.4f}" for k in ("mAP", "R@1", "R@5", "R@10")])
+    csv_path = write_text_atomic(out_dir / "table.csv", buf.getvalue(), overwrite)
+    models = list(dict.fromkeys(r["model"] for r in rows))
+    benches = list(dict.fromkeys(r["benchmark"] for r in rows))
+    head = "| model | " + " | ".join(f"mAP {b}" for b in benches) + " | mAP sum | " + \
+        " | ".join(f"R@1 {b}" for b in benches) + " |"
+    lines = [head, "|" + "---|" * (2 * len(benches) + 2)]
+    for m in models:
+        vals = {r["benchmark"]: r for r in rows if r["model"] == m}
+        maps = [vals[b]["mAP"] if b in vals else float("nan") for b in benches]
+        r1 = [vals[b]["R@1"] if b in vals else float("nan") for b in benches]
+        lines.append(f"| {m} | " + " | ".join(f"{v:.3f}" for v in maps) + f" | {np.nansum(maps):.3f} | "
+                     + " | ".join(f"{v:.3f}" for v in r1) + " |")
+    md_path = write_text_atomic(out_dir / "table.md", "\n".join(lines) + "\n", overwrite)
+    return csv_path, md_path

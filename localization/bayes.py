@@ -1,0 +1,167 @@
+"""The Bayes filter over map nodes (linear-colon transition, top-k likelihood, reject node, p_sum window).
+
+The transition ``p(S_t=i | S_t-1=j) = (1-alpha)/|N_j|`` for ``|i-j| <= m`` and ``alpha/(n-|N_j|)`` otherwise
+(``N_j`` the nodes within m of j, fewer at the map ends) is banded plus uniform, so one prediction is
+two windowed sums by cumulative sums: O(n), never an n x n matrix.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+#: Paper defaults per aggregation: likelihood low-score threshold/value and single-image acceptance.
+MODEL_DEFAULTS = {
+    "netvlad": {"score_threshold": 0.5, "low_score": 0.3, "si_threshold": 0.55},
+    "gem": {"score_threshold": 0.9, "low_score": 0.5, "si_threshold": 0.85},
+}
+
+
+def window_sum(x: np.ndarray, radius: int) -> np.ndarray:
+    """sum_{|k-i| <= radius} x_k, truncated at the ends (no zero-padded convolution artefacts)."""
+    c = np.concatenate([[0.0], np.cumsum(x)])
+    n = len(x)
+    i = np.arange(n)
+    return c[np.minimum(i + radius + 1, n)] - c[np.maximum(i - radius, 0)]
+
+
+def near_counts(n: int, m: int) -> np.ndarray:
+    """|N_j|: how many nodes lie within m of node j."""
+    i = np.arange(n)
+    return np.minimum(i + m, n - 1) - np.maximum(i - m, 0) + 1
+
+
+def predict(prior: np.ndarray, alpha: float = 0.05, m: int = 2, counts: np.ndarray | None = None) -> np.ndarray:
+    """One prediction step with the linear-colon transition model, O(n)."""
+    n = len(prior)
+    counts = near_counts(n, m) if counts is None else counts
+    far = n - counts
+    near_w = np.where(far > 0, (1 - alpha), 1.0) / counts  # with no far nodes all mass stays near
+    far_w = np.where(far > 0, alpha / np.maximum(far, 1), 0.0)
+    a = near_w * prior
+    b = far_w * prior
+    return window_sum(a, m) + (b.sum() - window_sum(b, m))
+
+
+def transition_matrix(n: int, alpha: float = 0.05, m: int = 2) -> np.ndarray:
+    """The dense matrix T[i, j] = p(i | j), for tests and small maps only."""
+    counts = near_counts(n, m)
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    near = np.abs(i - j) <= m
+    far = n - counts
+    T = np.where(near, np.where(far > 0, 1 - alpha, 1.0) / counts[None, :],
+                 np.where(far > 0, alpha / np.maximum(far, 1), 0.0)[None, :])
+    return T
+
+
+def likelihood(scores: np.ndarray, top_k: int = 7, rest: float = 0.2, score_threshold: float = 0.5,
+               low_score: float = 0.3) -> np.ndarray:
+    """Keep the top-k node scores, the rest ``rest``; top-k scores below ``score_threshold`` become ``low_score``."""
+    n = len(scores)
+    lik = np.full(n, rest, dtype=np.float64)
+    k = min(top_k, n)
+    top = np.argpartition(-scores, k - 1)[:k] if k < n else np.arange(n)
+    lik[top] = np.where(scores[top] < score_threshold, low_score, scores[top])
+    return lik
+
+
+def node_scores(descriptor: np.ndarray, image_desc: np.ndarray, image_node: np.ndarray, n_nodes: int) -> np.ndarray:
+    """Per node, the max dot product over its images (one matvec over all map images)."""
+    s = image_desc @ descriptor
+    out = np.full(n_nodes, -np.inf)
+    np.maximum.at(out, image_node, s)
+    return out
+
+
+def node_scores_batch(descriptors: np.ndarray, image_desc: np.ndarray, node_ptr: np.ndarray) -> np.ndarray:
+    """(F, n) node scores for many frames: one matmul, then a segmented max (nodes hold contiguous images)."""
+    s = descriptors @ image_desc.T
+    return np.maximum.reduceat(s, node_ptr[:-1], axis=1)
+
+
+def top_mean(x: np.ndarray, k: int = 3) -> float:
+    k = min(k, len(x))
+    return float(np.partition(x, len(x) - k)[len(x) - k:].mean())
+
+
+@dataclass
+class StepResult:
+    posterior: np.ndarray
+    p_sum: np.ndarray
+    node: int  # best node by p_sum
+    score: float  # p_sum of the best node
+    accepted: bool
+    rejected: bool
+    node_scores: np.ndarray
+
+
+class BayesFilter:
+    """Streaming localization: ``step(descriptor)`` per frame.
+
+    Args:
+        node_descriptors: list of per-node (k_i, D) descriptor matrices (L2-normalised rows).
+        reject_descriptors: optional (r, D) descriptors of wall/fluid images (the reject node).
+        alpha, m: transition parameters (paper 0.05, 2).
+        top_k, rest: likelihood parameters (paper 7, 0.2).
+        score_threshold, low_score: top-k scores below the threshold get the low value
+            (NetVLAD 0.5 -> 0.3, GeM 0.9 -> 0.5).
+        reject_k: top scores averaged for the reject test (paper 3).
+        w: p_sum half-window (paper 3); p_sum_threshold: acceptance (paper 0.5).
+    """
+
+    def __init__(self, node_descriptors: Sequence[np.ndarray], reject_descriptors: np.ndarray | None = None, *,
+                 alpha: float = 0.05, m: int = 2, top_k: int = 7, rest: float = 0.2, score_threshold: float = 0.5,
+                 low_score: float = 0.3, reject_k: int = 3, w: int = 3, p_sum_threshold: float = 0.5):
+        if len(node_descriptors) == 0:
+            raise ValueError("BayesFilter needs at least one node")
+        self.n = len(node_descriptors)
+        sizes = np.array([len(d) for d in node_descriptors])
+        self.node_ptr = np.r_[0, np.cumsum(sizes)]
+        self.image_desc = np.ascontiguousarray(np.concatenate(node_descriptors).astype(np.float32))
+        self.image_node = np.repeat(np.arange(self.n), sizes)
+        self.reject = None if reject_descriptors is None or len(reject_descriptors) == 0 else \
+            np.asarray(reject_descriptors, np.float32)
+        self.alpha, self.m, self.top_k, self.rest = alpha, m, top_k, rest
+        self.score_threshold, self.low_score, self.reject_k = score_threshold, low_score, reject_k
+        self.w, self.p_sum_threshold = w, p_sum_threshold
+        self.counts = near_counts(self.n, m)
+        self.reset()
+
+    def reset(self) -> None:
+        self.posterior = np.full(self.n, 1.0 / self.n)
+
+    def scores(self, descriptor: np.ndarray) -> np.ndarray:
+        return np.maximum.reduceat(self.image_desc @ np.asarray(descriptor, np.float32), self.node_ptr[:-1])
+
+    def is_rejected(self, scores: np.ndarray, descriptor: np.ndarray) -> bool:
+        if self.reject is None:
+            return False
+        return top_mean(scores, self.reject_k) < top_mean(self.reject @ np.asarray(descriptor, np.float32), self.reject_k)
+
+    def step(self, descriptor: np.ndarray, scores: np.ndarray | None = None) -> StepResult:
+        scores = self.scores(descriptor) if scores is None else scores
+        rejected = self.is_rejected(scores, descriptor)
+        return self.step_scores(scores, rejected)
+
+    def step_scores(self, scores: np.ndarray, rejected: bool = False) -> StepResult:
+        """The filter's own work given node scores: prediction, update, p_sum, decision."""
+        prior = predict(self.posterior, self.alpha, self.m, self.counts)
+        if rejected:
+            post = prior
+        else:
+            post = prior * likelihood(scores, self.top_k, self.rest, self.score_threshold, self.low_score)
+            total = post.sum()
+            post = post / total if total > 0 else np.full(self.n, 1.0 / self.n)
+        self.posterior = post
+        p_sum = window_sum(post, self.w)
+        best = int(np.argmax(p_sum))
+        score = float(p_sum[best])
+        return StepResult(post, p_sum, best, score, (score > self.p_sum_threshold) and not rejected, rejected, scores)
+
+
+def single_image(scores: np.ndarray, threshold: float = 0.55) -> tuple[int, float, bool]:
+    """The single-image baseline: best node by score, accepted above the threshold."""
+    best = int(np.argmax(scores))
+    return best, float(scores[best]), bool(scores[best] > threshold)

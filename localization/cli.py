@@ -1,0 +1,60 @@
+"""CLI of ``colonmapper localize``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from omegaconf import DictConfig, OmegaConf
+
+from colonmapper.data import open_sequence, read_labels
+from colonmapper.errors import ColonMapperError
+from colonmapper.utils import check_output
+
+from .run import METHODS, evaluate_localization, localize_descriptors, model_thresholds, write_outputs
+
+
+def run(cfg: DictConfig) -> None:
+    from colonmapper.mapping import load_map
+    from colonmapper.models import cached_descriptors, describe_images, load_descriptor, load_store
+
+    out = Path(cfg.out)
+    check_output(out / "summary.json", bool(cfg.overwrite))
+    if cfg.checkpoint:
+        model = load_descriptor(cfg.checkpoint, device=cfg.device)
+        fp = model.fingerprint
+        agg = model.config["aggregation"]
+    elif cfg.descriptors:
+        model, fp, agg = None, None, cfg.aggregation
+    else:
+        raise ColonMapperError("localize needs checkpoint=... or descriptors=... (a descriptor store)")
+    topomap = load_map(cfg.map, fingerprint=fp)
+    seq = open_sequence(cfg.sequence, format=cfg.format, frames=cfg.frames)
+    if model is not None:
+        ids, q = cached_descriptors(model, seq, out / "query_descriptors.npz")
+    else:
+        ids_all, d_all = load_store(cfg.descriptors)
+        pos = {int(f): i for i, f in enumerate(ids_all)}
+        missing = [int(f) for f in seq.frame_ids if int(f) not in pos]
+        if missing:
+            raise ColonMapperError(f"{cfg.descriptors}: no descriptor for frame {missing[0]}")
+        ids = seq.frame_ids
+        q = d_all[[pos[int(f)] for f in ids]]
+    reject = None
+    if cfg.reject:
+        if model is None:
+            raise ColonMapperError("reject images need checkpoint=... to be described")
+        rseq = open_sequence(cfg.reject)
+        reject = describe_images(model, np.stack([img for _, img in rseq]))
+    th = model_thresholds(agg)
+    params = OmegaConf.to_container(cfg.filter)
+    params["score_threshold"] = params.get("score_threshold") or th["score_threshold"]
+    params["low_score"] = params.get("low_score") or th["low_score"]
+    si = cfg.si_threshold if cfg.si_threshold is not None else th["si_threshold"]
+    result = localize_descriptors(topomap, q, reject, params, si)
+    labels = read_labels(cfg.labels) if cfg.labels else (seq.labels() or {})
+    summary = evaluate_localization(topomap, result, ids, labels)
+    write_outputs(out, topomap, result, summary, ids, labels)
+    print((out / "table.md").read_text())
+    print(f"wrote {out}/summary.json, frames.csv, pr.png, probability.png")

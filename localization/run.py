@@ -1,0 +1,98 @@
+"""Localize a query sequence in a map with the four methods (SI, SI+R, Bayes, Bayes+R) and evaluate P/R."""
+
+from __future__ import annotations
+
+import csv
+import io
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from colonmapper.evaluation.localization_pr import pr_curve, precision_recall_at
+from colonmapper.utils import progress, write_json_atomic, write_text_atomic
+
+from .bayes import MODEL_DEFAULTS, BayesFilter, single_image, top_mean
+
+logger = logging.getLogger(__name__)
+
+METHODS = ("SI", "SI+R", "Bayes", "Bayes+R")
+
+
+def localize_descriptors(topomap, query_desc: np.ndarray, reject_desc: np.ndarray | None, params: dict,
+                         si_threshold: float) -> dict:
+    """Run all four methods over the query descriptors (frames in order). Returns per-frame arrays."""
+    nodes = topomap.node_descriptors()
+    bf = BayesFilter(nodes, None, **params)
+    bfr = BayesFilter(nodes, reject_desc, **params)
+    # node scores of every frame: one matmul over all map images, then a segmented max
+    scores_all = np.maximum.reduceat(query_desc @ topomap.image_desc.T, topomap.node_ptr[:-1], axis=1)
+    rej_k = params.get("reject_k", 3)
+    n = len(query_desc)
+    out = {m: {"node": np.zeros(n, int), "score": np.zeros(n), "accepted": np.zeros(n, bool)} for m in METHODS}
+    rejected = np.zeros(n, bool)
+    top7 = np.zeros((n, min(7, topomap.num_nodes)))
+    p_sum_best = np.zeros(n)
+    for t in progress(range(n), desc="localize"):
+        s = scores_all[t]
+        if reject_desc is not None and len(reject_desc):
+            rejected[t] = top_mean(s, rej_k) < top_mean(reject_desc @ query_desc[t], rej_k)
+        node, score, acc = single_image(s, si_threshold)
+        for m in ("SI", "SI+R"):
+            out[m]["node"][t], out[m]["score"][t] = node, score
+        out["SI"]["accepted"][t] = acc
+        out["SI+R"]["accepted"][t] = acc and not rejected[t]
+        r = bf.step_scores(s, False)
+        out["Bayes"]["node"][t], out["Bayes"]["score"][t], out["Bayes"]["accepted"][t] = r.node, r.score, r.accepted
+        r2 = bfr.step_scores(s, bool(rejected[t]))
+        out["Bayes+R"]["node"][t], out["Bayes+R"]["score"][t] = r2.node, r2.score
+        out["Bayes+R"]["accepted"][t] = r2.accepted
+        top7[t] = np.sort(s)[::-1][: top7.shape[1]]
+        p_sum_best[t] = r2.score
+    return {"methods": out, "rejected": rejected, "top7": top7, "p_sum": p_sum_best, "scores": scores_all}
+
+
+def evaluate_localization(topomap, result: dict, frame_ids: np.ndarray, labels: dict[int, str]) -> dict:
+    true = np.array([labels.get(int(f), "none") for f in frame_ids])
+    summary = {}
+    for m in METHODS:
+        r = result["methods"][m]
+        pred = np.asarray(topomap.node_labels)[r["node"]]
+        rej = result["rejected"] if m.endswith("+R") else None
+        curve = pr_curve(pred, r["score"], true, rej)
+        p, rc = precision_recall_at(pred, r["accepted"], true)
+        summary[m] = {"pr_auc": curve["area"], "precision": p, "recall": rc,
+                      "curve": {"recall": curve["recall"].tolist(), "precision": curve["precision"].tolist()}}
+    summary["frames"] = int(len(frame_ids))
+    summary["labelled_frames"] = int(np.sum(true != "none"))
+    summary["rejected_frames"] = int(result["rejected"].sum())
+    return summary
+
+
+def write_outputs(out: Path, topomap, result: dict, summary: dict, frame_ids: np.ndarray, labels: dict[int, str],
+                  overwrite: bool = True) -> None:
+    from .figures import pr_figure, probability_figure
+
+    out.mkdir(parents=True, exist_ok=True)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["frame", "label", "rejected"] + [f"{m}_{k}" for m in METHODS for k in ("node", "score", "accepted")])
+    for t, f in enumerate(frame_ids):
+        row = [int(f), labels.get(int(f), "none"), int(result["rejected"][t])]
+        for m in METHODS:
+            r = result["methods"][m]
+            row += [int(r["node"][t]), f"{r['score'][t]:.4f}", int(r["accepted"][t])]
+        w.writerow(row)
+    write_text_atomic(out / "frames.csv", buf.getvalue(), overwrite)
+    table = ["| method | PR area | precision | recall |", "|---|---|---|---|"]
+    for m in METHODS:
+        s = summary[m]
+        table.append(f"| {m} | {s['pr_auc']:.3f} | {s['precision']:.3f} | {s['recall']:.3f} |")
+    write_text_atomic(out / "table.md", "\n".join(table) + "\n", overwrite)
+    write_json_atomic(out / "summary.json", summary, overwrite)
+    pr_figure(summary, out / "pr.png")
+    probability_figure(topomap, result, frame_ids, labels, out / "probability.png")
+
+
+def model_thresholds(aggregation: str) -> dict:
+    return MODEL_DEFAULTS.get(aggregation, MODEL_DEFAULTS["netvlad"])

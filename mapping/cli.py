@@ -1,0 +1,44 @@
+"""CLI of ``colonmapper map``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from colonmapper.data import open_sequence, read_labels, resolve_mask
+from colonmapper.utils import check_output, write_json_atomic
+
+from .build import build_map, reextract
+from .builder import MapperConfig
+from .figures import map_figure
+from .mapfile import load_map
+from .matchers import build_matcher
+
+
+def run(cfg: DictConfig) -> None:
+    from colonmapper.models import cached_descriptors, load_descriptor
+
+    out = Path(cfg.out)
+    check_output(out / "map.npz", bool(cfg.overwrite))
+    model = load_descriptor(cfg.checkpoint, device=cfg.device)
+    if cfg.get("canonical"):
+        m = reextract(load_map(cfg.canonical), model)
+        m.save(out / "map.npz", overwrite=bool(cfg.overwrite))
+        print(f"wrote {out / 'map.npz'} (canonical map of {cfg.canonical}, {m.num_nodes} nodes)")
+        return
+    seq = open_sequence(cfg.sequence, format=cfg.format, frames=cfg.frames)
+    mask = resolve_mask(cfg.mask, seq)
+    matcher = build_matcher(OmegaConf.to_container(cfg.matcher), mask, device=str(model.mean.device))
+    params = OmegaConf.to_container(cfg.mapping)
+    if params.get("min_matches") is None:
+        params["min_matches"] = int(cfg.matcher.min_matches)
+    ids, desc = cached_descriptors(model, seq, out / "descriptors.npz")
+    labels = read_labels(cfg.labels) if cfg.labels else (seq.labels() or {})
+    m, stats = build_map(seq, desc, matcher, MapperConfig(**params), model.fingerprint, labels)
+    m.save(out / "map.npz", overwrite=bool(cfg.overwrite))
+    map_figure(m, out / "map.png")
+    write_json_atomic(out / "map_stats.json", {**stats, "matcher": matcher.name})
+    print(json.dumps(stats))
+    print(f"wrote {out / 'map.npz'} and {out / 'map.png'}")

@@ -1,0 +1,80 @@
+"""The map file: versioned, no pickle (npz arrays + a JSON header), bound to its descriptor model.
+
+Arrays: ``node_ptr`` (n+1) offsets into the per-image arrays ``image_frames`` and ``image_desc`` (M, D);
+``node_labels`` (n,) region labels; ``edges`` (E, 2); ``header`` a JSON string with format, version,
+the sequence root, image paths relative to it, the model fingerprint and the mapping parameters.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from colonmapper.errors import ColonMapperError
+from colonmapper.utils import load_npz, save_npz_atomic
+
+FORMAT, VERSION = "colonmapper-map", 1
+
+
+@dataclass
+class TopoMap:
+    node_ptr: np.ndarray
+    image_frames: np.ndarray
+    image_desc: np.ndarray
+    node_labels: np.ndarray
+    edges: np.ndarray
+    fingerprint: str
+    sequence_root: str = ""
+    image_paths: list[str] = field(default_factory=list)
+    params: dict = field(default_factory=dict)
+
+    @property
+    def num_nodes(self) -> int:
+        return len(self.node_ptr) - 1
+
+    def node_frames(self, i: int) -> np.ndarray:
+        return self.image_frames[self.node_ptr[i]: self.node_ptr[i + 1]]
+
+    def node_descriptors(self) -> list[np.ndarray]:
+        return [self.image_desc[self.node_ptr[i]: self.node_ptr[i + 1]] for i in range(self.num_nodes)]
+
+    def save(self, path: str | Path, overwrite: bool = False) -> Path:
+        header = {"format": FORMAT, "version": VERSION, "fingerprint": self.fingerprint,
+                  "sequence_root": self.sequence_root, "image_paths": self.image_paths, "params": self.params}
+        return save_npz_atomic(path, overwrite=overwrite, node_ptr=self.node_ptr.astype(np.int64),
+                               image_frames=self.image_frames.astype(np.int64),
+                               image_desc=self.image_desc.astype(np.float32),
+                               node_labels=np.asarray(self.node_labels, dtype="U16"),
+                               edges=np.asarray(self.edges, np.int64).reshape(-1, 2), header=np.array(json.dumps(header)))
+
+
+def load_map(path: str | Path, fingerprint: str | None = None) -> TopoMap:
+    """Load a map; with ``fingerprint`` (the model that will query it), a different model is an error."""
+    z = load_npz(path)
+    if "header" not in z:
+        raise ColonMapperError(f"{path}: not a colonmapper map")
+    header = json.loads(str(z["header"]))
+    if header.get("format") != FORMAT:
+        raise ColonMapperError(f"{path}: not a colonmapper map")
+    if int(header.get("version", 0)) > VERSION:
+        raise ColonMapperError(f"{path}: map version {header['version']} is newer than this code")
+    if fingerprint is not None and header["fingerprint"] != fingerprint:
+        raise ColonMapperError(f"{path}: map was built with descriptor model {header['fingerprint']}, not {fingerprint};"
+                               f" re-extract it with 'colonmapper map canonical=...' for this model")
+    return TopoMap(z["node_ptr"], z["image_frames"], z["image_desc"], z["node_labels"], z["edges"],
+                   header["fingerprint"], header.get("sequence_root", ""), header.get("image_paths", []),
+                   header.get("params", {}))
+
+
+def node_labels_by_majority(node_frames: list[np.ndarray], frame_labels: dict[int, str]) -> list[str]:
+    """Region of each node by majority of its frames' ground-truth labels (ignoring none where possible)."""
+    out = []
+    for frames in node_frames:
+        labs = [frame_labels.get(int(f), "none") for f in frames]
+        real = [l for l in labs if l != "none"] or labs
+        vals, counts = np.unique(real, return_counts=True)
+        out.append(str(vals[np.argmax(counts)]))
+    return out

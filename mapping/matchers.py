@@ -1,0 +1,158 @@
+"""Local-feature matchers that verify node membership: LoFTR (kornia) and an offline SIFT matcher.
+
+A matcher is called as ``matcher(img0, img1) -> int`` (number of verified matches) on RGB uint8 images;
+both apply the endoscope mask: no match may have a keypoint in a masked-out pixel.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from colonmapper.errors import ColonMapperError
+
+logger = logging.getLogger(__name__)
+
+
+def _mask_ok(mask: np.ndarray | None, pts: np.ndarray) -> np.ndarray:
+    if mask is None or len(pts) == 0:
+        return np.ones(len(pts), bool)
+    x = np.clip(np.round(pts[:, 0]).astype(int), 0, mask.shape[1] - 1)
+    y = np.clip(np.round(pts[:, 1]).astype(int), 0, mask.shape[0] - 1)
+    return mask[y, x] > 0
+
+
+class SiftMatcher:
+    """OpenCV SIFT, Lowe's ratio test, RANSAC on the fundamental matrix; the count of inliers.
+
+    Needs no weights. Defaults calibrated on the phantom (see README: consecutive withdrawal frames vs frames
+    of different places)."""
+
+    name = "sift"
+
+    def __init__(self, mask: np.ndarray | None = None, ratio: float = 0.8, ransac_px: float = 2.0,
+                 max_features: int = 2000, image_size: int | None = None):
+        self.mask, self.ratio, self.ransac_px, self.image_size = mask, ratio, ransac_px, image_size
+        self.sift = cv2.SIFT_create(nfeatures=max_features)
+        self.bf = cv2.BFMatcher(cv2.NORM_L2)
+        self._cache: dict[int, tuple] = {}
+
+    def _features(self, img: np.ndarray):
+        key = id(img)
+        if key in self._cache and self._cache[key][0] is img:
+            return self._cache[key][1]
+        gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
+        mask = self.mask
+        if mask is not None and mask.shape != gray.shape:
+            mask = cv2.resize(mask, gray.shape[::-1], interpolation=cv2.INTER_NEAREST)
+        kp, desc = self.sift.detectAndCompute(gray, mask)
+        pts = np.float32([k.pt for k in kp]) if kp else np.zeros((0, 2), np.float32)
+        feats = (pts, desc)
+        if len(self._cache) > 64:
+            self._cache.clear()
+        self._cache[key] = (img, feats)
+        return feats
+
+    def __call__(self, img0: np.ndarray, img1: np.ndarray) -> int:
+        p0, d0 = self._features(img0)
+        p1, d1 = self._features(img1)
+        if d0 is None or d1 is None or len(p0) < 8 or len(p1) < 8:
+            return 0
+        knn = self.bf.knnMatch(d0, d1, k=2)
+        good = [m[0] for m in knn if len(m) == 2 and m[0].distance < self.ratio * m[1].distance]
+        if len(good) < 8:
+            return 0
+        a = p0[[m.queryIdx for m in good]]
+        b = p1[[m.trainIdx for m in good]]
+        F, inl = cv2.findFundamentalMat(a, b, cv2.FM_RANSAC, self.ransac_px, 0.999)
+        return int(inl.sum()) if inl is not None else 0
+
+
+class LoFTRMatcher:
+    """kornia LoFTR on grayscale images, with the endoscope mask really applied.
+
+    ``weights``: 'outdoor' / 'indoor' (kornia's hub) or a local checkpoint file (``state_dict`` as LoFTR's
+    release). The mask goes to LoFTR as mask0/mask1 *and* matches with a keypoint outside it are dropped,
+    so versions of kornia that ignore the masks still return none there.
+    """
+
+    name = "loftr"
+
+    def __init__(self, weights: str = "outdoor", mask: np.ndarray | None = None, confidence: float = 0.2,
+                 image_size: int = 256, device: str = "cpu", coarse_threshold: float | None = None):
+        import torch
+        import kornia.feature as KF
+
+        self.torch = torch
+        self.device = torch.device(device)
+        config = dict(KF.loftr.loftr.default_cfg) if hasattr(KF.loftr.loftr, "default_cfg") else None
+        if coarse_threshold is not None and config is not None:
+            config = {**config, "match_coarse": {**config["match_coarse"], "thr": coarse_threshold}}
+        kw = {"config": config} if config is not None else {}
+        if weights in ("outdoor", "indoor", "indoor_new"):
+            try:
+                self.model = KF.LoFTR(pretrained=weights, **kw)
+            except Exception:
+                raise ColonMapperError(f"LoFTR '{weights}' weights could not be downloaded; put loftr_{weights}.ckpt "
+                                       f"in {Path(torch.hub.get_dir()) / 'checkpoints'} or pass matcher.weights=FILE"
+                                       ) from None
+        else:
+            path = Path(weights)
+            if not path.is_file():
+                raise ColonMapperError(f"{path}: LoFTR weights file not found")
+            self.model = KF.LoFTR(pretrained=None, **kw)
+            sd = torch.load(path, map_location="cpu", weights_only=True)
+            sd = sd.get("state_dict", sd)
+            self.model.load_state_dict(sd)
+        self.model = self.model.to(self.device).eval()
+        self.mask, self.confidence, self.image_size = mask, confidence, image_size
+
+    def _prep(self, img: np.ndarray):
+        gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
+        scale = 1.0
+        if self.image_size and gray.shape[0] != self.image_size:
+            scale = self.image_size / gray.shape[0]
+            gray = cv2.resize(gray, (int(round(gray.shape[1] * scale)), self.image_size), interpolation=cv2.INTER_AREA)
+        return self.torch.from_numpy(gray).float().div(255)[None, None].to(self.device), scale
+
+    def matches(self, img0: np.ndarray, img1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        t0, s0 = self._prep(img0)
+        t1, s1 = self._prep(img1)
+        data = {"image0": t0, "image1": t1}
+        m = None
+        if self.mask is not None:
+            m = cv2.resize(self.mask, (t0.shape[-1], t0.shape[-2]), interpolation=cv2.INTER_NEAREST)
+            mt = self.torch.from_numpy(m > 0)[None].to(self.device)
+            data["mask0"] = mt
+            data["mask1"] = mt
+        with self.torch.inference_mode():
+            out = self.model(data)
+        k0 = out["keypoints0"].cpu().numpy()
+        k1 = out["keypoints1"].cpu().numpy()
+        conf = out["confidence"].cpu().numpy()
+        keep = (conf >= self.confidence) & _mask_ok(m, k0) & _mask_ok(m, k1)
+        return k0[keep] / s0, k1[keep] / s1, conf[keep]
+
+    def __call__(self, img0: np.ndarray, img1: np.ndarray) -> int:
+        return int(len(self.matches(img0, img1)[0]))
+
+
+def build_matcher(conf: dict, mask: np.ndarray | None = None, device: str = "cpu"):
+    """``matcher.name``: sift | loftr | auto (LoFTR when its weights are present, else SIFT)."""
+    name = conf.get("name", "auto")
+    if name == "auto":
+        try:
+            return LoFTRMatcher(conf.get("weights", "outdoor"), mask, conf.get("confidence", 0.2),
+                                conf.get("image_size", 256), device)
+        except ColonMapperError as e:
+            logger.warning("%s; using the offline SIFT matcher", e)
+            name = "sift"
+    if name == "sift":
+        return SiftMatcher(mask, conf.get("ratio", 0.8), conf.get("ransac_px", 2.0))
+    if name == "loftr":
+        return LoFTRMatcher(conf.get("weights", "outdoor"), mask, conf.get("confidence", 0.2),
+                            conf.get("image_size", 256), device, conf.get("coarse_threshold"))
+    raise ColonMapperError(f"matcher '{name}': expected sift, loftr or auto")
