@@ -1,0 +1,179 @@
+"""Covisibility files: frame -> cluster, and covisible pairs with their number of shared 3D points.
+
+One ``covis.npz`` per sequence (what mining reads), arrays:
+
+- ``frame_ids`` (N,) every frame considered, in sequence order;
+- ``cluster`` (N,) the reconstruction ("cluster") each frame is registered in, -1 if none;
+- ``pairs`` (P, 2) frame ids i < j of covisible frames (same cluster, >= ``min_shared_points`` shared points);
+- ``shared`` (P,) shared 3D points (ground truth: the coverage overlap in percent);
+- ``sequence`` the sequence root; ``source`` ``colmap`` or ``groundtruth``.
+
+Manual links, CSV beside it: ``<name>_positives.csv`` (``query_frame,positive_frame``) and
+``<name>_cluster_links.csv`` (``cluster_a,cluster_b``): linked clusters are never negatives of each other.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+
+from colonmapper.errors import ColonMapperError
+from colonmapper.utils import load_npz, save_npz_atomic
+
+
+def covisible_pairs(image_frames: np.ndarray, image_points: list[np.ndarray],
+                    min_shared_points: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs of images sharing 3D points by one sparse product (images x points) @ (points x images)."""
+    if len(image_frames) < 2:
+        return np.zeros((0, 2), np.int64), np.zeros(0, np.int32)
+    rows = np.repeat(np.arange(len(image_points)), [len(p) for p in image_points])
+    cols = np.concatenate(image_points) if image_points else np.zeros(0, np.int64)
+    _, cols = np.unique(cols, return_inverse=True)
+    inc = sp.csr_matrix((np.ones(len(rows), np.int32), (rows, cols)), shape=(len(image_points), cols.max() + 1 if len(cols) else 0))
+    inc.data[:] = 1  # an image observes a point at most once
+    co = sp.triu(inc @ inc.T, k=1).tocoo()
+    keep = co.data >= min_shared_points
+    a, b = image_frames[co.row[keep]], image_frames[co.col[keep]]
+    pairs = np.stack([np.minimum(a, b), np.maximum(a, b)], 1).astype(np.int64)
+    order = np.lexsort((pairs[:, 1], pairs[:, 0]))
+    return pairs[order], co.data[keep][order].astype(np.int32)
+
+
+def from_reconstructions(recs: dict, name_to_frame: dict[str, int], all_frames: np.ndarray,
+                         min_shared_points: int = 1) -> dict:
+    """Covisibility of pycolmap reconstructions (one cluster per reconstruction)."""
+    cluster = np.full(len(all_frames), -1, np.int64)
+    pos = {int(f): i for i, f in enumerate(all_frames)}
+    pairs, shared = [], []
+    for c, (_, rec) in enumerate(sorted(recs.items())):
+        frames, points = [], []
+        for image_id in rec.reg_image_ids():
+            im = rec.image(image_id)
+            f = name_to_frame.get(im.name)
+            if f is None:
+                continue
+            pts = np.array([p.point3D_id for p in im.points2D if p.has_point3D()], np.int64)
+            frames.append(f)
+            points.append(pts)
+            cluster[pos[f]] = c
+        p, s = covisible_pairs(np.array(frames, np.int64), points, min_shared_points)
+        pairs.append(p)
+        shared.append(s)
+    pairs = np.concatenate(pairs) if pairs else np.zeros((0, 2), np.int64)
+    shared = np.concatenate(shared) if shared else np.zeros(0, np.int32)
+    return {"frame_ids": np.asarray(all_frames, np.int64), "cluster": cluster, "pairs": pairs, "shared": shared}
+
+
+def groundtruth_covis(seq_dir: str | Path, overlap: float = 0.3) -> dict:
+    """The same format from geometry (phantom coverage): one cluster of all frames that see tissue."""
+    from colonmapper.phantom.covisibility import covisibility, load_coverage
+
+    ids, occ = load_coverage(seq_dir)
+    ov = covisibility(occ, occ)
+    iu = np.triu_indices(len(ids), k=1)
+    keep = ov[iu] >= overlap
+    pairs = np.stack([ids[iu[0][keep]], ids[iu[1][keep]]], 1)
+    cluster = np.where(occ.any(1), 0, -1)
+    return {"frame_ids": ids, "cluster": cluster, "pairs": pairs, "shared": np.round(ov[iu][keep] * 100).astype(np.int32)}
+
+
+def save_covis(path: str | Path, covis: dict, sequence: str, source: str, overwrite: bool = True) -> Path:
+    return save_npz_atomic(path, overwrite=overwrite, frame_ids=covis["frame_ids"], cluster=covis["cluster"],
+                           pairs=covis["pairs"].reshape(-1, 2), shared=covis["shared"], sequence=np.array(str(sequence)),
+                           source=np.array(source))
+
+
+def load_covis(path: str | Path) -> dict:
+    z = load_npz(path)
+    for k in ("frame_ids", "cluster", "pairs", "shared"):
+        if k not in z:
+            raise ColonMapperError(f"{path}: not a covisibility file (no '{k}')")
+    out = dict(z)
+    out["sequence"] = str(z.get("sequence", ""))
+    out["source"] = str(z.get("source", ""))
+    return out
+
+
+def pair_set(pairs: np.ndarray) -> set[tuple[int, int]]:
+    return {(int(a), int(b)) for a, b in pairs}
+
+
+def read_positive_pairs(path: str | Path, missing_ok: bool = False) -> list[tuple[int, int]]:
+    return _read_int_pairs(path, ("query_frame", "positive_frame"), missing_ok)
+
+
+def read_cluster_links(path: str | Path, missing_ok: bool = False) -> list[tuple[int, int]]:
+    return _read_int_pairs(path, ("cluster_a", "cluster_b"), missing_ok)
+
+
+def _read_int_pairs(path, header: tuple[str, str], missing_ok: bool) -> list[tuple[int, int]]:
+    path = Path(path)
+    if not path.is_file():
+        if missing_ok:
+            return []
+        raise ColonMapperError(f"{path}: file not found")
+    out = []
+    with open(path, newline="") as f:
+        r = csv.reader(f)
+        h = next(r, None)
+        if h is None or tuple(x.strip() for x in h[:2]) != header:
+            raise ColonMapperError(f"{path}: expected a CSV with header '{','.join(header)}'")
+        for lineno, row in enumerate(r, start=2):
+            if not row:
+                continue
+            try:
+                out.append((int(row[0]), int(row[1])))
+            except (ValueError, IndexError):
+                raise ColonMapperError(f"{path}:{lineno}: expected two integers") from None
+    return out
+
+
+def write_pairs_csv(path: str | Path, pairs, header: tuple[str, str]) -> Path:
+    from colonmapper.utils import write_text_atomic
+
+    return write_text_atomic(path, ",".join(header) + "\n" + "".join(f"{int(a)},{int(b)}\n" for a, b in pairs))
+
+
+def linked_clusters(links: list[tuple[int, int]]) -> dict[int, set[int]]:
+    """Connected components of the cluster-link graph: a cluster is linked to every cluster in its component."""
+    parent: dict[int, int] = {}
+
+    def find(x):
+        parent.setdefault(x, x)
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for a, b in links:
+        parent[find(a)] = find(b)
+    comps: dict[int, set[int]] = {}
+    for x in list(parent):
+        comps.setdefault(find(x), set()).add(x)
+    return {x: comps[find(x)] for x in parent}
+
+
+def pair_precision_recall(mined: np.ndarray, gt_overlap: np.ndarray, gt_ids: np.ndarray, registered: np.ndarray,
+                          positive_overlap: float = 0.5, any_overlap: float = 0.05) -> tuple[float, float]:
+    """Precision: mined pairs that truly see common tissue (overlap >= any_overlap).
+    Recall: pairs of registered frames with overlap >= positive_overlap that were mined."""
+    pos = {int(f): i for i, f in enumerate(gt_ids)}
+    if len(mined):
+        ov = gt_overlap[[pos[int(a)] for a in mined[:, 0]], [pos[int(b)] for b in mined[:, 1]]]
+        precision = float(np.mean(ov >= any_overlap))
+    else:
+        precision = float("nan")
+    reg = np.array([pos[int(f)] for f in registered if int(f) in pos])
+    if len(reg) < 2:
+        return precision, float("nan")
+    sub = gt_overlap[np.ix_(reg, reg)]
+    iu = np.triu_indices(len(reg), 1)
+    want = sub[iu] >= positive_overlap
+    got = pair_set(mined)
+    rf = np.asarray(registered)[[i for i, f in enumerate(registered) if int(f) in pos]]
+    found = np.array([(int(min(rf[i], rf[j])), int(max(rf[i], rf[j]))) in got for i, j in zip(*iu)])
+    recall = float(found[want].mean()) if want.any() else float("nan")
+    return precision, recall

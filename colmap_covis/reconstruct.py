@@ -1,0 +1,238 @@
+"""Per-sequence COLMAP reconstruction with pycolmap (SIFT, sequential matching, incremental mapping).
+
+The output folder of a sequence keeps COLMAP's standard layout, so it opens in COLMAP:
+``database.db``, ``sparse/0``, ``sparse/1``, ... plus ``covis.npz`` and ``done.json``.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import os
+import re
+import shutil
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from colonmapper.errors import ColonMapperError
+from colonmapper.utils import write_json_atomic
+
+from .covisibility import from_reconstructions, groundtruth_covis, pair_precision_recall, save_covis
+
+logger = logging.getLogger(__name__)
+
+default_conf = {
+    "overlap": 10,  # sequential matching window
+    "loop_detection": False,
+    "vocab_tree": None,  # needed for loop detection
+    "max_num_features": 4096,
+    "camera_model": "auto",  # auto: from intrinsics.json, else SIMPLE_RADIAL estimated
+    "min_shared_points": 1,
+    "min_model_size": 5,
+    "num_threads": -1,
+    "device": "auto",
+    "mask": "auto",
+}
+
+
+def _camera(seq, conf: dict) -> tuple[str, str]:
+    """(COLMAP model, params string) from known intrinsics, or an estimated model."""
+    model = conf["camera_model"]
+    intr = seq.intrinsics
+    if model == "auto":
+        if intr and intr.get("colmap_model"):
+            return intr["colmap_model"], ",".join(f"{v:.6f}" for v in intr["colmap_params"])
+        return "SIMPLE_RADIAL", ""
+    if intr and intr.get("colmap_model") == model:
+        return model, ",".join(f"{v:.6f}" for v in intr["colmap_params"])
+    return model, ""
+
+
+def reconstruct_sequence(seq_path: str, out_dir: str, conf: dict, frames: str | None = None) -> dict:
+    """Run the pipeline on one sequence; returns its summary row (errors are reported, not raised)."""
+    import pycolmap
+
+    from colonmapper.data import open_sequence, resolve_mask
+
+    t0 = time.time()
+    if not conf.get("verbose"):
+        pycolmap.logging.minloglevel = 2  # COLMAP's per-image INFO lines would drown the progress
+    out = Path(out_dir)
+    name = out.name
+    row: dict = {"sequence": str(seq_path), "name": name}
+    try:
+        seq = open_sequence(seq_path, frames=frames)
+        if len(seq) < 3:
+            raise ColonMapperError(f"{seq_path}: {len(seq)} frames, too short to reconstruct (need >= 3)")
+        if seq.paths is None:
+            raise ColonMapperError(f"{seq_path}: COLMAP needs image files; extract the video's frames to a folder first")
+        out.mkdir(parents=True, exist_ok=True)
+        image_root = Path(seq.root)
+        names = [str(Path(seq.paths[int(f)]).relative_to(image_root)) for f in seq.frame_ids]
+        name_to_frame = {n: int(f) for n, f in zip(names, seq.frame_ids)}
+        db = out / "database.db"
+        for p in (db, out / "sparse"):
+            if p.exists():
+                shutil.rmtree(p) if p.is_dir() else p.unlink()
+        reader = pycolmap.ImageReaderOptions()
+        model, params = _camera(seq, conf)
+        reader.camera_model = model
+        if params:
+            reader.camera_params = params
+        mask = resolve_mask(conf.get("mask"), seq)
+        if mask is not None:
+            h, w = seq.image_shape
+            if mask.shape != (h, w):
+                raise ColonMapperError(f"{seq_path}: mask is {mask.shape[1]}x{mask.shape[0]} but frames are {w}x{h}")
+            cv2.imwrite(str(out / "mask.png"), mask)
+            reader.camera_mask_path = str(out / "mask.png")
+        ext = pycolmap.FeatureExtractionOptions()
+        ext.sift.max_num_features = int(conf["max_num_features"])
+        ext.num_threads = int(conf["num_threads"])
+        dev = {"auto": pycolmap.Device.auto, "cpu": pycolmap.Device.cpu, "cuda": pycolmap.Device.cuda}.get(
+            str(conf.get("device", "auto")).split(":")[0], pycolmap.Device.auto)
+        ext.use_gpu = dev != pycolmap.Device.cpu
+        pycolmap.extract_features(db, image_root, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                                  reader_options=reader, extraction_options=ext, device=dev)
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = int(conf["overlap"])
+        if conf.get("loop_detection"):
+            if not conf.get("vocab_tree"):
+                raise ColonMapperError("loop_detection=true needs vocab_tree=PATH (a COLMAP vocabulary tree)")
+            pairing.loop_detection = True
+            pairing.vocab_tree_path = str(conf["vocab_tree"])
+        pycolmap.match_sequential(db, pairing_options=pairing, device=dev)
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.min_model_size = int(conf["min_model_size"])
+        opts.num_threads = int(conf["num_threads"])
+        opts.multiple_models = True
+        (out / "sparse").mkdir(exist_ok=True)
+        recs = pycolmap.incremental_mapping(db, image_root, out / "sparse", opts)
+        if not recs:
+            raise ColonMapperError(f"{seq_path}: COLMAP registered no model (too dark, too short or textureless?)")
+        covis = from_reconstructions(recs, name_to_frame, seq.frame_ids, int(conf["min_shared_points"]))
+        save_covis(out / "covis.npz", covis, str(seq.root), "colmap")
+        row.update(_stats(covis, seq))
+    except ColonMapperError as e:
+        row["error"] = str(e)
+        logger.error("%s", e)
+    except Exception as e:  # pycolmap failures must not stop the other sequences
+        row["error"] = f"{seq_path}: {type(e).__name__}: {e}"
+        logger.error("%s", row["error"])
+    row["seconds"] = time.time() - t0
+    if "error" not in row:
+        write_json_atomic(out / "done.json", row)
+    return row
+
+
+def _stats(covis: dict, seq) -> dict:
+    reg = covis["cluster"] >= 0
+    row = {"frames": int(len(covis["frame_ids"])), "registered": int(reg.sum()),
+           "registered_fraction": float(reg.mean()), "clusters": int(len(np.unique(covis["cluster"][reg]))),
+           "pairs": int(len(covis["pairs"]))}
+    if (Path(seq.root) / "coverage.npz").is_file():
+        from colonmapper.phantom.covisibility import covisibility, load_coverage
+
+        # a bin counts as seen from 0.1% of a frame's pixels: COLMAP pairs may share only a small patch
+        ids, occ = load_coverage(seq.root, min_fraction=0.001)
+        ov = covisibility(occ, occ)
+        p, r = pair_precision_recall(covis["pairs"], ov, ids, covis["frame_ids"][reg], any_overlap=0.01)
+        row.update(pair_precision=p, pair_recall=r)
+    return row
+
+
+def _worker(args):
+    seq_path, out_dir, conf, frames = args
+    return reconstruct_sequence(seq_path, out_dir, conf, frames)
+
+
+def reconstruct_all(sequences: list[str], out: str | Path, conf: dict, frames: str | None = None, workers: int = 1,
+                    resume: bool = True) -> list[dict]:
+    """Reconstruct several sequences in parallel processes; finished ones (``done.json``) are skipped."""
+    import json
+
+    out = Path(out)
+    names = _unique_names(sequences)
+    rows, todo = [None] * len(sequences), []
+    for i, (s, n) in enumerate(zip(sequences, names)):
+        done = out / n / "done.json"
+        if resume and done.is_file():
+            rows[i] = {**json.loads(done.read_text()), "resumed": True}
+            logger.info("%s: already reconstructed, skipping", s)
+        else:
+            todo.append((i, (str(s), str(out / n), conf, frames)))
+    if workers > 1 and len(todo) > 1:
+        per = dict(conf)
+        per["num_threads"] = max(1, (os.cpu_count() or 2) // workers)
+        with mp.get_context("spawn").Pool(min(workers, len(todo))) as pool:
+            res = pool.map(_worker, [(a[0], a[1], per, a[3]) for _, a in todo])
+        for (i, _), r in zip(todo, res):
+            rows[i] = r
+    else:
+        for i, a in todo:
+            rows[i] = _worker(a)
+    return rows
+
+
+def _unique_names(sequences: list[str]) -> list[str]:
+    names, seen = [], {}
+    for s in sequences:
+        p = Path(s)
+        n = p.name if p.name else p.parent.name
+        if n in seen:
+            seen[n] += 1
+            n = f"{n}_{seen[n]}"
+        else:
+            seen[n] = 0
+        names.append(re.sub(r"[^\w.-]", "_", n))
+    return names
+
+
+def import_models(sparse_dir: str | Path, seq_path: str, out_dir: str | Path, min_shared_points: int = 1) -> dict:
+    """Import existing COLMAP models (``sparse/N``, binary or text, e.g. EndoMapper's) instead of reconstructing."""
+    import pycolmap
+
+    from colonmapper.data import open_sequence
+
+    sparse_dir = Path(sparse_dir)
+    models = sorted(p for p in sparse_dir.iterdir() if p.is_dir()) if sparse_dir.is_dir() else []
+    if (sparse_dir / "images.bin").is_file() or (sparse_dir / "images.txt").is_file():
+        models = [sparse_dir]
+    if not models:
+        raise ColonMapperError(f"{sparse_dir}: no COLMAP model (sparse/N with images.bin or images.txt)")
+    seq = open_sequence(seq_path)
+    recs = {}
+    for i, m in enumerate(models):
+        try:
+            recs[i] = pycolmap.Reconstruction(str(m))
+        except Exception as e:
+            raise ColonMapperError(f"{m}: unreadable COLMAP model ({e})") from None
+        if recs[i].num_reg_images() == 0:
+            raise ColonMapperError(f"{m}: model has no registered images")
+    name_to_frame = _names_to_frames(recs, seq)
+    covis = from_reconstructions(recs, name_to_frame, seq.frame_ids, min_shared_points)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    save_covis(out_dir / "covis.npz", covis, str(seq.root), "colmap-import")
+    return {"sequence": str(seq_path), **_stats(covis, seq)}
+
+
+def _names_to_frames(recs: dict, seq) -> dict[str, int]:
+    """Image names -> frame ids: by file name where the sequence has files, else by the number in the name."""
+    by_file = {}
+    if seq.paths is not None:
+        by_file = {Path(p).name: int(f) for f, p in seq.paths.items()}
+    out = {}
+    for rec in recs.values():
+        for image_id in rec.reg_image_ids():
+            n = rec.image(image_id).name
+            f = by_file.get(Path(n).name)
+            if f is None:
+                nums = re.findall(r"\d+", Path(n).stem)
+                f = int(nums[-1]) if nums else None
+            if f is not None and f in set(seq.frame_ids.tolist()):
+                out[n] = f
+    return out

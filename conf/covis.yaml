@@ -1,0 +1,19 @@
+# colonmapper covis sequences=[DIR,...] out=DIR
+defaults:
+  - common
+  - _self_
+sequences: ???
+out: ???
+frames: null            # start:stop:step of each sequence
+workers: 2              # sequences reconstructed in parallel processes
+import_models: false    # true: read each sequence's existing sparse/N models (EndoMapper) instead
+colmap:
+  overlap: 10           # sequential matching window
+  loop_detection: false
+  vocab_tree: null
+  max_num_features: 4096
+  camera_model: auto    # auto: intrinsics.json when present, else SIMPLE_RADIAL estimated
+  min_shared_points: 1  # the paper
+  min_model_size: 5
+  num_threads: -1
+  mask: auto            # auto | none | path.png
