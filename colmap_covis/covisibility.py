@@ -8,8 +8,8 @@ One ``covis.npz`` per sequence (what mining reads), arrays:
 - ``shared`` (P,) shared 3D points (ground truth: the coverage overlap in percent);
 - ``sequence`` the sequence root; ``source`` ``colmap`` or ``groundtruth``.
 
-Manual links, CSV beside it: ``<name>_positives.csv`` (``query_frame,positive_frame``) and
-``<name>_cluster_links.csv`` (``cluster_a,cluster_b``): linked clusters are never negatives of each other.
+Manual links, CSV beside it: ``positives.csv`` (``query_frame,positive_frame``) and
+``cluster_links.csv`` (``cluster_a,cluster_b``): linked clusters are never negatives of each other.
 """
 
 from __future__ import annotations
@@ -67,16 +67,22 @@ def from_reconstructions(recs: dict, name_to_frame: dict[str, int], all_frames: 
     return {"frame_ids": np.asarray(all_frames, np.int64), "cluster": cluster, "pairs": pairs, "shared": shared}
 
 
-def groundtruth_covis(seq_dir: str | Path, overlap: float = 0.3) -> dict:
-    """The same format from geometry (phantom coverage): one cluster of all frames that see tissue."""
+def groundtruth_covis(seq_dir: str | Path, overlap: float = 0.02) -> dict:
+    """The same format from geometry (phantom coverage).
+
+    Every pair that sees common tissue (overlap >= ``overlap``) is stored, with ``shared`` the overlap in
+    percent: mining takes positives above its ``gt_min_overlap`` and never takes any stored pair as a
+    negative. Each frame that sees tissue is its own cluster (geometry needs no clusters to rule out
+    false negatives); frames that see nothing are unregistered (-1).
+    """
     from colonmapper.phantom.covisibility import covisibility, load_coverage
 
-    ids, occ = load_coverage(seq_dir)
+    ids, occ = load_coverage(seq_dir, min_fraction=0.001)
     ov = covisibility(occ, occ)
     iu = np.triu_indices(len(ids), k=1)
     keep = ov[iu] >= overlap
     pairs = np.stack([ids[iu[0][keep]], ids[iu[1][keep]]], 1)
-    cluster = np.where(occ.any(1), 0, -1)
+    cluster = np.where(occ.any(1), np.arange(len(ids)), -1)
     return {"frame_ids": ids, "cluster": cluster, "pairs": pairs, "shared": np.round(ov[iu][keep] * 100).astype(np.int32)}
 
 

@@ -103,7 +103,7 @@ def build_paper_benchmark(name: str, db_covis: str | Path, query_covis: str | Pa
     db_cluster = A["cluster"][reg]
     db_index = {int(f): i for i, f in enumerate(db_frames)}
     if query_covis is None:
-        links = read_cluster_links(Path(db_covis).with_name(Path(db_covis).stem + "_cluster_links.csv"), missing_ok=True)
+        links = read_cluster_links(Path(db_covis).with_name("cluster_links.csv"), missing_ok=True)
         pairs = read_positive_pairs(positives_csv, missing_ok=True) if positives_csv else []
         linked = {}
         for a, b in links:

@@ -1,0 +1,23 @@
+# colonmapper train data.covis=[...] data.val_benchmark=val.json model=r50_netvlad mining.positive=hard out=DIR
+defaults:
+  - common
+  - model: r50_netvlad
+  - mining: hard
+  - optim: adam
+  - _self_
+data:
+  covis: ???
+  val_benchmark: null
+train:
+  batch_size: 4          # queries per step (each with 1 positive and 10 negatives)
+  margin: 0.1
+  epochs: 30
+  patience: 5
+  amp: true              # CUDA only
+  seed: 0
+  describe_batch: 64
+  tb_triplets: 4
+  netvlad_init_images: 200
+  log_every: 10
+resume: true
+out: ???

@@ -1,0 +1,94 @@
+"""The training image index over several sequences: clusters, covisibility and manual links as sparse masks."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+
+from colonmapper.colmap_covis.covisibility import linked_clusters, load_covis, read_cluster_links, read_positive_pairs
+from colonmapper.errors import ColonMapperError
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class TrainIndex:
+    """Every image of the training sequences, indexed 0..N-1.
+
+    ``covisible`` (N x N, sparse, symmetric): positives (same cluster, >= min_shared points, or manual pairs).
+    ``cluster``: global cluster id (-1 unregistered); ``linked[c]``: clusters linked to c (incl. c).
+    """
+
+    sequences: list[str]
+    seq: np.ndarray
+    frame: np.ndarray
+    cluster: np.ndarray
+    covisible: sp.csr_matrix
+    not_negative: sp.csr_matrix  # every stored pair: never a negative, even if too weak to be a positive
+    manual: dict[int, int]  # query image -> its single labelled positive
+    linked: dict[int, set[int]]
+
+    @property
+    def registered(self) -> np.ndarray:
+        return self.cluster >= 0
+
+    def __len__(self) -> int:
+        return len(self.frame)
+
+
+def build_index(covis_files: list[str | Path], min_shared_points: int = 1, gt_min_overlap: int = 30) -> TrainIndex:
+    """``min_shared_points`` for COLMAP files; ground-truth files store overlap percent, positives from ``gt_min_overlap``."""
+    seqs, seq_ids, frames, clusters, rows, cols = [], [], [], [], [], []
+    all_rows, all_cols = [], []
+    manual: dict[int, int] = {}
+    all_links: list[tuple[int, int]] = []
+    offset, c_offset = 0, 0
+    for s, path in enumerate(covis_files):
+        cv = load_covis(path)
+        ids = cv["frame_ids"]
+        pos = {int(f): offset + i for i, f in enumerate(ids)}
+        cl = cv["cluster"].astype(np.int64)
+        n_cl = int(cl.max()) + 1 if (cl >= 0).any() else 0
+        clusters.append(np.where(cl >= 0, cl + c_offset, -1))
+        thr = gt_min_overlap if cv["source"] == "groundtruth" else min_shared_points
+        ia = np.array([pos[int(a)] for a in cv["pairs"][:, 0]], np.int64)
+        ib = np.array([pos[int(b)] for b in cv["pairs"][:, 1]], np.int64)
+        keep = cv["shared"] >= thr
+        rows.append(ia[keep])
+        cols.append(ib[keep])
+        all_rows.append(ia)
+        all_cols.append(ib)
+        folder = Path(path).parent
+        for a, b in read_cluster_links(folder / "cluster_links.csv", missing_ok=True):
+            all_links.append((a + c_offset, b + c_offset))
+        for q, pp in read_positive_pairs(folder / "positives.csv", missing_ok=True):
+            if q not in pos or pp not in pos:
+                raise ColonMapperError(f"{folder / 'positives.csv'}: frame {q if q not in pos else pp} not in {path}")
+            manual[pos[q]] = pos[pp]
+        seqs.append(cv["sequence"])
+        seq_ids.append(np.full(len(ids), s))
+        frames.append(ids)
+        offset += len(ids)
+        c_offset += n_cl
+    n = offset
+    r = np.concatenate(rows) if rows else np.zeros(0, np.int64)
+    c = np.concatenate(cols) if cols else np.zeros(0, np.int64)
+    mr = np.array(list(manual.keys()), np.int64)
+    mc = np.array(list(manual.values()), np.int64)
+    r, c = np.r_[r, mr], np.r_[c, mc]
+    cov = _sym(r, c, n)
+    ar, ac = np.concatenate(all_rows), np.concatenate(all_cols)
+    notneg = _sym(np.r_[ar, mr], np.r_[ac, mc], n)
+    return TrainIndex(seqs, np.concatenate(seq_ids), np.concatenate(frames), np.concatenate(clusters), cov, notneg,
+                      manual, linked_clusters(all_links))
+
+
+def _sym(r: np.ndarray, c: np.ndarray, n: int) -> sp.csr_matrix:
+    m = sp.csr_matrix((np.ones(2 * len(r), bool), (np.r_[r, c], np.r_[c, r])), shape=(n, n))
+    m.setdiag(False)
+    m.eliminate_zeros()
+    return m

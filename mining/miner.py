@@ -1,0 +1,126 @@
+"""Triplet mining: positive pools with easy / semi-hard / hard choice, negatives from a pool by one matmul.
+
+Per refresh: sample queries, a pool of up to 10 random covisible images per query, a negative pool;
+describe the unique images once (large batches), compute query x pool similarities by one matmul, mask
+what may not be a negative (covisible, same or linked cluster, unregistered, other-source), take top-k.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from colonmapper.errors import ColonMapperError
+
+from .index import TrainIndex
+
+POSITIVE_MODES = ("easy", "semihard", "hard", "random")
+NEGATIVE_SOURCES = ("same", "other", "both")
+
+
+@dataclass
+class MinedTriplets:
+    queries: np.ndarray  # (Q,) image indices
+    positives: np.ndarray  # (Q,)
+    negatives: np.ndarray  # (Q, k)
+    pos_sim: np.ndarray  # (Q,)
+    hardest_neg_sim: np.ndarray  # (Q,)
+
+
+def sample_queries(index: TrainIndex, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Queries from reconstructed frames that have at least one positive."""
+    has_pos = np.diff(index.covisible.indptr) > 0
+    cand = np.flatnonzero(index.registered & has_pos)
+    if len(cand) == 0:
+        raise ColonMapperError("no reconstructed frame has a covisible positive: check the covisibility files")
+    return rng.choice(cand, size=n, replace=len(cand) < n)
+
+
+def positive_pools(index: TrainIndex, queries: np.ndarray, pool_size: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """Up to ``pool_size`` random covisible images per query; a manual pair is its single labelled positive."""
+    pools = []
+    ind = index.covisible
+    for q in queries:
+        if int(q) in index.manual:
+            pools.append(np.array([index.manual[int(q)]]))
+            continue
+        row = ind.indices[ind.indptr[q]: ind.indptr[q + 1]]
+        pools.append(rng.choice(row, size=min(pool_size, len(row)), replace=False))
+    return pools
+
+
+def negative_pool(index: TrainIndex, size: int, rng: np.random.Generator) -> np.ndarray:
+    cand = np.flatnonzero(index.registered)  # unreconstructed frames are never negatives
+    return rng.choice(cand, size=min(size, len(cand)), replace=False)
+
+
+def negative_mask(index: TrainIndex, queries: np.ndarray, pool: np.ndarray, source: str) -> np.ndarray:
+    """(Q, P) True where pool image may be a negative of the query."""
+    if source not in NEGATIVE_SOURCES:
+        raise ColonMapperError(f"negatives.source='{source}': expected same, other or both")
+    qs, ps = index.seq[queries][:, None], index.seq[pool][None, :]
+    qc, pc = index.cluster[queries][:, None], index.cluster[pool][None, :]
+    ok = np.ones((len(queries), len(pool)), bool)
+    if source == "same":
+        ok &= qs == ps
+    elif source == "other":
+        ok &= qs != ps
+    ok &= ~((qs == ps) & (qc == pc))  # same cluster: not a negative
+    # clusters linked to the query's (manual links) are never negatives
+    for i, q in enumerate(queries):
+        linked = index.linked.get(int(index.cluster[q]))
+        if linked:
+            ok[i] &= ~np.isin(index.cluster[pool], list(linked))
+    cov = index.not_negative[queries][:, pool].toarray()  # sparse rows sliced: (Q, P)
+    ok &= ~cov
+    ok &= index.registered[pool][None, :]
+    return ok
+
+
+def choose_positive(sims: np.ndarray, mode: str) -> int:
+    """Index in the pool: easy = most similar, semihard = the median, hard = least similar."""
+    if mode == "easy":
+        return int(np.argmax(sims))
+    if mode == "hard":
+        return int(np.argmin(sims))
+    if mode == "semihard":
+        order = np.argsort(sims)
+        return int(order[len(order) // 2])
+    if mode == "random":
+        return 0
+    raise ColonMapperError(f"mining.positive='{mode}': expected one of {', '.join(POSITIVE_MODES)}")
+
+
+def mine(index: TrainIndex, queries: np.ndarray, describe, rng: np.random.Generator, positive: str = "hard",
+         pos_pool: int = 10, neg_pool: int = 5000, num_negatives: int = 10, source: str = "same",
+         fp16: bool = False) -> MinedTriplets:
+    """One refresh. ``describe(image_indices) -> (n, D)`` descriptors (one pass over the unique images)."""
+    pools = positive_pools(index, queries, pos_pool, rng)
+    npool = negative_pool(index, neg_pool, rng)
+    uniq = np.unique(np.concatenate([queries, npool, *pools]))
+    bank = describe(uniq)
+    if fp16:
+        bank = bank.astype(np.float16)
+    where = {int(u): i for i, u in enumerate(uniq)}
+    qd = bank[[where[int(q)] for q in queries]].astype(np.float32)
+    nd = bank[[where[int(p)] for p in npool]].astype(np.float32)
+    sim = qd @ nd.T  # one matmul: queries x negative pool
+    ok = negative_mask(index, queries, npool, source)
+    sim_masked = np.where(ok, sim, -np.inf)
+    k = num_negatives
+    if (ok.sum(1) < k).any():
+        bad = int(np.flatnonzero(ok.sum(1) < k)[0])
+        raise ColonMapperError(f"query image {int(queries[bad])}: only {int(ok[bad].sum())} admissible negatives "
+                               f"(need {k}); use negatives.source=both or more sequences/clusters")
+    top = np.argpartition(-sim_masked, k - 1, axis=1)[:, :k]
+    top_sims = np.take_along_axis(sim_masked, top, 1)
+    order = np.argsort(-top_sims, axis=1)
+    negatives = npool[np.take_along_axis(top, order, 1)]
+    positives = np.zeros(len(queries), np.int64)
+    pos_sim = np.zeros(len(queries), np.float32)
+    for i, pool in enumerate(pools):
+        s = bank[[where[int(p)] for p in pool]].astype(np.float32) @ qd[i]
+        j = choose_positive(s, positive)
+        positives[i], pos_sim[i] = pool[j], s[j]
+    return MinedTriplets(queries, positives, negatives, pos_sim, np.take_along_axis(top_sims, order, 1)[:, 0])

@@ -1,0 +1,248 @@
+"""Triplet training with COLMAP-mined positives and same-sequence negatives; best checkpoint by val mAP.
+
+Exact resume: every epoch draws its randomness from ``(seed, epoch)``, and ``last.pt`` carries the
+optimizer, epoch and early-stopping state, so a run killed at any point and resumed ends with the same
+weights as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from colonmapper.errors import ColonMapperError
+from colonmapper.utils import progress, resolve_device, write_json_atomic
+
+logger = logging.getLogger(__name__)
+
+default_conf = {
+    "mining": {"positive": "hard", "pos_pool": 10, "neg_pool": 5000, "num_negatives": 10,
+               "negatives": {"source": "same"}, "queries_per_epoch": 5000, "remine_every": 1000, "fp16_bank": "auto",
+               "min_shared_points": 1, "gt_min_overlap": 30},
+    "optim": {"name": "adam", "lr": 1e-5, "weight_decay": 0.0, "momentum": 0.9},
+    "train": {"batch_size": 4, "margin": 0.1, "epochs": 30, "patience": 5, "amp": True, "seed": 0,
+              "describe_batch": 64, "tb_triplets": 4, "netvlad_init_images": 200, "log_every": 10},
+}
+
+
+class ImageBank:
+    """Training images decoded on first use at the model's input size, kept as uint8 CHW tensors."""
+
+    def __init__(self, index, size: tuple[int, int]):
+        from colonmapper.data import open_sequence
+
+        self.index, self.size = index, size
+        self.sequences = [open_sequence(s) for s in index.sequences]
+        self.cache: dict[int, torch.Tensor] = {}
+
+    def get(self, idx: np.ndarray) -> torch.Tensor:
+        import cv2
+
+        out = []
+        for i in np.asarray(idx).ravel():
+            i = int(i)
+            t = self.cache.get(i)
+            if t is None:
+                img = self.sequences[self.index.seq[i]].read(int(self.index.frame[i]))
+                if img.shape[:2] != tuple(self.size):
+                    img = cv2.resize(img, (self.size[1], self.size[0]), interpolation=cv2.INTER_AREA)
+                t = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)
+                self.cache[i] = t
+            out.append(t)
+        return torch.stack(out)
+
+
+def _dist_info() -> tuple[int, int, int]:
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1)), int(os.environ.get("LOCAL_RANK", 0))
+
+
+def _merge(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in (b or {}).items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict | None = None,
+          val_benchmark: str | None = None, device: str = "auto", resume: bool = True) -> dict:
+    """Train a descriptor; writes ``out/best.pt``, ``out/last.pt``, ``out/history.json`` and TensorBoard events."""
+    from colonmapper.evaluation.benchmark import load_benchmark
+    from colonmapper.evaluation.cli import ImageCache, model_describer
+    from colonmapper.evaluation.retrieval import evaluate_benchmark
+    from colonmapper.mining import build_index, mine, sample_queries
+    from colonmapper.models import DescriptorNet, init_netvlad, read_checkpoint, save_checkpoint
+
+    conf = _merge(default_conf, conf or {})
+    mc, oc, tc = conf["mining"], conf["optim"], conf["train"]
+    rank, world, local_rank = _dist_info()
+    distributed = world > 1
+    if distributed:
+        import torch.distributed as dist
+
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        if not dist.is_initialized():
+            dist.init_process_group(backend)
+        dev = torch.device(f"cuda:{local_rank}") if backend == "nccl" else torch.device("cpu")
+        if backend == "nccl":
+            torch.cuda.set_device(dev)
+    else:
+        dev = resolve_device(device)
+    cuda = dev.type == "cuda"
+    out = Path(out)
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+
+    index = build_index(covis_files, int(mc.get("min_shared_points", 1)), int(mc.get("gt_min_overlap", 30)))
+    seed = int(tc["seed"])
+    torch.manual_seed(seed)
+    model = DescriptorNet(dict(model_conf)).to(dev)
+    bank = ImageBank(index, model.input_size)
+    start_epoch, best_map, bad_epochs, history = 0, -math.inf, 0, []
+    last = out / "last.pt"
+    opt_state = None
+    if resume and last.is_file():
+        payload = read_checkpoint(last)
+        model.load_state_dict(payload["state_dict"])
+        st = payload["extra"]["training"]
+        start_epoch, best_map, bad_epochs = st["epoch"] + 1, st["best_map"], st["bad_epochs"]
+        history, opt_state = st["history"], st["optimizer"]
+        logger.info("resuming %s at epoch %d (best val mAP %.4f)", out, start_epoch, best_map)
+    elif model_conf.get("aggregation") == "netvlad":
+        rng0 = np.random.default_rng([seed, 99])
+        pick = rng0.choice(np.flatnonzero(index.registered), min(int(tc["netvlad_init_images"]),
+                                                                  int(index.registered.sum())), replace=False)
+        init_netvlad(model, bank.get(pick).float() / 255.0, seed=seed)
+
+    params = [p for p in model.parameters() if p.requires_grad]
+    if oc["name"] == "adam":
+        optimizer = torch.optim.Adam(params, lr=float(oc["lr"]), weight_decay=float(oc["weight_decay"]))
+    elif oc["name"] == "sgd":
+        optimizer = torch.optim.SGD(params, lr=float(oc["lr"]), momentum=float(oc["momentum"]),
+                                    weight_decay=float(oc["weight_decay"]))
+    else:
+        raise ColonMapperError(f"optim.name='{oc['name']}': expected adam or sgd")
+    if opt_state is not None:
+        optimizer.load_state_dict(opt_state)
+    net = model
+    if distributed:
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if cuda else None)
+    scaler = torch.amp.GradScaler("cuda", enabled=cuda and bool(tc["amp"]))
+    writer = None
+    if rank == 0:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(out / "tb"))
+    val = load_benchmark(val_benchmark) if val_benchmark else None
+    val_cache = ImageCache(None)
+    fp16 = mc["fp16_bank"] is True or (mc["fp16_bank"] == "auto" and model.dim * len(index) * 4 > 2 * 1024 ** 3)
+
+    def describe(indices: np.ndarray) -> np.ndarray:
+        model.eval()
+        outs = []
+        with torch.inference_mode(), torch.autocast("cuda", enabled=cuda and bool(tc["amp"])):
+            for i in range(0, len(indices), int(tc["describe_batch"])):
+                x = bank.get(indices[i: i + int(tc["describe_batch"])]).to(dev).float().div_(255)
+                outs.append(model(x).float().cpu().numpy())
+        return np.concatenate(outs)
+
+    margin, bs, k = float(tc["margin"]), int(tc["batch_size"]), int(mc["num_negatives"])
+    step = sum(h.get("steps", 0) for h in history)
+    for epoch in range(start_epoch, int(tc["epochs"])):
+        if bad_epochs >= int(tc["patience"]):
+            break
+        rng = np.random.default_rng([seed, epoch])
+        torch.manual_seed(seed * 100_003 + epoch)
+        t_epoch = time.time()
+        queries = sample_queries(index, int(mc["queries_per_epoch"]), rng)
+        losses, nonzero, pos_sims, neg_sims = [], [], [], []
+        t_mine = t_train = 0.0
+        n_steps = 0
+        bar = progress(total=len(queries), desc=f"epoch {epoch}", disable=None if rank == 0 else True)
+        for c0 in range(0, len(queries), int(mc["remine_every"])):
+            t0 = time.time()
+            mined = mine(index, queries[c0: c0 + int(mc["remine_every"])], describe, rng, mc["positive"],
+                         int(mc["pos_pool"]), int(mc["neg_pool"]), k, mc["negatives"]["source"], fp16)
+            t_mine += time.time() - t0
+            pos_sims.append(mined.pos_sim)
+            neg_sims.append(mined.hardest_neg_sim)
+            order = rng.permutation(len(mined.queries))
+            t0 = time.time()
+            net.train()
+            for b0 in range(0, len(order), bs):
+                sel = order[b0: b0 + bs]
+                sel = sel[rank::world] if distributed else sel
+                if len(sel) == 0:
+                    continue
+                ids = np.concatenate([mined.queries[sel, None], mined.positives[sel, None], mined.negatives[sel]], 1)
+                x = bank.get(ids).to(dev, non_blocking=True).float().div_(255)
+                with torch.autocast("cuda", enabled=cuda and bool(tc["amp"])):
+                    d = net(x).float().view(len(sel), 2 + k, -1)
+                q, p, n = d[:, :1], d[:, 1:2], d[:, 2:]
+                per = F.relu(margin + (q - p).norm(dim=-1) - (q - n).norm(dim=-1))  # (B, k)
+                loss = per.mean()
+                optimizer.zero_grad(set_to_none=True)
+                scaler.scale(loss).backward()
+                scaler.step(optimizer)
+                scaler.update()
+                losses.append(float(loss.detach()))
+                nonzero.append(float((per > 0).float().mean()))
+                n_steps += 1
+                step += 1
+                if writer is not None and step % int(tc["log_every"]) == 0:
+                    writer.add_scalar("train/loss", losses[-1], step)
+                    writer.add_scalar("train/lr", optimizer.param_groups[0]["lr"], step)
+                bar.update(len(order[b0: b0 + bs]))
+            t_train += time.time() - t0
+        bar.close()
+        model.eval()
+        val_res = evaluate_benchmark(val, model_describer(model, val_cache), "cpu") if val else None
+        val_map = val_res["mAP"] if val_res else -float(np.mean(losses))
+        improved = val_map > best_map
+        if improved:
+            best_map, bad_epochs = val_map, 0
+        else:
+            bad_epochs += 1
+        rec = {"epoch": epoch, "loss": float(np.mean(losses)), "nonzero_triplets": float(np.mean(nonzero)),
+               "pos_sim": float(np.mean(np.concatenate(pos_sims))), "hardest_neg_sim": float(np.mean(np.concatenate(neg_sims))),
+               "val": val_res, "val_map": val_map, "seconds": time.time() - t_epoch, "mining_seconds": t_mine,
+               "train_seconds": t_train, "steps": n_steps}
+        history.append(rec)
+        logger.info("epoch %d: loss %.4f, val mAP %s, %.0f s (mining %.0f s)", epoch, rec["loss"],
+                    f"{val_map:.4f}" if val_res else "n/a", rec["seconds"], t_mine)
+        if rank == 0:
+            prov = {"covis": [str(c) for c in covis_files], "epoch": epoch, "val_map": val_map,
+                    "val_benchmark": str(val_benchmark) if val_benchmark else None, "mining": mc}
+            extra = {"training": {"epoch": epoch, "best_map": best_map, "bad_epochs": bad_epochs, "history": history,
+                                  "optimizer": optimizer.state_dict()}}
+            if improved:
+                save_checkpoint(model, out / "best.pt", provenance=prov)
+            save_checkpoint(model, last, provenance=prov, extra=extra)
+            write_json_atomic(out / "history.json", history)
+            _log_epoch(writer, rec, epoch, bank, mined, tc)
+        if distributed:
+            torch.distributed.barrier()
+    if writer is not None:
+        writer.close()
+    return {"best_val_map": best_map, "epochs": len(history), "history": history}
+
+
+def _log_epoch(writer, rec: dict, epoch: int, bank: ImageBank, mined, tc: dict) -> None:
+    writer.add_scalar("train/epoch_loss", rec["loss"], epoch)
+    writer.add_scalar("mining/positive_similarity", rec["pos_sim"], epoch)
+    writer.add_scalar("mining/hardest_negative_similarity", rec["hardest_neg_sim"], epoch)
+    writer.add_scalar("mining/nonzero_triplet_fraction", rec["nonzero_triplets"], epoch)
+    if rec["val"]:
+        for key in ("mAP", "R@1", "R@5", "R@10"):
+            writer.add_scalar(f"val/{key}", rec["val"][key], epoch)
+    n = min(int(tc["tb_triplets"]), len(mined.queries))
+    if n:
+        ids = np.stack([mined.queries[:n], mined.positives[:n], mined.negatives[:n, 0]], 1)
+        writer.add_images("triplets/query_positive_hardest_negative", bank.get(ids).float() / 255.0, epoch)
+    writer.flush()
