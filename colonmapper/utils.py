@@ -156,7 +156,7 @@ def setup_logging(verbose: bool = False) -> None:
         datefmt="%H:%M:%S",
         force=True,
     )
-    for noisy in ("matplotlib", "PIL", "fsspec", "urllib3"):
+    for noisy in ("matplotlib", "PIL", "fsspec", "urllib3", "faiss", "faiss.loader"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
 
 

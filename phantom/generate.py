@@ -77,7 +77,10 @@ def _build(spec: ExplorationSpec):
                           rng.uniform(15, 30, spec.fluid_pools)], 1)
     tcfg = TrajectoryConfig(**{**spec.trajectory, "nuisances": spec.nuisances, "nuisance_rate": spec.nuisance_rate})
     traj = make_trajectory(rng, patient.length, spec.frames_per_phase, tcfg, fps=spec.fps)
-    renderer = Renderer(patient, deform, atlas, app, intr, fluid_pools=pools)
+    # mesh resolution follows the image: a pixel never spans many triangles nor a triangle many pixels
+    scale = min(1.0, spec.image_size / 256)
+    renderer = Renderer(patient, deform, atlas, app, intr, fluid_pools=pools, ring_step=1.5 / max(scale, 0.5),
+                        n_theta=int(128 * max(scale, 0.5)))
     return patient, deform, intr, traj, renderer, pools
 
 

@@ -1,0 +1,17 @@
+# colonmapper demo out=demo_out   (make demo)
+defaults:
+  - common
+  - _self_
+out: demo_out
+quick: false            # true: a tiny version of every stage (the test suite runs it)
+patient_seed: 7
+image_size: 256
+frames_per_phase: 300
+train:
+  queries_per_epoch: 240
+  remine_every: 120
+  neg_pool: 600
+  epochs: 4
+  batch_size: 4
+  lr: 1.0e-4
+  input_size: 128
