@@ -1,0 +1,40 @@
+"""Shared fixtures: small phantoms rendered once per test session (short colon, small images)."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("COLONMAPPER_NO_PROGRESS", "1")
+
+
+def render(out: Path, **conf) -> Path:
+    from colonmapper.phantom import generate
+
+    base = {"patient": {"seed": 7, "length_mm": 380.0}, "explorations": 2, "image_size": 128, "frames_per_phase": 150,
+            "reject": {"count": 6, "seed_offset": 1000}, "workers": 2}
+    base.update(conf)
+    generate(base, out, overwrite=True)
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_phantom(tmp_path_factory) -> Path:
+    """A 380 mm colon, two explorations of 2 x 150 frames at 128 px, and 6 reject images."""
+    return render(tmp_path_factory.mktemp("phantom") / "p")
+
+
+@pytest.fixture(scope="session")
+def snippet256(tmp_path_factory) -> Path:
+    """40 withdrawal frames of a full-size patient at 256 px (600 frames per phase): COLMAP and SIFT checks."""
+    return render(tmp_path_factory.mktemp("snippet") / "s", patient={"seed": 7, "length_mm": None}, explorations=1,
+                  image_size=256, frames_per_phase=600, frames="800:840", reject={"count": 0, "seed_offset": 1000})
+
+
+@pytest.fixture(scope="session")
+def python_exe() -> str:
+    return sys.executable

@@ -1,0 +1,86 @@
+"""The console script: commands, Hydra help, bad usage, packaging."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def cli(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "colonmapper.cli", *args], capture_output=True, text=True, **kw)
+
+
+def test_help_lists_every_command():
+    r = cli("--help")
+    assert r.returncode == 0
+    for cmd in ("phantom", "covis", "covis suggest", "extract", "convert", "export", "train", "eval", "map",
+                "localize", "demo"):
+        assert cmd in r.stdout
+
+
+def test_version():
+    from colonmapper import __version__
+
+    r = cli("--version")
+    assert r.returncode == 0 and __version__ in r.stdout
+
+
+def test_unknown_command_is_one_line_exit_2():
+    r = cli("frobnicate")
+    assert r.returncode == 2
+    assert r.stderr.strip().count("\n") == 0 and "unknown command" in r.stderr
+
+
+def test_missing_required_key_exit_2():
+    r = cli("phantom")
+    assert r.returncode == 2
+    assert "missing required key 'out'" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_bad_path_exit_2_without_traceback(tmp_path):
+    r = cli("extract", f"checkpoint={tmp_path}/nope.pt", f"sequence={tmp_path}", f"out={tmp_path}/o.npz")
+    assert r.returncode == 2
+    assert "nope.pt: checkpoint not found" in r.stderr and "Traceback" not in r.stderr
+    r = cli("extract", f"checkpoint={tmp_path}/nope.pt", f"sequence={tmp_path}", f"out={tmp_path}/o.npz", "verbose=true")
+    assert r.returncode != 0 and "Traceback" in r.stderr
+
+
+def test_unknown_override_exit_2():
+    r = cli("phantom", "out=x", "bogus_key=1")
+    assert r.returncode == 2
+
+
+def test_hydra_help_and_cfg_job():
+    r = cli("train", "--help")
+    assert r.returncode == 0 and "model: r18_gem, r18_netvlad, r50_gem, r50_netvlad" in r.stdout
+    r = cli("train", "--cfg", "job", "model=r18_gem", "mining=easy")
+    assert r.returncode == 0
+    assert "aggregation: gem" in r.stdout and "positive: easy" in r.stdout
+
+
+def test_wheel_maps_folders_into_one_namespace(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps", "--no-build-isolation", "-q",
+                        "-w", str(tmp_path)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    wheel = next(tmp_path.glob("colonmapper-*.whl"))
+    names = zipfile.ZipFile(wheel).namelist()
+    tops = {n.split("/")[0] for n in names}
+    assert tops <= {"colonmapper", next(n.split("/")[0] for n in names if ".dist-info" in n)}
+    for sub in ("models", "train", "mining", "colmap_covis", "mapping", "localization", "evaluation", "data", "phantom"):
+        assert f"colonmapper/{sub}/__init__.py" in names
+    assert "colonmapper/conf/train.yaml" in names and "colonmapper/conf/model/r50_netvlad.yaml" in names
+
+
+def test_editable_import_namespace():
+    import colonmapper.localization
+    import colonmapper.models
+
+    assert colonmapper.models.__name__ == "colonmapper.models"
+    with pytest.raises(ImportError):
+        __import__("models.networks")

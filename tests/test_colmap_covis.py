@@ -1,0 +1,110 @@
+"""COLMAP mining end to end on a phantom snippet, covisibility maths, import, resume, manual links."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from colonmapper.colmap_covis import (covisible_pairs, default_conf, groundtruth_covis, import_models, linked_clusters,
+                                      load_covis, read_cluster_links, read_positive_pairs, reconstruct_all,
+                                      save_covis, write_pairs_csv)
+from colonmapper.errors import ColonMapperError
+
+
+def test_covisible_pairs_by_sparse_product():
+    frames = np.array([10, 11, 12])
+    points = [np.array([1, 2, 3]), np.array([3, 4]), np.array([5])]
+    pairs, shared = covisible_pairs(frames, points)
+    assert pairs.tolist() == [[10, 11]] and shared.tolist() == [1]
+    pairs, _ = covisible_pairs(frames, points, min_shared_points=2)
+    assert len(pairs) == 0
+
+
+@pytest.fixture(scope="module")
+def reconstructed(snippet256, tmp_path_factory):
+    out = tmp_path_factory.mktemp("covis")
+    seq = str(snippet256 / "exploration_00")
+    short = tmp_path_factory.mktemp("short")
+    import shutil
+
+    for f in ("0800_color.png", "0801_color.png"):
+        shutil.copy(snippet256 / "exploration_00" / f, short / f.replace("_color", ""))
+    rows = reconstruct_all([seq, str(short)], out, dict(default_conf), workers=1)
+    return out, rows, seq
+
+
+def test_reconstruction_precision_and_layout(reconstructed):
+    out, rows, _ = reconstructed
+    row = rows[0]
+    assert "error" not in row, row
+    assert row["registered"] >= 36 and row["clusters"] >= 1
+    assert row["pair_precision"] >= 0.98
+    d = out / "exploration_00"
+    assert (d / "database.db").is_file() and (d / "sparse" / "0" / "images.bin").is_file()
+    cv = load_covis(d / "covis.npz")
+    assert (cv["pairs"][:, 0] < cv["pairs"][:, 1]).all() and (cv["shared"] >= 1).all()
+
+
+def test_bad_sequence_reported_others_finish(reconstructed):
+    _, rows, _ = reconstructed
+    assert "error" not in rows[0]
+    assert "too short to reconstruct" in rows[1]["error"]
+
+
+def test_resume_skips_finished(reconstructed):
+    out, _, seq = reconstructed
+    rows = reconstruct_all([seq], out, dict(default_conf), workers=1)
+    assert rows[0].get("resumed") is True
+
+
+@pytest.mark.parametrize("kind", ["binary", "text"])
+def test_import_colmap_model(reconstructed, tmp_path, kind):
+    import pycolmap
+
+    out, _, seq = reconstructed
+    rec = pycolmap.Reconstruction(str(out / "exploration_00" / "sparse" / "0"))
+    target = tmp_path / "sparse" / "0"
+    target.mkdir(parents=True)
+    rec.write_binary(str(target)) if kind == "binary" else rec.write_text(str(target))
+    row = import_models(tmp_path / "sparse", seq, tmp_path / "imported")
+    a = load_covis(out / "exploration_00" / "covis.npz")
+    b = load_covis(tmp_path / "imported" / "covis.npz")
+    reg_a = a["cluster"] == 0
+    assert row["registered"] == int(reg_a.sum())
+    sel = np.isin(a["pairs"], a["frame_ids"][reg_a]).all(1)
+    assert np.array_equal(a["pairs"][sel], b["pairs"])
+    empty = tmp_path / "none"
+    empty.mkdir()
+    with pytest.raises(ColonMapperError, match="no COLMAP model"):
+        import_models(empty, seq, tmp_path / "x")
+
+
+def test_groundtruth_covis_same_format(tiny_phantom, tmp_path):
+    cv = groundtruth_covis(tiny_phantom / "exploration_00")
+    save_covis(tmp_path / "covis.npz", cv, str(tiny_phantom / "exploration_00"), "groundtruth")
+    back = load_covis(tmp_path / "covis.npz")
+    assert back["source"] == "groundtruth" and len(back["pairs"]) == len(cv["pairs"]) > 0
+
+
+def test_manual_link_csvs(tmp_path):
+    write_pairs_csv(tmp_path / "positives.csv", [(3, 40), (5, 41)], ("query_frame", "positive_frame"))
+    write_pairs_csv(tmp_path / "cluster_links.csv", [(0, 2), (2, 5)], ("cluster_a", "cluster_b"))
+    assert read_positive_pairs(tmp_path / "positives.csv") == [(3, 40), (5, 41)]
+    links = read_cluster_links(tmp_path / "cluster_links.csv")
+    assert linked_clusters(links)[0] == {0, 2, 5}
+    (tmp_path / "bad.csv").write_text("a,b\n1,2\n")
+    with pytest.raises(ColonMapperError, match="expected a CSV with header 'cluster_a,cluster_b'"):
+        read_cluster_links(tmp_path / "bad.csv")
+
+
+def test_covis_cli_summary(reconstructed, python_exe):
+    import subprocess
+
+    out, _, seq = reconstructed
+    r = subprocess.run([python_exe, "-m", "colonmapper.cli", "covis", f"sequences=[{seq}]", f"out={out}"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["sequences"][0]["registered"] >= 36

@@ -1,0 +1,28 @@
+"""A reduced demo end to end: every stage, the report and the summary keys the README quotes."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+
+def test_quick_demo_end_to_end(tmp_path):
+    out = tmp_path / "demo"
+    r = subprocess.run([sys.executable, "-m", "colonmapper.cli", "demo", f"out={out}", "quick=true", "device=cpu"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    for model in ("trained", "untrained", "handcrafted"):
+        for bench in ("intra", "cross"):
+            assert 0 <= s["retrieval"][model][bench]["mAP"] <= 1
+    for q in ("intra", "cross"):
+        for m in ("SI", "SI+R", "Bayes", "Bayes+R"):
+            assert 0 <= s["localization"][q][m]["pr_auc"] <= 1
+    assert s["mapping"]["nodes"] >= 1 and s["covis"]["registered"] > 0
+    for f in ("report.md", "map/map.png", "localization/intra/pr.png", "localization/cross/probability.png"):
+        assert (out / f).is_file()
+    # a rerun reuses every stage's output
+    r2 = subprocess.run([sys.executable, "-m", "colonmapper.cli", "demo", f"out={out}", "quick=true", "device=cpu"],
+                        capture_output=True, text=True)
+    assert r2.returncode == 0 and "reusing existing output" in r2.stderr

@@ -1,0 +1,75 @@
+"""mAP / recall against hand-worked rankings, benchmark building, the table."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+
+from colonmapper.evaluation import (average_precision, build_groundtruth_benchmark, load_benchmark,
+                                    mean_average_precision, recall_at_k, save_benchmark)
+from colonmapper.evaluation.retrieval import evaluate_benchmark, write_table
+
+
+def test_average_precision_hand_worked():
+    # ranking: d0 (pos), d1, d2 (pos), d3 -> AP = (1/1 + 2/3) / 2
+    sim = np.array([0.9, 0.8, 0.7, 0.1])
+    assert average_precision(sim, [0, 2]) == pytest.approx((1 + 2 / 3) / 2)
+    assert average_precision(sim, [3]) == pytest.approx(1 / 4)
+
+
+def test_ties_are_pessimistic():
+    sim = np.array([0.5, 0.5, 0.5])
+    assert average_precision(sim, [0]) == pytest.approx(1 / 3)  # a tie gives the positive no credit
+
+
+def test_queries_without_positives_are_excluded():
+    sim = np.array([[0.9, 0.1], [0.2, 0.8]])
+    m, ap = mean_average_precision(sim, [[0], []])
+    assert m == pytest.approx(1.0) and np.isnan(ap[1])
+    rec = recall_at_k(np.array([[0.1, 0.9, 0.5], [0.9, 0.1, 0.5]]), [[0], [0]], ks=(1, 2, 3))
+    assert rec == {1: 0.5, 2: 0.5, 3: 1.0}
+
+
+def test_groundtruth_benchmark_and_table(tiny_phantom, tmp_path):
+    e0 = tiny_phantom / "exploration_00"
+    b = build_groundtruth_benchmark("intra", e0, np.arange(150, 300, 10), e0, np.arange(0, 150, 3), overlap=0.5,
+                                    min_frame_gap=20)
+    save_benchmark(tmp_path / "b.json", b)
+    b = load_benchmark(tmp_path / "b.json")
+    assert b["kind"] == "intra" and len(b["queries"]) > 5
+    assert sum(len(p) > 0 for p in b["positives"]) >= len(b["queries"]) // 2
+
+    # an oracle descriptor (the coverage itself) must beat a random one
+    from colonmapper.phantom import load_coverage
+
+    ids, occ = load_coverage(e0)
+    oracle = occ.astype(np.float32) / np.maximum(np.linalg.norm(occ, axis=1, keepdims=True), 1)
+    rng = np.random.default_rng(0)
+    rand = rng.normal(size=(len(ids), 16)).astype(np.float32)
+    good = evaluate_benchmark(b, lambda s, f: oracle[f])
+    bad = evaluate_benchmark(b, lambda s, f: rand[f])
+    assert good["mAP"] > 0.6 > bad["mAP"]
+    write_table([{"model": "oracle", "benchmark": "intra", **good}, {"model": "random", "benchmark": "intra", **bad}],
+                tmp_path)
+    rows = list(csv.reader(open(tmp_path / "table.csv")))
+    assert rows[0] == ["model", "benchmark", "mAP", "R@1", "R@5", "R@10"] and len(rows) == 3
+    assert "| oracle |" in (tmp_path / "table.md").read_text()
+
+
+def test_eval_with_handcrafted_and_untrained_baselines(tiny_phantom, tmp_path):
+    import torch
+
+    from colonmapper.evaluation.cli import evaluate
+    from colonmapper.models import DescriptorNet, save_checkpoint
+
+    e0 = tiny_phantom / "exploration_00"
+    save_benchmark(tmp_path / "b.json", build_groundtruth_benchmark("intra", e0, np.arange(150, 300, 15), e0,
+                                                                    np.arange(0, 150, 5), min_frame_gap=20))
+    torch.manual_seed(0)
+    save_checkpoint(DescriptorNet({"arch": "resnet18", "aggregation": "gem", "input_size": [64, 64]}), tmp_path / "m.pt")
+    rows = evaluate([str(tmp_path / "b.json")], [str(tmp_path / "m.pt")], ["untrained", "handcrafted"], tmp_path / "ev",
+                    device="cpu", names=["mine"])
+    assert [r["model"] for r in rows] == ["mine", "untrained", "handcrafted"]
+    assert all(0 <= r["mAP"] <= 1 for r in rows)

@@ -1,0 +1,113 @@
+"""The Bayes filter against its equations, the reject rule, the p_sum window, P/R definitions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from colonmapper.evaluation.localization_pr import pr_curve, precision_recall_at
+from colonmapper.localization import (BayesFilter, likelihood, near_counts, predict, single_image, transition_matrix,
+                                      window_sum)
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 6, 40])
+def test_transition_matches_equation(n):
+    alpha, m = 0.05, 2
+    T = transition_matrix(n, alpha, m)
+    assert np.allclose(T.sum(0), 1)  # every column sums to 1
+    if n >= 6:
+        j = n // 2  # interior: banded (1-a)/(2m+1), elsewhere a/(n-2m-1)
+        assert np.allclose(T[j - m: j + m + 1, j], (1 - alpha) / (2 * m + 1))
+        assert np.allclose(np.delete(T[:, j], range(j - m, j + m + 1)), alpha / (n - 2 * m - 1))
+        assert np.allclose(T[:m + 1, 0], (1 - alpha) / (m + 1))  # map end: near mass over the 3 nodes within m
+        assert np.allclose(T[m + 1:, 0], alpha / (n - m - 1))
+    p = np.random.default_rng(n).random(n)
+    p /= p.sum()
+    assert np.allclose(predict(p, alpha, m), T @ p)
+
+
+def test_likelihood_rules():
+    s = np.array([0.95, 0.1, 0.6, 0.4, 0.45, 0.3, 0.2, 0.8, 0.7, 0.05])
+    lik = likelihood(s, top_k=7, rest=0.2, score_threshold=0.5, low_score=0.3)
+    top7 = np.argsort(-s)[:7]
+    rest = np.setdiff1d(np.arange(10), top7)
+    assert np.allclose(lik[rest], 0.2)
+    assert np.allclose(lik[top7], np.where(s[top7] < 0.5, 0.3, s[top7]))
+
+
+def test_p_sum_window_is_truncated_at_the_ends():
+    assert window_sum(np.array([1.0, 0, 0, 0, 0, 0, 0, 0]), 3).tolist() == [1, 1, 1, 1, 0, 0, 0, 0]
+    # a filter sure of the first node returns it (the public code can never return nodes 0..2)
+    nodes = [np.eye(10)[i:i + 1] for i in range(10)]
+    bf = BayesFilter(nodes, w=3)
+    for _ in range(5):
+        r = bf.step(np.eye(10)[0])
+    assert r.node == 0 and r.accepted
+    bf.reset()
+    for _ in range(5):
+        r = bf.step(np.eye(10)[9])
+    assert r.node == 9
+
+
+def test_reject_rule_runs_prediction_only():
+    nodes = [np.eye(4)[i:i + 1] for i in range(4)]
+    reject = np.eye(4)[[3, 3, 3]] * 0 + np.array([0, 0, 0.8, 0.6])  # wall images
+    bf = BayesFilter(nodes, reject / np.linalg.norm(reject, axis=1, keepdims=True), reject_k=3)
+    prior = bf.posterior.copy()
+    wall = np.array([0, 0, 0.8, 0.6])
+    r = bf.step(wall)
+    assert r.rejected and not r.accepted
+    assert np.allclose(r.posterior, predict(prior, bf.alpha, bf.m))
+    r = bf.step(np.eye(4)[0])
+    assert not r.rejected
+
+
+def _scripted(n_nodes=30, frames=150, seed=0):
+    rng = np.random.default_rng(seed)
+    d = 64
+    basis = np.linalg.qr(rng.normal(size=(d, d)))[0][:n_nodes]
+    nodes = [basis[i:i + 1] for i in range(n_nodes)]
+    labels = np.array(["rectum", "sigmoid", "descending", "transverse", "ascending", "cecum"])[np.arange(n_nodes) // 5]
+    true_node = np.minimum((np.arange(frames) * n_nodes) // frames, n_nodes - 1)
+    q = basis[true_node] * 0.8 + rng.normal(0, 0.08, (frames, d))
+    bad = rng.random(frames) < 0.3  # a third of the frames look strongly like a distant place
+    far = (true_node + n_nodes // 2) % n_nodes
+    q[bad] = basis[far[bad]] * 0.9 + basis[true_node[bad]] * 0.5 + rng.normal(0, 0.05, (bad.sum(), d))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return nodes, q, labels, labels[true_node]
+
+
+def test_bayes_beats_single_image_on_a_scripted_case():
+    nodes, q, node_labels, truth = _scripted()
+    bf = BayesFilter(nodes, score_threshold=0.5, low_score=0.3)
+    bayes_node, bayes_conf, si_node, si_conf = [], [], [], []
+    for x in q:
+        r = bf.step(x)
+        bayes_node.append(r.node)
+        bayes_conf.append(r.score)
+        n, s, _ = single_image(r.node_scores, 0.55)
+        si_node.append(n)
+        si_conf.append(s)
+    bayes = pr_curve(node_labels[bayes_node], np.array(bayes_conf), truth)
+    si = pr_curve(node_labels[si_node], np.array(si_conf), truth)
+    assert bayes["area"] > si["area"] + 0.1
+    assert np.mean(node_labels[bayes_node] == truth) > 0.9
+
+
+def test_pr_definitions_hand_worked():
+    pred = np.array(["a", "a", "b", "b", "c"])
+    conf = np.array([0.9, 0.8, 0.7, 0.6, 0.5])
+    true = np.array(["a", "b", "b", "none", "c"])  # the none frame is excluded from P and R
+    c = pr_curve(pred, conf, true)
+    # thresholds over the 4 labelled frames: TP 1,1,2,3 of accepted 1,2,3,4; recall /4
+    assert np.allclose(c["recall"], [0.25, 0.25, 0.5, 0.75])
+    assert np.allclose(c["precision"], [1, 0.5, 2 / 3, 0.75])
+    assert c["area"] == pytest.approx(0.25 * 1 + 0 + 0.25 * 2 / 3 + 0.25 * 0.75)
+    p, r = precision_recall_at(pred, np.array([1, 1, 0, 1, 0], bool), true)
+    assert (p, r) == (0.5, 0.25)
+    rej = pr_curve(pred, conf, true, rejected=np.array([0, 1, 0, 0, 0], bool))
+    assert rej["recall"][-1] == pytest.approx(0.75) and rej["precision"][-1] == pytest.approx(1.0)
+
+
+def test_near_counts():
+    assert near_counts(6, 2).tolist() == [3, 4, 5, 5, 4, 3]

@@ -1,0 +1,141 @@
+"""Node creation on scripted streams, matchers with masks, the map file, a phantom withdrawal."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from colonmapper.errors import ColonMapperError
+from colonmapper.mapping import MapBuilder, MapperConfig, SiftMatcher, TopoMap, build_map, load_map
+
+
+class Scripted:
+    """Matches controlled by the test: ``matches[(a, b)]`` for frame ids a (node image), b (incoming)."""
+
+    def __init__(self, good):
+        self.good, self.calls = good, []
+
+    def __call__(self, a, b):
+        self.calls.append((a, b))
+        return 200 if self.good(a, b) else 5
+
+
+def stream(builder, sims):
+    """Frames 0..n-1 whose descriptors make sim(prev added, i) = sims[i] by construction (unit vectors)."""
+    events = []
+    for i, s in enumerate(sims):
+        d = np.array([1.0, 0.0]) if s is None else np.array([s, np.sqrt(1 - s * s)])
+        events.append(builder.add(i, d, i))
+    return events
+
+
+def test_skip_match_and_close_rules():
+    m = Scripted(lambda a, b: b != 5)
+    b = MapBuilder(m, MapperConfig(s_skip=0.6, n_skip=2, min_matches=100))
+    # descriptors: all identical (sim 1) -> skipped up to n_skip, then matched
+    for i in range(12):
+        b.add(i, np.array([1.0, 0.0]), i)
+    nodes = b.finish()
+    # node 0: 0, (skip 1,2) 3, (skip 4, 5 is matched and fails) -> closes with [0, 3]: discarded (< 3)
+    assert b.discarded[0] == [0, 3]
+    assert nodes[0].frames == [5, 8, 11]
+    assert (0, 3) in m.calls and (3, 5) in m.calls
+
+
+def test_node_bounds_edges_and_discard():
+    m = Scripted(lambda a, b: not (b % 13 == 0))
+    b = MapBuilder(m, MapperConfig(s_skip=2.0, n_skip=0, max_images=10, min_images=3))
+    for i in range(40):
+        b.add(i, np.array([1.0, 0.0]), i)
+    nodes = b.finish()
+    assert all(3 <= len(n.frames) <= 10 for n in nodes)
+    # failures at 13, 26, 39 close the running node; the node closes by itself at 10 images
+    assert [len(n.frames) for n in nodes] == [10, 3, 10, 3, 10, 3]
+    assert b.discarded == [[39]]
+    assert b.edges == [(i, i + 1) for i in range(len(nodes) - 1)]
+    assert sum(len(n.frames) for n in nodes) + sum(map(len, b.discarded)) == 40
+
+
+def test_public_code_variants():
+    m = Scripted(lambda a, b: True)
+    b = MapBuilder(m, MapperConfig(s_skip=2.0, n_skip=0, match_against="middle", max_images=10))
+    for i in range(5):
+        b.add(i, np.array([1.0, 0.0]), i)
+    assert m.calls[-1] == (2, 4)  # node [0,1,2,3]: middle image is 2
+    b = MapBuilder(Scripted(lambda a, b: True), MapperConfig(s_skip=0.5, n_skip=5, compare="all"))
+    b.add(0, np.array([1.0, 0.0]), 0)
+    b.add(1, np.array([0.0, 1.0]), 1)  # sim 0 to the last: matched and added
+    assert b.add(2, np.array([1.0, 0.0]), 2) == "skip"  # similar to the node's first image
+
+
+def _textured(seed=0, size=128):
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    img = cv2.resize(rng.integers(0, 255, (32, 32), np.uint8), (size, size), interpolation=cv2.INTER_CUBIC)
+    img = cv2.GaussianBlur(img, (3, 3), 0)
+    return np.stack([img] * 3, -1)
+
+
+def test_sift_matcher_respects_mask():
+    img = _textured()
+    shifted = np.roll(img, 3, axis=1)
+    mask = np.zeros((128, 128), np.uint8)
+    mask[:, :64] = 255
+    full = SiftMatcher()(img, shifted)
+    masked = SiftMatcher(mask)
+    assert full > 20
+    p0, _ = masked._features(img)
+    assert len(p0) and (p0[:, 0] < 64).all()
+
+
+def test_loftr_mask_really_applied(tmp_path):
+    import torch
+    import kornia.feature as KF
+
+    from colonmapper.mapping import LoFTRMatcher
+
+    torch.manual_seed(0)
+    torch.save(KF.LoFTR(pretrained=None).state_dict(), tmp_path / "loftr.ckpt")  # weights the test creates
+    img = _textured(1, 96)
+    mask = np.zeros((96, 96), np.uint8)
+    mask[:, :48] = 255
+    unmasked = LoFTRMatcher(str(tmp_path / "loftr.ckpt"), None, confidence=0.0, image_size=96, coarse_threshold=0.0)
+    k0, _, _ = unmasked.matches(img, img)
+    assert (k0[:, 0] >= 48).any()  # without a mask, matches land on the right half
+    masked = LoFTRMatcher(str(tmp_path / "loftr.ckpt"), mask, confidence=0.0, image_size=96, coarse_threshold=0.0)
+    k0, k1, _ = masked.matches(img, img)
+    assert (k0[:, 0] < 48).all() and (k1[:, 0] < 48).all()
+    with pytest.raises(ColonMapperError, match="LoFTR weights file not found"):
+        LoFTRMatcher(str(tmp_path / "missing.ckpt"))
+
+
+def test_map_round_trip_and_model_mismatch(tmp_path):
+    m = TopoMap(node_ptr=np.array([0, 3, 7]), image_frames=np.arange(7), image_desc=np.eye(7, 4, dtype=np.float32),
+                node_labels=np.array(["cecum", "ascending"]), edges=np.array([[0, 1]]), fingerprint="abcd" * 4,
+                sequence_root="/x", image_paths=[f"{i}.png" for i in range(7)], params={"s_skip": 0.6})
+    m.save(tmp_path / "map.npz")
+    back = load_map(tmp_path / "map.npz", fingerprint="abcd" * 4)
+    assert back.num_nodes == 2 and back.node_frames(1).tolist() == [3, 4, 5, 6]
+    assert back.node_labels.tolist() == ["cecum", "ascending"] and back.params["s_skip"] == 0.6
+    with pytest.raises(ColonMapperError, match="map was built with descriptor model abcdabcdabcdabcd"):
+        load_map(tmp_path / "map.npz", fingerprint="0" * 16)
+    with pytest.raises(ColonMapperError, match="output exists"):
+        m.save(tmp_path / "map.npz")
+
+
+def test_phantom_withdrawal_map_covers_every_region(tiny_phantom, tmp_path):
+    import cv2
+
+    from colonmapper.data import open_sequence
+    from colonmapper.mapping.figures import map_figure
+
+    e = tiny_phantom / "exploration_00"
+    seq = open_sequence(e, frames="150:300")
+    desc = np.tile(np.array([1.0, 0.0], np.float32), (len(seq), 1))  # every frame alike: skipping at its limit
+    matcher = SiftMatcher(cv2.imread(str(e / "mask.png"), 0))
+    topo, stats = build_map(seq, desc, matcher, MapperConfig(s_skip=0.6, n_skip=1, min_matches=8), "f" * 16,
+                            seq.labels())
+    assert 5 <= stats["nodes"] <= 60
+    assert {"cecum", "ascending", "transverse", "descending", "sigmoid", "rectum"} <= set(stats["regions"])
+    assert map_figure(topo, tmp_path / "map.png").is_file()

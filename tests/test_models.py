@@ -1,0 +1,141 @@
+"""Descriptor networks, NetVLAD, freezing, checkpoints, legacy import, export, extraction store."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from colonmapper.errors import ColonMapperError
+from colonmapper.models import (DescriptorNet, NetVLAD, cached_descriptors, convert_legacy, export_torchscript,
+                                init_netvlad, load_descriptor, load_store, save_checkpoint)
+
+R18 = {"arch": "resnet18", "input_size": [64, 64], "pretrained": "none"}
+
+
+def net(**kw) -> DescriptorNet:
+    torch.manual_seed(0)
+    return DescriptorNet({**R18, "aggregation": "gem", **kw}).eval()
+
+
+@pytest.mark.parametrize("agg,dim", [("gem", 256), ("netvlad", 256 * 8)])
+def test_shapes_and_normalisation(agg, dim):
+    m = net(aggregation=agg, num_clusters=8)
+    d = m(torch.rand(3, 3, 50, 70))
+    assert d.shape == (3, dim) and torch.allclose(d.norm(dim=1), torch.ones(3), atol=1e-5)
+    p = net(aggregation=agg, num_clusters=8, projection="linear", out_dim=32)
+    assert p(torch.rand(2, 3, 64, 64)).shape == (2, 32)
+
+
+def test_netvlad_matches_loop_reference():
+    torch.manual_seed(1)
+    v = NetVLAD(num_clusters=5, dim=16)
+    x = torch.randn(2, 16, 4, 6)
+    xn = F.normalize(x, dim=1)
+    soft = F.softmax(v.conv(xn).flatten(2), dim=1)
+    ref = torch.zeros(2, 5, 16)
+    for k in range(5):  # the looped formulation of the original implementation
+        resid = xn.flatten(2) - v.centroids[k][None, :, None]
+        ref[:, k] = (resid * soft[:, k: k + 1]).sum(-1)
+    ref = F.normalize(F.normalize(ref, dim=2).flatten(1), dim=1)
+    assert torch.allclose(F.normalize(v(x), dim=1), ref, atol=1e-5)
+
+
+def test_netvlad_init_from_kmeans():
+    m = net(aggregation="netvlad", num_clusters=4)
+    before = m.aggregation.centroids.detach().clone()
+    init_netvlad(m, torch.rand(6, 3, 64, 64), num_descriptors=500)
+    c = m.aggregation.centroids.detach()
+    assert not torch.allclose(before, c) and m.aggregation.alpha > 0
+    w = m.aggregation.conv.weight.detach()[:, :, 0, 0]
+    assert torch.allclose(w, m.aggregation.alpha * F.normalize(c, dim=1), atol=1e-4)
+
+
+def test_freezing_up_to_layer1_and_frozen_bn():
+    m = DescriptorNet({**R18, "aggregation": "gem", "freeze": "layer1", "freeze_bn": True})
+    children = list(m.backbone.children())
+    assert not any(p.requires_grad for c in children[:5] for p in c.parameters())
+    assert all(p.requires_grad for p in children[5].parameters())
+    m.train()
+    assert not children[1].training and children[5].training  # bn1 frozen, layer2 trains
+
+
+def test_checkpoint_round_trip_and_fingerprint(tmp_path):
+    m = net()
+    save_checkpoint(m, tmp_path / "m.pt", provenance={"epoch": 3, "val_map": 0.5})
+    loaded = load_descriptor(tmp_path / "m.pt")
+    x = torch.rand(2, 3, 80, 80)
+    assert torch.allclose(m(x), loaded(x), atol=1e-6)
+    assert loaded.provenance["epoch"] == 3 and len(loaded.fingerprint) == 16
+    other = net(gem_p=2.0)
+    with torch.no_grad():
+        other.aggregation.p.fill_(2.0)
+    save_checkpoint(other, tmp_path / "o.pt")
+    assert load_descriptor(tmp_path / "o.pt").fingerprint != loaded.fingerprint
+    with pytest.raises(ColonMapperError, match="checkpoint not found"):
+        load_descriptor(tmp_path / "missing.pt")
+    torch.save({"model_state_dict": {}}, tmp_path / "legacy.pth")
+    with pytest.raises(ColonMapperError, match="colonmapper convert"):
+        load_descriptor(tmp_path / "legacy.pth")
+
+
+@pytest.mark.parametrize("agg", ["gem", "netvlad"])
+def test_legacy_import_gives_identical_descriptors(tmp_path, agg):
+    m = net(aggregation=agg, num_clusters=8, input_size=[64, 64])
+    sd = m.state_dict()
+    legacy = {f"module.{k}": v for k, v in sd.items() if k.startswith("backbone.")}  # DataParallel prefix
+    if agg == "gem":
+        legacy["aggregation.1.p"] = sd["aggregation.p"]  # Sequential(L2Norm, GeM, Flatten, L2Norm)
+    else:
+        legacy["aggregation.centroids"] = sd["aggregation.centroids"]
+        legacy["aggregation.conv.weight"] = sd["aggregation.conv.weight"]
+    torch.save({"epoch": 10, "model_state_dict": legacy, "best_r5": 0.9}, tmp_path / "best_model.pth")
+    convert_legacy(tmp_path / "best_model.pth", tmp_path / "model.pt", arch="resnet18", input_size=(64, 64))
+    imported = load_descriptor(tmp_path / "model.pt")
+    x = torch.rand(2, 3, 64, 64)
+    assert torch.allclose(m(x), imported(x), atol=1e-6)
+
+
+def test_torchscript_export_parity(tmp_path):
+    m = net()
+    export_torchscript(m, tmp_path / "m.ts")
+    ts = torch.jit.load(str(tmp_path / "m.ts"))
+    x = torch.rand(2, 3, 64, 64)
+    assert torch.allclose(m(x), ts(x), atol=1e-5)
+
+
+def test_missing_imagenet_weights_message(tmp_path, monkeypatch):
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path))
+    monkeypatch.setattr(torch.hub, "load_state_dict_from_url", lambda *a, **k: (_ for _ in ()).throw(OSError("offline")))
+    with pytest.raises(ColonMapperError, match=r"put resnet18-f37072fd.pth in .*checkpoints"):
+        DescriptorNet({**R18, "aggregation": "gem", "pretrained": "imagenet"})
+
+
+def test_imagenet_weights_load_from_the_cache(tmp_path, monkeypatch):
+    import torchvision
+
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path))
+    (tmp_path / "hub" / "checkpoints").mkdir(parents=True)
+    torch.manual_seed(3)
+    ref = torchvision.models.resnet18()
+    torch.save(ref.state_dict(), tmp_path / "hub" / "checkpoints" / "resnet18-f37072fd.pth")
+    m = DescriptorNet({**R18, "aggregation": "gem", "pretrained": "imagenet"})
+    assert torch.equal(m.backbone[0].weight, ref.conv1.weight)
+
+
+def test_extraction_store_is_reused(tmp_path, tiny_phantom, monkeypatch):
+    from colonmapper.data import open_sequence
+    import colonmapper.models.extract as ex
+
+    m = net()
+    save_checkpoint(m, tmp_path / "m.pt")
+    model = load_descriptor(tmp_path / "m.pt")
+    seq = open_sequence(tiny_phantom / "exploration_00", frames="0:40:4")
+    ids, d = cached_descriptors(model, seq, tmp_path / "store.npz", num_workers=0)
+    assert ids.tolist() == list(range(0, 40, 4)) and d.shape == (10, 256)
+    monkeypatch.setattr(ex, "extract_sequence", lambda *a, **k: (_ for _ in ()).throw(AssertionError("recomputed")))
+    ids2, d2 = cached_descriptors(model, seq.subset("0:5"), tmp_path / "store.npz")
+    assert np.allclose(d2, d[:5])
+    with pytest.raises(ColonMapperError, match="descriptors were made by model"):
+        load_store(tmp_path / "store.npz", fingerprint="0" * 16)

@@ -1,0 +1,149 @@
+"""Mining rules on a hand-built index, a short training run, exact resume after a kill, DDP."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import torch
+
+from colonmapper.mining import TrainIndex, choose_positive, mine, negative_mask, positive_pools, sample_queries
+
+
+def hand_index() -> TrainIndex:
+    """Two sequences: seq 0 has clusters 0 (frames 0-4), 1 (5-9), 2 (10-14); seq 1 cluster 3 (15-19); frame 20
+    unregistered. Covisible: consecutive frames within a cluster. Clusters 0 and 2 are manually linked."""
+    n = 21
+    seq = np.r_[np.zeros(15, int), np.ones(6, int)]
+    cluster = np.r_[np.repeat([0, 1, 2], 5), np.full(5, 3), -1]
+    rows = [(i, i + 1) for i in range(19) if cluster[i] == cluster[i + 1] and cluster[i] >= 0]
+    r, c = np.array(rows).T
+    m = sp.csr_matrix((np.ones(2 * len(r), bool), (np.r_[r, c], np.r_[c, r])), shape=(n, n))
+    return TrainIndex(["a", "b"], seq, np.arange(n), cluster, m, m.copy(), {}, {0: {0, 2}, 2: {0, 2}})
+
+
+def test_negatives_never_covisible_linked_or_unregistered():
+    idx = hand_index()
+    pool = np.arange(21)
+    ok = negative_mask(idx, np.array([2]), pool, "same")[0]
+    assert np.flatnonzero(ok).tolist() == [5, 6, 7, 8, 9]  # only cluster 1: cluster 2 is linked, seq 1 is other
+    ok = negative_mask(idx, np.array([2]), pool, "other")[0]
+    assert np.flatnonzero(ok).tolist() == [15, 16, 17, 18, 19]  # never the unregistered frame 20
+    ok = negative_mask(idx, np.array([7]), pool, "both")[0]
+    assert not ok[5:10].any() and ok[:5].all() and ok[10:20].all() and not ok[20]
+
+
+def test_positives_come_from_the_covisible_pool():
+    idx = hand_index()
+    rng = np.random.default_rng(0)
+    q = sample_queries(idx, 50, rng)
+    assert (idx.cluster[q] >= 0).all()
+    for qq, pool in zip(q, positive_pools(idx, q, 10, rng)):
+        assert set(pool) <= set(idx.covisible[qq].indices)
+    idx.manual[3] = 12
+    assert positive_pools(idx, np.array([3]), 10, rng)[0].tolist() == [12]
+
+
+def test_easy_semihard_hard_choice():
+    sims = np.array([0.3, 0.9, 0.1, 0.5, 0.7])
+    assert choose_positive(sims, "easy") == 1
+    assert choose_positive(sims, "hard") == 2
+    assert choose_positive(sims, "semihard") == 3  # the median
+
+
+def test_mine_takes_hardest_admissible_negatives():
+    idx = hand_index()
+    bank = np.eye(21, 8)[np.arange(21) % 8].astype(np.float32)
+    bank[5] = bank[2] * 0.9 + 0.1  # frame 5 (cluster 1) looks most like query 2
+    bank /= np.linalg.norm(bank, axis=1, keepdims=True)
+    t = mine(idx, np.array([2]), lambda ids: bank[ids], np.random.default_rng(0), "easy", 10, 21, 3, "same")
+    assert t.negatives[0][0] == 5 and set(t.negatives[0]) <= {5, 6, 7, 8, 9}
+    assert t.positives[0] in (1, 3)
+
+
+@pytest.fixture(scope="module")
+def train_data(tiny_phantom, tmp_path_factory):
+    from colonmapper.colmap_covis import groundtruth_covis, save_covis
+    from colonmapper.evaluation import build_groundtruth_benchmark, save_benchmark
+
+    d = tmp_path_factory.mktemp("train")
+    e0 = tiny_phantom / "exploration_00"
+    save_covis(d / "c0" / "covis.npz", groundtruth_covis(e0), str(e0), "groundtruth")
+    b = build_groundtruth_benchmark("val", e0, np.arange(150, 300, 6), e0, np.arange(0, 150, 2), min_frame_gap=20)
+    save_benchmark(d / "val.json", b)
+    return d
+
+
+MODEL = {"arch": "resnet18", "aggregation": "gem", "input_size": [64, 64], "pretrained": "none", "freeze": "layer1"}
+CONF = {"mining": {"queries_per_epoch": 32, "remine_every": 16, "neg_pool": 120},
+        "optim": {"lr": 3e-4}, "train": {"epochs": 3, "batch_size": 4}}
+
+
+def test_short_training_lowers_loss_and_improves_val_map(train_data, tmp_path):
+    from colonmapper.evaluation.benchmark import load_benchmark
+    from colonmapper.evaluation.cli import ImageCache, model_describer
+    from colonmapper.evaluation.retrieval import evaluate_benchmark
+    from colonmapper.models import DescriptorNet, load_descriptor
+    from colonmapper.train import train
+
+    torch.manual_seed(0)
+    untrained = DescriptorNet(MODEL).eval()
+    bench = load_benchmark(train_data / "val.json")
+    before = evaluate_benchmark(bench, model_describer(untrained, ImageCache(None)))["mAP"]
+    res = train(MODEL, [str(train_data / "c0" / "covis.npz")], tmp_path, CONF, str(train_data / "val.json"), "cpu")
+    h = res["history"]
+    assert h[-1]["loss"] < h[0]["loss"]
+    assert res["best_val_map"] > before
+    best = load_descriptor(tmp_path / "best.pt")
+    assert best.provenance["val_map"] == pytest.approx(res["best_val_map"])
+    assert (tmp_path / "last.pt").is_file() and list((tmp_path / "tb").glob("events.*"))
+
+
+def _train_cmd(train_data, out, epochs=3):
+    return [sys.executable, "-m", "colonmapper.cli", "train", "model=r18_gem", "model.input_size=[64,64]",
+            f"data.covis=[{train_data / 'c0' / 'covis.npz'}]", f"data.val_benchmark={train_data / 'val.json'}",
+            "mining.queries_per_epoch=32", "mining.remine_every=16", "mining.neg_pool=120", "optim.lr=3e-4",
+            f"train.epochs={epochs}", "device=cpu", f"out={out}"]
+
+
+def test_resume_after_kill_equals_uninterrupted(train_data, tmp_path):
+    from colonmapper.models import read_checkpoint
+
+    env = {**os.environ, "COLONMAPPER_NO_PROGRESS": "1"}
+    full = subprocess.run(_train_cmd(train_data, tmp_path / "full"), capture_output=True, text=True, env=env)
+    assert full.returncode == 0, full.stderr
+    p = subprocess.Popen(_train_cmd(train_data, tmp_path / "killed"), env=env, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+    hist = tmp_path / "killed" / "history.json"
+    t0 = time.time()
+    while not (hist.is_file() and len(json.loads(hist.read_text() or "[]")) >= 1) and time.time() - t0 < 300:
+        time.sleep(0.2)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    done = len(json.loads(hist.read_text()))
+    assert done < 3, "the run finished before it could be killed"
+    resumed = subprocess.run(_train_cmd(train_data, tmp_path / "killed"), capture_output=True, text=True, env=env)
+    assert resumed.returncode == 0, resumed.stderr
+    a = read_checkpoint(tmp_path / "full" / "last.pt")["state_dict"]
+    b = read_checkpoint(tmp_path / "killed" / "last.pt")["state_dict"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert len(json.loads(hist.read_text())) == 3
+
+
+@pytest.mark.slow
+def test_ddp_two_processes_gloo(train_data, tmp_path):
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m",
+           "colonmapper.cli"] + _train_cmd(train_data, tmp_path / "ddp", epochs=1)[3:]
+    r = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "COLONMAPPER_NO_PROGRESS": "1"},
+                       timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    hist = json.loads((tmp_path / "ddp" / "history.json").read_text())
+    assert len(hist) == 1 and np.isfinite(hist[0]["loss"]) and (tmp_path / "ddp" / "best.pt").is_file()
