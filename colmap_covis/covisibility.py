@@ -183,3 +183,26 @@ def pair_precision_recall(mined: np.ndarray, gt_overlap: np.ndarray, gt_ids: np.
     found = np.array([(int(min(rf[i], rf[j])), int(max(rf[i], rf[j]))) in got for i, j in zip(*iu)])
     recall = float(found[want].mean()) if want.any() else float("nan")
     return precision, recall
+
+
+def cluster_links_from_groundtruth(covis: dict, seq_dir: str | Path, overlap: float = 0.3) -> list[tuple[int, int]]:
+    """Cluster pairs that see the same tissue by ground truth (phantom, C3VD): what a person would link by hand.
+
+    Used where ground truth exists to stand in for manual labelling, so that the same place reconstructed
+    twice (entry and withdrawal) is never mined as a negative of itself.
+    """
+    from colonmapper.phantom.covisibility import covisibility, load_coverage
+
+    ids, occ = load_coverage(seq_dir)
+    pos = {int(f): i for i, f in enumerate(ids)}
+    reg = covis["cluster"] >= 0
+    frames, cl = covis["frame_ids"][reg], covis["cluster"][reg]
+    rows = np.array([pos[int(f)] for f in frames])
+    ov = covisibility(occ[rows], occ[rows])
+    links = []
+    us = np.unique(cl)
+    for i, a in enumerate(us):
+        for b in us[i + 1:]:
+            if ov[np.ix_(cl == a, cl == b)].max() >= overlap:
+                links.append((int(a), int(b)))
+    return links

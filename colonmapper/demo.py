@@ -72,6 +72,13 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", seed: i
     if "error" in rows[0]:
         raise RuntimeError(rows[0]["error"])
     covis_row = rows[0]
+    # the person who links clusters by hand is stood in for by the phantom's ground truth
+    from colonmapper.colmap_covis import load_covis, write_pairs_csv
+    from colonmapper.colmap_covis.covisibility import cluster_links_from_groundtruth
+
+    links = cluster_links_from_groundtruth(load_covis(cov_dir / "exploration_00" / "covis.npz"), e0)
+    write_pairs_csv(cov_dir / "exploration_00" / "cluster_links.csv", links, ("cluster_a", "cluster_b"))
+    covis_row = {**covis_row, "cluster_links": len(links)}
     timings["covis"] = time.time() - t0
 
     # 3. retrieval benchmarks from ground truth (phantom coverage)
@@ -126,11 +133,12 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", seed: i
         _, desc = cached_descriptors(model, seq_map, map_dir / "descriptors.npz")
         mask = np.asarray(__import__("cv2").imread(str(e1 / "mask.png"), 0))
         s_skip = 0.92 if model.config["aggregation"] == "gem" else 0.6
-        # SIFT inliers calibrated on the phantom (README): ~15 separate neighbours from unrelated frames at 256 px,
-        # fewer pixels give proportionally fewer; the phantom runs at 10 frames/s, so n_skip is small
-        min_matches = max(6, int(round(15 * image_size / 256)))
+        # SIFT inliers calibrated on the phantom (benchmarks/mapping_stats.py): 10 separate neighbours from unrelated
+        # frames at 256 px, fewer pixels give proportionally fewer. The phantom moves ~5 mm between frames (a
+        # 10 frames/s video): the paper's n_skip=7 is for 25-50 frames/s, here every frame is matched (n_skip=0)
+        min_matches = max(6, int(round(10 * image_size / 256)))
         topo, map_stats = build_map(seq_map, desc, SiftMatcher(mask),
-                                    MapperConfig(s_skip=s_skip, n_skip=1, min_matches=min_matches),
+                                    MapperConfig(s_skip=s_skip, n_skip=0, min_matches=min_matches),
                                     model.fingerprint, read_labels(e1 / "labels.csv"))
         topo.save(map_dir / "map.npz", overwrite=True)
         write_json_atomic(map_dir / "map_stats.json", map_stats)

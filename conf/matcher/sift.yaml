@@ -3,4 +3,4 @@
 name: sift
 ratio: 0.8
 ransac_px: 2.0
-min_matches: 15        # at 256 px; see the README (Mapping) for the calibration
+min_matches: 10        # at 256 px; calibration: benchmarks/mapping_stats.py, README (Mapping)
