@@ -48,7 +48,7 @@ def from_reconstructions(recs: dict, name_to_frame: dict[str, int], all_frames: 
     cluster = np.full(len(all_frames), -1, np.int64)
     pos = {int(f): i for i, f in enumerate(all_frames)}
     pairs, shared = [], []
-    for c, (_, rec) in enumerate(sorted(recs.items())):
+    for c, rec in sorted(recs.items()):  # cluster id = the model's sparse/N index
         frames, points = [], []
         for image_id in rec.reg_image_ids():
             im = rec.image(image_id)

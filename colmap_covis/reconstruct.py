@@ -113,6 +113,9 @@ def reconstruct_sequence(seq_path: str, out_dir: str, conf: dict, frames: str | 
         recs = pycolmap.incremental_mapping(db, image_root, out / "sparse", opts)
         if not recs:
             raise ColonMapperError(f"{seq_path}: COLMAP registered no model (too dark, too short or textureless?)")
+        for d in (out / "sparse").iterdir():  # models COLMAP discarded must not look like clusters
+            if d.is_dir() and d.name.isdigit() and int(d.name) not in recs:
+                shutil.rmtree(d)
         covis = from_reconstructions(recs, name_to_frame, seq.frame_ids, int(conf["min_shared_points"]))
         save_covis(out / "covis.npz", covis, str(seq.root), "colmap")
         row.update(_stats(covis, seq))

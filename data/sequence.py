@@ -152,9 +152,15 @@ class Sequence:
         """Depth in millimetres (C3VD encoding: uint16 over 0-100 mm)."""
         if not self.depth_paths or int(frame_id) not in self.depth_paths:
             raise ColonMapperError(f"{self.root}: no depth for frame {frame_id}")
-        import tifffile
+        path = str(self.depth_paths[int(frame_id)])
+        raw = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+        if raw is None:
+            import tifffile
 
-        raw = tifffile.imread(str(self.depth_paths[int(frame_id)]))
+            try:
+                raw = tifffile.imread(path)
+            except Exception as e:
+                raise ColonMapperError(f"{path}: unreadable depth image ({e})") from None
         return raw.astype(np.float32) * (100.0 / 65535.0)
 
     def close(self) -> None:

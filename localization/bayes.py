@@ -90,8 +90,8 @@ def top_mean(x: np.ndarray, k: int = 3) -> float:
 class StepResult:
     posterior: np.ndarray
     p_sum: np.ndarray
-    node: int  # best node by p_sum
-    score: float  # p_sum of the best node
+    node: int  # most probable node
+    score: float  # p_sum around it (the acceptance score)
     accepted: bool
     rejected: bool
     node_scores: np.ndarray
@@ -156,7 +156,7 @@ class BayesFilter:
             post = post / total if total > 0 else np.full(self.n, 1.0 / self.n)
         self.posterior = post
         p_sum = window_sum(post, self.w)
-        best = int(np.argmax(p_sum))
+        best = int(np.argmax(post))  # the most probable node, any node including the map ends
         score = float(p_sum[best])
         return StepResult(post, p_sum, best, score, (score > self.p_sum_threshold) and not rejected, rejected, scores)
 

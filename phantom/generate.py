@@ -13,6 +13,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import tifffile
 
 from colonmapper.utils import atomic_dir, progress, write_json_atomic, write_text_atomic, save_npz_atomic, check_output
 
@@ -76,7 +77,9 @@ def _build(spec: ExplorationSpec):
         pools = np.stack([rng.uniform(200, patient.length - 120, spec.fluid_pools),
                           rng.uniform(15, 30, spec.fluid_pools)], 1)
     tcfg = TrajectoryConfig(**{**spec.trajectory, "nuisances": spec.nuisances, "nuisance_rate": spec.nuisance_rate})
-    traj = make_trajectory(rng, patient.length, spec.frames_per_phase, tcfg, fps=spec.fps)
+    cecum_len = patient.length - patient.boundaries[5]
+    traj = make_trajectory(rng, patient.length, spec.frames_per_phase, tcfg, fps=spec.fps,
+                           end_margin_mm=min(45.0, 0.6 * cecum_len))  # the deepest point reaches the cecum
     # mesh resolution follows the image: a pixel never spans many triangles nor a triangle many pixels
     scale = min(1.0, spec.image_size / 256)
     renderer = Renderer(patient, deform, atlas, app, intr, fluid_pools=pools, ring_step=1.5 / max(scale, 0.5),
@@ -105,7 +108,7 @@ def _render_frame(k: int):
     fr = renderer.render(pose, traj.s[k], traj.time[k], flags, rng)
     cv2.imwrite(str(out / f"{k:04d}_color.png"), cv2.cvtColor(fr.rgb, cv2.COLOR_RGB2BGR))
     depth16 = np.clip(fr.depth_mm / 100.0 * 65535.0, 0, 65535).astype(np.uint16)
-    cv2.imwrite(str(out / f"{k:04d}_depth.tiff"), depth16)
+    tifffile.imwrite(str(out / f"{k:04d}_depth.tiff"), depth16, compression="zlib")  # no extra codecs needed
     fluid = flags["bubbles"] or fr.fluid_fraction > 0.05
     return k, pose, fr.coverage, fluid, fr.fluid_fraction
 

@@ -59,9 +59,9 @@ def _events(rng: np.random.Generator, n: int, rate_per_100: float, length: tuple
 
 
 def make_trajectory(rng: np.random.Generator, length_mm: float, frames_per_phase: int, cfg: TrajectoryConfig,
-                    fps: float = 10.0) -> Trajectory:
+                    fps: float = 10.0, end_margin_mm: float = 45.0) -> Trajectory:
     n = int(frames_per_phase)
-    s_start, s_end = 35.0, length_mm - 45.0
+    s_start, s_end = 35.0, length_mm - end_margin_mm
     nz = cfg.nuisances
     rate = cfg.nuisance_rate
 

@@ -77,10 +77,14 @@ def test_wheel_maps_folders_into_one_namespace(tmp_path):
     assert "colonmapper/conf/train.yaml" in names and "colonmapper/conf/model/r50_netvlad.yaml" in names
 
 
-def test_editable_import_namespace():
+def test_editable_import_namespace(tmp_path):
     import colonmapper.localization
     import colonmapper.models
 
     assert colonmapper.models.__name__ == "colonmapper.models"
-    with pytest.raises(ImportError):
-        __import__("models.networks")
+    # outside the source tree, no generic top-level name is importable from the installed package
+    r = subprocess.run([sys.executable, "-c", "import models"], cwd=tmp_path, capture_output=True, text=True)
+    assert r.returncode != 0 and "No module named 'models'" in r.stderr
+    r = subprocess.run([sys.executable, "-c", "import colonmapper.train, colonmapper.conf; print('ok')"], cwd=tmp_path,
+                       capture_output=True, text=True)
+    assert r.stdout.strip() == "ok"

@@ -64,14 +64,17 @@ def test_import_colmap_model(reconstructed, tmp_path, kind):
     import pycolmap
 
     out, _, seq = reconstructed
-    rec = pycolmap.Reconstruction(str(out / "exploration_00" / "sparse" / "0"))
+    a = load_covis(out / "exploration_00" / "covis.npz")
+    reg = a["cluster"][a["cluster"] >= 0]
+    biggest = int(np.bincount(reg).argmax())
+    assert sorted(p.name for p in (out / "exploration_00" / "sparse").iterdir()) == [str(c) for c in np.unique(reg)]
+    rec = pycolmap.Reconstruction(str(out / "exploration_00" / "sparse" / str(biggest)))
     target = tmp_path / "sparse" / "0"
     target.mkdir(parents=True)
     rec.write_binary(str(target)) if kind == "binary" else rec.write_text(str(target))
     row = import_models(tmp_path / "sparse", seq, tmp_path / "imported")
-    a = load_covis(out / "exploration_00" / "covis.npz")
     b = load_covis(tmp_path / "imported" / "covis.npz")
-    reg_a = a["cluster"] == 0
+    reg_a = a["cluster"] == biggest
     assert row["registered"] == int(reg_a.sum())
     sel = np.isin(a["pairs"], a["frame_ids"][reg_a]).all(1)
     assert np.array_equal(a["pairs"][sel], b["pairs"])

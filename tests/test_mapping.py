@@ -30,16 +30,20 @@ def stream(builder, sims):
 
 
 def test_skip_match_and_close_rules():
-    m = Scripted(lambda a, b: b != 5)
+    m = Scripted(lambda a, b: b != 6)
     b = MapBuilder(m, MapperConfig(s_skip=0.6, n_skip=2, min_matches=100))
-    # descriptors: all identical (sim 1) -> skipped up to n_skip, then matched
-    for i in range(12):
-        b.add(i, np.array([1.0, 0.0]), i)
+    # identical descriptors (sim 1 > s_skip): two frames skipped, the third matched against the node's last image
+    events = [b.add(i, np.array([1.0, 0.0]), i) for i in range(15)]
     nodes = b.finish()
-    # node 0: 0, (skip 1,2) 3, (skip 4, 5 is matched and fails) -> closes with [0, 3]: discarded (< 3)
-    assert b.discarded[0] == [0, 3]
-    assert nodes[0].frames == [5, 8, 11]
-    assert (0, 3) in m.calls and (3, 5) in m.calls
+    assert events[:4] == ["start", "skip", "skip", "add"]
+    # [0, 3] fails to match 6 and closes with 2 images: discarded; 6 starts the next node
+    assert b.discarded == [[0, 3]] and events[6] == "close+start"
+    assert [n.frames for n in nodes] == [[6, 9, 12]]
+    assert m.calls == [(0, 3), (3, 6), (6, 9), (9, 12)]
+    # a dissimilar frame is matched at once
+    b2 = MapBuilder(Scripted(lambda a, b: True), MapperConfig(s_skip=0.6, n_skip=7))
+    b2.add(0, np.array([1.0, 0.0]), 0)
+    assert b2.add(1, np.array([0.5, np.sqrt(0.75)]), 1) == "add"
 
 
 def test_node_bounds_edges_and_discard():
