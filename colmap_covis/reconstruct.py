@@ -111,6 +111,7 @@ def reconstruct_sequence(seq_path: str, out_dir: str, conf: dict, frames: str | 
         opts.multiple_models = True
         (out / "sparse").mkdir(exist_ok=True)
         recs = pycolmap.incremental_mapping(db, image_root, out / "sparse", opts)
+        recs = {k: r for k, r in recs.items() if r.num_reg_images() > 0}
         if not recs:
             raise ColonMapperError(f"{seq_path}: COLMAP registered no model (too dark, too short or textureless?)")
         for d in (out / "sparse").iterdir():  # models COLMAP discarded must not look like clusters
