@@ -48,7 +48,9 @@ def from_reconstructions(recs: dict, name_to_frame: dict[str, int], all_frames: 
     cluster = np.full(len(all_frames), -1, np.int64)
     pos = {int(f): i for i, f in enumerate(all_frames)}
     pairs, shared = [], []
-    for c, rec in sorted(recs.items()):  # cluster id = the model's sparse/N index
+    # COLMAP may register an image in a small early model and again in a later big one: the biggest model
+    # owns it (cluster id = that model's sparse/N index); pairs are kept from every model, deduplicated
+    for c, rec in sorted(recs.items(), key=lambda kv: (-kv[1].num_reg_images(), kv[0])):
         frames, points = [], []
         for image_id in rec.reg_image_ids():
             im = rec.image(image_id)
@@ -58,12 +60,18 @@ def from_reconstructions(recs: dict, name_to_frame: dict[str, int], all_frames: 
             pts = np.array([p.point3D_id for p in im.points2D if p.has_point3D()], np.int64)
             frames.append(f)
             points.append(pts)
-            cluster[pos[f]] = c
+            if cluster[pos[f]] < 0:
+                cluster[pos[f]] = c
         p, s = covisible_pairs(np.array(frames, np.int64), points, min_shared_points)
         pairs.append(p)
         shared.append(s)
     pairs = np.concatenate(pairs) if pairs else np.zeros((0, 2), np.int64)
     shared = np.concatenate(shared) if shared else np.zeros(0, np.int32)
+    if len(pairs):
+        order = np.lexsort((-shared, pairs[:, 1], pairs[:, 0]))
+        pairs, shared = pairs[order], shared[order]
+        first = np.r_[True, np.any(pairs[1:] != pairs[:-1], axis=1)]
+        pairs, shared = pairs[first], shared[first]
     return {"frame_ids": np.asarray(all_frames, np.int64), "cluster": cluster, "pairs": pairs, "shared": shared}
 
 

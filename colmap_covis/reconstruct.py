@@ -114,10 +114,8 @@ def reconstruct_sequence(seq_path: str, out_dir: str, conf: dict, frames: str | 
         recs = {k: r for k, r in recs.items() if r.num_reg_images() > 0}
         if not recs:
             raise ColonMapperError(f"{seq_path}: COLMAP registered no model (too dark, too short or textureless?)")
-        for d in (out / "sparse").iterdir():  # models COLMAP discarded must not look like clusters
-            if d.is_dir() and d.name.isdigit() and int(d.name) not in recs:
-                shutil.rmtree(d)
         covis = from_reconstructions(recs, name_to_frame, seq.frame_ids, int(conf["min_shared_points"]))
+        _renumber_models(out / "sparse", covis)
         save_covis(out / "covis.npz", covis, str(seq.root), "colmap")
         row.update(_stats(covis, seq))
     except ColonMapperError as e:
@@ -130,6 +128,21 @@ def reconstruct_sequence(seq_path: str, out_dir: str, conf: dict, frames: str | 
     if "error" not in row:
         write_json_atomic(out / "done.json", row)
     return row
+
+
+def _renumber_models(sparse: Path, covis: dict) -> None:
+    """Keep the models that own images as sparse/0..K-1 (the cluster ids); COLMAP's discarded or fully
+    re-registered models must not look like clusters."""
+    owners = np.unique(covis["cluster"][covis["cluster"] >= 0]).tolist()
+    for d in sparse.iterdir():
+        if d.is_dir() and d.name.isdigit() and int(d.name) not in owners:
+            shutil.rmtree(d)
+    new_id = {old: new for new, old in enumerate(owners)}
+    for old, new in new_id.items():  # ascending, so a target name is always free
+        if old != new:
+            (sparse / str(old)).rename(sparse / str(new))
+    reg = covis["cluster"] >= 0
+    covis["cluster"][reg] = [new_id[int(c)] for c in covis["cluster"][reg]]
 
 
 def _stats(covis: dict, seq) -> dict:

@@ -46,7 +46,8 @@ def build_map(sequence, descriptors: np.ndarray, matcher, config: MapperConfig, 
     stats = {"nodes": len(nodes), "images_per_node_mean": float(sizes.mean()), "images_in_map": int(sizes.sum()),
              "discarded_nodes": len(builder.discarded), "frames": len(sequence), "matcher_calls": builder.matches_called,
              "seconds": secs, "frames_per_second": len(sequence) / max(secs, 1e-9),
-             "regions": sorted(set(node_labels))}
+             "regions": sorted(set(node_labels)),  # by each node's majority label
+             "regions_of_images": sorted({(labels or {}).get(int(f), "none") for f in frames} - {"none"})}
     return m, stats
 
 

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from colonmapper.colmap_covis import (covisible_pairs, default_conf, groundtruth_covis, import_models, linked_clusters,
+from colonmapper.colmap_covis import (covisible_pairs, default_conf, from_reconstructions, groundtruth_covis, import_models, linked_clusters,
                                       load_covis, read_cluster_links, read_positive_pairs, reconstruct_all,
                                       save_covis, write_pairs_csv)
 from colonmapper.errors import ColonMapperError
@@ -20,6 +20,44 @@ def test_covisible_pairs_by_sparse_product():
     assert pairs.tolist() == [[10, 11]] and shared.tolist() == [1]
     pairs, _ = covisible_pairs(frames, points, min_shared_points=2)
     assert len(pairs) == 0
+
+
+class _Point2D:
+    def __init__(self, pid):
+        self.point3D_id = pid
+
+    def has_point3D(self):
+        return self.point3D_id >= 0
+
+
+class _Rec:
+    """The part of pycolmap.Reconstruction that covisibility reads: image name -> observed 3D point ids."""
+
+    def __init__(self, images):
+        self.images = {i: (name, pts) for i, (name, pts) in enumerate(images.items())}
+
+    def num_reg_images(self):
+        return len(self.images)
+
+    def reg_image_ids(self):
+        return list(self.images)
+
+    def image(self, i):
+        name, pts = self.images[i]
+        im = type("Image", (), {})()
+        im.name, im.points2D = name, [_Point2D(p) for p in pts]
+        return im
+
+
+def test_image_registered_twice_belongs_to_biggest_model():
+    # COLMAP sometimes keeps an early 2-image model whose images the big model registers again
+    small = _Rec({"a.png": [1, 2], "b.png": [1, 2]})
+    big = _Rec({"a.png": [10, 11], "b.png": [10, 11, 12], "c.png": [12], "d.png": [-1, 13]})
+    frames = np.array([0, 1, 2, 3, 4])
+    cv = from_reconstructions({0: small, 1: big}, {"a.png": 0, "b.png": 1, "c.png": 2, "d.png": 3}, frames)
+    assert cv["cluster"].tolist() == [1, 1, 1, 1, -1]
+    assert cv["pairs"].tolist() == [[0, 1], [1, 2]]  # (0, 1) once, with the larger shared count
+    assert cv["shared"].tolist() == [2, 1]
 
 
 @pytest.fixture(scope="module")

@@ -79,9 +79,10 @@ def test_groundtruth_covisibility(tiny_phantom):
     consecutive = [ov[i, i + 1] for i in range(160, 260) if occ0[i].any() and occ0[i + 1].any()]
     assert np.median(consecutive) > 0.7
     labels = open_sequence(tiny_phantom / "exploration_00").labels()
-    rectum = [f for f in range(150, 300) if labels[f] == "rectum"]
-    cecum = [f for f in range(150, 300) if labels[f] == "cecum"]
-    assert ov[np.ix_(rectum, cecum)].max() == 0
+    rectum = [f for f in range(300) if labels[f] == "rectum"]
+    cecum = [f for f in range(300) if labels[f] == "cecum"]
+    assert rectum and cecum
+    assert ov[np.ix_(rectum, cecum)].max() == 0  # the two ends of the colon never see each other
     # the same place seen in the other exploration (withdrawal frames at the same arc length)
     s0 = np.loadtxt(tiny_phantom / "exploration_00" / "nuisances.csv", delimiter=",", skiprows=1, usecols=2)
     s1 = np.loadtxt(tiny_phantom / "exploration_01" / "nuisances.csv", delimiter=",", skiprows=1, usecols=2)
