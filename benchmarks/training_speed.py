@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import report  # noqa: E402
+from _common import best_of, report  # noqa: E402
 
 
 def main(size: int = 128, queries: int = 4, steps: int = 6) -> None:
@@ -26,7 +26,7 @@ def main(size: int = 128, queries: int = 4, steps: int = 6) -> None:
     from colonmapper.colmap_covis import groundtruth_covis, save_covis
     from colonmapper.mining import build_index, mine, sample_queries
     from colonmapper.models import DescriptorNet
-    from colonmapper.train.trainer import ImageBank
+    from colonmapper.train.trainer import ImageBank, describe_bank
 
     tmp = Path(tempfile.mkdtemp())
     ph = render(tmp / "p", explorations=1, reject={"count": 0, "seed_offset": 1000})
@@ -49,9 +49,7 @@ def main(size: int = 128, queries: int = 4, steps: int = 6) -> None:
     rng = np.random.default_rng(0)
 
     def describe(ids):
-        model.eval()
-        with torch.inference_mode():
-            return np.concatenate([model(bank.get(ids[i:i + 64]).float() / 255).numpy() for i in range(0, len(ids), 64)])
+        return describe_bank(model, bank, ids, 64)
 
     q = sample_queries(index, queries * steps, rng)
     mined = mine(index, q, describe, rng, "hard", 10, 120, 10, "same")
@@ -78,21 +76,25 @@ def main(size: int = 128, queries: int = 4, steps: int = 6) -> None:
     for i in range(steps):
         full_step(i)
     full = (time.perf_counter() - t0) / steps
-    # mining refresh vs bare inference on the same number of images
-    ids = np.unique(np.concatenate([mined.queries, mined.negatives.ravel()]))[:256]
+    # the trainer's own mining refresh pass against bare inference on the same number of images, batch 64
+    ids = np.arange(min(len(index), 512))
+    bank.get(ids)
+    n = (len(ids) // 64) * 64
     model.eval()
+    xb = torch.rand(64, 3, size, size)
     with torch.inference_mode():
-        xb = torch.rand(64, 3, size, size)
-        t0 = time.perf_counter()
-        for _ in range(len(ids) // 64):
-            model(xb)
-        bare_inf = (len(ids) // 64) * 64 / (time.perf_counter() - t0)
-    t0 = time.perf_counter()
-    describe(ids[: (len(ids) // 64) * 64])
-    refresh = (len(ids) // 64) * 64 / (time.perf_counter() - t0)
+        model(xb)
+
+    def bare_inference():
+        with torch.inference_mode():
+            for _ in range(n // 64):
+                model(xb)
+
+    bare_inf = n / best_of(bare_inference, repeat=3)
+    refresh = n / best_of(lambda: describe_bank(model, bank, ids[:n], 64), repeat=3)
     rows = [{"what": "training step", "queries": queries, "images": n_img, "bare_fwd_bwd_s": bare, "full_step_s": full,
              "overhead": full / bare - 1, "meets_<=20%": full / bare - 1 <= 0.2},
-            {"what": "mining refresh", "images": int((len(ids) // 64) * 64), "bare_inference_img_s": bare_inf,
+            {"what": "mining refresh", "images": int(n), "bare_inference_img_s": bare_inf,
              "refresh_img_s": refresh, "ratio": refresh / bare_inf, "meets_0.85": refresh / bare_inf >= 0.85}]
     report("training_speed", rows)
 

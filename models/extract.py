@@ -34,6 +34,14 @@ class FrameDataset(Dataset):
         return fid, torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)
 
 
+def _single_threaded_worker(_: int) -> None:
+    # decoding workers share the cores with the forward pass: one thread each avoids oversubscription
+    import cv2
+
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+
+
 def describe_images(model: torch.nn.Module, images: torch.Tensor | np.ndarray, batch_size: int = 32) -> np.ndarray:
     """Descriptors of uint8 (N, H, W, 3) arrays or float (N, 3, H, W) tensors in [0, 1]."""
     if isinstance(images, np.ndarray):
@@ -57,7 +65,8 @@ def extract_sequence(model: torch.nn.Module, sequence, batch_size: int = 32, num
         model = model.to(memory_format=torch.channels_last)
     workers = num_workers if sequence.video_path is None else 0  # a video decodes sequentially in one process
     loader = DataLoader(FrameDataset(sequence, getattr(model, "input_size", None)), batch_size=batch_size,
-                        num_workers=workers, pin_memory=cuda, persistent_workers=False)
+                        num_workers=workers, pin_memory=cuda, persistent_workers=False,
+                        worker_init_fn=_single_threaded_worker if workers else None)
     ids, descs = [], []
     with torch.inference_mode(), torch.autocast("cuda", enabled=cuda and amp):
         for fid, img in progress(loader, desc=f"extract {sequence.name}", total=len(loader)):

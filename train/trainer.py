@@ -59,6 +59,18 @@ class ImageBank:
         return torch.stack(out)
 
 
+def describe_bank(model: torch.nn.Module, bank: ImageBank, indices: np.ndarray, batch_size: int = 64,
+                  device: torch.device | str = "cpu", amp: bool = False) -> np.ndarray:
+    """Descriptors of bank images in large batches: the mining refresh pass (one row per index)."""
+    model.eval()
+    outs = []
+    with torch.inference_mode(), torch.autocast("cuda", enabled=amp):
+        for i in range(0, len(indices), batch_size):
+            x = bank.get(indices[i: i + batch_size]).to(device, non_blocking=True).float().div_(255)
+            outs.append(model(x).float().cpu().numpy())
+    return np.concatenate(outs) if outs else np.zeros((0, model.dim), np.float32)
+
+
 def _dist_info() -> tuple[int, int, int]:
     return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1)), int(os.environ.get("LOCAL_RANK", 0))
 
@@ -144,13 +156,7 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
     fp16 = mc["fp16_bank"] is True or (mc["fp16_bank"] == "auto" and model.dim * len(index) * 4 > 2 * 1024 ** 3)
 
     def describe(indices: np.ndarray) -> np.ndarray:
-        model.eval()
-        outs = []
-        with torch.inference_mode(), torch.autocast("cuda", enabled=cuda and bool(tc["amp"])):
-            for i in range(0, len(indices), int(tc["describe_batch"])):
-                x = bank.get(indices[i: i + int(tc["describe_batch"])]).to(dev).float().div_(255)
-                outs.append(model(x).float().cpu().numpy())
-        return np.concatenate(outs)
+        return describe_bank(model, bank, indices, int(tc["describe_batch"]), dev, cuda and bool(tc["amp"]))
 
     margin, bs, k = float(tc["margin"]), int(tc["batch_size"]), int(mc["num_negatives"])
     step = sum(h.get("steps", 0) for h in history)
