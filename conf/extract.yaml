@@ -7,4 +7,4 @@ format: auto
 frames: null
 out: ???             # a .npz store (one sequence) or a folder of stores
 batch_size: 32
-num_workers: 2
+num_workers: null      # null: 2 decoding processes with CUDA, in-process on CPU

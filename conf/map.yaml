@@ -11,7 +11,7 @@ labels: null          # frame,label CSV (default: the sequence's labels.csv when
 mask: auto            # auto | none | path.png
 canonical: null       # an existing map.npz: re-extract its images' descriptors with this checkpoint
 mapping:
-  s_skip: 0.6         # NetVLAD 0.6, GeM 0.92
+  s_skip: null        # null: the model's value (NetVLAD 0.6, GeM 0.92)
   n_skip: 7           # EndoMapper 7, C3VD 10
   min_matches: null   # null: the matcher's calibrated value
   max_images: 10

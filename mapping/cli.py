@@ -32,6 +32,8 @@ def run(cfg: DictConfig) -> None:
     mask = resolve_mask(cfg.mask, seq)
     matcher = build_matcher(OmegaConf.to_container(cfg.matcher), mask, device=str(model.mean.device))
     params = OmegaConf.to_container(cfg.mapping)
+    if params.get("s_skip") is None:  # the paper's per-aggregation skip threshold
+        params["s_skip"] = 0.92 if model.config["aggregation"] == "gem" else 0.6
     if params.get("min_matches") is None:
         params["min_matches"] = int(cfg.matcher.min_matches)
     ids, desc = cached_descriptors(model, seq, out / "descriptors.npz")

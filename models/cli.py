@@ -20,7 +20,8 @@ def extract(cfg: DictConfig) -> None:
     for s in seqs:
         seq = open_sequence(s, format=cfg.format, frames=cfg.frames)
         store = out / f"{Path(s).name}.npz" if len(seqs) > 1 or out.suffix != ".npz" else out
-        ids, desc = cached_descriptors(model, seq, store, int(cfg.batch_size), int(cfg.num_workers))
+        ids, desc = cached_descriptors(model, seq, store, int(cfg.batch_size),
+                                        None if cfg.num_workers is None else int(cfg.num_workers))
         print(f"{s}: {len(ids)} descriptors of dim {desc.shape[1]} -> {store}")
 
 

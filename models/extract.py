@@ -34,14 +34,6 @@ class FrameDataset(Dataset):
         return fid, torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)
 
 
-def _single_threaded_worker(_: int) -> None:
-    # decoding workers share the cores with the forward pass: one thread each avoids oversubscription
-    import cv2
-
-    cv2.setNumThreads(1)
-    torch.set_num_threads(1)
-
-
 def describe_images(model: torch.nn.Module, images: torch.Tensor | np.ndarray, batch_size: int = 32) -> np.ndarray:
     """Descriptors of uint8 (N, H, W, 3) arrays or float (N, 3, H, W) tensors in [0, 1]."""
     if isinstance(images, np.ndarray):
@@ -56,17 +48,22 @@ def describe_images(model: torch.nn.Module, images: torch.Tensor | np.ndarray, b
     return np.concatenate(out) if out else np.zeros((0, getattr(model, "dim", 0)), np.float32)
 
 
-def extract_sequence(model: torch.nn.Module, sequence, batch_size: int = 32, num_workers: int = 2,
+def extract_sequence(model: torch.nn.Module, sequence, batch_size: int = 32, num_workers: int | None = None,
                      amp: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """(frame_ids, descriptors) of every selected frame; AMP and channels_last on CUDA."""
+    """(frame_ids, descriptors) of every selected frame; AMP and channels_last on CUDA.
+
+    ``num_workers=None`` decodes in 2 loader processes beside a GPU and in-process on CPU, where the forward
+    pass already occupies every core and worker processes only add contention (benchmarks/extraction_speed.py).
+    """
     dev = next(model.parameters()).device
     cuda = dev.type == "cuda"
     if cuda:
         model = model.to(memory_format=torch.channels_last)
+    if num_workers is None:
+        num_workers = 2 if cuda else 0
     workers = num_workers if sequence.video_path is None else 0  # a video decodes sequentially in one process
     loader = DataLoader(FrameDataset(sequence, getattr(model, "input_size", None)), batch_size=batch_size,
-                        num_workers=workers, pin_memory=cuda, persistent_workers=False,
-                        worker_init_fn=_single_threaded_worker if workers else None)
+                        num_workers=workers, pin_memory=cuda, persistent_workers=False)
     ids, descs = [], []
     with torch.inference_mode(), torch.autocast("cuda", enabled=cuda and amp):
         for fid, img in progress(loader, desc=f"extract {sequence.name}", total=len(loader)):
@@ -86,7 +83,7 @@ def load_store(path: str | Path, fingerprint: str | None = None) -> tuple[np.nda
 
 
 def cached_descriptors(model: torch.nn.Module, sequence, store: str | Path, batch_size: int = 32,
-                       num_workers: int = 2) -> tuple[np.ndarray, np.ndarray]:
+                       num_workers: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Reuse ``store`` when it holds this model's descriptors of these frames; else extract and write it."""
     from .checkpoint import model_fingerprint
 

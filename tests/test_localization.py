@@ -111,3 +111,50 @@ def test_pr_definitions_hand_worked():
 
 def test_near_counts():
     assert near_counts(6, 2).tolist() == [3, 4, 5, 5, 4, 3]
+
+
+def test_map_then_localize_commands_on_a_phantom(tiny_phantom, tmp_path):
+    """The user's path: a checkpoint, `colonmapper map` on one withdrawal, `colonmapper localize` of the other
+    exploration with the reject set; every output file, the four methods, and the model's skip threshold."""
+    import csv
+    import json
+    import subprocess
+    import sys
+
+    import torch
+
+    from colonmapper.mapping import load_map
+    from colonmapper.models import DescriptorNet, save_checkpoint
+
+    torch.manual_seed(0)
+    ck = save_checkpoint(DescriptorNet({"arch": "resnet18", "aggregation": "gem", "input_size": [96, 96],
+                                        "pretrained": "none"}), tmp_path / "m.pt")
+
+    def cli(*args):
+        r = subprocess.run([sys.executable, "-m", "colonmapper.cli", *args], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr[-2000:]
+        return r
+
+    cli("map", f"checkpoint={ck}", f"sequence={tiny_phantom / 'exploration_00'}", "frames=150:300",
+        "mapping.n_skip=0", "mapping.min_matches=5", f"out={tmp_path / 'map'}")
+    topo = load_map(tmp_path / "map" / "map.npz")
+    assert topo.params["s_skip"] == 0.92  # GeM checkpoint: the paper's GeM value
+    assert topo.num_nodes >= 3 and (tmp_path / "map" / "map.png").is_file()
+    stats = json.loads((tmp_path / "map" / "map_stats.json").read_text())
+    assert stats["nodes"] == topo.num_nodes and stats["matcher"] == "sift"
+    cli("localize", f"checkpoint={ck}", f"map={tmp_path / 'map' / 'map.npz'}",
+        f"sequence={tiny_phantom / 'exploration_01'}", "frames=150:300:5", f"reject={tiny_phantom / 'reject'}",
+        f"out={tmp_path / 'loc'}")
+    summary = json.loads((tmp_path / "loc" / "summary.json").read_text())
+    for method in ("SI", "SI+R", "Bayes", "Bayes+R"):
+        assert 0.0 <= summary[method]["pr_auc"] <= 1.0
+        assert 0.0 <= summary[method]["precision"] <= 1.0 and 0.0 <= summary[method]["recall"] <= 1.0
+    with open(tmp_path / "loc" / "frames.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["frame"]) for r in rows] == list(range(150, 300, 5))
+    for name in ("table.md", "pr.png", "probability.png"):
+        assert (tmp_path / "loc" / name).is_file()
+    again = subprocess.run([sys.executable, "-m", "colonmapper.cli", "localize", f"checkpoint={ck}",
+                            f"map={tmp_path / 'map' / 'map.npz'}", f"sequence={tiny_phantom / 'exploration_01'}",
+                            f"out={tmp_path / 'loc'}"], capture_output=True, text=True)
+    assert again.returncode == 2 and "overwrite" in again.stderr  # never overwrites a result
