@@ -158,14 +158,69 @@ def convert_legacy(src: str | Path, out: str | Path, arch: str = "resnet50", inp
                            overwrite=overwrite)
 
 
-def export_torchscript(model: DescriptorNet, path: str | Path, example: torch.Tensor | None = None,
+class _FrameSizeGuard(torch.nn.Module):
+    """Scripted shell around a traced extractor: a trace bakes in the resize branch of one frame size, so a
+    frame of another size must fail loudly instead of giving silently different descriptors."""
+
+    def __init__(self, traced: torch.nn.Module, frame_size: tuple[int, int]):
+        super().__init__()
+        self.traced = traced
+        self.height, self.width = int(frame_size[0]), int(frame_size[1])
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        if images.dim() != 4 or images.shape[1] != 3 or images.shape[2] != self.height \
+                or images.shape[3] != self.width:
+            raise RuntimeError("exported for images of shape (B, 3, {}, {}), got {}".format(
+                self.height, self.width, images.shape))
+        return self.traced(images)
+
+
+def _export_example(model: DescriptorNet, frame_size: tuple[int, int] | None) -> torch.Tensor:
+    size = tuple(int(v) for v in (frame_size or model.input_size))
+    if len(size) != 2 or min(size) < 1:
+        raise ColonMapperError(f"export: frame_size must be (height, width), got {frame_size}")
+    return torch.rand(1, 3, *size)
+
+
+def export_torchscript(model: DescriptorNet, path: str | Path, frame_size: tuple[int, int] | None = None,
                        overwrite: bool = False) -> Path:
-    """Trace the extractor (preprocessing included) for deployment."""
+    """Trace the extractor (resize to the checkpoint's input size and normalisation included) for deployment.
+
+    The file maps RGB float images in [0, 1] of shape (B, 3, H, W), (H, W) = ``frame_size`` (default: the
+    checkpoint's input size), to (B, D) L2-normalised descriptors; any batch size.
+    """
     model = model.eval()
-    if example is None:
-        example = torch.rand(1, 3, *model.input_size)
+    example = _export_example(model, frame_size)
     with torch.no_grad():
         traced = torch.jit.trace(model, example, check_trace=False)
+    scripted = torch.jit.script(_FrameSizeGuard(traced, tuple(example.shape[-2:])))
     with atomic_path(path, overwrite=overwrite) as tmp:
-        traced.save(str(tmp))
+        scripted.save(str(tmp))
+    return Path(path)
+
+
+def export_onnx(model: DescriptorNet, path: str | Path, frame_size: tuple[int, int] | None = None,
+                overwrite: bool = False, opset: int = 18) -> Path:
+    """Export the extractor to ONNX (input ``images``, output ``descriptors``, dynamic batch).
+
+    Same contract as :func:`export_torchscript`. Uses the torch.export-based exporter, the one that
+    translates the antialiased resize; opset 18 is the first with ``Resize(antialias=1)``.
+    """
+    try:
+        import onnx  # noqa: F401  (the exporter needs onnx and onnxscript)
+        import onnxscript  # noqa: F401
+    except ImportError as e:
+        raise ColonMapperError(f"ONNX export needs the onnx and onnxscript packages ({e.name} is missing): "
+                               "pip install 'colonmapper[onnx]'") from e
+    model = model.eval()
+    example = _export_example(model, frame_size)
+    for name in ("onnx_ir", "onnxscript", "torch.onnx"):  # their graph passes log every rewrite at INFO
+        logging.getLogger(name).setLevel(logging.WARNING)
+    with atomic_path(path, overwrite=overwrite) as tmp:
+        with torch.no_grad():
+            program = torch.onnx.export(model, (example.expand(2, -1, -1, -1),), input_names=["images"],
+                                        output_names=["descriptors"],
+                                        dynamic_shapes={"images": {0: torch.export.Dim("batch", min=1)}},
+                                        dynamo=True, opset_version=opset, verbose=False)
+        program.save(str(tmp))
     return Path(path)

@@ -9,7 +9,9 @@ from omegaconf import DictConfig
 from colonmapper.data import open_sequence
 from colonmapper.utils import check_output
 
-from .checkpoint import convert_legacy, export_torchscript, load_descriptor
+from colonmapper.errors import ColonMapperError
+
+from .checkpoint import convert_legacy, export_onnx, export_torchscript, load_descriptor
 from .extract import cached_descriptors
 
 
@@ -32,6 +34,15 @@ def convert(cfg: DictConfig) -> None:
 
 
 def export(cfg: DictConfig) -> None:
+    fmt = str(cfg.format)
+    if fmt == "auto":
+        fmt = "onnx" if Path(cfg.out).suffix.lower() == ".onnx" else "torchscript"
+    if fmt not in ("onnx", "torchscript"):
+        raise ColonMapperError(f"export: format must be auto, torchscript or onnx, got {cfg.format!r}")
+    check_output(cfg.out, bool(cfg.overwrite))
     model = load_descriptor(cfg.checkpoint, device="cpu")
-    out = export_torchscript(model, cfg.out, overwrite=bool(cfg.overwrite))
-    print(f"wrote {out}")
+    frame_size = None if cfg.frame_size is None else tuple(int(v) for v in cfg.frame_size)
+    writer = export_onnx if fmt == "onnx" else export_torchscript
+    out = writer(model, cfg.out, frame_size=frame_size, overwrite=bool(cfg.overwrite))
+    h, w = frame_size or model.input_size
+    print(f"wrote {out} ({fmt}; images (B, 3, {h}, {w}) in [0, 1] -> descriptors (B, {model.dim}))")

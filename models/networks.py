@@ -86,7 +86,8 @@ class GeM(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = F.normalize(x, dim=1)  # channel-wise L2 first, as the reference implementation does
-        return F.avg_pool2d(x.clamp(min=self.eps).pow(self.p), x.shape[-2:]).pow(1.0 / self.p).flatten(1)
+        # a mean over H, W (not avg_pool2d with a shape-derived kernel) keeps the graph exportable to ONNX
+        return x.clamp(min=self.eps).pow(self.p).mean(dim=(-2, -1)).pow(1.0 / self.p)
 
 
 class NetVLAD(nn.Module):

@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 
 from colonmapper.errors import ColonMapperError
-from colonmapper.models import (DescriptorNet, NetVLAD, cached_descriptors, convert_legacy, export_torchscript,
+from colonmapper.models import (DescriptorNet, NetVLAD, cached_descriptors, convert_legacy, export_onnx, export_torchscript,
                                 init_netvlad, load_descriptor, load_store, save_checkpoint)
 
 R18 = {"arch": "resnet18", "input_size": [64, 64], "pretrained": "none"}
@@ -105,6 +105,44 @@ def test_torchscript_export_parity(tmp_path):
     assert torch.allclose(m(x), ts(x), atol=1e-5)
 
 
+def test_torchscript_export_resizes_its_frame_size_and_refuses_others(tmp_path):
+    m = net()
+    export_torchscript(m, tmp_path / "m.ts", frame_size=(80, 96))
+    ts = torch.jit.load(str(tmp_path / "m.ts"))
+    x = torch.rand(3, 3, 80, 96)
+    assert torch.allclose(m(x), ts(x), atol=1e-5)
+    # a trace holds one resize branch: another frame size must fail, not give different descriptors
+    with pytest.raises(torch.jit.Error, match=r"exported for images of shape \(B, 3, 80, 96\)"):
+        ts(torch.rand(1, 3, 64, 64))
+    with pytest.raises(ColonMapperError, match="output exists"):
+        export_torchscript(m, tmp_path / "m.ts")
+
+
+@pytest.mark.parametrize("agg", ["gem", "netvlad"])
+def test_onnx_export_parity_with_onnxruntime(tmp_path, agg):
+    import onnxruntime as ort
+
+    m = net(aggregation=agg)
+    export_onnx(m, tmp_path / "m.onnx", frame_size=(80, 96))
+    session = ort.InferenceSession(str(tmp_path / "m.onnx"), providers=["CPUExecutionProvider"])
+    assert [i.name for i in session.get_inputs()] == ["images"]
+    for batch in (1, 3):  # the batch axis is dynamic
+        x = torch.rand(batch, 3, 80, 96)
+        onnx_desc = session.run(["descriptors"], {"images": x.numpy()})[0]
+        assert onnx_desc.shape == (batch, m.dim)
+        np.testing.assert_allclose(onnx_desc, m(x).detach().numpy(), atol=1e-5)
+        np.testing.assert_allclose(np.linalg.norm(onnx_desc, axis=1), 1.0, atol=1e-5)
+
+
+def test_onnx_export_without_onnx_names_the_extra(tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "onnxscript", None)  # import of it raises ImportError
+    with pytest.raises(ColonMapperError, match=r"onnxscript is missing.*colonmapper\[onnx\]"):
+        export_onnx(net(), tmp_path / "m.onnx")
+    assert not (tmp_path / "m.onnx").exists()
+
+
 def test_missing_imagenet_weights_message(tmp_path, monkeypatch):
     monkeypatch.setenv("TORCH_HOME", str(tmp_path))
     monkeypatch.setattr(torch.hub, "load_state_dict_from_url", lambda *a, **k: (_ for _ in ()).throw(OSError("offline")))
@@ -139,3 +177,27 @@ def test_extraction_store_is_reused(tmp_path, tiny_phantom, monkeypatch):
     assert np.allclose(d2, d[:5])
     with pytest.raises(ColonMapperError, match="descriptors were made by model"):
         load_store(tmp_path / "store.npz", fingerprint="0" * 16)
+
+
+def test_export_command_picks_the_format_by_suffix(tmp_path):
+    import subprocess
+    import sys
+
+    import onnxruntime as ort
+
+    m = net()
+    save_checkpoint(m, tmp_path / "model.pt")
+    x = torch.rand(2, 3, 72, 90)
+    for out in ("m.onnx", "m.ts"):
+        r = subprocess.run([sys.executable, "-m", "colonmapper.cli", "export", f"checkpoint={tmp_path / 'model.pt'}",
+                            f"out={tmp_path / out}", "frame_size=[72,90]"], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        assert f"images (B, 3, 72, 90) in [0, 1] -> descriptors (B, {m.dim})" in r.stdout
+    onnx_desc = ort.InferenceSession(str(tmp_path / "m.onnx")).run(None, {"images": x.numpy()})[0]
+    np.testing.assert_allclose(onnx_desc, m(x).detach().numpy(), atol=1e-5)
+    assert torch.allclose(torch.jit.load(str(tmp_path / "m.ts"))(x), m(x), atol=1e-5)
+    before = (tmp_path / "m.ts").read_bytes()
+    r = subprocess.run([sys.executable, "-m", "colonmapper.cli", "export", f"checkpoint={tmp_path / 'model.pt'}",
+                        f"out={tmp_path / 'm.ts'}"], capture_output=True, text=True)
+    assert r.returncode == 2 and "output exists" in r.stderr
+    assert (tmp_path / "m.ts").read_bytes() == before
