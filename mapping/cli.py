@@ -17,6 +17,21 @@ from .mapfile import load_map
 from .matchers import build_matcher
 
 
+def _matcher_defaults(name: str) -> dict:
+    """The shipped ``conf/matcher/<name>.yaml``."""
+    from importlib.resources import files
+
+    return OmegaConf.to_container(OmegaConf.load(files("colonmapper.conf") / "matcher" / f"{name}.yaml"))
+
+
+def matcher_threshold(matcher_conf: dict, used: str) -> int:
+    """``min_matches`` of the matcher that runs: the configured one, or, where ``name=auto`` fell back to
+    another matcher, that matcher's shipped default (LoFTR's 100 would close every SIFT node)."""
+    if matcher_conf.get("name") != used:
+        return int(_matcher_defaults(used)["min_matches"])
+    return int(matcher_conf["min_matches"])
+
+
 def run(cfg: DictConfig) -> None:
     from colonmapper.models import cached_descriptors, load_descriptor
 
@@ -35,7 +50,7 @@ def run(cfg: DictConfig) -> None:
     if params.get("s_skip") is None:  # the paper's per-aggregation skip threshold
         params["s_skip"] = 0.92 if model.config["aggregation"] == "gem" else 0.6
     if params.get("min_matches") is None:
-        params["min_matches"] = int(cfg.matcher.min_matches)
+        params["min_matches"] = matcher_threshold(OmegaConf.to_container(cfg.matcher), matcher.name)
     ids, desc = cached_descriptors(model, seq, out / "descriptors.npz")
     labels = read_labels(cfg.labels) if cfg.labels else (seq.labels() or {})
     m, stats = build_map(seq, desc, matcher, MapperConfig(**params), model.fingerprint, labels)

@@ -1,4 +1,4 @@
-"""Local-feature matchers that verify node membership: LoFTR (kornia) and an offline SIFT matcher.
+"""Local-feature matchers that verify node membership: LoFTR, DISK + LightGlue (kornia) and an offline SIFT matcher.
 
 A matcher is called as ``matcher(img0, img1) -> int`` (number of verified matches) on RGB uint8 images;
 both apply the endoscope mask: no match may have a keypoint in a masked-out pixel.
@@ -140,8 +140,107 @@ class LoFTRMatcher:
         return int(len(self.matches(img0, img1)[0]))
 
 
+def _hub_weights(load, what: str, file_name: str, option: str):
+    """Build a kornia model whose weights come from the torch hub cache, or fail naming the file and folder."""
+    import torch
+
+    try:
+        return load()
+    except Exception:
+        raise ColonMapperError(f"{what} weights could not be downloaded; put {file_name} in "
+                               f"{Path(torch.hub.get_dir()) / 'checkpoints'} or pass {option}=FILE") from None
+
+
+def _state_dict_file(path: str | Path, what: str, key: str) -> dict:
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise ColonMapperError(f"{path}: {what} weights file not found")
+    sd = torch.load(path, map_location="cpu", weights_only=True)
+    return sd.get(key, sd) if isinstance(sd, dict) else sd
+
+
+class DiskLightGlueMatcher:
+    """kornia DISK keypoints matched by LightGlue; the count of matches above ``filter_threshold``.
+
+    ``disk_weights``: 'depth' / 'epipolar' (kornia's hub) or a local file (DISK's release, ``{"extractor": ...}``,
+    or a plain state dict); ``lightglue_weights``: 'disk' (kornia's hub) or a local state dict file. Keypoints in
+    masked-out pixels are removed before matching, so they can neither match nor steer the attention.
+    """
+
+    name = "disk_lightglue"
+
+    def __init__(self, disk_weights: str = "depth", lightglue_weights: str = "disk", mask: np.ndarray | None = None,
+                 max_keypoints: int = 1024, filter_threshold: float = 0.1, image_size: int = 256,
+                 device: str = "cpu"):
+        import torch
+        import kornia.feature as KF
+
+        self.torch = torch
+        self.device = torch.device(device)
+        if disk_weights in ("depth", "epipolar"):
+            self.disk = _hub_weights(lambda: KF.DISK.from_pretrained(disk_weights), f"DISK '{disk_weights}'",
+                                     f"{disk_weights}-save.pth", "matcher.disk_weights")
+        else:
+            self.disk = KF.DISK()
+            self.disk.load_state_dict(_state_dict_file(disk_weights, "DISK", "extractor"))
+        # flash attention only exists on CUDA; the plain kernel gives the same result
+        conf = {"filter_threshold": filter_threshold, "flash": self.device.type == "cuda"}
+        if lightglue_weights == "disk":
+            self.lightglue = _hub_weights(lambda: KF.LightGlue("disk", **conf), "LightGlue 'disk'",
+                                          "disk_lightglue_v0-1_arxiv-pth", "matcher.lightglue_weights")
+        else:
+            self.lightglue = KF.LightGlue(None, input_dim=128, **conf)
+            self.lightglue.load_state_dict(_state_dict_file(lightglue_weights, "LightGlue", "state_dict"))
+        self.disk = self.disk.to(self.device).eval()
+        self.lightglue = self.lightglue.to(self.device).eval()
+        self.mask, self.max_keypoints, self.image_size = mask, int(max_keypoints), image_size
+        self._last: tuple | None = None
+
+    def _features(self, img: np.ndarray):
+        """Keypoints (in pixels of ``img``) and descriptors; the last image's are reused, as a node compares each
+        incoming frame with its last image."""
+        if self._last is not None and self._last[0] is img:
+            return self._last[1]
+        rgb = np.repeat(img[..., None], 3, axis=2) if img.ndim == 2 else img
+        scale = 1.0
+        if self.image_size and rgb.shape[0] != self.image_size:
+            scale = self.image_size / rgb.shape[0]
+            rgb = cv2.resize(rgb, (int(round(rgb.shape[1] * scale)), self.image_size), interpolation=cv2.INTER_AREA)
+        t = self.torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float().div(255)[None].to(self.device)
+        with self.torch.inference_mode():
+            f = self.disk(t, n=self.max_keypoints, pad_if_not_divisible=True)[0]
+        kp, desc = f.keypoints, f.descriptors
+        if self.mask is not None:
+            m = cv2.resize(self.mask, (rgb.shape[1], rgb.shape[0]), interpolation=cv2.INTER_NEAREST)
+            keep = self.torch.from_numpy(_mask_ok(m, kp.cpu().numpy())).to(self.device)
+            kp, desc = kp[keep], desc[keep]
+        feats = (kp, desc, (rgb.shape[1], rgb.shape[0]), scale)
+        self._last = (img, feats)
+        return feats
+
+    def matches(self, img0: np.ndarray, img1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        k0, d0, size0, s0 = self._features(img0)
+        k1, d1, size1, s1 = self._features(img1)
+        if len(k0) == 0 or len(k1) == 0:
+            empty = np.zeros((0, 2), np.float32)
+            return empty, empty, np.zeros(0, np.float32)
+        sizes = [self.torch.tensor([size], dtype=self.torch.float32, device=self.device) for size in (size0, size1)]
+        data = {"image0": {"keypoints": k0[None], "descriptors": d0[None], "image_size": sizes[0]},
+                "image1": {"keypoints": k1[None], "descriptors": d1[None], "image_size": sizes[1]}}
+        with self.torch.inference_mode():
+            out = self.lightglue(data)
+        idx = out["matches"][0].cpu().numpy()
+        scores = out["scores"][0].cpu().numpy()
+        return k0.cpu().numpy()[idx[:, 0]] / s0, k1.cpu().numpy()[idx[:, 1]] / s1, scores
+
+    def __call__(self, img0: np.ndarray, img1: np.ndarray) -> int:
+        return int(len(self.matches(img0, img1)[0]))
+
+
 def build_matcher(conf: dict, mask: np.ndarray | None = None, device: str = "cpu"):
-    """``matcher.name``: sift | loftr | auto (LoFTR when its weights are present, else SIFT)."""
+    """``matcher.name``: sift | loftr | disk_lightglue | auto (LoFTR when its weights are present, else SIFT)."""
     name = conf.get("name", "auto")
     if name == "auto":
         try:
@@ -155,4 +254,8 @@ def build_matcher(conf: dict, mask: np.ndarray | None = None, device: str = "cpu
     if name == "loftr":
         return LoFTRMatcher(conf.get("weights", "outdoor"), mask, conf.get("confidence", 0.2),
                             conf.get("image_size", 256), device, conf.get("coarse_threshold"))
-    raise ColonMapperError(f"matcher '{name}': expected sift, loftr or auto")
+    if name == "disk_lightglue":
+        return DiskLightGlueMatcher(conf.get("disk_weights", "depth"), conf.get("lightglue_weights", "disk"), mask,
+                                    conf.get("max_keypoints", 1024), conf.get("filter_threshold", 0.1),
+                                    conf.get("image_size", 256), device)
+    raise ColonMapperError(f"matcher '{name}': expected sift, loftr, disk_lightglue or auto")

@@ -116,6 +116,57 @@ def test_loftr_mask_really_applied(tmp_path):
         LoFTRMatcher(str(tmp_path / "missing.ckpt"))
 
 
+def test_disk_lightglue_mask_really_applied_and_weights_messages(tmp_path, monkeypatch):
+    import torch
+    import kornia.feature as KF
+
+    from colonmapper.mapping import DiskLightGlueMatcher, build_matcher
+
+    torch.manual_seed(0)  # weights the test creates, in the layouts of the released files
+    torch.save({"extractor": KF.DISK().state_dict()}, tmp_path / "disk.pth")
+    torch.save(KF.LightGlue(None, input_dim=128, flash=False).state_dict(), tmp_path / "lightglue.pth")
+    img = _textured(1, 96)
+    shifted = np.roll(img, 2, axis=1)
+    mask = np.zeros((96, 96), np.uint8)
+    mask[:, :48] = 255
+    files = {"disk_weights": str(tmp_path / "disk.pth"), "lightglue_weights": str(tmp_path / "lightglue.pth")}
+    unmasked = build_matcher({"name": "disk_lightglue", **files, "filter_threshold": 0.0, "image_size": 96})
+    assert isinstance(unmasked, DiskLightGlueMatcher)
+    k0, k1, scores = unmasked.matches(img, shifted)
+    assert len(k0) > 0 and len(k0) == len(k1) == len(scores) and unmasked(img, shifted) == len(k0)
+    assert (k0[:, 0] >= 48).any()  # without a mask, matches land on the right half
+    masked = DiskLightGlueMatcher(files["disk_weights"], files["lightglue_weights"], mask, filter_threshold=0.0,
+                                  image_size=96)
+    k0, k1, _ = masked.matches(img, shifted)
+    assert len(k0) > 0 and (k0[:, 0] < 48).all() and (k1[:, 0] < 48).all()
+    with pytest.raises(ColonMapperError, match="missing.pth: DISK weights file not found"):
+        DiskLightGlueMatcher(str(tmp_path / "missing.pth"), files["lightglue_weights"])
+    # hub weights that cannot be had: one line naming the file and the folder, never a silent fallback
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "hub"))
+    monkeypatch.setattr(KF.DISK, "from_pretrained", classmethod(lambda *a, **k: (_ for _ in ()).throw(OSError("offline"))))
+    with pytest.raises(ColonMapperError, match=r"DISK 'depth' weights could not be downloaded; put depth-save.pth in "
+                                               r".*hub/checkpoints or pass matcher.disk_weights=FILE"):
+        DiskLightGlueMatcher("depth", files["lightglue_weights"])
+
+
+def test_auto_matcher_falls_back_to_sift_with_its_own_threshold(monkeypatch, caplog):
+    import kornia.feature as KF
+
+    from colonmapper.mapping import build_matcher
+    from colonmapper.mapping.cli import matcher_threshold
+
+    def offline(*a, **k):
+        raise OSError("offline")
+
+    monkeypatch.setattr(KF, "LoFTR", offline)
+    conf = {"name": "auto", "weights": "outdoor", "min_matches": 100}
+    with caplog.at_level("WARNING"):
+        matcher = build_matcher(conf)
+    assert isinstance(matcher, SiftMatcher) and "using the offline SIFT matcher" in caplog.text
+    assert matcher_threshold(conf, matcher.name) == 10  # conf/matcher/sift.yaml, not LoFTR's 100
+    assert matcher_threshold({"name": "loftr", "min_matches": 100}, "loftr") == 100
+
+
 def test_map_round_trip_and_model_mismatch(tmp_path):
     m = TopoMap(node_ptr=np.array([0, 3, 7]), image_frames=np.arange(7), image_desc=np.eye(7, 4, dtype=np.float32),
                 node_labels=np.array(["cecum", "ascending"]), edges=np.array([[0, 1]]), fingerprint="abcd" * 4,
