@@ -33,6 +33,8 @@ default_conf = {
     "min_shared_points": 1,
     "min_model_size": 5,
     "num_threads": -1,
+    "seed": 0,  # COLMAP's RANSAC and mapper sampling; null leaves COLMAP's own (time-based) seed
+    "deterministic": False,  # true: one thread throughout, so a rerun gives the same models (slower)
     "device": "auto",
     "mask": "auto",
 }
@@ -77,6 +79,8 @@ def reconstruct_sequence(seq_path: str, out_dir: str, conf: dict, frames: str | 
         for p in (db, out / "sparse"):
             if p.exists():
                 shutil.rmtree(p) if p.is_dir() else p.unlink()
+        if conf.get("seed") is not None:
+            pycolmap.set_random_seed(int(conf["seed"]))
         reader = pycolmap.ImageReaderOptions()
         model, params = _camera(seq, conf)
         reader.camera_model = model
@@ -91,7 +95,9 @@ def reconstruct_sequence(seq_path: str, out_dir: str, conf: dict, frames: str | 
             reader.camera_mask_path = str(out / "mask.png")
         ext = pycolmap.FeatureExtractionOptions()
         ext.sift.max_num_features = int(conf["max_num_features"])
-        ext.num_threads = int(conf["num_threads"])
+        # threads interleave draws from COLMAP's generator: only one thread repeats a run exactly (measured)
+        threads = 1 if conf.get("deterministic") else int(conf["num_threads"])
+        ext.num_threads = threads
         dev = {"auto": pycolmap.Device.auto, "cpu": pycolmap.Device.cpu, "cuda": pycolmap.Device.cuda}.get(
             str(conf.get("device", "auto")).split(":")[0], pycolmap.Device.auto)
         ext.use_gpu = dev != pycolmap.Device.cpu
@@ -104,10 +110,13 @@ def reconstruct_sequence(seq_path: str, out_dir: str, conf: dict, frames: str | 
                 raise ColonMapperError("loop_detection=true needs vocab_tree=PATH (a COLMAP vocabulary tree)")
             pairing.loop_detection = True
             pairing.vocab_tree_path = str(conf["vocab_tree"])
-        pycolmap.match_sequential(db, pairing_options=pairing, device=dev)
+        matching = pycolmap.FeatureMatchingOptions()
+        matching.num_threads = threads
+        matching.use_gpu = ext.use_gpu
+        pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing, device=dev)
         opts = pycolmap.IncrementalPipelineOptions()
         opts.min_model_size = int(conf["min_model_size"])
-        opts.num_threads = int(conf["num_threads"])
+        opts.num_threads = threads
         opts.multiple_models = True
         (out / "sparse").mkdir(exist_ok=True)
         recs = pycolmap.incremental_mapping(db, image_root, out / "sparse", opts)

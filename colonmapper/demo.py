@@ -28,7 +28,7 @@ def _stage(name: str, done: bool):
 
 
 def run_demo(out: str | Path, quick: bool = False, device: str = "auto", seed: int = 7, image_size: int = 256,
-             frames_per_phase: int = 300, train_conf: dict | None = None) -> dict:
+             frames_per_phase: int = 300, train_conf: dict | None = None, colmap_conf: dict | None = None) -> dict:
     from colonmapper.colmap_covis import reconstruct_all, default_conf as covis_default
     from colonmapper.data import open_sequence, read_labels
     from colonmapper.evaluation import build_groundtruth_benchmark, save_benchmark
@@ -68,7 +68,8 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", seed: i
     t0 = time.time()
     cov_dir = out / "covis"
     _stage("COLMAP covisibility", (cov_dir / "exploration_00" / "done.json").is_file())
-    rows = reconstruct_all([str(e0)], cov_dir, {**covis_default, "device": str(dev)}, workers=1, resume=True)
+    rows = reconstruct_all([str(e0)], cov_dir, {**covis_default, "device": str(dev), **(colmap_conf or {})},
+                           workers=1, resume=True)
     if "error" in rows[0]:
         raise RuntimeError(rows[0]["error"])
     covis_row = rows[0]
@@ -213,6 +214,6 @@ def render_report(s: dict) -> str:
 
 def run(cfg: DictConfig) -> None:
     s = run_demo(cfg.out, bool(cfg.quick), cfg.device, int(cfg.patient_seed), int(cfg.image_size),
-                 int(cfg.frames_per_phase), OmegaConf.to_container(cfg.train))
+                 int(cfg.frames_per_phase), OmegaConf.to_container(cfg.train), OmegaConf.to_container(cfg.colmap))
     print(render_report(s))
     print(f"wrote {cfg.out}/report.md and {cfg.out}/summary.json (every number above), figures under {cfg.out}/")

@@ -16,4 +16,6 @@ colmap:
   min_shared_points: 1  # the paper
   min_model_size: 5
   num_threads: -1
+  seed: 0               # COLMAP's random generator; null: COLMAP's own
+  deterministic: false  # true: one thread throughout, so reruns give the same models (about 1.3x slower)
   mask: auto            # auto | none | path.png

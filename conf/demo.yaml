@@ -7,6 +7,8 @@ quick: false            # true: a tiny version of every stage (the test suite ru
 patient_seed: 7
 image_size: 256
 frames_per_phase: 300
+colmap:
+  deterministic: true   # seeded and single-threaded: every `make demo` reproduces the README's numbers
 train:
   queries_per_epoch: 240
   remine_every: 120

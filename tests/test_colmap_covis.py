@@ -97,6 +97,18 @@ def test_resume_skips_finished(reconstructed):
     assert rows[0].get("resumed") is True
 
 
+def test_deterministic_reruns_give_the_same_models(snippet256, tmp_path):
+    # multi-threaded runs of the 600-frame demo exploration registered 403-406 frames from run to run; with
+    # deterministic=true (seeded, one thread) reruns are identical
+    seq = str(snippet256 / "exploration_00")
+    conf = {**default_conf, "deterministic": True, "seed": 3}
+    runs = [reconstruct_all([seq], tmp_path / f"run{i}", conf, workers=1, resume=False)[0] for i in range(2)]
+    assert all("error" not in r for r in runs), runs
+    a, b = (load_covis(tmp_path / f"run{i}" / "exploration_00" / "covis.npz") for i in range(2))
+    for key in ("pairs", "shared", "cluster"):
+        np.testing.assert_array_equal(a[key], b[key])
+
+
 @pytest.mark.parametrize("kind", ["binary", "text"])
 def test_import_colmap_model(reconstructed, tmp_path, kind):
     import pycolmap
