@@ -13,6 +13,7 @@ import re
 import shutil
 import time
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -175,10 +176,45 @@ def _worker(args):
     return reconstruct_sequence(seq_path, out_dir, conf, frames)
 
 
-def reconstruct_all(sequences: list[str], out: str | Path, conf: dict, frames: str | None = None, workers: int = 1,
-                    resume: bool = True) -> list[dict]:
-    """Reconstruct several sequences in parallel processes; finished ones (``done.json``) are skipped."""
+def _run_isolated(task: tuple, runner: Callable = _worker) -> dict:
+    """One sequence in a fresh interpreter (``colmap_covis/worker.py``): a native crash inside COLMAP costs that
+    sequence only, and the child's imports are in an order pycolmap survives, whatever the caller imported."""
     import json
+    import signal
+    import subprocess
+    import sys
+    import tempfile
+
+    t0 = time.time()
+    seq_path, out_dir, conf, frames = task
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="colonmapper-covis-") as tmp:
+        task_file, row_file = Path(tmp) / "task.json", Path(tmp) / "row.json"
+        task_file.write_text(json.dumps({"sequence": seq_path, "out_dir": out_dir, "conf": conf, "frames": frames,
+                                         "runner": f"{runner.__module__}:{runner.__qualname__}"}))
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}  # the caller's modules
+        with open(out / "log.txt", "w") as log:
+            proc = subprocess.run([sys.executable, "-m", "colonmapper.colmap_covis.worker", str(task_file),
+                                   str(row_file)], env=env, stdout=log, stderr=subprocess.STDOUT)
+        if proc.returncode == 0 and row_file.is_file():
+            row = json.loads(row_file.read_text())
+            if "error" in row:  # the child logged it into log.txt only
+                logger.error("%s", row["error"])
+            return row
+    how = f"signal {signal.Signals(-proc.returncode).name}" if proc.returncode < 0 else f"exit {proc.returncode}"
+    error = f"{seq_path}: COLMAP's process died ({how}); its log is {out / 'log.txt'}"
+    logger.error("%s", error)
+    return {"sequence": seq_path, "name": out.name, "error": error, "seconds": time.time() - t0}
+
+
+def reconstruct_all(sequences: list[str], out: str | Path, conf: dict, frames: str | None = None, workers: int = 1,
+                    resume: bool = True, isolate: bool = True, runner: Callable = _worker) -> list[dict]:
+    """Reconstruct sequences, ``workers`` at a time, each in its own process (``isolate``); finished ones
+    (``done.json``) are skipped. ``runner`` is the per-sequence function, importable by module and name (the
+    child process imports it)."""
+    import json
+    from concurrent.futures import ThreadPoolExecutor
 
     out = Path(out)
     names = _unique_names(sequences)
@@ -190,16 +226,17 @@ def reconstruct_all(sequences: list[str], out: str | Path, conf: dict, frames: s
             logger.info("%s: already reconstructed, skipping", s)
         else:
             todo.append((i, (str(s), str(out / n), conf, frames)))
-    if workers > 1 and len(todo) > 1:
-        per = dict(conf)
-        per["num_threads"] = max(1, (os.cpu_count() or 2) // workers)
-        with mp.get_context("spawn").Pool(min(workers, len(todo))) as pool:
-            res = pool.map(_worker, [(a[0], a[1], per, a[3]) for _, a in todo])
-        for (i, _), r in zip(todo, res):
-            rows[i] = r
-    else:
+    parallel = max(1, min(workers, len(todo)))
+    if parallel > 1 and not conf.get("deterministic"):  # the cores are shared between the sequences
+        per = {**conf, "num_threads": max(1, (os.cpu_count() or 2) // parallel)}
+        todo = [(i, (a[0], a[1], per, a[3])) for i, a in todo]
+    if not isolate:
         for i, a in todo:
-            rows[i] = _worker(a)
+            rows[i] = runner(a)
+        return rows
+    with ThreadPoolExecutor(parallel) as threads:  # each thread waits on one child process
+        for (i, _), row in zip(todo, threads.map(lambda t: _run_isolated(t[1], runner), todo)):
+            rows[i] = row
     return rows
 
 

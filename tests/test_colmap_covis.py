@@ -73,6 +73,46 @@ def reconstructed(snippet256, tmp_path_factory):
     return out, rows, seq
 
 
+def _abort_in_colmap(args):
+    """A per-sequence runner whose first sequence dies the way a native COLMAP crash does."""
+    import os
+
+    from colonmapper.colmap_covis.reconstruct import _worker
+
+    if args[0].endswith("crashes"):
+        os.abort()
+    return _worker(args)
+
+
+def test_a_crashing_sequence_costs_only_itself(tmp_path, snippet256):
+    import shutil
+
+    for name in ("crashes", "short"):
+        (tmp_path / name).mkdir()
+        for f in ("0800_color.png", "0801_color.png"):
+            shutil.copy(snippet256 / "exploration_00" / f, tmp_path / name / f.replace("_color", ""))
+    rows = reconstruct_all([str(tmp_path / "crashes"), str(tmp_path / "short")], tmp_path / "out", dict(default_conf),
+                           workers=2, runner=_abort_in_colmap)
+    assert "crashes: COLMAP's process died" in rows[0]["error"]
+    assert "too short to reconstruct" in rows[1]["error"]  # the other sequence still ran to its own end
+    assert not (tmp_path / "out" / "crashes" / "done.json").exists()  # a rerun tries it again
+
+
+def test_caller_that_imported_pycolmap_first(tmp_path, snippet256, python_exe):
+    # in-process, `import pycolmap` before OpenCV aborts COLMAP's feature extraction (pycolmap 4.2.1)
+    script = ("import pycolmap, json, sys\n"
+              "from colonmapper.colmap_covis import default_conf, reconstruct_all\n"
+              "rows = reconstruct_all([sys.argv[1]], sys.argv[2], dict(default_conf), frames='0:12')\n"
+              "print(json.dumps(rows[0]))\n")
+    import subprocess
+
+    r = subprocess.run([python_exe, "-c", script, str(snippet256 / "exploration_00"), str(tmp_path / "out")],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    row = json.loads(r.stdout.strip().splitlines()[-1])
+    assert "error" not in row and row["registered"] >= 10
+
+
 def test_reconstruction_precision_and_layout(reconstructed):
     out, rows, _ = reconstructed
     row = rows[0]
