@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from colonmapper.errors import ColonMapperError
-from colonmapper.utils import write_json_atomic
+from colonmapper.utils import progress, write_json_atomic
 
 from .covisibility import from_reconstructions, groundtruth_covis, pair_precision_recall, save_covis
 
@@ -234,9 +234,13 @@ def reconstruct_all(sequences: list[str], out: str | Path, conf: dict, frames: s
         for i, a in todo:
             rows[i] = runner(a)
         return rows
-    with ThreadPoolExecutor(parallel) as threads:  # each thread waits on one child process
+    with ThreadPoolExecutor(parallel) as threads, progress(total=len(todo), desc="COLMAP sequences") as bar:
         for (i, _), row in zip(todo, threads.map(lambda t: _run_isolated(t[1], runner), todo)):
             rows[i] = row
+            bar.update()
+            if "error" not in row:
+                logger.info("%s: %d/%d frames registered in %d cluster(s), %.0f s", row["name"], row["registered"],
+                            row["frames"], row["clusters"], row["seconds"])
     return rows
 
 
