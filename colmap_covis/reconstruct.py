@@ -7,7 +7,6 @@ The output folder of a sequence keeps COLMAP's standard layout, so it opens in C
 from __future__ import annotations
 
 import logging
-import multiprocessing as mp
 import os
 import re
 import shutil
@@ -227,7 +226,7 @@ def reconstruct_all(sequences: list[str], out: str | Path, conf: dict, frames: s
         else:
             todo.append((i, (str(s), str(out / n), conf, frames)))
     parallel = max(1, min(workers, len(todo)))
-    if parallel > 1 and not conf.get("deterministic"):  # the cores are shared between the sequences
+    if parallel > 1:  # the cores are shared between the sequences
         per = {**conf, "num_threads": max(1, (os.cpu_count() or 2) // parallel)}
         todo = [(i, (a[0], a[1], per, a[3])) for i, a in todo]
     if not isolate:

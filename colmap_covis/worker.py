@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib
 import json
 import sys
+from pathlib import Path
 
 import cv2  # noqa: F401  before pycolmap: pycolmap 4.2.1 then OpenCV aborts in feature extraction (measured)
 
@@ -17,7 +18,7 @@ from colonmapper.utils import setup_logging, write_json_atomic
 
 
 def main(task_file: str, row_file: str) -> None:
-    task = json.loads(open(task_file).read())
+    task = json.loads(Path(task_file).read_text())
     module, function = task["runner"].split(":")
     runner = getattr(importlib.import_module(module), function)
     row = runner((task["sequence"], task["out_dir"], task["conf"], task["frames"]))

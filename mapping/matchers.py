@@ -71,6 +71,27 @@ class SiftMatcher:
         return int(inl.sum()) if inl is not None else 0
 
 
+def _hub_weights(load, what: str, file_name: str, option: str):
+    """Build a kornia model whose weights come from the torch hub cache, or fail naming the file and folder."""
+    import torch
+
+    try:
+        return load()
+    except Exception:
+        raise ColonMapperError(f"{what} weights could not be downloaded; put {file_name} in "
+                               f"{Path(torch.hub.get_dir()) / 'checkpoints'} or pass {option}=FILE") from None
+
+
+def _state_dict_file(path: str | Path, what: str, key: str) -> dict:
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise ColonMapperError(f"{path}: {what} weights file not found")
+    sd = torch.load(path, map_location="cpu", weights_only=True)
+    return sd.get(key, sd) if isinstance(sd, dict) else sd
+
+
 class LoFTRMatcher:
     """kornia LoFTR on grayscale images, with the endoscope mask really applied.
 
@@ -93,19 +114,11 @@ class LoFTRMatcher:
             config = {**config, "match_coarse": {**config["match_coarse"], "thr": coarse_threshold}}
         kw = {"config": config} if config is not None else {}
         if weights in ("outdoor", "indoor", "indoor_new"):
-            try:
-                self.model = KF.LoFTR(pretrained=weights, **kw)
-            except Exception:
-                raise ColonMapperError(f"LoFTR '{weights}' weights could not be downloaded; put loftr_{weights}.ckpt "
-                                       f"in {Path(torch.hub.get_dir()) / 'checkpoints'} or pass matcher.weights=FILE"
-                                       ) from None
+            self.model = _hub_weights(lambda: KF.LoFTR(pretrained=weights, **kw), f"LoFTR '{weights}'",
+                                      f"loftr_{weights}.ckpt", "matcher.weights")
         else:
-            path = Path(weights)
-            if not path.is_file():
-                raise ColonMapperError(f"{path}: LoFTR weights file not found")
+            sd = _state_dict_file(weights, "LoFTR", "state_dict")
             self.model = KF.LoFTR(pretrained=None, **kw)
-            sd = torch.load(path, map_location="cpu", weights_only=True)
-            sd = sd.get("state_dict", sd)
             self.model.load_state_dict(sd)
         self.model = self.model.to(self.device).eval()
         self.mask, self.confidence, self.image_size = mask, confidence, image_size
@@ -138,27 +151,6 @@ class LoFTRMatcher:
 
     def __call__(self, img0: np.ndarray, img1: np.ndarray) -> int:
         return int(len(self.matches(img0, img1)[0]))
-
-
-def _hub_weights(load, what: str, file_name: str, option: str):
-    """Build a kornia model whose weights come from the torch hub cache, or fail naming the file and folder."""
-    import torch
-
-    try:
-        return load()
-    except Exception:
-        raise ColonMapperError(f"{what} weights could not be downloaded; put {file_name} in "
-                               f"{Path(torch.hub.get_dir()) / 'checkpoints'} or pass {option}=FILE") from None
-
-
-def _state_dict_file(path: str | Path, what: str, key: str) -> dict:
-    import torch
-
-    path = Path(path)
-    if not path.is_file():
-        raise ColonMapperError(f"{path}: {what} weights file not found")
-    sd = torch.load(path, map_location="cpu", weights_only=True)
-    return sd.get(key, sd) if isinstance(sd, dict) else sd
 
 
 class DiskLightGlueMatcher:

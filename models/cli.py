@@ -7,9 +7,8 @@ from pathlib import Path
 from omegaconf import DictConfig
 
 from colonmapper.data import open_sequence
-from colonmapper.utils import check_output
-
 from colonmapper.errors import ColonMapperError
+from colonmapper.utils import check_output
 
 from .checkpoint import convert_legacy, export_onnx, export_torchscript, load_descriptor
 from .extract import cached_descriptors
