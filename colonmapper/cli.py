@@ -19,6 +19,8 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
     "convert": ("colonmapper.models.cli", "convert", "convert", "import a published ColonMapper checkpoint"),
     "export": ("colonmapper.models.cli", "export", "export", "export a descriptor to TorchScript"),
     "train": ("colonmapper.train.cli", "run", "train", "train a descriptor with triplet loss and mining"),
+    "pretrain": ("colonmapper.train.cli", "run_pretrain", "pretrain",
+                 "train a phantom-pretrained backbone on synthetic patients (no download)"),
     "eval": ("colonmapper.evaluation.cli", "run", "eval", "retrieval mAP / recall@k of checkpoints on benchmarks"),
     "benchmark": ("colonmapper.evaluation.cli", "build", "benchmark", "build a retrieval benchmark file"),
     "map": ("colonmapper.mapping.cli", "run", "map", "build a topological map from a sequence"),

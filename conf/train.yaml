@@ -4,10 +4,12 @@ defaults:
   - model: r50_netvlad
   - mining: hard
   - optim: adam
+  - augment: none
   - _self_
 data:
   covis: ???
-  val_benchmark: null
+  val_benchmark: null   # frames the model never trains on (held-out sequences)
+  monitor: null         # {name: benchmark.json}: held-out curves logged every epoch, never used to choose
 train:
   batch_size: 4          # queries per step (each with 1 positive and 10 negatives)
   margin: 0.1

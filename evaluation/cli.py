@@ -74,12 +74,13 @@ def untrained_model(checkpoint: str, device):
 
     cfg = dict(read_checkpoint(checkpoint)["config"])
     cfg["pretrained"] = cfg.get("pretrained", "none")
+    torch.manual_seed(0)  # the same random weights on every call, whatever the caller's RNG state
     try:
         model = DescriptorNet(cfg)
     except ColonMapperError:
         cfg["pretrained"] = "none"
+        torch.manual_seed(0)
         model = DescriptorNet(cfg)
-    torch.manual_seed(0)
     return model.to(device).eval()
 
 

@@ -19,12 +19,11 @@ logger = logging.getLogger(__name__)
 DescribeFn = Callable[[str, list[int]], np.ndarray]  # (sequence root, frame ids) -> (N, D) descriptors
 
 
-def evaluate_benchmark(bench: dict, describe: DescribeFn, device: str = "cpu") -> dict:
-    """mAP and R@1/5/10 of one descriptor on one benchmark (ignored database entries are removed per query)."""
+def benchmark_similarity(bench: dict, describe: DescribeFn, device: str = "cpu") -> np.ndarray:
+    """(queries, database) similarities of one descriptor on a benchmark, ignored entries set to -inf."""
     seqs = bench["sequences"]
 
     def gather(entries):
-        out = np.zeros((len(entries), 0), np.float32)
         by_seq: dict[int, list[int]] = {}
         for i, (s, f) in enumerate(entries):
             by_seq.setdefault(int(s), []).append(i)
@@ -44,11 +43,21 @@ def evaluate_benchmark(bench: dict, describe: DescribeFn, device: str = "cpu") -
         keep = set(bench["positives"][i])
         drop = [j for j in ign if j not in keep]
         sim[i, drop] = -np.inf
+    return sim
+
+
+def retrieval_metrics(sim: np.ndarray, bench: dict) -> dict:
+    """mAP and R@1/5/10 of a (queries, database) similarity matrix against the benchmark's positives."""
     mAP, ap = mean_average_precision(sim, bench["positives"])
     rec = recall_at_k(sim, bench["positives"], (1, 5, 10))
     return {"mAP": mAP, "R@1": rec[1], "R@5": rec[5], "R@10": rec[10],
             "queries": int((~np.isnan(ap)).sum()), "queries_without_positives": int(np.isnan(ap).sum()),
             "database": len(bench["database"])}
+
+
+def evaluate_benchmark(bench: dict, describe: DescribeFn, device: str = "cpu") -> dict:
+    """mAP and R@1/5/10 of one descriptor on one benchmark (ignored database entries are removed per query)."""
+    return retrieval_metrics(benchmark_similarity(bench, describe, device), bench)
 
 
 def write_table(rows: list[dict], out_dir: str | Path, overwrite: bool = True) -> tuple[Path, Path]:

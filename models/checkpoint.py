@@ -13,11 +13,11 @@ from colonmapper import __version__
 from colonmapper.errors import ColonMapperError
 from colonmapper.utils import atomic_path
 
-from .networks import DescriptorNet
+from .networks import CHECKPOINT_FORMAT, DescriptorNet
 
 logger = logging.getLogger(__name__)
 
-FORMAT = "colonmapper-descriptor"
+FORMAT = CHECKPOINT_FORMAT
 VERSION = 1
 
 

@@ -41,8 +41,27 @@ def _imagenet_state_dict(arch: str) -> dict:
     return torch.load(path, map_location="cpu", weights_only=True)
 
 
+CHECKPOINT_FORMAT = "colonmapper-descriptor"  # the ``format`` field of this project's checkpoints
+
+
+def _checkpoint_backbone(payload: dict, path: Path, arch: str, crop: str) -> dict[str, torch.Tensor]:
+    """Backbone weights (keys ``<i>.*``) of one of this project's checkpoints, checked against arch and crop."""
+    cfg = payload.get("config", {})
+    if cfg.get("arch") != arch:
+        raise ColonMapperError(f"{path}: a {cfg.get('arch')} checkpoint cannot start a {arch} backbone")
+    have = cfg.get("crop", "layer3")
+    if LAYER_INDEX[have] < LAYER_INDEX[crop]:
+        raise ColonMapperError(f"{path}: its backbone ends at {have}; this model needs up to {crop}")
+    return {k[len("backbone."):]: v for k, v in payload["state_dict"].items()
+            if k.startswith("backbone.") and int(k.split(".")[1]) <= LAYER_INDEX[crop]}
+
+
 def build_backbone(arch: str = "resnet50", crop: str = "layer3", pretrained: str = "imagenet") -> tuple[nn.Sequential, int]:
-    """ResNet children up to ``crop`` as ``nn.Sequential`` (keys ``<i>.*``, the legacy layout); returns channels."""
+    """ResNet children up to ``crop`` as ``nn.Sequential`` (keys ``<i>.*``, the legacy layout); returns channels.
+
+    ``pretrained``: ``imagenet`` (torchvision weights in the torch cache), ``none``, a torchvision state dict
+    file, or one of this project's checkpoints (its backbone: e.g. a phantom-pretrained model).
+    """
     import torchvision
 
     if arch not in ARCHS:
@@ -50,15 +69,29 @@ def build_backbone(arch: str = "resnet50", crop: str = "layer3", pretrained: str
     if crop not in ("layer3", "layer4"):
         raise ColonMapperError(f"crop '{crop}': expected layer3 (conv4) or layer4 (conv5)")
     net = getattr(torchvision.models, arch)(weights=None)
+    from_checkpoint = None
     if pretrained == "imagenet":
         net.load_state_dict(_imagenet_state_dict(arch))
     elif pretrained not in ("none", None):
         path = Path(pretrained)
         if not path.is_file():
             raise ColonMapperError(f"{path}: backbone weights file not found")
-        net.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
-    children = list(net.children())[: LAYER_INDEX[crop] + 1]
-    return nn.Sequential(*children), ARCHS[arch][0 if crop == "layer3" else 1]
+        try:
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as e:
+            raise ColonMapperError(f"{path}: not a loadable weights file ({str(e).splitlines()[0][:200]})") from None
+        if isinstance(payload, dict) and payload.get("format") == CHECKPOINT_FORMAT:
+            from_checkpoint = _checkpoint_backbone(payload, path, arch, crop)
+        else:
+            net.load_state_dict(payload)
+    backbone = nn.Sequential(*list(net.children())[: LAYER_INDEX[crop] + 1])
+    if from_checkpoint is not None:
+        try:
+            backbone.load_state_dict(from_checkpoint, strict=True)
+        except RuntimeError as e:
+            raise ColonMapperError(f"{pretrained}: backbone weights do not fit {arch} up to {crop} "
+                                   f"({str(e).splitlines()[0][:160]})") from None
+    return backbone, ARCHS[arch][0 if crop == "layer3" else 1]
 
 
 def freeze_backbone(backbone: nn.Sequential, up_to: str | None = "layer1", freeze_bn: bool = False) -> None:
@@ -74,6 +107,16 @@ def freeze_backbone(backbone: nn.Sequential, up_to: str | None = "layer1", freez
                 for m in child.modules():
                     if isinstance(m, nn.BatchNorm2d):
                         m.frozen_stats = True  # DescriptorNet.train keeps these in eval mode
+
+
+def effective_freeze(config: dict) -> str:
+    """What to freeze: ``config['freeze']`` only when the backbone starts from pretrained weights.
+
+    The paper freezes layer1 because it holds ImageNet features; frozen at a random initialisation it would
+    only keep noise, so a model without pretrained weights trains every layer.
+    """
+    freeze = config.get("freeze", "layer1") or "none"
+    return freeze if config.get("pretrained", "none") not in ("none", None) else "none"
 
 
 class GeM(nn.Module):
@@ -126,7 +169,7 @@ class DescriptorNet(nn.Module):
         self.config = dict(config)
         c = self.config
         self.backbone, channels = build_backbone(c["arch"], c.get("crop", "layer3"), c.get("pretrained", "none"))
-        freeze_backbone(self.backbone, c.get("freeze", "layer1"), bool(c.get("freeze_bn", False)))
+        freeze_backbone(self.backbone, effective_freeze(c), bool(c.get("freeze_bn", False)))
         if c["aggregation"] == "gem":
             self.aggregation = GeM(float(c.get("gem_p", 3.0)))
             dim = channels

@@ -265,3 +265,18 @@ def generate(conf: dict, out: str | Path, overwrite: bool = False) -> dict:
                "frames": total_frames, "seconds": secs, "frames_per_second": total_frames / max(secs, 1e-9)}
     write_json_atomic(out / "summary.json", summary)
     return summary
+
+
+def generate_cohort(conf: dict, out: str | Path, seeds: list[int], explorations: int = 1) -> list[Path]:
+    """Several patients, ``out/patient_<seed>/``, each rendered by :func:`generate` with ``conf`` (patient seed
+    and exploration count set here; no reject set). A patient already complete is reused, so an interrupted
+    cohort resumes. Returns the exploration folders, patient by patient."""
+    out = Path(out)
+    dirs = []
+    for seed in seeds:
+        pdir = out / f"patient_{int(seed):04d}"
+        if not (pdir / "summary.json").is_file():
+            generate({**conf, "patient": {**conf.get("patient", {}), "seed": int(seed)}, "explorations": explorations,
+                      "reject": {"count": 0, "seed_offset": 1000}}, pdir, overwrite=True)
+        dirs += [pdir / f"exploration_{e:02d}" for e in range(explorations)]
+    return dirs

@@ -52,13 +52,37 @@ def test_netvlad_init_from_kmeans():
     assert torch.allclose(w, m.aggregation.alpha * F.normalize(c, dim=1), atol=1e-4)
 
 
-def test_freezing_up_to_layer1_and_frozen_bn():
-    m = DescriptorNet({**R18, "aggregation": "gem", "freeze": "layer1", "freeze_bn": True})
+def test_freezing_up_to_layer1_and_frozen_bn(tmp_path):
+    save_checkpoint(net(), tmp_path / "start.pt")
+    m = DescriptorNet({**R18, "aggregation": "gem", "freeze": "layer1", "freeze_bn": True,
+                       "pretrained": str(tmp_path / "start.pt")})
     children = list(m.backbone.children())
     assert not any(p.requires_grad for c in children[:5] for p in c.parameters())
     assert all(p.requires_grad for p in children[5].parameters())
     m.train()
     assert not children[1].training and children[5].training  # bn1 frozen, layer2 trains
+
+
+def test_random_init_freezes_nothing():
+    # layer1 frozen at a random initialisation would keep noise: freezing applies to pretrained weights only
+    m = DescriptorNet({**R18, "aggregation": "gem", "freeze": "layer1", "pretrained": "none"})
+    assert all(p.requires_grad for p in m.parameters())
+
+
+def test_pretrained_from_own_checkpoint_copies_the_backbone_only(tmp_path):
+    torch.manual_seed(5)
+    src = DescriptorNet({**R18, "aggregation": "netvlad", "num_clusters": 8})
+    save_checkpoint(src, tmp_path / "start.pt")
+    m = DescriptorNet({**R18, "aggregation": "gem", "pretrained": str(tmp_path / "start.pt")})
+    for (k, a), b in zip(src.backbone.state_dict().items(), m.backbone.state_dict().values()):
+        assert torch.equal(a, b), k
+    with pytest.raises(ColonMapperError, match=r"start.pt: a resnet18 checkpoint cannot start a resnet50"):
+        DescriptorNet({**R18, "arch": "resnet50", "aggregation": "gem", "pretrained": str(tmp_path / "start.pt")})
+    with pytest.raises(ColonMapperError, match=r"start.pt: its backbone ends at layer3; this model needs up to layer4"):
+        DescriptorNet({**R18, "crop": "layer4", "aggregation": "gem", "pretrained": str(tmp_path / "start.pt")})
+    (tmp_path / "junk.pt").write_bytes(b"not torch")
+    with pytest.raises(ColonMapperError, match=r"junk.pt: not a loadable weights file"):
+        DescriptorNet({**R18, "aggregation": "gem", "pretrained": str(tmp_path / "junk.pt")})
 
 
 def test_checkpoint_round_trip_and_fingerprint(tmp_path):

@@ -20,13 +20,18 @@ import torch.nn.functional as F
 from colonmapper.errors import ColonMapperError
 from colonmapper.utils import progress, resolve_device, write_json_atomic
 
+from .augment import augment, augment_conf
+from .augment import default_conf as augment_default
+
 logger = logging.getLogger(__name__)
 
 default_conf = {
     "mining": {"positive": "hard", "pos_pool": 10, "neg_pool": 5000, "num_negatives": 10,
                "negatives": {"source": "same"}, "queries_per_epoch": 5000, "remine_every": 1000, "fp16_bank": "auto",
                "min_shared_points": 1, "gt_min_overlap": 30},
-    "optim": {"name": "adam", "lr": 1e-5, "weight_decay": 0.0, "momentum": 0.9},
+    "optim": {"name": "adam", "lr": 1e-5, "weight_decay": 0.0, "momentum": 0.9, "schedule": "constant",
+              "warmup_steps": 0, "min_lr_ratio": 0.01},
+    "augment": dict(augment_default),
     "train": {"batch_size": 4, "margin": 0.1, "epochs": 30, "patience": 5, "amp": True, "seed": 0,
               "describe_batch": 64, "tb_triplets": 4, "netvlad_init_images": 200, "log_every": 10},
 }
@@ -75,6 +80,26 @@ def _dist_info() -> tuple[int, int, int]:
     return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1)), int(os.environ.get("LOCAL_RANK", 0))
 
 
+def lr_factor(step: int, total_steps: int, schedule: str = "constant", warmup_steps: int = 0,
+              min_lr_ratio: float = 0.01) -> float:
+    """Learning-rate multiplier at optimiser step ``step`` (0-based): linear warm-up, then constant or cosine decay."""
+    if warmup_steps > 0 and step < warmup_steps:
+        return (step + 1) / warmup_steps
+    if schedule == "constant":
+        return 1.0
+    if schedule == "cosine":
+        progress_ = min(1.0, (step - warmup_steps) / max(1, total_steps - warmup_steps))
+        return min_lr_ratio + (1 - min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress_))
+    raise ColonMapperError(f"optim.schedule='{schedule}': expected constant or cosine")
+
+
+def shared_frames(bench: dict, index) -> int:
+    """How many (sequence, frame) entries of a benchmark are training images of ``index``."""
+    train = {(str(Path(index.sequences[s]).resolve()), int(f)) for s, f in zip(index.seq, index.frame)}
+    seqs = [str(Path(p).resolve()) for p in bench["sequences"]]
+    return sum((seqs[s], int(f)) in train for s, f in list(bench["database"]) + list(bench["queries"]))
+
+
 def _merge(a: dict, b: dict) -> dict:
     out = dict(a)
     for k, v in (b or {}).items():
@@ -83,16 +108,24 @@ def _merge(a: dict, b: dict) -> dict:
 
 
 def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict | None = None,
-          val_benchmark: str | None = None, device: str = "auto", resume: bool = True) -> dict:
-    """Train a descriptor; writes ``out/best.pt``, ``out/last.pt``, ``out/history.json`` and TensorBoard events."""
+          val_benchmark: str | None = None, device: str = "auto", resume: bool = True,
+          monitor: dict[str, str] | None = None) -> dict:
+    """Train a descriptor; writes ``out/best.pt``, ``out/last.pt``, ``out/history.json`` and TensorBoard events.
+
+    ``val_benchmark`` chooses ``best.pt`` and stops early; it should hold frames the model never trains on
+    (a warning says when it shares frames with the training data). ``monitor``: name -> benchmark file,
+    evaluated after every epoch into the history (learning curves on held-out data), never used to choose.
+    """
     from colonmapper.evaluation.benchmark import load_benchmark
     from colonmapper.evaluation.cli import ImageCache, model_describer
     from colonmapper.evaluation.retrieval import evaluate_benchmark
     from colonmapper.mining import build_index, mine, sample_queries
     from colonmapper.models import DescriptorNet, init_netvlad, read_checkpoint, save_checkpoint
+    from colonmapper.models.networks import effective_freeze
 
     conf = _merge(default_conf, conf or {})
     mc, oc, tc = conf["mining"], conf["optim"], conf["train"]
+    aug = augment_conf(conf["augment"])
     rank, world, local_rank = _dist_info()
     distributed = world > 1
     if distributed:
@@ -115,6 +148,12 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
     seed = int(tc["seed"])
     torch.manual_seed(seed)
     model = DescriptorNet(dict(model_conf)).to(dev)
+    frozen = effective_freeze(model_conf)
+    if frozen != "none":
+        logger.info("frozen up to %s: it holds pretrained weights (%s)", frozen, model_conf.get("pretrained"))
+    elif model_conf.get("freeze", "none") not in ("none", None):
+        logger.info("nothing frozen: freeze=%s applies to pretrained weights and pretrained=none",
+                    model_conf.get("freeze"))
     bank = ImageBank(index, model.input_size)
     start_epoch, best_map, bad_epochs, history = 0, -math.inf, 0, []
     last = out / "last.pt"
@@ -152,6 +191,11 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
 
         writer = SummaryWriter(str(out / "tb"))
     val = load_benchmark(val_benchmark) if val_benchmark else None
+    if val is not None and shared_frames(val, index):
+        logger.warning("validation benchmark %s shares %d images with the training data: best.pt will be chosen "
+                       "by how well the model remembers them; validate on held-out sequences", val_benchmark,
+                       shared_frames(val, index))
+    monitors = {name: load_benchmark(path) for name, path in (monitor or {}).items()}
     val_cache = ImageCache(None)
     fp16 = mc["fp16_bank"] is True or (mc["fp16_bank"] == "auto" and model.dim * len(index) * 4 > 2 * 1024 ** 3)
 
@@ -160,6 +204,10 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
 
     margin, bs, k = float(tc["margin"]), int(tc["batch_size"]), int(mc["num_negatives"])
     step = sum(h.get("steps", 0) for h in history)
+    q_epoch, chunk = int(mc["queries_per_epoch"]), int(mc["remine_every"])
+    steps_per_epoch = sum(math.ceil(min(chunk, q_epoch - c0) / bs) for c0 in range(0, q_epoch, chunk))
+    total_steps = steps_per_epoch * int(tc["epochs"])
+    base_lr = float(oc["lr"])
     for epoch in range(start_epoch, int(tc["epochs"])):
         if bad_epochs >= int(tc["patience"]):
             break
@@ -188,6 +236,10 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
                     continue
                 ids = np.concatenate([mined.queries[sel, None], mined.positives[sel, None], mined.negatives[sel]], 1)
                 x = bank.get(ids).to(dev, non_blocking=True).float().div_(255)
+                x = augment(x, aug)
+                for g in optimizer.param_groups:
+                    g["lr"] = base_lr * lr_factor(step, total_steps, oc["schedule"], int(oc["warmup_steps"]),
+                                                  float(oc["min_lr_ratio"]))
                 with torch.autocast("cuda", enabled=cuda and bool(tc["amp"])):
                     d = net(x).float().view(len(sel), 2 + k, -1)
                 q, p, n = d[:, :1], d[:, 1:2], d[:, 2:]
@@ -210,6 +262,8 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
         model.eval()
         val_res = evaluate_benchmark(val, model_describer(model, val_cache), "cpu") if val else None
         val_map = val_res["mAP"] if val_res else -float(np.mean(losses))
+        monitored = {name: evaluate_benchmark(b, model_describer(model, val_cache), "cpu")
+                     for name, b in monitors.items()}
         improved = val_map > best_map
         if improved:
             best_map, bad_epochs = val_map, 0
@@ -218,7 +272,8 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
         rec = {"epoch": epoch, "loss": float(np.mean(losses)), "nonzero_triplets": float(np.mean(nonzero)),
                "pos_sim": float(np.mean(np.concatenate(pos_sims))), "hardest_neg_sim": float(np.mean(np.concatenate(neg_sims))),
                "val": val_res, "val_map": val_map, "seconds": time.time() - t_epoch, "mining_seconds": t_mine,
-               "train_seconds": t_train, "steps": n_steps}
+               "train_seconds": t_train, "steps": n_steps, "lr": optimizer.param_groups[0]["lr"],
+               "monitor": {name: {m: r[m] for m in ("mAP", "R@1")} for name, r in monitored.items()}}
         history.append(rec)
         logger.info("epoch %d: loss %.4f, val mAP %s, %.0f s (mining %.0f s)", epoch, rec["loss"],
                     f"{val_map:.4f}" if val_res else "n/a", rec["seconds"], t_mine)
@@ -247,6 +302,8 @@ def _log_epoch(writer, rec: dict, epoch: int, bank: ImageBank, mined, tc: dict) 
     if rec["val"]:
         for key in ("mAP", "R@1", "R@5", "R@10"):
             writer.add_scalar(f"val/{key}", rec["val"][key], epoch)
+    for name, res in rec.get("monitor", {}).items():
+        writer.add_scalar(f"monitor/{name}/mAP", res["mAP"], epoch)
     n = min(int(tc["tb_triplets"]), len(mined.queries))
     if n:
         ids = np.stack([mined.queries[:n], mined.positives[:n], mined.negatives[:n, 0]], 1)

@@ -1,0 +1,2 @@
+# the paper's training: no augmentation
+enabled: false

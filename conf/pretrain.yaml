@@ -1,0 +1,25 @@
+# colonmapper pretrain out=DIR [patients=8]: a phantom-pretrained backbone (train/pretrain.py), the stand-in for
+# ImageNet weights; then `colonmapper train model.pretrained=DIR/train/best.pt ...`
+defaults:
+  - common
+  - _self_
+out: ???
+resume: true
+patients: 8            # training patients; one more is rendered for validation
+first_seed: 1000       # patient seeds first_seed .. first_seed + patients
+phantom:
+  image_size: 128
+  frames_per_phase: 250
+model:
+  arch: resnet18
+  crop: layer3
+  aggregation: gem
+  input_size: [96, 96]
+  pretrained: none
+training:
+  mining: {positive: hard, queries_per_epoch: 800, remine_every: 800, neg_pool: 1500, num_negatives: 5,
+           negatives: {source: same}}
+  optim: {lr: 3.0e-4, schedule: cosine, warmup_steps: 50}
+  train: {epochs: 12, batch_size: 8, patience: 12, seed: 0}
+  augment: {enabled: true, brightness: 0.3, contrast: 0.3, gamma: 0.3, specular_p: 0.5, blur_p: 0.3,
+            roll_deg: 180.0, scale: 0.15}

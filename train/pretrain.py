@@ -1,0 +1,83 @@
+"""A phantom-pretrained backbone: the stand-in for ImageNet weights where none can be downloaded.
+
+Renders a cohort of synthetic patients (one exploration each, patients never used elsewhere), takes the
+phantom's ground-truth covisibility as positives, and trains the descriptor from random weights with the
+from-scratch recipe (augmentation, warm-up and cosine decay); the last patient is held out for validation.
+``model.pretrained=OUT/train/best.pt`` then starts any training from its backbone.
+
+    colonmapper pretrain out=pretrained patients=8
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from colonmapper.colmap_covis import groundtruth_covis, save_covis
+from colonmapper.evaluation import build_groundtruth_benchmark, save_benchmark
+from colonmapper.phantom import generate_cohort
+
+from .augment import default_conf as augment_default
+from .trainer import _merge, train
+
+logger = logging.getLogger(__name__)
+
+RECIPE_AUGMENT = {**augment_default, "enabled": True, "brightness": 0.3, "contrast": 0.3, "gamma": 0.3,
+                  "specular_p": 0.5, "blur_p": 0.3, "roll_deg": 180.0, "scale": 0.15}
+
+default_conf = {
+    "patients": 8,  # training patients; one more is rendered for validation
+    "first_seed": 1000,  # patient seeds first_seed ... first_seed + patients (the demo's patient is 7)
+    "phantom": {"image_size": 128, "frames_per_phase": 250},
+    "model": {"arch": "resnet18", "crop": "layer3", "aggregation": "gem", "input_size": [96, 96], "pretrained": "none"},
+    "training": {
+        "mining": {"positive": "hard", "queries_per_epoch": 800, "remine_every": 800, "neg_pool": 1500,
+                   "num_negatives": 5, "negatives": {"source": "same"}},
+        "optim": {"lr": 3e-4, "schedule": "cosine", "warmup_steps": 50},
+        "train": {"epochs": 12, "batch_size": 8, "patience": 12, "seed": 0},
+        "augment": RECIPE_AUGMENT,
+    },
+}
+
+
+def prepare_cohort(out: str | Path, seeds: list[int], phantom_conf: dict, explorations: int = 1) -> list[Path]:
+    """Render the patients (reused when present) and write ground-truth covisibility next to them; returns
+    the exploration folders."""
+    dirs = generate_cohort(phantom_conf, Path(out), seeds, explorations)
+    for d in dirs:
+        cov = d.parent / "covis" / d.name / "covis.npz"
+        if not cov.is_file():
+            save_covis(cov, groundtruth_covis(d), str(d), "groundtruth")
+    return dirs
+
+
+def covis_file(exploration: Path) -> Path:
+    """Where :func:`prepare_cohort` writes an exploration's ground-truth covisibility."""
+    return exploration.parent / "covis" / exploration.name / "covis.npz"
+
+
+def held_out_benchmark(name: str, exploration: Path, frames_per_phase: int) -> dict:
+    """Withdrawal queries (1 in 5) against entry images (1 in 2) of one exploration: intra-sequence retrieval."""
+    n = frames_per_phase
+    return build_groundtruth_benchmark(name, exploration, np.arange(n, 2 * n, 5), exploration, np.arange(0, n, 2),
+                                       overlap=0.5, min_frame_gap=20)
+
+
+def pretrain(conf: dict | None, out: str | Path, device: str = "auto", resume: bool = True,
+             monitor: dict[str, str] | None = None) -> Path:
+    """Render the cohort, train, and return the path of the best checkpoint (``out/train/best.pt``);
+    ``monitor`` as in :func:`colonmapper.train.train` (held-out curves)."""
+    conf = _merge(default_conf, conf or {})
+    out = Path(out)
+    seeds = [int(conf["first_seed"]) + i for i in range(int(conf["patients"]) + 1)]
+    dirs = prepare_cohort(out / "phantom", seeds, conf["phantom"])
+    train_dirs, val_dir = dirs[:-1], dirs[-1]
+    val_path = save_benchmark(out / "val.json", held_out_benchmark("val", val_dir,
+                                                                   int(conf["phantom"]["frames_per_phase"])))
+    logger.info("pretraining on %d phantom patients (seeds %d..%d), validating on patient %d", len(train_dirs),
+                seeds[0], seeds[-2], seeds[-1])
+    train(dict(conf["model"]), [str(covis_file(d)) for d in train_dirs], out / "train", conf["training"],
+          str(val_path), device, resume=resume, monitor=monitor)
+    return out / "train" / "best.pt"
