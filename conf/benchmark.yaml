@@ -14,4 +14,5 @@ database_covis: null    # paper protocol: covis file of the database sequence
 query_covis: null       # paper protocol, cross: covis file of the query sequence
 positives_csv: null
 queries_per_cluster: 3
+link_positives: false   # paper protocol: true makes every image of a linked cluster a positive (default: labelled pairs only)
 out: ???

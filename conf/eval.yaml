@@ -6,5 +6,6 @@ benchmark: ???
 checkpoints: []
 names: null            # display names of the checkpoints (default: file stems)
 baselines: [untrained, handcrafted]
+ap: trapezoidal        # trapezoidal (cirtorch, Radenović et al.: the paper's) | non_interpolated
 image_size: null       # resize frames when decoding (the model resizes anyway)
 out: ???

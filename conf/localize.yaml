@@ -2,6 +2,7 @@
 defaults:
   - common
   - _self_
+  - preset: null      # preset=public_code: the authors' public code's rules (docs/fidelity.md)  (after _self_: it overrides these defaults)
 checkpoint: null
 descriptors: null     # instead of a checkpoint: a descriptor store of the query frames
 aggregation: netvlad  # with descriptors=: which paper thresholds apply (netvlad | gem)
@@ -12,6 +13,8 @@ frames: "::5"         # the paper's protocol: 1 frame of 5
 labels: null
 reject: null          # folder of wall/fluid images (the paper used 25)
 si_threshold: null    # null: 0.55 NetVLAD / 0.85 GeM
+si_reject: max        # SI+R: max (paper: the highest score is a reject image's) | top3 (the Bayes filter's rule)
+pr_public_grid: false # also the authors' PR sweep (0.01 grid, 3-decimal scores, Bayes truncated): pr_auc_public_grid
 filter:
   alpha: 0.05
   m: 2
@@ -22,4 +25,6 @@ filter:
   reject_k: 3
   w: 3
   p_sum_threshold: 0.5
+  decision: p_sum         # p_sum (paper: argmax of the summed probability) | posterior | window_mode
+  initial: uniform        # uniform | node:K (0.9 on node K, as the authors' scripts start; K<0 counts from the end)
 out: ???

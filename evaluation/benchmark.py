@@ -85,9 +85,13 @@ def build_groundtruth_benchmark(name: str, query_seq: str | Path, query_frames: 
 
 
 def build_paper_benchmark(name: str, db_covis: str | Path, query_covis: str | Path | None = None,
-                          positives_csv: str | Path | None = None, queries_per_cluster: int = 3, seed: int = 0) -> dict:
+                          positives_csv: str | Path | None = None, queries_per_cluster: int = 3, seed: int = 0,
+                          link_positives: bool = False) -> dict:
     """The paper's protocol: 3 queries per COLMAP cluster; positives are the covisible images in *other*
-    clusters, given by the manual links (cluster links and/or manual positive pairs).
+    clusters that a person labelled (``positives_csv``, per image). A cluster link alone makes no positive:
+    the unlabelled images of linked clusters are left out of the query's ranking (``ignore``), since they may
+    or may not see the same place. ``link_positives=True`` makes every image of a linked cluster a positive
+    (a coarser protocol, for data with cluster links only).
 
     intra: ``query_covis`` is None (queries and database from one sequence, database = other clusters).
     cross: queries from ``query_covis``'s clusters, database = clusters of ``db_covis``; positives from
@@ -109,23 +113,29 @@ def build_paper_benchmark(name: str, db_covis: str | Path, query_covis: str | Pa
         for a, b in links:
             linked.setdefault(a, set()).add(b)
             linked.setdefault(b, set()).add(a)
-        queries, positives = [], []
+        queries, positives, ignore = [], [], []
         manual = {}
         for q, p in pairs:
             manual.setdefault(q, set()).add(p)
         for c in np.unique(db_cluster):
             members = db_frames[db_cluster == c]
-            cand = [f for f in members if int(f) in manual] or (list(members) if c in linked else [])
+            cand = [f for f in members if int(f) in manual] or \
+                (list(members) if c in linked and link_positives else [])
             if not cand:
                 continue
             for f in rng.choice(cand, min(queries_per_cluster, len(cand)), replace=False):
                 pos = {db_index[p] for p in manual.get(int(f), ()) if p in db_index and db_cluster[db_index[p]] != c}
-                for lc in linked.get(int(c), ()):
-                    pos |= {i for i in np.flatnonzero(db_cluster == lc)}
+                linked_images = {int(i) for lc in linked.get(int(c), ()) for i in np.flatnonzero(db_cluster == lc)}
+                if link_positives:
+                    pos |= linked_images
                 if pos:
                     queries.append([0, int(f)])
                     positives.append(sorted(int(i) for i in pos))
-        ignore = [np.flatnonzero(db_cluster == db_cluster[db_index[q[1]]]).tolist() for q in queries]
+                    own = set(np.flatnonzero(db_cluster == c).tolist())
+                    ignore.append(sorted((own | linked_images) - pos))
+        if not queries:
+            raise ColonMapperError(f"{db_covis}: no query has a labelled positive in another cluster (give "
+                                   f"positives_csv=..., or link_positives=true to use cluster links as positives)")
         return {"name": name, "kind": "intra", "protocol": "paper", "sequences": [a_root],
                 "database": [[0, int(f)] for f in db_frames], "queries": queries, "positives": positives,
                 "ignore": ignore}

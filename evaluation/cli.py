@@ -14,6 +14,7 @@ from colonmapper.errors import ColonMapperError
 from colonmapper.utils import check_output, write_json_atomic
 
 from .benchmark import build_groundtruth_benchmark, build_paper_benchmark, load_benchmark, save_benchmark
+from .metrics import AP_MODES
 from .retrieval import evaluate_benchmark, write_table
 
 logger = logging.getLogger(__name__)
@@ -86,10 +87,12 @@ def untrained_model(checkpoint: str, device):
 
 def evaluate(benchmarks: list[str], checkpoints: list[str], baselines: list[str], out: str | Path,
              device: str = "auto", image_size: int | None = None, names: list[str] | None = None,
-             overwrite: bool = False) -> list[dict]:
+             overwrite: bool = False, ap: str = "trapezoidal") -> list[dict]:
     from colonmapper.models import load_descriptor
     from colonmapper.utils import resolve_device
 
+    if ap not in AP_MODES:
+        raise ColonMapperError(f"ap='{ap}': expected one of {', '.join(AP_MODES)}")
     dev = resolve_device(device)
     benches = [load_benchmark(b) for b in benchmarks]
     bnames = [b.get("name") or Path(p).stem for b, p in zip(benches, benchmarks)]
@@ -110,11 +113,11 @@ def evaluate(benchmarks: list[str], checkpoints: list[str], baselines: list[str]
     rows = []
     for name, describe in describers:
         for bname, bench in zip(bnames, benches):
-            res = evaluate_benchmark(bench, describe, "cpu")
+            res = evaluate_benchmark(bench, describe, "cpu", ap)
             rows.append({"model": name, "benchmark": bname, **res})
             logger.info("%s on %s: mAP %.3f R@1 %.3f", name, bname, res["mAP"], res["R@1"])
     out = Path(out)
-    write_table(rows, out, overwrite=True)
+    write_table(rows, out, overwrite=True, ap=ap)
     write_json_atomic(out / "results.json", rows)
     return rows
 
@@ -123,7 +126,7 @@ def run(cfg: DictConfig) -> None:
     benches = [cfg.benchmark] if isinstance(cfg.benchmark, str) else list(cfg.benchmark)
     cks = [cfg.checkpoints] if isinstance(cfg.checkpoints, str) else list(cfg.checkpoints or [])
     evaluate(benches, cks, list(cfg.baselines or []), cfg.out, cfg.device, cfg.image_size,
-             list(cfg.names) if cfg.names else None, bool(cfg.overwrite))
+             list(cfg.names) if cfg.names else None, bool(cfg.overwrite), str(cfg.ap))
     print((Path(cfg.out) / "table.md").read_text())
     print(f"wrote {cfg.out}/table.md, table.csv, results.json")
 
@@ -139,7 +142,7 @@ def build(cfg: DictConfig) -> None:
                                             int(cfg.min_frame_gap))
     elif cfg.protocol == "paper":
         bench = build_paper_benchmark(cfg.name, cfg.database_covis, cfg.get("query_covis"), cfg.get("positives_csv"),
-                                      int(cfg.queries_per_cluster), int(cfg.seed))
+                                      int(cfg.queries_per_cluster), int(cfg.seed), bool(cfg.link_positives))
     else:
         raise ColonMapperError(f"protocol '{cfg.protocol}': expected groundtruth or paper")
     save_benchmark(cfg.out, bench, overwrite=bool(cfg.overwrite))

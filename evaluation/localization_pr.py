@@ -51,3 +51,32 @@ def precision_recall_at(pred_labels, accepted, true_labels) -> tuple[float, floa
     tp = int(np.sum(acc & (pred_labels == true_labels)))
     n_acc = int(acc.sum())
     return (tp / n_acc if n_acc else 1.0), (tp / int(keep.sum()) if keep.any() else float("nan"))
+
+
+def pr_curve_public_grid(pred_labels: np.ndarray, confidence: np.ndarray, true_labels: np.ndarray,
+                         eligible: np.ndarray | None = None) -> dict:
+    """The PR sweep of the authors' evaluation scripts, for comparison with their figures.
+
+    Scores are written rounded to 3 decimals and swept over the thresholds 0.01, 0.02, ..., 0.99; a frame is
+    accepted when its rounded score is >= the threshold and it was ``eligible`` (localized at run time: a
+    Bayes frame below the run-time acceptance threshold was written as not localized, so the curve is
+    truncated there). Precision is 1 where nothing is accepted. Area as in :func:`pr_curve`.
+    """
+    pred_labels, true_labels = np.asarray(pred_labels), np.asarray(true_labels)
+    conf = np.round(np.asarray(confidence, dtype=np.float64), 3)
+    ok = np.ones(len(conf), bool) if eligible is None else np.asarray(eligible, bool)
+    keep = true_labels != "none"
+    n_pos = int(keep.sum())
+    thresholds = np.round(np.arange(0.01, 1.0, 0.01), 2)[::-1]  # decreasing: recall grows along the curve
+    if n_pos == 0:
+        return {"recall": np.zeros(0), "precision": np.zeros(0), "thresholds": thresholds, "area": float("nan")}
+    correct = pred_labels == true_labels
+    recall, precision = [], []
+    for t in thresholds:
+        acc = keep & ok & (conf >= t)
+        tp = int(np.sum(acc & correct))
+        recall.append(tp / n_pos)
+        precision.append(tp / int(acc.sum()) if acc.any() else 1.0)
+    recall, precision = np.array(recall), np.array(precision)
+    area = float(np.sum(np.diff(np.r_[0.0, recall]) * precision))
+    return {"recall": recall, "precision": precision, "thresholds": thresholds, "area": area}

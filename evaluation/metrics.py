@@ -4,6 +4,9 @@ Rules (documented for reproducibility):
 - Ties are broken pessimistically: among equal similarities, non-positives rank before positives, so a
   model gets no credit from ties (a constant descriptor scores the lowest possible AP).
 - Queries without positives have AP = NaN and are excluded from mAP and recall@k; their count is returned.
+- AP is ``trapezoidal`` by default, as cirtorch computes it (Radenović et al., the paper's "mAP as in"): the
+  area under the PR curve by trapezoids between consecutive positives. ``non_interpolated`` is the mean of
+  the precisions at each positive (TREC-style); it is lower by the half-steps the trapezoids add.
 """
 
 from __future__ import annotations
@@ -11,6 +14,8 @@ from __future__ import annotations
 from typing import Sequence
 
 import numpy as np
+
+AP_MODES = ("trapezoidal", "non_interpolated")
 
 
 def _ranks_of_positives(sim_row: np.ndarray, positives: np.ndarray) -> np.ndarray:
@@ -21,16 +26,24 @@ def _ranks_of_positives(sim_row: np.ndarray, positives: np.ndarray) -> np.ndarra
     return np.flatnonzero(is_pos[order])
 
 
-def average_precision(sim_row: np.ndarray, positives: Sequence[int]) -> float:
+def average_precision(sim_row: np.ndarray, positives: Sequence[int], ap: str = "trapezoidal") -> float:
+    """AP of one query (NaN without positives); ``ap`` one of ``AP_MODES``."""
     pos = np.unique(np.asarray(positives, dtype=np.int64))
     if len(pos) == 0:
         return float("nan")
-    ranks = _ranks_of_positives(np.asarray(sim_row, dtype=np.float64), pos)
-    precisions = np.arange(1, len(ranks) + 1) / (ranks + 1)
-    return float(precisions.mean())
+    ranks = _ranks_of_positives(np.asarray(sim_row, dtype=np.float64), pos).astype(np.float64)
+    j = np.arange(len(ranks), dtype=np.float64)
+    after = (j + 1) / (ranks + 1)  # precision just after the j-th positive
+    if ap == "non_interpolated":
+        return float(after.mean())
+    if ap == "trapezoidal":
+        before = np.where(ranks == 0, 1.0, j / np.maximum(ranks, 1))  # precision just before it
+        return float(((before + after) / 2).mean())
+    raise ValueError(f"ap='{ap}': expected one of {', '.join(AP_MODES)}")
 
 
-def mean_average_precision(similarity: np.ndarray, positives: Sequence[Sequence[int]]) -> tuple[float, np.ndarray]:
+def mean_average_precision(similarity: np.ndarray, positives: Sequence[Sequence[int]],
+                           ap: str = "trapezoidal") -> tuple[float, np.ndarray]:
     """mAP over queries with positives and the per-query AP (NaN where a query has none).
 
     ``similarity`` is (Q, N); ``positives[q]`` holds the database indices of query q's positives.
@@ -38,9 +51,9 @@ def mean_average_precision(similarity: np.ndarray, positives: Sequence[Sequence[
     similarity = np.asarray(similarity)
     if similarity.ndim != 2 or similarity.shape[0] != len(positives):
         raise ValueError(f"similarity {similarity.shape} does not match {len(positives)} queries")
-    ap = np.array([average_precision(similarity[q], positives[q]) for q in range(len(positives))])
-    valid = ~np.isnan(ap)
-    return (float(ap[valid].mean()) if valid.any() else float("nan")), ap
+    aps = np.array([average_precision(similarity[q], positives[q], ap) for q in range(len(positives))])
+    valid = ~np.isnan(aps)
+    return (float(aps[valid].mean()) if valid.any() else float("nan")), aps
 
 
 def recall_at_k(similarity: np.ndarray, positives: Sequence[Sequence[int]], ks: Sequence[int] = (1, 5, 10)) -> dict[int, float]:

@@ -46,21 +46,22 @@ def benchmark_similarity(bench: dict, describe: DescribeFn, device: str = "cpu")
     return sim
 
 
-def retrieval_metrics(sim: np.ndarray, bench: dict) -> dict:
-    """mAP and R@1/5/10 of a (queries, database) similarity matrix against the benchmark's positives."""
-    mAP, ap = mean_average_precision(sim, bench["positives"])
+def retrieval_metrics(sim: np.ndarray, bench: dict, ap: str = "trapezoidal") -> dict:
+    """mAP (``ap``: see ``metrics.AP_MODES``) and R@1/5/10 of a (queries, database) similarity matrix."""
+    mAP, ap = mean_average_precision(sim, bench["positives"], ap)
     rec = recall_at_k(sim, bench["positives"], (1, 5, 10))
     return {"mAP": mAP, "R@1": rec[1], "R@5": rec[5], "R@10": rec[10],
             "queries": int((~np.isnan(ap)).sum()), "queries_without_positives": int(np.isnan(ap).sum()),
             "database": len(bench["database"])}
 
 
-def evaluate_benchmark(bench: dict, describe: DescribeFn, device: str = "cpu") -> dict:
+def evaluate_benchmark(bench: dict, describe: DescribeFn, device: str = "cpu", ap: str = "trapezoidal") -> dict:
     """mAP and R@1/5/10 of one descriptor on one benchmark (ignored database entries are removed per query)."""
-    return retrieval_metrics(benchmark_similarity(bench, describe, device), bench)
+    return retrieval_metrics(benchmark_similarity(bench, describe, device), bench, ap)
 
 
-def write_table(rows: list[dict], out_dir: str | Path, overwrite: bool = True) -> tuple[Path, Path]:
+def write_table(rows: list[dict], out_dir: str | Path, overwrite: bool = True,
+                ap: str = "trapezoidal") -> tuple[Path, Path]:
     """CSV (``model, benchmark, mAP, R@1, R@5, R@10``) and a markdown table with mAP per benchmark and their sum."""
     out_dir = Path(out_dir)
     buf = io.StringIO()
@@ -73,7 +74,9 @@ def write_table(rows: list[dict], out_dir: str | Path, overwrite: bool = True) -
     benches = list(dict.fromkeys(r["benchmark"] for r in rows))
     head = "| model | " + " | ".join(f"mAP {b}" for b in benches) + " | mAP sum | " + \
         " | ".join(f"R@1 {b}" for b in benches) + " |"
-    lines = [head, "|" + "---|" * (2 * len(benches) + 2)]
+    note = {"trapezoidal": "mAP: trapezoidal AP as cirtorch computes it (Radenović et al.; the paper's)",
+            "non_interpolated": "mAP: non-interpolated AP (mean precision at each positive)"}[ap]
+    lines = [f"{note}.", "", head, "|" + "---|" * (2 * len(benches) + 2)]
     for m in models:
         vals = {r["benchmark"]: r for r in rows if r["model"] == m}
         maps = [vals[b]["mAP"] if b in vals else float("nan") for b in benches]

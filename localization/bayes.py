@@ -12,6 +12,10 @@ from typing import Sequence
 
 import numpy as np
 
+from colonmapper.errors import ColonMapperError
+
+DECISIONS = ("p_sum", "posterior", "window_mode")
+
 #: Paper defaults per aggregation: likelihood low-score threshold/value and single-image acceptance.
 MODEL_DEFAULTS = {
     "netvlad": {"score_threshold": 0.5, "low_score": 0.3, "si_threshold": 0.55},
@@ -86,12 +90,52 @@ def top_mean(x: np.ndarray, k: int = 3) -> float:
     return float(np.partition(x, len(x) - k)[len(x) - k:].mean())
 
 
+def initial_belief(n: int, initial: str = "uniform") -> np.ndarray:
+    """The belief before the first frame: ``uniform``, or ``node:K`` (the authors' scripts: every node 1/n,
+    node K set to 0.9, then normalised; K may be negative, counted from the last node as Python does)."""
+    p = np.full(n, 1.0 / n)
+    if initial == "uniform":
+        return p
+    if not initial.startswith("node:"):
+        raise ColonMapperError(f"initial='{initial}': expected uniform or node:K")
+    try:
+        k = int(initial[5:])
+    except ValueError:
+        raise ColonMapperError(f"initial='{initial}': K must be an integer node index") from None
+    if not -n <= k < n:
+        raise ColonMapperError(f"initial='{initial}': the map has {n} nodes")
+    p[k] = 0.9
+    return p / p.sum()
+
+
+def decide(posterior: np.ndarray, p_sum: np.ndarray, w: int, decision: str = "p_sum") -> tuple[int, float]:
+    """Which node to report and its acceptance score.
+
+    ``p_sum`` (the paper): the node of highest summed probability, scored by that sum. Its window is truncated
+    at the map ends, so it never reports one of the first or last ``w`` nodes.
+    ``posterior``: the posterior's mode, scored by the p_sum around it.
+    ``window_mode``: scored by the highest p_sum, reporting the posterior's mode inside that winning window
+    (the map ends can be reported).
+    """
+    if decision == "p_sum":
+        best = int(np.argmax(p_sum))
+        return best, float(p_sum[best])
+    if decision == "posterior":
+        best = int(np.argmax(posterior))
+        return best, float(p_sum[best])
+    if decision == "window_mode":
+        centre = int(np.argmax(p_sum))
+        lo, hi = max(0, centre - w), min(len(posterior), centre + w + 1)
+        return lo + int(np.argmax(posterior[lo:hi])), float(p_sum[centre])
+    raise ColonMapperError(f"decision='{decision}': expected one of {', '.join(DECISIONS)}")
+
+
 @dataclass
 class StepResult:
     posterior: np.ndarray
     p_sum: np.ndarray
-    node: int  # most probable node
-    score: float  # p_sum around it (the acceptance score)
+    node: int  # the reported node (see ``decide``)
+    score: float  # its acceptance score (a p_sum)
     accepted: bool
     rejected: bool
     node_scores: np.ndarray
@@ -109,11 +153,14 @@ class BayesFilter:
             (NetVLAD 0.5 -> 0.3, GeM 0.9 -> 0.5).
         reject_k: top scores averaged for the reject test (paper 3).
         w: p_sum half-window (paper 3); p_sum_threshold: acceptance (paper 0.5).
+        decision: ``p_sum`` (paper), ``posterior`` or ``window_mode``; see :func:`decide`.
+        initial: ``uniform`` or ``node:K``; see :func:`initial_belief`.
     """
 
     def __init__(self, node_descriptors: Sequence[np.ndarray], reject_descriptors: np.ndarray | None = None, *,
                  alpha: float = 0.05, m: int = 2, top_k: int = 7, rest: float = 0.2, score_threshold: float = 0.5,
-                 low_score: float = 0.3, reject_k: int = 3, w: int = 3, p_sum_threshold: float = 0.5):
+                 low_score: float = 0.3, reject_k: int = 3, w: int = 3, p_sum_threshold: float = 0.5,
+                 decision: str = "p_sum", initial: str = "uniform"):
         if len(node_descriptors) == 0:
             raise ValueError("BayesFilter needs at least one node")
         self.n = len(node_descriptors)
@@ -126,11 +173,15 @@ class BayesFilter:
         self.alpha, self.m, self.top_k, self.rest = alpha, m, top_k, rest
         self.score_threshold, self.low_score, self.reject_k = score_threshold, low_score, reject_k
         self.w, self.p_sum_threshold = w, p_sum_threshold
+        if decision not in DECISIONS:
+            raise ColonMapperError(f"decision='{decision}': expected one of {', '.join(DECISIONS)}")
+        self.decision, self.initial = decision, initial
+        initial_belief(self.n, initial)  # refuse a bad value now, not at the first reset
         self.counts = near_counts(self.n, m)
         self.reset()
 
     def reset(self) -> None:
-        self.posterior = np.full(self.n, 1.0 / self.n)
+        self.posterior = initial_belief(self.n, self.initial)
 
     def scores(self, descriptor: np.ndarray) -> np.ndarray:
         return np.maximum.reduceat(self.image_desc @ np.asarray(descriptor, np.float32), self.node_ptr[:-1])
@@ -156,9 +207,21 @@ class BayesFilter:
             post = post / total if total > 0 else np.full(self.n, 1.0 / self.n)
         self.posterior = post
         p_sum = window_sum(post, self.w)
-        best = int(np.argmax(post))  # the most probable node, any node including the map ends
-        score = float(p_sum[best])
+        best, score = decide(post, p_sum, self.w, self.decision)
         return StepResult(post, p_sum, best, score, (score > self.p_sum_threshold) and not rejected, rejected, scores)
+
+
+REJECT_RULES = ("max", "top3")
+
+
+def single_image_rejected(scores: np.ndarray, reject_scores: np.ndarray, rule: str = "max", k: int = 3) -> bool:
+    """SI+R: ``max`` (the paper: the highest score comes from the reject node) or ``top3`` (the Bayes filter's
+    rule: the mean of the top-k reject scores beats the mean of the top-k node scores)."""
+    if rule == "max":
+        return bool(np.max(reject_scores) > np.max(scores))
+    if rule == "top3":
+        return top_mean(scores, k) < top_mean(reject_scores, k)
+    raise ColonMapperError(f"si_reject='{rule}': expected one of {', '.join(REJECT_RULES)}")
 
 
 def single_image(scores: np.ndarray, threshold: float = 0.55) -> tuple[int, float, bool]:

@@ -52,9 +52,11 @@ def run(cfg: DictConfig) -> None:
     params["score_threshold"] = params.get("score_threshold") or th["score_threshold"]
     params["low_score"] = params.get("low_score") or th["low_score"]
     si = cfg.si_threshold if cfg.si_threshold is not None else th["si_threshold"]
-    result = localize_descriptors(topomap, q, reject, params, si)
+    result = localize_descriptors(topomap, q, reject, params, si, str(cfg.si_reject))
     labels = read_labels(cfg.labels) if cfg.labels else (seq.labels() or {})
-    summary = evaluate_localization(topomap, result, ids, labels)
+    summary = evaluate_localization(topomap, result, ids, labels, public_grid=bool(cfg.pr_public_grid))
+    summary["rules"] = {"decision": params["decision"], "initial": params["initial"], "si_reject": cfg.si_reject,
+                        "si_threshold": si, "p_sum_threshold": params["p_sum_threshold"]}
     write_outputs(out, topomap, result, summary, ids, labels)
     print((out / "table.md").read_text())
     print(f"wrote {out}/summary.json, frames.csv, pr.png, probability.png")

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
-from colonmapper.evaluation.localization_pr import pr_curve, precision_recall_at
+from colonmapper.evaluation.localization_pr import pr_curve, pr_curve_public_grid, precision_recall_at
 from colonmapper.utils import progress, write_json_atomic, write_text_atomic
 
-from .bayes import MODEL_DEFAULTS, BayesFilter, single_image, top_mean
+from .bayes import MODEL_DEFAULTS, BayesFilter, single_image, single_image_rejected, top_mean
 
 logger = logging.getLogger(__name__)
 
@@ -20,8 +20,12 @@ METHODS = ("SI", "SI+R", "Bayes", "Bayes+R")
 
 
 def localize_descriptors(topomap, query_desc: np.ndarray, reject_desc: np.ndarray | None, params: dict,
-                         si_threshold: float) -> dict:
-    """Run all four methods over the query descriptors (frames in order). Returns per-frame arrays."""
+                         si_threshold: float, si_reject: str = "max") -> dict:
+    """Run all four methods over the query descriptors (frames in order). Returns per-frame arrays.
+
+    ``params`` go to :class:`BayesFilter` (``decision``, ``initial`` included); ``si_reject`` is the SI+R rule
+    (``max``: the paper's, ``top3``: the Bayes filter's). Bayes+R rejects by the mean of the top ``reject_k``.
+    """
     nodes = topomap.node_descriptors()
     bf = BayesFilter(nodes, None, **params)
     bfr = BayesFilter(nodes, reject_desc, **params)
@@ -31,17 +35,20 @@ def localize_descriptors(topomap, query_desc: np.ndarray, reject_desc: np.ndarra
     n = len(query_desc)
     out = {m: {"node": np.zeros(n, int), "score": np.zeros(n), "accepted": np.zeros(n, bool)} for m in METHODS}
     rejected = np.zeros(n, bool)
+    rejected_si = np.zeros(n, bool)
     top7 = np.zeros((n, min(7, topomap.num_nodes)))
     p_sum_best = np.zeros(n)
     for t in progress(range(n), desc="localize"):
         s = scores_all[t]
         if reject_desc is not None and len(reject_desc):
-            rejected[t] = top_mean(s, rej_k) < top_mean(reject_desc @ query_desc[t], rej_k)
+            rs = reject_desc @ query_desc[t]
+            rejected[t] = top_mean(s, rej_k) < top_mean(rs, rej_k)
+            rejected_si[t] = single_image_rejected(s, rs, si_reject, rej_k)
         node, score, acc = single_image(s, si_threshold)
         for m in ("SI", "SI+R"):
             out[m]["node"][t], out[m]["score"][t] = node, score
         out["SI"]["accepted"][t] = acc
-        out["SI+R"]["accepted"][t] = acc and not rejected[t]
+        out["SI+R"]["accepted"][t] = acc and not rejected_si[t]
         r = bf.step_scores(s, False)
         out["Bayes"]["node"][t], out["Bayes"]["score"][t], out["Bayes"]["accepted"][t] = r.node, r.score, r.accepted
         r2 = bfr.step_scores(s, bool(rejected[t]))
@@ -49,23 +56,39 @@ def localize_descriptors(topomap, query_desc: np.ndarray, reject_desc: np.ndarra
         out["Bayes+R"]["accepted"][t] = r2.accepted
         top7[t] = np.sort(s)[::-1][: top7.shape[1]]
         p_sum_best[t] = r2.score
-    return {"methods": out, "rejected": rejected, "top7": top7, "p_sum": p_sum_best, "scores": scores_all}
+    return {"methods": out, "rejected": rejected, "rejected_si": rejected_si, "top7": top7, "p_sum": p_sum_best,
+            "scores": scores_all}
 
 
-def evaluate_localization(topomap, result: dict, frame_ids: np.ndarray, labels: dict[int, str]) -> dict:
+def method_rejected(result: dict, method: str) -> np.ndarray | None:
+    """The frames a method rejected: SI+R by its rule, Bayes+R by the filter's; None without a reject node."""
+    if method == "SI+R":
+        return result.get("rejected_si", result["rejected"])
+    return result["rejected"] if method == "Bayes+R" else None
+
+
+def evaluate_localization(topomap, result: dict, frame_ids: np.ndarray, labels: dict[int, str],
+                          public_grid: bool = False) -> dict:
+    """PR curve, its area and the operating point per method; ``public_grid`` adds ``pr_auc_public_grid``, the
+    area of the authors' sweep (:func:`pr_curve_public_grid`)."""
     true = np.array([labels.get(int(f), "none") for f in frame_ids])
     summary = {}
     for m in METHODS:
         r = result["methods"][m]
         pred = np.asarray(topomap.node_labels)[r["node"]]
-        rej = result["rejected"] if m.endswith("+R") else None
+        rej = method_rejected(result, m)
         curve = pr_curve(pred, r["score"], true, rej)
         p, rc = precision_recall_at(pred, r["accepted"], true)
         summary[m] = {"pr_auc": curve["area"], "precision": p, "recall": rc,
                       "curve": {"recall": curve["recall"].tolist(), "precision": curve["precision"].tolist()}}
+        if public_grid:
+            # what the authors' scripts wrote as localized: SI every frame not rejected, Bayes what it accepted
+            eligible = r["accepted"] if m.startswith("Bayes") else (~rej if rej is not None else None)
+            summary[m]["pr_auc_public_grid"] = pr_curve_public_grid(pred, r["score"], true, eligible)["area"]
     summary["frames"] = int(len(frame_ids))
     summary["labelled_frames"] = int(np.sum(true != "none"))
     summary["rejected_frames"] = int(result["rejected"].sum())
+    summary["rejected_frames_si"] = int(result.get("rejected_si", result["rejected"]).sum())
     return summary
 
 

@@ -44,7 +44,8 @@ def build_map(sequence, descriptors: np.ndarray, matcher, config: MapperConfig, 
                 node_labels=np.array(node_labels), edges=np.array(builder.edges).reshape(-1, 2), fingerprint=fingerprint,
                 sequence_root=str(root), image_paths=paths, params=vars(config))
     stats = {"nodes": len(nodes), "images_per_node_mean": float(sizes.mean()), "images_in_map": int(sizes.sum()),
-             "discarded_nodes": len(builder.discarded), "frames": len(sequence), "matcher_calls": builder.matches_called,
+             "discarded_nodes": len(builder.discarded), "last_node_left_out": len(builder.dropped_last),
+             "frames": len(sequence), "matcher_calls": builder.matches_called,
              "seconds": secs, "frames_per_second": len(sequence) / max(secs, 1e-9),
              "regions": sorted(set(node_labels)),  # by each node's majority label
              "regions_of_images": sorted({(labels or {}).get(int(f), "none") for f in frames} - {"none"})}

@@ -7,7 +7,9 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from colonmapper.data import open_sequence, read_labels, resolve_mask
+import numpy as np
+
+from colonmapper.data import import_node_range_labels, open_sequence, read_labels, resolve_mask
 from colonmapper.utils import check_output, write_json_atomic
 
 from .build import build_map, reextract
@@ -32,6 +34,13 @@ def matcher_threshold(matcher_conf: dict, used: str) -> int:
     return int(matcher_conf["min_matches"])
 
 
+def apply_node_labels(topomap, path: str) -> None:
+    """Replace the majority labels by a node-range label file (the authors' ``labels_*.txt``); nodes it
+    does not name become ``none``."""
+    by_node = import_node_range_labels(path, topomap.num_nodes)
+    topomap.node_labels = np.array([by_node.get(i, "none") for i in range(topomap.num_nodes)])
+
+
 def run(cfg: DictConfig) -> None:
     from colonmapper.models import cached_descriptors, load_descriptor
 
@@ -40,6 +49,8 @@ def run(cfg: DictConfig) -> None:
     model = load_descriptor(cfg.checkpoint, device=cfg.device)
     if cfg.get("canonical"):
         m = reextract(load_map(cfg.canonical), model)
+        if cfg.get("node_labels"):
+            apply_node_labels(m, cfg.node_labels)
         m.save(out / "map.npz", overwrite=bool(cfg.overwrite))
         print(f"wrote {out / 'map.npz'} (canonical map of {cfg.canonical}, {m.num_nodes} nodes)")
         return
@@ -54,6 +65,10 @@ def run(cfg: DictConfig) -> None:
     ids, desc = cached_descriptors(model, seq, out / "descriptors.npz")
     labels = read_labels(cfg.labels) if cfg.labels else (seq.labels() or {})
     m, stats = build_map(seq, desc, matcher, MapperConfig(**params), model.fingerprint, labels)
+    if cfg.get("node_labels"):
+        apply_node_labels(m, cfg.node_labels)
+        stats["regions"] = sorted(set(m.node_labels.tolist()))
+        stats["node_labels"] = str(cfg.node_labels)
     m.save(out / "map.npz", overwrite=bool(cfg.overwrite))
     map_figure(m, out / "map.png")
     write_json_atomic(out / "map_stats.json", {**stats, "matcher": matcher.name})

@@ -13,7 +13,7 @@ from colonmapper import __version__
 from colonmapper.errors import ColonMapperError
 from colonmapper.utils import atomic_path
 
-from .networks import CHECKPOINT_FORMAT, DescriptorNet
+from .networks import ARCHS, CHECKPOINT_FORMAT, DescriptorNet
 
 logger = logging.getLogger(__name__)
 
@@ -118,13 +118,8 @@ def convert_legacy(src: str | Path, out: str | Path, arch: str = "resnet50", inp
     """Import a deep-visual-geo-localization-benchmark checkpoint (``model_state_dict`` with
     ``backbone.<i>.*`` and ``aggregation.*``), as published with ColonMapper, for GeM or NetVLAD."""
     src = Path(src)
-    if not src.is_file():
-        raise ColonMapperError(f"{src}: checkpoint not found")
-    try:
-        payload = torch.load(src, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise ColonMapperError(f"{src}: not a loadable checkpoint ({str(e).splitlines()[0][:200]})") from None
-    sd = payload.get("model_state_dict", payload) if isinstance(payload, dict) else None
+    payload = _load_weights(src)
+    sd = payload.get("model_state_dict", payload)
     if not isinstance(sd, dict):
         raise ColonMapperError(f"{src}: no 'model_state_dict' in the checkpoint")
     sd = {k[7:] if k.startswith("module.") else k: v for k, v in sd.items()}
@@ -156,6 +151,64 @@ def convert_legacy(src: str | Path, out: str | Path, arch: str = "resnet50", inp
     model.load_state_dict(state, strict=True)
     return save_checkpoint(model, out, provenance={"imported_from": str(src), "layout": "dvgl-benchmark"},
                            overwrite=overwrite)
+
+
+def convert_cirtorch(src: str | Path, out: str | Path, input_size=(480, 640), overwrite: bool = False) -> Path:
+    """Import a cirtorch checkpoint (Radenović et al.'s layout; the Morlana et al. 2021 baselines: ResNet-101
+    conv5 + GeM, L2 after pooling): ``state_dict`` with ``features.<i>.*`` and ``pool.p``, ``meta`` with the
+    architecture, pooling, mean and std."""
+    src = Path(src)
+    payload = _load_weights(src)
+    meta, sd = payload.get("meta", {}), payload.get("state_dict")
+    if not isinstance(sd, dict) or not any(k.startswith("features.") for k in sd):
+        raise ColonMapperError(f"{src}: no 'state_dict' with 'features.*' keys; not the cirtorch layout")
+    arch = str(meta.get("architecture", ""))
+    if arch not in ARCHS:
+        raise ColonMapperError(f"{src}: architecture '{arch}' is not supported (expected {', '.join(ARCHS)})")
+    if meta.get("pooling", "gem") != "gem" or "pool.p" not in sd:
+        raise ColonMapperError(f"{src}: pooling '{meta.get('pooling')}' is not supported (expected gem with pool.p)")
+    if meta.get("whitening") or meta.get("local_whitening") or meta.get("regional") or \
+            any(k.startswith(("whiten.", "lwhiten.", "rpool.")) for k in sd):
+        raise ColonMapperError(f"{src}: whitening / regional pooling layers are not supported")
+    top = max(int(k.split(".")[1]) for k in sd if k.startswith("features."))
+    crop = {6: "layer3", 7: "layer4"}.get(top)
+    if crop is None:
+        raise ColonMapperError(f"{src}: features end at child {top}; expected layer3 (6) or layer4 (7)")
+    config = {"arch": arch, "crop": crop, "pretrained": "none", "freeze": "layer1", "input_size": list(input_size),
+              "aggregation": "gem", "gem_prenorm": False,
+              "mean": [float(v) for v in meta.get("mean", [0.485, 0.456, 0.406])],
+              "std": [float(v) for v in meta.get("std", [0.229, 0.224, 0.225])]}
+    state = {"backbone." + k[len("features."):]: v for k, v in sd.items() if k.startswith("features.")}
+    state["aggregation.p"] = sd["pool.p"].reshape(1)
+    model = DescriptorNet(config)
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        raise ColonMapperError(f"{src}: weights do not fit {arch} up to {crop} ({str(e).splitlines()[0][:160]})") from None
+    return save_checkpoint(model, out, provenance={"imported_from": str(src), "layout": "cirtorch"},
+                           overwrite=overwrite)
+
+
+def _load_weights(src: Path) -> dict:
+    if not src.is_file():
+        raise ColonMapperError(f"{src}: checkpoint not found")
+    try:
+        payload = torch.load(src, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise ColonMapperError(f"{src}: not a loadable checkpoint ({str(e).splitlines()[0][:200]})") from None
+    if not isinstance(payload, dict):
+        raise ColonMapperError(f"{src}: not a checkpoint dictionary")
+    return payload
+
+
+def checkpoint_layout(src: str | Path) -> str:
+    """Which published layout a weights file has: ``dvgl`` (ColonMapper's release), ``cirtorch`` or ``colonmapper``."""
+    payload = _load_weights(Path(src))
+    if payload.get("format") == FORMAT:
+        return "colonmapper"
+    if isinstance(payload.get("state_dict"), dict) and any(k.startswith("features.") for k in payload["state_dict"]):
+        return "cirtorch"
+    return "dvgl"
 
 
 class _FrameSizeGuard(torch.nn.Module):

@@ -10,7 +10,10 @@ from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.utils import check_output
 
-from .checkpoint import convert_legacy, export_onnx, export_torchscript, load_descriptor
+from colonmapper.mapping.legacy import NotACanonicalMap, convert_public_map, is_public_map
+
+from .checkpoint import (checkpoint_layout, convert_cirtorch, convert_legacy, export_onnx, export_torchscript,
+                         load_descriptor, read_checkpoint)
 from .extract import cached_descriptors
 
 
@@ -27,9 +30,30 @@ def extract(cfg: DictConfig) -> None:
 
 
 def convert(cfg: DictConfig) -> None:
+    """By content: the authors' canonical map (a pickle) -> map file; ColonMapper's release (dvgl layout) or a
+    cirtorch checkpoint (Morlana et al. 2021) -> checkpoint."""
     check_output(cfg.out, bool(cfg.overwrite))
-    out = convert_legacy(cfg.src, cfg.out, arch=cfg.arch, input_size=tuple(cfg.input_size), overwrite=bool(cfg.overwrite))
-    print(f"wrote {out}")
+    src = Path(cfg.src)
+    if not src.is_file():
+        raise ColonMapperError(f"{src}: file not found")
+    if is_public_map(src):
+        try:
+            fp = read_checkpoint(cfg.checkpoint)["fingerprint"] if cfg.get("checkpoint") else "imported"
+            out = convert_public_map(src, cfg.out, fingerprint=fp, sequence_root=cfg.get("sequence_root"),
+                                     overwrite=bool(cfg.overwrite))
+            print(f"wrote {out} (canonical map; descriptors of model {fp})")
+            return
+        except NotACanonicalMap:
+            pass  # a pickle, but an old-style torch file: convert it as a checkpoint
+    layout = checkpoint_layout(src)
+    if layout == "colonmapper":
+        raise ColonMapperError(f"{src}: already a colonmapper checkpoint; nothing to convert")
+    if layout == "cirtorch":
+        out = convert_cirtorch(src, cfg.out, input_size=tuple(cfg.input_size), overwrite=bool(cfg.overwrite))
+    else:
+        out = convert_legacy(src, cfg.out, arch=cfg.arch, input_size=tuple(cfg.input_size),
+                             overwrite=bool(cfg.overwrite))
+    print(f"wrote {out} ({layout} layout)")
 
 
 def export(cfg: DictConfig) -> None:

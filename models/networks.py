@@ -16,7 +16,7 @@ from colonmapper.errors import ColonMapperError
 
 logger = logging.getLogger(__name__)
 
-ARCHS = {"resnet18": (256, 512), "resnet50": (1024, 2048)}  # channels after layer3, layer4
+ARCHS = {"resnet18": (256, 512), "resnet50": (1024, 2048), "resnet101": (1024, 2048)}  # channels after layer3, layer4
 LAYER_INDEX = {"conv1": 0, "layer1": 4, "layer2": 5, "layer3": 6, "layer4": 7}  # index among ResNet children
 
 
@@ -28,7 +28,8 @@ def _imagenet_state_dict(arch: str) -> dict:
     import torchvision
 
     weights = {"resnet18": torchvision.models.ResNet18_Weights.IMAGENET1K_V1,
-               "resnet50": torchvision.models.ResNet50_Weights.IMAGENET1K_V1}[arch]
+               "resnet50": torchvision.models.ResNet50_Weights.IMAGENET1K_V1,
+               "resnet101": torchvision.models.ResNet101_Weights.IMAGENET1K_V1}[arch]
     fname = os.path.basename(weights.url)
     path = torch_cache_dir() / fname
     if not path.is_file():
@@ -120,15 +121,20 @@ def effective_freeze(config: dict) -> str:
 
 
 class GeM(nn.Module):
-    """Generalized-mean pooling with a learnable exponent p."""
+    """Generalized-mean pooling with a learnable exponent p.
 
-    def __init__(self, p: float = 3.0, eps: float = 1e-6):
+    ``prenorm``: L2-normalise each local feature first, as the visual geo-localization benchmark (and so
+    ColonMapper's release) does; cirtorch (Radenović et al., Morlana et al. 2021) pools raw features.
+    """
+
+    def __init__(self, p: float = 3.0, eps: float = 1e-6, prenorm: bool = True):
         super().__init__()
         self.p = nn.Parameter(torch.ones(1) * p)
-        self.eps = eps
+        self.eps, self.prenorm = eps, prenorm
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = F.normalize(x, dim=1)  # channel-wise L2 first, as the reference implementation does
+        if self.prenorm:
+            x = F.normalize(x, dim=1)
         # a mean over H, W (not avg_pool2d with a shape-derived kernel) keeps the graph exportable to ONNX
         return x.clamp(min=self.eps).pow(self.p).mean(dim=(-2, -1)).pow(1.0 / self.p)
 
@@ -171,7 +177,7 @@ class DescriptorNet(nn.Module):
         self.backbone, channels = build_backbone(c["arch"], c.get("crop", "layer3"), c.get("pretrained", "none"))
         freeze_backbone(self.backbone, effective_freeze(c), bool(c.get("freeze_bn", False)))
         if c["aggregation"] == "gem":
-            self.aggregation = GeM(float(c.get("gem_p", 3.0)))
+            self.aggregation = GeM(float(c.get("gem_p", 3.0)), prenorm=bool(c.get("gem_prenorm", True)))
             dim = channels
         elif c["aggregation"] == "netvlad":
             self.aggregation = NetVLAD(int(c.get("num_clusters", 64)), channels)

@@ -13,15 +13,36 @@ from colonmapper.evaluation.retrieval import evaluate_benchmark, write_table
 
 
 def test_average_precision_hand_worked():
-    # ranking: d0 (pos), d1, d2 (pos), d3 -> AP = (1/1 + 2/3) / 2
+    # ranking: d0 (pos), d1, d2 (pos), d3
     sim = np.array([0.9, 0.8, 0.7, 0.1])
-    assert average_precision(sim, [0, 2]) == pytest.approx((1 + 2 / 3) / 2)
-    assert average_precision(sim, [3]) == pytest.approx(1 / 4)
+    assert average_precision(sim, [0, 2], "non_interpolated") == pytest.approx((1 + 2 / 3) / 2)
+    assert average_precision(sim, [3], "non_interpolated") == pytest.approx(1 / 4)
+    # cirtorch's trapezoids: (precision before + after each positive) / 2, averaged over positives
+    assert average_precision(sim, [0, 2]) == pytest.approx(((1 + 1) / 2 + (1 / 2 + 2 / 3) / 2) / 2)
+    assert average_precision(sim, [3]) == pytest.approx((0 + 1 / 4) / 2)
+
+
+def test_trapezoidal_ap_matches_cirtorch_compute_ap():
+    def compute_ap(ranks, nres):  # cirtorch.utils.evaluate.compute_ap, as published
+        ap = 0.0
+        for j, rank in enumerate(ranks):
+            precision_0 = 1.0 if rank == 0 else j / rank
+            precision_1 = (j + 1) / (rank + 1)
+            ap += (precision_0 + precision_1) / nres / 2.0
+        return ap
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        sim = rng.random(50)
+        pos = rng.choice(50, rng.integers(1, 10), replace=False)
+        ranks = np.sort(np.flatnonzero(np.isin(np.argsort(-sim), pos)))
+        assert average_precision(sim, pos) == pytest.approx(compute_ap(ranks, len(pos)))
 
 
 def test_ties_are_pessimistic():
     sim = np.array([0.5, 0.5, 0.5])
-    assert average_precision(sim, [0]) == pytest.approx(1 / 3)  # a tie gives the positive no credit
+    assert average_precision(sim, [0], "non_interpolated") == pytest.approx(1 / 3)  # a tie gives no credit
+    assert average_precision(sim, [0]) == pytest.approx((0 + 1 / 3) / 2)
 
 
 def test_queries_without_positives_are_excluded():

@@ -37,16 +37,17 @@ def test_likelihood_rules():
 
 def test_p_sum_window_is_truncated_at_the_ends():
     assert window_sum(np.array([1.0, 0, 0, 0, 0, 0, 0, 0]), 3).tolist() == [1, 1, 1, 1, 0, 0, 0, 0]
-    # a filter sure of the first node returns it (the public code can never return nodes 0..2)
     nodes = [np.eye(10)[i:i + 1] for i in range(10)]
-    bf = BayesFilter(nodes, w=3)
-    for _ in range(5):
-        r = bf.step(np.eye(10)[0])
-    assert r.node == 0 and r.accepted
-    bf.reset()
-    for _ in range(5):
-        r = bf.step(np.eye(10)[9])
-    assert r.node == 9
+    for decision, first, last in (("p_sum", 3, 6), ("window_mode", 0, 9), ("posterior", 0, 9)):
+        bf = BayesFilter(nodes, w=3, decision=decision)
+        for _ in range(5):
+            r = bf.step(np.eye(10)[0])
+        # the paper's argmax p_sum can never report nodes 0..2 (its window is truncated there)
+        assert r.node == first and r.accepted, decision
+        bf.reset()
+        for _ in range(5):
+            r = bf.step(np.eye(10)[9])
+        assert r.node == last, decision
 
 
 def test_reject_rule_runs_prediction_only():
@@ -77,9 +78,10 @@ def _scripted(n_nodes=30, frames=150, seed=0):
     return nodes, q, labels, labels[true_node]
 
 
-def test_bayes_beats_single_image_on_a_scripted_case():
+@pytest.mark.parametrize("decision, accuracy", [("p_sum", 0.8), ("window_mode", 0.9), ("posterior", 0.9)])
+def test_bayes_beats_single_image_on_a_scripted_case(decision, accuracy):
     nodes, q, node_labels, truth = _scripted()
-    bf = BayesFilter(nodes, score_threshold=0.5, low_score=0.3)
+    bf = BayesFilter(nodes, score_threshold=0.5, low_score=0.3, decision=decision)
     bayes_node, bayes_conf, si_node, si_conf = [], [], [], []
     for x in q:
         r = bf.step(x)
@@ -91,7 +93,8 @@ def test_bayes_beats_single_image_on_a_scripted_case():
     bayes = pr_curve(node_labels[bayes_node], np.array(bayes_conf), truth)
     si = pr_curve(node_labels[si_node], np.array(si_conf), truth)
     assert bayes["area"] > si["area"] + 0.1
-    assert np.mean(node_labels[bayes_node] == truth) > 0.9
+    # p_sum cannot report the first or last w nodes: it loses the ends of the map
+    assert np.mean(node_labels[bayes_node] == truth) > accuracy
 
 
 def test_pr_definitions_hand_worked():

@@ -38,28 +38,39 @@ def test_skip_match_and_close_rules():
     events = [b.add(i, np.array([1.0, 0.0]), i) for i in range(15)]
     nodes = b.finish()
     assert events[:4] == ["start", "skip", "skip", "add"]
-    # [0, 3] fails to match 6 and closes with 2 images: discarded; 6 starts the next node
-    assert b.discarded == [[0, 3]] and events[6] == "close+start"
-    assert [n.frames for n in nodes] == [[6, 9, 12]]
-    assert m.calls == [(0, 3), (3, 6), (6, 9), (9, 12)]
+    # [0, 3] fails to match 6 and closes with 2 images: discarded; the paper starts the next node with the next
+    # incoming image (7), the failed one is dropped
+    assert b.discarded == [[0, 3]] and events[6:8] == ["close", "start"]
+    assert [n.frames for n in nodes] == [[7, 10, 13]]
+    assert m.calls == [(0, 3), (3, 6), (7, 10), (10, 13)]
+    # on_failed_match=start: the failed image itself starts the next node
+    m = Scripted(lambda a, b: b != 6)
+    b = MapBuilder(m, MapperConfig(s_skip=0.6, n_skip=2, min_matches=100, on_failed_match="start"))
+    events = [b.add(i, np.array([1.0, 0.0]), i) for i in range(15)]
+    assert events[6] == "close+start" and [n.frames for n in b.finish()] == [[6, 9, 12]]
     # a dissimilar frame is matched at once
     b2 = MapBuilder(Scripted(lambda a, b: True), MapperConfig(s_skip=0.6, n_skip=7))
     b2.add(0, np.array([1.0, 0.0]), 0)
     assert b2.add(1, np.array([0.5, np.sqrt(0.75)]), 1) == "add"
 
 
-def test_node_bounds_edges_and_discard():
+@pytest.mark.parametrize("on_failed, sizes, discarded", [
+    ("start", [10, 3, 10, 3, 10, 3], [[39]]),  # 13, 26, 39 start the next node
+    ("drop", [10, 3, 10, 10], [[24, 25], [37, 38]]),  # 13, 26, 39 are dropped; the frame after starts
+])
+def test_node_bounds_edges_and_discard(on_failed, sizes, discarded):
     m = Scripted(lambda a, b: not (b % 13 == 0))
-    b = MapBuilder(m, MapperConfig(s_skip=2.0, n_skip=0, max_images=10, min_images=3))
+    b = MapBuilder(m, MapperConfig(s_skip=2.0, n_skip=0, max_images=10, min_images=3, on_failed_match=on_failed))
     for i in range(40):
         b.add(i, np.array([1.0, 0.0]), i)
     nodes = b.finish()
     assert all(3 <= len(n.frames) <= 10 for n in nodes)
     # failures at 13, 26, 39 close the running node; the node closes by itself at 10 images
-    assert [len(n.frames) for n in nodes] == [10, 3, 10, 3, 10, 3]
-    assert b.discarded == [[39]]
+    assert [len(n.frames) for n in nodes] == sizes
+    assert b.discarded == discarded
     assert b.edges == [(i, i + 1) for i in range(len(nodes) - 1)]
-    assert sum(len(n.frames) for n in nodes) + sum(map(len, b.discarded)) == 40
+    dropped = 0 if on_failed == "start" else 3
+    assert sum(len(n.frames) for n in nodes) + sum(map(len, b.discarded)) + dropped == 40
 
 
 def test_public_code_variants():
@@ -72,6 +83,33 @@ def test_public_code_variants():
     b.add(0, np.array([1.0, 0.0]), 0)
     b.add(1, np.array([0.0, 1.0]), 1)  # sim 0 to the last: matched and added
     assert b.add(2, np.array([1.0, 0.0]), 2) == "skip"  # similar to the node's first image
+
+
+def test_n_skip_counting_paper_vs_public():
+    same = np.array([1.0, 0.0])
+    paper = MapBuilder(Scripted(lambda a, b: True), MapperConfig(s_skip=0.6, n_skip=3))
+    public = MapBuilder(Scripted(lambda a, b: True), MapperConfig(s_skip=0.6, n_skip=3, n_skip_count="public"))
+    ev_paper = [paper.add(i, same, i) for i in range(9)]
+    ev_public = [public.add(i, same, i) for i in range(9)]
+    # the paper: n_skip frames skipped, then the next one matched; the authors' code matches the n_skip-th
+    assert ev_paper == ["start", "skip", "skip", "skip", "add", "skip", "skip", "skip", "add"]
+    assert ev_public == ["start", "skip", "skip", "add", "skip", "skip", "add", "skip", "skip"]
+
+
+def test_min_gap_skip_vs_close_and_last_node():
+    far = [np.array([np.cos(0.5 * i), np.sin(0.5 * i)]) for i in range(12)]  # no two frames similar
+    cfg = dict(s_skip=0.99, n_skip=7, min_frame_gap=4)
+    skip = MapBuilder(Scripted(lambda a, b: True), MapperConfig(**cfg))
+    ev = [skip.add(i, far[i], i) for i in range(9)]
+    # a frame < 4 stream frames after the last addition is skipped; the 4th is matched and added
+    assert ev == ["start", "skip", "skip", "skip", "add", "skip", "skip", "skip", "add"]
+    close = MapBuilder(Scripted(lambda a, b: True), MapperConfig(**cfg, min_gap_rule="close", keep_last_node=False))
+    ev = [close.add(i, far[i], i) for i in range(9)]
+    # the authors' rule: matched, but too soon, so the node closes (1 image: discarded); the next frame starts one
+    assert ev[:4] == ["start", "close", "start", "close"]
+    assert close.finish() == [] and close.dropped_last == [8]  # the open node is never inserted
+    with pytest.raises(ColonMapperError, match="mapping.on_failed_match='restart': expected drop or start"):
+        MapperConfig(on_failed_match="restart")
 
 
 def _textured(seed=0, size=128):
