@@ -3,7 +3,8 @@ choices matter? ResNet-18 + GeM at 96 px on CPU, phantom patients rendered at 12
 
 Patients (phantom seeds), each used for one role only:
   pretrain 1000..1008  one exploration each: the phantom-pretrained backbone (train/pretrain.py), 1008 validates it
-  train    100..103    one exploration each: fine-tuning data (ground-truth covisibility)
+  train    100..103    two explorations each: fine-tuning data (ground-truth covisibility within each exploration
+                       and across the two, as a person's labelled pairs would give)
   val      150         two explorations: validation (chooses best.pt, early stopping) for every fine-tuning run
   test     300, 301    two explorations: intra (withdrawal vs entry of exploration 0) and cross (withdrawal of
                        exploration 1 vs withdrawal of exploration 0); the reported numbers, never used to choose
@@ -40,7 +41,8 @@ from colonmapper.evaluation.retrieval import benchmark_similarity, retrieval_met
 from colonmapper.mapping import SiftMatcher  # noqa: E402
 from colonmapper.models import load_descriptor  # noqa: E402
 from colonmapper.train import train  # noqa: E402
-from colonmapper.train.pretrain import RECIPE_AUGMENT, covis_file, held_out_benchmark, prepare_cohort, pretrain  # noqa: E402
+from colonmapper.train.pretrain import (RECIPE_AUGMENT, covis_file, cross_covis_file, held_out_benchmark,  # noqa: E402
+                                        prepare_cohort, pretrain)
 from colonmapper.train.trainer import _merge  # noqa: E402
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
@@ -52,7 +54,7 @@ RECIPE = {
     "mining": {"positive": "hard", "queries_per_epoch": 400, "remine_every": 400, "neg_pool": 1000,
                "num_negatives": 5, "negatives": {"source": "same"}},
     "optim": {"lr": 1e-4, "schedule": "cosine", "warmup_steps": 20},
-    "train": {"epochs": 5, "batch_size": 8, "patience": 5},
+    "train": {"epochs": 3, "batch_size": 8, "patience": 3},
     "augment": RECIPE_AUGMENT,
 }
 # name -> (overrides of MODEL, overrides of RECIPE, training patients, seeds); "pretrained" stands for the backbone
@@ -65,6 +67,7 @@ ABLATION = {
     "- augmentation": ({}, {"augment": {"enabled": False}}, "all", 1),
     "- schedule (constant lr)": ({}, {"optim": {"schedule": "constant", "warmup_steps": 0}}, "all", 1),
     "- pretraining (from scratch)": ({"pretrained": "none"}, {"optim": {"lr": 3e-4}}, "all", 1),
+    "- cross-exploration positives": ({}, {}, "no_cross", 1),
     "- data (1 patient)": ({}, {}, "one", 1),
     "old demo recipe (scratch, 1 patient, no aug.)": (
         {"pretrained": "none"}, {"augment": {"enabled": False}, "optim": {"schedule": "constant", "warmup_steps": 0,
@@ -211,7 +214,7 @@ def main() -> None:
     if args.quick:
         phantom = {"image_size": 96, "frames_per_phase": 60, "patient": {"length_mm": 380.0}}
         seeds = {"train": [100, 101], "val": [150], "test": [300]}
-        recipe = _merge(recipe, {"mining": {"queries_per_epoch": 32, "remine_every": 32, "neg_pool": 100},
+        recipe = _merge(recipe, {"mining": {"queries_per_epoch": 32, "remine_every": 32, "neg_pool": 480},
                                  "train": {"epochs": 1}})
         pre_conf = {"patients": 2, "phantom": phantom,
                     "training": {"mining": {"queries_per_epoch": 32, "remine_every": 32, "neg_pool": 100},
@@ -226,7 +229,7 @@ def main() -> None:
     times: dict[str, float] = {}
 
     t0 = time.time()
-    train_dirs = prepare_cohort(out / "phantom", seeds["train"], phantom, 1)
+    train_dirs = prepare_cohort(out / "phantom", seeds["train"], phantom, 2)
     val_dirs = prepare_cohort(out / "phantom", seeds["val"], phantom, 2)
     test_dirs = {s: prepare_cohort(out / "phantom", [s], phantom, 2) for s in seeds["test"]}
     bench_files = benchmarks(test_dirs, n, out / "benchmarks")
@@ -262,11 +265,13 @@ def main() -> None:
         for seed in range(n_seeds):
             mconf = {**model, "pretrained": str(pretrained), **m_over}
             conf = _merge(recipe, {**r_over, "train": {**recipe["train"], **r_over.get("train", {}), "seed": seed}})
-            covis = [str(covis_file(d)) for d in (train_dirs if data == "all" else train_dirs[:1])]
+            dirs = train_dirs[:1] if data == "one" else train_dirs
+            covis = [str(covis_file(d)) for d in dirs]
+            cross = [str(cross_covis_file(d)) for d in dirs if data == "all" and not d.name.endswith("_00")]
             run_dir = out / "runs" / f"{name.replace(' ', '_').replace('/', '_')}_seed{seed}"
             t0 = time.time()
             res = train(mconf, covis, run_dir, conf, str(val_file), "auto", resume=True,
-                        monitor=monitor if seed == 0 else None)
+                        monitor=monitor if seed == 0 else None, cross_covis=cross)
             secs = time.time() - t0
             ev = evaluate_describer(model_describer(load_descriptor(run_dir / "best.pt"), cache), benches)
             results[name]["runs"].append({"seed": seed, "intra": ev["intra"], "cross": ev["cross"],

@@ -1,9 +1,11 @@
 """COLMAP covisibility mining: pycolmap reconstruction per sequence, covisibility graphs, manual links."""
 
-from .covisibility import (covisible_pairs, from_reconstructions, groundtruth_covis, linked_clusters, load_covis,
-                           pair_precision_recall, read_cluster_links, read_positive_pairs, save_covis, write_pairs_csv)
+from .covisibility import (covisible_pairs, from_reconstructions, groundtruth_covis, groundtruth_cross_covis,
+                           linked_clusters, load_covis, load_cross_covis, pair_precision_recall, read_cluster_links,
+                           read_positive_pairs, save_covis, save_cross_covis, write_pairs_csv)
 from .reconstruct import default_conf, import_models, reconstruct_all, reconstruct_sequence
 
-__all__ = ["covisible_pairs", "from_reconstructions", "groundtruth_covis", "linked_clusters", "load_covis",
+__all__ = ["covisible_pairs", "from_reconstructions", "groundtruth_covis", "groundtruth_cross_covis",
+           "load_cross_covis", "save_cross_covis", "linked_clusters", "load_covis",
            "pair_precision_recall", "read_cluster_links", "read_positive_pairs", "save_covis", "write_pairs_csv",
            "default_conf", "import_models", "reconstruct_all", "reconstruct_sequence"]

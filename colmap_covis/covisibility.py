@@ -10,6 +10,10 @@ One ``covis.npz`` per sequence (what mining reads), arrays:
 
 Manual links, CSV beside it: ``positives.csv`` (``query_frame,positive_frame``) and
 ``cluster_links.csv`` (``cluster_a,cluster_b``): linked clusters are never negatives of each other.
+
+Pairs across two sequences (two explorations of one patient) go in a ``cross_covis.npz``: ``sequences`` (the
+two roots), ``pairs`` (P, 2) frame ids (first sequence, second sequence), ``shared``, ``source``. The phantom's
+ground truth gives them (:func:`groundtruth_cross_covis`); for real data they are a person's labelled pairs.
 """
 
 from __future__ import annotations
@@ -92,6 +96,35 @@ def groundtruth_covis(seq_dir: str | Path, overlap: float = 0.02) -> dict:
     pairs = np.stack([ids[iu[0][keep]], ids[iu[1][keep]]], 1)
     cluster = np.where(occ.any(1), np.arange(len(ids)), -1)
     return {"frame_ids": ids, "cluster": cluster, "pairs": pairs, "shared": np.round(ov[iu][keep] * 100).astype(np.int32)}
+
+
+def groundtruth_cross_covis(seq_a: str | Path, seq_b: str | Path, overlap: float = 0.02) -> dict:
+    """Covisible pairs between two phantom sequences of one patient (material coordinates are shared)."""
+    from colonmapper.phantom.covisibility import covisibility, load_coverage
+
+    ids_a, occ_a = load_coverage(seq_a, min_fraction=0.001)
+    ids_b, occ_b = load_coverage(seq_b, min_fraction=0.001)
+    ov = covisibility(occ_a, occ_b)
+    ia, ib = np.nonzero(ov >= overlap)
+    return {"sequences": [str(seq_a), str(seq_b)], "pairs": np.stack([ids_a[ia], ids_b[ib]], 1).reshape(-1, 2),
+            "shared": np.round(ov[ia, ib] * 100).astype(np.int32)}
+
+
+def save_cross_covis(path: str | Path, cross: dict, source: str, overwrite: bool = True) -> Path:
+    return save_npz_atomic(path, overwrite=overwrite, sequences=np.array([str(v) for v in cross["sequences"]]),
+                           pairs=np.asarray(cross["pairs"], np.int64).reshape(-1, 2),
+                           shared=np.asarray(cross["shared"]), source=np.array(source))
+
+
+def load_cross_covis(path: str | Path) -> dict:
+    z = load_npz(path)
+    for k in ("sequences", "pairs", "shared"):
+        if k not in z:
+            raise ColonMapperError(f"{path}: not a cross-sequence covisibility file (no '{k}')")
+    if len(z["sequences"]) != 2:
+        raise ColonMapperError(f"{path}: expected 2 sequences, got {len(z['sequences'])}")
+    return {"sequences": [str(v) for v in z["sequences"]], "pairs": z["pairs"].reshape(-1, 2), "shared": z["shared"],
+            "source": str(z.get("source", ""))}
 
 
 def save_covis(path: str | Path, covis: dict, sequence: str, source: str, overwrite: bool = True) -> Path:

@@ -33,6 +33,7 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", seed: i
     from colonmapper.data import open_sequence, read_labels
     from colonmapper.evaluation import build_groundtruth_benchmark, save_benchmark
     from colonmapper.evaluation.cli import evaluate
+    from colonmapper.localization import DECISIONS
     from colonmapper.localization.run import evaluate_localization, localize_descriptors, model_thresholds, write_outputs
     from colonmapper.mapping import MapperConfig, SiftMatcher, build_map, load_map
     from colonmapper.mapping.figures import map_figure
@@ -60,6 +61,12 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", seed: i
         generate({"patient": {"seed": seed, "length_mm": length_mm}, "explorations": 2, "image_size": image_size,
                   "frames_per_phase": frames_per_phase, "reject": {"count": 25 if not quick else 6, "seed_offset": 1000}},
                  ph, overwrite=True)
+    # a second, small patient only validates (chooses best.pt): never a frame the model trains on or is tested on
+    val_ph = out / "phantom_val"
+    if not (val_ph / "summary.json").is_file():
+        generate({"patient": {"seed": seed + 1, "length_mm": length_mm}, "explorations": 1, "image_size": 128,
+                  "frames_per_phase": frames_per_phase // 2, "reject": {"count": 0, "seed_offset": 1000}},
+                 val_ph, overwrite=True)
     timings["phantom"] = time.time() - t0
     e0, e1 = ph / "exploration_00", ph / "exploration_01"
     n_phase = frames_per_phase
@@ -88,8 +95,9 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", seed: i
     intra = build_groundtruth_benchmark("intra", e1, np.arange(n_phase, 2 * n_phase, 5), e1, np.arange(0, n_phase, 2),
                                         overlap=0.5, min_frame_gap=20)
     cross = build_groundtruth_benchmark("cross", e1, np.arange(n_phase, 2 * n_phase, 5), e0, wd0[::2], overlap=0.5)
-    val = build_groundtruth_benchmark("val", e0, np.arange(n_phase, 2 * n_phase, 7), e0, np.arange(0, n_phase, 3),
-                                      overlap=0.5, min_frame_gap=20)
+    vh = frames_per_phase // 2
+    val = build_groundtruth_benchmark("val", val_ph / "exploration_00", np.arange(vh, 2 * vh, 4),
+                                      val_ph / "exploration_00", np.arange(0, vh, 2), overlap=0.5, min_frame_gap=20)
     for name, b in (("intra", intra), ("cross", cross), ("val", val)):
         save_benchmark(bench_dir / f"{name}.json", b)
 
@@ -153,15 +161,20 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", seed: i
     rej_seq = open_sequence(ph / "reject")
     reject = describe_images(model, np.stack([img for _, img in rej_seq]))
     params = {"score_threshold": th["score_threshold"], "low_score": th["low_score"]}
-    loc = {}
+    loc, decisions = {}, {}
     for name, seq_path, frames in (("intra", e1, f"0:{n_phase}:5"), ("cross", e0, f"{n_phase}:{2 * n_phase}:5")):
         seq = open_sequence(seq_path, frames=frames)
         ids, q = cached_descriptors(model, seq, out / "localization" / name / "query_descriptors.npz")
-        result = localize_descriptors(topo, q, reject, params, th["si_threshold"])
         labels = read_labels(Path(seq_path) / "labels.csv")
-        summ = evaluate_localization(topo, result, ids, labels)
-        write_outputs(out / "localization" / name, topo, result, summ, ids, labels)
-        loc[name] = summ
+        decisions[name] = {}
+        for decision in DECISIONS:  # the paper's rule (the default) first, the others beside it
+            result = localize_descriptors(topo, q, reject, {**params, "decision": decision}, th["si_threshold"])
+            summ = evaluate_localization(topo, result, ids, labels, public_grid=True)
+            decisions[name][decision] = {m: {k: summ[m][k] for k in ("pr_auc", "pr_auc_public_grid", "precision",
+                                                                      "recall")} for m in ("Bayes", "Bayes+R")}
+            if decision == "p_sum":
+                write_outputs(out / "localization" / name, topo, result, summ, ids, labels)
+                loc[name] = summ
     timings["localization"] = time.time() - t0
 
     summary = {
@@ -173,8 +186,9 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", seed: i
                      "history": [{k: h[k] for k in ("epoch", "loss", "val_map", "seconds")} for h in history]},
         "retrieval": retrieval,
         "mapping": map_stats,
-        "localization": {k: {m: {kk: v[m][kk] for kk in ("pr_auc", "precision", "recall")}
+        "localization": {k: {m: {kk: v[m][kk] for kk in ("pr_auc", "pr_auc_public_grid", "precision", "recall")}
                              for m in ("SI", "SI+R", "Bayes", "Bayes+R")} for k, v in loc.items()},
+        "decision_rules": decisions,
         "timings_s": timings, "total_s": time.time() - t_start,
     }
     write_json_atomic(out / "summary.json", summary)
@@ -185,7 +199,7 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", seed: i
 def render_report(s: dict) -> str:
     r = s["retrieval"]
     lines = [f"# ColonMapper demo report", "", f"Measured {s['date']} on {s['machine']}; total {s['total_s'] / 60:.1f} min.",
-             "", "## Retrieval (mAP, ground-truth covisibility of the phantom)", "",
+             "", "## Retrieval (mAP: trapezoidal AP as cirtorch computes it; ground-truth covisibility of the phantom)", "",
              "| model | mAP intra | mAP cross | mAP sum | R@1 intra | R@1 cross |", "|---|---|---|---|---|---|"]
     for m in ("trained", "untrained", "handcrafted"):
         i, c = r[m]["intra"], r[m]["cross"]
@@ -206,6 +220,12 @@ def render_report(s: dict) -> str:
     for k, v in s["localization"].items():
         lines.append(f"| {k} | " + " | ".join(f"{v[m]['pr_auc']:.3f} ({v[m]['precision']:.2f} / {v[m]['recall']:.2f})"
                                               for m in ("SI", "SI+R", "Bayes", "Bayes+R")) + " |")
+    lines += ["", "Bayes / Bayes+R PR area by decision rule (p_sum: the paper's default):", "",
+              "| query | " + " | ".join(f"{d}: Bayes / +R" for d in s["decision_rules"]["intra"]) + " |",
+              "|---|" + "---|" * len(s["decision_rules"]["intra"])]
+    for k, v in s["decision_rules"].items():
+        lines.append(f"| {k} | " + " | ".join(f"{r['Bayes']['pr_auc']:.3f} / {r['Bayes+R']['pr_auc']:.3f}"
+                                              for r in v.values()) + " |")
     lines += ["", "![PR intra](localization/intra/pr.png) ![PR cross](localization/cross/pr.png)", "",
               "![probability evolution](localization/cross/probability.png)", "",
               "Stage times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in s["timings_s"].items()), ""]

@@ -17,9 +17,9 @@ model:
   input_size: [96, 96]
   pretrained: none
 training:
-  mining: {positive: hard, queries_per_epoch: 800, remine_every: 800, neg_pool: 1500, num_negatives: 5,
+  mining: {positive: easy, queries_per_epoch: 800, remine_every: 800, neg_pool: 1500, num_negatives: 5,
            negatives: {source: same}}
   optim: {lr: 3.0e-4, schedule: cosine, warmup_steps: 50}
-  train: {epochs: 12, batch_size: 8, patience: 12, seed: 0}
+  train: {epochs: 10, batch_size: 8, patience: 10, seed: 0}
   augment: {enabled: true, brightness: 0.3, contrast: 0.3, gamma: 0.3, specular_p: 0.5, blur_p: 0.3,
             roll_deg: 180.0, scale: 0.15}

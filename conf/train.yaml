@@ -21,5 +21,5 @@ train:
   tb_triplets: 4
   netvlad_init_images: 200
   log_every: 10
-resume: true
+resume: true           # continue out/last.pt; a run started with other settings is refused (resume=force continues it)
 out: ???

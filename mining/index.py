@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from colonmapper.colmap_covis.covisibility import linked_clusters, load_covis, read_cluster_links, read_positive_pairs
+from colonmapper.colmap_covis.covisibility import (linked_clusters, load_covis, load_cross_covis, read_cluster_links,
+                                                   read_positive_pairs)
 from colonmapper.errors import ColonMapperError
 
 logger = logging.getLogger(__name__)
@@ -40,8 +41,13 @@ class TrainIndex:
         return len(self.frame)
 
 
-def build_index(covis_files: list[str | Path], min_shared_points: int = 1, gt_min_overlap: int = 30) -> TrainIndex:
-    """``min_shared_points`` for COLMAP files; ground-truth files store overlap percent, positives from ``gt_min_overlap``."""
+def build_index(covis_files: list[str | Path], min_shared_points: int = 1, gt_min_overlap: int = 30,
+                cross_files: list[str | Path] = ()) -> TrainIndex:
+    """``min_shared_points`` for COLMAP files; ground-truth files store overlap percent, positives from ``gt_min_overlap``.
+
+    ``cross_files``: pairs across two of the training sequences (``cross_covis.npz``): positives where strong
+    enough, never negatives.
+    """
     seqs, seq_ids, frames, clusters, rows, cols = [], [], [], [], [], []
     all_rows, all_cols = [], []
     manual: dict[int, int] = {}
@@ -75,6 +81,27 @@ def build_index(covis_files: list[str | Path], min_shared_points: int = 1, gt_mi
         offset += len(ids)
         c_offset += n_cl
     n = offset
+    where = {str(Path(q).resolve()): i for i, q in enumerate(seqs)}
+    starts = np.r_[0, np.cumsum([len(f) for f in frames])]
+    for path in cross_files:
+        cx = load_cross_covis(path)
+        idx = []
+        for root in cx["sequences"]:
+            s = where.get(str(Path(root).resolve()))
+            if s is None:
+                raise ColonMapperError(f"{path}: sequence {root} is not among the training sequences")
+            idx.append({int(f): int(starts[s]) + i for i, f in enumerate(frames[s])})
+        try:
+            ia = np.array([idx[0][int(a)] for a in cx["pairs"][:, 0]], np.int64)
+            ib = np.array([idx[1][int(b)] for b in cx["pairs"][:, 1]], np.int64)
+        except KeyError as e:
+            raise ColonMapperError(f"{path}: frame {e.args[0]} is not in its sequence's covisibility file") from None
+        thr = gt_min_overlap if cx["source"] == "groundtruth" else min_shared_points
+        keep = cx["shared"] >= thr
+        rows.append(ia[keep])
+        cols.append(ib[keep])
+        all_rows.append(ia)
+        all_cols.append(ib)
     r = np.concatenate(rows) if rows else np.zeros(0, np.int64)
     c = np.concatenate(cols) if cols else np.zeros(0, np.int64)
     mr = np.array(list(manual.keys()), np.int64)

@@ -147,3 +147,63 @@ def test_ddp_two_processes_gloo(train_data, tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     hist = json.loads((tmp_path / "ddp" / "history.json").read_text())
     assert len(hist) == 1 and np.isfinite(hist[0]["loss"]) and (tmp_path / "ddp" / "best.pt").is_file()
+
+
+def test_recipe_options_monitor_and_validation_overlap_warning(train_data, tmp_path, caplog):
+    import logging
+
+    from colonmapper.models import read_checkpoint
+    from colonmapper.train import train
+    from colonmapper.train.trainer import lr_factor
+
+    covis, val = [str(train_data / "c0" / "covis.npz")], str(train_data / "val.json")
+    conf = {**CONF, "train": {"epochs": 1, "batch_size": 4},
+            "optim": {"lr": 3e-4, "schedule": "cosine", "warmup_steps": 4},
+            "augment": {"enabled": True, "roll_deg": 90.0, "brightness": 0.2, "blur_p": 0.5}}
+    with caplog.at_level(logging.INFO, logger="colonmapper.train.trainer"):
+        res = train(MODEL, covis, tmp_path / "a", conf, val, "cpu", monitor={"held_out": val})
+    # the validation benchmark of this fixture is drawn from the training exploration: said so
+    assert "shares" in caplog.text and "validate on held-out sequences" in caplog.text
+    assert "nothing frozen: freeze=layer1 applies to pretrained weights" in caplog.text
+    h = res["history"][0]
+    assert h["monitor"]["held_out"]["mAP"] == pytest.approx(h["val_map"])  # the same file, evaluated the same way
+    assert h["lr"] == pytest.approx(3e-4 * lr_factor(h["steps"] - 1, h["steps"], "cosine", 4, 0.01))
+    caplog.clear()
+    start = tmp_path / "a" / "best.pt"
+    with caplog.at_level(logging.INFO, logger="colonmapper.train.trainer"):
+        train({**MODEL, "pretrained": str(start)}, covis, tmp_path / "b", {**conf, "augment": {}}, val, "cpu")
+    assert "frozen up to layer1: it holds pretrained weights" in caplog.text
+    a, b = read_checkpoint(start)["state_dict"], read_checkpoint(tmp_path / "b" / "last.pt")["state_dict"]
+    assert torch.equal(a["backbone.4.0.conv1.weight"], b["backbone.4.0.conv1.weight"])  # layer1 frozen
+    assert not torch.equal(a["backbone.6.0.conv1.weight"], b["backbone.6.0.conv1.weight"])  # layer3 trained
+
+
+def test_pretrain_command_renders_a_cohort_and_trains(tmp_path):
+    env = {**os.environ, "COLONMAPPER_NO_PROGRESS": "1"}
+    cmd = [sys.executable, "-m", "colonmapper.cli", "pretrain", f"out={tmp_path / 'pre'}", "patients=1",
+           "phantom.image_size=64", "phantom.frames_per_phase=30", "+phantom.patient.length_mm=380",
+           "model.input_size=[48,48]", "training.mining.queries_per_epoch=16", "training.mining.remine_every=16",
+           "training.mining.neg_pool=40", "training.train.epochs=1", "device=cpu"]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    best = tmp_path / "pre" / "train" / "best.pt"
+    assert best.is_file() and f"model.pretrained={best}" in r.stdout
+    # two patients: seed 1000 trains, 1001 validates
+    assert sorted(p.name for p in (tmp_path / "pre" / "phantom").iterdir()) == ["patient_1000", "patient_1001"]
+
+
+def test_resume_refuses_a_changed_run(train_data, tmp_path):
+    env = {**os.environ, "COLONMAPPER_NO_PROGRESS": "1"}
+    first = subprocess.run(_train_cmd(train_data, tmp_path / "run", epochs=1), capture_output=True, text=True, env=env)
+    assert first.returncode == 0, first.stderr
+    before = (tmp_path / "run" / "best.pt").read_bytes()
+    changed = _train_cmd(train_data, tmp_path / "run", epochs=2)
+    changed[changed.index("optim.lr=3e-4")] = "optim.lr=1e-2"
+    r = subprocess.run(changed, capture_output=True, text=True, env=env)
+    assert r.returncode == 2 and "other settings (optim.lr)" in r.stderr and "last.pt" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert (tmp_path / "run" / "best.pt").read_bytes() == before  # nothing overwritten
+    # more epochs of the same run is not a change
+    longer = subprocess.run(_train_cmd(train_data, tmp_path / "run", epochs=2), capture_output=True, text=True, env=env)
+    assert longer.returncode == 0, longer.stderr
+    assert len(json.loads((tmp_path / "run" / "history.json").read_text())) == 2

@@ -20,7 +20,7 @@ def run(cfg: DictConfig) -> None:
             "train": OmegaConf.to_container(cfg.train), "augment": OmegaConf.to_container(cfg.augment)}
     monitor = OmegaConf.to_container(cfg.data.monitor) if cfg.data.get("monitor") else None
     res = train(OmegaConf.to_container(cfg.model), covis, cfg.out, conf, cfg.data.val_benchmark, cfg.device,
-                resume=bool(cfg.resume), monitor=monitor)
+                resume="force" if str(cfg.resume) == "force" else bool(cfg.resume), monitor=monitor)
     print(json.dumps({"best_val_map": res["best_val_map"], "epochs": res["epochs"]}))
     print(f"wrote {cfg.out}/best.pt, last.pt, history.json, tb/")
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from colonmapper.colmap_covis import groundtruth_covis, save_covis
+from colonmapper.colmap_covis import groundtruth_covis, groundtruth_cross_covis, save_covis, save_cross_covis
 from colonmapper.evaluation import build_groundtruth_benchmark, save_benchmark
 from colonmapper.phantom import generate_cohort
 
@@ -33,10 +33,12 @@ default_conf = {
     "phantom": {"image_size": 128, "frames_per_phase": 250},
     "model": {"arch": "resnet18", "crop": "layer3", "aggregation": "gem", "input_size": [96, 96], "pretrained": "none"},
     "training": {
-        "mining": {"positive": "hard", "queries_per_epoch": 800, "remine_every": 800, "neg_pool": 1500,
+        # easy positives: from random weights the hard ones did not fit (the loss stayed at the margin over
+        # 600 steps on 4 phantom patients); easy ones do, as a curriculum before the paper's hard fine-tuning
+        "mining": {"positive": "easy", "queries_per_epoch": 800, "remine_every": 800, "neg_pool": 1500,
                    "num_negatives": 5, "negatives": {"source": "same"}},
         "optim": {"lr": 3e-4, "schedule": "cosine", "warmup_steps": 50},
-        "train": {"epochs": 12, "batch_size": 8, "patience": 12, "seed": 0},
+        "train": {"epochs": 10, "batch_size": 8, "patience": 10, "seed": 0},
         "augment": RECIPE_AUGMENT,
     },
 }
@@ -50,7 +52,15 @@ def prepare_cohort(out: str | Path, seeds: list[int], phantom_conf: dict, explor
         cov = d.parent / "covis" / d.name / "covis.npz"
         if not cov.is_file():
             save_covis(cov, groundtruth_covis(d), str(d), "groundtruth")
+        first = d.parent / "exploration_00"
+        if d != first and not cross_covis_file(d).is_file():  # pairs with the patient's first exploration
+            save_cross_covis(cross_covis_file(d), groundtruth_cross_covis(first, d), "groundtruth")
     return dirs
+
+
+def cross_covis_file(exploration: Path) -> Path:
+    """Ground-truth pairs between a patient's first exploration and this one (written by :func:`prepare_cohort`)."""
+    return exploration.parent / "covis" / f"cross_00_{exploration.name[-2:]}.npz"
 
 
 def covis_file(exploration: Path) -> Path:

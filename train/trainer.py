@@ -7,6 +7,7 @@ weights as an uninterrupted one.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import os
@@ -100,6 +101,24 @@ def shared_frames(bench: dict, index) -> int:
     return sum((seqs[s], int(f)) in train for s, f in list(bench["database"]) + list(bench["queries"]))
 
 
+# keys a resumed run may change: how long it runs and how it logs, not what it learns
+RESUME_FREE = ("train.epochs", "train.patience", "train.describe_batch", "train.log_every", "train.tb_triplets")
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        out.update(_flat(v, key + ".") if isinstance(v, dict) else {key: v})
+    return out
+
+
+def run_differences(saved: dict, current: dict) -> list[str]:
+    """Dotted keys whose values differ between a stored run description and this one (free keys excluded)."""
+    a, b = _flat(saved), _flat(current)
+    return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and not k.endswith(RESUME_FREE))
+
+
 def _merge(a: dict, b: dict) -> dict:
     out = dict(a)
     for k, v in (b or {}).items():
@@ -108,13 +127,16 @@ def _merge(a: dict, b: dict) -> dict:
 
 
 def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict | None = None,
-          val_benchmark: str | None = None, device: str = "auto", resume: bool = True,
-          monitor: dict[str, str] | None = None) -> dict:
+          val_benchmark: str | None = None, device: str = "auto", resume: bool | str = True,
+          monitor: dict[str, str] | None = None, cross_covis: list[str] | None = None) -> dict:
     """Train a descriptor; writes ``out/best.pt``, ``out/last.pt``, ``out/history.json`` and TensorBoard events.
 
     ``val_benchmark`` chooses ``best.pt`` and stops early; it should hold frames the model never trains on
     (a warning says when it shares frames with the training data). ``monitor``: name -> benchmark file,
     evaluated after every epoch into the history (learning curves on held-out data), never used to choose.
+    ``cross_covis``: pairs across two training sequences (e.g. two explorations of one patient).
+    ``resume``: continue ``out/last.pt`` when it exists, refusing a run whose model, data or settings differ
+    (the keys are named); ``"force"`` continues anyway with a warning; ``False`` refuses an existing run.
     """
     from colonmapper.evaluation.benchmark import load_benchmark
     from colonmapper.evaluation.cli import ImageCache, model_describer
@@ -144,7 +166,8 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
 
-    index = build_index(covis_files, int(mc.get("min_shared_points", 1)), int(mc.get("gt_min_overlap", 30)))
+    index = build_index(covis_files, int(mc.get("min_shared_points", 1)), int(mc.get("gt_min_overlap", 30)),
+                        list(cross_covis or []))
     seed = int(tc["seed"])
     torch.manual_seed(seed)
     model = DescriptorNet(dict(model_conf)).to(dev)
@@ -158,8 +181,20 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
     start_epoch, best_map, bad_epochs, history = 0, -math.inf, 0, []
     last = out / "last.pt"
     opt_state = None
+    run_desc = _plain_run({"model": dict(model_conf), "covis": [str(c) for c in covis_files],
+                           "cross_covis": [str(c) for c in cross_covis or []], **conf,
+                           "val_benchmark": str(val_benchmark) if val_benchmark else None})
+    if last.is_file() and not resume:
+        raise ColonMapperError(f"{last}: a run exists here; resume=true continues it, or choose another out=")
     if resume and last.is_file():
         payload = read_checkpoint(last)
+        saved = payload.get("extra", {}).get("training", {}).get("run")
+        diff = run_differences(saved, run_desc) if saved is not None else []
+        if diff and resume != "force":
+            raise ColonMapperError(f"{last}: this run was started with other settings ({', '.join(diff[:6])}"
+                                   f"{' ...' if len(diff) > 6 else ''}); use another out=, or resume=force")
+        if diff:
+            logger.warning("resuming %s with changed settings: %s", out, ", ".join(diff))
         model.load_state_dict(payload["state_dict"])
         st = payload["extra"]["training"]
         start_epoch, best_map, bad_epochs = st["epoch"] + 1, st["best_map"], st["bad_epochs"]
@@ -281,7 +316,7 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
             prov = {"covis": [str(c) for c in covis_files], "epoch": epoch, "val_map": val_map,
                     "val_benchmark": str(val_benchmark) if val_benchmark else None, "mining": mc}
             extra = {"training": {"epoch": epoch, "best_map": best_map, "bad_epochs": bad_epochs, "history": history,
-                                  "optimizer": optimizer.state_dict()}}
+                                  "optimizer": optimizer.state_dict(), "run": run_desc}}
             if improved:
                 save_checkpoint(model, out / "best.pt", provenance=prov)
             save_checkpoint(model, last, provenance=prov, extra=extra)
@@ -292,6 +327,11 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
     if writer is not None:
         writer.close()
     return {"best_val_map": best_map, "epochs": len(history), "history": history}
+
+
+def _plain_run(d: dict) -> dict:
+    """The run description as JSON-like plain values (what a checkpoint stores and compares)."""
+    return json.loads(json.dumps(d, default=str))
 
 
 def _log_epoch(writer, rec: dict, epoch: int, bank: ImageBank, mined, tc: dict) -> None:
