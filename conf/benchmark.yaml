@@ -2,7 +2,7 @@
 defaults:
   - common
   - _self_
-name: benchmark
+name: null              # the eval table's column; default: the file stem of out
 protocol: groundtruth   # groundtruth (phantom / C3VD coverage) | paper (COLMAP clusters + manual links)
 query: null
 database: null

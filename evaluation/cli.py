@@ -85,6 +85,20 @@ def untrained_model(checkpoint: str, device):
     return model.to(device).eval()
 
 
+def unique_names(names: list[str], fallback: list[str], paths: list[str], what: str) -> list[str]:
+    """``names``, or where two coincide their ``fallback``; the same file given twice is refused."""
+    if len(set(names)) == len(names):
+        return names
+    if len(set(fallback)) == len(fallback):
+        return fallback
+    seen: dict[str, str] = {}
+    for n, p in zip(fallback, paths):
+        if n in seen:
+            raise ColonMapperError(f"{p}: {what} given twice (also as {seen[n]}); a table row each needs its own")
+        seen[n] = str(p)
+    return fallback
+
+
 def evaluate(benchmarks: list[str], checkpoints: list[str], baselines: list[str], out: str | Path,
              device: str = "auto", image_size: int | None = None, names: list[str] | None = None,
              overwrite: bool = False, ap: str = "trapezoidal") -> list[dict]:
@@ -95,11 +109,15 @@ def evaluate(benchmarks: list[str], checkpoints: list[str], baselines: list[str]
         raise ColonMapperError(f"ap='{ap}': expected one of {', '.join(AP_MODES)}")
     dev = resolve_device(device)
     benches = [load_benchmark(b) for b in benchmarks]
-    bnames = [b.get("name") or Path(p).stem for b, p in zip(benches, benchmarks)]
+    bnames = unique_names([b.get("name") or Path(p).stem for b, p in zip(benches, benchmarks)],
+                          [Path(p).stem for p in benchmarks], benchmarks, "benchmark")
     cache = ImageCache(image_size)
     describers = []
-    for i, ck in enumerate(checkpoints):
-        name = names[i] if names and i < len(names) else Path(ck).stem
+    # a run's best.pt is named by its run folder: runs/a/best.pt and runs/b/best.pt are a and b
+    stems = [Path(ck).parent.name if Path(ck).stem in ("best", "last") else Path(ck).stem for ck in checkpoints]
+    cnames = unique_names([names[i] if names and i < len(names) else stems[i] for i in range(len(checkpoints))],
+                          [str(Path(ck).with_suffix("")) for ck in checkpoints], checkpoints, "checkpoint")
+    for name, ck in zip(cnames, checkpoints):
         describers.append((name, model_describer(load_descriptor(ck, dev), cache)))
     if "untrained" in baselines:
         if not checkpoints:
@@ -133,15 +151,16 @@ def run(cfg: DictConfig) -> None:
 
 def build(cfg: DictConfig) -> None:
     check_output(cfg.out, bool(cfg.overwrite))
+    name = cfg.name or Path(cfg.out).stem  # the table's column: intra.json -> intra
     if cfg.protocol == "groundtruth":
         q = open_sequence(cfg.query)
         d = open_sequence(cfg.database)
         qf = q.frame_ids[parse_frames(cfg.query_frames, len(q))]
         df = d.frame_ids[parse_frames(cfg.database_frames, len(d))]
-        bench = build_groundtruth_benchmark(cfg.name, cfg.query, qf, cfg.database, df, float(cfg.overlap),
+        bench = build_groundtruth_benchmark(name, cfg.query, qf, cfg.database, df, float(cfg.overlap),
                                             int(cfg.min_frame_gap))
     elif cfg.protocol == "paper":
-        bench = build_paper_benchmark(cfg.name, cfg.database_covis, cfg.get("query_covis"), cfg.get("positives_csv"),
+        bench = build_paper_benchmark(name, cfg.database_covis, cfg.get("query_covis"), cfg.get("positives_csv"),
                                       int(cfg.queries_per_cluster), int(cfg.seed), bool(cfg.link_positives))
     else:
         raise ColonMapperError(f"protocol '{cfg.protocol}': expected groundtruth or paper")

@@ -18,6 +18,7 @@ from .run import METHODS, evaluate_localization, localize_descriptors, model_thr
 def run(cfg: DictConfig) -> None:
     from colonmapper.mapping import load_map
     from colonmapper.models import cached_descriptors, describe_images, load_descriptor, load_store
+    from colonmapper.models.extract import store_fingerprint
 
     out = Path(cfg.out)
     check_output(out / "summary.json", bool(cfg.overwrite))
@@ -29,6 +30,8 @@ def run(cfg: DictConfig) -> None:
         model, fp, agg = None, None, cfg.aggregation
     else:
         raise ColonMapperError("localize needs checkpoint=... or descriptors=... (a descriptor store)")
+    if fp is None:  # a descriptor store must come from the model that built the map
+        fp = store_fingerprint(cfg.descriptors)
     topomap = load_map(cfg.map, fingerprint=fp)
     seq = open_sequence(cfg.sequence, format=cfg.format, frames=cfg.frames)
     if model is not None:

@@ -25,7 +25,8 @@ def extract(cfg: DictConfig) -> None:
         seq = open_sequence(s, format=cfg.format, frames=cfg.frames)
         store = out / f"{Path(s).name}.npz" if len(seqs) > 1 or out.suffix != ".npz" else out
         ids, desc = cached_descriptors(model, seq, store, int(cfg.batch_size),
-                                        None if cfg.num_workers is None else int(cfg.num_workers))
+                                        None if cfg.num_workers is None else int(cfg.num_workers),
+                                        replace=bool(cfg.overwrite))
         print(f"{s}: {len(ids)} descriptors of dim {desc.shape[1]} -> {store}")
 
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import os
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +36,28 @@ class FrameDataset(Dataset):
         return fid, torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)
 
 
+def _finite(desc: np.ndarray, what: str) -> np.ndarray:
+    if not np.isfinite(desc).all():
+        bad = int((~np.isfinite(desc).all(1)).sum())
+        raise ColonMapperError(f"{what}: the model gave {bad} of {len(desc)} descriptors with NaN or infinite values "
+                               f"(are the checkpoint's weights finite?)")
+    return desc
+
+
+def sequence_identity(sequence, input_size=None) -> str:
+    """What a descriptor store is valid for: the sequence's resolved root, each selected frame's file (name,
+    size, modification time) or the video's, and the network input size."""
+    h = hashlib.sha1(str(Path(sequence.root).resolve()).encode())
+    h.update(str(tuple(input_size) if input_size is not None else None).encode())
+    video = getattr(sequence, "video_path", None)
+    files = [video] if video else [sequence.image_path(int(f)) for f in sequence.frame_ids]
+    for f in files:
+        st = os.stat(f) if f else None
+        h.update(f"{f}:{st.st_size if st else 0}:{st.st_mtime_ns if st else 0};".encode())
+    h.update(np.asarray(sequence.frame_ids, np.int64).tobytes())
+    return h.hexdigest()[:16]
+
+
 def describe_images(model: torch.nn.Module, images: torch.Tensor | np.ndarray, batch_size: int = 32) -> np.ndarray:
     """Descriptors of uint8 (N, H, W, 3) arrays or float (N, 3, H, W) tensors in [0, 1]."""
     if isinstance(images, np.ndarray):
@@ -45,7 +69,7 @@ def describe_images(model: torch.nn.Module, images: torch.Tensor | np.ndarray, b
             b = images[i: i + batch_size].to(dev)
             b = b.float() / 255.0 if b.dtype == torch.uint8 else b.float()
             out.append(model(b).float().cpu().numpy())
-    return np.concatenate(out) if out else np.zeros((0, getattr(model, "dim", 0)), np.float32)
+    return _finite(np.concatenate(out), "describe_images") if out else np.zeros((0, getattr(model, "dim", 0)), np.float32)
 
 
 def extract_sequence(model: torch.nn.Module, sequence, batch_size: int = 32, num_workers: int | None = None,
@@ -72,31 +96,47 @@ def extract_sequence(model: torch.nn.Module, sequence, batch_size: int = 32, num
                 x = x.contiguous(memory_format=torch.channels_last)
             descs.append(model(x).float().cpu().numpy())
             ids.append(fid.numpy())
-    return np.concatenate(ids).astype(np.int64), np.concatenate(descs).astype(np.float32)
+    return np.concatenate(ids).astype(np.int64), _finite(np.concatenate(descs).astype(np.float32), str(sequence.root))
+
+
+def store_fingerprint(path: str | Path) -> str:
+    """The descriptor model a store was made with."""
+    z = load_npz(path)
+    if "fingerprint" not in z:
+        raise ColonMapperError(f"{path}: not a descriptor store (no model fingerprint)")
+    return str(z["fingerprint"])
 
 
 def load_store(path: str | Path, fingerprint: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     z = load_npz(path)
+    for key in ("frame_ids", "descriptors", "fingerprint"):
+        if key not in z:
+            raise ColonMapperError(f"{path}: not a descriptor store (no '{key}')")
     if fingerprint is not None and str(z["fingerprint"]) != fingerprint:
         raise ColonMapperError(f"{path}: descriptors were made by model {z['fingerprint']}, not {fingerprint}")
     return z["frame_ids"], z["descriptors"].astype(np.float32)
 
 
 def cached_descriptors(model: torch.nn.Module, sequence, store: str | Path, batch_size: int = 32,
-                       num_workers: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Reuse ``store`` when it holds this model's descriptors of these frames; else extract and write it."""
+                       num_workers: int | None = None, replace: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Reuse ``store`` only when it was made by this model from these very frames (:func:`sequence_identity`);
+    otherwise extract and write it. A store made by another model or from other frames is replaced, or, with
+    ``replace=False`` (a store the user named as an output), refused."""
     from .checkpoint import model_fingerprint
 
     fp = getattr(model, "fingerprint", None) or model_fingerprint(model)
+    ident = sequence_identity(sequence, getattr(model, "input_size", None))
     store = Path(store)
     if store.is_file():
         z = load_npz(store)
-        if str(z["fingerprint"]) == fp and set(sequence.frame_ids.tolist()) <= set(z["frame_ids"].tolist()):
-            pos = {int(f): i for i, f in enumerate(z["frame_ids"])}
-            sel = np.array([pos[int(f)] for f in sequence.frame_ids])
-            logger.info("reusing %s (%d descriptors)", store, len(sel))
-            return sequence.frame_ids.astype(np.int64), z["descriptors"][sel].astype(np.float32)
+        if str(z.get("fingerprint", "")) == fp and str(z.get("identity", "")) == ident:
+            logger.info("reusing %s (%d descriptors)", store, len(z["frame_ids"]))
+            return z["frame_ids"].astype(np.int64), z["descriptors"].astype(np.float32)
+        if not replace:
+            raise ColonMapperError(f"{store}: holds descriptors of another model or other frames "
+                                   f"({z.get('sequence', '?')}); pass overwrite=true to replace it")
+        logger.info("%s: made by another model or from other frames; extracting again", store)
     ids, desc = extract_sequence(model, sequence, batch_size, num_workers)
     save_npz_atomic(store, frame_ids=ids, descriptors=desc, fingerprint=np.array(fp),
-                    sequence=np.array(str(sequence.root)))
+                    sequence=np.array(str(sequence.root)), identity=np.array(ident))
     return ids, desc

@@ -6,6 +6,7 @@ import csv
 
 import numpy as np
 import pytest
+import torch
 
 from colonmapper.evaluation import (average_precision, build_groundtruth_benchmark, load_benchmark,
                                     mean_average_precision, recall_at_k, save_benchmark)
@@ -94,3 +95,31 @@ def test_eval_with_handcrafted_and_untrained_baselines(tiny_phantom, tmp_path):
                     device="cpu", names=["mine"])
     assert [r["model"] for r in rows] == ["mine", "untrained", "handcrafted"]
     assert all(0 <= r["mAP"] <= 1 for r in rows)
+
+
+def test_eval_names_runs_by_folder_and_refuses_duplicates(tiny_phantom, tmp_path):
+    import subprocess
+    import sys
+
+    from colonmapper.models import DescriptorNet, save_checkpoint
+
+    e0 = tiny_phantom / "exploration_00"
+    for name in ("intra", "cross"):  # both built without a name: columns from their file stems
+        r = subprocess.run([sys.executable, "-m", "colonmapper.cli", "benchmark", "protocol=groundtruth",
+                            f"query={e0}", f"database={e0}", "query_frames=150:300:10", "database_frames=0:150:5",
+                            f"out={tmp_path / (name + '.json')}", "min_frame_gap=20"], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+    for run in ("a", "b"):
+        torch.manual_seed(ord(run))
+        save_checkpoint(DescriptorNet({"arch": "resnet18", "aggregation": "gem", "input_size": [64, 64]}),
+                        tmp_path / "runs" / run / "best.pt")
+    cmd = [sys.executable, "-m", "colonmapper.cli", "eval", f"benchmark=[{tmp_path}/intra.json,{tmp_path}/cross.json]",
+           "baselines=[]", "device=cpu"]
+    r = subprocess.run(cmd + [f"checkpoints=[{tmp_path}/runs/a/best.pt,{tmp_path}/runs/b/best.pt]",
+                              f"out={tmp_path / 't'}"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    rows = {(x["model"], x["benchmark"]) for x in csv.DictReader(open(tmp_path / "t" / "table.csv"))}
+    assert rows == {("a", "intra"), ("a", "cross"), ("b", "intra"), ("b", "cross")}
+    r = subprocess.run(cmd + [f"checkpoints=[{tmp_path}/runs/a/best.pt,{tmp_path}/runs/a/best.pt]",
+                              f"out={tmp_path / 't2'}"], capture_output=True, text=True)
+    assert r.returncode == 2 and "given twice" in r.stderr and not (tmp_path / "t2").exists()

@@ -186,7 +186,7 @@ def test_imagenet_weights_load_from_the_cache(tmp_path, monkeypatch):
     assert torch.equal(m.backbone[0].weight, ref.conv1.weight)
 
 
-def test_extraction_store_is_reused(tmp_path, tiny_phantom, monkeypatch):
+def test_extraction_store_is_reused_only_for_the_same_frames(tmp_path, tiny_phantom, monkeypatch):
     from colonmapper.data import open_sequence
     import colonmapper.models.extract as ex
 
@@ -196,11 +196,29 @@ def test_extraction_store_is_reused(tmp_path, tiny_phantom, monkeypatch):
     seq = open_sequence(tiny_phantom / "exploration_00", frames="0:40:4")
     ids, d = cached_descriptors(model, seq, tmp_path / "store.npz", num_workers=0)
     assert ids.tolist() == list(range(0, 40, 4)) and d.shape == (10, 256)
-    monkeypatch.setattr(ex, "extract_sequence", lambda *a, **k: (_ for _ in ()).throw(AssertionError("recomputed")))
-    ids2, d2 = cached_descriptors(model, seq.subset("0:5"), tmp_path / "store.npz")
-    assert np.allclose(d2, d[:5])
+    real = ex.extract_sequence
+    calls = []
+    monkeypatch.setattr(ex, "extract_sequence", lambda *a, **k: calls.append(a[1].root) or real(*a, **k))
+    ids2, d2 = cached_descriptors(model, seq, tmp_path / "store.npz")
+    assert not calls and np.allclose(d2, d)  # the same model and frames: reused
+    # the same frame ids of another exploration must not reuse the first one's descriptors
+    other = open_sequence(tiny_phantom / "exploration_01", frames="0:40:4")
+    _, d3 = cached_descriptors(model, other, tmp_path / "store.npz")
+    assert calls == [other.root] and not np.allclose(d3, d)
+    with pytest.raises(ColonMapperError, match="holds descriptors of another model or other frames"):
+        cached_descriptors(model, seq, tmp_path / "store.npz", replace=False)
     with pytest.raises(ColonMapperError, match="descriptors were made by model"):
         load_store(tmp_path / "store.npz", fingerprint="0" * 16)
+
+
+def test_nan_weights_give_an_error_not_nan_descriptors():
+    from colonmapper.models import describe_images
+
+    m = net()
+    with torch.no_grad():
+        m.backbone[0].weight.fill_(float("nan"))
+    with pytest.raises(ColonMapperError, match="NaN or infinite"):
+        describe_images(m.eval(), np.zeros((2, 64, 64, 3), np.uint8))
 
 
 def test_export_command_picks_the_format_by_suffix(tmp_path):

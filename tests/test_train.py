@@ -15,6 +15,7 @@ import pytest
 import scipy.sparse as sp
 import torch
 
+from colonmapper.errors import ColonMapperError
 from colonmapper.mining import TrainIndex, choose_positive, mine, negative_mask, positive_pools, sample_queries
 
 
@@ -207,3 +208,26 @@ def test_resume_refuses_a_changed_run(train_data, tmp_path):
     longer = subprocess.run(_train_cmd(train_data, tmp_path / "run", epochs=2), capture_output=True, text=True, env=env)
     assert longer.returncode == 0, longer.stderr
     assert len(json.loads((tmp_path / "run" / "history.json").read_text())) == 2
+
+
+def test_cross_sequence_pairs_are_positives_and_never_negatives(tmp_path):
+    from colonmapper.colmap_covis import save_covis, save_cross_covis
+    from colonmapper.mining import build_index
+
+    for name in ("a", "b"):
+        covis = {"frame_ids": np.arange(6), "cluster": np.arange(6), "pairs": np.array([[0, 1]]),
+                 "shared": np.array([80])}
+        save_covis(tmp_path / name / "covis.npz", covis, str(tmp_path / name), "groundtruth")
+    save_cross_covis(tmp_path / "x.npz", {"sequences": [str(tmp_path / "a"), str(tmp_path / "b")],
+                                          "pairs": np.array([[2, 3], [4, 5]]), "shared": np.array([60, 10])},
+                     "groundtruth")
+    idx = build_index([tmp_path / "a" / "covis.npz", tmp_path / "b" / "covis.npz"], gt_min_overlap=30,
+                      cross_files=[tmp_path / "x.npz"])
+    assert idx.covisible[2, 6 + 3] and idx.covisible[6 + 3, 2]  # 60 % overlap: a positive across sequences
+    assert not idx.covisible[4, 6 + 5] and idx.not_negative[4, 6 + 5]  # 10 %: too weak, but never a negative
+    ok = negative_mask(idx, np.array([4]), np.arange(12), "other")[0]
+    assert not ok[6 + 5] and ok[6 + 4]
+    save_cross_covis(tmp_path / "y.npz", {"sequences": [str(tmp_path / "a"), str(tmp_path / "c")],
+                                          "pairs": np.array([[2, 3]]), "shared": np.array([60])}, "groundtruth")
+    with pytest.raises(ColonMapperError, match=r"y.npz: sequence .*c is not among the training sequences"):
+        build_index([tmp_path / "a" / "covis.npz"], cross_files=[tmp_path / "y.npz"])
