@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import report  # noqa: E402
+from _common import RESULTS, report  # noqa: E402
 
 from colonmapper.evaluation import save_benchmark  # noqa: E402
 from colonmapper.evaluation.benchmark import build_groundtruth_benchmark  # noqa: E402
@@ -152,28 +152,39 @@ def curve(history: list[dict], start: dict | None) -> list[dict]:
     return pts
 
 
-def figure(curves: dict[str, list[dict]], path: Path, baselines: dict[str, float]) -> None:
+def figure(curves: dict[str, list[dict]], path: Path, baselines: dict[str, float], offset: dict[str, float]) -> None:
+    """Held-out mAP against training minutes; a fine-tuning curve starts where its pretraining ended (``offset``)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=False)
+    fig, axes = plt.subplots(1, 2, figsize=(14, 5.2))
+    colours = plt.get_cmap("tab20").colors
     for ax, key in zip(axes, ("cross", "intra")):
-        for name, pts in curves.items():
-            ax.plot([p["minutes"] for p in pts], [p[key] for p in pts], marker="o", ms=3, label=name)
+        for i, (name, pts) in enumerate(curves.items()):
+            x0 = offset.get(name, 0.0)
+            ax.plot([x0 + p["minutes"] for p in pts], [p[key] for p in pts], marker="o", ms=3, lw=1.4,
+                    color=colours[(2 * i) % 20 if i < 10 else (2 * i - 19) % 20], ls="-" if i < 7 else "--", label=name)
         for name, v in baselines.items():
-            ax.axhline(v[key], ls="--", lw=1, color={"untrained": "grey", "handcrafted": "black"}.get(name, "red"),
+            ax.axhline(v[key], ls=":", lw=1.2, color={"untrained": "grey", "handcrafted": "black"}.get(name, "red"),
                        label=f"{name} ({v[key]:.3f})")
-        ax.set_xlabel("training minutes on 2 CPU cores (mining + steps)")
-        ax.set_ylabel(f"held-out {key} mAP (2 test patients)")
-        ax.set_title(f"{key}-sequence retrieval on held-out patients")
+        ax.set_xlabel("training minutes, 2 CPU cores (fine-tuning starts after pretraining)")
+        ax.set_ylabel(f"held-out {key} mAP (mean of 2 test patients)")
+        ax.set_title(f"{key}-sequence retrieval on patients never trained on")
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7, loc="best")
+    axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def figure_offsets(curves: dict[str, list[dict]], ablation: dict) -> dict[str, float]:
+    """Fine-tuning from the pretrained backbone starts after the pretraining's minutes."""
+    pre = next((k for k in curves if k.startswith("pretraining")), None)
+    end = curves[pre][-1]["minutes"] if pre else 0.0
+    return {k: end for k, (m, _, _, _) in ablation.items() if m.get("pretrained") != "none" and k in curves}
 
 
 def claims(results: dict[str, dict]) -> list[dict]:
@@ -202,7 +213,14 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="smoke test: tiny cohort, 1 epoch, 1 seed")
     ap.add_argument("--out", default="benchmarks/_learning", help="cohort, checkpoints and logs (reused on a rerun)")
     ap.add_argument("--only", default=None, help="comma-separated ablation names to run (default: all)")
+    ap.add_argument("--figure-only", action="store_true", help="redraw docs/learning.png from results/learning.json")
     args = ap.parse_args()
+    if args.figure_only:
+        d = json.loads((RESULTS / "learning.json").read_text())
+        figure(d["curves"], DOCS / "learning.png", {k: d["baselines"][k] for k in ("untrained", "handcrafted")},
+               figure_offsets(d["curves"], ABLATION))
+        print(f"wrote {DOCS / 'learning.png'}")
+        return
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
     t_start = time.time()
     out = Path(args.out) / ("quick" if args.quick else "full")
@@ -326,7 +344,7 @@ def main() -> None:
         print(f"{c['claim']}: {c['verdict']} ({c['a']} {c['mAP_sum_a']} vs {c['b']} {c['mAP_sum_b']})")
     print(json.dumps(targets))
     fig = DOCS / ("learning_quick.png" if args.quick else "learning.png")
-    figure(curves, fig, {"untrained": ut, "handcrafted": hc})
+    figure(curves, fig, {"untrained": ut, "handcrafted": hc}, figure_offsets(curves, ablation))
     print(f"wrote {fig}; total {times['total_s'] / 60:.1f} min")
 
 

@@ -38,15 +38,17 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", seed: i
     from colonmapper.mapping import MapperConfig, SiftMatcher, build_map, load_map
     from colonmapper.mapping.figures import map_figure
     from colonmapper.models import cached_descriptors, describe_images, load_descriptor
+    from colonmapper.models.networks import phantom_weights
     from colonmapper.phantom import generate
     from colonmapper.train import train
+    from colonmapper.train.pretrain import RECIPE_AUGMENT
 
     t_start = time.time()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     dev = resolve_device(device)
     tc = {"queries_per_epoch": 240, "remine_every": 120, "neg_pool": 600, "epochs": 4, "batch_size": 4, "lr": 1e-4,
-          "input_size": 128, **(train_conf or {})}
+          "input_size": 128, "positive": "easy", "pretrained": "phantom", "augment": False, **(train_conf or {})}
     length_mm = None
     if quick:  # a short colon keeps consecutive frames close with few frames
         image_size, frames_per_phase, length_mm = 128, 70, 380.0
@@ -107,13 +109,14 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", seed: i
     if dev.type == "cuda" and not quick:
         model_conf = {"arch": "resnet50", "aggregation": "netvlad", "input_size": [480, 640], "pretrained": "none",
                       "freeze": "layer1"}
-    else:
+    else:  # the shipped phantom-pretrained backbone (benchmarks/learning.py: the best start measured)
         model_conf = {"arch": "resnet18", "aggregation": "gem", "input_size": [tc["input_size"], tc["input_size"]],
-                      "pretrained": "none", "freeze": "layer1"}
+                      "pretrained": tc["pretrained"], "freeze": "layer1"}
     _stage("training", (train_dir / "best.pt").is_file() and (train_dir / "history.json").is_file())
     conf = {"mining": {"queries_per_epoch": tc["queries_per_epoch"], "remine_every": tc["remine_every"],
-                       "neg_pool": tc["neg_pool"], "positive": "hard", "negatives": {"source": "same"}},
-            "optim": {"lr": tc["lr"]}, "train": {"epochs": tc["epochs"], "batch_size": tc["batch_size"], "patience": 5}}
+                       "neg_pool": tc["neg_pool"], "positive": tc["positive"], "negatives": {"source": "same"}},
+            "optim": {"lr": tc["lr"]}, "train": {"epochs": tc["epochs"], "batch_size": tc["batch_size"], "patience": 5},
+            "augment": RECIPE_AUGMENT if tc["augment"] else {}}
     history = json.loads((train_dir / "history.json").read_text()) if (train_dir / "history.json").is_file() else []
     if len(history) < tc["epochs"]:
         res = train(model_conf, [str(cov_dir / "exploration_00" / "covis.npz")], train_dir, conf,
@@ -124,8 +127,12 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", seed: i
     # 5. retrieval evaluation against the baselines
     t0 = time.time()
     ev_dir = out / "retrieval"
-    rows = evaluate([str(bench_dir / "intra.json"), str(bench_dir / "cross.json")], [str(train_dir / "best.pt")],
-                    ["untrained", "handcrafted"], ev_dir, str(dev), names=["trained"])
+    checkpoints, names = [str(train_dir / "best.pt")], ["trained"]
+    if model_conf["pretrained"] == "phantom":  # the start, without fine-tuning, as a row of its own
+        checkpoints.append(str(phantom_weights()))
+        names.append("phantom-pretrained")
+    rows = evaluate([str(bench_dir / "intra.json"), str(bench_dir / "cross.json")], checkpoints,
+                    ["untrained", "handcrafted"], ev_dir, str(dev), names=names, overwrite=True)
     retrieval = {}
     for r in rows:
         retrieval.setdefault(r["model"], {})[r["benchmark"]] = {k: r[k] for k in ("mAP", "R@1", "R@5", "R@10")}
@@ -201,7 +208,7 @@ def render_report(s: dict) -> str:
     lines = [f"# ColonMapper demo report", "", f"Measured {s['date']} on {s['machine']}; total {s['total_s'] / 60:.1f} min.",
              "", "## Retrieval (mAP: trapezoidal AP as cirtorch computes it; ground-truth covisibility of the phantom)", "",
              "| model | mAP intra | mAP cross | mAP sum | R@1 intra | R@1 cross |", "|---|---|---|---|---|---|"]
-    for m in ("trained", "untrained", "handcrafted"):
+    for m in [k for k in ("trained", "phantom-pretrained", "untrained", "handcrafted") if k in r]:
         i, c = r[m]["intra"], r[m]["cross"]
         lines.append(f"| {m} | {i['mAP']:.3f} | {c['mAP']:.3f} | {i['mAP'] + c['mAP']:.3f} | {i['R@1']:.3f} | {c['R@1']:.3f} |")
     cv = s["covis"]

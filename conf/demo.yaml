@@ -17,3 +17,6 @@ train:
   batch_size: 4
   lr: 1.0e-4
   input_size: 128
+  positive: easy        # benchmarks/learning.py: hard positives undo the pretrained start on held-out patients
+  pretrained: phantom   # the shipped phantom-pretrained ResNet-18 (models/weights); none: from scratch
+  augment: false

@@ -68,13 +68,15 @@ def handcrafted_describer(benches: list[dict], cache: ImageCache, num_words: int
 
 
 def untrained_model(checkpoint: str, device):
-    """The same architecture as ``checkpoint`` before training: ImageNet weights where present, else random."""
+    """The same architecture as ``checkpoint`` before training: ImageNet weights where the checkpoint started from
+    them and they are present, else random (a start from a file, e.g. phantom weights, is a model of its own:
+    evaluate that file as a checkpoint)."""
     import torch
 
     from colonmapper.models import DescriptorNet, read_checkpoint
 
     cfg = dict(read_checkpoint(checkpoint)["config"])
-    cfg["pretrained"] = cfg.get("pretrained", "none")
+    cfg["pretrained"] = "imagenet" if cfg.get("pretrained") == "imagenet" else "none"
     torch.manual_seed(0)  # the same random weights on every call, whatever the caller's RNG state
     try:
         model = DescriptorNet(cfg)

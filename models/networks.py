@@ -20,6 +20,14 @@ ARCHS = {"resnet18": (256, 512), "resnet50": (1024, 2048), "resnet101": (1024, 2
 LAYER_INDEX = {"conv1": 0, "layer1": 4, "layer2": 5, "layer3": 6, "layer4": 7}  # index among ResNet children
 
 
+def phantom_weights() -> Path:
+    """The phantom-pretrained ResNet-18 + GeM this package ships (``models/weights``, made by
+    ``python benchmarks/learning.py``'s pretraining stage: ``colonmapper pretrain`` with its settings)."""
+    from importlib.resources import files
+
+    return Path(str(files("colonmapper.models") / "weights" / "phantom_r18_gem.pt"))
+
+
 def torch_cache_dir() -> Path:
     return Path(torch.hub.get_dir()) / "checkpoints"
 
@@ -60,8 +68,9 @@ def _checkpoint_backbone(payload: dict, path: Path, arch: str, crop: str) -> dic
 def build_backbone(arch: str = "resnet50", crop: str = "layer3", pretrained: str = "imagenet") -> tuple[nn.Sequential, int]:
     """ResNet children up to ``crop`` as ``nn.Sequential`` (keys ``<i>.*``, the legacy layout); returns channels.
 
-    ``pretrained``: ``imagenet`` (torchvision weights in the torch cache), ``none``, a torchvision state dict
-    file, or one of this project's checkpoints (its backbone: e.g. a phantom-pretrained model).
+    ``pretrained``: ``imagenet`` (torchvision weights in the torch cache), ``none``, ``phantom`` (the shipped
+    phantom-pretrained ResNet-18, :func:`phantom_weights`), a torchvision state dict file, or one of this
+    project's checkpoints (its backbone: e.g. one made by ``colonmapper pretrain``).
     """
     import torchvision
 
@@ -74,7 +83,7 @@ def build_backbone(arch: str = "resnet50", crop: str = "layer3", pretrained: str
     if pretrained == "imagenet":
         net.load_state_dict(_imagenet_state_dict(arch))
     elif pretrained not in ("none", None):
-        path = Path(pretrained)
+        path = phantom_weights() if pretrained == "phantom" else Path(pretrained)
         if not path.is_file():
             raise ColonMapperError(f"{path}: backbone weights file not found")
         try:

@@ -166,6 +166,22 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
 
+    last = out / "last.pt"
+    run_desc = _plain_run({"model": dict(model_conf), "covis": [str(c) for c in covis_files],
+                           "cross_covis": [str(c) for c in cross_covis or []], **conf,
+                           "val_benchmark": str(val_benchmark) if val_benchmark else None})
+    if last.is_file() and not resume:
+        raise ColonMapperError(f"{last}: a run exists here; resume=true continues it, or choose another out=")
+    payload = None
+    if resume and last.is_file():  # checked before any work: a refused rerun prints one line and changes nothing
+        payload = read_checkpoint(last)
+        saved = payload.get("extra", {}).get("training", {}).get("run")
+        diff = run_differences(saved, run_desc) if saved is not None else []
+        if diff and resume != "force":
+            raise ColonMapperError(f"{last}: this run was started with other settings ({', '.join(diff[:6])}"
+                                   f"{' ...' if len(diff) > 6 else ''}); use another out=, or resume=force")
+        if diff:
+            logger.warning("resuming %s with changed settings: %s", out, ", ".join(diff))
     index = build_index(covis_files, int(mc.get("min_shared_points", 1)), int(mc.get("gt_min_overlap", 30)),
                         list(cross_covis or []))
     seed = int(tc["seed"])
@@ -179,22 +195,8 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
                     model_conf.get("freeze"))
     bank = ImageBank(index, model.input_size)
     start_epoch, best_map, bad_epochs, history = 0, -math.inf, 0, []
-    last = out / "last.pt"
     opt_state = None
-    run_desc = _plain_run({"model": dict(model_conf), "covis": [str(c) for c in covis_files],
-                           "cross_covis": [str(c) for c in cross_covis or []], **conf,
-                           "val_benchmark": str(val_benchmark) if val_benchmark else None})
-    if last.is_file() and not resume:
-        raise ColonMapperError(f"{last}: a run exists here; resume=true continues it, or choose another out=")
-    if resume and last.is_file():
-        payload = read_checkpoint(last)
-        saved = payload.get("extra", {}).get("training", {}).get("run")
-        diff = run_differences(saved, run_desc) if saved is not None else []
-        if diff and resume != "force":
-            raise ColonMapperError(f"{last}: this run was started with other settings ({', '.join(diff[:6])}"
-                                   f"{' ...' if len(diff) > 6 else ''}); use another out=, or resume=force")
-        if diff:
-            logger.warning("resuming %s with changed settings: %s", out, ", ".join(diff))
+    if payload is not None:
         model.load_state_dict(payload["state_dict"])
         st = payload["extra"]["training"]
         start_epoch, best_map, bad_epochs = st["epoch"] + 1, st["best_map"], st["bad_epochs"]
@@ -226,10 +228,10 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
 
         writer = SummaryWriter(str(out / "tb"))
     val = load_benchmark(val_benchmark) if val_benchmark else None
-    if val is not None and shared_frames(val, index):
+    shared = shared_frames(val, index) if val is not None else 0
+    if shared:
         logger.warning("validation benchmark %s shares %d images with the training data: best.pt will be chosen "
-                       "by how well the model remembers them; validate on held-out sequences", val_benchmark,
-                       shared_frames(val, index))
+                       "by how well the model remembers them; validate on held-out sequences", val_benchmark, shared)
     monitors = {name: load_benchmark(path) for name, path in (monitor or {}).items()}
     val_cache = ImageCache(None)
     fp16 = mc["fp16_bank"] is True or (mc["fp16_bank"] == "auto" and model.dim * len(index) * 4 > 2 * 1024 ** 3)
