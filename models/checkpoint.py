@@ -13,7 +13,7 @@ from colonmapper import __version__
 from colonmapper.errors import ColonMapperError
 from colonmapper.utils import atomic_path
 
-from .networks import ARCHS, CHECKPOINT_FORMAT, DescriptorNet
+from .networks import ARCHS, CHECKPOINT_FORMAT, DescriptorNet, load_weights_file
 
 logger = logging.getLogger(__name__)
 
@@ -75,12 +75,7 @@ def save_checkpoint(model: DescriptorNet, path: str | Path, provenance: dict | N
 
 def read_checkpoint(path: str | Path) -> dict:
     path = Path(path)
-    if not path.is_file():
-        raise ColonMapperError(f"{path}: checkpoint not found")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise ColonMapperError(f"{path}: not a loadable checkpoint ({str(e).splitlines()[0][:200]})") from None
+    payload = load_weights_file(path)
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         if isinstance(payload, dict) and "model_state_dict" in payload:
             raise ColonMapperError(f"{path}: a published ColonMapper checkpoint; import it first with "
@@ -190,12 +185,7 @@ def convert_cirtorch(src: str | Path, out: str | Path, input_size=(480, 640), ov
 
 
 def _load_weights(src: Path) -> dict:
-    if not src.is_file():
-        raise ColonMapperError(f"{src}: checkpoint not found")
-    try:
-        payload = torch.load(src, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise ColonMapperError(f"{src}: not a loadable checkpoint ({str(e).splitlines()[0][:200]})") from None
+    payload = load_weights_file(src)
     if not isinstance(payload, dict):
         raise ColonMapperError(f"{src}: not a checkpoint dictionary")
     return payload

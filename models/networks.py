@@ -53,6 +53,17 @@ def _imagenet_state_dict(arch: str) -> dict:
 CHECKPOINT_FORMAT = "colonmapper-descriptor"  # the ``format`` field of this project's checkpoints
 
 
+def load_weights_file(path: str | Path, what: str = "checkpoint"):
+    """``torch.load(weights_only=True)`` on CPU; a missing or unreadable file is one line naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise ColonMapperError(f"{path}: {what} not found")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise ColonMapperError(f"{path}: not a loadable {what} ({str(e).splitlines()[0][:200]})") from None
+
+
 def _checkpoint_backbone(payload: dict, path: Path, arch: str, crop: str) -> dict[str, torch.Tensor]:
     """Backbone weights (keys ``<i>.*``) of one of this project's checkpoints, checked against arch and crop."""
     cfg = payload.get("config", {})
@@ -84,12 +95,7 @@ def build_backbone(arch: str = "resnet50", crop: str = "layer3", pretrained: str
         net.load_state_dict(_imagenet_state_dict(arch))
     elif pretrained not in ("none", None):
         path = phantom_weights() if pretrained == "phantom" else Path(pretrained)
-        if not path.is_file():
-            raise ColonMapperError(f"{path}: backbone weights file not found")
-        try:
-            payload = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as e:
-            raise ColonMapperError(f"{path}: not a loadable weights file ({str(e).splitlines()[0][:200]})") from None
+        payload = load_weights_file(path, "weights file")
         if isinstance(payload, dict) and payload.get("format") == CHECKPOINT_FORMAT:
             from_checkpoint = _checkpoint_backbone(payload, path, arch, crop)
         else:
