@@ -2,6 +2,7 @@
 # ImageNet weights; then `colonmapper train model.pretrained=DIR/train/best.pt ...`
 defaults:
   - common
+  - augment@training.augment: colonoscopy   # the recipe's augmentation (conf/augment/colonoscopy.yaml)
   - _self_
 out: ???
 resume: true
@@ -21,5 +22,3 @@ training:
            negatives: {source: same}}
   optim: {lr: 3.0e-4, schedule: cosine, warmup_steps: 50}
   train: {epochs: 10, batch_size: 8, patience: 10, seed: 0}
-  augment: {enabled: true, brightness: 0.3, contrast: 0.3, gamma: 0.3, specular_p: 0.5, blur_p: 0.3,
-            roll_deg: 180.0, scale: 0.15}

@@ -14,6 +14,7 @@ import logging
 from pathlib import Path
 
 import numpy as np
+from omegaconf import OmegaConf
 
 from colonmapper.colmap_covis import groundtruth_covis, groundtruth_cross_covis, save_covis, save_cross_covis
 from colonmapper.evaluation import build_groundtruth_benchmark, save_benchmark
@@ -24,8 +25,15 @@ from .trainer import _merge, train
 
 logger = logging.getLogger(__name__)
 
-RECIPE_AUGMENT = {**augment_default, "enabled": True, "brightness": 0.3, "contrast": 0.3, "gamma": 0.3,
-                  "specular_p": 0.5, "blur_p": 0.3, "roll_deg": 180.0, "scale": 0.15}
+def _augment_group(name: str) -> dict:
+    """A ``conf/augment/<name>.yaml`` over the defaults: the one source of the recipe's augmentation."""
+    from importlib.resources import files
+
+    return {**augment_default, **OmegaConf.to_container(OmegaConf.load(files("colonmapper.conf") / "augment" /
+                                                                       f"{name}.yaml"))}
+
+
+RECIPE_AUGMENT = _augment_group("colonoscopy")
 
 default_conf = {
     "patients": 8,  # training patients; one more is rendered for validation
