@@ -69,6 +69,8 @@ ABLATION = {
     "- pretraining (from scratch)": ({"pretrained": "none"}, {"optim": {"lr": 3e-4}}, "all", 1),
     "- cross-exploration positives": ({}, {}, "no_cross", 1),
     "- data (1 patient)": ({}, {}, "one", 1),
+    "batch 4 queries (instead of 8)": ({}, {"train": {"batch_size": 4}}, "all", 1),
+    "10 negatives per query (instead of 5)": ({}, {"mining": {"num_negatives": 10}}, "all", 1),
     "old demo recipe (scratch, 1 patient, no aug.)": (
         {"pretrained": "none"}, {"augment": {"enabled": False}, "optim": {"schedule": "constant", "warmup_steps": 0,
                                                                         "lr": 1e-4}}, "one", 1),
@@ -242,6 +244,9 @@ def main() -> None:
         ablation = {k: (m, r, d, 1) for k, (m, r, d, _) in list(ABLATION.items())[:5]}
     if args.only:
         keep = set(args.only.split(","))
+        unknown = keep - set(ablation)
+        if unknown:
+            sys.exit(f"--only: unknown configuration(s) {sorted(unknown)}; see ABLATION")
         ablation = {k: v for k, v in ablation.items() if k in keep or k.startswith("recipe")}
     n = int(phantom["frames_per_phase"])
     times: dict[str, float] = {}
@@ -338,12 +343,13 @@ def main() -> None:
     payload = {"quick": args.quick, "phantom": phantom, "seeds": seeds, "model": model, "recipe": recipe,
                "baselines": baselines, "ablation": results, "ceiling": ceiling, "separation": separation,
                "claims": claim_rows, "targets": targets, "curves": curves, "times_s": times}
-    name = "learning_quick" if args.quick else "learning"
+    # a partial run (--only) must not replace the full benchmark's results
+    name = "learning_quick" if args.quick else ("learning_only" if args.only else "learning")
     report(name, table, payload)
     for c in claim_rows:
         print(f"{c['claim']}: {c['verdict']} ({c['a']} {c['mAP_sum_a']} vs {c['b']} {c['mAP_sum_b']})")
     print(json.dumps(targets))
-    fig = DOCS / ("learning_quick.png" if args.quick else "learning.png")
+    fig = DOCS / (f"{name}.png")
     figure(curves, fig, {"untrained": ut, "handcrafted": hc}, figure_offsets(curves, ablation))
     print(f"wrote {fig}; total {times['total_s'] / 60:.1f} min")
 
