@@ -123,15 +123,15 @@ def build_paper_benchmark(name: str, db_covis: str | Path, query_covis: str | Pa
                 (list(members) if c in linked and link_positives else [])
             if not cand:
                 continue
+            linked_images = {int(i) for lc in linked.get(int(c), ()) for i in np.flatnonzero(db_cluster == lc)}
+            own = set(np.flatnonzero(db_cluster == c).tolist())
             for f in rng.choice(cand, min(queries_per_cluster, len(cand)), replace=False):
                 pos = {db_index[p] for p in manual.get(int(f), ()) if p in db_index and db_cluster[db_index[p]] != c}
-                linked_images = {int(i) for lc in linked.get(int(c), ()) for i in np.flatnonzero(db_cluster == lc)}
                 if link_positives:
                     pos |= linked_images
                 if pos:
                     queries.append([0, int(f)])
                     positives.append(sorted(int(i) for i in pos))
-                    own = set(np.flatnonzero(db_cluster == c).tolist())
                     ignore.append(sorted((own | linked_images) - pos))
         if not queries:
             raise ColonMapperError(f"{db_covis}: no query has a labelled positive in another cluster (give "

@@ -10,6 +10,11 @@ from __future__ import annotations
 import numpy as np
 
 
+def pr_area(recall: np.ndarray, precision: np.ndarray) -> float:
+    """Area under a PR curve given by increasing recall: precision at each recall increment (AP integration)."""
+    return float(np.sum(np.diff(np.r_[0.0, recall]) * precision))
+
+
 def pr_curve(pred_labels: np.ndarray, confidence: np.ndarray, true_labels: np.ndarray,
              rejected: np.ndarray | None = None) -> dict:
     """Sweep the threshold over every confidence value (the whole range: nothing truncates the curve).
@@ -38,8 +43,7 @@ def pr_curve(pred_labels: np.ndarray, confidence: np.ndarray, true_labels: np.nd
     last = last[accepted[last]]
     recall = tp[last] / n_pos
     precision = np.where(acc[last] > 0, tp[last] / np.maximum(acc[last], 1), 1.0)
-    area = float(np.sum(np.diff(np.r_[0.0, recall]) * precision))
-    return {"recall": recall, "precision": precision, "thresholds": c_sorted[last], "area": area}
+    return {"recall": recall, "precision": precision, "thresholds": c_sorted[last], "area": pr_area(recall, precision)}
 
 
 def precision_recall_at(pred_labels, accepted, true_labels) -> tuple[float, float]:
@@ -78,5 +82,4 @@ def pr_curve_public_grid(pred_labels: np.ndarray, confidence: np.ndarray, true_l
         recall.append(tp / n_pos)
         precision.append(tp / int(acc.sum()) if acc.any() else 1.0)
     recall, precision = np.array(recall), np.array(precision)
-    area = float(np.sum(np.diff(np.r_[0.0, recall]) * precision))
-    return {"recall": recall, "precision": precision, "thresholds": thresholds, "area": area}
+    return {"recall": recall, "precision": precision, "thresholds": thresholds, "area": pr_area(recall, precision)}

@@ -88,7 +88,7 @@ def evaluate_localization(topomap, result: dict, frame_ids: np.ndarray, labels: 
     summary["frames"] = int(len(frame_ids))
     summary["labelled_frames"] = int(np.sum(true != "none"))
     summary["rejected_frames"] = int(result["rejected"].sum())
-    summary["rejected_frames_si"] = int(result.get("rejected_si", result["rejected"]).sum())
+    summary["rejected_frames_si"] = int(method_rejected(result, "SI+R").sum())
     return summary
 
 

@@ -109,11 +109,11 @@ def load_descriptor(path: str | Path, device: str | torch.device = "cpu") -> Des
 
 
 def convert_legacy(src: str | Path, out: str | Path, arch: str = "resnet50", input_size=(480, 640),
-                   overwrite: bool = False) -> Path:
+                   overwrite: bool = False, payload: dict | None = None) -> Path:
     """Import a deep-visual-geo-localization-benchmark checkpoint (``model_state_dict`` with
     ``backbone.<i>.*`` and ``aggregation.*``), as published with ColonMapper, for GeM or NetVLAD."""
     src = Path(src)
-    payload = _load_weights(src)
+    payload = _load_weights(src) if payload is None else payload
     sd = payload.get("model_state_dict", payload)
     if not isinstance(sd, dict):
         raise ColonMapperError(f"{src}: no 'model_state_dict' in the checkpoint")
@@ -121,10 +121,7 @@ def convert_legacy(src: str | Path, out: str | Path, arch: str = "resnet50", inp
     if not any(k.startswith("backbone.") for k in sd):
         raise ColonMapperError(f"{src}: no 'backbone.*' keys; not the published ColonMapper layout")
     agg = {k[len("aggregation."):]: v for k, v in sd.items() if k.startswith("aggregation.")}
-    top = max(int(k.split(".")[1]) for k in sd if k.startswith("backbone."))
-    crop = {6: "layer3", 7: "layer4"}.get(top)
-    if crop is None:
-        raise ColonMapperError(f"{src}: backbone ends at child {top}; expected layer3 (6) or layer4 (7)")
+    top, crop = _backbone_crop(sd, "backbone.", src)
     # layer3 of resnet18 has 256 channels, resnet50 1024: infer from the last conv
     last_bn = [v for k, v in sd.items() if k.startswith(f"backbone.{top}.") and k.endswith("bn2.weight")]
     if last_bn and last_bn[-1].numel() in (256, 512) and arch == "resnet50" and not any(".conv3." in k for k in sd):
@@ -148,12 +145,13 @@ def convert_legacy(src: str | Path, out: str | Path, arch: str = "resnet50", inp
                            overwrite=overwrite)
 
 
-def convert_cirtorch(src: str | Path, out: str | Path, input_size=(480, 640), overwrite: bool = False) -> Path:
+def convert_cirtorch(src: str | Path, out: str | Path, input_size=(480, 640), overwrite: bool = False,
+                     payload: dict | None = None) -> Path:
     """Import a cirtorch checkpoint (Radenović et al.'s layout; the Morlana et al. 2021 baselines: ResNet-101
     conv5 + GeM, L2 after pooling): ``state_dict`` with ``features.<i>.*`` and ``pool.p``, ``meta`` with the
     architecture, pooling, mean and std."""
     src = Path(src)
-    payload = _load_weights(src)
+    payload = _load_weights(src) if payload is None else payload
     meta, sd = payload.get("meta", {}), payload.get("state_dict")
     if not isinstance(sd, dict) or not any(k.startswith("features.") for k in sd):
         raise ColonMapperError(f"{src}: no 'state_dict' with 'features.*' keys; not the cirtorch layout")
@@ -165,10 +163,7 @@ def convert_cirtorch(src: str | Path, out: str | Path, input_size=(480, 640), ov
     if meta.get("whitening") or meta.get("local_whitening") or meta.get("regional") or \
             any(k.startswith(("whiten.", "lwhiten.", "rpool.")) for k in sd):
         raise ColonMapperError(f"{src}: whitening / regional pooling layers are not supported")
-    top = max(int(k.split(".")[1]) for k in sd if k.startswith("features."))
-    crop = {6: "layer3", 7: "layer4"}.get(top)
-    if crop is None:
-        raise ColonMapperError(f"{src}: features end at child {top}; expected layer3 (6) or layer4 (7)")
+    _, crop = _backbone_crop(sd, "features.", src)
     config = {"arch": arch, "crop": crop, "pretrained": "none", "freeze": "layer1", "input_size": list(input_size),
               "aggregation": "gem", "gem_prenorm": False,
               "mean": [float(v) for v in meta.get("mean", [0.485, 0.456, 0.406])],
@@ -184,6 +179,15 @@ def convert_cirtorch(src: str | Path, out: str | Path, input_size=(480, 640), ov
                            overwrite=overwrite)
 
 
+def _backbone_crop(sd: dict, prefix: str, src: Path) -> tuple[int, str]:
+    """The last ResNet child a state dict's ``<prefix><i>.*`` keys reach, and the crop it means."""
+    top = max(int(k[len(prefix):].split(".")[0]) for k in sd if k.startswith(prefix))
+    crop = {6: "layer3", 7: "layer4"}.get(top)
+    if crop is None:
+        raise ColonMapperError(f"{src}: '{prefix}*' ends at child {top}; expected layer3 (6) or layer4 (7)")
+    return top, crop
+
+
 def _load_weights(src: Path) -> dict:
     payload = load_weights_file(src)
     if not isinstance(payload, dict):
@@ -191,14 +195,27 @@ def _load_weights(src: Path) -> dict:
     return payload
 
 
-def checkpoint_layout(src: str | Path) -> str:
-    """Which published layout a weights file has: ``dvgl`` (ColonMapper's release), ``cirtorch`` or ``colonmapper``."""
-    payload = _load_weights(Path(src))
+def checkpoint_layout(payload: dict) -> str:
+    """Which published layout loaded weights have: ``dvgl`` (ColonMapper's release), ``cirtorch`` or ``colonmapper``."""
     if payload.get("format") == FORMAT:
         return "colonmapper"
     if isinstance(payload.get("state_dict"), dict) and any(k.startswith("features.") for k in payload["state_dict"]):
         return "cirtorch"
     return "dvgl"
+
+
+def convert_checkpoint(src: str | Path, out: str | Path, arch: str = "resnet50", input_size=(480, 640),
+                       overwrite: bool = False) -> tuple[Path, str]:
+    """Import a published checkpoint, its layout chosen by content (the file is read once); returns the written
+    path and the layout."""
+    src = Path(src)
+    payload = _load_weights(src)
+    layout = checkpoint_layout(payload)
+    if layout == "colonmapper":
+        raise ColonMapperError(f"{src}: already a colonmapper checkpoint; nothing to convert")
+    if layout == "cirtorch":
+        return convert_cirtorch(src, out, input_size, overwrite, payload), layout
+    return convert_legacy(src, out, arch, input_size, overwrite, payload), layout
 
 
 class _FrameSizeGuard(torch.nn.Module):

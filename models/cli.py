@@ -12,8 +12,7 @@ from colonmapper.utils import check_output
 
 from colonmapper.mapping.legacy import NotACanonicalMap, convert_public_map, is_public_map
 
-from .checkpoint import (checkpoint_layout, convert_cirtorch, convert_legacy, export_onnx, export_torchscript,
-                         load_descriptor, read_checkpoint)
+from .checkpoint import convert_checkpoint, export_onnx, export_torchscript, load_descriptor, read_checkpoint
 from .extract import cached_descriptors
 
 
@@ -46,14 +45,8 @@ def convert(cfg: DictConfig) -> None:
             return
         except NotACanonicalMap:
             pass  # a pickle, but an old-style torch file: convert it as a checkpoint
-    layout = checkpoint_layout(src)
-    if layout == "colonmapper":
-        raise ColonMapperError(f"{src}: already a colonmapper checkpoint; nothing to convert")
-    if layout == "cirtorch":
-        out = convert_cirtorch(src, cfg.out, input_size=tuple(cfg.input_size), overwrite=bool(cfg.overwrite))
-    else:
-        out = convert_legacy(src, cfg.out, arch=cfg.arch, input_size=tuple(cfg.input_size),
-                             overwrite=bool(cfg.overwrite))
+    out, layout = convert_checkpoint(src, cfg.out, arch=cfg.arch, input_size=tuple(cfg.input_size),
+                                     overwrite=bool(cfg.overwrite))
     print(f"wrote {out} ({layout} layout)")
 
 
