@@ -12,7 +12,8 @@ from omegaconf import DictConfig, OmegaConf
 from colonmapper.errors import ColonMapperError
 from colonmapper.utils import write_json_atomic
 
-from .reconstruct import default_conf, import_models, reconstruct_all
+from .model_import import import_models
+from .reconstruct import default_conf, reconstruct_all
 
 logger = logging.getLogger(__name__)
 
@@ -22,12 +23,13 @@ def run(cfg: DictConfig) -> None:
     if not seqs:
         raise ColonMapperError("covis needs sequences=[DIR,...]")
     out = Path(cfg.out)
-    conf = {**default_conf, **OmegaConf.to_container(cfg.colmap), "device": cfg.device, "verbose": cfg.verbose}
+    conf = {**default_conf, **OmegaConf.to_container(cfg.colmap), "device": cfg.device, "verbose": cfg.verbose,
+            "calibration": cfg.calibration, "pose_order": cfg.pose_order}
     if cfg.import_models:
         rows = []
         for s in seqs:
             try:
-                rows.append(import_models(Path(s) / "sparse", s, out / Path(s).name, int(conf["min_shared_points"])))
+                rows.append(import_models(s, out / Path(s).name, cfg.model_path, int(conf["min_shared_points"])))
             except ColonMapperError as e:
                 logger.error("%s", e)
                 rows.append({"sequence": s, "error": str(e)})

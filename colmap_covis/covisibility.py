@@ -46,22 +46,36 @@ def covisible_pairs(image_frames: np.ndarray, image_points: list[np.ndarray],
     return pairs[order], co.data[keep][order].astype(np.int32)
 
 
+def observations(rec) -> dict[str, np.ndarray]:
+    """Image name -> ids of the 3D points it observes, for one pycolmap reconstruction (registered images)."""
+    out = {}
+    for image_id in rec.reg_image_ids():
+        im = rec.image(image_id)
+        out[im.name] = np.array([p.point3D_id for p in im.points2D if p.has_point3D()], np.int64)
+    return out
+
+
 def from_reconstructions(recs: dict, name_to_frame: dict[str, int], all_frames: np.ndarray,
                          min_shared_points: int = 1) -> dict:
     """Covisibility of pycolmap reconstructions (one cluster per reconstruction)."""
+    return from_observations({c: observations(rec) for c, rec in recs.items()}, name_to_frame, all_frames,
+                             min_shared_points)
+
+
+def from_observations(models: dict[int, dict[str, np.ndarray]], name_to_frame: dict[str, int],
+                      all_frames: np.ndarray, min_shared_points: int = 1) -> dict:
+    """Covisibility of COLMAP models given as {model index: {image name: observed 3D point ids}}."""
     cluster = np.full(len(all_frames), -1, np.int64)
     pos = {int(f): i for i, f in enumerate(all_frames)}
     pairs, shared = [], []
     # COLMAP may register an image in a small early model and again in a later big one: the biggest model
     # owns it (cluster id = that model's sparse/N index); pairs are kept from every model, deduplicated
-    for c, rec in sorted(recs.items(), key=lambda kv: (-kv[1].num_reg_images(), kv[0])):
+    for c, images in sorted(models.items(), key=lambda kv: (-len(kv[1]), kv[0])):
         frames, points = [], []
-        for image_id in rec.reg_image_ids():
-            im = rec.image(image_id)
-            f = name_to_frame.get(im.name)
+        for name, pts in images.items():
+            f = name_to_frame.get(name)
             if f is None:
                 continue
-            pts = np.array([p.point3D_id for p in im.points2D if p.has_point3D()], np.int64)
             frames.append(f)
             points.append(pts)
             if cluster[pos[f]] < 0:

@@ -29,7 +29,9 @@ default_conf = {
     "loop_detection": False,
     "vocab_tree": None,  # needed for loop detection
     "max_num_features": 4096,
-    "camera_model": "auto",  # auto: from intrinsics.json, else SIMPLE_RADIAL estimated
+    "camera_model": "auto",  # auto: from the sequence's calibration, else SIMPLE_RADIAL estimated
+    "calibration": None,  # a camera file (C3VD omnidirectional values, pinhole text, intrinsics.json)
+    "pose_order": "auto",  # C3VD pose.txt: auto | row | column
     "min_shared_points": 1,
     "min_model_size": 5,
     "num_threads": -1,
@@ -41,16 +43,25 @@ default_conf = {
 
 
 def _camera(seq, conf: dict) -> tuple[str, str]:
-    """(COLMAP model, params string) from known intrinsics, or an estimated model."""
+    """(COLMAP model, params string) from the sequence's calibration, or a model COLMAP estimates."""
     model = conf["camera_model"]
     intr = seq.intrinsics
-    if model == "auto":
-        if intr and intr.get("colmap_model"):
-            return intr["colmap_model"], ",".join(f"{v:.6f}" for v in intr["colmap_params"])
-        return "SIMPLE_RADIAL", ""
-    if intr and intr.get("colmap_model") == model:
-        return model, ",".join(f"{v:.6f}" for v in intr["colmap_params"])
-    return model, ""
+    if intr and intr.get("colmap_model") and model in ("auto", intr["colmap_model"]):
+        if intr.get("colmap_fit_error_px") is not None:
+            logger.info("%s: %s camera fitted to %s's %s model (worst error %.2f px)", seq.root, intr["colmap_model"],
+                        intr.get("source", "the calibration"), intr["model"], intr["colmap_fit_error_px"])
+        return intr["colmap_model"], ",".join(_param(v) for v in intr["colmap_params"])
+    guessed = "SIMPLE_RADIAL" if model == "auto" else model
+    if model == "auto" or not intr:
+        logger.warning("%s: no camera calibration found (calibration=FILE): COLMAP will estimate a %s camera "
+                       "from the images", seq.root, guessed)
+    return guessed, ""
+
+
+def _param(v: float) -> str:
+    """A camera parameter for COLMAP: 6 decimals as always for focal lengths and centres, 9 digits for the
+    small distortion terms a fitted fisheye has."""
+    return f"{v:.6f}" if v == 0 or abs(v) >= 1 else f"{v:.9g}"
 
 
 def reconstruct_sequence(seq_path: str, out_dir: str, conf: dict, frames: str | None = None) -> dict:
@@ -66,7 +77,8 @@ def reconstruct_sequence(seq_path: str, out_dir: str, conf: dict, frames: str | 
     name = out.name
     row: dict = {"sequence": str(seq_path), "name": name}
     try:
-        seq = open_sequence(seq_path, frames=frames)
+        seq = open_sequence(seq_path, frames=frames, calibration=conf.get("calibration"),
+                            pose_order=conf.get("pose_order", "auto"))
         if len(seq) < 3:
             raise ColonMapperError(f"{seq_path}: {len(seq)} frames, too short to reconstruct (need >= 3)")
         if seq.paths is None:
@@ -126,7 +138,7 @@ def reconstruct_sequence(seq_path: str, out_dir: str, conf: dict, frames: str | 
         covis = from_reconstructions(recs, name_to_frame, seq.frame_ids, int(conf["min_shared_points"]))
         _renumber_models(out / "sparse", covis)
         save_covis(out / "covis.npz", covis, str(seq.root), "colmap")
-        row.update(_stats(covis, seq))
+        row.update(covis_stats(covis, seq))
     except ColonMapperError as e:
         row["error"] = str(e)
         logger.error("%s", e)
@@ -154,7 +166,8 @@ def _renumber_models(sparse: Path, covis: dict) -> None:
     covis["cluster"][reg] = [new_id[int(c)] for c in covis["cluster"][reg]]
 
 
-def _stats(covis: dict, seq) -> dict:
+def covis_stats(covis: dict, seq) -> dict:
+    """The summary row of a sequence's covisibility (and pair precision/recall where ground truth exists)."""
     reg = covis["cluster"] >= 0
     row = {"frames": int(len(covis["frame_ids"])), "registered": int(reg.sum()),
            "registered_fraction": float(reg.mean()), "clusters": int(len(np.unique(covis["cluster"][reg]))),
@@ -255,50 +268,3 @@ def _unique_names(sequences: list[str]) -> list[str]:
             seen[n] = 0
         names.append(re.sub(r"[^\w.-]", "_", n))
     return names
-
-
-def import_models(sparse_dir: str | Path, seq_path: str, out_dir: str | Path, min_shared_points: int = 1) -> dict:
-    """Import existing COLMAP models (``sparse/N``, binary or text, e.g. EndoMapper's) instead of reconstructing."""
-    import pycolmap
-
-    from colonmapper.data import open_sequence
-
-    sparse_dir = Path(sparse_dir)
-    models = sorted(p for p in sparse_dir.iterdir() if p.is_dir()) if sparse_dir.is_dir() else []
-    if (sparse_dir / "images.bin").is_file() or (sparse_dir / "images.txt").is_file():
-        models = [sparse_dir]
-    if not models:
-        raise ColonMapperError(f"{sparse_dir}: no COLMAP model (sparse/N with images.bin or images.txt)")
-    seq = open_sequence(seq_path)
-    recs = {}
-    for i, m in enumerate(models):
-        try:
-            recs[i] = pycolmap.Reconstruction(str(m))
-        except Exception as e:
-            raise ColonMapperError(f"{m}: unreadable COLMAP model ({e})") from None
-        if recs[i].num_reg_images() == 0:
-            raise ColonMapperError(f"{m}: model has no registered images")
-    name_to_frame = _names_to_frames(recs, seq)
-    covis = from_reconstructions(recs, name_to_frame, seq.frame_ids, min_shared_points)
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    save_covis(out_dir / "covis.npz", covis, str(seq.root), "colmap-import")
-    return {"sequence": str(seq_path), **_stats(covis, seq)}
-
-
-def _names_to_frames(recs: dict, seq) -> dict[str, int]:
-    """Image names -> frame ids: by file name where the sequence has files, else by the number in the name."""
-    by_file = {}
-    if seq.paths is not None:
-        by_file = {Path(p).name: int(f) for f, p in seq.paths.items()}
-    out = {}
-    for rec in recs.values():
-        for image_id in rec.reg_image_ids():
-            n = rec.image(image_id).name
-            f = by_file.get(Path(n).name)
-            if f is None:
-                nums = re.findall(r"\d+", Path(n).stem)
-                f = int(nums[-1]) if nums else None
-            if f is not None and f in set(seq.frame_ids.tolist()):
-                out[n] = f
-    return out

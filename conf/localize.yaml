@@ -10,7 +10,9 @@ map: ???
 sequence: ???
 format: auto
 frames: "::5"         # the paper's protocol: 1 frame of 5
-labels: null
+labels: null          # frame,label CSV or the authors' 'n: label' lines (default: the sequence's labels.csv)
+labels_frames: null   # the frames the authors' image numbers count: 4981::5 (image k = frame 4981 + 5k)
+label_map: null       # annotator text -> region (JSON/YAML mapping or CSV text,label)
 reject: null          # folder of wall/fluid images (the paper used 25)
 si_threshold: null    # null: 0.55 NetVLAD / 0.85 GeM
 si_reject: max        # SI+R: max (paper: the highest score is a reject image's) | top3 (the Bayes filter's rule)

@@ -8,7 +8,9 @@ checkpoint: ???
 sequence: null
 format: auto
 frames: null
-labels: null          # frame,label CSV (default: the sequence's labels.csv when present)
+labels: null          # frame,label CSV or the authors' 'n: label' lines (default: the sequence's labels.csv)
+labels_frames: null   # the frames the authors' image numbers count: 4981::5 (image k = frame 4981 + 5k)
+label_map: null       # annotator text -> region (JSON/YAML mapping or CSV text,label) for labels and node_labels
 mask: auto            # auto | none | path.png
 canonical: null       # an existing map.npz: re-extract its images' descriptors with this checkpoint
 node_labels: null     # node-range labels ('transverse: 10-25, 40-44', the authors' files) instead of majority labels

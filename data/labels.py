@@ -8,6 +8,8 @@ import re
 from pathlib import Path
 from typing import Iterable, Mapping
 
+import yaml
+
 from colonmapper.errors import ColonMapperError
 from colonmapper.utils import write_text_atomic
 
@@ -31,25 +33,91 @@ def normalise_label(value: str, where: str = "") -> str:
     return v
 
 
-def read_labels(path: str | Path, frame_ids: Iterable[int] | None = None) -> dict[int, str]:
+def load_label_map(spec: str | Path | Mapping[str, str] | None) -> dict[str, str]:
+    """Annotator string -> region: a dict, or a file (JSON or YAML mapping, or a two-column CSV ``text,label``).
+
+    Keys match case-insensitively after stripping; every value must be a region name (or an alias).
+    """
+    if spec is None or (isinstance(spec, str) and not spec):
+        return {}
+    where = ""
+    if isinstance(spec, Mapping):
+        raw = dict(spec)
+    else:
+        path = Path(spec)
+        where = f"{path}: "
+        if not path.is_file():
+            raise ColonMapperError(f"{path}: label map not found")
+        try:
+            text = path.read_text()
+        except UnicodeDecodeError:
+            raise ColonMapperError(f"{path}: label map is not UTF-8 text") from None
+        if path.suffix.lower() == ".csv":
+            rows = [r for r in csv.reader(io.StringIO(text)) if r and any(c.strip() for c in r)]
+            if rows and [c.strip().lower() for c in rows[0][:2]] == ["text", "label"]:
+                rows = rows[1:]
+            bad = next((r for r in rows if len(r) != 2), None)
+            if bad is not None:
+                raise ColonMapperError(f"{path}: expected two columns 'text,label', got {bad}")
+            raw = {r[0]: r[1] for r in rows}
+        else:
+            try:
+                raw = yaml.safe_load(text)  # JSON is YAML too
+            except yaml.YAMLError as e:
+                raise ColonMapperError(f"{path}: not a JSON/YAML mapping ({str(e).splitlines()[0]})") from None
+            if not isinstance(raw, dict):
+                raise ColonMapperError(f"{path}: expected a mapping 'annotator text: region'")
+    return {str(k).strip().lower(): normalise_label(str(v), f"{where}label map '{k}': ") for k, v in raw.items()}
+
+
+def _to_regions(raw: Mapping[int, str], label_map: Mapping[str, str], path: Path) -> dict[int, str]:
+    """Map annotator strings to regions: the label map first, then the vocabulary; all unmapped ones in one error."""
+    out: dict[int, str] = {}
+    unmapped: dict[str, int] = {}
+    for key, value in raw.items():
+        v = value.strip()
+        region = label_map.get(v.lower())
+        if region is None:
+            alias = _ALIASES.get(v.lower(), v.lower())
+            region = alias if alias in REGIONS else None
+        if region is None:
+            unmapped[v] = unmapped.get(v, 0) + 1
+        else:
+            out[key] = region
+    if unmapped:
+        listed = ", ".join(f"'{t}' ({n}x)" for t, n in list(unmapped.items())[:8])
+        raise ColonMapperError(f"{path}: {len(unmapped)} label text(s) not in the region vocabulary "
+                               f"({', '.join(REGIONS)}): {listed}{' ...' if len(unmapped) > 8 else ''}; "
+                               f"map them with label_map=FILE")
+    return out
+
+
+def read_labels(path: str | Path, frame_ids: Iterable[int] | None = None,
+                label_map: str | Path | Mapping[str, str] | None = None) -> dict[int, str]:
     """Read a ``frame,label`` CSV. With ``frame_ids``, a label for a frame that does not exist is an error."""
     path = Path(path)
     if not path.is_file():
         raise ColonMapperError(f"{path}: labels file not found")
-    labels: dict[int, str] = {}
-    with open(path, newline="") as f:
-        reader = csv.reader(f)
-        header = next(reader, None)
-        if header is None or [h.strip() for h in header[:2]] != ["frame", "label"]:
-            raise ColonMapperError(f"{path}: expected a CSV with header 'frame,label'")
-        for lineno, row in enumerate(reader, start=2):
-            if not row:
-                continue
-            try:
-                frame = int(row[0])
-            except (ValueError, IndexError):
-                raise ColonMapperError(f"{path}:{lineno}: frame id '{row[0] if row else ''}' is not an integer") from None
-            labels[frame] = normalise_label(row[1] if len(row) > 1 else "", f"{path}:{lineno}: ")
+    raw: dict[int, str] = {}
+    try:
+        with open(path, newline="") as f:
+            reader = csv.reader(f)
+            header = next(reader, None)
+            if header is None or [h.strip() for h in header[:2]] != ["frame", "label"]:
+                raise ColonMapperError(f"{path}: expected a CSV with header 'frame,label'")
+            for lineno, row in enumerate(reader, start=2):
+                if not row:
+                    continue
+                try:
+                    frame = int(row[0])
+                except (ValueError, IndexError):
+                    raise ColonMapperError(f"{path}:{lineno}: frame id '{row[0] if row else ''}' is not an integer") from None
+                if frame in raw:
+                    raise ColonMapperError(f"{path}:{lineno}: frame {frame} labelled twice")
+                raw[frame] = row[1] if len(row) > 1 else ""
+    except UnicodeDecodeError:
+        raise ColonMapperError(f"{path}: labels file is not UTF-8 text") from None
+    labels = _to_regions(raw, load_label_map(label_map), path)
     _check_frames(path, labels, frame_ids)
     return labels
 
@@ -73,28 +141,78 @@ def write_labels(path: str | Path, labels: Mapping[int, str], overwrite: bool = 
     return write_text_atomic(path, buf.getvalue(), overwrite=overwrite)
 
 
-def import_frame_labels(path: str | Path, frame_ids: Iterable[int] | None = None) -> dict[int, str]:
-    """Import the public release's per-frame format: lines ``0012: transverse``; a value starting with N is none."""
+def subsample_frames(spec: str | None, where: str = "") -> tuple[int, int | None, int]:
+    """``start:stop:step`` of the frames a label file's image numbers count (``4981::5``: image k is frame 4981+5k)."""
+    if spec is None or str(spec).strip() in ("", ":", "::"):
+        return 0, None, 1
+    parts = str(spec).split(":")
+    try:
+        vals = [int(p) if p.strip() else None for p in parts] + [None] * (3 - len(parts))
+    except ValueError:
+        raise ColonMapperError(f"{where}frames='{spec}': expected start:stop:step integers") from None
+    if len(parts) > 3 or (vals[2] is not None and vals[2] <= 0) or (vals[0] is not None and vals[0] < 0):
+        raise ColonMapperError(f"{where}frames='{spec}': expected start:stop:step with start >= 0 and step >= 1")
+    return vals[0] or 0, vals[1], vals[2] or 1
+
+
+def import_frame_labels(path: str | Path, frame_ids: Iterable[int] | None = None, frames: str | None = None,
+                        label_map: str | Path | Mapping[str, str] | None = None) -> dict[int, str]:
+    """Import the authors' per-frame format: lines ``12: transverse``; a value starting with N is none.
+
+    Their image numbers count the frames they sampled, not the video's: ``frames="4981::5"`` says image k is
+    frame 4981 + 5k (EndoMapper Seq_027 in the public release); without it the number is the frame id.
+    ``label_map`` maps the annotator's strings onto the region vocabulary (:func:`load_label_map`).
+    """
     path = Path(path)
     if not path.is_file():
         raise ColonMapperError(f"{path}: labels file not found")
-    labels: dict[int, str] = {}
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    start, stop, step = subsample_frames(frames, f"{path}: ")
+    try:
+        lines = path.read_text().splitlines()
+    except UnicodeDecodeError:
+        raise ColonMapperError(f"{path}: labels file is not UTF-8 text") from None
+    lmap = load_label_map(label_map)
+    raw: dict[int, str] = {}
+    for lineno, line in enumerate(lines, start=1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
         m = re.fullmatch(r"(\d+)\s*:\s*(\S.*)", line)
         if not m:
             raise ColonMapperError(f"{path}:{lineno}: expected 'frame: label', got '{line}'")
+        frame = start + int(m.group(1)) * step
+        if stop is not None and frame >= stop:
+            raise ColonMapperError(f"{path}:{lineno}: image {m.group(1)} is frame {frame}, past frames='{frames}'")
+        if frame in raw:
+            raise ColonMapperError(f"{path}:{lineno}: image {m.group(1)} labelled twice")
         value = m.group(2).strip()
-        label = "none" if value.startswith("N") else value  # 'N', 'NaN', 'None', 'Nothing'...
-        labels[int(m.group(1))] = normalise_label(label, f"{path}:{lineno}: ")
+        # the authors write 'N' or 'N - previous_label' for frames without correspondence
+        raw[frame] = "none" if value.startswith("N") and value.lower() not in lmap else value
+    labels = _to_regions(raw, lmap, path)
     _check_frames(path, labels, frame_ids)
     return labels
 
 
-def import_node_range_labels(path: str | Path, num_nodes: int | None = None) -> dict[int, str]:
+def load_frame_labels(path: str | Path, frame_ids: Iterable[int] | None = None, frames: str | None = None,
+                      label_map: str | Path | Mapping[str, str] | None = None) -> dict[int, str]:
+    """Frame labels from either format: this project's ``frame,label`` CSV or the authors' ``n: label`` lines."""
+    path = Path(path)
+    if not path.is_file():
+        raise ColonMapperError(f"{path}: labels file not found")
+    with open(path, "rb") as f:
+        first = f.readline().decode("utf-8", "replace").strip()
+    if first.replace(" ", "").startswith("frame,label"):
+        if frames:
+            raise ColonMapperError(f"{path}: a frame,label CSV holds frame ids; labels_frames= is for the authors' "
+                                   f"'n: label' files")
+        return read_labels(path, frame_ids, label_map)
+    return import_frame_labels(path, frame_ids, frames, label_map)
+
+
+def import_node_range_labels(path: str | Path, num_nodes: int | None = None,
+                             label_map: str | Path | Mapping[str, str] | None = None) -> dict[int, str]:
     """Import node-range lines ``transverse: 10-25, 40-44`` (inclusive ranges of node ids)."""
+    lmap = load_label_map(label_map)
     path = Path(path)
     if not path.is_file():
         raise ColonMapperError(f"{path}: labels file not found")
@@ -106,7 +224,7 @@ def import_node_range_labels(path: str | Path, num_nodes: int | None = None) -> 
         if ":" not in line:
             raise ColonMapperError(f"{path}:{lineno}: expected 'label: a-b, c-d', got '{line}'")
         name, ranges = line.split(":", 1)
-        label = normalise_label(name, f"{path}:{lineno}: ")
+        label = lmap.get(name.strip().lower()) or normalise_label(name, f"{path}:{lineno}: ")
         for part in filter(None, (p.strip() for p in ranges.split(","))):
             m = re.fullmatch(r"(\d+)\s*(?:-\s*(\d+))?", part)
             if not m:

@@ -6,7 +6,6 @@ a subset (e.g. one frame in five for evaluation, or the entry/withdrawal split o
 
 from __future__ import annotations
 
-import json
 import logging
 import re
 from dataclasses import dataclass, field
@@ -15,14 +14,19 @@ from typing import Iterator, Sequence as TypingSequence
 
 import cv2
 import numpy as np
+import tifffile
 
 from colonmapper.errors import ColonMapperError
+
+from .calibration import backproject, find_calibration, read_calibration
 
 logger = logging.getLogger(__name__)
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".mpg", ".mpeg")
 FORMATS = ("auto", "folder", "video", "c3vd", "endomapper", "phantom")
+POSE_ORDERS = ("auto", "row", "column")
+DEPTH_RANGE_MM = 100.0  # C3VD's uint16 depth spans 0-100 mm
 
 
 def natural_key(name: str) -> list:
@@ -149,19 +153,32 @@ class Sequence:
             logger.warning("%s: skipped %d unreadable frame(s)", self.root, len(self.unreadable))
 
     def depth(self, frame_id: int) -> np.ndarray:
-        """Depth in millimetres (C3VD encoding: uint16 over 0-100 mm)."""
+        """Z-depth in millimetres (C3VD encoding: uint16 over 0-100 mm); invalid pixels are NaN.
+
+        C3VD's own loader treats 0 (nothing hit) and 65535 (clipped at 100 mm) as invalid: so does this.
+        """
         if not self.depth_paths or int(frame_id) not in self.depth_paths:
             raise ColonMapperError(f"{self.root}: no depth for frame {frame_id}")
         path = str(self.depth_paths[int(frame_id)])
         raw = cv2.imread(path, cv2.IMREAD_UNCHANGED)
         if raw is None:
-            import tifffile
-
             try:
                 raw = tifffile.imread(path)
             except Exception as e:
                 raise ColonMapperError(f"{path}: unreadable depth image ({e})") from None
-        return raw.astype(np.float32) * (100.0 / 65535.0)
+        if raw.dtype != np.uint16:
+            raise ColonMapperError(f"{path}: depth must be 16-bit (C3VD encoding), got {raw.dtype}")
+        depth = raw.astype(np.float32) * (DEPTH_RANGE_MM / 65535.0)
+        depth[(raw == 0) | (raw == 65535)] = np.nan
+        return depth
+
+    def backproject(self, frame_id: int) -> np.ndarray:
+        """Camera-frame points (H, W, 3) in mm of a frame's depth through its calibration (NaN where invalid)."""
+        if self.intrinsics is None:
+            raise ColonMapperError(f"{self.root}: no calibration to back-project with (pass calibration=FILE)")
+        if self.resize is not None:
+            raise ColonMapperError(f"{self.root}: back-projection needs frames at their native size (no resize)")
+        return backproject(self.depth(frame_id), self.intrinsics)
 
     def close(self) -> None:
         if self._cap is not None:
@@ -169,9 +186,17 @@ class Sequence:
             self._cap = None
 
 
-def read_c3vd_poses(path: Path) -> list[np.ndarray]:
-    """C3VD ``pose.txt``: 16 comma-separated values per line, camera-to-world; detect row/column-major."""
-    poses = []
+def read_c3vd_poses(path: Path, order: str = "auto") -> list[np.ndarray]:
+    """C3VD ``pose.txt``: 16 comma-separated values per line, a 4x4 camera-to-world matrix each.
+
+    C3VD writes them column-major (the translation in the last four values but one). ``order`` is
+    ``row``, ``column`` or ``auto``: decided once for the whole file from the lines where the 0,0,0,1 row
+    tells the two apart (a line with zero translation fits both); a file where no line does is read as
+    C3VD's column-major, with a warning.
+    """
+    if order not in POSE_ORDERS:
+        raise ColonMapperError(f"pose_order='{order}': expected one of {', '.join(POSE_ORDERS)}")
+    rows = []
     for lineno, line in enumerate(path.read_text().splitlines(), start=1):
         if not line.strip():
             continue
@@ -181,14 +206,26 @@ def read_c3vd_poses(path: Path) -> list[np.ndarray]:
             raise ColonMapperError(f"{path}:{lineno}: pose values are not numbers") from None
         if vals.size != 16:
             raise ColonMapperError(f"{path}:{lineno}: expected 16 values, got {vals.size}")
-        if np.allclose(vals[12:15], 0) and np.isclose(vals[15], 1):
-            m = vals.reshape(4, 4)  # row-major: last row 0,0,0,1
-        elif np.allclose(vals[[3, 7, 11]], 0) and np.isclose(vals[15], 1):
-            m = vals.reshape(4, 4).T  # column-major (C3VD v1)
-        else:
+        rows.append((lineno, vals))
+    fits_row = [bool(np.allclose(v[12:15], 0) and np.isclose(v[15], 1)) for _, v in rows]
+    fits_col = [bool(np.allclose(v[[3, 7, 11]], 0) and np.isclose(v[15], 1)) for _, v in rows]
+    for (lineno, _), r, c in zip(rows, fits_row, fits_col):
+        if not (r or c):
             raise ColonMapperError(f"{path}:{lineno}: not a rigid 4x4 pose (no 0,0,0,1 row)")
-        poses.append(m)
-    return poses
+    if order == "auto":
+        says_row = [ln for (ln, _), r, c in zip(rows, fits_row, fits_col) if r and not c]
+        says_col = [ln for (ln, _), r, c in zip(rows, fits_row, fits_col) if c and not r]
+        if says_row and says_col:
+            raise ColonMapperError(f"{path}: lines {says_row[0]} (row-major) and {says_col[0]} (column-major) disagree "
+                                   f"on the matrix order; pass pose_order=row|column")
+        if not says_row and not says_col and rows:
+            logger.warning("%s: no line tells row- from column-major (all translations zero); read as C3VD's "
+                           "column-major (pose_order=row to change)", path)
+        order = "row" if says_row else "column"
+    bad = [ln for (ln, _), r, c in zip(rows, fits_row, fits_col) if not (r if order == "row" else c)]
+    if bad:
+        raise ColonMapperError(f"{path}:{bad[0]}: not a {order}-major rigid pose (pose_order={order})")
+    return [v.reshape(4, 4) if order == "row" else v.reshape(4, 4).T for _, v in rows]
 
 
 def _list_images(folder: Path) -> list[Path]:
@@ -212,8 +249,14 @@ def detect_format(path: Path) -> str:
 
 
 def open_sequence(path: str | Path, format: str = "auto", frames: str | None = None,
-                  resize: TypingSequence[int] | None = None, skip_unreadable: bool = False) -> Sequence:
-    """Open a sequence; ``format`` is one of ``auto, folder, video, c3vd, endomapper, phantom``."""
+                  resize: TypingSequence[int] | None = None, skip_unreadable: bool = False,
+                  calibration: str | Path | None = None, pose_order: str = "auto") -> Sequence:
+    """Open a sequence; ``format`` is one of ``auto, folder, video, c3vd, endomapper, phantom``.
+
+    ``calibration`` is a camera file (C3VD's omnidirectional values, a pinhole text file or an
+    ``intrinsics.json``); without it, one shipped with the sequence is used (:func:`find_calibration`).
+    ``pose_order`` forces how C3VD's ``pose.txt`` is read (``row`` / ``column``; ``auto`` decides per file).
+    """
     path = Path(path)
     if format not in FORMATS:
         raise ColonMapperError(f"format='{format}': expected one of {', '.join(FORMATS)}")
@@ -225,11 +268,14 @@ def open_sequence(path: str | Path, format: str = "auto", frames: str | None = N
     if fmt == "video":
         seq = _open_video(path, **kw)
     elif fmt in ("c3vd", "phantom"):
-        seq = _open_c3vd(path, fmt, **kw)
+        seq = _open_c3vd(path, fmt, pose_order, **kw)
     elif fmt == "endomapper":
         seq = _open_endomapper(path, **kw)
     else:
         seq = _open_folder(path, **kw)
+    calib_file = Path(calibration) if calibration else find_calibration(path if path.is_dir() else path.parent)
+    if calib_file is not None:
+        seq.intrinsics = read_calibration(calib_file)
     return seq.subset(frames) if frames else seq
 
 
@@ -258,29 +304,35 @@ def _open_video(path: Path, **kw) -> Sequence:
     return Sequence(root=path.parent, format="video", frame_ids=np.arange(n), video_path=path, **kw)
 
 
-def _open_c3vd(path: Path, fmt: str, **kw) -> Sequence:
-    color = {}
-    for p in path.glob("*_color.png"):
-        m = re.fullmatch(r"(\d+)_color", p.stem)
+def _numbered(path: Path, suffix: str) -> dict[int, Path]:
+    """Files ``{n}{suffix}`` keyed by the number n, whatever its zero padding (C3VD renamed ``5_`` to ``0005_``)."""
+    out: dict[int, Path] = {}
+    for p in path.glob(f"*{suffix}"):
+        m = re.fullmatch(r"(\d+)" + re.escape(suffix), p.name)
         if m:
-            color[int(m.group(1))] = p
+            n = int(m.group(1))
+            if n in out:
+                raise ColonMapperError(f"{path}: frame {n} twice ({out[n].name} and {p.name})")
+            out[n] = p
+    return out
+
+
+def _open_c3vd(path: Path, fmt: str, pose_order: str = "auto", **kw) -> Sequence:
+    color = _numbered(path, "_color.png")
     if not color:
         raise ColonMapperError(f"{path}: no '{{n}}_color.png' frames (C3VD layout)")
     ids = np.array(sorted(color))
-    depth = {i: path / f"{p.stem.split('_')[0]}_depth.tiff" for i, p in color.items()}
-    depth = {i: p for i, p in depth.items() if p.is_file()}
+    depth = _numbered(path, "_depth.tiff")
+    depth = {i: p for i, p in depth.items() if i in color}
     poses = None
     pose_file = path / "pose.txt"
     if pose_file.is_file():
-        plist = read_c3vd_poses(pose_file)
+        plist = read_c3vd_poses(pose_file, pose_order)
         if len(plist) < len(ids):
             raise ColonMapperError(f"{pose_file}: {len(plist)} poses for {len(ids)} frames")
         poses = {int(i): plist[k] for k, i in enumerate(ids)}
-    intr = None
-    if (path / "intrinsics.json").is_file():
-        intr = json.loads((path / "intrinsics.json").read_text())
     return Sequence(root=path, format=fmt, frame_ids=ids, paths=color, depth_paths=depth or None,
-                    poses=poses, intrinsics=intr, **kw)
+                    poses=poses, **kw)
 
 
 def _open_endomapper(path: Path, **kw) -> Sequence:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from colonmapper.data import open_sequence, read_labels
+from colonmapper.data import load_frame_labels, open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.utils import check_output
 
@@ -56,7 +56,8 @@ def run(cfg: DictConfig) -> None:
     params["low_score"] = params.get("low_score") or th["low_score"]
     si = cfg.si_threshold if cfg.si_threshold is not None else th["si_threshold"]
     result = localize_descriptors(topomap, q, reject, params, si, str(cfg.si_reject))
-    labels = read_labels(cfg.labels) if cfg.labels else (seq.labels() or {})
+    labels = (load_frame_labels(cfg.labels, None, cfg.labels_frames, cfg.label_map) if cfg.labels
+              else (seq.labels() or {}))
     summary = evaluate_localization(topomap, result, ids, labels, public_grid=bool(cfg.pr_public_grid))
     summary["rules"] = {"decision": params["decision"], "initial": params["initial"], "si_reject": cfg.si_reject,
                         "si_threshold": si, "p_sum_threshold": params["p_sum_threshold"]}

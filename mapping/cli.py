@@ -9,7 +9,7 @@ from omegaconf import DictConfig, OmegaConf
 
 import numpy as np
 
-from colonmapper.data import import_node_range_labels, open_sequence, read_labels, resolve_mask
+from colonmapper.data import import_node_range_labels, load_frame_labels, open_sequence, resolve_mask
 from colonmapper.utils import check_output, write_json_atomic
 
 from .build import build_map, reextract
@@ -34,10 +34,10 @@ def matcher_threshold(matcher_conf: dict, used: str) -> int:
     return int(matcher_conf["min_matches"])
 
 
-def apply_node_labels(topomap, path: str) -> None:
+def apply_node_labels(topomap, path: str, label_map: str | None = None) -> None:
     """Replace the majority labels by a node-range label file (the authors' ``labels_*.txt``); nodes it
     does not name become ``none``."""
-    by_node = import_node_range_labels(path, topomap.num_nodes)
+    by_node = import_node_range_labels(path, topomap.num_nodes, label_map)
     topomap.node_labels = np.array([by_node.get(i, "none") for i in range(topomap.num_nodes)])
 
 
@@ -50,7 +50,7 @@ def run(cfg: DictConfig) -> None:
     if cfg.get("canonical"):
         m = reextract(load_map(cfg.canonical), model)
         if cfg.get("node_labels"):
-            apply_node_labels(m, cfg.node_labels)
+            apply_node_labels(m, cfg.node_labels, cfg.label_map)
         m.save(out / "map.npz", overwrite=bool(cfg.overwrite))
         print(f"wrote {out / 'map.npz'} (canonical map of {cfg.canonical}, {m.num_nodes} nodes)")
         return
@@ -63,10 +63,11 @@ def run(cfg: DictConfig) -> None:
     if params.get("min_matches") is None:
         params["min_matches"] = matcher_threshold(OmegaConf.to_container(cfg.matcher), matcher.name)
     ids, desc = cached_descriptors(model, seq, out / "descriptors.npz")
-    labels = read_labels(cfg.labels) if cfg.labels else (seq.labels() or {})
+    labels = (load_frame_labels(cfg.labels, None, cfg.labels_frames, cfg.label_map) if cfg.labels
+              else (seq.labels() or {}))
     m, stats = build_map(seq, desc, matcher, MapperConfig(**params), model.fingerprint, labels)
     if cfg.get("node_labels"):
-        apply_node_labels(m, cfg.node_labels)
+        apply_node_labels(m, cfg.node_labels, cfg.label_map)
         stats["regions"] = sorted(set(m.node_labels.tolist()))
         stats["node_labels"] = str(cfg.node_labels)
     m.save(out / "map.npz", overwrite=bool(cfg.overwrite))

@@ -162,7 +162,7 @@ def test_import_colmap_model(reconstructed, tmp_path, kind):
     target = tmp_path / "sparse" / "0"
     target.mkdir(parents=True)
     rec.write_binary(str(target)) if kind == "binary" else rec.write_text(str(target))
-    row = import_models(tmp_path / "sparse", seq, tmp_path / "imported")
+    row = import_models(seq, tmp_path / "imported", model=tmp_path / "sparse")
     b = load_covis(tmp_path / "imported" / "covis.npz")
     reg_a = a["cluster"] == biggest
     assert row["registered"] == int(reg_a.sum())
@@ -171,7 +171,7 @@ def test_import_colmap_model(reconstructed, tmp_path, kind):
     empty = tmp_path / "none"
     empty.mkdir()
     with pytest.raises(ColonMapperError, match="no COLMAP model"):
-        import_models(empty, seq, tmp_path / "x")
+        import_models(seq, tmp_path / "x", model=empty)
 
 
 def test_groundtruth_covis_same_format(tiny_phantom, tmp_path):

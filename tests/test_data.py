@@ -122,7 +122,7 @@ def test_labels_csv_round_trip_and_errors(tmp_path):
     with pytest.raises(ColonMapperError, match="frame 2 which does not exist"):
         read_labels(tmp_path / "l.csv", frame_ids=[0, 1])
     (tmp_path / "bad.csv").write_text("frame,label\n0,stomach\n")
-    with pytest.raises(ColonMapperError, match=r"bad.csv:2: unknown label 'stomach'"):
+    with pytest.raises(ColonMapperError, match=r"bad.csv: 1 label text\(s\) not in the region vocabulary.*'stomach'"):
         read_labels(tmp_path / "bad.csv")
 
 
