@@ -19,7 +19,8 @@ from _common import report  # noqa: E402
 
 from colonmapper.data import open_sequence, read_labels  # noqa: E402
 from colonmapper.localization import DECISIONS  # noqa: E402
-from colonmapper.localization.run import evaluate_localization, localize_descriptors, model_thresholds  # noqa: E402
+from colonmapper.localization.run import evaluate_localization, localize_descriptors  # noqa: E402
+from colonmapper.thresholds import paper_thresholds  # noqa: E402
 from colonmapper.mapping import load_map  # noqa: E402
 from colonmapper.models import describe_images, load_descriptor, load_store  # noqa: E402
 
@@ -33,7 +34,7 @@ def main() -> None:
         sys.exit(f"{demo}: no finished demo here (run `make demo` first)")
     model = load_descriptor(demo / "train" / "best.pt")
     topo = load_map(demo / "map" / "map.npz", model.fingerprint)
-    th = model_thresholds(model.config["aggregation"])
+    th = paper_thresholds(model.config["aggregation"])  # the rules are compared under the paper's thresholds
     reject = describe_images(model, np.stack([img for _, img in open_sequence(demo / "phantom" / "reject")]))
     ends = set(range(3)) | set(range(topo.num_nodes - 3, topo.num_nodes))
     rows = []

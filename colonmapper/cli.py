@@ -21,6 +21,8 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
     "train": ("colonmapper.train.cli", "run", "train", "train a descriptor with triplet loss and mining"),
     "pretrain": ("colonmapper.train.cli", "run_pretrain", "pretrain",
                  "train a phantom-pretrained backbone on synthetic patients (no download)"),
+    "calibrate": ("colonmapper.train.cli", "run_calibrate", "calibrate",
+                  "fit a checkpoint's mapping and localization thresholds to its training data"),
     "eval": ("colonmapper.evaluation.cli", "run", "eval", "retrieval mAP / recall@k of checkpoints on benchmarks"),
     "benchmark": ("colonmapper.evaluation.cli", "build", "benchmark", "build a retrieval benchmark file"),
     "map": ("colonmapper.mapping.cli", "run", "map", "build a topological map from a sequence"),

@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
+from .thresholds import describe as describe_thresholds
+from .thresholds import resolve_thresholds
 from .utils import resolve_device, write_json_atomic, write_text_atomic
 
 logger = logging.getLogger("colonmapper.demo")
@@ -34,7 +36,7 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", seed: i
     from colonmapper.evaluation import build_groundtruth_benchmark, save_benchmark
     from colonmapper.evaluation.cli import evaluate
     from colonmapper.localization import DECISIONS
-    from colonmapper.localization.run import evaluate_localization, localize_descriptors, model_thresholds, write_outputs
+    from colonmapper.localization.run import evaluate_localization, localize_descriptors, write_outputs
     from colonmapper.mapping import MapperConfig, SiftMatcher, build_map, load_map
     from colonmapper.mapping.figures import map_figure
     from colonmapper.models import cached_descriptors, describe_images, load_descriptor
@@ -141,14 +143,15 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", seed: i
     # 6. map from exploration_01's withdrawal with the offline SIFT matcher
     t0 = time.time()
     model = load_descriptor(train_dir / "best.pt", dev)
-    th = model_thresholds(model.config["aggregation"])
+    th = resolve_thresholds(model.thresholds, model.config["aggregation"], "checkpoint")
+    logger.info("%s", describe_thresholds(th))
     map_dir = out / "map"
     seq_map = open_sequence(e1, frames=f"{n_phase}:{2 * n_phase}")
     _stage("mapping", (map_dir / "map.npz").is_file())
     if not (map_dir / "map.npz").is_file() or load_map(map_dir / "map.npz").fingerprint != model.fingerprint:
         _, desc = cached_descriptors(model, seq_map, map_dir / "descriptors.npz")
         mask = np.asarray(__import__("cv2").imread(str(e1 / "mask.png"), 0))
-        s_skip = 0.92 if model.config["aggregation"] == "gem" else 0.6
+        s_skip = th["s_skip"]
         # SIFT inliers calibrated on the phantom (benchmarks/mapping_stats.py): 10 separate neighbours from unrelated
         # frames at 256 px, fewer pixels give proportionally fewer. The phantom moves ~5 mm between frames (a
         # 10 frames/s video): the paper's n_skip=7 is for 25-50 frames/s, here every frame is matched (n_skip=0)
@@ -168,7 +171,7 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", seed: i
     rej_seq = open_sequence(ph / "reject")
     reject = describe_images(model, np.stack([img for _, img in rej_seq]))
     params = {"score_threshold": th["score_threshold"], "low_score": th["low_score"]}
-    loc, decisions = {}, {}
+    loc, decisions, threshold_sets = {}, {}, {}
     for name, seq_path, frames in (("intra", e1, f"0:{n_phase}:5"), ("cross", e0, f"{n_phase}:{2 * n_phase}:5")):
         seq = open_sequence(seq_path, frames=frames)
         ids, q = cached_descriptors(model, seq, out / "localization" / name / "query_descriptors.npz")
@@ -182,6 +185,7 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", seed: i
             if decision == "p_sum":
                 write_outputs(out / "localization" / name, topo, result, summ, ids, labels)
                 loc[name] = summ
+        threshold_sets[name] = compare_threshold_sets(topo, q, reject, ids, labels, model)
     timings["localization"] = time.time() - t0
 
     summary = {
@@ -193,14 +197,36 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", seed: i
                      "history": [{k: h[k] for k in ("epoch", "loss", "val_map", "seconds")} for h in history]},
         "retrieval": retrieval,
         "mapping": map_stats,
+        "thresholds": {k: th[k] for k in ("source", "s_skip", "score_threshold", "low_score", "si_threshold")},
         "localization": {k: {m: {kk: v[m][kk] for kk in ("pr_auc", "pr_auc_public_grid", "precision", "recall")}
                              for m in ("SI", "SI+R", "Bayes", "Bayes+R")} for k, v in loc.items()},
         "decision_rules": decisions,
+        "threshold_sets": threshold_sets,
         "timings_s": timings, "total_s": time.time() - t_start,
     }
     write_json_atomic(out / "summary.json", summary)
     write_text_atomic(out / "report.md", render_report(summary))
     return summary
+
+
+def compare_threshold_sets(topo, q: np.ndarray, reject: np.ndarray, ids: np.ndarray, labels: dict, model) -> dict:
+    """PR area of the four methods with the paper's thresholds, the checkpoint's calibrated ones, and the calibrated
+    ones with the calibrated likelihood (a checkpoint without calibration gives the paper's row only)."""
+    from colonmapper.localization.run import evaluate_localization, localize_descriptors
+    from colonmapper.thresholds import paper_thresholds
+
+    agg = model.config["aggregation"]
+    sets = {"paper": (paper_thresholds(agg), "paper")}
+    if model.thresholds and model.thresholds.get("source") == "calibrated":
+        sets["calibrated"] = (model.thresholds, "paper")
+        sets["calibrated + likelihood"] = (model.thresholds, "calibrated")
+    out = {}
+    for name, (th, lik) in sets.items():
+        params = {"score_threshold": th["score_threshold"], "low_score": th["low_score"], "likelihood": lik,
+                  "likelihood_table": th.get("likelihood")}
+        summ = evaluate_localization(topo, localize_descriptors(topo, q, reject, params, th["si_threshold"]), ids, labels)
+        out[name] = {m: {k: summ[m][k] for k in ("pr_auc", "precision", "recall")} for m in ("SI", "SI+R", "Bayes", "Bayes+R")}
+    return out
 
 
 def render_report(s: dict) -> str:
@@ -233,6 +259,18 @@ def render_report(s: dict) -> str:
     for k, v in s["decision_rules"].items():
         lines.append(f"| {k} | " + " | ".join(f"{r['Bayes']['pr_auc']:.3f} / {r['Bayes+R']['pr_auc']:.3f}"
                                               for r in v.values()) + " |")
+    th = s["thresholds"]
+    lines += ["", f"Thresholds used above: {th['source']} (s_skip {th['s_skip']:.3f}, score_threshold "
+              f"{th['score_threshold']:.3f}, low_score {th['low_score']:.3f}, si_threshold {th['si_threshold']:.3f}). "
+              "PR area (precision / recall at the operating point) by threshold set, p_sum decision; a PR curve sweeps "
+              "the acceptance score, so SI's area does not depend on its threshold, only its operating point does:", "",
+              "| query | set | SI | SI+R | Bayes | Bayes+R |", "|---|---|---|---|---|---|"]
+    for k, v in s.get("threshold_sets", {}).items():
+        for name, res in v.items():
+            lines.append(f"| {k} | {name} | " + " | ".join(
+                f"{res[m]['pr_auc']:.3f} ({res[m]['precision']:.2f} / {res[m]['recall']:.2f})"
+                for m in ("SI", "SI+R", "Bayes", "Bayes+R")) + " |")
+    lines += ["", "![calibration](train/calibration.png)"]
     lines += ["", "![PR intra](localization/intra/pr.png) ![PR cross](localization/cross/pr.png)", "",
               "![probability evolution](localization/cross/probability.png)", "",
               "Stage times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in s["timings_s"].items()), ""]

@@ -14,7 +14,8 @@ labels: null          # frame,label CSV or the authors' 'n: label' lines (defaul
 labels_frames: null   # the frames the authors' image numbers count: 4981::5 (image k = frame 4981 + 5k)
 label_map: null       # annotator text -> region (JSON/YAML mapping or CSV text,label)
 reject: null          # folder of wall/fluid images (the paper used 25)
-si_threshold: null    # null: 0.55 NetVLAD / 0.85 GeM
+thresholds: checkpoint  # checkpoint: the checkpoint's calibrated set when it has one, else the paper's | paper
+si_threshold: null    # null: from `thresholds` (the paper's: 0.55 NetVLAD / 0.85 GeM)
 si_reject: max        # SI+R: max (paper: the highest score is a reject image's) | top3 (the Bayes filter's rule)
 pr_public_grid: false # also the authors' PR sweep (0.01 grid, 3-decimal scores, Bayes truncated): pr_auc_public_grid
 filter:
@@ -22,8 +23,9 @@ filter:
   m: 2
   top_k: 7
   rest: 0.2
-  score_threshold: null   # null: 0.5 NetVLAD / 0.9 GeM
-  low_score: null         # null: 0.3 NetVLAD / 0.5 GeM
+  score_threshold: null   # null: from `thresholds` (the paper's: 0.5 NetVLAD / 0.9 GeM)
+  low_score: null         # null: from `thresholds` (the paper's: 0.3 NetVLAD / 0.5 GeM)
+  likelihood: paper       # paper: the top-k rule | calibrated: p(same place | score), the checkpoint's isotonic fit
   reject_k: 3
   w: 3
   p_sum_threshold: 0.5

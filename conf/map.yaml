@@ -12,10 +12,11 @@ labels: null          # frame,label CSV or the authors' 'n: label' lines (defaul
 labels_frames: null   # the frames the authors' image numbers count: 4981::5 (image k = frame 4981 + 5k)
 label_map: null       # annotator text -> region (JSON/YAML mapping or CSV text,label) for labels and node_labels
 mask: auto            # auto | none | path.png
+thresholds: checkpoint  # checkpoint: the checkpoint's calibrated s_skip when it has one, else the paper's | paper
 canonical: null       # an existing map.npz: re-extract its images' descriptors with this checkpoint
 node_labels: null     # node-range labels ('transverse: 10-25, 40-44', the authors' files) instead of majority labels
 mapping:
-  s_skip: null        # null: the model's value (NetVLAD 0.6, GeM 0.92)
+  s_skip: null        # null: from `thresholds` (the paper's: NetVLAD 0.6, GeM 0.92)
   n_skip: 7           # EndoMapper 7, C3VD 10
   min_matches: null   # null: the matcher's calibrated value
   max_images: 10

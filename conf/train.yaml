@@ -21,5 +21,6 @@ train:
   tb_triplets: 4
   netvlad_init_images: 200
   log_every: 10
+calibrate: true        # fit mapping/localization thresholds of best.pt on the training data at the end
 resume: true           # continue out/last.pt; a run started with other settings is refused (resume=force continues it)
 out: ???

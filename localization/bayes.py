@@ -13,14 +13,14 @@ from typing import Sequence
 import numpy as np
 
 from colonmapper.errors import ColonMapperError
+from colonmapper.thresholds import PAPER_THRESHOLDS, calibrated_likelihood
 
 DECISIONS = ("p_sum", "posterior", "window_mode")
 
-#: Paper defaults per aggregation: likelihood low-score threshold/value and single-image acceptance.
-MODEL_DEFAULTS = {
-    "netvlad": {"score_threshold": 0.5, "low_score": 0.3, "si_threshold": 0.55},
-    "gem": {"score_threshold": 0.9, "low_score": 0.5, "si_threshold": 0.85},
-}
+#: Paper defaults per aggregation: likelihood low-score threshold/value and single-image acceptance (from the
+#: one table of the paper's thresholds, ``colonmapper.thresholds``).
+MODEL_DEFAULTS = {agg: {k: v for k, v in th.items() if k != "s_skip"} for agg, th in PAPER_THRESHOLDS.items()}
+LIKELIHOODS = ("paper", "calibrated")
 
 
 def window_sum(x: np.ndarray, radius: int) -> np.ndarray:
@@ -155,12 +155,16 @@ class BayesFilter:
         w: p_sum half-window (paper 3); p_sum_threshold: acceptance (paper 0.5).
         decision: ``p_sum`` (paper), ``posterior`` or ``window_mode``; see :func:`decide`.
         initial: ``uniform`` or ``node:K``; see :func:`initial_belief`.
+        likelihood: ``paper`` (the top-k rule above) or ``calibrated``: every node's score turned into
+            p(same place | score) by the checkpoint's monotone fit ``likelihood_table``
+            (:func:`colonmapper.thresholds.calibrated_likelihood`), so the update multiplies probabilities.
     """
 
     def __init__(self, node_descriptors: Sequence[np.ndarray], reject_descriptors: np.ndarray | None = None, *,
                  alpha: float = 0.05, m: int = 2, top_k: int = 7, rest: float = 0.2, score_threshold: float = 0.5,
                  low_score: float = 0.3, reject_k: int = 3, w: int = 3, p_sum_threshold: float = 0.5,
-                 decision: str = "p_sum", initial: str = "uniform"):
+                 decision: str = "p_sum", initial: str = "uniform", likelihood: str = "paper",
+                 likelihood_table: dict | None = None):
         if len(node_descriptors) == 0:
             raise ValueError("BayesFilter needs at least one node")
         self.n = len(node_descriptors)
@@ -176,6 +180,11 @@ class BayesFilter:
         if decision not in DECISIONS:
             raise ColonMapperError(f"decision='{decision}': expected one of {', '.join(DECISIONS)}")
         self.decision, self.initial = decision, initial
+        if likelihood not in LIKELIHOODS:
+            raise ColonMapperError(f"likelihood='{likelihood}': expected one of {', '.join(LIKELIHOODS)}")
+        if likelihood == "calibrated":
+            calibrated_likelihood(np.zeros(1), likelihood_table)  # refuse a missing table now
+        self.likelihood, self.likelihood_table = likelihood, likelihood_table
         initial_belief(self.n, initial)  # refuse a bad value now, not at the first reset
         self.counts = near_counts(self.n, m)
         self.reset()
@@ -202,7 +211,11 @@ class BayesFilter:
         if rejected:
             post = prior
         else:
-            post = prior * likelihood(scores, self.top_k, self.rest, self.score_threshold, self.low_score)
+            if self.likelihood == "calibrated":
+                lik = calibrated_likelihood(scores, self.likelihood_table)
+            else:
+                lik = likelihood(scores, self.top_k, self.rest, self.score_threshold, self.low_score)
+            post = prior * lik
             total = post.sum()
             post = post / total if total > 0 else np.full(self.n, 1.0 / self.n)
         self.posterior = post

@@ -10,9 +10,11 @@ from omegaconf import DictConfig, OmegaConf
 
 from colonmapper.data import load_frame_labels, open_sequence
 from colonmapper.errors import ColonMapperError
+from colonmapper.thresholds import describe as describe_thresholds
+from colonmapper.thresholds import resolve_thresholds
 from colonmapper.utils import check_output
 
-from .run import METHODS, evaluate_localization, localize_descriptors, model_thresholds, write_outputs
+from .run import METHODS, evaluate_localization, localize_descriptors, write_outputs
 
 
 def run(cfg: DictConfig) -> None:
@@ -50,8 +52,11 @@ def run(cfg: DictConfig) -> None:
             raise ColonMapperError("reject images need checkpoint=... to be described")
         rseq = open_sequence(cfg.reject)
         reject = describe_images(model, np.stack([img for _, img in rseq]))
-    th = model_thresholds(agg)
+    th = resolve_thresholds(getattr(model, "thresholds", None), agg, str(cfg.thresholds))
+    print(describe_thresholds(th) + ("" if model is not None else " (descriptors= carries no checkpoint thresholds)"))
     params = OmegaConf.to_container(cfg.filter)
+    if params.get("likelihood") == "calibrated":
+        params["likelihood_table"] = th.get("likelihood")
     params["score_threshold"] = params.get("score_threshold") or th["score_threshold"]
     params["low_score"] = params.get("low_score") or th["low_score"]
     si = cfg.si_threshold if cfg.si_threshold is not None else th["si_threshold"]
@@ -60,7 +65,9 @@ def run(cfg: DictConfig) -> None:
               else (seq.labels() or {}))
     summary = evaluate_localization(topomap, result, ids, labels, public_grid=bool(cfg.pr_public_grid))
     summary["rules"] = {"decision": params["decision"], "initial": params["initial"], "si_reject": cfg.si_reject,
-                        "si_threshold": si, "p_sum_threshold": params["p_sum_threshold"]}
+                        "si_threshold": si, "p_sum_threshold": params["p_sum_threshold"],
+                        "likelihood": params.get("likelihood", "paper")}
+    summary["thresholds"] = {k: th[k] for k in ("source", "s_skip", "score_threshold", "low_score", "si_threshold")}
     write_outputs(out, topomap, result, summary, ids, labels)
     print((out / "table.md").read_text())
     print(f"wrote {out}/summary.json, frames.csv, pr.png, probability.png")

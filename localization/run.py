@@ -12,7 +12,7 @@ import numpy as np
 from colonmapper.evaluation.localization_pr import pr_curve, pr_curve_public_grid, precision_recall_at
 from colonmapper.utils import progress, write_json_atomic, write_text_atomic
 
-from .bayes import MODEL_DEFAULTS, BayesFilter, single_image, single_image_rejected, top_mean
+from .bayes import BayesFilter, single_image, single_image_rejected, top_mean
 
 logger = logging.getLogger(__name__)
 
@@ -115,7 +115,3 @@ def write_outputs(out: Path, topomap, result: dict, summary: dict, frame_ids: np
     write_json_atomic(out / "summary.json", summary, overwrite)
     pr_figure(summary, out / "pr.png")
     probability_figure(topomap, result, frame_ids, labels, out / "probability.png")
-
-
-def model_thresholds(aggregation: str) -> dict:
-    return MODEL_DEFAULTS.get(aggregation, MODEL_DEFAULTS["netvlad"])

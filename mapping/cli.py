@@ -10,6 +10,8 @@ from omegaconf import DictConfig, OmegaConf
 import numpy as np
 
 from colonmapper.data import import_node_range_labels, load_frame_labels, open_sequence, resolve_mask
+from colonmapper.thresholds import describe as describe_thresholds
+from colonmapper.thresholds import resolve_thresholds
 from colonmapper.utils import check_output, write_json_atomic
 
 from .build import build_map, reextract
@@ -58,8 +60,10 @@ def run(cfg: DictConfig) -> None:
     mask = resolve_mask(cfg.mask, seq)
     matcher = build_matcher(OmegaConf.to_container(cfg.matcher), mask, device=str(model.mean.device))
     params = OmegaConf.to_container(cfg.mapping)
-    if params.get("s_skip") is None:  # the paper's per-aggregation skip threshold
-        params["s_skip"] = 0.92 if model.config["aggregation"] == "gem" else 0.6
+    th = resolve_thresholds(model.thresholds, model.config["aggregation"], str(cfg.thresholds))
+    print(describe_thresholds(th))
+    if params.get("s_skip") is None:
+        params["s_skip"] = th["s_skip"]
     if params.get("min_matches") is None:
         params["min_matches"] = matcher_threshold(OmegaConf.to_container(cfg.matcher), matcher.name)
     ids, desc = cached_descriptors(model, seq, out / "descriptors.npz")
@@ -72,6 +76,7 @@ def run(cfg: DictConfig) -> None:
         stats["node_labels"] = str(cfg.node_labels)
     m.save(out / "map.npz", overwrite=bool(cfg.overwrite))
     map_figure(m, out / "map.png")
-    write_json_atomic(out / "map_stats.json", {**stats, "matcher": matcher.name})
+    write_json_atomic(out / "map_stats.json", {**stats, "matcher": matcher.name, "s_skip": params["s_skip"],
+                                               "thresholds": th["source"]})
     print(json.dumps(stats))
     print(f"wrote {out / 'map.npz'} and {out / 'map.png'}")

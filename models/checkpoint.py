@@ -11,6 +11,7 @@ import torch
 
 from colonmapper import __version__
 from colonmapper.errors import ColonMapperError
+from colonmapper.thresholds import paper_thresholds
 from colonmapper.utils import atomic_path
 
 from .networks import ARCHS, CHECKPOINT_FORMAT, DescriptorNet, load_weights_file
@@ -50,7 +51,7 @@ def _plain(obj: Any) -> Any:
 
 
 def save_checkpoint(model: DescriptorNet, path: str | Path, provenance: dict | None = None,
-                    extra: dict | None = None, overwrite: bool = True) -> Path:
+                    extra: dict | None = None, overwrite: bool = True, thresholds: dict | None = None) -> Path:
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
     config = {k: v for k, v in model.config.items() if k != "mask"}
     payload = {
@@ -66,9 +67,20 @@ def save_checkpoint(model: DescriptorNet, path: str | Path, provenance: dict | N
         "provenance": _plain({"code_version": __version__, **(provenance or {})}),
         "state_dict": state,
     }
+    if thresholds:
+        payload["thresholds"] = _plain(thresholds)
     if extra:
         payload["extra"] = extra
     with atomic_path(path, overwrite=overwrite) as tmp:
+        torch.save(payload, tmp)
+    return Path(path)
+
+
+def set_thresholds(path: str | Path, thresholds: dict) -> Path:
+    """Store thresholds (``colonmapper.thresholds``) in an existing checkpoint, atomically; weights untouched."""
+    payload = read_checkpoint(path)
+    payload["thresholds"] = _plain(thresholds)
+    with atomic_path(path, overwrite=True) as tmp:
         torch.save(payload, tmp)
     return Path(path)
 
@@ -104,6 +116,7 @@ def load_descriptor(path: str | Path, device: str | torch.device = "cpu") -> Des
         model.aggregation.alpha = float(payload["config"].get("netvlad_alpha", model.aggregation.alpha))
     model.fingerprint = payload["fingerprint"]
     model.provenance = payload.get("provenance", {})
+    model.thresholds = payload.get("thresholds")
     dev = resolve_device(str(device)) if not isinstance(device, torch.device) else device
     return model.to(dev).eval()
 
@@ -142,7 +155,7 @@ def convert_legacy(src: str | Path, out: str | Path, arch: str = "resnet50", inp
     model = DescriptorNet(config)
     model.load_state_dict(state, strict=True)
     return save_checkpoint(model, out, provenance={"imported_from": str(src), "layout": "dvgl-benchmark"},
-                           overwrite=overwrite)
+                           overwrite=overwrite, thresholds=paper_thresholds(model.config["aggregation"]))
 
 
 def convert_cirtorch(src: str | Path, out: str | Path, input_size=(480, 640), overwrite: bool = False,
@@ -176,7 +189,7 @@ def convert_cirtorch(src: str | Path, out: str | Path, input_size=(480, 640), ov
     except RuntimeError as e:
         raise ColonMapperError(f"{src}: weights do not fit {arch} up to {crop} ({str(e).splitlines()[0][:160]})") from None
     return save_checkpoint(model, out, provenance={"imported_from": str(src), "layout": "cirtorch"},
-                           overwrite=overwrite)
+                           overwrite=overwrite, thresholds=paper_thresholds(model.config["aggregation"]))
 
 
 def _backbone_crop(sd: dict, prefix: str, src: Path) -> tuple[int, str]:

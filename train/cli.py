@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
 from colonmapper.errors import ColonMapperError
 
+from .calibrate import calibrate
 from .pretrain import pretrain
 from .trainer import train
 
@@ -20,9 +22,26 @@ def run(cfg: DictConfig) -> None:
             "train": OmegaConf.to_container(cfg.train), "augment": OmegaConf.to_container(cfg.augment)}
     monitor = OmegaConf.to_container(cfg.data.monitor) if cfg.data.get("monitor") else None
     res = train(OmegaConf.to_container(cfg.model), covis, cfg.out, conf, cfg.data.val_benchmark, cfg.device,
-                resume="force" if str(cfg.resume) == "force" else bool(cfg.resume), monitor=monitor)
+                resume="force" if str(cfg.resume) == "force" else bool(cfg.resume), monitor=monitor,
+                calibrate=bool(cfg.calibrate))
     print(json.dumps({"best_val_map": res["best_val_map"], "epochs": res["epochs"]}))
-    print(f"wrote {cfg.out}/best.pt, last.pt, history.json, tb/")
+    print(f"wrote {cfg.out}/best.pt, last.pt, history.json, tb/" + (", calibration.json, calibration.png"
+                                                                     if cfg.calibrate else ""))
+
+
+def run_calibrate(cfg: DictConfig) -> None:
+    covis = [cfg.covis] if isinstance(cfg.covis, str) else list(cfg.covis)
+    if not covis:
+        raise ColonMapperError("calibrate needs covis=[covis.npz,...]: the data the checkpoint trained on")
+    th = calibrate(cfg.checkpoint, covis, OmegaConf.to_container(cfg.calibration), cfg.out, cfg.device,
+                   overwrite=bool(cfg.overwrite))
+    s = th["stats"]
+    print(f"{s['positives']} positive / {s['negatives']} negative node scores (medians {s['positive_median']:.3f} / "
+          f"{s['negative_median']:.3f}, Youden J {s['youden_j']:.3f})")
+    print(f"s_skip {th['s_skip']:.3f}  si_threshold {th['si_threshold']:.3f}  score_threshold "
+          f"{th['score_threshold']:.3f}  low_score {th['low_score']:.3f}  likelihood: isotonic")
+    out = cfg.out or str(Path(cfg.checkpoint).parent)
+    print(f"wrote the thresholds into {cfg.checkpoint}; {out}/calibration.json, calibration.png")
 
 
 def run_pretrain(cfg: DictConfig) -> None:

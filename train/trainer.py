@@ -23,6 +23,7 @@ from colonmapper.utils import progress, resolve_device, write_json_atomic
 
 from .augment import augment, augment_conf
 from .augment import default_conf as augment_default
+from .calibrate import calibrate as fit_thresholds
 
 logger = logging.getLogger(__name__)
 
@@ -128,7 +129,8 @@ def _merge(a: dict, b: dict) -> dict:
 
 def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict | None = None,
           val_benchmark: str | None = None, device: str = "auto", resume: bool | str = True,
-          monitor: dict[str, str] | None = None, cross_covis: list[str] | None = None) -> dict:
+          monitor: dict[str, str] | None = None, cross_covis: list[str] | None = None,
+          calibrate: bool = True) -> dict:
     """Train a descriptor; writes ``out/best.pt``, ``out/last.pt``, ``out/history.json`` and TensorBoard events.
 
     ``val_benchmark`` chooses ``best.pt`` and stops early; it should hold frames the model never trains on
@@ -137,6 +139,8 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
     ``cross_covis``: pairs across two training sequences (e.g. two explorations of one patient).
     ``resume``: continue ``out/last.pt`` when it exists, refusing a run whose model, data or settings differ
     (the keys are named); ``"force"`` continues anyway with a warning; ``False`` refuses an existing run.
+    ``calibrate``: fit the mapping and localization thresholds of ``best.pt`` on the training data at the end
+    (:func:`colonmapper.train.calibrate.calibrate`; ``calibration.json``, ``calibration.png``).
     """
     from colonmapper.evaluation.benchmark import load_benchmark
     from colonmapper.evaluation.cli import ImageCache, model_describer
@@ -328,6 +332,8 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
             torch.distributed.barrier()
     if writer is not None:
         writer.close()
+    if calibrate and rank == 0 and (out / "best.pt").is_file():
+        fit_thresholds(out / "best.pt", covis_files, None, out, str(dev), overwrite=True)
     return {"best_val_map": best_map, "epochs": len(history), "history": history}
 
 

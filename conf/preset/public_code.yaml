@@ -13,4 +13,5 @@ filter:
   decision: p_sum
   w: 3
 si_reject: max
+thresholds: paper       # the authors' constants, whatever the checkpoint was calibrated to
 pr_public_grid: true

@@ -1,0 +1,60 @@
+"""The thresholds mapping and localization use, and where they come from: the paper's, or a checkpoint's own.
+
+The paper chose its constants by hand for its ResNet-50 models trained on EndoMapper. ``colonmapper calibrate``
+(run at the end of ``train`` too) fits them to a checkpoint from its training data and stores them in it,
+under ``thresholds`` with ``source: calibrated``; converted paper checkpoints carry ``source: paper``.
+This module has no torch: the localization package imports it as is.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from .errors import ColonMapperError
+
+logger = logging.getLogger(__name__)
+
+#: The paper's values per aggregation: mapping's skip similarity, the likelihood's low-score rule, and the
+#: single-image acceptance. The one source of these numbers.
+PAPER_THRESHOLDS: dict[str, dict[str, float]] = {
+    "netvlad": {"s_skip": 0.6, "score_threshold": 0.5, "low_score": 0.3, "si_threshold": 0.55},
+    "gem": {"s_skip": 0.92, "score_threshold": 0.9, "low_score": 0.5, "si_threshold": 0.85},
+}
+THRESHOLD_KEYS = ("s_skip", "score_threshold", "low_score", "si_threshold")
+CHOICES = ("checkpoint", "paper")
+
+
+def paper_thresholds(aggregation: str) -> dict:
+    """The paper's thresholds for an aggregation (NetVLAD's for anything else), marked as such."""
+    values = PAPER_THRESHOLDS.get(aggregation, PAPER_THRESHOLDS["netvlad"])
+    return {**values, "source": "paper", "aggregation": aggregation}
+
+
+def resolve_thresholds(stored: dict | None, aggregation: str, choice: str = "checkpoint") -> dict:
+    """The set a run uses: ``checkpoint`` (the checkpoint's own when it has them, else the paper's) or ``paper``."""
+    if choice not in CHOICES:
+        raise ColonMapperError(f"thresholds='{choice}': expected one of {', '.join(CHOICES)}")
+    if choice == "checkpoint" and stored:
+        missing = [k for k in THRESHOLD_KEYS if k not in stored]
+        if missing:
+            raise ColonMapperError(f"the checkpoint's thresholds lack {', '.join(missing)}: recalibrate it")
+        return dict(stored)
+    return paper_thresholds(aggregation)
+
+
+def describe(th: dict) -> str:
+    """One line saying which thresholds a run uses."""
+    vals = ", ".join(f"{k} {th[k]:.3f}" for k in THRESHOLD_KEYS)
+    return f"thresholds: {th.get('source', '?')} ({vals})"
+
+
+def calibrated_likelihood(scores: np.ndarray, table: dict) -> np.ndarray:
+    """p(same place | node score) by the monotone fit stored in a checkpoint (``table``: ``scores``, ``p_same``),
+    kept inside [``floor``, 1 - ``floor``] so that no single frame can zero a node's belief."""
+    if not table or "scores" not in table:
+        raise ColonMapperError("likelihood=calibrated needs a calibrated checkpoint (colonmapper calibrate)")
+    floor = float(table.get("floor", 0.01))
+    p = np.interp(scores, np.asarray(table["scores"], np.float64), np.asarray(table["p_same"], np.float64))
+    return np.clip(p, floor, 1.0 - floor)

@@ -1,0 +1,15 @@
+# colonmapper calibrate checkpoint=DIR/best.pt covis=[covis/SEQ/covis.npz,...]: fit the thresholds of mapping and
+# localization to a checkpoint from its training data, and store them in it (train/calibrate.py says how)
+defaults:
+  - common
+  - _self_
+checkpoint: ???
+covis: ???             # the covisibility files the checkpoint trained on (positives, admissible negatives)
+out: null              # calibration.json and calibration.png (default: beside the checkpoint)
+calibration:
+  max_frames: 1200     # per sequence: more are subsampled evenly
+  node_size: 8         # images per pseudo-node (a node's score is its best image's)
+  s_skip_quantile: 0.5 # of consecutive-frame similarities
+  floor: 0.01          # the calibrated likelihood stays inside [floor, 1 - floor]
+  bins: 60
+  min_pairs: 20

@@ -1,0 +1,156 @@
+"""Thresholds fitted to a checkpoint: the fit itself, storage in the checkpoint, and the stages that use them."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from colonmapper.errors import ColonMapperError
+from colonmapper.localization import BayesFilter
+from colonmapper.models import DescriptorNet, load_descriptor, read_checkpoint, save_checkpoint
+from colonmapper.thresholds import PAPER_THRESHOLDS, calibrated_likelihood, paper_thresholds, resolve_thresholds
+from colonmapper.train.calibrate import (calibrate, isotonic_fit, node_scores, thresholds_from_scores,
+                                         youden_threshold)
+
+
+def _synthetic(n=4000, mu_pos=0.72, mu_neg=0.48, sd=0.06, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.normal(mu_pos, sd, n), rng.normal(mu_neg, sd, n), rng.normal(0.9, 0.02, n)
+
+
+def test_calibration_recovers_the_threshold_built_into_a_synthetic_overlap():
+    # equal spreads: the best separating score is midway, 0.60, where p(same | score) crosses 0.5
+    pos, neg, consecutive = _synthetic()
+    th = thresholds_from_scores(pos, neg, consecutive)
+    assert th["si_threshold"] == pytest.approx(0.60, abs=0.01)
+    assert th["score_threshold"] == th["si_threshold"]
+    assert th["low_score"] == pytest.approx(0.48, abs=0.01)  # the median negative
+    assert th["s_skip"] == pytest.approx(0.90, abs=0.005)  # the median consecutive similarity
+    p = calibrated_likelihood(np.array([0.40, 0.60, 0.80]), th["likelihood"])
+    assert p[0] < 0.05 and abs(p[1] - 0.5) < 0.15 and p[2] > 0.95
+    assert th["stats"]["youden_j"] == pytest.approx(0.95, abs=0.02)  # 2 * Phi(0.12 / 0.06) - 1
+    # a shifted negative distribution moves the threshold with it
+    pos, neg, consecutive = _synthetic(mu_neg=0.32)
+    assert thresholds_from_scores(pos, neg, consecutive)["si_threshold"] == pytest.approx(0.52, abs=0.01)
+
+
+def test_youden_and_isotonic_by_hand():
+    assert youden_threshold(np.array([0.8, 0.9]), np.array([0.1, 0.2])) == pytest.approx(0.5)
+    kx, ky = isotonic_fit(np.array([0.1, 0.2, 0.3, 0.4]), np.array([0.0, 1.0, 0.0, 1.0]))
+    assert np.all(np.diff(ky) >= 0)  # monotone
+    assert np.interp(0.25, kx, ky) == pytest.approx(0.5)  # the violating pair pooled to its mean
+    assert np.interp(0.1, kx, ky) == 0.0 and np.interp(0.4, kx, ky) == 1.0
+
+
+def test_too_few_pairs_is_refused():
+    with pytest.raises(ColonMapperError, match="at least 20 positive and negative node scores"):
+        thresholds_from_scores(np.ones(5), np.zeros(100), np.ones(10))
+
+
+def test_pseudo_node_scores_take_the_best_image():
+    sim = np.array([[1.0, 0.9, 0.2, 0.3, 0.1, 0.4]])
+    positive = np.array([[False, True, False, False, False, False]])
+    admissible = np.array([[False, False, True, True, True, True]])
+    pos, neg = node_scores(sim, np.zeros(6, int), positive, admissible, node_size=2)
+    assert pos.tolist() == [] and neg.tolist() == [0.3, 0.4]  # the query's own node (0, 1) is skipped
+    positive[0, 3] = True
+    pos, neg = node_scores(sim, np.zeros(6, int), positive, admissible, node_size=2)
+    assert pos.tolist() == [0.3] and neg.tolist() == [0.4]
+
+
+def test_resolve_thresholds_choices():
+    assert resolve_thresholds(None, "gem")["source"] == "paper"
+    assert resolve_thresholds(None, "gem")["s_skip"] == PAPER_THRESHOLDS["gem"]["s_skip"]
+    stored = {"source": "calibrated", "s_skip": 0.97, "score_threshold": 0.9, "low_score": 0.8, "si_threshold": 0.9}
+    assert resolve_thresholds(stored, "gem")["s_skip"] == 0.97
+    assert resolve_thresholds(stored, "gem", "paper")["s_skip"] == 0.92
+    with pytest.raises(ColonMapperError, match="thresholds='mine'"):
+        resolve_thresholds(stored, "gem", "mine")
+
+
+def test_calibrated_likelihood_multiplies_probabilities():
+    table = {"scores": [0.0, 0.5, 1.0], "p_same": [0.0, 0.5, 1.0], "floor": 0.01}
+    nodes = [np.eye(4, dtype=np.float32)[i:i + 1] for i in range(4)]
+    bf = BayesFilter(nodes, alpha=0.0, m=0, likelihood="calibrated", likelihood_table=table)
+    r = bf.step_scores(np.array([0.9, 0.5, 0.0, 0.0]))
+    assert r.posterior == pytest.approx(np.array([0.9, 0.5, 0.01, 0.01]) / 1.42)
+    with pytest.raises(ColonMapperError, match="needs a calibrated checkpoint"):
+        BayesFilter(nodes, likelihood="calibrated")
+    with pytest.raises(ColonMapperError, match="likelihood='x'"):
+        BayesFilter(nodes, likelihood="x")
+
+
+@pytest.fixture(scope="module")
+def calibrated(tiny_phantom, tmp_path_factory):
+    from colonmapper.colmap_covis import groundtruth_covis, save_covis
+
+    d = tmp_path_factory.mktemp("calib")
+    e0 = tiny_phantom / "exploration_00"
+    save_covis(d / "c0" / "covis.npz", groundtruth_covis(e0), str(e0), "groundtruth")
+    torch.manual_seed(0)
+    ck = save_checkpoint(DescriptorNet({"arch": "resnet18", "aggregation": "gem", "input_size": [64, 64],
+                                        "pretrained": "none"}), d / "m.pt")
+    fp = load_descriptor(ck).fingerprint
+    th = calibrate(ck, [d / "c0" / "covis.npz"], device="cpu")
+    return d, ck, fp, th
+
+
+def test_calibrate_stores_thresholds_in_the_checkpoint(calibrated):
+    d, ck, fp, th = calibrated
+    model = load_descriptor(ck)
+    assert model.fingerprint == fp  # the weights and their fingerprint are untouched
+    assert model.thresholds["source"] == "calibrated" and model.thresholds["s_skip"] == pytest.approx(th["s_skip"])
+    prov = model.thresholds["provenance"]
+    assert prov["fingerprint"] == fp and prov["covis"] == [str(d / "c0" / "covis.npz")]
+    dist = model.thresholds["distributions"]
+    assert sum(dist["positive"]) == th["stats"]["positives"] > 20 and sum(dist["negative"]) > 20
+    assert (d / "calibration.png").stat().st_size > 10_000 and json.loads((d / "calibration.json").read_text())
+    with pytest.raises(ColonMapperError, match="already calibrated"):
+        calibrate(ck, [d / "c0" / "covis.npz"], device="cpu")
+
+
+def test_converted_paper_checkpoint_carries_the_papers_thresholds(tmp_path):
+    from colonmapper.models.checkpoint import convert_legacy
+
+    torch.manual_seed(0)
+    net = DescriptorNet({"arch": "resnet18", "aggregation": "netvlad", "num_clusters": 8, "input_size": [64, 64],
+                         "pretrained": "none"})
+    state = {k: v for k, v in net.state_dict().items() if k.startswith(("backbone.", "aggregation.centroids",
+                                                                          "aggregation.conv.weight"))}
+    torch.save({"model_state_dict": state}, tmp_path / "best_model.pth")
+    out = convert_legacy(tmp_path / "best_model.pth", tmp_path / "m.pt", arch="resnet18", input_size=(64, 64))
+    th = read_checkpoint(out)["thresholds"]
+    assert th == {**paper_thresholds("netvlad")}
+    with pytest.raises(ColonMapperError, match="carries the paper's thresholds"):
+        calibrate(out, [], device="cpu")
+
+
+def test_map_and_localize_say_which_thresholds_they_use(calibrated, tiny_phantom, tmp_path):
+    d, ck, _, th = calibrated
+
+    def cli(*args):
+        r = subprocess.run([sys.executable, "-m", "colonmapper.cli", *args], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr[-2000:]
+        return r.stdout
+
+    seq = tiny_phantom / "exploration_00"
+    out = cli("map", f"checkpoint={ck}", f"sequence={seq}", "frames=150:300", "mapping.min_matches=5",
+              f"out={tmp_path / 'map'}")
+    assert "thresholds: calibrated (s_skip " in out
+    stats = json.loads((tmp_path / "map" / "map_stats.json").read_text())
+    assert stats["thresholds"] == "calibrated" and stats["s_skip"] == pytest.approx(th["s_skip"])
+    out = cli("map", f"checkpoint={ck}", f"sequence={seq}", "frames=150:300", "mapping.min_matches=5",
+              "thresholds=paper", f"out={tmp_path / 'map_paper'}")
+    assert "thresholds: paper (s_skip 0.920" in out
+    out = cli("localize", f"checkpoint={ck}", f"map={tmp_path / 'map' / 'map.npz'}",
+              f"sequence={tiny_phantom / 'exploration_01'}", "frames=150:300:5", "filter.likelihood=calibrated",
+              f"out={tmp_path / 'loc'}")
+    assert "thresholds: calibrated" in out
+    summary = json.loads((tmp_path / "loc" / "summary.json").read_text())
+    assert summary["thresholds"]["source"] == "calibrated" and summary["rules"]["likelihood"] == "calibrated"
+    assert summary["rules"]["si_threshold"] == pytest.approx(th["si_threshold"])

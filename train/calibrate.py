@@ -1,0 +1,211 @@
+"""Thresholds fitted to a checkpoint from its own training data (``colonmapper calibrate``, and the end of ``train``).
+
+What each later stage compares, and how its threshold is chosen:
+
+- **Node scores** (single-image acceptance, the likelihood's low-score rule): a map node holds a few consecutive
+  images and its score is the best over them. So the training frames are cut into pseudo-nodes of
+  ``node_size`` consecutive frames, and every query frame scores each pseudo-node by its best image: a positive
+  when the node holds a covisible image of the query, a negative when every image in it is an admissible negative
+  (the miner's own rule: other, unlinked clusters; never a covisible or stored pair). ``si_threshold`` and
+  ``score_threshold`` are the score that best separates the two (Youden's J: the largest TPR - FPR); ``low_score``
+  is the median negative score, the value the rule gives an unconvincing node (the paper's 0.3 / 0.5 play this role).
+- **Consecutive frames** (mapping's ``s_skip``): a frame at least as similar to the node's last image as the
+  median pair of consecutive frames is redundant (``s_skip_quantile``).
+- **p(same place | score)** for ``filter.likelihood=calibrated``: isotonic regression of positive-vs-negative on
+  the node score, positives and negatives weighted equally (so p = 0.5 where they are equally likely). Isotonic,
+  not logistic: it only assumes that a higher score never means a less likely match, and these cosine score
+  distributions are skewed and bounded, where a logistic curve's symmetric shape does not fit.
+"""
+
+from __future__ import annotations
+
+import logging
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+
+from colonmapper.data import open_sequence
+from colonmapper.errors import ColonMapperError
+from colonmapper.mining import build_index, negative_mask
+from colonmapper.models import extract_sequence, load_descriptor, read_checkpoint
+from colonmapper.models.checkpoint import set_thresholds
+from colonmapper.utils import write_json_atomic
+
+logger = logging.getLogger(__name__)
+
+default_conf = {
+    "max_frames": 1200,  # per sequence: more are subsampled evenly
+    "node_size": 8,  # images per pseudo-node (the demo's maps hold 8.5 on average)
+    "s_skip_quantile": 0.5,  # of consecutive-frame similarities
+    "floor": 0.01,  # the calibrated likelihood stays inside [floor, 1 - floor]
+    "bins": 60,
+    "min_pairs": 20,  # fewer positives or negatives than this: refuse to calibrate
+}
+
+
+def youden_threshold(pos: np.ndarray, neg: np.ndarray) -> float:
+    """The score t maximising TPR - FPR of "score > t is a match" (midway between the two scores around it)."""
+    pos, neg = np.asarray(pos, np.float64), np.asarray(neg, np.float64)
+    cand = np.unique(np.r_[pos, neg])
+    tpr = 1.0 - np.searchsorted(np.sort(pos), cand, side="right") / len(pos)
+    fpr = 1.0 - np.searchsorted(np.sort(neg), cand, side="right") / len(neg)
+    k = int(np.argmax(tpr - fpr))
+    return float((cand[k] + cand[k + 1]) / 2) if k + 1 < len(cand) else float(cand[k])
+
+
+def isotonic_fit(x: np.ndarray, y: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Non-decreasing least-squares fit of y on x (pool adjacent violators); returns the fit's knots (x, y)."""
+    order = np.argsort(x, kind="stable")
+    x, y = np.asarray(x, np.float64)[order], np.asarray(y, np.float64)[order]
+    w = np.ones_like(y) if w is None else np.asarray(w, np.float64)[order]
+    vals, wts, lo, hi = [], [], [], []
+    for i in range(len(x)):
+        vals.append(y[i]), wts.append(w[i]), lo.append(x[i]), hi.append(x[i])
+        while len(vals) > 1 and vals[-2] > vals[-1]:
+            v = (vals[-2] * wts[-2] + vals[-1] * wts[-1]) / (wts[-2] + wts[-1])
+            wts[-2] += wts[-1]
+            vals[-2], hi[-2] = v, hi[-1]
+            del vals[-1], wts[-1], lo[-1], hi[-1]
+    knots_x = np.ravel(np.column_stack([lo, hi]))
+    knots_y = np.repeat(vals, 2)
+    return knots_x, knots_y
+
+
+def thresholds_from_scores(pos: np.ndarray, neg: np.ndarray, consecutive: np.ndarray, conf: dict | None = None) -> dict:
+    """Every threshold from the three score samples (pure numpy: what ``calibrate`` fits after describing)."""
+    conf = {**default_conf, **(conf or {})}
+    pos, neg, consecutive = (np.asarray(a, np.float64) for a in (pos, neg, consecutive))
+    if min(len(pos), len(neg)) < conf["min_pairs"]:
+        raise ColonMapperError(f"calibration needs at least {conf['min_pairs']} positive and negative node scores "
+                               f"(got {len(pos)} and {len(neg)}): more covisible frames, or cluster links")
+    if len(consecutive) == 0:
+        raise ColonMapperError("calibration needs consecutive frames (a sequence of at least 2 frames)")
+    t = youden_threshold(pos, neg)
+    x = np.r_[pos, neg]
+    y = np.r_[np.ones(len(pos)), np.zeros(len(neg))]
+    w = np.r_[np.full(len(pos), 0.5 / len(pos)), np.full(len(neg), 0.5 / len(neg))]  # equal priors
+    kx, ky = isotonic_fit(x, y, w)
+    lo, hi = float(min(x.min(), consecutive.min())), float(max(x.max(), consecutive.max()))
+    edges = np.linspace(lo, hi, int(conf["bins"]) + 1)
+    return {
+        "source": "calibrated",
+        "s_skip": float(np.quantile(consecutive, conf["s_skip_quantile"])),
+        "si_threshold": t, "score_threshold": t,
+        "low_score": float(min(np.median(neg), t)),
+        "likelihood": {"method": "isotonic", "scores": kx.tolist(), "p_same": ky.tolist(), "floor": conf["floor"]},
+        "distributions": {"edges": edges.tolist(), "positive": np.histogram(pos, edges)[0].tolist(),
+                          "negative": np.histogram(neg, edges)[0].tolist(),
+                          "consecutive": np.histogram(consecutive, edges)[0].tolist()},
+        "stats": {"positives": int(len(pos)), "negatives": int(len(neg)), "consecutive_pairs": int(len(consecutive)),
+                  "youden_j": float(np.mean(pos > t) - np.mean(neg > t)),
+                  "positive_median": float(np.median(pos)), "negative_median": float(np.median(neg))},
+    }
+
+
+def node_scores(sim: np.ndarray, seq_of: np.ndarray, positive: np.ndarray, admissible: np.ndarray,
+                node_size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Positive and negative pseudo-node scores from query x image similarities (images in sequence order)."""
+    pos, neg = [], []
+    starts = [i for i in range(len(seq_of)) if i == 0 or seq_of[i] != seq_of[i - 1] or i % node_size == 0]
+    bounds = list(zip(starts, starts[1:] + [len(seq_of)]))
+    for q in range(sim.shape[0]):
+        for a, b in bounds:
+            if a <= q < b:
+                continue  # a query's own node would be trivially similar
+            if positive[q, a:b].any():
+                pos.append(sim[q, a:b].max())
+            elif admissible[q, a:b].all():
+                neg.append(sim[q, a:b].max())
+    return np.array(pos), np.array(neg)
+
+
+def calibrate(checkpoint: str | Path, covis_files: list[str | Path], conf: dict | None = None,
+              out_dir: str | Path | None = None, device: str = "auto", overwrite: bool = False) -> dict:
+    """Fit the thresholds of ``checkpoint`` on the frames of ``covis_files`` and store them in it (atomically;
+    the weights and their fingerprint are untouched). Writes ``calibration.json`` and ``calibration.png``."""
+    conf = {**default_conf, **(conf or {})}
+    checkpoint = Path(checkpoint)
+    stored = read_checkpoint(checkpoint).get("thresholds")
+    if stored and stored.get("source") == "calibrated" and not overwrite:
+        raise ColonMapperError(f"{checkpoint}: already calibrated (overwrite=true to fit again)")
+    if stored and stored.get("source") == "paper" and not overwrite:
+        raise ColonMapperError(f"{checkpoint}: carries the paper's thresholds (overwrite=true to replace them)")
+    model = load_descriptor(checkpoint, device)
+    index = build_index([str(c) for c in covis_files])
+    keep, descs = [], []
+    for s, root in enumerate(index.sequences):
+        rows = np.flatnonzero(index.seq == s)
+        rows = rows[np.linspace(0, len(rows) - 1, min(len(rows), int(conf["max_frames"]))).round().astype(int)]
+        seq = open_sequence(root)
+        seq.frame_ids = index.frame[rows]
+        _, d = extract_sequence(model, seq)
+        keep.append(rows)
+        descs.append(d)
+    rows, desc = np.concatenate(keep), np.concatenate(descs)
+    consecutive = np.concatenate([np.sum(d[1:] * d[:-1], axis=1) for d in descs if len(d) > 1])
+    reg = index.registered[rows]
+    q_rows, q_desc = rows[reg], desc[reg]
+    sim = q_desc @ desc.T
+    positive = index.covisible[q_rows][:, rows].toarray() > 0
+    admissible = negative_mask(index, q_rows, rows, "both")
+    pos, neg = node_scores(sim, index.seq[rows], positive, admissible, int(conf["node_size"]))
+    th = thresholds_from_scores(pos, neg, consecutive, conf)
+    th["aggregation"] = model.config["aggregation"]
+    th["provenance"] = {"covis": [str(c) for c in covis_files], "frames": int(len(rows)),
+                        "node_size": int(conf["node_size"]), "s_skip_quantile": float(conf["s_skip_quantile"]),
+                        "fingerprint": model.fingerprint, "date": date.today().isoformat()}
+    set_thresholds(checkpoint, th)
+    out_dir = Path(out_dir) if out_dir else checkpoint.parent
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out_dir / "calibration.json", th)
+    calibration_figure(th, out_dir / "calibration.png")
+    logger.info("%s: calibrated on %d positive / %d negative node scores: s_skip %.3f, si %.3f, low %.3f",
+                checkpoint, len(pos), len(neg), th["s_skip"], th["si_threshold"], th["low_score"])
+    return th
+
+
+def calibration_figure(th: dict, path: str | Path, paper: dict | None = None) -> Path:
+    """Positive / negative node-score and consecutive-frame histograms with the chosen thresholds drawn on."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from colonmapper.thresholds import paper_thresholds
+    from colonmapper.utils import atomic_path
+
+    paper = paper or paper_thresholds(th.get("aggregation", "gem"))
+    d = th["distributions"]
+    edges = np.asarray(d["edges"])
+    centres, width = (edges[1:] + edges[:-1]) / 2, np.diff(edges)
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(12, 4))
+    for key, colour in (("positive", "tab:green"), ("negative", "tab:red")):
+        h = np.asarray(d[key], float)
+        ax.bar(centres, h / max(h.sum(), 1), width, color=colour, alpha=0.5, label=f"{key} node scores")
+    ax.axvline(th["si_threshold"], color="k", label=f"calibrated si/score threshold {th['si_threshold']:.3f}")
+    ax.axvline(th["low_score"], color="k", ls=":", label=f"calibrated low_score {th['low_score']:.3f}")
+    ax.axvline(paper["si_threshold"], color="tab:blue", ls="--", label=f"paper si_threshold {paper['si_threshold']}")
+    ax.axvline(paper["score_threshold"], color="tab:blue", ls="-.", label=f"paper score_threshold {paper['score_threshold']}")
+    lk = th["likelihood"]
+    ax_p = ax.twinx()
+    ax_p.plot(lk["scores"], lk["p_same"], color="tab:purple", label="p(same place | score), isotonic")
+    ax_p.set_ylim(0, 1.02)
+    ax_p.set_ylabel("p(same place)")
+    ax.set_xlabel("node score (best dot product over a node's images)")
+    ax.set_ylabel("fraction")
+    ax.legend(loc="upper left", fontsize=7)
+    ax_p.legend(loc="center left", fontsize=7)
+    h = np.asarray(d["consecutive"], float)
+    ax2.bar(centres, h / max(h.sum(), 1), width, color="tab:gray", alpha=0.6, label="consecutive frames")
+    ax2.axvline(th["s_skip"], color="k", label=f"calibrated s_skip {th['s_skip']:.3f}")
+    ax2.axvline(paper["s_skip"], color="tab:blue", ls="--", label=f"paper s_skip {paper['s_skip']}")
+    ax2.set_xlabel("similarity of consecutive frames")
+    ax2.legend(fontsize=7)
+    fig.suptitle(f"calibration of {th.get('aggregation', '?')}: {th['stats']['positives']} positive, "
+                 f"{th['stats']['negatives']} negative node scores")
+    fig.tight_layout()
+    with atomic_path(path, overwrite=True) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return Path(path)
