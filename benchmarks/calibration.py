@@ -25,6 +25,7 @@ import numpy as np  # noqa: E402
 
 from colonmapper.data import open_sequence, read_labels  # noqa: E402
 from colonmapper.demo import compare_threshold_sets  # noqa: E402
+from colonmapper.errors import ColonMapperError  # noqa: E402
 from colonmapper.mapping import MapperConfig, SiftMatcher, build_map, load_map  # noqa: E402
 from colonmapper.models import describe_images, extract_sequence, load_descriptor  # noqa: E402
 from colonmapper.phantom import generate  # noqa: E402
@@ -89,9 +90,15 @@ def main() -> None:
     mask = cv2.imread(str(e1 / "mask.png"), 0)
     reject = describe_images(model, np.stack([img for _, img in open_sequence(held / "reject")]))
     node_rows = []
-    for s_name, s_skip, n_skip in (("demo setting (n_skip=0: s_skip unused)", th["s_skip"], 0),
-                                   ("paper", paper["s_skip"], 7), ("calibrated", th["s_skip"], 7)):
-        topo_h, stats = map_with(seq_map, desc, mask, s_skip, n_skip, model.fingerprint)
+    settings = [("demo setting (n_skip=0: s_skip unused)", th["s_skip"], 0)]
+    settings += [(name, value, n_skip) for n_skip in (7, 2)
+                 for name, value in (("paper", paper["s_skip"]), ("calibrated", th["s_skip"]))]
+    for s_name, s_skip, n_skip in settings:
+        try:
+            topo_h, stats = map_with(seq_map, desc, mask, s_skip, n_skip, model.fingerprint)
+        except ColonMapperError as e:  # e.g. every node closes before 3 images: the setting gives no map
+            node_rows.append({"s_skip": s_name, "value": s_skip, "n_skip": n_skip, "nodes": 0, "error": str(e)})
+            continue
         node_rows.append({"s_skip": s_name, "value": s_skip, "n_skip": n_skip, "nodes": stats["nodes"],
                           "images_per_node": stats["images_per_node_mean"], "discarded": stats["discarded_nodes"],
                           "regions": len(stats["regions"]), "region_names": ",".join(stats["regions"])})

@@ -210,20 +210,22 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", seed: i
 
 
 def compare_threshold_sets(topo, q: np.ndarray, reject: np.ndarray, ids: np.ndarray, labels: dict, model) -> dict:
-    """PR area of the four methods with the paper's thresholds, the checkpoint's calibrated ones, and the calibrated
-    ones with the calibrated likelihood (a checkpoint without calibration gives the paper's row only)."""
+    """PR area of the four methods with the paper's thresholds, the checkpoint's calibrated ones, the calibrated ones
+    with the calibrated likelihood, and that with the window_mode decision (a checkpoint without calibration gives
+    the paper's row only). The p_sum decision unless named."""
     from colonmapper.localization.run import evaluate_localization, localize_descriptors
     from colonmapper.thresholds import paper_thresholds
 
     agg = model.config["aggregation"]
-    sets = {"paper": (paper_thresholds(agg), "paper")}
+    sets = {"paper": (paper_thresholds(agg), "paper", "p_sum")}
     if model.thresholds and model.thresholds.get("source") == "calibrated":
-        sets["calibrated"] = (model.thresholds, "paper")
-        sets["calibrated + likelihood"] = (model.thresholds, "calibrated")
+        sets["calibrated"] = (model.thresholds, "paper", "p_sum")
+        sets["calibrated + likelihood"] = (model.thresholds, "calibrated", "p_sum")
+        sets["calibrated + likelihood, window_mode"] = (model.thresholds, "calibrated", "window_mode")
     out = {}
-    for name, (th, lik) in sets.items():
+    for name, (th, lik, decision) in sets.items():
         params = {"score_threshold": th["score_threshold"], "low_score": th["low_score"], "likelihood": lik,
-                  "likelihood_table": th.get("likelihood")}
+                  "likelihood_table": th.get("likelihood"), "decision": decision}
         summ = evaluate_localization(topo, localize_descriptors(topo, q, reject, params, th["si_threshold"]), ids, labels)
         out[name] = {m: {k: summ[m][k] for k in ("pr_auc", "precision", "recall")} for m in ("SI", "SI+R", "Bayes", "Bayes+R")}
     return out
@@ -262,7 +264,7 @@ def render_report(s: dict) -> str:
     th = s["thresholds"]
     lines += ["", f"Thresholds used above: {th['source']} (s_skip {th['s_skip']:.3f}, score_threshold "
               f"{th['score_threshold']:.3f}, low_score {th['low_score']:.3f}, si_threshold {th['si_threshold']:.3f}). "
-              "PR area (precision / recall at the operating point) by threshold set, p_sum decision; a PR curve sweeps "
+              "PR area (precision / recall at the operating point) by threshold set (p_sum decision unless named); a PR curve sweeps "
               "the acceptance score, so SI's area does not depend on its threshold, only its operating point does:", "",
               "| query | set | SI | SI+R | Bayes | Bayes+R |", "|---|---|---|---|---|---|"]
     for k, v in s.get("threshold_sets", {}).items():
