@@ -188,6 +188,25 @@ def _worker(args):
     return reconstruct_sequence(seq_path, out_dir, conf, frames)
 
 
+def worker_pythonpath() -> str:
+    """The caller's import path for a child process (so a caller's own runner module imports there too), less the
+    folders whose ``colonmapper/`` is not the package this process imported: they would shadow it."""
+    import sys
+
+    import colonmapper
+
+    ours = Path(colonmapper.__file__).resolve().parent
+    keep = []
+    for p in sys.path:
+        if not p:
+            continue
+        candidate = Path(p) / "colonmapper"
+        if candidate.is_dir() and candidate.resolve() != ours:
+            continue
+        keep.append(p)
+    return os.pathsep.join(keep)
+
+
 def _run_isolated(task: tuple, runner: Callable = _worker) -> dict:
     """One sequence in a fresh interpreter (``colmap_covis/worker.py``): a native crash inside COLMAP costs that
     sequence only, and the child's imports are in an order pycolmap survives, whatever the caller imported."""
@@ -203,14 +222,17 @@ def _run_isolated(task: tuple, runner: Callable = _worker) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="colonmapper-covis-") as tmp:
         task_file, row_file = Path(tmp) / "task.json", Path(tmp) / "row.json"
-        task_file.write_text(json.dumps({"sequence": seq_path, "out_dir": out_dir, "conf": conf, "frames": frames,
+        task_file.write_text(json.dumps({"sequence": os.path.abspath(seq_path), "out_dir": os.path.abspath(out),
+                                         "conf": conf, "frames": frames,
                                          "runner": f"{runner.__module__}:{runner.__qualname__}"}))
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}  # the caller's modules
+        env = {**os.environ, "PYTHONPATH": worker_pythonpath()}
+        # started in the temporary folder: a `colonmapper/` folder in the caller's working directory (the
+        # repository root, with a regular install) must not hide the installed package from the child
         with open(out / "log.txt", "w") as log:
             proc = subprocess.run([sys.executable, "-m", "colonmapper.colmap_covis.worker", str(task_file),
-                                   str(row_file)], env=env, stdout=log, stderr=subprocess.STDOUT)
+                                   str(row_file)], env=env, stdout=log, stderr=subprocess.STDOUT, cwd=tmp)
         if proc.returncode == 0 and row_file.is_file():
-            row = json.loads(row_file.read_text())
+            row = {**json.loads(row_file.read_text()), "sequence": seq_path}  # as the caller named it
             if "error" in row:  # the child logged it into log.txt only
                 logger.error("%s", row["error"])
             return row

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -82,6 +84,50 @@ def _abort_in_colmap(args):
     if args[0].endswith("crashes"):
         os.abort()
     return _worker(args)
+
+
+def test_worker_runs_from_the_repository_root_with_a_wheel_install(tmp_path):
+    """A regular install run from the checkout: the checkout's own colonmapper/ folder (no colmap_covis, no utils in
+    it) must not be what the COLMAP worker imports. The wheel goes into a fresh venv that sees the test venv's
+    dependencies but not its editable install (whose import hook would hide the problem)."""
+    import site
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", str(root), "--no-deps", "--no-build-isolation", "-q",
+                        "-w", str(tmp_path / "wheel")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    wheel = next((tmp_path / "wheel").glob("colonmapper-*.whl"))
+    target = tmp_path / "installed"
+    r = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target),
+                        str(wheel)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    py = venv / "bin" / "python"
+    # a .pth line adds a folder without running the .pth hooks inside it: the editable install stays invisible
+    (Path(subprocess.check_output([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                                  text=True).strip()) / "deps.pth").write_text(f"{target}\n{site.getsitepackages()[0]}\n")
+    (tmp_path / "runner_mod.py").write_text(
+        "import colonmapper.colmap_covis\n"
+        "def run(args):\n"
+        "    return {'sequence': args[0], 'name': 'x', 'registered': 0, 'frames': 0, 'clusters': 0, 'seconds': 0.0,\n"
+        "            'package': colonmapper.colmap_covis.__file__}\n")
+    (root / "seq_for_worker_test").mkdir(exist_ok=True)
+    # a script outside the checkout, as the console script is: its own folder, not the cwd, leads sys.path
+    code = ("import sys; sys.path.append(%r); import runner_mod\n"
+            "from colonmapper.colmap_covis import default_conf, reconstruct_all\n"
+            "rows = reconstruct_all(['seq_for_worker_test'], %r, dict(default_conf), runner=runner_mod.run)\n"
+            "print(rows[0].get('error') or rows[0]['package'])\n") % (str(tmp_path), str(tmp_path / "out"))
+    try:
+        (tmp_path / "bin").mkdir()
+        (tmp_path / "bin" / "driver.py").write_text(code)
+        r = subprocess.run([str(py), str(tmp_path / "bin" / "driver.py")], cwd=root, capture_output=True, text=True)
+    finally:
+        (root / "seq_for_worker_test").rmdir()
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip().startswith(str(target)), r.stdout + r.stderr[-2000:]
 
 
 def test_a_crashing_sequence_costs_only_itself(tmp_path, snippet256):
