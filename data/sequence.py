@@ -117,15 +117,25 @@ class Sequence:
         if self.paths is not None:
             img = cv2.imread(str(self.paths[frame_id]), cv2.IMREAD_COLOR)
             return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-        if self._cap is None:
+        # Decode forward, never seek: CAP_PROP_POS_FRAMES lands on a key frame for many codecs and returns
+        # another frame than asked without a word. Going back reopens the video (benchmarks/video_reading.py).
+        if self._cap is None or frame_id < self._cap_pos:
+            self.close()
             self._cap = cv2.VideoCapture(str(self.video_path))
             self._cap_pos = 0
         cap = self._cap
-        if frame_id != self._cap_pos:  # seek only when not reading sequentially
-            cap.set(cv2.CAP_PROP_POS_FRAMES, frame_id)
+        while self._cap_pos < frame_id:
+            if not cap.grab():  # decodes without the colour conversion of read()
+                self._cap_pos = -1
+                self.close()
+                return None
+            self._cap_pos += 1
         ok, img = cap.read()
-        self._cap_pos = frame_id + 1 if ok else -1
-        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if ok else None
+        if not ok:
+            self.close()
+            return None
+        self._cap_pos += 1
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
     def read(self, frame_id: int) -> np.ndarray:
         frame_id = int(frame_id)

@@ -47,7 +47,37 @@ def test_video_reader(tmp_path):
     assert seq.format == "video" and len(seq) == 7
     frames = [img for _, img in seq]
     assert len(frames) == 7 and abs(int(frames[3].mean()) - 90) < 6
-    assert abs(int(seq.read(5).mean()) - 150) < 6  # random access seeks
+    assert abs(int(seq.read(5).mean()) - 150) < 6  # random access
+    assert abs(int(seq.read(2).mean()) - 60) < 6  # and back
+
+
+def _indexed_video(path, fourcc: str, n: int = 60, key_every: int = 30):
+    """A video whose frames carry their own index: 8 horizontal bands, one bit each (robust to lossy codecs)."""
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), 25, (64, 64))
+    assert w.isOpened(), fourcc
+    for i in range(n):
+        img = np.zeros((64, 64, 3), np.uint8)
+        for bit in range(8):
+            if i >> bit & 1:
+                img[bit * 8:(bit + 1) * 8] = 255
+        w.write(img)
+    w.release()
+    return path
+
+
+def _frame_index(img: np.ndarray) -> int:
+    return sum(1 << bit for bit in range(8) if img[bit * 8 + 2:(bit + 1) * 8 - 2].mean() > 127)
+
+
+@pytest.mark.parametrize("name,fourcc", [("v.mp4", "mp4v"), ("v.avi", "MJPG"), ("v.avi", "XVID")])
+def test_video_frames_are_exactly_the_ones_asked_for(tmp_path, name, fourcc):
+    path = _indexed_video(tmp_path / name, fourcc)
+    seq = open_sequence(path, frames="7::5")
+    assert seq.frame_ids.tolist() == list(range(7, 60, 5))
+    assert [_frame_index(img) for _, img in seq] == list(range(7, 60, 5))
+    full = open_sequence(path)
+    for f in (41, 3, 59, 58, 0):  # forwards, backwards, the end
+        assert _frame_index(full.read(f)) == f
 
 
 def _c3vd(tmp_path, column_major: bool):
