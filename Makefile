@@ -16,6 +16,7 @@ demo: $(STAMP)
 	$(VENV)/bin/colonmapper demo out=demo_out
 
 test: $(STAMP)
+	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q tests
 
 clean:

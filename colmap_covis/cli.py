@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 
@@ -54,7 +53,7 @@ def suggest(cfg: DictConfig) -> None:
 
     from colonmapper.data import open_sequence
 
-    from .covisibility import load_covis, write_pairs_csv
+    from .covisibility import load_covis
 
     covis = load_covis(cfg.covis)
     seq = open_sequence(covis["sequence"])

@@ -20,7 +20,7 @@ import numpy as np
 from colonmapper.errors import ColonMapperError
 from colonmapper.utils import progress, write_json_atomic
 
-from .covisibility import from_reconstructions, groundtruth_covis, pair_precision_recall, save_covis
+from .covisibility import from_reconstructions, pair_precision_recall, save_covis
 
 logger = logging.getLogger(__name__)
 

@@ -233,7 +233,7 @@ def compare_threshold_sets(topo, q: np.ndarray, reject: np.ndarray, ids: np.ndar
 
 def render_report(s: dict) -> str:
     r = s["retrieval"]
-    lines = [f"# ColonMapper demo report", "", f"Measured {s['date']} on {s['machine']}; total {s['total_s'] / 60:.1f} min.",
+    lines = ["# ColonMapper demo report", "", f"Measured {s['date']} on {s['machine']}; total {s['total_s'] / 60:.1f} min.",
              "", "## Retrieval (mAP: trapezoidal AP as cirtorch computes it; ground-truth covisibility of the phantom)", "",
              "| model | mAP intra | mAP cross | mAP sum | R@1 intra | R@1 cross |", "|---|---|---|---|---|---|"]
     for m in [k for k in ("trained", "phantom-pretrained", "untrained", "handcrafted") if k in r]:

@@ -6,7 +6,7 @@ import logging
 from pathlib import Path
 
 import numpy as np
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from colonmapper.data import open_sequence
 from colonmapper.data.sequence import parse_frames

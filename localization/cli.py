@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +13,7 @@ from colonmapper.thresholds import describe as describe_thresholds
 from colonmapper.thresholds import resolve_thresholds
 from colonmapper.utils import check_output
 
-from .run import METHODS, evaluate_localization, localize_descriptors, write_outputs
+from .run import evaluate_localization, localize_descriptors, write_outputs
 
 
 def run(cfg: DictConfig) -> None:

@@ -36,7 +36,6 @@ def pr_figure(summary: dict, out_png: str | Path) -> Path:
 
 
 def probability_figure(topomap, result: dict, frame_ids: np.ndarray, labels: dict[int, str], out_png) -> Path:
-    from colonmapper.data.labels import REGIONS
     from colonmapper.mapping.figures import REGION_COLORS
 
     plt = _plt()

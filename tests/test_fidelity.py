@@ -14,7 +14,7 @@ from hydra import compose, initialize_config_module
 
 from colonmapper.errors import ColonMapperError
 from colonmapper.evaluation.localization_pr import pr_curve_public_grid
-from colonmapper.localization import BayesFilter, decide, initial_belief, single_image_rejected
+from colonmapper.localization import decide, initial_belief, single_image_rejected
 from colonmapper.localization.run import localize_descriptors
 
 
