@@ -50,8 +50,14 @@ def localize_rows(case: str, topo, model, reject, queries) -> list[dict]:
 
 
 def map_with(seq, desc, mask, s_skip: float, n_skip: int, fingerprint: str):
-    topo, stats = build_map(seq, desc, SiftMatcher(mask), MapperConfig(s_skip=s_skip, n_skip=n_skip, min_matches=10),
-                            fingerprint, seq.labels())
+    topo, stats = build_map(
+        seq,
+        desc,
+        SiftMatcher(mask),
+        MapperConfig(s_skip=s_skip, n_skip=n_skip, min_matches=10),
+        fingerprint,
+        seq.labels(),
+    )
     return topo, stats
 
 
@@ -75,15 +81,31 @@ def main() -> None:
     ph = demo / "phantom"
     n = len(read_labels(ph / "exploration_01" / "labels.csv")) // 2
     topo = load_map(demo / "map" / "map.npz", model.fingerprint)
-    rows = localize_rows("demo", topo, model, reject_demo,
-                         [("intra", open_sequence(ph / "exploration_01", frames=f"0:{n}:5")),
-                          ("cross", open_sequence(ph / "exploration_00", frames=f"{n}:{2 * n}:5"))])
+    rows = localize_rows(
+        "demo",
+        topo,
+        model,
+        reject_demo,
+        [
+            ("intra", open_sequence(ph / "exploration_01", frames=f"0:{n}:5")),
+            ("cross", open_sequence(ph / "exploration_00", frames=f"{n}:{2 * n}:5")),
+        ],
+    )
 
     # 2. a held-out patient
     held = work / f"patient_{args.seed}"
     if not (held / "summary.json").is_file():
-        generate({"patient": {"seed": args.seed}, "explorations": 2, "image_size": 256, "frames_per_phase": n,
-                  "reject": {"count": 25, "seed_offset": 1000}}, held, overwrite=True)
+        generate(
+            {
+                "patient": {"seed": args.seed},
+                "explorations": 2,
+                "image_size": 256,
+                "frames_per_phase": n,
+                "reject": {"count": 25, "seed_offset": 1000},
+            },
+            held,
+            overwrite=True,
+        )
     e0, e1 = held / "exploration_00", held / "exploration_01"
     seq_map = open_sequence(e1, frames=f"{n}:{2 * n}")
     _, desc = extract_sequence(model, seq_map)
@@ -91,28 +113,52 @@ def main() -> None:
     reject = describe_images(model, np.stack([img for _, img in open_sequence(held / "reject")]))
     node_rows = []
     settings = [("demo setting (n_skip=0: s_skip unused)", th["s_skip"], 0)]
-    settings += [(name, value, n_skip) for n_skip in (7, 2)
-                 for name, value in (("paper", paper["s_skip"]), ("calibrated", th["s_skip"]))]
+    settings += [
+        (name, value, n_skip)
+        for n_skip in (7, 2)
+        for name, value in (("paper", paper["s_skip"]), ("calibrated", th["s_skip"]))
+    ]
     for s_name, s_skip, n_skip in settings:
         try:
             topo_h, stats = map_with(seq_map, desc, mask, s_skip, n_skip, model.fingerprint)
         except ColonMapperError as e:  # e.g. every node closes before 3 images: the setting gives no map
             node_rows.append({"s_skip": s_name, "value": s_skip, "n_skip": n_skip, "nodes": 0, "error": str(e)})
             continue
-        node_rows.append({"s_skip": s_name, "value": s_skip, "n_skip": n_skip, "nodes": stats["nodes"],
-                          "images_per_node": stats["images_per_node_mean"], "discarded": stats["discarded_nodes"],
-                          "regions": len(stats["regions"]), "region_names": ",".join(stats["regions"])})
+        node_rows.append(
+            {
+                "s_skip": s_name,
+                "value": s_skip,
+                "n_skip": n_skip,
+                "nodes": stats["nodes"],
+                "images_per_node": stats["images_per_node_mean"],
+                "discarded": stats["discarded_nodes"],
+                "regions": len(stats["regions"]),
+                "region_names": ",".join(stats["regions"]),
+            }
+        )
         if n_skip == 0:
             topo_loc = topo_h
-    rows += localize_rows(f"held-out patient {args.seed}", topo_loc, model, reject,
-                          [("intra", open_sequence(e1, frames=f"0:{n}:5")),
-                           ("cross", open_sequence(e0, frames=f"{n}:{2 * n}:5"))])
+    rows += localize_rows(
+        f"held-out patient {args.seed}",
+        topo_loc,
+        model,
+        reject,
+        [("intra", open_sequence(e1, frames=f"0:{n}:5")), ("cross", open_sequence(e0, frames=f"{n}:{2 * n}:5"))],
+    )
     (ROOT / "docs").mkdir(exist_ok=True)
     shutil.copyfile(demo / "train" / "calibration.png", ROOT / "docs" / "calibration.png")
-    report("calibration", rows, {"node_statistics": node_rows,
-                                 "thresholds": {"paper": paper, "calibrated": {k: th[k] for k in
-                                                ("s_skip", "score_threshold", "low_score", "si_threshold")},
-                                                "stats": th["stats"]}})
+    report(
+        "calibration",
+        rows,
+        {
+            "node_statistics": node_rows,
+            "thresholds": {
+                "paper": paper,
+                "calibrated": {k: th[k] for k in ("s_skip", "score_threshold", "low_score", "si_threshold")},
+                "stats": th["stats"],
+            },
+        },
+    )
     for r in node_rows:
         print(r)
 

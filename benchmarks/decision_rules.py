@@ -47,12 +47,28 @@ def main() -> None:
             summ = evaluate_localization(topo, res, ids, labels, public_grid=True)
             for m in ("Bayes", "Bayes+R"):
                 nodes = res["methods"][m]["node"]
-                rows.append({"query": case, "decision": decision, "method": m, "pr_auc": summ[m]["pr_auc"],
-                             "pr_auc_public_grid": summ[m]["pr_auc_public_grid"],
-                             "precision": summ[m]["precision"], "recall": summ[m]["recall"],
-                             "reports_map_end": float(np.mean([int(n) in ends for n in nodes]))})
-    report("decision_rules", rows, {"demo": str(demo), "nodes": topo.num_nodes,
-                                    "map_end_nodes": sorted(ends), "frames": {"intra": "0:300:5", "cross": "300:600:5"}})
+                rows.append(
+                    {
+                        "query": case,
+                        "decision": decision,
+                        "method": m,
+                        "pr_auc": summ[m]["pr_auc"],
+                        "pr_auc_public_grid": summ[m]["pr_auc_public_grid"],
+                        "precision": summ[m]["precision"],
+                        "recall": summ[m]["recall"],
+                        "reports_map_end": float(np.mean([int(n) in ends for n in nodes])),
+                    }
+                )
+    report(
+        "decision_rules",
+        rows,
+        {
+            "demo": str(demo),
+            "nodes": topo.num_nodes,
+            "map_end_nodes": sorted(ends),
+            "frames": {"intra": "0:300:5", "cross": "300:600:5"},
+        },
+    )
 
 
 if __name__ == "__main__":

@@ -33,8 +33,16 @@ def main() -> None:
 
     tmp = Path(tempfile.mkdtemp())
     # real-looking frames (phantom PNGs at 256 px, as the demo extracts them): decode cost like a real sequence's
-    generate({"explorations": 1, "image_size": 256, "frames_per_phase": args.frames // 2,
-              "reject": {"count": 0, "seed_offset": 1000}}, tmp / "p", overwrite=True)
+    generate(
+        {
+            "explorations": 1,
+            "image_size": 256,
+            "frames_per_phase": args.frames // 2,
+            "reject": {"count": 0, "seed_offset": 1000},
+        },
+        tmp / "p",
+        overwrite=True,
+    )
     torch.manual_seed(0)
     model = DescriptorNet({"arch": args.arch, "aggregation": "gem", "input_size": [args.size, args.size]})
     save_checkpoint(model, tmp / "m.pt")
@@ -52,16 +60,24 @@ def main() -> None:
 
     bare_forward()  # warm-up
     rows = []
-    for workers in ([args.workers] if args.workers is not None else [None, 2]):
+    for workers in [args.workers] if args.workers is not None else [None, 2]:
         bare = bare_forward()  # the baseline next to each pipeline run: the machine drifts
         store = tmp / f"store_{workers}.npz"
         t0 = time.perf_counter()
         cached_descriptors(model, seq, store, batch_size=args.batch, num_workers=workers)
         pipe = len(seq) / (time.perf_counter() - t0)
-        rows.append({"arch": args.arch, "size": args.size, "batch": args.batch,
-                     "decoding": "default (in-process on CPU)" if workers is None else f"{workers} processes",
-                     "bare_forward_img_s": bare, "pipeline_img_s": pipe, "ratio": pipe / bare,
-                     "meets_0.85": pipe / bare >= 0.85})
+        rows.append(
+            {
+                "arch": args.arch,
+                "size": args.size,
+                "batch": args.batch,
+                "decoding": "default (in-process on CPU)" if workers is None else f"{workers} processes",
+                "bare_forward_img_s": bare,
+                "pipeline_img_s": pipe,
+                "ratio": pipe / bare,
+                "meets_0.85": pipe / bare >= 0.85,
+            }
+        )
     report("extraction_speed", rows)
 
 

@@ -40,8 +40,14 @@ from colonmapper.evaluation.retrieval import benchmark_similarity, retrieval_met
 from colonmapper.mapping import SiftMatcher  # noqa: E402
 from colonmapper.models import load_descriptor  # noqa: E402
 from colonmapper.train import train  # noqa: E402
-from colonmapper.train.pretrain import (RECIPE_AUGMENT, covis_file, cross_covis_file, held_out_benchmark,  # noqa: E402
-                                        prepare_cohort, pretrain)
+from colonmapper.train.pretrain import (
+    RECIPE_AUGMENT,
+    covis_file,
+    cross_covis_file,
+    held_out_benchmark,  # noqa: E402
+    prepare_cohort,
+    pretrain,
+)
 from colonmapper.train.trainer import _merge  # noqa: E402
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
@@ -50,8 +56,14 @@ logger = logging.getLogger("learning")
 PHANTOM = {"image_size": 128, "frames_per_phase": 250}
 MODEL = {"arch": "resnet18", "crop": "layer3", "aggregation": "gem", "input_size": [96, 96], "freeze": "layer1"}
 RECIPE = {
-    "mining": {"positive": "hard", "queries_per_epoch": 400, "remine_every": 400, "neg_pool": 1000,
-               "num_negatives": 5, "negatives": {"source": "same"}},
+    "mining": {
+        "positive": "hard",
+        "queries_per_epoch": 400,
+        "remine_every": 400,
+        "neg_pool": 1000,
+        "num_negatives": 5,
+        "negatives": {"source": "same"},
+    },
     "optim": {"lr": 1e-4, "schedule": "cosine", "warmup_steps": 20},
     "train": {"epochs": 3, "batch_size": 8, "patience": 3},
     "augment": RECIPE_AUGMENT,
@@ -71,8 +83,11 @@ ABLATION = {
     "batch 4 queries (instead of 8)": ({}, {"train": {"batch_size": 4}}, "all", 1),
     "10 negatives per query (instead of 5)": ({}, {"mining": {"num_negatives": 10}}, "all", 1),
     "old demo recipe (scratch, 1 patient, no aug.)": (
-        {"pretrained": "none"}, {"augment": {"enabled": False}, "optim": {"schedule": "constant", "warmup_steps": 0,
-                                                                        "lr": 1e-4}}, "one", 1),
+        {"pretrained": "none"},
+        {"augment": {"enabled": False}, "optim": {"schedule": "constant", "warmup_steps": 0, "lr": 1e-4}},
+        "one",
+        1,
+    ),
 }
 SEEDS = {"train": [100, 101, 102, 103], "val": [150], "test": [300, 301]}
 
@@ -92,9 +107,11 @@ def benchmarks(test_dirs: dict[int, list[Path]], n: int, out: Path) -> dict[str,
 def evaluate_describer(describe, benches: dict[str, dict]) -> dict:
     """Per-benchmark metrics and the mean intra / cross mAP over test patients."""
     per = {name: retrieval_metrics(benchmark_similarity(b, describe), b) for name, b in benches.items()}
-    return {"per_benchmark": {k: {m: v[m] for m in ("mAP", "R@1")} for k, v in per.items()},
-            "intra": float(np.mean([v["mAP"] for k, v in per.items() if k.startswith("intra")])),
-            "cross": float(np.mean([v["mAP"] for k, v in per.items() if k.startswith("cross")]))}
+    return {
+        "per_benchmark": {k: {m: v[m] for m in ("mAP", "R@1")} for k, v in per.items()},
+        "intra": float(np.mean([v["mAP"] for k, v in per.items() if k.startswith("intra")])),
+        "cross": float(np.mean([v["mAP"] for k, v in per.items() if k.startswith("cross")])),
+    }
 
 
 def score_overlap(describe, benches: dict[str, dict], bins: int = 100) -> dict:
@@ -116,9 +133,13 @@ def score_overlap(describe, benches: dict[str, dict], bins: int = 100) -> dict:
     hp, _ = np.histogram(pos, bins, (lo, hi))
     hn, _ = np.histogram(neg, bins, (lo, hi))
     overlap = float(np.minimum(hp / hp.sum(), hn / hn.sum()).sum())
-    return {"overlap": overlap, "positive_mean": float(pos.mean()), "negative_mean": float(neg.mean()),
-            "positive_q10_q50_q90": np.quantile(pos, [0.1, 0.5, 0.9]).tolist(),
-            "negative_q10_q50_q90": np.quantile(neg, [0.1, 0.5, 0.9]).tolist()}
+    return {
+        "overlap": overlap,
+        "positive_mean": float(pos.mean()),
+        "negative_mean": float(neg.mean()),
+        "positive_q10_q50_q90": np.quantile(pos, [0.1, 0.5, 0.9]).tolist(),
+        "negative_q10_q50_q90": np.quantile(neg, [0.1, 0.5, 0.9]).tolist(),
+    }
 
 
 def sift_rerank(describe, benches: dict[str, dict], cache: ImageCache, top: int = 20) -> dict:
@@ -131,13 +152,17 @@ def sift_rerank(describe, benches: dict[str, dict], cache: ImageCache, top: int 
         for i, (qs, qf) in enumerate(b["queries"]):
             cand = np.argsort(-sim[i])[:top]
             qimg = cache.get(seqs[qs], [int(qf)])[0]
-            inl = np.array([matcher(qimg, cache.get(seqs[b["database"][j][0]], [int(b["database"][j][1])])[0])
-                            for j in cand], np.float64)
+            inl = np.array(
+                [matcher(qimg, cache.get(seqs[b["database"][j][0]], [int(b["database"][j][1])])[0]) for j in cand],
+                np.float64,
+            )
             sim[i, cand] = 10.0 + inl + 1e-3 * sim[i, cand]  # above every other score, by inliers
         out[name] = retrieval_metrics(sim, b)
-    return {"per_benchmark": {k: {m: v[m] for m in ("mAP", "R@1")} for k, v in out.items()},
-            "intra": float(np.mean([v["mAP"] for k, v in out.items() if k.startswith("intra")])),
-            "cross": float(np.mean([v["mAP"] for k, v in out.items() if k.startswith("cross")]))}
+    return {
+        "per_benchmark": {k: {m: v[m] for m in ("mAP", "R@1")} for k, v in out.items()},
+        "intra": float(np.mean([v["mAP"] for k, v in out.items() if k.startswith("intra")])),
+        "cross": float(np.mean([v["mAP"] for k, v in out.items() if k.startswith("cross")])),
+    }
 
 
 def curve(history: list[dict], start: dict | None) -> list[dict]:
@@ -147,9 +172,14 @@ def curve(history: list[dict], start: dict | None) -> list[dict]:
     for h in history:
         t += (h["mining_seconds"] + h["train_seconds"]) / 60
         mon = h.get("monitor") or {}
-        pts.append({"minutes": t, "val": h["val_map"],
-                    "intra": float(np.mean([v["mAP"] for k, v in mon.items() if k.startswith("intra")])),
-                    "cross": float(np.mean([v["mAP"] for k, v in mon.items() if k.startswith("cross")]))})
+        pts.append(
+            {
+                "minutes": t,
+                "val": h["val_map"],
+                "intra": float(np.mean([v["mAP"] for k, v in mon.items() if k.startswith("intra")])),
+                "cross": float(np.mean([v["mAP"] for k, v in mon.items() if k.startswith("cross")])),
+            }
+        )
     return pts
 
 
@@ -165,11 +195,24 @@ def figure(curves: dict[str, list[dict]], path: Path, baselines: dict[str, float
     for ax, key in zip(axes, ("cross", "intra")):
         for i, (name, pts) in enumerate(curves.items()):
             x0 = offset.get(name, 0.0)
-            ax.plot([x0 + p["minutes"] for p in pts], [p[key] for p in pts], marker="o", ms=3, lw=1.4,
-                    color=colours[(2 * i) % 20 if i < 10 else (2 * i - 19) % 20], ls="-" if i < 7 else "--", label=name)
+            ax.plot(
+                [x0 + p["minutes"] for p in pts],
+                [p[key] for p in pts],
+                marker="o",
+                ms=3,
+                lw=1.4,
+                color=colours[(2 * i) % 20 if i < 10 else (2 * i - 19) % 20],
+                ls="-" if i < 7 else "--",
+                label=name,
+            )
         for name, v in baselines.items():
-            ax.axhline(v[key], ls=":", lw=1.2, color={"untrained": "grey", "handcrafted": "black"}.get(name, "red"),
-                       label=f"{name} ({v[key]:.3f})")
+            ax.axhline(
+                v[key],
+                ls=":",
+                lw=1.2,
+                color={"untrained": "grey", "handcrafted": "black"}.get(name, "red"),
+                label=f"{name} ({v[key]:.3f})",
+            )
         ax.set_xlabel("training minutes, 2 CPU cores (fine-tuning starts after pretraining)")
         ax.set_ylabel(f"held-out {key} mAP (mean of 2 test patients)")
         ax.set_title(f"{key}-sequence retrieval on patients never trained on")
@@ -190,22 +233,37 @@ def figure_offsets(curves: dict[str, list[dict]], ablation: dict) -> dict[str, f
 
 def claims(results: dict[str, dict]) -> list[dict]:
     """The paper's training claims, each with the numbers that decide it here (mean of intra + cross mAP)."""
+
     def stat(name):
         runs = results[name]["runs"]
         v = np.array([r["intra"] + r["cross"] for r in runs])
         return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0
 
     rows = []
-    for claim, a, b in (("hard positives beat easy positives", "recipe (hard, same, GeM)", "easy positives"),
-                        ("hard positives beat semihard positives", "recipe (hard, same, GeM)", "semihard positives"),
-                        ("same-sequence negatives beat other-sequence negatives", "recipe (hard, same, GeM)",
-                         "other-sequence negatives"),
-                        ("NetVLAD beats GeM", "NetVLAD", "recipe (hard, same, GeM)")):
+    for claim, a, b in (
+        ("hard positives beat easy positives", "recipe (hard, same, GeM)", "easy positives"),
+        ("hard positives beat semihard positives", "recipe (hard, same, GeM)", "semihard positives"),
+        (
+            "same-sequence negatives beat other-sequence negatives",
+            "recipe (hard, same, GeM)",
+            "other-sequence negatives",
+        ),
+        ("NetVLAD beats GeM", "NetVLAD", "recipe (hard, same, GeM)"),
+    ):
         (ma, sa), (mb, sb) = stat(a), stat(b)
         diff = ma - mb
         verdict = "holds" if diff > sa + sb else ("reversed" if -diff > sa + sb else "within the seeds' spread")
-        rows.append({"claim": claim, "a": a, "mAP_sum_a": f"{ma:.3f} ± {sa:.3f}", "b": b,
-                     "mAP_sum_b": f"{mb:.3f} ± {sb:.3f}", "difference": round(diff, 4), "verdict": verdict})
+        rows.append(
+            {
+                "claim": claim,
+                "a": a,
+                "mAP_sum_a": f"{ma:.3f} ± {sa:.3f}",
+                "b": b,
+                "mAP_sum_b": f"{mb:.3f} ± {sb:.3f}",
+                "difference": round(diff, 4),
+                "verdict": verdict,
+            }
+        )
     return rows
 
 
@@ -218,8 +276,12 @@ def main() -> None:
     args = ap.parse_args()
     if args.figure_only:
         d = json.loads((RESULTS / "learning.json").read_text())
-        figure(d["curves"], DOCS / "learning.png", {k: d["baselines"][k] for k in ("untrained", "handcrafted")},
-               figure_offsets(d["curves"], ABLATION))
+        figure(
+            d["curves"],
+            DOCS / "learning.png",
+            {k: d["baselines"][k] for k in ("untrained", "handcrafted")},
+            figure_offsets(d["curves"], ABLATION),
+        )
         print(f"wrote {DOCS / 'learning.png'}")
         return
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
@@ -233,11 +295,17 @@ def main() -> None:
     if args.quick:
         phantom = {"image_size": 96, "frames_per_phase": 60, "patient": {"length_mm": 380.0}}
         seeds = {"train": [100, 101], "val": [150], "test": [300]}
-        recipe = _merge(recipe, {"mining": {"queries_per_epoch": 32, "remine_every": 32, "neg_pool": 480},
-                                 "train": {"epochs": 1}})
-        pre_conf = {"patients": 2, "phantom": phantom,
-                    "training": {"mining": {"queries_per_epoch": 32, "remine_every": 32, "neg_pool": 100},
-                                 "train": {"epochs": 1}}}
+        recipe = _merge(
+            recipe, {"mining": {"queries_per_epoch": 32, "remine_every": 32, "neg_pool": 480}, "train": {"epochs": 1}}
+        )
+        pre_conf = {
+            "patients": 2,
+            "phantom": phantom,
+            "training": {
+                "mining": {"queries_per_epoch": 32, "remine_every": 32, "neg_pool": 100},
+                "train": {"epochs": 1},
+            },
+        }
         model["input_size"] = [64, 64]
         pre_conf["model"] = {"input_size": [64, 64]}
         ablation = {k: (m, r, d, 1) for k, (m, r, d, _) in list(ABLATION.items())[:5]}
@@ -257,8 +325,9 @@ def main() -> None:
     bench_files = benchmarks(test_dirs, n, out / "benchmarks")
     ve0, ve1 = val_dirs
     wd = np.arange(n, 2 * n)
-    val_file = save_benchmark(out / "benchmarks" / "val.json",
-                              build_groundtruth_benchmark("val", ve1, wd[::5], ve0, wd[::2], overlap=0.5))
+    val_file = save_benchmark(
+        out / "benchmarks" / "val.json", build_groundtruth_benchmark("val", ve1, wd[::5], ve0, wd[::2], overlap=0.5)
+    )
     times["render_s"] = time.time() - t0
     from colonmapper.evaluation import load_benchmark
 
@@ -273,10 +342,13 @@ def main() -> None:
     cache = ImageCache(None)
     t0 = time.time()
     some_ck = str(pretrained)
-    baselines = {"untrained": evaluate_describer(model_describer(untrained_model(some_ck, "cpu"), cache), benches),
-                 "handcrafted": evaluate_describer(handcrafted_describer(list(benches.values()), cache), benches),
-                 "phantom-pretrained, no fine-tuning": evaluate_describer(
-                     model_describer(load_descriptor(pretrained), cache), benches)}
+    baselines = {
+        "untrained": evaluate_describer(model_describer(untrained_model(some_ck, "cpu"), cache), benches),
+        "handcrafted": evaluate_describer(handcrafted_describer(list(benches.values()), cache), benches),
+        "phantom-pretrained, no fine-tuning": evaluate_describer(
+            model_describer(load_descriptor(pretrained), cache), benches
+        ),
+    }
     times["baselines_s"] = time.time() - t0
     for name, r in baselines.items():
         logger.info("%s: intra %.3f cross %.3f", name, r["intra"], r["cross"])
@@ -292,26 +364,55 @@ def main() -> None:
             cross = [str(cross_covis_file(d)) for d in dirs if data == "all" and not d.name.endswith("_00")]
             run_dir = out / "runs" / f"{name.replace(' ', '_').replace('/', '_')}_seed{seed}"
             t0 = time.time()
-            res = train(mconf, covis, run_dir, conf, str(val_file), "auto", resume=True,
-                        monitor=monitor if seed == 0 else None, cross_covis=cross)
+            res = train(
+                mconf,
+                covis,
+                run_dir,
+                conf,
+                str(val_file),
+                "auto",
+                resume=True,
+                monitor=monitor if seed == 0 else None,
+                cross_covis=cross,
+            )
             secs = time.time() - t0
             ev = evaluate_describer(model_describer(load_descriptor(run_dir / "best.pt"), cache), benches)
-            results[name]["runs"].append({"seed": seed, "intra": ev["intra"], "cross": ev["cross"],
-                                          "per_benchmark": ev["per_benchmark"], "best_val_map": res["best_val_map"],
-                                          "epochs": res["epochs"], "wall_s": secs,
-                                          "train_minutes": sum(h["mining_seconds"] + h["train_seconds"]
-                                                               for h in res["history"]) / 60})
-            logger.info("%s seed %d: intra %.3f cross %.3f (val %.3f, %.0f s)", name, seed, ev["intra"],
-                        ev["cross"], res["best_val_map"], secs)
+            results[name]["runs"].append(
+                {
+                    "seed": seed,
+                    "intra": ev["intra"],
+                    "cross": ev["cross"],
+                    "per_benchmark": ev["per_benchmark"],
+                    "best_val_map": res["best_val_map"],
+                    "epochs": res["epochs"],
+                    "wall_s": secs,
+                    "train_minutes": sum(h["mining_seconds"] + h["train_seconds"] for h in res["history"]) / 60,
+                }
+            )
+            logger.info(
+                "%s seed %d: intra %.3f cross %.3f (val %.3f, %.0f s)",
+                name,
+                seed,
+                ev["intra"],
+                ev["cross"],
+                res["best_val_map"],
+                secs,
+            )
             if seed == 0:
-                start = baselines["untrained"] if m_over.get("pretrained") == "none" else \
-                    baselines["phantom-pretrained, no fine-tuning"]
+                start = (
+                    baselines["untrained"]
+                    if m_over.get("pretrained") == "none"
+                    else baselines["phantom-pretrained, no fine-tuning"]
+                )
                 curves[name] = curve(res["history"], start)
         runs = results[name]["runs"]
         for key in ("intra", "cross"):
             v = np.array([r[key] for r in runs])
-            results[name][key] = {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0,
-                                  "n": len(v)}
+            results[name][key] = {
+                "mean": float(v.mean()),
+                "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0,
+                "n": len(v),
+            }
 
     best_name = max(results, key=lambda k: results[k]["cross"]["mean"] + results[k]["intra"]["mean"])
     best_dir = out / "runs" / f"{best_name.replace(' ', '_').replace('/', '_')}_seed0"
@@ -319,29 +420,58 @@ def main() -> None:
     t0 = time.time()
     ceiling = sift_rerank(best_describe, benches, cache)
     times["sift_rerank_s"] = time.time() - t0
-    separation = {"trained (best, seed 0)": score_overlap(best_describe, benches),
-                  "untrained": score_overlap(model_describer(untrained_model(some_ck, "cpu"), cache), benches),
-                  "phantom-pretrained, no fine-tuning": score_overlap(
-                      model_describer(load_descriptor(pretrained), cache), benches)}
+    separation = {
+        "trained (best, seed 0)": score_overlap(best_describe, benches),
+        "untrained": score_overlap(model_describer(untrained_model(some_ck, "cpu"), cache), benches),
+        "phantom-pretrained, no fine-tuning": score_overlap(
+            model_describer(load_descriptor(pretrained), cache), benches
+        ),
+    }
     claim_rows = claims(results) if all(k in results for k in ("easy positives", "NetVLAD")) else []
     ut, hc = baselines["untrained"], baselines["handcrafted"]
     best = results[best_name]
-    targets = {"best": best_name, "cross_mAP": best["cross"]["mean"],
-               "x_untrained_cross": best["cross"]["mean"] / ut["cross"],
-               "x_handcrafted_cross": best["cross"]["mean"] / hc["cross"],
-               "target_2x_untrained": best["cross"]["mean"] >= 2 * ut["cross"],
-               "target_1.5x_handcrafted": best["cross"]["mean"] >= 1.5 * hc["cross"]}
+    targets = {
+        "best": best_name,
+        "cross_mAP": best["cross"]["mean"],
+        "x_untrained_cross": best["cross"]["mean"] / ut["cross"],
+        "x_handcrafted_cross": best["cross"]["mean"] / hc["cross"],
+        "target_2x_untrained": best["cross"]["mean"] >= 2 * ut["cross"],
+        "target_1.5x_handcrafted": best["cross"]["mean"] >= 1.5 * hc["cross"],
+    }
     times["total_s"] = time.time() - t_start
 
     table = [{"model": k, "intra_mAP": v["intra"], "cross_mAP": v["cross"]} for k, v in baselines.items()]
-    table += [{"model": k, "intra_mAP": f"{v['intra']['mean']:.3f} ± {v['intra']['std']:.3f}",
-               "cross_mAP": f"{v['cross']['mean']:.3f} ± {v['cross']['std']:.3f}", "seeds": v["intra"]["n"]}
-              for k, v in results.items()]
-    table.append({"model": f"ceiling: SIFT+RANSAC re-ranking of the top 20 ({best_name})",
-                  "intra_mAP": ceiling["intra"], "cross_mAP": ceiling["cross"]})
-    payload = {"quick": args.quick, "phantom": phantom, "seeds": seeds, "model": model, "recipe": recipe,
-               "baselines": baselines, "ablation": results, "ceiling": ceiling, "separation": separation,
-               "claims": claim_rows, "targets": targets, "curves": curves, "times_s": times}
+    table += [
+        {
+            "model": k,
+            "intra_mAP": f"{v['intra']['mean']:.3f} ± {v['intra']['std']:.3f}",
+            "cross_mAP": f"{v['cross']['mean']:.3f} ± {v['cross']['std']:.3f}",
+            "seeds": v["intra"]["n"],
+        }
+        for k, v in results.items()
+    ]
+    table.append(
+        {
+            "model": f"ceiling: SIFT+RANSAC re-ranking of the top 20 ({best_name})",
+            "intra_mAP": ceiling["intra"],
+            "cross_mAP": ceiling["cross"],
+        }
+    )
+    payload = {
+        "quick": args.quick,
+        "phantom": phantom,
+        "seeds": seeds,
+        "model": model,
+        "recipe": recipe,
+        "baselines": baselines,
+        "ablation": results,
+        "ceiling": ceiling,
+        "separation": separation,
+        "claims": claim_rows,
+        "targets": targets,
+        "curves": curves,
+        "times_s": times,
+    }
     # a partial run (--only) must not replace the full benchmark's results
     name = "learning_quick" if args.quick else ("learning_only" if args.only else "learning")
     report(name, table, payload)

@@ -45,20 +45,36 @@ def main() -> None:
         base = best_of(lambda: networkx_prediction(g, p), repeat=1 if n > 1000 else 2)
         ours = best_of(lambda: predict(p), repeat=50, number=20)
         assert np.allclose(networkx_prediction(g, p), predict(p))
-        rows.append({"what": "prediction", "n_nodes": n, "baseline_networkx_s": base, "ours_s": ours,
-                     "speedup": base / ours})
+        rows.append(
+            {"what": "prediction", "n_nodes": n, "baseline_networkx_s": base, "ours_s": ours, "speedup": base / ours}
+        )
     for n in (1000, 10000):
         nodes = [rng.normal(size=(5, 256)).astype(np.float32) for _ in range(n)]
         bf = BayesFilter(nodes)
         scores = rng.random(n)
         step = best_of(lambda: bf.step_scores(scores), repeat=50, number=20)
-        rows.append({"what": "filter step (given scores)", "n_nodes": n, "ours_s": step,
-                     "target_s": 1e-4 if n == 1000 else 1e-3, "meets_target": step <= (1e-4 if n == 1000 else 1e-3)})
+        rows.append(
+            {
+                "what": "filter step (given scores)",
+                "n_nodes": n,
+                "ours_s": step,
+                "target_s": 1e-4 if n == 1000 else 1e-3,
+                "meets_target": step <= (1e-4 if n == 1000 else 1e-3),
+            }
+        )
         q = rng.normal(size=256).astype(np.float32)
         bare = best_of(lambda: bf.image_desc @ q, repeat=50, number=20)
         scoring = best_of(lambda: bf.scores(q), repeat=50, number=20)
-        rows.append({"what": "node scoring vs bare matmul", "n_nodes": n, "baseline_matmul_s": bare, "ours_s": scoring,
-                     "ratio": scoring / bare, "meets_target": scoring / bare <= 1.5})
+        rows.append(
+            {
+                "what": "node scoring vs bare matmul",
+                "n_nodes": n,
+                "baseline_matmul_s": bare,
+                "ours_s": scoring,
+                "ratio": scoring / bare,
+                "meets_target": scoring / bare <= 1.5,
+            }
+        )
     report("localization_speed", rows)
 
 

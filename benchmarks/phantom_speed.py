@@ -1,6 +1,6 @@
 """Phantom rendering speed, files included, on both cores; the bare Embree ray cast of one frame as reference.
 
-    python benchmarks/phantom_speed.py
+python benchmarks/phantom_speed.py
 """
 
 from __future__ import annotations
@@ -22,13 +22,31 @@ def main() -> None:
     for size, frames, target in ((256, 200, 10.0), (128, 300, 30.0)):
         tmp = Path(tempfile.mkdtemp())
         t0 = time.perf_counter()
-        s = generate({"explorations": 1, "image_size": size, "frames_per_phase": frames // 2,
-                      "reject": {"count": 0, "seed_offset": 1000}, "workers": 2}, tmp / "p", overwrite=True)
+        s = generate(
+            {
+                "explorations": 1,
+                "image_size": size,
+                "frames_per_phase": frames // 2,
+                "reject": {"count": 0, "seed_offset": 1000},
+                "workers": 2,
+            },
+            tmp / "p",
+            overwrite=True,
+        )
         wall = time.perf_counter() - t0
         seq = s["sequences"][0]
         fps = seq["frames"] / seq["seconds"]
-        rows.append({"image_size": size, "frames": seq["frames"], "seconds": seq["seconds"], "frames_per_s": fps,
-                     "target_frames_per_s": target, "meets_target": fps >= target, "wall_incl_setup_s": wall})
+        rows.append(
+            {
+                "image_size": size,
+                "frames": seq["frames"],
+                "seconds": seq["seconds"],
+                "frames_per_s": fps,
+                "target_frames_per_s": target,
+                "meets_target": fps >= target,
+                "wall_incl_setup_s": wall,
+            }
+        )
     report("phantom_speed", rows)
 
 

@@ -92,10 +92,25 @@ def main(size: int = 128, queries: int = 4, steps: int = 6) -> None:
 
     bare_inf = n / best_of(bare_inference, repeat=3)
     refresh = n / best_of(lambda: describe_bank(model, bank, ids[:n], 64), repeat=3)
-    rows = [{"what": "training step", "queries": queries, "images": n_img, "bare_fwd_bwd_s": bare, "full_step_s": full,
-             "overhead": full / bare - 1, "meets_<=20%": full / bare - 1 <= 0.2},
-            {"what": "mining refresh", "images": int(n), "bare_inference_img_s": bare_inf,
-             "refresh_img_s": refresh, "ratio": refresh / bare_inf, "meets_0.85": refresh / bare_inf >= 0.85}]
+    rows = [
+        {
+            "what": "training step",
+            "queries": queries,
+            "images": n_img,
+            "bare_fwd_bwd_s": bare,
+            "full_step_s": full,
+            "overhead": full / bare - 1,
+            "meets_<=20%": full / bare - 1 <= 0.2,
+        },
+        {
+            "what": "mining refresh",
+            "images": int(n),
+            "bare_inference_img_s": bare_inf,
+            "refresh_img_s": refresh,
+            "ratio": refresh / bare_inf,
+            "meets_0.85": refresh / bare_inf >= 0.85,
+        },
+    ]
     report("training_speed", rows)
 
 

@@ -36,7 +36,7 @@ def write_indexed(path: Path, fourcc: str, n: int, size: int) -> bool:
         img = (rng.random((size, size, 3)) * 60).astype(np.uint8)  # texture, so the codec has work to do
         for bit in range(BITS):
             if i >> bit & 1:
-                img[bit * band:(bit + 1) * band] += 180
+                img[bit * band : (bit + 1) * band] += 180
         w.write(img)
     w.release()
     return True
@@ -44,7 +44,7 @@ def write_indexed(path: Path, fourcc: str, n: int, size: int) -> bool:
 
 def frame_index(img: np.ndarray) -> int:
     band = img.shape[0] // BITS
-    return sum(1 << b for b in range(BITS) if img[b * band + 2:(b + 1) * band - 2].mean() > 120)
+    return sum(1 << b for b in range(BITS) if img[b * band + 2 : (b + 1) * band - 2].mean() > 120)
 
 
 def seek_reader(path: Path, frames: list[int]) -> list[np.ndarray]:
@@ -75,8 +75,11 @@ def main() -> None:
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp())
     rng = np.random.default_rng(1)
-    patterns = {"every 5th (::5)": list(range(0, args.frames, 5)), "every frame": list(range(args.frames)),
-                "50 random, sorted": sorted(rng.choice(args.frames, 50, replace=False).tolist())}
+    patterns = {
+        "every 5th (::5)": list(range(0, args.frames, 5)),
+        "every frame": list(range(args.frames)),
+        "50 random, sorted": sorted(rng.choice(args.frames, 50, replace=False).tolist()),
+    }
     rows = []
     for name, fourcc in (("v.mp4", "mp4v"), ("v.avi", "MJPG"), ("x.avi", "XVID"), ("v.mkv", "VP80")):
         path = tmp / name
@@ -89,11 +92,17 @@ def main() -> None:
                 imgs = fn(path, frames)
                 dt = time.perf_counter() - t0
                 res[reader] = (len(frames) / dt, sum(frame_index(i) == f for i, f in zip(imgs, frames)))
-            rows.append({"codec": f"{fourcc} ({path.suffix})", "frames asked": pattern,
-                         "seek fps": res["seek (previous)"][0], "forward fps": res["forward (now)"][0],
-                         "forward / seek": res["forward (now)"][0] / res["seek (previous)"][0],
-                         "seek exact": f"{res['seek (previous)'][1]}/{len(frames)}",
-                         "forward exact": f"{res['forward (now)'][1]}/{len(frames)}"})
+            rows.append(
+                {
+                    "codec": f"{fourcc} ({path.suffix})",
+                    "frames asked": pattern,
+                    "seek fps": res["seek (previous)"][0],
+                    "forward fps": res["forward (now)"][0],
+                    "forward / seek": res["forward (now)"][0] / res["seek (previous)"][0],
+                    "seek exact": f"{res['seek (previous)'][1]}/{len(frames)}",
+                    "forward exact": f"{res['forward (now)'][1]}/{len(frames)}",
+                }
+            )
     report("video_reading", rows, {"frames": args.frames, "size": args.size, "opencv": cv2.__version__})
 
 

@@ -1,12 +1,40 @@
 """COLMAP covisibility mining: pycolmap reconstruction per sequence, covisibility graphs, manual links."""
 
-from .covisibility import (covisible_pairs, from_reconstructions, groundtruth_covis, groundtruth_cross_covis,
-                           linked_clusters, load_covis, load_cross_covis, pair_precision_recall, read_cluster_links,
-                           read_positive_pairs, save_covis, save_cross_covis, write_pairs_csv)
+from .covisibility import (
+    covisible_pairs,
+    from_reconstructions,
+    groundtruth_covis,
+    groundtruth_cross_covis,
+    linked_clusters,
+    load_covis,
+    load_cross_covis,
+    pair_precision_recall,
+    read_cluster_links,
+    read_positive_pairs,
+    save_covis,
+    save_cross_covis,
+    write_pairs_csv,
+)
 from .model_import import find_models, import_models
 from .reconstruct import default_conf, reconstruct_all, reconstruct_sequence
 
-__all__ = ["covisible_pairs", "from_reconstructions", "groundtruth_covis", "groundtruth_cross_covis",
-           "load_cross_covis", "save_cross_covis", "linked_clusters", "load_covis",
-           "pair_precision_recall", "read_cluster_links", "read_positive_pairs", "save_covis", "write_pairs_csv",
-           "default_conf", "find_models", "import_models", "reconstruct_all", "reconstruct_sequence"]
+__all__ = [
+    "covisible_pairs",
+    "from_reconstructions",
+    "groundtruth_covis",
+    "groundtruth_cross_covis",
+    "load_cross_covis",
+    "save_cross_covis",
+    "linked_clusters",
+    "load_covis",
+    "pair_precision_recall",
+    "read_cluster_links",
+    "read_positive_pairs",
+    "save_covis",
+    "write_pairs_csv",
+    "default_conf",
+    "find_models",
+    "import_models",
+    "reconstruct_all",
+    "reconstruct_sequence",
+]

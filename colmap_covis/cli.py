@@ -22,8 +22,14 @@ def run(cfg: DictConfig) -> None:
     if not seqs:
         raise ColonMapperError("covis needs sequences=[DIR,...]")
     out = Path(cfg.out)
-    conf = {**default_conf, **OmegaConf.to_container(cfg.colmap), "device": cfg.device, "verbose": cfg.verbose,
-            "calibration": cfg.calibration, "pose_order": cfg.pose_order}
+    conf = {
+        **default_conf,
+        **OmegaConf.to_container(cfg.colmap),
+        "device": cfg.device,
+        "verbose": cfg.verbose,
+        "calibration": cfg.calibration,
+        "pose_order": cfg.pose_order,
+    }
     if cfg.import_models:
         rows = []
         for s in seqs:
@@ -39,9 +45,15 @@ def run(cfg: DictConfig) -> None:
         if "error" in r:
             print(f"{r['sequence']}: FAILED: {r['error']}")
         else:
-            extra = f" pair precision {r['pair_precision']:.3f} recall {r['pair_recall']:.3f}" if "pair_precision" in r else ""
-            print(f"{r['sequence']}: {r['registered']}/{r['frames']} registered, {r['clusters']} cluster(s), "
-                  f"{r['pairs']} pairs, {r.get('seconds', 0):.1f} s{extra}")
+            extra = (
+                f" pair precision {r['pair_precision']:.3f} recall {r['pair_recall']:.3f}"
+                if "pair_precision" in r
+                else ""
+            )
+            print(
+                f"{r['sequence']}: {r['registered']}/{r['frames']} registered, {r['clusters']} cluster(s), "
+                f"{r['pairs']} pairs, {r.get('seconds', 0):.1f} s{extra}"
+            )
     print(f"wrote {out}/summary.json")
     if all("error" in r for r in rows):
         raise ColonMapperError("no sequence could be reconstructed")
@@ -61,14 +73,18 @@ def suggest(cfg: DictConfig) -> None:
     frames, clusters = covis["frame_ids"][reg], covis["cluster"][reg]
     if len(np.unique(clusters)) < 2:
         raise ColonMapperError(f"{cfg.covis}: fewer than two clusters, nothing to link")
-    sample = np.concatenate([frames[clusters == c][:: max(1, int((clusters == c).sum()) // 8)] for c in np.unique(clusters)])
+    sample = np.concatenate(
+        [frames[clusters == c][:: max(1, int((clusters == c).sum()) // 8)] for c in np.unique(clusters)]
+    )
     imgs = np.stack([seq.read(int(f)) for f in sample])
     if cfg.checkpoint:
         from colonmapper.models import describe_images, load_descriptor
 
         desc = describe_images(load_descriptor(cfg.checkpoint, cfg.device), imgs)
     else:  # a simple baseline: normalised tiny grey images
-        tiny = np.stack([cv2.resize(cv2.cvtColor(i, cv2.COLOR_RGB2GRAY), (16, 16)).ravel().astype(np.float32) for i in imgs])
+        tiny = np.stack(
+            [cv2.resize(cv2.cvtColor(i, cv2.COLOR_RGB2GRAY), (16, 16)).ravel().astype(np.float32) for i in imgs]
+        )
         tiny -= tiny.mean(1, keepdims=True)
         desc = tiny / (np.linalg.norm(tiny, axis=1, keepdims=True) + 1e-6)
     sc = clusters[np.searchsorted(frames, sample)]
@@ -76,7 +92,7 @@ def suggest(cfg: DictConfig) -> None:
     cands = []
     us = np.unique(sc)
     for i, a in enumerate(us):
-        for b in us[i + 1:]:
+        for b in us[i + 1 :]:
             block = sim[np.ix_(sc == a, sc == b)]
             k = np.unravel_index(np.argmax(block), block.shape)
             cands.append((float(block[k]), int(a), int(b), int(sample[sc == a][k[0]]), int(sample[sc == b][k[1]])))
@@ -89,5 +105,7 @@ def suggest(cfg: DictConfig) -> None:
         grid = np.concatenate([seq.read(fa), seq.read(fb)], 1)
         cv2.imwrite(str(out / f"pair_{r:03d}_c{a}_c{b}.png"), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR))
     (out / "suggestions.csv").write_text("\n".join(rows) + "\n")
-    print(f"wrote {out}/suggestions.csv and {min(len(cands), int(cfg.top))} pair images; confirmed links go to "
-          f"a cluster_links CSV (cluster_a,cluster_b)")
+    print(
+        f"wrote {out}/suggestions.csv and {min(len(cands), int(cfg.top))} pair images; confirmed links go to "
+        f"a cluster_links CSV (cluster_a,cluster_b)"
+    )

@@ -28,15 +28,18 @@ from colonmapper.errors import ColonMapperError
 from colonmapper.utils import load_npz, save_npz_atomic
 
 
-def covisible_pairs(image_frames: np.ndarray, image_points: list[np.ndarray],
-                    min_shared_points: int = 1) -> tuple[np.ndarray, np.ndarray]:
+def covisible_pairs(
+    image_frames: np.ndarray, image_points: list[np.ndarray], min_shared_points: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
     """Pairs of images sharing 3D points by one sparse product (images x points) @ (points x images)."""
     if len(image_frames) < 2:
         return np.zeros((0, 2), np.int64), np.zeros(0, np.int32)
     rows = np.repeat(np.arange(len(image_points)), [len(p) for p in image_points])
     cols = np.concatenate(image_points) if image_points else np.zeros(0, np.int64)
     _, cols = np.unique(cols, return_inverse=True)
-    inc = sp.csr_matrix((np.ones(len(rows), np.int32), (rows, cols)), shape=(len(image_points), cols.max() + 1 if len(cols) else 0))
+    inc = sp.csr_matrix(
+        (np.ones(len(rows), np.int32), (rows, cols)), shape=(len(image_points), cols.max() + 1 if len(cols) else 0)
+    )
     inc.data[:] = 1  # an image observes a point at most once
     co = sp.triu(inc @ inc.T, k=1).tocoo()
     keep = co.data >= min_shared_points
@@ -55,15 +58,21 @@ def observations(rec) -> dict[str, np.ndarray]:
     return out
 
 
-def from_reconstructions(recs: dict, name_to_frame: dict[str, int], all_frames: np.ndarray,
-                         min_shared_points: int = 1) -> dict:
+def from_reconstructions(
+    recs: dict, name_to_frame: dict[str, int], all_frames: np.ndarray, min_shared_points: int = 1
+) -> dict:
     """Covisibility of pycolmap reconstructions (one cluster per reconstruction)."""
-    return from_observations({c: observations(rec) for c, rec in recs.items()}, name_to_frame, all_frames,
-                             min_shared_points)
+    return from_observations(
+        {c: observations(rec) for c, rec in recs.items()}, name_to_frame, all_frames, min_shared_points
+    )
 
 
-def from_observations(models: dict[int, dict[str, np.ndarray]], name_to_frame: dict[str, int],
-                      all_frames: np.ndarray, min_shared_points: int = 1) -> dict:
+def from_observations(
+    models: dict[int, dict[str, np.ndarray]],
+    name_to_frame: dict[str, int],
+    all_frames: np.ndarray,
+    min_shared_points: int = 1,
+) -> dict:
     """Covisibility of COLMAP models given as {model index: {image name: observed 3D point ids}}."""
     cluster = np.full(len(all_frames), -1, np.int64)
     pos = {int(f): i for i, f in enumerate(all_frames)}
@@ -109,7 +118,12 @@ def groundtruth_covis(seq_dir: str | Path, overlap: float = 0.02) -> dict:
     keep = ov[iu] >= overlap
     pairs = np.stack([ids[iu[0][keep]], ids[iu[1][keep]]], 1)
     cluster = np.where(occ.any(1), np.arange(len(ids)), -1)
-    return {"frame_ids": ids, "cluster": cluster, "pairs": pairs, "shared": np.round(ov[iu][keep] * 100).astype(np.int32)}
+    return {
+        "frame_ids": ids,
+        "cluster": cluster,
+        "pairs": pairs,
+        "shared": np.round(ov[iu][keep] * 100).astype(np.int32),
+    }
 
 
 def groundtruth_cross_covis(seq_a: str | Path, seq_b: str | Path, overlap: float = 0.02) -> dict:
@@ -120,14 +134,22 @@ def groundtruth_cross_covis(seq_a: str | Path, seq_b: str | Path, overlap: float
     ids_b, occ_b = load_coverage(seq_b, min_fraction=0.001)
     ov = covisibility(occ_a, occ_b)
     ia, ib = np.nonzero(ov >= overlap)
-    return {"sequences": [str(seq_a), str(seq_b)], "pairs": np.stack([ids_a[ia], ids_b[ib]], 1).reshape(-1, 2),
-            "shared": np.round(ov[ia, ib] * 100).astype(np.int32)}
+    return {
+        "sequences": [str(seq_a), str(seq_b)],
+        "pairs": np.stack([ids_a[ia], ids_b[ib]], 1).reshape(-1, 2),
+        "shared": np.round(ov[ia, ib] * 100).astype(np.int32),
+    }
 
 
 def save_cross_covis(path: str | Path, cross: dict, source: str, overwrite: bool = True) -> Path:
-    return save_npz_atomic(path, overwrite=overwrite, sequences=np.array([str(v) for v in cross["sequences"]]),
-                           pairs=np.asarray(cross["pairs"], np.int64).reshape(-1, 2),
-                           shared=np.asarray(cross["shared"]), source=np.array(source))
+    return save_npz_atomic(
+        path,
+        overwrite=overwrite,
+        sequences=np.array([str(v) for v in cross["sequences"]]),
+        pairs=np.asarray(cross["pairs"], np.int64).reshape(-1, 2),
+        shared=np.asarray(cross["shared"]),
+        source=np.array(source),
+    )
 
 
 def load_cross_covis(path: str | Path) -> dict:
@@ -137,14 +159,25 @@ def load_cross_covis(path: str | Path) -> dict:
             raise ColonMapperError(f"{path}: not a cross-sequence covisibility file (no '{k}')")
     if len(z["sequences"]) != 2:
         raise ColonMapperError(f"{path}: expected 2 sequences, got {len(z['sequences'])}")
-    return {"sequences": [str(v) for v in z["sequences"]], "pairs": z["pairs"].reshape(-1, 2), "shared": z["shared"],
-            "source": str(z.get("source", ""))}
+    return {
+        "sequences": [str(v) for v in z["sequences"]],
+        "pairs": z["pairs"].reshape(-1, 2),
+        "shared": z["shared"],
+        "source": str(z.get("source", "")),
+    }
 
 
 def save_covis(path: str | Path, covis: dict, sequence: str, source: str, overwrite: bool = True) -> Path:
-    return save_npz_atomic(path, overwrite=overwrite, frame_ids=covis["frame_ids"], cluster=covis["cluster"],
-                           pairs=covis["pairs"].reshape(-1, 2), shared=covis["shared"], sequence=np.array(str(sequence)),
-                           source=np.array(source))
+    return save_npz_atomic(
+        path,
+        overwrite=overwrite,
+        frame_ids=covis["frame_ids"],
+        cluster=covis["cluster"],
+        pairs=covis["pairs"].reshape(-1, 2),
+        shared=covis["shared"],
+        sequence=np.array(str(sequence)),
+        source=np.array(source),
+    )
 
 
 def load_covis(path: str | Path) -> dict:
@@ -217,8 +250,14 @@ def linked_clusters(links: list[tuple[int, int]]) -> dict[int, set[int]]:
     return {x: comps[find(x)] for x in parent}
 
 
-def pair_precision_recall(mined: np.ndarray, gt_overlap: np.ndarray, gt_ids: np.ndarray, registered: np.ndarray,
-                          positive_overlap: float = 0.5, any_overlap: float = 0.05) -> tuple[float, float]:
+def pair_precision_recall(
+    mined: np.ndarray,
+    gt_overlap: np.ndarray,
+    gt_ids: np.ndarray,
+    registered: np.ndarray,
+    positive_overlap: float = 0.5,
+    any_overlap: float = 0.05,
+) -> tuple[float, float]:
     """Precision: mined pairs that truly see common tissue (overlap >= any_overlap).
     Recall: pairs of registered frames with overlap >= positive_overlap that were mined."""
     pos = {int(f): i for i, f in enumerate(gt_ids)}
@@ -257,7 +296,7 @@ def cluster_links_from_groundtruth(covis: dict, seq_dir: str | Path, overlap: fl
     links = []
     us = np.unique(cl)
     for i, a in enumerate(us):
-        for b in us[i + 1:]:
+        for b in us[i + 1 :]:
             if ov[np.ix_(cl == a, cl == b)].max() >= overlap:
                 links.append((int(a), int(b)))
     return links

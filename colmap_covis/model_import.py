@@ -38,8 +38,9 @@ def find_models(seq_dir: str | Path, model: str | Path | None = None) -> list[Pa
             continue
         if _is_model(folder):
             return [folder]
-        numbered = sorted((p for p in folder.iterdir() if p.is_dir() and p.name.isdigit() and _is_model(p)),
-                          key=lambda p: int(p.name))
+        numbered = sorted(
+            (p for p in folder.iterdir() if p.is_dir() and p.name.isdigit() and _is_model(p)), key=lambda p: int(p.name)
+        )
         if numbered:
             return numbered
     where = model if model else f"{seq_dir} ({', '.join(MODEL_FOLDERS)})"
@@ -68,15 +69,19 @@ def read_text_observations(model_dir: Path) -> dict[str, np.ndarray]:
             continue
         head = line.split()
         if len(head) < 10:
-            raise ColonMapperError(f"{images_txt}:{k}: image line has {len(head)} fields, expected 10 "
-                                   f"(IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME)")
+            raise ColonMapperError(
+                f"{images_txt}:{k}: image line has {len(head)} fields, expected 10 "
+                f"(IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME)"
+            )
         points = lines[k].split() if k < len(lines) else []
         k += 1
         try:
             image_id = int(head[0])
             ids = np.array([int(v) for v in points[2::3]], np.int64)
         except ValueError:
-            raise ColonMapperError(f"{images_txt}:{k - 1}: expected an integer image id and X Y POINT3D_ID triples") from None
+            raise ColonMapperError(
+                f"{images_txt}:{k - 1}: expected an integer image id and X Y POINT3D_ID triples"
+            ) from None
         name = " ".join(head[9:])
         names[image_id] = name
         obs[name] = ids[ids >= 0]
@@ -93,7 +98,9 @@ def _tracks_from_points3d(path: Path, names: dict[int, str]) -> dict[str, np.nda
             continue
         parts = line.split()
         if len(parts) < 8 or (len(parts) - 8) % 2:
-            raise ColonMapperError(f"{path}:{lineno}: expected POINT3D_ID X Y Z R G B ERROR then (IMAGE_ID POINT2D_IDX) pairs")
+            raise ColonMapperError(
+                f"{path}:{lineno}: expected POINT3D_ID X Y Z R G B ERROR then (IMAGE_ID POINT2D_IDX) pairs"
+            )
         point = int(parts[0])
         for image_id in parts[8::2]:
             name = names.get(int(image_id))
@@ -133,13 +140,16 @@ def names_to_frames(names: list[str], seq) -> dict[str, int]:
             out[n] = f
     if unmatched:
         how = "file names" if by_file else "frame numbers in the names"
-        raise ColonMapperError(f"{seq.root}: {len(unmatched)} of {len(names)} model image names match no frame "
-                               f"by {how}: {', '.join(unmatched[:5])}{' ...' if len(unmatched) > 5 else ''}")
+        raise ColonMapperError(
+            f"{seq.root}: {len(unmatched)} of {len(names)} model image names match no frame "
+            f"by {how}: {', '.join(unmatched[:5])}{' ...' if len(unmatched) > 5 else ''}"
+        )
     return out
 
 
-def import_models(seq_path: str | Path, out_dir: str | Path, model: str | Path | None = None,
-                  min_shared_points: int = 1) -> dict:
+def import_models(
+    seq_path: str | Path, out_dir: str | Path, model: str | Path | None = None, min_shared_points: int = 1
+) -> dict:
     """Covisibility of a sequence from existing COLMAP models; writes ``out_dir/covis.npz``, returns its row."""
     models = find_models(seq_path, model)
     seq = open_sequence(seq_path)
@@ -153,5 +163,7 @@ def import_models(seq_path: str | Path, out_dir: str | Path, model: str | Path |
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     save_covis(out_dir / "covis.npz", covis, str(seq.root), "colmap-import")
-    logger.info("%s: %d model(s) read from %s", seq_path, len(models), models[0].parent if len(models) > 1 else models[0])
+    logger.info(
+        "%s: %d model(s) read from %s", seq_path, len(models), models[0].parent if len(models) > 1 else models[0]
+    )
     return {"sequence": str(seq_path), "models": [str(m) for m in models], **covis_stats(covis, seq)}

@@ -48,13 +48,22 @@ def _camera(seq, conf: dict) -> tuple[str, str]:
     intr = seq.intrinsics
     if intr and intr.get("colmap_model") and model in ("auto", intr["colmap_model"]):
         if intr.get("colmap_fit_error_px") is not None:
-            logger.info("%s: %s camera fitted to %s's %s model (worst error %.2f px)", seq.root, intr["colmap_model"],
-                        intr.get("source", "the calibration"), intr["model"], intr["colmap_fit_error_px"])
+            logger.info(
+                "%s: %s camera fitted to %s's %s model (worst error %.2f px)",
+                seq.root,
+                intr["colmap_model"],
+                intr.get("source", "the calibration"),
+                intr["model"],
+                intr["colmap_fit_error_px"],
+            )
         return intr["colmap_model"], ",".join(_param(v) for v in intr["colmap_params"])
     guessed = "SIMPLE_RADIAL" if model == "auto" else model
     if model == "auto" or not intr:
-        logger.warning("%s: no camera calibration found (calibration=FILE): COLMAP will estimate a %s camera "
-                       "from the images", seq.root, guessed)
+        logger.warning(
+            "%s: no camera calibration found (calibration=FILE): COLMAP will estimate a %s camera from the images",
+            seq.root,
+            guessed,
+        )
     return guessed, ""
 
 
@@ -77,12 +86,15 @@ def reconstruct_sequence(seq_path: str, out_dir: str, conf: dict, frames: str | 
     name = out.name
     row: dict = {"sequence": str(seq_path), "name": name}
     try:
-        seq = open_sequence(seq_path, frames=frames, calibration=conf.get("calibration"),
-                            pose_order=conf.get("pose_order", "auto"))
+        seq = open_sequence(
+            seq_path, frames=frames, calibration=conf.get("calibration"), pose_order=conf.get("pose_order", "auto")
+        )
         if len(seq) < 3:
             raise ColonMapperError(f"{seq_path}: {len(seq)} frames, too short to reconstruct (need >= 3)")
         if seq.paths is None:
-            raise ColonMapperError(f"{seq_path}: COLMAP needs image files; extract the video's frames to a folder first")
+            raise ColonMapperError(
+                f"{seq_path}: COLMAP needs image files; extract the video's frames to a folder first"
+            )
         out.mkdir(parents=True, exist_ok=True)
         image_root = Path(seq.root)
         names = [str(Path(seq.paths[int(f)]).relative_to(image_root)) for f in seq.frame_ids]
@@ -111,10 +123,18 @@ def reconstruct_sequence(seq_path: str, out_dir: str, conf: dict, frames: str | 
         threads = 1 if conf.get("deterministic") else int(conf["num_threads"])
         ext.num_threads = threads
         dev = {"auto": pycolmap.Device.auto, "cpu": pycolmap.Device.cpu, "cuda": pycolmap.Device.cuda}.get(
-            str(conf.get("device", "auto")).split(":")[0], pycolmap.Device.auto)
+            str(conf.get("device", "auto")).split(":")[0], pycolmap.Device.auto
+        )
         ext.use_gpu = dev != pycolmap.Device.cpu
-        pycolmap.extract_features(db, image_root, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
-                                  reader_options=reader, extraction_options=ext, device=dev)
+        pycolmap.extract_features(
+            db,
+            image_root,
+            image_names=names,
+            camera_mode=pycolmap.CameraMode.SINGLE,
+            reader_options=reader,
+            extraction_options=ext,
+            device=dev,
+        )
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = int(conf["overlap"])
         if conf.get("loop_detection"):
@@ -169,9 +189,13 @@ def _renumber_models(sparse: Path, covis: dict) -> None:
 def covis_stats(covis: dict, seq) -> dict:
     """The summary row of a sequence's covisibility (and pair precision/recall where ground truth exists)."""
     reg = covis["cluster"] >= 0
-    row = {"frames": int(len(covis["frame_ids"])), "registered": int(reg.sum()),
-           "registered_fraction": float(reg.mean()), "clusters": int(len(np.unique(covis["cluster"][reg]))),
-           "pairs": int(len(covis["pairs"]))}
+    row = {
+        "frames": int(len(covis["frame_ids"])),
+        "registered": int(reg.sum()),
+        "registered_fraction": float(reg.mean()),
+        "clusters": int(len(np.unique(covis["cluster"][reg]))),
+        "pairs": int(len(covis["pairs"])),
+    }
     if (Path(seq.root) / "coverage.npz").is_file():
         from colonmapper.phantom.covisibility import covisibility, load_coverage
 
@@ -222,15 +246,28 @@ def _run_isolated(task: tuple, runner: Callable = _worker) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="colonmapper-covis-") as tmp:
         task_file, row_file = Path(tmp) / "task.json", Path(tmp) / "row.json"
-        task_file.write_text(json.dumps({"sequence": os.path.abspath(seq_path), "out_dir": os.path.abspath(out),
-                                         "conf": conf, "frames": frames,
-                                         "runner": f"{runner.__module__}:{runner.__qualname__}"}))
+        task_file.write_text(
+            json.dumps(
+                {
+                    "sequence": os.path.abspath(seq_path),
+                    "out_dir": os.path.abspath(out),
+                    "conf": conf,
+                    "frames": frames,
+                    "runner": f"{runner.__module__}:{runner.__qualname__}",
+                }
+            )
+        )
         env = {**os.environ, "PYTHONPATH": worker_pythonpath()}
         # started in the temporary folder: a `colonmapper/` folder in the caller's working directory (the
         # repository root, with a regular install) must not hide the installed package from the child
         with open(out / "log.txt", "w") as log:
-            proc = subprocess.run([sys.executable, "-m", "colonmapper.colmap_covis.worker", str(task_file),
-                                   str(row_file)], env=env, stdout=log, stderr=subprocess.STDOUT, cwd=tmp)
+            proc = subprocess.run(
+                [sys.executable, "-m", "colonmapper.colmap_covis.worker", str(task_file), str(row_file)],
+                env=env,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                cwd=tmp,
+            )
         if proc.returncode == 0 and row_file.is_file():
             row = {**json.loads(row_file.read_text()), "sequence": seq_path}  # as the caller named it
             if "error" in row:  # the child logged it into log.txt only
@@ -242,8 +279,16 @@ def _run_isolated(task: tuple, runner: Callable = _worker) -> dict:
     return {"sequence": seq_path, "name": out.name, "error": error, "seconds": time.time() - t0}
 
 
-def reconstruct_all(sequences: list[str], out: str | Path, conf: dict, frames: str | None = None, workers: int = 1,
-                    resume: bool = True, isolate: bool = True, runner: Callable = _worker) -> list[dict]:
+def reconstruct_all(
+    sequences: list[str],
+    out: str | Path,
+    conf: dict,
+    frames: str | None = None,
+    workers: int = 1,
+    resume: bool = True,
+    isolate: bool = True,
+    runner: Callable = _worker,
+) -> list[dict]:
     """Reconstruct sequences, ``workers`` at a time, each in its own process (``isolate``); finished ones
     (``done.json``) are skipped. ``runner`` is the per-sequence function, importable by module and name (the
     child process imports it)."""
@@ -273,8 +318,14 @@ def reconstruct_all(sequences: list[str], out: str | Path, conf: dict, frames: s
             rows[i] = row
             bar.update()
             if "error" not in row:
-                logger.info("%s: %d/%d frames registered in %d cluster(s), %.0f s", row["name"], row["registered"],
-                            row["frames"], row["clusters"], row["seconds"])
+                logger.info(
+                    "%s: %d/%d frames registered in %d cluster(s), %.0f s",
+                    row["name"],
+                    row["registered"],
+                    row["frames"],
+                    row["clusters"],
+                    row["seconds"],
+                )
     return rows
 
 

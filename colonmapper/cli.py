@@ -11,17 +11,34 @@ from .errors import ColonMapperError
 # command -> (module, function, config name, one-line help)
 COMMANDS: dict[str, tuple[str, str, str, str]] = {
     "phantom": ("colonmapper.phantom.cli", "run", "phantom", "render a procedural colon patient with ground truth"),
-    "covis": ("colonmapper.colmap_covis.cli", "run", "covis", "reconstruct sequences with COLMAP and mine covisibility"),
-    "covis_suggest": ("colonmapper.colmap_covis.cli", "suggest", "covis_suggest",
-                      "rank candidate cluster links for manual labelling (colonmapper covis suggest)"),
+    "covis": (
+        "colonmapper.colmap_covis.cli",
+        "run",
+        "covis",
+        "reconstruct sequences with COLMAP and mine covisibility",
+    ),
+    "covis_suggest": (
+        "colonmapper.colmap_covis.cli",
+        "suggest",
+        "covis_suggest",
+        "rank candidate cluster links for manual labelling (colonmapper covis suggest)",
+    ),
     "extract": ("colonmapper.models.cli", "extract", "extract", "extract global descriptors into a store"),
     "convert": ("colonmapper.models.cli", "convert", "convert", "import a published ColonMapper checkpoint"),
     "export": ("colonmapper.models.cli", "export", "export", "export a descriptor to TorchScript"),
     "train": ("colonmapper.train.cli", "run", "train", "train a descriptor with triplet loss and mining"),
-    "pretrain": ("colonmapper.train.cli", "run_pretrain", "pretrain",
-                 "train a phantom-pretrained backbone on synthetic patients (no download)"),
-    "calibrate": ("colonmapper.train.cli", "run_calibrate", "calibrate",
-                  "fit a checkpoint's mapping and localization thresholds to its training data"),
+    "pretrain": (
+        "colonmapper.train.cli",
+        "run_pretrain",
+        "pretrain",
+        "train a phantom-pretrained backbone on synthetic patients (no download)",
+    ),
+    "calibrate": (
+        "colonmapper.train.cli",
+        "run_calibrate",
+        "calibrate",
+        "fit a checkpoint's mapping and localization thresholds to its training data",
+    ),
     "eval": ("colonmapper.evaluation.cli", "run", "eval", "retrieval mAP / recall@k of checkpoints on benchmarks"),
     "benchmark": ("colonmapper.evaluation.cli", "build", "benchmark", "build a retrieval benchmark file"),
     "map": ("colonmapper.mapping.cli", "run", "map", "build a topological map from a sequence"),
@@ -31,14 +48,21 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
 
 
 def _usage() -> str:
-    lines = [f"colonmapper {__version__}", "usage: colonmapper <command> [key=value ...] [--help] [--cfg job] [-m]",
-             "", "commands:"]
+    lines = [
+        f"colonmapper {__version__}",
+        "usage: colonmapper <command> [key=value ...] [--help] [--cfg job] [-m]",
+        "",
+        "commands:",
+    ]
     for name, (_, _, _, doc) in COMMANDS.items():
         if name == "covis_suggest":
             name = "covis suggest"
         lines.append(f"  {name:<14} {doc}")
-    lines += ["", "common keys: device=auto|cpu|cuda|cuda:N|mps  overwrite=false  verbose=false",
-              "'colonmapper <command> --help' lists a command's config groups and defaults."]
+    lines += [
+        "",
+        "common keys: device=auto|cpu|cuda|cuda:N|mps  overwrite=false  verbose=false",
+        "'colonmapper <command> --help' lists a command's config groups and defaults.",
+    ]
     return "\n".join(lines)
 
 
@@ -74,8 +98,11 @@ def main(argv: list[str] | None = None) -> int:
         setup_logging(bool(cfg.get("verbose", False)))
         missing = sorted(OmegaConf.missing_keys(cfg))
         if missing:
-            print(f"colonmapper {cmd.replace('_', ' ')}: error: missing required key '{missing[0]}' "
-                  f"(pass {missing[0]}=...)", file=sys.stderr)
+            print(
+                f"colonmapper {cmd.replace('_', ' ')}: error: missing required key '{missing[0]}' "
+                f"(pass {missing[0]}=...)",
+                file=sys.stderr,
+            )
             sys.exit(2)
         try:
             func = getattr(importlib.import_module(module), fn)

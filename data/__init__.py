@@ -1,13 +1,35 @@
 """Sequences (image folder, video, C3VD, EndoMapper, phantom), endoscope masks and region labels."""
 
 from .calibration import backproject, read_calibration
-from .labels import (REGIONS, import_frame_labels, import_node_range_labels, label_index, load_frame_labels, load_label_map,
-                     read_labels, write_labels)
+from .labels import (
+    REGIONS,
+    import_frame_labels,
+    import_node_range_labels,
+    label_index,
+    load_frame_labels,
+    load_label_map,
+    read_labels,
+    write_labels,
+)
 from .masks import estimate_mask, load_mask, erode_mask, resolve_mask
 from .sequence import Sequence, open_sequence, parse_frames
 
 __all__ = [
-    "REGIONS", "read_labels", "write_labels", "import_frame_labels", "import_node_range_labels", "label_index",
-    "load_frame_labels", "load_label_map", "backproject", "read_calibration",
-    "estimate_mask", "load_mask", "erode_mask", "resolve_mask", "Sequence", "open_sequence", "parse_frames",
+    "REGIONS",
+    "read_labels",
+    "write_labels",
+    "import_frame_labels",
+    "import_node_range_labels",
+    "label_index",
+    "load_frame_labels",
+    "load_label_map",
+    "backproject",
+    "read_calibration",
+    "estimate_mask",
+    "load_mask",
+    "erode_mask",
+    "resolve_mask",
+    "Sequence",
+    "open_sequence",
+    "parse_frames",
 ]

@@ -31,8 +31,11 @@ from colonmapper.utils import write_text_atomic
 logger = logging.getLogger(__name__)
 
 #: Names under which C3VD ships its omnidirectional calibration (the zip's folder and its text file).
-C3VD_CALIBRATION_GLOBS = ("*omnidirectional_values*.txt", "*omnidirectional_params*/*values*.txt",
-                          "calib*/*omnidirectional_params*/*values*.txt")
+C3VD_CALIBRATION_GLOBS = (
+    "*omnidirectional_values*.txt",
+    "*omnidirectional_params*/*values*.txt",
+    "calib*/*omnidirectional_params*/*values*.txt",
+)
 
 
 def read_calibration(path: str | Path) -> dict:
@@ -60,8 +63,10 @@ def read_calibration(path: str | Path) -> dict:
         return scaramuzza_intrinsics(vals, source=str(path))
     if len(vals) in (4, 6, 8, 9):
         return _pinhole_intrinsics(vals, str(path))
-    raise ColonMapperError(f"{path}: {len(vals)} values; expected C3VD's omnidirectional calibration "
-                           f"(11: width height cx cy a0 a2 a3 a4 c d e) or a pinhole file (4, 6, 8 or 9 values)")
+    raise ColonMapperError(
+        f"{path}: {len(vals)} values; expected C3VD's omnidirectional calibration "
+        f"(11: width height cx cy a0 a2 a3 a4 c d e) or a pinhole file (4, 6, 8 or 9 values)"
+    )
 
 
 def scaramuzza_intrinsics(vals: list[float], source: str = "") -> dict:
@@ -71,8 +76,16 @@ def scaramuzza_intrinsics(vals: list[float], source: str = "") -> dict:
         a1 = 0.0
     else:
         w, h, cx, cy, a0, a1, a2, a3, a4, c, d, e = vals
-    intr = {"model": "scaramuzza", "width": int(w), "height": int(h), "cx": cx, "cy": cy,
-            "poly": [a0, a1, a2, a3, a4], "stretch": [c, d, e], "source": source}
+    intr = {
+        "model": "scaramuzza",
+        "width": int(w),
+        "height": int(h),
+        "cx": cx,
+        "cy": cy,
+        "poly": [a0, a1, a2, a3, a4],
+        "stretch": [c, d, e],
+        "source": source,
+    }
     params, err = fit_opencv_fisheye(intr)
     intr.update(colmap_model="OPENCV_FISHEYE", colmap_params=params, colmap_fit_error_px=err)
     return intr
@@ -89,8 +102,18 @@ def _pinhole_intrinsics(vals: list[float], source: str) -> dict:
         fx, fy, cx, cy, *dist = vals
         size = {}
     model = "OPENCV" if dist else "PINHOLE"
-    return {"model": "pinhole", **size, "fx": fx, "fy": fy, "cx": cx, "cy": cy, "distortion": list(dist),
-            "colmap_model": model, "colmap_params": [fx, fy, cx, cy, *dist], "source": source}
+    return {
+        "model": "pinhole",
+        **size,
+        "fx": fx,
+        "fy": fy,
+        "cx": cx,
+        "cy": cy,
+        "distortion": list(dist),
+        "colmap_model": model,
+        "colmap_params": [fx, fy, cx, cy, *dist],
+        "source": source,
+    }
 
 
 def find_calibration(seq_dir: Path) -> Path | None:
@@ -206,8 +229,10 @@ def backproject(depth_mm: np.ndarray, intr: dict) -> np.ndarray:
     """Camera-frame points (H, W, 3) in mm from a z-depth map; NaN depth (invalid) gives NaN points."""
     rays = ray_map(intr)
     if rays.shape[:2] != depth_mm.shape:
-        raise ColonMapperError(f"{intr.get('source', 'intrinsics')}: calibration is {rays.shape[1]}x{rays.shape[0]} "
-                               f"but the depth map is {depth_mm.shape[1]}x{depth_mm.shape[0]}")
+        raise ColonMapperError(
+            f"{intr.get('source', 'intrinsics')}: calibration is {rays.shape[1]}x{rays.shape[0]} "
+            f"but the depth map is {depth_mm.shape[1]}x{depth_mm.shape[0]}"
+        )
     with np.errstate(invalid="ignore", divide="ignore"):
         return rays * (depth_mm / rays[..., 2])[..., None]
 
@@ -220,7 +245,7 @@ def scaramuzza_from_equidistant(f: float, width: int, height: int, cx: float, cy
     """
     rho = np.linspace(1e-3, f * np.deg2rad(fov_deg) / 2, 400)
     z = rho / np.tan(rho / f)
-    basis = np.stack([np.ones_like(rho), rho ** 2, rho ** 3, rho ** 4], axis=1)
+    basis = np.stack([np.ones_like(rho), rho**2, rho**3, rho**4], axis=1)
     a0, a2, a3, a4 = np.linalg.lstsq(basis, z, rcond=None)[0]
     return scaramuzza_intrinsics([width, height, cx, cy, a0, a2, a3, a4, 1.0, 0.0, 0.0])
 

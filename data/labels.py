@@ -15,10 +15,22 @@ from colonmapper.utils import write_text_atomic
 
 #: Anatomical regions in order from the deepest point (cecum) to the anus, then the special labels.
 REGIONS: tuple[str, ...] = (
-    "cecum", "ascending", "transverse", "descending", "sigmoid", "rectum", "retroflexure", "none",
+    "cecum",
+    "ascending",
+    "transverse",
+    "descending",
+    "sigmoid",
+    "rectum",
+    "retroflexure",
+    "none",
 )
-_ALIASES = {"retroflexion": "retroflexure", "ascendent": "ascending", "descendent": "descending",
-            "sigma": "sigmoid", "caecum": "cecum"}
+_ALIASES = {
+    "retroflexion": "retroflexure",
+    "ascendent": "ascending",
+    "descendent": "descending",
+    "sigma": "sigmoid",
+    "caecum": "cecum",
+}
 
 
 def label_index(label: str) -> int:
@@ -86,14 +98,17 @@ def _to_regions(raw: Mapping[int, str], label_map: Mapping[str, str], path: Path
             out[key] = region
     if unmapped:
         listed = ", ".join(f"'{t}' ({n}x)" for t, n in list(unmapped.items())[:8])
-        raise ColonMapperError(f"{path}: {len(unmapped)} label text(s) not in the region vocabulary "
-                               f"({', '.join(REGIONS)}): {listed}{' ...' if len(unmapped) > 8 else ''}; "
-                               f"map them with label_map=FILE")
+        raise ColonMapperError(
+            f"{path}: {len(unmapped)} label text(s) not in the region vocabulary "
+            f"({', '.join(REGIONS)}): {listed}{' ...' if len(unmapped) > 8 else ''}; "
+            f"map them with label_map=FILE"
+        )
     return out
 
 
-def read_labels(path: str | Path, frame_ids: Iterable[int] | None = None,
-                label_map: str | Path | Mapping[str, str] | None = None) -> dict[int, str]:
+def read_labels(
+    path: str | Path, frame_ids: Iterable[int] | None = None, label_map: str | Path | Mapping[str, str] | None = None
+) -> dict[int, str]:
     """Read a ``frame,label`` CSV. With ``frame_ids``, a label for a frame that does not exist is an error."""
     path = Path(path)
     if not path.is_file():
@@ -111,7 +126,9 @@ def read_labels(path: str | Path, frame_ids: Iterable[int] | None = None,
                 try:
                     frame = int(row[0])
                 except (ValueError, IndexError):
-                    raise ColonMapperError(f"{path}:{lineno}: frame id '{row[0] if row else ''}' is not an integer") from None
+                    raise ColonMapperError(
+                        f"{path}:{lineno}: frame id '{row[0] if row else ''}' is not an integer"
+                    ) from None
                 if frame in raw:
                     raise ColonMapperError(f"{path}:{lineno}: frame {frame} labelled twice")
                 raw[frame] = row[1] if len(row) > 1 else ""
@@ -128,8 +145,9 @@ def _check_frames(path: Path, labels: Mapping[int, str], frame_ids: Iterable[int
     known = set(int(i) for i in frame_ids)
     missing = sorted(set(labels) - known)
     if missing:
-        raise ColonMapperError(f"{path}: label for frame {missing[0]} which does not exist in the sequence "
-                               f"({len(missing)} such frame(s))")
+        raise ColonMapperError(
+            f"{path}: label for frame {missing[0]} which does not exist in the sequence ({len(missing)} such frame(s))"
+        )
 
 
 def write_labels(path: str | Path, labels: Mapping[int, str], overwrite: bool = True) -> Path:
@@ -155,8 +173,12 @@ def subsample_frames(spec: str | None, where: str = "") -> tuple[int, int | None
     return vals[0] or 0, vals[1], vals[2] or 1
 
 
-def import_frame_labels(path: str | Path, frame_ids: Iterable[int] | None = None, frames: str | None = None,
-                        label_map: str | Path | Mapping[str, str] | None = None) -> dict[int, str]:
+def import_frame_labels(
+    path: str | Path,
+    frame_ids: Iterable[int] | None = None,
+    frames: str | None = None,
+    label_map: str | Path | Mapping[str, str] | None = None,
+) -> dict[int, str]:
     """Import the authors' per-frame format: lines ``12: transverse``; a value starting with N is none.
 
     Their image numbers count the frames they sampled, not the video's: ``frames="4981::5"`` says image k is
@@ -193,8 +215,12 @@ def import_frame_labels(path: str | Path, frame_ids: Iterable[int] | None = None
     return labels
 
 
-def load_frame_labels(path: str | Path, frame_ids: Iterable[int] | None = None, frames: str | None = None,
-                      label_map: str | Path | Mapping[str, str] | None = None) -> dict[int, str]:
+def load_frame_labels(
+    path: str | Path,
+    frame_ids: Iterable[int] | None = None,
+    frames: str | None = None,
+    label_map: str | Path | Mapping[str, str] | None = None,
+) -> dict[int, str]:
     """Frame labels from either format: this project's ``frame,label`` CSV or the authors' ``n: label`` lines."""
     path = Path(path)
     if not path.is_file():
@@ -203,14 +229,16 @@ def load_frame_labels(path: str | Path, frame_ids: Iterable[int] | None = None, 
         first = f.readline().decode("utf-8", "replace").strip()
     if first.replace(" ", "").startswith("frame,label"):
         if frames:
-            raise ColonMapperError(f"{path}: a frame,label CSV holds frame ids; labels_frames= is for the authors' "
-                                   f"'n: label' files")
+            raise ColonMapperError(
+                f"{path}: a frame,label CSV holds frame ids; labels_frames= is for the authors' 'n: label' files"
+            )
         return read_labels(path, frame_ids, label_map)
     return import_frame_labels(path, frame_ids, frames, label_map)
 
 
-def import_node_range_labels(path: str | Path, num_nodes: int | None = None,
-                             label_map: str | Path | Mapping[str, str] | None = None) -> dict[int, str]:
+def import_node_range_labels(
+    path: str | Path, num_nodes: int | None = None, label_map: str | Path | Mapping[str, str] | None = None
+) -> dict[int, str]:
     """Import node-range lines ``transverse: 10-25, 40-44`` (inclusive ranges of node ids)."""
     lmap = load_label_map(label_map)
     path = Path(path)

@@ -47,7 +47,7 @@ def parse_frames(spec: str | slice | None, n: int) -> np.ndarray:
     except ValueError:
         raise ColonMapperError(f"frames='{spec}': expected integers in start:stop:step") from None
     if len(vals) == 1:
-        return np.arange(n)[vals[0]: vals[0] + 1] if vals[0] is not None else np.arange(n)
+        return np.arange(n)[vals[0] : vals[0] + 1] if vals[0] is not None else np.arange(n)
     if len(vals) == 3 and vals[2] == 0:
         raise ColonMapperError(f"frames='{spec}': step cannot be 0")
     return np.arange(n)[slice(*vals)]
@@ -226,11 +226,16 @@ def read_c3vd_poses(path: Path, order: str = "auto") -> list[np.ndarray]:
         says_row = [ln for (ln, _), r, c in zip(rows, fits_row, fits_col) if r and not c]
         says_col = [ln for (ln, _), r, c in zip(rows, fits_row, fits_col) if c and not r]
         if says_row and says_col:
-            raise ColonMapperError(f"{path}: lines {says_row[0]} (row-major) and {says_col[0]} (column-major) disagree "
-                                   f"on the matrix order; pass pose_order=row|column")
+            raise ColonMapperError(
+                f"{path}: lines {says_row[0]} (row-major) and {says_col[0]} (column-major) disagree "
+                f"on the matrix order; pass pose_order=row|column"
+            )
         if not says_row and not says_col and rows:
-            logger.warning("%s: no line tells row- from column-major (all translations zero); read as C3VD's "
-                           "column-major (pose_order=row to change)", path)
+            logger.warning(
+                "%s: no line tells row- from column-major (all translations zero); read as C3VD's "
+                "column-major (pose_order=row to change)",
+                path,
+            )
         order = "row" if says_row else "column"
     bad = [ln for (ln, _), r, c in zip(rows, fits_row, fits_col) if not (r if order == "row" else c)]
     if bad:
@@ -239,8 +244,10 @@ def read_c3vd_poses(path: Path, order: str = "auto") -> list[np.ndarray]:
 
 
 def _list_images(folder: Path) -> list[Path]:
-    return sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTS and p.is_file()),
-                  key=lambda p: natural_key(p.name))
+    return sorted(
+        (p for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTS and p.is_file()),
+        key=lambda p: natural_key(p.name),
+    )
 
 
 def detect_format(path: Path) -> str:
@@ -258,9 +265,15 @@ def detect_format(path: Path) -> str:
     return "folder"
 
 
-def open_sequence(path: str | Path, format: str = "auto", frames: str | None = None,
-                  resize: TypingSequence[int] | None = None, skip_unreadable: bool = False,
-                  calibration: str | Path | None = None, pose_order: str = "auto") -> Sequence:
+def open_sequence(
+    path: str | Path,
+    format: str = "auto",
+    frames: str | None = None,
+    resize: TypingSequence[int] | None = None,
+    skip_unreadable: bool = False,
+    calibration: str | Path | None = None,
+    pose_order: str = "auto",
+) -> Sequence:
     """Open a sequence; ``format`` is one of ``auto, folder, video, c3vd, endomapper, phantom``.
 
     ``calibration`` is a camera file (C3VD's omnidirectional values, a pinhole text file or an
@@ -341,8 +354,7 @@ def _open_c3vd(path: Path, fmt: str, pose_order: str = "auto", **kw) -> Sequence
         if len(plist) < len(ids):
             raise ColonMapperError(f"{pose_file}: {len(plist)} poses for {len(ids)} frames")
         poses = {int(i): plist[k] for k, i in enumerate(ids)}
-    return Sequence(root=path, format=fmt, frame_ids=ids, paths=color, depth_paths=depth or None,
-                    poses=poses, **kw)
+    return Sequence(root=path, format=fmt, frame_ids=ids, paths=color, depth_paths=depth or None, poses=poses, **kw)
 
 
 def _open_endomapper(path: Path, **kw) -> Sequence:

@@ -3,5 +3,13 @@
 from .metrics import average_precision, mean_average_precision, recall_at_k, similarity_matrix
 from .benchmark import build_groundtruth_benchmark, build_paper_benchmark, load_benchmark, save_benchmark
 
-__all__ = ["average_precision", "mean_average_precision", "recall_at_k", "similarity_matrix",
-           "build_groundtruth_benchmark", "build_paper_benchmark", "load_benchmark", "save_benchmark"]
+__all__ = [
+    "average_precision",
+    "mean_average_precision",
+    "recall_at_k",
+    "similarity_matrix",
+    "build_groundtruth_benchmark",
+    "build_paper_benchmark",
+    "load_benchmark",
+    "save_benchmark",
+]

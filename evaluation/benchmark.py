@@ -48,9 +48,16 @@ def load_benchmark(path: str | Path) -> dict:
     return bench
 
 
-def build_groundtruth_benchmark(name: str, query_seq: str | Path, query_frames: np.ndarray, db_seq: str | Path,
-                                db_frames: np.ndarray, overlap: float = 0.5, min_frame_gap: int = 50,
-                                exclude_labels: tuple[str, ...] = ("none",)) -> dict:
+def build_groundtruth_benchmark(
+    name: str,
+    query_seq: str | Path,
+    query_frames: np.ndarray,
+    db_seq: str | Path,
+    db_frames: np.ndarray,
+    overlap: float = 0.5,
+    min_frame_gap: int = 50,
+    exclude_labels: tuple[str, ...] = ("none",),
+) -> dict:
     """Positives from ground-truth covisibility (phantom coverage) with an overlap threshold.
 
     Within one sequence, database frames closer than ``min_frame_gap`` to the query are left out of its
@@ -78,15 +85,29 @@ def build_groundtruth_benchmark(name: str, query_seq: str | Path, query_frames: 
         ignore.append(np.flatnonzero(near).tolist())
     sequences = [str(query_seq)] if same else [str(db_seq), str(query_seq)]
     qs = 0 if same else 1
-    return {"name": name, "kind": "intra" if same else "cross", "protocol": "groundtruth",
-            "overlap": overlap, "min_frame_gap": min_frame_gap if same else None, "sequences": sequences,
-            "database": [[0, f] for f in db_frames], "queries": [[qs, f] for f in query_frames],
-            "positives": positives, "ignore": ignore}
+    return {
+        "name": name,
+        "kind": "intra" if same else "cross",
+        "protocol": "groundtruth",
+        "overlap": overlap,
+        "min_frame_gap": min_frame_gap if same else None,
+        "sequences": sequences,
+        "database": [[0, f] for f in db_frames],
+        "queries": [[qs, f] for f in query_frames],
+        "positives": positives,
+        "ignore": ignore,
+    }
 
 
-def build_paper_benchmark(name: str, db_covis: str | Path, query_covis: str | Path | None = None,
-                          positives_csv: str | Path | None = None, queries_per_cluster: int = 3, seed: int = 0,
-                          link_positives: bool = False) -> dict:
+def build_paper_benchmark(
+    name: str,
+    db_covis: str | Path,
+    query_covis: str | Path | None = None,
+    positives_csv: str | Path | None = None,
+    queries_per_cluster: int = 3,
+    seed: int = 0,
+    link_positives: bool = False,
+) -> dict:
     """The paper's protocol: 3 queries per COLMAP cluster; positives are the covisible images in *other*
     clusters that a person labelled (``positives_csv``, per image). A cluster link alone makes no positive:
     the unlabelled images of linked clusters are left out of the query's ranking (``ignore``), since they may
@@ -119,8 +140,7 @@ def build_paper_benchmark(name: str, db_covis: str | Path, query_covis: str | Pa
             manual.setdefault(q, set()).add(p)
         for c in np.unique(db_cluster):
             members = db_frames[db_cluster == c]
-            cand = [f for f in members if int(f) in manual] or \
-                (list(members) if c in linked and link_positives else [])
+            cand = [f for f in members if int(f) in manual] or (list(members) if c in linked and link_positives else [])
             if not cand:
                 continue
             linked_images = {int(i) for lc in linked.get(int(c), ()) for i in np.flatnonzero(db_cluster == lc)}
@@ -134,11 +154,20 @@ def build_paper_benchmark(name: str, db_covis: str | Path, query_covis: str | Pa
                     positives.append(sorted(int(i) for i in pos))
                     ignore.append(sorted((own | linked_images) - pos))
         if not queries:
-            raise ColonMapperError(f"{db_covis}: no query has a labelled positive in another cluster (give "
-                                   f"positives_csv=..., or link_positives=true to use cluster links as positives)")
-        return {"name": name, "kind": "intra", "protocol": "paper", "sequences": [a_root],
-                "database": [[0, int(f)] for f in db_frames], "queries": queries, "positives": positives,
-                "ignore": ignore}
+            raise ColonMapperError(
+                f"{db_covis}: no query has a labelled positive in another cluster (give "
+                f"positives_csv=..., or link_positives=true to use cluster links as positives)"
+            )
+        return {
+            "name": name,
+            "kind": "intra",
+            "protocol": "paper",
+            "sequences": [a_root],
+            "database": [[0, int(f)] for f in db_frames],
+            "queries": queries,
+            "positives": positives,
+            "ignore": ignore,
+        }
     B = load_covis(query_covis)
     pairs = read_positive_pairs(positives_csv) if positives_csv else []
     manual = {}
@@ -148,10 +177,17 @@ def build_paper_benchmark(name: str, db_covis: str | Path, query_covis: str | Pa
     b_reg = B["cluster"] >= 0
     for c in np.unique(B["cluster"][b_reg]):
         members = [int(f) for f in B["frame_ids"][b_reg][B["cluster"][b_reg] == c] if int(f) in manual]
-        for f in (rng.choice(members, min(queries_per_cluster, len(members)), replace=False) if members else []):
+        for f in rng.choice(members, min(queries_per_cluster, len(members)), replace=False) if members else []:
             pos = sorted(db_index[p] for p in manual[int(f)] if p in db_index)
             if pos:
                 queries.append([1, int(f)])
                 positives.append(pos)
-    return {"name": name, "kind": "cross", "protocol": "paper", "sequences": [a_root, B["sequence"]],
-            "database": [[0, int(f)] for f in db_frames], "queries": queries, "positives": positives}
+    return {
+        "name": name,
+        "kind": "cross",
+        "protocol": "paper",
+        "sequences": [a_root, B["sequence"]],
+        "database": [[0, int(f)] for f in db_frames],
+        "queries": queries,
+        "positives": positives,
+    }

@@ -101,9 +101,17 @@ def unique_names(names: list[str], fallback: list[str], paths: list[str], what: 
     return fallback
 
 
-def evaluate(benchmarks: list[str], checkpoints: list[str], baselines: list[str], out: str | Path,
-             device: str = "auto", image_size: int | None = None, names: list[str] | None = None,
-             overwrite: bool = False, ap: str = "trapezoidal") -> list[dict]:
+def evaluate(
+    benchmarks: list[str],
+    checkpoints: list[str],
+    baselines: list[str],
+    out: str | Path,
+    device: str = "auto",
+    image_size: int | None = None,
+    names: list[str] | None = None,
+    overwrite: bool = False,
+    ap: str = "trapezoidal",
+) -> list[dict]:
     from colonmapper.models import load_descriptor
     from colonmapper.utils import resolve_device
 
@@ -111,14 +119,22 @@ def evaluate(benchmarks: list[str], checkpoints: list[str], baselines: list[str]
         raise ColonMapperError(f"ap='{ap}': expected one of {', '.join(AP_MODES)}")
     dev = resolve_device(device)
     benches = [load_benchmark(b) for b in benchmarks]
-    bnames = unique_names([b.get("name") or Path(p).stem for b, p in zip(benches, benchmarks)],
-                          [Path(p).stem for p in benchmarks], benchmarks, "benchmark")
+    bnames = unique_names(
+        [b.get("name") or Path(p).stem for b, p in zip(benches, benchmarks)],
+        [Path(p).stem for p in benchmarks],
+        benchmarks,
+        "benchmark",
+    )
     cache = ImageCache(image_size)
     describers = []
     # a run's best.pt is named by its run folder: runs/a/best.pt and runs/b/best.pt are a and b
     stems = [Path(ck).parent.name if Path(ck).stem in ("best", "last") else Path(ck).stem for ck in checkpoints]
-    cnames = unique_names([names[i] if names and i < len(names) else stems[i] for i in range(len(checkpoints))],
-                          [str(Path(ck).with_suffix("")) for ck in checkpoints], checkpoints, "checkpoint")
+    cnames = unique_names(
+        [names[i] if names and i < len(names) else stems[i] for i in range(len(checkpoints))],
+        [str(Path(ck).with_suffix("")) for ck in checkpoints],
+        checkpoints,
+        "checkpoint",
+    )
     for name, ck in zip(cnames, checkpoints):
         describers.append((name, model_describer(load_descriptor(ck, dev), cache)))
     if "untrained" in baselines:
@@ -145,8 +161,17 @@ def evaluate(benchmarks: list[str], checkpoints: list[str], baselines: list[str]
 def run(cfg: DictConfig) -> None:
     benches = [cfg.benchmark] if isinstance(cfg.benchmark, str) else list(cfg.benchmark)
     cks = [cfg.checkpoints] if isinstance(cfg.checkpoints, str) else list(cfg.checkpoints or [])
-    evaluate(benches, cks, list(cfg.baselines or []), cfg.out, cfg.device, cfg.image_size,
-             list(cfg.names) if cfg.names else None, bool(cfg.overwrite), str(cfg.ap))
+    evaluate(
+        benches,
+        cks,
+        list(cfg.baselines or []),
+        cfg.out,
+        cfg.device,
+        cfg.image_size,
+        list(cfg.names) if cfg.names else None,
+        bool(cfg.overwrite),
+        str(cfg.ap),
+    )
     print((Path(cfg.out) / "table.md").read_text())
     print(f"wrote {cfg.out}/table.md, table.csv, results.json")
 
@@ -159,11 +184,19 @@ def build(cfg: DictConfig) -> None:
         d = open_sequence(cfg.database)
         qf = q.frame_ids[parse_frames(cfg.query_frames, len(q))]
         df = d.frame_ids[parse_frames(cfg.database_frames, len(d))]
-        bench = build_groundtruth_benchmark(name, cfg.query, qf, cfg.database, df, float(cfg.overlap),
-                                            int(cfg.min_frame_gap))
+        bench = build_groundtruth_benchmark(
+            name, cfg.query, qf, cfg.database, df, float(cfg.overlap), int(cfg.min_frame_gap)
+        )
     elif cfg.protocol == "paper":
-        bench = build_paper_benchmark(name, cfg.database_covis, cfg.get("query_covis"), cfg.get("positives_csv"),
-                                      int(cfg.queries_per_cluster), int(cfg.seed), bool(cfg.link_positives))
+        bench = build_paper_benchmark(
+            name,
+            cfg.database_covis,
+            cfg.get("query_covis"),
+            cfg.get("positives_csv"),
+            int(cfg.queries_per_cluster),
+            int(cfg.seed),
+            bool(cfg.link_positives),
+        )
     else:
         raise ColonMapperError(f"protocol '{cfg.protocol}': expected groundtruth or paper")
     save_benchmark(cfg.out, bench, overwrite=bool(cfg.overwrite))

@@ -15,8 +15,9 @@ def pr_area(recall: np.ndarray, precision: np.ndarray) -> float:
     return float(np.sum(np.diff(np.r_[0.0, recall]) * precision))
 
 
-def pr_curve(pred_labels: np.ndarray, confidence: np.ndarray, true_labels: np.ndarray,
-             rejected: np.ndarray | None = None) -> dict:
+def pr_curve(
+    pred_labels: np.ndarray, confidence: np.ndarray, true_labels: np.ndarray, rejected: np.ndarray | None = None
+) -> dict:
     """Sweep the threshold over every confidence value (the whole range: nothing truncates the curve).
 
     Returns recall and precision arrays (by decreasing threshold), thresholds, and the area under the
@@ -57,8 +58,9 @@ def precision_recall_at(pred_labels, accepted, true_labels) -> tuple[float, floa
     return (tp / n_acc if n_acc else 1.0), (tp / int(keep.sum()) if keep.any() else float("nan"))
 
 
-def pr_curve_public_grid(pred_labels: np.ndarray, confidence: np.ndarray, true_labels: np.ndarray,
-                         eligible: np.ndarray | None = None) -> dict:
+def pr_curve_public_grid(
+    pred_labels: np.ndarray, confidence: np.ndarray, true_labels: np.ndarray, eligible: np.ndarray | None = None
+) -> dict:
     """The PR sweep of the authors' evaluation scripts, for comparison with their figures.
 
     Scores are written rounded to 3 decimals and swept over the thresholds 0.01, 0.02, ..., 0.99; a frame is

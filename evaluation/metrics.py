@@ -42,8 +42,9 @@ def average_precision(sim_row: np.ndarray, positives: Sequence[int], ap: str = "
     raise ValueError(f"ap='{ap}': expected one of {', '.join(AP_MODES)}")
 
 
-def mean_average_precision(similarity: np.ndarray, positives: Sequence[Sequence[int]],
-                           ap: str = "trapezoidal") -> tuple[float, np.ndarray]:
+def mean_average_precision(
+    similarity: np.ndarray, positives: Sequence[Sequence[int]], ap: str = "trapezoidal"
+) -> tuple[float, np.ndarray]:
     """mAP over queries with positives and the per-query AP (NaN where a query has none).
 
     ``similarity`` is (Q, N); ``positives[q]`` holds the database indices of query q's positives.
@@ -56,7 +57,9 @@ def mean_average_precision(similarity: np.ndarray, positives: Sequence[Sequence[
     return (float(aps[valid].mean()) if valid.any() else float("nan")), aps
 
 
-def recall_at_k(similarity: np.ndarray, positives: Sequence[Sequence[int]], ks: Sequence[int] = (1, 5, 10)) -> dict[int, float]:
+def recall_at_k(
+    similarity: np.ndarray, positives: Sequence[Sequence[int]], ks: Sequence[int] = (1, 5, 10)
+) -> dict[int, float]:
     """Fraction of queries (with positives) that have a positive among their top-k, for each k."""
     similarity = np.asarray(similarity, dtype=np.float64)
     hits = {k: [] for k in ks}

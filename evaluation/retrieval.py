@@ -50,9 +50,15 @@ def retrieval_metrics(sim: np.ndarray, bench: dict, ap: str = "trapezoidal") -> 
     """mAP (``ap``: see ``metrics.AP_MODES``) and R@1/5/10 of a (queries, database) similarity matrix."""
     mAP, ap = mean_average_precision(sim, bench["positives"], ap)
     rec = recall_at_k(sim, bench["positives"], (1, 5, 10))
-    return {"mAP": mAP, "R@1": rec[1], "R@5": rec[5], "R@10": rec[10],
-            "queries": int((~np.isnan(ap)).sum()), "queries_without_positives": int(np.isnan(ap).sum()),
-            "database": len(bench["database"])}
+    return {
+        "mAP": mAP,
+        "R@1": rec[1],
+        "R@5": rec[5],
+        "R@10": rec[10],
+        "queries": int((~np.isnan(ap)).sum()),
+        "queries_without_positives": int(np.isnan(ap).sum()),
+        "database": len(bench["database"]),
+    }
 
 
 def evaluate_benchmark(bench: dict, describe: DescribeFn, device: str = "cpu", ap: str = "trapezoidal") -> dict:
@@ -60,8 +66,9 @@ def evaluate_benchmark(bench: dict, describe: DescribeFn, device: str = "cpu", a
     return retrieval_metrics(benchmark_similarity(bench, describe, device), bench, ap)
 
 
-def write_table(rows: list[dict], out_dir: str | Path, overwrite: bool = True,
-                ap: str = "trapezoidal") -> tuple[Path, Path]:
+def write_table(
+    rows: list[dict], out_dir: str | Path, overwrite: bool = True, ap: str = "trapezoidal"
+) -> tuple[Path, Path]:
     """CSV (``model, benchmark, mAP, R@1, R@5, R@10``) and a markdown table with mAP per benchmark and their sum."""
     out_dir = Path(out_dir)
     buf = io.StringIO()
@@ -72,16 +79,28 @@ def write_table(rows: list[dict], out_dir: str | Path, overwrite: bool = True,
     csv_path = write_text_atomic(out_dir / "table.csv", buf.getvalue(), overwrite)
     models = list(dict.fromkeys(r["model"] for r in rows))
     benches = list(dict.fromkeys(r["benchmark"] for r in rows))
-    head = "| model | " + " | ".join(f"mAP {b}" for b in benches) + " | mAP sum | " + \
-        " | ".join(f"R@1 {b}" for b in benches) + " |"
-    note = {"trapezoidal": "mAP: trapezoidal AP as cirtorch computes it (Radenović et al.; the paper's)",
-            "non_interpolated": "mAP: non-interpolated AP (mean precision at each positive)"}[ap]
+    head = (
+        "| model | "
+        + " | ".join(f"mAP {b}" for b in benches)
+        + " | mAP sum | "
+        + " | ".join(f"R@1 {b}" for b in benches)
+        + " |"
+    )
+    note = {
+        "trapezoidal": "mAP: trapezoidal AP as cirtorch computes it (Radenović et al.; the paper's)",
+        "non_interpolated": "mAP: non-interpolated AP (mean precision at each positive)",
+    }[ap]
     lines = [f"{note}.", "", head, "|" + "---|" * (2 * len(benches) + 2)]
     for m in models:
         vals = {r["benchmark"]: r for r in rows if r["model"] == m}
         maps = [vals[b]["mAP"] if b in vals else float("nan") for b in benches]
         r1 = [vals[b]["R@1"] if b in vals else float("nan") for b in benches]
-        lines.append(f"| {m} | " + " | ".join(f"{v:.3f}" for v in maps) + f" | {np.nansum(maps):.3f} | "
-                     + " | ".join(f"{v:.3f}" for v in r1) + " |")
+        lines.append(
+            f"| {m} | "
+            + " | ".join(f"{v:.3f}" for v in maps)
+            + f" | {np.nansum(maps):.3f} | "
+            + " | ".join(f"{v:.3f}" for v in r1)
+            + " |"
+        )
     md_path = write_text_atomic(out_dir / "table.md", "\n".join(lines) + "\n", overwrite)
     return csv_path, md_path

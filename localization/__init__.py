@@ -1,9 +1,41 @@
 """Bayesian localization over a topological map, single-image baselines, figures."""
 
-from .bayes import (DECISIONS, MODEL_DEFAULTS, REJECT_RULES, BayesFilter, StepResult, decide, initial_belief, likelihood,
-                    near_counts, node_scores, predict, single_image, single_image_rejected, transition_matrix, window_sum)
+from .bayes import (
+    DECISIONS,
+    MODEL_DEFAULTS,
+    REJECT_RULES,
+    BayesFilter,
+    StepResult,
+    decide,
+    initial_belief,
+    likelihood,
+    near_counts,
+    node_scores,
+    predict,
+    single_image,
+    single_image_rejected,
+    transition_matrix,
+    window_sum,
+)
 from .run import METHODS, evaluate_localization, localize_descriptors
 
-__all__ = ["BayesFilter", "StepResult", "predict", "transition_matrix", "likelihood", "node_scores", "window_sum",
-           "near_counts", "single_image", "single_image_rejected", "decide", "initial_belief", "DECISIONS",
-           "REJECT_RULES", "MODEL_DEFAULTS", "METHODS", "localize_descriptors", "evaluate_localization"]
+__all__ = [
+    "BayesFilter",
+    "StepResult",
+    "predict",
+    "transition_matrix",
+    "likelihood",
+    "node_scores",
+    "window_sum",
+    "near_counts",
+    "single_image",
+    "single_image_rejected",
+    "decide",
+    "initial_belief",
+    "DECISIONS",
+    "REJECT_RULES",
+    "MODEL_DEFAULTS",
+    "METHODS",
+    "localize_descriptors",
+    "evaluate_localization",
+]

@@ -55,13 +55,17 @@ def transition_matrix(n: int, alpha: float = 0.05, m: int = 2) -> np.ndarray:
     i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
     near = np.abs(i - j) <= m
     far = n - counts
-    T = np.where(near, np.where(far > 0, 1 - alpha, 1.0) / counts[None, :],
-                 np.where(far > 0, alpha / np.maximum(far, 1), 0.0)[None, :])
+    T = np.where(
+        near,
+        np.where(far > 0, 1 - alpha, 1.0) / counts[None, :],
+        np.where(far > 0, alpha / np.maximum(far, 1), 0.0)[None, :],
+    )
     return T
 
 
-def likelihood(scores: np.ndarray, top_k: int = 7, rest: float = 0.2, score_threshold: float = 0.5,
-               low_score: float = 0.3) -> np.ndarray:
+def likelihood(
+    scores: np.ndarray, top_k: int = 7, rest: float = 0.2, score_threshold: float = 0.5, low_score: float = 0.3
+) -> np.ndarray:
     """Keep the top-k node scores, the rest ``rest``; top-k scores below ``score_threshold`` become ``low_score``."""
     n = len(scores)
     lik = np.full(n, rest, dtype=np.float64)
@@ -87,7 +91,7 @@ def node_scores_batch(descriptors: np.ndarray, image_desc: np.ndarray, node_ptr:
 
 def top_mean(x: np.ndarray, k: int = 3) -> float:
     k = min(k, len(x))
-    return float(np.partition(x, len(x) - k)[len(x) - k:].mean())
+    return float(np.partition(x, len(x) - k)[len(x) - k :].mean())
 
 
 def initial_belief(n: int, initial: str = "uniform") -> np.ndarray:
@@ -160,11 +164,25 @@ class BayesFilter:
             (:func:`colonmapper.thresholds.calibrated_likelihood`), so the update multiplies probabilities.
     """
 
-    def __init__(self, node_descriptors: Sequence[np.ndarray], reject_descriptors: np.ndarray | None = None, *,
-                 alpha: float = 0.05, m: int = 2, top_k: int = 7, rest: float = 0.2, score_threshold: float = 0.5,
-                 low_score: float = 0.3, reject_k: int = 3, w: int = 3, p_sum_threshold: float = 0.5,
-                 decision: str = "p_sum", initial: str = "uniform", likelihood: str = "paper",
-                 likelihood_table: dict | None = None):
+    def __init__(
+        self,
+        node_descriptors: Sequence[np.ndarray],
+        reject_descriptors: np.ndarray | None = None,
+        *,
+        alpha: float = 0.05,
+        m: int = 2,
+        top_k: int = 7,
+        rest: float = 0.2,
+        score_threshold: float = 0.5,
+        low_score: float = 0.3,
+        reject_k: int = 3,
+        w: int = 3,
+        p_sum_threshold: float = 0.5,
+        decision: str = "p_sum",
+        initial: str = "uniform",
+        likelihood: str = "paper",
+        likelihood_table: dict | None = None,
+    ):
         if len(node_descriptors) == 0:
             raise ValueError("BayesFilter needs at least one node")
         self.n = len(node_descriptors)
@@ -172,8 +190,11 @@ class BayesFilter:
         self.node_ptr = np.r_[0, np.cumsum(sizes)]
         self.image_desc = np.ascontiguousarray(np.concatenate(node_descriptors).astype(np.float32))
         self.image_node = np.repeat(np.arange(self.n), sizes)
-        self.reject = None if reject_descriptors is None or len(reject_descriptors) == 0 else \
-            np.asarray(reject_descriptors, np.float32)
+        self.reject = (
+            None
+            if reject_descriptors is None or len(reject_descriptors) == 0
+            else np.asarray(reject_descriptors, np.float32)
+        )
         self.alpha, self.m, self.top_k, self.rest = alpha, m, top_k, rest
         self.score_threshold, self.low_score, self.reject_k = score_threshold, low_score, reject_k
         self.w, self.p_sum_threshold = w, p_sum_threshold
@@ -198,7 +219,9 @@ class BayesFilter:
     def is_rejected(self, scores: np.ndarray, descriptor: np.ndarray) -> bool:
         if self.reject is None:
             return False
-        return top_mean(scores, self.reject_k) < top_mean(self.reject @ np.asarray(descriptor, np.float32), self.reject_k)
+        return top_mean(scores, self.reject_k) < top_mean(
+            self.reject @ np.asarray(descriptor, np.float32), self.reject_k
+        )
 
     def step(self, descriptor: np.ndarray, scores: np.ndarray | None = None) -> StepResult:
         scores = self.scores(descriptor) if scores is None else scores

@@ -60,12 +60,18 @@ def run(cfg: DictConfig) -> None:
     params["low_score"] = params.get("low_score") or th["low_score"]
     si = cfg.si_threshold if cfg.si_threshold is not None else th["si_threshold"]
     result = localize_descriptors(topomap, q, reject, params, si, str(cfg.si_reject))
-    labels = (load_frame_labels(cfg.labels, None, cfg.labels_frames, cfg.label_map) if cfg.labels
-              else (seq.labels() or {}))
+    labels = (
+        load_frame_labels(cfg.labels, None, cfg.labels_frames, cfg.label_map) if cfg.labels else (seq.labels() or {})
+    )
     summary = evaluate_localization(topomap, result, ids, labels, public_grid=bool(cfg.pr_public_grid))
-    summary["rules"] = {"decision": params["decision"], "initial": params["initial"], "si_reject": cfg.si_reject,
-                        "si_threshold": si, "p_sum_threshold": params["p_sum_threshold"],
-                        "likelihood": params.get("likelihood", "paper")}
+    summary["rules"] = {
+        "decision": params["decision"],
+        "initial": params["initial"],
+        "si_reject": cfg.si_reject,
+        "si_threshold": si,
+        "p_sum_threshold": params["p_sum_threshold"],
+        "likelihood": params.get("likelihood", "paper"),
+    }
     summary["thresholds"] = {k: th[k] for k in ("source", "s_skip", "score_threshold", "low_score", "si_threshold")}
     write_outputs(out, topomap, result, summary, ids, labels)
     print((out / "table.md").read_text())

@@ -40,8 +40,9 @@ def probability_figure(topomap, result: dict, frame_ids: np.ndarray, labels: dic
 
     plt = _plt()
     t = np.arange(len(frame_ids))
-    fig, axes = plt.subplots(4, 1, figsize=(9, 5.5), dpi=110, sharex=True,
-                             gridspec_kw={"height_ratios": [3, 2, 0.5, 0.5]})
+    fig, axes = plt.subplots(
+        4, 1, figsize=(9, 5.5), dpi=110, sharex=True, gridspec_kw={"height_ratios": [3, 2, 0.5, 0.5]}
+    )
     axes[0].plot(t, result["top7"], lw=0.6)
     axes[0].set_ylabel("top-7 scores")
     axes[1].plot(t, result["p_sum"], color="k", lw=0.8)

@@ -19,8 +19,14 @@ logger = logging.getLogger(__name__)
 METHODS = ("SI", "SI+R", "Bayes", "Bayes+R")
 
 
-def localize_descriptors(topomap, query_desc: np.ndarray, reject_desc: np.ndarray | None, params: dict,
-                         si_threshold: float, si_reject: str = "max") -> dict:
+def localize_descriptors(
+    topomap,
+    query_desc: np.ndarray,
+    reject_desc: np.ndarray | None,
+    params: dict,
+    si_threshold: float,
+    si_reject: str = "max",
+) -> dict:
     """Run all four methods over the query descriptors (frames in order). Returns per-frame arrays.
 
     ``params`` go to :class:`BayesFilter` (``decision``, ``initial`` included); ``si_reject`` is the SI+R rule
@@ -56,8 +62,14 @@ def localize_descriptors(topomap, query_desc: np.ndarray, reject_desc: np.ndarra
         out["Bayes+R"]["accepted"][t] = r2.accepted
         top7[t] = np.sort(s)[::-1][: top7.shape[1]]
         p_sum_best[t] = r2.score
-    return {"methods": out, "rejected": rejected, "rejected_si": rejected_si, "top7": top7, "p_sum": p_sum_best,
-            "scores": scores_all}
+    return {
+        "methods": out,
+        "rejected": rejected,
+        "rejected_si": rejected_si,
+        "top7": top7,
+        "p_sum": p_sum_best,
+        "scores": scores_all,
+    }
 
 
 def method_rejected(result: dict, method: str) -> np.ndarray | None:
@@ -67,8 +79,9 @@ def method_rejected(result: dict, method: str) -> np.ndarray | None:
     return result["rejected"] if method == "Bayes+R" else None
 
 
-def evaluate_localization(topomap, result: dict, frame_ids: np.ndarray, labels: dict[int, str],
-                          public_grid: bool = False) -> dict:
+def evaluate_localization(
+    topomap, result: dict, frame_ids: np.ndarray, labels: dict[int, str], public_grid: bool = False
+) -> dict:
     """PR curve, its area and the operating point per method; ``public_grid`` adds ``pr_auc_public_grid``, the
     area of the authors' sweep (:func:`pr_curve_public_grid`)."""
     true = np.array([labels.get(int(f), "none") for f in frame_ids])
@@ -79,8 +92,12 @@ def evaluate_localization(topomap, result: dict, frame_ids: np.ndarray, labels: 
         rej = method_rejected(result, m)
         curve = pr_curve(pred, r["score"], true, rej)
         p, rc = precision_recall_at(pred, r["accepted"], true)
-        summary[m] = {"pr_auc": curve["area"], "precision": p, "recall": rc,
-                      "curve": {"recall": curve["recall"].tolist(), "precision": curve["precision"].tolist()}}
+        summary[m] = {
+            "pr_auc": curve["area"],
+            "precision": p,
+            "recall": rc,
+            "curve": {"recall": curve["recall"].tolist(), "precision": curve["precision"].tolist()},
+        }
         if public_grid:
             # what the authors' scripts wrote as localized: SI every frame not rejected, Bayes what it accepted
             eligible = r["accepted"] if m.startswith("Bayes") else (~rej if rej is not None else None)
@@ -92,8 +109,15 @@ def evaluate_localization(topomap, result: dict, frame_ids: np.ndarray, labels: 
     return summary
 
 
-def write_outputs(out: Path, topomap, result: dict, summary: dict, frame_ids: np.ndarray, labels: dict[int, str],
-                  overwrite: bool = True) -> None:
+def write_outputs(
+    out: Path,
+    topomap,
+    result: dict,
+    summary: dict,
+    frame_ids: np.ndarray,
+    labels: dict[int, str],
+    overwrite: bool = True,
+) -> None:
     from .figures import pr_figure, probability_figure
 
     out.mkdir(parents=True, exist_ok=True)

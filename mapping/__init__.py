@@ -5,5 +5,17 @@ from .build import build_map, reextract
 from .mapfile import TopoMap, load_map, node_labels_by_majority
 from .matchers import DiskLightGlueMatcher, LoFTRMatcher, SiftMatcher, build_matcher
 
-__all__ = ["MapBuilder", "MapperConfig", "Node", "build_map", "reextract", "TopoMap", "load_map",
-           "node_labels_by_majority", "LoFTRMatcher", "DiskLightGlueMatcher", "SiftMatcher", "build_matcher"]
+__all__ = [
+    "MapBuilder",
+    "MapperConfig",
+    "Node",
+    "build_map",
+    "reextract",
+    "TopoMap",
+    "load_map",
+    "node_labels_by_majority",
+    "LoFTRMatcher",
+    "DiskLightGlueMatcher",
+    "SiftMatcher",
+    "build_matcher",
+]

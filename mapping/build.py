@@ -17,8 +17,14 @@ from .mapfile import TopoMap, node_labels_by_majority
 logger = logging.getLogger(__name__)
 
 
-def build_map(sequence, descriptors: np.ndarray, matcher, config: MapperConfig, fingerprint: str,
-              labels: dict[int, str] | None = None) -> tuple[TopoMap, dict]:
+def build_map(
+    sequence,
+    descriptors: np.ndarray,
+    matcher,
+    config: MapperConfig,
+    fingerprint: str,
+    labels: dict[int, str] | None = None,
+) -> tuple[TopoMap, dict]:
     """Stream the sequence's frames through the node rules; ``descriptors`` rows follow ``sequence.frame_ids``."""
     from colonmapper.utils import progress
 
@@ -32,23 +38,40 @@ def build_map(sequence, descriptors: np.ndarray, matcher, config: MapperConfig, 
     nodes = builder.finish()
     secs = time.time() - t0
     if not nodes:
-        raise ColonMapperError(f"{sequence.root}: no node with >= {config.min_images} images; "
-                               f"check the matcher threshold (min_matches={config.min_matches})")
+        raise ColonMapperError(
+            f"{sequence.root}: no node with >= {config.min_images} images; "
+            f"check the matcher threshold (min_matches={config.min_matches})"
+        )
     sizes = np.array([len(n.frames) for n in nodes])
     frames = np.concatenate([np.asarray(n.frames) for n in nodes])
     desc = np.concatenate([np.stack(n.descriptors) for n in nodes])
     node_labels = node_labels_by_majority([np.asarray(n.frames) for n in nodes], labels or {})
     root = Path(sequence.root)
     paths = [os.path.relpath(sequence.image_path(int(f)), root) if sequence.image_path(int(f)) else "" for f in frames]
-    m = TopoMap(node_ptr=np.r_[0, np.cumsum(sizes)], image_frames=frames, image_desc=desc,
-                node_labels=np.array(node_labels), edges=np.array(builder.edges).reshape(-1, 2), fingerprint=fingerprint,
-                sequence_root=str(root), image_paths=paths, params=vars(config))
-    stats = {"nodes": len(nodes), "images_per_node_mean": float(sizes.mean()), "images_in_map": int(sizes.sum()),
-             "discarded_nodes": len(builder.discarded), "last_node_left_out": len(builder.dropped_last),
-             "frames": len(sequence), "matcher_calls": builder.matches_called,
-             "seconds": secs, "frames_per_second": len(sequence) / max(secs, 1e-9),
-             "regions": sorted(set(node_labels)),  # by each node's majority label
-             "regions_of_images": sorted({(labels or {}).get(int(f), "none") for f in frames} - {"none"})}
+    m = TopoMap(
+        node_ptr=np.r_[0, np.cumsum(sizes)],
+        image_frames=frames,
+        image_desc=desc,
+        node_labels=np.array(node_labels),
+        edges=np.array(builder.edges).reshape(-1, 2),
+        fingerprint=fingerprint,
+        sequence_root=str(root),
+        image_paths=paths,
+        params=vars(config),
+    )
+    stats = {
+        "nodes": len(nodes),
+        "images_per_node_mean": float(sizes.mean()),
+        "images_in_map": int(sizes.sum()),
+        "discarded_nodes": len(builder.discarded),
+        "last_node_left_out": len(builder.dropped_last),
+        "frames": len(sequence),
+        "matcher_calls": builder.matches_called,
+        "seconds": secs,
+        "frames_per_second": len(sequence) / max(secs, 1e-9),
+        "regions": sorted(set(node_labels)),  # by each node's majority label
+        "regions_of_images": sorted({(labels or {}).get(int(f), "none") for f in frames} - {"none"}),
+    }
     return m, stats
 
 
@@ -61,5 +84,14 @@ def reextract(topomap: TopoMap, model, batch_size: int = 32) -> TopoMap:
     imgs = np.stack([seq.read(int(f)) for f in topomap.image_frames])
     desc = describe_images(model, imgs, batch_size)
     fp = getattr(model, "fingerprint", None) or model_fingerprint(model)
-    return TopoMap(topomap.node_ptr, topomap.image_frames, desc, topomap.node_labels, topomap.edges, fp,
-                   topomap.sequence_root, topomap.image_paths, topomap.params)
+    return TopoMap(
+        topomap.node_ptr,
+        topomap.image_frames,
+        desc,
+        topomap.node_labels,
+        topomap.edges,
+        fp,
+        topomap.sequence_root,
+        topomap.image_paths,
+        topomap.params,
+    )

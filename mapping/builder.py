@@ -42,9 +42,13 @@ class MapperConfig:
     keep_last_node: bool = True  # public code: false (the node open at the end is never inserted)
 
     def __post_init__(self) -> None:
-        for key, allowed in (("compare", ("last", "all")), ("match_against", ("last", "middle")),
-                             ("min_gap_rule", ("skip", "close")), ("n_skip_count", ("paper", "public")),
-                             ("on_failed_match", ("drop", "start"))):
+        for key, allowed in (
+            ("compare", ("last", "all")),
+            ("match_against", ("last", "middle")),
+            ("min_gap_rule", ("skip", "close")),
+            ("n_skip_count", ("paper", "public")),
+            ("on_failed_match", ("drop", "start")),
+        ):
             if getattr(self, key) not in allowed:
                 raise ColonMapperError(f"mapping.{key}='{getattr(self, key)}': expected {' or '.join(allowed)}")
 

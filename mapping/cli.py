@@ -67,8 +67,9 @@ def run(cfg: DictConfig) -> None:
     if params.get("min_matches") is None:
         params["min_matches"] = matcher_threshold(OmegaConf.to_container(cfg.matcher), matcher.name)
     ids, desc = cached_descriptors(model, seq, out / "descriptors.npz")
-    labels = (load_frame_labels(cfg.labels, None, cfg.labels_frames, cfg.label_map) if cfg.labels
-              else (seq.labels() or {}))
+    labels = (
+        load_frame_labels(cfg.labels, None, cfg.labels_frames, cfg.label_map) if cfg.labels else (seq.labels() or {})
+    )
     m, stats = build_map(seq, desc, matcher, MapperConfig(**params), model.fingerprint, labels)
     if cfg.get("node_labels"):
         apply_node_labels(m, cfg.node_labels, cfg.label_map)
@@ -76,7 +77,9 @@ def run(cfg: DictConfig) -> None:
         stats["node_labels"] = str(cfg.node_labels)
     m.save(out / "map.npz", overwrite=bool(cfg.overwrite))
     map_figure(m, out / "map.png")
-    write_json_atomic(out / "map_stats.json", {**stats, "matcher": matcher.name, "s_skip": params["s_skip"],
-                                               "thresholds": th["source"]})
+    write_json_atomic(
+        out / "map_stats.json",
+        {**stats, "matcher": matcher.name, "s_skip": params["s_skip"], "thresholds": th["source"]},
+    )
     print(json.dumps(stats))
     print(f"wrote {out / 'map.npz'} and {out / 'map.png'}")

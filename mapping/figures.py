@@ -8,8 +8,14 @@ import cv2
 import numpy as np
 
 REGION_COLORS = {  # RGB
-    "rectum": (228, 26, 28), "sigmoid": (255, 127, 0), "descending": (255, 221, 51), "transverse": (77, 175, 74),
-    "ascending": (55, 126, 184), "cecum": (152, 78, 163), "retroflexure": (166, 86, 40), "none": (150, 150, 150),
+    "rectum": (228, 26, 28),
+    "sigmoid": (255, 127, 0),
+    "descending": (255, 221, 51),
+    "transverse": (77, 175, 74),
+    "ascending": (55, 126, 184),
+    "cecum": (152, 78, 163),
+    "retroflexure": (166, 86, 40),
+    "none": (150, 150, 150),
 }
 
 
@@ -30,7 +36,7 @@ def map_figure(topomap, out_png: str | Path, thumb: int = 72, cols: int = 16) ->
         tiles.append(tile)
     while len(tiles) % cols:
         tiles.append(np.full((thumb, thumb, 3), 255, np.uint8))
-    grid = np.concatenate([np.concatenate(tiles[r:r + cols], 1) for r in range(0, len(tiles), cols)], 0)
+    grid = np.concatenate([np.concatenate(tiles[r : r + cols], 1) for r in range(0, len(tiles), cols)], 0)
     legend = np.full((24, grid.shape[1], 3), 255, np.uint8)
     x = 4
     for name, col in REGION_COLORS.items():

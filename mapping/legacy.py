@@ -69,8 +69,10 @@ class _RestrictedUnpickler(pickle.Unpickler):
     def find_class(self, module: str, name: str):
         found = self.table.get((module, name))
         if found is None:
-            raise ColonMapperError(f"{self.source}: refusing to load '{module}.{name}': a canonical map holds "
-                                   f"only node ids, frame names, image paths and descriptor tensors")
+            raise ColonMapperError(
+                f"{self.source}: refusing to load '{module}.{name}': a canonical map holds "
+                f"only node ids, frame names, image paths and descriptor tensors"
+            )
         return found
 
     def persistent_load(self, pid):
@@ -108,8 +110,13 @@ def _frame_id(image_path: str) -> int:
     return int(m.group(1))
 
 
-def convert_public_map(src: str | Path, out: str | Path, fingerprint: str = "imported",
-                       sequence_root: str | None = None, overwrite: bool = False) -> Path:
+def convert_public_map(
+    src: str | Path,
+    out: str | Path,
+    fingerprint: str = "imported",
+    sequence_root: str | None = None,
+    overwrite: bool = False,
+) -> Path:
     """Convert a canonical map once into this project's map file (``node_labels`` all ``none``: give the
     authors' node-range labels to ``map canonical=... node_labels=``). ``fingerprint``: the converted
     checkpoint whose descriptors these are (``colonmapper convert`` of their model), so that ``localize``
@@ -123,8 +130,9 @@ def convert_public_map(src: str | Path, out: str | Path, fingerprint: str = "imp
     for i, (imgs, d) in enumerate(zip(data["images"], data["descriptors"])):
         d = np.asarray(d.numpy() if hasattr(d, "numpy") else d, np.float32)
         if d.ndim != 2 or d.shape[1] != len(imgs):
-            raise ColonMapperError(f"{src}: node {i} has {len(imgs)} images but descriptors of shape {d.shape} "
-                                   f"(expected (D, {len(imgs)}))")
+            raise ColonMapperError(
+                f"{src}: node {i} has {len(imgs)} images but descriptors of shape {d.shape} (expected (D, {len(imgs)}))"
+            )
         descs.append(d.T)
         try:
             frames += [_frame_id(p) for p in imgs]
@@ -146,8 +154,15 @@ def convert_public_map(src: str | Path, out: str | Path, fingerprint: str = "imp
     root = sequence_root or (os.path.commonpath(paths) if paths else "")
     rel = [os.path.relpath(p, root) if root else p for p in paths]
     n = len(ids)
-    m = TopoMap(node_ptr=np.r_[0, np.cumsum(sizes)], image_frames=np.asarray(frames, np.int64), image_desc=desc,
-                node_labels=np.array(["none"] * n), edges=np.stack([np.arange(n - 1), np.arange(1, n)], 1),
-                fingerprint=fingerprint, sequence_root=str(root), image_paths=rel,
-                params={"imported_from": str(src), "layout": "public-code pickle"})
+    m = TopoMap(
+        node_ptr=np.r_[0, np.cumsum(sizes)],
+        image_frames=np.asarray(frames, np.int64),
+        image_desc=desc,
+        node_labels=np.array(["none"] * n),
+        edges=np.stack([np.arange(n - 1), np.arange(1, n)], 1),
+        fingerprint=fingerprint,
+        sequence_root=str(root),
+        image_paths=rel,
+        params={"imported_from": str(src), "layout": "public-code pickle"},
+    )
     return m.save(out, overwrite=overwrite)

@@ -36,19 +36,30 @@ class TopoMap:
         return len(self.node_ptr) - 1
 
     def node_frames(self, i: int) -> np.ndarray:
-        return self.image_frames[self.node_ptr[i]: self.node_ptr[i + 1]]
+        return self.image_frames[self.node_ptr[i] : self.node_ptr[i + 1]]
 
     def node_descriptors(self) -> list[np.ndarray]:
-        return [self.image_desc[self.node_ptr[i]: self.node_ptr[i + 1]] for i in range(self.num_nodes)]
+        return [self.image_desc[self.node_ptr[i] : self.node_ptr[i + 1]] for i in range(self.num_nodes)]
 
     def save(self, path: str | Path, overwrite: bool = False) -> Path:
-        header = {"format": FORMAT, "version": VERSION, "fingerprint": self.fingerprint,
-                  "sequence_root": self.sequence_root, "image_paths": self.image_paths, "params": self.params}
-        return save_npz_atomic(path, overwrite=overwrite, node_ptr=self.node_ptr.astype(np.int64),
-                               image_frames=self.image_frames.astype(np.int64),
-                               image_desc=self.image_desc.astype(np.float32),
-                               node_labels=np.asarray(self.node_labels, dtype="U16"),
-                               edges=np.asarray(self.edges, np.int64).reshape(-1, 2), header=np.array(json.dumps(header)))
+        header = {
+            "format": FORMAT,
+            "version": VERSION,
+            "fingerprint": self.fingerprint,
+            "sequence_root": self.sequence_root,
+            "image_paths": self.image_paths,
+            "params": self.params,
+        }
+        return save_npz_atomic(
+            path,
+            overwrite=overwrite,
+            node_ptr=self.node_ptr.astype(np.int64),
+            image_frames=self.image_frames.astype(np.int64),
+            image_desc=self.image_desc.astype(np.float32),
+            node_labels=np.asarray(self.node_labels, dtype="U16"),
+            edges=np.asarray(self.edges, np.int64).reshape(-1, 2),
+            header=np.array(json.dumps(header)),
+        )
 
 
 def load_map(path: str | Path, fingerprint: str | None = None) -> TopoMap:
@@ -62,11 +73,21 @@ def load_map(path: str | Path, fingerprint: str | None = None) -> TopoMap:
     if int(header.get("version", 0)) > VERSION:
         raise ColonMapperError(f"{path}: map version {header['version']} is newer than this code")
     if fingerprint is not None and header["fingerprint"] != fingerprint:
-        raise ColonMapperError(f"{path}: map was built with descriptor model {header['fingerprint']}, not {fingerprint};"
-                               f" re-extract it with 'colonmapper map canonical=...' for this model")
-    return TopoMap(z["node_ptr"], z["image_frames"], z["image_desc"], z["node_labels"], z["edges"],
-                   header["fingerprint"], header.get("sequence_root", ""), header.get("image_paths", []),
-                   header.get("params", {}))
+        raise ColonMapperError(
+            f"{path}: map was built with descriptor model {header['fingerprint']}, not {fingerprint};"
+            f" re-extract it with 'colonmapper map canonical=...' for this model"
+        )
+    return TopoMap(
+        z["node_ptr"],
+        z["image_frames"],
+        z["image_desc"],
+        z["node_labels"],
+        z["edges"],
+        header["fingerprint"],
+        header.get("sequence_root", ""),
+        header.get("image_paths", []),
+        header.get("params", {}),
+    )
 
 
 def node_labels_by_majority(node_frames: list[np.ndarray], frame_labels: dict[int, str]) -> list[str]:

@@ -33,8 +33,14 @@ class SiftMatcher:
 
     name = "sift"
 
-    def __init__(self, mask: np.ndarray | None = None, ratio: float = 0.8, ransac_px: float = 2.0,
-                 max_features: int = 2000, image_size: int | None = None):
+    def __init__(
+        self,
+        mask: np.ndarray | None = None,
+        ratio: float = 0.8,
+        ransac_px: float = 2.0,
+        max_features: int = 2000,
+        image_size: int | None = None,
+    ):
         self.mask, self.ratio, self.ransac_px, self.image_size = mask, ratio, ransac_px, image_size
         self.sift = cv2.SIFT_create(nfeatures=max_features)
         self.bf = cv2.BFMatcher(cv2.NORM_L2)
@@ -78,8 +84,10 @@ def _hub_weights(load, what: str, file_name: str, option: str):
     try:
         return load()
     except Exception:
-        raise ColonMapperError(f"{what} weights could not be downloaded; put {file_name} in "
-                               f"{Path(torch.hub.get_dir()) / 'checkpoints'} or pass {option}=FILE") from None
+        raise ColonMapperError(
+            f"{what} weights could not be downloaded; put {file_name} in "
+            f"{Path(torch.hub.get_dir()) / 'checkpoints'} or pass {option}=FILE"
+        ) from None
 
 
 def _state_dict_file(path: str | Path, what: str, key: str) -> dict:
@@ -102,8 +110,15 @@ class LoFTRMatcher:
 
     name = "loftr"
 
-    def __init__(self, weights: str = "outdoor", mask: np.ndarray | None = None, confidence: float = 0.2,
-                 image_size: int = 256, device: str = "cpu", coarse_threshold: float | None = None):
+    def __init__(
+        self,
+        weights: str = "outdoor",
+        mask: np.ndarray | None = None,
+        confidence: float = 0.2,
+        image_size: int = 256,
+        device: str = "cpu",
+        coarse_threshold: float | None = None,
+    ):
         import torch
         import kornia.feature as KF
 
@@ -114,8 +129,12 @@ class LoFTRMatcher:
             config = {**config, "match_coarse": {**config["match_coarse"], "thr": coarse_threshold}}
         kw = {"config": config} if config is not None else {}
         if weights in ("outdoor", "indoor", "indoor_new"):
-            self.model = _hub_weights(lambda: KF.LoFTR(pretrained=weights, **kw), f"LoFTR '{weights}'",
-                                      f"loftr_{weights}.ckpt", "matcher.weights")
+            self.model = _hub_weights(
+                lambda: KF.LoFTR(pretrained=weights, **kw),
+                f"LoFTR '{weights}'",
+                f"loftr_{weights}.ckpt",
+                "matcher.weights",
+            )
         else:
             sd = _state_dict_file(weights, "LoFTR", "state_dict")
             self.model = KF.LoFTR(pretrained=None, **kw)
@@ -163,25 +182,40 @@ class DiskLightGlueMatcher:
 
     name = "disk_lightglue"
 
-    def __init__(self, disk_weights: str = "depth", lightglue_weights: str = "disk", mask: np.ndarray | None = None,
-                 max_keypoints: int = 1024, filter_threshold: float = 0.1, image_size: int = 256,
-                 device: str = "cpu"):
+    def __init__(
+        self,
+        disk_weights: str = "depth",
+        lightglue_weights: str = "disk",
+        mask: np.ndarray | None = None,
+        max_keypoints: int = 1024,
+        filter_threshold: float = 0.1,
+        image_size: int = 256,
+        device: str = "cpu",
+    ):
         import torch
         import kornia.feature as KF
 
         self.torch = torch
         self.device = torch.device(device)
         if disk_weights in ("depth", "epipolar"):
-            self.disk = _hub_weights(lambda: KF.DISK.from_pretrained(disk_weights), f"DISK '{disk_weights}'",
-                                     f"{disk_weights}-save.pth", "matcher.disk_weights")
+            self.disk = _hub_weights(
+                lambda: KF.DISK.from_pretrained(disk_weights),
+                f"DISK '{disk_weights}'",
+                f"{disk_weights}-save.pth",
+                "matcher.disk_weights",
+            )
         else:
             self.disk = KF.DISK()
             self.disk.load_state_dict(_state_dict_file(disk_weights, "DISK", "extractor"))
         # flash attention only exists on CUDA; the plain kernel gives the same result
         conf = {"filter_threshold": filter_threshold, "flash": self.device.type == "cuda"}
         if lightglue_weights == "disk":
-            self.lightglue = _hub_weights(lambda: KF.LightGlue("disk", **conf), "LightGlue 'disk'",
-                                          "disk_lightglue_v0-1_arxiv-pth", "matcher.lightglue_weights")
+            self.lightglue = _hub_weights(
+                lambda: KF.LightGlue("disk", **conf),
+                "LightGlue 'disk'",
+                "disk_lightglue_v0-1_arxiv-pth",
+                "matcher.lightglue_weights",
+            )
         else:
             self.lightglue = KF.LightGlue(None, input_dim=128, **conf)
             self.lightglue.load_state_dict(_state_dict_file(lightglue_weights, "LightGlue", "state_dict"))
@@ -219,8 +253,10 @@ class DiskLightGlueMatcher:
             empty = np.zeros((0, 2), np.float32)
             return empty, empty, np.zeros(0, np.float32)
         sizes = [self.torch.tensor([size], dtype=self.torch.float32, device=self.device) for size in (size0, size1)]
-        data = {"image0": {"keypoints": k0[None], "descriptors": d0[None], "image_size": sizes[0]},
-                "image1": {"keypoints": k1[None], "descriptors": d1[None], "image_size": sizes[1]}}
+        data = {
+            "image0": {"keypoints": k0[None], "descriptors": d0[None], "image_size": sizes[0]},
+            "image1": {"keypoints": k1[None], "descriptors": d1[None], "image_size": sizes[1]},
+        }
         with self.torch.inference_mode():
             out = self.lightglue(data)
         idx = out["matches"][0].cpu().numpy()
@@ -236,18 +272,31 @@ def build_matcher(conf: dict, mask: np.ndarray | None = None, device: str = "cpu
     name = conf.get("name", "auto")
     if name == "auto":
         try:
-            return LoFTRMatcher(conf.get("weights", "outdoor"), mask, conf.get("confidence", 0.2),
-                                conf.get("image_size", 256), device)
+            return LoFTRMatcher(
+                conf.get("weights", "outdoor"), mask, conf.get("confidence", 0.2), conf.get("image_size", 256), device
+            )
         except ColonMapperError as e:
             logger.warning("%s; using the offline SIFT matcher", e)
             name = "sift"
     if name == "sift":
         return SiftMatcher(mask, conf.get("ratio", 0.8), conf.get("ransac_px", 2.0))
     if name == "loftr":
-        return LoFTRMatcher(conf.get("weights", "outdoor"), mask, conf.get("confidence", 0.2),
-                            conf.get("image_size", 256), device, conf.get("coarse_threshold"))
+        return LoFTRMatcher(
+            conf.get("weights", "outdoor"),
+            mask,
+            conf.get("confidence", 0.2),
+            conf.get("image_size", 256),
+            device,
+            conf.get("coarse_threshold"),
+        )
     if name == "disk_lightglue":
-        return DiskLightGlueMatcher(conf.get("disk_weights", "depth"), conf.get("lightglue_weights", "disk"), mask,
-                                    conf.get("max_keypoints", 1024), conf.get("filter_threshold", 0.1),
-                                    conf.get("image_size", 256), device)
+        return DiskLightGlueMatcher(
+            conf.get("disk_weights", "depth"),
+            conf.get("lightglue_weights", "disk"),
+            mask,
+            conf.get("max_keypoints", 1024),
+            conf.get("filter_threshold", 0.1),
+            conf.get("image_size", 256),
+            device,
+        )
     raise ColonMapperError(f"matcher '{name}': expected sift, loftr, disk_lightglue or auto")

@@ -1,8 +1,28 @@
 """Mining: the training index, query sampling, positive pools (easy/semihard/hard), negative pools."""
 
 from .index import TrainIndex, build_index
-from .miner import (NEGATIVE_SOURCES, POSITIVE_MODES, MinedTriplets, choose_positive, mine, negative_mask,
-                    negative_pool, positive_pools, sample_queries)
+from .miner import (
+    NEGATIVE_SOURCES,
+    POSITIVE_MODES,
+    MinedTriplets,
+    choose_positive,
+    mine,
+    negative_mask,
+    negative_pool,
+    positive_pools,
+    sample_queries,
+)
 
-__all__ = ["TrainIndex", "build_index", "MinedTriplets", "mine", "choose_positive", "negative_mask", "negative_pool",
-           "positive_pools", "sample_queries", "POSITIVE_MODES", "NEGATIVE_SOURCES"]
+__all__ = [
+    "TrainIndex",
+    "build_index",
+    "MinedTriplets",
+    "mine",
+    "choose_positive",
+    "negative_mask",
+    "negative_pool",
+    "positive_pools",
+    "sample_queries",
+    "POSITIVE_MODES",
+    "NEGATIVE_SOURCES",
+]

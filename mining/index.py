@@ -9,8 +9,13 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from colonmapper.colmap_covis.covisibility import (linked_clusters, load_covis, load_cross_covis, read_cluster_links,
-                                                   read_positive_pairs)
+from colonmapper.colmap_covis.covisibility import (
+    linked_clusters,
+    load_covis,
+    load_cross_covis,
+    read_cluster_links,
+    read_positive_pairs,
+)
 from colonmapper.errors import ColonMapperError
 
 logger = logging.getLogger(__name__)
@@ -41,8 +46,12 @@ class TrainIndex:
         return len(self.frame)
 
 
-def build_index(covis_files: list[str | Path], min_shared_points: int = 1, gt_min_overlap: int = 30,
-                cross_files: list[str | Path] = ()) -> TrainIndex:
+def build_index(
+    covis_files: list[str | Path],
+    min_shared_points: int = 1,
+    gt_min_overlap: int = 30,
+    cross_files: list[str | Path] = (),
+) -> TrainIndex:
     """``min_shared_points`` for COLMAP files; ground-truth files store overlap percent, positives from ``gt_min_overlap``.
 
     ``cross_files``: pairs across two of the training sequences (``cross_covis.npz``): positives where strong
@@ -110,8 +119,16 @@ def build_index(covis_files: list[str | Path], min_shared_points: int = 1, gt_mi
     cov = _sym(r, c, n)
     ar, ac = np.concatenate(all_rows), np.concatenate(all_cols)
     notneg = _sym(np.r_[ar, mr], np.r_[ac, mc], n)
-    return TrainIndex(seqs, np.concatenate(seq_ids), np.concatenate(frames), np.concatenate(clusters), cov, notneg,
-                      manual, linked_clusters(all_links))
+    return TrainIndex(
+        seqs,
+        np.concatenate(seq_ids),
+        np.concatenate(frames),
+        np.concatenate(clusters),
+        cov,
+        notneg,
+        manual,
+        linked_clusters(all_links),
+    )
 
 
 def _sym(r: np.ndarray, c: np.ndarray, n: int) -> sp.csr_matrix:

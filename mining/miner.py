@@ -37,7 +37,9 @@ def sample_queries(index: TrainIndex, n: int, rng: np.random.Generator) -> np.nd
     return rng.choice(cand, size=n, replace=len(cand) < n)
 
 
-def positive_pools(index: TrainIndex, queries: np.ndarray, pool_size: int, rng: np.random.Generator) -> list[np.ndarray]:
+def positive_pools(
+    index: TrainIndex, queries: np.ndarray, pool_size: int, rng: np.random.Generator
+) -> list[np.ndarray]:
     """Up to ``pool_size`` random covisible images per query; a manual pair is its single labelled positive."""
     pools = []
     ind = index.covisible
@@ -45,7 +47,7 @@ def positive_pools(index: TrainIndex, queries: np.ndarray, pool_size: int, rng: 
         if int(q) in index.manual:
             pools.append(np.array([index.manual[int(q)]]))
             continue
-        row = ind.indices[ind.indptr[q]: ind.indptr[q + 1]]
+        row = ind.indices[ind.indptr[q] : ind.indptr[q + 1]]
         pools.append(rng.choice(row, size=min(pool_size, len(row)), replace=False))
     return pools
 
@@ -92,9 +94,18 @@ def choose_positive(sims: np.ndarray, mode: str) -> int:
     raise ColonMapperError(f"mining.positive='{mode}': expected one of {', '.join(POSITIVE_MODES)}")
 
 
-def mine(index: TrainIndex, queries: np.ndarray, describe, rng: np.random.Generator, positive: str = "hard",
-         pos_pool: int = 10, neg_pool: int = 5000, num_negatives: int = 10, source: str = "same",
-         fp16: bool = False) -> MinedTriplets:
+def mine(
+    index: TrainIndex,
+    queries: np.ndarray,
+    describe,
+    rng: np.random.Generator,
+    positive: str = "hard",
+    pos_pool: int = 10,
+    neg_pool: int = 5000,
+    num_negatives: int = 10,
+    source: str = "same",
+    fp16: bool = False,
+) -> MinedTriplets:
     """One refresh. ``describe(image_indices) -> (n, D)`` descriptors (one pass over the unique images)."""
     pools = positive_pools(index, queries, pos_pool, rng)
     npool = negative_pool(index, neg_pool, rng)
@@ -111,8 +122,10 @@ def mine(index: TrainIndex, queries: np.ndarray, describe, rng: np.random.Genera
     k = num_negatives
     if (ok.sum(1) < k).any():
         bad = int(np.flatnonzero(ok.sum(1) < k)[0])
-        raise ColonMapperError(f"query image {int(queries[bad])}: only {int(ok[bad].sum())} admissible negatives "
-                               f"(need {k}); use negatives.source=both or more sequences/clusters")
+        raise ColonMapperError(
+            f"query image {int(queries[bad])}: only {int(ok[bad].sum())} admissible negatives "
+            f"(need {k}); use negatives.source=both or more sequences/clusters"
+        )
     top = np.argpartition(-sim_masked, k - 1, axis=1)[:, :k]
     top_sims = np.take_along_axis(sim_masked, top, 1)
     order = np.argsort(-top_sims, axis=1)

@@ -50,17 +50,27 @@ def _plain(obj: Any) -> Any:
     return str(obj)
 
 
-def save_checkpoint(model: DescriptorNet, path: str | Path, provenance: dict | None = None,
-                    extra: dict | None = None, overwrite: bool = True, thresholds: dict | None = None) -> Path:
+def save_checkpoint(
+    model: DescriptorNet,
+    path: str | Path,
+    provenance: dict | None = None,
+    extra: dict | None = None,
+    overwrite: bool = True,
+    thresholds: dict | None = None,
+) -> Path:
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
     config = {k: v for k, v in model.config.items() if k != "mask"}
     payload = {
         "format": FORMAT,
         "version": VERSION,
         "config": _plain(config),
-        "preprocessing": {"input_size": list(model.input_size), "mean": _plain(config.get("mean", [0.485, 0.456, 0.406])),
-                          "std": _plain(config.get("std", [0.229, 0.224, 0.225])), "range": "rgb [0, 1]",
-                          "mask": model.mask is not None},
+        "preprocessing": {
+            "input_size": list(model.input_size),
+            "mean": _plain(config.get("mean", [0.485, 0.456, 0.406])),
+            "std": _plain(config.get("std", [0.229, 0.224, 0.225])),
+            "range": "rgb [0, 1]",
+            "mask": model.mask is not None,
+        },
         "mask": None if model.mask is None else model.mask[0, 0].cpu(),
         "descriptor_dim": int(model.dim),
         "fingerprint": fingerprint(state),
@@ -90,8 +100,10 @@ def read_checkpoint(path: str | Path) -> dict:
     payload = load_weights_file(path)
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         if isinstance(payload, dict) and "model_state_dict" in payload:
-            raise ColonMapperError(f"{path}: a published ColonMapper checkpoint; import it first with "
-                                   f"'colonmapper convert src={path} out=model.pt'")
+            raise ColonMapperError(
+                f"{path}: a published ColonMapper checkpoint; import it first with "
+                f"'colonmapper convert src={path} out=model.pt'"
+            )
         raise ColonMapperError(f"{path}: not a colonmapper descriptor checkpoint")
     if int(payload.get("version", 0)) > VERSION:
         raise ColonMapperError(f"{path}: checkpoint version {payload['version']} is newer than this code ({VERSION})")
@@ -110,8 +122,9 @@ def load_descriptor(path: str | Path, device: str | torch.device = "cpu") -> Des
     model = DescriptorNet(config)
     missing, unexpected = model.load_state_dict(payload["state_dict"], strict=False)
     if missing or unexpected:
-        raise ColonMapperError(f"{path}: weights do not fit the architecture (missing {missing[:3]}, "
-                               f"unexpected {unexpected[:3]})")
+        raise ColonMapperError(
+            f"{path}: weights do not fit the architecture (missing {missing[:3]}, unexpected {unexpected[:3]})"
+        )
     if isinstance(model.aggregation, torch.nn.Module) and hasattr(model.aggregation, "alpha"):
         model.aggregation.alpha = float(payload["config"].get("netvlad_alpha", model.aggregation.alpha))
     model.fingerprint = payload["fingerprint"]
@@ -121,8 +134,14 @@ def load_descriptor(path: str | Path, device: str | torch.device = "cpu") -> Des
     return model.to(dev).eval()
 
 
-def convert_legacy(src: str | Path, out: str | Path, arch: str = "resnet50", input_size=(480, 640),
-                   overwrite: bool = False, payload: dict | None = None) -> Path:
+def convert_legacy(
+    src: str | Path,
+    out: str | Path,
+    arch: str = "resnet50",
+    input_size=(480, 640),
+    overwrite: bool = False,
+    payload: dict | None = None,
+) -> Path:
     """Import a deep-visual-geo-localization-benchmark checkpoint (``model_state_dict`` with
     ``backbone.<i>.*`` and ``aggregation.*``), as published with ColonMapper, for GeM or NetVLAD."""
     src = Path(src)
@@ -133,7 +152,7 @@ def convert_legacy(src: str | Path, out: str | Path, arch: str = "resnet50", inp
     sd = {k[7:] if k.startswith("module.") else k: v for k, v in sd.items()}
     if not any(k.startswith("backbone.") for k in sd):
         raise ColonMapperError(f"{src}: no 'backbone.*' keys; not the published ColonMapper layout")
-    agg = {k[len("aggregation."):]: v for k, v in sd.items() if k.startswith("aggregation.")}
+    agg = {k[len("aggregation.") :]: v for k, v in sd.items() if k.startswith("aggregation.")}
     top, crop = _backbone_crop(sd, "backbone.", src)
     # layer3 of resnet18 has 256 channels, resnet50 1024: infer from the last conv
     last_bn = [v for k, v in sd.items() if k.startswith(f"backbone.{top}.") and k.endswith("bn2.weight")]
@@ -154,12 +173,18 @@ def convert_legacy(src: str | Path, out: str | Path, arch: str = "resnet50", inp
         state["aggregation.p"] = p.reshape(1)
     model = DescriptorNet(config)
     model.load_state_dict(state, strict=True)
-    return save_checkpoint(model, out, provenance={"imported_from": str(src), "layout": "dvgl-benchmark"},
-                           overwrite=overwrite, thresholds=paper_thresholds(model.config["aggregation"]))
+    return save_checkpoint(
+        model,
+        out,
+        provenance={"imported_from": str(src), "layout": "dvgl-benchmark"},
+        overwrite=overwrite,
+        thresholds=paper_thresholds(model.config["aggregation"]),
+    )
 
 
-def convert_cirtorch(src: str | Path, out: str | Path, input_size=(480, 640), overwrite: bool = False,
-                     payload: dict | None = None) -> Path:
+def convert_cirtorch(
+    src: str | Path, out: str | Path, input_size=(480, 640), overwrite: bool = False, payload: dict | None = None
+) -> Path:
     """Import a cirtorch checkpoint (Radenović et al.'s layout; the Morlana et al. 2021 baselines: ResNet-101
     conv5 + GeM, L2 after pooling): ``state_dict`` with ``features.<i>.*`` and ``pool.p``, ``meta`` with the
     architecture, pooling, mean and std."""
@@ -173,28 +198,46 @@ def convert_cirtorch(src: str | Path, out: str | Path, input_size=(480, 640), ov
         raise ColonMapperError(f"{src}: architecture '{arch}' is not supported (expected {', '.join(ARCHS)})")
     if meta.get("pooling", "gem") != "gem" or "pool.p" not in sd:
         raise ColonMapperError(f"{src}: pooling '{meta.get('pooling')}' is not supported (expected gem with pool.p)")
-    if meta.get("whitening") or meta.get("local_whitening") or meta.get("regional") or \
-            any(k.startswith(("whiten.", "lwhiten.", "rpool.")) for k in sd):
+    if (
+        meta.get("whitening")
+        or meta.get("local_whitening")
+        or meta.get("regional")
+        or any(k.startswith(("whiten.", "lwhiten.", "rpool.")) for k in sd)
+    ):
         raise ColonMapperError(f"{src}: whitening / regional pooling layers are not supported")
     _, crop = _backbone_crop(sd, "features.", src)
-    config = {"arch": arch, "crop": crop, "pretrained": "none", "freeze": "layer1", "input_size": list(input_size),
-              "aggregation": "gem", "gem_prenorm": False,
-              "mean": [float(v) for v in meta.get("mean", [0.485, 0.456, 0.406])],
-              "std": [float(v) for v in meta.get("std", [0.229, 0.224, 0.225])]}
-    state = {"backbone." + k[len("features."):]: v for k, v in sd.items() if k.startswith("features.")}
+    config = {
+        "arch": arch,
+        "crop": crop,
+        "pretrained": "none",
+        "freeze": "layer1",
+        "input_size": list(input_size),
+        "aggregation": "gem",
+        "gem_prenorm": False,
+        "mean": [float(v) for v in meta.get("mean", [0.485, 0.456, 0.406])],
+        "std": [float(v) for v in meta.get("std", [0.229, 0.224, 0.225])],
+    }
+    state = {"backbone." + k[len("features.") :]: v for k, v in sd.items() if k.startswith("features.")}
     state["aggregation.p"] = sd["pool.p"].reshape(1)
     model = DescriptorNet(config)
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as e:
-        raise ColonMapperError(f"{src}: weights do not fit {arch} up to {crop} ({str(e).splitlines()[0][:160]})") from None
-    return save_checkpoint(model, out, provenance={"imported_from": str(src), "layout": "cirtorch"},
-                           overwrite=overwrite, thresholds=paper_thresholds(model.config["aggregation"]))
+        raise ColonMapperError(
+            f"{src}: weights do not fit {arch} up to {crop} ({str(e).splitlines()[0][:160]})"
+        ) from None
+    return save_checkpoint(
+        model,
+        out,
+        provenance={"imported_from": str(src), "layout": "cirtorch"},
+        overwrite=overwrite,
+        thresholds=paper_thresholds(model.config["aggregation"]),
+    )
 
 
 def _backbone_crop(sd: dict, prefix: str, src: Path) -> tuple[int, str]:
     """The last ResNet child a state dict's ``<prefix><i>.*`` keys reach, and the crop it means."""
-    top = max(int(k[len(prefix):].split(".")[0]) for k in sd if k.startswith(prefix))
+    top = max(int(k[len(prefix) :].split(".")[0]) for k in sd if k.startswith(prefix))
     crop = {6: "layer3", 7: "layer4"}.get(top)
     if crop is None:
         raise ColonMapperError(f"{src}: '{prefix}*' ends at child {top}; expected layer3 (6) or layer4 (7)")
@@ -217,8 +260,9 @@ def checkpoint_layout(payload: dict) -> str:
     return "dvgl"
 
 
-def convert_checkpoint(src: str | Path, out: str | Path, arch: str = "resnet50", input_size=(480, 640),
-                       overwrite: bool = False) -> tuple[Path, str]:
+def convert_checkpoint(
+    src: str | Path, out: str | Path, arch: str = "resnet50", input_size=(480, 640), overwrite: bool = False
+) -> tuple[Path, str]:
     """Import a published checkpoint, its layout chosen by content (the file is read once); returns the written
     path and the layout."""
     src = Path(src)
@@ -241,10 +285,10 @@ class _FrameSizeGuard(torch.nn.Module):
         self.height, self.width = int(frame_size[0]), int(frame_size[1])
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        if images.dim() != 4 or images.shape[1] != 3 or images.shape[2] != self.height \
-                or images.shape[3] != self.width:
-            raise RuntimeError("exported for images of shape (B, 3, {}, {}), got {}".format(
-                self.height, self.width, images.shape))
+        if images.dim() != 4 or images.shape[1] != 3 or images.shape[2] != self.height or images.shape[3] != self.width:
+            raise RuntimeError(
+                "exported for images of shape (B, 3, {}, {}), got {}".format(self.height, self.width, images.shape)
+            )
         return self.traced(images)
 
 
@@ -255,8 +299,9 @@ def _export_example(model: DescriptorNet, frame_size: tuple[int, int] | None) ->
     return torch.rand(1, 3, *size)
 
 
-def export_torchscript(model: DescriptorNet, path: str | Path, frame_size: tuple[int, int] | None = None,
-                       overwrite: bool = False) -> Path:
+def export_torchscript(
+    model: DescriptorNet, path: str | Path, frame_size: tuple[int, int] | None = None, overwrite: bool = False
+) -> Path:
     """Trace the extractor (resize to the checkpoint's input size and normalisation included) for deployment.
 
     The file maps RGB float images in [0, 1] of shape (B, 3, H, W), (H, W) = ``frame_size`` (default: the
@@ -272,8 +317,13 @@ def export_torchscript(model: DescriptorNet, path: str | Path, frame_size: tuple
     return Path(path)
 
 
-def export_onnx(model: DescriptorNet, path: str | Path, frame_size: tuple[int, int] | None = None,
-                overwrite: bool = False, opset: int = 18) -> Path:
+def export_onnx(
+    model: DescriptorNet,
+    path: str | Path,
+    frame_size: tuple[int, int] | None = None,
+    overwrite: bool = False,
+    opset: int = 18,
+) -> Path:
     """Export the extractor to ONNX (input ``images``, output ``descriptors``, dynamic batch).
 
     Same contract as :func:`export_torchscript`. Uses the torch.export-based exporter, the one that
@@ -283,17 +333,24 @@ def export_onnx(model: DescriptorNet, path: str | Path, frame_size: tuple[int, i
         import onnx  # noqa: F401  (the exporter needs onnx and onnxscript)
         import onnxscript  # noqa: F401
     except ImportError as e:
-        raise ColonMapperError(f"ONNX export needs the onnx and onnxscript packages ({e.name} is missing): "
-                               "pip install 'colonmapper[onnx]'") from e
+        raise ColonMapperError(
+            f"ONNX export needs the onnx and onnxscript packages ({e.name} is missing): pip install 'colonmapper[onnx]'"
+        ) from e
     model = model.eval()
     example = _export_example(model, frame_size)
     for name in ("onnx_ir", "onnxscript", "torch.onnx"):  # their graph passes log every rewrite at INFO
         logging.getLogger(name).setLevel(logging.WARNING)
     with atomic_path(path, overwrite=overwrite) as tmp:
         with torch.no_grad():
-            program = torch.onnx.export(model, (example.expand(2, -1, -1, -1),), input_names=["images"],
-                                        output_names=["descriptors"],
-                                        dynamic_shapes={"images": {0: torch.export.Dim("batch", min=1)}},
-                                        dynamo=True, opset_version=opset, verbose=False)
+            program = torch.onnx.export(
+                model,
+                (example.expand(2, -1, -1, -1),),
+                input_names=["images"],
+                output_names=["descriptors"],
+                dynamic_shapes={"images": {0: torch.export.Dim("batch", min=1)}},
+                dynamo=True,
+                opset_version=opset,
+                verbose=False,
+            )
         program.save(str(tmp))
     return Path(path)

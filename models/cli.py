@@ -23,9 +23,14 @@ def extract(cfg: DictConfig) -> None:
     for s in seqs:
         seq = open_sequence(s, format=cfg.format, frames=cfg.frames)
         store = out / f"{Path(s).name}.npz" if len(seqs) > 1 or out.suffix != ".npz" else out
-        ids, desc = cached_descriptors(model, seq, store, int(cfg.batch_size),
-                                        None if cfg.num_workers is None else int(cfg.num_workers),
-                                        replace=bool(cfg.overwrite))
+        ids, desc = cached_descriptors(
+            model,
+            seq,
+            store,
+            int(cfg.batch_size),
+            None if cfg.num_workers is None else int(cfg.num_workers),
+            replace=bool(cfg.overwrite),
+        )
         print(f"{s}: {len(ids)} descriptors of dim {desc.shape[1]} -> {store}")
 
 
@@ -39,14 +44,16 @@ def convert(cfg: DictConfig) -> None:
     if is_public_map(src):
         try:
             fp = read_checkpoint(cfg.checkpoint)["fingerprint"] if cfg.get("checkpoint") else "imported"
-            out = convert_public_map(src, cfg.out, fingerprint=fp, sequence_root=cfg.get("sequence_root"),
-                                     overwrite=bool(cfg.overwrite))
+            out = convert_public_map(
+                src, cfg.out, fingerprint=fp, sequence_root=cfg.get("sequence_root"), overwrite=bool(cfg.overwrite)
+            )
             print(f"wrote {out} (canonical map; descriptors of model {fp})")
             return
         except NotACanonicalMap:
             pass  # a pickle, but an old-style torch file: convert it as a checkpoint
-    out, layout = convert_checkpoint(src, cfg.out, arch=cfg.arch, input_size=tuple(cfg.input_size),
-                                     overwrite=bool(cfg.overwrite))
+    out, layout = convert_checkpoint(
+        src, cfg.out, arch=cfg.arch, input_size=tuple(cfg.input_size), overwrite=bool(cfg.overwrite)
+    )
     print(f"wrote {out} ({layout} layout)")
 
 

@@ -39,8 +39,10 @@ class FrameDataset(Dataset):
 def _finite(desc: np.ndarray, what: str) -> np.ndarray:
     if not np.isfinite(desc).all():
         bad = int((~np.isfinite(desc).all(1)).sum())
-        raise ColonMapperError(f"{what}: the model gave {bad} of {len(desc)} descriptors with NaN or infinite values "
-                               f"(are the checkpoint's weights finite?)")
+        raise ColonMapperError(
+            f"{what}: the model gave {bad} of {len(desc)} descriptors with NaN or infinite values "
+            f"(are the checkpoint's weights finite?)"
+        )
     return desc
 
 
@@ -66,14 +68,17 @@ def describe_images(model: torch.nn.Module, images: torch.Tensor | np.ndarray, b
     out = []
     with torch.inference_mode():
         for i in range(0, len(images), batch_size):
-            b = images[i: i + batch_size].to(dev)
+            b = images[i : i + batch_size].to(dev)
             b = b.float() / 255.0 if b.dtype == torch.uint8 else b.float()
             out.append(model(b).float().cpu().numpy())
-    return _finite(np.concatenate(out), "describe_images") if out else np.zeros((0, getattr(model, "dim", 0)), np.float32)
+    return (
+        _finite(np.concatenate(out), "describe_images") if out else np.zeros((0, getattr(model, "dim", 0)), np.float32)
+    )
 
 
-def extract_sequence(model: torch.nn.Module, sequence, batch_size: int = 32, num_workers: int | None = None,
-                     amp: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def extract_sequence(
+    model: torch.nn.Module, sequence, batch_size: int = 32, num_workers: int | None = None, amp: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
     """(frame_ids, descriptors) of every selected frame; AMP and channels_last on CUDA.
 
     ``num_workers=None`` decodes in 2 loader processes beside a GPU and in-process on CPU, where the forward
@@ -86,8 +91,13 @@ def extract_sequence(model: torch.nn.Module, sequence, batch_size: int = 32, num
     if num_workers is None:
         num_workers = 2 if cuda else 0
     workers = num_workers if sequence.video_path is None else 0  # a video decodes sequentially in one process
-    loader = DataLoader(FrameDataset(sequence, getattr(model, "input_size", None)), batch_size=batch_size,
-                        num_workers=workers, pin_memory=cuda, persistent_workers=False)
+    loader = DataLoader(
+        FrameDataset(sequence, getattr(model, "input_size", None)),
+        batch_size=batch_size,
+        num_workers=workers,
+        pin_memory=cuda,
+        persistent_workers=False,
+    )
     ids, descs = [], []
     with torch.inference_mode(), torch.autocast("cuda", enabled=cuda and amp):
         for fid, img in progress(loader, desc=f"extract {sequence.name}", total=len(loader)):
@@ -117,8 +127,14 @@ def load_store(path: str | Path, fingerprint: str | None = None) -> tuple[np.nda
     return z["frame_ids"], z["descriptors"].astype(np.float32)
 
 
-def cached_descriptors(model: torch.nn.Module, sequence, store: str | Path, batch_size: int = 32,
-                       num_workers: int | None = None, replace: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def cached_descriptors(
+    model: torch.nn.Module,
+    sequence,
+    store: str | Path,
+    batch_size: int = 32,
+    num_workers: int | None = None,
+    replace: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
     """Reuse ``store`` only when it was made by this model from these very frames (:func:`sequence_identity`);
     otherwise extract and write it. A store made by another model or from other frames is replaced, or, with
     ``replace=False`` (a store the user named as an output), refused."""
@@ -133,10 +149,18 @@ def cached_descriptors(model: torch.nn.Module, sequence, store: str | Path, batc
             logger.info("reusing %s (%d descriptors)", store, len(z["frame_ids"]))
             return z["frame_ids"].astype(np.int64), z["descriptors"].astype(np.float32)
         if not replace:
-            raise ColonMapperError(f"{store}: holds descriptors of another model or other frames "
-                                   f"({z.get('sequence', '?')}); pass overwrite=true to replace it")
+            raise ColonMapperError(
+                f"{store}: holds descriptors of another model or other frames "
+                f"({z.get('sequence', '?')}); pass overwrite=true to replace it"
+            )
         logger.info("%s: made by another model or from other frames; extracting again", store)
     ids, desc = extract_sequence(model, sequence, batch_size, num_workers)
-    save_npz_atomic(store, frame_ids=ids, descriptors=desc, fingerprint=np.array(fp),
-                    sequence=np.array(str(sequence.root)), identity=np.array(ident))
+    save_npz_atomic(
+        store,
+        frame_ids=ids,
+        descriptors=desc,
+        fingerprint=np.array(fp),
+        sequence=np.array(str(sequence.root)),
+        identity=np.array(ident),
+    )
     return ids, desc

@@ -34,9 +34,11 @@ def torch_cache_dir() -> Path:
 def _imagenet_state_dict(arch: str) -> dict:
     import torchvision
 
-    weights = {"resnet18": torchvision.models.ResNet18_Weights.IMAGENET1K_V1,
-               "resnet50": torchvision.models.ResNet50_Weights.IMAGENET1K_V1,
-               "resnet101": torchvision.models.ResNet101_Weights.IMAGENET1K_V1}[arch]
+    weights = {
+        "resnet18": torchvision.models.ResNet18_Weights.IMAGENET1K_V1,
+        "resnet50": torchvision.models.ResNet50_Weights.IMAGENET1K_V1,
+        "resnet101": torchvision.models.ResNet101_Weights.IMAGENET1K_V1,
+    }[arch]
     fname = os.path.basename(weights.url)
     path = torch_cache_dir() / fname
     if not path.is_file():
@@ -44,8 +46,8 @@ def _imagenet_state_dict(arch: str) -> dict:
             return weights.get_state_dict(progress=False)
         except Exception:  # offline: name the file a user must place
             raise ColonMapperError(
-                f"ImageNet weights for {arch} not found: put {fname} in {torch_cache_dir()} "
-                f"(or use pretrained=none)") from None
+                f"ImageNet weights for {arch} not found: put {fname} in {torch_cache_dir()} (or use pretrained=none)"
+            ) from None
     return torch.load(path, map_location="cpu", weights_only=True)
 
 
@@ -71,11 +73,16 @@ def _checkpoint_backbone(payload: dict, path: Path, arch: str, crop: str) -> dic
     have = cfg.get("crop", "layer3")
     if LAYER_INDEX[have] < LAYER_INDEX[crop]:
         raise ColonMapperError(f"{path}: its backbone ends at {have}; this model needs up to {crop}")
-    return {k[len("backbone."):]: v for k, v in payload["state_dict"].items()
-            if k.startswith("backbone.") and int(k.split(".")[1]) <= LAYER_INDEX[crop]}
+    return {
+        k[len("backbone.") :]: v
+        for k, v in payload["state_dict"].items()
+        if k.startswith("backbone.") and int(k.split(".")[1]) <= LAYER_INDEX[crop]
+    }
 
 
-def build_backbone(arch: str = "resnet50", crop: str = "layer3", pretrained: str = "imagenet") -> tuple[nn.Sequential, int]:
+def build_backbone(
+    arch: str = "resnet50", crop: str = "layer3", pretrained: str = "imagenet"
+) -> tuple[nn.Sequential, int]:
     """ResNet children up to ``crop`` as ``nn.Sequential`` (keys ``<i>.*``, the legacy layout); returns channels.
 
     ``pretrained``: ``imagenet`` (torchvision weights in the torch cache), ``none``, ``phantom`` (the shipped
@@ -104,8 +111,9 @@ def build_backbone(arch: str = "resnet50", crop: str = "layer3", pretrained: str
         try:
             backbone.load_state_dict(from_checkpoint, strict=True)
         except RuntimeError as e:
-            raise ColonMapperError(f"{pretrained}: backbone weights do not fit {arch} up to {crop} "
-                                   f"({str(e).splitlines()[0][:160]})") from None
+            raise ColonMapperError(
+                f"{pretrained}: backbone weights do not fit {arch} up to {crop} ({str(e).splitlines()[0][:160]})"
+            ) from None
     return backbone, ARCHS[arch][0 if crop == "layer3" else 1]
 
 
@@ -205,11 +213,16 @@ class DescriptorNet(nn.Module):
         self.channels, self.dim = channels, dim
         size = c.get("input_size", [480, 640])
         self.input_size = (int(size[0]), int(size[1]))
-        self.register_buffer("mean", torch.tensor(c.get("mean", [0.485, 0.456, 0.406])).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(c.get("std", [0.229, 0.224, 0.225])).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer(
+            "mean", torch.tensor(c.get("mean", [0.485, 0.456, 0.406])).view(1, 3, 1, 1), persistent=False
+        )
+        self.register_buffer(
+            "std", torch.tensor(c.get("std", [0.229, 0.224, 0.225])).view(1, 3, 1, 1), persistent=False
+        )
         mask = c.get("mask")
-        self.register_buffer("mask", None if mask is None else torch.tensor(np.asarray(mask, np.float32))[None, None],
-                             persistent=False)
+        self.register_buffer(
+            "mask", None if mask is None else torch.tensor(np.asarray(mask, np.float32))[None, None], persistent=False
+        )
 
     def train(self, mode: bool = True) -> "DescriptorNet":
         super().train(mode)
@@ -238,8 +251,9 @@ class DescriptorNet(nn.Module):
         return F.normalize(d, dim=1)
 
 
-def init_netvlad(model: DescriptorNet, images: torch.Tensor | list, num_descriptors: int = 50000, seed: int = 0,
-                 batch_size: int = 16) -> None:
+def init_netvlad(
+    model: DescriptorNet, images: torch.Tensor | list, num_descriptors: int = 50000, seed: int = 0, batch_size: int = 16
+) -> None:
     """k-means (faiss) on backbone features of training images, then NetVLAD.init_params."""
     import faiss
 
@@ -249,7 +263,7 @@ def init_netvlad(model: DescriptorNet, images: torch.Tensor | list, num_descript
     feats = []
     with torch.no_grad():
         for i in range(0, len(images), batch_size):
-            batch = images[i: i + batch_size]
+            batch = images[i : i + batch_size]
             batch = torch.stack(list(batch)) if isinstance(batch, list) else batch
             f = F.normalize(model.features(batch.to(next(model.parameters()).device)), dim=1)
             feats.append(f.permute(0, 2, 3, 1).reshape(-1, f.shape[1]).cpu().numpy())

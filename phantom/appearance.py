@@ -17,7 +17,7 @@ def _periodic_noise(rng: np.random.Generator, rows: int, cols: int, cell_rows: i
     up_c = cols / gc
     big = cv2.resize(grid, (int(round((gc + 4) * up_c)), int(round(gr * cell_rows))), interpolation=cv2.INTER_CUBIC)
     off = int(round(2 * up_c))
-    return np.clip(big[:rows, off:off + cols], -1, 1)
+    return np.clip(big[:rows, off : off + cols], -1, 1)
 
 
 @dataclass
@@ -77,6 +77,10 @@ class Appearance:
 def make_appearance(rng: np.random.Generator, vary: bool = True) -> Appearance:
     if not vary:
         return Appearance(np.ones(3, np.float32), 1.0, 1.0, 1.0, 0.6)
-    return Appearance(tint=rng.uniform(0.9, 1.1, 3).astype(np.float32), vessel_visibility=float(rng.uniform(0.6, 1.2)),
-                      light_power=float(rng.uniform(0.8, 1.2)), gain=float(rng.uniform(0.85, 1.15)),
-                      specular=float(rng.uniform(0.3, 0.9)))
+    return Appearance(
+        tint=rng.uniform(0.9, 1.1, 3).astype(np.float32),
+        vessel_visibility=float(rng.uniform(0.6, 1.2)),
+        light_power=float(rng.uniform(0.8, 1.2)),
+        gain=float(rng.uniform(0.85, 1.15)),
+        specular=float(rng.uniform(0.3, 0.9)),
+    )

@@ -15,14 +15,32 @@ def make_intrinsics(model: str = "fisheye", width: int = 256, height: int = 256,
     half = np.deg2rad(fov_deg) / 2
     if model == "fisheye":
         f = 0.5 * min(width, height) * 1.02 / half  # FOV circle a bit larger than the short side: corners black
-        return {"model": "fisheye", "colmap_model": "OPENCV_FISHEYE", "width": width, "height": height,
-                "fx": f, "fy": f, "cx": cx, "cy": cy, "fov_deg": fov_deg,
-                "colmap_params": [f, f, cx, cy, 0.0, 0.0, 0.0, 0.0]}
+        return {
+            "model": "fisheye",
+            "colmap_model": "OPENCV_FISHEYE",
+            "width": width,
+            "height": height,
+            "fx": f,
+            "fy": f,
+            "cx": cx,
+            "cy": cy,
+            "fov_deg": fov_deg,
+            "colmap_params": [f, f, cx, cy, 0.0, 0.0, 0.0, 0.0],
+        }
     if model == "pinhole":
         f = 0.5 * width / np.tan(min(half, np.deg2rad(60)))
-        return {"model": "pinhole", "colmap_model": "PINHOLE", "width": width, "height": height,
-                "fx": f, "fy": f, "cx": cx, "cy": cy, "fov_deg": float(2 * np.rad2deg(np.arctan(0.5 * width / f))),
-                "colmap_params": [f, f, cx, cy]}
+        return {
+            "model": "pinhole",
+            "colmap_model": "PINHOLE",
+            "width": width,
+            "height": height,
+            "fx": f,
+            "fy": f,
+            "cx": cx,
+            "cy": cy,
+            "fov_deg": float(2 * np.rad2deg(np.arctan(0.5 * width / f))),
+            "colmap_params": [f, f, cx, cy],
+        }
     raise ValueError(f"camera model '{model}': expected fisheye or pinhole")
 
 

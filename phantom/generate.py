@@ -69,20 +69,31 @@ def _build(spec: ExplorationSpec):
     rng = np.random.default_rng([spec.patient_seed, 2, spec.index])
     deform = make_deformation(rng, **spec.deformation)
     app = make_appearance(rng, **spec.appearance)
-    intr = make_intrinsics(spec.camera.get("model", "fisheye"), spec.image_size, spec.image_size,
-                           spec.camera.get("fov_deg", 140.0))
+    intr = make_intrinsics(
+        spec.camera.get("model", "fisheye"), spec.image_size, spec.image_size, spec.camera.get("fov_deg", 140.0)
+    )
     pools = np.zeros((0, 2))
     if spec.nuisances.get("fluid", True) and spec.fluid_pools > 0:
-        pools = np.stack([rng.uniform(200, patient.length - 120, spec.fluid_pools),
-                          rng.uniform(15, 30, spec.fluid_pools)], 1)
+        pools = np.stack(
+            [rng.uniform(200, patient.length - 120, spec.fluid_pools), rng.uniform(15, 30, spec.fluid_pools)], 1
+        )
     tcfg = TrajectoryConfig(**{**spec.trajectory, "nuisances": spec.nuisances, "nuisance_rate": spec.nuisance_rate})
     cecum_len = patient.length - patient.boundaries[5]
-    traj = make_trajectory(rng, patient.length, spec.frames_per_phase, tcfg, fps=spec.fps,
-                           end_margin_mm=min(45.0, 0.6 * cecum_len))  # the deepest point reaches the cecum
+    traj = make_trajectory(
+        rng, patient.length, spec.frames_per_phase, tcfg, fps=spec.fps, end_margin_mm=min(45.0, 0.6 * cecum_len)
+    )  # the deepest point reaches the cecum
     # mesh resolution follows the image: a pixel never spans many triangles nor a triangle many pixels
     scale = min(1.0, spec.image_size / 256)
-    renderer = Renderer(patient, deform, atlas, app, intr, fluid_pools=pools, ring_step=1.5 / max(scale, 0.5),
-                        n_theta=int(128 * max(scale, 0.5)))
+    renderer = Renderer(
+        patient,
+        deform,
+        atlas,
+        app,
+        intr,
+        fluid_pools=pools,
+        ring_step=1.5 / max(scale, 0.5),
+        n_theta=int(128 * max(scale, 0.5)),
+    )
     return patient, deform, intr, traj, renderer, pools
 
 
@@ -102,8 +113,9 @@ def _render_frame(k: int):
     flags = {n: bool(v[k]) for n, v in traj.flags.items()}
     near_pool = bool(len(pools)) and bool(np.any(np.abs(traj.s[k] - pools[:, 0]) < pools[:, 1] + 20))
     flags["bubbles"] = near_pool and rng.random() < 0.5
-    pose = camera_pose(patient, deform, traj.s[k], traj.offset[k], traj.yaw[k], traj.pitch[k], traj.roll[k],
-                       traj.retro[k])
+    pose = camera_pose(
+        patient, deform, traj.s[k], traj.offset[k], traj.yaw[k], traj.pitch[k], traj.roll[k], traj.retro[k]
+    )
     fr = renderer.render(pose, traj.s[k], traj.time[k], flags, rng)
     cv2.imwrite(str(out / f"{k:04d}_color.png"), cv2.cvtColor(fr.rgb, cv2.COLOR_RGB2BGR))
     depth16 = np.clip(fr.depth_mm / 100.0 * 65535.0, 0, 65535).astype(np.uint16)
@@ -133,8 +145,9 @@ def write_exploration(spec: ExplorationSpec, out: Path, workers: int = 2, overwr
         if workers > 1:
             ctx = mp.get_context("spawn")  # fork deadlocks on threads the parent holds (cv2, Embree)
             with ctx.Pool(workers, initializer=_init_worker, initargs=(spec, str(tmp))) as pool:
-                for r in progress(pool.imap_unordered(_render_frame, ids.tolist(), chunksize=8), total=n,
-                                  desc=f"render {out.name}"):
+                for r in progress(
+                    pool.imap_unordered(_render_frame, ids.tolist(), chunksize=8), total=n, desc=f"render {out.name}"
+                ):
                     results[r[0]] = r
         else:
             _init_worker(spec, str(tmp))
@@ -144,8 +157,7 @@ def write_exploration(spec: ExplorationSpec, out: Path, workers: int = 2, overwr
         poses = np.stack([r[1] for r in results])
         coverage = np.stack([r[2] for r in results])
         # pose.txt: 16 comma-separated values per frame, column-major camera-to-world (C3VD v1)
-        write_text_atomic(tmp / "pose.txt", "".join(
-            ",".join(f"{v:.6f}" for v in p.T.ravel()) + "\n" for p in poses))
+        write_text_atomic(tmp / "pose.txt", "".join(",".join(f"{v:.6f}" for v in p.T.ravel()) + "\n" for p in poses))
         write_json_atomic(tmp / "intrinsics.json", {**intr, "depth_scale_mm": 100.0 / 65535.0})
         regions = patient.region_of(traj.s)
         labels, rows = {}, io.StringIO()
@@ -155,22 +167,42 @@ def write_exploration(spec: ExplorationSpec, out: Path, workers: int = 2, overwr
             flags = {name: bool(traj.flags[name][k]) for name in NUISANCES}
             flags["fluid"] = bool(results[j][3])
             labels[int(k)] = frame_label(SEGMENTS[regions[k]], flags, traj.retro[k], results[j][4])
-            w.writerow([int(k), "entry" if traj.phase[k] == 0 else "withdrawal", f"{traj.s[k]:.2f}",
-                        *[int(flags[name]) for name in NUISANCES], int(results[j][3])])
+            w.writerow(
+                [
+                    int(k),
+                    "entry" if traj.phase[k] == 0 else "withdrawal",
+                    f"{traj.s[k]:.2f}",
+                    *[int(flags[name]) for name in NUISANCES],
+                    int(results[j][3]),
+                ]
+            )
         write_text_atomic(tmp / "nuisances.csv", rows.getvalue())
         from colonmapper.data.labels import write_labels
 
         write_labels(tmp / "labels.csv", labels)
-        save_npz_atomic(tmp / "coverage.npz", frame_ids=ids, counts=coverage,
-                        s_bin_mm=np.float32(COVER_DS_MM), theta_bins=np.int32(COVER_THETA_BINS))
+        save_npz_atomic(
+            tmp / "coverage.npz",
+            frame_ids=ids,
+            counts=coverage,
+            s_bin_mm=np.float32(COVER_DS_MM),
+            theta_bins=np.int32(COVER_THETA_BINS),
+        )
         mask = renderer.fov.astype(np.uint8) * 255
         cv2.imwrite(str(tmp / "mask.png"), mask)
         nf = spec.frames_per_phase
         # phases as start:stop slices of this sequence's (rendered) frames, by frame id
         phases = {"entry": f"0:{int(np.searchsorted(ids, nf))}", "withdrawal": f"{int(np.searchsorted(ids, nf))}:{n}"}
-        meta = {"patient_seed": spec.patient_seed, "exploration": spec.index, "frames": n, "phases": phases,
-                "length_mm": patient.length, "segment_boundaries_mm": patient.boundaries.tolist(),
-                "segments": list(SEGMENTS), "fluid_pools_mm": pools.tolist(), "spec": asdict(spec)}
+        meta = {
+            "patient_seed": spec.patient_seed,
+            "exploration": spec.index,
+            "frames": n,
+            "phases": phases,
+            "length_mm": patient.length,
+            "segment_boundaries_mm": patient.boundaries.tolist(),
+            "segments": list(SEGMENTS),
+            "fluid_pools_mm": pools.tolist(),
+            "spec": asdict(spec),
+        }
         write_json_atomic(tmp / "phantom.json", meta)
     secs = time.time() - t0
     logger.info("%s: %d frames in %.1f s (%.1f frames/s)", out, n, secs, n / secs)
@@ -199,8 +231,16 @@ def write_reject_set(seed: int, count: int, image_size: int, out: Path, camera: 
             else:
                 s = float(rng.uniform(80, patient.length - 80))
                 d = rng.uniform(0, 2 * np.pi)
-                pose = camera_pose(patient, deform, s, 0.7 * np.array([np.sin(d), -np.cos(d)]),
-                                   1.45 * np.cos(d), 1.45 * np.sin(d), rng.uniform(0, 6.28), 0.0)
+                pose = camera_pose(
+                    patient,
+                    deform,
+                    s,
+                    0.7 * np.array([np.sin(d), -np.cos(d)]),
+                    1.45 * np.cos(d),
+                    1.45 * np.sin(d),
+                    rng.uniform(0, 6.28),
+                    0.0,
+                )
                 flags = {"redout": kind == "redout", "motion_blur": bool(rng.random() < 0.3)}
             fr = renderer.render(pose, s, 0.0, flags, rng)
             cv2.imwrite(str(tmp / f"reject_{k:03d}.png"), cv2.cvtColor(fr.rgb, cv2.COLOR_RGB2BGR))
@@ -220,12 +260,13 @@ def contact_sheet(seq_dir: Path, out_png: Path, count: int = 24, cols: int = 6, 
         img = cv2.imread(str(seq_dir / f"{fid:04d}_color.png"))
         img = cv2.resize(img, (thumb, thumb), interpolation=cv2.INTER_AREA)
         cv2.rectangle(img, (0, thumb - 18), (thumb, thumb), (0, 0, 0), -1)
-        cv2.putText(img, f"{fid} {labels[fid]}", (3, thumb - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1,
-                    cv2.LINE_AA)
+        cv2.putText(
+            img, f"{fid} {labels[fid]}", (3, thumb - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1, cv2.LINE_AA
+        )
         tiles.append(img)
     while len(tiles) % cols:
         tiles.append(np.zeros_like(tiles[0]))
-    sheet = np.concatenate([np.concatenate(tiles[i:i + cols], 1) for i in range(0, len(tiles), cols)], 0)
+    sheet = np.concatenate([np.concatenate(tiles[i : i + cols], 1) for i in range(0, len(tiles), cols)], 0)
     out_png.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(out_png), sheet)
     return out_png
@@ -243,25 +284,47 @@ def generate(conf: dict, out: str | Path, overwrite: bool = False) -> dict:
     size = int(conf["image_size"])
     sequences = []
     for e in range(int(conf["explorations"])):
-        spec = ExplorationSpec(patient_seed=seed, index=e, image_size=size,
-                               frames_per_phase=int(conf["frames_per_phase"]), camera=dict(conf["camera"]),
-                               trajectory=dict(conf["trajectory"]), nuisances=dict(conf["nuisances"]),
-                               nuisance_rate=float(conf["nuisance_rate"]), deformation=dict(conf["deformation"]),
-                               appearance=dict(conf["appearance"]), fluid_pools=int(conf["fluid_pools"]),
-                               fps=float(conf["fps"]), length_mm=conf["patient"].get("length_mm"),
-                               frames=conf.get("frames"))
+        spec = ExplorationSpec(
+            patient_seed=seed,
+            index=e,
+            image_size=size,
+            frames_per_phase=int(conf["frames_per_phase"]),
+            camera=dict(conf["camera"]),
+            trajectory=dict(conf["trajectory"]),
+            nuisances=dict(conf["nuisances"]),
+            nuisance_rate=float(conf["nuisance_rate"]),
+            deformation=dict(conf["deformation"]),
+            appearance=dict(conf["appearance"]),
+            fluid_pools=int(conf["fluid_pools"]),
+            fps=float(conf["fps"]),
+            length_mm=conf["patient"].get("length_mm"),
+            frames=conf.get("frames"),
+        )
         info = write_exploration(spec, out / f"exploration_{e:02d}", int(conf["workers"]), overwrite)
         sequences.append({"name": f"exploration_{e:02d}", **info})
     rej = None
     if int(conf["reject"]["count"]) > 0:
-        rej = write_reject_set(seed + int(conf["reject"]["seed_offset"]), int(conf["reject"]["count"]), size,
-                               out / "reject", dict(conf["camera"]), overwrite)
+        rej = write_reject_set(
+            seed + int(conf["reject"]["seed_offset"]),
+            int(conf["reject"]["count"]),
+            size,
+            out / "reject",
+            dict(conf["camera"]),
+            overwrite,
+        )
     if sequences:
         contact_sheet(out / sequences[0]["name"], out / "contact_sheet.png")
     total_frames = sum(s["frames"] for s in sequences)
     secs = time.time() - t0
-    summary = {"patient_seed": seed, "image_size": size, "sequences": sequences, "reject": rej,
-               "frames": total_frames, "seconds": secs, "frames_per_second": total_frames / max(secs, 1e-9)}
+    summary = {
+        "patient_seed": seed,
+        "image_size": size,
+        "sequences": sequences,
+        "reject": rej,
+        "frames": total_frames,
+        "seconds": secs,
+        "frames_per_second": total_frames / max(secs, 1e-9),
+    }
     write_json_atomic(out / "summary.json", summary)
     return summary
 
@@ -275,7 +338,15 @@ def generate_cohort(conf: dict, out: str | Path, seeds: list[int], explorations:
     for seed in seeds:
         pdir = out / f"patient_{int(seed):04d}"
         if not (pdir / "summary.json").is_file():
-            generate({**conf, "patient": {**conf.get("patient", {}), "seed": int(seed)}, "explorations": explorations,
-                      "reject": {"count": 0, "seed_offset": 1000}}, pdir, overwrite=True)
+            generate(
+                {
+                    **conf,
+                    "patient": {**conf.get("patient", {}), "seed": int(seed)},
+                    "explorations": explorations,
+                    "reject": {"count": 0, "seed_offset": 1000},
+                },
+                pdir,
+                overwrite=True,
+            )
         dirs += [pdir / f"exploration_{e:02d}" for e in range(explorations)]
     return dirs

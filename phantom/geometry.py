@@ -23,13 +23,30 @@ SEGMENT_FOLDS = np.array([0.02, 0.10, 0.13, 0.17, 0.14, 0.08])
 
 # Rough anatomical control points (mm) from the anus to the cecum: rectum up, an S-shaped sigmoid,
 # descending up the left side, a sagging transverse, ascending down the right side.
-_CONTROL = np.array([
-    [0, 0, 0], [0, 60, -20], [10, 120, -10],
-    [60, 150, 20], [120, 130, 50], [165, 170, 25], [135, 225, -5], [95, 255, 0],
-    [100, 320, 10], [110, 400, 20], [100, 455, 40],
-    [40, 430, 70], [-40, 385, 90], [-120, 400, 70], [-190, 440, 40],
-    [-210, 415, 20], [-205, 350, 10], [-198, 290, 0], [-192, 255, -5],
-], dtype=np.float64)
+_CONTROL = np.array(
+    [
+        [0, 0, 0],
+        [0, 60, -20],
+        [10, 120, -10],
+        [60, 150, 20],
+        [120, 130, 50],
+        [165, 170, 25],
+        [135, 225, -5],
+        [95, 255, 0],
+        [100, 320, 10],
+        [110, 400, 20],
+        [100, 455, 40],
+        [40, 430, 70],
+        [-40, 385, 90],
+        [-120, 400, 70],
+        [-190, 440, 40],
+        [-210, 415, 20],
+        [-205, 350, 10],
+        [-198, 290, 0],
+        [-192, 255, -5],
+    ],
+    dtype=np.float64,
+)
 
 
 def _parallel_transport(tangents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -86,7 +103,7 @@ class Patient:
         fold = self.sample(self.fold_phase, s) * self.sample(self.fold_depth, s)
         taeniae = 0.5 * (1 + np.cos(3 * (theta - self.taeniae_phase)))  # 1 at the three bands
         # folds are interrupted at the taeniae, which pull the wall in slightly (triangular section)
-        r = base * (1 - fold * (1 - taeniae ** 4)) * (1 - 0.05 * taeniae ** 8)
+        r = base * (1 - fold * (1 - taeniae**4)) * (1 - 0.05 * taeniae**8)
         return r * (1 + wave)
 
 
@@ -117,9 +134,9 @@ def make_patient(seed: int = 7, length_mm: float | None = None, ds: float = 1.0)
     # end caps: the cecum is a closed dome, the anal canal closes too
     cap = radius[-1]
     t = np.clip((s - (length - cap)) / cap, 0, 1)
-    radius = radius * np.sqrt(np.clip(1 - t ** 2, 0.0004, 1))
+    radius = radius * np.sqrt(np.clip(1 - t**2, 0.0004, 1))
     t0 = np.clip((15.0 - s) / 15.0, 0, 1)
-    radius = radius * np.sqrt(np.clip(1 - t0 ** 2, 0.0004, 1))
+    radius = radius * np.sqrt(np.clip(1 - t0**2, 0.0004, 1))
 
     # haustral folds: patient-specific spacing, sharp ridges (a fold is a thin inward ridge)
     spacing = rng.uniform(22, 34)
@@ -128,9 +145,20 @@ def make_patient(seed: int = 7, length_mm: float | None = None, ds: float = 1.0)
     fold_phase = np.exp(-(((phase - 0.5) / 0.07) ** 2))
     fold_depth = SEGMENT_FOLDS[region] * rng.uniform(0.85, 1.15)
     fold_depth = np.convolve(np.pad(fold_depth, k // 2, mode="edge"), np.ones(k) / k, mode="valid")
-    return Patient(seed=seed, length=length, s=s, centre=centre, tangent=tangent, normal1=n1, normal2=n2,
-                   radius=radius, fold_phase=fold_phase, fold_depth=fold_depth,
-                   taeniae_phase=float(rng.uniform(0, 2 * np.pi)), boundaries=boundaries)
+    return Patient(
+        seed=seed,
+        length=length,
+        s=s,
+        centre=centre,
+        tangent=tangent,
+        normal1=n1,
+        normal2=n2,
+        radius=radius,
+        fold_phase=fold_phase,
+        fold_depth=fold_depth,
+        taeniae_phase=float(rng.uniform(0, 2 * np.pi)),
+        boundaries=boundaries,
+    )
 
 
 @dataclass
@@ -150,26 +178,44 @@ class Deformation:
         return (self.amp * np.sin(2 * np.pi * s / self.wavelength[:, None] + self.phase)).sum(axis=-2)
 
     def wave(self, s: np.ndarray, t: float) -> np.ndarray:
-        return self.peristalsis_amp * np.sin(2 * np.pi * (s / self.peristalsis_wavelength - t / self.peristalsis_period))
+        return self.peristalsis_amp * np.sin(
+            2 * np.pi * (s / self.peristalsis_wavelength - t / self.peristalsis_period)
+        )
 
 
-def make_deformation(rng: np.random.Generator, amplitude_mm: float = 5.0, peristalsis: float = 0.04,
-                     enabled: bool = True) -> Deformation:
+def make_deformation(
+    rng: np.random.Generator, amplitude_mm: float = 5.0, peristalsis: float = 0.04, enabled: bool = True
+) -> Deformation:
     if not enabled:
         return Deformation(np.zeros((3, 2)), np.ones(3), np.zeros((3, 2)), 0.0, 1.0, 1.0)
-    return Deformation(amp=rng.normal(0, amplitude_mm / 2, (3, 2)), wavelength=rng.uniform(150, 450, 3),
-                       phase=rng.uniform(0, 2 * np.pi, (3, 2)), peristalsis_amp=peristalsis,
-                       peristalsis_wavelength=rng.uniform(60, 120), peristalsis_period=rng.uniform(40, 80))
+    return Deformation(
+        amp=rng.normal(0, amplitude_mm / 2, (3, 2)),
+        wavelength=rng.uniform(150, 450, 3),
+        phase=rng.uniform(0, 2 * np.pi, (3, 2)),
+        peristalsis_amp=peristalsis,
+        peristalsis_wavelength=rng.uniform(60, 120),
+        peristalsis_period=rng.uniform(40, 80),
+    )
 
 
 def deformed_centre(patient: Patient, deform: Deformation, s: np.ndarray) -> np.ndarray:
     off = deform.offset(s)
-    return (patient.sample(patient.centre, s) + off[..., :1] * patient.sample(patient.normal1, s)
-            + off[..., 1:] * patient.sample(patient.normal2, s))
+    return (
+        patient.sample(patient.centre, s)
+        + off[..., :1] * patient.sample(patient.normal1, s)
+        + off[..., 1:] * patient.sample(patient.normal2, s)
+    )
 
 
-def tube_window(patient: Patient, deform: Deformation, s_lo: float, s_hi: float, t: float,
-                ring_step: float = 1.5, n_theta: int = 128) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def tube_window(
+    patient: Patient,
+    deform: Deformation,
+    s_lo: float,
+    s_hi: float,
+    t: float,
+    ring_step: float = 1.5,
+    n_theta: int = 128,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Vertices (R, T+1, 3), normals (R, T+1, 3) and material coordinates of the tube between s_lo and s_hi.
 
     The seam column is duplicated (theta = 0 and 2*pi) so that barycentric interpolation of theta never wraps.

@@ -27,8 +27,16 @@ def _rotate(v: np.ndarray, axis: np.ndarray, ang: float) -> np.ndarray:
     return v * np.cos(ang) + np.cross(axis, v) * np.sin(ang) + axis * (axis @ v) * (1 - np.cos(ang))
 
 
-def camera_pose(patient: Patient, deform: Deformation, s: float, offset: np.ndarray, yaw: float, pitch: float,
-                roll: float, retro: float) -> np.ndarray:
+def camera_pose(
+    patient: Patient,
+    deform: Deformation,
+    s: float,
+    offset: np.ndarray,
+    yaw: float,
+    pitch: float,
+    roll: float,
+    retro: float,
+) -> np.ndarray:
     """Camera-to-world 4x4 (OpenCV axes: x right, y down, z forward)."""
     c0 = deformed_centre(patient, deform, np.array([s]))[0]
     ahead = deformed_centre(patient, deform, np.array([min(s + 15.0, patient.length)]))[0]
@@ -65,9 +73,18 @@ class FrameOutput:
 
 
 class Renderer:
-    def __init__(self, patient: Patient, deform: Deformation, atlas: TextureAtlas, appearance: Appearance,
-                 intrinsics: dict, fluid_pools: np.ndarray | None = None, ring_step: float = 1.5, n_theta: int = 128,
-                 window_mm: tuple[float, float] = (110.0, 230.0)):
+    def __init__(
+        self,
+        patient: Patient,
+        deform: Deformation,
+        atlas: TextureAtlas,
+        appearance: Appearance,
+        intrinsics: dict,
+        fluid_pools: np.ndarray | None = None,
+        ring_step: float = 1.5,
+        n_theta: int = 128,
+        window_mm: tuple[float, float] = (110.0, 230.0),
+    ):
         self.patient, self.deform, self.app, self.intr = patient, deform, appearance, intrinsics
         self.albedo = appearance.albedo_atlas(atlas)
         self.atlas_ds = atlas.ds
@@ -77,7 +94,7 @@ class Renderer:
         h, w = self.fov.shape
         yy, xx = np.mgrid[0:h, 0:w]
         rr = np.hypot((xx - intrinsics["cx"]) / (w / 2), (yy - intrinsics["cy"]) / (h / 2))
-        self.vignette = (np.clip(1 - 0.35 * rr ** 2, 0.2, 1)).astype(np.float32)
+        self.vignette = (np.clip(1 - 0.35 * rr**2, 0.2, 1)).astype(np.float32)
         self.n_s_bins = int(np.ceil(patient.length / COVER_DS_MM))
         self._tri_cache: dict[tuple[int, int], np.ndarray] = {}
 
@@ -87,13 +104,15 @@ class Renderer:
             self._tri_cache[key] = grid_triangles(rows, cols)
         return self._tri_cache[key]
 
-    def render(self, pose: np.ndarray, s_cam: float, t: float, flags: dict[str, bool],
-               rng: np.random.Generator) -> FrameOutput:
+    def render(
+        self, pose: np.ndarray, s_cam: float, t: float, flags: dict[str, bool], rng: np.random.Generator
+    ) -> FrameOutput:
         from embreex import rtcore_scene as rtcs
         from embreex.mesh_construction import TriangleMesh
 
-        verts, normals, S, TH = tube_window(self.patient, self.deform, s_cam - self.window[0],
-                                            s_cam + self.window[1], t, self.ring_step, self.n_theta)
+        verts, normals, S, TH = tube_window(
+            self.patient, self.deform, s_cam - self.window[0], s_cam + self.window[1], t, self.ring_step, self.n_theta
+        )
         rows, cols = S.shape
         tris = self._triangles(rows, cols)
         scene = rtcs.EmbreeScene()
@@ -126,8 +145,14 @@ class Renderer:
         cols_a = self.albedo.shape[1]
         map_x[idx] = (t_hit / (2 * np.pi) * cols_a) % cols_a
         map_y[idx] = s_hit / self.atlas_ds
-        albedo = cv2.remap(self.albedo, map_x.reshape(h, w), map_y.reshape(h, w), cv2.INTER_LINEAR,
-                           borderMode=cv2.BORDER_CONSTANT, borderValue=0).reshape(-1, 3)[idx]
+        albedo = cv2.remap(
+            self.albedo,
+            map_x.reshape(h, w),
+            map_y.reshape(h, w),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        ).reshape(-1, 3)[idx]
 
         # fluid pools sit on the gravity-low side of the wall (world -y is down)
         fluid = np.zeros(len(idx), bool)
@@ -184,5 +209,9 @@ class Renderer:
         coverage = np.bincount(sb * COVER_THETA_BINS + tb, minlength=self.n_s_bins * COVER_THETA_BINS)
         if flags.get("redout"):
             coverage[:] = 0  # nothing recognisable is visible
-        return FrameOutput(rgb=rgb, depth_mm=depth.reshape(h, w), coverage=np.minimum(coverage, 65535).astype(np.uint16),
-                           fluid_fraction=float(fluid.mean()) if len(fluid) else 0.0)
+        return FrameOutput(
+            rgb=rgb,
+            depth_mm=depth.reshape(h, w),
+            coverage=np.minimum(coverage, 65535).astype(np.uint16),
+            fluid_fraction=float(fluid.mean()) if len(fluid) else 0.0,
+        )

@@ -45,7 +45,7 @@ class Trajectory:
 def _smooth_noise(rng: np.random.Generator, n: int, scale: float, width: float) -> np.ndarray:
     x = rng.normal(0, 1, n + int(6 * width) + 1)
     k = np.exp(-0.5 * (np.arange(-3 * width, 3 * width + 1) / max(width, 1e-3)) ** 2)
-    y = np.convolve(x, k / np.sqrt((k ** 2).sum()), mode="valid")[:n]
+    y = np.convolve(x, k / np.sqrt((k**2).sum()), mode="valid")[:n]
     return scale * y
 
 
@@ -54,12 +54,18 @@ def _events(rng: np.random.Generator, n: int, rate_per_100: float, length: tuple
     count = rng.poisson(rate_per_100 * n / 100.0)
     for _ in range(count):
         a = int(rng.integers(0, max(1, n - 1)))
-        out[a:a + int(rng.integers(*length))] = True
+        out[a : a + int(rng.integers(*length))] = True
     return out
 
 
-def make_trajectory(rng: np.random.Generator, length_mm: float, frames_per_phase: int, cfg: TrajectoryConfig,
-                    fps: float = 10.0, end_margin_mm: float = 45.0) -> Trajectory:
+def make_trajectory(
+    rng: np.random.Generator,
+    length_mm: float,
+    frames_per_phase: int,
+    cfg: TrajectoryConfig,
+    fps: float = 10.0,
+    end_margin_mm: float = 45.0,
+) -> Trajectory:
     n = int(frames_per_phase)
     s_start, s_end = 35.0, length_mm - end_margin_mm
     nz = cfg.nuisances
@@ -115,7 +121,7 @@ def make_trajectory(rng: np.random.Generator, length_mm: float, frames_per_phase
     flags["wall_closeup"][:n] = wall
     if nz.get("redout", True):
         flags["redout"] = _events(rng, N, 0.4 * rate, (2, 5))
-        flags["redout"][n + n_w:] = False
+        flags["redout"][n + n_w :] = False
     if nz.get("motion_blur", True):
         # blur where the scope moves fast: the entry's rushes; the careful withdrawal rarely blurs
         fast = np.r_[np.abs(np.gradient(s_entry)) > 5.0, np.abs(np.gradient(s_with)) > 7.0]
@@ -125,5 +131,14 @@ def make_trajectory(rng: np.random.Generator, length_mm: float, frames_per_phase
     if nz.get("underexposed", True):
         flags["underexposed"] = _events(rng, N, 0.4 * rate, (2, 5)) & ~flags["overexposed"]
     phase = np.r_[np.zeros(n, int), np.ones(N - n, int)]
-    return Trajectory(phase=phase, s=s, offset=offset, yaw=np.r_[yaw_e, yaw_w], pitch=np.r_[pitch_e, pitch_w],
-                      roll=roll, retro=np.r_[np.zeros(n), retro_w], flags=flags, time=np.arange(N) / fps)
+    return Trajectory(
+        phase=phase,
+        s=s,
+        offset=offset,
+        yaw=np.r_[yaw_e, yaw_w],
+        pitch=np.r_[pitch_e, pitch_w],
+        roll=roll,
+        retro=np.r_[np.zeros(n), retro_w],
+        flags=flags,
+        time=np.arange(N) / fps,
+    )

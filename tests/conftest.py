@@ -14,8 +14,14 @@ os.environ.setdefault("COLONMAPPER_NO_PROGRESS", "1")
 def render(out: Path, **conf) -> Path:
     from colonmapper.phantom import generate
 
-    base = {"patient": {"seed": 7, "length_mm": 380.0}, "explorations": 2, "image_size": 128, "frames_per_phase": 150,
-            "reject": {"count": 6, "seed_offset": 1000}, "workers": 2}
+    base = {
+        "patient": {"seed": 7, "length_mm": 380.0},
+        "explorations": 2,
+        "image_size": 128,
+        "frames_per_phase": 150,
+        "reject": {"count": 6, "seed_offset": 1000},
+        "workers": 2,
+    }
     base.update(conf)
     generate(base, out, overwrite=True)
     return out
@@ -30,8 +36,15 @@ def tiny_phantom(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def snippet256(tmp_path_factory) -> Path:
     """40 withdrawal frames of a full-size patient at 256 px (600 frames per phase): COLMAP and SIFT checks."""
-    return render(tmp_path_factory.mktemp("snippet") / "s", patient={"seed": 7, "length_mm": None}, explorations=1,
-                  image_size=256, frames_per_phase=600, frames="800:840", reject={"count": 0, "seed_offset": 1000})
+    return render(
+        tmp_path_factory.mktemp("snippet") / "s",
+        patient={"seed": 7, "length_mm": None},
+        explorations=1,
+        image_size=256,
+        frames_per_phase=600,
+        frames="800:840",
+        reject={"count": 0, "seed_offset": 1000},
+    )
 
 
 @pytest.fixture(scope="session")

@@ -20,8 +20,15 @@ def test_disabled_augmentation_is_the_identity():
 def test_each_part_changes_images_within_range():
     torch.manual_seed(0)
     x = torch.rand(4, 3, 48, 48) * 0.8 + 0.1
-    for part in ({"brightness": 0.3}, {"contrast": 0.3}, {"gamma": 0.3}, {"specular_p": 1.0},
-                 {"blur_p": 1.0, "blur_sigma": 2.0}, {"roll_deg": 90.0}, {"scale": 0.3}):
+    for part in (
+        {"brightness": 0.3},
+        {"contrast": 0.3},
+        {"gamma": 0.3},
+        {"specular_p": 1.0},
+        {"blur_p": 1.0, "blur_sigma": 2.0},
+        {"roll_deg": 90.0},
+        {"scale": 0.3},
+    ):
         y = augment(x, augment_conf({"enabled": True, **part}))
         assert y.shape == x.shape and y.min() >= 0 and y.max() <= 1, part
         assert (y - x).abs().mean() > 1e-3, part

@@ -14,8 +14,7 @@ from colonmapper.errors import ColonMapperError
 from colonmapper.localization import BayesFilter
 from colonmapper.models import DescriptorNet, load_descriptor, read_checkpoint, save_checkpoint
 from colonmapper.thresholds import PAPER_THRESHOLDS, calibrated_likelihood, paper_thresholds, resolve_thresholds
-from colonmapper.train.calibrate import (calibrate, isotonic_fit, node_scores, thresholds_from_scores,
-                                         youden_threshold)
+from colonmapper.train.calibrate import calibrate, isotonic_fit, node_scores, thresholds_from_scores, youden_threshold
 
 
 def _synthetic(n=4000, mu_pos=0.72, mu_neg=0.48, sd=0.06, seed=0):
@@ -75,7 +74,7 @@ def test_resolve_thresholds_choices():
 
 def test_calibrated_likelihood_multiplies_probabilities():
     table = {"scores": [0.0, 0.5, 1.0], "p_same": [0.0, 0.5, 1.0], "floor": 0.01}
-    nodes = [np.eye(4, dtype=np.float32)[i:i + 1] for i in range(4)]
+    nodes = [np.eye(4, dtype=np.float32)[i : i + 1] for i in range(4)]
     bf = BayesFilter(nodes, alpha=0.0, m=0, likelihood="calibrated", likelihood_table=table)
     r = bf.step_scores(np.array([0.9, 0.5, 0.0, 0.0]))
     assert r.posterior == pytest.approx(np.array([0.9, 0.5, 0.01, 0.01]) / 1.42)
@@ -93,8 +92,10 @@ def calibrated(tiny_phantom, tmp_path_factory):
     e0 = tiny_phantom / "exploration_00"
     save_covis(d / "c0" / "covis.npz", groundtruth_covis(e0), str(e0), "groundtruth")
     torch.manual_seed(0)
-    ck = save_checkpoint(DescriptorNet({"arch": "resnet18", "aggregation": "gem", "input_size": [64, 64],
-                                        "pretrained": "none"}), d / "m.pt")
+    ck = save_checkpoint(
+        DescriptorNet({"arch": "resnet18", "aggregation": "gem", "input_size": [64, 64], "pretrained": "none"}),
+        d / "m.pt",
+    )
     fp = load_descriptor(ck).fingerprint
     th = calibrate(ck, [d / "c0" / "covis.npz"], device="cpu")
     return d, ck, fp, th
@@ -118,10 +119,14 @@ def test_converted_paper_checkpoint_carries_the_papers_thresholds(tmp_path):
     from colonmapper.models.checkpoint import convert_legacy
 
     torch.manual_seed(0)
-    net = DescriptorNet({"arch": "resnet18", "aggregation": "netvlad", "num_clusters": 8, "input_size": [64, 64],
-                         "pretrained": "none"})
-    state = {k: v for k, v in net.state_dict().items() if k.startswith(("backbone.", "aggregation.centroids",
-                                                                          "aggregation.conv.weight"))}
+    net = DescriptorNet(
+        {"arch": "resnet18", "aggregation": "netvlad", "num_clusters": 8, "input_size": [64, 64], "pretrained": "none"}
+    )
+    state = {
+        k: v
+        for k, v in net.state_dict().items()
+        if k.startswith(("backbone.", "aggregation.centroids", "aggregation.conv.weight"))
+    }
     torch.save({"model_state_dict": state}, tmp_path / "best_model.pth")
     out = convert_legacy(tmp_path / "best_model.pth", tmp_path / "m.pt", arch="resnet18", input_size=(64, 64))
     th = read_checkpoint(out)["thresholds"]
@@ -139,17 +144,36 @@ def test_map_and_localize_say_which_thresholds_they_use(calibrated, tiny_phantom
         return r.stdout
 
     seq = tiny_phantom / "exploration_00"
-    out = cli("map", f"checkpoint={ck}", f"sequence={seq}", "frames=150:300", "mapping.min_matches=5",
-              f"out={tmp_path / 'map'}")
+    out = cli(
+        "map",
+        f"checkpoint={ck}",
+        f"sequence={seq}",
+        "frames=150:300",
+        "mapping.min_matches=5",
+        f"out={tmp_path / 'map'}",
+    )
     assert "thresholds: calibrated (s_skip " in out
     stats = json.loads((tmp_path / "map" / "map_stats.json").read_text())
     assert stats["thresholds"] == "calibrated" and stats["s_skip"] == pytest.approx(th["s_skip"])
-    out = cli("map", f"checkpoint={ck}", f"sequence={seq}", "frames=150:300", "mapping.min_matches=5",
-              "thresholds=paper", f"out={tmp_path / 'map_paper'}")
+    out = cli(
+        "map",
+        f"checkpoint={ck}",
+        f"sequence={seq}",
+        "frames=150:300",
+        "mapping.min_matches=5",
+        "thresholds=paper",
+        f"out={tmp_path / 'map_paper'}",
+    )
     assert "thresholds: paper (s_skip 0.920" in out
-    out = cli("localize", f"checkpoint={ck}", f"map={tmp_path / 'map' / 'map.npz'}",
-              f"sequence={tiny_phantom / 'exploration_01'}", "frames=150:300:5", "filter.likelihood=calibrated",
-              f"out={tmp_path / 'loc'}")
+    out = cli(
+        "localize",
+        f"checkpoint={ck}",
+        f"map={tmp_path / 'map' / 'map.npz'}",
+        f"sequence={tiny_phantom / 'exploration_01'}",
+        "frames=150:300:5",
+        "filter.likelihood=calibrated",
+        f"out={tmp_path / 'loc'}",
+    )
     assert "thresholds: calibrated" in out
     summary = json.loads((tmp_path / "loc" / "summary.json").read_text())
     assert summary["thresholds"]["source"] == "calibrated" and summary["rules"]["likelihood"] == "calibrated"

@@ -18,8 +18,19 @@ def cli(*args, **kw):
 def test_help_lists_every_command():
     r = cli("--help")
     assert r.returncode == 0
-    for cmd in ("phantom", "covis", "covis suggest", "extract", "convert", "export", "train", "eval", "map",
-                "localize", "demo"):
+    for cmd in (
+        "phantom",
+        "covis",
+        "covis suggest",
+        "extract",
+        "convert",
+        "export",
+        "train",
+        "eval",
+        "map",
+        "localize",
+        "demo",
+    ):
         assert cmd in r.stdout
 
 
@@ -46,7 +57,9 @@ def test_bad_path_exit_2_without_traceback(tmp_path):
     r = cli("extract", f"checkpoint={tmp_path}/nope.pt", f"sequence={tmp_path}", f"out={tmp_path}/o.npz")
     assert r.returncode == 2
     assert "nope.pt: checkpoint not found" in r.stderr and "Traceback" not in r.stderr
-    r = cli("extract", f"checkpoint={tmp_path}/nope.pt", f"sequence={tmp_path}", f"out={tmp_path}/o.npz", "verbose=true")
+    r = cli(
+        "extract", f"checkpoint={tmp_path}/nope.pt", f"sequence={tmp_path}", f"out={tmp_path}/o.npz", "verbose=true"
+    )
     assert r.returncode != 0 and "Traceback" in r.stderr
 
 
@@ -64,14 +77,38 @@ def test_hydra_help_and_cfg_job():
 
 
 def test_wheel_maps_folders_into_one_namespace(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps", "--no-build-isolation", "-q",
-                        "-w", str(tmp_path)], capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            str(ROOT),
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr
     wheel = next(tmp_path.glob("colonmapper-*.whl"))
     names = zipfile.ZipFile(wheel).namelist()
     tops = {n.split("/")[0] for n in names}
     assert tops <= {"colonmapper", next(n.split("/")[0] for n in names if ".dist-info" in n)}
-    for sub in ("models", "train", "mining", "colmap_covis", "mapping", "localization", "evaluation", "data", "phantom"):
+    for sub in (
+        "models",
+        "train",
+        "mining",
+        "colmap_covis",
+        "mapping",
+        "localization",
+        "evaluation",
+        "data",
+        "phantom",
+    ):
         assert f"colonmapper/{sub}/__init__.py" in names
     assert "colonmapper/conf/train.yaml" in names and "colonmapper/conf/model/r50_netvlad.yaml" in names
 
@@ -84,6 +121,10 @@ def test_editable_import_namespace(tmp_path):
     # outside the source tree, no generic top-level name is importable from the installed package
     r = subprocess.run([sys.executable, "-c", "import models"], cwd=tmp_path, capture_output=True, text=True)
     assert r.returncode != 0 and "No module named 'models'" in r.stderr
-    r = subprocess.run([sys.executable, "-c", "import colonmapper.train, colonmapper.conf; print('ok')"], cwd=tmp_path,
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-c", "import colonmapper.train, colonmapper.conf; print('ok')"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+    )
     assert r.stdout.strip() == "ok"

@@ -9,9 +9,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from colonmapper.colmap_covis import (covisible_pairs, default_conf, from_reconstructions, groundtruth_covis, import_models, linked_clusters,
-                                      load_covis, read_cluster_links, read_positive_pairs, reconstruct_all,
-                                      save_covis, write_pairs_csv)
+from colonmapper.colmap_covis import (
+    covisible_pairs,
+    default_conf,
+    from_reconstructions,
+    groundtruth_covis,
+    import_models,
+    linked_clusters,
+    load_covis,
+    read_cluster_links,
+    read_positive_pairs,
+    reconstruct_all,
+    save_covis,
+    write_pairs_csv,
+)
 from colonmapper.errors import ColonMapperError
 
 
@@ -97,29 +108,55 @@ def test_worker_runs_from_the_repository_root_with_a_wheel_install(tmp_path):
     root = Path(__file__).resolve().parents[1]
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
-    r = subprocess.run([sys.executable, "-m", "pip", "wheel", str(root), "--no-deps", "--no-build-isolation", "-q",
-                        "-w", str(tmp_path / "wheel")], capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            str(root),
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(tmp_path / "wheel"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr
     wheel = next((tmp_path / "wheel").glob("colonmapper-*.whl"))
     target = tmp_path / "installed"
-    r = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target),
-                        str(wheel)], capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target), str(wheel)],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr
     py = venv / "bin" / "python"
     # a .pth line adds a folder without running the .pth hooks inside it: the editable install stays invisible
-    (Path(subprocess.check_output([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                                  text=True).strip()) / "deps.pth").write_text(f"{target}\n{site.getsitepackages()[0]}\n")
+    (
+        Path(
+            subprocess.check_output(
+                [str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"], text=True
+            ).strip()
+        )
+        / "deps.pth"
+    ).write_text(f"{target}\n{site.getsitepackages()[0]}\n")
     (tmp_path / "runner_mod.py").write_text(
         "import colonmapper.colmap_covis\n"
         "def run(args):\n"
         "    return {'sequence': args[0], 'name': 'x', 'registered': 0, 'frames': 0, 'clusters': 0, 'seconds': 0.0,\n"
-        "            'package': colonmapper.colmap_covis.__file__}\n")
+        "            'package': colonmapper.colmap_covis.__file__}\n"
+    )
     (root / "seq_for_worker_test").mkdir(exist_ok=True)
     # a script outside the checkout, as the console script is: its own folder, not the cwd, leads sys.path
-    code = ("import sys; sys.path.append(%r); import runner_mod\n"
-            "from colonmapper.colmap_covis import default_conf, reconstruct_all\n"
-            "rows = reconstruct_all(['seq_for_worker_test'], %r, dict(default_conf), runner=runner_mod.run)\n"
-            "print(rows[0].get('error') or rows[0]['package'])\n") % (str(tmp_path), str(tmp_path / "out"))
+    code = (
+        "import sys; sys.path.append(%r); import runner_mod\n"
+        "from colonmapper.colmap_covis import default_conf, reconstruct_all\n"
+        "rows = reconstruct_all(['seq_for_worker_test'], %r, dict(default_conf), runner=runner_mod.run)\n"
+        "print(rows[0].get('error') or rows[0]['package'])\n"
+    ) % (str(tmp_path), str(tmp_path / "out"))
     try:
         (tmp_path / "bin").mkdir()
         (tmp_path / "bin" / "driver.py").write_text(code)
@@ -137,8 +174,13 @@ def test_a_crashing_sequence_costs_only_itself(tmp_path, snippet256):
         (tmp_path / name).mkdir()
         for f in ("0800_color.png", "0801_color.png"):
             shutil.copy(snippet256 / "exploration_00" / f, tmp_path / name / f.replace("_color", ""))
-    rows = reconstruct_all([str(tmp_path / "crashes"), str(tmp_path / "short")], tmp_path / "out", dict(default_conf),
-                           workers=2, runner=_abort_in_colmap)
+    rows = reconstruct_all(
+        [str(tmp_path / "crashes"), str(tmp_path / "short")],
+        tmp_path / "out",
+        dict(default_conf),
+        workers=2,
+        runner=_abort_in_colmap,
+    )
     assert "crashes: COLMAP's process died" in rows[0]["error"]
     assert "too short to reconstruct" in rows[1]["error"]  # the other sequence still ran to its own end
     assert not (tmp_path / "out" / "crashes" / "done.json").exists()  # a rerun tries it again
@@ -146,14 +188,19 @@ def test_a_crashing_sequence_costs_only_itself(tmp_path, snippet256):
 
 def test_caller_that_imported_pycolmap_first(tmp_path, snippet256, python_exe):
     # in-process, `import pycolmap` before OpenCV aborts COLMAP's feature extraction (pycolmap 4.2.1)
-    script = ("import pycolmap, json, sys\n"
-              "from colonmapper.colmap_covis import default_conf, reconstruct_all\n"
-              "rows = reconstruct_all([sys.argv[1]], sys.argv[2], dict(default_conf), frames='0:12')\n"
-              "print(json.dumps(rows[0]))\n")
+    script = (
+        "import pycolmap, json, sys\n"
+        "from colonmapper.colmap_covis import default_conf, reconstruct_all\n"
+        "rows = reconstruct_all([sys.argv[1]], sys.argv[2], dict(default_conf), frames='0:12')\n"
+        "print(json.dumps(rows[0]))\n"
+    )
     import subprocess
 
-    r = subprocess.run([python_exe, "-c", script, str(snippet256 / "exploration_00"), str(tmp_path / "out")],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [python_exe, "-c", script, str(snippet256 / "exploration_00"), str(tmp_path / "out")],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     row = json.loads(r.stdout.strip().splitlines()[-1])
     assert "error" not in row and row["registered"] >= 10
@@ -242,8 +289,11 @@ def test_covis_cli_summary(reconstructed, python_exe):
     import subprocess
 
     out, _, seq = reconstructed
-    r = subprocess.run([python_exe, "-m", "colonmapper.cli", "covis", f"sequences=[{seq}]", f"out={out}"],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [python_exe, "-m", "colonmapper.cli", "covis", f"sequences=[{seq}]", f"out={out}"],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["sequences"][0]["registered"] >= 36

@@ -6,8 +6,16 @@ import cv2
 import numpy as np
 import pytest
 
-from colonmapper.data import (estimate_mask, import_frame_labels, import_node_range_labels, load_mask, open_sequence,
-                              read_labels, resolve_mask, write_labels)
+from colonmapper.data import (
+    estimate_mask,
+    import_frame_labels,
+    import_node_range_labels,
+    load_mask,
+    open_sequence,
+    read_labels,
+    resolve_mask,
+    write_labels,
+)
 from colonmapper.errors import ColonMapperError
 
 
@@ -27,8 +35,13 @@ def test_folder_natural_order_and_slicing(tmp_path):
         _write(tmp_path / f"frame_{i}.png", _img(i))
     seq = open_sequence(tmp_path)
     assert seq.format == "folder" and len(seq) == 5
-    assert [seq.paths[int(f)].name for f in seq.frame_ids] == ["frame_0.png", "frame_1.png", "frame_2.png",
-                                                                "frame_10.png", "frame_11.png"]
+    assert [seq.paths[int(f)].name for f in seq.frame_ids] == [
+        "frame_0.png",
+        "frame_1.png",
+        "frame_2.png",
+        "frame_10.png",
+        "frame_11.png",
+    ]
     assert seq.read(3)[0, 0, 0] == 10
     sub = open_sequence(tmp_path, frames="1::2")
     assert sub.frame_ids.tolist() == [1, 3]
@@ -59,14 +72,14 @@ def _indexed_video(path, fourcc: str, n: int = 60, key_every: int = 30):
         img = np.zeros((64, 64, 3), np.uint8)
         for bit in range(8):
             if i >> bit & 1:
-                img[bit * 8:(bit + 1) * 8] = 255
+                img[bit * 8 : (bit + 1) * 8] = 255
         w.write(img)
     w.release()
     return path
 
 
 def _frame_index(img: np.ndarray) -> int:
-    return sum(1 << bit for bit in range(8) if img[bit * 8 + 2:(bit + 1) * 8 - 2].mean() > 127)
+    return sum(1 << bit for bit in range(8) if img[bit * 8 + 2 : (bit + 1) * 8 - 2].mean() > 127)
 
 
 @pytest.mark.parametrize("name,fourcc", [("v.mp4", "mp4v"), ("v.avi", "MJPG"), ("v.avi", "XVID")])
@@ -169,7 +182,7 @@ def test_public_label_formats(tmp_path):
 def test_mask_estimate_load_and_size_check(tmp_path):
     h, w = 64, 80
     yy, xx = np.mgrid[:h, :w]
-    circle = ((yy - 32) ** 2 + (xx - 40) ** 2) < 28 ** 2
+    circle = ((yy - 32) ** 2 + (xx - 40) ** 2) < 28**2
     frames = []
     for i in range(6):
         f = _img(i, (h, w)) // 2 + 60

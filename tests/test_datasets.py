@@ -15,10 +15,22 @@ import tifffile
 
 from colonmapper.colmap_covis import import_models, load_covis
 from colonmapper.colmap_covis.reconstruct import _camera, default_conf
-from colonmapper.data import (import_frame_labels, import_node_range_labels, load_frame_labels, open_sequence,
-                              read_calibration, read_labels)
-from colonmapper.data.calibration import (fisheye_fit_error, project_opencv_fisheye, ray_map,
-                                          scaramuzza_from_equidistant, scaramuzza_rays, write_c3vd_calibration)
+from colonmapper.data import (
+    import_frame_labels,
+    import_node_range_labels,
+    load_frame_labels,
+    open_sequence,
+    read_calibration,
+    read_labels,
+)
+from colonmapper.data.calibration import (
+    fisheye_fit_error,
+    project_opencv_fisheye,
+    ray_map,
+    scaramuzza_from_equidistant,
+    scaramuzza_rays,
+    write_c3vd_calibration,
+)
 from colonmapper.errors import ColonMapperError
 from colonmapper.phantom.camera import make_intrinsics, pixel_rays, project
 
@@ -138,7 +150,7 @@ def test_c3vd_calibration_rays_are_scaramuzzas(tmp_path):
     x, y = np.linalg.solve([[c, d], [e, 1]], [u - intr["cx"], v - intr["cy"]])
     rho = np.hypot(x, y)
     a0, _, a2, a3, a4 = intr["poly"]
-    expect = np.array([x, y, a0 + a2 * rho ** 2 + a3 * rho ** 3 + a4 * rho ** 4])
+    expect = np.array([x, y, a0 + a2 * rho**2 + a3 * rho**3 + a4 * rho**4])
     assert np.allclose(rays[v, u], expect / np.linalg.norm(expect))
 
 
@@ -195,20 +207,26 @@ def test_no_calibration_warns_what_colmap_will_guess(tmp_path, caplog):
 
 # --- EndoMapper: COLMAP reference models in the CLiMB benchmark layout -----------------------------------
 
+
 def _climb(root, names, tracks, with_points2d=True):
     """``<seq>/results_txt/{images.txt, points3D.txt}`` + ``scales.csv``, no cameras.txt, as CLiMB ships them."""
     res = root / "results_txt"
     res.mkdir(parents=True)
-    lines = ["# Image list with two lines of data per image:",
-             "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
-             "#   POINTS2D[] as (X, Y, POINT3D_ID)", f"# Number of images: {len(names)}, mean observations per image: 2"]
+    lines = [
+        "# Image list with two lines of data per image:",
+        "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
+        "#   POINTS2D[] as (X, Y, POINT3D_ID)",
+        f"# Number of images: {len(names)}, mean observations per image: 2",
+    ]
     for k, name in enumerate(names):
         lines.append(f"{k + 1} 1 0 0 0 0 0 {k} 1 {name}")
         pts = [p for p, imgs in tracks.items() if k + 1 in imgs]
         lines.append(" ".join(f"{10.0 * j} {5.0 * j} {p}" for j, p in enumerate(pts + [-1])) if with_points2d else "")
     (res / "images.txt").write_text("\n".join(lines) + "\n")
-    plines = ["# 3D point list with one line of data per point:",
-              "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)"]
+    plines = [
+        "# 3D point list with one line of data per point:",
+        "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
+    ]
     for p, imgs in tracks.items():
         plines.append(f"{p} 0.1 0.2 0.3 128 64 32 0.5 " + " ".join(f"{i} {j}" for j, i in enumerate(imgs)))
     (res / "points3D.txt").write_text("\n".join(plines) + "\n")
@@ -241,8 +259,11 @@ def test_endomapper_model_path_and_unmatched_names(tmp_path):
     _frames(seq, 3)
     elsewhere = tmp_path / "downloads" / "Seq_002"
     _climb(elsewhere, ["00000.png", "00001.png", "frame_0099.png", "other.png"], {1: [1, 2]})
-    with pytest.raises(ColonMapperError, match=r"2 of 4 model image names match no frame by file names: "
-                                               r"frame_0099.png, other.png"):
+    with pytest.raises(
+        ColonMapperError,
+        match=r"2 of 4 model image names match no frame by file names: "
+        r"frame_0099.png, other.png",
+    ):
         import_models(seq, tmp_path / "out", model=elsewhere / "results_txt")
     with pytest.raises(ColonMapperError, match="no COLMAP model"):
         import_models(seq, tmp_path / "out")  # sparse/ is empty and there is no results_txt/ beside it
@@ -263,6 +284,7 @@ def test_model_names_map_to_video_frame_numbers(tmp_path):
 
 # --- the authors' label files ---------------------------------------------------------------------------
 
+
 def test_authors_labels_count_a_subsample(tmp_path):
     # eval_027.txt style: image_number counts a 1-in-5 subsample starting at frame 4981
     (tmp_path / "eval_027.txt").write_text("0: rectum\n1: rectum\n2: N - rectum\n3: sigmoid\n")
@@ -275,27 +297,34 @@ def test_authors_labels_count_a_subsample(tmp_path):
 
 
 def test_label_map_for_any_annotator_text(tmp_path):
-    (tmp_path / "labels.txt").write_text("0: Ascending colon\n1: hepatic flexure\n2: Transverse\n3: splenic flex\n"
-                                         "4: Nothing\n")
+    (tmp_path / "labels.txt").write_text(
+        "0: Ascending colon\n1: hepatic flexure\n2: Transverse\n3: splenic flex\n4: Nothing\n"
+    )
     with pytest.raises(ColonMapperError) as e:
         import_frame_labels(tmp_path / "labels.txt")
     msg = str(e.value)  # every unmapped string in one line, with how to fix it
     assert "labels.txt: 3 label text(s) not in the region vocabulary" in msg and "\n" not in msg
     assert "'Ascending colon' (1x)" in msg and "'hepatic flexure'" in msg and "'splenic flex'" in msg
     assert "label_map=FILE" in msg
-    (tmp_path / "map.yaml").write_text("ascending colon: ascending\nhepatic flexure: transverse\n"
-                                       "splenic flex: descending\n")
+    (tmp_path / "map.yaml").write_text(
+        "ascending colon: ascending\nhepatic flexure: transverse\nsplenic flex: descending\n"
+    )
     labels = import_frame_labels(tmp_path / "labels.txt", label_map=tmp_path / "map.yaml")
     assert labels == {0: "ascending", 1: "transverse", 2: "transverse", 3: "descending", 4: "none"}
-    (tmp_path / "map.csv").write_text("text,label\nAscending colon,ascending\nhepatic flexure,transverse\n"
-                                      "splenic flex,descending\n")
+    (tmp_path / "map.csv").write_text(
+        "text,label\nAscending colon,ascending\nhepatic flexure,transverse\nsplenic flex,descending\n"
+    )
     assert import_frame_labels(tmp_path / "labels.txt", label_map=tmp_path / "map.csv") == labels
     (tmp_path / "bad_map.json").write_text('{"ascending colon": "stomach"}')
     with pytest.raises(ColonMapperError, match="bad_map.json: label map 'ascending colon': unknown label 'stomach'"):
         import_frame_labels(tmp_path / "labels.txt", label_map=tmp_path / "bad_map.json")
     (tmp_path / "nodes.txt").write_text("Ascending colon: 0-2\nhepatic flexure: 3\n")
     assert import_node_range_labels(tmp_path / "nodes.txt", label_map=tmp_path / "map.yaml") == {
-        0: "ascending", 1: "ascending", 2: "ascending", 3: "transverse"}
+        0: "ascending",
+        1: "ascending",
+        2: "ascending",
+        3: "transverse",
+    }
     (tmp_path / "l.csv").write_text("frame,label\n0,Ascending colon\n1,cecum\n")
     assert read_labels(tmp_path / "l.csv", label_map={"Ascending colon": "ascending"}) == {0: "ascending", 1: "cecum"}
 
@@ -316,9 +345,20 @@ def test_covis_cli_imports_a_climb_model_by_path(tmp_path):
     seq = tmp_path / "Seq_004"
     _frames(seq, 3)
     _climb(tmp_path / "ref", ["00000.png", "00001.png", "00002.png"], {1: [1, 2], 2: [2, 3]})
-    r = subprocess.run([sys.executable, "-m", "colonmapper.cli", "covis", f"sequences=[{seq}]", "import_models=true",
-                        f"model_path={tmp_path / 'ref' / 'results_txt'}", f"out={tmp_path / 'covis'}"],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "colonmapper.cli",
+            "covis",
+            f"sequences=[{seq}]",
+            "import_models=true",
+            f"model_path={tmp_path / 'ref' / 'results_txt'}",
+            f"out={tmp_path / 'covis'}",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr
     assert "3/3 registered, 1 cluster(s), 2 pairs" in r.stdout
     assert load_covis(tmp_path / "covis" / "Seq_004" / "covis.npz")["pairs"].tolist() == [[0, 1], [1, 2]]

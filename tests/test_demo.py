@@ -9,8 +9,11 @@ import sys
 
 def test_quick_demo_end_to_end(tmp_path):
     out = tmp_path / "demo"
-    r = subprocess.run([sys.executable, "-m", "colonmapper.cli", "demo", f"out={out}", "quick=true", "device=cpu"],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "colonmapper.cli", "demo", f"out={out}", "quick=true", "device=cpu"],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     s = json.loads((out / "summary.json").read_text())
     for model in ("trained", "untrained", "handcrafted"):
@@ -23,6 +26,9 @@ def test_quick_demo_end_to_end(tmp_path):
     for f in ("report.md", "map/map.png", "localization/intra/pr.png", "localization/cross/probability.png"):
         assert (out / f).is_file()
     # a rerun reuses every stage's output
-    r2 = subprocess.run([sys.executable, "-m", "colonmapper.cli", "demo", f"out={out}", "quick=true", "device=cpu"],
-                        capture_output=True, text=True)
+    r2 = subprocess.run(
+        [sys.executable, "-m", "colonmapper.cli", "demo", f"out={out}", "quick=true", "device=cpu"],
+        capture_output=True,
+        text=True,
+    )
     assert r2.returncode == 0 and "reusing existing output" in r2.stderr

@@ -8,8 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from colonmapper.evaluation import (average_precision, build_groundtruth_benchmark, load_benchmark,
-                                    mean_average_precision, recall_at_k, save_benchmark)
+from colonmapper.evaluation import (
+    average_precision,
+    build_groundtruth_benchmark,
+    load_benchmark,
+    mean_average_precision,
+    recall_at_k,
+    save_benchmark,
+)
 from colonmapper.evaluation.retrieval import evaluate_benchmark, write_table
 
 
@@ -56,8 +62,9 @@ def test_queries_without_positives_are_excluded():
 
 def test_groundtruth_benchmark_and_table(tiny_phantom, tmp_path):
     e0 = tiny_phantom / "exploration_00"
-    b = build_groundtruth_benchmark("intra", e0, np.arange(150, 300, 10), e0, np.arange(0, 150, 3), overlap=0.5,
-                                    min_frame_gap=20)
+    b = build_groundtruth_benchmark(
+        "intra", e0, np.arange(150, 300, 10), e0, np.arange(0, 150, 3), overlap=0.5, min_frame_gap=20
+    )
     save_benchmark(tmp_path / "b.json", b)
     b = load_benchmark(tmp_path / "b.json")
     assert b["kind"] == "intra" and len(b["queries"]) > 5
@@ -73,8 +80,9 @@ def test_groundtruth_benchmark_and_table(tiny_phantom, tmp_path):
     good = evaluate_benchmark(b, lambda s, f: oracle[f])
     bad = evaluate_benchmark(b, lambda s, f: rand[f])
     assert good["mAP"] > 0.6 > bad["mAP"]
-    write_table([{"model": "oracle", "benchmark": "intra", **good}, {"model": "random", "benchmark": "intra", **bad}],
-                tmp_path)
+    write_table(
+        [{"model": "oracle", "benchmark": "intra", **good}, {"model": "random", "benchmark": "intra", **bad}], tmp_path
+    )
     rows = list(csv.reader(open(tmp_path / "table.csv")))
     assert rows[0] == ["model", "benchmark", "mAP", "R@1", "R@5", "R@10"] and len(rows) == 3
     assert "| oracle |" in (tmp_path / "table.md").read_text()
@@ -87,12 +95,22 @@ def test_eval_with_handcrafted_and_untrained_baselines(tiny_phantom, tmp_path):
     from colonmapper.models import DescriptorNet, save_checkpoint
 
     e0 = tiny_phantom / "exploration_00"
-    save_benchmark(tmp_path / "b.json", build_groundtruth_benchmark("intra", e0, np.arange(150, 300, 15), e0,
-                                                                    np.arange(0, 150, 5), min_frame_gap=20))
+    save_benchmark(
+        tmp_path / "b.json",
+        build_groundtruth_benchmark("intra", e0, np.arange(150, 300, 15), e0, np.arange(0, 150, 5), min_frame_gap=20),
+    )
     torch.manual_seed(0)
-    save_checkpoint(DescriptorNet({"arch": "resnet18", "aggregation": "gem", "input_size": [64, 64]}), tmp_path / "m.pt")
-    rows = evaluate([str(tmp_path / "b.json")], [str(tmp_path / "m.pt")], ["untrained", "handcrafted"], tmp_path / "ev",
-                    device="cpu", names=["mine"])
+    save_checkpoint(
+        DescriptorNet({"arch": "resnet18", "aggregation": "gem", "input_size": [64, 64]}), tmp_path / "m.pt"
+    )
+    rows = evaluate(
+        [str(tmp_path / "b.json")],
+        [str(tmp_path / "m.pt")],
+        ["untrained", "handcrafted"],
+        tmp_path / "ev",
+        device="cpu",
+        names=["mine"],
+    )
     assert [r["model"] for r in rows] == ["mine", "untrained", "handcrafted"]
     assert all(0 <= r["mAP"] <= 1 for r in rows)
 
@@ -105,21 +123,50 @@ def test_eval_names_runs_by_folder_and_refuses_duplicates(tiny_phantom, tmp_path
 
     e0 = tiny_phantom / "exploration_00"
     for name in ("intra", "cross"):  # both built without a name: columns from their file stems
-        r = subprocess.run([sys.executable, "-m", "colonmapper.cli", "benchmark", "protocol=groundtruth",
-                            f"query={e0}", f"database={e0}", "query_frames=150:300:10", "database_frames=0:150:5",
-                            f"out={tmp_path / (name + '.json')}", "min_frame_gap=20"], capture_output=True, text=True)
+        r = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "colonmapper.cli",
+                "benchmark",
+                "protocol=groundtruth",
+                f"query={e0}",
+                f"database={e0}",
+                "query_frames=150:300:10",
+                "database_frames=0:150:5",
+                f"out={tmp_path / (name + '.json')}",
+                "min_frame_gap=20",
+            ],
+            capture_output=True,
+            text=True,
+        )
         assert r.returncode == 0, r.stderr
     for run in ("a", "b"):
         torch.manual_seed(ord(run))
-        save_checkpoint(DescriptorNet({"arch": "resnet18", "aggregation": "gem", "input_size": [64, 64]}),
-                        tmp_path / "runs" / run / "best.pt")
-    cmd = [sys.executable, "-m", "colonmapper.cli", "eval", f"benchmark=[{tmp_path}/intra.json,{tmp_path}/cross.json]",
-           "baselines=[]", "device=cpu"]
-    r = subprocess.run(cmd + [f"checkpoints=[{tmp_path}/runs/a/best.pt,{tmp_path}/runs/b/best.pt]",
-                              f"out={tmp_path / 't'}"], capture_output=True, text=True)
+        save_checkpoint(
+            DescriptorNet({"arch": "resnet18", "aggregation": "gem", "input_size": [64, 64]}),
+            tmp_path / "runs" / run / "best.pt",
+        )
+    cmd = [
+        sys.executable,
+        "-m",
+        "colonmapper.cli",
+        "eval",
+        f"benchmark=[{tmp_path}/intra.json,{tmp_path}/cross.json]",
+        "baselines=[]",
+        "device=cpu",
+    ]
+    r = subprocess.run(
+        cmd + [f"checkpoints=[{tmp_path}/runs/a/best.pt,{tmp_path}/runs/b/best.pt]", f"out={tmp_path / 't'}"],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr
     rows = {(x["model"], x["benchmark"]) for x in csv.DictReader(open(tmp_path / "t" / "table.csv"))}
     assert rows == {("a", "intra"), ("a", "cross"), ("b", "intra"), ("b", "cross")}
-    r = subprocess.run(cmd + [f"checkpoints=[{tmp_path}/runs/a/best.pt,{tmp_path}/runs/a/best.pt]",
-                              f"out={tmp_path / 't2'}"], capture_output=True, text=True)
+    r = subprocess.run(
+        cmd + [f"checkpoints=[{tmp_path}/runs/a/best.pt,{tmp_path}/runs/a/best.pt]", f"out={tmp_path / 't2'}"],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 2 and "given twice" in r.stderr and not (tmp_path / "t2").exists()

@@ -48,8 +48,18 @@ def test_single_image_reject_rules():
         single_image_rejected(scores, reject, "mean")
 
 
-def _authors_trace(node_desc, queries, reject, initial_node=None, alpha_near=0.95, radius=2, top_k=7,
-                   threshold=0.5, low=0.3, threshold_probability=0.5):
+def _authors_trace(
+    node_desc,
+    queries,
+    reject,
+    initial_node=None,
+    alpha_near=0.95,
+    radius=2,
+    top_k=7,
+    threshold=0.5,
+    low=0.3,
+    threshold_probability=0.5,
+):
     """The authors' published rules, written out as their scripts run them (loops, np.convolve 'same' with a
     kernel of 7, a reject test by top-3 means that skips the update): the reference for the preset."""
     n = len(node_desc)
@@ -78,8 +88,11 @@ def _authors_trace(node_desc, queries, reject, initial_node=None, alpha_near=0.9
         prob = pred * lik
         prob = prob / prob.sum()
         agg = np.convolve(prob, np.ones(7), "same")
-        out.append((int(np.argmax(agg)), float(np.max(agg))) if np.max(agg) > threshold_probability
-                   else ("N", float(np.max(agg))))
+        out.append(
+            (int(np.argmax(agg)), float(np.max(agg)))
+            if np.max(agg) > threshold_probability
+            else ("N", float(np.max(agg)))
+        )
     return out
 
 
@@ -106,13 +119,15 @@ def test_public_code_preset_reproduces_the_authors_trace():
     reject = np.stack([basis[20] + rng.normal(0, 0.05, d) for _ in range(5)])
     reject /= np.linalg.norm(reject, axis=1, keepdims=True)
     with initialize_config_module(version_base=None, config_module="colonmapper.conf"):
-        cfg = compose("localize", overrides=["preset=public_code", "map=m", "sequence=s", "out=o",
-                                             "filter.initial=node:0"])
+        cfg = compose(
+            "localize", overrides=["preset=public_code", "map=m", "sequence=s", "out=o", "filter.initial=node:0"]
+        )
     params = {k: v for k, v in cfg.filter.items()}
     params.update(score_threshold=0.5, low_score=0.3)
     assert cfg.si_reject == "max" and cfg.pr_public_grid and params["decision"] == "p_sum"
-    res = localize_descriptors(_Map(nodes), q.astype(np.float32), reject.astype(np.float32), params, 0.55,
-                               cfg.si_reject)
+    res = localize_descriptors(
+        _Map(nodes), q.astype(np.float32), reject.astype(np.float32), params, 0.55, cfg.si_reject
+    )
     ref = _authors_trace(nodes, q, reject, initial_node=0)
     br = res["methods"]["Bayes+R"]
     for t, (node, score) in enumerate(ref):
@@ -154,8 +169,12 @@ def _canonical_map(tmp_path: Path, n=4, k=3, d=16) -> Path:
         images.append([f"/data/endomapper/Seq_027/images/{10 * i + j:05d}.png" for j in range(k)])
         x = torch.from_numpy(rng.normal(size=(d, k)).astype(np.float32))
         descs.append(x / x.norm(dim=0))
-    data = {"node_ids": list(range(n)), "n_frames": [f"{10 * i:05d}" for i in range(n)], "images": images,
-            "descriptors": descs}
+    data = {
+        "node_ids": list(range(n)),
+        "n_frames": [f"{10 * i:05d}" for i in range(n)],
+        "images": images,
+        "descriptors": descs,
+    }
     path = tmp_path / "graph.pkl"
     path.write_bytes(pickle.dumps(data))  # as their save_graph writes it
     return path
@@ -205,8 +224,16 @@ def test_cirtorch_checkpoint_parity(tmp_path):
     features = torch.nn.Sequential(*list(ref.children())[:-2])
     sd = {f"features.{k}": v for k, v in features.state_dict().items()}
     sd["pool.p"] = torch.tensor([2.7])
-    meta = {"architecture": "resnet18", "pooling": "gem", "local_whitening": False, "regional": False,
-            "whitening": False, "mean": [0.485, 0.456, 0.406], "std": [0.229, 0.224, 0.225], "outputdim": 512}
+    meta = {
+        "architecture": "resnet18",
+        "pooling": "gem",
+        "local_whitening": False,
+        "regional": False,
+        "whitening": False,
+        "mean": [0.485, 0.456, 0.406],
+        "std": [0.229, 0.224, 0.225],
+        "outputdim": 512,
+    }
     torch.save({"epoch": 30, "meta": meta, "state_dict": sd, "min_loss": 0.1}, tmp_path / "midl.pth")
     r = _cli("convert", f"src={tmp_path / 'midl.pth'}", f"out={tmp_path / 'midl.pt'}", "input_size=[64,64]")
     assert r.returncode == 0 and "cirtorch layout" in r.stdout, r.stderr
@@ -226,8 +253,12 @@ def test_paper_protocol_positives_are_labelled_pairs(tmp_path):
     from colonmapper.colmap_covis import save_covis, write_pairs_csv
     from colonmapper.evaluation import build_paper_benchmark
 
-    covis = {"frame_ids": np.arange(12), "cluster": np.repeat([0, 1, 2], 4), "pairs": np.zeros((0, 2), np.int64),
-             "shared": np.zeros(0, np.int32)}
+    covis = {
+        "frame_ids": np.arange(12),
+        "cluster": np.repeat([0, 1, 2], 4),
+        "pairs": np.zeros((0, 2), np.int64),
+        "shared": np.zeros(0, np.int32),
+    }
     save_covis(tmp_path / "c" / "covis.npz", covis, "seq", "colmap")
     write_pairs_csv(tmp_path / "c" / "cluster_links.csv", [(0, 2)], ("cluster_a", "cluster_b"))
     with pytest.raises(ColonMapperError, match="no query has a labelled positive"):

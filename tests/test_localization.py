@@ -6,8 +6,15 @@ import numpy as np
 import pytest
 
 from colonmapper.evaluation.localization_pr import pr_curve, precision_recall_at
-from colonmapper.localization import (BayesFilter, likelihood, near_counts, predict, single_image, transition_matrix,
-                                      window_sum)
+from colonmapper.localization import (
+    BayesFilter,
+    likelihood,
+    near_counts,
+    predict,
+    single_image,
+    transition_matrix,
+    window_sum,
+)
 
 
 @pytest.mark.parametrize("n", [1, 2, 5, 6, 40])
@@ -17,10 +24,10 @@ def test_transition_matches_equation(n):
     assert np.allclose(T.sum(0), 1)  # every column sums to 1
     if n >= 6:
         j = n // 2  # interior: banded (1-a)/(2m+1), elsewhere a/(n-2m-1)
-        assert np.allclose(T[j - m: j + m + 1, j], (1 - alpha) / (2 * m + 1))
+        assert np.allclose(T[j - m : j + m + 1, j], (1 - alpha) / (2 * m + 1))
         assert np.allclose(np.delete(T[:, j], range(j - m, j + m + 1)), alpha / (n - 2 * m - 1))
-        assert np.allclose(T[:m + 1, 0], (1 - alpha) / (m + 1))  # map end: near mass over the 3 nodes within m
-        assert np.allclose(T[m + 1:, 0], alpha / (n - m - 1))
+        assert np.allclose(T[: m + 1, 0], (1 - alpha) / (m + 1))  # map end: near mass over the 3 nodes within m
+        assert np.allclose(T[m + 1 :, 0], alpha / (n - m - 1))
     p = np.random.default_rng(n).random(n)
     p /= p.sum()
     assert np.allclose(predict(p, alpha, m), T @ p)
@@ -37,7 +44,7 @@ def test_likelihood_rules():
 
 def test_p_sum_window_is_truncated_at_the_ends():
     assert window_sum(np.array([1.0, 0, 0, 0, 0, 0, 0, 0]), 3).tolist() == [1, 1, 1, 1, 0, 0, 0, 0]
-    nodes = [np.eye(10)[i:i + 1] for i in range(10)]
+    nodes = [np.eye(10)[i : i + 1] for i in range(10)]
     for decision, first, last in (("p_sum", 3, 6), ("window_mode", 0, 9), ("posterior", 0, 9)):
         bf = BayesFilter(nodes, w=3, decision=decision)
         for _ in range(5):
@@ -51,7 +58,7 @@ def test_p_sum_window_is_truncated_at_the_ends():
 
 
 def test_reject_rule_runs_prediction_only():
-    nodes = [np.eye(4)[i:i + 1] for i in range(4)]
+    nodes = [np.eye(4)[i : i + 1] for i in range(4)]
     reject = np.eye(4)[[3, 3, 3]] * 0 + np.array([0, 0, 0.8, 0.6])  # wall images
     bf = BayesFilter(nodes, reject / np.linalg.norm(reject, axis=1, keepdims=True), reject_k=3)
     prior = bf.posterior.copy()
@@ -67,7 +74,7 @@ def _scripted(n_nodes=30, frames=150, seed=0):
     rng = np.random.default_rng(seed)
     d = 64
     basis = np.linalg.qr(rng.normal(size=(d, d)))[0][:n_nodes]
-    nodes = [basis[i:i + 1] for i in range(n_nodes)]
+    nodes = [basis[i : i + 1] for i in range(n_nodes)]
     labels = np.array(["rectum", "sigmoid", "descending", "transverse", "ascending", "cecum"])[np.arange(n_nodes) // 5]
     true_node = np.minimum((np.arange(frames) * n_nodes) // frames, n_nodes - 1)
     q = basis[true_node] * 0.8 + rng.normal(0, 0.08, (frames, d))
@@ -130,24 +137,39 @@ def test_map_then_localize_commands_on_a_phantom(tiny_phantom, tmp_path):
     from colonmapper.models import DescriptorNet, save_checkpoint
 
     torch.manual_seed(0)
-    ck = save_checkpoint(DescriptorNet({"arch": "resnet18", "aggregation": "gem", "input_size": [96, 96],
-                                        "pretrained": "none"}), tmp_path / "m.pt")
+    ck = save_checkpoint(
+        DescriptorNet({"arch": "resnet18", "aggregation": "gem", "input_size": [96, 96], "pretrained": "none"}),
+        tmp_path / "m.pt",
+    )
 
     def cli(*args):
         r = subprocess.run([sys.executable, "-m", "colonmapper.cli", *args], capture_output=True, text=True)
         assert r.returncode == 0, r.stderr[-2000:]
         return r
 
-    cli("map", f"checkpoint={ck}", f"sequence={tiny_phantom / 'exploration_00'}", "frames=150:300",
-        "mapping.n_skip=0", "mapping.min_matches=5", f"out={tmp_path / 'map'}")
+    cli(
+        "map",
+        f"checkpoint={ck}",
+        f"sequence={tiny_phantom / 'exploration_00'}",
+        "frames=150:300",
+        "mapping.n_skip=0",
+        "mapping.min_matches=5",
+        f"out={tmp_path / 'map'}",
+    )
     topo = load_map(tmp_path / "map" / "map.npz")
     assert topo.params["s_skip"] == 0.92  # GeM checkpoint: the paper's GeM value
     assert topo.num_nodes >= 3 and (tmp_path / "map" / "map.png").is_file()
     stats = json.loads((tmp_path / "map" / "map_stats.json").read_text())
     assert stats["nodes"] == topo.num_nodes and stats["matcher"] == "sift"
-    cli("localize", f"checkpoint={ck}", f"map={tmp_path / 'map' / 'map.npz'}",
-        f"sequence={tiny_phantom / 'exploration_01'}", "frames=150:300:5", f"reject={tiny_phantom / 'reject'}",
-        f"out={tmp_path / 'loc'}")
+    cli(
+        "localize",
+        f"checkpoint={ck}",
+        f"map={tmp_path / 'map' / 'map.npz'}",
+        f"sequence={tiny_phantom / 'exploration_01'}",
+        "frames=150:300:5",
+        f"reject={tiny_phantom / 'reject'}",
+        f"out={tmp_path / 'loc'}",
+    )
     summary = json.loads((tmp_path / "loc" / "summary.json").read_text())
     for method in ("SI", "SI+R", "Bayes", "Bayes+R"):
         assert 0.0 <= summary[method]["pr_auc"] <= 1.0
@@ -157,7 +179,18 @@ def test_map_then_localize_commands_on_a_phantom(tiny_phantom, tmp_path):
     assert [int(r["frame"]) for r in rows] == list(range(150, 300, 5))
     for name in ("table.md", "pr.png", "probability.png"):
         assert (tmp_path / "loc" / name).is_file()
-    again = subprocess.run([sys.executable, "-m", "colonmapper.cli", "localize", f"checkpoint={ck}",
-                            f"map={tmp_path / 'map' / 'map.npz'}", f"sequence={tiny_phantom / 'exploration_01'}",
-                            f"out={tmp_path / 'loc'}"], capture_output=True, text=True)
+    again = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "colonmapper.cli",
+            "localize",
+            f"checkpoint={ck}",
+            f"map={tmp_path / 'map' / 'map.npz'}",
+            f"sequence={tiny_phantom / 'exploration_01'}",
+            f"out={tmp_path / 'loc'}",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert again.returncode == 2 and "overwrite" in again.stderr  # never overwrites a result

@@ -54,10 +54,13 @@ def test_skip_match_and_close_rules():
     assert b2.add(1, np.array([0.5, np.sqrt(0.75)]), 1) == "add"
 
 
-@pytest.mark.parametrize("on_failed, sizes, discarded", [
-    ("start", [10, 3, 10, 3, 10, 3], [[39]]),  # 13, 26, 39 start the next node
-    ("drop", [10, 3, 10, 10], [[24, 25], [37, 38]]),  # 13, 26, 39 are dropped; the frame after starts
-])
+@pytest.mark.parametrize(
+    "on_failed, sizes, discarded",
+    [
+        ("start", [10, 3, 10, 3, 10, 3], [[39]]),  # 13, 26, 39 start the next node
+        ("drop", [10, 3, 10, 10], [[24, 25], [37, 38]]),  # 13, 26, 39 are dropped; the frame after starts
+    ],
+)
 def test_node_bounds_edges_and_discard(on_failed, sizes, discarded):
     m = Scripted(lambda a, b: not (b % 13 == 0))
     b = MapBuilder(m, MapperConfig(s_skip=2.0, n_skip=0, max_images=10, min_images=3, on_failed_match=on_failed))
@@ -173,17 +176,23 @@ def test_disk_lightglue_mask_really_applied_and_weights_messages(tmp_path, monke
     k0, k1, scores = unmasked.matches(img, shifted)
     assert len(k0) > 0 and len(k0) == len(k1) == len(scores) and unmasked(img, shifted) == len(k0)
     assert (k0[:, 0] >= 48).any()  # without a mask, matches land on the right half
-    masked = DiskLightGlueMatcher(files["disk_weights"], files["lightglue_weights"], mask, filter_threshold=0.0,
-                                  image_size=96)
+    masked = DiskLightGlueMatcher(
+        files["disk_weights"], files["lightglue_weights"], mask, filter_threshold=0.0, image_size=96
+    )
     k0, k1, _ = masked.matches(img, shifted)
     assert len(k0) > 0 and (k0[:, 0] < 48).all() and (k1[:, 0] < 48).all()
     with pytest.raises(ColonMapperError, match="missing.pth: DISK weights file not found"):
         DiskLightGlueMatcher(str(tmp_path / "missing.pth"), files["lightglue_weights"])
     # hub weights that cannot be had: one line naming the file and the folder, never a silent fallback
     monkeypatch.setenv("TORCH_HOME", str(tmp_path / "hub"))
-    monkeypatch.setattr(KF.DISK, "from_pretrained", classmethod(lambda *a, **k: (_ for _ in ()).throw(OSError("offline"))))
-    with pytest.raises(ColonMapperError, match=r"DISK 'depth' weights could not be downloaded; put depth-save.pth in "
-                                               r".*hub/checkpoints or pass matcher.disk_weights=FILE"):
+    monkeypatch.setattr(
+        KF.DISK, "from_pretrained", classmethod(lambda *a, **k: (_ for _ in ()).throw(OSError("offline")))
+    )
+    with pytest.raises(
+        ColonMapperError,
+        match=r"DISK 'depth' weights could not be downloaded; put depth-save.pth in "
+        r".*hub/checkpoints or pass matcher.disk_weights=FILE",
+    ):
         DiskLightGlueMatcher("depth", files["lightglue_weights"])
 
 
@@ -206,9 +215,17 @@ def test_auto_matcher_falls_back_to_sift_with_its_own_threshold(monkeypatch, cap
 
 
 def test_map_round_trip_and_model_mismatch(tmp_path):
-    m = TopoMap(node_ptr=np.array([0, 3, 7]), image_frames=np.arange(7), image_desc=np.eye(7, 4, dtype=np.float32),
-                node_labels=np.array(["cecum", "ascending"]), edges=np.array([[0, 1]]), fingerprint="abcd" * 4,
-                sequence_root="/x", image_paths=[f"{i}.png" for i in range(7)], params={"s_skip": 0.6})
+    m = TopoMap(
+        node_ptr=np.array([0, 3, 7]),
+        image_frames=np.arange(7),
+        image_desc=np.eye(7, 4, dtype=np.float32),
+        node_labels=np.array(["cecum", "ascending"]),
+        edges=np.array([[0, 1]]),
+        fingerprint="abcd" * 4,
+        sequence_root="/x",
+        image_paths=[f"{i}.png" for i in range(7)],
+        params={"s_skip": 0.6},
+    )
     m.save(tmp_path / "map.npz")
     back = load_map(tmp_path / "map.npz", fingerprint="abcd" * 4)
     assert back.num_nodes == 2 and back.node_frames(1).tolist() == [3, 4, 5, 6]
@@ -229,8 +246,9 @@ def test_phantom_withdrawal_map_covers_every_region(tiny_phantom, tmp_path):
     seq = open_sequence(e, frames="150:300")
     desc = np.tile(np.array([1.0, 0.0], np.float32), (len(seq), 1))  # every frame alike: skipping at its limit
     matcher = SiftMatcher(cv2.imread(str(e / "mask.png"), 0))
-    topo, stats = build_map(seq, desc, matcher, MapperConfig(s_skip=0.6, n_skip=1, min_matches=8), "f" * 16,
-                            seq.labels())
+    topo, stats = build_map(
+        seq, desc, matcher, MapperConfig(s_skip=0.6, n_skip=1, min_matches=8), "f" * 16, seq.labels()
+    )
     assert 5 <= stats["nodes"] <= 60
     counts = Counter(seq.labels()[int(f)] for f in seq.frame_ids)
     counts.pop("none", None)

@@ -8,8 +8,18 @@ import torch
 import torch.nn.functional as F
 
 from colonmapper.errors import ColonMapperError
-from colonmapper.models import (DescriptorNet, NetVLAD, cached_descriptors, convert_legacy, export_onnx, export_torchscript,
-                                init_netvlad, load_descriptor, load_store, save_checkpoint)
+from colonmapper.models import (
+    DescriptorNet,
+    NetVLAD,
+    cached_descriptors,
+    convert_legacy,
+    export_onnx,
+    export_torchscript,
+    init_netvlad,
+    load_descriptor,
+    load_store,
+    save_checkpoint,
+)
 
 R18 = {"arch": "resnet18", "input_size": [64, 64], "pretrained": "none"}
 
@@ -37,7 +47,7 @@ def test_netvlad_matches_loop_reference():
     ref = torch.zeros(2, 5, 16)
     for k in range(5):  # the looped formulation of the original implementation
         resid = xn.flatten(2) - v.centroids[k][None, :, None]
-        ref[:, k] = (resid * soft[:, k: k + 1]).sum(-1)
+        ref[:, k] = (resid * soft[:, k : k + 1]).sum(-1)
     ref = F.normalize(F.normalize(ref, dim=2).flatten(1), dim=1)
     assert torch.allclose(F.normalize(v(x), dim=1), ref, atol=1e-5)
 
@@ -54,8 +64,9 @@ def test_netvlad_init_from_kmeans():
 
 def test_freezing_up_to_layer1_and_frozen_bn(tmp_path):
     save_checkpoint(net(), tmp_path / "start.pt")
-    m = DescriptorNet({**R18, "aggregation": "gem", "freeze": "layer1", "freeze_bn": True,
-                       "pretrained": str(tmp_path / "start.pt")})
+    m = DescriptorNet(
+        {**R18, "aggregation": "gem", "freeze": "layer1", "freeze_bn": True, "pretrained": str(tmp_path / "start.pt")}
+    )
     children = list(m.backbone.children())
     assert not any(p.requires_grad for c in children[:5] for p in c.parameters())
     assert all(p.requires_grad for p in children[5].parameters())
@@ -169,7 +180,9 @@ def test_onnx_export_without_onnx_names_the_extra(tmp_path, monkeypatch):
 
 def test_missing_imagenet_weights_message(tmp_path, monkeypatch):
     monkeypatch.setenv("TORCH_HOME", str(tmp_path))
-    monkeypatch.setattr(torch.hub, "load_state_dict_from_url", lambda *a, **k: (_ for _ in ()).throw(OSError("offline")))
+    monkeypatch.setattr(
+        torch.hub, "load_state_dict_from_url", lambda *a, **k: (_ for _ in ()).throw(OSError("offline"))
+    )
     with pytest.raises(ColonMapperError, match=r"put resnet18-f37072fd.pth in .*checkpoints"):
         DescriptorNet({**R18, "aggregation": "gem", "pretrained": "imagenet"})
 
@@ -231,15 +244,36 @@ def test_export_command_picks_the_format_by_suffix(tmp_path):
     save_checkpoint(m, tmp_path / "model.pt")
     x = torch.rand(2, 3, 72, 90)
     for out in ("m.onnx", "m.ts"):
-        r = subprocess.run([sys.executable, "-m", "colonmapper.cli", "export", f"checkpoint={tmp_path / 'model.pt'}",
-                            f"out={tmp_path / out}", "frame_size=[72,90]"], capture_output=True, text=True)
+        r = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "colonmapper.cli",
+                "export",
+                f"checkpoint={tmp_path / 'model.pt'}",
+                f"out={tmp_path / out}",
+                "frame_size=[72,90]",
+            ],
+            capture_output=True,
+            text=True,
+        )
         assert r.returncode == 0, r.stderr
         assert f"images (B, 3, 72, 90) in [0, 1] -> descriptors (B, {m.dim})" in r.stdout
     onnx_desc = ort.InferenceSession(str(tmp_path / "m.onnx")).run(None, {"images": x.numpy()})[0]
     np.testing.assert_allclose(onnx_desc, m(x).detach().numpy(), atol=1e-5)
     assert torch.allclose(torch.jit.load(str(tmp_path / "m.ts"))(x), m(x), atol=1e-5)
     before = (tmp_path / "m.ts").read_bytes()
-    r = subprocess.run([sys.executable, "-m", "colonmapper.cli", "export", f"checkpoint={tmp_path / 'model.pt'}",
-                        f"out={tmp_path / 'm.ts'}"], capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "colonmapper.cli",
+            "export",
+            f"checkpoint={tmp_path / 'model.pt'}",
+            f"out={tmp_path / 'm.ts'}",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 2 and "output exists" in r.stderr
     assert (tmp_path / "m.ts").read_bytes() == before

@@ -108,7 +108,8 @@ def test_outputs_and_determinism(tmp_path, tiny_phantom):
 
 
 def test_nuisances_are_flagged(tiny_phantom):
-    rows = np.loadtxt(tiny_phantom / "exploration_00" / "nuisances.csv", delimiter=",", skiprows=1,
-                      usecols=range(3, 10))
+    rows = np.loadtxt(
+        tiny_phantom / "exploration_00" / "nuisances.csv", delimiter=",", skiprows=1, usecols=range(3, 10)
+    )
     assert rows.shape == (300, 7)
     assert rows.sum(0)[[0, 3]].min() > 0  # wall close-ups and motion blur occur in a 300-frame exploration

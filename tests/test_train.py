@@ -83,8 +83,11 @@ def train_data(tiny_phantom, tmp_path_factory):
 
 
 MODEL = {"arch": "resnet18", "aggregation": "gem", "input_size": [64, 64], "pretrained": "none", "freeze": "layer1"}
-CONF = {"mining": {"queries_per_epoch": 32, "remine_every": 16, "neg_pool": 120},
-        "optim": {"lr": 3e-4}, "train": {"epochs": 3, "batch_size": 4}}
+CONF = {
+    "mining": {"queries_per_epoch": 32, "remine_every": 16, "neg_pool": 120},
+    "optim": {"lr": 3e-4},
+    "train": {"epochs": 3, "batch_size": 4},
+}
 
 
 def test_short_training_lowers_loss_and_improves_val_map(train_data, tmp_path):
@@ -108,10 +111,23 @@ def test_short_training_lowers_loss_and_improves_val_map(train_data, tmp_path):
 
 
 def _train_cmd(train_data, out, epochs=3):
-    return [sys.executable, "-m", "colonmapper.cli", "train", "model=r18_gem", "model.input_size=[64,64]",
-            f"data.covis=[{train_data / 'c0' / 'covis.npz'}]", f"data.val_benchmark={train_data / 'val.json'}",
-            "mining.queries_per_epoch=32", "mining.remine_every=16", "mining.neg_pool=120", "optim.lr=3e-4",
-            f"train.epochs={epochs}", "device=cpu", f"out={out}"]
+    return [
+        sys.executable,
+        "-m",
+        "colonmapper.cli",
+        "train",
+        "model=r18_gem",
+        "model.input_size=[64,64]",
+        f"data.covis=[{train_data / 'c0' / 'covis.npz'}]",
+        f"data.val_benchmark={train_data / 'val.json'}",
+        "mining.queries_per_epoch=32",
+        "mining.remine_every=16",
+        "mining.neg_pool=120",
+        "optim.lr=3e-4",
+        f"train.epochs={epochs}",
+        "device=cpu",
+        f"out={out}",
+    ]
 
 
 def test_resume_after_kill_equals_uninterrupted(train_data, tmp_path):
@@ -120,8 +136,9 @@ def test_resume_after_kill_equals_uninterrupted(train_data, tmp_path):
     env = {**os.environ, "COLONMAPPER_NO_PROGRESS": "1"}
     full = subprocess.run(_train_cmd(train_data, tmp_path / "full"), capture_output=True, text=True, env=env)
     assert full.returncode == 0, full.stderr
-    p = subprocess.Popen(_train_cmd(train_data, tmp_path / "killed"), env=env, stdout=subprocess.DEVNULL,
-                         stderr=subprocess.DEVNULL)
+    p = subprocess.Popen(
+        _train_cmd(train_data, tmp_path / "killed"), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     hist = tmp_path / "killed" / "history.json"
     t0 = time.time()
     while not (hist.is_file() and len(json.loads(hist.read_text() or "[]")) >= 1) and time.time() - t0 < 300:
@@ -140,10 +157,19 @@ def test_resume_after_kill_equals_uninterrupted(train_data, tmp_path):
 
 @pytest.mark.slow
 def test_ddp_two_processes_gloo(train_data, tmp_path):
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m",
-           "colonmapper.cli"] + _train_cmd(train_data, tmp_path / "ddp", epochs=1)[3:]
-    r = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "COLONMAPPER_NO_PROGRESS": "1"},
-                       timeout=600)
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node",
+        "2",
+        "-m",
+        "colonmapper.cli",
+    ] + _train_cmd(train_data, tmp_path / "ddp", epochs=1)[3:]
+    r = subprocess.run(
+        cmd, capture_output=True, text=True, env={**os.environ, "COLONMAPPER_NO_PROGRESS": "1"}, timeout=600
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     hist = json.loads((tmp_path / "ddp" / "history.json").read_text())
     assert len(hist) == 1 and np.isfinite(hist[0]["loss"]) and (tmp_path / "ddp" / "best.pt").is_file()
@@ -157,9 +183,12 @@ def test_recipe_options_monitor_and_validation_overlap_warning(train_data, tmp_p
     from colonmapper.train.trainer import lr_factor
 
     covis, val = [str(train_data / "c0" / "covis.npz")], str(train_data / "val.json")
-    conf = {**CONF, "train": {"epochs": 1, "batch_size": 4},
-            "optim": {"lr": 3e-4, "schedule": "cosine", "warmup_steps": 4},
-            "augment": {"enabled": True, "roll_deg": 90.0, "brightness": 0.2, "blur_p": 0.5}}
+    conf = {
+        **CONF,
+        "train": {"epochs": 1, "batch_size": 4},
+        "optim": {"lr": 3e-4, "schedule": "cosine", "warmup_steps": 4},
+        "augment": {"enabled": True, "roll_deg": 90.0, "brightness": 0.2, "blur_p": 0.5},
+    }
     with caplog.at_level(logging.INFO, logger="colonmapper.train.trainer"):
         res = train(MODEL, covis, tmp_path / "a", conf, val, "cpu", monitor={"held_out": val})
     # the validation benchmark of this fixture is drawn from the training exploration: said so
@@ -180,10 +209,23 @@ def test_recipe_options_monitor_and_validation_overlap_warning(train_data, tmp_p
 
 def test_pretrain_command_renders_a_cohort_and_trains(tmp_path):
     env = {**os.environ, "COLONMAPPER_NO_PROGRESS": "1"}
-    cmd = [sys.executable, "-m", "colonmapper.cli", "pretrain", f"out={tmp_path / 'pre'}", "patients=1",
-           "phantom.image_size=64", "phantom.frames_per_phase=30", "+phantom.patient.length_mm=380",
-           "model.input_size=[48,48]", "training.mining.queries_per_epoch=16", "training.mining.remine_every=16",
-           "training.mining.neg_pool=40", "training.train.epochs=1", "device=cpu"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "colonmapper.cli",
+        "pretrain",
+        f"out={tmp_path / 'pre'}",
+        "patients=1",
+        "phantom.image_size=64",
+        "phantom.frames_per_phase=30",
+        "+phantom.patient.length_mm=380",
+        "model.input_size=[48,48]",
+        "training.mining.queries_per_epoch=16",
+        "training.mining.remine_every=16",
+        "training.mining.neg_pool=40",
+        "training.train.epochs=1",
+        "device=cpu",
+    ]
     r = subprocess.run(cmd, capture_output=True, text=True, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
     best = tmp_path / "pre" / "train" / "best.pt"
@@ -214,19 +256,39 @@ def test_cross_sequence_pairs_are_positives_and_never_negatives(tmp_path):
     from colonmapper.mining import build_index
 
     for name in ("a", "b"):
-        covis = {"frame_ids": np.arange(6), "cluster": np.arange(6), "pairs": np.array([[0, 1]]),
-                 "shared": np.array([80])}
+        covis = {
+            "frame_ids": np.arange(6),
+            "cluster": np.arange(6),
+            "pairs": np.array([[0, 1]]),
+            "shared": np.array([80]),
+        }
         save_covis(tmp_path / name / "covis.npz", covis, str(tmp_path / name), "groundtruth")
-    save_cross_covis(tmp_path / "x.npz", {"sequences": [str(tmp_path / "a"), str(tmp_path / "b")],
-                                          "pairs": np.array([[2, 3], [4, 5]]), "shared": np.array([60, 10])},
-                     "groundtruth")
-    idx = build_index([tmp_path / "a" / "covis.npz", tmp_path / "b" / "covis.npz"], gt_min_overlap=30,
-                      cross_files=[tmp_path / "x.npz"])
+    save_cross_covis(
+        tmp_path / "x.npz",
+        {
+            "sequences": [str(tmp_path / "a"), str(tmp_path / "b")],
+            "pairs": np.array([[2, 3], [4, 5]]),
+            "shared": np.array([60, 10]),
+        },
+        "groundtruth",
+    )
+    idx = build_index(
+        [tmp_path / "a" / "covis.npz", tmp_path / "b" / "covis.npz"],
+        gt_min_overlap=30,
+        cross_files=[tmp_path / "x.npz"],
+    )
     assert idx.covisible[2, 6 + 3] and idx.covisible[6 + 3, 2]  # 60 % overlap: a positive across sequences
     assert not idx.covisible[4, 6 + 5] and idx.not_negative[4, 6 + 5]  # 10 %: too weak, but never a negative
     ok = negative_mask(idx, np.array([4]), np.arange(12), "other")[0]
     assert not ok[6 + 5] and ok[6 + 4]
-    save_cross_covis(tmp_path / "y.npz", {"sequences": [str(tmp_path / "a"), str(tmp_path / "c")],
-                                          "pairs": np.array([[2, 3]]), "shared": np.array([60])}, "groundtruth")
+    save_cross_covis(
+        tmp_path / "y.npz",
+        {
+            "sequences": [str(tmp_path / "a"), str(tmp_path / "c")],
+            "pairs": np.array([[2, 3]]),
+            "shared": np.array([60]),
+        },
+        "groundtruth",
+    )
     with pytest.raises(ColonMapperError, match=r"y.npz: sequence .*c is not among the training sequences"):
         build_index([tmp_path / "a" / "covis.npz"], cross_files=[tmp_path / "y.npz"])

@@ -71,7 +71,7 @@ def _specular(x: torch.Tensor, p: float, max_spots: int) -> torch.Tensor:
     cy, cx = torch.rand(b, max_spots, 1, 1, device=dev), torch.rand(b, max_spots, 1, 1, device=dev)
     r = _uniform(b * max_spots, 0.01, 0.05, dev).view(b, max_spots, 1, 1)
     on = (torch.rand(b, max_spots, 1, 1, device=dev) < 0.6) & has[:, None, None, None]
-    spot = torch.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / (2 * r ** 2)) * on
+    spot = torch.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / (2 * r**2)) * on
     light = spot.amax(1, keepdim=True)  # (B, 1, H, W)
     return x + (1 - x) * light
 
@@ -86,8 +86,9 @@ def augment(images: torch.Tensor, conf: dict) -> torch.Tensor:
         ang = torch.deg2rad(_uniform(b, -conf["roll_deg"], conf["roll_deg"], dev))
         zoom = _uniform(b, 1.0, 1.0 + conf["scale"], dev)
         cos, sin = torch.cos(ang) / zoom, torch.sin(ang) / zoom
-        theta = torch.stack([torch.stack([cos, -sin, torch.zeros_like(cos)], 1),
-                             torch.stack([sin, cos, torch.zeros_like(cos)], 1)], 1)  # (B, 2, 3)
+        theta = torch.stack(
+            [torch.stack([cos, -sin, torch.zeros_like(cos)], 1), torch.stack([sin, cos, torch.zeros_like(cos)], 1)], 1
+        )  # (B, 2, 3)
         grid = F.affine_grid(theta, list(x.shape), align_corners=False)
         x = F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
     if conf["blur_p"] > 0:

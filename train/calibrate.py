@@ -77,8 +77,10 @@ def thresholds_from_scores(pos: np.ndarray, neg: np.ndarray, consecutive: np.nda
     conf = {**default_conf, **(conf or {})}
     pos, neg, consecutive = (np.asarray(a, np.float64) for a in (pos, neg, consecutive))
     if min(len(pos), len(neg)) < conf["min_pairs"]:
-        raise ColonMapperError(f"calibration needs at least {conf['min_pairs']} positive and negative node scores "
-                               f"(got {len(pos)} and {len(neg)}): more covisible frames, or cluster links")
+        raise ColonMapperError(
+            f"calibration needs at least {conf['min_pairs']} positive and negative node scores "
+            f"(got {len(pos)} and {len(neg)}): more covisible frames, or cluster links"
+        )
     if len(consecutive) == 0:
         raise ColonMapperError("calibration needs consecutive frames (a sequence of at least 2 frames)")
     t = youden_threshold(pos, neg)
@@ -91,20 +93,30 @@ def thresholds_from_scores(pos: np.ndarray, neg: np.ndarray, consecutive: np.nda
     return {
         "source": "calibrated",
         "s_skip": float(np.quantile(consecutive, conf["s_skip_quantile"])),
-        "si_threshold": t, "score_threshold": t,
+        "si_threshold": t,
+        "score_threshold": t,
         "low_score": float(min(np.median(neg), t)),
         "likelihood": {"method": "isotonic", "scores": kx.tolist(), "p_same": ky.tolist(), "floor": conf["floor"]},
-        "distributions": {"edges": edges.tolist(), "positive": np.histogram(pos, edges)[0].tolist(),
-                          "negative": np.histogram(neg, edges)[0].tolist(),
-                          "consecutive": np.histogram(consecutive, edges)[0].tolist()},
-        "stats": {"positives": int(len(pos)), "negatives": int(len(neg)), "consecutive_pairs": int(len(consecutive)),
-                  "youden_j": float(np.mean(pos > t) - np.mean(neg > t)),
-                  "positive_median": float(np.median(pos)), "negative_median": float(np.median(neg))},
+        "distributions": {
+            "edges": edges.tolist(),
+            "positive": np.histogram(pos, edges)[0].tolist(),
+            "negative": np.histogram(neg, edges)[0].tolist(),
+            "consecutive": np.histogram(consecutive, edges)[0].tolist(),
+        },
+        "stats": {
+            "positives": int(len(pos)),
+            "negatives": int(len(neg)),
+            "consecutive_pairs": int(len(consecutive)),
+            "youden_j": float(np.mean(pos > t) - np.mean(neg > t)),
+            "positive_median": float(np.median(pos)),
+            "negative_median": float(np.median(neg)),
+        },
     }
 
 
-def node_scores(sim: np.ndarray, seq_of: np.ndarray, positive: np.ndarray, admissible: np.ndarray,
-                node_size: int) -> tuple[np.ndarray, np.ndarray]:
+def node_scores(
+    sim: np.ndarray, seq_of: np.ndarray, positive: np.ndarray, admissible: np.ndarray, node_size: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Positive and negative pseudo-node scores from query x image similarities (images in sequence order)."""
     pos, neg = [], []
     starts = [i for i in range(len(seq_of)) if i == 0 or seq_of[i] != seq_of[i - 1] or i % node_size == 0]
@@ -120,8 +132,14 @@ def node_scores(sim: np.ndarray, seq_of: np.ndarray, positive: np.ndarray, admis
     return np.array(pos), np.array(neg)
 
 
-def calibrate(checkpoint: str | Path, covis_files: list[str | Path], conf: dict | None = None,
-              out_dir: str | Path | None = None, device: str = "auto", overwrite: bool = False) -> dict:
+def calibrate(
+    checkpoint: str | Path,
+    covis_files: list[str | Path],
+    conf: dict | None = None,
+    out_dir: str | Path | None = None,
+    device: str = "auto",
+    overwrite: bool = False,
+) -> dict:
     """Fit the thresholds of ``checkpoint`` on the frames of ``covis_files`` and store them in it (atomically;
     the weights and their fingerprint are untouched). Writes ``calibration.json`` and ``calibration.png``."""
     conf = {**default_conf, **(conf or {})}
@@ -152,16 +170,28 @@ def calibrate(checkpoint: str | Path, covis_files: list[str | Path], conf: dict 
     pos, neg = node_scores(sim, index.seq[rows], positive, admissible, int(conf["node_size"]))
     th = thresholds_from_scores(pos, neg, consecutive, conf)
     th["aggregation"] = model.config["aggregation"]
-    th["provenance"] = {"covis": [str(c) for c in covis_files], "frames": int(len(rows)),
-                        "node_size": int(conf["node_size"]), "s_skip_quantile": float(conf["s_skip_quantile"]),
-                        "fingerprint": model.fingerprint, "date": date.today().isoformat()}
+    th["provenance"] = {
+        "covis": [str(c) for c in covis_files],
+        "frames": int(len(rows)),
+        "node_size": int(conf["node_size"]),
+        "s_skip_quantile": float(conf["s_skip_quantile"]),
+        "fingerprint": model.fingerprint,
+        "date": date.today().isoformat(),
+    }
     set_thresholds(checkpoint, th)
     out_dir = Path(out_dir) if out_dir else checkpoint.parent
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out_dir / "calibration.json", th)
     calibration_figure(th, out_dir / "calibration.png")
-    logger.info("%s: calibrated on %d positive / %d negative node scores: s_skip %.3f, si %.3f, low %.3f",
-                checkpoint, len(pos), len(neg), th["s_skip"], th["si_threshold"], th["low_score"])
+    logger.info(
+        "%s: calibrated on %d positive / %d negative node scores: s_skip %.3f, si %.3f, low %.3f",
+        checkpoint,
+        len(pos),
+        len(neg),
+        th["s_skip"],
+        th["si_threshold"],
+        th["low_score"],
+    )
     return th
 
 
@@ -186,7 +216,9 @@ def calibration_figure(th: dict, path: str | Path, paper: dict | None = None) ->
     ax.axvline(th["si_threshold"], color="k", label=f"calibrated si/score threshold {th['si_threshold']:.3f}")
     ax.axvline(th["low_score"], color="k", ls=":", label=f"calibrated low_score {th['low_score']:.3f}")
     ax.axvline(paper["si_threshold"], color="tab:blue", ls="--", label=f"paper si_threshold {paper['si_threshold']}")
-    ax.axvline(paper["score_threshold"], color="tab:blue", ls="-.", label=f"paper score_threshold {paper['score_threshold']}")
+    ax.axvline(
+        paper["score_threshold"], color="tab:blue", ls="-.", label=f"paper score_threshold {paper['score_threshold']}"
+    )
     lk = th["likelihood"]
     ax_p = ax.twinx()
     ax_p.plot(lk["scores"], lk["p_same"], color="tab:purple", label="p(same place | score), isotonic")
@@ -202,8 +234,10 @@ def calibration_figure(th: dict, path: str | Path, paper: dict | None = None) ->
     ax2.axvline(paper["s_skip"], color="tab:blue", ls="--", label=f"paper s_skip {paper['s_skip']}")
     ax2.set_xlabel("similarity of consecutive frames")
     ax2.legend(fontsize=7)
-    fig.suptitle(f"calibration of {th.get('aggregation', '?')}: {th['stats']['positives']} positive, "
-                 f"{th['stats']['negatives']} negative node scores")
+    fig.suptitle(
+        f"calibration of {th.get('aggregation', '?')}: {th['stats']['positives']} positive, "
+        f"{th['stats']['negatives']} negative node scores"
+    )
     fig.tight_layout()
     with atomic_path(path, overwrite=True) as tmp:
         fig.savefig(tmp, dpi=110, format="png")

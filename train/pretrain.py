@@ -25,12 +25,15 @@ from .trainer import _merge, train
 
 logger = logging.getLogger(__name__)
 
+
 def _augment_group(name: str) -> dict:
     """A ``conf/augment/<name>.yaml`` over the defaults: the one source of the recipe's augmentation."""
     from importlib.resources import files
 
-    return {**augment_default, **OmegaConf.to_container(OmegaConf.load(files("colonmapper.conf") / "augment" /
-                                                                       f"{name}.yaml"))}
+    return {
+        **augment_default,
+        **OmegaConf.to_container(OmegaConf.load(files("colonmapper.conf") / "augment" / f"{name}.yaml")),
+    }
 
 
 RECIPE_AUGMENT = _augment_group("colonoscopy")
@@ -43,8 +46,14 @@ default_conf = {
     "training": {
         # easy positives: from random weights the hard ones did not fit (the loss stayed at the margin over
         # 600 steps on 4 phantom patients); easy ones do, as a curriculum before the paper's hard fine-tuning
-        "mining": {"positive": "easy", "queries_per_epoch": 800, "remine_every": 800, "neg_pool": 1500,
-                   "num_negatives": 5, "negatives": {"source": "same"}},
+        "mining": {
+            "positive": "easy",
+            "queries_per_epoch": 800,
+            "remine_every": 800,
+            "neg_pool": 1500,
+            "num_negatives": 5,
+            "negatives": {"source": "same"},
+        },
         "optim": {"lr": 3e-4, "schedule": "cosine", "warmup_steps": 50},
         "train": {"epochs": 10, "batch_size": 8, "patience": 10, "seed": 0},
         "augment": RECIPE_AUGMENT,
@@ -79,12 +88,14 @@ def covis_file(exploration: Path) -> Path:
 def held_out_benchmark(name: str, exploration: Path, frames_per_phase: int) -> dict:
     """Withdrawal queries (1 in 5) against entry images (1 in 2) of one exploration: intra-sequence retrieval."""
     n = frames_per_phase
-    return build_groundtruth_benchmark(name, exploration, np.arange(n, 2 * n, 5), exploration, np.arange(0, n, 2),
-                                       overlap=0.5, min_frame_gap=20)
+    return build_groundtruth_benchmark(
+        name, exploration, np.arange(n, 2 * n, 5), exploration, np.arange(0, n, 2), overlap=0.5, min_frame_gap=20
+    )
 
 
-def pretrain(conf: dict | None, out: str | Path, device: str = "auto", resume: bool = True,
-             monitor: dict[str, str] | None = None) -> Path:
+def pretrain(
+    conf: dict | None, out: str | Path, device: str = "auto", resume: bool = True, monitor: dict[str, str] | None = None
+) -> Path:
     """Render the cohort, train, and return the path of the best checkpoint (``out/train/best.pt``);
     ``monitor`` as in :func:`colonmapper.train.train` (held-out curves)."""
     conf = _merge(default_conf, conf or {})
@@ -92,10 +103,24 @@ def pretrain(conf: dict | None, out: str | Path, device: str = "auto", resume: b
     seeds = [int(conf["first_seed"]) + i for i in range(int(conf["patients"]) + 1)]
     dirs = prepare_cohort(out / "phantom", seeds, conf["phantom"])
     train_dirs, val_dir = dirs[:-1], dirs[-1]
-    val_path = save_benchmark(out / "val.json", held_out_benchmark("val", val_dir,
-                                                                   int(conf["phantom"]["frames_per_phase"])))
-    logger.info("pretraining on %d phantom patients (seeds %d..%d), validating on patient %d", len(train_dirs),
-                seeds[0], seeds[-2], seeds[-1])
-    train(dict(conf["model"]), [str(covis_file(d)) for d in train_dirs], out / "train", conf["training"],
-          str(val_path), device, resume=resume, monitor=monitor)
+    val_path = save_benchmark(
+        out / "val.json", held_out_benchmark("val", val_dir, int(conf["phantom"]["frames_per_phase"]))
+    )
+    logger.info(
+        "pretraining on %d phantom patients (seeds %d..%d), validating on patient %d",
+        len(train_dirs),
+        seeds[0],
+        seeds[-2],
+        seeds[-1],
+    )
+    train(
+        dict(conf["model"]),
+        [str(covis_file(d)) for d in train_dirs],
+        out / "train",
+        conf["training"],
+        str(val_path),
+        device,
+        resume=resume,
+        monitor=monitor,
+    )
     return out / "train" / "best.pt"

@@ -28,14 +28,40 @@ from .calibrate import calibrate as fit_thresholds
 logger = logging.getLogger(__name__)
 
 default_conf = {
-    "mining": {"positive": "hard", "pos_pool": 10, "neg_pool": 5000, "num_negatives": 10,
-               "negatives": {"source": "same"}, "queries_per_epoch": 5000, "remine_every": 1000, "fp16_bank": "auto",
-               "min_shared_points": 1, "gt_min_overlap": 30},
-    "optim": {"name": "adam", "lr": 1e-5, "weight_decay": 0.0, "momentum": 0.9, "schedule": "constant",
-              "warmup_steps": 0, "min_lr_ratio": 0.01},
+    "mining": {
+        "positive": "hard",
+        "pos_pool": 10,
+        "neg_pool": 5000,
+        "num_negatives": 10,
+        "negatives": {"source": "same"},
+        "queries_per_epoch": 5000,
+        "remine_every": 1000,
+        "fp16_bank": "auto",
+        "min_shared_points": 1,
+        "gt_min_overlap": 30,
+    },
+    "optim": {
+        "name": "adam",
+        "lr": 1e-5,
+        "weight_decay": 0.0,
+        "momentum": 0.9,
+        "schedule": "constant",
+        "warmup_steps": 0,
+        "min_lr_ratio": 0.01,
+    },
     "augment": dict(augment_default),
-    "train": {"batch_size": 4, "margin": 0.1, "epochs": 30, "patience": 5, "amp": True, "seed": 0,
-              "describe_batch": 64, "tb_triplets": 4, "netvlad_init_images": 200, "log_every": 10},
+    "train": {
+        "batch_size": 4,
+        "margin": 0.1,
+        "epochs": 30,
+        "patience": 5,
+        "amp": True,
+        "seed": 0,
+        "describe_batch": 64,
+        "tb_triplets": 4,
+        "netvlad_init_images": 200,
+        "log_every": 10,
+    },
 }
 
 
@@ -66,14 +92,20 @@ class ImageBank:
         return torch.stack(out)
 
 
-def describe_bank(model: torch.nn.Module, bank: ImageBank, indices: np.ndarray, batch_size: int = 64,
-                  device: torch.device | str = "cpu", amp: bool = False) -> np.ndarray:
+def describe_bank(
+    model: torch.nn.Module,
+    bank: ImageBank,
+    indices: np.ndarray,
+    batch_size: int = 64,
+    device: torch.device | str = "cpu",
+    amp: bool = False,
+) -> np.ndarray:
     """Descriptors of bank images in large batches: the mining refresh pass (one row per index)."""
     model.eval()
     outs = []
     with torch.inference_mode(), torch.autocast("cuda", enabled=amp):
         for i in range(0, len(indices), batch_size):
-            x = bank.get(indices[i: i + batch_size]).to(device, non_blocking=True).float().div_(255)
+            x = bank.get(indices[i : i + batch_size]).to(device, non_blocking=True).float().div_(255)
             outs.append(model(x).float().cpu().numpy())
     return np.concatenate(outs) if outs else np.zeros((0, model.dim), np.float32)
 
@@ -82,8 +114,9 @@ def _dist_info() -> tuple[int, int, int]:
     return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1)), int(os.environ.get("LOCAL_RANK", 0))
 
 
-def lr_factor(step: int, total_steps: int, schedule: str = "constant", warmup_steps: int = 0,
-              min_lr_ratio: float = 0.01) -> float:
+def lr_factor(
+    step: int, total_steps: int, schedule: str = "constant", warmup_steps: int = 0, min_lr_ratio: float = 0.01
+) -> float:
     """Learning-rate multiplier at optimiser step ``step`` (0-based): linear warm-up, then constant or cosine decay."""
     if warmup_steps > 0 and step < warmup_steps:
         return (step + 1) / warmup_steps
@@ -127,10 +160,18 @@ def _merge(a: dict, b: dict) -> dict:
     return out
 
 
-def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict | None = None,
-          val_benchmark: str | None = None, device: str = "auto", resume: bool | str = True,
-          monitor: dict[str, str] | None = None, cross_covis: list[str] | None = None,
-          calibrate: bool = True) -> dict:
+def train(
+    model_conf: dict,
+    covis_files: list[str],
+    out: str | Path,
+    conf: dict | None = None,
+    val_benchmark: str | None = None,
+    device: str = "auto",
+    resume: bool | str = True,
+    monitor: dict[str, str] | None = None,
+    cross_covis: list[str] | None = None,
+    calibrate: bool = True,
+) -> dict:
     """Train a descriptor; writes ``out/best.pt``, ``out/last.pt``, ``out/history.json`` and TensorBoard events.
 
     ``val_benchmark`` chooses ``best.pt`` and stops early; it should hold frames the model never trains on
@@ -171,9 +212,15 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
         out.mkdir(parents=True, exist_ok=True)
 
     last = out / "last.pt"
-    run_desc = _plain_run({"model": dict(model_conf), "covis": [str(c) for c in covis_files],
-                           "cross_covis": [str(c) for c in cross_covis or []], **conf,
-                           "val_benchmark": str(val_benchmark) if val_benchmark else None})
+    run_desc = _plain_run(
+        {
+            "model": dict(model_conf),
+            "covis": [str(c) for c in covis_files],
+            "cross_covis": [str(c) for c in cross_covis or []],
+            **conf,
+            "val_benchmark": str(val_benchmark) if val_benchmark else None,
+        }
+    )
     if last.is_file() and not resume:
         raise ColonMapperError(f"{last}: a run exists here; resume=true continues it, or choose another out=")
     payload = None
@@ -182,12 +229,15 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
         saved = payload.get("extra", {}).get("training", {}).get("run")
         diff = run_differences(saved, run_desc) if saved is not None else []
         if diff and resume != "force":
-            raise ColonMapperError(f"{last}: this run was started with other settings ({', '.join(diff[:6])}"
-                                   f"{' ...' if len(diff) > 6 else ''}); use another out=, or resume=force")
+            raise ColonMapperError(
+                f"{last}: this run was started with other settings ({', '.join(diff[:6])}"
+                f"{' ...' if len(diff) > 6 else ''}); use another out=, or resume=force"
+            )
         if diff:
             logger.warning("resuming %s with changed settings: %s", out, ", ".join(diff))
-    index = build_index(covis_files, int(mc.get("min_shared_points", 1)), int(mc.get("gt_min_overlap", 30)),
-                        list(cross_covis or []))
+    index = build_index(
+        covis_files, int(mc.get("min_shared_points", 1)), int(mc.get("gt_min_overlap", 30)), list(cross_covis or [])
+    )
     seed = int(tc["seed"])
     torch.manual_seed(seed)
     model = DescriptorNet(dict(model_conf)).to(dev)
@@ -195,8 +245,9 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
     if frozen != "none":
         logger.info("frozen up to %s: it holds pretrained weights (%s)", frozen, model_conf.get("pretrained"))
     elif model_conf.get("freeze", "none") not in ("none", None):
-        logger.info("nothing frozen: freeze=%s applies to pretrained weights and pretrained=none",
-                    model_conf.get("freeze"))
+        logger.info(
+            "nothing frozen: freeze=%s applies to pretrained weights and pretrained=none", model_conf.get("freeze")
+        )
     bank = ImageBank(index, model.input_size)
     start_epoch, best_map, bad_epochs, history = 0, -math.inf, 0, []
     opt_state = None
@@ -208,16 +259,20 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
         logger.info("resuming %s at epoch %d (best val mAP %.4f)", out, start_epoch, best_map)
     elif model_conf.get("aggregation") == "netvlad":
         rng0 = np.random.default_rng([seed, 99])
-        pick = rng0.choice(np.flatnonzero(index.registered), min(int(tc["netvlad_init_images"]),
-                                                                  int(index.registered.sum())), replace=False)
+        pick = rng0.choice(
+            np.flatnonzero(index.registered),
+            min(int(tc["netvlad_init_images"]), int(index.registered.sum())),
+            replace=False,
+        )
         init_netvlad(model, bank.get(pick).float() / 255.0, seed=seed)
 
     params = [p for p in model.parameters() if p.requires_grad]
     if oc["name"] == "adam":
         optimizer = torch.optim.Adam(params, lr=float(oc["lr"]), weight_decay=float(oc["weight_decay"]))
     elif oc["name"] == "sgd":
-        optimizer = torch.optim.SGD(params, lr=float(oc["lr"]), momentum=float(oc["momentum"]),
-                                    weight_decay=float(oc["weight_decay"]))
+        optimizer = torch.optim.SGD(
+            params, lr=float(oc["lr"]), momentum=float(oc["momentum"]), weight_decay=float(oc["weight_decay"])
+        )
     else:
         raise ColonMapperError(f"optim.name='{oc['name']}': expected adam or sgd")
     if opt_state is not None:
@@ -234,11 +289,15 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
     val = load_benchmark(val_benchmark) if val_benchmark else None
     shared = shared_frames(val, index) if val is not None else 0
     if shared:
-        logger.warning("validation benchmark %s shares %d images with the training data: best.pt will be chosen "
-                       "by how well the model remembers them; validate on held-out sequences", val_benchmark, shared)
+        logger.warning(
+            "validation benchmark %s shares %d images with the training data: best.pt will be chosen "
+            "by how well the model remembers them; validate on held-out sequences",
+            val_benchmark,
+            shared,
+        )
     monitors = {name: load_benchmark(path) for name, path in (monitor or {}).items()}
     val_cache = ImageCache(None)
-    fp16 = mc["fp16_bank"] is True or (mc["fp16_bank"] == "auto" and model.dim * len(index) * 4 > 2 * 1024 ** 3)
+    fp16 = mc["fp16_bank"] is True or (mc["fp16_bank"] == "auto" and model.dim * len(index) * 4 > 2 * 1024**3)
 
     def describe(indices: np.ndarray) -> np.ndarray:
         return describe_bank(model, bank, indices, int(tc["describe_batch"]), dev, cuda and bool(tc["amp"]))
@@ -262,8 +321,18 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
         bar = progress(total=len(queries), desc=f"epoch {epoch}", disable=None if rank == 0 else True)
         for c0 in range(0, len(queries), int(mc["remine_every"])):
             t0 = time.time()
-            mined = mine(index, queries[c0: c0 + int(mc["remine_every"])], describe, rng, mc["positive"],
-                         int(mc["pos_pool"]), int(mc["neg_pool"]), k, mc["negatives"]["source"], fp16)
+            mined = mine(
+                index,
+                queries[c0 : c0 + int(mc["remine_every"])],
+                describe,
+                rng,
+                mc["positive"],
+                int(mc["pos_pool"]),
+                int(mc["neg_pool"]),
+                k,
+                mc["negatives"]["source"],
+                fp16,
+            )
             t_mine += time.time() - t0
             pos_sims.append(mined.pos_sim)
             neg_sims.append(mined.hardest_neg_sim)
@@ -271,7 +340,7 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
             t0 = time.time()
             net.train()
             for b0 in range(0, len(order), bs):
-                sel = order[b0: b0 + bs]
+                sel = order[b0 : b0 + bs]
                 sel = sel[rank::world] if distributed else sel
                 if len(sel) == 0:
                     continue
@@ -279,8 +348,9 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
                 x = bank.get(ids).to(dev, non_blocking=True).float().div_(255)
                 x = augment(x, aug)
                 for g in optimizer.param_groups:
-                    g["lr"] = base_lr * lr_factor(step, total_steps, oc["schedule"], int(oc["warmup_steps"]),
-                                                  float(oc["min_lr_ratio"]))
+                    g["lr"] = base_lr * lr_factor(
+                        step, total_steps, oc["schedule"], int(oc["warmup_steps"]), float(oc["min_lr_ratio"])
+                    )
                 with torch.autocast("cuda", enabled=cuda and bool(tc["amp"])):
                     d = net(x).float().view(len(sel), 2 + k, -1)
                 q, p, n = d[:, :1], d[:, 1:2], d[:, 2:]
@@ -297,32 +367,62 @@ def train(model_conf: dict, covis_files: list[str], out: str | Path, conf: dict 
                 if writer is not None and step % int(tc["log_every"]) == 0:
                     writer.add_scalar("train/loss", losses[-1], step)
                     writer.add_scalar("train/lr", optimizer.param_groups[0]["lr"], step)
-                bar.update(len(order[b0: b0 + bs]))
+                bar.update(len(order[b0 : b0 + bs]))
             t_train += time.time() - t0
         bar.close()
         model.eval()
         val_res = evaluate_benchmark(val, model_describer(model, val_cache), "cpu") if val else None
         val_map = val_res["mAP"] if val_res else -float(np.mean(losses))
-        monitored = {name: evaluate_benchmark(b, model_describer(model, val_cache), "cpu")
-                     for name, b in monitors.items()}
+        monitored = {
+            name: evaluate_benchmark(b, model_describer(model, val_cache), "cpu") for name, b in monitors.items()
+        }
         improved = val_map > best_map
         if improved:
             best_map, bad_epochs = val_map, 0
         else:
             bad_epochs += 1
-        rec = {"epoch": epoch, "loss": float(np.mean(losses)), "nonzero_triplets": float(np.mean(nonzero)),
-               "pos_sim": float(np.mean(np.concatenate(pos_sims))), "hardest_neg_sim": float(np.mean(np.concatenate(neg_sims))),
-               "val": val_res, "val_map": val_map, "seconds": time.time() - t_epoch, "mining_seconds": t_mine,
-               "train_seconds": t_train, "steps": n_steps, "lr": optimizer.param_groups[0]["lr"],
-               "monitor": {name: {m: r[m] for m in ("mAP", "R@1")} for name, r in monitored.items()}}
+        rec = {
+            "epoch": epoch,
+            "loss": float(np.mean(losses)),
+            "nonzero_triplets": float(np.mean(nonzero)),
+            "pos_sim": float(np.mean(np.concatenate(pos_sims))),
+            "hardest_neg_sim": float(np.mean(np.concatenate(neg_sims))),
+            "val": val_res,
+            "val_map": val_map,
+            "seconds": time.time() - t_epoch,
+            "mining_seconds": t_mine,
+            "train_seconds": t_train,
+            "steps": n_steps,
+            "lr": optimizer.param_groups[0]["lr"],
+            "monitor": {name: {m: r[m] for m in ("mAP", "R@1")} for name, r in monitored.items()},
+        }
         history.append(rec)
-        logger.info("epoch %d: loss %.4f, val mAP %s, %.0f s (mining %.0f s)", epoch, rec["loss"],
-                    f"{val_map:.4f}" if val_res else "n/a", rec["seconds"], t_mine)
+        logger.info(
+            "epoch %d: loss %.4f, val mAP %s, %.0f s (mining %.0f s)",
+            epoch,
+            rec["loss"],
+            f"{val_map:.4f}" if val_res else "n/a",
+            rec["seconds"],
+            t_mine,
+        )
         if rank == 0:
-            prov = {"covis": [str(c) for c in covis_files], "epoch": epoch, "val_map": val_map,
-                    "val_benchmark": str(val_benchmark) if val_benchmark else None, "mining": mc}
-            extra = {"training": {"epoch": epoch, "best_map": best_map, "bad_epochs": bad_epochs, "history": history,
-                                  "optimizer": optimizer.state_dict(), "run": run_desc}}
+            prov = {
+                "covis": [str(c) for c in covis_files],
+                "epoch": epoch,
+                "val_map": val_map,
+                "val_benchmark": str(val_benchmark) if val_benchmark else None,
+                "mining": mc,
+            }
+            extra = {
+                "training": {
+                    "epoch": epoch,
+                    "best_map": best_map,
+                    "bad_epochs": bad_epochs,
+                    "history": history,
+                    "optimizer": optimizer.state_dict(),
+                    "run": run_desc,
+                }
+            }
             if improved:
                 save_checkpoint(model, out / "best.pt", provenance=prov)
             save_checkpoint(model, last, provenance=prov, extra=extra)
