@@ -48,7 +48,7 @@ from colonmapper.train.pretrain import (
     prepare_cohort,
     pretrain,
 )
-from colonmapper.train.trainer import _merge  # noqa: E402
+from colonmapper.utils import merge_conf  # noqa: E402
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
 logger = logging.getLogger("learning")
@@ -295,7 +295,7 @@ def main() -> None:
     if args.quick:
         phantom = {"image_size": 96, "frames_per_phase": 60, "patient": {"length_mm": 380.0}}
         seeds = {"train": [100, 101], "val": [150], "test": [300]}
-        recipe = _merge(
+        recipe = merge_conf(
             recipe, {"mining": {"queries_per_epoch": 32, "remine_every": 32, "neg_pool": 480}, "train": {"epochs": 1}}
         )
         pre_conf = {
@@ -358,7 +358,7 @@ def main() -> None:
         results[name] = {"runs": []}
         for seed in range(n_seeds):
             mconf = {**model, "pretrained": str(pretrained), **m_over}
-            conf = _merge(recipe, {**r_over, "train": {**recipe["train"], **r_over.get("train", {}), "seed": seed}})
+            conf = merge_conf(recipe, {**r_over, "train": {**recipe["train"], **r_over.get("train", {}), "seed": seed}})
             dirs = train_dirs[:1] if data == "one" else train_dirs
             covis = [str(covis_file(d)) for d in dirs]
             cross = [str(cross_covis_file(d)) for d in dirs if data == "all" and not d.name.endswith("_00")]

@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import platform
 import time
 from datetime import date
 from pathlib import Path
 
+import cv2
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
@@ -226,7 +228,7 @@ def run_demo(
     _stage("mapping", (map_dir / "map.npz").is_file())
     if not (map_dir / "map.npz").is_file() or load_map(map_dir / "map.npz").fingerprint != model.fingerprint:
         _, desc = cached_descriptors(model, seq_map, map_dir / "descriptors.npz")
-        mask = np.asarray(__import__("cv2").imread(str(e1 / "mask.png"), 0))
+        mask = np.asarray(cv2.imread(str(e1 / "mask.png"), 0))
         s_skip = th["s_skip"]
         # SIFT inliers calibrated on the phantom (benchmarks/mapping_stats.py): 10 separate neighbours from unrelated
         # frames at 256 px, fewer pixels give proportionally fewer. The phantom moves ~5 mm between frames (a
@@ -273,7 +275,7 @@ def run_demo(
 
     summary = {
         "date": date.today().isoformat(),
-        "machine": f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores, device {dev}",
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, device {dev}",
         "quick": quick,
         "phantom": json.loads((ph / "summary.json").read_text()),
         "covis": covis_row,

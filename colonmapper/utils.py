@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator
 
 import numpy as np
+from omegaconf import OmegaConf
 
 from .errors import ColonMapperError
 
@@ -174,3 +175,9 @@ def file_fingerprint(data: bytes) -> str:
     import hashlib
 
     return hashlib.sha256(data).hexdigest()[:16]
+
+
+def merge_conf(base: dict, override: dict | None) -> dict:
+    """``base`` with ``override`` merged in recursively (OmegaConf's merge), as plain containers."""
+    merged = OmegaConf.merge(OmegaConf.create(base), OmegaConf.create(override or {}))
+    return OmegaConf.to_container(merged)

@@ -6,6 +6,7 @@ both apply the endoscope mask: no match may have a keypoint in a masked-out pixe
 
 from __future__ import annotations
 
+import inspect
 import logging
 from pathlib import Path
 
@@ -267,36 +268,30 @@ class DiskLightGlueMatcher:
         return int(len(self.matches(img0, img1)[0]))
 
 
+#: name -> matcher class. A new matcher is one class with ``name``, ``__init__(..., mask=None, device=...)``
+#: keyword options and ``__call__(img0, img1) -> int`` (the count of verified matches), registered here, plus a
+#: ``conf/matcher/<name>.yaml`` with its options and ``min_matches`` (docs/architecture.md).
+MATCHERS: dict[str, type] = {m.name: m for m in (SiftMatcher, LoFTRMatcher, DiskLightGlueMatcher)}
+
+
+def _from_conf(cls: type, conf: dict, mask: np.ndarray | None, device: str):
+    """Instantiate with the options of ``conf`` its constructor takes (its own defaults for the others)."""
+    params = inspect.signature(cls.__init__).parameters
+    kwargs = {k: v for k, v in conf.items() if k in params and k not in ("self", "mask", "device")}
+    if "device" in params:
+        kwargs["device"] = device
+    return cls(mask=mask, **kwargs)
+
+
 def build_matcher(conf: dict, mask: np.ndarray | None = None, device: str = "cpu"):
-    """``matcher.name``: sift | loftr | disk_lightglue | auto (LoFTR when its weights are present, else SIFT)."""
+    """``matcher.name``: one of :data:`MATCHERS`, or auto (LoFTR when its weights are present, else SIFT)."""
     name = conf.get("name", "auto")
     if name == "auto":
         try:
-            return LoFTRMatcher(
-                conf.get("weights", "outdoor"), mask, conf.get("confidence", 0.2), conf.get("image_size", 256), device
-            )
+            return _from_conf(LoFTRMatcher, conf, mask, device)
         except ColonMapperError as e:
             logger.warning("%s; using the offline SIFT matcher", e)
             name = "sift"
-    if name == "sift":
-        return SiftMatcher(mask, conf.get("ratio", 0.8), conf.get("ransac_px", 2.0))
-    if name == "loftr":
-        return LoFTRMatcher(
-            conf.get("weights", "outdoor"),
-            mask,
-            conf.get("confidence", 0.2),
-            conf.get("image_size", 256),
-            device,
-            conf.get("coarse_threshold"),
-        )
-    if name == "disk_lightglue":
-        return DiskLightGlueMatcher(
-            conf.get("disk_weights", "depth"),
-            conf.get("lightglue_weights", "disk"),
-            mask,
-            conf.get("max_keypoints", 1024),
-            conf.get("filter_threshold", 0.1),
-            conf.get("image_size", 256),
-            device,
-        )
-    raise ColonMapperError(f"matcher '{name}': expected sift, loftr, disk_lightglue or auto")
+    if name not in MATCHERS:
+        raise ColonMapperError(f"matcher '{name}': expected {', '.join(MATCHERS)} or auto")
+    return _from_conf(MATCHERS[name], conf, mask, device)

@@ -257,3 +257,13 @@ def test_phantom_withdrawal_map_covers_every_region(tiny_phantom, tmp_path):
     assert {r for r, n in counts.items() if n >= 20} <= set(stats["regions"])
     assert {r for r, n in counts.items() if n >= 3} <= set(stats["regions_of_images"])
     assert map_figure(topo, tmp_path / "map.png").is_file()
+
+
+def test_matcher_registry_passes_every_configured_option():
+    from colonmapper.mapping.matchers import MATCHERS, build_matcher
+
+    m = build_matcher({"name": "sift", "ratio": 0.7, "max_features": 123, "image_size": 64, "min_matches": 10})
+    assert isinstance(m, MATCHERS["sift"]) and m.ratio == 0.7 and m.image_size == 64
+    assert m.sift.getNFeatures() == 123
+    with pytest.raises(ColonMapperError, match="matcher 'orb': expected sift, loftr, disk_lightglue or auto"):
+        build_matcher({"name": "orb"})

@@ -19,9 +19,10 @@ from omegaconf import OmegaConf
 from colonmapper.colmap_covis import groundtruth_covis, groundtruth_cross_covis, save_covis, save_cross_covis
 from colonmapper.evaluation import build_groundtruth_benchmark, save_benchmark
 from colonmapper.phantom import generate_cohort
+from colonmapper.utils import merge_conf
 
 from .augment import default_conf as augment_default
-from .trainer import _merge, train
+from .trainer import train
 
 logger = logging.getLogger(__name__)
 
@@ -98,7 +99,7 @@ def pretrain(
 ) -> Path:
     """Render the cohort, train, and return the path of the best checkpoint (``out/train/best.pt``);
     ``monitor`` as in :func:`colonmapper.train.train` (held-out curves)."""
-    conf = _merge(default_conf, conf or {})
+    conf = merge_conf(default_conf, conf)
     out = Path(out)
     seeds = [int(conf["first_seed"]) + i for i in range(int(conf["patients"]) + 1)]
     dirs = prepare_cohort(out / "phantom", seeds, conf["phantom"])

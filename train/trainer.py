@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 
 from colonmapper.errors import ColonMapperError
-from colonmapper.utils import progress, resolve_device, write_json_atomic
+from colonmapper.utils import merge_conf, progress, resolve_device, write_json_atomic
 
 from .augment import augment, augment_conf
 from .augment import default_conf as augment_default
@@ -153,13 +153,6 @@ def run_differences(saved: dict, current: dict) -> list[str]:
     return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and not k.endswith(RESUME_FREE))
 
 
-def _merge(a: dict, b: dict) -> dict:
-    out = dict(a)
-    for k, v in (b or {}).items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
 def train(
     model_conf: dict,
     covis_files: list[str],
@@ -190,7 +183,7 @@ def train(
     from colonmapper.models import DescriptorNet, init_netvlad, read_checkpoint, save_checkpoint
     from colonmapper.models.networks import effective_freeze
 
-    conf = _merge(default_conf, conf or {})
+    conf = merge_conf(default_conf, conf)
     mc, oc, tc = conf["mining"], conf["optim"], conf["train"]
     aug = augment_conf(conf["augment"])
     rank, world, local_rank = _dist_info()
