@@ -1,12 +1,5 @@
-# Paper defaults: 1 positive (hard: least similar of 10 random covisible) and 10 hardest negatives
-positive: easy          # easy | semihard | hard
-pos_pool: 10
-neg_pool: 5000
-num_negatives: 10
-negatives:
-  source: same          # same | other | both
-queries_per_epoch: 5000
-remine_every: 1000
-fp16_bank: auto         # fp16 descriptor bank when it would exceed 2 GiB
-min_shared_points: 1
-gt_min_overlap: 30      # ground-truth covisibility files: overlap (%) that makes a positive
+# The paper's mining (mining/hard.yaml) with the easy positive: the most similar image of the pool of 10
+defaults:
+  - hard
+  - _self_
+positive: easy

@@ -1,4 +1,4 @@
-# Paper defaults: 1 positive (hard: least similar of 10 random covisible) and 10 hardest negatives
+# The paper's mining: 1 positive per query (hard: the least similar of 10 random covisible images), 10 hardest negatives
 positive: hard          # easy | semihard | hard
 pos_pool: 10
 neg_pool: 5000

@@ -13,4 +13,3 @@ out_dim: 256
 input_size: [480, 640]
 mean: [0.485, 0.456, 0.406]
 std: [0.229, 0.224, 0.225]
-# thresholds of the paper for this aggregation (localization, mapping)
