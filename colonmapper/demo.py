@@ -44,7 +44,7 @@ def run_demo(
     from colonmapper.colmap_covis import reconstruct_all, default_conf as covis_default
     from colonmapper.data import open_sequence, read_labels
     from colonmapper.evaluation import build_groundtruth_benchmark, save_benchmark
-    from colonmapper.evaluation.cli import evaluate
+    from colonmapper.evaluation.run import evaluate
     from colonmapper.localization import DECISIONS
     from colonmapper.localization.run import evaluate_localization, localize_descriptors, write_outputs
     from colonmapper.mapping import MapperConfig, SiftMatcher, build_map, load_map

@@ -91,7 +91,7 @@ def test_groundtruth_benchmark_and_table(tiny_phantom, tmp_path):
 def test_eval_with_handcrafted_and_untrained_baselines(tiny_phantom, tmp_path):
     import torch
 
-    from colonmapper.evaluation.cli import evaluate
+    from colonmapper.evaluation.run import evaluate
     from colonmapper.models import DescriptorNet, save_checkpoint
 
     e0 = tiny_phantom / "exploration_00"
@@ -170,3 +170,15 @@ def test_eval_names_runs_by_folder_and_refuses_duplicates(tiny_phantom, tmp_path
         text=True,
     )
     assert r.returncode == 2 and "given twice" in r.stderr and not (tmp_path / "t2").exists()
+
+
+def test_image_cache_is_bounded_and_keeps_what_it_returns(tiny_phantom):
+    from colonmapper.evaluation.run import ImageCache
+
+    seq = str(tiny_phantom / "exploration_00")
+    one = ImageCache(32).get(seq, [0])[0]
+    cache = ImageCache(32, max_bytes=3 * one.nbytes)
+    imgs = cache.get(seq, [0, 1, 2, 3, 4])
+    assert imgs.shape == (5, 32, 32, 3) and len(cache.data) == 3 and cache.nbytes <= 3 * one.nbytes
+    assert [f for _, f in cache.data] == [2, 3, 4]  # the least recently used went first
+    assert np.array_equal(cache.get(seq, [0])[0], imgs[0])  # an evicted frame decodes again, identically

@@ -1,0 +1,176 @@
+"""Retrieval evaluation as a step: checkpoints and baselines on benchmark files -> ``table.md``, ``table.csv``,
+``results.json``; the describers and the bounded image cache that training's validation shares."""
+
+from __future__ import annotations
+
+import logging
+from collections import OrderedDict
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from colonmapper.data import open_sequence
+from colonmapper.errors import ColonMapperError
+from colonmapper.utils import write_json_atomic
+
+from .benchmark import load_benchmark
+from .metrics import AP_MODES
+from .retrieval import evaluate_benchmark, write_table
+
+logger = logging.getLogger(__name__)
+
+
+class ImageCache:
+    """Decoded frames per (sequence, frame), shared by all models of one evaluation; least recently used frames
+    are dropped beyond ``max_bytes`` (an EndoMapper video holds 10^4-10^5 frames)."""
+
+    def __init__(self, size: int | None, max_bytes: int = 2 << 30):
+        self.size, self.max_bytes = size, int(max_bytes)
+        self.data: OrderedDict[tuple[str, int], np.ndarray] = OrderedDict()
+        self.nbytes = 0
+
+    def get(self, seq: str, frames: list[int]) -> np.ndarray:
+        out: dict[int, np.ndarray] = {}
+        missing = []
+        for f in frames:
+            img = self.data.get((seq, f))
+            if img is None:
+                missing.append(f)
+            else:
+                self.data.move_to_end((seq, f))
+                out[f] = img
+        if missing:
+            s = open_sequence(seq)
+            for f in missing:
+                img = s.read(f)
+                if self.size:
+                    img = cv2.resize(img, (self.size, self.size), interpolation=cv2.INTER_AREA)
+                out[f] = img
+                self._put((seq, f), img)
+        return np.stack([out[f] for f in frames])
+
+    def _put(self, key: tuple[str, int], img: np.ndarray) -> None:
+        self.data[key] = img
+        self.nbytes += img.nbytes
+        while self.nbytes > self.max_bytes and len(self.data) > 1:
+            _, old = self.data.popitem(last=False)
+            self.nbytes -= old.nbytes
+
+
+def model_describer(model, cache: ImageCache, batch_size: int = 32):
+    from colonmapper.models import describe_images
+
+    memo: dict = {}
+
+    def describe(seq: str, frames: list[int]) -> np.ndarray:
+        todo = [f for f in frames if (seq, f) not in memo]
+        if todo:
+            d = describe_images(model, cache.get(seq, todo), batch_size)
+            memo.update({(seq, f): d[i] for i, f in enumerate(todo)})
+        return np.stack([memo[(seq, f)] for f in frames])
+
+    return describe
+
+
+def handcrafted_describer(benches: list[dict], cache: ImageCache, num_words: int = 256):
+    from .handcrafted import BagOfSiftWords
+
+    fit_imgs = []
+    for b in benches:
+        ents = b["database"][:: max(1, len(b["database"]) // 150)]
+        for s, f in ents:
+            fit_imgs.append(cache.get(b["sequences"][s], [f])[0])
+    bow = BagOfSiftWords(num_words).fit(fit_imgs)
+    return lambda seq, frames: bow.describe(list(cache.get(seq, frames)))
+
+
+def untrained_model(checkpoint: str, device):
+    """The same architecture as ``checkpoint`` before training: ImageNet weights where the checkpoint started from
+    them and they are present, else random (a start from a file, e.g. phantom weights, is a model of its own:
+    evaluate that file as a checkpoint)."""
+    import torch
+
+    from colonmapper.models import DescriptorNet, read_checkpoint
+
+    cfg = dict(read_checkpoint(checkpoint)["config"])
+    cfg["pretrained"] = "imagenet" if cfg.get("pretrained") == "imagenet" else "none"
+    torch.manual_seed(0)  # the same random weights on every call, whatever the caller's RNG state
+    try:
+        model = DescriptorNet(cfg)
+    except ColonMapperError:
+        cfg["pretrained"] = "none"
+        torch.manual_seed(0)
+        model = DescriptorNet(cfg)
+    return model.to(device).eval()
+
+
+def unique_names(names: list[str], fallback: list[str], paths: list[str], what: str) -> list[str]:
+    """``names``, or where two coincide their ``fallback``; the same file given twice is refused."""
+    if len(set(names)) == len(names):
+        return names
+    if len(set(fallback)) == len(fallback):
+        return fallback
+    seen: dict[str, str] = {}
+    for n, p in zip(fallback, paths):
+        if n in seen:
+            raise ColonMapperError(f"{p}: {what} given twice (also as {seen[n]}); a table row each needs its own")
+        seen[n] = str(p)
+    return fallback
+
+
+def evaluate(
+    benchmarks: list[str],
+    checkpoints: list[str],
+    baselines: list[str],
+    out: str | Path,
+    device: str = "auto",
+    image_size: int | None = None,
+    names: list[str] | None = None,
+    overwrite: bool = False,
+    ap: str = "trapezoidal",
+) -> list[dict]:
+    from colonmapper.models import load_descriptor
+    from colonmapper.utils import resolve_device
+
+    if ap not in AP_MODES:
+        raise ColonMapperError(f"ap='{ap}': expected one of {', '.join(AP_MODES)}")
+    dev = resolve_device(device)
+    benches = [load_benchmark(b) for b in benchmarks]
+    bnames = unique_names(
+        [b.get("name") or Path(p).stem for b, p in zip(benches, benchmarks)],
+        [Path(p).stem for p in benchmarks],
+        benchmarks,
+        "benchmark",
+    )
+    cache = ImageCache(image_size)
+    describers = []
+    # a run's best.pt is named by its run folder: runs/a/best.pt and runs/b/best.pt are a and b
+    stems = [Path(ck).parent.name if Path(ck).stem in ("best", "last") else Path(ck).stem for ck in checkpoints]
+    cnames = unique_names(
+        [names[i] if names and i < len(names) else stems[i] for i in range(len(checkpoints))],
+        [str(Path(ck).with_suffix("")) for ck in checkpoints],
+        checkpoints,
+        "checkpoint",
+    )
+    for name, ck in zip(cnames, checkpoints):
+        describers.append((name, model_describer(load_descriptor(ck, dev), cache)))
+    if "untrained" in baselines:
+        if not checkpoints:
+            raise ColonMapperError("baseline 'untrained' needs a checkpoint whose architecture it copies")
+        describers.append(("untrained", model_describer(untrained_model(checkpoints[0], dev), cache)))
+    if "handcrafted" in baselines:
+        describers.append(("handcrafted", handcrafted_describer(benches, cache)))
+    unknown = set(baselines) - {"untrained", "handcrafted"}
+    if unknown:
+        raise ColonMapperError(f"unknown baseline(s) {sorted(unknown)}: expected untrained, handcrafted")
+    rows = []
+    for name, describe in describers:
+        for bname, bench in zip(bnames, benches):
+            res = evaluate_benchmark(bench, describe, "cpu", ap)
+            rows.append({"model": name, "benchmark": bname, **res})
+            logger.info("%s on %s: mAP %.3f R@1 %.3f", name, bname, res["mAP"], res["R@1"])
+    out = Path(out)
+    write_table(rows, out, overwrite=True, ap=ap)
+    write_json_atomic(out / "results.json", rows)
+    return rows
