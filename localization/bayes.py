@@ -75,18 +75,18 @@ def likelihood(
     return lik
 
 
-def node_scores(descriptor: np.ndarray, image_desc: np.ndarray, image_node: np.ndarray, n_nodes: int) -> np.ndarray:
-    """Per node, the max dot product over its images (one matvec over all map images)."""
-    s = image_desc @ descriptor
-    out = np.full(n_nodes, -np.inf)
-    np.maximum.at(out, image_node, s)
-    return out
+def node_scores(descriptors: np.ndarray, image_desc: np.ndarray, node_ptr: np.ndarray) -> np.ndarray:
+    """Node scores, the best dot product over each node's images: (n,) for one descriptor, (F, n) for F of them.
+
+    One product with all map images, then a segmented max (a node's images are contiguous, ``node_ptr`` bounds
+    them). The one place node scores are computed: the filter, the runner and the baselines use it.
+    """
+    return np.maximum.reduceat(np.asarray(descriptors, np.float32) @ image_desc.T, node_ptr[:-1], axis=-1)
 
 
-def node_scores_batch(descriptors: np.ndarray, image_desc: np.ndarray, node_ptr: np.ndarray) -> np.ndarray:
-    """(F, n) node scores for many frames: one matmul, then a segmented max (nodes hold contiguous images)."""
-    s = descriptors @ image_desc.T
-    return np.maximum.reduceat(s, node_ptr[:-1], axis=1)
+def reject_test(scores: np.ndarray, reject_scores: np.ndarray, k: int = 3) -> bool:
+    """The paper's reject node: the mean of the top-k reject-image scores beats the mean of the top-k node scores."""
+    return top_mean(scores, k) < top_mean(reject_scores, k)
 
 
 def top_mean(x: np.ndarray, k: int = 3) -> float:
@@ -214,14 +214,12 @@ class BayesFilter:
         self.posterior = initial_belief(self.n, self.initial)
 
     def scores(self, descriptor: np.ndarray) -> np.ndarray:
-        return np.maximum.reduceat(self.image_desc @ np.asarray(descriptor, np.float32), self.node_ptr[:-1])
+        return node_scores(descriptor, self.image_desc, self.node_ptr)
 
     def is_rejected(self, scores: np.ndarray, descriptor: np.ndarray) -> bool:
         if self.reject is None:
             return False
-        return top_mean(scores, self.reject_k) < top_mean(
-            self.reject @ np.asarray(descriptor, np.float32), self.reject_k
-        )
+        return reject_test(scores, self.reject @ np.asarray(descriptor, np.float32), self.reject_k)
 
     def step(self, descriptor: np.ndarray, scores: np.ndarray | None = None) -> StepResult:
         scores = self.scores(descriptor) if scores is None else scores
@@ -256,7 +254,7 @@ def single_image_rejected(scores: np.ndarray, reject_scores: np.ndarray, rule: s
     if rule == "max":
         return bool(np.max(reject_scores) > np.max(scores))
     if rule == "top3":
-        return top_mean(scores, k) < top_mean(reject_scores, k)
+        return reject_test(scores, reject_scores, k)
     raise ColonMapperError(f"si_reject='{rule}': expected one of {', '.join(REJECT_RULES)}")
 
 

@@ -12,7 +12,7 @@ import numpy as np
 from colonmapper.evaluation.localization_pr import pr_curve, pr_curve_public_grid, precision_recall_at
 from colonmapper.utils import progress, write_json_atomic, write_text_atomic
 
-from .bayes import BayesFilter, single_image, single_image_rejected, top_mean
+from .bayes import BayesFilter, node_scores, reject_test, single_image, single_image_rejected
 
 logger = logging.getLogger(__name__)
 
@@ -36,7 +36,7 @@ def localize_descriptors(
     bf = BayesFilter(nodes, None, **params)
     bfr = BayesFilter(nodes, reject_desc, **params)
     # node scores of every frame: one matmul over all map images, then a segmented max
-    scores_all = np.maximum.reduceat(query_desc @ topomap.image_desc.T, topomap.node_ptr[:-1], axis=1)
+    scores_all = node_scores(query_desc, topomap.image_desc, topomap.node_ptr)
     rej_k = params.get("reject_k", 3)
     n = len(query_desc)
     out = {m: {"node": np.zeros(n, int), "score": np.zeros(n), "accepted": np.zeros(n, bool)} for m in METHODS}
@@ -48,7 +48,7 @@ def localize_descriptors(
         s = scores_all[t]
         if reject_desc is not None and len(reject_desc):
             rs = reject_desc @ query_desc[t]
-            rejected[t] = top_mean(s, rej_k) < top_mean(rs, rej_k)
+            rejected[t] = reject_test(s, rs, rej_k)
             rejected_si[t] = single_image_rejected(s, rs, si_reject, rej_k)
         node, score, acc = single_image(s, si_threshold)
         for m in ("SI", "SI+R"):

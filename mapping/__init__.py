@@ -1,6 +1,6 @@
 """Topological mapping: node creation, matchers, the map file and its figure."""
 
-from .builder import MapBuilder, MapperConfig, Node
+from .nodes import MapBuilder, MapperConfig, Node
 from .build import build_map, reextract
 from .mapfile import TopoMap, load_map, node_labels_by_majority
 from .matchers import DiskLightGlueMatcher, LoFTRMatcher, SiftMatcher, build_matcher

@@ -11,7 +11,7 @@ import numpy as np
 
 from colonmapper.errors import ColonMapperError
 
-from .builder import MapBuilder, MapperConfig
+from .nodes import MapBuilder, MapperConfig
 from .mapfile import TopoMap, node_labels_by_majority
 
 logger = logging.getLogger(__name__)

@@ -15,7 +15,7 @@ from colonmapper.thresholds import resolve_thresholds
 from colonmapper.utils import check_output, write_json_atomic
 
 from .build import build_map, reextract
-from .builder import MapperConfig
+from .nodes import MapperConfig
 from .figures import map_figure
 from .mapfile import load_map
 from .matchers import build_matcher

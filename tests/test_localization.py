@@ -194,3 +194,15 @@ def test_map_then_localize_commands_on_a_phantom(tiny_phantom, tmp_path):
         text=True,
     )
     assert again.returncode == 2 and "overwrite" in again.stderr  # never overwrites a result
+
+
+def test_node_scores_one_or_many_descriptors():
+    from colonmapper.localization import node_scores, reject_test
+
+    image_desc = np.eye(5, dtype=np.float32)
+    node_ptr = np.array([0, 2, 5])  # node 0: images 0-1, node 1: images 2-4
+    q = np.array([[0.1, 0.9, 0, 0, 0], [0, 0, 0.2, 0.3, 0.8]], np.float32)
+    assert node_scores(q, image_desc, node_ptr) == pytest.approx(np.array([[0.9, 0], [0, 0.8]]))
+    assert node_scores(q[1], image_desc, node_ptr) == pytest.approx(np.array([0, 0.8]))
+    assert reject_test(np.array([0.5, 0.4, 0.3]), np.array([0.9, 0.1, 0.1]), k=1)
+    assert not reject_test(np.array([0.5, 0.4, 0.3]), np.array([0.9, 0.1, 0.1]), k=3)
