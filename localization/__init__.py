@@ -19,6 +19,7 @@ from .bayes import (
     window_sum,
 )
 from .run import METHODS, evaluate_localization, localize_descriptors
+from .step import localize
 
 __all__ = [
     "BayesFilter",
@@ -39,5 +40,6 @@ __all__ = [
     "MODEL_DEFAULTS",
     "METHODS",
     "localize_descriptors",
+    "localize",
     "evaluate_localization",
 ]

@@ -3,7 +3,8 @@
 from .nodes import MapBuilder, MapperConfig, Node
 from .build import build_map, reextract
 from .mapfile import TopoMap, load_map, node_labels_by_majority
-from .matchers import DiskLightGlueMatcher, LoFTRMatcher, SiftMatcher, build_matcher
+from .matchers import MATCHERS, DiskLightGlueMatcher, LoFTRMatcher, SiftMatcher, build_matcher
+from .step import map_canonical, map_sequence
 
 __all__ = [
     "MapBuilder",
@@ -18,4 +19,7 @@ __all__ = [
     "DiskLightGlueMatcher",
     "SiftMatcher",
     "build_matcher",
+    "MATCHERS",
+    "map_sequence",
+    "map_canonical",
 ]

@@ -206,3 +206,14 @@ def test_node_scores_one_or_many_descriptors():
     assert node_scores(q[1], image_desc, node_ptr) == pytest.approx(np.array([0, 0.8]))
     assert reject_test(np.array([0.5, 0.4, 0.3]), np.array([0.9, 0.1, 0.1]), k=1)
     assert not reject_test(np.array([0.5, 0.4, 0.3]), np.array([0.9, 0.1, 0.1]), k=3)
+
+
+def test_localization_imports_without_torch():
+    # the filter, its runner and the map file are plain numpy: a Bayes filter runs where torch is not installed
+    import subprocess
+    import sys
+
+    code = "import sys, colonmapper.localization, colonmapper.mapping.mapfile; print('torch' in sys.modules)"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "False"

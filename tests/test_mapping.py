@@ -200,7 +200,7 @@ def test_auto_matcher_falls_back_to_sift_with_its_own_threshold(monkeypatch, cap
     import kornia.feature as KF
 
     from colonmapper.mapping import build_matcher
-    from colonmapper.mapping.cli import matcher_threshold
+    from colonmapper.mapping.step import matcher_threshold
 
     def offline(*a, **k):
         raise OSError("offline")

@@ -1,0 +1,91 @@
+"""``colonmapper localize`` as a function of plain arguments: a map, a checkpoint (or a descriptor store) and a
+query sequence in; ``summary.json``, ``frames.csv``, ``table.md`` and the figures out."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from colonmapper.data import load_frame_labels, open_sequence
+from colonmapper.errors import ColonMapperError
+from colonmapper.thresholds import resolve_thresholds
+from colonmapper.utils import check_output
+
+from .run import evaluate_localization, localize_descriptors, write_outputs
+
+
+def localize(
+    map_path: str,
+    sequence: str,
+    out: str | Path,
+    filter_conf: dict,
+    checkpoint: str | None = None,
+    descriptors: str | None = None,
+    aggregation: str = "netvlad",
+    format: str = "auto",
+    frames: str | None = "::5",
+    reject: str | None = None,
+    labels: str | None = None,
+    labels_frames: str | None = None,
+    label_map: str | None = None,
+    si_threshold: float | None = None,
+    si_reject: str = "max",
+    thresholds: str = "checkpoint",
+    public_grid: bool = False,
+    device: str = "auto",
+    overwrite: bool = False,
+) -> dict:
+    """Localize ``sequence`` in the map with SI, SI+R, Bayes and Bayes+R; returns the summary (also written)."""
+    from colonmapper.mapping import load_map
+    from colonmapper.models import cached_descriptors, describe_images, load_descriptor, load_store
+    from colonmapper.models.extract import store_fingerprint
+
+    out = Path(out)
+    check_output(out / "summary.json", overwrite)
+    if checkpoint:
+        model = load_descriptor(checkpoint, device=device)
+        fp, agg = model.fingerprint, model.config["aggregation"]
+    elif descriptors:
+        model, agg = None, aggregation
+        fp = store_fingerprint(descriptors)  # a descriptor store must come from the model that built the map
+    else:
+        raise ColonMapperError("localize needs checkpoint=... or descriptors=... (a descriptor store)")
+    topomap = load_map(map_path, fingerprint=fp)
+    seq = open_sequence(sequence, format=format, frames=frames)
+    if model is not None:
+        ids, q = cached_descriptors(model, seq, out / "query_descriptors.npz")
+    else:
+        ids_all, d_all = load_store(descriptors)
+        pos = {int(f): i for i, f in enumerate(ids_all)}
+        missing = [int(f) for f in seq.frame_ids if int(f) not in pos]
+        if missing:
+            raise ColonMapperError(f"{descriptors}: no descriptor for frame {missing[0]}")
+        ids = seq.frame_ids
+        q = d_all[[pos[int(f)] for f in ids]]
+    reject_desc = None
+    if reject:
+        if model is None:
+            raise ColonMapperError("reject images need checkpoint=... to be described")
+        reject_desc = describe_images(model, np.stack([img for _, img in open_sequence(reject)]))
+    th = resolve_thresholds(getattr(model, "thresholds", None), agg, thresholds)
+    params = dict(filter_conf)
+    if params.get("likelihood") == "calibrated":
+        params["likelihood_table"] = th.get("likelihood")
+    params["score_threshold"] = params.get("score_threshold") or th["score_threshold"]
+    params["low_score"] = params.get("low_score") or th["low_score"]
+    si = si_threshold if si_threshold is not None else th["si_threshold"]
+    result = localize_descriptors(topomap, q, reject_desc, params, si, si_reject)
+    frame_labels = load_frame_labels(labels, None, labels_frames, label_map) if labels else (seq.labels() or {})
+    summary = evaluate_localization(topomap, result, ids, frame_labels, public_grid=public_grid)
+    summary["rules"] = {
+        "decision": params["decision"],
+        "initial": params["initial"],
+        "si_reject": si_reject,
+        "si_threshold": si,
+        "p_sum_threshold": params["p_sum_threshold"],
+        "likelihood": params.get("likelihood", "paper"),
+    }
+    summary["thresholds"] = {k: th[k] for k in ("source", "s_skip", "score_threshold", "low_score", "si_threshold")}
+    write_outputs(out, topomap, result, summary, ids, frame_labels)
+    return summary

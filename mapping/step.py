@@ -1,0 +1,112 @@
+"""``colonmapper map`` as a function of plain arguments: a checkpoint and a sequence (or a canonical map) in, the
+map file, its figure and its statistics out (hloc's ``main(conf, paths) -> output``)."""
+
+from __future__ import annotations
+
+import logging
+from importlib.resources import files
+from pathlib import Path
+
+import numpy as np
+from omegaconf import OmegaConf
+
+from colonmapper.data import import_node_range_labels, load_frame_labels, open_sequence, resolve_mask
+from colonmapper.thresholds import describe as describe_thresholds
+from colonmapper.thresholds import resolve_thresholds
+from colonmapper.utils import check_output, write_json_atomic
+
+from .build import build_map, reextract
+from .figures import map_figure
+from .mapfile import load_map
+from .matchers import build_matcher
+from .nodes import MapperConfig
+
+logger = logging.getLogger(__name__)
+
+
+def matcher_defaults(name: str) -> dict:
+    """The shipped ``conf/matcher/<name>.yaml``."""
+    return OmegaConf.to_container(OmegaConf.load(files("colonmapper.conf") / "matcher" / f"{name}.yaml"))
+
+
+def matcher_threshold(matcher_conf: dict, used: str) -> int:
+    """``min_matches`` of the matcher that runs: the configured one, or, where ``name=auto`` fell back to
+    another matcher, that matcher's shipped default (LoFTR's 100 would close every SIFT node)."""
+    if matcher_conf.get("name") != used:
+        return int(matcher_defaults(used)["min_matches"])
+    return int(matcher_conf["min_matches"])
+
+
+def apply_node_labels(topomap, path: str, label_map: str | None = None) -> None:
+    """Replace the majority labels by a node-range label file (the authors' ``labels_*.txt``); nodes it
+    does not name become ``none``."""
+    by_node = import_node_range_labels(path, topomap.num_nodes, label_map)
+    topomap.node_labels = np.array([by_node.get(i, "none") for i in range(topomap.num_nodes)])
+
+
+def map_canonical(
+    checkpoint: str,
+    canonical: str,
+    out: str | Path,
+    node_labels: str | None = None,
+    label_map: str | None = None,
+    device: str = "auto",
+    overwrite: bool = False,
+) -> dict:
+    """The nodes and images of an existing map, described by another checkpoint; writes ``out/map.npz``."""
+    from colonmapper.models import load_descriptor  # torch only where a model runs: mapfile users skip it
+
+    out = Path(out)
+    check_output(out / "map.npz", overwrite)
+    m = reextract(load_map(canonical), load_descriptor(checkpoint, device=device))
+    if node_labels:
+        apply_node_labels(m, node_labels, label_map)
+    m.save(out / "map.npz", overwrite=overwrite)
+    return {"map": out / "map.npz", "nodes": m.num_nodes}
+
+
+def map_sequence(
+    checkpoint: str,
+    sequence: str,
+    out: str | Path,
+    matcher_conf: dict,
+    mapping_conf: dict,
+    format: str = "auto",
+    frames: str | None = None,
+    mask: str = "auto",
+    labels: str | None = None,
+    labels_frames: str | None = None,
+    label_map: str | None = None,
+    node_labels: str | None = None,
+    thresholds: str = "checkpoint",
+    device: str = "auto",
+    overwrite: bool = False,
+) -> dict:
+    """Build a map of ``sequence``; writes ``map.npz``, ``map.png``, ``map_stats.json`` and ``descriptors.npz``
+    under ``out`` and returns their paths, the statistics and the thresholds used."""
+    from colonmapper.models import cached_descriptors, load_descriptor  # torch only where a model runs
+
+    out = Path(out)
+    check_output(out / "map.npz", overwrite)
+    model = load_descriptor(checkpoint, device=device)
+    seq = open_sequence(sequence, format=format, frames=frames)
+    matcher = build_matcher(matcher_conf, resolve_mask(mask, seq), device=str(model.mean.device))
+    params = dict(mapping_conf)
+    th = resolve_thresholds(model.thresholds, model.config["aggregation"], thresholds)
+    logger.info("%s", describe_thresholds(th))
+    if params.get("s_skip") is None:
+        params["s_skip"] = th["s_skip"]
+    if params.get("min_matches") is None:
+        params["min_matches"] = matcher_threshold(matcher_conf, matcher.name)
+    _, desc = cached_descriptors(model, seq, out / "descriptors.npz")
+    frame_labels = load_frame_labels(labels, None, labels_frames, label_map) if labels else (seq.labels() or {})
+    m, stats = build_map(seq, desc, matcher, MapperConfig(**params), model.fingerprint, frame_labels)
+    if node_labels:
+        apply_node_labels(m, node_labels, label_map)
+        stats["regions"] = sorted(set(m.node_labels.tolist()))
+        stats["node_labels"] = str(node_labels)
+    m.save(out / "map.npz", overwrite=overwrite)
+    map_figure(m, out / "map.png")
+    stats = {**stats, "matcher": matcher.name, "s_skip": params["s_skip"], "thresholds": th["source"]}
+    write_json_atomic(out / "map_stats.json", stats)
+    return {"map": out / "map.npz", "figure": out / "map.png", "stats": stats, "thresholds": th}
