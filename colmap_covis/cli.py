@@ -5,13 +5,13 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from colonmapper.errors import ColonMapperError
 from colonmapper.utils import write_json_atomic
 
 from .model_import import import_models
+from .suggest import suggest_links
 from .reconstruct import default_conf, reconstruct_all
 
 logger = logging.getLogger(__name__)
@@ -60,52 +60,9 @@ def run(cfg: DictConfig) -> None:
 
 
 def suggest(cfg: DictConfig) -> None:
-    """Rank cluster pairs of one sequence by descriptor similarity and write image grids to inspect."""
-    import cv2
-
-    from colonmapper.data import open_sequence
-
-    from .covisibility import load_covis
-
-    covis = load_covis(cfg.covis)
-    seq = open_sequence(covis["sequence"])
-    reg = covis["cluster"] >= 0
-    frames, clusters = covis["frame_ids"][reg], covis["cluster"][reg]
-    if len(np.unique(clusters)) < 2:
-        raise ColonMapperError(f"{cfg.covis}: fewer than two clusters, nothing to link")
-    sample = np.concatenate(
-        [frames[clusters == c][:: max(1, int((clusters == c).sum()) // 8)] for c in np.unique(clusters)]
-    )
-    imgs = np.stack([seq.read(int(f)) for f in sample])
-    if cfg.checkpoint:
-        from colonmapper.models import describe_images, load_descriptor
-
-        desc = describe_images(load_descriptor(cfg.checkpoint, cfg.device), imgs)
-    else:  # a simple baseline: normalised tiny grey images
-        tiny = np.stack(
-            [cv2.resize(cv2.cvtColor(i, cv2.COLOR_RGB2GRAY), (16, 16)).ravel().astype(np.float32) for i in imgs]
-        )
-        tiny -= tiny.mean(1, keepdims=True)
-        desc = tiny / (np.linalg.norm(tiny, axis=1, keepdims=True) + 1e-6)
-    sc = clusters[np.searchsorted(frames, sample)]
-    sim = desc @ desc.T
-    cands = []
-    us = np.unique(sc)
-    for i, a in enumerate(us):
-        for b in us[i + 1 :]:
-            block = sim[np.ix_(sc == a, sc == b)]
-            k = np.unravel_index(np.argmax(block), block.shape)
-            cands.append((float(block[k]), int(a), int(b), int(sample[sc == a][k[0]]), int(sample[sc == b][k[1]])))
-    cands.sort(reverse=True)
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    rows = ["rank,cluster_a,cluster_b,similarity,frame_a,frame_b"]
-    for r, (s, a, b, fa, fb) in enumerate(cands[: int(cfg.top)]):
-        rows.append(f"{r},{a},{b},{s:.4f},{fa},{fb}")
-        grid = np.concatenate([seq.read(fa), seq.read(fb)], 1)
-        cv2.imwrite(str(out / f"pair_{r:03d}_c{a}_c{b}.png"), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR))
-    (out / "suggestions.csv").write_text("\n".join(rows) + "\n")
+    """``colonmapper covis suggest``: parses and calls :func:`colonmapper.colmap_covis.suggest.suggest_links`."""
+    r = suggest_links(cfg.covis, cfg.out, cfg.checkpoint, int(cfg.top), cfg.device, bool(cfg.overwrite))
     print(
-        f"wrote {out}/suggestions.csv and {min(len(cands), int(cfg.top))} pair images; confirmed links go to "
+        f"wrote {r['csv']} and {r['images']} pair images; confirmed links go to "
         f"a cluster_links CSV (cluster_a,cluster_b)"
     )

@@ -128,3 +128,21 @@ def test_editable_import_namespace(tmp_path):
         text=True,
     )
     assert r.stdout.strip() == "ok"
+
+
+def test_outputs_follow_the_umask(tmp_path):
+    import os
+
+    from colonmapper.utils import atomic_dir, write_text_atomic
+
+    old = os.umask(0o022)
+    try:
+        f = write_text_atomic(tmp_path / "a.txt", "x")
+        with atomic_dir(tmp_path / "d") as d:
+            (d / "inside.txt").write_text("y")
+        assert (f.stat().st_mode & 0o777) == 0o644  # others can read datasets, checkpoints and maps
+        assert ((tmp_path / "d").stat().st_mode & 0o777) == 0o755
+        os.umask(0o077)
+        assert (write_text_atomic(tmp_path / "b.txt", "x").stat().st_mode & 0o777) == 0o600
+    finally:
+        os.umask(old)

@@ -297,3 +297,25 @@ def test_covis_cli_summary(reconstructed, python_exe):
     assert r.returncode == 0, r.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["sequences"][0]["registered"] >= 36
+
+
+def test_suggest_links_ranks_cluster_pairs_and_never_overwrites(tiny_phantom, tmp_path):
+    from colonmapper.colmap_covis.suggest import suggest_links
+
+    seq = tiny_phantom / "exploration_00"
+    frames = np.arange(0, 300, 3)
+    covis = {
+        "frame_ids": frames,
+        "cluster": frames // 100,
+        "pairs": np.zeros((0, 2), np.int64),
+        "shared": np.zeros(0, np.int32),
+    }
+    save_covis(tmp_path / "covis.npz", covis, str(seq), "colmap")
+    r = suggest_links(str(tmp_path / "covis.npz"), tmp_path / "s", top=2)
+    lines = (tmp_path / "s" / "suggestions.csv").read_text().splitlines()
+    assert lines[0] == "rank,cluster_a,cluster_b,similarity,frame_a,frame_b" and len(lines) == 3
+    sims = [float(x.split(",")[3]) for x in lines[1:]]
+    assert sims == sorted(sims, reverse=True) and r["images"] == 2
+    assert len(list((tmp_path / "s").glob("pair_*.png"))) == 2
+    with pytest.raises(ColonMapperError, match="output exists"):
+        suggest_links(str(tmp_path / "covis.npz"), tmp_path / "s")
