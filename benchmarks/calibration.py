@@ -18,10 +18,9 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import report  # noqa: E402
-
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
+from _common import report  # noqa: E402
 
 from colonmapper.data import open_sequence, read_labels  # noqa: E402
 from colonmapper.demo import compare_threshold_sets  # noqa: E402

@@ -18,9 +18,8 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import report  # noqa: E402
-
 import numpy as np  # noqa: E402
+from _common import report  # noqa: E402
 
 from colonmapper.colmap_covis import default_conf, reconstruct_sequence  # noqa: E402
 from colonmapper.data.calibration import (

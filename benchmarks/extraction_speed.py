@@ -27,8 +27,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=None, help="decoding processes (default: the library's choice)")
     args = ap.parse_args()
     from colonmapper.data import open_sequence
-    from colonmapper.models import DescriptorNet, cached_descriptors, save_checkpoint, load_descriptor
-
+    from colonmapper.models import DescriptorNet, cached_descriptors, load_descriptor, save_checkpoint
     from colonmapper.phantom import generate
 
     tmp = Path(tempfile.mkdtemp())

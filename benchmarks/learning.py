@@ -35,8 +35,8 @@ from _common import RESULTS, report  # noqa: E402
 
 from colonmapper.evaluation import save_benchmark  # noqa: E402
 from colonmapper.evaluation.benchmark import build_groundtruth_benchmark  # noqa: E402
-from colonmapper.evaluation.run import ImageCache, handcrafted_describer, model_describer, untrained_model  # noqa: E402
 from colonmapper.evaluation.retrieval import benchmark_similarity, retrieval_metrics  # noqa: E402
+from colonmapper.evaluation.run import ImageCache, handcrafted_describer, model_describer, untrained_model  # noqa: E402
 from colonmapper.mapping import SiftMatcher  # noqa: E402
 from colonmapper.models import load_descriptor  # noqa: E402
 from colonmapper.train import train  # noqa: E402

@@ -11,8 +11,8 @@ from colonmapper.errors import ColonMapperError
 from colonmapper.utils import write_json_atomic
 
 from .model_import import import_models
-from .suggest import suggest_links
 from .reconstruct import default_conf, reconstruct_all
+from .suggest import suggest_links
 
 logger = logging.getLogger(__name__)
 

@@ -25,7 +25,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from colonmapper.errors import ColonMapperError
-from colonmapper.utils import load_npz, save_npz_atomic
+from colonmapper.phantom.covisibility import covisibility, load_coverage
+from colonmapper.utils import load_npz, save_npz_atomic, write_text_atomic
 
 
 def covisible_pairs(
@@ -110,7 +111,6 @@ def groundtruth_covis(seq_dir: str | Path, overlap: float = 0.02) -> dict:
     negative. Each frame that sees tissue is its own cluster (geometry needs no clusters to rule out
     false negatives); frames that see nothing are unregistered (-1).
     """
-    from colonmapper.phantom.covisibility import covisibility, load_coverage
 
     ids, occ = load_coverage(seq_dir, min_fraction=0.001)
     ov = covisibility(occ, occ)
@@ -128,7 +128,6 @@ def groundtruth_covis(seq_dir: str | Path, overlap: float = 0.02) -> dict:
 
 def groundtruth_cross_covis(seq_a: str | Path, seq_b: str | Path, overlap: float = 0.02) -> dict:
     """Covisible pairs between two phantom sequences of one patient (material coordinates are shared)."""
-    from colonmapper.phantom.covisibility import covisibility, load_coverage
 
     ids_a, occ_a = load_coverage(seq_a, min_fraction=0.001)
     ids_b, occ_b = load_coverage(seq_b, min_fraction=0.001)
@@ -226,7 +225,6 @@ def _read_int_pairs(path, header: tuple[str, str], missing_ok: bool) -> list[tup
 
 
 def write_pairs_csv(path: str | Path, pairs, header: tuple[str, str]) -> Path:
-    from colonmapper.utils import write_text_atomic
 
     return write_text_atomic(path, ",".join(header) + "\n" + "".join(f"{int(a)},{int(b)}\n" for a, b in pairs))
 
@@ -285,7 +283,6 @@ def cluster_links_from_groundtruth(covis: dict, seq_dir: str | Path, overlap: fl
     Used where ground truth exists to stand in for manual labelling, so that the same place reconstructed
     twice (entry and withdrawal) is never mined as a negative of itself.
     """
-    from colonmapper.phantom.covisibility import covisibility, load_coverage
 
     ids, occ = load_coverage(seq_dir)
     pos = {int(f): i for i, f in enumerate(ids)}

@@ -6,18 +6,27 @@ The output folder of a sequence keeps COLMAP's standard layout, so it opens in C
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import re
 import shutil
+import signal
+import subprocess
+import sys
+import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Callable
 
 import cv2
 import numpy as np
 
+import colonmapper
+from colonmapper.data import open_sequence, resolve_mask
 from colonmapper.errors import ColonMapperError
+from colonmapper.phantom.covisibility import covisibility, load_coverage
 from colonmapper.utils import progress, write_json_atomic
 
 from .covisibility import from_reconstructions, pair_precision_recall, save_covis
@@ -76,8 +85,6 @@ def _param(v: float) -> str:
 def reconstruct_sequence(seq_path: str, out_dir: str, conf: dict, frames: str | None = None) -> dict:
     """Run the pipeline on one sequence; returns its summary row (errors are reported, not raised)."""
     import pycolmap
-
-    from colonmapper.data import open_sequence, resolve_mask
 
     t0 = time.time()
     if not conf.get("verbose"):
@@ -197,8 +204,6 @@ def covis_stats(covis: dict, seq) -> dict:
         "pairs": int(len(covis["pairs"])),
     }
     if (Path(seq.root) / "coverage.npz").is_file():
-        from colonmapper.phantom.covisibility import covisibility, load_coverage
-
         # a bin counts as seen from 0.1% of a frame's pixels: COLMAP pairs may share only a small patch
         ids, occ = load_coverage(seq.root, min_fraction=0.001)
         ov = covisibility(occ, occ)
@@ -215,9 +220,6 @@ def _worker(args):
 def worker_pythonpath() -> str:
     """The caller's import path for a child process (so a caller's own runner module imports there too), less the
     folders whose ``colonmapper/`` is not the package this process imported: they would shadow it."""
-    import sys
-
-    import colonmapper
 
     ours = Path(colonmapper.__file__).resolve().parent
     keep = []
@@ -234,11 +236,6 @@ def worker_pythonpath() -> str:
 def _run_isolated(task: tuple, runner: Callable = _worker) -> dict:
     """One sequence in a fresh interpreter (``colmap_covis/worker.py``): a native crash inside COLMAP costs that
     sequence only, and the child's imports are in an order pycolmap survives, whatever the caller imported."""
-    import json
-    import signal
-    import subprocess
-    import sys
-    import tempfile
 
     t0 = time.time()
     seq_path, out_dir, conf, frames = task
@@ -292,8 +289,6 @@ def reconstruct_all(
     """Reconstruct sequences, ``workers`` at a time, each in its own process (``isolate``); finished ones
     (``done.json``) are skipped. ``runner`` is the per-sequence function, importable by module and name (the
     child process imports it)."""
-    import json
-    from concurrent.futures import ThreadPoolExecutor
 
     out = Path(out)
     names = _unique_names(sequences)

@@ -41,7 +41,8 @@ def run_demo(
     train_conf: dict | None = None,
     colmap_conf: dict | None = None,
 ) -> dict:
-    from colonmapper.colmap_covis import reconstruct_all, default_conf as covis_default
+    from colonmapper.colmap_covis import default_conf as covis_default
+    from colonmapper.colmap_covis import reconstruct_all
     from colonmapper.data import open_sequence, read_labels
     from colonmapper.evaluation import build_groundtruth_benchmark, save_benchmark
     from colonmapper.evaluation.run import evaluate

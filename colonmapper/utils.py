@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import logging
 import os
@@ -187,7 +188,6 @@ def progress(iterable: Iterable | None = None, **kwargs: Any):
 
 
 def file_fingerprint(data: bytes) -> str:
-    import hashlib
 
     return hashlib.sha256(data).hexdigest()[:16]
 

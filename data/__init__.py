@@ -11,7 +11,7 @@ from .labels import (
     read_labels,
     write_labels,
 )
-from .masks import estimate_mask, load_mask, erode_mask, resolve_mask
+from .masks import erode_mask, estimate_mask, load_mask, resolve_mask
 from .sequence import Sequence, open_sequence, parse_frames
 
 __all__ = [

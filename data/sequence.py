@@ -10,7 +10,8 @@ import logging
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Sequence as TypingSequence
+from typing import Iterator
+from typing import Sequence as TypingSequence
 
 import cv2
 import numpy as np
@@ -19,6 +20,7 @@ import tifffile
 from colonmapper.errors import ColonMapperError
 
 from .calibration import backproject, find_calibration, read_calibration
+from .labels import read_labels
 
 logger = logging.getLogger(__name__)
 
@@ -98,7 +100,6 @@ class Sequence:
         return p if p.is_file() else None
 
     def labels(self) -> dict[int, str] | None:
-        from .labels import read_labels
 
         return read_labels(self.labels_path) if self.labels_path else None
 

@@ -1,7 +1,7 @@
 """Retrieval benchmarks and metrics (mAP, recall@k); localization precision/recall curves."""
 
-from .metrics import average_precision, mean_average_precision, recall_at_k, similarity_matrix
 from .benchmark import build_groundtruth_benchmark, build_paper_benchmark, load_benchmark, save_benchmark
+from .metrics import average_precision, mean_average_precision, recall_at_k, similarity_matrix
 
 __all__ = [
     "average_precision",

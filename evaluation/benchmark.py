@@ -16,7 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
+from colonmapper.colmap_covis.covisibility import load_covis, read_cluster_links, read_positive_pairs
+from colonmapper.data.labels import read_labels
 from colonmapper.errors import ColonMapperError
+from colonmapper.phantom.covisibility import covisibility, load_coverage
 from colonmapper.utils import write_json_atomic
 
 FORMAT, VERSION = "colonmapper-benchmark", 1
@@ -64,8 +67,6 @@ def build_groundtruth_benchmark(
     positives and of its ranking (they would be trivial near-duplicates): they are removed from the database
     only for that query by never being positives and by ``ignore`` lists.
     """
-    from colonmapper.phantom.covisibility import covisibility, load_coverage
-    from colonmapper.data.labels import read_labels
 
     q_ids, q_occ = load_coverage(query_seq)
     d_ids, d_occ = load_coverage(db_seq)
@@ -118,7 +119,6 @@ def build_paper_benchmark(
     cross: queries from ``query_covis``'s clusters, database = clusters of ``db_covis``; positives from
     ``positives_csv`` with columns ``query_frame,positive_frame`` (query in B, positive in A).
     """
-    from colonmapper.colmap_covis.covisibility import load_covis, read_cluster_links, read_positive_pairs
 
     rng = np.random.default_rng(seed)
     A = load_covis(db_covis)

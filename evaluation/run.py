@@ -9,12 +9,15 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
 
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
-from colonmapper.utils import write_json_atomic
+from colonmapper.models import DescriptorNet, describe_images, load_descriptor, read_checkpoint
+from colonmapper.utils import resolve_device, write_json_atomic
 
 from .benchmark import load_benchmark
+from .handcrafted import BagOfSiftWords
 from .metrics import AP_MODES
 from .retrieval import evaluate_benchmark, write_table
 
@@ -59,7 +62,6 @@ class ImageCache:
 
 
 def model_describer(model, cache: ImageCache, batch_size: int = 32):
-    from colonmapper.models import describe_images
 
     memo: dict = {}
 
@@ -74,7 +76,6 @@ def model_describer(model, cache: ImageCache, batch_size: int = 32):
 
 
 def handcrafted_describer(benches: list[dict], cache: ImageCache, num_words: int = 256):
-    from .handcrafted import BagOfSiftWords
 
     fit_imgs = []
     for b in benches:
@@ -89,9 +90,6 @@ def untrained_model(checkpoint: str, device):
     """The same architecture as ``checkpoint`` before training: ImageNet weights where the checkpoint started from
     them and they are present, else random (a start from a file, e.g. phantom weights, is a model of its own:
     evaluate that file as a checkpoint)."""
-    import torch
-
-    from colonmapper.models import DescriptorNet, read_checkpoint
 
     cfg = dict(read_checkpoint(checkpoint)["config"])
     cfg["pretrained"] = "imagenet" if cfg.get("pretrained") == "imagenet" else "none"
@@ -130,8 +128,6 @@ def evaluate(
     overwrite: bool = False,
     ap: str = "trapezoidal",
 ) -> list[dict]:
-    from colonmapper.models import load_descriptor
-    from colonmapper.utils import resolve_device
 
     if ap not in AP_MODES:
         raise ColonMapperError(f"ap='{ap}': expected one of {', '.join(AP_MODES)}")

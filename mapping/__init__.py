@@ -1,9 +1,9 @@
 """Topological mapping: node creation, matchers, the map file and its figure."""
 
-from .nodes import MapBuilder, MapperConfig, Node
 from .build import build_map, reextract
 from .mapfile import TopoMap, load_map, node_labels_by_majority
 from .matchers import MATCHERS, DiskLightGlueMatcher, LoFTRMatcher, SiftMatcher, build_matcher
+from .nodes import MapBuilder, MapperConfig, Node
 from .step import map_canonical, map_sequence
 
 __all__ = [

@@ -9,10 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
+from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
+from colonmapper.utils import progress
 
-from .nodes import MapBuilder, MapperConfig
 from .mapfile import TopoMap, node_labels_by_majority
+from .nodes import MapBuilder, MapperConfig
 
 logger = logging.getLogger(__name__)
 
@@ -26,7 +28,6 @@ def build_map(
     labels: dict[int, str] | None = None,
 ) -> tuple[TopoMap, dict]:
     """Stream the sequence's frames through the node rules; ``descriptors`` rows follow ``sequence.frame_ids``."""
-    from colonmapper.utils import progress
 
     if len(descriptors) != len(sequence):
         raise ColonMapperError(f"{sequence.root}: {len(descriptors)} descriptors for {len(sequence)} frames")
@@ -77,7 +78,6 @@ def build_map(
 
 def reextract(topomap: TopoMap, model, batch_size: int = 32) -> TopoMap:
     """Canonical maps: the same nodes and images, descriptors from another checkpoint."""
-    from colonmapper.data import open_sequence
     from colonmapper.models import describe_images, model_fingerprint
 
     seq = open_sequence(topomap.sequence_root)

@@ -120,8 +120,8 @@ class LoFTRMatcher:
         device: str = "cpu",
         coarse_threshold: float | None = None,
     ):
-        import torch
         import kornia.feature as KF
+        import torch
 
         self.torch = torch
         self.device = torch.device(device)
@@ -193,8 +193,8 @@ class DiskLightGlueMatcher:
         image_size: int = 256,
         device: str = "cpu",
     ):
-        import torch
         import kornia.feature as KF
+        import torch
 
         self.torch = torch
         self.device = torch.device(device)

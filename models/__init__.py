@@ -11,7 +11,7 @@ from .checkpoint import (
     save_checkpoint,
 )
 from .extract import cached_descriptors, describe_images, extract_sequence, load_store
-from .networks import GeM, NetVLAD, DescriptorNet, build_backbone, freeze_backbone, init_netvlad
+from .networks import DescriptorNet, GeM, NetVLAD, build_backbone, freeze_backbone, init_netvlad
 
 __all__ = [
     "DescriptorNet",

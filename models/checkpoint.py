@@ -12,7 +12,7 @@ import torch
 from colonmapper import __version__
 from colonmapper.errors import ColonMapperError
 from colonmapper.thresholds import paper_thresholds
-from colonmapper.utils import atomic_path
+from colonmapper.utils import atomic_path, resolve_device
 
 from .networks import ARCHS, CHECKPOINT_FORMAT, DescriptorNet, load_weights_file
 
@@ -112,7 +112,6 @@ def read_checkpoint(path: str | Path) -> dict:
 
 def load_descriptor(path: str | Path, device: str | torch.device = "cpu") -> DescriptorNet:
     """A ready extractor: RGB [0, 1] (B, 3, H, W) -> (B, D) L2-normalised, in eval mode on ``device``."""
-    from colonmapper.utils import resolve_device
 
     payload = read_checkpoint(path)
     config = dict(payload["config"])

@@ -8,9 +8,8 @@ from omegaconf import DictConfig
 
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
-from colonmapper.utils import check_output
-
 from colonmapper.mapping.legacy import NotACanonicalMap, convert_public_map, is_public_map
+from colonmapper.utils import check_output
 
 from .checkpoint import convert_checkpoint, export_onnx, export_torchscript, load_descriptor, read_checkpoint
 from .extract import cached_descriptors

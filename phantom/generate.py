@@ -7,14 +7,14 @@ import io
 import logging
 import multiprocessing as mp
 import time
-from dataclasses import dataclass, field, asdict
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
 import tifffile
 
-from colonmapper.utils import atomic_dir, progress, write_json_atomic, write_text_atomic, save_npz_atomic, check_output
+from colonmapper.utils import atomic_dir, check_output, progress, save_npz_atomic, write_json_atomic, write_text_atomic
 
 from .appearance import bake_atlas, make_appearance
 from .camera import make_intrinsics

@@ -137,8 +137,8 @@ def test_sift_matcher_respects_mask():
 
 
 def test_loftr_mask_really_applied(tmp_path):
-    import torch
     import kornia.feature as KF
+    import torch
 
     from colonmapper.mapping import LoFTRMatcher
 
@@ -158,8 +158,8 @@ def test_loftr_mask_really_applied(tmp_path):
 
 
 def test_disk_lightglue_mask_really_applied_and_weights_messages(tmp_path, monkeypatch):
-    import torch
     import kornia.feature as KF
+    import torch
 
     from colonmapper.mapping import DiskLightGlueMatcher, build_matcher
 

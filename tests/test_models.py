@@ -200,8 +200,8 @@ def test_imagenet_weights_load_from_the_cache(tmp_path, monkeypatch):
 
 
 def test_extraction_store_is_reused_only_for_the_same_frames(tmp_path, tiny_phantom, monkeypatch):
-    from colonmapper.data import open_sequence
     import colonmapper.models.extract as ex
+    from colonmapper.data import open_sequence
 
     m = net()
     save_checkpoint(m, tmp_path / "m.pt")

@@ -6,13 +6,12 @@ import json
 
 import cv2
 import numpy as np
+from conftest import render
 
 from colonmapper.data import open_sequence
 from colonmapper.data.labels import REGIONS
 from colonmapper.phantom import covisibility, load_coverage
 from colonmapper.phantom.camera import project
-
-from conftest import render
 
 
 def _unproject(intr, pts, depth):

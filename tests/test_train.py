@@ -92,8 +92,8 @@ CONF = {
 
 def test_short_training_lowers_loss_and_improves_val_map(train_data, tmp_path):
     from colonmapper.evaluation.benchmark import load_benchmark
-    from colonmapper.evaluation.run import ImageCache, model_describer
     from colonmapper.evaluation.retrieval import evaluate_benchmark
+    from colonmapper.evaluation.run import ImageCache, model_describer
     from colonmapper.models import DescriptorNet, load_descriptor
     from colonmapper.train import train
 

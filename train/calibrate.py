@@ -30,7 +30,8 @@ from colonmapper.errors import ColonMapperError
 from colonmapper.mining import build_index, negative_mask
 from colonmapper.models import extract_sequence, load_descriptor, read_checkpoint
 from colonmapper.models.checkpoint import set_thresholds
-from colonmapper.utils import write_json_atomic
+from colonmapper.thresholds import paper_thresholds
+from colonmapper.utils import atomic_path, write_json_atomic
 
 logger = logging.getLogger(__name__)
 
@@ -201,9 +202,6 @@ def calibration_figure(th: dict, path: str | Path, paper: dict | None = None) ->
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from colonmapper.thresholds import paper_thresholds
-    from colonmapper.utils import atomic_path
 
     paper = paper or paper_thresholds(th.get("aggregation", "gem"))
     d = th["distributions"]

@@ -177,8 +177,8 @@ def train(
     (:func:`colonmapper.train.calibrate.calibrate`; ``calibration.json``, ``calibration.png``).
     """
     from colonmapper.evaluation.benchmark import load_benchmark
-    from colonmapper.evaluation.run import ImageCache, model_describer
     from colonmapper.evaluation.retrieval import evaluate_benchmark
+    from colonmapper.evaluation.run import ImageCache, model_describer
     from colonmapper.mining import build_index, mine, sample_queries
     from colonmapper.models import DescriptorNet, init_netvlad, read_checkpoint, save_checkpoint
     from colonmapper.models.networks import effective_freeze
