@@ -45,6 +45,16 @@ def normalise_label(value: str, where: str = "") -> str:
     return v
 
 
+def _read_text(path: Path, what: str = "labels file") -> str:
+    """A label-like text file's content, or one line saying why it cannot be read."""
+    if not path.is_file():
+        raise ColonMapperError(f"{path}: {what} not found")
+    try:
+        return path.read_text()
+    except UnicodeDecodeError:
+        raise ColonMapperError(f"{path}: {what} is not UTF-8 text") from None
+
+
 def load_label_map(spec: str | Path | Mapping[str, str] | None) -> dict[str, str]:
     """Annotator string -> region: a dict, or a file (JSON or YAML mapping, or a two-column CSV ``text,label``).
 
@@ -58,12 +68,7 @@ def load_label_map(spec: str | Path | Mapping[str, str] | None) -> dict[str, str
     else:
         path = Path(spec)
         where = f"{path}: "
-        if not path.is_file():
-            raise ColonMapperError(f"{path}: label map not found")
-        try:
-            text = path.read_text()
-        except UnicodeDecodeError:
-            raise ColonMapperError(f"{path}: label map is not UTF-8 text") from None
+        text = _read_text(path, "label map")
         if path.suffix.lower() == ".csv":
             rows = [r for r in csv.reader(io.StringIO(text)) if r and any(c.strip() for c in r)]
             if rows and [c.strip().lower() for c in rows[0][:2]] == ["text", "label"]:
@@ -186,13 +191,8 @@ def import_frame_labels(
     ``label_map`` maps the annotator's strings onto the region vocabulary (:func:`load_label_map`).
     """
     path = Path(path)
-    if not path.is_file():
-        raise ColonMapperError(f"{path}: labels file not found")
+    lines = _read_text(path).splitlines()
     start, stop, step = subsample_frames(frames, f"{path}: ")
-    try:
-        lines = path.read_text().splitlines()
-    except UnicodeDecodeError:
-        raise ColonMapperError(f"{path}: labels file is not UTF-8 text") from None
     lmap = load_label_map(label_map)
     raw: dict[int, str] = {}
     for lineno, line in enumerate(lines, start=1):
@@ -242,10 +242,8 @@ def import_node_range_labels(
     """Import node-range lines ``transverse: 10-25, 40-44`` (inclusive ranges of node ids)."""
     lmap = load_label_map(label_map)
     path = Path(path)
-    if not path.is_file():
-        raise ColonMapperError(f"{path}: labels file not found")
     labels: dict[int, str] = {}
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    for lineno, line in enumerate(_read_text(path).splitlines(), start=1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue

@@ -362,3 +362,10 @@ def test_covis_cli_imports_a_climb_model_by_path(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "3/3 registered, 1 cluster(s), 2 pairs" in r.stdout
     assert load_covis(tmp_path / "covis" / "Seq_004" / "covis.npz")["pairs"].tolist() == [[0, 1], [1, 2]]
+
+
+@pytest.mark.parametrize("reader", [import_frame_labels, import_node_range_labels, read_labels])
+def test_label_files_that_are_not_text_are_one_line(tmp_path, reader):
+    (tmp_path / "labels.txt").write_bytes(b"\xff\xfe\x00garbage\x81")
+    with pytest.raises(ColonMapperError, match=r"labels.txt: labels file is not UTF-8 text"):
+        reader(tmp_path / "labels.txt")
