@@ -108,6 +108,8 @@ def test_short_training_lowers_loss_and_improves_val_map(train_data, tmp_path):
     best = load_descriptor(tmp_path / "best.pt")
     assert best.provenance["val_map"] == pytest.approx(res["best_val_map"])
     assert (tmp_path / "last.pt").is_file() and list((tmp_path / "tb").glob("events.*"))
+    assert best.thresholds["source"] == "calibrated"  # fitted at the end of training, from its covisibility
+    assert (tmp_path / "calibration.png").is_file() and (tmp_path / "calibration.json").is_file()
 
 
 def _train_cmd(train_data, out, epochs=3):
@@ -292,3 +294,21 @@ def test_cross_sequence_pairs_are_positives_and_never_negatives(tmp_path):
     )
     with pytest.raises(ColonMapperError, match=r"y.npz: sequence .*c is not among the training sequences"):
         build_index([tmp_path / "a" / "covis.npz"], cross_files=[tmp_path / "y.npz"])
+
+
+def test_a_calibration_that_cannot_be_fitted_does_not_fail_the_training(train_data, tmp_path, monkeypatch, caplog):
+    import logging
+
+    from colonmapper.errors import ColonMapperError
+    from colonmapper.models import load_descriptor
+    from colonmapper.train import trainer
+
+    def too_few(*args, **kwargs):
+        raise ColonMapperError("calibration needs at least 20 positive and negative node scores (got 3 and 0)")
+
+    monkeypatch.setattr(trainer, "fit_thresholds", too_few)
+    conf = {**CONF, "train": {"epochs": 1, "batch_size": 4}}
+    with caplog.at_level(logging.WARNING):
+        res = trainer.train(MODEL, [str(train_data / "c0" / "covis.npz")], tmp_path, conf, None, "cpu")
+    assert res["epochs"] == 1 and load_descriptor(tmp_path / "best.pt").thresholds is None
+    assert "not calibrated (calibration needs at least 20" in caplog.text and "paper's thresholds" in caplog.text

@@ -426,7 +426,12 @@ def train(
     if writer is not None:
         writer.close()
     if calibrate and rank == 0 and (out / "best.pt").is_file():
-        fit_thresholds(out / "best.pt", covis_files, None, out, str(dev), overwrite=True)
+        try:
+            fit_thresholds(out / "best.pt", covis_files, None, out, str(dev), overwrite=True)
+        except ColonMapperError as e:  # the training itself succeeded: keep best.pt, say what it lacks
+            logger.warning(
+                "%s not calibrated (%s): map and localize will use the paper's thresholds", out / "best.pt", e
+            )
     return {"best_val_map": best_map, "epochs": len(history), "history": history}
 
 
