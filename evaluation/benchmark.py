@@ -40,14 +40,28 @@ def load_benchmark(path: str | Path) -> dict:
         bench = json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise ColonMapperError(f"{path}: not JSON ({e})") from None
-    if bench.get("format") != FORMAT:
+    if not isinstance(bench, dict) or bench.get("format") != FORMAT:
         raise ColonMapperError(f"{path}: not a colonmapper benchmark file")
     if int(bench.get("version", 0)) > VERSION:
         raise ColonMapperError(f"{path}: benchmark version {bench['version']} is newer than this code")
+    missing = [k for k in ("sequences", "database", "queries", "positives") if not isinstance(bench.get(k), list)]
+    if missing:
+        raise ColonMapperError(f"{path}: no '{missing[0]}' list in the benchmark")
+    if not bench["queries"]:
+        raise ColonMapperError(f"{path}: the benchmark holds no query")
+    if len(bench["positives"]) != len(bench["queries"]):
+        raise ColonMapperError(f"{path}: {len(bench['positives'])} positive lists for {len(bench['queries'])} queries")
+    n_seq = len(bench["sequences"])
+    for key in ("database", "queries"):
+        for entry in bench[key]:
+            if not (isinstance(entry, list) and len(entry) == 2 and 0 <= int(entry[0]) < n_seq):
+                raise ColonMapperError(f"{path}: {key} entry {entry} is not [sequence index < {n_seq}, frame]")
     n_db = len(bench["database"])
     for q, pos in enumerate(bench["positives"]):
         if any(p < 0 or p >= n_db for p in pos):
             raise ColonMapperError(f"{path}: query {q} has a positive outside the database")
+    if not any(bench["positives"]):
+        raise ColonMapperError(f"{path}: no query has a positive: its mAP would mean nothing")
     return bench
 
 

@@ -6,6 +6,7 @@ import json
 
 from omegaconf import DictConfig, OmegaConf
 
+from colonmapper.errors import ColonMapperError
 from colonmapper.thresholds import describe as describe_thresholds
 
 from .step import map_canonical, map_sequence
@@ -24,6 +25,8 @@ def run(cfg: DictConfig) -> None:
         )
         print(f"wrote {r['map']} (canonical map of {cfg.canonical}, {r['nodes']} nodes)")
         return
+    if not cfg.sequence:
+        raise ColonMapperError("map needs sequence=DIR (a sequence to map) or canonical=MAP.npz (a map to re-describe)")
     r = map_sequence(
         cfg.checkpoint,
         cfg.sequence,

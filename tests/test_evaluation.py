@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from colonmapper.errors import ColonMapperError
 from colonmapper.evaluation import (
     average_precision,
     build_groundtruth_benchmark,
@@ -182,3 +183,36 @@ def test_image_cache_is_bounded_and_keeps_what_it_returns(tiny_phantom):
     assert imgs.shape == (5, 32, 32, 3) and len(cache.data) == 3 and cache.nbytes <= 3 * one.nbytes
     assert [f for _, f in cache.data] == [2, 3, 4]  # the least recently used went first
     assert np.array_equal(cache.get(seq, [0])[0], imgs[0])  # an evicted frame decodes again, identically
+
+
+@pytest.mark.parametrize(
+    "content,message",
+    [
+        ("[1, 2]", "not a colonmapper benchmark file"),
+        (
+            '{"format": "colonmapper-benchmark", "version": 1, "sequences": ["s"], "queries": [[0, 1]], "positives": [[0]]}',
+            "no 'database' list",
+        ),
+        (
+            '{"format": "colonmapper-benchmark", "version": 1, "sequences": ["s"], "database": [[0, 1]], "queries": [],'
+            ' "positives": []}',
+            "the benchmark holds no query",
+        ),
+        (
+            '{"format": "colonmapper-benchmark", "version": 1, "sequences": ["s"], "database": [[0, 1]],'
+            ' "queries": [[3, 2]], "positives": [[0]]}',
+            r"queries entry \[3, 2\] is not \[sequence index < 1, frame\]",
+        ),
+        (
+            '{"format": "colonmapper-benchmark", "version": 1, "sequences": ["s"], "database": [[0, 1]],'
+            ' "queries": [[0, 2]], "positives": [[]]}',
+            "no query has a positive",
+        ),
+    ],
+)
+def test_malformed_benchmarks_are_one_line(tmp_path, content, message):
+    from colonmapper.evaluation import load_benchmark
+
+    (tmp_path / "b.json").write_text(content)
+    with pytest.raises(ColonMapperError, match=f"b.json: {message}"):
+        load_benchmark(tmp_path / "b.json")

@@ -267,3 +267,18 @@ def test_matcher_registry_passes_every_configured_option():
     assert m.sift.getNFeatures() == 123
     with pytest.raises(ColonMapperError, match="matcher 'orb': expected sift, loftr, disk_lightglue or auto"):
         build_matcher({"name": "orb"})
+
+
+def test_map_without_a_sequence_or_canonical_map_is_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    r = subprocess.run(
+        [sys.executable, "-m", "colonmapper.cli", "map", "checkpoint=x.pt", f"out={tmp_path / 'm'}"],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.strip() == (
+        "colonmapper map: error: map needs sequence=DIR (a sequence to map) or canonical=MAP.npz (a map to re-describe)"
+    )
