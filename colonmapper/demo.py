@@ -21,7 +21,8 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from .thresholds import describe as describe_thresholds
-from .thresholds import resolve_thresholds
+from .thresholds import filter_params, paper_thresholds, resolve_thresholds
+from .thresholds import summary as threshold_summary
 from .utils import resolve_device, write_json_atomic, write_text_atomic
 
 logger = logging.getLogger("colonmapper.demo")
@@ -254,7 +255,7 @@ def run_demo(
     t0 = time.time()
     rej_seq = open_sequence(ph / "reject")
     reject = describe_images(model, np.stack([img for _, img in rej_seq]))
-    params = {"score_threshold": th["score_threshold"], "low_score": th["low_score"]}
+    params = filter_params(th)
     loc, decisions, threshold_sets = {}, {}, {}
     for name, seq_path, frames in (("intra", e1, f"0:{n_phase}:5"), ("cross", e0, f"{n_phase}:{2 * n_phase}:5")):
         seq = open_sequence(seq_path, frames=frames)
@@ -288,7 +289,7 @@ def run_demo(
         },
         "retrieval": retrieval,
         "mapping": map_stats,
-        "thresholds": {k: th[k] for k in ("source", "s_skip", "score_threshold", "low_score", "si_threshold")},
+        "thresholds": threshold_summary(th),
         "localization": {
             k: {
                 m: {kk: v[m][kk] for kk in ("pr_auc", "pr_auc_public_grid", "precision", "recall")}
@@ -311,7 +312,6 @@ def compare_threshold_sets(topo, q: np.ndarray, reject: np.ndarray, ids: np.ndar
     with the calibrated likelihood, and that with the window_mode decision (a checkpoint without calibration gives
     the paper's row only). The p_sum decision unless named."""
     from colonmapper.localization.run import evaluate_localization, localize_descriptors
-    from colonmapper.thresholds import paper_thresholds
 
     agg = model.config["aggregation"]
     sets = {"paper": (paper_thresholds(agg), "paper", "p_sum")}
@@ -321,13 +321,7 @@ def compare_threshold_sets(topo, q: np.ndarray, reject: np.ndarray, ids: np.ndar
         sets["calibrated + likelihood, window_mode"] = (model.thresholds, "calibrated", "window_mode")
     out = {}
     for name, (th, lik, decision) in sets.items():
-        params = {
-            "score_threshold": th["score_threshold"],
-            "low_score": th["low_score"],
-            "likelihood": lik,
-            "likelihood_table": th.get("likelihood"),
-            "decision": decision,
-        }
+        params = filter_params(th, {"likelihood": lik, "decision": decision})
         summ = evaluate_localization(
             topo, localize_descriptors(topo, q, reject, params, th["si_threshold"]), ids, labels
         )

@@ -44,6 +44,22 @@ def resolve_thresholds(stored: dict | None, aggregation: str, choice: str = "che
     return paper_thresholds(aggregation)
 
 
+def summary(th: dict) -> dict:
+    """What outputs record of the set a run used: its source and the four values."""
+    return {"source": th.get("source"), **{k: th[k] for k in THRESHOLD_KEYS}}
+
+
+def filter_params(th: dict, conf: dict | None = None) -> dict:
+    """Bayes filter options from a threshold set: ``conf``'s own values win, the set fills ``score_threshold`` and
+    ``low_score``, and ``likelihood=calibrated`` gets the set's fitted table."""
+    params = dict(conf or {})
+    params["score_threshold"] = params.get("score_threshold") or th["score_threshold"]
+    params["low_score"] = params.get("low_score") or th["low_score"]
+    if params.get("likelihood") == "calibrated":
+        params["likelihood_table"] = th.get("likelihood")
+    return params
+
+
 def describe(th: dict) -> str:
     """One line saying which thresholds a run uses."""
     vals = ", ".join(f"{k} {th[k]:.3f}" for k in THRESHOLD_KEYS)

@@ -9,7 +9,8 @@ import numpy as np
 
 from colonmapper.data import load_frame_labels, open_sequence
 from colonmapper.errors import ColonMapperError
-from colonmapper.thresholds import resolve_thresholds
+from colonmapper.thresholds import filter_params, resolve_thresholds
+from colonmapper.thresholds import summary as threshold_summary
 from colonmapper.utils import check_output
 
 from .run import evaluate_localization, localize_descriptors, write_outputs
@@ -69,11 +70,7 @@ def localize(
             raise ColonMapperError("reject images need checkpoint=... to be described")
         reject_desc = describe_images(model, np.stack([img for _, img in open_sequence(reject)]))
     th = resolve_thresholds(getattr(model, "thresholds", None), agg, thresholds)
-    params = dict(filter_conf)
-    if params.get("likelihood") == "calibrated":
-        params["likelihood_table"] = th.get("likelihood")
-    params["score_threshold"] = params.get("score_threshold") or th["score_threshold"]
-    params["low_score"] = params.get("low_score") or th["low_score"]
+    params = filter_params(th, filter_conf)
     si = si_threshold if si_threshold is not None else th["si_threshold"]
     result = localize_descriptors(topomap, q, reject_desc, params, si, si_reject)
     frame_labels = load_frame_labels(labels, None, labels_frames, label_map) if labels else (seq.labels() or {})
@@ -86,6 +83,6 @@ def localize(
         "p_sum_threshold": params["p_sum_threshold"],
         "likelihood": params.get("likelihood", "paper"),
     }
-    summary["thresholds"] = {k: th[k] for k in ("source", "s_skip", "score_threshold", "low_score", "si_threshold")}
+    summary["thresholds"] = threshold_summary(th)
     write_outputs(out, topomap, result, summary, ids, frame_labels)
     return summary

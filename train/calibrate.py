@@ -28,7 +28,7 @@ import numpy as np
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.mining import build_index, negative_mask
-from colonmapper.models import extract_sequence, load_descriptor, read_checkpoint
+from colonmapper.models import extract_sequence, load_descriptor
 from colonmapper.models.checkpoint import set_thresholds
 from colonmapper.thresholds import paper_thresholds
 from colonmapper.utils import atomic_path, write_json_atomic
@@ -145,12 +145,12 @@ def calibrate(
     the weights and their fingerprint are untouched). Writes ``calibration.json`` and ``calibration.png``."""
     conf = {**default_conf, **(conf or {})}
     checkpoint = Path(checkpoint)
-    stored = read_checkpoint(checkpoint).get("thresholds")
+    model = load_descriptor(checkpoint, device)  # read once: its thresholds say whether it is calibrated
+    stored = model.thresholds
     if stored and stored.get("source") == "calibrated" and not overwrite:
         raise ColonMapperError(f"{checkpoint}: already calibrated (overwrite=true to fit again)")
     if stored and stored.get("source") == "paper" and not overwrite:
         raise ColonMapperError(f"{checkpoint}: carries the paper's thresholds (overwrite=true to replace them)")
-    model = load_descriptor(checkpoint, device)
     index = build_index([str(c) for c in covis_files])
     keep, descs = [], []
     for s, root in enumerate(index.sequences):
