@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import sys
+import traceback
 
 from . import __version__
 from .errors import ColonMapperError
@@ -94,6 +95,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from .utils import setup_logging
 
+    internal_error: list[bool] = []
+
     def task(cfg: DictConfig) -> None:
         setup_logging(bool(cfg.get("verbose", False)))
         missing = sorted(OmegaConf.missing_keys(cfg))
@@ -115,6 +118,16 @@ def main(argv: list[str] | None = None) -> int:
         except KeyboardInterrupt:
             print(f"colonmapper {cmd}: interrupted", file=sys.stderr)
             sys.exit(130)
+        except Exception:
+            # not the input's fault: the traceback is the report, and exit 1 tells it from bad input (2)
+            traceback.print_exc()
+            print(
+                f"colonmapper {cmd.replace('_', ' ')}: internal error: this is a bug in colonmapper "
+                f"{__version__}, not a problem with your input; please report it with the traceback above",
+                file=sys.stderr,
+            )
+            internal_error.append(True)
+            sys.exit(1)
 
     task.__name__ = cmd
     app = hydra.main(version_base=None, config_path="pkg://colonmapper.conf", config_name=config_name)(task)
@@ -124,6 +137,8 @@ def main(argv: list[str] | None = None) -> int:
         app()
     except SystemExit as e:
         code = e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
+        if internal_error:
+            return 1
         return 2 if code == 1 else code  # Hydra reports bad overrides with 1: that is bad usage
     finally:
         sys.argv = saved

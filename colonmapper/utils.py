@@ -68,6 +68,48 @@ def check_output(path: str | os.PathLike, overwrite: bool = False) -> Path:
     return path
 
 
+def check_writable(path: str | os.PathLike) -> Path:
+    """Refuse, before any work, an output ``path`` (a file or folder to be made) that cannot be written.
+
+    Probes by creating a file in the nearest existing folder: permission bits say nothing for root, a read-only
+    mount or a full quota, and a long job should not fail at its last write.
+    """
+    path = Path(path)
+    probe = path if path.is_dir() else path.parent
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise ColonMapperError(f"{path}: cannot be created ({probe} is a file, not a folder)")
+    try:
+        with tempfile.TemporaryFile(dir=probe, prefix=".colonmapper-probe."):
+            pass
+    except OSError as e:
+        raise ColonMapperError(f"{path}: output not writable ({probe}: {e.strerror or e})") from None
+    return path
+
+
+def prepare_output_dir(path: str | os.PathLike, results: Iterable[str] = (), overwrite: bool = False) -> Path:
+    """Check an output folder before any work: not a file, writable, none of ``results`` in it unless ``overwrite``."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ColonMapperError(f"{path}: output exists and is not a folder (out= names a folder)")
+    for name in results:
+        if (path / name).exists() and not overwrite:
+            raise ColonMapperError(f"{path / name}: output exists; pass overwrite=true to replace it")
+    return check_writable(path)
+
+
+def prepare_output_file(path: str | os.PathLike, overwrite: bool | None = False) -> Path:
+    """Check an output file before any work: not a folder, its folder writable, and (unless ``overwrite`` is
+    true, or None for callers that decide themselves) not already there."""
+    path = Path(path)
+    if path.is_dir():
+        raise ColonMapperError(f"{path}: output is a folder, expected a file name")
+    if overwrite is False:
+        check_output(path, False)
+    return check_writable(path)
+
+
 _UMASK_LOCK = threading.Lock()
 
 

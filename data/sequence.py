@@ -6,8 +6,12 @@ a subset (e.g. one frame in five for evaluation, or the entry/withdrawal split o
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import re
+import sys
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -76,6 +80,7 @@ class Sequence:
     sparse_dir: Path | None = None
     unreadable: list[int] = field(default_factory=list)
     _cap: object = field(default=None, repr=False)
+    _shape: tuple | None = field(default=None, repr=False)
     _cap_pos: int = field(default=-1, repr=False)
 
     @property
@@ -116,13 +121,13 @@ class Sequence:
 
     def _read_raw(self, frame_id: int) -> np.ndarray | None:
         if self.paths is not None:
-            img = cv2.imread(str(self.paths[frame_id]), cv2.IMREAD_COLOR)
+            img = decode_image(self.paths[frame_id])
             return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
         # Decode forward, never seek: CAP_PROP_POS_FRAMES lands on a key frame for many codecs and returns
         # another frame than asked without a word. Going back reopens the video (benchmarks/video_reading.py).
         if self._cap is None or frame_id < self._cap_pos:
             self.close()
-            self._cap = cv2.VideoCapture(str(self.video_path))
+            self._cap = open_video(self.video_path)
             self._cap_pos = 0
         cap = self._cap
         while self._cap_pos < frame_id:
@@ -147,6 +152,16 @@ class Sequence:
             raise ColonMapperError(f"{where}: corrupt or unreadable image (frame {frame_id}, index {k})")
         if self.resize is not None and (img.shape[1], img.shape[0]) != tuple(self.resize):
             img = cv2.resize(img, tuple(self.resize), interpolation=cv2.INTER_AREA)
+        elif self.resize is None:
+            # masks, matchers and the map's figures assume one frame size: a stray image is named, not resized
+            if self._shape is None:
+                self._shape = img.shape[:2]
+            elif img.shape[:2] != self._shape:
+                where = self.paths[frame_id] if self.paths is not None else f"{self.video_path} frame {frame_id}"
+                h, w = img.shape[:2]
+                raise ColonMapperError(
+                    f"{where}: image size {w}x{h} differs from the sequence's ({self._shape[1]}x{self._shape[0]})"
+                )
         return img
 
     def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
@@ -314,9 +329,7 @@ def _open_folder(path: Path, **kw) -> Sequence:
 
 
 def _open_video(path: Path, **kw) -> Sequence:
-    cap = cv2.VideoCapture(str(path))
-    if not cap.isOpened():
-        raise ColonMapperError(f"{path}: video cannot be opened")
+    cap = open_video(path)
     n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
     if n <= 0:  # some containers do not store a count: decode to count
         n = 0
@@ -326,6 +339,61 @@ def _open_video(path: Path, **kw) -> Sequence:
     if n == 0:
         raise ColonMapperError(f"{path}: video has no frames")
     return Sequence(root=path.parent, format="video", frame_ids=np.arange(n), video_path=path, **kw)
+
+
+def decode_image(path: Path) -> np.ndarray | None:
+    """BGR image of a file, or None if it cannot be decoded; a truncated JPEG or PNG is an error naming it.
+
+    OpenCV decodes a truncated JPEG as a half-grey image with only a libjpeg warning on stderr: the end markers
+    are checked first (JPEG's EOI, PNG's IEND chunk), so such a frame never reaches a descriptor.
+    """
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise ColonMapperError(f"{path}: cannot be read ({e.strerror})") from None
+    tail = data.rstrip(b"\0\r\n ")[-16:]
+    if data[:2] == b"\xff\xd8" and not tail.endswith(b"\xff\xd9"):
+        raise ColonMapperError(f"{path}: truncated JPEG (no end-of-image marker; {len(data)} bytes)")
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and b"IEND" not in tail:
+        raise ColonMapperError(f"{path}: truncated PNG (no IEND chunk; {len(data)} bytes)")
+    if not data:
+        raise ColonMapperError(f"{path}: empty image file")
+    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+
+
+def open_video(path: Path) -> "cv2.VideoCapture":
+    """An opened ``cv2.VideoCapture``; FFmpeg's own complaint ("moov atom not found") becomes the error's reason
+    instead of a raw line on stderr."""
+    with captured_stderr() as said:
+        cap = cv2.VideoCapture(str(path))
+        opened = cap.isOpened()
+    if not opened:
+        reason = next((line.split("] ", 1)[-1] for line in said.text.splitlines() if line.strip()), "")
+        raise ColonMapperError(f"{path}: video cannot be opened" + (f" ({reason.strip()})" if reason else ""))
+    if said.text.strip():
+        logger.debug("%s: %s", path, said.text.strip())
+    return cap
+
+
+class _Said:
+    text = ""
+
+
+@contextlib.contextmanager
+def captured_stderr() -> Iterator[_Said]:
+    """Collect what C libraries (FFmpeg, libpng) write to file descriptor 2 inside the block."""
+    said = _Said()
+    sys.stderr.flush()
+    with tempfile.TemporaryFile() as buf:
+        saved = os.dup(2)
+        os.dup2(buf.fileno(), 2)
+        try:
+            yield said
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            buf.seek(0)
+            said.text = buf.read().decode("utf-8", "replace")
 
 
 def _numbered(path: Path, suffix: str) -> dict[int, Path]:

@@ -14,7 +14,7 @@ import torch
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.models import DescriptorNet, describe_images, load_descriptor, read_checkpoint
-from colonmapper.utils import resolve_device, write_json_atomic
+from colonmapper.utils import prepare_output_dir, resolve_device, write_json_atomic
 
 from .benchmark import load_benchmark
 from .handcrafted import BagOfSiftWords
@@ -129,6 +129,7 @@ def evaluate(
     ap: str = "trapezoidal",
 ) -> list[dict]:
 
+    out = prepare_output_dir(out, ["table.md", "table.csv", "results.json"], overwrite)
     if ap not in AP_MODES:
         raise ColonMapperError(f"ap='{ap}': expected one of {', '.join(AP_MODES)}")
     dev = resolve_device(device)
@@ -166,7 +167,6 @@ def evaluate(
             res = evaluate_benchmark(bench, describe, "cpu", ap)
             rows.append({"model": name, "benchmark": bname, **res})
             logger.info("%s on %s: mAP %.3f R@1 %.3f", name, bname, res["mAP"], res["R@1"])
-    out = Path(out)
     write_table(rows, out, overwrite=True, ap=ap)
     write_json_atomic(out / "results.json", rows)
     return rows

@@ -11,7 +11,7 @@ from colonmapper.data import load_frame_labels, open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.thresholds import filter_params, resolve_thresholds
 from colonmapper.thresholds import summary as threshold_summary
-from colonmapper.utils import check_output
+from colonmapper.utils import prepare_output_dir
 
 from .run import evaluate_localization, localize_descriptors, write_outputs
 
@@ -42,8 +42,7 @@ def localize(
     from colonmapper.models import cached_descriptors, describe_images, load_descriptor, load_store
     from colonmapper.models.extract import store_fingerprint
 
-    out = Path(out)
-    check_output(out / "summary.json", overwrite)
+    out = prepare_output_dir(out, ["summary.json"], overwrite)
     if checkpoint:
         model = load_descriptor(checkpoint, device=device)
         fp, agg = model.fingerprint, model.config["aggregation"]
@@ -52,8 +51,18 @@ def localize(
         fp = store_fingerprint(descriptors)  # a descriptor store must come from the model that built the map
     else:
         raise ColonMapperError("localize needs checkpoint=... or descriptors=... (a descriptor store)")
-    topomap = load_map(map_path, fingerprint=fp)
-    seq = open_sequence(sequence, format=format, frames=frames)
+    topomap = load_map(map_path, fingerprint=fp if model is not None else None)
+    if model is None and topomap.fingerprint != fp:
+        raise ColonMapperError(
+            f"{descriptors}: descriptors of model {fp}, but {map_path} was built with model {topomap.fingerprint};"
+            f" extract the store with the map's checkpoint"
+        )
+    full = open_sequence(sequence, format=format)
+    seq = full.subset(frames) if frames else full
+    # labels before any work: a file naming frames the sequence lacks is refused before describing it
+    frame_labels = (
+        load_frame_labels(labels, full.frame_ids, labels_frames, label_map) if labels else (seq.labels() or {})
+    )
     if model is not None:
         ids, q = cached_descriptors(model, seq, out / "query_descriptors.npz")
     else:
@@ -64,6 +73,11 @@ def localize(
             raise ColonMapperError(f"{descriptors}: no descriptor for frame {missing[0]}")
         ids = seq.frame_ids
         q = d_all[[pos[int(f)] for f in ids]]
+    if q.shape[1] != topomap.image_desc.shape[1]:
+        raise ColonMapperError(
+            f"{map_path}: map descriptors have dimension {topomap.image_desc.shape[1]}, the query's "
+            f"{q.shape[1]} ({checkpoint or descriptors})"
+        )
     reject_desc = None
     if reject:
         if model is None:
@@ -73,7 +87,6 @@ def localize(
     params = filter_params(th, filter_conf)
     si = si_threshold if si_threshold is not None else th["si_threshold"]
     result = localize_descriptors(topomap, q, reject_desc, params, si, si_reject)
-    frame_labels = load_frame_labels(labels, None, labels_frames, label_map) if labels else (seq.labels() or {})
     summary = evaluate_localization(topomap, result, ids, frame_labels, public_grid=public_grid)
     summary["rules"] = {
         "decision": params["decision"],

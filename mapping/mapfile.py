@@ -77,6 +77,7 @@ def load_map(path: str | Path, fingerprint: str | None = None) -> TopoMap:
             f"{path}: map was built with descriptor model {header['fingerprint']}, not {fingerprint};"
             f" re-extract it with 'colonmapper map canonical=...' for this model"
         )
+    check_map_arrays(z, path)
     return TopoMap(
         z["node_ptr"],
         z["image_frames"],
@@ -88,6 +89,44 @@ def load_map(path: str | Path, fingerprint: str | None = None) -> TopoMap:
         header.get("image_paths", []),
         header.get("params", {}),
     )
+
+
+MAP_ARRAYS = ("node_ptr", "image_frames", "image_desc", "node_labels", "edges")
+
+
+def check_map_arrays(z: dict[str, np.ndarray], path: str | Path) -> None:
+    """Refuse a map whose arrays do not describe a map: a localization on them would be silently wrong."""
+    missing = [k for k in MAP_ARRAYS if k not in z]
+    if missing:
+        raise ColonMapperError(f"{path}: map has no {', '.join(missing)} array")
+    ptr, desc = np.asarray(z["node_ptr"]), np.asarray(z["image_desc"])
+    if desc.ndim != 2 or len(desc) == 0:
+        raise ColonMapperError(f"{path}: image_desc must be (images, dim), got shape {desc.shape}")
+    n_img = len(desc)
+    if (
+        ptr.ndim != 1
+        or len(ptr) < 2
+        or not np.issubdtype(ptr.dtype, np.integer)
+        or ptr[0] != 0
+        or ptr[-1] != n_img
+        or np.any(np.diff(ptr) <= 0)
+    ):
+        raise ColonMapperError(
+            f"{path}: node_ptr {ptr.tolist()[:8]} is not increasing offsets from 0 to the {n_img} images"
+        )
+    if len(z["image_frames"]) != n_img or len(z["node_labels"]) != len(ptr) - 1:
+        raise ColonMapperError(
+            f"{path}: {len(z['image_frames'])} image frames and {len(z['node_labels'])} node labels "
+            f"for {n_img} descriptors and {len(ptr) - 1} nodes"
+        )
+    if not np.all(np.isfinite(desc)):
+        raise ColonMapperError(f"{path}: {int((~np.isfinite(desc)).any(1).sum())} image descriptors hold NaN or inf")
+    norms = np.linalg.norm(desc, axis=1)
+    if np.any(norms < 1e-6):
+        raise ColonMapperError(f"{path}: {int((norms < 1e-6).sum())} image descriptors are all zero")
+    edges = np.asarray(z["edges"]).reshape(-1, 2)
+    if len(edges) and (edges.min() < 0 or edges.max() >= len(ptr) - 1):
+        raise ColonMapperError(f"{path}: edges name nodes outside 0..{len(ptr) - 2}")
 
 
 def node_labels_by_majority(node_frames: list[np.ndarray], frame_labels: dict[int, str]) -> list[str]:

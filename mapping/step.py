@@ -13,7 +13,7 @@ from omegaconf import OmegaConf
 from colonmapper.data import import_node_range_labels, load_frame_labels, open_sequence, resolve_mask
 from colonmapper.thresholds import describe as describe_thresholds
 from colonmapper.thresholds import resolve_thresholds
-from colonmapper.utils import check_output, write_json_atomic
+from colonmapper.utils import prepare_output_dir, write_json_atomic
 
 from .build import build_map, reextract
 from .figures import map_figure
@@ -56,8 +56,7 @@ def map_canonical(
     """The nodes and images of an existing map, described by another checkpoint; writes ``out/map.npz``."""
     from colonmapper.models import load_descriptor  # torch only where a model runs: mapfile users skip it
 
-    out = Path(out)
-    check_output(out / "map.npz", overwrite)
+    out = prepare_output_dir(out, ["map.npz"], overwrite)
     m = reextract(load_map(canonical), load_descriptor(checkpoint, device=device))
     if node_labels:
         apply_node_labels(m, node_labels, label_map)
@@ -86,10 +85,14 @@ def map_sequence(
     under ``out`` and returns their paths, the statistics and the thresholds used."""
     from colonmapper.models import cached_descriptors, load_descriptor  # torch only where a model runs
 
-    out = Path(out)
-    check_output(out / "map.npz", overwrite)
+    out = prepare_output_dir(out, ["map.npz"], overwrite)
     model = load_descriptor(checkpoint, device=device)
-    seq = open_sequence(sequence, format=format, frames=frames)
+    full = open_sequence(sequence, format=format)
+    seq = full.subset(frames) if frames else full
+    # labels before any work: a file naming frames the sequence lacks is refused before describing it
+    frame_labels = (
+        load_frame_labels(labels, full.frame_ids, labels_frames, label_map) if labels else (seq.labels() or {})
+    )
     matcher = build_matcher(matcher_conf, resolve_mask(mask, seq), device=str(model.mean.device))
     params = dict(mapping_conf)
     th = resolve_thresholds(model.thresholds, model.config["aggregation"], thresholds)
@@ -99,7 +102,6 @@ def map_sequence(
     if params.get("min_matches") is None:
         params["min_matches"] = matcher_threshold(matcher_conf, matcher.name)
     _, desc = cached_descriptors(model, seq, out / "descriptors.npz")
-    frame_labels = load_frame_labels(labels, None, labels_frames, label_map) if labels else (seq.labels() or {})
     m, stats = build_map(seq, desc, matcher, MapperConfig(**params), model.fingerprint, frame_labels)
     if node_labels:
         apply_node_labels(m, node_labels, label_map)

@@ -9,19 +9,21 @@ from omegaconf import DictConfig
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.mapping.legacy import NotACanonicalMap, convert_public_map, is_public_map
-from colonmapper.utils import check_output
+from colonmapper.utils import check_output, prepare_output_file
 
 from .checkpoint import convert_checkpoint, export_onnx, export_torchscript, load_descriptor, read_checkpoint
 from .extract import cached_descriptors
 
 
 def extract(cfg: DictConfig) -> None:
-    model = load_descriptor(cfg.checkpoint, device=cfg.device)
     seqs = cfg.sequence if not isinstance(cfg.sequence, str) else [cfg.sequence]
     out = Path(cfg.out)
-    for s in seqs:
+    stores = [out / f"{Path(s).name}.npz" if len(seqs) > 1 or out.suffix != ".npz" else out for s in seqs]
+    for store in stores:  # before any work: extracting everything to fail at the write costs the whole run
+        prepare_output_file(store, overwrite=None)
+    model = load_descriptor(cfg.checkpoint, device=cfg.device)
+    for s, store in zip(seqs, stores):
         seq = open_sequence(s, format=cfg.format, frames=cfg.frames)
-        store = out / f"{Path(s).name}.npz" if len(seqs) > 1 or out.suffix != ".npz" else out
         ids, desc = cached_descriptors(
             model,
             seq,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -62,7 +63,21 @@ def load_weights_file(path: str | Path, what: str = "checkpoint"):
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise ColonMapperError(f"{path}: not a loadable {what} ({str(e).splitlines()[0][:200]})") from None
+        raise ColonMapperError(f"{path}: not a loadable {what}: {_load_problem(e)}") from None
+
+
+def _load_problem(e: Exception) -> str:
+    """What is wrong with a file ``torch.load`` refused, instead of torch's advice about ``weights_only``."""
+    text = str(e)
+    found = re.search(r"Unsupported global: GLOBAL ([\w.]+)", text)
+    if found:
+        return f"it pickles a Python object ({found.group(1)}), not only tensors; safe loading refuses it"
+    if "Unsupported operand" in text or "invalid load key" in text:
+        return "not a PyTorch file (neither a zip archive nor a tensor pickle)"
+    if "zip archive" in text or "central directory" in text:
+        return "truncated or corrupt (its zip archive cannot be read)"
+    lines = [line for line in text.splitlines() if line.strip() and "weights_only" not in line]
+    return (lines[0] if lines else type(e).__name__)[:200]
 
 
 def _checkpoint_backbone(payload: dict, path: Path, arch: str, crop: str) -> dict[str, torch.Tensor]:

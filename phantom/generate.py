@@ -14,7 +14,15 @@ import cv2
 import numpy as np
 import tifffile
 
-from colonmapper.utils import atomic_dir, check_output, progress, save_npz_atomic, write_json_atomic, write_text_atomic
+from colonmapper.utils import (
+    atomic_dir,
+    check_output,
+    prepare_output_dir,
+    progress,
+    save_npz_atomic,
+    write_json_atomic,
+    write_text_atomic,
+)
 
 from .appearance import bake_atlas, make_appearance
 from .camera import make_intrinsics
@@ -275,7 +283,7 @@ def contact_sheet(seq_dir: Path, out_png: Path, count: int = 24, cols: int = 6, 
 def generate(conf: dict, out: str | Path, overwrite: bool = False) -> dict:
     """Render a patient's explorations and a reject set under ``out``; returns (and writes) the summary."""
     conf = {**default_conf, **{k: v for k, v in conf.items() if v is not None or k == "length_mm"}}
-    out = Path(out)
+    out = prepare_output_dir(out)
     t0 = time.time()
     if out.exists() and any(out.iterdir()) and not overwrite:
         check_output(out / "summary.json", overwrite)

@@ -218,7 +218,7 @@ def test_map_round_trip_and_model_mismatch(tmp_path):
     m = TopoMap(
         node_ptr=np.array([0, 3, 7]),
         image_frames=np.arange(7),
-        image_desc=np.eye(7, 4, dtype=np.float32),
+        image_desc=np.eye(7, 8, dtype=np.float32),
         node_labels=np.array(["cecum", "ascending"]),
         edges=np.array([[0, 1]]),
         fingerprint="abcd" * 4,

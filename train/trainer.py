@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 
 from colonmapper.errors import ColonMapperError
-from colonmapper.utils import merge_conf, progress, resolve_device, write_json_atomic
+from colonmapper.utils import merge_conf, prepare_output_dir, progress, resolve_device, write_json_atomic
 
 from .augment import augment, augment_conf
 from .augment import default_conf as augment_default
@@ -200,7 +200,7 @@ def train(
     else:
         dev = resolve_device(device)
     cuda = dev.type == "cuda"
-    out = Path(out)
+    out = prepare_output_dir(out)
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
 

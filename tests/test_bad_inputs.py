@@ -1,0 +1,369 @@
+"""The bad-input battery: every case is one clear line naming the file, exit code 2, and nothing overwritten.
+
+Cases run in-process through the console script's ``main`` (one Python, one torch import) on a shared
+workspace: a tiny phantom, a random ResNet-18 checkpoint, a map, a store and a benchmark built once.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from colonmapper.cli import main
+
+
+@pytest.fixture(scope="module")
+def ws(tiny_phantom, tmp_path_factory):
+    """Workspace: ``seq`` (40 frames), ``ck``/``other`` checkpoints, a ``map``, a ``store``, a benchmark ``bench``."""
+    import torch
+
+    from colonmapper.data import open_sequence
+    from colonmapper.evaluation import build_groundtruth_benchmark, save_benchmark
+    from colonmapper.mapping.mapfile import TopoMap
+    from colonmapper.models import DescriptorNet, load_descriptor, save_checkpoint
+    from colonmapper.models.extract import cached_descriptors
+
+    d = tmp_path_factory.mktemp("bad")
+    seq = d / "seq"
+    seq.mkdir()
+    src = tiny_phantom / "exploration_00"
+    for i, f in enumerate(sorted(src.glob("*_color.png"))[150:190]):
+        shutil.copy(f, seq / f"{i:05d}{f.suffix}")
+    conf = {"arch": "resnet18", "aggregation": "gem", "input_size": [64, 64], "pretrained": "none"}
+    torch.manual_seed(0)
+    ck = save_checkpoint(DescriptorNet(conf), d / "ck.pt")
+    torch.manual_seed(1)
+    other = save_checkpoint(DescriptorNet(conf), d / "other.pt")
+    model = load_descriptor(ck)
+    store, other_store = d / "store.npz", d / "other_store.npz"
+    ids, desc = cached_descriptors(model, open_sequence(seq), store, 16, 0)
+    cached_descriptors(load_descriptor(other), open_sequence(seq), other_store, 16, 0)
+    ptr = np.arange(0, 41, 4)
+    topo = TopoMap(
+        ptr, ids, desc, np.array(["rectum"] * 10), np.stack([np.arange(9), np.arange(1, 10)], 1),
+        model.fingerprint, str(seq), [], {"s_skip": 0.92},
+    )  # fmt: skip
+    topo.save(d / "map.npz")
+    save_benchmark(
+        d / "bench.json",
+        build_groundtruth_benchmark(
+            "intra", src, np.arange(150, 300, 30), src, np.arange(0, 150, 10), min_frame_gap=20
+        ),
+    )
+    return {"dir": d, "seq": seq, "ck": ck, "other": other, "map": d / "map.npz", "store": store,
+            "other_store": other_store, "bench": d / "bench.json", "topo": topo, "phantom": tiny_phantom}  # fmt: skip
+
+
+def snapshot(root: Path) -> dict[str, str]:
+    out = {}
+    for p in sorted(root.rglob("*")):
+        if p.is_file():
+            out[str(p.relative_to(root))] = hashlib.sha1(p.read_bytes()).hexdigest()
+    return out
+
+
+def bad_map(ws, path: Path, **change) -> Path:
+    z = dict(np.load(ws["map"]))
+    for k, v in change.items():
+        if v is None:
+            z.pop(k)
+        else:
+            z[k] = v
+    np.savez(path, **z)
+    return path
+
+
+def write(path: Path, data: bytes | str) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(data.encode() if isinstance(data, str) else data)
+    return path
+
+
+def truncated_frame(ws, d: Path) -> Path:
+    seq = d / "trunc"
+    shutil.copytree(ws["seq"], seq)
+    f = sorted(seq.iterdir())[5]
+    f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+    return f
+
+
+def mixed_sizes(ws, d: Path, folder: str) -> Path:
+    seq = d / folder
+    shutil.copytree(ws["seq"], seq)
+    f = sorted(seq.iterdir())[3]
+    cv2.imwrite(str(f), np.zeros((100, 80, 3), np.uint8))
+    return f
+
+
+def reject_mixed(ws, d: Path) -> Path:
+    rej = d / "reject"
+    rej.mkdir()
+    cv2.imwrite(str(rej / "a.png"), np.zeros((128, 128, 3), np.uint8))
+    cv2.imwrite(str(rej / "b.png"), np.zeros((90, 70, 3), np.uint8))
+    return rej / "b.png"
+
+
+def inconsistent_checkpoint(ws, d: Path) -> Path:
+    import torch
+
+    payload = torch.load(ws["ck"], weights_only=False)
+    payload["config"]["aggregation"] = "netvlad"
+    torch.save(payload, d / "mixed.pt")
+    return d / "mixed.pt"
+
+
+class Foreign:  # a class torch's safe loader refuses: the "weights_only" wall of text
+    pass
+
+
+def pickled_checkpoint(ws, d: Path) -> Path:
+    import torch
+
+    torch.save({"model": Foreign()}, d / "pickle.pt")
+    return d / "pickle.pt"
+
+
+def corrupt_intrinsics(ws, d: Path) -> Path:
+    seq = d / "c3vd"
+    shutil.copytree(ws["seq"], seq)
+    return write(seq / "intrinsics.json", b"\xff\xfe{not json")
+
+
+def existing_file(ws, d: Path) -> Path:
+    return write(d / "taken", "precious")
+
+
+def readonly_dir(ws, d: Path) -> Path:
+    if os.geteuid() == 0:  # root writes through permission bits: sysfs refuses everyone
+        return Path("/sys/colonmapper-readonly")
+    ro = d / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    return ro
+
+
+M = "map={map}"
+CK = "checkpoint={ck}"
+SEQ = "sequence={seq}"
+
+# (case id, setup(ws, tmp) -> the file the message must name (or None: the argv's first {file}), argv, message)
+CASES = [
+    # maps that are not what they claim
+    (
+        "map without node_ptr",
+        lambda w, d: bad_map(w, d / "m.npz", node_ptr=None),
+        ["localize", CK, "map={file}", SEQ, "out={tmp}/o"],
+        "node_ptr",
+    ),
+    (
+        "map node_ptr inconsistent",
+        lambda w, d: bad_map(w, d / "m.npz", node_ptr=np.array([0, 4, 3, 50])),
+        ["localize", CK, "map={file}", SEQ, "out={tmp}/o"],
+        "node_ptr",
+    ),
+    (
+        "map with NaN descriptors",
+        lambda w, d: bad_map(w, d / "m.npz", image_desc=np.full_like(w["topo"].image_desc, np.nan)),
+        ["localize", CK, "map={file}", SEQ, "out={tmp}/o"],
+        "NaN",
+    ),
+    (
+        "map with all-zero descriptors",
+        lambda w, d: bad_map(w, d / "m.npz", image_desc=np.zeros_like(w["topo"].image_desc)),
+        ["localize", CK, "map={file}", SEQ, "out={tmp}/o"],
+        "zero",
+    ),
+    (
+        "map of another descriptor dimension",
+        lambda w, d: bad_map(w, d / "m.npz", image_desc=np.eye(40, 64, dtype=np.float32)),
+        ["localize", "descriptors={store}", "map={file}", SEQ, "aggregation=gem", "out={tmp}/o"],
+        "dimension",
+    ),
+    (
+        "map that is not a zip",
+        lambda w, d: write(d / "m.npz", "hello"),
+        ["localize", CK, "map={file}", SEQ, "out={tmp}/o"],
+        "npz",
+    ),
+    (
+        "map of another model",
+        lambda w, d: w["map"],
+        ["localize", "checkpoint={other}", "map={file}", SEQ, "out={tmp}/o"],
+        "descriptor model",
+    ),
+    (
+        "descriptor store of another model",
+        lambda w, d: w["other_store"],
+        ["localize", "descriptors={file}", "map={map}", SEQ, "aggregation=gem", "out={tmp}/o"],
+        "",
+    ),
+    # checkpoints
+    (
+        "checkpoint config disagrees with its weights",
+        inconsistent_checkpoint,
+        ["extract", "checkpoint={file}", SEQ, "out={tmp}/s.npz"],
+        "weights",
+    ),
+    (
+        "checkpoint that is a foreign pickle",
+        pickled_checkpoint,
+        ["extract", "checkpoint={file}", SEQ, "out={tmp}/s.npz"],
+        "checkpoint",
+    ),
+    (
+        "checkpoint that is text",
+        lambda w, d: write(d / "t.pt", "not a checkpoint"),
+        ["extract", "checkpoint={file}", SEQ, "out={tmp}/s.npz"],
+        "checkpoint",
+    ),
+    # images
+    (
+        "truncated JPEG or PNG frame",
+        truncated_frame,
+        ["extract", CK, "sequence={file.parent}", "out={tmp}/s.npz"],
+        "truncated",
+    ),
+    (
+        "mixed image sizes in a map sequence",
+        lambda w, d: mixed_sizes(w, d, "mixed"),
+        ["map", CK, "sequence={file.parent}", "out={tmp}/m"],
+        "size",
+    ),
+    (
+        "mixed image sizes in a reject folder",
+        reject_mixed,
+        ["localize", CK, M, SEQ, "reject={file.parent}", "out={tmp}/o"],
+        "size",
+    ),
+    (
+        "video that is not a video",
+        lambda w, d: write(d / "v.mp4", b"\x00\x00\x00\x18ftypmp42" + b"\x00" * 64),
+        ["extract", CK, "sequence={file}", "out={tmp}/s.npz"],
+        "video",
+    ),
+    (
+        "corrupt intrinsics file",
+        corrupt_intrinsics,
+        ["extract", CK, "sequence={file.parent}", "out={tmp}/s.npz"],
+        "intrinsics",
+    ),
+    # labels
+    (
+        "labels not UTF-8",
+        lambda w, d: write(d / "l.csv", b"frame,label\n\xff\xfe1,cecum\n"),
+        ["localize", CK, M, SEQ, "labels={file}", "out={tmp}/o"],
+        "UTF-8",
+    ),
+    (
+        "labels of frames not in the sequence",
+        lambda w, d: write(d / "l.csv", "frame,label\n9000,cecum\n9001,rectum\n"),
+        ["localize", CK, M, SEQ, "labels={file}", "out={tmp}/o"],
+        "frame",
+    ),
+    (
+        "labels with duplicate frames",
+        lambda w, d: write(d / "l.csv", "frame,label\n1,cecum\n1,rectum\n"),
+        ["localize", CK, M, SEQ, "labels={file}", "out={tmp}/o"],
+        "twice",
+    ),
+    # benchmarks
+    (
+        "benchmark that is a list",
+        lambda w, d: write(d / "b.json", "[1, 2]"),
+        ["eval", "benchmark={file}", "checkpoints=[{ck}]", "baselines=[]", "out={tmp}/e"],
+        "benchmark",
+    ),
+    (
+        "benchmark that is not JSON",
+        lambda w, d: write(d / "b.json", "{oops"),
+        ["eval", "benchmark={file}", "checkpoints=[{ck}]", "baselines=[]", "out={tmp}/e"],
+        "JSON",
+    ),
+    # outputs: an existing file, a read-only folder, an existing result
+    ("map out= an existing file", existing_file, ["map", CK, SEQ, "out={file}"], "not a folder"),
+    ("localize out= an existing file", existing_file, ["localize", CK, M, SEQ, "out={file}"], "not a folder"),
+    (
+        "eval out= an existing file",
+        existing_file,
+        ["eval", "benchmark={bench}", "checkpoints=[{ck}]", "baselines=[]", "out={file}"],
+        "not a folder",
+    ),
+    ("train out= an existing file", existing_file, ["train", "data.covis=[{tmp}/none]", "out={file}"], "not a folder"),
+    ("phantom out= an existing file", existing_file, ["phantom", "out={file}"], "not a folder"),
+    ("extract into a read-only folder", readonly_dir, ["extract", CK, SEQ, "out={file}/s.npz"], "writable"),
+    ("map into a read-only folder", readonly_dir, ["map", CK, SEQ, "out={file}/m"], "writable"),
+    (
+        "extract over another model's store",
+        lambda w, d: w["store"],
+        ["extract", "checkpoint={other}", SEQ, "out={file}"],
+        "overwrite",
+    ),
+    (
+        "eval into an existing table",
+        lambda w, d: write(d / "e" / "table.md", "precious"),
+        ["eval", "benchmark={bench}", "checkpoints=[{ck}]", "baselines=[]", "out={file.parent}"],
+        "overwrite",
+    ),
+    (
+        "map over an existing map",
+        lambda w, d: write(d / "m" / "map.npz", "precious"),
+        ["map", CK, SEQ, "out={file.parent}"],
+        "overwrite",
+    ),
+    (
+        "localize over an existing result",
+        lambda w, d: write(d / "o" / "summary.json", "{}"),
+        ["localize", CK, M, SEQ, "out={file.parent}"],
+        "overwrite",
+    ),
+]
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
+def test_bad_input_is_one_line_naming_the_file(case, ws, tmp_path, capfd):
+    _, setup, argv, message = case
+    named = setup(ws, tmp_path)
+    fields = {k: v for k, v in ws.items() if isinstance(v, Path)} | {"tmp": tmp_path, "file": named}
+    args = [a.format(**fields) for a in argv]
+    before_ws, before_tmp = snapshot(ws["dir"]), snapshot(tmp_path)
+    capfd.readouterr()
+    try:
+        code = main(args)
+    finally:
+        for p in tmp_path.rglob("*"):  # let pytest clean read-only folders
+            if p.is_dir():
+                p.chmod(0o755)
+    err = capfd.readouterr().err
+    errors = [line for line in err.splitlines() if ": error: " in line]
+    assert code == 2, err[-3000:]
+    assert "Traceback" not in err and len(errors) == 1, err[-3000:]
+    assert named.name in errors[0], errors[0]
+    assert message.lower() in errors[0].lower(), errors[0]
+    # raw library chatter is reported by the error line, not printed beside it
+    others = "\n".join(line for line in err.splitlines() if ": error: " not in line)
+    for raw in ("libpng error", "Premature end of JPEG", "moov atom not found", "weights_only"):
+        assert raw not in others and raw not in errors[0] or raw == "moov atom not found", err[-3000:]
+    assert snapshot(ws["dir"]) == before_ws  # the shared workspace is untouched
+    after = snapshot(tmp_path)
+    assert {k: v for k, v in after.items() if k in before_tmp} == before_tmp  # nothing overwritten
+
+
+def test_an_internal_error_is_a_traceback_exit_1_and_says_it_is_a_bug(monkeypatch, tmp_path, capfd):
+    import colonmapper.phantom.cli
+
+    def broken(cfg):
+        raise ZeroDivisionError("division by zero")
+
+    monkeypatch.setattr(colonmapper.phantom.cli, "run", broken)
+    capfd.readouterr()
+    code = main(["phantom", f"out={tmp_path}/p"])
+    err = capfd.readouterr().err
+    assert code == 1
+    assert "Traceback" in err and "ZeroDivisionError" in err
+    assert "internal error: this is a bug" in err.splitlines()[-1]
