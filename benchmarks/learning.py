@@ -343,7 +343,7 @@ def main() -> None:
     t0 = time.time()
     some_ck = str(pretrained)
     baselines = {
-        "untrained": evaluate_describer(model_describer(untrained_model(some_ck, "cpu"), cache), benches),
+        "untrained": evaluate_describer(model_describer(untrained_model(some_ck, "cpu")[0], cache), benches),
         "handcrafted": evaluate_describer(handcrafted_describer(list(benches.values()), cache), benches),
         "phantom-pretrained, no fine-tuning": evaluate_describer(
             model_describer(load_descriptor(pretrained), cache), benches
@@ -422,7 +422,7 @@ def main() -> None:
     times["sift_rerank_s"] = time.time() - t0
     separation = {
         "trained (best, seed 0)": score_overlap(best_describe, benches),
-        "untrained": score_overlap(model_describer(untrained_model(some_ck, "cpu"), cache), benches),
+        "untrained": score_overlap(model_describer(untrained_model(some_ck, "cpu")[0], cache), benches),
         "phantom-pretrained, no fine-tuning": score_overlap(
             model_describer(load_descriptor(pretrained), cache), benches
         ),

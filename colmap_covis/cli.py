@@ -55,8 +55,14 @@ def run(cfg: DictConfig) -> None:
                 f"{r['pairs']} pairs, {r.get('seconds', 0):.1f} s{extra}"
             )
     print(f"wrote {out}/summary.json")
-    if all("error" in r for r in rows):
+    failed = [r for r in rows if "error" in r]
+    if len(failed) == len(rows):
         raise ColonMapperError("no sequence could be reconstructed")
+    if failed:  # exit 2, so that a script or a sweep sees it; the others are kept and a rerun skips them
+        raise ColonMapperError(
+            f"{len(failed)} of {len(rows)} sequences failed ({failed[0]['sequence']} first); the others are in {out}, "
+            f"a rerun redoes only the failed ones"
+        )
 
 
 def suggest(cfg: DictConfig) -> None:

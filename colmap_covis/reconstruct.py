@@ -51,6 +51,19 @@ default_conf = {
 }
 
 
+LOW_REGISTRATION = 0.5  # below this fraction of frames registered, a reconstruction is warned about
+
+# settings that change a reconstruction (threads, device and logging do not): a finished sequence is reused only
+# for the same ones
+_TASK_KEYS = ("overlap", "loop_detection", "vocab_tree", "max_num_features", "camera_model", "calibration",
+              "pose_order", "min_shared_points", "min_model_size", "seed", "deterministic", "mask")  # fmt: skip
+
+
+def task_key(frames: str | None, conf: dict) -> dict:
+    """What a finished sequence was reconstructed with (stored in its ``done.json``)."""
+    return {"frames": None if frames is None else str(frames), **{k: conf.get(k) for k in _TASK_KEYS}}
+
+
 def _camera(seq, conf: dict) -> tuple[str, str]:
     """(COLMAP model, params string) from the sequence's calibration, or a model COLMAP estimates."""
     model = conf["camera_model"]
@@ -166,6 +179,12 @@ def reconstruct_sequence(seq_path: str, out_dir: str, conf: dict, frames: str | 
         _renumber_models(out / "sparse", covis)
         save_covis(out / "covis.npz", covis, str(seq.root), "colmap")
         row.update(covis_stats(covis, seq))
+        if row["registered_fraction"] < LOW_REGISTRATION:
+            logger.warning(
+                "%s: COLMAP registered only %d of %d frames (%.0f%%): most of the sequence gives no training pairs",
+                seq_path, row["registered"], row["frames"], 100 * row["registered_fraction"],
+            )  # fmt: skip
+        row["task"] = task_key(frames, conf)
     except ColonMapperError as e:
         row["error"] = str(e)
         logger.error("%s", e)
@@ -208,7 +227,10 @@ def covis_stats(covis: dict, seq) -> dict:
         ids, occ = load_coverage(seq.root, min_fraction=0.001)
         ov = covisibility(occ, occ)
         p, r = pair_precision_recall(covis["pairs"], ov, ids, covis["frame_ids"][reg], any_overlap=0.01)
-        row.update(pair_precision=p, pair_recall=r)
+        # recall over the registered frames says how well COLMAP mines what it registered; over all frames,
+        # how much of the sequence's covisibility training gets (3 of 80 registered can be "recall 1.000")
+        _, r_all = pair_precision_recall(covis["pairs"], ov, ids, covis["frame_ids"], any_overlap=0.01)
+        row.update(pair_precision=p, pair_recall=r, pair_recall_all_frames=r_all)
     return row
 
 
@@ -251,6 +273,7 @@ def _run_isolated(task: tuple, runner: Callable = _worker) -> dict:
                     "conf": conf,
                     "frames": frames,
                     "runner": f"{runner.__module__}:{runner.__qualname__}",
+                    "parent_pid": os.getpid(),
                 }
             )
         )
@@ -296,7 +319,15 @@ def reconstruct_all(
     for i, (s, n) in enumerate(zip(sequences, names)):
         done = out / n / "done.json"
         if resume and done.is_file():
-            rows[i] = {**json.loads(done.read_text()), "resumed": True}
+            row = json.loads(done.read_text())
+            want, had = task_key(frames, conf), row.get("task")
+            if had is not None and had != want:
+                changed = sorted(k for k in want if had.get(k) != want[k])
+                raise ColonMapperError(
+                    f"{done.parent}: reconstructed with other settings ({', '.join(f'{k}={had.get(k)}' for k in changed)}"
+                    f"); pass overwrite=true to redo it or choose another out="
+                )
+            rows[i] = {**row, "resumed": True}
             logger.info("%s: already reconstructed, skipping", s)
         else:
             todo.append((i, (str(s), str(out / n), conf, frames)))

@@ -96,25 +96,39 @@ def main(argv: list[str] | None = None) -> int:
     from .utils import setup_logging
 
     internal_error: list[bool] = []
+    failed_jobs: list[tuple[int, str, int]] = []  # (job number, its overrides, exit code) of a -m sweep
+    name = cmd.replace("_", " ")
 
     def task(cfg: DictConfig) -> None:
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.types import RunMode
+
+        hc = HydraConfig.get()
+        sweeping = hc.mode == RunMode.MULTIRUN
+
+        def fail(code: int) -> None:
+            # in a sweep, one failing job is reported and the next one runs; alone, it is the exit code
+            if sweeping:
+                failed_jobs.append((int(hc.job.num), ",".join(hc.overrides.task), code))
+                return
+            sys.exit(code)
+
         setup_logging(bool(cfg.get("verbose", False)))
         missing = sorted(OmegaConf.missing_keys(cfg))
         if missing:
             print(
-                f"colonmapper {cmd.replace('_', ' ')}: error: missing required key '{missing[0]}' "
-                f"(pass {missing[0]}=...)",
+                f"colonmapper {name}: error: missing required key '{missing[0]}' (pass {missing[0]}=...)",
                 file=sys.stderr,
             )
-            sys.exit(2)
+            return fail(2)
         try:
             func = getattr(importlib.import_module(module), fn)
             func(cfg)
         except (ColonMapperError, OmegaConfBaseException, FileNotFoundError) as e:
             if verbose:
                 raise
-            print(f"colonmapper {cmd.replace('_', ' ')}: error: {_one_line(e)}", file=sys.stderr)
-            sys.exit(2)
+            print(f"colonmapper {name}: error: {_one_line(e)}", file=sys.stderr)
+            return fail(2)
         except KeyboardInterrupt:
             print(f"colonmapper {cmd}: interrupted", file=sys.stderr)
             sys.exit(130)
@@ -122,12 +136,12 @@ def main(argv: list[str] | None = None) -> int:
             # not the input's fault: the traceback is the report, and exit 1 tells it from bad input (2)
             traceback.print_exc()
             print(
-                f"colonmapper {cmd.replace('_', ' ')}: internal error: this is a bug in colonmapper "
+                f"colonmapper {name}: internal error: this is a bug in colonmapper "
                 f"{__version__}, not a problem with your input; please report it with the traceback above",
                 file=sys.stderr,
             )
             internal_error.append(True)
-            sys.exit(1)
+            return fail(1)
 
     task.__name__ = cmd
     app = hydra.main(version_base=None, config_path="pkg://colonmapper.conf", config_name=config_name)(task)
@@ -135,6 +149,11 @@ def main(argv: list[str] | None = None) -> int:
     sys.argv = [f"colonmapper {cmd}"] + rest
     try:
         app()
+        if failed_jobs:
+            for num, overrides, _ in failed_jobs:
+                print(f"colonmapper {name}: sweep job {num} ({overrides}) failed", file=sys.stderr)
+            print(f"colonmapper {name}: error: {len(failed_jobs)} sweep job(s) failed (listed above)", file=sys.stderr)
+            return 1 if internal_error else 2
     except SystemExit as e:
         code = e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
         if internal_error:

@@ -7,9 +7,11 @@ hydra:
   run:
     dir: .
   output_subdir: null
-  sweep:
-    dir: multirun
-    subdir: ${hydra.job.num}
+  sweep:             # -m: jobs run where the command runs (their out= says where they write); the sweep's record,
+    dir: multirun/${now:%Y-%m-%d_%H-%M-%S}   # multirun.yaml, goes here, and no empty folder per job
+    subdir: .
+  job:
+    chdir: false
 device: auto
 overwrite: false
 verbose: false

@@ -19,6 +19,8 @@ train:
   seed: 0
   describe_batch: 64
   tb_triplets: 4
+  checkpoint_every: 1    # last.pt also after every N mining rounds inside an epoch (0: at epoch ends only)
+  bank_max_gib: 8.0      # training images kept decoded at input size; past this the least recently used are re-read
   netvlad_init_images: 200
   log_every: 10
 calibrate: true        # fit mapping/localization thresholds of best.pt on the training data at the end

@@ -94,13 +94,16 @@ def untrained_model(checkpoint: str, device):
     cfg = dict(read_checkpoint(checkpoint)["config"])
     cfg["pretrained"] = "imagenet" if cfg.get("pretrained") == "imagenet" else "none"
     torch.manual_seed(0)  # the same random weights on every call, whatever the caller's RNG state
+    name = "untrained"
     try:
         model = DescriptorNet(cfg)
-    except ColonMapperError:
+    except ColonMapperError as e:
+        # said, and named in the table: a random start is a much weaker baseline than ImageNet's
+        logger.warning("untrained baseline: %s; it is random weights instead (row 'untrained-random')", e)
         cfg["pretrained"] = "none"
         torch.manual_seed(0)
-        model = DescriptorNet(cfg)
-    return model.to(device).eval()
+        model, name = DescriptorNet(cfg), "untrained-random"
+    return model.to(device).eval(), name
 
 
 def unique_names(names: list[str], fallback: list[str], paths: list[str], what: str) -> list[str]:
@@ -155,7 +158,8 @@ def evaluate(
     if "untrained" in baselines:
         if not checkpoints:
             raise ColonMapperError("baseline 'untrained' needs a checkpoint whose architecture it copies")
-        describers.append(("untrained", model_describer(untrained_model(checkpoints[0], dev), cache)))
+        model, name = untrained_model(checkpoints[0], dev)
+        describers.append((name, model_describer(model, cache)))
     if "handcrafted" in baselines:
         describers.append(("handcrafted", handcrafted_describer(benches, cache)))
     unknown = set(baselines) - {"untrained", "handcrafted"}

@@ -81,8 +81,14 @@ def reextract(topomap: TopoMap, model, batch_size: int = 32) -> TopoMap:
     from colonmapper.models import describe_images, model_fingerprint
 
     seq = open_sequence(topomap.sequence_root)
-    imgs = np.stack([seq.read(int(f)) for f in topomap.image_frames])
-    desc = describe_images(model, imgs, batch_size)
+    frames = topomap.image_frames
+    # batch by batch: a map of a long video holds thousands of images, never all decoded at once
+    desc = np.concatenate(
+        [
+            describe_images(model, np.stack([seq.read(int(f)) for f in frames[i : i + batch_size]]), batch_size)
+            for i in range(0, len(frames), batch_size)
+        ]
+    )
     fp = getattr(model, "fingerprint", None) or model_fingerprint(model)
     return TopoMap(
         topomap.node_ptr,

@@ -73,6 +73,7 @@ class MapBuilder:
         self.skipped = 0
         if node is None:
             return
+        node.images = []  # only the open node's images are ever matched: a long video's map holds no pixels
         if len(node.frames) < self.cfg.min_images:
             self.discarded.append(node.frames)
             return

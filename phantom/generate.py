@@ -4,8 +4,12 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import logging
 import multiprocessing as mp
+import os
+import re
+import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -14,9 +18,12 @@ import cv2
 import numpy as np
 import tifffile
 
+from colonmapper.errors import ColonMapperError
 from colonmapper.utils import (
+    _umask,
     atomic_dir,
     check_output,
+    load_npz,
     prepare_output_dir,
     progress,
     save_npz_atomic,
@@ -108,6 +115,13 @@ def _build(spec: ExplorationSpec):
 _WORKER: dict = {}
 
 
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
 def _init_worker(spec: ExplorationSpec, out_dir: str) -> None:
     cv2.setNumThreads(1)
     _WORKER["built"] = _build(spec)
@@ -129,7 +143,58 @@ def _render_frame(k: int):
     depth16 = np.clip(fr.depth_mm / 100.0 * 65535.0, 0, 65535).astype(np.uint16)
     tifffile.imwrite(str(out / f"{k:04d}_depth.tiff"), depth16, compression="zlib")  # no extra codecs needed
     fluid = flags["bubbles"] or fr.fluid_fraction > 0.05
-    return k, pose, fr.coverage, fluid, fr.fluid_fraction
+    result = (k, pose, fr.coverage, fluid, fr.fluid_fraction)
+    _save_state(out, result)  # after the images: a frame with a state file is complete (resume)
+    return result
+
+
+def _state_path(folder: Path, k: int) -> Path:
+    return folder / f"{k:04d}_state.npz"
+
+
+def _save_state(folder: Path, result: tuple) -> None:
+    k, pose, coverage, fluid, fluid_fraction = result
+    save_npz_atomic(
+        _state_path(folder, k), pose=pose, coverage=coverage, fluid=np.bool_(fluid), fluid_fraction=fluid_fraction
+    )
+
+
+def _load_state(folder: Path, k: int) -> tuple | None:
+    """A frame rendered by an interrupted run (its images and its state file), or None."""
+    try:
+        z = load_npz(_state_path(folder, k))
+    except ColonMapperError:
+        return None
+    return k, z["pose"], z["coverage"], bool(z["fluid"]), float(z["fluid_fraction"])
+
+
+def _spec_record(spec: "ExplorationSpec") -> dict:
+    return json.loads(json.dumps(asdict(spec)))
+
+
+def finished_exploration(spec: "ExplorationSpec", out: Path) -> dict | None:
+    """The summary of ``out`` if it is this spec's complete rendering (a rerun after a kill keeps it)."""
+    try:
+        meta = json.loads((out / "phantom.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if meta.get("spec") != _spec_record(spec):
+        return None
+    return {"path": str(out), "frames": meta["frames"], "phases": meta["phases"], "seconds": 0.0, "resumed": True}
+
+
+def clean_leftovers(folder: Path) -> list[Path]:
+    """Remove the hidden temporary files and folders a killed run left (``.name.XXXX``, not ``.partial``)."""
+    removed = []
+    if not folder.is_dir():
+        return removed
+    for p in folder.iterdir():
+        if p.name.startswith(".") and not p.name.endswith(".partial") and re.match(r"^\.[^.].*\.\w{8}", p.name):
+            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+            removed.append(p)
+    if removed:
+        logger.info("%s: removed %d leftover temporary file(s) of an interrupted run", folder, len(removed))
+    return removed
 
 
 def frame_label(region: str, flags: dict, retro: float, fluid_fraction: float) -> str:
@@ -148,70 +213,90 @@ def write_exploration(spec: ExplorationSpec, out: Path, workers: int = 2, overwr
 
     ids = parse_frames(spec.frames, n_total)
     n = len(ids)
-    with atomic_dir(out, overwrite=overwrite) as tmp:
-        results = [None] * n_total
-        if workers > 1:
-            ctx = mp.get_context("spawn")  # fork deadlocks on threads the parent holds (cv2, Embree)
-            with ctx.Pool(workers, initializer=_init_worker, initargs=(spec, str(tmp))) as pool:
-                for r in progress(
-                    pool.imap_unordered(_render_frame, ids.tolist(), chunksize=8), total=n, desc=f"render {out.name}"
-                ):
-                    results[r[0]] = r
-        else:
-            _init_worker(spec, str(tmp))
-            for k in progress(ids.tolist(), desc=f"render {out.name}"):
-                results[k] = _render_frame(k)
-        results = [results[k] for k in ids]
-        poses = np.stack([r[1] for r in results])
-        coverage = np.stack([r[2] for r in results])
-        # pose.txt: 16 comma-separated values per frame, column-major camera-to-world (C3VD v1)
-        write_text_atomic(tmp / "pose.txt", "".join(",".join(f"{v:.6f}" for v in p.T.ravel()) + "\n" for p in poses))
-        write_json_atomic(tmp / "intrinsics.json", {**intr, "depth_scale_mm": 100.0 / 65535.0})
-        regions = patient.region_of(traj.s)
-        labels, rows = {}, io.StringIO()
-        w = csv.writer(rows, lineterminator="\n")
-        w.writerow(["frame", "phase", "s_mm", *NUISANCES, "bubbles_or_fluid"])
-        for j, k in enumerate(ids):
-            flags = {name: bool(traj.flags[name][k]) for name in NUISANCES}
-            flags["fluid"] = bool(results[j][3])
-            labels[int(k)] = frame_label(SEGMENTS[regions[k]], flags, traj.retro[k], results[j][4])
-            w.writerow(
-                [
-                    int(k),
-                    "entry" if traj.phase[k] == 0 else "withdrawal",
-                    f"{traj.s[k]:.2f}",
-                    *[int(flags[name]) for name in NUISANCES],
-                    int(results[j][3]),
-                ]
-            )
-        write_text_atomic(tmp / "nuisances.csv", rows.getvalue())
-        from colonmapper.data.labels import write_labels
-
-        write_labels(tmp / "labels.csv", labels)
-        save_npz_atomic(
-            tmp / "coverage.npz",
-            frame_ids=ids,
-            counts=coverage,
-            s_bin_mm=np.float32(COVER_DS_MM),
-            theta_bins=np.int32(COVER_THETA_BINS),
+    if out.exists() and not overwrite:
+        check_output(out, overwrite)
+    # frames go to a fixed hidden folder with a state file each, so that a killed run resumes where it stopped
+    tmp = out.parent / f".{out.name}.partial"
+    if tmp.is_dir() and _read_json(tmp / "spec.json") != _spec_record(spec):
+        shutil.rmtree(tmp)  # another spec's frames: nothing to resume
+    tmp.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(tmp / "spec.json", _spec_record(spec))
+    results: list = [None] * n_total
+    for k in ids.tolist():
+        results[k] = _load_state(tmp, k)
+    todo = [k for k in ids.tolist() if results[k] is None]
+    if len(todo) < n:
+        logger.info("%s: resuming, %d of %d frames already rendered", out, n - len(todo), n)
+    if workers > 1 and todo:
+        ctx = mp.get_context("spawn")  # fork deadlocks on threads the parent holds (cv2, Embree)
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(spec, str(tmp))) as pool:
+            for r in progress(
+                pool.imap_unordered(_render_frame, todo, chunksize=8), total=len(todo), desc=f"render {out.name}"
+            ):
+                results[r[0]] = r
+    elif todo:
+        _init_worker(spec, str(tmp))
+        for k in progress(todo, desc=f"render {out.name}"):
+            results[k] = _render_frame(k)
+    # the metadata of the complete rendering, then one rename into place
+    results = [results[k] for k in ids]
+    poses = np.stack([r[1] for r in results])
+    coverage = np.stack([r[2] for r in results])
+    # pose.txt: 16 comma-separated values per frame, column-major camera-to-world (C3VD v1)
+    write_text_atomic(tmp / "pose.txt", "".join(",".join(f"{v:.6f}" for v in p.T.ravel()) + "\n" for p in poses))
+    write_json_atomic(tmp / "intrinsics.json", {**intr, "depth_scale_mm": 100.0 / 65535.0})
+    regions = patient.region_of(traj.s)
+    labels, rows = {}, io.StringIO()
+    w = csv.writer(rows, lineterminator="\n")
+    w.writerow(["frame", "phase", "s_mm", *NUISANCES, "bubbles_or_fluid"])
+    for j, k in enumerate(ids):
+        flags = {name: bool(traj.flags[name][k]) for name in NUISANCES}
+        flags["fluid"] = bool(results[j][3])
+        labels[int(k)] = frame_label(SEGMENTS[regions[k]], flags, traj.retro[k], results[j][4])
+        w.writerow(
+            [
+                int(k),
+                "entry" if traj.phase[k] == 0 else "withdrawal",
+                f"{traj.s[k]:.2f}",
+                *[int(flags[name]) for name in NUISANCES],
+                int(results[j][3]),
+            ]
         )
-        mask = renderer.fov.astype(np.uint8) * 255
-        cv2.imwrite(str(tmp / "mask.png"), mask)
-        nf = spec.frames_per_phase
-        # phases as start:stop slices of this sequence's (rendered) frames, by frame id
-        phases = {"entry": f"0:{int(np.searchsorted(ids, nf))}", "withdrawal": f"{int(np.searchsorted(ids, nf))}:{n}"}
-        meta = {
-            "patient_seed": spec.patient_seed,
-            "exploration": spec.index,
-            "frames": n,
-            "phases": phases,
-            "length_mm": patient.length,
-            "segment_boundaries_mm": patient.boundaries.tolist(),
-            "segments": list(SEGMENTS),
-            "fluid_pools_mm": pools.tolist(),
-            "spec": asdict(spec),
-        }
-        write_json_atomic(tmp / "phantom.json", meta)
+    write_text_atomic(tmp / "nuisances.csv", rows.getvalue())
+    from colonmapper.data.labels import write_labels
+
+    write_labels(tmp / "labels.csv", labels)
+    save_npz_atomic(
+        tmp / "coverage.npz",
+        frame_ids=ids,
+        counts=coverage,
+        s_bin_mm=np.float32(COVER_DS_MM),
+        theta_bins=np.int32(COVER_THETA_BINS),
+    )
+    mask = renderer.fov.astype(np.uint8) * 255
+    cv2.imwrite(str(tmp / "mask.png"), mask)
+    nf = spec.frames_per_phase
+    # phases as start:stop slices of this sequence's (rendered) frames, by frame id
+    phases = {"entry": f"0:{int(np.searchsorted(ids, nf))}", "withdrawal": f"{int(np.searchsorted(ids, nf))}:{n}"}
+    meta = {
+        "patient_seed": spec.patient_seed,
+        "exploration": spec.index,
+        "frames": n,
+        "phases": phases,
+        "length_mm": patient.length,
+        "segment_boundaries_mm": patient.boundaries.tolist(),
+        "segments": list(SEGMENTS),
+        "fluid_pools_mm": pools.tolist(),
+        "spec": asdict(spec),
+    }
+    write_json_atomic(tmp / "phantom.json", meta)
+    for k in ids.tolist():
+        _state_path(tmp, k).unlink(missing_ok=True)
+    (tmp / "spec.json").unlink()
+    os.chmod(tmp, 0o777 & ~_umask())
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(tmp, out)
     secs = time.time() - t0
     logger.info("%s: %d frames in %.1f s (%.1f frames/s)", out, n, secs, n / secs)
     return {"path": str(out), "frames": n, "phases": phases, "seconds": secs}
@@ -286,8 +371,9 @@ def generate(conf: dict, out: str | Path, overwrite: bool = False) -> dict:
     out = prepare_output_dir(out)
     t0 = time.time()
     if out.exists() and any(out.iterdir()) and not overwrite:
-        check_output(out / "summary.json", overwrite)
+        check_output(out / "summary.json", overwrite)  # a complete patient; an interrupted one resumes
     out.mkdir(parents=True, exist_ok=True)
+    clean_leftovers(out)
     seed = int(conf["patient"]["seed"])
     size = int(conf["image_size"])
     sequences = []
@@ -308,10 +394,19 @@ def generate(conf: dict, out: str | Path, overwrite: bool = False) -> dict:
             length_mm=conf["patient"].get("length_mm"),
             frames=conf.get("frames"),
         )
-        info = write_exploration(spec, out / f"exploration_{e:02d}", int(conf["workers"]), overwrite)
+        folder = out / f"exploration_{e:02d}"
+        info = None if overwrite else finished_exploration(spec, folder)
+        if info is not None:
+            logger.info("%s: already rendered with these settings, kept", folder)
+        else:
+            info = write_exploration(spec, folder, int(conf["workers"]), overwrite)
         sequences.append({"name": f"exploration_{e:02d}", **info})
     rej = None
-    if int(conf["reject"]["count"]) > 0:
+    rej_seed, rej_count = seed + int(conf["reject"]["seed_offset"]), int(conf["reject"]["count"])
+    done = _read_json(out / "reject" / "reject.json") if not overwrite else None
+    if done and done.get("patient_seed") == rej_seed and len(done.get("kinds", [])) == rej_count:
+        rej = {"path": str(out / "reject"), "frames": rej_count}  # rendered before an interruption
+    elif rej_count > 0:
         rej = write_reject_set(
             seed + int(conf["reject"]["seed_offset"]),
             int(conf["reject"]["count"]),

@@ -27,6 +27,42 @@ def render(out: Path, **conf) -> Path:
     return out
 
 
+def _children(pid: int) -> list[int]:
+    out = []
+    for task in Path(f"/proc/{pid}/task").glob("*/children"):
+        out += [int(c) for c in task.read_text().split()]
+    return out
+
+
+def still_alive(pids: list[int]) -> list[int]:
+    return [p for p in pids if _alive(p)]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def kill_when(cmd: list[str], ready, timeout: float = 120.0) -> list[int]:
+    """Start ``cmd``, ``kill -9`` it once ``ready()`` holds; returns the children it had then."""
+    import signal
+    import subprocess
+    import time
+
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t0 = time.time()
+    while not ready():
+        assert proc.poll() is None, "finished before it could be killed"
+        assert time.time() - t0 < timeout
+        time.sleep(0.05)
+    kids = _children(proc.pid)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    return kids
+
+
 @pytest.fixture(scope="session")
 def tiny_phantom(tmp_path_factory) -> Path:
     """A 380 mm colon, two explorations of 2 x 150 frames at 128 px, and 6 reject images."""

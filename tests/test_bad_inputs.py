@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import shutil
 from pathlib import Path
 
@@ -367,3 +368,20 @@ def test_an_internal_error_is_a_traceback_exit_1_and_says_it_is_a_bug(monkeypatc
     assert code == 1
     assert "Traceback" in err and "ZeroDivisionError" in err
     assert "internal error: this is a bug" in err.splitlines()[-1]
+
+
+def test_a_failing_sweep_job_is_reported_and_the_others_run(ws, tmp_path, monkeypatch, capfd):
+    src = ws["phantom"] / "exploration_00"
+    monkeypatch.chdir(tmp_path)
+    capfd.readouterr()
+    code = main(
+        ["benchmark", "-m", "protocol=groundtruth", f"query={tmp_path}/missing,{src}", f"database={src}",
+         "query_frames=150:300:30", "database_frames=0:150:10", "min_frame_gap=20", "out=b_${hydra:job.num}.json"]
+    )  # fmt: skip
+    err = capfd.readouterr().err
+    assert code == 2, err[-2000:]
+    assert "sweep job 0" in err and "1 sweep job(s) failed" in err.splitlines()[-1]
+    assert (tmp_path / "b_1.json").is_file() and not (tmp_path / "b_0.json").exists()  # job 1 ran after job 0 failed
+    # the sweep's record, and no empty multirun/N/ folder per job
+    files = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*") if p.is_file())
+    assert len(files) == 2 and files[0] == "b_1.json" and re.fullmatch(r"multirun/[\d_-]+/multirun.yaml", files[1])

@@ -296,6 +296,43 @@ def test_covis_cli_summary(reconstructed, python_exe):
     assert r.returncode == 0, r.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["sequences"][0]["registered"] >= 36
+    row = summary["sequences"][0]
+    assert row["pair_recall_all_frames"] <= row["pair_recall"] + 1e-9  # unregistered frames count as missed
+    # one sequence of two failing is exit 2, not 0, after the other's summary
+    short = next(Path(r["sequence"]) for r in _rows(reconstructed) if "error" in r)
+    r = subprocess.run(
+        [python_exe, "-m", "colonmapper.cli", "covis", f"sequences=[{seq},{short}]", f"out={out}"],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 2 and "1 of 2 sequences failed" in r.stderr.splitlines()[-1], r.stderr[-2000:]
+    # a rerun with other frames does not reuse the finished reconstruction
+    r = subprocess.run(
+        [python_exe, "-m", "colonmapper.cli", "covis", f"sequences=[{seq}]", f"out={out}", "frames=0:20"],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 2 and "reconstructed with other settings (frames=None)" in r.stderr, r.stderr[-2000:]
+
+
+def _rows(reconstructed):
+    return reconstructed[1]
+
+
+def test_killed_covis_takes_its_colmap_worker_along_and_reruns(snippet256, tmp_path, python_exe):
+    import subprocess
+    import time
+
+    from conftest import kill_when, still_alive
+
+    seq, out = snippet256 / "exploration_00", tmp_path / "covis"
+    cmd = [python_exe, "-m", "colonmapper.cli", "covis", f"sequences=[{seq}]", f"out={out}"]
+    kids = kill_when(cmd, lambda: (out / "exploration_00" / "database.db").is_file())
+    time.sleep(2)
+    assert kids and not still_alive(kids)  # the worker died with its parent, not reparented to init
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (out / "exploration_00" / "done.json").is_file()
 
 
 def test_suggest_links_ranks_cluster_pairs_and_never_overwrites(tiny_phantom, tmp_path):

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
-from conftest import render
+from conftest import kill_when, render, still_alive
 
 from colonmapper.data import open_sequence
 from colonmapper.data.labels import REGIONS
@@ -112,3 +113,33 @@ def test_nuisances_are_flagged(tiny_phantom):
     )
     assert rows.shape == (300, 7)
     assert rows.sum(0)[[0, 3]].min() > 0  # wall close-ups and motion blur occur in a 300-frame exploration
+
+
+def test_killed_phantom_resumes_to_the_same_files(tmp_path, python_exe):
+    import hashlib
+    import subprocess
+    import time
+
+    args = ["patient.length_mm=380", "image_size=64", "frames_per_phase=100", "explorations=2", "reject.count=3"]
+    cli = [python_exe, "-m", "colonmapper.cli", "phantom"]
+    subprocess.run([*cli, f"out={tmp_path / 'whole'}", *args], check=True, capture_output=True)
+    out = tmp_path / "killed"
+    partial = out / ".exploration_01.partial"
+    kids = kill_when([*cli, f"out={out}", *args], lambda: len(list(partial.glob("*_state.npz"))) >= 20)
+    time.sleep(3)
+    assert kids and not still_alive(kids)  # the render workers did not outlive it
+    assert (out / "exploration_00" / "phantom.json").is_file() and not (out / "summary.json").exists()
+    r = subprocess.run([*cli, f"out={out}", *args], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "already rendered" in r.stderr and "resuming" in r.stderr
+
+    def digest(root: Path) -> dict:
+        skip = ("summary.json", "phantom.json")  # timings
+        return {
+            str(p.relative_to(root)): hashlib.sha1(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*"))
+            if p.is_file() and p.name not in skip
+        }
+
+    assert digest(out) == digest(tmp_path / "whole")  # every frame, label and pose as an uninterrupted run's
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no hidden leftovers

@@ -133,28 +133,61 @@ def _train_cmd(train_data, out, epochs=3):
 
 
 def test_resume_after_kill_equals_uninterrupted(train_data, tmp_path):
+    """Killed inside an epoch (after its first mining round): the resumed run ends bitwise equal to an
+    uninterrupted one, with the same history, and TensorBoard holds each step once."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
     from colonmapper.models import read_checkpoint
 
     env = {**os.environ, "COLONMAPPER_NO_PROGRESS": "1"}
-    full = subprocess.run(_train_cmd(train_data, tmp_path / "full"), capture_output=True, text=True, env=env)
+    full = subprocess.run(
+        _train_cmd(train_data, tmp_path / "full") + ["train.log_every=1"], capture_output=True, text=True, env=env
+    )
     assert full.returncode == 0, full.stderr
     p = subprocess.Popen(
-        _train_cmd(train_data, tmp_path / "killed"), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        _train_cmd(train_data, tmp_path / "killed") + ["train.log_every=1"],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
-    hist = tmp_path / "killed" / "history.json"
+    state = tmp_path / "killed" / "state.json"
+
+    def inside_epoch_1() -> bool:
+        try:
+            st = json.loads(state.read_text())
+        except (OSError, ValueError):
+            return False
+        return st["epoch"] == 1 and st["next_chunk"] == 1
+
     t0 = time.time()
-    while not (hist.is_file() and len(json.loads(hist.read_text() or "[]")) >= 1) and time.time() - t0 < 300:
-        time.sleep(0.2)
+    while not inside_epoch_1() and time.time() - t0 < 300:
+        assert p.poll() is None, "the run finished before it could be killed"
+        time.sleep(0.05)
     p.send_signal(signal.SIGKILL)
     p.wait()
-    done = len(json.loads(hist.read_text()))
-    assert done < 3, "the run finished before it could be killed"
-    resumed = subprocess.run(_train_cmd(train_data, tmp_path / "killed"), capture_output=True, text=True, env=env)
+    hist = tmp_path / "killed" / "history.json"
+    assert len(json.loads(hist.read_text())) == 1  # killed in the middle of the second epoch
+    resumed = subprocess.run(
+        _train_cmd(train_data, tmp_path / "killed") + ["train.log_every=1"], capture_output=True, text=True, env=env
+    )
     assert resumed.returncode == 0, resumed.stderr
+    assert "resuming" in resumed.stderr and "in epoch 1 after 1 of its mining rounds" in resumed.stderr
     a = read_checkpoint(tmp_path / "full" / "last.pt")["state_dict"]
     b = read_checkpoint(tmp_path / "killed" / "last.pt")["state_dict"]
     assert all(torch.equal(a[k], b[k]) for k in a)
-    assert len(json.loads(hist.read_text())) == 3
+    timing = ("seconds", "mining_seconds", "train_seconds")
+    ha, hb = (
+        [{k: v for k, v in h.items() if k not in timing} for h in json.loads((d / "history.json").read_text())]
+        for d in (tmp_path / "full", tmp_path / "killed")
+    )
+    assert ha == hb and len(hb) == 3
+
+    def loss_steps(d):
+        acc = EventAccumulator(str(d / "tb"))
+        acc.Reload()
+        return [e.step for e in acc.Scalars("train/loss")]
+
+    assert loss_steps(tmp_path / "killed") == loss_steps(tmp_path / "full") == list(range(1, 25))
 
 
 @pytest.mark.slow
@@ -312,3 +345,19 @@ def test_a_calibration_that_cannot_be_fitted_does_not_fail_the_training(train_da
         res = trainer.train(MODEL, [str(train_data / "c0" / "covis.npz")], tmp_path, conf, None, "cpu")
     assert res["epochs"] == 1 and load_descriptor(tmp_path / "best.pt").thresholds is None
     assert "not calibrated (calibration needs at least 20" in caplog.text and "paper's thresholds" in caplog.text
+
+
+def test_training_image_bank_is_bounded_and_returns_the_same_pixels(train_data):
+    from colonmapper.mining import build_index
+    from colonmapper.train.trainer import ImageBank
+
+    index = build_index([str(train_data / "c0" / "covis.npz")])
+    ids = np.arange(0, 60)
+    per_image = 3 * 32 * 32
+    free = ImageBank(index, (32, 32))
+    capped = ImageBank(index, (32, 32), max_bytes=10 * per_image)
+    a = free.get(ids)
+    b = capped.get(ids)
+    assert torch.equal(a, b) and len(capped.cache) == 10 and capped.bytes <= 10 * per_image
+    assert torch.equal(capped.get(ids[:5]), a[:5])  # evicted images are decoded again, the same pixels
+    assert len(free.cache) == 60

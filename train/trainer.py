@@ -12,6 +12,7 @@ import logging
 import math
 import os
 import time
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -59,6 +60,8 @@ default_conf = {
         "seed": 0,
         "describe_batch": 64,
         "tb_triplets": 4,
+        "checkpoint_every": 1,
+        "bank_max_gib": 8.0,
         "netvlad_init_images": 200,
         "log_every": 10,
     },
@@ -66,14 +69,19 @@ default_conf = {
 
 
 class ImageBank:
-    """Training images decoded on first use at the model's input size, kept as uint8 CHW tensors."""
+    """Training images decoded on first use at the model's input size, kept as uint8 CHW tensors.
 
-    def __init__(self, index, size: tuple[int, int]):
+    Bounded: past ``max_bytes`` the least recently used images are dropped and decoded again when needed (the
+    same pixels, so training does not change; a 10^5-frame video at 256x320 would need 24 GiB).
+    """
+
+    def __init__(self, index, size: tuple[int, int], max_bytes: float = 8 * 2**30):
         from colonmapper.data import open_sequence
 
-        self.index, self.size = index, size
+        self.index, self.size, self.max_bytes = index, size, float(max_bytes)
         self.sequences = [open_sequence(s) for s in index.sequences]
-        self.cache: dict[int, torch.Tensor] = {}
+        self.cache: OrderedDict[int, torch.Tensor] = OrderedDict()
+        self.bytes = 0
 
     def get(self, idx: np.ndarray) -> torch.Tensor:
         import cv2
@@ -88,6 +96,12 @@ class ImageBank:
                     img = cv2.resize(img, (self.size[1], self.size[0]), interpolation=cv2.INTER_AREA)
                 t = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)
                 self.cache[i] = t
+                self.bytes += t.numel()
+                while self.bytes > self.max_bytes and len(self.cache) > 1:
+                    _, old = self.cache.popitem(last=False)
+                    self.bytes -= old.numel()
+            else:
+                self.cache.move_to_end(i)
             out.append(t)
         return torch.stack(out)
 
@@ -136,7 +150,15 @@ def shared_frames(bench: dict, index) -> int:
 
 
 # keys a resumed run may change: how long it runs and how it logs, not what it learns
-RESUME_FREE = ("train.epochs", "train.patience", "train.describe_batch", "train.log_every", "train.tb_triplets")
+RESUME_FREE = (
+    "train.epochs",
+    "train.patience",
+    "train.describe_batch",
+    "train.log_every",
+    "train.tb_triplets",
+    "train.checkpoint_every",
+    "train.bank_max_gib",
+)
 
 
 def _flat(d: dict, prefix: str = "") -> dict:
@@ -241,15 +263,22 @@ def train(
         logger.info(
             "nothing frozen: freeze=%s applies to pretrained weights and pretrained=none", model_conf.get("freeze")
         )
-    bank = ImageBank(index, model.input_size)
+    bank = ImageBank(index, model.input_size, float(tc.get("bank_max_gib", 8.0)) * 2**30)
     start_epoch, best_map, bad_epochs, history = 0, -math.inf, 0, []
-    opt_state = None
+    opt_state = partial = None
     if payload is not None:
         model.load_state_dict(payload["state_dict"])
         st = payload["extra"]["training"]
         start_epoch, best_map, bad_epochs = st["epoch"] + 1, st["best_map"], st["bad_epochs"]
-        history, opt_state = st["history"], st["optimizer"]
-        logger.info("resuming %s at epoch %d (best val mAP %.4f)", out, start_epoch, best_map)
+        history, opt_state, partial = st["history"], st["optimizer"], st.get("partial")
+        if partial is not None:
+            start_epoch = int(partial["epoch"])
+            logger.info(
+                "resuming %s in epoch %d after %d of its mining rounds (best val mAP %.4f)",
+                out, start_epoch, partial["next_chunk"], best_map,
+            )  # fmt: skip
+        else:
+            logger.info("resuming %s at epoch %d (best val mAP %.4f)", out, start_epoch, best_map)
     elif model_conf.get("aggregation") == "netvlad":
         rng0 = np.random.default_rng([seed, 99])
         pick = rng0.choice(
@@ -270,15 +299,19 @@ def train(
         raise ColonMapperError(f"optim.name='{oc['name']}': expected adam or sgd")
     if opt_state is not None:
         optimizer.load_state_dict(opt_state)
+    step = sum(h.get("steps", 0) for h in history) + (int(partial["n_steps"]) if partial else 0)
     net = model
     if distributed:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if cuda else None)
     scaler = torch.amp.GradScaler("cuda", enabled=cuda and bool(tc["amp"]))
+    if partial is not None and partial.get("scaler"):
+        scaler.load_state_dict(partial["scaler"])
     writer = None
     if rank == 0:
         from torch.utils.tensorboard import SummaryWriter
 
-        writer = SummaryWriter(str(out / "tb"))
+        # purge_step: the steps a killed run logged after its last checkpoint are dropped, not shown twice
+        writer = SummaryWriter(str(out / "tb"), purge_step=step + 1 if payload is not None else None)
     val = load_benchmark(val_benchmark) if val_benchmark else None
     shared = shared_frames(val, index) if val is not None else 0
     if shared:
@@ -296,7 +329,7 @@ def train(
         return describe_bank(model, bank, indices, int(tc["describe_batch"]), dev, cuda and bool(tc["amp"]))
 
     margin, bs, k = float(tc["margin"]), int(tc["batch_size"]), int(mc["num_negatives"])
-    step = sum(h.get("steps", 0) for h in history)
+    every = int(tc.get("checkpoint_every", 0) or 0)
     q_epoch, chunk = int(mc["queries_per_epoch"]), int(mc["remine_every"])
     steps_per_epoch = sum(math.ceil(min(chunk, q_epoch - c0) / bs) for c0 in range(0, q_epoch, chunk))
     total_steps = steps_per_epoch * int(tc["epochs"])
@@ -310,9 +343,21 @@ def train(
         queries = sample_queries(index, int(mc["queries_per_epoch"]), rng)
         losses, nonzero, pos_sims, neg_sims = [], [], [], []
         t_mine = t_train = 0.0
-        n_steps = 0
+        n_steps = first_chunk = 0
+        if partial is not None and int(partial["epoch"]) == epoch:  # continue inside the epoch, exactly
+            first_chunk, n_steps = int(partial["next_chunk"]), int(partial["n_steps"])
+            losses, nonzero = list(partial["losses"]), list(partial["nonzero"])
+            pos_sims = [np.asarray(v, np.float32) for v in partial["pos_sims"]]
+            neg_sims = [np.asarray(v, np.float32) for v in partial["neg_sims"]]
+            t_mine, t_train = float(partial["t_mine"]), float(partial["t_train"])
+            rng.bit_generator.state = json.loads(partial["rng"])
+            torch.set_rng_state(partial["torch_rng"])
+            partial = None
         bar = progress(total=len(queries), desc=f"epoch {epoch}", disable=None if rank == 0 else True)
-        for c0 in range(0, len(queries), int(mc["remine_every"])):
+        starts = list(range(0, len(queries), int(mc["remine_every"])))
+        bar.update(min(len(queries), first_chunk * int(mc["remine_every"])))
+        for ci in range(first_chunk, len(starts)):
+            c0 = starts[ci]
             t0 = time.time()
             mined = mine(
                 index,
@@ -362,6 +407,35 @@ def train(
                     writer.add_scalar("train/lr", optimizer.param_groups[0]["lr"], step)
                 bar.update(len(order[b0 : b0 + bs]))
             t_train += time.time() - t0
+            if every and (ci + 1) % every == 0 and ci + 1 < len(starts) and rank == 0:
+                # a resumable point inside the epoch: a kill costs at most `checkpoint_every` mining rounds
+                state = {
+                    "epoch": epoch,
+                    "next_chunk": ci + 1,
+                    "n_steps": n_steps,
+                    "losses": losses,
+                    "nonzero": nonzero,
+                    "pos_sims": [v.tolist() for v in pos_sims],
+                    "neg_sims": [v.tolist() for v in neg_sims],
+                    "t_mine": t_mine,
+                    "t_train": t_train,
+                    "rng": json.dumps(rng.bit_generator.state),
+                    "torch_rng": torch.get_rng_state(),
+                    "scaler": scaler.state_dict() if scaler.is_enabled() else None,
+                }
+                extra = {
+                    "training": {
+                        "epoch": epoch - 1,
+                        "best_map": best_map,
+                        "bad_epochs": bad_epochs,
+                        "history": history,
+                        "optimizer": optimizer.state_dict(),
+                        "run": run_desc,
+                        "partial": state,
+                    }
+                }
+                save_checkpoint(model, last, provenance={"epoch": epoch, "mid_epoch": True}, extra=extra)
+                write_json_atomic(out / "state.json", {"epoch": epoch, "next_chunk": ci + 1, "step": step})
         bar.close()
         model.eval()
         val_res = evaluate_benchmark(val, model_describer(model, val_cache), "cpu") if val else None
@@ -420,6 +494,7 @@ def train(
                 save_checkpoint(model, out / "best.pt", provenance=prov)
             save_checkpoint(model, last, provenance=prov, extra=extra)
             write_json_atomic(out / "history.json", history)
+            write_json_atomic(out / "state.json", {"epoch": epoch + 1, "next_chunk": 0, "step": step})
             _log_epoch(writer, rec, epoch, bank, mined, tc)
         if distributed:
             torch.distributed.barrier()
