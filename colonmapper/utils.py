@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import logging
@@ -110,6 +111,9 @@ def prepare_output_file(path: str | os.PathLike, overwrite: bool | None = False)
     return check_writable(path)
 
 
+# what a full or read-only disk raises while writing an output
+WRITE_ERRORS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG)
+
 _UMASK_LOCK = threading.Lock()
 
 
@@ -139,9 +143,11 @@ def atomic_path(path: str | os.PathLike, overwrite: bool = True) -> Iterator[Pat
         # mkstemp makes the file 0600 whatever the umask: give it the mode a plain open() would have
         os.chmod(tmp_path, 0o666 & ~_umask())
         os.replace(tmp_path, path)
-    except BaseException:
+    except BaseException as e:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
+        if isinstance(e, OSError) and e.errno in WRITE_ERRORS:  # the disk, not a bug: one line naming the file
+            raise ColonMapperError(f"{path}: cannot be written ({os.strerror(e.errno)})") from None
         raise
 
 

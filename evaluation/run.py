@@ -28,7 +28,7 @@ class ImageCache:
     """Decoded frames per (sequence, frame), shared by all models of one evaluation; least recently used frames
     are dropped beyond ``max_bytes`` (an EndoMapper video holds 10^4-10^5 frames)."""
 
-    def __init__(self, size: int | None, max_bytes: int = 2 << 30):
+    def __init__(self, size: int | None, max_bytes: int = 512 << 20):
         self.size, self.max_bytes = size, int(max_bytes)
         self.data: OrderedDict[tuple[str, int], np.ndarray] = OrderedDict()
         self.nbytes = 0
@@ -61,15 +61,17 @@ class ImageCache:
             self.nbytes -= old.nbytes
 
 
-def model_describer(model, cache: ImageCache, batch_size: int = 32):
-
+def model_describer(model, cache: ImageCache, batch_size: int = 32, chunk: int = 256):
+    """Descriptors per (sequence, frames), memoised; frames are decoded ``chunk`` at a time, so a database of a
+    long video is never held decoded at once."""
     memo: dict = {}
 
     def describe(seq: str, frames: list[int]) -> np.ndarray:
         todo = [f for f in frames if (seq, f) not in memo]
-        if todo:
-            d = describe_images(model, cache.get(seq, todo), batch_size)
-            memo.update({(seq, f): d[i] for i, f in enumerate(todo)})
+        for i in range(0, len(todo), chunk):
+            part = todo[i : i + chunk]
+            d = describe_images(model, cache.get(seq, part), batch_size)
+            memo.update({(seq, f): d[j] for j, f in enumerate(part)})
         return np.stack([memo[(seq, f)] for f in frames])
 
     return describe

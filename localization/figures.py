@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from colonmapper.utils import atomic_path
+
 
 def _plt():
     import matplotlib
@@ -30,7 +32,8 @@ def pr_figure(summary: dict, out_png: str | Path) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(loc="lower left", fontsize=8)
     fig.tight_layout()
-    fig.savefig(out_png)
+    with atomic_path(out_png) as tmp:
+        fig.savefig(tmp)
     plt.close(fig)
     return Path(out_png)
 
@@ -63,6 +66,7 @@ def probability_figure(topomap, result: dict, frame_ids: np.ndarray, labels: dic
     strip(axes[3], est, "Bayes+R")
     axes[3].set_xlabel("query frame (index)")
     fig.tight_layout()
-    fig.savefig(out_png)
+    with atomic_path(out_png) as tmp:
+        fig.savefig(tmp)
     plt.close(fig)
     return Path(out_png)

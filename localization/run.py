@@ -136,6 +136,6 @@ def write_outputs(
         s = summary[m]
         table.append(f"| {m} | {s['pr_auc']:.3f} | {s['precision']:.3f} | {s['recall']:.3f} |")
     write_text_atomic(out / "table.md", "\n".join(table) + "\n", overwrite)
-    write_json_atomic(out / "summary.json", summary, overwrite)
     pr_figure(summary, out / "pr.png")
     probability_figure(topomap, result, frame_ids, labels, out / "probability.png")
+    write_json_atomic(out / "summary.json", summary, overwrite)  # last: a rerun checks it

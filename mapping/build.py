@@ -19,6 +19,9 @@ from .nodes import MapBuilder, MapperConfig
 logger = logging.getLogger(__name__)
 
 
+FEW_NODES = 3  # fewer nodes than this is warned about
+
+
 def build_map(
     sequence,
     descriptors: np.ndarray,
@@ -43,6 +46,16 @@ def build_map(
             f"{sequence.root}: no node with >= {config.min_images} images; "
             f"check the matcher threshold (min_matches={config.min_matches})"
         )
+    if len(nodes) < FEW_NODES:
+        # a map this small cannot localize anything; usually the matcher's threshold or s_skip does not fit the
+        # frames (small images give few SIFT matches)
+        h, w = sequence.image_shape
+        logger.warning(
+            "%s: only %d node(s) from %d frames of %dx%d (%d frames discarded in nodes under %d images): lower "
+            "mapping.min_matches (%d) or s_skip (%.3f), or map larger frames",
+            sequence.root, len(nodes), len(sequence), w, h, sum(len(d) for d in builder.discarded),
+            config.min_images, config.min_matches, config.s_skip,
+        )  # fmt: skip
     sizes = np.array([len(n.frames) for n in nodes])
     frames = np.concatenate([np.asarray(n.frames) for n in nodes])
     desc = np.concatenate([np.stack(n.descriptors) for n in nodes])

@@ -7,6 +7,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from colonmapper.errors import ColonMapperError
+from colonmapper.utils import atomic_path
+
 REGION_COLORS = {  # RGB
     "rectum": (228, 26, 28),
     "sigmoid": (255, 127, 0),
@@ -46,5 +49,7 @@ def map_figure(topomap, out_png: str | Path, thumb: int = 72, cols: int = 16) ->
     fig = np.concatenate([legend, grid], 0)
     out_png = Path(out_png)
     out_png.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(out_png), cv2.cvtColor(fig, cv2.COLOR_RGB2BGR))
+    with atomic_path(out_png) as tmp:
+        if not cv2.imwrite(str(tmp), cv2.cvtColor(fig, cv2.COLOR_RGB2BGR)):  # OpenCV says False, not why
+            raise ColonMapperError(f"{out_png}: figure could not be written")
     return out_png

@@ -107,8 +107,9 @@ def map_sequence(
         apply_node_labels(m, node_labels, label_map)
         stats["regions"] = sorted(set(m.node_labels.tolist()))
         stats["node_labels"] = str(node_labels)
-    m.save(out / "map.npz", overwrite=overwrite)
+    # map.npz last: it is what a rerun checks, so a failure before it (a full disk) leaves nothing that refuses one
     map_figure(m, out / "map.png")
     stats = {**stats, "matcher": matcher.name, "s_skip": params["s_skip"], "thresholds": th["source"]}
     write_json_atomic(out / "map_stats.json", stats)
+    m.save(out / "map.npz", overwrite=overwrite)
     return {"map": out / "map.npz", "figure": out / "map.png", "stats": stats, "thresholds": th}

@@ -82,7 +82,12 @@ def save_checkpoint(
     if extra:
         payload["extra"] = extra
     with atomic_path(path, overwrite=overwrite) as tmp:
-        torch.save(payload, tmp)
+        try:
+            torch.save(payload, tmp)
+        except RuntimeError as e:  # torch's C++ writer on a full disk: "basic_ios::clear", "file write failed"
+            raise ColonMapperError(
+                f"{path}: checkpoint could not be written (is the disk full? {str(e)[:120]})"
+            ) from None
     return Path(path)
 
 

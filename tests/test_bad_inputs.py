@@ -385,3 +385,42 @@ def test_a_failing_sweep_job_is_reported_and_the_others_run(ws, tmp_path, monkey
     # the sweep's record, and no empty multirun/N/ folder per job
     files = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*") if p.is_file())
     assert len(files) == 2 and files[0] == "b_1.json" and re.fullmatch(r"multirun/[\d_-]+/multirun.yaml", files[1])
+
+
+def test_a_full_disk_is_one_line_and_the_rerun_is_not_refused(ws, tmp_path, monkeypatch, capfd):
+    import errno
+
+    args = ["map", f"checkpoint={ws['ck']}", f"sequence={ws['seq']}", "mapping.n_skip=0", "mapping.min_matches=5",
+            f"out={tmp_path}/m", "device=cpu"]  # fmt: skip
+    real = Path.write_text
+
+    def full(self, *a, **k):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(Path, "write_text", full)
+    capfd.readouterr()
+    code = main(args)
+    err = capfd.readouterr().err
+    monkeypatch.setattr(Path, "write_text", real)
+    errors = [line for line in err.splitlines() if ": error: " in line]
+    assert code == 2 and len(errors) == 1 and "Traceback" not in err, err[-2000:]
+    assert "map_stats.json: cannot be written (No space left on device)" in errors[0]
+    assert not (tmp_path / "m" / "map.npz").exists()  # the file a rerun checks is written last
+    assert main(args) == 0 and (tmp_path / "m" / "map.npz").is_file()
+
+
+def test_a_checkpoint_that_cannot_be_written_names_the_file(ws, tmp_path, monkeypatch):
+    import torch
+
+    from colonmapper.errors import ColonMapperError
+    from colonmapper.models import DescriptorNet, save_checkpoint
+
+    model = DescriptorNet({"arch": "resnet18", "aggregation": "gem", "input_size": [64, 64], "pretrained": "none"})
+
+    def full(*a, **k):
+        raise RuntimeError("basic_ios::clear: iostream error")
+
+    monkeypatch.setattr(torch, "save", full)
+    with pytest.raises(ColonMapperError, match=r"last.pt: checkpoint could not be written \(is the disk full\?"):
+        save_checkpoint(model, tmp_path / "last.pt")
+    assert list(tmp_path.iterdir()) == []  # no half-written file left

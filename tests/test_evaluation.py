@@ -216,3 +216,27 @@ def test_malformed_benchmarks_are_one_line(tmp_path, content, message):
     (tmp_path / "b.json").write_text(content)
     with pytest.raises(ColonMapperError, match=f"b.json: {message}"):
         load_benchmark(tmp_path / "b.json")
+
+
+def test_untrained_baseline_is_seeded_and_says_when_imagenet_is_missing(tmp_path, monkeypatch, caplog):
+    import logging
+
+    import torch
+
+    from colonmapper.evaluation.run import untrained_model
+    from colonmapper.models import DescriptorNet, save_checkpoint
+
+    net = DescriptorNet({"arch": "resnet18", "aggregation": "gem", "input_size": [64, 64], "pretrained": "none"})
+    net.config["pretrained"] = "imagenet"  # a run that started from ImageNet weights
+    ck = save_checkpoint(net, tmp_path / "m.pt")
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "empty"))
+    monkeypatch.setattr(
+        torch.hub, "load_state_dict_from_url", lambda *a, **k: (_ for _ in ()).throw(OSError("offline"))
+    )
+    torch.manual_seed(123)  # the caller's RNG state must not matter
+    with caplog.at_level(logging.WARNING):
+        a, name = untrained_model(str(ck), "cpu")
+    torch.manual_seed(456)
+    b, _ = untrained_model(str(ck), "cpu")
+    assert name == "untrained-random" and "random weights instead" in caplog.text
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))

@@ -282,3 +282,17 @@ def test_map_without_a_sequence_or_canonical_map_is_one_line(tmp_path):
     assert r.stderr.strip() == (
         "colonmapper map: error: map needs sequence=DIR (a sequence to map) or canonical=MAP.npz (a map to re-describe)"
     )
+
+
+def test_a_map_of_few_nodes_is_warned_about(tiny_phantom, caplog):
+    import logging
+
+    from colonmapper.data import open_sequence
+    from colonmapper.mapping.build import build_map
+
+    seq = open_sequence(tiny_phantom / "exploration_00", frames="150:170")
+    desc = np.eye(20, dtype=np.float32)  # nothing similar: every frame is matched, and every match holds
+    with caplog.at_level(logging.WARNING):
+        m, _ = build_map(seq, desc, lambda a, b: 100, MapperConfig(n_skip=0, max_images=10, min_matches=5), "f", {})
+    assert m.num_nodes == 2
+    assert "only 2 node(s) from 20 frames of 128x128" in caplog.text and "lower mapping.min_matches (5)" in caplog.text
