@@ -12,6 +12,7 @@ nothing) and its peak RSS is read from the kernel (``wait4``). What may grow is 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -22,7 +23,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from _common import report  # noqa: E402
+from _common import RESULTS, report  # noqa: E402
 
 from colonmapper.data.labels import read_labels, write_labels  # noqa: E402
 from colonmapper.evaluation import save_benchmark  # noqa: E402
@@ -56,10 +57,14 @@ def peak_rss(cmd: list[str]) -> tuple[float, float]:
     return usage.ru_maxrss / 1024.0, time.time() - t0  # ru_maxrss is KiB on Linux
 
 
+COMMANDS = ["extract", "map", "localize", "eval"]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 5000, 20000])
     ap.add_argument("--image-size", type=int, default=128)
+    ap.add_argument("--commands", nargs="+", default=COMMANDS, help="rerun some; the others' rows are kept")
     args = ap.parse_args()
     cli = [sys.executable, "-m", "colonmapper.cli"]
     with tempfile.TemporaryDirectory() as tmp:
@@ -73,7 +78,10 @@ def main() -> None:
         conf = {"arch": "resnet18", "aggregation": "gem", "input_size": [64, 64], "pretrained": "none"}
         ck = save_checkpoint(DescriptorNet(conf), tmp / "m.pt")
         dim = DescriptorNet(conf).dim
+        kept = RESULTS / "memory.json"
         rows = []
+        if set(args.commands) != set(COMMANDS) and kept.is_file():
+            rows = [r for r in json.loads(kept.read_text())["rows"] if r["command"] not in args.commands]
         for n in args.sizes:
             seq = linked_sequence(tmp / "ph" / "exploration_00", tmp / f"seq{n}", n)
             # the whole sequence is the database; 50 queries, each its own positive (memory, not accuracy)
@@ -92,6 +100,8 @@ def main() -> None:
                          f"out={tmp}/ev{n}", "device=cpu"],
             }  # fmt: skip
             for name, cmd in runs.items():
+                if name not in args.commands:
+                    continue
                 mib, secs = peak_rss(cmd)
                 rows.append(
                     {"command": name, "frames": n, "peak_rss_mib": round(mib, 1), "seconds": round(secs, 1),
@@ -100,7 +110,8 @@ def main() -> None:
                 print(rows[-1], flush=True)
     lo, hi = min(args.sizes), max(args.sizes)
     growth = {}
-    for name in ("extract", "map", "localize", "eval"):
+    rows.sort(key=lambda r: (r["frames"], COMMANDS.index(r["command"])))
+    for name in COMMANDS:
         a = next(r for r in rows if r["command"] == name and r["frames"] == lo)
         b = next(r for r in rows if r["command"] == name and r["frames"] == hi)
         growth[name] = {

@@ -6,12 +6,14 @@ The output folder of a sequence keeps COLMAP's standard layout, so it opens in C
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
 import re
 import shutil
 import signal
+import sqlite3
 import subprocess
 import sys
 import tempfile
@@ -25,7 +27,9 @@ import numpy as np
 
 import colonmapper
 from colonmapper.data import open_sequence, resolve_mask
+from colonmapper.data.sequence import natural_key
 from colonmapper.errors import ColonMapperError
+from colonmapper.hloc import write_pairs
 from colonmapper.phantom.covisibility import covisibility, load_coverage
 from colonmapper.utils import progress, write_json_atomic
 
@@ -178,6 +182,7 @@ def reconstruct_sequence(seq_path: str, out_dir: str, conf: dict, frames: str | 
         covis = from_reconstructions(recs, name_to_frame, seq.frame_ids, int(conf["min_shared_points"]))
         _renumber_models(out / "sparse", covis)
         save_covis(out / "covis.npz", covis, str(seq.root), "colmap")
+        write_hloc_pairs(out, db, covis, {f: n for n, f in name_to_frame.items()})
         row.update(covis_stats(covis, seq))
         if row["registered_fraction"] < LOW_REGISTRATION:
             logger.warning(
@@ -195,6 +200,27 @@ def reconstruct_sequence(seq_path: str, out_dir: str, conf: dict, frames: str | 
     if "error" not in row:
         write_json_atomic(out / "done.json", row)
     return row
+
+
+PAIR_ID_BASE = 2147483647  # COLMAP's pair_id = image_id1 * 2^31-1 + image_id2 (image_id1 < image_id2)
+
+
+def matched_pairs(database: Path) -> list[tuple[str, str]]:
+    """The image pairs COLMAP's matcher tried (its ``matches`` table), by image name, in pair order."""
+    with contextlib.closing(sqlite3.connect(f"file:{database}?mode=ro", uri=True)) as con:
+        names = dict(con.execute("SELECT image_id, name FROM images"))
+        ids = sorted(int(r[0]) for r in con.execute("SELECT pair_id FROM matches"))
+    pairs = [(names[(p - p % PAIR_ID_BASE) // PAIR_ID_BASE], names[p % PAIR_ID_BASE]) for p in ids]
+    # image ids follow COLMAP's reading order, not the sequence's: each pair in frame order
+    return sorted((tuple(sorted(p, key=natural_key)) for p in pairs), key=lambda p: [natural_key(n) for n in p])
+
+
+def write_hloc_pairs(out: Path, database: Path, covis: dict, frame_to_name: dict[int, str]) -> tuple[Path, Path]:
+    """hloc's pairs files beside the model: ``pairs-sequential.txt`` (what COLMAP matched) and
+    ``pairs-covisible.txt`` (the covisible pairs training takes positives from)."""
+    seq_pairs = write_pairs(out / "pairs-sequential.txt", matched_pairs(database))
+    cov = [(frame_to_name[int(a)], frame_to_name[int(b)]) for a, b in covis["pairs"]]
+    return seq_pairs, write_pairs(out / "pairs-covisible.txt", cov)
 
 
 def _renumber_models(sparse: Path, covis: dict) -> None:

@@ -17,6 +17,7 @@ reject: null          # folder of wall/fluid images (the paper used 25)
 thresholds: checkpoint  # checkpoint: the checkpoint's calibrated set when it has one, else the paper's | paper
 si_threshold: null    # null: from `thresholds` (the paper's: 0.55 NetVLAD / 0.85 GeM)
 si_reject: max        # SI+R: max (paper: the highest score is a reject image's) | top3 (the Bayes filter's rule)
+hloc_pairs: 0         # k > 0: also write pairs-localize.txt, each query's k most similar map images (hloc's pairs format)
 pr_public_grid: false # also the authors' PR sweep (0.01 grid, 3-decimal scores, Bayes truncated): pr_auc_public_grid
 filter:
   alpha: 0.05

@@ -167,6 +167,8 @@ def evaluate(
     unknown = set(baselines) - {"untrained", "handcrafted"}
     if unknown:
         raise ColonMapperError(f"unknown baseline(s) {sorted(unknown)}: expected untrained, handcrafted")
+    if len(describers) < 2:  # decoded frames are shared between describers only: one keeps none (memory flat)
+        cache.max_bytes = 0
     rows = []
     for name, describe in describers:
         for bname, bench in zip(bnames, benches):

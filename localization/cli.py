@@ -32,6 +32,7 @@ def run(cfg: DictConfig) -> None:
         bool(cfg.pr_public_grid),
         cfg.device,
         bool(cfg.overwrite),
+        int(cfg.get("hloc_pairs", 0) or 0),
     )
     th = summary["thresholds"]
     print(describe_thresholds(th) + ("" if cfg.checkpoint else " (descriptors= carries no checkpoint thresholds)"))

@@ -9,11 +9,22 @@ import numpy as np
 
 from colonmapper.data import load_frame_labels, open_sequence
 from colonmapper.errors import ColonMapperError
+from colonmapper.hloc import image_name, write_pairs
 from colonmapper.thresholds import filter_params, resolve_thresholds
 from colonmapper.thresholds import summary as threshold_summary
 from colonmapper.utils import prepare_output_dir
 
 from .run import evaluate_localization, localize_descriptors, write_outputs
+
+
+def write_localize_pairs(path: Path, topomap, seq, ids: np.ndarray, query_desc: np.ndarray, k: int) -> Path:
+    """``query map_image`` lines: each query's ``k`` most similar map images (names relative to each sequence's
+    root; map images without a recorded path are ``frame_<id>``)."""
+    sims = query_desc @ topomap.image_desc.T
+    top = np.argsort(-sims, axis=1, kind="stable")[:, : min(k, sims.shape[1])]
+    paths = topomap.image_paths or [""] * len(topomap.image_frames)
+    map_names = [p or f"frame_{int(f)}" for p, f in zip(paths, topomap.image_frames)]
+    return write_pairs(path, [(image_name(seq, f), map_names[j]) for f, row in zip(ids, top) for j in row])
 
 
 def localize(
@@ -36,8 +47,12 @@ def localize(
     public_grid: bool = False,
     device: str = "auto",
     overwrite: bool = False,
+    hloc_pairs: int = 0,
 ) -> dict:
-    """Localize ``sequence`` in the map with SI, SI+R, Bayes and Bayes+R; returns the summary (also written)."""
+    """Localize ``sequence`` in the map with SI, SI+R, Bayes and Bayes+R; returns the summary (also written).
+
+    ``hloc_pairs=k`` also writes ``pairs-localize.txt``: each query's k most similar map images, in hloc's format,
+    for a local-feature matcher to verify."""
     from colonmapper.mapping import load_map
     from colonmapper.models import cached_descriptors, describe_images, load_descriptor, load_store
     from colonmapper.models.extract import store_fingerprint
@@ -97,5 +112,7 @@ def localize(
         "likelihood": params.get("likelihood", "paper"),
     }
     summary["thresholds"] = threshold_summary(th)
+    if hloc_pairs > 0:
+        summary["hloc_pairs"] = str(write_localize_pairs(out / "pairs-localize.txt", topomap, seq, ids, q, hloc_pairs))
     write_outputs(out, topomap, result, summary, ids, frame_labels)
     return summary

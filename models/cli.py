@@ -8,22 +8,37 @@ from omegaconf import DictConfig
 
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
+from colonmapper.hloc import image_name, write_global_descriptors
 from colonmapper.mapping.legacy import NotACanonicalMap, convert_public_map, is_public_map
 from colonmapper.utils import check_output, prepare_output_file
 
 from .checkpoint import convert_checkpoint, export_onnx, export_torchscript, load_descriptor, read_checkpoint
-from .extract import cached_descriptors
+from .extract import cached_descriptors, extract_sequence
+
+HLOC_SUFFIXES = (".h5", ".hdf5")
 
 
 def extract(cfg: DictConfig) -> None:
     seqs = cfg.sequence if not isinstance(cfg.sequence, str) else [cfg.sequence]
     out = Path(cfg.out)
-    stores = [out / f"{Path(s).name}.npz" if len(seqs) > 1 or out.suffix != ".npz" else out for s in seqs]
+    kind = str(cfg.get("store", "auto"))
+    if kind == "auto":
+        kind = "hloc" if out.suffix.lower() in HLOC_SUFFIXES else "npz"
+    if kind not in ("npz", "hloc"):
+        raise ColonMapperError(f"store='{kind}': expected auto, npz or hloc")
+    suffix = ".h5" if kind == "hloc" else ".npz"
+    single = len(seqs) == 1 and out.suffix.lower() in (HLOC_SUFFIXES if kind == "hloc" else (".npz",))
+    stores = [out if single else out / f"{Path(s).name}{suffix}" for s in seqs]
     for store in stores:  # before any work: extracting everything to fail at the write costs the whole run
-        prepare_output_file(store, overwrite=None)
+        prepare_output_file(store, overwrite=None if kind == "npz" else bool(cfg.overwrite))
     model = load_descriptor(cfg.checkpoint, device=cfg.device)
     for s, store in zip(seqs, stores):
         seq = open_sequence(s, format=cfg.format, frames=cfg.frames)
+        if kind == "hloc":  # hloc's global-descriptor layout, images named as the COLMAP stage names them
+            ids, desc = extract_sequence(model, seq, int(cfg.batch_size), cfg.num_workers and int(cfg.num_workers))
+            write_global_descriptors(store, [image_name(seq, f) for f in ids], desc, bool(cfg.overwrite))
+            print(f"{s}: {len(ids)} descriptors of dim {desc.shape[1]} -> {store} (hloc global descriptors)")
+            continue
         ids, desc = cached_descriptors(
             model,
             seq,

@@ -217,6 +217,23 @@ def test_reconstruction_precision_and_layout(reconstructed):
     assert (cv["pairs"][:, 0] < cv["pairs"][:, 1]).all() and (cv["shared"] >= 1).all()
 
 
+def test_hloc_pairs_files_beside_the_model(reconstructed):
+    import sqlite3
+
+    from colonmapper.colmap_covis import load_covis
+
+    out, _, seq = reconstructed
+    d = out / "exploration_00"
+    seq_pairs = [line.split() for line in (d / "pairs-sequential.txt").read_text().splitlines()]
+    with sqlite3.connect(d / "database.db") as con:
+        assert len(seq_pairs) == con.execute("SELECT COUNT(*) FROM matches").fetchone()[0]
+    assert ["0800_color.png", "0801_color.png"] in seq_pairs  # consecutive frames were matched
+    assert all((Path(seq) / name).is_file() for pair in seq_pairs for name in pair)
+    cov = [line.split() for line in (d / "pairs-covisible.txt").read_text().splitlines()]
+    covis = load_covis(d / "covis.npz")
+    assert cov == [[f"{int(a):04d}_color.png", f"{int(b):04d}_color.png"] for a, b in covis["pairs"]]
+
+
 def test_bad_sequence_reported_others_finish(reconstructed):
     _, rows, _ = reconstructed
     assert "error" not in rows[0]
