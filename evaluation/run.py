@@ -13,7 +13,8 @@ import torch
 
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
-from colonmapper.models import DescriptorNet, describe_images, load_descriptor, read_checkpoint
+from colonmapper.models import DescriptorNet, read_checkpoint
+from colonmapper.models.describer import describe_array, is_onnx, open_describer
 from colonmapper.utils import prepare_output_dir, resolve_device, write_json_atomic
 
 from .benchmark import load_benchmark
@@ -70,7 +71,7 @@ def model_describer(model, cache: ImageCache, batch_size: int = 32, chunk: int =
         todo = [f for f in frames if (seq, f) not in memo]
         for i in range(0, len(todo), chunk):
             part = todo[i : i + chunk]
-            d = describe_images(model, cache.get(seq, part), batch_size)
+            d = describe_array(model, cache.get(seq, part), batch_size)
             memo.update({(seq, f): d[j] for j, f in enumerate(part)})
         return np.stack([memo[(seq, f)] for f in frames])
 
@@ -93,7 +94,9 @@ def untrained_model(checkpoint: str, device):
     them and they are present, else random (a start from a file, e.g. phantom weights, is a model of its own:
     evaluate that file as a checkpoint)."""
 
-    cfg = dict(read_checkpoint(checkpoint)["config"])
+    cfg = dict(
+        open_describer(checkpoint, "cpu").config if is_onnx(checkpoint) else read_checkpoint(checkpoint)["config"]
+    )
     cfg["pretrained"] = "imagenet" if cfg.get("pretrained") == "imagenet" else "none"
     torch.manual_seed(0)  # the same random weights on every call, whatever the caller's RNG state
     name = "untrained"
@@ -156,7 +159,7 @@ def evaluate(
         "checkpoint",
     )
     for name, ck in zip(cnames, checkpoints):
-        describers.append((name, model_describer(load_descriptor(ck, dev), cache)))
+        describers.append((name, model_describer(open_describer(ck, str(dev)), cache)))
     if "untrained" in baselines:
         if not checkpoints:
             raise ColonMapperError("baseline 'untrained' needs a checkpoint whose architecture it copies")

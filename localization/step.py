@@ -54,12 +54,12 @@ def localize(
     ``hloc_pairs=k`` also writes ``pairs-localize.txt``: each query's k most similar map images, in hloc's format,
     for a local-feature matcher to verify."""
     from colonmapper.mapping import load_map
-    from colonmapper.models import cached_descriptors, describe_images, load_descriptor, load_store
-    from colonmapper.models.extract import store_fingerprint
+    from colonmapper.models.describer import describe_array, open_describer, sequence_descriptors
+    from colonmapper.models.store import load_store, store_fingerprint
 
     out = prepare_output_dir(out, ["summary.json"], overwrite)
     if checkpoint:
-        model = load_descriptor(checkpoint, device=device)
+        model = open_describer(checkpoint, device)  # a checkpoint (torch) or an ONNX export (no torch)
         fp, agg = model.fingerprint, model.config["aggregation"]
     elif descriptors:
         model, agg = None, aggregation
@@ -79,7 +79,7 @@ def localize(
         load_frame_labels(labels, full.frame_ids, labels_frames, label_map) if labels else (seq.labels() or {})
     )
     if model is not None:
-        ids, q = cached_descriptors(model, seq, out / "query_descriptors.npz")
+        ids, q = sequence_descriptors(model, seq, out / "query_descriptors.npz")
     else:
         ids_all, d_all = load_store(descriptors)
         pos = {int(f): i for i, f in enumerate(ids_all)}
@@ -97,7 +97,7 @@ def localize(
     if reject:
         if model is None:
             raise ColonMapperError("reject images need checkpoint=... to be described")
-        reject_desc = describe_images(model, np.stack([img for _, img in open_sequence(reject)]))
+        reject_desc = describe_array(model, np.stack([img for _, img in open_sequence(reject)]))
     th = resolve_thresholds(getattr(model, "thresholds", None), agg, thresholds)
     params = filter_params(th, filter_conf)
     si = si_threshold if si_threshold is not None else th["si_threshold"]

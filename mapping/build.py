@@ -91,18 +91,22 @@ def build_map(
 
 def reextract(topomap: TopoMap, model, batch_size: int = 32) -> TopoMap:
     """Canonical maps: the same nodes and images, descriptors from another checkpoint."""
-    from colonmapper.models import describe_images, model_fingerprint
+    from colonmapper.models.describer import describe_array
 
     seq = open_sequence(topomap.sequence_root)
     frames = topomap.image_frames
     # batch by batch: a map of a long video holds thousands of images, never all decoded at once
     desc = np.concatenate(
         [
-            describe_images(model, np.stack([seq.read(int(f)) for f in frames[i : i + batch_size]]), batch_size)
+            describe_array(model, np.stack([seq.read(int(f)) for f in frames[i : i + batch_size]]), batch_size)
             for i in range(0, len(frames), batch_size)
         ]
     )
-    fp = getattr(model, "fingerprint", None) or model_fingerprint(model)
+    fp = getattr(model, "fingerprint", None)
+    if fp is None:  # a bare network, not a loaded checkpoint
+        from colonmapper.models import model_fingerprint
+
+        fp = model_fingerprint(model)
     return TopoMap(
         topomap.node_ptr,
         topomap.image_frames,

@@ -54,10 +54,10 @@ def map_canonical(
     overwrite: bool = False,
 ) -> dict:
     """The nodes and images of an existing map, described by another checkpoint; writes ``out/map.npz``."""
-    from colonmapper.models import load_descriptor  # torch only where a model runs: mapfile users skip it
+    from colonmapper.models.describer import open_describer  # torch only for a checkpoint, not an ONNX file
 
     out = prepare_output_dir(out, ["map.npz"], overwrite)
-    m = reextract(load_map(canonical), load_descriptor(checkpoint, device=device))
+    m = reextract(load_map(canonical), open_describer(checkpoint, device))
     if node_labels:
         apply_node_labels(m, node_labels, label_map)
     m.save(out / "map.npz", overwrite=overwrite)
@@ -83,17 +83,17 @@ def map_sequence(
 ) -> dict:
     """Build a map of ``sequence``; writes ``map.npz``, ``map.png``, ``map_stats.json`` and ``descriptors.npz``
     under ``out`` and returns their paths, the statistics and the thresholds used."""
-    from colonmapper.models import cached_descriptors, load_descriptor  # torch only where a model runs
+    from colonmapper.models.describer import describer_device, open_describer, sequence_descriptors
 
     out = prepare_output_dir(out, ["map.npz"], overwrite)
-    model = load_descriptor(checkpoint, device=device)
+    model = open_describer(checkpoint, device)  # a checkpoint (torch) or an ONNX export (no torch)
     full = open_sequence(sequence, format=format)
     seq = full.subset(frames) if frames else full
     # labels before any work: a file naming frames the sequence lacks is refused before describing it
     frame_labels = (
         load_frame_labels(labels, full.frame_ids, labels_frames, label_map) if labels else (seq.labels() or {})
     )
-    matcher = build_matcher(matcher_conf, resolve_mask(mask, seq), device=str(model.mean.device))
+    matcher = build_matcher(matcher_conf, resolve_mask(mask, seq), device=describer_device(model))
     params = dict(mapping_conf)
     th = resolve_thresholds(model.thresholds, model.config["aggregation"], thresholds)
     logger.info("%s", describe_thresholds(th))
@@ -101,7 +101,7 @@ def map_sequence(
         params["s_skip"] = th["s_skip"]
     if params.get("min_matches") is None:
         params["min_matches"] = matcher_threshold(matcher_conf, matcher.name)
-    _, desc = cached_descriptors(model, seq, out / "descriptors.npz")
+    _, desc = sequence_descriptors(model, seq, out / "descriptors.npz")
     m, stats = build_map(seq, desc, matcher, MapperConfig(**params), model.fingerprint, frame_labels)
     if node_labels:
         apply_node_labels(m, node_labels, label_map)

@@ -1,41 +1,47 @@
-"""Descriptor models: ResNet backbones, GeM / NetVLAD, checkpoints, export and batched extraction."""
+"""Descriptor models: ResNet backbones, GeM / NetVLAD, checkpoints, export and batched extraction.
 
-from .checkpoint import (
-    convert_legacy,
-    export_onnx,
-    export_torchscript,
-    fingerprint,
-    load_descriptor,
-    model_fingerprint,
-    read_checkpoint,
-    save_checkpoint,
-)
-from .extract import cached_descriptors, describe_images, extract_sequence, load_store
-from .networks import DescriptorNet, GeM, NetVLAD, build_backbone, freeze_backbone, init_netvlad
+Names load on first use (PEP 562): ``colonmapper.models.describer`` and ``.store`` import without torch, so that
+``map`` and ``localize`` run from an ONNX file where torch is not installed.
+"""
 
-__all__ = [
-    "DescriptorNet",
-    "GeM",
-    "NetVLAD",
-    "build_backbone",
-    "freeze_backbone",
-    "init_netvlad",
-    "save_checkpoint",
-    "load_descriptor",
-    "read_checkpoint",
-    "convert_legacy",
-    "export_torchscript",
-    "export_onnx",
-    "fingerprint",
-    "model_fingerprint",
-    "extract_sequence",
-    "cached_descriptors",
-    "describe_images",
-    "load_store",
-    "build_model",
-]
+from __future__ import annotations
+
+import importlib
+
+_WHERE = {
+    "convert_legacy": "checkpoint",
+    "export_onnx": "checkpoint",
+    "export_torchscript": "checkpoint",
+    "fingerprint": "checkpoint",
+    "load_descriptor": "checkpoint",
+    "model_fingerprint": "checkpoint",
+    "read_checkpoint": "checkpoint",
+    "save_checkpoint": "checkpoint",
+    "cached_descriptors": "extract",
+    "describe_images": "extract",
+    "extract_sequence": "extract",
+    "load_store": "store",
+    "store_fingerprint": "store",
+    "DescriptorNet": "networks",
+    "GeM": "networks",
+    "NetVLAD": "networks",
+    "build_backbone": "networks",
+    "freeze_backbone": "networks",
+    "init_netvlad": "networks",
+    "open_describer": "describer",
+    "describe_array": "describer",
+    "sequence_descriptors": "describer",
+}
+
+__all__ = [*_WHERE, "build_model"]
 
 
-def build_model(model_conf: dict) -> DescriptorNet:
+def __getattr__(name: str):
+    if name not in _WHERE:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
+
+
+def build_model(model_conf: dict):
     """A DescriptorNet from a ``conf/model/*.yaml`` dict."""
-    return DescriptorNet(dict(model_conf))
+    return __getattr__("DescriptorNet")(dict(model_conf))

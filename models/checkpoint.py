@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -15,6 +16,7 @@ from colonmapper.thresholds import paper_thresholds
 from colonmapper.utils import atomic_path, resolve_device
 
 from .networks import ARCHS, CHECKPOINT_FORMAT, DescriptorNet, load_weights_file
+from .store import ONNX_FORMAT, ONNX_META
 
 logger = logging.getLogger(__name__)
 
@@ -357,4 +359,24 @@ def export_onnx(
                 verbose=False,
             )
         program.save(str(tmp))
+        _write_onnx_metadata(tmp, model, tuple(int(v) for v in example.shape[-2:]))
     return Path(path)
+
+
+def _write_onnx_metadata(path: Path, model: DescriptorNet, frame_size: tuple[int, int]) -> None:
+    """What map and localize need from a checkpoint, in the ONNX file's metadata: the fingerprint (the same as
+    the checkpoint's: maps built with either are interchangeable), the config, the thresholds, the frame size."""
+    import onnx
+
+    graph = onnx.load(str(path))
+    config = {k: v for k, v in model.config.items() if k != "mask"}
+    props = {
+        ONNX_META["format"]: ONNX_FORMAT,
+        ONNX_META["fingerprint"]: getattr(model, "fingerprint", None) or model_fingerprint(model),
+        ONNX_META["config"]: json.dumps(_plain(config)),
+        ONNX_META["thresholds"]: json.dumps(_plain(getattr(model, "thresholds", None))),
+        ONNX_META["frame_size"]: json.dumps(list(frame_size)),
+        ONNX_META["dim"]: str(int(model.dim)),
+    }
+    onnx.helper.set_model_props(graph, props)
+    onnx.save(graph, str(path))

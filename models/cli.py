@@ -13,7 +13,7 @@ from colonmapper.mapping.legacy import NotACanonicalMap, convert_public_map, is_
 from colonmapper.utils import check_output, prepare_output_file
 
 from .checkpoint import convert_checkpoint, export_onnx, export_torchscript, load_descriptor, read_checkpoint
-from .extract import cached_descriptors, extract_sequence
+from .describer import extract_all, open_describer, sequence_descriptors
 
 HLOC_SUFFIXES = (".h5", ".hdf5")
 
@@ -31,15 +31,15 @@ def extract(cfg: DictConfig) -> None:
     stores = [out if single else out / f"{Path(s).name}{suffix}" for s in seqs]
     for store in stores:  # before any work: extracting everything to fail at the write costs the whole run
         prepare_output_file(store, overwrite=None if kind == "npz" else bool(cfg.overwrite))
-    model = load_descriptor(cfg.checkpoint, device=cfg.device)
+    model = open_describer(cfg.checkpoint, cfg.device)  # a checkpoint or an ONNX export
     for s, store in zip(seqs, stores):
         seq = open_sequence(s, format=cfg.format, frames=cfg.frames)
         if kind == "hloc":  # hloc's global-descriptor layout, images named as the COLMAP stage names them
-            ids, desc = extract_sequence(model, seq, int(cfg.batch_size), cfg.num_workers and int(cfg.num_workers))
+            ids, desc = extract_all(model, seq, int(cfg.batch_size), cfg.num_workers and int(cfg.num_workers))
             write_global_descriptors(store, [image_name(seq, f) for f in ids], desc, bool(cfg.overwrite))
             print(f"{s}: {len(ids)} descriptors of dim {desc.shape[1]} -> {store} (hloc global descriptors)")
             continue
-        ids, desc = cached_descriptors(
+        ids, desc = sequence_descriptors(
             model,
             seq,
             store,

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import hashlib
 import logging
-import os
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +10,9 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from colonmapper.errors import ColonMapperError
-from colonmapper.utils import load_npz, progress, save_npz_atomic
+from colonmapper.utils import progress
+
+from .store import cached_store, load_store, sequence_identity, store_fingerprint  # noqa: F401  (re-exported)
 
 logger = logging.getLogger(__name__)
 
@@ -44,20 +44,6 @@ def _finite(desc: np.ndarray, what: str) -> np.ndarray:
             f"(are the checkpoint's weights finite?)"
         )
     return desc
-
-
-def sequence_identity(sequence, input_size=None) -> str:
-    """What a descriptor store is valid for: the sequence's resolved root, each selected frame's file (name,
-    size, modification time) or the video's, and the network input size."""
-    h = hashlib.sha1(str(Path(sequence.root).resolve()).encode())
-    h.update(str(tuple(input_size) if input_size is not None else None).encode())
-    video = getattr(sequence, "video_path", None)
-    files = [video] if video else [sequence.image_path(int(f)) for f in sequence.frame_ids]
-    for f in files:
-        st = os.stat(f) if f else None
-        h.update(f"{f}:{st.st_size if st else 0}:{st.st_mtime_ns if st else 0};".encode())
-    h.update(np.asarray(sequence.frame_ids, np.int64).tobytes())
-    return h.hexdigest()[:16]
 
 
 def describe_images(model: torch.nn.Module, images: torch.Tensor | np.ndarray, batch_size: int = 32) -> np.ndarray:
@@ -109,24 +95,6 @@ def extract_sequence(
     return np.concatenate(ids).astype(np.int64), _finite(np.concatenate(descs).astype(np.float32), str(sequence.root))
 
 
-def store_fingerprint(path: str | Path) -> str:
-    """The descriptor model a store was made with."""
-    z = load_npz(path)
-    if "fingerprint" not in z:
-        raise ColonMapperError(f"{path}: not a descriptor store (no model fingerprint)")
-    return str(z["fingerprint"])
-
-
-def load_store(path: str | Path, fingerprint: str | None = None) -> tuple[np.ndarray, np.ndarray]:
-    z = load_npz(path)
-    for key in ("frame_ids", "descriptors", "fingerprint"):
-        if key not in z:
-            raise ColonMapperError(f"{path}: not a descriptor store (no '{key}')")
-    if fingerprint is not None and str(z["fingerprint"]) != fingerprint:
-        raise ColonMapperError(f"{path}: descriptors were made by model {z['fingerprint']}, not {fingerprint}")
-    return z["frame_ids"], z["descriptors"].astype(np.float32)
-
-
 def cached_descriptors(
     model: torch.nn.Module,
     sequence,
@@ -141,26 +109,11 @@ def cached_descriptors(
     from .checkpoint import model_fingerprint
 
     fp = getattr(model, "fingerprint", None) or model_fingerprint(model)
-    ident = sequence_identity(sequence, getattr(model, "input_size", None))
-    store = Path(store)
-    if store.is_file():
-        z = load_npz(store)
-        if str(z.get("fingerprint", "")) == fp and str(z.get("identity", "")) == ident:
-            logger.info("reusing %s (%d descriptors)", store, len(z["frame_ids"]))
-            return z["frame_ids"].astype(np.int64), z["descriptors"].astype(np.float32)
-        if not replace:
-            raise ColonMapperError(
-                f"{store}: holds descriptors of another model or other frames "
-                f"({z.get('sequence', '?')}); pass overwrite=true to replace it"
-            )
-        logger.info("%s: made by another model or from other frames; extracting again", store)
-    ids, desc = extract_sequence(model, sequence, batch_size, num_workers)
-    save_npz_atomic(
+    return cached_store(
         store,
-        frame_ids=ids,
-        descriptors=desc,
-        fingerprint=np.array(fp),
-        sequence=np.array(str(sequence.root)),
-        identity=np.array(ident),
+        fp,
+        sequence,
+        getattr(model, "input_size", None),
+        lambda: extract_sequence(model, sequence, batch_size, num_workers),
+        replace,
     )
-    return ids, desc
