@@ -44,6 +44,12 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
     "benchmark": ("colonmapper.evaluation.cli", "build", "benchmark", "build a retrieval benchmark file"),
     "map": ("colonmapper.mapping.cli", "run", "map", "build a topological map from a sequence"),
     "localize": ("colonmapper.localization.cli", "run", "localize", "localize a sequence in a map, with P/R curves"),
+    "view": (
+        "colonmapper.localization.cli",
+        "view",
+        "view",
+        "a self-contained HTML page replaying a localization (or showing a map)",
+    ),
     "demo": ("colonmapper.demo", "run", "demo", "the whole pipeline on a phantom, with a report"),
 }
 

@@ -49,6 +49,7 @@ def run_demo(
     from colonmapper.evaluation.run import evaluate
     from colonmapper.localization import DECISIONS
     from colonmapper.localization.run import evaluate_localization, localize_descriptors, write_outputs
+    from colonmapper.localization.viewer import write_viewer
     from colonmapper.mapping import MapperConfig, SiftMatcher, build_map, load_map
     from colonmapper.mapping.figures import map_figure
     from colonmapper.models import cached_descriptors, describe_images, load_descriptor
@@ -270,7 +271,16 @@ def run_demo(
                 for m in ("Bayes", "Bayes+R")
             }
             if decision == "p_sum":
-                write_outputs(out / "localization" / name, topo, result, summ, ids, labels)
+                inputs = {"map": str((map_dir / "map.npz").resolve()), "sequence": str(Path(seq_path).resolve())}
+                write_outputs(
+                    out / "localization" / name,
+                    topo,
+                    result,
+                    {**summ, "inputs": {**inputs, "frames": frames}},
+                    ids,
+                    labels,
+                )
+                write_viewer(out / "localization" / name, overwrite=True)  # a replay a person can step through
                 loc[name] = summ
         threshold_sets[name] = compare_threshold_sets(topo, q, reject, ids, labels, model)
     timings["localization"] = time.time() - t0
@@ -428,6 +438,9 @@ def render_report(s: dict) -> str:
         "![PR intra](localization/intra/pr.png) ![PR cross](localization/cross/pr.png)",
         "",
         "![probability evolution](localization/cross/probability.png)",
+        "",
+        "Step through a localization frame by frame: [intra](localization/intra/viewer.html), "
+        "[cross](localization/cross/viewer.html) (self-contained pages, open them in a browser).",
         "",
         "Stage times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in s["timings_s"].items()),
         "",

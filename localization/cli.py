@@ -9,6 +9,7 @@ from omegaconf import DictConfig, OmegaConf
 from colonmapper.thresholds import describe as describe_thresholds
 
 from .step import localize
+from .viewer import write_viewer
 
 
 def run(cfg: DictConfig) -> None:
@@ -39,3 +40,9 @@ def run(cfg: DictConfig) -> None:
     out = Path(cfg.out)
     print((out / "table.md").read_text())
     print(f"wrote {out}/summary.json, frames.csv, pr.png, probability.png")
+
+
+def view(cfg: DictConfig) -> None:
+    """``colonmapper view dir=DIR``: parses and calls :func:`colonmapper.localization.viewer.write_viewer`."""
+    out = write_viewer(cfg.dir, cfg.out, int(cfg.thumb), bool(cfg.overwrite))
+    print(f"wrote {out} (open it in a browser; no server needed)")

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from colonmapper.evaluation.localization_pr import pr_curve, pr_curve_public_grid, precision_recall_at
-from colonmapper.utils import progress, write_json_atomic, write_text_atomic
+from colonmapper.utils import progress, save_npz_atomic, write_json_atomic, write_text_atomic
 
 from .bayes import BayesFilter, node_scores, reject_test, single_image, single_image_rejected
 
@@ -44,6 +44,7 @@ def localize_descriptors(
     rejected_si = np.zeros(n, bool)
     top7 = np.zeros((n, min(7, topomap.num_nodes)))
     p_sum_best = np.zeros(n)
+    posterior = np.zeros((n, topomap.num_nodes), np.float32)  # Bayes+R's belief per frame (the replay viewer)
     for t in progress(range(n), desc="localize"):
         s = scores_all[t]
         if reject_desc is not None and len(reject_desc):
@@ -62,7 +63,9 @@ def localize_descriptors(
         out["Bayes+R"]["accepted"][t] = r2.accepted
         top7[t] = np.sort(s)[::-1][: top7.shape[1]]
         p_sum_best[t] = r2.score
+        posterior[t] = r2.posterior
     return {
+        "posterior": posterior,
         "methods": out,
         "rejected": rejected,
         "rejected_si": rejected_si,
@@ -136,6 +139,13 @@ def write_outputs(
         s = summary[m]
         table.append(f"| {m} | {s['pr_auc']:.3f} | {s['precision']:.3f} | {s['recall']:.3f} |")
     write_text_atomic(out / "table.md", "\n".join(table) + "\n", overwrite)
+    save_npz_atomic(
+        out / "trace.npz",
+        frame_ids=np.asarray(frame_ids, np.int64),
+        posterior=result["posterior"].astype(np.float16),  # what a person looks at, not what is computed with
+        p_sum=result["p_sum"].astype(np.float32),
+        rejected=result["rejected"],
+    )
     pr_figure(summary, out / "pr.png")
     probability_figure(topomap, result, frame_ids, labels, out / "probability.png")
     write_json_atomic(out / "summary.json", summary, overwrite)  # last: a rerun checks it

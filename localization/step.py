@@ -112,6 +112,8 @@ def localize(
         "likelihood": params.get("likelihood", "paper"),
     }
     summary["thresholds"] = threshold_summary(th)
+    summary["inputs"] = {"map": str(Path(map_path).resolve()), "sequence": str(Path(sequence).resolve()),
+                         "format": format, "frames": frames}  # fmt: skip
     if hloc_pairs > 0:
         summary["hloc_pairs"] = str(write_localize_pairs(out / "pairs-localize.txt", topomap, seq, ids, q, hloc_pairs))
     write_outputs(out, topomap, result, summary, ids, frame_labels)

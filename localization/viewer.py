@@ -1,0 +1,195 @@
+"""``colonmapper view DIR``: one self-contained HTML page to replay a localization (or look at a map).
+
+No server and no internet: thumbnails are embedded as JPEG data URLs, the data as JSON, the player is a few
+lines of plain JavaScript. A person steps (buttons, arrow keys, slider) or plays through the query frames and
+sees the frame, the Bayes+R posterior over the nodes as a bar strip, p_sum, the accepted node's images, the
+ground-truth and predicted region bands with a cursor, and the map as a strip of node thumbnails with the
+current belief on it. ``?frame=K`` in the page's address opens frame K.
+"""
+
+from __future__ import annotations
+
+import base64
+import csv
+import html
+import json
+import logging
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from colonmapper.data import open_sequence
+from colonmapper.errors import ColonMapperError
+from colonmapper.mapping.figures import REGION_COLORS
+from colonmapper.utils import load_npz, write_text_atomic
+
+logger = logging.getLogger(__name__)
+
+
+def thumbnail(img: np.ndarray, size: int) -> str:
+    """A JPEG data URL of an RGB image scaled to ``size`` pixels wide."""
+    h, w = img.shape[:2]
+    small = cv2.resize(img, (size, max(1, round(h * size / w))), interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(small, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 80])
+    if not ok:
+        raise ColonMapperError("thumbnail could not be encoded")
+    return "data:image/jpeg;base64," + base64.b64encode(buf.tobytes()).decode()
+
+
+def _map_nodes(map_path: Path, thumb: int) -> tuple[list[dict], object]:
+    from colonmapper.mapping import load_map
+
+    topo = load_map(map_path)
+    try:
+        seq = open_sequence(topo.sequence_root)
+    except ColonMapperError as e:
+        raise ColonMapperError(f"{map_path}: its images cannot be read ({e})") from None
+    nodes = []
+    for i in range(topo.num_nodes):
+        frames = topo.node_frames(i)
+        pick = [int(frames[0]), int(frames[len(frames) // 2]), int(frames[-1])]
+        nodes.append(
+            {
+                "label": str(topo.node_labels[i]),
+                "frames": [int(f) for f in frames],
+                "thumbs": [thumbnail(seq.read(f), thumb) for f in pick],
+            }
+        )
+    return nodes, topo
+
+
+def build_page(folder: str | Path, thumb: int = 160) -> str:
+    """The page for a localization output (``summary.json`` + ``trace.npz``) or a map output (``map.npz``)."""
+    folder = Path(folder)
+    if (folder / "summary.json").is_file() and (folder / "trace.npz").is_file():
+        summary = json.loads((folder / "summary.json").read_text())
+        inputs = summary.get("inputs")
+        if not inputs:
+            raise ColonMapperError(f"{folder / 'summary.json'}: written before localize recorded its inputs; rerun it")
+        nodes, _ = _map_nodes(Path(inputs["map"]), thumb)
+        trace = load_npz(folder / "trace.npz")
+        with open(folder / "frames.csv") as f:
+            rows = list(csv.DictReader(f))
+        seq = open_sequence(inputs["sequence"], format=inputs.get("format") or "auto", frames=inputs.get("frames"))
+        frames = []
+        for t, row in enumerate(rows):
+            fid = int(row["frame"])
+            node, accepted = int(row["Bayes+R_node"]), bool(int(row["Bayes+R_accepted"]))
+            frames.append(
+                {
+                    "id": fid,
+                    "img": thumbnail(seq.read(fid), 2 * thumb),
+                    "truth": row["label"],
+                    "node": node,
+                    "accepted": accepted,
+                    "pred": nodes[node]["label"] if accepted else "none",
+                    "p_sum": round(float(trace["p_sum"][t]), 4),
+                    "rejected": bool(trace["rejected"][t]),
+                    "posterior": [round(float(v), 4) for v in trace["posterior"][t]],
+                }
+            )
+        title = f"localization replay: {Path(inputs['sequence']).name} in {Path(inputs['map']).parent.name}"
+    elif (folder / "map.npz").is_file():
+        nodes, _ = _map_nodes(folder / "map.npz", thumb)
+        frames, title = [], f"map: {folder.name} ({len(nodes)} nodes)"
+    else:
+        raise ColonMapperError(f"{folder}: neither a localization output (summary.json, trace.npz) nor a map (map.npz)")
+    data = {"title": title, "nodes": nodes, "frames": frames, "colors": REGION_COLORS}
+    return PAGE.replace("__TITLE__", html.escape(title)).replace("__DATA__", json.dumps(data).replace("</", "<\\/"))
+
+
+def write_viewer(folder: str | Path, out: str | Path | None = None, thumb: int = 160, overwrite: bool = False) -> Path:
+    """Write the page (default ``folder/viewer.html``) and return its path."""
+    out = Path(out) if out else Path(folder) / "viewer.html"
+    page = build_page(folder, thumb)
+    return write_text_atomic(out, page, overwrite)
+
+
+PAGE = """<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>__TITLE__</title>
+<style>
+body { font-family: sans-serif; margin: 12px; background: #fafafa; color: #222; }
+#top { display: flex; gap: 16px; align-items: flex-start; }
+#frame img { width: 320px; border: 3px solid #888; }
+#info div { margin: 3px 0; }
+canvas { display: block; margin: 6px 0; background: #fff; border: 1px solid #ccc; }
+#nodes { display: flex; overflow-x: auto; gap: 3px; padding: 4px 0; }
+.node { border: 3px solid #ccc; padding: 1px; text-align: center; font-size: 10px; }
+.node img { width: 64px; display: block; }
+#accepted img { width: 120px; margin-right: 4px; }
+button { font-size: 14px; }
+</style></head>
+<body>
+<h3 id="title"></h3>
+<div id="controls"><button id="prev">&#9664; step</button> <button id="play">play</button>
+ <button id="next">step &#9654;</button> <input id="slider" type="range" min="0" value="0" style="width:400px">
+ <span id="pos"></span></div>
+<div id="top">
+ <div id="frame"><img id="query" alt="query frame"></div>
+ <div id="info"><div>frame <b id="frame-id"></b></div><div>truth <b id="truth"></b></div>
+  <div>Bayes+R <b id="pred"></b> (node <span id="node"></span>)</div><div>p_sum <b id="psum"></b></div>
+  <div id="rejected"></div><div id="accepted"></div></div>
+</div>
+<div>posterior over the nodes</div><canvas id="posterior" width="900" height="90"></canvas>
+<div>regions: truth (top), Bayes+R (bottom)</div><canvas id="bands" width="900" height="36"></canvas>
+<div>map</div><div id="nodes"></div>
+<script id="data" type="application/json">__DATA__</script>
+<script>
+const D = JSON.parse(document.getElementById("data").textContent);
+const rgb = l => { const c = D.colors[l] || [150, 150, 150]; return `rgb(${c[0]},${c[1]},${c[2]})`; };
+document.getElementById("title").textContent = D.title;
+const strip = document.getElementById("nodes");
+D.nodes.forEach((n, i) => {
+  const d = document.createElement("div"); d.className = "node"; d.id = "node-" + i;
+  d.style.borderColor = rgb(n.label);
+  d.innerHTML = `<img src="${n.thumbs[1]}" alt="node ${i}">${i} ${n.label}`;
+  strip.appendChild(d);
+});
+let t = 0, timer = null;
+const N = D.frames.length;
+const slider = document.getElementById("slider"); slider.max = Math.max(0, N - 1);
+function bands() {
+  const c = document.getElementById("bands"), g = c.getContext("2d"), w = c.width / Math.max(1, N);
+  D.frames.forEach((f, i) => { g.fillStyle = rgb(f.truth); g.fillRect(i * w, 0, w + 1, 16);
+    g.fillStyle = rgb(f.pred); g.fillRect(i * w, 18, w + 1, 16); });
+  g.fillStyle = "#000"; g.fillRect(t * w, 0, Math.max(2, w), 36);
+}
+function show(k) {
+  if (!N) return;
+  t = Math.max(0, Math.min(N - 1, k)); const f = D.frames[t];
+  document.getElementById("query").src = f.img;
+  document.getElementById("query").style.borderColor = f.accepted ? rgb(f.pred) : "#888";
+  document.getElementById("frame-id").textContent = f.id;
+  document.getElementById("truth").textContent = f.truth;
+  document.getElementById("pred").textContent = f.accepted ? f.pred : "not localized";
+  document.getElementById("node").textContent = f.node;
+  document.getElementById("psum").textContent = f.p_sum.toFixed(3);
+  document.getElementById("rejected").textContent = f.rejected ? "rejected (wall / fluid)" : "";
+  document.getElementById("accepted").innerHTML = f.accepted ?
+    D.nodes[f.node].thumbs.map(s => `<img src="${s}" alt="accepted node image">`).join("") : "";
+  const c = document.getElementById("posterior"), g = c.getContext("2d");
+  g.clearRect(0, 0, c.width, c.height);
+  const w = c.width / f.posterior.length, top = Math.max(...f.posterior, 1e-9);
+  f.posterior.forEach((p, i) => { g.fillStyle = rgb(D.nodes[i].label);
+    const h = (c.height - 2) * p / top; g.fillRect(i * w, c.height - h, Math.max(1, w - 1), h); });
+  D.nodes.forEach((n, i) => { const e = document.getElementById("node-" + i);
+    e.style.background = `rgba(0,0,0,${(0.8 * f.posterior[i] / top).toFixed(3)})`; });
+  const cur = document.getElementById("node-" + f.node);  // keep the reported node in view on the map strip
+  strip.scrollLeft = cur.offsetLeft - strip.offsetLeft - strip.clientWidth / 2 + cur.offsetWidth / 2;
+  D.nodes.forEach((n, i) => { document.getElementById("node-" + i).style.outline = i === f.node && f.accepted ? "3px solid #000" : ""; });
+  document.body.dataset.frame = f.id; document.body.dataset.posterior = f.posterior.join(",");
+  document.getElementById("pos").textContent = `${t + 1} / ${N}`; slider.value = t; bands();
+}
+document.getElementById("prev").onclick = () => show(t - 1);
+document.getElementById("next").onclick = () => show(t + 1);
+slider.oninput = () => show(+slider.value);
+document.getElementById("play").onclick = () => {
+  if (timer) { clearInterval(timer); timer = null; return; }
+  timer = setInterval(() => { if (t >= N - 1) { clearInterval(timer); timer = null; } else show(t + 1); }, 150);
+};
+document.addEventListener("keydown", e => { if (e.key === "ArrowRight") show(t + 1); if (e.key === "ArrowLeft") show(t - 1); });
+if (!N) document.getElementById("controls").style.display = "none";
+show(+(new URLSearchParams(location.search).get("frame") || 0));
+</script></body></html>
+"""

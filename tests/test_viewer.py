@@ -1,0 +1,92 @@
+"""The replay viewer: a self-contained page, tested in a real headless browser where Chromium is installed."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from colonmapper.cli import main
+
+
+@pytest.fixture(scope="module")
+def replay(tiny_phantom, tmp_path_factory):
+    import torch
+
+    from colonmapper.data import open_sequence
+    from colonmapper.mapping.mapfile import TopoMap
+    from colonmapper.models import DescriptorNet, cached_descriptors, load_descriptor, save_checkpoint
+
+    d = tmp_path_factory.mktemp("view")
+    torch.manual_seed(0)
+    conf = {"arch": "resnet18", "aggregation": "gem", "input_size": [64, 64], "pretrained": "none"}
+    ck = save_checkpoint(DescriptorNet(conf), d / "m.pt")
+    net = load_descriptor(ck)
+    e0, e1 = tiny_phantom / "exploration_00", tiny_phantom / "exploration_01"
+    ids, desc = cached_descriptors(net, open_sequence(e0, frames="150:300"), d / "d.npz")
+    labels = open_sequence(e0).labels()
+    ptr = np.arange(0, 151, 10)
+    node_labels = [labels[int(ids[i])] for i in ptr[:-1]]
+    edges = np.stack([np.arange(14), np.arange(1, 15)], 1)
+    TopoMap(ptr, ids, desc, np.array(node_labels), edges, net.fingerprint, str(e0), [], {}).save(d / "map.npz")
+    args = ["localize", f"checkpoint={ck}", f"map={d}/map.npz", f"sequence={e1}", "frames=150:300:10",
+            f"reject={tiny_phantom / 'reject'}", f"out={d}/loc", "device=cpu"]  # fmt: skip
+    assert main(args) == 0
+    assert main(["view", f"dir={d}/loc"]) == 0
+    return d / "loc" / "viewer.html"
+
+
+def page_data(page: str) -> dict:
+    return json.loads(re.search(r'<script id="data" type="application/json">(.*?)</script>', page, re.S).group(1))
+
+
+def test_view_writes_one_self_contained_page(replay):
+    page = replay.read_text()
+    assert not re.search(r'(src|href)="(https?:)?//', page)  # nothing fetched: images are data URLs
+    data = page_data(page)
+    assert len(data["frames"]) == 15 and len(data["nodes"]) == 15
+    assert all(len(f["posterior"]) == 15 and abs(sum(f["posterior"]) - 1) < 0.01 for f in data["frames"])
+    assert all(f["img"].startswith("data:image/jpeg;base64,") for f in data["frames"])
+    assert [f["id"] for f in data["frames"]] == list(range(150, 300, 10))
+    assert main(["view", f"dir={replay.parent}"]) == 2  # an existing page is not replaced unasked
+
+
+def test_view_of_a_map_folder(replay):
+    page = replay.parent.parent / "m.html"
+    assert main(["view", f"dir={replay.parent.parent}", f"out={page}"]) == 0
+    data = page_data(page.read_text())
+    assert data["frames"] == [] and len(data["nodes"]) == 15
+
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="no Chromium here (apt-get install chromium)")
+def test_the_page_in_a_headless_browser_steps_frames_and_posterior(replay, tmp_path):
+    def dom(frame: int) -> str:
+        r = subprocess.run(
+            [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--dump-dom", f"file://{replay}?frame={frame}"],
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert r.returncode == 0, r.stderr[-2000:]
+        return r.stdout
+
+    first, later = dom(0), dom(5)
+    data = page_data(replay.read_text())
+    for html, k in ((first, 0), (later, 5)):
+        f = data["frames"][k]
+        assert f'data-frame="{f["id"]}"' in html  # the script ran and shows the frame asked for
+        assert f'<b id="frame-id">{f["id"]}</b>' in html and f'<b id="truth">{f["truth"]}</b>' in html
+    post = [re.search(r'data-posterior="([^"]*)"', h).group(1) for h in (first, later)]
+    assert post[0] != post[1]  # stepping changes the posterior shown
+    shot = tmp_path / "viewer.png"
+    r = subprocess.run(
+        [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", f"--screenshot={shot}", "--window-size=1000,900",
+         f"file://{replay}?frame=7"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert r.returncode == 0 and shot.stat().st_size > 10_000
