@@ -48,12 +48,13 @@ def linked_sequence(src: Path, out: Path, n: int) -> Path:
 def peak_rss(cmd: list[str]) -> tuple[float, float]:
     """(peak resident memory in MiB, seconds) of one command in its own process."""
     t0 = time.time()
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _, status, usage = os.wait4(proc.pid, 0)
-    err = proc.stderr.read().decode()
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd[:4])} failed: {err[-2000:]}")
+    env = {**os.environ, "COLONMAPPER_NO_PROGRESS": "1"}
+    with tempfile.TemporaryFile() as log:  # a file, not a pipe: a full pipe would block the child
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log, env=env)
+        _, status, usage = os.wait4(proc.pid, 0)
+        if os.waitstatus_to_exitcode(status) != 0:
+            log.seek(0)
+            raise RuntimeError(f"{' '.join(cmd[:4])} failed: {log.read().decode()[-2000:]}")
     return usage.ru_maxrss / 1024.0, time.time() - t0  # ru_maxrss is KiB on Linux
 
 

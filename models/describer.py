@@ -172,16 +172,19 @@ def sequence_descriptors(
     num_workers: int | None = None,
     replace: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Descriptors of a sequence through its store (:func:`cached_store`), with either kind of describer."""
-    if isinstance(describer, OnnxDescriber):
-        return cached_store(
-            store,
-            describer.fingerprint,
-            sequence,
-            describer.input_size,
-            lambda: describer.extract(sequence, batch_size),
-            replace,
-        )
-    from .extract import cached_descriptors
+    """Descriptors of a sequence through its store, with either kind of describer: reused only when the store was
+    made by this model from these very frames (:func:`cached_store`); otherwise extracted and written. A store of
+    another model or other frames is replaced, or, with ``replace=False`` (a store the user named), refused."""
+    fp = getattr(describer, "fingerprint", None)
+    if fp is None:  # a bare network, not a loaded checkpoint
+        from .checkpoint import model_fingerprint
 
-    return cached_descriptors(describer, sequence, store, batch_size, num_workers, replace)
+        fp = model_fingerprint(describer)
+    return cached_store(
+        store,
+        fp,
+        sequence,
+        getattr(describer, "input_size", None),
+        lambda: extract_all(describer, sequence, batch_size, num_workers),
+        replace,
+    )

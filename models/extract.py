@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -12,7 +11,8 @@ from torch.utils.data import DataLoader, Dataset
 from colonmapper.errors import ColonMapperError
 from colonmapper.utils import progress
 
-from .store import cached_store, load_store, sequence_identity, store_fingerprint  # noqa: F401  (re-exported)
+from .describer import sequence_descriptors as cached_descriptors  # noqa: F401  (one store path for both kinds)
+from .store import load_store, sequence_identity, store_fingerprint  # noqa: F401  (re-exported)
 
 logger = logging.getLogger(__name__)
 
@@ -84,36 +84,19 @@ def extract_sequence(
         pin_memory=cuda,
         persistent_workers=False,
     )
-    ids, descs = [], []
+    # filled in place: a list of per-batch arrays fragments the heap over a long video (peak RSS grew 10 KB a frame)
+    ids = np.zeros(len(sequence), np.int64)
+    desc = np.zeros((len(sequence), int(getattr(model, "dim", 0)) or 1), np.float32)
+    k = 0
     with torch.inference_mode(), torch.autocast("cuda", enabled=cuda and amp):
         for fid, img in progress(loader, desc=f"extract {sequence.name}", total=len(loader)):
             x = img.to(dev, non_blocking=True).float().div_(255.0)
             if cuda:
                 x = x.contiguous(memory_format=torch.channels_last)
-            descs.append(model(x).float().cpu().numpy())
-            ids.append(fid.numpy())
-    return np.concatenate(ids).astype(np.int64), _finite(np.concatenate(descs).astype(np.float32), str(sequence.root))
-
-
-def cached_descriptors(
-    model: torch.nn.Module,
-    sequence,
-    store: str | Path,
-    batch_size: int = 32,
-    num_workers: int | None = None,
-    replace: bool = True,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Reuse ``store`` only when it was made by this model from these very frames (:func:`sequence_identity`);
-    otherwise extract and write it. A store made by another model or from other frames is replaced, or, with
-    ``replace=False`` (a store the user named as an output), refused."""
-    from .checkpoint import model_fingerprint
-
-    fp = getattr(model, "fingerprint", None) or model_fingerprint(model)
-    return cached_store(
-        store,
-        fp,
-        sequence,
-        getattr(model, "input_size", None),
-        lambda: extract_sequence(model, sequence, batch_size, num_workers),
-        replace,
-    )
+            d = model(x).float().cpu().numpy()
+            if k == 0 and d.shape[1] != desc.shape[1]:  # a model without a declared dim
+                desc = np.zeros((len(sequence), d.shape[1]), np.float32)
+            desc[k : k + len(d)] = d
+            ids[k : k + len(d)] = fid.numpy()
+            k += len(d)
+    return ids, _finite(desc, str(sequence.root))
