@@ -102,6 +102,8 @@ def main() -> None:
             }  # fmt: skip
             for name, cmd in runs.items():
                 if name not in args.commands:
+                    if name == "map" and "localize" in args.commands:
+                        peak_rss(cmd)  # localize needs the map; not measured
                     continue
                 mib, secs = peak_rss(cmd)
                 rows.append(

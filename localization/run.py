@@ -19,6 +19,9 @@ logger = logging.getLogger(__name__)
 METHODS = ("SI", "SI+R", "Bayes", "Bayes+R")
 
 
+QUERY_CHUNK = 512
+
+
 def localize_descriptors(
     topomap,
     query_desc: np.ndarray,
@@ -35,8 +38,18 @@ def localize_descriptors(
     nodes = topomap.node_descriptors()
     bf = BayesFilter(nodes, None, **params)
     bfr = BayesFilter(nodes, reject_desc, **params)
-    # node scores of every frame: one matmul over all map images, then a segmented max
-    scores_all = node_scores(query_desc, topomap.image_desc, topomap.node_ptr)
+    # node scores of every frame: a matmul over all map images, then a segmented max, QUERY_CHUNK queries at a
+    # time (queries x map images at once grows with the square of a video's length: 160 MB at 20 000 frames)
+    scores_all = (
+        np.concatenate(
+            [
+                node_scores(query_desc[i : i + QUERY_CHUNK], topomap.image_desc, topomap.node_ptr)
+                for i in range(0, len(query_desc), QUERY_CHUNK)
+            ]
+        )
+        if len(query_desc)
+        else np.zeros((0, topomap.num_nodes), np.float32)
+    )
     rej_k = params.get("reject_k", 3)
     n = len(query_desc)
     out = {m: {"node": np.zeros(n, int), "score": np.zeros(n), "accepted": np.zeros(n, bool)} for m in METHODS}
