@@ -33,10 +33,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS, report  # noqa: E402
 
+from colonmapper.data import FrameCache  # noqa: E402
 from colonmapper.evaluation import save_benchmark  # noqa: E402
 from colonmapper.evaluation.benchmark import build_groundtruth_benchmark  # noqa: E402
 from colonmapper.evaluation.retrieval import benchmark_similarity, retrieval_metrics  # noqa: E402
-from colonmapper.evaluation.run import ImageCache, handcrafted_describer, model_describer, untrained_model  # noqa: E402
+from colonmapper.evaluation.run import handcrafted_describer, model_describer, untrained_model  # noqa: E402
 from colonmapper.mapping import SiftMatcher  # noqa: E402
 from colonmapper.models import load_descriptor  # noqa: E402
 from colonmapper.train import train  # noqa: E402
@@ -142,7 +143,7 @@ def score_overlap(describe, benches: dict[str, dict], bins: int = 100) -> dict:
     }
 
 
-def sift_rerank(describe, benches: dict[str, dict], cache: ImageCache, top: int = 20) -> dict:
+def sift_rerank(describe, benches: dict[str, dict], cache: FrameCache, top: int = 20) -> dict:
     """The descriptor's top ``top`` re-ranked by SIFT + RANSAC inliers (ties keep the descriptor's order)."""
     matcher = SiftMatcher(None)
     out = {}
@@ -339,7 +340,7 @@ def main() -> None:
     pre_history = json.loads((out / "pretrain" / "train" / "history.json").read_text())
     times["pretrain_s"] = time.time() - t0
 
-    cache = ImageCache(None)
+    cache = FrameCache(None)
     t0 = time.time()
     some_ck = str(pretrained)
     baselines = {

@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 import colonmapper
+from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence, resolve_mask
 from colonmapper.data.sequence import natural_key
 from colonmapper.errors import ColonMapperError
@@ -37,21 +38,11 @@ from .covisibility import from_reconstructions, pair_precision_recall, save_covi
 
 logger = logging.getLogger(__name__)
 
+# conf/covis.yaml's colmap block and the per-sequence settings beside it (what reconstruct_sequence reads)
 default_conf = {
-    "overlap": 10,  # sequential matching window
-    "loop_detection": False,
-    "vocab_tree": None,  # needed for loop detection
-    "max_num_features": 4096,
-    "camera_model": "auto",  # auto: from the sequence's calibration, else SIMPLE_RADIAL estimated
-    "calibration": None,  # a camera file (C3VD omnidirectional values, pinhole text, intrinsics.json)
-    "pose_order": "auto",  # C3VD pose.txt: auto | row | column
-    "min_shared_points": 1,
-    "min_model_size": 5,
-    "num_threads": -1,
-    "seed": 0,  # COLMAP's RANSAC and mapper sampling; null leaves COLMAP's own (time-based) seed
-    "deterministic": False,  # true: one thread throughout, so a rerun gives the same models (slower)
-    "device": "auto",
-    "mask": "auto",
+    **load_conf("covis", "colmap"),
+    **{k: load_conf("covis", k) for k in ("calibration", "pose_order")},
+    **{k: load_conf("common", k) for k in ("device",)},
 }
 
 
@@ -99,86 +90,109 @@ def _param(v: float) -> str:
     return f"{v:.6f}" if v == 0 or abs(v) >= 1 else f"{v:.9g}"
 
 
+def _frames_for_colmap(seq_path: str, frames: str | None, conf: dict):
+    """(sequence, image names relative to its root, name -> frame id): COLMAP reads image files by name."""
+    seq = open_sequence(seq_path, frames=frames, calibration=conf["calibration"], pose_order=conf["pose_order"])
+    if len(seq) < 3:
+        raise ColonMapperError(f"{seq_path}: {len(seq)} frames, too short to reconstruct (need >= 3)")
+    if seq.paths is None:
+        raise ColonMapperError(f"{seq_path}: COLMAP needs image files; extract the video's frames to a folder first")
+    image_root = Path(seq.root)
+    names = [str(Path(seq.paths[int(f)]).relative_to(image_root)) for f in seq.frame_ids]
+    return seq, names, {n: int(f) for n, f in zip(names, seq.frame_ids)}
+
+
+def _reader_options(pycolmap, seq, seq_path: str, conf: dict, out: Path):
+    """COLMAP's image reader: the camera model (and parameters) and the endoscope mask (written beside the model)."""
+    reader = pycolmap.ImageReaderOptions()
+    model, params = _camera(seq, conf)
+    reader.camera_model = model
+    if params:
+        reader.camera_params = params
+    mask = resolve_mask(conf["mask"], seq)
+    if mask is not None:
+        h, w = seq.image_shape
+        if mask.shape != (h, w):
+            raise ColonMapperError(f"{seq_path}: mask is {mask.shape[1]}x{mask.shape[0]} but frames are {w}x{h}")
+        cv2.imwrite(str(out / "mask.png"), mask)
+        reader.camera_mask_path = str(out / "mask.png")
+    return reader
+
+
+def _extract_and_match(pycolmap, db: Path, image_root: Path, names: list[str], reader, conf: dict) -> None:
+    """SIFT features of every image, then sequential matching (``overlap`` neighbours, optional loop detection)."""
+    ext = pycolmap.FeatureExtractionOptions()
+    ext.sift.max_num_features = int(conf["max_num_features"])
+    threads = _threads(conf)
+    ext.num_threads = threads
+    dev = {"auto": pycolmap.Device.auto, "cpu": pycolmap.Device.cpu, "cuda": pycolmap.Device.cuda}.get(
+        str(conf["device"]).split(":")[0], pycolmap.Device.auto
+    )
+    ext.use_gpu = dev != pycolmap.Device.cpu
+    pycolmap.extract_features(
+        db,
+        image_root,
+        image_names=names,
+        camera_mode=pycolmap.CameraMode.SINGLE,
+        reader_options=reader,
+        extraction_options=ext,
+        device=dev,
+    )
+    pairing = pycolmap.SequentialPairingOptions()
+    pairing.overlap = int(conf["overlap"])
+    if conf["loop_detection"]:
+        if not conf["vocab_tree"]:
+            raise ColonMapperError("loop_detection=true needs vocab_tree=PATH (a COLMAP vocabulary tree)")
+        pairing.loop_detection = True
+        pairing.vocab_tree_path = str(conf["vocab_tree"])
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = threads
+    matching.use_gpu = ext.use_gpu
+    pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing, device=dev)
+
+
+def _threads(conf: dict) -> int:
+    # threads interleave draws from COLMAP's generator: only one thread repeats a run exactly (measured)
+    return 1 if conf["deterministic"] else int(conf["num_threads"])
+
+
+def _incremental_mapping(pycolmap, db: Path, image_root: Path, sparse: Path, conf: dict, seq_path: str) -> dict:
+    """COLMAP's incremental mapper with several models allowed (a colonoscopy breaks into clusters); the models
+    that registered images, by id."""
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.min_model_size = int(conf["min_model_size"])
+    opts.num_threads = _threads(conf)
+    opts.multiple_models = True
+    sparse.mkdir(exist_ok=True)
+    recs = pycolmap.incremental_mapping(db, image_root, sparse, opts)
+    recs = {k: r for k, r in recs.items() if r.num_reg_images() > 0}
+    if not recs:
+        raise ColonMapperError(f"{seq_path}: COLMAP registered no model (too dark, too short or textureless?)")
+    return recs
+
+
 def reconstruct_sequence(seq_path: str, out_dir: str, conf: dict, frames: str | None = None) -> dict:
     """Run the pipeline on one sequence; returns its summary row (errors are reported, not raised)."""
-    import pycolmap
+    import pycolmap  # imported in the worker process only (see _run_isolated: import order matters to pycolmap)
 
     t0 = time.time()
+    conf = {**default_conf, **conf}
     if not conf.get("verbose"):
         pycolmap.logging.minloglevel = 2  # COLMAP's per-image INFO lines would drown the progress
     out = Path(out_dir)
-    name = out.name
-    row: dict = {"sequence": str(seq_path), "name": name}
+    row: dict = {"sequence": str(seq_path), "name": out.name}
     try:
-        seq = open_sequence(
-            seq_path, frames=frames, calibration=conf.get("calibration"), pose_order=conf.get("pose_order", "auto")
-        )
-        if len(seq) < 3:
-            raise ColonMapperError(f"{seq_path}: {len(seq)} frames, too short to reconstruct (need >= 3)")
-        if seq.paths is None:
-            raise ColonMapperError(
-                f"{seq_path}: COLMAP needs image files; extract the video's frames to a folder first"
-            )
+        seq, names, name_to_frame = _frames_for_colmap(seq_path, frames, conf)
         out.mkdir(parents=True, exist_ok=True)
-        image_root = Path(seq.root)
-        names = [str(Path(seq.paths[int(f)]).relative_to(image_root)) for f in seq.frame_ids]
-        name_to_frame = {n: int(f) for n, f in zip(names, seq.frame_ids)}
         db = out / "database.db"
         for p in (db, out / "sparse"):
             if p.exists():
                 shutil.rmtree(p) if p.is_dir() else p.unlink()
-        if conf.get("seed") is not None:
+        if conf["seed"] is not None:
             pycolmap.set_random_seed(int(conf["seed"]))
-        reader = pycolmap.ImageReaderOptions()
-        model, params = _camera(seq, conf)
-        reader.camera_model = model
-        if params:
-            reader.camera_params = params
-        mask = resolve_mask(conf.get("mask"), seq)
-        if mask is not None:
-            h, w = seq.image_shape
-            if mask.shape != (h, w):
-                raise ColonMapperError(f"{seq_path}: mask is {mask.shape[1]}x{mask.shape[0]} but frames are {w}x{h}")
-            cv2.imwrite(str(out / "mask.png"), mask)
-            reader.camera_mask_path = str(out / "mask.png")
-        ext = pycolmap.FeatureExtractionOptions()
-        ext.sift.max_num_features = int(conf["max_num_features"])
-        # threads interleave draws from COLMAP's generator: only one thread repeats a run exactly (measured)
-        threads = 1 if conf.get("deterministic") else int(conf["num_threads"])
-        ext.num_threads = threads
-        dev = {"auto": pycolmap.Device.auto, "cpu": pycolmap.Device.cpu, "cuda": pycolmap.Device.cuda}.get(
-            str(conf.get("device", "auto")).split(":")[0], pycolmap.Device.auto
-        )
-        ext.use_gpu = dev != pycolmap.Device.cpu
-        pycolmap.extract_features(
-            db,
-            image_root,
-            image_names=names,
-            camera_mode=pycolmap.CameraMode.SINGLE,
-            reader_options=reader,
-            extraction_options=ext,
-            device=dev,
-        )
-        pairing = pycolmap.SequentialPairingOptions()
-        pairing.overlap = int(conf["overlap"])
-        if conf.get("loop_detection"):
-            if not conf.get("vocab_tree"):
-                raise ColonMapperError("loop_detection=true needs vocab_tree=PATH (a COLMAP vocabulary tree)")
-            pairing.loop_detection = True
-            pairing.vocab_tree_path = str(conf["vocab_tree"])
-        matching = pycolmap.FeatureMatchingOptions()
-        matching.num_threads = threads
-        matching.use_gpu = ext.use_gpu
-        pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing, device=dev)
-        opts = pycolmap.IncrementalPipelineOptions()
-        opts.min_model_size = int(conf["min_model_size"])
-        opts.num_threads = threads
-        opts.multiple_models = True
-        (out / "sparse").mkdir(exist_ok=True)
-        recs = pycolmap.incremental_mapping(db, image_root, out / "sparse", opts)
-        recs = {k: r for k, r in recs.items() if r.num_reg_images() > 0}
-        if not recs:
-            raise ColonMapperError(f"{seq_path}: COLMAP registered no model (too dark, too short or textureless?)")
+        reader = _reader_options(pycolmap, seq, seq_path, conf, out)
+        _extract_and_match(pycolmap, db, Path(seq.root), names, reader, conf)
+        recs = _incremental_mapping(pycolmap, db, Path(seq.root), out / "sparse", conf, seq_path)
         covis = from_reconstructions(recs, name_to_frame, seq.frame_ids, int(conf["min_shared_points"]))
         _renumber_models(out / "sparse", covis)
         save_covis(out / "covis.npz", covis, str(seq.root), "colmap")

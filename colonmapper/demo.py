@@ -13,17 +13,38 @@ import logging
 import os
 import platform
 import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 from datetime import date
 from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
 from omegaconf import DictConfig, OmegaConf
+
+from colonmapper.colmap_covis import default_conf as covis_default
+from colonmapper.colmap_covis import load_covis, reconstruct_all, write_pairs_csv
+from colonmapper.colmap_covis.covisibility import cluster_links_from_groundtruth
+from colonmapper.conf import load_conf
+from colonmapper.data import open_sequence, read_labels
+from colonmapper.evaluation import build_groundtruth_benchmark, save_benchmark
+from colonmapper.evaluation.run import evaluate
+from colonmapper.localization import DECISIONS
+from colonmapper.localization.run import evaluate_localization, localize_descriptors, write_outputs
+from colonmapper.localization.viewer import write_viewer
+from colonmapper.mapping import MapperConfig, SiftMatcher, build_map, load_map
+from colonmapper.mapping.figures import map_figure
+from colonmapper.models import cached_descriptors, describe_images, load_descriptor
+from colonmapper.models.networks import phantom_weights
+from colonmapper.phantom import generate
+from colonmapper.train import train
+from colonmapper.train.pretrain import RECIPE_AUGMENT
 
 from .thresholds import describe as describe_thresholds
 from .thresholds import filter_params, paper_thresholds, resolve_thresholds
 from .thresholds import summary as threshold_summary
-from .utils import resolve_device, write_json_atomic, write_text_atomic
+from .utils import merge_conf, resolve_device, write_json_atomic, write_text_atomic
 
 logger = logging.getLogger("colonmapper.demo")
 
@@ -32,149 +53,125 @@ def _stage(name: str, done: bool):
     logger.info("== %s%s", name, " (reusing existing output)" if done else "")
 
 
-def run_demo(
-    out: str | Path,
-    quick: bool = False,
-    device: str = "auto",
-    seed: int = 7,
-    image_size: int = 256,
-    frames_per_phase: int = 300,
-    train_conf: dict | None = None,
-    colmap_conf: dict | None = None,
-) -> dict:
-    from colonmapper.colmap_covis import default_conf as covis_default
-    from colonmapper.colmap_covis import reconstruct_all
-    from colonmapper.data import open_sequence, read_labels
-    from colonmapper.evaluation import build_groundtruth_benchmark, save_benchmark
-    from colonmapper.evaluation.run import evaluate
-    from colonmapper.localization import DECISIONS
-    from colonmapper.localization.run import evaluate_localization, localize_descriptors, write_outputs
-    from colonmapper.localization.viewer import write_viewer
-    from colonmapper.mapping import MapperConfig, SiftMatcher, build_map, load_map
-    from colonmapper.mapping.figures import map_figure
-    from colonmapper.models import cached_descriptors, describe_images, load_descriptor
-    from colonmapper.models.networks import phantom_weights
-    from colonmapper.phantom import generate
-    from colonmapper.train import train
-    from colonmapper.train.pretrain import RECIPE_AUGMENT
+@dataclass
+class DemoRun:
+    """What every stage of the demo reads: where it writes, the device and the settings (conf/demo.yaml)."""
 
-    t_start = time.time()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    dev = resolve_device(device)
-    tc = {
-        "queries_per_epoch": 240,
-        "remine_every": 120,
-        "neg_pool": 600,
-        "epochs": 4,
-        "batch_size": 4,
-        "lr": 1e-4,
-        "input_size": 128,
-        "positive": "easy",
-        "pretrained": "phantom",
-        "augment": False,
-        **(train_conf or {}),
-    }
-    length_mm = None
-    if quick:  # a short colon keeps consecutive frames close with few frames
-        image_size, frames_per_phase, length_mm = 128, 70, 380.0
-        tc.update(queries_per_epoch=24, remine_every=24, neg_pool=60, epochs=2, input_size=96)
-    timings = {}
+    out: Path
+    quick: bool
+    dev: torch.device
+    seed: int
+    image_size: int
+    frames_per_phase: int
+    tc: dict  # the training settings
+    colmap_conf: dict
+    length_mm: float | None = None
+    timings: dict = field(default_factory=dict)
 
-    # 1. phantom: a patient, two explorations, a reject set
-    ph = out / "phantom"
-    t0 = time.time()
+    @property
+    def explorations(self) -> tuple[Path, Path]:
+        ph = self.out / "phantom"
+        return ph / "exploration_00", ph / "exploration_01"
+
+    @contextmanager
+    def timed(self, stage: str):
+        t0 = time.time()
+        yield
+        self.timings[stage] = time.time() - t0
+
+
+def demo_phantom(d: DemoRun) -> None:
+    """A patient (two explorations and a reject set), and a second, small one that only validates (it chooses
+    best.pt): never a frame the model trains on or is tested on."""
+    ph, val_ph = d.out / "phantom", d.out / "phantom_val"
     _stage("phantom", (ph / "summary.json").is_file())
     if not (ph / "summary.json").is_file():
         generate(
             {
-                "patient": {"seed": seed, "length_mm": length_mm},
+                "patient": {"seed": d.seed, "length_mm": d.length_mm},
                 "explorations": 2,
-                "image_size": image_size,
-                "frames_per_phase": frames_per_phase,
-                "reject": {"count": 25 if not quick else 6, "seed_offset": 1000},
+                "image_size": d.image_size,
+                "frames_per_phase": d.frames_per_phase,
+                "reject": {"count": 25 if not d.quick else 6, "seed_offset": 1000},
             },
             ph,
             overwrite=True,
         )
-    # a second, small patient only validates (chooses best.pt): never a frame the model trains on or is tested on
-    val_ph = out / "phantom_val"
     if not (val_ph / "summary.json").is_file():
         generate(
             {
-                "patient": {"seed": seed + 1, "length_mm": length_mm},
+                "patient": {"seed": d.seed + 1, "length_mm": d.length_mm},
                 "explorations": 1,
                 "image_size": 128,
-                "frames_per_phase": frames_per_phase // 2,
+                "frames_per_phase": d.frames_per_phase // 2,
                 "reject": {"count": 0, "seed_offset": 1000},
             },
             val_ph,
             overwrite=True,
         )
-    timings["phantom"] = time.time() - t0
-    e0, e1 = ph / "exploration_00", ph / "exploration_01"
-    n_phase = frames_per_phase
 
-    # 2. COLMAP covisibility of the training exploration (exploration_00, both phases)
-    t0 = time.time()
-    cov_dir = out / "covis"
+
+def demo_covisibility(d: DemoRun) -> dict:
+    """COLMAP covisibility of the training exploration (exploration_00, both phases); the person who links
+    clusters by hand is stood in for by the phantom's ground truth. Returns the covis summary row."""
+    e0, _ = d.explorations
+    cov_dir = d.out / "covis"
     _stage("COLMAP covisibility", (cov_dir / "exploration_00" / "done.json").is_file())
     rows = reconstruct_all(
-        [str(e0)], cov_dir, {**covis_default, "device": str(dev), **(colmap_conf or {})}, workers=1, resume=True
+        [str(e0)], cov_dir, {**covis_default, "device": str(d.dev), **d.colmap_conf}, workers=1, resume=True
     )
     if "error" in rows[0]:
         raise RuntimeError(rows[0]["error"])
-    covis_row = rows[0]
-    # the person who links clusters by hand is stood in for by the phantom's ground truth
-    from colonmapper.colmap_covis import load_covis, write_pairs_csv
-    from colonmapper.colmap_covis.covisibility import cluster_links_from_groundtruth
-
     links = cluster_links_from_groundtruth(load_covis(cov_dir / "exploration_00" / "covis.npz"), e0)
     write_pairs_csv(cov_dir / "exploration_00" / "cluster_links.csv", links, ("cluster_a", "cluster_b"))
-    covis_row = {**covis_row, "cluster_links": len(links)}
-    timings["covis"] = time.time() - t0
+    return {**rows[0], "cluster_links": len(links)}
 
-    # 3. retrieval benchmarks from ground truth (phantom coverage)
-    bench_dir = out / "benchmarks"
+
+def demo_benchmarks(d: DemoRun) -> Path:
+    """Retrieval benchmarks from the phantom's ground-truth coverage: intra (exploration_01's withdrawal against
+    its entry), cross (against exploration_00's withdrawal) and val (the validation patient)."""
+    e0, e1 = d.explorations
+    n_phase = d.frames_per_phase
+    bench_dir = d.out / "benchmarks"
     wd0 = np.arange(n_phase, 2 * n_phase)
     intra = build_groundtruth_benchmark(
         "intra", e1, np.arange(n_phase, 2 * n_phase, 5), e1, np.arange(0, n_phase, 2), overlap=0.5, min_frame_gap=20
     )
     cross = build_groundtruth_benchmark("cross", e1, np.arange(n_phase, 2 * n_phase, 5), e0, wd0[::2], overlap=0.5)
-    vh = frames_per_phase // 2
+    vh = d.frames_per_phase // 2
+    val_seq = d.out / "phantom_val" / "exploration_00"
     val = build_groundtruth_benchmark(
-        "val",
-        val_ph / "exploration_00",
-        np.arange(vh, 2 * vh, 4),
-        val_ph / "exploration_00",
-        np.arange(0, vh, 2),
-        overlap=0.5,
-        min_frame_gap=20,
+        "val", val_seq, np.arange(vh, 2 * vh, 4), val_seq, np.arange(0, vh, 2), overlap=0.5, min_frame_gap=20
     )
     for name, b in (("intra", intra), ("cross", cross), ("val", val)):
         save_benchmark(bench_dir / f"{name}.json", b)
+    return bench_dir
 
-    # 4. training: ResNet-18 + GeM at a small input on CPU; ResNet-50 + NetVLAD at 480x640 on CUDA
-    t0 = time.time()
-    train_dir = out / "train"
-    if dev.type == "cuda" and not quick:
-        model_conf = {
+
+def demo_model_conf(d: DemoRun) -> dict:
+    """ResNet-18 + GeM at a small input from the shipped phantom-pretrained backbone on CPU (benchmarks/learning.py:
+    the best start measured); ResNet-50 + NetVLAD at 480x640 on CUDA."""
+    if d.dev.type == "cuda" and not d.quick:
+        return {
             "arch": "resnet50",
             "aggregation": "netvlad",
             "input_size": [480, 640],
             "pretrained": "none",
             "freeze": "layer1",
         }
-    else:  # the shipped phantom-pretrained backbone (benchmarks/learning.py: the best start measured)
-        model_conf = {
-            "arch": "resnet18",
-            "aggregation": "gem",
-            "input_size": [tc["input_size"], tc["input_size"]],
-            "pretrained": tc["pretrained"],
-            "freeze": "layer1",
-        }
-    _stage("training", (train_dir / "best.pt").is_file() and (train_dir / "history.json").is_file())
-    conf = {
+    size = d.tc["input_size"]
+    return {
+        "arch": "resnet18",
+        "aggregation": "gem",
+        "input_size": [size, size],
+        "pretrained": d.tc["pretrained"],
+        "freeze": "layer1",
+    }
+
+
+def demo_train_conf(tc: dict) -> dict:
+    """The trainer's settings from the demo's ``train`` block (conf/demo.yaml)."""
+    return {
         "mining": {
             "queries_per_epoch": tc["queries_per_epoch"],
             "remine_every": tc["remine_every"],
@@ -186,24 +183,25 @@ def run_demo(
         "train": {"epochs": tc["epochs"], "batch_size": tc["batch_size"], "patience": 5},
         "augment": RECIPE_AUGMENT if tc["augment"] else {},
     }
+
+
+def demo_training(d: DemoRun, model_conf: dict, bench_dir: Path) -> list[dict]:
+    """Train (or resume) the descriptor on exploration_00's covisibility, validated on the other patient;
+    returns the history."""
+    tc, train_dir = d.tc, d.out / "train"
+    _stage("training", (train_dir / "best.pt").is_file() and (train_dir / "history.json").is_file())
+    conf = demo_train_conf(tc)
     history = json.loads((train_dir / "history.json").read_text()) if (train_dir / "history.json").is_file() else []
     if len(history) < tc["epochs"]:
-        res = train(
-            model_conf,
-            [str(cov_dir / "exploration_00" / "covis.npz")],
-            train_dir,
-            conf,
-            str(bench_dir / "val.json"),
-            str(dev),
-            resume=True,
-        )
+        covis = [str(d.out / "covis" / "exploration_00" / "covis.npz")]
+        res = train(model_conf, covis, train_dir, conf, str(bench_dir / "val.json"), str(d.dev), resume=True)
         history = res["history"]
-    timings["training"] = time.time() - t0
+    return history
 
-    # 5. retrieval evaluation against the baselines
-    t0 = time.time()
-    ev_dir = out / "retrieval"
-    checkpoints, names = [str(train_dir / "best.pt")], ["trained"]
+
+def demo_retrieval(d: DemoRun, model_conf: dict, bench_dir: Path) -> dict:
+    """mAP and recall@k of the trained model, its phantom-pretrained start, the untrained and handcrafted baselines."""
+    checkpoints, names = [str(d.out / "train" / "best.pt")], ["trained"]
     if model_conf["pretrained"] == "phantom":  # the start, without fine-tuning, as a row of its own
         checkpoints.append(str(phantom_weights()))
         names.append("phantom-pretrained")
@@ -211,37 +209,36 @@ def run_demo(
         [str(bench_dir / "intra.json"), str(bench_dir / "cross.json")],
         checkpoints,
         ["untrained", "handcrafted"],
-        ev_dir,
-        str(dev),
+        d.out / "retrieval",
+        str(d.dev),
         names=names,
         overwrite=True,
     )
-    retrieval = {}
+    retrieval: dict = {}
     for r in rows:
         retrieval.setdefault(r["model"], {})[r["benchmark"]] = {k: r[k] for k in ("mAP", "R@1", "R@5", "R@10")}
-    timings["retrieval"] = time.time() - t0
+    return retrieval
 
-    # 6. map from exploration_01's withdrawal with the offline SIFT matcher
-    t0 = time.time()
-    model = load_descriptor(train_dir / "best.pt", dev)
-    th = resolve_thresholds(model.thresholds, model.config["aggregation"], "checkpoint")
-    logger.info("%s", describe_thresholds(th))
-    map_dir = out / "map"
+
+def demo_mapping(d: DemoRun, model, th: dict):
+    """A map of exploration_01's withdrawal with the offline SIFT matcher; returns (map, its statistics)."""
+    _, e1 = d.explorations
+    n_phase = d.frames_per_phase
+    map_dir = d.out / "map"
     seq_map = open_sequence(e1, frames=f"{n_phase}:{2 * n_phase}")
     _stage("mapping", (map_dir / "map.npz").is_file())
     if not (map_dir / "map.npz").is_file() or load_map(map_dir / "map.npz").fingerprint != model.fingerprint:
         _, desc = cached_descriptors(model, seq_map, map_dir / "descriptors.npz")
         mask = np.asarray(cv2.imread(str(e1 / "mask.png"), 0))
-        s_skip = th["s_skip"]
         # SIFT inliers calibrated on the phantom (benchmarks/mapping_stats.py): 10 separate neighbours from unrelated
         # frames at 256 px, fewer pixels give proportionally fewer. The phantom moves ~5 mm between frames (a
         # 10 frames/s video): the paper's n_skip=7 is for 25-50 frames/s, here every frame is matched (n_skip=0)
-        min_matches = max(6, int(round(10 * image_size / 256)))
+        min_matches = max(6, int(round(10 * d.image_size / 256)))
         topo, map_stats = build_map(
             seq_map,
             desc,
             SiftMatcher(mask),
-            MapperConfig(s_skip=s_skip, n_skip=0, min_matches=min_matches),
+            MapperConfig(s_skip=th["s_skip"], n_skip=0, min_matches=min_matches),
             model.fingerprint,
             read_labels(e1 / "labels.csv"),
         )
@@ -250,17 +247,24 @@ def run_demo(
     topo = load_map(map_dir / "map.npz", model.fingerprint)
     map_stats = json.loads((map_dir / "map_stats.json").read_text())
     map_figure(topo, map_dir / "map.png")
-    timings["mapping"] = time.time() - t0
+    return topo, map_stats
 
-    # 7. localization: the other phase (intra) and the other exploration (cross), frames 1 of 5
-    t0 = time.time()
-    rej_seq = open_sequence(ph / "reject")
+
+def demo_localization(d: DemoRun, model, th: dict, topo) -> tuple[dict, dict, dict]:
+    """The other phase (intra) and the other exploration (cross), frames 1 of 5, under every decision rule and
+    threshold set; the p_sum decision's outputs and a viewer per query. Returns (p_sum summaries, decision
+    rules, threshold sets)."""
+    e0, e1 = d.explorations
+    n_phase = d.frames_per_phase
+    rej_seq = open_sequence(d.out / "phantom" / "reject")
     reject = describe_images(model, np.stack([img for _, img in rej_seq]))
     params = filter_params(th)
     loc, decisions, threshold_sets = {}, {}, {}
+    map_path = str((d.out / "map" / "map.npz").resolve())
     for name, seq_path, frames in (("intra", e1, f"0:{n_phase}:5"), ("cross", e0, f"{n_phase}:{2 * n_phase}:5")):
+        loc_dir = d.out / "localization" / name
         seq = open_sequence(seq_path, frames=frames)
-        ids, q = cached_descriptors(model, seq, out / "localization" / name / "query_descriptors.npz")
+        ids, q = cached_descriptors(model, seq, loc_dir / "query_descriptors.npz")
         labels = read_labels(Path(seq_path) / "labels.csv")
         decisions[name] = {}
         for decision in DECISIONS:  # the paper's rule (the default) first, the others beside it
@@ -271,25 +275,53 @@ def run_demo(
                 for m in ("Bayes", "Bayes+R")
             }
             if decision == "p_sum":
-                inputs = {"map": str((map_dir / "map.npz").resolve()), "sequence": str(Path(seq_path).resolve())}
-                write_outputs(
-                    out / "localization" / name,
-                    topo,
-                    result,
-                    {**summ, "inputs": {**inputs, "frames": frames}},
-                    ids,
-                    labels,
-                )
-                write_viewer(out / "localization" / name, overwrite=True)  # a replay a person can step through
+                inputs = {"map": map_path, "sequence": str(Path(seq_path).resolve()), "frames": frames}
+                write_outputs(loc_dir, topo, result, {**summ, "inputs": inputs}, ids, labels)
+                write_viewer(loc_dir, overwrite=True)  # a replay a person can step through
                 loc[name] = summ
         threshold_sets[name] = compare_threshold_sets(topo, q, reject, ids, labels, model)
-    timings["localization"] = time.time() - t0
+    return loc, decisions, threshold_sets
+
+
+def run_demo(out: str | Path, quick: bool = False, device: str = "auto", conf: dict | None = None) -> dict:
+    """The whole pipeline on a phantom patient (``conf`` over conf/demo.yaml: patient_seed, image_size,
+    frames_per_phase, train, colmap); writes ``report.md`` and ``summary.json`` under ``out`` and returns the
+    summary. Each stage reuses its output on a rerun."""
+    t_start = time.time()
+    c = merge_conf(load_conf("demo"), conf)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    d = DemoRun(
+        out, quick, resolve_device(device), int(c["patient_seed"]), int(c["image_size"]),
+        int(c["frames_per_phase"]), dict(c["train"]), dict(c["colmap"]),
+    )  # fmt: skip
+    if quick:  # a short colon keeps consecutive frames close with few frames
+        d.image_size, d.frames_per_phase, d.length_mm = 128, 70, 380.0
+        d.tc.update(queries_per_epoch=24, remine_every=24, neg_pool=60, epochs=2, input_size=96)
+
+    with d.timed("phantom"):
+        demo_phantom(d)
+    with d.timed("covis"):
+        covis_row = demo_covisibility(d)
+    bench_dir = demo_benchmarks(d)
+    model_conf = demo_model_conf(d)
+    with d.timed("training"):
+        history = demo_training(d, model_conf, bench_dir)
+    with d.timed("retrieval"):
+        retrieval = demo_retrieval(d, model_conf, bench_dir)
+    with d.timed("mapping"):
+        model = load_descriptor(out / "train" / "best.pt", d.dev)
+        th = resolve_thresholds(model.thresholds, model.config["aggregation"], "checkpoint")
+        logger.info("%s", describe_thresholds(th))
+        topo, map_stats = demo_mapping(d, model, th)
+    with d.timed("localization"):
+        loc, decisions, threshold_sets = demo_localization(d, model, th, topo)
 
     summary = {
         "date": date.today().isoformat(),
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, device {dev}",
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, device {d.dev}",
         "quick": quick,
-        "phantom": json.loads((ph / "summary.json").read_text()),
+        "phantom": json.loads((out / "phantom" / "summary.json").read_text()),
         "covis": covis_row,
         "training": {
             "model": model_conf,
@@ -309,7 +341,7 @@ def run_demo(
         },
         "decision_rules": decisions,
         "threshold_sets": threshold_sets,
-        "timings_s": timings,
+        "timings_s": d.timings,
         "total_s": time.time() - t_start,
     }
     write_json_atomic(out / "summary.json", summary)
@@ -321,8 +353,6 @@ def compare_threshold_sets(topo, q: np.ndarray, reject: np.ndarray, ids: np.ndar
     """PR area of the four methods with the paper's thresholds, the checkpoint's calibrated ones, the calibrated ones
     with the calibrated likelihood, and that with the window_mode decision (a checkpoint without calibration gives
     the paper's row only). The p_sum decision unless named."""
-    from colonmapper.localization.run import evaluate_localization, localize_descriptors
-
     agg = model.config["aggregation"]
     sets = {"paper": (paper_thresholds(agg), "paper", "p_sum")}
     if model.thresholds and model.thresholds.get("source") == "calibrated":
@@ -449,15 +479,8 @@ def render_report(s: dict) -> str:
 
 
 def run(cfg: DictConfig) -> None:
-    s = run_demo(
-        cfg.out,
-        bool(cfg.quick),
-        cfg.device,
-        int(cfg.patient_seed),
-        int(cfg.image_size),
-        int(cfg.frames_per_phase),
-        OmegaConf.to_container(cfg.train),
-        OmegaConf.to_container(cfg.colmap),
-    )
+    conf = {k: OmegaConf.to_container(cfg[k]) for k in ("train", "colmap")}
+    conf.update({k: int(cfg[k]) for k in ("patient_seed", "image_size", "frames_per_phase")})
+    s = run_demo(cfg.out, bool(cfg.quick), cfg.device, conf)
     print(render_report(s))
     print(f"wrote {cfg.out}/report.md and {cfg.out}/summary.json (every number above), figures under {cfg.out}/")

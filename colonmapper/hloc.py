@@ -31,7 +31,7 @@ def image_name(sequence, frame_id: int) -> str:
 
 def _h5py():
     try:
-        import h5py
+        import h5py  # the optional `hloc` extra
     except ImportError:
         raise ColonMapperError("hloc files need h5py: pip install 'colonmapper[hloc]'") from None
     return h5py

@@ -17,6 +17,7 @@ from typing import Any, Iterable, Iterator
 
 import numpy as np
 from omegaconf import OmegaConf
+from tqdm.auto import tqdm
 
 from .errors import ColonMapperError
 
@@ -25,7 +26,7 @@ logger = logging.getLogger("colonmapper")
 
 def resolve_device(device: str = "auto") -> "torch.device":  # noqa: F821
     """Turn ``auto|cpu|cuda|cuda:N|mps`` into a torch device, failing clearly if it is absent."""
-    import torch
+    import torch  # utils serve the torch-free paths too (map/localize from ONNX): torch only when asked
 
     device = str(device)
     if device == "auto":
@@ -52,7 +53,7 @@ def resolve_device(device: str = "auto") -> "torch.device":  # noqa: F821
 
 def seed_everything(seed: int, deterministic: bool = False) -> None:
     """Seed python, numpy and torch; optionally ask torch for deterministic kernels."""
-    import torch
+    import torch  # as in resolve_device: the torch-free paths import this module
 
     random.seed(seed)
     np.random.seed(seed % (2**32))
@@ -227,8 +228,6 @@ def setup_logging(verbose: bool = False) -> None:
 
 def progress(iterable: Iterable | None = None, **kwargs: Any):
     """A tqdm bar on stderr, disabled when COLONMAPPER_NO_PROGRESS is set (tests, CI logs)."""
-    from tqdm.auto import tqdm
-
     kwargs.setdefault("disable", bool(os.environ.get("COLONMAPPER_NO_PROGRESS")))
     kwargs.setdefault("dynamic_ncols", True)
     kwargs.setdefault("leave", False)

@@ -8,7 +8,7 @@ covis: ???             # the covisibility files the checkpoint trained on (posit
 out: null              # calibration.json and calibration.png (default: beside the checkpoint)
 calibration:
   max_frames: 1200     # per sequence: more are subsampled evenly
-  node_size: 8         # images per pseudo-node (a node's score is its best image's)
+  node_size: 8         # images per pseudo-node (a node's score is its best image's; the demo's maps hold 8.5 on average)
   s_skip_quantile: 0.5 # of consecutive-frame similarities
   floor: 0.01          # the calibrated likelihood stays inside [floor, 1 - floor]
   bins: 60

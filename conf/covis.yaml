@@ -14,7 +14,7 @@ pose_order: auto        # C3VD pose.txt: auto (decided per file) | row | column
 colmap:
   overlap: 10           # sequential matching window
   loop_detection: false
-  vocab_tree: null
+  vocab_tree: null      # a vocabulary tree file: needed for loop detection
   max_num_features: 4096
   camera_model: auto    # auto: the calibration when there is one, else SIMPLE_RADIAL estimated
   min_shared_points: 1  # the paper

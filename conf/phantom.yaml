@@ -13,7 +13,7 @@ frames: null          # optional start:stop:step snippet of each exploration
 camera:
   model: fisheye      # fisheye (equidistant) | pinhole
   fov_deg: 140.0
-trajectory:
+trajectory:           # multipliers of the average speed; angles in degrees; lateral_offset a fraction of the radius
   entry_speed: 1.0
   withdrawal_speed: 1.0
   jitter_deg: 6.0
@@ -23,6 +23,7 @@ trajectory:
   pauses: true
   back_and_forth: true
   retroflexion: true
+  retroflexion_fraction: 0.08   # of the withdrawal spent retroflexed
 nuisances:
   wall_closeup: true
   redout: true
@@ -30,7 +31,7 @@ nuisances:
   motion_blur: true
   overexposed: true
   underexposed: true
-nuisance_rate: 1.0
+nuisance_rate: 1.0    # multiplier of event frequencies
 deformation:
   enabled: true
   amplitude_mm: 5.0

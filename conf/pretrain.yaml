@@ -7,7 +7,7 @@ defaults:
 out: ???
 resume: true
 patients: 8            # training patients; one more is rendered for validation
-first_seed: 1000       # patient seeds first_seed .. first_seed + patients
+first_seed: 1000       # patient seeds first_seed .. first_seed + patients (the demo's patient is 7)
 phantom:
   image_size: 128
   frames_per_phase: 250
@@ -18,6 +18,8 @@ model:
   input_size: [96, 96]
   pretrained: none
 training:
+  # easy positives: from random weights the hard ones did not fit (the loss stayed at the margin over 600 steps
+  # on 4 phantom patients); easy ones do, as a curriculum before the paper's hard fine-tuning
   mining: {positive: easy, queries_per_epoch: 800, remine_every: 800, neg_pool: 1500, num_negatives: 5,
            negatives: {source: same}}
   optim: {lr: 3.0e-4, schedule: cosine, warmup_steps: 50}

@@ -1,5 +1,6 @@
 """Sequences (image folder, video, C3VD, EndoMapper, phantom), endoscope masks and region labels."""
 
+from .cache import FrameCache
 from .calibration import backproject, read_calibration
 from .labels import (
     REGIONS,
@@ -30,6 +31,7 @@ __all__ = [
     "erode_mask",
     "resolve_mask",
     "Sequence",
+    "FrameCache",
     "open_sequence",
     "parse_frames",
 ]

@@ -31,7 +31,7 @@ class BagOfSiftWords:
         return np.sqrt(d).astype(np.float32)  # RootSIFT
 
     def fit(self, images) -> "BagOfSiftWords":
-        import faiss
+        import faiss  # ~0.3 s of import for the handcrafted baseline only; eval of checkpoints needs none
 
         locs = [self._local(im) for im in images]
         x = np.concatenate([l for l in locs if len(l)]).astype(np.float32)

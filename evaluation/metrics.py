@@ -77,7 +77,7 @@ def similarity_matrix(queries: np.ndarray, database: np.ndarray, device: str = "
     """Exact dot-product similarities (Q, N), on CPU (numpy matmul) or a torch device."""
     if device == "cpu":
         return np.asarray(queries, np.float32) @ np.asarray(database, np.float32).T
-    import torch
+    import torch  # only for device=cuda/mps: localize and the CPU path import no torch
 
     q = torch.as_tensor(queries, device=device)
     d = torch.as_tensor(database, device=device)

@@ -4,14 +4,12 @@
 from __future__ import annotations
 
 import logging
-from collections import OrderedDict
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
-from colonmapper.data import open_sequence
+from colonmapper.data import FrameCache
 from colonmapper.errors import ColonMapperError
 from colonmapper.models import DescriptorNet, read_checkpoint
 from colonmapper.models.describer import describe_array, is_onnx, open_describer
@@ -25,44 +23,7 @@ from .retrieval import evaluate_benchmark, write_table
 logger = logging.getLogger(__name__)
 
 
-class ImageCache:
-    """Decoded frames per (sequence, frame), shared by all models of one evaluation; least recently used frames
-    are dropped beyond ``max_bytes`` (an EndoMapper video holds 10^4-10^5 frames)."""
-
-    def __init__(self, size: int | None, max_bytes: int = 512 << 20):
-        self.size, self.max_bytes = size, int(max_bytes)
-        self.data: OrderedDict[tuple[str, int], np.ndarray] = OrderedDict()
-        self.nbytes = 0
-
-    def get(self, seq: str, frames: list[int]) -> np.ndarray:
-        out: dict[int, np.ndarray] = {}
-        missing = []
-        for f in frames:
-            img = self.data.get((seq, f))
-            if img is None:
-                missing.append(f)
-            else:
-                self.data.move_to_end((seq, f))
-                out[f] = img
-        if missing:
-            s = open_sequence(seq)
-            for f in missing:
-                img = s.read(f)
-                if self.size:
-                    img = cv2.resize(img, (self.size, self.size), interpolation=cv2.INTER_AREA)
-                out[f] = img
-                self._put((seq, f), img)
-        return np.stack([out[f] for f in frames])
-
-    def _put(self, key: tuple[str, int], img: np.ndarray) -> None:
-        self.data[key] = img
-        self.nbytes += img.nbytes
-        while self.nbytes > self.max_bytes and len(self.data) > 1:
-            _, old = self.data.popitem(last=False)
-            self.nbytes -= old.nbytes
-
-
-def model_describer(model, cache: ImageCache, batch_size: int = 32, chunk: int = 256):
+def model_describer(model, cache: FrameCache, batch_size: int = 32, chunk: int = 256):
     """Descriptors per (sequence, frames), memoised; frames are decoded ``chunk`` at a time, so a database of a
     long video is never held decoded at once."""
     memo: dict = {}
@@ -78,7 +39,7 @@ def model_describer(model, cache: ImageCache, batch_size: int = 32, chunk: int =
     return describe
 
 
-def handcrafted_describer(benches: list[dict], cache: ImageCache, num_words: int = 256):
+def handcrafted_describer(benches: list[dict], cache: FrameCache, num_words: int = 256):
 
     fit_imgs = []
     for b in benches:
@@ -148,7 +109,7 @@ def evaluate(
         benchmarks,
         "benchmark",
     )
-    cache = ImageCache(image_size)
+    cache = FrameCache(image_size)
     describers = []
     # a run's best.pt is named by its run folder: runs/a/best.pt and runs/b/best.pt are a and b
     stems = [Path(ck).parent.name if Path(ck).stem in ("best", "last") else Path(ck).stem for ck in checkpoints]

@@ -12,6 +12,7 @@ from typing import Sequence
 
 import numpy as np
 
+from colonmapper.conf import load_conf
 from colonmapper.errors import ColonMapperError
 from colonmapper.thresholds import PAPER_THRESHOLDS, calibrated_likelihood
 
@@ -21,6 +22,9 @@ DECISIONS = ("p_sum", "posterior", "window_mode")
 #: one table of the paper's thresholds, ``colonmapper.thresholds``).
 MODEL_DEFAULTS = {agg: {k: v for k, v in th.items() if k != "s_skip"} for agg, th in PAPER_THRESHOLDS.items()}
 LIKELIHOODS = ("paper", "calibrated")
+# the CLI's filter settings (conf/localize.yaml) are the defaults below
+FILTER_DEFAULTS = load_conf("localize", "filter")
+_NETVLAD = MODEL_DEFAULTS["netvlad"]  # the thresholds that conf leaves to the checkpoint: the paper's NetVLAD ones
 
 
 def window_sum(x: np.ndarray, radius: int) -> np.ndarray:
@@ -169,18 +173,18 @@ class BayesFilter:
         node_descriptors: Sequence[np.ndarray],
         reject_descriptors: np.ndarray | None = None,
         *,
-        alpha: float = 0.05,
-        m: int = 2,
-        top_k: int = 7,
-        rest: float = 0.2,
-        score_threshold: float = 0.5,
-        low_score: float = 0.3,
-        reject_k: int = 3,
-        w: int = 3,
-        p_sum_threshold: float = 0.5,
-        decision: str = "p_sum",
-        initial: str = "uniform",
-        likelihood: str = "paper",
+        alpha: float = FILTER_DEFAULTS["alpha"],
+        m: int = FILTER_DEFAULTS["m"],
+        top_k: int = FILTER_DEFAULTS["top_k"],
+        rest: float = FILTER_DEFAULTS["rest"],
+        score_threshold: float = _NETVLAD["score_threshold"],
+        low_score: float = _NETVLAD["low_score"],
+        reject_k: int = FILTER_DEFAULTS["reject_k"],
+        w: int = FILTER_DEFAULTS["w"],
+        p_sum_threshold: float = FILTER_DEFAULTS["p_sum_threshold"],
+        decision: str = FILTER_DEFAULTS["decision"],
+        initial: str = FILTER_DEFAULTS["initial"],
+        likelihood: str = FILTER_DEFAULTS["likelihood"],
         likelihood_table: dict | None = None,
     ):
         if len(node_descriptors) == 0:

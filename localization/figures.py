@@ -6,11 +6,12 @@ from pathlib import Path
 
 import numpy as np
 
+from colonmapper.mapping.figures import REGION_COLORS
 from colonmapper.utils import atomic_path
 
 
 def _plt():
-    import matplotlib
+    import matplotlib  # ~0.4 s: only when a figure is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -39,7 +40,6 @@ def pr_figure(summary: dict, out_png: str | Path) -> Path:
 
 
 def probability_figure(topomap, result: dict, frame_ids: np.ndarray, labels: dict[int, str], out_png) -> Path:
-    from colonmapper.mapping.figures import REGION_COLORS
 
     plt = _plt()
     t = np.arange(len(frame_ids))

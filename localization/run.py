@@ -12,7 +12,8 @@ import numpy as np
 from colonmapper.evaluation.localization_pr import pr_curve, pr_curve_public_grid, precision_recall_at
 from colonmapper.utils import progress, save_npz_atomic, write_json_atomic, write_text_atomic
 
-from .bayes import BayesFilter, node_scores, reject_test, single_image, single_image_rejected
+from .bayes import FILTER_DEFAULTS, BayesFilter, node_scores, reject_test, single_image, single_image_rejected
+from .figures import pr_figure, probability_figure
 
 logger = logging.getLogger(__name__)
 
@@ -50,7 +51,7 @@ def localize_descriptors(
         if len(query_desc)
         else np.zeros((0, topomap.num_nodes), np.float32)
     )
-    rej_k = params.get("reject_k", 3)
+    rej_k = params.get("reject_k", FILTER_DEFAULTS["reject_k"])
     n = len(query_desc)
     out = {m: {"node": np.zeros(n, int), "score": np.zeros(n), "accepted": np.zeros(n, bool)} for m in METHODS}
     rejected = np.zeros(n, bool)
@@ -134,7 +135,6 @@ def write_outputs(
     labels: dict[int, str],
     overwrite: bool = True,
 ) -> None:
-    from .figures import pr_figure, probability_figure
 
     out.mkdir(parents=True, exist_ok=True)
     buf = io.StringIO()

@@ -10,10 +10,13 @@ import numpy as np
 from colonmapper.data import load_frame_labels, open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.hloc import image_name, write_pairs
+from colonmapper.mapping import load_map
+from colonmapper.models.describer import describe_array, open_describer, sequence_descriptors
 from colonmapper.thresholds import filter_params, resolve_thresholds
 from colonmapper.thresholds import summary as threshold_summary
 from colonmapper.utils import prepare_output_dir
 
+from .bayes import FILTER_DEFAULTS
 from .run import evaluate_localization, localize_descriptors, write_outputs
 
 
@@ -53,8 +56,6 @@ def localize(
 
     ``hloc_pairs=k`` also writes ``pairs-localize.txt``: each query's k most similar map images, in hloc's format,
     for a local-feature matcher to verify."""
-    from colonmapper.mapping import load_map
-    from colonmapper.models.describer import describe_array, open_describer, sequence_descriptors
     from colonmapper.models.store import load_store, store_fingerprint
 
     out = prepare_output_dir(out, ["summary.json"], overwrite)
@@ -109,7 +110,7 @@ def localize(
         "si_reject": si_reject,
         "si_threshold": si,
         "p_sum_threshold": params["p_sum_threshold"],
-        "likelihood": params.get("likelihood", "paper"),
+        "likelihood": params.get("likelihood", FILTER_DEFAULTS["likelihood"]),
     }
     summary["thresholds"] = threshold_summary(th)
     summary["inputs"] = {"map": str(Path(map_path).resolve()), "sequence": str(Path(sequence).resolve()),

@@ -21,6 +21,7 @@ import numpy as np
 
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
+from colonmapper.mapping import load_map
 from colonmapper.mapping.figures import REGION_COLORS
 from colonmapper.utils import load_npz, write_text_atomic
 
@@ -38,8 +39,6 @@ def thumbnail(img: np.ndarray, size: int) -> str:
 
 
 def _map_nodes(map_path: Path, thumb: int) -> tuple[list[dict], object]:
-    from colonmapper.mapping import load_map
-
     topo = load_map(map_path)
     try:
         seq = open_sequence(topo.sequence_root)

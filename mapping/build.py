@@ -104,7 +104,7 @@ def reextract(topomap: TopoMap, model, batch_size: int = 32) -> TopoMap:
     )
     fp = getattr(model, "fingerprint", None)
     if fp is None:  # a bare network, not a loaded checkpoint
-        from colonmapper.models import model_fingerprint
+        from colonmapper.models import model_fingerprint  # torch: only for a bare network (ONNX maps need none)
 
         fp = model_fingerprint(model)
     return TopoMap(

@@ -7,6 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.utils import atomic_path
 
@@ -23,8 +24,6 @@ REGION_COLORS = {  # RGB
 
 
 def map_figure(topomap, out_png: str | Path, thumb: int = 72, cols: int = 16) -> Path:
-    from colonmapper.data import open_sequence
-
     seq = open_sequence(topomap.sequence_root)
     tiles = []
     for i in range(topomap.num_nodes):

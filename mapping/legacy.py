@@ -40,7 +40,7 @@ def _allowed() -> dict[tuple[str, str], object]:
     import torch  # see _storage_from_bytes
 
     try:
-        from numpy._core import multiarray
+        from numpy._core import multiarray  # the module the pickles name moved in numpy 2
     except ImportError:  # numpy < 2
         from numpy.core import multiarray
 

@@ -13,9 +13,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from colonmapper.conf import load_conf
 from colonmapper.errors import ColonMapperError
 
 logger = logging.getLogger(__name__)
+
+# each matcher's options default to its conf/matcher/<name>.yaml (what the CLI composes)
+_SIFT, _LOFTR, _DISK = (load_conf(f"matcher/{name}") for name in ("sift", "loftr", "disk_lightglue"))
 
 
 def _mask_ok(mask: np.ndarray | None, pts: np.ndarray) -> np.ndarray:
@@ -37,10 +41,10 @@ class SiftMatcher:
     def __init__(
         self,
         mask: np.ndarray | None = None,
-        ratio: float = 0.8,
-        ransac_px: float = 2.0,
-        max_features: int = 2000,
-        image_size: int | None = None,
+        ratio: float = _SIFT["ratio"],
+        ransac_px: float = _SIFT["ransac_px"],
+        max_features: int = _SIFT["max_features"],
+        image_size: int | None = _SIFT["image_size"],
     ):
         self.mask, self.ratio, self.ransac_px, self.image_size = mask, ratio, ransac_px, image_size
         self.sift = cv2.SIFT_create(nfeatures=max_features)
@@ -52,6 +56,9 @@ class SiftMatcher:
         if key in self._cache and self._cache[key][0] is img:
             return self._cache[key][1]
         gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
+        if self.image_size and gray.shape[0] != self.image_size:
+            scale = self.image_size / gray.shape[0]
+            gray = cv2.resize(gray, (int(round(gray.shape[1] * scale)), self.image_size), interpolation=cv2.INTER_AREA)
         mask = self.mask
         if mask is not None and mask.shape != gray.shape:
             mask = cv2.resize(mask, gray.shape[::-1], interpolation=cv2.INTER_NEAREST)
@@ -80,7 +87,7 @@ class SiftMatcher:
 
 def _hub_weights(load, what: str, file_name: str, option: str):
     """Build a kornia model whose weights come from the torch hub cache, or fail naming the file and folder."""
-    import torch
+    import torch  # the network matchers only: SIFT maps run without torch (the ONNX path)
 
     try:
         return load()
@@ -92,7 +99,7 @@ def _hub_weights(load, what: str, file_name: str, option: str):
 
 
 def _state_dict_file(path: str | Path, what: str, key: str) -> dict:
-    import torch
+    import torch  # as in _hub_weights
 
     path = Path(path)
     if not path.is_file():
@@ -113,14 +120,14 @@ class LoFTRMatcher:
 
     def __init__(
         self,
-        weights: str = "outdoor",
+        weights: str = _LOFTR["weights"],
         mask: np.ndarray | None = None,
-        confidence: float = 0.2,
-        image_size: int = 256,
+        confidence: float = _LOFTR["confidence"],
+        image_size: int = _LOFTR["image_size"],
         device: str = "cpu",
-        coarse_threshold: float | None = None,
+        coarse_threshold: float | None = _LOFTR["coarse_threshold"],
     ):
-        import kornia.feature as KF
+        import kornia.feature as KF  # kornia + torch: ~2 s of import, for this matcher only
         import torch
 
         self.torch = torch
@@ -185,15 +192,15 @@ class DiskLightGlueMatcher:
 
     def __init__(
         self,
-        disk_weights: str = "depth",
-        lightglue_weights: str = "disk",
+        disk_weights: str = _DISK["disk_weights"],
+        lightglue_weights: str = _DISK["lightglue_weights"],
         mask: np.ndarray | None = None,
-        max_keypoints: int = 1024,
-        filter_threshold: float = 0.1,
-        image_size: int = 256,
+        max_keypoints: int = _DISK["max_keypoints"],
+        filter_threshold: float = _DISK["filter_threshold"],
+        image_size: int = _DISK["image_size"],
         device: str = "cpu",
     ):
-        import kornia.feature as KF
+        import kornia.feature as KF  # kornia + torch: ~2 s of import, for this matcher only
         import torch
 
         self.torch = torch

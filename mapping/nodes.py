@@ -16,7 +16,9 @@ from typing import Callable
 
 import numpy as np
 
+from colonmapper.conf import load_conf
 from colonmapper.errors import ColonMapperError
+from colonmapper.thresholds import PAPER_THRESHOLDS
 
 
 @dataclass
@@ -26,20 +28,25 @@ class Node:
     images: list[np.ndarray] = field(default_factory=list)
 
 
+_MAPPING = load_conf("map", "mapping")  # the CLI's mapping settings are the defaults below (conf/map.yaml)
+
+
 @dataclass
 class MapperConfig:
-    s_skip: float = 0.6  # NetVLAD 0.6, GeM 0.92
-    n_skip: int = 7  # EndoMapper 7, C3VD 10
-    min_matches: int = 100  # LoFTR matches of the paper; the SIFT matcher uses its calibrated value
-    max_images: int = 10
-    min_images: int = 3
-    compare: str = "last"  # last (paper) | all (public code: similarity to every image of the node)
-    match_against: str = "last"  # last (paper) | middle (public code on C3VD)
-    min_frame_gap: int = 0  # public code: 4 (an addition needs >= 4 stream frames since the last one)
-    min_gap_rule: str = "skip"  # skip: a frame too soon is skipped | close: it closes the node (public code)
-    n_skip_count: str = "paper"  # paper: match after n_skip skips | public: match the n_skip-th similar frame
-    on_failed_match: str = "drop"  # drop (paper, public code): the next frame starts a node | start: this one
-    keep_last_node: bool = True  # public code: false (the node open at the end is never inserted)
+    # the two thresholds conf/map.yaml leaves to the checkpoint and the matcher: the paper's NetVLAD s_skip
+    # (GeM 0.92) and LoFTR's match count (the SIFT matcher has its own calibrated value)
+    s_skip: float = PAPER_THRESHOLDS["netvlad"]["s_skip"]
+    n_skip: int = _MAPPING["n_skip"]  # EndoMapper 7, C3VD 10
+    min_matches: int = load_conf("matcher/loftr", "min_matches")
+    max_images: int = _MAPPING["max_images"]
+    min_images: int = _MAPPING["min_images"]
+    compare: str = _MAPPING["compare"]  # last (paper) | all (public code: similarity to every image of the node)
+    match_against: str = _MAPPING["match_against"]  # last (paper) | middle (public code on C3VD)
+    min_frame_gap: int = _MAPPING["min_frame_gap"]  # public code: 4 (>= 4 stream frames since the last addition)
+    min_gap_rule: str = _MAPPING["min_gap_rule"]  # skip: a frame too soon is skipped | close: it closes the node
+    n_skip_count: str = _MAPPING["n_skip_count"]  # paper: match after n_skip skips | public: the n_skip-th similar
+    on_failed_match: str = _MAPPING["on_failed_match"]  # drop (paper, public code): the next frame starts a node
+    keep_last_node: bool = _MAPPING["keep_last_node"]  # public code: false (the node open at the end is dropped)
 
     def __post_init__(self) -> None:
         for key, allowed in (

@@ -15,7 +15,7 @@ from colonmapper.errors import ColonMapperError
 from colonmapper.thresholds import paper_thresholds
 from colonmapper.utils import atomic_path, resolve_device
 
-from .networks import ARCHS, CHECKPOINT_FORMAT, DescriptorNet, load_weights_file
+from .networks import ARCHS, CHECKPOINT_FORMAT, MODEL_DEFAULTS, DescriptorNet, load_weights_file, model_settings
 from .store import ONNX_FORMAT, ONNX_META
 
 logger = logging.getLogger(__name__)
@@ -68,8 +68,8 @@ def save_checkpoint(
         "config": _plain(config),
         "preprocessing": {
             "input_size": list(model.input_size),
-            "mean": _plain(config.get("mean", [0.485, 0.456, 0.406])),
-            "std": _plain(config.get("std", [0.229, 0.224, 0.225])),
+            "mean": _plain(model_settings(config)["mean"]),
+            "std": _plain(model_settings(config)["std"]),
             "range": "rgb [0, 1]",
             "mask": model.mask is not None,
         },
@@ -220,8 +220,8 @@ def convert_cirtorch(
         "input_size": list(input_size),
         "aggregation": "gem",
         "gem_prenorm": False,
-        "mean": [float(v) for v in meta.get("mean", [0.485, 0.456, 0.406])],
-        "std": [float(v) for v in meta.get("std", [0.229, 0.224, 0.225])],
+        "mean": [float(v) for v in meta.get("mean", MODEL_DEFAULTS["mean"])],  # cirtorch's default: ImageNet's
+        "std": [float(v) for v in meta.get("std", MODEL_DEFAULTS["std"])],
     }
     state = {"backbone." + k[len("features.") :]: v for k, v in sd.items() if k.startswith("features.")}
     state["aggregation.p"] = sd["pool.p"].reshape(1)
@@ -366,7 +366,7 @@ def export_onnx(
 def _write_onnx_metadata(path: Path, model: DescriptorNet, frame_size: tuple[int, int]) -> None:
     """What map and localize need from a checkpoint, in the ONNX file's metadata: the fingerprint (the same as
     the checkpoint's: maps built with either are interchangeable), the config, the thresholds, the frame size."""
-    import onnx
+    import onnx  # the optional `onnx` extra
 
     graph = onnx.load(str(path))
     config = {k: v for k, v in model.config.items() if k != "mask"}

@@ -32,7 +32,7 @@ class OnnxDescriber:
 
     def __init__(self, path: str | Path, device: str = "auto"):
         try:
-            import onnxruntime as ort
+            import onnxruntime as ort  # the optional `onnx` extra
         except ImportError:
             raise ColonMapperError(
                 f"{path}: an ONNX describer needs onnxruntime: pip install 'colonmapper[onnx]'"
@@ -150,7 +150,7 @@ def describe_array(describer, images: np.ndarray, batch_size: int = 32) -> np.nd
     """(N, D) descriptors of uint8 RGB images with either kind of describer."""
     if isinstance(describer, OnnxDescriber):
         return describer.describe(images, batch_size)
-    from .extract import describe_images
+    from .extract import describe_images  # torch: this module stays torch-free for the ONNX path
 
     return describe_images(describer, images, batch_size)
 
@@ -159,7 +159,7 @@ def extract_all(describer, sequence, batch_size: int = 32, num_workers: int | No
     """(frame_ids, descriptors) of every selected frame, no store, with either kind of describer."""
     if isinstance(describer, OnnxDescriber):
         return describer.extract(sequence, batch_size)
-    from .extract import extract_sequence
+    from .extract import extract_sequence  # torch, as above
 
     return extract_sequence(describer, sequence, batch_size, num_workers)
 
@@ -177,7 +177,7 @@ def sequence_descriptors(
     another model or other frames is replaced, or, with ``replace=False`` (a store the user named), refused."""
     fp = getattr(describer, "fingerprint", None)
     if fp is None:  # a bare network, not a loaded checkpoint
-        from .checkpoint import model_fingerprint
+        from .checkpoint import model_fingerprint  # torch, as above
 
         fp = model_fingerprint(describer)
     return cached_store(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 
+import cv2
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
@@ -27,8 +28,6 @@ class FrameDataset(Dataset):
         return len(self.sequence)
 
     def __getitem__(self, i: int):
-        import cv2
-
         fid = int(self.sequence.frame_ids[i])
         img = self.sequence.read(fid)
         if self.size is not None and img.shape[:2] != tuple(self.size):

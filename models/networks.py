@@ -5,13 +5,16 @@ from __future__ import annotations
 import logging
 import os
 import re
+from importlib.resources import files
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from colonmapper.conf import load_conf
 from colonmapper.errors import ColonMapperError
 
 logger = logging.getLogger(__name__)
@@ -19,12 +22,18 @@ logger = logging.getLogger(__name__)
 ARCHS = {"resnet18": (256, 512), "resnet50": (1024, 2048), "resnet101": (1024, 2048)}  # channels after layer3, layer4
 LAYER_INDEX = {"conv1": 0, "layer1": 4, "layer2": 5, "layer3": 6, "layer4": 7}  # index among ResNet children
 
+#: what a model config leaves out (conf/model_defaults.yaml): the CLI's model options compose the same file
+MODEL_DEFAULTS = load_conf("model_defaults")
+
+
+def model_settings(config: dict) -> dict:
+    """A model config with the keys it leaves out taken from :data:`MODEL_DEFAULTS` (older checkpoints)."""
+    return {**MODEL_DEFAULTS, **config}
+
 
 def phantom_weights() -> Path:
     """The phantom-pretrained ResNet-18 + GeM this package ships (``models/weights``, made by
     ``python benchmarks/learning.py``'s pretraining stage: ``colonmapper pretrain`` with its settings)."""
-    from importlib.resources import files
-
     return Path(str(files("colonmapper.models") / "weights" / "phantom_r18_gem.pt"))
 
 
@@ -33,7 +42,7 @@ def torch_cache_dir() -> Path:
 
 
 def _imagenet_state_dict(arch: str) -> dict:
-    import torchvision
+    import torchvision  # ~0.5 s: only where a backbone is built (stores and ONNX files need none)
 
     weights = {
         "resnet18": torchvision.models.ResNet18_Weights.IMAGENET1K_V1,
@@ -85,7 +94,7 @@ def _checkpoint_backbone(payload: dict, path: Path, arch: str, crop: str) -> dic
     cfg = payload.get("config", {})
     if cfg.get("arch") != arch:
         raise ColonMapperError(f"{path}: a {cfg.get('arch')} checkpoint cannot start a {arch} backbone")
-    have = cfg.get("crop", "layer3")
+    have = model_settings(cfg)["crop"]
     if LAYER_INDEX[have] < LAYER_INDEX[crop]:
         raise ColonMapperError(f"{path}: its backbone ends at {have}; this model needs up to {crop}")
     return {
@@ -104,7 +113,7 @@ def build_backbone(
     phantom-pretrained ResNet-18, :func:`phantom_weights`), a torchvision state dict file, or one of this
     project's checkpoints (its backbone: e.g. one made by ``colonmapper pretrain``).
     """
-    import torchvision
+    import torchvision  # ~0.5 s: only where a backbone is built (stores and ONNX files need none)
 
     if arch not in ARCHS:
         raise ColonMapperError(f"arch '{arch}': expected one of {', '.join(ARCHS)}")
@@ -153,8 +162,9 @@ def effective_freeze(config: dict) -> str:
     The paper freezes layer1 because it holds ImageNet features; frozen at a random initialisation it would
     only keep noise, so a model without pretrained weights trains every layer.
     """
-    freeze = config.get("freeze", "layer1") or "none"
-    return freeze if config.get("pretrained", "none") not in ("none", None) else "none"
+    config = model_settings(config)
+    freeze = config["freeze"] or "none"
+    return freeze if config["pretrained"] not in ("none", None) else "none"
 
 
 class GeM(nn.Module):
@@ -204,36 +214,40 @@ class NetVLAD(nn.Module):
         return vlad.flatten(1)
 
 
+def _gem(c: dict, channels: int) -> tuple[nn.Module, int]:
+    return GeM(float(c["gem_p"]), prenorm=bool(c["gem_prenorm"])), channels
+
+
+def _netvlad(c: dict, channels: int) -> tuple[nn.Module, int]:
+    return NetVLAD(int(c["num_clusters"]), channels), channels * int(c["num_clusters"])
+
+
+#: name -> ``build(model settings, backbone channels) -> (module, descriptor dim)``. A new aggregation is one
+#: module (B, C, H, W) -> (B, D) and one entry here (docs/architecture.md).
+AGGREGATIONS: dict[str, Callable[[dict, int], tuple[nn.Module, int]]] = {"gem": _gem, "netvlad": _netvlad}
+
+
 class DescriptorNet(nn.Module):
     """RGB in [0, 1] (B, 3, H, W) -> (B, D) L2-normalised descriptors, with the checkpoint's own preprocessing."""
 
     def __init__(self, config: dict):
         super().__init__()
         self.config = dict(config)
-        c = self.config
-        self.backbone, channels = build_backbone(c["arch"], c.get("crop", "layer3"), c.get("pretrained", "none"))
-        freeze_backbone(self.backbone, effective_freeze(c), bool(c.get("freeze_bn", False)))
-        if c["aggregation"] == "gem":
-            self.aggregation = GeM(float(c.get("gem_p", 3.0)), prenorm=bool(c.get("gem_prenorm", True)))
-            dim = channels
-        elif c["aggregation"] == "netvlad":
-            self.aggregation = NetVLAD(int(c.get("num_clusters", 64)), channels)
-            dim = channels * int(c.get("num_clusters", 64))
-        else:
-            raise ColonMapperError(f"aggregation '{c['aggregation']}': expected gem or netvlad")
+        c = model_settings(self.config)
+        self.backbone, channels = build_backbone(c["arch"], c["crop"], c["pretrained"])
+        freeze_backbone(self.backbone, effective_freeze(c), bool(c["freeze_bn"]))
+        if c["aggregation"] not in AGGREGATIONS:
+            raise ColonMapperError(f"aggregation '{c['aggregation']}': expected {' or '.join(AGGREGATIONS)}")
+        self.aggregation, dim = AGGREGATIONS[c["aggregation"]](c, channels)
         self.projection = None
-        if c.get("projection", "none") == "linear":
+        if c["projection"] == "linear":
             self.projection = nn.Linear(dim, int(c["out_dim"]))
             dim = int(c["out_dim"])
         self.channels, self.dim = channels, dim
-        size = c.get("input_size", [480, 640])
+        size = c["input_size"]
         self.input_size = (int(size[0]), int(size[1]))
-        self.register_buffer(
-            "mean", torch.tensor(c.get("mean", [0.485, 0.456, 0.406])).view(1, 3, 1, 1), persistent=False
-        )
-        self.register_buffer(
-            "std", torch.tensor(c.get("std", [0.229, 0.224, 0.225])).view(1, 3, 1, 1), persistent=False
-        )
+        self.register_buffer("mean", torch.tensor(c["mean"]).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(c["std"]).view(1, 3, 1, 1), persistent=False)
         mask = c.get("mask")
         self.register_buffer(
             "mask", None if mask is None else torch.tensor(np.asarray(mask, np.float32))[None, None], persistent=False
@@ -270,7 +284,7 @@ def init_netvlad(
     model: DescriptorNet, images: torch.Tensor | list, num_descriptors: int = 50000, seed: int = 0, batch_size: int = 16
 ) -> None:
     """k-means (faiss) on backbone features of training images, then NetVLAD.init_params."""
-    import faiss
+    import faiss  # ~0.3 s: NetVLAD initialisation only
 
     if not isinstance(model.aggregation, NetVLAD):
         raise ColonMapperError("init_netvlad: model does not use NetVLAD")

@@ -18,12 +18,16 @@ import cv2
 import numpy as np
 import tifffile
 
+from colonmapper.conf import load_conf
+from colonmapper.data.labels import read_labels, write_labels
+from colonmapper.data.sequence import parse_frames
 from colonmapper.errors import ColonMapperError
 from colonmapper.utils import (
     _umask,
     atomic_dir,
     check_output,
     load_npz,
+    merge_conf,
     prepare_output_dir,
     progress,
     save_npz_atomic,
@@ -39,23 +43,7 @@ from .trajectory import NUISANCES, TrajectoryConfig, make_trajectory
 
 logger = logging.getLogger(__name__)
 
-default_conf = {
-    "patient": {"seed": 7, "length_mm": None},
-    "explorations": 2,
-    "image_size": 256,
-    "frames_per_phase": 600,
-    "camera": {"model": "fisheye", "fov_deg": 140.0},
-    "trajectory": {},
-    "nuisances": {k: True for k in NUISANCES},
-    "nuisance_rate": 1.0,
-    "deformation": {"enabled": True, "amplitude_mm": 5.0, "peristalsis": 0.04},
-    "appearance": {"vary": True},
-    "fluid_pools": 3,
-    "reject": {"count": 25, "seed_offset": 1000},
-    "workers": 2,
-    "fps": 10.0,
-    "frames": None,  # optional start:stop:step of each exploration to render (snippets for tests)
-}
+default_conf = {k: v for k, v in load_conf("phantom").items() if k != "out"}  # conf/phantom.yaml
 
 
 @dataclass
@@ -84,11 +72,9 @@ def _build(spec: ExplorationSpec):
     rng = np.random.default_rng([spec.patient_seed, 2, spec.index])
     deform = make_deformation(rng, **spec.deformation)
     app = make_appearance(rng, **spec.appearance)
-    intr = make_intrinsics(
-        spec.camera.get("model", "fisheye"), spec.image_size, spec.image_size, spec.camera.get("fov_deg", 140.0)
-    )
+    intr = make_intrinsics(spec.camera["model"], spec.image_size, spec.image_size, spec.camera["fov_deg"])
     pools = np.zeros((0, 2))
-    if spec.nuisances.get("fluid", True) and spec.fluid_pools > 0:
+    if spec.nuisances["fluid"] and spec.fluid_pools > 0:
         pools = np.stack(
             [rng.uniform(200, patient.length - 120, spec.fluid_pools), rng.uniform(15, 30, spec.fluid_pools)], 1
         )
@@ -209,7 +195,6 @@ def write_exploration(spec: ExplorationSpec, out: Path, workers: int = 2, overwr
     t0 = time.time()
     patient, deform, intr, traj, renderer, pools = _build(spec)
     n_total = len(traj.s)
-    from colonmapper.data.sequence import parse_frames
 
     ids = parse_frames(spec.frames, n_total)
     n = len(ids)
@@ -263,8 +248,6 @@ def write_exploration(spec: ExplorationSpec, out: Path, workers: int = 2, overwr
             ]
         )
     write_text_atomic(tmp / "nuisances.csv", rows.getvalue())
-    from colonmapper.data.labels import write_labels
-
     write_labels(tmp / "labels.csv", labels)
     save_npz_atomic(
         tmp / "coverage.npz",
@@ -309,7 +292,8 @@ def write_reject_set(seed: int, count: int, image_size: int, out: Path, camera: 
     rng = np.random.default_rng([seed, 4])
     deform = make_deformation(rng)
     app = make_appearance(rng)
-    intr = make_intrinsics(camera.get("model", "fisheye"), image_size, image_size, camera.get("fov_deg", 140.0))
+    camera = merge_conf(default_conf["camera"], camera)
+    intr = make_intrinsics(camera["model"], image_size, image_size, camera["fov_deg"])
     pools = np.stack([np.linspace(200, patient.length - 150, 8), np.full(8, 30.0)], 1)
     renderer = Renderer(patient, deform, atlas, app, intr, fluid_pools=pools)
     with atomic_dir(out, overwrite=overwrite) as tmp:
@@ -343,8 +327,6 @@ def write_reject_set(seed: int, count: int, image_size: int, out: Path, camera: 
 
 
 def contact_sheet(seq_dir: Path, out_png: Path, count: int = 24, cols: int = 6, thumb: int = 160) -> Path:
-    from colonmapper.data.labels import read_labels
-
     labels = read_labels(seq_dir / "labels.csv")
     ids = sorted(labels)
     pick = [ids[i] for i in np.linspace(0, len(ids) - 1, count).astype(int)]
@@ -367,7 +349,8 @@ def contact_sheet(seq_dir: Path, out_png: Path, count: int = 24, cols: int = 6, 
 
 def generate(conf: dict, out: str | Path, overwrite: bool = False) -> dict:
     """Render a patient's explorations and a reject set under ``out``; returns (and writes) the summary."""
-    conf = {**default_conf, **{k: v for k, v in conf.items() if v is not None or k == "length_mm"}}
+    # None at the top level keeps the default (a CLI null); nested settings merge key by key
+    conf = merge_conf(default_conf, {k: v for k, v in conf.items() if v is not None})
     out = prepare_output_dir(out)
     t0 = time.time()
     if out.exists() and any(out.iterdir()) and not overwrite:
@@ -391,7 +374,7 @@ def generate(conf: dict, out: str | Path, overwrite: bool = False) -> dict:
             appearance=dict(conf["appearance"]),
             fluid_pools=int(conf["fluid_pools"]),
             fps=float(conf["fps"]),
-            length_mm=conf["patient"].get("length_mm"),
+            length_mm=conf["patient"]["length_mm"],
             frames=conf.get("frames"),
         )
         folder = out / f"exploration_{e:02d}"

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from embreex import rtcore_scene as rtcs
+from embreex.mesh_construction import TriangleMesh
 
 from .appearance import Appearance, TextureAtlas
 from .camera import pixel_rays
@@ -107,9 +109,6 @@ class Renderer:
     def render(
         self, pose: np.ndarray, s_cam: float, t: float, flags: dict[str, bool], rng: np.random.Generator
     ) -> FrameOutput:
-        from embreex import rtcore_scene as rtcs
-        from embreex.mesh_construction import TriangleMesh
-
         verts, normals, S, TH = tube_window(
             self.patient, self.deform, s_cam - self.window[0], s_cam + self.window[1], t, self.ring_step, self.n_theta
         )

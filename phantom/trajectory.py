@@ -10,23 +10,29 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-NUISANCES = ("wall_closeup", "redout", "fluid", "motion_blur", "overexposed", "underexposed")
+from colonmapper.conf import load_conf
+
+_PHANTOM = load_conf("phantom")  # conf/phantom.yaml: the defaults below are its trajectory and nuisance settings
+_T = _PHANTOM["trajectory"]
 
 
 @dataclass
 class TrajectoryConfig:
-    entry_speed: float = 1.0  # multiplier of the average speed
-    withdrawal_speed: float = 1.0
-    jitter_deg: float = 6.0
-    look_around_deg: float = 18.0
-    roll_deg: float = 25.0
-    lateral_offset: float = 0.3  # fraction of the radius
-    pauses: bool = True
-    back_and_forth: bool = True
-    retroflexion: bool = True
-    retroflexion_fraction: float = 0.08
-    nuisances: dict = field(default_factory=lambda: {k: True for k in NUISANCES})
-    nuisance_rate: float = 1.0  # multiplier of event frequencies
+    entry_speed: float = _T["entry_speed"]  # multiplier of the average speed
+    withdrawal_speed: float = _T["withdrawal_speed"]
+    jitter_deg: float = _T["jitter_deg"]
+    look_around_deg: float = _T["look_around_deg"]
+    roll_deg: float = _T["roll_deg"]
+    lateral_offset: float = _T["lateral_offset"]  # fraction of the radius
+    pauses: bool = _T["pauses"]
+    back_and_forth: bool = _T["back_and_forth"]
+    retroflexion: bool = _T["retroflexion"]
+    retroflexion_fraction: float = _T["retroflexion_fraction"]
+    nuisances: dict = field(default_factory=lambda: dict(_PHANTOM["nuisances"]))
+    nuisance_rate: float = _PHANTOM["nuisance_rate"]  # multiplier of event frequencies
+
+
+NUISANCES = tuple(_PHANTOM["nuisances"])
 
 
 @dataclass
@@ -68,7 +74,7 @@ def make_trajectory(
 ) -> Trajectory:
     n = int(frames_per_phase)
     s_start, s_end = 35.0, length_mm - end_margin_mm
-    nz = cfg.nuisances
+    nz = {**_PHANTOM["nuisances"], **cfg.nuisances}
     rate = cfg.nuisance_rate
 
     # entry: monotone but irregular progress
@@ -77,7 +83,7 @@ def make_trajectory(
     yaw_e = _smooth_noise(rng, n, np.deg2rad(cfg.jitter_deg), 1.5)
     pitch_e = _smooth_noise(rng, n, np.deg2rad(cfg.jitter_deg), 1.5)
     off_e = np.stack([_smooth_noise(rng, n, cfg.lateral_offset, 8) for _ in range(2)], 1)
-    wall = _events(rng, n, 1.2 * rate, (6, 14)) if nz.get("wall_closeup", True) else np.zeros(n, bool)
+    wall = _events(rng, n, 1.2 * rate, (6, 14)) if nz["wall_closeup"] else np.zeros(n, bool)
     if wall.any():  # turn towards the wall and approach it
         direction = rng.uniform(0, 2 * np.pi)
         ramp = np.convolve(wall.astype(float), np.ones(5) / 5, mode="same")
@@ -119,16 +125,16 @@ def make_trajectory(
     offset = np.clip(np.r_[off_e, off_w], -0.75, 0.75)
     flags = {k: np.zeros(N, bool) for k in NUISANCES}
     flags["wall_closeup"][:n] = wall
-    if nz.get("redout", True):
+    if nz["redout"]:
         flags["redout"] = _events(rng, N, 0.4 * rate, (2, 5))
         flags["redout"][n + n_w :] = False
-    if nz.get("motion_blur", True):
+    if nz["motion_blur"]:
         # blur where the scope moves fast: the entry's rushes; the careful withdrawal rarely blurs
         fast = np.r_[np.abs(np.gradient(s_entry)) > 5.0, np.abs(np.gradient(s_with)) > 7.0]
         flags["motion_blur"] = fast | _events(rng, N, 1.0 * rate, (1, 3))
-    if nz.get("overexposed", True):
+    if nz["overexposed"]:
         flags["overexposed"] = _events(rng, N, 0.4 * rate, (2, 5))
-    if nz.get("underexposed", True):
+    if nz["underexposed"]:
         flags["underexposed"] = _events(rng, N, 0.4 * rate, (2, 5)) & ~flags["overexposed"]
     phase = np.r_[np.zeros(n, int), np.ones(N - n, int)]
     return Trajectory(

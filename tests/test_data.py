@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from colonmapper.data import (
+    FrameCache,
     estimate_mask,
     import_frame_labels,
     import_node_range_labels,
@@ -202,3 +203,13 @@ def test_resolve_mask_uses_shipped_png(tiny_phantom):
     m = resolve_mask("auto", seq, erode=0)
     assert m.shape == (128, 128) and m[64, 64] == 255 and m[0, 0] == 0
     assert resolve_mask("none", seq) is None
+
+
+def test_frame_cache_is_bounded_and_keeps_what_it_returns(tiny_phantom):
+    seq = str(tiny_phantom / "exploration_00")
+    one = FrameCache(32).get(seq, [0])[0]
+    cache = FrameCache(32, max_bytes=3 * one.nbytes)
+    imgs = cache.get(seq, [0, 1, 2, 3, 4])
+    assert imgs.shape == (5, 32, 32, 3) and len(cache.data) == 3 and cache.nbytes <= 3 * one.nbytes
+    assert [f for _, f in cache.data] == [2, 3, 4]  # the least recently used went first
+    assert np.array_equal(cache.get(seq, [0])[0], imgs[0])  # an evicted frame decodes again, identically

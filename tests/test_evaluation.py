@@ -173,18 +173,6 @@ def test_eval_names_runs_by_folder_and_refuses_duplicates(tiny_phantom, tmp_path
     assert r.returncode == 2 and "given twice" in r.stderr and not (tmp_path / "t2").exists()
 
 
-def test_image_cache_is_bounded_and_keeps_what_it_returns(tiny_phantom):
-    from colonmapper.evaluation.run import ImageCache
-
-    seq = str(tiny_phantom / "exploration_00")
-    one = ImageCache(32).get(seq, [0])[0]
-    cache = ImageCache(32, max_bytes=3 * one.nbytes)
-    imgs = cache.get(seq, [0, 1, 2, 3, 4])
-    assert imgs.shape == (5, 32, 32, 3) and len(cache.data) == 3 and cache.nbytes <= 3 * one.nbytes
-    assert [f for _, f in cache.data] == [2, 3, 4]  # the least recently used went first
-    assert np.array_equal(cache.get(seq, [0])[0], imgs[0])  # an evicted frame decodes again, identically
-
-
 @pytest.mark.parametrize(
     "content,message",
     [

@@ -136,6 +136,18 @@ def test_sift_matcher_respects_mask():
     assert len(p0) and (p0[:, 0] < 64).all()
 
 
+def test_sift_image_size_resizes_before_matching():
+    img = _textured()  # 128 px
+    mask = np.zeros((128, 128), np.uint8)
+    mask[:, :64] = 255
+    small = SiftMatcher(mask, image_size=64)
+    p_small, _ = small._features(img)
+    p_full, _ = SiftMatcher(mask)._features(img)
+    assert len(p_small) and p_small[:, 1].max() < 64 and p_small[:, 0].max() < 32  # keypoints of the 64 px frame
+    assert p_full[:, 1].max() > 64  # and the mask followed the resize
+    assert small(img, np.roll(img, 2, axis=1)) > 0
+
+
 def test_loftr_mask_really_applied(tmp_path):
     import kornia.feature as KF
     import torch

@@ -91,16 +91,17 @@ CONF = {
 
 
 def test_short_training_lowers_loss_and_improves_val_map(train_data, tmp_path):
+    from colonmapper.data import FrameCache
     from colonmapper.evaluation.benchmark import load_benchmark
     from colonmapper.evaluation.retrieval import evaluate_benchmark
-    from colonmapper.evaluation.run import ImageCache, model_describer
+    from colonmapper.evaluation.run import model_describer
     from colonmapper.models import DescriptorNet, load_descriptor
     from colonmapper.train import train
 
     torch.manual_seed(0)
     untrained = DescriptorNet(MODEL).eval()
     bench = load_benchmark(train_data / "val.json")
-    before = evaluate_benchmark(bench, model_describer(untrained, ImageCache(None)))["mAP"]
+    before = evaluate_benchmark(bench, model_describer(untrained, FrameCache(None)))["mAP"]
     res = train(MODEL, [str(train_data / "c0" / "covis.npz")], tmp_path, CONF, str(train_data / "val.json"), "cpu")
     h = res["history"]
     assert h[-1]["loss"] < h[0]["loss"]
@@ -358,6 +359,6 @@ def test_training_image_bank_is_bounded_and_returns_the_same_pixels(train_data):
     capped = ImageBank(index, (32, 32), max_bytes=10 * per_image)
     a = free.get(ids)
     b = capped.get(ids)
-    assert torch.equal(a, b) and len(capped.cache) == 10 and capped.bytes <= 10 * per_image
+    assert torch.equal(a, b) and len(capped.frames.data) == 10 and capped.frames.nbytes <= 10 * per_image
     assert torch.equal(capped.get(ids[:5]), a[:5])  # evicted images are decoded again, the same pixels
-    assert len(free.cache) == 60
+    assert len(free.frames.data) == 60

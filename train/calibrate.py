@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.mining import build_index, negative_mask
@@ -35,14 +36,7 @@ from colonmapper.utils import atomic_path, write_json_atomic
 
 logger = logging.getLogger(__name__)
 
-default_conf = {
-    "max_frames": 1200,  # per sequence: more are subsampled evenly
-    "node_size": 8,  # images per pseudo-node (the demo's maps hold 8.5 on average)
-    "s_skip_quantile": 0.5,  # of consecutive-frame similarities
-    "floor": 0.01,  # the calibrated likelihood stays inside [floor, 1 - floor]
-    "bins": 60,
-    "min_pairs": 20,  # fewer positives or negatives than this: refuse to calibrate
-}
+default_conf = load_conf("calibrate", "calibration")
 
 
 def youden_threshold(pos: np.ndarray, neg: np.ndarray) -> float:
@@ -198,7 +192,7 @@ def calibrate(
 
 def calibration_figure(th: dict, path: str | Path, paper: dict | None = None) -> Path:
     """Positive / negative node-score and consecutive-frame histograms with the chosen thresholds drawn on."""
-    import matplotlib
+    import matplotlib  # ~0.4 s: only when the figure is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -14,51 +14,24 @@ import logging
 from pathlib import Path
 
 import numpy as np
-from omegaconf import OmegaConf
 
 from colonmapper.colmap_covis import groundtruth_covis, groundtruth_cross_covis, save_covis, save_cross_covis
+from colonmapper.conf import load_conf
 from colonmapper.evaluation import build_groundtruth_benchmark, save_benchmark
 from colonmapper.phantom import generate_cohort
 from colonmapper.utils import merge_conf
 
-from .augment import default_conf as augment_default
 from .trainer import train
 
 logger = logging.getLogger(__name__)
 
 
-def _augment_group(name: str) -> dict:
-    """A ``conf/augment/<name>.yaml`` over the defaults: the one source of the recipe's augmentation."""
-    from importlib.resources import files
+RECIPE_AUGMENT = load_conf("augment/colonoscopy")  # the recipe's augmentation
 
-    return {
-        **augment_default,
-        **OmegaConf.to_container(OmegaConf.load(files("colonmapper.conf") / "augment" / f"{name}.yaml")),
-    }
-
-
-RECIPE_AUGMENT = _augment_group("colonoscopy")
-
+# conf/pretrain.yaml without what only the CLI has (out, resume); its training.augment composes RECIPE_AUGMENT
 default_conf = {
-    "patients": 8,  # training patients; one more is rendered for validation
-    "first_seed": 1000,  # patient seeds first_seed ... first_seed + patients (the demo's patient is 7)
-    "phantom": {"image_size": 128, "frames_per_phase": 250},
-    "model": {"arch": "resnet18", "crop": "layer3", "aggregation": "gem", "input_size": [96, 96], "pretrained": "none"},
-    "training": {
-        # easy positives: from random weights the hard ones did not fit (the loss stayed at the margin over
-        # 600 steps on 4 phantom patients); easy ones do, as a curriculum before the paper's hard fine-tuning
-        "mining": {
-            "positive": "easy",
-            "queries_per_epoch": 800,
-            "remine_every": 800,
-            "neg_pool": 1500,
-            "num_negatives": 5,
-            "negatives": {"source": "same"},
-        },
-        "optim": {"lr": 3e-4, "schedule": "cosine", "warmup_steps": 50},
-        "train": {"epochs": 10, "batch_size": 8, "patience": 10, "seed": 0},
-        "augment": RECIPE_AUGMENT,
-    },
+    **{k: v for k, v in load_conf("pretrain").items() if k not in ("out", "resume")},
+    "training": {**load_conf("pretrain", "training"), "augment": RECIPE_AUGMENT},
 }
 
 

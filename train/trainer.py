@@ -12,98 +12,55 @@ import logging
 import math
 import os
 import time
-from collections import OrderedDict
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch.utils.tensorboard import SummaryWriter
 
+from colonmapper.conf import load_conf
+from colonmapper.data import FrameCache
 from colonmapper.errors import ColonMapperError
+from colonmapper.evaluation.benchmark import load_benchmark
+from colonmapper.evaluation.retrieval import evaluate_benchmark
+from colonmapper.evaluation.run import model_describer
+from colonmapper.mining import MinedTriplets, build_index, mine, sample_queries
+from colonmapper.models import DescriptorNet, init_netvlad, read_checkpoint, save_checkpoint
+from colonmapper.models.networks import effective_freeze, model_settings
 from colonmapper.utils import merge_conf, prepare_output_dir, progress, resolve_device, write_json_atomic
 
 from .augment import augment, augment_conf
-from .augment import default_conf as augment_default
 from .calibrate import calibrate as fit_thresholds
 
 logger = logging.getLogger(__name__)
 
+# the CLI's defaults (conf/train.yaml and the groups it chooses), for callers that pass a partial conf
 default_conf = {
-    "mining": {
-        "positive": "hard",
-        "pos_pool": 10,
-        "neg_pool": 5000,
-        "num_negatives": 10,
-        "negatives": {"source": "same"},
-        "queries_per_epoch": 5000,
-        "remine_every": 1000,
-        "fp16_bank": "auto",
-        "min_shared_points": 1,
-        "gt_min_overlap": 30,
-    },
-    "optim": {
-        "name": "adam",
-        "lr": 1e-5,
-        "weight_decay": 0.0,
-        "momentum": 0.9,
-        "schedule": "constant",
-        "warmup_steps": 0,
-        "min_lr_ratio": 0.01,
-    },
-    "augment": dict(augment_default),
-    "train": {
-        "batch_size": 4,
-        "margin": 0.1,
-        "epochs": 30,
-        "patience": 5,
-        "amp": True,
-        "seed": 0,
-        "describe_batch": 64,
-        "tb_triplets": 4,
-        "checkpoint_every": 1,
-        "bank_max_gib": 8.0,
-        "netvlad_init_images": 200,
-        "log_every": 10,
-    },
+    "mining": load_conf("mining/hard"),
+    "optim": load_conf("optim/adam"),
+    "augment": load_conf("augment/none"),
+    "train": load_conf("train", "train"),
 }
 
 
 class ImageBank:
-    """Training images decoded on first use at the model's input size, kept as uint8 CHW tensors.
+    """Training images by index row, at the model's input size, as uint8 (N, 3, H, W) tensors.
 
-    Bounded: past ``max_bytes`` the least recently used images are dropped and decoded again when needed (the
-    same pixels, so training does not change; a 10^5-frame video at 256x320 would need 24 GiB).
+    The frames come from one bounded :class:`~colonmapper.data.FrameCache` (past ``max_bytes`` the least
+    recently used are decoded again when needed: the same pixels, so training does not change; a 10^5-frame
+    video at 256x320 would need 24 GiB).
     """
 
     def __init__(self, index, size: tuple[int, int], max_bytes: float = 8 * 2**30):
-        from colonmapper.data import open_sequence
-
-        self.index, self.size, self.max_bytes = index, size, float(max_bytes)
-        self.sequences = [open_sequence(s) for s in index.sequences]
-        self.cache: OrderedDict[int, torch.Tensor] = OrderedDict()
-        self.bytes = 0
+        self.index, self.size = index, size
+        self.frames = FrameCache(size, max_bytes)
 
     def get(self, idx: np.ndarray) -> torch.Tensor:
-        import cv2
-
-        out = []
-        for i in np.asarray(idx).ravel():
-            i = int(i)
-            t = self.cache.get(i)
-            if t is None:
-                img = self.sequences[self.index.seq[i]].read(int(self.index.frame[i]))
-                if img.shape[:2] != tuple(self.size):
-                    img = cv2.resize(img, (self.size[1], self.size[0]), interpolation=cv2.INTER_AREA)
-                t = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)
-                self.cache[i] = t
-                self.bytes += t.numel()
-                while self.bytes > self.max_bytes and len(self.cache) > 1:
-                    _, old = self.cache.popitem(last=False)
-                    self.bytes -= old.numel()
-            else:
-                self.cache.move_to_end(i)
-            out.append(t)
-        return torch.stack(out)
+        seqs, frames = self.index.sequences, self.index.frame
+        imgs = [self.frames.frame(seqs[self.index.seq[i]], int(frames[i])) for i in np.asarray(idx).ravel()]
+        return torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).contiguous()
 
 
 def describe_bank(
@@ -175,6 +132,411 @@ def run_differences(saved: dict, current: dict) -> list[str]:
     return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and not k.endswith(RESUME_FREE))
 
 
+def _adam(params, oc: dict) -> torch.optim.Optimizer:
+    return torch.optim.Adam(params, lr=float(oc["lr"]), weight_decay=float(oc["weight_decay"]))
+
+
+def _sgd(params, oc: dict) -> torch.optim.Optimizer:
+    return torch.optim.SGD(
+        params, lr=float(oc["lr"]), momentum=float(oc["momentum"]), weight_decay=float(oc["weight_decay"])
+    )
+
+
+#: ``optim.name`` -> ``build(trainable parameters, optim conf)``; a new optimiser is one entry here and one
+#: ``conf/optim/<name>.yaml``.
+OPTIMIZERS = {"adam": _adam, "sgd": _sgd}
+
+
+def build_optimizer(params, oc: dict) -> torch.optim.Optimizer:
+    """The optimiser ``oc["name"]`` of :data:`OPTIMIZERS` over ``params``."""
+    if oc["name"] not in OPTIMIZERS:
+        raise ColonMapperError(f"optim.name='{oc['name']}': expected {' or '.join(OPTIMIZERS)}")
+    return OPTIMIZERS[oc["name"]](params, oc)
+
+
+def _device(device: str) -> tuple[int, int, torch.device]:
+    """(rank, world size, device): torchrun's process group when launched by it, else one process."""
+    rank, world, local_rank = _dist_info()
+    if world <= 1:
+        return rank, world, resolve_device(device)
+    import torch.distributed as dist  # only under torchrun
+
+    backend = "nccl" if torch.cuda.is_available() else "gloo"
+    if not dist.is_initialized():
+        dist.init_process_group(backend)
+    dev = torch.device(f"cuda:{local_rank}") if backend == "nccl" else torch.device("cpu")
+    if backend == "nccl":
+        torch.cuda.set_device(dev)
+    return rank, world, dev
+
+
+def _resumable(last: Path, out: Path, resume: bool | str, run_desc: dict) -> dict | None:
+    """The payload of ``last.pt`` to continue, or None for a new run; a changed run is refused (one line),
+    before any work."""
+    if last.is_file() and not resume:
+        raise ColonMapperError(f"{last}: a run exists here; resume=true continues it, or choose another out=")
+    if not (resume and last.is_file()):
+        return None
+    payload = read_checkpoint(last)
+    saved = payload.get("extra", {}).get("training", {}).get("run")
+    diff = run_differences(saved, run_desc) if saved is not None else []
+    if diff and resume != "force":
+        raise ColonMapperError(
+            f"{last}: this run was started with other settings ({', '.join(diff[:6])}"
+            f"{' ...' if len(diff) > 6 else ''}); use another out=, or resume=force"
+        )
+    if diff:
+        logger.warning("resuming %s with changed settings: %s", out, ", ".join(diff))
+    return payload
+
+
+def _log_freezing(model_conf: dict) -> None:
+    frozen = effective_freeze(model_conf)
+    if frozen != "none":
+        logger.info("frozen up to %s: it holds pretrained weights (%s)", frozen, model_conf.get("pretrained"))
+    elif model_settings(model_conf)["freeze"] not in ("none", None):
+        logger.info(
+            "nothing frozen: freeze=%s applies to pretrained weights and pretrained=none", model_conf.get("freeze")
+        )
+
+
+@dataclass
+class _Progress:
+    """What ``last.pt`` carries between epochs (and, in ``partial``, inside one)."""
+
+    epoch: int = 0  # the next epoch to run
+    best_map: float = -math.inf
+    bad_epochs: int = 0
+    history: list = field(default_factory=list)
+    optimizer: dict | None = None
+    partial: dict | None = None
+
+    @classmethod
+    def from_payload(cls, payload: dict | None, out: Path) -> _Progress:
+        if payload is None:
+            return cls()
+        st = payload["extra"]["training"]
+        prog = cls(st["epoch"] + 1, st["best_map"], st["bad_epochs"], st["history"], st["optimizer"], st.get("partial"))
+        if prog.partial is not None:
+            prog.epoch = int(prog.partial["epoch"])
+            logger.info(
+                "resuming %s in epoch %d after %d of its mining rounds (best val mAP %.4f)",
+                out, prog.epoch, prog.partial["next_chunk"], prog.best_map,
+            )  # fmt: skip
+        else:
+            logger.info("resuming %s at epoch %d (best val mAP %.4f)", out, prog.epoch, prog.best_map)
+        return prog
+
+    def extra(self, optimizer: torch.optim.Optimizer, run_desc: dict, epoch: int, partial: dict | None) -> dict:
+        training = {
+            "epoch": epoch,
+            "best_map": self.best_map,
+            "bad_epochs": self.bad_epochs,
+            "history": self.history,
+            "optimizer": optimizer.state_dict(),
+            "run": run_desc,
+        }
+        return {"training": training if partial is None else {**training, "partial": partial}}
+
+
+@dataclass
+class _EpochStats:
+    """One epoch's running record (saved in a mid-epoch checkpoint, so a resumed epoch continues it)."""
+
+    losses: list = field(default_factory=list)
+    nonzero: list = field(default_factory=list)
+    pos_sims: list = field(default_factory=list)
+    neg_sims: list = field(default_factory=list)
+    t_mine: float = 0.0
+    t_train: float = 0.0
+    n_steps: int = 0
+
+
+class _Training:
+    """One training run's set-up, epochs, validation and checkpoints (:func:`train` calls them in order)."""
+
+    def __init__(self, model_conf, covis_files, out, conf, val_benchmark, device, resume, monitor, cross_covis):
+        conf = merge_conf(default_conf, conf)
+        self.conf, self.model_conf = conf, model_conf
+        self.mc, self.oc, self.tc = conf["mining"], conf["optim"], conf["train"]
+        self.aug = augment_conf(conf["augment"])
+        self.covis_files, self.val_benchmark = covis_files, val_benchmark
+        self.rank, self.world, self.dev = _device(device)
+        self.distributed, self.cuda = self.world > 1, self.dev.type == "cuda"
+        self.amp = self.cuda and bool(self.tc["amp"])
+        self.out = prepare_output_dir(out)
+        if self.rank == 0:
+            self.out.mkdir(parents=True, exist_ok=True)
+        self.last = self.out / "last.pt"
+        self.run_desc = _plain_run(
+            {
+                "model": dict(model_conf),
+                "covis": [str(c) for c in covis_files],
+                "cross_covis": [str(c) for c in cross_covis or []],
+                **conf,
+                "val_benchmark": str(val_benchmark) if val_benchmark else None,
+            }
+        )
+        payload = _resumable(self.last, self.out, resume, self.run_desc)
+        mc, tc = self.mc, self.tc
+        self.index = build_index(
+            covis_files, int(mc["min_shared_points"]), int(mc["gt_min_overlap"]), list(cross_covis or [])
+        )
+        self.seed = int(tc["seed"])
+        torch.manual_seed(self.seed)
+        self.model = DescriptorNet(dict(model_conf)).to(self.dev)
+        _log_freezing(model_conf)
+        self.bank = ImageBank(self.index, self.model.input_size, float(tc["bank_max_gib"]) * 2**30)
+        self.progress = _Progress.from_payload(payload, self.out)
+        if payload is not None:
+            self.model.load_state_dict(payload["state_dict"])
+        elif model_conf.get("aggregation") == "netvlad":
+            self._init_netvlad()
+        self._optimisation(payload is not None)
+        self._validation(monitor)
+        self.fp16 = mc["fp16_bank"] is True or (
+            mc["fp16_bank"] == "auto" and self.model.dim * len(self.index) * 4 > 2 * 1024**3
+        )
+        self.margin, self.bs, self.k = float(tc["margin"]), int(tc["batch_size"]), int(mc["num_negatives"])
+        self.checkpoint_every = int(tc["checkpoint_every"] or 0)
+        q_epoch, chunk = int(mc["queries_per_epoch"]), int(mc["remine_every"])
+        steps_per_epoch = sum(math.ceil(min(chunk, q_epoch - c0) / self.bs) for c0 in range(0, q_epoch, chunk))
+        self.total_steps = steps_per_epoch * int(tc["epochs"])
+
+    def _init_netvlad(self) -> None:
+        rng0 = np.random.default_rng([self.seed, 99])
+        reg = self.index.registered
+        pick = rng0.choice(np.flatnonzero(reg), min(int(self.tc["netvlad_init_images"]), int(reg.sum())), replace=False)
+        init_netvlad(self.model, self.bank.get(pick).float() / 255.0, seed=self.seed)
+
+    def _optimisation(self, resumed: bool) -> None:
+        """Optimiser, step count, the DDP wrapper, the AMP scaler and the TensorBoard writer."""
+        prog = self.progress
+        self.optimizer = build_optimizer([p for p in self.model.parameters() if p.requires_grad], self.oc)
+        if prog.optimizer is not None:
+            self.optimizer.load_state_dict(prog.optimizer)
+        partial = prog.partial
+        self.step = sum(h.get("steps", 0) for h in prog.history) + (int(partial["n_steps"]) if partial else 0)
+        self.net = self.model
+        if self.distributed:
+            ids = [self.dev.index] if self.cuda else None
+            self.net = torch.nn.parallel.DistributedDataParallel(self.model, device_ids=ids)
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp)
+        if partial is not None and partial.get("scaler"):
+            self.scaler.load_state_dict(partial["scaler"])
+        self.writer = None
+        if self.rank == 0:
+            # purge_step: the steps a killed run logged after its last checkpoint are dropped, not shown twice
+            self.writer = SummaryWriter(str(self.out / "tb"), purge_step=self.step + 1 if resumed else None)
+
+    def _validation(self, monitor: dict[str, str] | None) -> None:
+        self.val = load_benchmark(self.val_benchmark) if self.val_benchmark else None
+        shared = shared_frames(self.val, self.index) if self.val is not None else 0
+        if shared:
+            logger.warning(
+                "validation benchmark %s shares %d images with the training data: best.pt will be chosen "
+                "by how well the model remembers them; validate on held-out sequences",
+                self.val_benchmark,
+                shared,
+            )
+        self.monitors = {name: load_benchmark(path) for name, path in (monitor or {}).items()}
+        self.val_cache = FrameCache(None)
+
+    def describe(self, indices: np.ndarray) -> np.ndarray:
+        return describe_bank(self.model, self.bank, indices, int(self.tc["describe_batch"]), self.dev, self.amp)
+
+    def run(self) -> None:
+        for epoch in range(self.progress.epoch, int(self.tc["epochs"])):
+            if self.progress.bad_epochs >= int(self.tc["patience"]):
+                break
+            self.epoch(epoch)
+            if self.distributed:
+                torch.distributed.barrier()
+        if self.writer is not None:
+            self.writer.close()
+
+    def epoch(self, epoch: int) -> None:
+        """Mine and train over the epoch's queries, one mining round at a time, then validate and save."""
+        mc = self.mc
+        rng = np.random.default_rng([self.seed, epoch])
+        torch.manual_seed(self.seed * 100_003 + epoch)
+        t_epoch = time.time()
+        queries = sample_queries(self.index, int(mc["queries_per_epoch"]), rng)
+        stats, first_chunk = _EpochStats(), 0
+        partial = self.progress.partial
+        if partial is not None and int(partial["epoch"]) == epoch:  # continue inside the epoch, exactly
+            first_chunk = int(partial["next_chunk"])
+            stats = _EpochStats(
+                list(partial["losses"]),
+                list(partial["nonzero"]),
+                [np.asarray(v, np.float32) for v in partial["pos_sims"]],
+                [np.asarray(v, np.float32) for v in partial["neg_sims"]],
+                float(partial["t_mine"]),
+                float(partial["t_train"]),
+                int(partial["n_steps"]),
+            )
+            rng.bit_generator.state = json.loads(partial["rng"])
+            torch.set_rng_state(partial["torch_rng"])
+            self.progress.partial = None
+        bar = progress(total=len(queries), desc=f"epoch {epoch}", disable=None if self.rank == 0 else True)
+        starts = list(range(0, len(queries), int(mc["remine_every"])))
+        bar.update(min(len(queries), first_chunk * int(mc["remine_every"])))
+        mined = None
+        for ci in range(first_chunk, len(starts)):
+            mined = self.mining_round(queries[starts[ci] : starts[ci] + int(mc["remine_every"])], rng, stats, bar)
+            every = self.checkpoint_every
+            if every and (ci + 1) % every == 0 and ci + 1 < len(starts) and self.rank == 0:
+                self.save_partial(epoch, ci + 1, stats, rng)
+        bar.close()
+        rec = self.validate(epoch, stats, t_epoch)
+        if self.rank == 0:
+            self.save_epoch(epoch, rec, mined)
+
+    def mining_round(self, queries: np.ndarray, rng: np.random.Generator, stats: _EpochStats, bar) -> MinedTriplets:
+        """Re-mine positives and hard negatives for these queries with the current weights, then train on them."""
+        mc, oc, tc = self.mc, self.oc, self.tc
+        bs, k, dev = self.bs, self.k, self.dev
+        t0 = time.time()
+        mined = mine(
+            self.index,
+            queries,
+            self.describe,
+            rng,
+            mc["positive"],
+            int(mc["pos_pool"]),
+            int(mc["neg_pool"]),
+            k,
+            mc["negatives"]["source"],
+            self.fp16,
+        )
+        stats.t_mine += time.time() - t0
+        stats.pos_sims.append(mined.pos_sim)
+        stats.neg_sims.append(mined.hardest_neg_sim)
+        order = rng.permutation(len(mined.queries))
+        t0 = time.time()
+        self.net.train()
+        for b0 in range(0, len(order), bs):
+            sel = order[b0 : b0 + bs]
+            sel = sel[self.rank :: self.world] if self.distributed else sel
+            if len(sel) == 0:
+                continue
+            ids = np.concatenate([mined.queries[sel, None], mined.positives[sel, None], mined.negatives[sel]], 1)
+            x = self.bank.get(ids).to(dev, non_blocking=True).float().div_(255)
+            x = augment(x, self.aug)
+            for g in self.optimizer.param_groups:
+                g["lr"] = float(oc["lr"]) * lr_factor(
+                    self.step, self.total_steps, oc["schedule"], int(oc["warmup_steps"]), float(oc["min_lr_ratio"])
+                )
+            with torch.autocast("cuda", enabled=self.amp):
+                d = self.net(x).float().view(len(sel), 2 + k, -1)
+            q, p, n = d[:, :1], d[:, 1:2], d[:, 2:]
+            per = F.relu(self.margin + (q - p).norm(dim=-1) - (q - n).norm(dim=-1))  # (B, k)
+            loss = per.mean()
+            self.optimizer.zero_grad(set_to_none=True)
+            self.scaler.scale(loss).backward()
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+            stats.losses.append(float(loss.detach()))
+            stats.nonzero.append(float((per > 0).float().mean()))
+            stats.n_steps += 1
+            self.step += 1
+            if self.writer is not None and self.step % int(tc["log_every"]) == 0:
+                self.writer.add_scalar("train/loss", stats.losses[-1], self.step)
+                self.writer.add_scalar("train/lr", self.optimizer.param_groups[0]["lr"], self.step)
+            bar.update(len(order[b0 : b0 + bs]))
+        stats.t_train += time.time() - t0
+        return mined
+
+    def save_partial(self, epoch: int, next_chunk: int, stats: _EpochStats, rng: np.random.Generator) -> None:
+        """A resumable point inside the epoch: a kill costs at most ``checkpoint_every`` mining rounds."""
+        state = {
+            "epoch": epoch,
+            "next_chunk": next_chunk,
+            "n_steps": stats.n_steps,
+            "losses": stats.losses,
+            "nonzero": stats.nonzero,
+            "pos_sims": [v.tolist() for v in stats.pos_sims],
+            "neg_sims": [v.tolist() for v in stats.neg_sims],
+            "t_mine": stats.t_mine,
+            "t_train": stats.t_train,
+            "rng": json.dumps(rng.bit_generator.state),
+            "torch_rng": torch.get_rng_state(),
+            "scaler": self.scaler.state_dict() if self.scaler.is_enabled() else None,
+        }
+        extra = self.progress.extra(self.optimizer, self.run_desc, epoch - 1, state)
+        save_checkpoint(self.model, self.last, provenance={"epoch": epoch, "mid_epoch": True}, extra=extra)
+        write_json_atomic(self.out / "state.json", {"epoch": epoch, "next_chunk": next_chunk, "step": self.step})
+
+    def validate(self, epoch: int, stats: _EpochStats, t_epoch: float) -> dict:
+        """Validation mAP (the loss where there is no benchmark), the monitors, early stopping; the epoch record."""
+        prog = self.progress
+        self.model.eval()
+        val = self.val
+        val_res = evaluate_benchmark(val, model_describer(self.model, self.val_cache), "cpu") if val else None
+        val_map = val_res["mAP"] if val_res else -float(np.mean(stats.losses))
+        monitored = {
+            name: evaluate_benchmark(b, model_describer(self.model, self.val_cache), "cpu")
+            for name, b in self.monitors.items()
+        }
+        self.improved = val_map > prog.best_map
+        if self.improved:
+            prog.best_map, prog.bad_epochs = val_map, 0
+        else:
+            prog.bad_epochs += 1
+        rec = {
+            "epoch": epoch,
+            "loss": float(np.mean(stats.losses)),
+            "nonzero_triplets": float(np.mean(stats.nonzero)),
+            "pos_sim": float(np.mean(np.concatenate(stats.pos_sims))),
+            "hardest_neg_sim": float(np.mean(np.concatenate(stats.neg_sims))),
+            "val": val_res,
+            "val_map": val_map,
+            "seconds": time.time() - t_epoch,
+            "mining_seconds": stats.t_mine,
+            "train_seconds": stats.t_train,
+            "steps": stats.n_steps,
+            "lr": self.optimizer.param_groups[0]["lr"],
+            "monitor": {name: {m: r[m] for m in ("mAP", "R@1")} for name, r in monitored.items()},
+        }
+        prog.history.append(rec)
+        logger.info(
+            "epoch %d: loss %.4f, val mAP %s, %.0f s (mining %.0f s)",
+            epoch,
+            rec["loss"],
+            f"{val_map:.4f}" if val_res else "n/a",
+            rec["seconds"],
+            stats.t_mine,
+        )
+        return rec
+
+    def save_epoch(self, epoch: int, rec: dict, mined: MinedTriplets) -> None:
+        """best.pt when validation improved, last.pt, history.json, state.json and the epoch's TensorBoard."""
+        prov = {
+            "covis": [str(c) for c in self.covis_files],
+            "epoch": epoch,
+            "val_map": rec["val_map"],
+            "val_benchmark": str(self.val_benchmark) if self.val_benchmark else None,
+            "mining": self.mc,
+        }
+        if self.improved:
+            save_checkpoint(self.model, self.out / "best.pt", provenance=prov)
+        extra = self.progress.extra(self.optimizer, self.run_desc, epoch, None)
+        save_checkpoint(self.model, self.last, provenance=prov, extra=extra)
+        write_json_atomic(self.out / "history.json", self.progress.history)
+        write_json_atomic(self.out / "state.json", {"epoch": epoch + 1, "next_chunk": 0, "step": self.step})
+        _log_epoch(self.writer, rec, epoch, self.bank, mined, self.tc)
+
+    def calibrate(self) -> None:
+        if self.rank != 0 or not (self.out / "best.pt").is_file():
+            return
+        try:
+            fit_thresholds(self.out / "best.pt", self.covis_files, None, self.out, str(self.dev), overwrite=True)
+        except ColonMapperError as e:  # the training itself succeeded: keep best.pt, say what it lacks
+            logger.warning(
+                "%s not calibrated (%s): map and localize will use the paper's thresholds", self.out / "best.pt", e
+            )
+
+
 def train(
     model_conf: dict,
     covis_files: list[str],
@@ -198,316 +560,12 @@ def train(
     ``calibrate``: fit the mapping and localization thresholds of ``best.pt`` on the training data at the end
     (:func:`colonmapper.train.calibrate.calibrate`; ``calibration.json``, ``calibration.png``).
     """
-    from colonmapper.evaluation.benchmark import load_benchmark
-    from colonmapper.evaluation.retrieval import evaluate_benchmark
-    from colonmapper.evaluation.run import ImageCache, model_describer
-    from colonmapper.mining import build_index, mine, sample_queries
-    from colonmapper.models import DescriptorNet, init_netvlad, read_checkpoint, save_checkpoint
-    from colonmapper.models.networks import effective_freeze
-
-    conf = merge_conf(default_conf, conf)
-    mc, oc, tc = conf["mining"], conf["optim"], conf["train"]
-    aug = augment_conf(conf["augment"])
-    rank, world, local_rank = _dist_info()
-    distributed = world > 1
-    if distributed:
-        import torch.distributed as dist
-
-        backend = "nccl" if torch.cuda.is_available() else "gloo"
-        if not dist.is_initialized():
-            dist.init_process_group(backend)
-        dev = torch.device(f"cuda:{local_rank}") if backend == "nccl" else torch.device("cpu")
-        if backend == "nccl":
-            torch.cuda.set_device(dev)
-    else:
-        dev = resolve_device(device)
-    cuda = dev.type == "cuda"
-    out = prepare_output_dir(out)
-    if rank == 0:
-        out.mkdir(parents=True, exist_ok=True)
-
-    last = out / "last.pt"
-    run_desc = _plain_run(
-        {
-            "model": dict(model_conf),
-            "covis": [str(c) for c in covis_files],
-            "cross_covis": [str(c) for c in cross_covis or []],
-            **conf,
-            "val_benchmark": str(val_benchmark) if val_benchmark else None,
-        }
-    )
-    if last.is_file() and not resume:
-        raise ColonMapperError(f"{last}: a run exists here; resume=true continues it, or choose another out=")
-    payload = None
-    if resume and last.is_file():  # checked before any work: a refused rerun prints one line and changes nothing
-        payload = read_checkpoint(last)
-        saved = payload.get("extra", {}).get("training", {}).get("run")
-        diff = run_differences(saved, run_desc) if saved is not None else []
-        if diff and resume != "force":
-            raise ColonMapperError(
-                f"{last}: this run was started with other settings ({', '.join(diff[:6])}"
-                f"{' ...' if len(diff) > 6 else ''}); use another out=, or resume=force"
-            )
-        if diff:
-            logger.warning("resuming %s with changed settings: %s", out, ", ".join(diff))
-    index = build_index(
-        covis_files, int(mc.get("min_shared_points", 1)), int(mc.get("gt_min_overlap", 30)), list(cross_covis or [])
-    )
-    seed = int(tc["seed"])
-    torch.manual_seed(seed)
-    model = DescriptorNet(dict(model_conf)).to(dev)
-    frozen = effective_freeze(model_conf)
-    if frozen != "none":
-        logger.info("frozen up to %s: it holds pretrained weights (%s)", frozen, model_conf.get("pretrained"))
-    elif model_conf.get("freeze", "none") not in ("none", None):
-        logger.info(
-            "nothing frozen: freeze=%s applies to pretrained weights and pretrained=none", model_conf.get("freeze")
-        )
-    bank = ImageBank(index, model.input_size, float(tc.get("bank_max_gib", 8.0)) * 2**30)
-    start_epoch, best_map, bad_epochs, history = 0, -math.inf, 0, []
-    opt_state = partial = None
-    if payload is not None:
-        model.load_state_dict(payload["state_dict"])
-        st = payload["extra"]["training"]
-        start_epoch, best_map, bad_epochs = st["epoch"] + 1, st["best_map"], st["bad_epochs"]
-        history, opt_state, partial = st["history"], st["optimizer"], st.get("partial")
-        if partial is not None:
-            start_epoch = int(partial["epoch"])
-            logger.info(
-                "resuming %s in epoch %d after %d of its mining rounds (best val mAP %.4f)",
-                out, start_epoch, partial["next_chunk"], best_map,
-            )  # fmt: skip
-        else:
-            logger.info("resuming %s at epoch %d (best val mAP %.4f)", out, start_epoch, best_map)
-    elif model_conf.get("aggregation") == "netvlad":
-        rng0 = np.random.default_rng([seed, 99])
-        pick = rng0.choice(
-            np.flatnonzero(index.registered),
-            min(int(tc["netvlad_init_images"]), int(index.registered.sum())),
-            replace=False,
-        )
-        init_netvlad(model, bank.get(pick).float() / 255.0, seed=seed)
-
-    params = [p for p in model.parameters() if p.requires_grad]
-    if oc["name"] == "adam":
-        optimizer = torch.optim.Adam(params, lr=float(oc["lr"]), weight_decay=float(oc["weight_decay"]))
-    elif oc["name"] == "sgd":
-        optimizer = torch.optim.SGD(
-            params, lr=float(oc["lr"]), momentum=float(oc["momentum"]), weight_decay=float(oc["weight_decay"])
-        )
-    else:
-        raise ColonMapperError(f"optim.name='{oc['name']}': expected adam or sgd")
-    if opt_state is not None:
-        optimizer.load_state_dict(opt_state)
-    step = sum(h.get("steps", 0) for h in history) + (int(partial["n_steps"]) if partial else 0)
-    net = model
-    if distributed:
-        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if cuda else None)
-    scaler = torch.amp.GradScaler("cuda", enabled=cuda and bool(tc["amp"]))
-    if partial is not None and partial.get("scaler"):
-        scaler.load_state_dict(partial["scaler"])
-    writer = None
-    if rank == 0:
-        from torch.utils.tensorboard import SummaryWriter
-
-        # purge_step: the steps a killed run logged after its last checkpoint are dropped, not shown twice
-        writer = SummaryWriter(str(out / "tb"), purge_step=step + 1 if payload is not None else None)
-    val = load_benchmark(val_benchmark) if val_benchmark else None
-    shared = shared_frames(val, index) if val is not None else 0
-    if shared:
-        logger.warning(
-            "validation benchmark %s shares %d images with the training data: best.pt will be chosen "
-            "by how well the model remembers them; validate on held-out sequences",
-            val_benchmark,
-            shared,
-        )
-    monitors = {name: load_benchmark(path) for name, path in (monitor or {}).items()}
-    val_cache = ImageCache(None)
-    fp16 = mc["fp16_bank"] is True or (mc["fp16_bank"] == "auto" and model.dim * len(index) * 4 > 2 * 1024**3)
-
-    def describe(indices: np.ndarray) -> np.ndarray:
-        return describe_bank(model, bank, indices, int(tc["describe_batch"]), dev, cuda and bool(tc["amp"]))
-
-    margin, bs, k = float(tc["margin"]), int(tc["batch_size"]), int(mc["num_negatives"])
-    every = int(tc.get("checkpoint_every", 0) or 0)
-    q_epoch, chunk = int(mc["queries_per_epoch"]), int(mc["remine_every"])
-    steps_per_epoch = sum(math.ceil(min(chunk, q_epoch - c0) / bs) for c0 in range(0, q_epoch, chunk))
-    total_steps = steps_per_epoch * int(tc["epochs"])
-    base_lr = float(oc["lr"])
-    for epoch in range(start_epoch, int(tc["epochs"])):
-        if bad_epochs >= int(tc["patience"]):
-            break
-        rng = np.random.default_rng([seed, epoch])
-        torch.manual_seed(seed * 100_003 + epoch)
-        t_epoch = time.time()
-        queries = sample_queries(index, int(mc["queries_per_epoch"]), rng)
-        losses, nonzero, pos_sims, neg_sims = [], [], [], []
-        t_mine = t_train = 0.0
-        n_steps = first_chunk = 0
-        if partial is not None and int(partial["epoch"]) == epoch:  # continue inside the epoch, exactly
-            first_chunk, n_steps = int(partial["next_chunk"]), int(partial["n_steps"])
-            losses, nonzero = list(partial["losses"]), list(partial["nonzero"])
-            pos_sims = [np.asarray(v, np.float32) for v in partial["pos_sims"]]
-            neg_sims = [np.asarray(v, np.float32) for v in partial["neg_sims"]]
-            t_mine, t_train = float(partial["t_mine"]), float(partial["t_train"])
-            rng.bit_generator.state = json.loads(partial["rng"])
-            torch.set_rng_state(partial["torch_rng"])
-            partial = None
-        bar = progress(total=len(queries), desc=f"epoch {epoch}", disable=None if rank == 0 else True)
-        starts = list(range(0, len(queries), int(mc["remine_every"])))
-        bar.update(min(len(queries), first_chunk * int(mc["remine_every"])))
-        for ci in range(first_chunk, len(starts)):
-            c0 = starts[ci]
-            t0 = time.time()
-            mined = mine(
-                index,
-                queries[c0 : c0 + int(mc["remine_every"])],
-                describe,
-                rng,
-                mc["positive"],
-                int(mc["pos_pool"]),
-                int(mc["neg_pool"]),
-                k,
-                mc["negatives"]["source"],
-                fp16,
-            )
-            t_mine += time.time() - t0
-            pos_sims.append(mined.pos_sim)
-            neg_sims.append(mined.hardest_neg_sim)
-            order = rng.permutation(len(mined.queries))
-            t0 = time.time()
-            net.train()
-            for b0 in range(0, len(order), bs):
-                sel = order[b0 : b0 + bs]
-                sel = sel[rank::world] if distributed else sel
-                if len(sel) == 0:
-                    continue
-                ids = np.concatenate([mined.queries[sel, None], mined.positives[sel, None], mined.negatives[sel]], 1)
-                x = bank.get(ids).to(dev, non_blocking=True).float().div_(255)
-                x = augment(x, aug)
-                for g in optimizer.param_groups:
-                    g["lr"] = base_lr * lr_factor(
-                        step, total_steps, oc["schedule"], int(oc["warmup_steps"]), float(oc["min_lr_ratio"])
-                    )
-                with torch.autocast("cuda", enabled=cuda and bool(tc["amp"])):
-                    d = net(x).float().view(len(sel), 2 + k, -1)
-                q, p, n = d[:, :1], d[:, 1:2], d[:, 2:]
-                per = F.relu(margin + (q - p).norm(dim=-1) - (q - n).norm(dim=-1))  # (B, k)
-                loss = per.mean()
-                optimizer.zero_grad(set_to_none=True)
-                scaler.scale(loss).backward()
-                scaler.step(optimizer)
-                scaler.update()
-                losses.append(float(loss.detach()))
-                nonzero.append(float((per > 0).float().mean()))
-                n_steps += 1
-                step += 1
-                if writer is not None and step % int(tc["log_every"]) == 0:
-                    writer.add_scalar("train/loss", losses[-1], step)
-                    writer.add_scalar("train/lr", optimizer.param_groups[0]["lr"], step)
-                bar.update(len(order[b0 : b0 + bs]))
-            t_train += time.time() - t0
-            if every and (ci + 1) % every == 0 and ci + 1 < len(starts) and rank == 0:
-                # a resumable point inside the epoch: a kill costs at most `checkpoint_every` mining rounds
-                state = {
-                    "epoch": epoch,
-                    "next_chunk": ci + 1,
-                    "n_steps": n_steps,
-                    "losses": losses,
-                    "nonzero": nonzero,
-                    "pos_sims": [v.tolist() for v in pos_sims],
-                    "neg_sims": [v.tolist() for v in neg_sims],
-                    "t_mine": t_mine,
-                    "t_train": t_train,
-                    "rng": json.dumps(rng.bit_generator.state),
-                    "torch_rng": torch.get_rng_state(),
-                    "scaler": scaler.state_dict() if scaler.is_enabled() else None,
-                }
-                extra = {
-                    "training": {
-                        "epoch": epoch - 1,
-                        "best_map": best_map,
-                        "bad_epochs": bad_epochs,
-                        "history": history,
-                        "optimizer": optimizer.state_dict(),
-                        "run": run_desc,
-                        "partial": state,
-                    }
-                }
-                save_checkpoint(model, last, provenance={"epoch": epoch, "mid_epoch": True}, extra=extra)
-                write_json_atomic(out / "state.json", {"epoch": epoch, "next_chunk": ci + 1, "step": step})
-        bar.close()
-        model.eval()
-        val_res = evaluate_benchmark(val, model_describer(model, val_cache), "cpu") if val else None
-        val_map = val_res["mAP"] if val_res else -float(np.mean(losses))
-        monitored = {
-            name: evaluate_benchmark(b, model_describer(model, val_cache), "cpu") for name, b in monitors.items()
-        }
-        improved = val_map > best_map
-        if improved:
-            best_map, bad_epochs = val_map, 0
-        else:
-            bad_epochs += 1
-        rec = {
-            "epoch": epoch,
-            "loss": float(np.mean(losses)),
-            "nonzero_triplets": float(np.mean(nonzero)),
-            "pos_sim": float(np.mean(np.concatenate(pos_sims))),
-            "hardest_neg_sim": float(np.mean(np.concatenate(neg_sims))),
-            "val": val_res,
-            "val_map": val_map,
-            "seconds": time.time() - t_epoch,
-            "mining_seconds": t_mine,
-            "train_seconds": t_train,
-            "steps": n_steps,
-            "lr": optimizer.param_groups[0]["lr"],
-            "monitor": {name: {m: r[m] for m in ("mAP", "R@1")} for name, r in monitored.items()},
-        }
-        history.append(rec)
-        logger.info(
-            "epoch %d: loss %.4f, val mAP %s, %.0f s (mining %.0f s)",
-            epoch,
-            rec["loss"],
-            f"{val_map:.4f}" if val_res else "n/a",
-            rec["seconds"],
-            t_mine,
-        )
-        if rank == 0:
-            prov = {
-                "covis": [str(c) for c in covis_files],
-                "epoch": epoch,
-                "val_map": val_map,
-                "val_benchmark": str(val_benchmark) if val_benchmark else None,
-                "mining": mc,
-            }
-            extra = {
-                "training": {
-                    "epoch": epoch,
-                    "best_map": best_map,
-                    "bad_epochs": bad_epochs,
-                    "history": history,
-                    "optimizer": optimizer.state_dict(),
-                    "run": run_desc,
-                }
-            }
-            if improved:
-                save_checkpoint(model, out / "best.pt", provenance=prov)
-            save_checkpoint(model, last, provenance=prov, extra=extra)
-            write_json_atomic(out / "history.json", history)
-            write_json_atomic(out / "state.json", {"epoch": epoch + 1, "next_chunk": 0, "step": step})
-            _log_epoch(writer, rec, epoch, bank, mined, tc)
-        if distributed:
-            torch.distributed.barrier()
-    if writer is not None:
-        writer.close()
-    if calibrate and rank == 0 and (out / "best.pt").is_file():
-        try:
-            fit_thresholds(out / "best.pt", covis_files, None, out, str(dev), overwrite=True)
-        except ColonMapperError as e:  # the training itself succeeded: keep best.pt, say what it lacks
-            logger.warning(
-                "%s not calibrated (%s): map and localize will use the paper's thresholds", out / "best.pt", e
-            )
-    return {"best_val_map": best_map, "epochs": len(history), "history": history}
+    run = _Training(model_conf, covis_files, out, conf, val_benchmark, device, resume, monitor, cross_covis)
+    run.run()
+    if calibrate:
+        run.calibrate()
+    prog = run.progress
+    return {"best_val_map": prog.best_map, "epochs": len(prog.history), "history": prog.history}
 
 
 def _plain_run(d: dict) -> dict:

@@ -1,4 +1,7 @@
 # what the light source and the scope do to one place (benchmarks/learning.py measures each part)
+defaults:
+  - none
+  - _self_
 enabled: true
 brightness: 0.3      # gain in [0.7, 1.3]
 contrast: 0.3

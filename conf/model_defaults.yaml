@@ -1,0 +1,14 @@
+# What every descriptor shares unless its option says otherwise (conf/model/<name>.yaml compose this file;
+# checkpoints whose config lacks a key get it from here). The paper: ResNet cropped at conv4, layer1 frozen.
+crop: layer3          # the last backbone stage kept: layer1 .. layer4
+pretrained: none      # imagenet (torchvision weights in the torch cache) | none | path/to/weights.pth
+freeze: layer1        # paper: layer1 frozen (only when the backbone starts from pretrained weights)
+freeze_bn: false
+num_clusters: 64      # NetVLAD
+gem_p: 3.0            # GeM
+gem_prenorm: true     # GeM on L2-normalised local features
+projection: none      # none | linear
+out_dim: 256          # with projection=linear
+input_size: [480, 640]
+mean: [0.485, 0.456, 0.406]
+std: [0.229, 0.224, 0.225]

@@ -1,0 +1,85 @@
+"""conf/: the YAML the CLI composes is the one source of the library's defaults."""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+
+import pytest
+from hydra import compose, initialize_config_module
+
+from colonmapper.colmap_covis import default_conf as covis_default
+from colonmapper.conf import load_conf
+from colonmapper.localization import BayesFilter
+from colonmapper.mapping import MapperConfig
+from colonmapper.mapping.matchers import MATCHERS
+from colonmapper.models.networks import MODEL_DEFAULTS
+from colonmapper.phantom import default_conf as phantom_default
+from colonmapper.phantom.trajectory import TrajectoryConfig
+from colonmapper.train import default_conf as train_default
+from colonmapper.train.augment import default_conf as augment_default
+from colonmapper.train.calibrate import default_conf as calibrate_default
+from colonmapper.train.pretrain import default_conf as pretrain_default
+
+
+def _compose(name: str, overrides: list[str]) -> dict:
+    from omegaconf import OmegaConf
+
+    with initialize_config_module(version_base=None, config_module="colonmapper.conf"):
+        return OmegaConf.to_container(compose(name, overrides=overrides))
+
+
+def test_a_library_call_gets_the_defaults_of_the_cli():
+    cli = _compose("train", ["data.covis=[c.npz]", "out=o"])
+    for group in ("mining", "optim", "augment", "train"):
+        assert train_default[group] == cli[group], group
+    assert augment_default == cli["augment"]
+    assert calibrate_default == _compose("calibrate", ["checkpoint=c", "covis=[c]"])["calibration"]
+    phantom = _compose("phantom", ["out=o"])
+    assert phantom_default == {k: v for k, v in phantom.items() if k in phantom_default}
+    assert set(phantom) - set(phantom_default) == {"out", "device", "overwrite", "verbose", "seed"}
+    covis = _compose("covis", ["sequences=[s]", "out=o"])
+    assert {k: covis_default[k] for k in covis["colmap"]} == covis["colmap"]
+    assert covis_default["calibration"] == covis["calibration"] and covis_default["pose_order"] == covis["pose_order"]
+    pre = _compose("pretrain", ["out=o"])
+    assert pretrain_default == {k: v for k, v in pre.items() if k in pretrain_default}
+
+
+@pytest.mark.parametrize("name", ["r18_gem", "r18_netvlad", "r50_gem", "r50_netvlad"])
+def test_every_model_option_composes_the_shared_model_defaults(name):
+    model = _compose("train", ["data.covis=[c.npz]", "out=o", f"model={name}"])["model"]
+    assert {k: model[k] for k in MODEL_DEFAULTS if k not in ("pretrained", "input_size")} == {
+        k: v for k, v in MODEL_DEFAULTS.items() if k not in ("pretrained", "input_size")
+    }
+    assert model["name"] == name and model["aggregation"] in ("gem", "netvlad")
+
+
+def test_constructor_defaults_are_the_yaml_settings():
+    mapping = _compose("map", ["checkpoint=c", "out=o"])["mapping"]
+    fields = {f.name: f.default for f in dataclasses.fields(MapperConfig)}
+    assert set(fields) == set(mapping)
+    assert {k: v for k, v in mapping.items() if v is not None} == {
+        k: fields[k] for k in mapping if mapping[k] is not None
+    }
+    filt = _compose("localize", ["map=m", "sequence=s", "out=o"])["filter"]
+    params = inspect.signature(BayesFilter.__init__).parameters
+    assert {k: v for k, v in filt.items() if v is not None} == {
+        k: params[k].default for k in filt if filt[k] is not None
+    }
+    traj = _compose("phantom", ["out=o"])["trajectory"]
+    assert traj == {f.name: f.default for f in dataclasses.fields(TrajectoryConfig) if f.name in traj}
+    for name, cls in MATCHERS.items():
+        yaml = _compose("map", ["checkpoint=c", "out=o", f"matcher={name}"])["matcher"]
+        ctor = {k: p.default for k, p in inspect.signature(cls.__init__).parameters.items()}
+        options = {k for k in ctor if k not in ("self", "mask", "device")}
+        assert options <= set(yaml), (name, options - set(yaml))  # every option reachable from the CLI
+        assert {k: yaml[k] for k in options} == {k: ctor[k] for k in options}, name
+
+
+def test_load_conf_composes_within_a_group_and_returns_copies():
+    easy, hard = load_conf("mining/easy"), load_conf("mining/hard")
+    assert easy == {**hard, "positive": "easy"} and hard["positive"] == "hard"
+    assert load_conf("augment/colonoscopy")["specular_max"] == load_conf("augment/none")["specular_max"]
+    a = load_conf("train", "train")
+    a["epochs"] = -1
+    assert load_conf("train", "train")["epochs"] != -1  # a caller's change never leaks into the defaults
