@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import cv2
+import faiss
 import numpy as np
 
 
@@ -31,8 +32,6 @@ class BagOfSiftWords:
         return np.sqrt(d).astype(np.float32)  # RootSIFT
 
     def fit(self, images) -> "BagOfSiftWords":
-        import faiss  # ~0.3 s of import for the handcrafted baseline only; eval of checkpoints needs none
-
         locs = [self._local(im) for im in images]
         x = np.concatenate([l for l in locs if len(l)]).astype(np.float32)
         k = min(self.num_words, max(2, len(x) // 40))

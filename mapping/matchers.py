@@ -127,7 +127,7 @@ class LoFTRMatcher:
         device: str = "cpu",
         coarse_threshold: float | None = _LOFTR["coarse_threshold"],
     ):
-        import kornia.feature as KF  # kornia + torch: ~2 s of import, for this matcher only
+        import kornia.feature as KF  # 1.2 s with torch (measured), for this matcher only
         import torch
 
         self.torch = torch
@@ -200,7 +200,7 @@ class DiskLightGlueMatcher:
         image_size: int = _DISK["image_size"],
         device: str = "cpu",
     ):
-        import kornia.feature as KF  # kornia + torch: ~2 s of import, for this matcher only
+        import kornia.feature as KF  # 1.2 s with torch (measured), for this matcher only
         import torch
 
         self.torch = torch

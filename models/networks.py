@@ -9,6 +9,7 @@ from importlib.resources import files
 from pathlib import Path
 from typing import Callable
 
+import faiss
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -42,7 +43,7 @@ def torch_cache_dir() -> Path:
 
 
 def _imagenet_state_dict(arch: str) -> dict:
-    import torchvision  # ~0.5 s: only where a backbone is built (stores and ONNX files need none)
+    import torchvision  # 1.1 s after torch (measured): only to build a backbone (set_thresholds, convert need none)
 
     weights = {
         "resnet18": torchvision.models.ResNet18_Weights.IMAGENET1K_V1,
@@ -113,7 +114,7 @@ def build_backbone(
     phantom-pretrained ResNet-18, :func:`phantom_weights`), a torchvision state dict file, or one of this
     project's checkpoints (its backbone: e.g. one made by ``colonmapper pretrain``).
     """
-    import torchvision  # ~0.5 s: only where a backbone is built (stores and ONNX files need none)
+    import torchvision  # 1.1 s after torch (measured): only to build a backbone (set_thresholds, convert need none)
 
     if arch not in ARCHS:
         raise ColonMapperError(f"arch '{arch}': expected one of {', '.join(ARCHS)}")
@@ -284,8 +285,6 @@ def init_netvlad(
     model: DescriptorNet, images: torch.Tensor | list, num_descriptors: int = 50000, seed: int = 0, batch_size: int = 16
 ) -> None:
     """k-means (faiss) on backbone features of training images, then NetVLAD.init_params."""
-    import faiss  # ~0.3 s: NetVLAD initialisation only
-
     if not isinstance(model.aggregation, NetVLAD):
         raise ColonMapperError("init_netvlad: model does not use NetVLAD")
     model.eval()

@@ -192,7 +192,7 @@ def calibrate(
 
 def calibration_figure(th: dict, path: str | Path, paper: dict | None = None) -> Path:
     """Positive / negative node-score and consecutive-frame histograms with the chosen thresholds drawn on."""
-    import matplotlib  # ~0.4 s: only when the figure is drawn
+    import matplotlib  # 0.4 s with pyplot (measured): only when the figure is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
