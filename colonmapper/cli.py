@@ -24,6 +24,12 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
         "covis_suggest",
         "rank candidate cluster links for manual labelling (colonmapper covis suggest)",
     ),
+    "link": (
+        "colonmapper.colmap_covis.cli",
+        "run_link",
+        "link",
+        "link the COLMAP clusters that image the same place (training's cluster_links.csv)",
+    ),
     "extract": ("colonmapper.models.cli", "extract", "extract", "extract global descriptors into a store"),
     "convert": ("colonmapper.models.cli", "convert", "convert", "import a published ColonMapper checkpoint"),
     "export": ("colonmapper.models.cli", "export", "export", "export a descriptor to TorchScript"),
@@ -95,6 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     module, fn, config_name, _ = COMMANDS[cmd]
     verbose = any(a in ("verbose=true", "verbose=True", "+verbose=true") for a in rest)
 
+    # Hydra and a stage's module load only now: --help, --version and a mistyped command answer at once
     import hydra
     from omegaconf import DictConfig, OmegaConf
     from omegaconf.errors import OmegaConfBaseException
@@ -106,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     name = cmd.replace("_", " ")
 
     def task(cfg: DictConfig) -> None:
-        from hydra.core.hydra_config import HydraConfig
+        from hydra.core.hydra_config import HydraConfig  # as above
         from hydra.types import RunMode
 
         hc = HydraConfig.get()

@@ -1,0 +1,401 @@
+"""Automatic cluster linking: which COLMAP clusters of a sequence image the same colon place.
+
+The covis stage leaves a colonoscopy in many clusters (15 on the demo's 600 frames); training needs to know which
+of them are the same place, or the same tissue seen twice (entry and withdrawal) is mined as a negative of
+itself. A person links them by hand (the paper labelled 1.3k pairs); this step decides from three sources, each
+an option whose effect ``benchmarks/cluster_linking.py`` measures:
+
+(a) descriptor similarity between the clusters, aggregated over evenly spaced images of each (the mean of the
+    ``top_images`` best image-to-cluster similarities, both ways), min-max scaled over the sequence's pairs;
+(b) verification by the local-feature matcher on the most similar image pairs of each cluster's best candidates
+    (inliers above ``verify_floor``, RANSAC's chance level, over twice the matcher's ``min_matches``, capped at 1);
+(c) priors of a colonoscopy: clusters with frames within ``temporal_gap`` of each other (COLMAP broke between
+    neighbouring views), and the entry/withdrawal mirror around the turning point (the cecum): a place met at
+    position p of the entry is met again near p of the withdrawal (a cluster may hold several runs of frames).
+
+A pair's confidence is the weighted mean of the enabled parts; pairs at or above ``threshold`` are links. Where
+ground truth exists (the phantom's coverage, C3VD), each pair's truth and the precision/recall are reported.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+
+from colonmapper.conf import load_conf
+from colonmapper.data import open_sequence, read_labels, resolve_mask
+from colonmapper.errors import ColonMapperError
+from colonmapper.mapping import TopoMap, node_labels_by_majority
+from colonmapper.mapping.figures import REGION_COLORS
+from colonmapper.mapping.matchers import build_matcher
+from colonmapper.models.describer import describe_array, describer_device, open_describer
+from colonmapper.utils import atomic_path, check_output, merge_conf, progress, write_json_atomic, write_text_atomic
+
+from .covisibility import cluster_links_from_groundtruth, linked_clusters, load_covis
+from .suggest import tiny_image_descriptors
+
+logger = logging.getLogger(__name__)
+
+#: conf/link.yaml's ``link`` block with its matcher (conf/matcher/sift.yaml)
+default_conf = {**load_conf("link", "link"), "matcher": load_conf("matcher/sift")}
+PARTS = ("descriptor", "verification", "temporal", "mirror")
+
+
+def cluster_frames(covis: dict) -> dict[int, np.ndarray]:
+    """Registered frames of each cluster, in frame order."""
+    reg = covis["cluster"] >= 0
+    frames, cl = covis["frame_ids"][reg], covis["cluster"][reg]
+    return {int(c): np.sort(frames[cl == c]) for c in np.unique(cl)}
+
+
+def evenly(frames: np.ndarray, n: int) -> np.ndarray:
+    """At most ``n`` frames spread evenly over ``frames`` (the first and the last included)."""
+    if len(frames) <= n:
+        return frames
+    return frames[np.unique(np.round(np.linspace(0, len(frames) - 1, n)).astype(int))]
+
+
+def aggregate_similarity(da: np.ndarray, db: np.ndarray, top: int) -> tuple[float, tuple[int, int]]:
+    """Similarity of two clusters from their images' descriptors: every image's best similarity to the other
+    cluster, both ways, and the mean of the ``top`` best (one lucky pair does not make a link); with the indices
+    of the most similar image pair."""
+    sim = da @ db.T
+    best = np.r_[sim.max(1), sim.max(0)]
+    i, j = np.unravel_index(int(np.argmax(sim)), sim.shape)
+    return float(np.sort(best)[-max(1, top) :].mean()), (int(i), int(j))
+
+
+def turning_point(seq_dir: str | Path, frame_ids: np.ndarray, turn: str | int) -> float:
+    """The frame where the scope turns from entry to withdrawal: the given frame, or (``auto``) the middle of the
+    labelled cecum when the sequence has region labels, else the middle of the sequence."""
+    if str(turn) != "auto":
+        try:
+            return float(turn)
+        except ValueError:
+            raise ColonMapperError(f"link.turn='{turn}': expected auto or a frame number") from None
+    labels_file = Path(seq_dir) / "labels.csv"
+    if labels_file.is_file():
+        labels = read_labels(labels_file)
+        cecum = [f for f, r in labels.items() if r == "cecum"]
+        if cecum:
+            return float(np.median(cecum))
+    return float((frame_ids.min() + frame_ids.max()) / 2)
+
+
+def segments(frames: np.ndarray, gap: int) -> list[np.ndarray]:
+    """A cluster's frames cut into runs where consecutive frames lie more than ``gap`` apart (COLMAP may register
+    the start and the end of an exploration, both in the rectum, in one model)."""
+    cuts = np.flatnonzero(np.diff(frames) > gap) + 1
+    return np.split(frames, cuts)
+
+
+def temporal_prior(a: np.ndarray, b: np.ndarray, gap: int) -> float:
+    """1 when a frame of one cluster lies within ``gap`` frames of a frame of the other (COLMAP broke between
+    neighbouring views), else 0."""
+    j = np.clip(np.searchsorted(b, a), 1, len(b) - 1) if len(b) > 1 else np.zeros(len(a), int)
+    nearest = np.minimum(np.abs(a - b[j]), np.abs(a - b[np.maximum(j - 1, 0)]))
+    return 1.0 if nearest.min() <= gap else 0.0
+
+
+def mirror_prior(
+    a: np.ndarray, b: np.ndarray, turn: float, start: float, end: float, sigma: float, gap: int = 10
+) -> float:
+    """How well a run of one cluster in the entry mirrors a run of the other in the withdrawal, the best over runs:
+    exp(-d^2 / 2 sigma^2) with d the difference of their positions as fractions of their phases (entry from the
+    turn back to the start, withdrawal from the turn on); 0 when no two runs lie on opposite sides of the turn."""
+    best = 0.0
+    for ra in segments(a, gap):
+        for rb in segments(b, gap):
+            ca, cb = float(np.median(ra)), float(np.median(rb))
+            if (ca - turn) * (cb - turn) >= 0:
+                continue
+            entry, withdrawal = (ca, cb) if ca < turn else (cb, ca)
+            pe = (turn - entry) / max(turn - start, 1.0)
+            pw = (withdrawal - turn) / max(end - turn, 1.0)
+            best = max(best, float(np.exp(-0.5 * ((pe - pw) / sigma) ** 2)))
+    return best
+
+
+def precision_recall(scores: np.ndarray, truth: np.ndarray) -> dict:
+    """The PR curve over every threshold (descending scores) and its average precision."""
+    order = np.argsort(-scores, kind="stable")
+    t = truth[order].astype(float)
+    tp = np.cumsum(t)
+    precision = tp / np.arange(1, len(t) + 1)
+    recall = tp / max(1.0, t.sum())
+    ap = float((precision * t).sum() / max(1.0, t.sum()))
+    return {"thresholds": scores[order].tolist(), "precision": precision.tolist(), "recall": recall.tolist(), "ap": ap}
+
+
+def at_threshold(scores: np.ndarray, truth: np.ndarray, threshold: float) -> dict:
+    """Precision and recall of the links a threshold keeps."""
+    kept = scores >= threshold
+    tp = int((kept & truth).sum())
+    return {
+        "threshold": float(threshold),
+        "links": int(kept.sum()),
+        "true_links": int(truth.sum()),
+        "precision": tp / max(1, int(kept.sum())) if kept.any() else 1.0,
+        "recall": tp / max(1, int(truth.sum())),
+        "false_links": int((kept & ~truth).sum()),
+        "missed_links": int((~kept & truth).sum()),
+    }
+
+
+def link_sequence(covis_path: str | Path, describer, conf: dict | None = None, device: str = "cpu") -> dict:
+    """Score every cluster pair of one ``covis.npz``; returns ``{"sequence", "clusters", "pairs": [...]}`` where
+    each pair has its parts, ``confidence``, ``linked`` and, with ground truth, ``truth``. ``describer``: a
+    checkpoint or ONNX describer, or None for tiny-image descriptors."""
+    conf = merge_conf(default_conf, conf)
+    covis = load_covis(covis_path)
+    seq = open_sequence(covis["sequence"])
+    clusters = cluster_frames(covis)
+    if len(clusters) < 2:
+        raise ColonMapperError(f"{covis_path}: fewer than two clusters, nothing to link")
+    ids = sorted(clusters)
+    samples = {c: evenly(clusters[c], int(conf["images_per_cluster"])) for c in ids}
+    images = {c: np.stack([seq.read(int(f)) for f in samples[c]]) for c in ids}
+    if describer is None:
+        desc = {c: tiny_image_descriptors(images[c]) for c in ids}
+    else:
+        desc = {c: describe_array(describer, images[c]) for c in ids}
+    pairs = []
+    for i, a in enumerate(ids):
+        for b in ids[i + 1 :]:
+            s, (ia, ib) = aggregate_similarity(desc[a], desc[b], int(conf["top_images"]))
+            pairs.append({"cluster_a": a, "cluster_b": b, "similarity": s, "best": [int(ia), int(ib)]})
+    sims = np.array([p["similarity"] for p in pairs])
+    lo, hi = float(sims.min()), float(sims.max())
+    for p in pairs:
+        p["descriptor"] = (p["similarity"] - lo) / (hi - lo) if hi > lo else 1.0
+    if conf["verify"]:
+        _verify(pairs, samples, images, desc, seq, conf, device)
+    turn = turning_point(covis["sequence"], covis["frame_ids"], conf["turn"])
+    start, end = float(covis["frame_ids"].min()), float(covis["frame_ids"].max())
+    for p in pairs:
+        fa, fb = clusters[p["cluster_a"]], clusters[p["cluster_b"]]
+        p["temporal"] = temporal_prior(fa, fb, int(conf["temporal_gap"])) if conf["temporal_prior"] else None
+        p["mirror"] = (
+            mirror_prior(fa, fb, turn, start, end, float(conf["mirror_sigma"]), int(conf["temporal_gap"]))
+            if conf["mirror_prior"]
+            else None
+        )
+        p["confidence"] = confidence(p, conf["weights"])
+        p["linked"] = bool(p["confidence"] >= float(conf["threshold"]))
+    truth = _truth(covis, float(conf["gt_overlap"]))
+    if truth is not None:
+        for p in pairs:
+            p["truth"] = (p["cluster_a"], p["cluster_b"]) in truth
+    res = {"sequence": covis["sequence"], "covis": str(covis_path), "clusters": len(ids), "turn": turn, "pairs": pairs}
+    res["_described"] = {"frames": clusters, "samples": samples, "descriptors": desc, "seq": seq}  # for the map
+    return res
+
+
+def exploration_map(res: dict, fingerprint: str) -> TopoMap:
+    """The exploration as a topological map: one node per group of linked clusters (each cluster's described
+    images), ordered by first appearance, with an edge between the nodes of clusters that follow each other in
+    time; where entry and withdrawal were linked, the edges close a loop. Written in the map format, so that
+    ``localize`` and ``view`` use it."""
+    d = res["_described"]
+    comps = linked_clusters([(p["cluster_a"], p["cluster_b"]) for p in res["pairs"] if p["linked"]])
+    groups: dict[int, list[int]] = {}
+    for c in sorted(d["frames"]):
+        root = min(comps.get(c, {c}))
+        groups.setdefault(root, []).append(c)
+    nodes = sorted(groups.values(), key=lambda cs: min(int(d["frames"][c][0]) for c in cs))
+    node_of = {c: i for i, cs in enumerate(nodes) for c in cs}
+    frames, desc, sizes = [], [], []
+    for cs in nodes:
+        f = np.concatenate([d["samples"][c] for c in cs])
+        order = np.argsort(f, kind="stable")
+        frames.append(f[order])
+        desc.append(np.concatenate([d["descriptors"][c] for c in cs])[order])
+        sizes.append(len(f))
+    in_time = sorted(d["frames"], key=lambda c: int(d["frames"][c][0]))
+    edges = sorted(
+        {tuple(sorted((node_of[a], node_of[b]))) for a, b in zip(in_time, in_time[1:])}
+        - {(i, i) for i in range(len(nodes))}
+    )
+    seq = d["seq"]
+    labels_file = Path(res["sequence"]) / "labels.csv"
+    labels = read_labels(labels_file) if labels_file.is_file() else {}
+    all_frames = np.concatenate(frames)
+    root = Path(seq.root)
+    paths = [os.path.relpath(seq.image_path(int(f)), root) if seq.image_path(int(f)) else "" for f in all_frames]
+    return TopoMap(
+        node_ptr=np.r_[0, np.cumsum(sizes)],
+        image_frames=all_frames,
+        image_desc=np.concatenate(desc).astype(np.float32),
+        node_labels=np.array(node_labels_by_majority(frames, labels)),
+        edges=np.array(edges, np.int64).reshape(-1, 2),
+        fingerprint=fingerprint,
+        sequence_root=str(root),
+        image_paths=paths,
+        params={"source": "colonmapper link", "clusters": res["clusters"]},
+    )
+
+
+def graph_figure(topomap: TopoMap, path: str | Path) -> Path:
+    """The exploration graph: nodes in order of first appearance coloured by region, consecutive nodes joined
+    below the line, every other edge (a loop: the same place met again) as an arc above it."""
+    import matplotlib  # 0.4 s with pyplot (measured): only when a figure is drawn
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Arc
+
+    n = topomap.num_nodes
+    fig, ax = plt.subplots(figsize=(max(6, 0.35 * n), 3.2))
+    for a, b in topomap.edges:
+        a, b = int(a), int(b)
+        if b - a == 1:
+            ax.plot([a, b], [0, 0], color="0.6", lw=1.2, zorder=1)
+        else:
+            ax.add_patch(Arc(((a + b) / 2, 0), b - a, 0.9 * (b - a), theta1=0, theta2=180, color="0.3", lw=1.2))
+    colours = [np.array(REGION_COLORS.get(str(lbl), REGION_COLORS["none"])) / 255 for lbl in topomap.node_labels]
+    sizes = np.diff(topomap.node_ptr)
+    ax.scatter(np.arange(n), np.zeros(n), s=30 + 8 * sizes, c=colours, edgecolors="k", zorder=2)
+    for region in dict.fromkeys(str(lbl) for lbl in topomap.node_labels):
+        ax.scatter([], [], c=[np.array(REGION_COLORS.get(region, REGION_COLORS["none"])) / 255], label=region)
+    ax.set_xlim(-1, n)
+    ax.set_ylim(-0.6, max(1.0, 0.5 * n))
+    ax.set_yticks([])
+    ax.set_xlabel("node (order of first appearance); arcs: loops where the same place is met again")
+    ax.legend(fontsize=7, ncol=4, loc="upper left")
+    fig.tight_layout()
+    with atomic_path(path, overwrite=True) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
+def confidence(pair: dict, weights: dict) -> float:
+    """Weighted mean of the parts the pair has (a disabled part is None and weighs nothing)."""
+    num = den = 0.0
+    for part in PARTS:
+        v, w = pair.get(part), float(weights.get(part, 0.0))
+        if v is None or w <= 0:
+            continue
+        num, den = num + w * float(v), den + w
+    return num / den if den else 0.0
+
+
+def _verify(pairs: list[dict], samples, images, desc, seq, conf: dict, device: str) -> None:
+    """Matcher inliers on the most similar image pairs of each cluster's best candidates (others: 0)."""
+    matcher_conf = dict(conf["matcher"])
+    matcher = build_matcher(matcher_conf, resolve_mask("auto", seq), device)
+    floor = float(conf["verify_floor"])
+    full = 2.0 * float(matcher_conf["min_matches"]) - floor
+    k = int(conf["candidates"])
+    by_cluster: dict[int, list[dict]] = {}
+    for p in pairs:
+        by_cluster.setdefault(p["cluster_a"], []).append(p)
+        by_cluster.setdefault(p["cluster_b"], []).append(p)
+    chosen = {id(p) for ps in by_cluster.values() for p in sorted(ps, key=lambda q: -q["similarity"])[:k]}
+    for p in progress([p for p in pairs if id(p) in chosen], desc="verify cluster pairs"):
+        a, b = p["cluster_a"], p["cluster_b"]
+        sim = desc[a] @ desc[b].T
+        flat = np.argsort(-sim, axis=None)[: int(conf["verify_pairs"])]
+        inliers = [int(matcher(images[a][i], images[b][j])) for i, j in zip(*np.unravel_index(flat, sim.shape))]
+        p["inliers"] = max(inliers)
+        p["verified_frames"] = [int(samples[a][flat[0] // sim.shape[1]]), int(samples[b][flat[0] % sim.shape[1]])]
+    for p in pairs:
+        p["verification"] = float(np.clip((p.get("inliers", 0) - floor) / full, 0.0, 1.0)) if full > 0 else 0.0
+
+
+def _truth(covis: dict, overlap: float) -> set[tuple[int, int]] | None:
+    if not (Path(covis["sequence"]) / "coverage.npz").is_file():
+        return None
+    return set(cluster_links_from_groundtruth(covis, covis["sequence"], overlap))
+
+
+def link(
+    covis_paths: list[str],
+    out: str | Path,
+    checkpoint: str | None = None,
+    conf: dict | None = None,
+    device: str = "auto",
+    into_covis: bool = False,
+    overwrite: bool = False,
+) -> dict:
+    """Link the clusters of every sequence; writes ``out/<sequence>/cluster_links.csv`` (cluster_a, cluster_b,
+    confidence: what training reads), ``out/<sequence>/links.json`` (every pair's parts), with a checkpoint
+    ``out/<sequence>/map.npz`` and ``graph.png`` (:func:`exploration_map`), ``out/summary.json`` and, with ground
+    truth, ``out/pr.png``; returns the summary. ``into_covis`` also writes each
+    ``cluster_links.csv`` beside its ``covis.npz`` (refused where one exists: it may be a person's)."""
+    conf = merge_conf(default_conf, conf)
+    out = Path(out)
+    check_output(out / "summary.json", overwrite)
+    names = [Path(p).parent.name for p in covis_paths]
+    if len(set(names)) != len(names):
+        raise ColonMapperError(f"covis files of one sequence name given twice ({', '.join(names)})")
+    if into_covis:
+        for p in covis_paths:
+            check_output(Path(p).parent / "cluster_links.csv", overwrite)
+    describer = open_describer(checkpoint, device) if checkpoint else None
+    dev = "cpu" if describer is None else describer_device(describer)
+    results = []
+    for path, name in zip(covis_paths, names):
+        res = link_sequence(path, describer, conf, dev)
+        links = [p for p in res["pairs"] if p["linked"]]
+        csv = "cluster_a,cluster_b,confidence\n" + "".join(
+            f"{p['cluster_a']},{p['cluster_b']},{p['confidence']:.4f}\n" for p in links
+        )
+        write_text_atomic(out / name / "cluster_links.csv", csv, overwrite=True)
+        if into_covis:
+            write_text_atomic(Path(path).parent / "cluster_links.csv", csv, overwrite=overwrite)
+        described = res.pop("_described")
+        if describer is not None:  # a map is queried with the model that described it
+            topo = exploration_map({**res, "_described": described}, describer.fingerprint)
+            topo.save(out / name / "map.npz", overwrite=True)
+            graph_figure(topo, out / name / "graph.png")
+            res["map_nodes"] = topo.num_nodes
+            res["map_loops"] = int(sum(int(b) - int(a) > 1 for a, b in topo.edges))
+        write_json_atomic(out / name / "links.json", res)
+        results.append({"name": name, **res})
+    summary = {"checkpoint": checkpoint, "conf": conf, "sequences": []}
+    for r in results:
+        row = {"name": r["name"], "clusters": r["clusters"], "pairs": len(r["pairs"])}
+        row["links"] = sum(p["linked"] for p in r["pairs"])
+        if "map_nodes" in r:
+            row.update(map_nodes=r["map_nodes"], map_loops=r["map_loops"])
+        summary["sequences"].append(row)
+    scored = [p for r in results for p in r["pairs"] if "truth" in p]
+    if scored:
+        scores = np.array([p["confidence"] for p in scored])
+        truth = np.array([p["truth"] for p in scored])
+        summary["evaluation"] = {
+            **at_threshold(scores, truth, float(conf["threshold"])),
+            "ap": precision_recall(scores, truth)["ap"],
+        }
+        pr_figure({"confidence": precision_recall(scores, truth)}, out / "pr.png")
+    write_json_atomic(out / "summary.json", summary, overwrite=True)
+    return summary
+
+
+def pr_figure(curves: dict[str, dict], path: str | Path, title: str = "cluster links") -> Path:
+    """Precision/recall curves of link confidence (one per variant), the issue's target marked."""
+    import matplotlib  # 0.4 s with pyplot (measured): only when a figure is drawn
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 4))
+    for name, c in curves.items():
+        ax.plot(c["recall"], c["precision"], label=f"{name} (AP {c['ap']:.2f})")
+    ax.axhline(0.95, color="grey", lw=0.8, ls=":")
+    ax.axvline(0.7, color="grey", lw=0.8, ls=":")
+    ax.set_xlabel("recall")
+    ax.set_ylabel("precision")
+    ax.set_xlim(0, 1.02)
+    ax.set_ylim(0, 1.02)
+    ax.set_title(title)
+    ax.legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    with atomic_path(path, overwrite=True) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    return Path(path)

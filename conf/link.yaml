@@ -1,0 +1,26 @@
+# colonmapper link covis=[covis/SEQ/covis.npz,...] checkpoint=model.pt out=DIR
+# Which COLMAP clusters of a sequence image the same colon place (colmap_covis/link.py): what a person links by
+# hand for training (cluster_links.csv), decided from descriptor similarity, matcher verification and priors.
+defaults:
+  - common
+  - matcher@link.matcher: sift
+  - _self_
+covis: ???              # one covis.npz per sequence (the covis stage's output)
+checkpoint: null        # .pt or .onnx; null: tiny-image descriptors (a baseline needing no model)
+out: ???                # DIR/<sequence>/cluster_links.csv and links.json, DIR/summary.json, DIR/pr.png
+into_covis: false       # true: also write cluster_links.csv beside each covis.npz (never over an existing one)
+link:
+  images_per_cluster: 12  # evenly spaced images describe a cluster
+  top_images: 3           # a pair's similarity: mean of the best 3 image-to-cluster similarities, both ways
+  verify: true            # (b) the matcher on the most similar image pairs
+  candidates: 6           # each cluster verifies its 6 most similar clusters (the others get no verification)
+  verify_pairs: 3         # image pairs verified per candidate (its most similar ones)
+  verify_floor: 8         # inliers RANSAC finds by chance (its 8-point minimum): no evidence below this
+  temporal_prior: true    # (c) clusters that follow each other in time (COLMAP broke between neighbours)
+  temporal_gap: 10        # frames between one cluster's last image and the next one's first
+  mirror_prior: true      # (c) entry and withdrawal pass the same place in opposite order around the cecum
+  mirror_sigma: 0.12      # tolerance of the mirrored position, as a fraction of a phase
+  turn: auto              # the turning point: auto (the labels' cecum when labelled, else the middle) | a frame
+  weights: {descriptor: 1.0, verification: 1.0, temporal: 0.5, mirror: 0.5}
+  threshold: 0.5          # a link is kept when its confidence (weighted mean of the parts above) reaches this
+  gt_overlap: 0.3         # ground truth (phantom, C3VD): clusters sharing this much tissue are the same place

@@ -1,0 +1,132 @@
+"""colonmapper link: automatic cluster links, their parts, the files training reads, and their evaluation."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from colonmapper.cli import main
+from colonmapper.colmap_covis import read_cluster_links, save_covis
+from colonmapper.colmap_covis.covisibility import cluster_links_from_groundtruth, load_covis
+from colonmapper.colmap_covis.link import (
+    aggregate_similarity,
+    confidence,
+    link,
+    mirror_prior,
+    precision_recall,
+    temporal_prior,
+)
+
+
+@pytest.fixture()
+def chunked_covis(tiny_phantom, tmp_path):
+    """exploration_00 (2 x 150 frames) cut into clusters of 20 consecutive frames, as COLMAP breaks a video."""
+    seq = tiny_phantom / "exploration_00"
+    ids = np.arange(300)
+    cluster = ids // 20
+    path = tmp_path / "covis" / "exploration_00" / "covis.npz"
+    pairs = np.array([[i, i + 1] for i in range(299) if cluster[i] == cluster[i + 1]])
+    save_covis(path, {"frame_ids": ids, "cluster": cluster, "pairs": pairs, "shared": np.ones(len(pairs))}, seq, "t")
+    return path
+
+
+def test_priors_and_aggregation_are_what_they_say():
+    a, b = np.arange(0, 20), np.arange(25, 45)
+    assert temporal_prior(a, b, 10) == 1.0 and temporal_prior(a, b, 4) == 0.0 and temporal_prior(b, a, 10) == 1.0
+    assert temporal_prior(np.r_[0:5, 90:99], np.arange(40, 60), 10) == 0.0  # a cluster spanning it is not near
+    # turn at 150 of 0..299: 10% into the entry (frames 120-140, centre 130 -> 0.13) mirrors 10% of the withdrawal
+    entry, mirrored, elsewhere = np.arange(120, 141), np.arange(160, 181), np.arange(250, 271)
+    assert mirror_prior(entry, mirrored, 150, 0, 299, 0.12) > 0.95
+    assert mirror_prior(entry, elsewhere, 150, 0, 299, 0.12) < 0.01
+    assert mirror_prior(entry, entry + 1, 150, 0, 299, 0.12) == 0.0  # both before the turn
+    assert mirror_prior(np.r_[entry, 290, 291], elsewhere, 150, 0, 299, 0.12) < 0.01  # runs scored apart
+    d = np.eye(4, dtype=np.float32)
+    s, best = aggregate_similarity(d[:2], d[1:3], top=1)
+    assert s == pytest.approx(1.0) and best == (1, 0)
+    assert aggregate_similarity(d[:2], d[1:3], top=4)[0] == pytest.approx(0.5)  # one shared image of two
+    assert confidence({"descriptor": 1.0, "verification": 0.0, "temporal": None, "mirror": None},
+                      {"descriptor": 1, "verification": 1, "temporal": 1, "mirror": 1}) == 0.5  # fmt: skip
+    pr = precision_recall(np.array([0.9, 0.8, 0.1]), np.array([True, False, True]))
+    assert pr["precision"] == [1.0, 0.5, 2 / 3] and pr["recall"] == [0.5, 0.5, 1.0]
+    assert pr["ap"] == pytest.approx((1.0 + 2 / 3) / 2)
+
+
+def test_link_writes_what_training_reads_and_is_evaluated(chunked_covis, tmp_path):
+    out = tmp_path / "links"
+    conf = {"matcher": {"min_matches": 6}}
+    s = link([str(chunked_covis)], out, None, conf, "cpu")
+    csv = out / "exploration_00" / "cluster_links.csv"
+    assert csv.read_text().startswith("cluster_a,cluster_b,confidence\n")
+    res = json.loads((out / "exploration_00" / "links.json").read_text())
+    assert len(res["pairs"]) == 15 * 14 // 2 and res["turn"] == pytest.approx(149.5, abs=15)  # the labelled cecum
+    linked = {(p["cluster_a"], p["cluster_b"]) for p in res["pairs"] if p["linked"]}
+    assert set(read_cluster_links(csv)) == linked and linked
+    truth = set(cluster_links_from_groundtruth(load_covis(chunked_covis), load_covis(chunked_covis)["sequence"]))
+    assert {(p["cluster_a"], p["cluster_b"]) for p in res["pairs"] if p["truth"]} == truth
+    for p in res["pairs"]:  # every part in [0, 1]; neighbours in time carry the temporal prior
+        assert all(0.0 <= p[k] <= 1.0 for k in ("descriptor", "verification", "temporal", "mirror"))
+        assert p["temporal"] == (1.0 if p["cluster_b"] == p["cluster_a"] + 1 else 0.0)
+    ev = s["evaluation"]
+    kept = [p for p in res["pairs"] if p["linked"]]
+    assert ev["links"] == len(kept) and ev["true_links"] == len(truth)
+    assert ev["precision"] == pytest.approx(sum(p["truth"] for p in kept) / len(kept))
+    assert ev["ap"] > len(truth) / len(res["pairs"])  # better than chance
+    assert (out / "pr.png").stat().st_size > 1000
+
+
+def test_each_part_can_be_switched_off(chunked_covis, tmp_path):
+    conf = {"verify": False, "temporal_prior": False, "mirror_prior": False}
+    link([str(chunked_covis)], tmp_path / "d", None, conf, "cpu")
+    res = json.loads((tmp_path / "d" / "exploration_00" / "links.json").read_text())
+    assert all(p["confidence"] == pytest.approx(p["descriptor"]) for p in res["pairs"])
+    assert all(p["temporal"] is None and p["mirror"] is None and "inliers" not in p for p in res["pairs"])
+
+
+def test_link_cli_never_overwrites_a_persons_links(chunked_covis, tmp_path, capsys):
+    mine = chunked_covis.parent / "cluster_links.csv"
+    mine.write_text("cluster_a,cluster_b\n0,7\n")
+    args = ["link", f"covis=[{chunked_covis}]", f"out={tmp_path / 'l'}", "into_covis=true", "link.verify=false"]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(mine) in err[0] and mine.read_text() == "cluster_a,cluster_b\n0,7\n"
+    assert not (tmp_path / "l").exists()
+    assert main(args + ["overwrite=true"]) == 0
+    assert read_cluster_links(mine) == read_cluster_links(tmp_path / "l" / "exploration_00" / "cluster_links.csv")
+    assert "precision" in capsys.readouterr().out
+    assert main(args[:-2] + ["link.verify=false"]) == 2  # the finished output is not redone silently
+    assert "exists" in capsys.readouterr().err
+
+
+def test_with_a_checkpoint_the_exploration_becomes_a_map_localize_and_view_use(chunked_covis, tiny_phantom, tmp_path):
+    import torch
+
+    from colonmapper.mapping import load_map
+    from colonmapper.models import DescriptorNet, save_checkpoint
+
+    torch.manual_seed(0)
+    net = DescriptorNet({"arch": "resnet18", "aggregation": "gem", "input_size": [64, 64], "pretrained": "none"})
+    ck = save_checkpoint(net, tmp_path / "m.pt")
+    out = tmp_path / "l"
+    # a strict threshold: chained links of neighbouring chunks would merge the whole exploration into one node
+    args = ["link", f"covis=[{chunked_covis}]", f"checkpoint={ck}", f"out={out}", "device=cpu", "link.threshold=0.8"]
+    assert main(args) == 0
+    res = json.loads((out / "exploration_00" / "links.json").read_text())
+    topo = load_map(out / "exploration_00" / "map.npz", load_map(out / "exploration_00" / "map.npz").fingerprint)
+    linked = [(p["cluster_a"], p["cluster_b"]) for p in res["pairs"] if p["linked"]]
+    from colonmapper.colmap_covis import linked_clusters
+
+    groups = {frozenset(v) for v in linked_clusters(linked).values()}
+    singles = 15 - sum(len(g) for g in groups)
+    assert 1 < topo.num_nodes == len(groups) + singles == res["map_nodes"]
+    assert len(topo.image_frames) == 15 * 12 and np.all(np.diff(topo.node_ptr) >= 12)  # every described image
+    first = [int(topo.node_frames(i).min()) for i in range(topo.num_nodes)]
+    assert first == sorted(first)  # nodes in order of first appearance
+    assert len(topo.edges) and all(a < b for a, b in topo.edges)
+    assert (out / "exploration_00" / "graph.png").stat().st_size > 1000
+    e1 = tiny_phantom / "exploration_01"
+    args = ["localize", f"checkpoint={ck}", f"map={out}/exploration_00/map.npz", f"sequence={e1}",
+            "frames=150:300:10", f"out={tmp_path}/loc", "device=cpu"]  # fmt: skip
+    assert main(args) == 0 and main(["view", f"dir={tmp_path}/loc"]) == 0
+    assert (tmp_path / "loc" / "viewer.html").is_file()
