@@ -26,8 +26,10 @@ from omegaconf import DictConfig, OmegaConf
 from colonmapper.colmap_covis import default_conf as covis_default
 from colonmapper.colmap_covis import load_covis, reconstruct_all, write_pairs_csv
 from colonmapper.colmap_covis.covisibility import cluster_links_from_groundtruth
+from colonmapper.colmap_covis.link import link_sequence
 from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence, read_labels
+from colonmapper.errors import ColonMapperError
 from colonmapper.evaluation import build_groundtruth_benchmark, save_benchmark
 from colonmapper.evaluation.run import evaluate
 from colonmapper.localization import DECISIONS
@@ -36,6 +38,7 @@ from colonmapper.localization.viewer import write_viewer
 from colonmapper.mapping import MapperConfig, SiftMatcher, build_map, load_map
 from colonmapper.mapping.figures import map_figure
 from colonmapper.models import cached_descriptors, describe_images, load_descriptor
+from colonmapper.models.describer import open_describer
 from colonmapper.models.networks import phantom_weights
 from colonmapper.phantom import generate
 from colonmapper.train import train
@@ -65,6 +68,7 @@ class DemoRun:
     frames_per_phase: int
     tc: dict  # the training settings
     colmap_conf: dict
+    links: str = "groundtruth"  # which cluster links training reads: groundtruth (the stand-in for a person) | auto
     length_mm: float | None = None
     timings: dict = field(default_factory=dict)
 
@@ -112,8 +116,8 @@ def demo_phantom(d: DemoRun) -> None:
 
 
 def demo_covisibility(d: DemoRun) -> dict:
-    """COLMAP covisibility of the training exploration (exploration_00, both phases); the person who links
-    clusters by hand is stood in for by the phantom's ground truth. Returns the covis summary row."""
+    """COLMAP covisibility of the training exploration (exploration_00, both phases). Returns the covis summary
+    row."""
     e0, _ = d.explorations
     cov_dir = d.out / "covis"
     _stage("COLMAP covisibility", (cov_dir / "exploration_00" / "done.json").is_file())
@@ -122,9 +126,33 @@ def demo_covisibility(d: DemoRun) -> dict:
     )
     if "error" in rows[0]:
         raise RuntimeError(rows[0]["error"])
-    links = cluster_links_from_groundtruth(load_covis(cov_dir / "exploration_00" / "covis.npz"), e0)
-    write_pairs_csv(cov_dir / "exploration_00" / "cluster_links.csv", links, ("cluster_a", "cluster_b"))
-    return {**rows[0], "cluster_links": len(links)}
+    return rows[0]
+
+
+def demo_links(d: DemoRun, model_conf: dict) -> dict:
+    """The clusters linked automatically (`colonmapper link` with the descriptor training starts from, as a user
+    before any training) and by the phantom's ground truth (the person who links them by hand); ``d.links``
+    chooses which ``cluster_links.csv`` training reads. Returns the links' precision and recall."""
+    folder = d.out / "covis" / "exploration_00"
+    covis = load_covis(folder / "covis.npz")
+    truth = cluster_links_from_groundtruth(covis, d.explorations[0])
+    start = str(phantom_weights()) if model_conf.get("pretrained") == "phantom" else None
+    res = link_sequence(folder / "covis.npz", open_describer(start, str(d.dev)) if start else None, {}, str(d.dev))
+    res.pop("_described")
+    write_json_atomic(d.out / "links" / "links.json", res)
+    auto = [(p["cluster_a"], p["cluster_b"]) for p in res["pairs"] if p["linked"]]
+    if d.links not in ("auto", "groundtruth"):
+        raise ColonMapperError(f"links='{d.links}': expected auto or groundtruth")
+    write_pairs_csv(folder / "cluster_links.csv", auto if d.links == "auto" else truth, ("cluster_a", "cluster_b"))
+    kept = {(a, b) for a, b in auto}
+    return {
+        "trained_on": d.links,
+        "automatic": len(auto),
+        "groundtruth": len(truth),
+        "precision": len(kept & set(truth)) / len(kept) if kept else 1.0,
+        "recall": len(kept & set(truth)) / len(truth) if truth else 1.0,
+        "describer": "phantom-pretrained" if start else "tiny images",
+    }
 
 
 def demo_benchmarks(d: DemoRun) -> Path:
@@ -293,7 +321,7 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", conf: d
     out.mkdir(parents=True, exist_ok=True)
     d = DemoRun(
         out, quick, resolve_device(device), int(c["patient_seed"]), int(c["image_size"]),
-        int(c["frames_per_phase"]), dict(c["train"]), dict(c["colmap"]),
+        int(c["frames_per_phase"]), dict(c["train"]), dict(c["colmap"]), str(c["links"]),
     )  # fmt: skip
     if quick:  # a short colon keeps consecutive frames close with few frames
         d.image_size, d.frames_per_phase, d.length_mm = 128, 70, 380.0
@@ -301,10 +329,12 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", conf: d
 
     with d.timed("phantom"):
         demo_phantom(d)
+    model_conf = demo_model_conf(d)
     with d.timed("covis"):
         covis_row = demo_covisibility(d)
+        links = demo_links(d, model_conf)
+    covis_row = {**covis_row, "cluster_links": links["automatic" if d.links == "auto" else "groundtruth"]}
     bench_dir = demo_benchmarks(d)
-    model_conf = demo_model_conf(d)
     with d.timed("training"):
         history = demo_training(d, model_conf, bench_dir)
     with d.timed("retrieval"):
@@ -323,6 +353,7 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", conf: d
         "quick": quick,
         "phantom": json.loads((out / "phantom" / "summary.json").read_text()),
         "covis": covis_row,
+        "links": links,
         "training": {
             "model": model_conf,
             "epochs": len(history),
@@ -371,6 +402,16 @@ def compare_threshold_sets(topo, q: np.ndarray, reject: np.ndarray, ids: np.ndar
     return out
 
 
+def _links_lines(links: dict | None) -> list[str]:
+    if not links:
+        return []
+    return [
+        f"Cluster links: `colonmapper link` ({links['describer']} descriptor, SIFT, priors) found {links['automatic']}, "
+        f"precision {links['precision']:.3f} recall {links['recall']:.3f} against the {links['groundtruth']} of the "
+        f"ground truth; training read the {links['trained_on']} links.",
+    ]
+
+
 def render_report(s: dict) -> str:
     r = s["retrieval"]
     lines = [
@@ -395,6 +436,8 @@ def render_report(s: dict) -> str:
         "",
         f"{cv['registered']}/{cv['frames']} frames registered in {cv['clusters']} cluster(s), {cv['pairs']} pairs, "
         f"pair precision {cv.get('pair_precision', float('nan')):.3f} against ground truth, {cv['seconds']:.0f} s.",
+        "",
+        *_links_lines(s.get("links")),
         "",
         "## Training",
         "",
@@ -480,7 +523,7 @@ def render_report(s: dict) -> str:
 
 def run(cfg: DictConfig) -> None:
     conf = {k: OmegaConf.to_container(cfg[k]) for k in ("train", "colmap")}
-    conf.update({k: int(cfg[k]) for k in ("patient_seed", "image_size", "frames_per_phase")})
+    conf.update({k: int(cfg[k]) for k in ("patient_seed", "image_size", "frames_per_phase")}, links=str(cfg.links))
     s = run_demo(cfg.out, bool(cfg.quick), cfg.device, conf)
     print(render_report(s))
     print(f"wrote {cfg.out}/report.md and {cfg.out}/summary.json (every number above), figures under {cfg.out}/")

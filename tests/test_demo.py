@@ -32,3 +32,18 @@ def test_quick_demo_end_to_end(tmp_path):
         text=True,
     )
     assert r2.returncode == 0 and "reusing existing output" in r2.stderr
+    links = s["links"]  # the automatic links, measured against the phantom's ground truth
+    assert links["trained_on"] == "groundtruth" and 0 <= links["precision"] <= 1 and 0 <= links["recall"] <= 1
+    from colonmapper.colmap_covis import read_cluster_links
+
+    csv = out / "covis" / "exploration_00" / "cluster_links.csv"
+    assert len(read_cluster_links(csv)) == links["groundtruth"] == s["covis"]["cluster_links"]
+    r3 = subprocess.run(
+        [sys.executable, "-m", "colonmapper.cli", "demo", f"out={out}", "quick=true", "device=cpu", "links=auto"],
+        capture_output=True,
+        text=True,
+    )
+    assert r3.returncode == 0, r3.stderr[-3000:]
+    auto = json.loads((out / "links" / "links.json").read_text())
+    assert set(read_cluster_links(csv)) == {(p["cluster_a"], p["cluster_b"]) for p in auto["pairs"] if p["linked"]}
+    assert json.loads((out / "summary.json").read_text())["links"]["trained_on"] == "auto"
