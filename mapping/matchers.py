@@ -82,7 +82,11 @@ class SiftMatcher:
         a = p0[[m.queryIdx for m in good]]
         b = p1[[m.trainIdx for m in good]]
         F, inl = cv2.findFundamentalMat(a, b, cv2.FM_RANSAC, self.ransac_px, 0.999)
-        return int(inl.sum()) if inl is not None else 0
+        # no model found: OpenCV then leaves the mask uninitialised (it held 217, 250, ... for 9 matches: "1188
+        # inliers"), so it is no evidence at all; otherwise it holds 0/1
+        if F is None or inl is None:
+            return 0
+        return int(np.count_nonzero(inl))
 
 
 def _hub_weights(load, what: str, file_name: str, option: str):

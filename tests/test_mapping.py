@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections import Counter
 
+import cv2
 import numpy as np
 import pytest
 
@@ -308,3 +309,16 @@ def test_a_map_of_few_nodes_is_warned_about(tiny_phantom, caplog):
         m, _ = build_map(seq, desc, lambda a, b: 100, MapperConfig(n_skip=0, max_images=10, min_matches=5), "f", {})
     assert m.num_nodes == 2
     assert "only 2 node(s) from 20 frames of 128x128" in caplog.text and "lower mapping.min_matches (5)" in caplog.text
+
+
+def test_sift_counts_no_inliers_when_ransac_finds_no_model(monkeypatch):
+    img = _textured()
+    shifted = np.roll(img, 3, axis=1)
+    m = SiftMatcher()
+    assert m(img, shifted) > 20
+    # OpenCV returns no model with an uninitialised mask (seen: 217, 250, 232, ... for 9 matches)
+    garbage = np.array([[217], [250], [232], [119], [243], [127], [0], [0], [0]] * 8, np.uint8)
+    monkeypatch.setattr(cv2, "findFundamentalMat", lambda *a, **k: (None, garbage))
+    assert m(img, shifted) == 0
+    monkeypatch.setattr(cv2, "findFundamentalMat", lambda *a, **k: (np.eye(3), (garbage > 0).astype(np.uint8)))
+    assert m(img, shifted) == int((garbage > 0).sum())  # a 0/1 mask counts its ones
