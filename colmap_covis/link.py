@@ -32,7 +32,15 @@ from colonmapper.mapping import TopoMap, node_labels_by_majority
 from colonmapper.mapping.figures import REGION_COLORS
 from colonmapper.mapping.matchers import build_matcher
 from colonmapper.models.describer import describe_array, describer_device, open_describer
-from colonmapper.utils import atomic_path, check_output, merge_conf, progress, write_json_atomic, write_text_atomic
+from colonmapper.utils import (
+    atomic_path,
+    check_output,
+    merge_conf,
+    progress,
+    pyplot,
+    write_json_atomic,
+    write_text_atomic,
+)
 
 from .covisibility import cluster_links_from_groundtruth, linked_clusters, load_covis
 from .suggest import tiny_image_descriptors
@@ -241,11 +249,9 @@ def exploration_map(res: dict, fingerprint: str) -> TopoMap:
 def graph_figure(topomap: TopoMap, path: str | Path) -> Path:
     """The exploration graph: nodes in order of first appearance coloured by region, consecutive nodes joined
     below the line, every other edge (a loop: the same place met again) as an arc above it."""
-    import matplotlib  # 0.4 s with pyplot (measured): only when a figure is drawn
+    from matplotlib.patches import Arc  # with pyplot(): only when a figure is drawn
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.patches import Arc
+    plt = pyplot()
 
     n = topomap.num_nodes
     fig, ax = plt.subplots(figsize=(max(6, 0.35 * n), 3.2))
@@ -378,11 +384,7 @@ def link(
 
 def pr_figure(curves: dict[str, dict], path: str | Path, title: str = "cluster links") -> Path:
     """Precision/recall curves of link confidence (one per variant), the issue's target marked."""
-    import matplotlib  # 0.4 s with pyplot (measured): only when a figure is drawn
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(5, 4))
     for name, c in curves.items():
         ax.plot(c["recall"], c["precision"], label=f"{name} (AP {c['ap']:.2f})")

@@ -243,3 +243,14 @@ def merge_conf(base: dict, override: dict | None) -> dict:
     """``base`` with ``override`` merged in recursively (OmegaConf's merge), as plain containers."""
     merged = OmegaConf.merge(OmegaConf.create(base), OmegaConf.create(override or {}))
     return OmegaConf.to_container(merged)
+
+
+def pyplot():
+    """matplotlib's pyplot on the Agg backend (files only, no display), imported when a figure is first drawn:
+    matplotlib with pyplot costs 0.4 s of import (measured), which no command that draws nothing should pay."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt

@@ -7,20 +7,11 @@ from pathlib import Path
 import numpy as np
 
 from colonmapper.mapping.figures import REGION_COLORS
-from colonmapper.utils import atomic_path
-
-
-def _plt():
-    import matplotlib  # 0.4 s with pyplot (measured): only when a figure is drawn
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+from colonmapper.utils import atomic_path, pyplot
 
 
 def pr_figure(summary: dict, out_png: str | Path) -> Path:
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(5, 4), dpi=110)
     for m, style in zip(("SI", "SI+R", "Bayes", "Bayes+R"), ("--", ":", "-", "-")):
         c = summary[m]["curve"]
@@ -41,7 +32,7 @@ def pr_figure(summary: dict, out_png: str | Path) -> Path:
 
 def probability_figure(topomap, result: dict, frame_ids: np.ndarray, labels: dict[int, str], out_png) -> Path:
 
-    plt = _plt()
+    plt = pyplot()
     t = np.arange(len(frame_ids))
     fig, axes = plt.subplots(
         4, 1, figsize=(9, 5.5), dpi=110, sharex=True, gridspec_kw={"height_ratios": [3, 2, 0.5, 0.5]}

@@ -32,7 +32,7 @@ from colonmapper.mining import build_index, negative_mask
 from colonmapper.models import extract_sequence, load_descriptor
 from colonmapper.models.checkpoint import set_thresholds
 from colonmapper.thresholds import paper_thresholds
-from colonmapper.utils import atomic_path, write_json_atomic
+from colonmapper.utils import atomic_path, pyplot, write_json_atomic
 
 logger = logging.getLogger(__name__)
 
@@ -192,11 +192,7 @@ def calibrate(
 
 def calibration_figure(th: dict, path: str | Path, paper: dict | None = None) -> Path:
     """Positive / negative node-score and consecutive-frame histograms with the chosen thresholds drawn on."""
-    import matplotlib  # 0.4 s with pyplot (measured): only when the figure is drawn
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     paper = paper or paper_thresholds(th.get("aggregation", "gem"))
     d = th["distributions"]
     edges = np.asarray(d["edges"])
