@@ -20,7 +20,6 @@ ground truth exists (the phantom's coverage, C3VD), each pair's truth and the pr
 from __future__ import annotations
 
 import logging
-import os
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +27,7 @@ import numpy as np
 from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence, read_labels, resolve_mask
 from colonmapper.errors import ColonMapperError
-from colonmapper.mapping import TopoMap, node_labels_by_majority
+from colonmapper.mapping import TopoMap, node_labels_by_majority, relative_image_paths
 from colonmapper.mapping.figures import REGION_COLORS
 from colonmapper.mapping.matchers import build_matcher
 from colonmapper.models.describer import describe_array, describer_device, open_describer
@@ -231,8 +230,6 @@ def exploration_map(res: dict, fingerprint: str) -> TopoMap:
     labels_file = Path(res["sequence"]) / "labels.csv"
     labels = read_labels(labels_file) if labels_file.is_file() else {}
     all_frames = np.concatenate(frames)
-    root = Path(seq.root)
-    paths = [os.path.relpath(seq.image_path(int(f)), root) if seq.image_path(int(f)) else "" for f in all_frames]
     return TopoMap(
         node_ptr=np.r_[0, np.cumsum(sizes)],
         image_frames=all_frames,
@@ -240,8 +237,8 @@ def exploration_map(res: dict, fingerprint: str) -> TopoMap:
         node_labels=np.array(node_labels_by_majority(frames, labels)),
         edges=np.array(edges, np.int64).reshape(-1, 2),
         fingerprint=fingerprint,
-        sequence_root=str(root),
-        image_paths=paths,
+        sequence_root=str(seq.root),
+        image_paths=relative_image_paths(seq, all_frames),
         params={"source": "colonmapper link", "clusters": res["clusters"]},
     )
 
@@ -373,11 +370,9 @@ def link(
     if scored:
         scores = np.array([p["confidence"] for p in scored])
         truth = np.array([p["truth"] for p in scored])
-        summary["evaluation"] = {
-            **at_threshold(scores, truth, float(conf["threshold"])),
-            "ap": precision_recall(scores, truth)["ap"],
-        }
-        pr_figure({"confidence": precision_recall(scores, truth)}, out / "pr.png")
+        curve = precision_recall(scores, truth)
+        summary["evaluation"] = {**at_threshold(scores, truth, float(conf["threshold"])), "ap": curve["ap"]}
+        pr_figure({"confidence": curve}, out / "pr.png")
     write_json_atomic(out / "summary.json", summary, overwrite=True)
     return summary
 

@@ -1,7 +1,7 @@
 """Topological mapping: node creation, matchers, the map file and its figure."""
 
 from .build import build_map, reextract
-from .mapfile import TopoMap, load_map, node_labels_by_majority
+from .mapfile import TopoMap, load_map, node_labels_by_majority, relative_image_paths
 from .matchers import MATCHERS, DiskLightGlueMatcher, LoFTRMatcher, SiftMatcher, build_matcher
 from .nodes import MapBuilder, MapperConfig, Node
 from .step import map_canonical, map_sequence
@@ -15,6 +15,7 @@ __all__ = [
     "TopoMap",
     "load_map",
     "node_labels_by_majority",
+    "relative_image_paths",
     "LoFTRMatcher",
     "DiskLightGlueMatcher",
     "SiftMatcher",

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import os
 import time
 from pathlib import Path
 
@@ -13,7 +12,7 @@ from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.utils import progress
 
-from .mapfile import TopoMap, node_labels_by_majority
+from .mapfile import TopoMap, node_labels_by_majority, relative_image_paths
 from .nodes import MapBuilder, MapperConfig
 
 logger = logging.getLogger(__name__)
@@ -61,7 +60,7 @@ def build_map(
     desc = np.concatenate([np.stack(n.descriptors) for n in nodes])
     node_labels = node_labels_by_majority([np.asarray(n.frames) for n in nodes], labels or {})
     root = Path(sequence.root)
-    paths = [os.path.relpath(sequence.image_path(int(f)), root) if sequence.image_path(int(f)) else "" for f in frames]
+    paths = relative_image_paths(sequence, frames)
     m = TopoMap(
         node_ptr=np.r_[0, np.cumsum(sizes)],
         image_frames=frames,

@@ -8,6 +8,7 @@ the sequence root, image paths relative to it, the model fingerprint and the map
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -127,6 +128,16 @@ def check_map_arrays(z: dict[str, np.ndarray], path: str | Path) -> None:
     edges = np.asarray(z["edges"]).reshape(-1, 2)
     if len(edges) and (edges.min() < 0 or edges.max() >= len(ptr) - 1):
         raise ColonMapperError(f"{path}: edges name nodes outside 0..{len(ptr) - 2}")
+
+
+def relative_image_paths(sequence, frames: np.ndarray) -> list[str]:
+    """Each frame's image path relative to the sequence root, as the map header stores it ("" for a video)."""
+    root = Path(sequence.root)
+    out = []
+    for f in frames:
+        path = sequence.image_path(int(f))
+        out.append(os.path.relpath(path, root) if path else "")
+    return out
 
 
 def node_labels_by_majority(node_frames: list[np.ndarray], frame_labels: dict[int, str]) -> list[str]:
