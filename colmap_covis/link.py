@@ -27,6 +27,7 @@ import numpy as np
 from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence, read_labels, resolve_mask
 from colonmapper.errors import ColonMapperError
+from colonmapper.evaluation.metrics import average_precision
 from colonmapper.mapping import TopoMap, node_labels_by_majority, relative_image_paths
 from colonmapper.mapping.figures import REGION_COLORS
 from colonmapper.mapping.matchers import build_matcher
@@ -133,7 +134,8 @@ def precision_recall(scores: np.ndarray, truth: np.ndarray) -> dict:
     tp = np.cumsum(t)
     precision = tp / np.arange(1, len(t) + 1)
     recall = tp / max(1.0, t.sum())
-    ap = float((precision * t).sum() / max(1.0, t.sum()))
+    # the retrieval benchmarks' non-interpolated AP: each true link's precision, ties counted pessimistically
+    ap = average_precision(scores, np.flatnonzero(truth), "non_interpolated") if truth.any() else 0.0
     return {"thresholds": scores[order].tolist(), "precision": precision.tolist(), "recall": recall.tolist(), "ap": ap}
 
 
@@ -201,12 +203,12 @@ def link_sequence(covis_path: str | Path, describer, conf: dict | None = None, d
     return res
 
 
-def exploration_map(res: dict, fingerprint: str) -> TopoMap:
+def exploration_map(res: dict, described: dict, fingerprint: str) -> TopoMap:
     """The exploration as a topological map: one node per group of linked clusters (each cluster's described
     images), ordered by first appearance, with an edge between the nodes of clusters that follow each other in
     time; where entry and withdrawal were linked, the edges close a loop. Written in the map format, so that
-    ``localize`` and ``view`` use it."""
-    d = res["_described"]
+    ``localize`` and ``view`` use it. ``described``: the ``_described`` entry :func:`link_sequence` returns."""
+    d = described
     comps = linked_clusters([(p["cluster_a"], p["cluster_b"]) for p in res["pairs"] if p["linked"]])
     groups: dict[int, list[int]] = {}
     for c in sorted(d["frames"]):
@@ -352,7 +354,7 @@ def link(
             write_text_atomic(Path(path).parent / "cluster_links.csv", csv, overwrite=overwrite)
         described = res.pop("_described")
         if describer is not None:  # a map is queried with the model that described it
-            topo = exploration_map({**res, "_described": described}, describer.fingerprint)
+            topo = exploration_map(res, described, describer.fingerprint)
             topo.save(out / name / "map.npz", overwrite=True)
             graph_figure(topo, out / name / "graph.png")
             res["map_nodes"] = topo.num_nodes
