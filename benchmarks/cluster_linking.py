@@ -6,7 +6,11 @@ of each is scored once per describer (trained, phantom-pretrained start, untrain
 every part computed, then each variant re-weights the parts: descriptor only, + verification (SIFT), + the
 temporal prior, + the mirror prior, all. Ground truth: clusters whose frames share >= 30 % tissue.
 
-    python benchmarks/cluster_linking.py [--demo demo_out]
+The link settings were chosen on the demo's patient; two more patients (``--heldout``, rendered and reconstructed
+like the demo's under DEMO/benchmarks/link_patients, about 6 min each the first time) say whether they carry over.
+Matcher results are shared between describers (the same image pair is matched once).
+
+    python benchmarks/cluster_linking.py [--demo demo_out] [--heldout 21,33]
 
 Prints a table, writes benchmarks/results/cluster_linking.json and docs/links_pr.png.
 """
@@ -14,6 +18,7 @@ Prints a table, writes benchmarks/results/cluster_linking.json and docs/links_pr
 from __future__ import annotations
 
 import argparse
+import hashlib
 import logging
 import sys
 import time
@@ -26,6 +31,7 @@ from _common import report  # noqa: E402
 
 from colonmapper.colmap_covis import default_conf as covis_default  # noqa: E402
 from colonmapper.colmap_covis import reconstruct_all  # noqa: E402
+from colonmapper.colmap_covis.covisibility import load_covis  # noqa: E402
 from colonmapper.colmap_covis.link import (  # noqa: E402
     at_threshold,
     confidence,
@@ -34,9 +40,12 @@ from colonmapper.colmap_covis.link import (  # noqa: E402
     pr_figure,
     precision_recall,
 )
+from colonmapper.data import open_sequence, resolve_mask  # noqa: E402
 from colonmapper.evaluation.run import untrained_model  # noqa: E402
+from colonmapper.mapping.matchers import build_matcher  # noqa: E402
 from colonmapper.models import load_descriptor  # noqa: E402
 from colonmapper.models.networks import phantom_weights  # noqa: E402
+from colonmapper.phantom import generate_cohort  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 VARIANTS = {
@@ -57,79 +66,135 @@ def max_recall_at(curve: dict, precision: float) -> tuple[float, float | None]:
     return best, thr
 
 
-def covis_files(demo: Path) -> list[Path]:
+def reconstruct(sequences: list[Path], covis_dir: Path) -> list[Path]:
+    """The covis.npz of each sequence, COLMAP run (deterministic, as the demo) where it is missing."""
     out = []
-    for name in ("exploration_00", "exploration_01"):
-        f = demo / "covis" / name / "covis.npz"
+    for seq in sequences:
+        f = covis_dir / seq.name / "covis.npz"
         if not f.is_file():
-            logging.info("reconstructing %s with COLMAP (deterministic, as the demo)", name)
+            logging.info("reconstructing %s with COLMAP (deterministic, as the demo)", seq)
             conf = {**covis_default, "deterministic": True}
-            rows = reconstruct_all([str(demo / "phantom" / name)], demo / "covis", conf, workers=1, resume=True)
+            rows = reconstruct_all([str(seq)], covis_dir, conf, workers=1, resume=True)
             if "error" in rows[0]:
                 raise SystemExit(rows[0]["error"])
         out.append(f)
     return out
 
 
+def heldout_covis(demo: Path, seeds: list[int]) -> list[Path]:
+    """Patients the link settings were not chosen on, rendered as the demo's (256 px, 300 frames per phase)."""
+    root = demo / "benchmarks" / "link_patients"
+    files = []
+    for seed in seeds:
+        explorations = generate_cohort({"image_size": 256, "frames_per_phase": 300}, root, [seed], explorations=2)
+        files += reconstruct(explorations, root / "covis" / explorations[0].parent.name)
+    return files
+
+
+class SharedMatcher:
+    """One sequence's matcher whose results are kept, so the describers' runs match each image pair once."""
+
+    def __init__(self, covis_path: Path):
+        seq = open_sequence(load_covis(covis_path)["sequence"])
+        self.matcher = build_matcher(dict(default_conf["matcher"]), resolve_mask("auto", seq), "cpu")
+        self.counts: dict[tuple[bytes, bytes], int] = {}
+
+    def __call__(self, img0: np.ndarray, img1: np.ndarray) -> int:
+        key = (
+            hashlib.blake2b(img0.tobytes(), digest_size=16).digest(),
+            hashlib.blake2b(img1.tobytes(), digest_size=16).digest(),
+        )
+        if key not in self.counts:
+            self.counts[key] = int(self.matcher(img0, img1))
+        return self.counts[key]
+
+
+def score(files: list[Path], describers: dict, matchers: dict) -> dict[str, tuple[list[dict], float]]:
+    """Every cluster pair of the sequences, scored by each describer, with the seconds it took."""
+    scored = {}
+    for dname, describer in describers.items():
+        t0 = time.time()
+        pairs = []
+        for f in files:
+            pairs += link_sequence(f, describer, {}, "cpu", matchers.setdefault(f, SharedMatcher(f)))["pairs"]
+        scored[dname] = (pairs, time.time() - t0)
+    return scored
+
+
+def row(patients: str, dname: str, vname: str, pairs: list[dict], weights: dict) -> tuple[dict, dict]:
+    truth = np.array([p["truth"] for p in pairs])
+    scores = np.array([confidence(p, weights) for p in pairs])
+    curve = precision_recall(scores, truth)
+    at = at_threshold(scores, truth, default_conf["threshold"])
+    r95, t95 = max_recall_at(curve, 0.95)
+    return {
+        "patients": patients,
+        "descriptor": dname,
+        "parts": vname,
+        "AP": round(curve["ap"], 3),
+        "precision@0.5": round(at["precision"], 3),
+        "recall@0.5": round(at["recall"], 3),
+        "false links@0.5": at["false_links"],
+        "missed links@0.5": at["missed_links"],
+        "recall at precision>=0.95": round(r95, 3),
+        "its threshold": None if t95 is None else round(t95, 3),
+    }, curve
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--demo", default=str(ROOT / "demo_out"))
+    ap.add_argument("--heldout", default="21,33", help="patient seeds the settings were not chosen on ('' for none)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
     demo = Path(args.demo)
     best = demo / "train" / "best.pt"
     if not best.is_file():
         raise SystemExit(f"{best}: run `make demo` first")
-    files = covis_files(demo)
+    seeds = [int(s) for s in args.heldout.split(",") if s.strip()]
+    demo_files = reconstruct([demo / "phantom" / n for n in ("exploration_00", "exploration_01")], demo / "covis")
+    heldout_files = heldout_covis(demo, seeds)
     describers = {
         "trained": load_descriptor(best, "cpu"),
         "phantom-pretrained": load_descriptor(phantom_weights(), "cpu"),
         "untrained": untrained_model(str(best), "cpu")[0],
         "handcrafted (tiny images)": None,
     }
-    rows, curves, per_sequence = [], {}, {}
-    for dname, describer in describers.items():
-        t0 = time.time()
-        pairs = []
-        for f in files:
-            res = link_sequence(f, describer, {}, "cpu")
-            per_sequence.setdefault(Path(f).parent.name, {"clusters": res["clusters"], "pairs": len(res["pairs"])})
-            pairs += res["pairs"]
-        seconds = time.time() - t0
-        truth = np.array([p["truth"] for p in pairs])
-        for vname, weights in VARIANTS.items():
-            scores = np.array([confidence(p, weights) for p in pairs])
-            curve = precision_recall(scores, truth)
-            at = at_threshold(scores, truth, default_conf["threshold"])
-            r95, t95 = max_recall_at(curve, 0.95)
-            rows.append(
-                {
-                    "descriptor": dname,
-                    "parts": vname,
-                    "AP": round(curve["ap"], 3),
-                    "precision@0.5": round(at["precision"], 3),
-                    "recall@0.5": round(at["recall"], 3),
-                    "false links@0.5": at["false_links"],
-                    "missed links@0.5": at["missed_links"],
-                    "recall at precision>=0.95": round(r95, 3),
-                    "its threshold": None if t95 is None else round(t95, 3),
-                    "seconds (all parts)": round(seconds, 1),
-                }
-            )
-            if dname == "trained" or vname == "all (default)":
-                curves[f"{dname}: {vname}"] = curve
+    matchers: dict = {}
+    rows, curves, sets = [], {}, {}
+    for patients, files, variants in [
+        ("demo (settings chosen here)", demo_files, VARIANTS),
+        (f"held out ({', '.join(map(str, seeds))})", heldout_files, {"all (default)": VARIANTS["all (default)"]}),
+    ]:
+        if not files:
+            continue
+        scored = score(files, describers, matchers)
+        for dname, (pairs, seconds) in scored.items():
+            for vname, weights in variants.items():
+                r, curve = row(patients, dname, vname, pairs, weights)
+                rows.append({**r, "seconds (all parts)": round(seconds, 1)})
+                if (patients.startswith("demo") and dname == "trained") or vname == "all (default)":
+                    curves[f"{patients.split(' (')[0]}, {dname}: {vname}"] = curve
+        truth = [p["truth"] for p in next(iter(scored.values()))[0]]
+        sets[patients] = {
+            "sequences": [str(f) for f in files],
+            "true_links": int(sum(truth)),
+            "cluster_pairs": len(truth),
+        }
     pr_figure(
-        {k: v for k, v in curves.items() if k.startswith("trained") or k.endswith("all (default)")},
+        {
+            k: v
+            for k, v in curves.items()
+            if k.startswith("demo, trained:") or k.startswith(("held out, trained:", "held out, phantom-pretrained:"))
+        },
         ROOT / "docs" / "links_pr.png",
-        "cluster links on the phantom (2 explorations)",
+        "cluster links on the phantom",
     )
     report(
         "cluster_linking",
         rows,
         {
-            "sequences": per_sequence,
-            "true_links": int(truth.sum()),
-            "cluster_pairs": len(truth),
+            "patient_sets": sets,
             "conf": default_conf,
             "note": "ColonSLAM reports 0.90 precision / 0.70 recall relating submaps on EndoMapper: their data, not ours",
         },

@@ -1,18 +1,21 @@
 """Closing the loop: training on automatic cluster links instead of ground-truth ones, and one self-training round.
 
-On the demo's patient (``make demo`` first): the demo trains on exploration_00's COLMAP clusters with the ground
-truth standing in for the person who links them. Here the same training (the demo's settings, seed and
-validation patient) runs three more times with links from `colonmapper link` (all parts, default threshold):
+On the demo's patient (``make demo`` first): the demo trains on exploration_00's COLMAP clusters with the links
+`colonmapper link` decides with the phantom-pretrained start (``links=auto``, the default). Here the same training
+(the demo's settings and validation patient) runs with four link sets:
 
-- ``auto (pretrained)``: links decided with the phantom-pretrained start, what a user has before any training;
+- ``ground truth``: the phantom's, standing in for the person who links clusters by hand (``links=groundtruth``);
+- ``auto (pretrained)``: links decided with the phantom-pretrained start, what a user has before any training
+  (with the demo's seed, this row reproduces the demo's trained model);
 - ``auto (self-trained)``: links decided with the model trained on those links, then trained again from the start;
 - ``no links``: no cluster linked at all (every other cluster is a negative source), the floor.
 
 Each row: link precision/recall against ground truth, the frame pairs the wrong links turned from admissible
 negatives into excluded pairs (false links) and from excluded into admissible negatives although they show the same
-place (missed links), and the held-out mAP (the demo's intra and cross benchmarks: exploration_01).
+place (missed links), and the held-out mAP (the demo's intra and cross benchmarks: exploration_01), for each
+training seed (``--seeds``; the demo's is 0) and their mean.
 
-    python benchmarks/link_training.py [--demo demo_out]
+    python benchmarks/link_training.py [--demo demo_out] [--seeds 0,1]
 
 Prints a table, writes benchmarks/results/link_training.json.
 """
@@ -64,7 +67,9 @@ def admissible(covis_file: Path) -> np.ndarray:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--demo", default=str(ROOT / "demo_out"))
+    ap.add_argument("--seeds", default="0,1", help="training seeds (the demo trains with 0)")
     args = ap.parse_args()
+    seeds = [int(x) for x in args.seeds.split(",")]
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
     demo = Path(args.demo).resolve()
     covis = demo / "covis" / "exploration_00" / "covis.npz"
@@ -87,30 +92,42 @@ def main() -> None:
     rows = []
 
     def run(name: str, links: list[tuple[int, int]]) -> str:
-        t0 = time.time()
+        """Train with these links under each seed; returns the first seed's best.pt (the demo's seed first)."""
         folder = links_folder(work / name, covis, links)
         mask = admissible(folder)
-        run_dir = work / f"train_{name}"
-        train(model_conf, [str(folder)], run_dir, conf, val, "cpu", resume=True, calibrate=False)
-        res = evaluate(
-            benches, [str(run_dir / "best.pt")], [], work / f"eval_{name}", "cpu", names=[name], overwrite=True
-        )
         got = set(links)
-        rows.append(
-            {
-                "links from": name,
-                "links": len(got),
-                "link precision": round(len(got & truth) / max(1, len(got)), 3) if got else None,
-                "link recall": round(len(got & truth) / max(1, len(truth)), 3),
-                "true negatives excluded (false links)": int((gt_mask & ~mask).sum()),
-                "same place made negative (missed links)": int((~gt_mask & mask).sum()),
-                "mAP intra": round(next(r["mAP"] for r in res if r["benchmark"] == "intra"), 3),
-                "mAP cross": round(next(r["mAP"] for r in res if r["benchmark"] == "cross"), 3),
-                "minutes": round((time.time() - t0) / 60, 1),
-            }
-        )
-        logging.info("%s", rows[-1])
-        return str(run_dir / "best.pt")
+        row = {
+            "links from": name,
+            "links": len(got),
+            "link precision": round(len(got & truth) / max(1, len(got)), 3) if got else None,
+            "link recall": round(len(got & truth) / max(1, len(truth)), 3),
+            "true negatives excluded (false links)": int((gt_mask & ~mask).sum()),
+            "same place made negative (missed links)": int((~gt_mask & mask).sum()),
+        }
+        t0, maps, checkpoints = time.time(), {"intra": [], "cross": []}, []
+        for seed in seeds:
+            run_dir = work / f"train_{name}" if seed == 0 else work / f"train_{name}_seed{seed}"
+            seed_conf = {**conf, "train": {**conf["train"], "seed": seed}}
+            train(model_conf, [str(folder)], run_dir, seed_conf, val, "cpu", resume=True, calibrate=False)
+            res = evaluate(
+                benches,
+                [str(run_dir / "best.pt")],
+                [],
+                work / f"eval_{name}_{seed}",
+                "cpu",
+                names=[name],
+                overwrite=True,
+            )
+            for bench in maps:
+                maps[bench].append(next(r["mAP"] for r in res if r["benchmark"] == bench))
+            checkpoints.append(str(run_dir / "best.pt"))
+        for bench, values in maps.items():
+            row[f"mAP {bench} per seed"] = [round(v, 3) for v in values]
+            row[f"mAP {bench}"] = round(float(np.mean(values)), 3)
+        row["minutes"] = round((time.time() - t0) / 60, 1)
+        rows.append(row)
+        logging.info("%s", row)
+        return checkpoints[0]
 
     run("ground truth", sorted(truth))
     first = run("auto (pretrained)", auto_links("pretrained", str(phantom_weights())))
@@ -119,7 +136,11 @@ def main() -> None:
     report(
         "link_training",
         rows,
-        {"true_links": len(truth), "clusters": int(len(np.unique(c["cluster"][c["cluster"] >= 0])))},
+        {
+            "true_links": len(truth),
+            "clusters": int(len(np.unique(c["cluster"][c["cluster"] >= 0]))),
+            "seeds": seeds,
+        },
     )
 
 

@@ -7,8 +7,9 @@ an option whose effect ``benchmarks/cluster_linking.py`` measures:
 
 (a) descriptor similarity between the clusters, aggregated over evenly spaced images of each (the mean of the
     ``top_images`` best image-to-cluster similarities, both ways), min-max scaled over the sequence's pairs;
-(b) verification by the local-feature matcher on the most similar image pairs of each cluster's best candidates
-    (inliers above ``verify_floor``, RANSAC's chance level, over twice the matcher's ``min_matches``, capped at 1);
+(b) verification by the local-feature matcher on every image pair of each cluster's best candidates: the
+    ``verify_rank``-th best inlier count (one lucky image pair makes no link), above ``verify_floor`` (what
+    unrelated clusters reach by chance), over twice the matcher's ``min_matches``, capped at 1;
 (c) priors of a colonoscopy: clusters with frames within ``temporal_gap`` of each other (COLMAP broke between
     neighbouring views), and the entry/withdrawal mirror around the turning point (the cecum): a place met at
     position p of the entry is met again near p of the withdrawal (a cluster may hold several runs of frames).
@@ -20,6 +21,7 @@ ground truth exists (the phantom's coverage, C3VD), each pair's truth and the pr
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -154,10 +156,17 @@ def at_threshold(scores: np.ndarray, truth: np.ndarray, threshold: float) -> dic
     }
 
 
-def link_sequence(covis_path: str | Path, describer, conf: dict | None = None, device: str = "cpu") -> dict:
+def link_sequence(
+    covis_path: str | Path,
+    describer,
+    conf: dict | None = None,
+    device: str = "cpu",
+    matcher: Callable | None = None,
+) -> dict:
     """Score every cluster pair of one ``covis.npz``; returns ``{"sequence", "clusters", "pairs": [...]}`` where
     each pair has its parts, ``confidence``, ``linked`` and, with ground truth, ``truth``. ``describer``: a
-    checkpoint or ONNX describer, or None for tiny-image descriptors."""
+    checkpoint or ONNX describer, or None for tiny-image descriptors; ``matcher``: ``(image, image) -> inliers``,
+    by default the one ``conf["matcher"]`` names."""
     conf = merge_conf(default_conf, conf)
     covis = load_covis(covis_path)
     seq = open_sequence(covis["sequence"])
@@ -181,7 +190,8 @@ def link_sequence(covis_path: str | Path, describer, conf: dict | None = None, d
     for p in pairs:
         p["descriptor"] = (p["similarity"] - lo) / (hi - lo) if hi > lo else 1.0
     if conf["verify"]:
-        _verify(pairs, samples, images, desc, seq, conf, device)
+        matcher = matcher or build_matcher(dict(conf["matcher"]), resolve_mask("auto", seq), device)
+        verify_pairs(pairs, samples, images, matcher, conf)
     turn = turning_point(covis["sequence"], covis["frame_ids"], conf["turn"])
     start, end = float(covis["frame_ids"].min()), float(covis["frame_ids"].max())
     for p in pairs:
@@ -288,25 +298,31 @@ def confidence(pair: dict, weights: dict) -> float:
     return num / den if den else 0.0
 
 
-def _verify(pairs: list[dict], samples, images, desc, seq, conf: dict, device: str) -> None:
-    """Matcher inliers on the most similar image pairs of each cluster's best candidates (others: 0)."""
-    matcher_conf = dict(conf["matcher"])
-    matcher = build_matcher(matcher_conf, resolve_mask("auto", seq), device)
+def verify_pairs(pairs: list[dict], samples: dict, images: dict, matcher: Callable, conf: dict) -> None:
+    """Adds ``inliers``, ``inliers_best``, ``verified_frames`` and ``verification`` to the pairs: the matcher's
+    inlier counts over every image pair of each cluster's best candidates (others: 0). The descriptors cannot
+    tell which images of two clusters see the same tissue (their similarities lie within 0.96-0.99), so the whole
+    grid is matched and a pair's evidence is its ``verify_rank``-th best count: images next to a covisible one are
+    covisible too, chance inliers come alone (benchmarks/cluster_linking.py)."""
     floor = float(conf["verify_floor"])
-    full = 2.0 * float(matcher_conf["min_matches"]) - floor
-    k = int(conf["candidates"])
+    full = 2.0 * float(conf["matcher"]["min_matches"]) - floor
+    k, rank = int(conf["candidates"]), max(1, int(conf["verify_rank"]))
     by_cluster: dict[int, list[dict]] = {}
     for p in pairs:
         by_cluster.setdefault(p["cluster_a"], []).append(p)
         by_cluster.setdefault(p["cluster_b"], []).append(p)
     chosen = {id(p) for ps in by_cluster.values() for p in sorted(ps, key=lambda q: -q["similarity"])[:k]}
+    # one array object per image, kept: the SIFT matcher caches features by object (a stack's rows would be new
+    # views on every access, and every match would detect again: 5 s instead of 0.5 s per cluster pair); pairs come
+    # in cluster order, so one cluster's images stay cached across its candidates
+    views = {c: list(v) for c, v in images.items()}
     for p in progress([p for p in pairs if id(p) in chosen], desc="verify cluster pairs"):
         a, b = p["cluster_a"], p["cluster_b"]
-        sim = desc[a] @ desc[b].T
-        flat = np.argsort(-sim, axis=None)[: int(conf["verify_pairs"])]
-        inliers = [int(matcher(images[a][i], images[b][j])) for i, j in zip(*np.unravel_index(flat, sim.shape))]
-        p["inliers"] = max(inliers)
-        p["verified_frames"] = [int(samples[a][flat[0] // sim.shape[1]]), int(samples[b][flat[0] % sim.shape[1]])]
+        counts = np.array([[int(matcher(x, y)) for y in views[b]] for x in views[a]])
+        ranked = np.sort(counts, axis=None)[::-1]
+        p["inliers"] = int(ranked[min(rank, ranked.size) - 1])
+        i, j = np.unravel_index(int(np.argmax(counts)), counts.shape)
+        p["inliers_best"], p["verified_frames"] = int(counts[i, j]), [int(samples[a][i]), int(samples[b][j])]
     for p in pairs:
         p["verification"] = float(np.clip((p.get("inliers", 0) - floor) / full, 0.0, 1.0)) if full > 0 else 0.0
 

@@ -24,7 +24,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from colonmapper.colmap_covis import default_conf as covis_default
-from colonmapper.colmap_covis import load_covis, reconstruct_all, write_pairs_csv
+from colonmapper.colmap_covis import load_covis, read_cluster_links, reconstruct_all, write_pairs_csv
 from colonmapper.colmap_covis.covisibility import cluster_links_from_groundtruth
 from colonmapper.colmap_covis.link import link_sequence
 from colonmapper.conf import load_conf
@@ -68,7 +68,7 @@ class DemoRun:
     frames_per_phase: int
     tc: dict  # the training settings
     colmap_conf: dict
-    links: str = "groundtruth"  # which cluster links training reads: groundtruth (the stand-in for a person) | auto
+    links: str  # which cluster links training reads: auto (colonmapper link) | groundtruth (stands in for a person)
     length_mm: float | None = None
     timings: dict = field(default_factory=dict)
 
@@ -143,7 +143,14 @@ def demo_links(d: DemoRun, model_conf: dict) -> dict:
     auto = [(p["cluster_a"], p["cluster_b"]) for p in res["pairs"] if p["linked"]]
     if d.links not in ("auto", "groundtruth"):
         raise ColonMapperError(f"links='{d.links}': expected auto or groundtruth")
-    write_pairs_csv(folder / "cluster_links.csv", auto if d.links == "auto" else truth, ("cluster_a", "cluster_b"))
+    chosen, csv = auto if d.links == "auto" else truth, folder / "cluster_links.csv"
+    # the training stage reuses a finished model: it must have read these links, not the other set
+    if csv.is_file() and set(read_cluster_links(csv)) != set(chosen) and (d.out / "train").exists():
+        raise ColonMapperError(
+            f"{d.out / 'train'}: trained on other cluster links than links={d.links} gives ({csv} holds "
+            f"{len(read_cluster_links(csv))}, links={d.links} {len(chosen)}); use another out= or remove that folder"
+        )
+    write_pairs_csv(csv, chosen, ("cluster_a", "cluster_b"))
     kept = {(a, b) for a, b in auto}
     return {
         "trained_on": d.links,

@@ -7,7 +7,7 @@ quick: false            # true: a tiny version of every stage (the test suite ru
 patient_seed: 7
 image_size: 256
 frames_per_phase: 300
-links: groundtruth      # the cluster links training reads: groundtruth (stands in for a person) | auto (colonmapper link)
+links: auto             # the cluster links training reads: auto (colonmapper link) | groundtruth (stands in for a person)
 colmap:
   deterministic: true   # seeded and single-threaded: every `make demo` reproduces the README's numbers
 train:

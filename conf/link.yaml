@@ -10,12 +10,12 @@ checkpoint: null        # .pt or .onnx; null: tiny-image descriptors (a baseline
 out: ???                # DIR/<sequence>/cluster_links.csv and links.json, DIR/summary.json, DIR/pr.png
 into_covis: false       # true: also write cluster_links.csv beside each covis.npz (never over an existing one)
 link:
-  images_per_cluster: 12  # evenly spaced images describe a cluster
+  images_per_cluster: 20  # evenly spaced images describe (and verify) a cluster
   top_images: 3           # a pair's similarity: mean of the best 3 image-to-cluster similarities, both ways
-  verify: true            # (b) the matcher on the most similar image pairs
+  verify: true            # (b) the matcher on the image pairs of the most similar clusters
   candidates: 6           # each cluster verifies its 6 most similar clusters (the others get no verification)
-  verify_pairs: 3         # image pairs verified per candidate (its most similar ones)
-  verify_floor: 8         # inliers RANSAC finds by chance (its 8-point minimum): no evidence below this
+  verify_rank: 2          # a pair's evidence: the 2nd best inlier count over all its image pairs (one lucky pair is not)
+  verify_floor: 10        # what unrelated clusters' 2nd best reaches by chance: no evidence below this
   temporal_prior: true    # (c) clusters that follow each other in time (COLMAP broke between neighbours)
   temporal_gap: 10        # frames between one cluster's last image and the next one's first
   mirror_prior: true      # (c) entry and withdrawal pass the same place in opposite order around the cecum

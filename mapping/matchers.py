@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import inspect
 import logging
+from collections import OrderedDict
 from pathlib import Path
 
 import cv2
@@ -49,11 +50,13 @@ class SiftMatcher:
         self.mask, self.ratio, self.ransac_px, self.image_size = mask, ratio, ransac_px, image_size
         self.sift = cv2.SIFT_create(nfeatures=max_features)
         self.bf = cv2.BFMatcher(cv2.NORM_L2)
-        self._cache: dict[int, tuple] = {}
+        # least recently used first; 64 frames hold both clusters of a link's verification grid (colmap_covis/link.py)
+        self._cache: OrderedDict[int, tuple] = OrderedDict()
 
     def _features(self, img: np.ndarray):
         key = id(img)
         if key in self._cache and self._cache[key][0] is img:
+            self._cache.move_to_end(key)
             return self._cache[key][1]
         gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
         if self.image_size and gray.shape[0] != self.image_size:
@@ -65,9 +68,9 @@ class SiftMatcher:
         kp, desc = self.sift.detectAndCompute(gray, mask)
         pts = np.float32([k.pt for k in kp]) if kp else np.zeros((0, 2), np.float32)
         feats = (pts, desc)
-        if len(self._cache) > 64:
-            self._cache.clear()
         self._cache[key] = (img, feats)
+        if len(self._cache) > 64:
+            self._cache.popitem(last=False)
         return feats
 
     def __call__(self, img0: np.ndarray, img1: np.ndarray) -> int:

@@ -33,17 +33,31 @@ def test_quick_demo_end_to_end(tmp_path):
     )
     assert r2.returncode == 0 and "reusing existing output" in r2.stderr
     links = s["links"]  # the automatic links, measured against the phantom's ground truth
-    assert links["trained_on"] == "groundtruth" and 0 <= links["precision"] <= 1 and 0 <= links["recall"] <= 1
+    assert links["trained_on"] == "auto" and 0 <= links["precision"] <= 1 and 0 <= links["recall"] <= 1
     from colonmapper.colmap_covis import read_cluster_links
 
     csv = out / "covis" / "exploration_00" / "cluster_links.csv"
-    assert len(read_cluster_links(csv)) == links["groundtruth"] == s["covis"]["cluster_links"]
+    auto = json.loads((out / "links" / "links.json").read_text())
+    assert set(read_cluster_links(csv)) == {(p["cluster_a"], p["cluster_b"]) for p in auto["pairs"] if p["linked"]}
+    assert len(read_cluster_links(csv)) == links["automatic"] == s["covis"]["cluster_links"]
+    truth = {(p["cluster_a"], p["cluster_b"]) for p in auto["pairs"] if p["truth"]}
+    assert len(truth) == links["groundtruth"] and truth != set(read_cluster_links(csv))  # the next run's are other
+    # the ground-truth stand-in on the same out: the finished model read the automatic links, so it is refused
+    before = csv.read_text()
     r3 = subprocess.run(
-        [sys.executable, "-m", "colonmapper.cli", "demo", f"out={out}", "quick=true", "device=cpu", "links=auto"],
+        [
+            sys.executable,
+            "-m",
+            "colonmapper.cli",
+            "demo",
+            f"out={out}",
+            "quick=true",
+            "device=cpu",
+            "links=groundtruth",
+        ],
         capture_output=True,
         text=True,
     )
-    assert r3.returncode == 0, r3.stderr[-3000:]
-    auto = json.loads((out / "links" / "links.json").read_text())
-    assert set(read_cluster_links(csv)) == {(p["cluster_a"], p["cluster_b"]) for p in auto["pairs"] if p["linked"]}
-    assert json.loads((out / "summary.json").read_text())["links"]["trained_on"] == "auto"
+    err = r3.stderr.strip().splitlines()
+    assert r3.returncode == 2 and str(out / "train") in err[-1] and "other cluster links" in err[-1]
+    assert csv.read_text() == before

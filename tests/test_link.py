@@ -13,10 +13,12 @@ from colonmapper.colmap_covis.covisibility import cluster_links_from_groundtruth
 from colonmapper.colmap_covis.link import (
     aggregate_similarity,
     confidence,
+    default_conf,
     link,
     mirror_prior,
     precision_recall,
     temporal_prior,
+    verify_pairs,
 )
 
 
@@ -51,6 +53,48 @@ def test_priors_and_aggregation_are_what_they_say():
     pr = precision_recall(np.array([0.9, 0.8, 0.1]), np.array([True, False, True]))
     assert pr["precision"] == [1.0, 0.5, 2 / 3] and pr["recall"] == [0.5, 0.5, 1.0]
     assert pr["ap"] == pytest.approx((1.0 + 2 / 3) / 2)
+
+
+def test_verification_needs_more_than_one_lucky_image_pair():
+    samples = {0: np.arange(0, 4), 1: np.arange(10, 14), 2: np.arange(20, 24)}
+    images = {c: [np.full((2, 2), f, np.uint8) for f in fs] for c, fs in samples.items()}
+    inliers = {(1, 12): 60, (2, 21): 20, (3, 22): 20, (11, 20): 15, (12, 21): 15}  # every other image pair: 0
+    calls = []
+
+    def matcher(x, y):
+        calls.append((int(x[0, 0]), int(y[0, 0])))
+        return inliers.get(calls[-1], 0)
+
+    pairs = [{"cluster_a": a, "cluster_b": b, "similarity": s} for a, b, s in [(0, 1, 0.9), (0, 2, 0.8), (1, 2, 0.5)]]
+    conf = {**default_conf, "candidates": 1, "verify_rank": 2, "verify_floor": 10, "matcher": {"min_matches": 10}}
+    verify_pairs(pairs, samples, images, matcher, conf)
+    lucky, agreed, unchosen = pairs
+    assert lucky["inliers_best"] == 60 and lucky["inliers"] == 0 and lucky["verification"] == 0.0
+    assert agreed["inliers"] == 20 and agreed["verification"] == 1.0 and agreed["verified_frames"] == [2, 21]
+    # (1, 2) is no cluster's best candidate: never matched, no evidence
+    assert "inliers" not in unchosen and unchosen["verification"] == 0.0 and len(calls) == 2 * 16
+    verify_pairs(pairs, samples, images, matcher, {**conf, "candidates": 2})
+    assert pairs[2]["inliers"] == 15 and pairs[2]["verification"] == 0.5  # halfway from the floor to 2 x min_matches
+
+
+def test_verification_detects_each_image_once(monkeypatch):
+    from colonmapper.mapping.matchers import SiftMatcher
+
+    rng = np.random.default_rng(0)
+    samples = {0: np.arange(6), 1: np.arange(10, 16), 2: np.arange(20, 26)}
+    images = {c: rng.integers(0, 255, (6, 64, 64, 3), dtype=np.uint8) for c in samples}  # stacked, as link reads
+    matcher = SiftMatcher()
+    detect, detections = matcher.sift.detectAndCompute, []
+
+    class CountingSift:
+        def detectAndCompute(self, img, mask):
+            detections.append(1)
+            return detect(img, mask)
+
+    matcher.sift = CountingSift()
+    pairs = [{"cluster_a": a, "cluster_b": b, "similarity": 1.0} for a, b in [(0, 1), (0, 2), (1, 2)]]
+    verify_pairs(pairs, samples, images, matcher, {**default_conf, "candidates": 2})
+    assert all("inliers" in p for p in pairs) and len(detections) == 18  # 3 x 36 matches, 18 images
 
 
 def test_link_writes_what_training_reads_and_is_evaluated(chunked_covis, tmp_path):
@@ -120,7 +164,8 @@ def test_with_a_checkpoint_the_exploration_becomes_a_map_localize_and_view_use(c
     groups = {frozenset(v) for v in linked_clusters(linked).values()}
     singles = 15 - sum(len(g) for g in groups)
     assert 1 < topo.num_nodes == len(groups) + singles == res["map_nodes"]
-    assert len(topo.image_frames) == 15 * 12 and np.all(np.diff(topo.node_ptr) >= 12)  # every described image
+    per_cluster = min(20, default_conf["images_per_cluster"])  # clusters of 20 frames
+    assert len(topo.image_frames) == 15 * per_cluster and np.all(np.diff(topo.node_ptr) >= per_cluster)
     first = [int(topo.node_frames(i).min()) for i in range(topo.num_nodes)]
     assert first == sorted(first)  # nodes in order of first appearance
     assert len(topo.edges) and all(a < b for a, b in topo.edges)
