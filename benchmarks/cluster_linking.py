@@ -116,7 +116,9 @@ def score(files: list[Path], describers: dict, matchers: dict) -> dict[str, tupl
         t0 = time.time()
         pairs = []
         for f in files:
-            pairs += link_sequence(f, describer, {}, "cpu", matchers.setdefault(f, SharedMatcher(f)))["pairs"]
+            if f not in matchers:  # one per sequence, kept across describers
+                matchers[f] = SharedMatcher(f)
+            pairs += link_sequence(f, describer, {}, "cpu", matchers[f])["pairs"]
         scored[dname] = (pairs, time.time() - t0)
     return scored
 
