@@ -313,8 +313,8 @@ def verify_pairs(pairs: list[dict], samples: dict, images: dict, matcher: Callab
         by_cluster.setdefault(p["cluster_b"], []).append(p)
     chosen = {id(p) for ps in by_cluster.values() for p in sorted(ps, key=lambda q: -q["similarity"])[:k]}
     # one array object per image, kept: the SIFT matcher caches features by object (a stack's rows would be new
-    # views on every access, and every match would detect again: 5 s instead of 0.5 s per cluster pair); pairs come
-    # in cluster order, so one cluster's images stay cached across its candidates
+    # views on every access, and every match would detect again: 5 s instead of under 1 s per cluster pair); pairs
+    # come in cluster order, so one cluster's images stay cached across its candidates
     views = {c: list(v) for c, v in images.items()}
     for p in progress([p for p in pairs if id(p) in chosen], desc="verify cluster pairs"):
         a, b = p["cluster_a"], p["cluster_b"]
