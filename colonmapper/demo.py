@@ -145,10 +145,11 @@ def demo_links(d: DemoRun, model_conf: dict) -> dict:
         raise ColonMapperError(f"links='{d.links}': expected auto or groundtruth")
     chosen, csv = auto if d.links == "auto" else truth, folder / "cluster_links.csv"
     # the training stage reuses a finished model: it must have read these links, not the other set
-    if csv.is_file() and set(read_cluster_links(csv)) != set(chosen) and (d.out / "train").exists():
+    read = set(read_cluster_links(csv)) if csv.is_file() else set(chosen)
+    if read != set(chosen) and (d.out / "train").exists():
         raise ColonMapperError(
             f"{d.out / 'train'}: trained on other cluster links than links={d.links} gives ({csv} holds "
-            f"{len(read_cluster_links(csv))}, links={d.links} {len(chosen)}); use another out= or remove that folder"
+            f"{len(read)}, links={d.links} {len(chosen)}); use another out= or remove that folder"
         )
     write_pairs_csv(csv, chosen, ("cluster_a", "cluster_b"))
     kept = {(a, b) for a, b in auto}

@@ -77,7 +77,7 @@ def test_verification_needs_more_than_one_lucky_image_pair():
     assert pairs[2]["inliers"] == 15 and pairs[2]["verification"] == 0.5  # halfway from the floor to 2 x min_matches
 
 
-def test_verification_detects_each_image_once(monkeypatch):
+def test_verification_detects_each_image_once():
     from colonmapper.mapping.matchers import SiftMatcher
 
     rng = np.random.default_rng(0)
