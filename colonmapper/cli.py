@@ -56,6 +56,12 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
         "view",
         "a self-contained HTML page replaying a localization (or showing a map)",
     ),
+    "suite": (
+        "colonmapper.suite",
+        "run",
+        "suite",
+        "evaluate models on a held-out phantom cohort, with paired bootstrap intervals",
+    ),
     "demo": ("colonmapper.demo", "run", "demo", "the whole pipeline on a phantom, with a report"),
 }
 

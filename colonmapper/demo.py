@@ -69,6 +69,7 @@ class DemoRun:
     tc: dict  # the training settings
     colmap_conf: dict
     links: str  # which cluster links training reads: auto (colonmapper link) | groundtruth (stands in for a person)
+    reject_seed_offset: int = 2000
     length_mm: float | None = None
     timings: dict = field(default_factory=dict)
 
@@ -96,7 +97,7 @@ def demo_phantom(d: DemoRun) -> None:
                 "explorations": 2,
                 "image_size": d.image_size,
                 "frames_per_phase": d.frames_per_phase,
-                "reject": {"count": 25 if not d.quick else 6, "seed_offset": 1000},
+                "reject": {"count": 25 if not d.quick else 6, "seed_offset": d.reject_seed_offset},
             },
             ph,
             overwrite=True,
@@ -330,6 +331,7 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", conf: d
     d = DemoRun(
         out, quick, resolve_device(device), int(c["patient_seed"]), int(c["image_size"]),
         int(c["frames_per_phase"]), dict(c["train"]), dict(c["colmap"]), str(c["links"]),
+        int(c["reject_seed_offset"]),
     )  # fmt: skip
     if quick:  # a short colon keeps consecutive frames close with few frames
         d.image_size, d.frames_per_phase, d.length_mm = 128, 70, 380.0

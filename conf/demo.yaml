@@ -7,6 +7,7 @@ quick: false            # true: a tiny version of every stage (the test suite ru
 patient_seed: 7
 image_size: 256
 frames_per_phase: 300
+reject_seed_offset: 2000  # reject images from patient seed patient_seed + this: a patient no model trains on (phantom/roles.py)
 links: auto             # the cluster links training reads: auto (colonmapper link) | groundtruth (stands in for a person)
 colmap:
   deterministic: true   # seeded and single-threaded: every `make demo` reproduces the README's numbers

@@ -40,7 +40,8 @@ def pr_curve(
     acc = np.cumsum(accepted)
     # one point per distinct threshold: the last index of each run of equal confidences
     c_sorted = conf[order]
-    last = np.r_[np.flatnonzero(np.diff(c_sorted) != 0), len(c_sorted) - 1]
+    with np.errstate(invalid="ignore"):  # rejected frames are -inf: -inf - -inf is NaN, a cut dropped just below
+        last = np.r_[np.flatnonzero(np.diff(c_sorted) != 0), len(c_sorted) - 1]
     last = last[accepted[last]]
     recall = tp[last] / n_pos
     precision = np.where(acc[last] > 0, tp[last] / np.maximum(acc[last], 1), 1.0)

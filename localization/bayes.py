@@ -23,7 +23,7 @@ DECISIONS = ("p_sum", "posterior", "window_mode")
 MODEL_DEFAULTS = {agg: {k: v for k, v in th.items() if k != "s_skip"} for agg, th in PAPER_THRESHOLDS.items()}
 LIKELIHOODS = ("paper", "calibrated")
 # the CLI's filter settings (conf/localize.yaml) are the defaults below
-FILTER_DEFAULTS = load_conf("localize", "filter")
+FILTER_DEFAULTS = load_conf("filter/default")
 _NETVLAD = MODEL_DEFAULTS["netvlad"]  # the thresholds that conf leaves to the checkpoint: the paper's NetVLAD ones
 
 

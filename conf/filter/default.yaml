@@ -1,0 +1,13 @@
+# The Bayes filter's options (localization/bayes.py), composed by `localize` and `suite` as their `filter` block
+alpha: 0.05
+m: 2
+top_k: 7
+rest: 0.2
+score_threshold: null   # null: from `thresholds` (the paper's: 0.5 NetVLAD / 0.9 GeM)
+low_score: null         # null: from `thresholds` (the paper's: 0.3 NetVLAD / 0.5 GeM)
+likelihood: paper       # paper: the top-k rule | calibrated: p(same place | score), the checkpoint's isotonic fit
+reject_k: 3
+w: 3
+p_sum_threshold: 0.5
+decision: p_sum         # p_sum (paper: argmax of the summed probability) | posterior | window_mode
+initial: uniform        # uniform | node:K (0.9 on node K, as the authors' scripts start; K<0 counts from the end)

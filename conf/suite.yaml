@@ -1,0 +1,34 @@
+# colonmapper suite checkpoints=[phantom,runs/x/best.pt] out=DIR: every model on a held-out cohort of phantom patients
+# (retrieval intra / cross and the paper's three localization experiments, per patient and pooled, with paired
+# bootstrap intervals for each comparison). The cohort is rendered once into cohort.dir and reused.
+defaults:
+  - common
+  - filter: default   # the Bayes filter's options, as `localize` takes them (filter.decision=window_mode, ...)
+  - _self_
+cohort:
+  dir: .cache/suite_cohort  # rendered patients, benchmarks and canonical maps; reused while its settings match
+  test_seeds: [500, 501, 502, 503, 504, 505]  # measured only: never trained, pretrained or validated on
+  val_seeds: [450, 451]     # where settings are chosen (split=val)
+  reject_offset: 5000       # the reject images of patient s are rendered from seed s + reject_offset
+  image_size: 256
+  frames_per_phase: 400     # per exploration: entry then withdrawal, 400 frames each
+  reject_count: 25          # wall / fluid / red-out images per patient (the paper's 25)
+  retrieval_step: 2         # retrieval queries and database: 1 frame of 2
+  query_step: 5             # localization queries: 1 frame of 5 (the paper's)
+  overlap: 0.5              # ground-truth overlap that makes a retrieval positive (and a node the true node)
+  length_mm: null           # null: each patient's own colon length (tests use a short one)
+  min_matches: 10           # SIFT inliers that add a frame to a node at 256 px (benchmarks/mapping_stats.py)
+split: test                 # test: the held-out patients | val: the validation patients (choose settings there)
+checkpoints: [phantom]      # .pt / .onnx files, `phantom` (the shipped backbone), `untrained`, `handcrafted`
+names: null                 # display names (default: the file stem, or the parent folder for best.pt)
+baselines: [untrained, handcrafted]
+input_size: null            # one square input for every network (e.g. 128); null: each at its own
+compare: null               # [[A,B],...] by name; null: every model against the first checkpoint
+thresholds: checkpoint      # checkpoint | paper (as localize)
+si_reject: max              # max | top3 (as localize)
+bootstrap:
+  samples: 1000
+  block: 10                 # contiguous frames (queries) per resampled block
+  level: 0.9
+  seed: 0
+out: ???
