@@ -5,7 +5,8 @@ Patients (phantom seeds), each used for one role only:
   pretrain 1000..1008  one exploration each: the phantom-pretrained backbone (train/pretrain.py), 1008 validates it
   train    100..103    two explorations each: fine-tuning data (ground-truth covisibility within each exploration
                        and across the two, as a person's labelled pairs would give)
-  val      150         two explorations: validation (chooses best.pt, early stopping) for every fine-tuning run
+  val      150, 151    two explorations each: validation (chooses best.pt, early stopping, and the best configuration)
+                       for every fine-tuning run: 1 withdrawal frame of 2 of each, against the other exploration
   test     300, 301    two explorations: intra (withdrawal vs entry of exploration 0) and cross (withdrawal of
                        exploration 1 vs withdrawal of exploration 0); the reported numbers, never used to choose
 
@@ -34,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS, report  # noqa: E402
 
 from colonmapper.data import FrameCache  # noqa: E402
-from colonmapper.evaluation import save_benchmark  # noqa: E402
+from colonmapper.evaluation import merge_benchmarks, save_benchmark  # noqa: E402
 from colonmapper.evaluation.benchmark import build_groundtruth_benchmark  # noqa: E402
 from colonmapper.evaluation.retrieval import benchmark_similarity, retrieval_metrics  # noqa: E402
 from colonmapper.evaluation.run import handcrafted_describer, model_describer, untrained_model  # noqa: E402
@@ -90,7 +91,7 @@ ABLATION = {
         1,
     ),
 }
-SEEDS = {"train": [100, 101, 102, 103], "val": [150], "test": [300, 301]}
+SEEDS = {"train": [100, 101, 102, 103], "val": [150, 151], "test": [300, 301]}
 
 
 def benchmarks(test_dirs: dict[int, list[Path]], n: int, out: Path) -> dict[str, Path]:
@@ -232,6 +233,12 @@ def figure_offsets(curves: dict[str, list[dict]], ablation: dict) -> dict[str, f
     return {k: end for k, (m, _, _, _) in ablation.items() if m.get("pretrained") != "none" and k in curves}
 
 
+def choose_on_validation(results: dict[str, dict]) -> str:
+    """The configuration of highest validation mAP (each run's best epoch, mean over its seeds): test patients never
+    choose anything."""
+    return max(results, key=lambda k: float(np.mean([r["best_val_map"] for r in results[k]["runs"]])))
+
+
 def claims(results: dict[str, dict]) -> list[dict]:
     """The paper's training claims, each with the numbers that decide it here (mean of intra + cross mAP)."""
 
@@ -274,7 +281,22 @@ def main() -> None:
     ap.add_argument("--out", default="benchmarks/_learning", help="cohort, checkpoints and logs (reused on a rerun)")
     ap.add_argument("--only", default=None, help="comma-separated ablation names to run (default: all)")
     ap.add_argument("--figure-only", action="store_true", help="redraw docs/learning.png from results/learning.json")
+    ap.add_argument(
+        "--reselect", action="store_true", help="rechoose the best configuration of results/learning.json on validation"
+    )
     args = ap.parse_args()
+    if args.reselect:
+        d = json.loads((RESULTS / "learning.json").read_text())
+        best_name = choose_on_validation(d["ablation"])
+        if best_name != d["targets"]["best"]:
+            sys.exit(f"validation chooses '{best_name}', not the stored '{d['targets']['best']}': rerun the benchmark")
+        d["targets"]["chosen_on"] = f"validation patients {d['seeds']['val']} (mean best_val_map over seeds)"
+        d["targets"]["validation_mAP"] = {
+            k: float(np.mean([r["best_val_map"] for r in v["runs"]])) for k, v in d["ablation"].items()
+        }
+        (RESULTS / "learning.json").write_text(json.dumps(d, indent=2) + "\n")
+        print(f"best on validation: {best_name} (the stored choice); wrote {RESULTS / 'learning.json'}")
+        return
     if args.figure_only:
         d = json.loads((RESULTS / "learning.json").read_text())
         figure(
@@ -324,10 +346,16 @@ def main() -> None:
     val_dirs = prepare_cohort(out / "phantom", seeds["val"], phantom, 2)
     test_dirs = {s: prepare_cohort(out / "phantom", [s], phantom, 2) for s in seeds["test"]}
     bench_files = benchmarks(test_dirs, n, out / "benchmarks")
-    ve0, ve1 = val_dirs
     wd = np.arange(n, 2 * n)
     val_file = save_benchmark(
-        out / "benchmarks" / "val.json", build_groundtruth_benchmark("val", ve1, wd[::5], ve0, wd[::2], overlap=0.5)
+        out / "benchmarks" / "val.json",
+        merge_benchmarks(
+            "val",
+            [
+                build_groundtruth_benchmark(f"val_{i}", e1, wd[::2], e0, wd[::2], overlap=0.5)
+                for i, (e0, e1) in enumerate(zip(val_dirs[::2], val_dirs[1::2]))
+            ],
+        ),
     )
     times["render_s"] = time.time() - t0
     from colonmapper.evaluation import load_benchmark
@@ -415,7 +443,7 @@ def main() -> None:
                 "n": len(v),
             }
 
-    best_name = max(results, key=lambda k: results[k]["cross"]["mean"] + results[k]["intra"]["mean"])
+    best_name = choose_on_validation(results)
     best_dir = out / "runs" / f"{best_name.replace(' ', '_').replace('/', '_')}_seed0"
     best_describe = model_describer(load_descriptor(best_dir / "best.pt"), cache)
     t0 = time.time()
@@ -433,6 +461,7 @@ def main() -> None:
     best = results[best_name]
     targets = {
         "best": best_name,
+        "chosen_on": f"validation patients {seeds['val']} (mean best_val_map over seeds); test patients only measured",
         "cross_mAP": best["cross"]["mean"],
         "x_untrained_cross": best["cross"]["mean"] / ut["cross"],
         "x_handcrafted_cross": best["cross"]["mean"] / hc["cross"],
@@ -462,6 +491,12 @@ def main() -> None:
         "quick": args.quick,
         "phantom": phantom,
         "seeds": seeds,
+        "roles": {
+            "train": seeds["train"],
+            "validation (chooses best.pt and the best configuration)": seeds["val"],
+            "test (measured only)": seeds["test"],
+            "pretrain": "conf/pretrain.yaml seeds",
+        },  # fmt: skip
         "model": model,
         "recipe": recipe,
         "baselines": baselines,

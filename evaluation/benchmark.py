@@ -114,6 +114,34 @@ def build_groundtruth_benchmark(
     }
 
 
+def merge_benchmarks(name: str, benches: list[dict]) -> dict:
+    """One benchmark of several (e.g. one per validation patient): every query ranks the union of the databases,
+    keeping its own positives and ignores (indices shifted into the union)."""
+    if not benches:
+        raise ColonMapperError(f"{name}: no benchmark to merge")
+    sequences: list[str] = []
+    database, queries, positives, ignore = [], [], [], []
+    for b in benches:
+        seq_off, db_off = len(sequences), len(database)
+        sequences += list(b["sequences"])
+        database += [[s + seq_off, f] for s, f in b["database"]]
+        queries += [[s + seq_off, f] for s, f in b["queries"]]
+        positives += [[j + db_off for j in pos] for pos in b["positives"]]
+        ign = b.get("ignore") or [[] for _ in b["queries"]]
+        ignore += [[j + db_off for j in row] for row in ign]
+    kinds = {b.get("kind") for b in benches}
+    return {
+        **{k: v for k, v in benches[0].items() if k not in ("sequences", "database", "queries", "positives", "ignore")},
+        "name": name,
+        "kind": kinds.pop() if len(kinds) == 1 else "mixed",
+        "sequences": sequences,
+        "database": database,
+        "queries": queries,
+        "positives": positives,
+        "ignore": ignore,
+    }
+
+
 def build_paper_benchmark(
     name: str,
     db_covis: str | Path,

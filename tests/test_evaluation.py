@@ -228,3 +228,18 @@ def test_untrained_baseline_is_seeded_and_says_when_imagenet_is_missing(tmp_path
     b, _ = untrained_model(str(ck), "cpu")
     assert name == "untrained-random" and "random weights instead" in caplog.text
     assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+
+
+def test_merged_benchmarks_keep_each_querys_positives_over_the_union_of_databases():
+    from colonmapper.evaluation import merge_benchmarks
+
+    a = {"name": "a", "kind": "cross", "sequences": ["db_a", "q_a"], "database": [[0, 1], [0, 2]],
+         "queries": [[1, 5]], "positives": [[1]], "ignore": [[]]}  # fmt: skip
+    b = {"name": "b", "kind": "cross", "sequences": ["db_b", "q_b"], "database": [[0, 7]],
+         "queries": [[1, 8], [1, 9]], "positives": [[0], []], "ignore": [[], [0]]}  # fmt: skip
+    m = merge_benchmarks("val", [a, b])
+    assert m["sequences"] == ["db_a", "q_a", "db_b", "q_b"] and m["kind"] == "cross"
+    assert m["database"] == [[0, 1], [0, 2], [2, 7]]
+    assert m["queries"] == [[1, 5], [3, 8], [3, 9]]
+    assert m["positives"] == [[1], [2], []] and m["ignore"] == [[], [], [2]]
+    assert [m["database"][j] for j in m["positives"][1]] == [[2, 7]]  # still b's own database frame
