@@ -57,6 +57,10 @@ def filter_params(th: dict, conf: dict | None = None) -> dict:
     params["low_score"] = params.get("low_score") or th["low_score"]
     if params.get("likelihood") == "calibrated":
         params["likelihood_table"] = th.get("likelihood")
+    if params.get("likelihood") == "tempered" and params.get("tau") is None:
+        params["tau"] = th.get("tau")  # fitted on the training data (colonmapper calibrate); None is refused later
+    if params.get("likelihood") == "rank":
+        params["rank_table"] = th.get("rank_likelihood")
     return params
 
 

@@ -8,6 +8,8 @@ out: ???
 resume: true
 patients: 8            # training patients; one more is rendered for validation
 first_seed: 1000       # patient seeds first_seed .. first_seed + patients (the demo's patient is 7)
+explorations: 1        # per patient; 2: the ground-truth pairs between a patient's two explorations are positives too
+val_step: 5            # validation queries: 1 withdrawal frame of val_step
 phantom:
   image_size: 128
   frames_per_phase: 250

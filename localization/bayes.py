@@ -21,7 +21,7 @@ DECISIONS = ("p_sum", "posterior", "window_mode")
 #: Paper defaults per aggregation: likelihood low-score threshold/value and single-image acceptance (from the
 #: one table of the paper's thresholds, ``colonmapper.thresholds``).
 MODEL_DEFAULTS = {agg: {k: v for k, v in th.items() if k != "s_skip"} for agg, th in PAPER_THRESHOLDS.items()}
-LIKELIHOODS = ("paper", "calibrated")
+LIKELIHOODS = ("paper", "calibrated", "tempered", "rank")
 # the CLI's filter settings (conf/localize.yaml) are the defaults below
 FILTER_DEFAULTS = load_conf("filter/default")
 _NETVLAD = MODEL_DEFAULTS["netvlad"]  # the thresholds that conf leaves to the checkpoint: the paper's NetVLAD ones
@@ -77,6 +77,26 @@ def likelihood(
     top = np.argpartition(-scores, k - 1)[:k] if k < n else np.arange(n)
     lik[top] = np.where(scores[top] < score_threshold, low_score, scores[top])
     return lik
+
+
+def tempered_likelihood(scores: np.ndarray, tau: float, floor: float = 1e-3, top_k: int | None = None) -> np.ndarray:
+    """exp((s - max s) / tau), floored: score differences kept at the descriptor's own scale (a GeM's top scores lie
+    within a few hundredths of each other, where the paper's rule makes them all alike). ``top_k``: nodes outside
+    the k best get the floor. The floor keeps one frame from zeroing a node's belief."""
+    scores = np.asarray(scores, np.float64)
+    lik = np.exp((scores - scores.max()) / tau)
+    if top_k is not None and top_k < len(scores):
+        lik[np.argsort(-scores, kind="stable")[top_k:]] = 0.0
+    return np.maximum(lik, floor)
+
+
+def rank_likelihood(scores: np.ndarray, table: Sequence[float], floor: float = 1e-3) -> np.ndarray:
+    """p(true node | its rank among the frame's node scores), a table fitted on training data (rank 0 the best;
+    ranks past the table take its last value)."""
+    table = np.asarray(table, np.float64)
+    ranks = np.empty(len(scores), np.int64)
+    ranks[np.argsort(-np.asarray(scores), kind="stable")] = np.arange(len(scores))
+    return np.maximum(table[np.minimum(ranks, len(table) - 1)], floor)
 
 
 def node_scores(descriptors: np.ndarray, image_desc: np.ndarray, node_ptr: np.ndarray) -> np.ndarray:
@@ -163,9 +183,12 @@ class BayesFilter:
         w: p_sum half-window (paper 3); p_sum_threshold: acceptance (paper 0.5).
         decision: ``p_sum`` (paper), ``posterior`` or ``window_mode``; see :func:`decide`.
         initial: ``uniform`` or ``node:K``; see :func:`initial_belief`.
-        likelihood: ``paper`` (the top-k rule above) or ``calibrated``: every node's score turned into
+        likelihood: ``paper`` (the top-k rule above); ``calibrated``: every node's score turned into
             p(same place | score) by the checkpoint's monotone fit ``likelihood_table``
-            (:func:`colonmapper.thresholds.calibrated_likelihood`), so the update multiplies probabilities.
+            (:func:`colonmapper.thresholds.calibrated_likelihood`), so the update multiplies probabilities;
+            ``tempered``: :func:`tempered_likelihood` with temperature ``tau`` over the ``top_k`` best nodes;
+            ``rank``: :func:`rank_likelihood` with the checkpoint's ``rank_table``. Both floored at
+            ``likelihood_floor``; ``tau`` and the table are fitted on training data by ``colonmapper calibrate``.
     """
 
     def __init__(
@@ -186,6 +209,9 @@ class BayesFilter:
         initial: str = FILTER_DEFAULTS["initial"],
         likelihood: str = FILTER_DEFAULTS["likelihood"],
         likelihood_table: dict | None = None,
+        tau: float | None = FILTER_DEFAULTS["tau"],
+        likelihood_floor: float = FILTER_DEFAULTS["likelihood_floor"],
+        rank_table: Sequence[float] | None = None,
     ):
         if len(node_descriptors) == 0:
             raise ValueError("BayesFilter needs at least one node")
@@ -209,7 +235,19 @@ class BayesFilter:
             raise ColonMapperError(f"likelihood='{likelihood}': expected one of {', '.join(LIKELIHOODS)}")
         if likelihood == "calibrated":
             calibrated_likelihood(np.zeros(1), likelihood_table)  # refuse a missing table now
+        if likelihood == "tempered" and not (tau is not None and np.isfinite(tau) and tau > 0):
+            raise ColonMapperError(
+                f"likelihood=tempered needs a temperature > 0 (filter.tau={tau}): set filter.tau or calibrate the "
+                "checkpoint (colonmapper calibrate fits tau)"
+            )
+        if likelihood == "rank" and not rank_table:
+            raise ColonMapperError(
+                "likelihood=rank needs a calibrated checkpoint (colonmapper calibrate fits its table)"
+            )
+        if not (np.isfinite(likelihood_floor) and 0 < likelihood_floor <= 1):
+            raise ColonMapperError(f"filter.likelihood_floor={likelihood_floor}: expected a number in (0, 1]")
         self.likelihood, self.likelihood_table = likelihood, likelihood_table
+        self.tau, self.likelihood_floor, self.rank_table = tau, likelihood_floor, rank_table
         initial_belief(self.n, initial)  # refuse a bad value now, not at the first reset
         self.counts = near_counts(self.n, m)
         self.reset()
@@ -238,6 +276,10 @@ class BayesFilter:
         else:
             if self.likelihood == "calibrated":
                 lik = calibrated_likelihood(scores, self.likelihood_table)
+            elif self.likelihood == "tempered":
+                lik = tempered_likelihood(scores, self.tau, self.likelihood_floor, self.top_k)
+            elif self.likelihood == "rank":
+                lik = rank_likelihood(scores, self.rank_table, self.likelihood_floor)
             else:
                 lik = likelihood(scores, self.top_k, self.rest, self.score_threshold, self.low_score)
             post = prior * lik

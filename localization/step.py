@@ -111,6 +111,7 @@ def localize(
         "si_threshold": si,
         "p_sum_threshold": params["p_sum_threshold"],
         "likelihood": params.get("likelihood", FILTER_DEFAULTS["likelihood"]),
+        "tau": params.get("tau"),
     }
     summary["thresholds"] = threshold_summary(th)
     summary["inputs"] = {"map": str(Path(map_path).resolve()), "sequence": str(Path(sequence).resolve()),

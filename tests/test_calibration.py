@@ -178,3 +178,29 @@ def test_map_and_localize_say_which_thresholds_they_use(calibrated, tiny_phantom
     summary = json.loads((tmp_path / "loc" / "summary.json").read_text())
     assert summary["thresholds"]["source"] == "calibrated" and summary["rules"]["likelihood"] == "calibrated"
     assert summary["rules"]["si_threshold"] == pytest.approx(th["si_threshold"])
+
+
+def test_fit_tau_recovers_the_temperature_that_generated_the_true_nodes():
+    from colonmapper.train.calibrate import fit_tau
+
+    rng = np.random.default_rng(0)
+    scores = rng.uniform(0.9, 1.0, size=(2000, 40))
+    p = np.exp(scores / 0.01)
+    p /= p.sum(1, keepdims=True)
+    true = np.array([rng.choice(40, p=row) for row in p])
+    positive = np.zeros_like(scores, bool)
+    positive[np.arange(len(true)), true] = True
+    fit = fit_tau(scores, positive)
+    assert 0.008 < fit["tau"] < 0.0125 and fit["queries"] == 2000
+
+
+def test_pseudo_node_matrix_masks_the_querys_own_node_and_ors_positives():
+    from colonmapper.train.calibrate import fit_rank_table, pseudo_node_matrix
+
+    sim = np.array([[0.9, 0.8, 0.7, 0.6], [0.1, 0.2, 0.3, 0.4]])
+    positive = np.array([[False, False, True, False], [True, False, False, False]])
+    scores, pos = pseudo_node_matrix(sim, np.zeros(4, int), positive, 2, np.array([0, 3]))
+    assert scores.tolist() == [[-np.inf, 0.7], [0.2, -np.inf]]  # nodes {0,1}, {2,3}; each query's own node masked
+    assert pos.tolist() == [[False, True], [True, False]]
+    table = fit_rank_table(scores, pos, ranks=2)
+    assert table == [1.0, 0.0]  # the best-scoring node holds the positive in both queries

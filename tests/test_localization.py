@@ -217,3 +217,28 @@ def test_localization_imports_without_torch():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "False"
+
+
+def test_tempered_and_rank_likelihoods_keep_score_differences_and_need_their_parameters():
+    from colonmapper.errors import ColonMapperError
+    from colonmapper.localization.bayes import BayesFilter, rank_likelihood, tempered_likelihood
+    from colonmapper.thresholds import filter_params, paper_thresholds
+
+    s = np.array([0.97, 0.99, 0.96, 0.5])
+    lik = tempered_likelihood(s, 0.01, floor=1e-3)
+    assert lik[1] == 1.0 and lik[0] == pytest.approx(np.exp(-2)) and lik[3] == 1e-3  # floored, never 0
+    assert tempered_likelihood(s, 0.01, top_k=2)[2] == 1e-3  # outside the top 2
+    assert rank_likelihood(s, [0.5, 0.2, 0.1]).tolist() == [0.2, 0.5, 0.1, 0.1]
+    nodes = [np.eye(4, dtype=np.float32)[i : i + 1] for i in range(4)]
+    with pytest.raises(ColonMapperError, match="likelihood=tempered needs a temperature"):
+        BayesFilter(nodes, likelihood="tempered")
+    with pytest.raises(ColonMapperError, match="likelihood=rank needs a calibrated checkpoint"):
+        BayesFilter(nodes, likelihood="rank")
+    th = {**paper_thresholds("gem"), "tau": 0.004, "rank_likelihood": [0.6, 0.1]}
+    assert filter_params(th, {"likelihood": "tempered", "tau": None})["tau"] == 0.004  # the checkpoint's fit
+    assert filter_params(th, {"likelihood": "tempered", "tau": 0.02})["tau"] == 0.02  # the user's value wins
+    bf = BayesFilter(nodes, **filter_params(th, {"likelihood": "tempered", "tau": None, "m": 1, "alpha": 0.05}))
+    r = None
+    for _ in range(3):
+        r = bf.step_scores(np.array([0.95, 0.96, 0.99, 0.94]))
+    assert int(np.argmax(r.posterior)) == 2

@@ -127,6 +127,52 @@ def node_scores(
     return np.array(pos), np.array(neg)
 
 
+def pseudo_node_matrix(
+    sim: np.ndarray, seq_of: np.ndarray, positive: np.ndarray, node_size: int, query_pos: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(queries, pseudo-nodes) best-image scores and whether the node holds a covisible image; a query's own node
+    (the one holding image ``query_pos[q]``) is -inf: it would be trivially similar."""
+    starts = [i for i in range(len(seq_of)) if i == 0 or seq_of[i] != seq_of[i - 1] or i % node_size == 0]
+    ptr = np.asarray(starts + [len(seq_of)])
+    scores = np.maximum.reduceat(sim, ptr[:-1], axis=1).astype(np.float64)
+    pos = np.logical_or.reduceat(positive, ptr[:-1], axis=1)
+    own = np.searchsorted(ptr, np.asarray(query_pos), side="right") - 1
+    scores[np.arange(sim.shape[0]), own] = -np.inf
+    pos[np.arange(sim.shape[0]), own] = False
+    return scores, pos
+
+
+TAU_GRID = np.geomspace(5e-4, 0.2, 64)
+
+
+def fit_tau(scores: np.ndarray, positive: np.ndarray, grid: np.ndarray = TAU_GRID) -> dict:
+    """The temperature of ``exp(s / tau)`` that maximises the mean log-probability of the true (covisible) nodes
+    among all of a query's nodes, on the grid; queries without a positive node are left out."""
+    keep = positive.any(1) & (~positive).any(1)
+    if keep.sum() < 5:
+        raise ColonMapperError(f"fitting tau needs queries with positive nodes (got {int(keep.sum())})")
+    s, p = scores[keep], positive[keep]
+    s = s - np.max(np.where(np.isfinite(s), s, -np.inf), axis=1, keepdims=True)
+    ll = []
+    for tau in grid:
+        z = np.where(np.isfinite(s), s / tau, -np.inf)
+        lse_all = np.log(np.sum(np.exp(z), axis=1))
+        lse_pos = np.log(np.sum(np.where(p, np.exp(z), 0.0), axis=1) + 1e-300)
+        ll.append(float(np.mean(lse_pos - lse_all)))
+    k = int(np.argmax(ll))
+    return {"tau": float(grid[k]), "mean_log_likelihood": ll[k], "queries": int(keep.sum())}
+
+
+def fit_rank_table(scores: np.ndarray, positive: np.ndarray, ranks: int = 30) -> list[float]:
+    """p(the node at rank r holds a covisible image), r = 0 .. ranks - 1 (the last entry: every rank past it)."""
+    keep = positive.any(1)
+    order = np.argsort(-scores[keep], axis=1, kind="stable")
+    pos_sorted = np.take_along_axis(positive[keep], order, axis=1)
+    head = pos_sorted[:, : ranks - 1].mean(0)
+    tail = pos_sorted[:, ranks - 1 :].mean() if pos_sorted.shape[1] >= ranks else 0.0
+    return [float(v) for v in head] + [float(tail)]
+
+
 def calibrate(
     checkpoint: str | Path,
     covis_files: list[str | Path],
@@ -164,6 +210,11 @@ def calibrate(
     admissible = negative_mask(index, q_rows, rows, "both")
     pos, neg = node_scores(sim, index.seq[rows], positive, admissible, int(conf["node_size"]))
     th = thresholds_from_scores(pos, neg, consecutive, conf)
+    matrix, matrix_pos = pseudo_node_matrix(sim, index.seq[rows], positive, int(conf["node_size"]), np.flatnonzero(reg))
+    fit = fit_tau(matrix, matrix_pos)
+    th["tau"] = fit["tau"]
+    th["rank_likelihood"] = fit_rank_table(matrix, matrix_pos)
+    th["stats"]["tau_fit"] = fit
     th["aggregation"] = model.config["aggregation"]
     th["provenance"] = {
         "covis": [str(c) for c in covis_files],

@@ -17,7 +17,8 @@ import numpy as np
 
 from colonmapper.colmap_covis import groundtruth_covis, groundtruth_cross_covis, save_covis, save_cross_covis
 from colonmapper.conf import load_conf
-from colonmapper.evaluation import build_groundtruth_benchmark, save_benchmark
+from colonmapper.errors import ColonMapperError
+from colonmapper.evaluation import build_groundtruth_benchmark, merge_benchmarks, save_benchmark
 from colonmapper.phantom import generate_cohort
 from colonmapper.utils import merge_conf
 
@@ -59,11 +60,11 @@ def covis_file(exploration: Path) -> Path:
     return exploration.parent / "covis" / exploration.name / "covis.npz"
 
 
-def held_out_benchmark(name: str, exploration: Path, frames_per_phase: int) -> dict:
-    """Withdrawal queries (1 in 5) against entry images (1 in 2) of one exploration: intra-sequence retrieval."""
+def held_out_benchmark(name: str, exploration: Path, frames_per_phase: int, step: int = 5) -> dict:
+    """Withdrawal queries (1 in ``step``) against entry images (1 in 2) of one exploration: intra-sequence retrieval."""
     n = frames_per_phase
     return build_groundtruth_benchmark(
-        name, exploration, np.arange(n, 2 * n, 5), exploration, np.arange(0, n, 2), overlap=0.5, min_frame_gap=20
+        name, exploration, np.arange(n, 2 * n, step), exploration, np.arange(0, n, 2), overlap=0.5, min_frame_gap=20
     )
 
 
@@ -71,20 +72,32 @@ def pretrain(
     conf: dict | None, out: str | Path, device: str = "auto", resume: bool = True, monitor: dict[str, str] | None = None
 ) -> Path:
     """Render the cohort, train, and return the path of the best checkpoint (``out/train/best.pt``);
-    ``monitor`` as in :func:`colonmapper.train.train` (held-out curves)."""
+    ``monitor`` as in :func:`colonmapper.train.train` (held-out curves).
+
+    With ``explorations: 2`` each patient has two explorations and the ground-truth pairs between them are positives
+    too (``cross_covis``): the appearance change between explorations that a cross-exploration query meets."""
     conf = merge_conf(default_conf, conf)
     out = Path(out)
+    n_expl = int(conf.get("explorations", 1))
+    if n_expl not in (1, 2):
+        raise ColonMapperError(f"explorations={n_expl}: expected 1 or 2")
     seeds = [int(conf["first_seed"]) + i for i in range(int(conf["patients"]) + 1)]
-    dirs = prepare_cohort(out / "phantom", seeds, conf["phantom"])
-    train_dirs, val_dir = dirs[:-1], dirs[-1]
-    val_path = save_benchmark(
-        out / "val.json", held_out_benchmark("val", val_dir, int(conf["phantom"]["frames_per_phase"]))
-    )
+    dirs = prepare_cohort(out / "phantom", seeds, conf["phantom"], n_expl)
+    train_dirs, val_dirs = dirs[:-n_expl], dirs[-n_expl:]
+    n = int(conf["phantom"]["frames_per_phase"])
+    val = held_out_benchmark("val", val_dirs[0], n, step=int(conf.get("val_step", 5)))
+    if n_expl == 2:  # the validation patient's other exploration against its first: what cross mAP measures
+        wd = np.arange(n, 2 * n)
+        step = int(conf.get("val_step", 5))
+        cross = build_groundtruth_benchmark("val_cross", val_dirs[1], wd[::step], val_dirs[0], wd[::2], overlap=0.5)
+        val = merge_benchmarks("val", [val, cross])
+    val_path = save_benchmark(out / "val.json", val)
     logger.info(
-        "pretraining on %d phantom patients (seeds %d..%d), validating on patient %d",
-        len(train_dirs),
+        "pretraining on %d phantom patients (seeds %d..%d, %d exploration(s) each), validating on patient %d",
+        len(train_dirs) // n_expl,
         seeds[0],
         seeds[-2],
+        n_expl,
         seeds[-1],
     )
     train(
@@ -96,5 +109,6 @@ def pretrain(
         device,
         resume=resume,
         monitor=monitor,
+        cross_covis=[str(cross_covis_file(d)) for d in train_dirs if not d.name.endswith("_00")] or None,
     )
     return out / "train" / "best.pt"

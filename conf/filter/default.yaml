@@ -6,6 +6,9 @@ rest: 0.2
 score_threshold: null   # null: from `thresholds` (the paper's: 0.5 NetVLAD / 0.9 GeM)
 low_score: null         # null: from `thresholds` (the paper's: 0.3 NetVLAD / 0.5 GeM)
 likelihood: paper       # paper: the top-k rule | calibrated: p(same place | score), the checkpoint's isotonic fit
+                        # | tempered: exp((s - max s) / tau) over the top_k nodes | rank: p(true node | score rank)
+tau: null               # tempered: the temperature; null: the checkpoint's, fitted by maximum likelihood on its training data
+likelihood_floor: 0.001 # tempered and rank: no node's likelihood goes below this
 reject_k: 3
 w: 3
 p_sum_threshold: 0.5
