@@ -31,9 +31,11 @@ from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence, read_labels
 from colonmapper.errors import ColonMapperError
 from colonmapper.evaluation import build_groundtruth_benchmark, save_benchmark
+from colonmapper.evaluation.bootstrap import describe_difference, paired_difference
+from colonmapper.evaluation.localization_pr import pr_curve
 from colonmapper.evaluation.run import evaluate
 from colonmapper.localization import DECISIONS
-from colonmapper.localization.run import evaluate_localization, localize_descriptors, write_outputs
+from colonmapper.localization.run import evaluate_localization, localize_descriptors, method_rejected, write_outputs
 from colonmapper.localization.viewer import write_viewer
 from colonmapper.mapping import MapperConfig, SiftMatcher, build_map, load_map
 from colonmapper.mapping.figures import map_figure
@@ -44,12 +46,14 @@ from colonmapper.phantom import generate
 from colonmapper.train import train
 from colonmapper.train.pretrain import RECIPE_AUGMENT
 
+from .suite import run_suite
 from .thresholds import describe as describe_thresholds
 from .thresholds import filter_params, paper_thresholds, resolve_thresholds
 from .thresholds import summary as threshold_summary
 from .utils import merge_conf, resolve_device, write_json_atomic, write_text_atomic
 
 logger = logging.getLogger("colonmapper.demo")
+BOOTSTRAP = {"samples": 2000, "block": 10, "level": 0.9, "seed": 0}  # the demo's paired intervals
 
 
 def _stage(name: str, done: bool):
@@ -250,11 +254,52 @@ def demo_retrieval(d: DemoRun, model_conf: dict, bench_dir: Path) -> dict:
         str(d.dev),
         names=names,
         overwrite=True,
+        input_size=int(model_conf["input_size"][0]),  # every network at the trained model's input: rows compare
     )
     retrieval: dict = {}
     for r in rows:
-        retrieval.setdefault(r["model"], {})[r["benchmark"]] = {k: r[k] for k in ("mAP", "R@1", "R@5", "R@10")}
+        retrieval.setdefault(r["model"], {})[r["benchmark"]] = {
+            k: r[k] for k in ("mAP", "R@1", "R@5", "R@10", "ap_per_query")
+        }
     return retrieval
+
+
+def _mean_ap(per_query: dict[str, list]):
+    """The statistic of a paired bootstrap over queries: mean AP of the selected queries of each benchmark."""
+
+    def stat(sel) -> float:
+        v = np.array([per_query[name][i] for _, name, idx in sel for i in idx], dtype=float)
+        v = v[np.isfinite(v)]
+        return float(v.mean()) if len(v) else float("nan")
+
+    return stat
+
+
+def retrieval_intervals(retrieval: dict, a: str, b: str, boot: dict) -> dict:
+    """``a`` minus ``b`` in mAP per benchmark, each with its paired interval (blocks of consecutive queries)."""
+    out = {}
+    for bench in ("intra", "cross"):
+        pa = {bench: [np.nan if v is None else v for v in retrieval[a][bench]["ap_per_query"]]}
+        pb = {bench: [np.nan if v is None else v for v in retrieval[b][bench]["ap_per_query"]]}
+        out[bench] = paired_difference(_mean_ap(pa), _mean_ap(pb), [{bench: len(pa[bench])}], **boot)
+    return out
+
+
+def localization_intervals(frames: dict[str, dict], a: str, b: str, boot: dict) -> dict:
+    """PR area of method ``a`` minus ``b`` per query and over both, paired over blocks of consecutive frames;
+    ``frames[query][method]`` = (predicted labels, scores, true labels, rejected)."""
+
+    def stat(method: str, queries: tuple[str, ...]):
+        def f(sel) -> float:
+            parts = [(frames[name][method], idx) for _, name, idx in sel if name in queries]
+            pred, score, true, rej = (np.concatenate([p[k][idx] for p, idx in parts]) for k in range(4))
+            return pr_curve(pred, score, true, rej)["area"]
+
+        return f
+
+    lengths = [{q: len(v[a][0]) for q, v in frames.items()}]
+    groups = {q: (q,) for q in frames} | {"both": tuple(frames)}
+    return {g: paired_difference(stat(a, qs), stat(b, qs), lengths, **boot) for g, qs in groups.items()}
 
 
 def demo_mapping(d: DemoRun, model, th: dict):
@@ -296,7 +341,7 @@ def demo_localization(d: DemoRun, model, th: dict, topo) -> tuple[dict, dict, di
     rej_seq = open_sequence(d.out / "phantom" / "reject")
     reject = describe_images(model, np.stack([img for _, img in rej_seq]))
     params = filter_params(th)
-    loc, decisions, threshold_sets = {}, {}, {}
+    loc, decisions, threshold_sets, frames_of = {}, {}, {}, {}
     map_path = str((d.out / "map" / "map.npz").resolve())
     for name, seq_path, frames in (("intra", e1, f"0:{n_phase}:5"), ("cross", e0, f"{n_phase}:{2 * n_phase}:5")):
         loc_dir = d.out / "localization" / name
@@ -312,11 +357,21 @@ def demo_localization(d: DemoRun, model, th: dict, topo) -> tuple[dict, dict, di
                 for m in ("Bayes", "Bayes+R")
             }
             if decision == "p_sum":
+                frames_of[name] = {
+                    m: (
+                        np.asarray(topo.node_labels)[result["methods"][m]["node"]],
+                        result["methods"][m]["score"],
+                        np.array([labels.get(int(f), "none") for f in ids]),
+                        np.zeros(len(ids), bool) if method_rejected(result, m) is None else method_rejected(result, m),
+                    )
+                    for m in ("SI+R", "Bayes+R")
+                }
                 inputs = {"map": map_path, "sequence": str(Path(seq_path).resolve()), "frames": frames}
                 write_outputs(loc_dir, topo, result, {**summ, "inputs": inputs}, ids, labels)
                 write_viewer(loc_dir, overwrite=True)  # a replay a person can step through
                 loc[name] = summ
         threshold_sets[name] = compare_threshold_sets(topo, q, reject, ids, labels, model)
+    loc["intervals"] = localization_intervals(frames_of, "Bayes+R", "SI+R", BOOTSTRAP)
     return loc, decisions, threshold_sets
 
 
@@ -356,6 +411,18 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", conf: d
         topo, map_stats = demo_mapping(d, model, th)
     with d.timed("localization"):
         loc, decisions, threshold_sets = demo_localization(d, model, th, topo)
+    intervals = {"Bayes+R - SI+R (PR area)": loc["intervals"]}
+    if "phantom-pretrained" in retrieval:
+        intervals["trained - phantom-pretrained (mAP)"] = retrieval_intervals(
+            retrieval, "trained", "phantom-pretrained", BOOTSTRAP
+        )
+    for m in retrieval.values():  # per-query APs were for the intervals: the summary keeps the numbers
+        for v in m.values():
+            v.pop("ap_per_query", None)
+    suite = None
+    if c.get("suite"):
+        with d.timed("suite"):
+            suite = demo_suite(d, model_conf)
 
     summary = {
         "date": date.today().isoformat(),
@@ -379,15 +446,43 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", conf: d
                 for m in ("SI", "SI+R", "Bayes", "Bayes+R")
             }
             for k, v in loc.items()
+            if k != "intervals"
         },
+        "intervals": intervals,
         "decision_rules": decisions,
         "threshold_sets": threshold_sets,
+        "suite": suite,
         "timings_s": d.timings,
         "total_s": time.time() - t_start,
     }
     write_json_atomic(out / "summary.json", summary)
     write_text_atomic(out / "report.md", render_report(summary))
     return summary
+
+
+def demo_suite(d: DemoRun, model_conf: dict) -> dict:
+    """The trained model and its start on the held-out test cohort (``colonmapper suite``, conf/suite.yaml), at the
+    trained model's input; returns the pooled numbers and the comparison with its intervals."""
+    checkpoints = [str(d.out / "train" / "best.pt")]
+    if model_conf.get("pretrained") == "phantom":
+        checkpoints.append("phantom")
+    s = run_suite(
+        {
+            "checkpoints": checkpoints,
+            "names": ["trained", "phantom-pretrained"][: len(checkpoints)],
+            "input_size": int(model_conf["input_size"][0]),
+            "baselines": [],
+        },  # fmt: skip
+        d.out / "suite",
+        str(d.dev),
+        overwrite=True,
+    )
+    return {
+        "seeds": s["seeds"],
+        "pooled": {k: v["pooled"] for k, v in s["models"].items()},
+        "comparisons": s["comparisons"],
+        "methods_compared": {k: v["methods_compared"] for k, v in s["models"].items()},
+    }
 
 
 def compare_threshold_sets(topo, q: np.ndarray, reject: np.ndarray, ids: np.ndarray, labels: dict, model) -> dict:
@@ -516,6 +611,24 @@ def render_report(s: dict) -> str:
                 + " |"
             )
     lines += ["", "![calibration](train/calibration.png)"]
+    lines += ["", f"## Differences with their {BOOTSTRAP['level']:.0%} paired intervals", "",
+              "Blocks of consecutive queries (frames) resampled; a difference is a claim only where its interval "
+              "excludes 0.", "", "| difference | on | value [interval], verdict |", "|---|---|---|"]  # fmt: skip
+    for what, per in s.get("intervals", {}).items():
+        for on, v in per.items():
+            lines.append(f"| {what} | {on} | {describe_difference(v)} |")
+    if s.get("suite"):
+        su = s["suite"]
+        lines += ["", f"## On the held-out test cohort (patients {', '.join(map(str, su['seeds']['measured']))})", ""]
+        for name, p in su["pooled"].items():
+            loc = p["localization"]["all"]
+            lines.append(
+                f"- {name}: mAP intra {p['retrieval']['intra']['mAP']:.3f}, cross {p['retrieval']['cross']['mAP']:.3f};"
+                f" PR area SI+R {loc['SI+R']['pr_auc']:.3f}, Bayes+R {loc['Bayes+R']['pr_auc']:.3f}"
+            )
+        for pair, metrics in su["comparisons"].items():
+            for key in ("retrieval.intra.mAP", "retrieval.cross.mAP", "localization.all.Bayes+R.pr_auc"):
+                lines.append(f"- {pair}, {key}: {describe_difference(metrics[key])}")
     lines += [
         "",
         "![PR intra](localization/intra/pr.png) ![PR cross](localization/cross/pr.png)",
@@ -533,7 +646,8 @@ def render_report(s: dict) -> str:
 
 def run(cfg: DictConfig) -> None:
     conf = {k: OmegaConf.to_container(cfg[k]) for k in ("train", "colmap")}
-    conf.update({k: int(cfg[k]) for k in ("patient_seed", "image_size", "frames_per_phase")}, links=str(cfg.links))
+    conf.update({k: int(cfg[k]) for k in ("patient_seed", "image_size", "frames_per_phase", "reject_seed_offset")})
+    conf.update(links=str(cfg.links), suite=bool(cfg.suite))
     s = run_demo(cfg.out, bool(cfg.quick), cfg.device, conf)
     print(render_report(s))
     print(f"wrote {cfg.out}/report.md and {cfg.out}/summary.json (every number above), figures under {cfg.out}/")

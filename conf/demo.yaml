@@ -8,6 +8,7 @@ patient_seed: 7
 image_size: 256
 frames_per_phase: 300
 reject_seed_offset: 2000  # reject images from patient seed patient_seed + this: a patient no model trains on (phantom/roles.py)
+suite: false            # true: also the trained model and its start on the held-out test cohort (colonmapper suite; renders it once, ~35 min)
 links: auto             # the cluster links training reads: auto (colonmapper link) | groundtruth (stands in for a person)
 colmap:
   deterministic: true   # seeded and single-threaded: every `make demo` reproduces the README's numbers

@@ -8,4 +8,5 @@ names: null            # display names of the checkpoints (default: file stems)
 baselines: [untrained, handcrafted]
 ap: trapezoidal        # trapezoidal (cirtorch, Radenović et al.: the paper's) | non_interpolated
 image_size: null       # resize frames when decoding (the model resizes anyway)
+input_size: null       # every network at one square input (compared rows should see the same input); null: each its own
 out: ???

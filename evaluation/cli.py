@@ -31,6 +31,7 @@ def run(cfg: DictConfig) -> None:
         list(cfg.names) if cfg.names else None,
         bool(cfg.overwrite),
         str(cfg.ap),
+        cfg.input_size,
     )
     print((Path(cfg.out) / "table.md").read_text())
     print(f"wrote {cfg.out}/table.md, table.csv, results.json")

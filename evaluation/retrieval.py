@@ -58,6 +58,8 @@ def retrieval_metrics(sim: np.ndarray, bench: dict, ap: str = "trapezoidal") -> 
         "queries": int((~np.isnan(ap)).sum()),
         "queries_without_positives": int(np.isnan(ap).sum()),
         "database": len(bench["database"]),
+        # per query, for paired intervals between models (evaluation.bootstrap); null where a query has no positive
+        "ap_per_query": [None if np.isnan(v) else float(v) for v in ap],
     }
 
 

@@ -72,6 +72,18 @@ def untrained_model(checkpoint: str, device):
     return model.to(device).eval(), name
 
 
+def at_input_size(model, input_size: int | None, what: str):
+    """``model`` resizing every frame to ``input_size`` squared (None: its own input)."""
+    if input_size is None or tuple(model.input_size) == (input_size, input_size):
+        return model
+    if is_onnx(what):
+        raise ColonMapperError(
+            f"{what}: an ONNX export takes {tuple(model.input_size)}; input_size={input_size} needs the checkpoint"
+        )
+    model.input_size = (int(input_size), int(input_size))  # DescriptorNet.preprocess resizes to it
+    return model
+
+
 def unique_names(names: list[str], fallback: list[str], paths: list[str], what: str) -> list[str]:
     """``names``, or where two coincide their ``fallback``; the same file given twice is refused."""
     if len(set(names)) == len(names):
@@ -96,7 +108,10 @@ def evaluate(
     names: list[str] | None = None,
     overwrite: bool = False,
     ap: str = "trapezoidal",
+    input_size: int | None = None,
 ) -> list[dict]:
+    """Every checkpoint and baseline on every benchmark; ``input_size`` runs every network at one square input, so
+    that compared rows see the same frames (an ONNX export of another frame size is refused)."""
 
     out = prepare_output_dir(out, ["table.md", "table.csv", "results.json"], overwrite)
     if ap not in AP_MODES:
@@ -120,12 +135,12 @@ def evaluate(
         "checkpoint",
     )
     for name, ck in zip(cnames, checkpoints):
-        describers.append((name, model_describer(open_describer(ck, str(dev)), cache)))
+        describers.append((name, model_describer(at_input_size(open_describer(ck, str(dev)), input_size, ck), cache)))
     if "untrained" in baselines:
         if not checkpoints:
             raise ColonMapperError("baseline 'untrained' needs a checkpoint whose architecture it copies")
         model, name = untrained_model(checkpoints[0], dev)
-        describers.append((name, model_describer(model, cache)))
+        describers.append((name, model_describer(at_input_size(model, input_size, name), cache)))
     if "handcrafted" in baselines:
         describers.append(("handcrafted", handcrafted_describer(benches, cache)))
     unknown = set(baselines) - {"untrained", "handcrafted"}

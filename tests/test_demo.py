@@ -23,6 +23,17 @@ def test_quick_demo_end_to_end(tmp_path):
         for m in ("SI", "SI+R", "Bayes", "Bayes+R"):
             assert 0 <= s["localization"][q][m]["pr_auc"] <= 1
     assert s["mapping"]["nodes"] >= 1 and s["covis"]["registered"] > 0
+    # the report's claims carry paired intervals: Bayes+R against SI+R, and the trained model against its start
+    loc_diff = s["intervals"]["Bayes+R - SI+R (PR area)"]
+    for q in ("intra", "cross"):
+        want = s["localization"][q]["Bayes+R"]["pr_auc"] - s["localization"][q]["SI+R"]["pr_auc"]
+        assert abs(loc_diff[q]["difference"] - want) < 1e-9
+        lo, hi = loc_diff[q]["interval"]
+        assert lo <= hi and loc_diff[q]["verdict"] in ("beats", "worse", "within noise")
+    map_diff = s["intervals"]["trained - phantom-pretrained (mAP)"]["cross"]
+    want = s["retrieval"]["trained"]["cross"]["mAP"] - s["retrieval"]["phantom-pretrained"]["cross"]["mAP"]
+    assert abs(map_diff["difference"] - want) < 1e-9
+    assert "paired intervals" in (out / "report.md").read_text()
     for f in ("report.md", "map/map.png", "localization/intra/pr.png", "localization/cross/probability.png"):
         assert (out / f).is_file()
     # a rerun reuses every stage's output
