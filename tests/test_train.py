@@ -362,3 +362,30 @@ def test_training_image_bank_is_bounded_and_returns_the_same_pixels(train_data):
     assert torch.equal(a, b) and len(capped.frames.data) == 10 and capped.frames.nbytes <= 10 * per_image
     assert torch.equal(capped.get(ids[:5]), a[:5])  # evicted images are decoded again, the same pixels
     assert len(free.frames.data) == 60
+
+
+def test_pretrain_on_two_explorations_trains_on_cross_pairs_and_fits_tau(tmp_path):
+    from colonmapper.models import load_descriptor
+    from colonmapper.train.pretrain import pretrain
+
+    conf = {
+        "patients": 2,
+        "explorations": 2,
+        "val_step": 2,
+        "phantom": {"image_size": 96, "frames_per_phase": 50, "patient": {"length_mm": 380.0}},
+        "model": {"input_size": [64, 64], "pretrained": "phantom"},
+        "training": {
+            "mining": {"queries_per_epoch": 16, "remine_every": 16, "neg_pool": 60, "negatives": {"source": "both"}},
+            "train": {"epochs": 1},
+        },
+    }
+    best = pretrain(conf, tmp_path, device="cpu")
+    model = load_descriptor(best, "cpu")
+    covis = model.provenance["covis"]
+    assert len(covis) == 4 and sum("exploration_01" in c for c in covis) == 2  # both explorations of both patients
+    state = json.loads((tmp_path / "train" / "history.json").read_text())
+    assert len(state) == 1
+    val = json.loads((tmp_path / "val.json").read_text())
+    assert val["kind"] == "mixed" and len(val["queries"]) >= 30  # intra and cross queries of the validation patient
+    th = model.thresholds
+    assert th["source"] == "calibrated" and 1e-3 < th["tau"] < 0.2 and len(th["rank_likelihood"]) == 30
