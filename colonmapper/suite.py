@@ -691,6 +691,26 @@ def save_records(path: Path, records: list[dict]) -> Path:
     return save_npz_atomic(path, **arrays)
 
 
+def load_records(path: str | Path) -> list[dict]:
+    """The records :func:`save_records` wrote, as :func:`compare_records` takes them (e.g. to compare two runs of
+    the suite: another filter setting, a model measured later)."""
+    z = load_npz(path)
+    by_seed: dict[int, dict] = {}
+    for key, a in z.items():
+        seed, part, *rest = key.split("/")
+        r = by_seed.setdefault(int(seed), {"seed": int(seed), "retrieval": {}, "localization": {}})
+        if part == "retrieval":
+            r["retrieval"].setdefault(rest[0], {})[rest[1]] = a
+        elif len(rest) == 3:  # experiment / method / array
+            lx = r["localization"].setdefault(rest[0], {})
+            lx.setdefault("methods", {}).setdefault(rest[1], {})[rest[2]] = a
+        else:
+            r["localization"].setdefault(rest[0], {})[rest[1]] = a
+    if not by_seed:
+        raise ColonMapperError(f"{path}: no suite records in it")
+    return [by_seed[k] for k in sorted(by_seed, key=list(by_seed).index)]
+
+
 def _fmt(v: float) -> str:
     return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}"
 

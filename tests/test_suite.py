@@ -215,3 +215,19 @@ def test_unknown_checkpoint_and_mixed_inputs_are_one_line(suite_run, capsys, tmp
     )
     assert main([*base, f"checkpoints=[phantom,{wide}]"]) == 2
     assert "not the same input; pass input_size=N" in capsys.readouterr().err
+
+
+def test_saved_records_load_back_to_the_same_numbers(suite_run):
+    from colonmapper.suite import compare_records, load_records, summarize
+
+    d, s = suite_run
+    rec = load_records(d / "out" / "records" / "phantom-pretrained.npz")
+    assert [r["seed"] for r in rec] == [910, 911]
+    pooled = summarize(rec)
+    want = s["models"]["phantom-pretrained"]["pooled"]
+    assert pooled["retrieval"]["cross"]["mAP"] == pytest.approx(want["retrieval"]["cross"]["mAP"])
+    assert pooled["localization"]["all"]["Bayes+R"]["pr_auc"] == pytest.approx(
+        want["localization"]["all"]["Bayes+R"]["pr_auc"]
+    )
+    same = compare_records(rec, rec, {"samples": 20, "block": 10, "level": 0.9, "seed": 0})
+    assert same["retrieval.cross.mAP"]["interval"] == [0.0, 0.0]
