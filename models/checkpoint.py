@@ -16,7 +16,7 @@ from colonmapper.thresholds import paper_thresholds
 from colonmapper.utils import atomic_path, resolve_device
 
 from .networks import ARCHS, CHECKPOINT_FORMAT, MODEL_DEFAULTS, DescriptorNet, load_weights_file, model_settings
-from .store import ONNX_FORMAT, ONNX_META
+from .store import ONNX_FORMAT, ONNX_META, resolve_checkpoint
 
 logger = logging.getLogger(__name__)
 
@@ -103,7 +103,7 @@ def set_thresholds(path: str | Path, thresholds: dict) -> Path:
 
 
 def read_checkpoint(path: str | Path) -> dict:
-    path = Path(path)
+    path = resolve_checkpoint(path)  # `phantom`: the shipped weights
     payload = load_weights_file(path)
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         if isinstance(payload, dict) and "model_state_dict" in payload:

@@ -18,7 +18,7 @@ import numpy as np
 from colonmapper.errors import ColonMapperError
 from colonmapper.utils import progress
 
-from .store import ONNX_FORMAT, ONNX_META, cached_store
+from .store import ONNX_FORMAT, ONNX_META, cached_store, resolve_checkpoint
 
 logger = logging.getLogger(__name__)
 
@@ -132,6 +132,7 @@ def is_onnx(path: str | Path | None) -> bool:
 
 def open_describer(path: str | Path, device: str = "auto"):
     """A :class:`DescriptorNet` for a checkpoint, an :class:`OnnxDescriber` for an ``.onnx`` export."""
+    path = resolve_checkpoint(path)  # `phantom`: the shipped weights
     if is_onnx(path):
         return OnnxDescriber(path, device)
     from .checkpoint import load_descriptor  # torch only for a checkpoint

@@ -5,7 +5,6 @@ from __future__ import annotations
 import logging
 import os
 import re
-from importlib.resources import files
 from pathlib import Path
 from typing import Callable
 
@@ -17,6 +16,8 @@ from torch import nn
 
 from colonmapper.conf import load_conf
 from colonmapper.errors import ColonMapperError
+
+from .store import resolve_checkpoint
 
 logger = logging.getLogger(__name__)
 
@@ -35,7 +36,7 @@ def model_settings(config: dict) -> dict:
 def phantom_weights() -> Path:
     """The phantom-pretrained ResNet-18 + GeM this package ships (``models/weights``, made by
     ``python benchmarks/learning.py``'s pretraining stage: ``colonmapper pretrain`` with its settings)."""
-    return Path(str(files("colonmapper.models") / "weights" / "phantom_r18_gem.pt"))
+    return resolve_checkpoint("phantom")
 
 
 def torch_cache_dir() -> Path:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+from importlib.resources import files
 from pathlib import Path
 from typing import Callable
 
@@ -13,6 +14,18 @@ import numpy as np
 
 from colonmapper.errors import ColonMapperError
 from colonmapper.utils import load_npz, save_npz_atomic
+
+#: Names of the weights this package ships (``models/weights``): ``checkpoint=phantom`` anywhere a checkpoint is read.
+SHIPPED_WEIGHTS = {"phantom": "phantom_r18_gem.pt"}
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A checkpoint path, or the file of a shipped name (``phantom``: the phantom-pretrained ResNet-18 + GeM)."""
+    name = str(path)
+    if name in SHIPPED_WEIGHTS:
+        return Path(str(files("colonmapper.models") / "weights" / SHIPPED_WEIGHTS[name]))
+    return Path(path)
+
 
 logger = logging.getLogger(__name__)
 

@@ -277,3 +277,12 @@ def test_export_command_picks_the_format_by_suffix(tmp_path):
     )
     assert r.returncode == 2 and "output exists" in r.stderr
     assert (tmp_path / "m.ts").read_bytes() == before
+
+
+def test_checkpoint_phantom_names_the_shipped_weights():
+    from colonmapper.models import load_descriptor
+    from colonmapper.models.describer import open_describer
+    from colonmapper.models.networks import phantom_weights
+
+    assert open_describer("phantom", "cpu").fingerprint == load_descriptor(phantom_weights()).fingerprint
+    assert load_descriptor("phantom").fingerprint == load_descriptor(phantom_weights()).fingerprint
