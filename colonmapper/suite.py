@@ -498,6 +498,26 @@ def lengths_of(records: list[dict]) -> list[dict[str, int]]:
     return out
 
 
+def lag_of(records: list[dict], experiments: tuple[str, ...], method: str, max_shift: int = 6) -> dict:
+    """How many query steps the reported node trails the truth: the shift k that maximises how often the node
+    reported at step t is the true node of step t - k, over the frames with a true node (ties: the smallest |k|)."""
+    hits = np.zeros(2 * max_shift + 1)
+    total = np.zeros(2 * max_shift + 1)
+    for r in records:
+        for x in experiments:
+            lx = r["localization"][x]
+            node, true = lx["methods"][method]["node"], lx["true_node"]
+            for i, k in enumerate(range(-max_shift, max_shift + 1)):
+                a, b = (node[k:], true[: len(true) - k]) if k >= 0 else (node[:k], true[-k:])
+                ok = b >= 0
+                hits[i] += np.sum(a[ok] == b[ok])
+                total[i] += ok.sum()
+    agree = hits / np.maximum(total, 1)
+    shifts = np.arange(-max_shift, max_shift + 1)
+    best = int(shifts[np.lexsort((np.abs(shifts), -np.round(agree, 12)))[0]])
+    return {"lag_query_steps": best, "agreement_at_lag": float(agree.max()), "agreement_at_0": float(agree[max_shift])}
+
+
 LOC_GROUPS: dict[str, tuple[str, ...]] = {"all": tuple(EXPERIMENTS), **{x: (x,) for x in EXPERIMENTS}}
 
 
@@ -524,6 +544,7 @@ def summarize(records: list[dict]) -> dict:
                 "top1_accuracy": accuracy_stat(records, xs, m)(sel),
                 "precision": p,
                 "recall": rc,
+                **lag_of(records, xs, m),
             }
         lx = [r["localization"][x] for r in records for x in xs]
         true_node = np.concatenate([v["true_node"] for v in lx])

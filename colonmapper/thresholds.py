@@ -53,6 +53,9 @@ def filter_params(th: dict, conf: dict | None = None) -> dict:
     """Bayes filter options from a threshold set: ``conf``'s own values win, the set fills ``score_threshold`` and
     ``low_score``, and ``likelihood=calibrated`` gets the set's fitted table."""
     params = dict(conf or {})
+    if params.get("likelihood") == "auto":  # the tempered likelihood where the checkpoint has its fitted tau
+        params["likelihood"] = "tempered" if (params.get("tau") or th.get("tau")) else "paper"
+        logger.info("likelihood=auto: %s", params["likelihood"])
     params["score_threshold"] = params.get("score_threshold") or th["score_threshold"]
     params["low_score"] = params.get("low_score") or th["low_score"]
     if params.get("likelihood") == "calibrated":

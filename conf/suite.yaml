@@ -5,6 +5,7 @@ defaults:
   - common
   - filter: default   # the Bayes filter's options, as `localize` takes them (filter.decision=window_mode, ...)
   - _self_
+  - preset: null      # preset=paper | public_code: the paper's rules / the authors' code (conf/preset/)
 cohort:
   dir: .cache/suite_cohort  # rendered patients, benchmarks and canonical maps; reused while its settings match
   test_seeds: [500, 501, 502, 503, 504, 505]  # measured only: never trained, pretrained or validated on

@@ -231,3 +231,14 @@ def test_saved_records_load_back_to_the_same_numbers(suite_run):
     )
     same = compare_records(rec, rec, {"samples": 20, "block": 10, "level": 0.9, "seed": 0})
     assert same["retrieval.cross.mAP"]["interval"] == [0.0, 0.0]
+
+
+def test_lag_is_the_shift_that_best_aligns_reported_and_true_nodes():
+    from colonmapper.suite import lag_of
+
+    true = np.arange(40) // 2  # the true node advances one node every 2 query steps
+    late = np.r_[np.zeros(4, int), true[:-4]]  # the report trails by 4 steps
+    rec = [{"localization": {"x": {"true_node": true, "methods": {"Bayes": {"node": late}, "SI": {"node": true}}}}}]
+    assert lag_of(rec, ("x",), "SI")["lag_query_steps"] == 0
+    lag = lag_of(rec, ("x",), "Bayes")
+    assert lag["lag_query_steps"] in (3, 4, 5) and lag["agreement_at_lag"] > lag["agreement_at_0"]

@@ -10,6 +10,7 @@ mapping:
   on_failed_match: drop
   keep_last_node: false
 filter:
+  likelihood: paper
   decision: p_sum
   w: 3
 si_reject: max
