@@ -249,7 +249,7 @@ def exploration_map(res: dict, described: dict, fingerprint: str) -> TopoMap:
         node_labels=np.array(node_labels_by_majority(frames, labels)),
         edges=np.array(edges, np.int64).reshape(-1, 2),
         fingerprint=fingerprint,
-        sequence_root=str(seq.root),
+        sequence_root=str(seq.source),
         image_paths=relative_image_paths(seq, all_frames),
         params={"source": "colonmapper link", "clusters": res["clusters"]},
     )

@@ -12,6 +12,7 @@ from .errors import ColonMapperError
 # command -> (module, function, config name, one-line help)
 COMMANDS: dict[str, tuple[str, str, str, str]] = {
     "phantom": ("colonmapper.phantom.cli", "run", "phantom", "render a procedural colon patient with ground truth"),
+    "frames": ("colonmapper.data.cli", "run_frames", "frames", "write a video's frames to a folder of images"),
     "covis": (
         "colonmapper.colmap_covis.cli",
         "run",

@@ -159,7 +159,21 @@ def write_text_atomic(path: str | os.PathLike, text: str, overwrite: bool = True
 
 
 def write_json_atomic(path: str | os.PathLike, obj: Any, overwrite: bool = True) -> Path:
-    return write_text_atomic(path, json.dumps(obj, indent=2, default=_json_default) + "\n", overwrite)
+    """Strict JSON (NaN and infinities become null: strict readers reject them), written atomically."""
+    text = json.dumps(_strict(obj), indent=2, default=_json_default, allow_nan=False)
+    return write_text_atomic(path, text + "\n", overwrite)
+
+
+def _strict(o: Any) -> Any:
+    if isinstance(o, (float, np.floating)):
+        return float(o) if np.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _strict(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_strict(v) for v in o]
+    if isinstance(o, np.ndarray) and o.dtype.kind == "f":
+        return _strict(o.tolist())
+    return o
 
 
 def _json_default(o: Any) -> Any:

@@ -90,6 +90,11 @@ class Sequence:
     def __len__(self) -> int:
         return len(self.frame_ids)
 
+    @property
+    def source(self) -> Path:
+        """What to open to read this sequence again: the video file of a video, else its folder."""
+        return Path(self.video_path) if self.format == "video" and self.video_path is not None else Path(self.root)
+
     def subset(self, spec: str | slice | None) -> "Sequence":
         idx = parse_frames(spec, len(self.frame_ids))
         if len(idx) == 0:

@@ -56,7 +56,9 @@ def precision_recall_at(pred_labels, accepted, true_labels) -> tuple[float, floa
     acc = accepted & keep
     tp = int(np.sum(acc & (pred_labels == true_labels)))
     n_acc = int(acc.sum())
-    return (tp / n_acc if n_acc else 1.0), (tp / int(keep.sum()) if keep.any() else float("nan"))
+    if not keep.any():  # no labelled frame: neither is defined (written as null)
+        return float("nan"), float("nan")
+    return (tp / n_acc if n_acc else 1.0), tp / int(keep.sum())
 
 
 def pr_curve_public_grid(

@@ -121,9 +121,18 @@ def evaluate_localization(
             summary[m]["pr_auc_public_grid"] = pr_curve_public_grid(pred, r["score"], true, eligible)["area"]
     summary["frames"] = int(len(frame_ids))
     summary["labelled_frames"] = int(np.sum(true != "none"))
+    if summary["labelled_frames"] == 0:
+        logger.warning(
+            "no query frame has a region label: PR areas, precision and recall need labels (labels=FILE, a "
+            "frame,label CSV); frames.csv still gives each frame's node and the map frames it holds"
+        )
     summary["rejected_frames"] = int(result["rejected"].sum())
     summary["rejected_frames_si"] = int(method_rejected(result, "SI+R").sum())
     return summary
+
+
+def _num(v) -> str:
+    return "n/a (no labels)" if v is None or not np.isfinite(v) else f"{v:.3f}"
 
 
 def write_outputs(
@@ -139,18 +148,28 @@ def write_outputs(
     out.mkdir(parents=True, exist_ok=True)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["frame", "label", "rejected"] + [f"{m}_{k}" for m in METHODS for k in ("node", "score", "accepted")])
+    w.writerow(
+        ["frame", "label", "rejected"]
+        + [f"{m}_{k}" for m in METHODS for k in ("node", "score", "accepted")]
+        + ["Bayes+R_map_frames"]
+    )
+    # a frame the labels file does not name is "none" (excluded from P/R); with no labels at all, "unlabelled"
+    missing = "none" if labels else "unlabelled"
+    first = topomap.image_frames[topomap.node_ptr[:-1]]
+    last = topomap.image_frames[topomap.node_ptr[1:] - 1]
     for t, f in enumerate(frame_ids):
-        row = [int(f), labels.get(int(f), "none"), int(result["rejected"][t])]
+        row = [int(f), labels.get(int(f), missing), int(result["rejected"][t])]
         for m in METHODS:
             r = result["methods"][m]
             row += [int(r["node"][t]), f"{r['score'][t]:.4f}", int(r["accepted"][t])]
+        node = int(result["methods"]["Bayes+R"]["node"][t])
+        row.append(f"{int(first[node])}-{int(last[node])}")  # which map frames the matched node holds
         w.writerow(row)
     write_text_atomic(out / "frames.csv", buf.getvalue(), overwrite)
     table = ["| method | PR area | precision | recall |", "|---|---|---|---|"]
     for m in METHODS:
         s = summary[m]
-        table.append(f"| {m} | {s['pr_auc']:.3f} | {s['precision']:.3f} | {s['recall']:.3f} |")
+        table.append("| " + " | ".join([m] + [_num(s[k]) for k in ("pr_auc", "precision", "recall")]) + " |")
     write_text_atomic(out / "table.md", "\n".join(table) + "\n", overwrite)
     save_npz_atomic(
         out / "trace.npz",

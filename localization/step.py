@@ -3,6 +3,7 @@ query sequence in; ``summary.json``, ``frames.csv``, ``table.md`` and the figure
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,8 @@ from colonmapper.utils import prepare_output_dir
 
 from .bayes import FILTER_DEFAULTS
 from .run import evaluate_localization, localize_descriptors, write_outputs
+
+logger = logging.getLogger(__name__)
 
 
 def write_localize_pairs(path: Path, topomap, seq, ids: np.ndarray, query_desc: np.ndarray, k: int) -> Path:
@@ -95,6 +98,11 @@ def localize(
             f"{q.shape[1]} ({checkpoint or descriptors})"
         )
     reject_desc = None
+    if not reject:
+        logger.warning(
+            "no reject images (reject=DIR): SI+R and Bayes+R will equal SI and Bayes; give a folder of about 25 "
+            "images of walls, fluid and red-outs from the same endoscope"
+        )
     if reject:
         if model is None:
             raise ColonMapperError("reject images need checkpoint=... to be described")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -19,6 +18,7 @@ logger = logging.getLogger(__name__)
 
 
 FEW_NODES = 3  # fewer nodes than this is warned about
+SPARSE = 0.3  # a map holding fewer than this fraction of the frames is warned about
 
 
 def build_map(
@@ -56,10 +56,16 @@ def build_map(
             config.min_images, config.min_matches, config.s_skip,
         )  # fmt: skip
     sizes = np.array([len(n.frames) for n in nodes])
+    if sizes.sum() < SPARSE * len(sequence):
+        # most frames were skipped or fell into discarded nodes: the map covers little of the video
+        logger.warning(
+            "%s: the map holds %d of %d frames (%d nodes): it is sparse; with n_skip=%d up to %d similar frames are "
+            "skipped before each match (mapping.n_skip=0 matches every frame; a lower mapping.min_matches keeps "
+            "more nodes)", sequence.root, int(sizes.sum()), len(sequence), len(nodes), config.n_skip, config.n_skip,
+        )  # fmt: skip
     frames = np.concatenate([np.asarray(n.frames) for n in nodes])
     desc = np.concatenate([np.stack(n.descriptors) for n in nodes])
     node_labels = node_labels_by_majority([np.asarray(n.frames) for n in nodes], labels or {})
-    root = Path(sequence.root)
     paths = relative_image_paths(sequence, frames)
     m = TopoMap(
         node_ptr=np.r_[0, np.cumsum(sizes)],
@@ -68,7 +74,7 @@ def build_map(
         node_labels=np.array(node_labels),
         edges=np.array(builder.edges).reshape(-1, 2),
         fingerprint=fingerprint,
-        sequence_root=str(root),
+        sequence_root=str(sequence.source),  # a video's file, so that figures and re-description reopen it
         image_paths=paths,
         params=vars(config),
     )

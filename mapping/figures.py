@@ -23,8 +23,10 @@ REGION_COLORS = {  # RGB
 }
 
 
-def map_figure(topomap, out_png: str | Path, thumb: int = 72, cols: int = 16) -> Path:
-    seq = open_sequence(topomap.sequence_root)
+def map_figure(topomap, out_png: str | Path, thumb: int = 72, cols: int = 16, sequence=None) -> Path:
+    """A tile per node (its middle image, framed in its region's colour); ``sequence``: the frames the map was
+    built from (default: reopened from the map's recorded source)."""
+    seq = sequence if sequence is not None else open_sequence(topomap.sequence_root)
     tiles = []
     for i in range(topomap.num_nodes):
         frames = topomap.node_frames(i)

@@ -108,7 +108,7 @@ def map_sequence(
         stats["regions"] = sorted(set(m.node_labels.tolist()))
         stats["node_labels"] = str(node_labels)
     # map.npz last: it is what a rerun checks, so a failure before it (a full disk) leaves nothing that refuses one
-    map_figure(m, out / "map.png")
+    map_figure(m, out / "map.png", sequence=full)
     stats = {**stats, "matcher": matcher.name, "s_skip": params["s_skip"], "thresholds": th["source"]}
     write_json_atomic(out / "map_stats.json", stats)
     m.save(out / "map.npz", overwrite=overwrite)
