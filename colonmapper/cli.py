@@ -113,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     from omegaconf import DictConfig, OmegaConf
     from omegaconf.errors import OmegaConfBaseException
 
+    from .schema import check_options
     from .utils import setup_logging
 
     internal_error: list[bool] = []
@@ -142,6 +143,8 @@ def main(argv: list[str] | None = None) -> int:
             )
             return fail(2)
         try:
+            # every option typed and range-checked before any work (colonmapper/schema.py)
+            check_options(OmegaConf.to_container(cfg, resolve=True), config_name)
             func = getattr(importlib.import_module(module), fn)
             func(cfg)
         except (ColonMapperError, OmegaConfBaseException, FileNotFoundError) as e:

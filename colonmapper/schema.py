@@ -1,0 +1,172 @@
+"""Typed, range-checked options: every command's config is checked against these rules before any work.
+
+A rule names a dotted key; a command whose config has the key gets it checked, one without it is not concerned.
+A violation is one line naming the key, the value and what is allowed (exit 2), never a traceback or a run on a
+value that means nothing (``overwrite=no`` is not yes, ``filter.alpha=1.5`` is not a probability).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from .errors import ColonMapperError
+
+
+@dataclass(frozen=True)
+class Rule:
+    """``kind``: bool | int | float | choice; ``lo``/``hi`` bounds (``lo_open``/``hi_open`` exclude them);
+    ``null``: None allowed; ``choices`` for ``choice``."""
+
+    kind: str
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    null: bool = False
+    choices: tuple[str, ...] = ()
+
+    def allowed(self) -> str:
+        if self.kind == "bool":
+            what = "true or false"
+        elif self.kind == "choice":
+            what = "one of " + ", ".join(self.choices)
+        else:
+            what = "an integer" if self.kind == "int" else "a finite number"
+            if self.lo is not None and self.hi is not None:
+                what += f" in {'(' if self.lo_open else '['}{self.lo}, {self.hi}{')' if self.hi_open else ']'}"
+            elif self.lo is not None:
+                what += f" {'>' if self.lo_open else '>='} {self.lo}"
+            elif self.hi is not None:
+                what += f" {'<' if self.hi_open else '<='} {self.hi}"
+        return what + (", or null" if self.null else "")
+
+    def ok(self, v: Any) -> bool:
+        if v is None:
+            return self.null
+        if self.kind == "bool":
+            return isinstance(v, bool)
+        if self.kind == "choice":
+            return isinstance(v, str) and v in self.choices
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            return False
+        if self.kind == "int" and not float(v).is_integer():
+            return False
+        if not math.isfinite(float(v)):
+            return False
+        if self.lo is not None and (v <= self.lo if self.lo_open else v < self.lo):
+            return False
+        if self.hi is not None and (v >= self.hi if self.hi_open else v > self.hi):
+            return False
+        return True
+
+
+def B(**kw) -> Rule:
+    return Rule("bool", **kw)
+
+
+def I(lo=None, hi=None, **kw) -> Rule:  # noqa: E743 (short names keep the table below readable)
+    return Rule("int", lo, hi, **kw)
+
+
+def F(lo=None, hi=None, **kw) -> Rule:
+    return Rule("float", lo, hi, **kw)
+
+
+#: dotted key -> rule, for every command whose config has the key
+RULES: dict[str, Rule] = {
+    # every command
+    "overwrite": B(),
+    "verbose": B(),
+    "seed": I(0),
+    # the Bayes filter (localize, suite)
+    "filter.alpha": F(0, 1, hi_open=True),
+    "filter.m": I(0),
+    "filter.top_k": I(1),
+    "filter.rest": F(0, 1, lo_open=True),
+    "filter.score_threshold": F(null=True),
+    "filter.low_score": F(0, 1, lo_open=True, null=True),
+    "filter.likelihood": Rule("choice", choices=("paper", "calibrated", "tempered", "rank", "auto")),
+    "filter.tau": F(0, lo_open=True, null=True),
+    "filter.likelihood_floor": F(0, 1, lo_open=True),
+    "filter.reject_k": I(1),
+    "filter.w": I(0),
+    "filter.p_sum_threshold": F(0, 1),
+    "filter.decision": Rule("choice", choices=("p_sum", "posterior", "window_mode")),
+    "si_threshold": F(null=True),
+    "si_reject": Rule("choice", choices=("max", "top3")),
+    "thresholds": Rule("choice", choices=("checkpoint", "paper")),
+    "hloc_pairs": I(0),
+    # mapping
+    "mapping.n_skip": I(0),
+    "mapping.max_images": I(1),
+    "mapping.min_images": I(1),
+    "mapping.min_matches": I(0, null=True),
+    "mapping.s_skip": F(-1, 1, null=True),
+    "mapping.min_frame_gap": I(0),
+    # training
+    "train.epochs": I(1),
+    "train.batch_size": I(1),
+    "train.margin": F(0, lo_open=True),
+    "train.patience": I(1),
+    "optim.lr": F(0, lo_open=True),
+    "mining.queries_per_epoch": I(1),
+    "mining.remine_every": I(1),
+    "mining.neg_pool": I(1),
+    "mining.num_negatives": I(1),
+    "mining.pos_pool": I(1),
+    # extraction, evaluation, benchmarks
+    "batch_size": I(1),
+    "overlap": F(0, 1, lo_open=True),
+    "min_frame_gap": I(0),
+    "queries_per_cluster": I(1),
+    "input_size": I(32, null=True),
+    # calibration, linking
+    "calibration.floor": F(0, 0.5, lo_open=True, hi_open=True),
+    "calibration.bins": I(2),
+    "calibration.node_size": I(1),
+    "calibration.max_frames": I(2),
+    "calibration.s_skip_quantile": F(0, 1),
+    "calibration.min_pairs": I(1),
+    "link.threshold": F(0, 1),
+    # the phantom
+    "explorations": I(1),
+    "frames_per_phase": I(10),
+    "fps": F(0, lo_open=True),
+    "patients": I(1),
+}
+#: keys some commands use with another meaning: checked only for these commands
+ONLY_FOR: dict[str, tuple[str, ...]] = {
+    "explorations": ("phantom", "pretrain"),
+    "frames_per_phase": ("phantom", "demo"),
+    "fps": ("phantom",),
+    "patients": ("pretrain",),
+    "batch_size": ("extract",),
+    "overlap": ("benchmark",),
+    "min_frame_gap": ("benchmark",),
+    "input_size": ("eval", "suite"),
+    "image_size": ("phantom",),
+}
+RULES["image_size"] = I(32)
+
+
+def _get(conf: Mapping, dotted: str) -> tuple[bool, Any]:
+    node: Any = conf
+    for part in dotted.split("."):
+        if not isinstance(node, Mapping) or part not in node:
+            return False, None
+        node = node[part]
+    return True, node
+
+
+def check_options(conf: Mapping, command: str) -> None:
+    """Every rule whose key the command's config holds; the first violation is the error."""
+    for key, rule in RULES.items():
+        if key in ONLY_FOR and command not in ONLY_FOR[key]:
+            continue
+        present, value = _get(conf, key)
+        if present and not rule.ok(value):
+            shown = repr(value) if not isinstance(value, str) else f"'{value}'"
+            raise ColonMapperError(f"{key}={shown}: expected {rule.allowed()}")
