@@ -95,7 +95,7 @@ def build_page(folder: str | Path, thumb: int = 160) -> str:
     else:
         raise ColonMapperError(f"{folder}: neither a localization output (summary.json, trace.npz) nor a map (map.npz)")
     data = {"title": title, "nodes": nodes, "frames": frames, "colors": REGION_COLORS}
-    return PAGE.replace("__TITLE__", html.escape(title)).replace("__DATA__", json.dumps(data).replace("</", "<\\/"))
+    return PAGE.replace("__TITLE__", html.escape(title)).replace("__DATA__", json.dumps(data).replace("<", "\\u003c"))
 
 
 def write_viewer(folder: str | Path, out: str | Path | None = None, thumb: int = 160, overwrite: bool = False) -> Path:
@@ -142,7 +142,8 @@ const strip = document.getElementById("nodes");
 D.nodes.forEach((n, i) => {
   const d = document.createElement("div"); d.className = "node"; d.id = "node-" + i;
   d.style.borderColor = rgb(n.label);
-  d.innerHTML = `<img src="${n.thumbs[1]}" alt="node ${i}">${i} ${n.label}`;
+  const im = document.createElement("img"); im.src = n.thumbs[1]; im.alt = "node " + i;  // data only as text and
+  d.appendChild(im); d.appendChild(document.createTextNode(`${i} ${n.label}`));        // properties, never as HTML
   strip.appendChild(d);
 });
 let t = 0, timer = null;
@@ -165,8 +166,9 @@ function show(k) {
   document.getElementById("node").textContent = f.node;
   document.getElementById("psum").textContent = f.p_sum.toFixed(3);
   document.getElementById("rejected").textContent = f.rejected ? "rejected (wall / fluid)" : "";
-  document.getElementById("accepted").innerHTML = f.accepted ?
-    D.nodes[f.node].thumbs.map(s => `<img src="${s}" alt="accepted node image">`).join("") : "";
+  const acc = document.getElementById("accepted"); acc.replaceChildren();
+  if (f.accepted) D.nodes[f.node].thumbs.forEach(s => { const im = document.createElement("img");
+    im.src = s; im.alt = "accepted node image"; acc.appendChild(im); });
   const c = document.getElementById("posterior"), g = c.getContext("2d");
   g.clearRect(0, 0, c.width, c.height);
   const w = c.width / f.posterior.length, top = Math.max(...f.posterior, 1e-9);

@@ -90,3 +90,24 @@ def test_the_page_in_a_headless_browser_steps_frames_and_posterior(replay, tmp_p
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert r.returncode == 0 and shot.stat().st_size > 10_000
+
+
+def test_hostile_labels_never_become_markup(replay, tmp_path):
+    from colonmapper.mapping import load_map
+
+    topo = load_map(replay.parent.parent / "map.npz")
+    evil = "<svg/onload=x>"  # fits the map's 16-character labels
+    topo.node_labels = np.array([evil] + list(topo.node_labels[1:]))
+    hostile = tmp_path / "hostile"
+    hostile.mkdir()
+    topo.save(hostile / "map.npz")
+    assert main(["view", f"dir={hostile}"]) == 0
+    page = (hostile / "viewer.html").read_text()
+    assert "<svg" not in page and "\\u003csvg/onload=x>" in page  # the text is there, escaped inside the data
+    assert page_data(page)["nodes"][0]["label"] == evil
+    if CHROMIUM:
+        r = subprocess.run(
+            [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--dump-dom", f"file://{hostile / 'viewer.html'}"],
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert r.returncode == 0 and "<svg" not in r.stdout and "&lt;svg/onload=x&gt;" in r.stdout
