@@ -112,7 +112,14 @@ def learning_extra(d: dict) -> list[str]:
     return lines
 
 
-EXTRA = {"suite": suite_extra, "suite_val": suite_extra, "filter_selection": filter_selection_extra,
+def comparisons_extra(d: dict) -> list[str]:
+    lines = ["", "| comparison | metric | value [interval], verdict |", "|---|---|---|"]
+    for pair, metrics in d["comparisons"].items():
+        lines += [f"| {pair} | {k} | {_interval(v)} |" for k, v in metrics.items()]
+    return lines
+
+
+EXTRA = {"backbones": comparisons_extra, "suite": suite_extra, "suite_val": suite_extra, "filter_selection": filter_selection_extra,
          "learning": learning_extra}  # fmt: skip
 
 

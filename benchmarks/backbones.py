@@ -1,0 +1,77 @@
+"""Shipped backbones and input sizes on the held-out test cohort: each (checkpoint, input) pair through the suite,
+every pair compared with the first by paired intervals (the same patients and frames; inputs may differ, which
+is the question here: which model, at which input, to ship).
+
+    python benchmarks/backbones.py --runs phantom@128,phantom@160,phantom@224,.cache/pretrain_v2/train/best.pt@160
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import report  # noqa: E402
+
+from colonmapper.suite import compare_records, load_records, run_suite  # noqa: E402
+
+KEYS = ("retrieval.intra.mAP", "retrieval.cross.mAP", "localization.all.SI+R.pr_auc", "localization.all.Bayes+R.pr_auc")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", required=True, help="comma-separated checkpoint@input (input: a square size)")
+    ap.add_argument("--names", default=None, help="comma-separated display names")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    runs = [r.rsplit("@", 1) for r in args.runs.split(",")]
+    names = args.names.split(",") if args.names else [f"{Path(c).stem if c != 'phantom' else c}@{s}" for c, s in runs]
+    rows, summaries, records = [], {}, {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for (ck, size), name in zip(runs, names):
+            out = Path(tmp) / name.replace("/", "_")
+            s = run_suite({"checkpoints": [ck], "names": [name], "input_size": int(size), "baselines": []}, out,
+                          overwrite=True)  # fmt: skip
+            summaries[name] = s
+            records[name] = load_records(out / "records" / f"{name.replace('/', '_')}.npz")
+            m = s["models"][name]
+            p = m["pooled"]
+            rows.append(
+                {
+                    "model": name,
+                    "fingerprint": m["fingerprint"],
+                    "mAP intra": p["retrieval"]["intra"]["mAP"],
+                    "mAP cross": p["retrieval"]["cross"]["mAP"],
+                    "SI+R": p["localization"]["all"]["SI+R"]["pr_auc"],
+                    "Bayes+R": p["localization"]["all"]["Bayes+R"]["pr_auc"],
+                    "true node best": p["diagnostics"]["all"]["true_node_scores_best"],
+                    "top1-top7 gap": p["diagnostics"]["all"]["median_gap_top1_top7"],
+                }
+            )
+        first = names[0]
+        boot = summaries[first]["bootstrap"]
+        comparisons = {}
+        for name in names[1:]:
+            d = compare_records(records[name], records[first], boot)
+            comparisons[f"{name} - {first}"] = {k: d[k] for k in KEYS}
+    for pair, metrics in comparisons.items():
+        for k, v in metrics.items():
+            lo, hi = v["interval"]
+            print(f"{pair} {k}: {v['difference']:+.3f} [{lo:+.3f}, {hi:+.3f}] {v['verdict']}")
+    report(
+        "backbones",
+        rows,
+        {
+            "seeds": summaries[first]["seeds"],
+            "comparisons": comparisons,
+            "pooled": {k: v["models"][k]["pooled"] for k, v in summaries.items()},
+            "command": " ".join(["python benchmarks/backbones.py", *sys.argv[1:]]),
+        },
+    )
+
+
+if __name__ == "__main__":
+    main()
