@@ -271,3 +271,14 @@ def test_paper_protocol_positives_are_labelled_pairs(tmp_path):
     for q, pos, ign in zip(fine["queries"], fine["positives"], fine["ignore"]):
         assert pos == [{1: 9, 2: 10}[q[1]]]
         assert set(ign) == set(range(4)) | (set(range(8, 12)) - set(pos))  # linked, unlabelled: left out
+
+
+def test_paper_preset_composes_the_papers_rules_whatever_the_defaults():
+    with initialize_config_module(version_base=None, config_module="colonmapper.conf"):
+        cfg = compose("localize", overrides=["preset=paper", "map=m", "sequence=s", "out=o"])
+        suite = compose("suite", overrides=["preset=paper", "out=o"])
+    for c in (cfg, suite):
+        f = c.filter
+        assert (f.alpha, f.m, f.top_k, f.rest, f.w, f.p_sum_threshold) == (0.05, 2, 7, 0.2, 3, 0.5)
+        assert f.likelihood == "paper" and f.decision == "p_sum" and f.initial == "uniform"
+        assert c.thresholds == "paper" and c.si_reject == "max"
