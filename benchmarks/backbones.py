@@ -16,7 +16,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import report  # noqa: E402
 
-from colonmapper.suite import compare_records, load_records, run_suite  # noqa: E402
+from colonmapper.suite import compare_records, load_records, records_file, run_suite  # noqa: E402
 
 KEYS = ("retrieval.intra.mAP", "retrieval.cross.mAP", "localization.all.SI+R.pr_auc", "localization.all.Bayes+R.pr_auc")
 
@@ -36,7 +36,7 @@ def main() -> None:
             s = run_suite({"checkpoints": [ck], "names": [name], "input_size": int(size), "baselines": []}, out,
                           overwrite=True)  # fmt: skip
             summaries[name] = s
-            records[name] = load_records(out / "records" / f"{name.replace('/', '_')}.npz")
+            records[name] = load_records(records_file(out, name))
             m = s["models"][name]
             p = m["pooled"]
             rows.append(

@@ -18,7 +18,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import report  # noqa: E402
 
-from colonmapper.suite import compare_records, load_records, run_suite  # noqa: E402
+from colonmapper.suite import compare_records, load_records, records_file, run_suite  # noqa: E402
 
 LIKELIHOODS = {
     "paper": {"likelihood": "paper"},
@@ -91,8 +91,8 @@ def main() -> None:
             "Bayes - SI (top-1 accuracy)": t["methods_compared"]["Bayes - SI.all.top1_accuracy"],
         }
         if chosen != PAPER:
-            a = load_records(test_dirs[chosen] / "records" / "model.npz")
-            b = load_records(test_dirs[PAPER] / "records" / "model.npz")
+            a = load_records(records_file(test_dirs[chosen], "model"))
+            b = load_records(records_file(test_dirs[PAPER], "model"))
             d = compare_records(a, b, tests[chosen]["bootstrap"])
             confirm["chosen - paper filter (Bayes+R PR area)"] = d["localization.all.Bayes+R.pr_auc"]
         for row in rows:

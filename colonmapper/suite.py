@@ -662,7 +662,7 @@ def run_suite(
             "methods_compared": compare_methods(records[d.name], conf["bootstrap"]),
             "seconds": secs,
         }
-        save_records(out / "records" / f"{_safe(d.name)}.npz", records[d.name])
+        save_records(records_file(out, d.name), records[d.name])
         logger.info("suite: %s done in %.0f s", d.name, secs)
     comparisons = {f"{a} - {b}": compare_records(records[a], records[b], conf["bootstrap"]) for a, b in pairs}
     c = conf["cohort"]
@@ -689,8 +689,9 @@ def run_suite(
     return summary
 
 
-def _safe(name: str) -> str:
-    return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in name)
+def records_file(out: str | Path, name: str) -> Path:
+    """Where a suite run into ``out`` keeps a model's records (the name made safe as a file name)."""
+    return Path(out) / "records" / ("".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in name) + ".npz")
 
 
 def save_records(path: Path, records: list[dict]) -> Path:
