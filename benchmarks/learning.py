@@ -312,7 +312,14 @@ def main() -> None:
     out = Path(args.out) / ("quick" if args.quick else "full")
     phantom = dict(PHANTOM)
     model, recipe = copy.deepcopy(MODEL), copy.deepcopy(RECIPE)
-    pre_conf: dict = {}
+    # the first shipped backbone's recipe (phantom_v1): from random weights, one exploration per patient, 96 px
+    pre_conf: dict = {
+        "explorations": 1,
+        "val_step": 5,
+        "phantom": dict(PHANTOM),
+        "model": {"input_size": [96, 96], "pretrained": "none"},
+        "training": {"mining": {"queries_per_epoch": 800, "remine_every": 800}, "optim": {"lr": 3.0e-4}},
+    }
     ablation = dict(ABLATION)
     seeds = {k: list(v) for k, v in SEEDS.items()}
     if args.quick:
@@ -322,6 +329,7 @@ def main() -> None:
             recipe, {"mining": {"queries_per_epoch": 32, "remine_every": 32, "neg_pool": 480}, "train": {"epochs": 1}}
         )
         pre_conf = {
+            **pre_conf,
             "patients": 2,
             "phantom": phantom,
             "training": {
@@ -330,7 +338,7 @@ def main() -> None:
             },
         }
         model["input_size"] = [64, 64]
-        pre_conf["model"] = {"input_size": [64, 64]}
+        pre_conf["model"] = {"input_size": [64, 64], "pretrained": "none"}
         ablation = {k: (m, r, d, 1) for k, (m, r, d, _) in list(ABLATION.items())[:5]}
     if args.only:
         keep = set(args.only.split(","))

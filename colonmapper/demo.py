@@ -35,6 +35,7 @@ from colonmapper.evaluation.bootstrap import describe_difference, paired_differe
 from colonmapper.evaluation.localization_pr import pr_curve
 from colonmapper.evaluation.run import evaluate
 from colonmapper.localization import DECISIONS
+from colonmapper.localization.bayes import FILTER_DEFAULTS
 from colonmapper.localization.run import evaluate_localization, localize_descriptors, method_rejected, write_outputs
 from colonmapper.localization.viewer import write_viewer
 from colonmapper.mapping import MapperConfig, SiftMatcher, build_map, load_map
@@ -356,7 +357,7 @@ def demo_localization(d: DemoRun, model, th: dict, topo) -> tuple[dict, dict, di
                 m: {k: summ[m][k] for k in ("pr_auc", "pr_auc_public_grid", "precision", "recall")}
                 for m in ("Bayes", "Bayes+R")
             }
-            if decision == "p_sum":
+            if decision == FILTER_DEFAULTS["decision"]:  # the default rule's outputs, viewer and intervals
                 frames_of[name] = {
                     m: (
                         np.asarray(topo.node_labels)[result["methods"][m]["node"]],
@@ -578,7 +579,7 @@ def render_report(s: dict) -> str:
         )
     lines += [
         "",
-        "Bayes / Bayes+R PR area by decision rule (p_sum: the paper's default):",
+        f"Bayes / Bayes+R PR area by decision rule (p_sum: the paper's; {FILTER_DEFAULTS['decision']}: the default):",
         "",
         "| query | " + " | ".join(f"{d}: Bayes / +R" for d in s["decision_rules"]["intra"]) + " |",
         "|---|" + "---|" * len(s["decision_rules"]["intra"]),

@@ -42,7 +42,7 @@ from colonmapper.localization import METHODS, localize_descriptors
 from colonmapper.localization.run import method_rejected
 from colonmapper.mapping import MapperConfig, SiftMatcher, TopoMap, build_map
 from colonmapper.models.describer import describe_array, is_onnx, open_describer, sequence_descriptors
-from colonmapper.models.networks import phantom_weights
+from colonmapper.models.store import SHIPPED_WEIGHTS, resolve_checkpoint
 from colonmapper.phantom import covisibility, generate, load_coverage
 from colonmapper.phantom.roles import check_disjoint, seeds_in_provenance
 from colonmapper.thresholds import filter_params, resolve_thresholds
@@ -267,7 +267,7 @@ class Describer:
 
 
 def _display_name(entry: str) -> str:
-    if entry in SPECIAL:
+    if entry in SPECIAL or entry in SHIPPED_WEIGHTS:
         return "phantom-pretrained" if entry == "phantom" else entry
     p = Path(entry)
     return p.parent.name if p.stem in ("best", "last") and p.parent.name else p.stem
@@ -275,7 +275,7 @@ def _display_name(entry: str) -> str:
 
 def open_network(entry: str, input_size: int | None, device: str, name: str) -> Describer:
     """A checkpoint or ONNX file (``phantom``: the shipped backbone), optionally at another square input."""
-    path = str(phantom_weights()) if entry == "phantom" else entry
+    path = str(resolve_checkpoint(entry))  # `phantom`, `phantom_v1`: the shipped weights
     if not Path(path).is_file():
         raise ColonMapperError(
             f"{path}: checkpoint not found (a .pt or .onnx file, or phantom / untrained / handcrafted)"
@@ -299,8 +299,7 @@ def open_untrained(reference: str, input_size: int | None, device: str) -> Descr
     from colonmapper.evaluation.run import untrained_model  # torch: only when the untrained row is asked for
     from colonmapper.models import model_fingerprint  # as above
 
-    path = str(phantom_weights()) if reference == "phantom" else reference
-    model, name = untrained_model(path, device)
+    model, name = untrained_model(str(resolve_checkpoint(reference)), device)
     if input_size is not None:
         model.input_size = (input_size, input_size)
     model.fingerprint = model_fingerprint(model)

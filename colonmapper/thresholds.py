@@ -12,6 +12,7 @@ import logging
 
 import numpy as np
 
+from .conf import load_conf
 from .errors import ColonMapperError
 
 logger = logging.getLogger(__name__)
@@ -53,9 +54,11 @@ def filter_params(th: dict, conf: dict | None = None) -> dict:
     """Bayes filter options from a threshold set: ``conf``'s own values win, the set fills ``score_threshold`` and
     ``low_score``, and ``likelihood=calibrated`` gets the set's fitted table."""
     params = dict(conf or {})
-    if params.get("likelihood") == "auto":  # the tempered likelihood where the checkpoint has its fitted tau
-        params["likelihood"] = "tempered" if (params.get("tau") or th.get("tau")) else "paper"
-        logger.info("likelihood=auto: %s", params["likelihood"])
+    params.setdefault("likelihood", load_conf("filter/default", "likelihood"))  # the filter's default: resolved here
+    if params.get("likelihood") == "auto":  # the rank likelihood where the checkpoint has its fitted table
+        params["likelihood"] = "rank" if th.get("rank_likelihood") else "paper"
+        logger.info("likelihood=auto: %s", params["likelihood"] + ("" if th.get("rank_likelihood") else
+                    " (the checkpoint has no fitted rank table: colonmapper calibrate fits one)"))  # fmt: skip
     params["score_threshold"] = params.get("score_threshold") or th["score_threshold"]
     params["low_score"] = params.get("low_score") or th["low_score"]
     if params.get("likelihood") == "calibrated":

@@ -19,7 +19,7 @@ train:
   epochs: 4
   batch_size: 4
   lr: 1.0e-4
-  input_size: 128
+  input_size: 160       # the shipped backbone's input (benchmarks/backbones.py)
   positive: easy        # benchmarks/learning.py: hard positives undo the pretrained start on held-out patients
   pretrained: phantom   # the shipped phantom-pretrained ResNet-18 (models/weights); none: from scratch
   augment: false

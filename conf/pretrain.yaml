@@ -8,21 +8,24 @@ out: ???
 resume: true
 patients: 8            # training patients; one more is rendered for validation
 first_seed: 1000       # patient seeds first_seed .. first_seed + patients (the demo's patient is 7)
-explorations: 1        # per patient; 2: the ground-truth pairs between a patient's two explorations are positives too
-val_step: 5            # validation queries: 1 withdrawal frame of val_step
+explorations: 2        # per patient: the ground-truth pairs between a patient's two explorations are positives too
+val_step: 2            # validation queries: 1 withdrawal frame of val_step (intra and cross of the validation patient)
+# the shipped backbone (models/weights/phantom_r18_gem.pt) is this recipe, 65 min on 2 CPU cores, started from
+# phantom_v1, the first one (explorations=1 val_step=5 phantom.image_size=128 phantom.frames_per_phase=250
+# model.input_size=[96,96] model.pretrained=none, mining 800 queries, lr 3e-4: 13 min from random weights)
 phantom:
-  image_size: 128
-  frames_per_phase: 250
+  image_size: 160
+  frames_per_phase: 200
 model:
   arch: resnet18
   crop: layer3
   aggregation: gem
-  input_size: [96, 96]
-  pretrained: none
+  input_size: [160, 160]
+  pretrained: phantom_v1
 training:
   # easy positives: from random weights the hard ones did not fit (the loss stayed at the margin over 600 steps
   # on 4 phantom patients); easy ones do, as a curriculum before the paper's hard fine-tuning
-  mining: {positive: easy, queries_per_epoch: 800, remine_every: 800, neg_pool: 1500, num_negatives: 5,
+  mining: {positive: easy, queries_per_epoch: 1000, remine_every: 1000, neg_pool: 1500, num_negatives: 5,
            negatives: {source: same}}
-  optim: {lr: 3.0e-4, schedule: cosine, warmup_steps: 50}
+  optim: {lr: 2.0e-4, schedule: cosine, warmup_steps: 50}
   train: {epochs: 10, batch_size: 8, patience: 10, seed: 0}

@@ -231,8 +231,8 @@ class BayesFilter:
         if decision not in DECISIONS:
             raise ColonMapperError(f"decision='{decision}': expected one of {', '.join(DECISIONS)}")
         self.decision, self.initial = decision, initial
-        if likelihood == "auto":  # without the thresholds to resolve it (thresholds.filter_params does): the paper's
-            likelihood = "tempered" if tau else "paper"
+        if likelihood == "auto":  # given no thresholds to resolve it (thresholds.filter_params does)
+            likelihood = "rank" if rank_table else "paper"
         if likelihood not in LIKELIHOODS:
             raise ColonMapperError(f"likelihood='{likelihood}': expected one of {', '.join(LIKELIHOODS)}")
         if likelihood == "calibrated":

@@ -34,8 +34,8 @@ def model_settings(config: dict) -> dict:
 
 
 def phantom_weights() -> Path:
-    """The phantom-pretrained ResNet-18 + GeM this package ships (``models/weights``, made by
-    ``python benchmarks/learning.py``'s pretraining stage: ``colonmapper pretrain`` with its settings)."""
+    """The phantom-pretrained ResNet-18 + GeM this package ships (``models/weights``, made by ``colonmapper pretrain``
+    with conf/pretrain.yaml's settings, from the first shipped backbone ``phantom_v1``)."""
     return resolve_checkpoint("phantom")
 
 
@@ -126,7 +126,7 @@ def build_backbone(
     if pretrained == "imagenet":
         net.load_state_dict(_imagenet_state_dict(arch))
     elif pretrained not in ("none", None):
-        path = phantom_weights() if pretrained == "phantom" else Path(pretrained)
+        path = resolve_checkpoint(pretrained)  # `phantom` / `phantom_v1`: the shipped weights
         payload = load_weights_file(path, "weights file")
         if isinstance(payload, dict) and payload.get("format") == CHECKPOINT_FORMAT:
             from_checkpoint = _checkpoint_backbone(payload, path, arch, crop)
