@@ -84,9 +84,12 @@ def tempered_likelihood(scores: np.ndarray, tau: float, floor: float = 1e-3, top
     within a few hundredths of each other, where the paper's rule makes them all alike). ``top_k``: nodes outside
     the k best get the floor. The floor keeps one frame from zeroing a node's belief."""
     scores = np.asarray(scores, np.float64)
-    lik = np.exp((scores - scores.max()) / tau)
-    if top_k is not None and top_k < len(scores):
-        lik[np.argsort(-scores, kind="stable")[top_k:]] = 0.0
+    if top_k is not None and top_k < len(scores):  # O(n): only the k best are found, not a full sort
+        top = np.argpartition(-scores, top_k - 1)[:top_k]
+        lik = np.zeros(len(scores))
+        lik[top] = np.exp((scores[top] - scores[top].max()) / tau)
+    else:
+        lik = np.exp((scores - scores.max()) / tau)
     return np.maximum(lik, floor)
 
 
@@ -94,9 +97,14 @@ def rank_likelihood(scores: np.ndarray, table: Sequence[float], floor: float = 1
     """p(true node | its rank among the frame's node scores), a table fitted on training data (rank 0 the best;
     ranks past the table take its last value)."""
     table = np.asarray(table, np.float64)
-    ranks = np.empty(len(scores), np.int64)
-    ranks[np.argsort(-np.asarray(scores), kind="stable")] = np.arange(len(scores))
-    return np.maximum(table[np.minimum(ranks, len(table) - 1)], floor)
+    scores = np.asarray(scores)
+    lik = np.full(len(scores), max(float(table[-1]), floor))
+    head = min(len(table) - 1, len(scores))  # ranks the table tells apart; every later one takes its last value
+    if head:
+        top = np.argpartition(-scores, head - 1)[:head] if head < len(scores) else np.arange(len(scores))
+        top = top[np.argsort(-scores[top], kind="stable")]
+        lik[top] = np.maximum(table[:head], floor)
+    return lik
 
 
 def node_scores(descriptors: np.ndarray, image_desc: np.ndarray, node_ptr: np.ndarray) -> np.ndarray:
