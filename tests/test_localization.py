@@ -242,3 +242,18 @@ def test_tempered_and_rank_likelihoods_keep_score_differences_and_need_their_par
     for _ in range(3):
         r = bf.step_scores(np.array([0.95, 0.96, 0.99, 0.94]))
     assert int(np.argmax(r.posterior)) == 2
+
+
+def test_rank_likelihood_by_partition_equals_the_full_sort():
+    from colonmapper.localization.bayes import rank_likelihood, tempered_likelihood
+
+    rng = np.random.default_rng(1)
+    table = list(np.linspace(0.5, 0.01, 30))
+    for n in (5, 29, 30, 500):
+        s = rng.random(n)
+        ranks = np.empty(n, int)
+        ranks[np.argsort(-s, kind="stable")] = np.arange(n)
+        assert np.allclose(rank_likelihood(s, table), np.maximum(np.asarray(table)[np.minimum(ranks, 29)], 1e-3))
+        full = np.maximum(np.exp((s - s.max()) / 0.01), 1e-3)
+        full[ranks >= 7] = 1e-3
+        assert np.allclose(tempered_likelihood(s, 0.01, top_k=7), full)
