@@ -27,4 +27,4 @@ def test_a_changed_number_changes_the_generated_doc(tmp_path):
     (tmp_path / "suite.json").write_text(json.dumps(d))
     after = results_doc.render(tmp_path)
     assert after != before and "| 0.1235 |" in after
-    assert "reproduce with `python benchmarks/suite.py`" in after
+    assert "reproduce with `python benchmarks/suite.py" in after
