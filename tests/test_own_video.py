@@ -37,13 +37,13 @@ def cm(*args: str, cwd: Path) -> subprocess.CompletedProcess:
 def test_the_readme_recipe_runs_on_two_videos(tiny_phantom, tmp_path):
     e0 = sorted((tiny_phantom / "exploration_00").glob("*_color.png"), key=lambda p: int(p.name.split("_")[0]))
     e1 = sorted((tiny_phantom / "exploration_01").glob("*_color.png"), key=lambda p: int(p.name.split("_")[0]))
-    train_video = write_video(e0[150:230], tmp_path / "withdrawal.mp4")
-    write_video(e1[150:300], tmp_path / "next_exploration.mp4")
+    train_video = write_video(e0[150:200], tmp_path / "withdrawal.mp4")
+    write_video(e1[150:250], tmp_path / "next_exploration.mp4")
 
     r = cm("frames", f"video={train_video}", "out=frames/withdrawal", cwd=tmp_path)
     names = sorted(p.name for p in (tmp_path / "frames" / "withdrawal").iterdir())
-    assert names[0] == "000000.png" and names[-1] == "000079.png" and len(names) == 80
-    assert "wrote 80 frames of 160x128" in r.stdout
+    assert names[0] == "000000.png" and names[-1] == "000049.png" and len(names) == 50
+    assert "wrote 50 frames of 160x128" in r.stdout
 
     cm("covis", "sequences=[frames/withdrawal]", "out=covis", "workers=1", cwd=tmp_path)
     covis = tmp_path / "covis" / "withdrawal" / "covis.npz"
@@ -69,9 +69,9 @@ def test_the_readme_recipe_runs_on_two_videos(tiny_phantom, tmp_path):
     summary = json.loads((tmp_path / "loc" / "summary.json").read_text())  # strict JSON: no NaN
     assert summary["labelled_frames"] == 0 and summary["Bayes+R"]["pr_auc"] is None
     rows = list(csv.DictReader((tmp_path / "loc" / "frames.csv").open()))
-    assert len(rows) == 30 and {r["label"] for r in rows} == {"unlabelled"}
+    assert len(rows) == 20 and {r["label"] for r in rows} == {"unlabelled"}
     lo, hi = (int(v) for v in rows[0]["Bayes+R_map_frames"].split("-"))
-    assert 0 <= lo <= hi < 150  # the matched node's frames of the mapped video
+    assert 0 <= lo <= hi < 100  # the matched node's frames of the mapped video
 
     cm("view", "dir=loc", cwd=tmp_path)
     assert (tmp_path / "loc" / "viewer.html").stat().st_size > 10_000

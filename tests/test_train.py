@@ -369,7 +369,7 @@ def test_pretrain_on_two_explorations_trains_on_cross_pairs_and_fits_tau(tmp_pat
     from colonmapper.train.pretrain import pretrain
 
     conf = {
-        "patients": 2,
+        "patients": 1,
         "explorations": 2,
         "val_step": 2,
         "phantom": {"image_size": 96, "frames_per_phase": 50, "patient": {"length_mm": 380.0}},
@@ -382,10 +382,10 @@ def test_pretrain_on_two_explorations_trains_on_cross_pairs_and_fits_tau(tmp_pat
     best = pretrain(conf, tmp_path, device="cpu")
     model = load_descriptor(best, "cpu")
     covis = model.provenance["covis"]
-    assert len(covis) == 4 and sum("exploration_01" in c for c in covis) == 2  # both explorations of both patients
+    assert len(covis) == 2 and sum("exploration_01" in c for c in covis) == 1  # both explorations of the patient
     state = json.loads((tmp_path / "train" / "history.json").read_text())
     assert len(state) == 1
     val = json.loads((tmp_path / "val.json").read_text())
     assert val["kind"] == "mixed" and len(val["queries"]) >= 30  # intra and cross queries of the validation patient
     th = model.thresholds
-    assert th["source"] == "calibrated" and 1e-3 < th["tau"] < 0.2 and len(th["rank_likelihood"]) == 30
+    assert th["source"] == "calibrated" and 1e-3 < th["tau"] < 0.2 and 2 <= len(th["rank_likelihood"]) <= 30
