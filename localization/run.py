@@ -109,10 +109,13 @@ def evaluate_localization(
         rej = method_rejected(result, m)
         curve = pr_curve(pred, r["score"], true, rej)
         p, rc = precision_recall_at(pred, r["accepted"], true)
+        keep = true != "none"
         summary[m] = {
             "pr_auc": curve["area"],
             "precision": p,
             "recall": rc,
+            # the region of the reported node, accepted or not: what the filter gets right, apart from its confidence
+            "top1_accuracy": float(np.mean(pred[keep] == true[keep])) if keep.any() else float("nan"),
             "curve": {"recall": curve["recall"].tolist(), "precision": curve["precision"].tolist()},
         }
         if public_grid:

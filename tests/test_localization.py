@@ -257,3 +257,19 @@ def test_rank_likelihood_by_partition_equals_the_full_sort():
         full = np.maximum(np.exp((s - s.max()) / 0.01), 1e-3)
         full[ranks >= 7] = 1e-3
         assert np.allclose(tempered_likelihood(s, 0.01, top_k=7), full)
+
+
+def test_localization_summary_gives_top1_accuracy_beside_pr_area():
+    from types import SimpleNamespace
+
+    from colonmapper.localization.run import evaluate_localization
+
+    topo = SimpleNamespace(node_labels=np.array(["cecum", "ascending", "rectum"]))
+    nodes = np.array([0, 1, 2, 2])
+    methods = {m: {"node": nodes, "score": np.array([0.9, 0.8, 0.7, 0.6]), "accepted": np.ones(4, bool)}
+               for m in ("SI", "SI+R", "Bayes", "Bayes+R")}  # fmt: skip
+    result = {"methods": methods, "rejected": np.zeros(4, bool), "rejected_si": np.zeros(4, bool)}
+    labels = {0: "cecum", 1: "cecum", 2: "rectum", 3: "none"}
+    s = evaluate_localization(topo, result, np.arange(4), labels)
+    assert s["Bayes+R"]["top1_accuracy"] == pytest.approx(2 / 3)  # 'none' frames left out
+    assert np.isnan(evaluate_localization(topo, result, np.arange(4), {})["SI"]["top1_accuracy"])  # no labels
