@@ -51,6 +51,12 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
     "benchmark": ("colonmapper.evaluation.cli", "build", "benchmark", "build a retrieval benchmark file"),
     "map": ("colonmapper.mapping.cli", "run", "map", "build a topological map from a sequence"),
     "localize": ("colonmapper.localization.cli", "run", "localize", "localize a sequence in a map, with P/R curves"),
+    "live": (
+        "colonmapper.localization.cli",
+        "live",
+        "live",
+        "localize a video stream as it plays (and grow the map while localizing), with a live page",
+    ),
     "view": (
         "colonmapper.localization.cli",
         "view",

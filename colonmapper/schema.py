@@ -131,6 +131,17 @@ RULES: dict[str, Rule] = {
     "calibration.s_skip_quantile": F(0, 1),
     "calibration.min_pairs": I(1),
     "link.threshold": F(0, 1),
+    # live
+    "every": I(1),
+    "realtime": B(),
+    "source_fps": F(0, lo_open=True, null=True),
+    "stall_timeout": F(0, lo_open=True),
+    "max_frames": I(1, null=True),
+    "allow_stretch": B(),
+    "loop.min_gap": I(1),
+    "loop.min_matches": I(0, null=True),
+    "serve": I(1, 65535, null=True),
+    "linger": F(0),
     # the phantom
     "explorations": I(1),
     "frames_per_phase": I(10),

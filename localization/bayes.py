@@ -265,6 +265,19 @@ class BayesFilter:
     def reset(self) -> None:
         self.posterior = initial_belief(self.n, self.initial)
 
+    def add_node(self, descriptors: np.ndarray) -> None:
+        """Append a node (a map growing while it is localized in): it enters the belief with the mass a uniform
+        belief would give it, the others scaled to make room, so no earlier evidence is lost."""
+        descriptors = np.asarray(descriptors, np.float32).reshape(-1, self.image_desc.shape[1])
+        if len(descriptors) == 0:
+            raise ValueError("a node needs at least one image")
+        self.image_desc = np.ascontiguousarray(np.concatenate([self.image_desc, descriptors]))
+        self.image_node = np.concatenate([self.image_node, np.full(len(descriptors), self.n)])
+        self.node_ptr = np.r_[self.node_ptr, self.node_ptr[-1] + len(descriptors)]
+        self.n += 1
+        self.counts = near_counts(self.n, self.m)
+        self.posterior = np.r_[self.posterior * (1 - 1.0 / self.n), 1.0 / self.n]
+
     def scores(self, descriptor: np.ndarray) -> np.ndarray:
         return node_scores(descriptor, self.image_desc, self.node_ptr)
 

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
 from colonmapper.thresholds import describe as describe_thresholds
 
+from .live import live as live_step
 from .step import localize
 from .viewer import write_viewer
 
@@ -46,3 +48,46 @@ def view(cfg: DictConfig) -> None:
     """``colonmapper view dir=DIR``: parses and calls :func:`colonmapper.localization.viewer.write_viewer`."""
     out = write_viewer(cfg.dir, cfg.out, int(cfg.thumb), bool(cfg.overwrite))
     print(f"wrote {out} (open it in a browser; no server needed)")
+
+
+def live(cfg: DictConfig) -> None:
+    """``colonmapper live``: parses and calls :func:`colonmapper.localization.live.live`; each answered frame is a
+    JSON line on stdout unless out= takes them."""
+
+    def emit(record: dict) -> None:
+        print(json.dumps(record), flush=True)
+
+    loop = OmegaConf.to_container(cfg.loop)
+    summary = live_step(
+        str(cfg.checkpoint),
+        cfg.source,
+        OmegaConf.to_container(cfg.filter),
+        cfg.map,
+        cfg.out,
+        None if cfg.out else emit,
+        int(cfg.every),
+        bool(cfg.realtime),
+        cfg.source_fps,
+        str(cfg.format),
+        cfg.reject,
+        cfg.labels,
+        str(cfg.thresholds),
+        float(cfg.stall_timeout),
+        cfg.max_frames,
+        bool(cfg.allow_stretch),
+        OmegaConf.to_container(cfg.matcher),
+        OmegaConf.to_container(cfg.mapping),
+        {k: v for k, v in loop.items() if v is not None},
+        str(cfg.mask),
+        cfg.serve,
+        float(cfg.linger),
+        cfg.device,
+        bool(cfg.overwrite),
+    )
+    if cfg.out:
+        lat = summary["latency_ms"]["p95"]
+        print(
+            f"{summary['processed']} frames answered, {summary['dropped']} dropped ({summary['drop_rate']:.1%}), "
+            f"p95 latency {'-' if lat is None else f'{lat:.1f} ms'}; wrote {cfg.out}/frames.jsonl, summary.json"
+            + (", map.npz" if summary.get("nodes") is not None else "")
+        )

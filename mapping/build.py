@@ -12,7 +12,7 @@ from colonmapper.errors import ColonMapperError
 from colonmapper.utils import progress
 
 from .mapfile import TopoMap, node_labels_by_majority, relative_image_paths
-from .nodes import MapBuilder, MapperConfig
+from .nodes import MapBuilder, MapperConfig, Node
 
 logger = logging.getLogger(__name__)
 
@@ -55,29 +55,17 @@ def build_map(
             sequence.root, len(nodes), len(sequence), w, h, sum(len(d) for d in builder.discarded),
             config.min_images, config.min_matches, config.s_skip,
         )  # fmt: skip
-    sizes = np.array([len(n.frames) for n in nodes])
-    if sizes.sum() < SPARSE * len(sequence):
+    in_map = sum(len(n.frames) for n in nodes)
+    if in_map < SPARSE * len(sequence):
         # most frames were skipped or fell into discarded nodes: the map covers little of the video
         logger.warning(
             "%s: the map holds %d of %d frames (%d nodes): it is sparse; with n_skip=%d up to %d similar frames are "
             "skipped before each match (mapping.n_skip=0 matches every frame; a lower mapping.min_matches keeps "
-            "more nodes)", sequence.root, int(sizes.sum()), len(sequence), len(nodes), config.n_skip, config.n_skip,
+            "more nodes)", sequence.root, in_map, len(sequence), len(nodes), config.n_skip, config.n_skip,
         )  # fmt: skip
-    frames = np.concatenate([np.asarray(n.frames) for n in nodes])
-    desc = np.concatenate([np.stack(n.descriptors) for n in nodes])
-    node_labels = node_labels_by_majority([np.asarray(n.frames) for n in nodes], labels or {})
-    paths = relative_image_paths(sequence, frames)
-    m = TopoMap(
-        node_ptr=np.r_[0, np.cumsum(sizes)],
-        image_frames=frames,
-        image_desc=desc,
-        node_labels=np.array(node_labels),
-        edges=np.array(builder.edges).reshape(-1, 2),
-        fingerprint=fingerprint,
-        sequence_root=str(sequence.source),  # a video's file, so that figures and re-description reopen it
-        image_paths=paths,
-        params=vars(config),
-    )
+    m = assemble_map(nodes, builder.edges, sequence, config, fingerprint, labels)
+    sizes = np.diff(m.node_ptr)
+    frames, node_labels = m.image_frames, m.node_labels.tolist()
     stats = {
         "nodes": len(nodes),
         "images_per_node_mean": float(sizes.mean()),
@@ -92,6 +80,34 @@ def build_map(
         "regions_of_images": sorted({(labels or {}).get(int(f), "none") for f in frames} - {"none"}),
     }
     return m, stats
+
+
+def assemble_map(
+    nodes: list[Node],
+    edges: list[tuple[int, int]],
+    sequence,
+    config: MapperConfig,
+    fingerprint: str,
+    labels: dict[int, str] | None = None,
+) -> TopoMap:
+    """The map file's arrays from the node rules' output (``MapBuilder.nodes`` and its edges, plus any loop-closure
+    edges); ``sequence`` (or None: a camera stream) gives the image paths the map records."""
+    sizes = np.array([len(n.frames) for n in nodes])
+    frames = np.concatenate([np.asarray(n.frames) for n in nodes])
+    desc = np.concatenate([np.stack(n.descriptors) for n in nodes])
+    node_labels = node_labels_by_majority([np.asarray(n.frames) for n in nodes], labels or {})
+    return TopoMap(
+        node_ptr=np.r_[0, np.cumsum(sizes)],
+        image_frames=frames,
+        image_desc=desc,
+        node_labels=np.array(node_labels),
+        edges=np.array(edges, np.int64).reshape(-1, 2),
+        fingerprint=fingerprint,
+        # a video's file, so that figures and re-description reopen it
+        sequence_root=str(sequence.source) if sequence is not None else "",
+        image_paths=relative_image_paths(sequence, frames) if sequence is not None else [],
+        params=vars(config),
+    )
 
 
 def reextract(topomap: TopoMap, model, batch_size: int = 32) -> TopoMap:

@@ -26,14 +26,15 @@ class Node:
     frames: list[int] = field(default_factory=list)
     descriptors: list[np.ndarray] = field(default_factory=list)
     images: list[np.ndarray] = field(default_factory=list)
+    keyframes: list[np.ndarray] = field(default_factory=list)  # first, middle, last image, when the builder keeps them
 
 
-_MAPPING = load_conf("map", "mapping")  # the CLI's mapping settings are the defaults below (conf/map.yaml)
+_MAPPING = load_conf("mapping/default")  # the CLI's mapping settings are the defaults below
 
 
 @dataclass
 class MapperConfig:
-    # the two thresholds conf/map.yaml leaves to the checkpoint and the matcher: the paper's NetVLAD s_skip
+    # the two thresholds conf/mapping/default.yaml leaves to the checkpoint and the matcher: the paper's NetVLAD s_skip
     # (GeM 0.92) and LoFTR's match count (the SIFT matcher has its own calibrated value)
     s_skip: float = PAPER_THRESHOLDS["netvlad"]["s_skip"]
     n_skip: int = _MAPPING["n_skip"]  # EndoMapper 7, C3VD 10
@@ -61,9 +62,18 @@ class MapperConfig:
 
 
 class MapBuilder:
-    def __init__(self, matcher: Callable[[np.ndarray, np.ndarray], int], config: MapperConfig | None = None):
+    """The node rules over a stream of frames. ``keep_keyframes``: each kept node keeps its first, middle and last
+    image (online mapping verifies loop closures against them); otherwise a closed node holds no pixels."""
+
+    def __init__(
+        self,
+        matcher: Callable[[np.ndarray, np.ndarray], int],
+        config: MapperConfig | None = None,
+        keep_keyframes: bool = False,
+    ):
         self.matcher = matcher
         self.cfg = config or MapperConfig()
+        self.keep_keyframes = keep_keyframes
         self.nodes: list[Node] = []
         self.edges: list[tuple[int, int]] = []
         self.discarded: list[list[int]] = []
@@ -80,6 +90,8 @@ class MapBuilder:
         self.skipped = 0
         if node is None:
             return
+        if self.keep_keyframes and node.images and node.images[0] is not None:
+            node.keyframes = [node.images[k] for k in sorted({0, len(node.images) // 2, len(node.images) - 1})]
         node.images = []  # only the open node's images are ever matched: a long video's map holds no pixels
         if len(node.frames) < self.cfg.min_images:
             self.discarded.append(node.frames)

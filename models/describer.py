@@ -156,6 +156,15 @@ def describe_array(describer, images: np.ndarray, batch_size: int = 32) -> np.nd
     return describe_images(describer, images, batch_size)
 
 
+def describe_frame(describer, image: np.ndarray) -> np.ndarray:
+    """(D,) descriptor of one uint8 RGB frame, resized to the model's input as the sequence loader resizes
+    (``INTER_AREA``): a frame described alone gets the descriptor :func:`sequence_descriptors` gives it."""
+    size = getattr(describer, "input_size", None)
+    if size is not None and image.shape[:2] != tuple(size):
+        image = cv2.resize(image, (int(size[1]), int(size[0])), interpolation=cv2.INTER_AREA)
+    return describe_array(describer, np.ascontiguousarray(image)[None], 1)[0]
+
+
 def extract_all(describer, sequence, batch_size: int = 32, num_workers: int | None = None):
     """(frame_ids, descriptors) of every selected frame, no store, with either kind of describer."""
     if isinstance(describer, OnnxDescriber):

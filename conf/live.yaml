@@ -1,0 +1,30 @@
+# colonmapper live checkpoint=model.pt map=DIR/map.npz source=VIDEO reject=REJECT_DIR [out=DIR] [serve=8000]
+# (leave map= out to grow the map while localizing: out=DIR receives it)
+defaults:
+  - common
+  - filter: default   # the Bayes filter's options, as `localize` takes them (conf/filter/default.yaml)
+  - matcher: sift     # without map=: the matcher that cuts nodes and verifies loop closures
+  - mapping: default  # without map=: the node rules (conf/mapping/default.yaml)
+  - _self_
+  - preset: null      # preset=paper | public_code: the paper's rules / the authors' code (conf/preset/)
+checkpoint: ???       # a checkpoint, an ONNX export or `phantom` (the shipped backbone)
+map: null             # a map.npz of this model; null: grow the map on the stream (topological SLAM)
+source: ???           # a video file, a frame folder or a camera index (0, 1, ...)
+format: auto          # as localize: auto | folder | video | c3vd | endomapper | phantom
+source_fps: null      # null: a video's own rate (a frame folder: 50 fps; a camera: what it reports)
+realtime: true        # true: a file plays at its rate and frames are dropped when behind | false: as fast as possible
+every: 5              # localize 1 frame of `every` (the paper's 1 of 5)
+reject: null          # folder of wall/fluid images (the paper used 25)
+labels: null          # frame,label CSV (default: the source folder's labels.csv): regions of a grown map's nodes
+thresholds: checkpoint  # checkpoint | paper (as localize)
+stall_timeout: 10.0   # seconds without a frame before the source counts as stalled
+max_frames: null      # stop after this many answered frames
+allow_stretch: false  # accept frames whose aspect ratio differs from the model's input (they are stretched)
+mask: auto            # without map=: the endoscope's mask for the matcher, as map takes it (auto | none | path.png)
+loop:
+  min_gap: 10         # a revisit is an answer at a node at least this many nodes older than the newest
+  min_matches: null   # matcher inliers that confirm it against one of that node's keyframes (first, middle, last);
+                      # null: 1.5x mapping.min_matches (chosen on a validation patient: benchmarks/live.py)
+serve: null           # a port: serve the live page on http://127.0.0.1:PORT/
+linger: 0.0           # seconds the page keeps serving after the stream ends
+out: null             # a folder: frames.jsonl, summary.json (and map.npz when it grows); null: JSON lines on stdout

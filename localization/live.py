@@ -1,0 +1,448 @@
+"""``colonmapper live``: localize a video stream as it plays, and optionally grow the map while localizing.
+
+A reader thread plays the source (a video file at its own rate, a frame folder at ``fps``, or a camera as it
+delivers) and hands every ``every``-th frame to the localizer through a one-frame slot: a frame still waiting when
+the next due one arrives is dropped, never queued, so the answer is always about the newest frame. With
+``realtime=false`` the reader waits for the localizer instead (nothing is dropped, and the answers equal the
+offline ``localize`` on the same frames).
+
+Without a map, the node rules run on the stream (topological SLAM): each frame is localized against the nodes built
+so far, and a confident answer at a node at least ``loop.min_gap`` nodes older, confirmed by the local-feature
+matcher against one of that node's keyframes, is a revisit: a loop-closure edge from the node the camera is in to it.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator
+
+import cv2
+import numpy as np
+
+from colonmapper.data import load_frame_labels, open_sequence, resolve_mask
+from colonmapper.errors import ColonMapperError
+from colonmapper.mapping import MapBuilder, MapperConfig, build_matcher, load_map, node_labels_by_majority
+from colonmapper.mapping.build import assemble_map
+from colonmapper.models.describer import describe_array, describe_frame, describer_device, open_describer
+from colonmapper.thresholds import filter_params, resolve_thresholds
+from colonmapper.utils import prepare_output_dir, write_json_atomic
+
+from .bayes import BayesFilter
+
+logger = logging.getLogger(__name__)
+
+FOLDER_FPS = 50.0  # a frame folder carries no rate: EndoMapper's 50 fps unless source_fps says otherwise
+ASPECT_TOLERANCE = 0.02  # frames whose aspect ratio differs more from the model's input would be stretched
+
+
+@dataclass
+class StreamFrame:
+    index: int  # the frame's number in the source (a frame folder's id, a video's frame number)
+    capture: float  # monotonic seconds at which it was captured (a played file: when it was due)
+    image: np.ndarray
+
+
+class FrameSlot:
+    """One frame between the reader and the localizer: never a queue that grows.
+
+    ``put(wait=False)`` replaces a frame not yet taken (counted in ``dropped``); ``wait=True`` blocks until it is.
+    """
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._frame: StreamFrame | None = None
+        self._done = False
+        self._error: BaseException | None = None
+        self.dropped = 0
+
+    def put(self, frame: StreamFrame, wait: bool, stop: threading.Event) -> None:
+        with self._cond:
+            while wait and self._frame is not None and not stop.is_set():
+                self._cond.wait(0.05)
+            if self._frame is not None:
+                self.dropped += 1
+            self._frame = frame
+            self._cond.notify_all()
+
+    def finish(self, error: BaseException | None = None) -> None:
+        with self._cond:
+            self._done, self._error = True, error
+            self._cond.notify_all()
+
+    def get(self, timeout: float, source: str) -> StreamFrame | None:
+        """The next frame; None at the end of the stream; the reader's error once its frames are taken."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while self._frame is None and not self._done:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise ColonMapperError(f"{source}: no frame for {timeout:g} s: the source stalled (stall_timeout)")
+                self._cond.wait(left)
+            if self._frame is not None:
+                frame, self._frame = self._frame, None
+                self._cond.notify_all()
+                return frame
+            if self._error is not None:
+                raise self._error
+            return None
+
+
+@dataclass
+class StreamSource:
+    """Where frames come from: ``frames(every)`` yields ``(index, offset_s, rgb)`` of the due frames, ``offset_s``
+    the frame's time in the stream (None for a camera, whose frames arrive when they are captured)."""
+
+    name: str
+    kind: str  # video | folder | camera
+    fps: float
+    total: int | None  # frames in the source (None: a camera)
+    frames: Callable[[int], Iterator[tuple[int, float | None, np.ndarray]]]
+    sequence: object = None  # the opened sequence of a file or folder (the map records its paths)
+    labels: dict[int, str] = field(default_factory=dict)
+
+
+def open_source(source: str | int, fps: float | None = None, format: str = "auto") -> StreamSource:
+    """A video file, a frame folder (any format ``open_sequence`` reads) or a camera index (an integer)."""
+    text = str(source)
+    if text.isdigit() and not Path(text).exists():
+        return _open_camera(int(text), fps)
+    path = Path(text)
+    if not path.exists():
+        raise ColonMapperError(f"{path}: source not found (a video file, a frame folder or a camera index)")
+    seq = open_sequence(path, format=format)
+    n = len(seq)
+    if seq.format == "video":
+        cap = cv2.VideoCapture(str(path))
+        own = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+        cap.release()
+        rate = fps or (own if own > 0 else FOLDER_FPS)
+    elif seq.format == "phantom" and (path / "phantom.json").is_file():  # the phantom records its frame rate
+        rate = fps or float(json.loads((path / "phantom.json").read_text())["spec"]["fps"])
+    else:
+        rate = fps or FOLDER_FPS
+        if fps is None:
+            logger.info("%s: a frame folder has no rate of its own: played at %g fps (source_fps=...)", path, rate)
+
+    def frames(every: int) -> Iterator[tuple[int, float | None, np.ndarray]]:
+        for pos in range(0, n, every):
+            fid = int(seq.frame_ids[pos])
+            try:
+                image = seq.read(fid)
+            except ColonMapperError as e:
+                if seq.format == "video":
+                    raise ColonMapperError(
+                        f"{path}: the video ends early: frame {fid} of the {n} it declares cannot be read"
+                    ) from None
+                raise e
+            yield fid, pos / rate, image
+
+    return StreamSource(
+        str(path), "video" if seq.format == "video" else "folder", rate, n, frames, seq, seq.labels() or {}
+    )
+
+
+def _open_camera(index: int, fps: float | None) -> StreamSource:
+    cap = cv2.VideoCapture(index)
+    if not cap.isOpened():
+        raise ColonMapperError(f"camera {index}: cannot be opened (is it connected, and free?)")
+    rate = fps or float(cap.get(cv2.CAP_PROP_FPS) or 0.0) or 30.0
+
+    def frames(every: int) -> Iterator[tuple[int, float | None, np.ndarray]]:
+        k = 0
+        try:
+            while True:
+                ok, img = cap.read()
+                if not ok:
+                    raise ColonMapperError(f"camera {index}: no frame (disconnected or stalled)")
+                if k % every == 0:
+                    yield k, None, cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+                k += 1
+        finally:
+            cap.release()
+
+    return StreamSource(f"camera {index}", "camera", rate, None, frames)
+
+
+def play(source: StreamSource, every: int, realtime: bool, slot: FrameSlot, stop: threading.Event) -> None:
+    """The reader thread: due frames into the slot at the source's pace (or as fast as taken)."""
+    try:
+        start = None
+        for index, offset, image in source.frames(every):
+            if stop.is_set():
+                break
+            now = time.monotonic()
+            if start is None:
+                start = now - (offset or 0.0)
+            if realtime and offset is not None:
+                if start + offset > now:
+                    stop.wait(start + offset - now)
+                capture = start + offset
+            else:
+                capture = time.monotonic()
+            slot.put(StreamFrame(index, capture, image), wait=not realtime, stop=stop)
+        slot.finish()
+    except BaseException as e:  # handed to the localizer, which reports it
+        slot.finish(e)
+
+
+def check_frame(image: np.ndarray, first: tuple[int, int] | None, input_size, source: str, index: int, stretch: bool):
+    """The stream's frames keep one size, and (unless ``stretch``) the model's aspect ratio."""
+    h, w = image.shape[:2]
+    if first is not None and (h, w) != first:
+        raise ColonMapperError(
+            f"{source} frame {index}: size {w}x{h} differs from the stream's first frame ({first[1]}x{first[0]})"
+        )
+    if first is None and input_size is not None and not stretch:
+        mh, mw = (int(v) for v in input_size)
+        if abs((w / h) / (mw / mh) - 1) > ASPECT_TOLERANCE:
+            raise ColonMapperError(
+                f"{source}: frames of {w}x{h} do not have the aspect ratio of the model's input ({mw}x{mh}); they "
+                f"would be stretched (allow_stretch=true accepts that, or export the model at the frames' shape)"
+            )
+    return (h, w)
+
+
+class OnlineMapper:
+    """The node rules on the stream, the Bayes filter over the nodes closed so far, and verified loop closures."""
+
+    def __init__(self, matcher, config: MapperConfig, reject_desc, params: dict, labels: dict, loop: dict):
+        self.builder = MapBuilder(matcher, config, keep_keyframes=True)
+        self.matcher, self.config, self.reject_desc, self.params = matcher, config, reject_desc, params
+        self.labels, self.min_gap, self.loop_matches = labels, int(loop["min_gap"]), int(loop["min_matches"])
+        self.filter: BayesFilter | None = None
+        self.node_labels: list[str] = []
+        self.loops: list[tuple[int, int]] = []
+        self.pending: set[int] = set()  # old nodes the open node was verified to revisit
+        self._discarded = 0
+
+    @property
+    def num_nodes(self) -> int:
+        return 0 if self.filter is None else self.filter.n
+
+    def step(self, index: int, desc: np.ndarray, image: np.ndarray):
+        """Localize the frame against the map so far, check a revisit, then let the node rules take it."""
+        result, loop = None, None
+        if self.filter is not None:
+            result = self.filter.step(desc)
+            j = result.node
+            if result.accepted and self.filter.n - 1 - j >= self.min_gap:
+                keyframes = self.builder.nodes[j].keyframes  # one view of a place can miss what another sees
+                if any(self.matcher(k, image) > self.loop_matches for k in keyframes):
+                    loop = j
+                    self.pending.add(j)
+        self.builder.add(index, desc, image)
+        self._absorb()
+        return result, loop
+
+    def _absorb(self) -> None:
+        if len(self.builder.discarded) > self._discarded:  # the open node was too short: its revisits go with it
+            self._discarded = len(self.builder.discarded)
+            self.pending = set()
+        for node in self.builder.nodes[self.num_nodes :]:
+            d = np.stack(node.descriptors)
+            if self.filter is None:
+                self.filter = BayesFilter([d], self.reject_desc, **self.params)
+            else:
+                self.filter.add_node(d)
+            new = self.filter.n - 1
+            self.node_labels += node_labels_by_majority([np.asarray(node.frames)], self.labels)
+            self.loops += [(j, new) for j in sorted(self.pending)]
+            self.pending = set()
+
+    def finish(self) -> None:
+        self.builder.finish()
+        self._absorb()
+
+
+def _belief_strip(posterior: np.ndarray, bins: int = 400) -> list[float]:
+    """The belief, max-pooled to at most ``bins`` values (what the page draws)."""
+    if len(posterior) <= bins:
+        return [round(float(v), 4) for v in posterior]
+    edges = np.linspace(0, len(posterior), bins + 1).astype(int)
+    return [round(float(v), 4) for v in np.maximum.reduceat(posterior, edges[:-1])]
+
+
+def live(
+    checkpoint: str,
+    source: str | int,
+    filter_conf: dict,
+    map_path: str | None = None,
+    out: str | Path | None = None,
+    emit: Callable[[dict], None] | None = None,
+    every: int = 5,
+    realtime: bool = True,
+    source_fps: float | None = None,
+    format: str = "auto",
+    reject: str | None = None,
+    labels: str | None = None,
+    thresholds: str = "checkpoint",
+    stall_timeout: float = 10.0,
+    max_frames: int | None = None,
+    allow_stretch: bool = False,
+    matcher_conf: dict | None = None,
+    mapping_conf: dict | None = None,
+    loop_conf: dict | None = None,
+    mask: str = "auto",
+    serve: int | None = None,
+    linger: float = 0.0,
+    device: str = "auto",
+    overwrite: bool = False,
+) -> dict:
+    """Localize ``source`` as it plays; each processed frame's record goes to ``emit`` and ``out/frames.jsonl``.
+
+    Returns the summary (also ``out/summary.json``), written at the end, after a stream error and on Ctrl-C
+    (which is then raised again). Without ``map_path`` the map grows on the stream and is written to
+    ``out/map.npz``."""
+    from .live_page import LivePage  # the page's server only when serve= asks for it
+
+    if out is None and map_path is None:
+        raise ColonMapperError("live without map= grows a map: give out=DIR to write it")
+    out = prepare_output_dir(out, ["summary.json", "frames.jsonl", "map.npz"], overwrite) if out is not None else None
+    model = open_describer(checkpoint, device)
+    topomap = load_map(map_path, fingerprint=model.fingerprint) if map_path else None
+    stream = open_source(source, source_fps, format)
+    frame_labels = stream.labels
+    if labels:
+        if stream.sequence is None:
+            raise ColonMapperError(f"labels={labels}: a camera stream has no frame numbers to label")
+        frame_labels = load_frame_labels(labels, stream.sequence.frame_ids)
+    reject_desc = describe_array(model, np.stack([img for _, img in open_sequence(reject)])) if reject else None
+    th = resolve_thresholds(getattr(model, "thresholds", None), model.config["aggregation"], thresholds)
+    params = filter_params(th, filter_conf)
+    mapper = None
+    if topomap is not None:
+        bayes = BayesFilter(topomap.node_descriptors(), reject_desc, **params)
+        region_of = np.asarray(topomap.node_labels)
+    else:
+        from colonmapper.mapping.step import matcher_threshold  # the one rule for a matcher's min_matches
+
+        # the endoscope's mask as `map` resolves it: a file's shipped mask.png, or estimated from its frames
+        area = resolve_mask(mask, stream.sequence) if stream.sequence is not None else None
+        matcher = build_matcher(matcher_conf or {"name": "sift"}, area, device=describer_device(model))
+        mparams = dict(mapping_conf or {})
+        mparams["s_skip"] = th["s_skip"] if mparams.get("s_skip") is None else mparams["s_skip"]
+        if mparams.get("min_matches") is None:
+            mparams["min_matches"] = matcher_threshold(matcher_conf or {"name": "sift"}, matcher.name)
+        config = MapperConfig(**mparams)
+        # a revisit is confirmed by more inliers than a node's next image needs (chosen on a validation patient:
+        # benchmarks/live.py)
+        loop = {"min_gap": 10, "min_matches": round(1.5 * config.min_matches), **(loop_conf or {})}
+        mapper = OnlineMapper(matcher, config, reject_desc, params, frame_labels, loop)
+    page = LivePage(serve, topomap) if serve else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    sink = (out / "frames.jsonl").open("w") if out is not None else None
+
+    slot, stop = FrameSlot(), threading.Event()
+    reader = threading.Thread(target=play, args=(stream, every, realtime, slot, stop), daemon=True)
+    latencies, records, first, interrupted, error = [], 0, None, False, None
+    t_start = time.monotonic()
+    busy = 0.0
+    reader.start()
+    try:
+        while max_frames is None or records < max_frames:
+            frame = slot.get(stall_timeout, stream.name)
+            if frame is None:
+                break
+            t0 = time.monotonic()
+            first = check_frame(frame.image, first, getattr(model, "input_size", None), stream.name, frame.index,
+                                allow_stretch)  # fmt: skip
+            desc = describe_frame(model, frame.image)
+            if mapper is None:
+                r, loop_node = bayes.step(desc), None
+                region = str(region_of[r.node])
+            else:
+                r, loop_node = mapper.step(frame.index, desc, frame.image)
+                region = mapper.node_labels[r.node] if r is not None else None
+            answer = time.monotonic()
+            busy += answer - t0
+            latency = (answer - frame.capture) * 1000
+            latencies.append(latency)
+            rec = {
+                "frame": frame.index,
+                "capture_s": round(frame.capture - t_start, 4),
+                "answer_s": round(answer - t_start, 4),
+                "latency_ms": round(latency, 2),
+                "node": None if r is None else int(r.node),
+                "region": region,
+                "p_sum": None if r is None else round(float(r.score), 6),
+                "accepted": bool(r is not None and r.accepted),
+                "rejected": bool(r is not None and r.rejected),
+                "dropped": slot.dropped,
+            }
+            if mapper is not None:
+                rec["nodes"], rec["loop"] = mapper.num_nodes, loop_node
+            records += 1
+            if emit is not None:
+                emit(rec)
+            if sink is not None:
+                sink.write(json.dumps(rec) + "\n")
+                sink.flush()
+            if page is not None:
+                labels_now = region_of if mapper is None else mapper.node_labels
+                page.publish(rec, frame.image, None if r is None else _belief_strip(r.posterior), labels_now)
+    except KeyboardInterrupt:
+        interrupted = True
+    except ColonMapperError as e:
+        error = e
+    finally:
+        stop.set()
+        reader.join(timeout=5)
+        if sink is not None:
+            sink.close()
+    wall = time.monotonic() - t_start
+    lat = np.asarray(latencies) if latencies else np.zeros(0)
+    due = records + slot.dropped
+    summary = {
+        "source": stream.name,
+        "kind": stream.kind,
+        "fps": stream.fps,
+        "every": every,
+        "realtime": realtime,
+        "processed": records,
+        "dropped": slot.dropped,
+        "due": due,
+        "drop_rate": slot.dropped / due if due else 0.0,
+        "latency_ms": {
+            "p50": float(np.percentile(lat, 50)) if len(lat) else None,
+            "p95": float(np.percentile(lat, 95)) if len(lat) else None,
+            "max": float(lat.max()) if len(lat) else None,
+        },
+        "processing_ms_per_frame": busy / records * 1000 if records else None,
+        "wall_s": wall,
+        # seconds of video one second of processing covers (>= 1 keeps up with the stream at this `every`)
+        "realtime_factor": (every / stream.fps) / (busy / records) if records and busy > 0 else None,
+        "interrupted": interrupted,
+        "error": str(error) if error else None,
+        "checkpoint": str(checkpoint),
+        "map": str(map_path) if map_path else None,
+        "likelihood": params.get("likelihood"),
+    }
+    if mapper is not None:
+        mapper.finish()
+        summary["nodes"] = mapper.num_nodes
+        summary["loop_closures"] = [list(e) for e in mapper.loops]
+        if mapper.num_nodes:
+            m = assemble_map(mapper.builder.nodes, mapper.builder.edges + mapper.loops, stream.sequence,
+                             mapper.config, model.fingerprint, frame_labels)  # fmt: skip
+            m.params = {**m.params, "online": True, "loop_closures": [list(e) for e in mapper.loops]}
+            summary["map"] = str(m.save(out / "map.npz", overwrite=True))
+    if out is not None:
+        write_json_atomic(out / "summary.json", summary)
+    elif emit is not None:
+        emit({"summary": summary})  # the last line of the stream, Ctrl-C or not
+    if page is not None:
+        page.publish_summary(summary)
+        if linger > 0 and not interrupted:
+            time.sleep(linger)
+        page.close()
+    if interrupted:
+        raise KeyboardInterrupt
+    if error is not None:
+        raise error
+    return summary

@@ -1,0 +1,246 @@
+"""``colonmapper live``: a stream localized as it plays equals the offline localize frame for frame, is paced by the
+source, drops (never queues) frames when behind, grows a map with loop closures, serves a live page, and answers bad
+input with one line."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from colonmapper.cli import main
+from colonmapper.errors import ColonMapperError
+from colonmapper.evaluation.loops import loop_closure_scores
+from colonmapper.localization import live as live_module
+from colonmapper.localization.live import FrameSlot, StreamSource, live
+from colonmapper.mapping import load_map
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+
+
+@pytest.fixture(scope="module")
+def ws(tiny_phantom, tmp_path_factory):
+    """A map of exploration 0's withdrawal by the shipped backbone, and what localizes in it."""
+    d = tmp_path_factory.mktemp("live")
+    e0, e1 = tiny_phantom / "exploration_00", tiny_phantom / "exploration_01"
+    assert main(["map", "checkpoint=phantom", f"sequence={e0}", "frames=150:300", "mapping.n_skip=0",
+                 "mapping.min_matches=6", f"out={d / 'map'}", "device=cpu"]) == 0  # fmt: skip
+    return {"dir": d, "map": d / "map" / "map.npz", "e0": e0, "e1": e1, "reject": tiny_phantom / "reject"}
+
+
+def records(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def test_live_without_drops_equals_offline_localize_frame_for_frame(ws):
+    d = ws["dir"]
+    assert main(["localize", "checkpoint=phantom", f"map={ws['map']}", f"sequence={ws['e1']}", "frames=::5",
+                 f"reject={ws['reject']}", f"out={d / 'offline'}", "device=cpu"]) == 0  # fmt: skip
+    assert main(["live", "checkpoint=phantom", f"map={ws['map']}", f"source={ws['e1']}", "every=5", "realtime=false",
+                 f"reject={ws['reject']}", f"out={d / 'online'}", "device=cpu"]) == 0  # fmt: skip
+    offline = list(csv.DictReader((d / "offline" / "frames.csv").open()))
+    online = records(d / "online" / "frames.jsonl")
+    assert len(online) == len(offline) == 60
+    for a, b in zip(online, offline):
+        assert a["frame"] == int(b["frame"])
+        assert a["node"] == int(b["Bayes+R_node"]) and a["accepted"] == bool(int(b["Bayes+R_accepted"]))
+        assert a["rejected"] == bool(int(b["rejected"]))
+        assert a["p_sum"] == pytest.approx(float(b["Bayes+R_score"]), abs=2e-4)
+    summary = json.loads((d / "online" / "summary.json").read_text())
+    assert summary["dropped"] == 0 and summary["processed"] == 60 and summary["realtime_factor"] > 0
+    assert {r["region"] for r in online} <= {"cecum", "ascending", "transverse", "descending", "sigmoid", "rectum",
+                                             "retroflexure", "none"}  # fmt: skip
+
+
+def test_a_file_plays_at_its_rate(ws, tmp_path):
+    out = tmp_path / "paced"
+    t0 = time.monotonic()
+    s = live("phantom", str(ws["e1"]), {}, str(ws["map"]), out, every=5, realtime=True, source_fps=25.0,
+             max_frames=8, device="cpu")  # fmt: skip
+    wall = time.monotonic() - t0
+    recs = records(out / "frames.jsonl")
+    # frame k*5 is due k*5/25 s after the first: 8 frames span 1.4 s of video, and none is answered before it is due
+    assert [r["frame"] for r in recs] == list(range(0, 40, 5))
+    assert [r["capture_s"] - recs[0]["capture_s"] for r in recs] == pytest.approx([k * 0.2 for k in range(8)], abs=0.02)
+    assert all(r["answer_s"] >= r["capture_s"] for r in recs)
+    assert wall >= 1.4 and s["dropped"] == 0 and s["latency_ms"]["p95"] < 1000
+
+
+def test_behind_the_source_frames_are_dropped_not_queued(ws, tmp_path):
+    out = tmp_path / "behind"
+    s = live("phantom", str(ws["e1"]), {}, str(ws["map"]), out, every=1, realtime=True, source_fps=3000.0,
+             device="cpu")  # fmt: skip
+    frames = [r["frame"] for r in records(out / "frames.jsonl")]
+    # 300 frames due in 0.1 s: most are dropped; each answered frame is the newest, so the skipped ones are the drops
+    assert s["due"] == 300 and s["processed"] + s["dropped"] == 300 and s["dropped"] > 150
+    assert all(b > a for a, b in zip(frames, frames[1:]))
+    assert sum(b - a - 1 for a, b in zip(frames, frames[1:])) + frames[0] + (299 - frames[-1]) == s["dropped"]
+    assert s["drop_rate"] == pytest.approx(s["dropped"] / 300)
+
+
+def test_the_slot_holds_one_frame():
+    slot, stop = FrameSlot(), __import__("threading").Event()
+    for k in range(5):
+        slot.put(live_module.StreamFrame(k, 0.0, np.zeros(1)), wait=False, stop=stop)
+    assert slot.dropped == 4 and slot.get(1.0, "s").index == 4
+    slot.finish()
+    assert slot.get(1.0, "s") is None
+
+
+def test_growing_the_map_matches_the_offline_mapper_and_closes_loops(ws, tmp_path):
+    out = tmp_path / "slam"
+    assert main(["live", "checkpoint=phantom", f"source={ws['e0']}", "every=1", "realtime=false", "mapping.n_skip=0",
+                 "mapping.min_matches=6", "loop.min_gap=5", f"out={out}", "device=cpu"]) == 0  # fmt: skip
+    grown = load_map(out / "map.npz")
+    assert main(["map", "checkpoint=phantom", f"sequence={ws['e0']}", "mapping.n_skip=0", "mapping.min_matches=6",
+                 f"out={tmp_path / 'offline'}", "device=cpu"]) == 0  # fmt: skip
+    offline = load_map(tmp_path / "offline" / "map.npz")
+    # the same node rules on the same frames: the same nodes, image for image
+    assert np.array_equal(grown.node_ptr, offline.node_ptr)
+    assert np.array_equal(grown.image_frames, offline.image_frames)
+    assert np.allclose(grown.image_desc, offline.image_desc, atol=1e-5)
+    loops = [tuple(e) for e in grown.params["loop_closures"]]
+    path = {(i, i + 1) for i in range(grown.num_nodes - 1)}
+    assert {tuple(e) for e in grown.edges.tolist()} == path | set(loops)
+    assert loops and all(b - a >= 5 for a, b in loops)  # the withdrawal passes the entry's places again
+    scores = loop_closure_scores(grown, loops, ws["e0"], min_gap=5)
+    assert scores["precision"] >= 0.9 and scores["recall"] > 0
+    recs = records(out / "frames.jsonl")
+    summary = json.loads((out / "summary.json").read_text())
+    # the node open at the end closes after the last answer
+    assert recs[0]["node"] is None and recs[-1]["nodes"] <= summary["nodes"] == grown.num_nodes
+    assert sum(r["loop"] is not None for r in recs) >= len(loops)
+
+
+def _video(frames: list[Path], path: Path, fourcc: str = "mp4v", fps: float = 50.0) -> Path:
+    first = cv2.imread(str(frames[0]))
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), fps, (first.shape[1], first.shape[0]))
+    for f in frames:
+        w.write(cv2.imread(str(f)))
+    w.release()
+    return path
+
+
+def _frames(seq: Path, lo: int, hi: int) -> list[Path]:
+    return [seq / f"{k:04d}_color.png" for k in range(lo, hi)]
+
+
+def test_ctrl_c_writes_the_summary(ws, tmp_path):
+    cmd = [sys.executable, "-m", "colonmapper.cli", "live", "checkpoint=phantom", f"map={ws['map']}",
+           f"source={ws['e1']}", "every=1", "source_fps=10", "device=cpu"]  # fmt: skip
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = json.loads(p.stdout.readline())  # one frame answered: the stream runs
+    p.send_signal(signal.SIGINT)
+    rest, err = p.communicate(timeout=60)
+    lines = [json.loads(line) for line in rest.splitlines()]
+    assert p.returncode == 130, err[-2000:]
+    assert first["frame"] == 0 and "summary" in lines[-1]
+    s = lines[-1]["summary"]
+    assert s["interrupted"] is True and s["processed"] == 1 + len(lines) - 1 and s["processed"] < 300
+
+
+@pytest.mark.parametrize(
+    "make, args, message",
+    [
+        (lambda d, ws: d / "nothing.mp4", [], "source not found"),
+        (lambda d, ws: "9", [], "camera 9: cannot be opened"),
+        (lambda d, ws: ws["e1"], ["every=0"], "every=0: expected an integer >= 1"),
+        (lambda d, ws: ws["e1"], ["serve=70000"], "serve=70000"),
+    ],
+)
+def test_bad_input_is_one_line(ws, tmp_path, capsys, make, args, message):
+    src = make(tmp_path, ws)
+    assert main(["live", "checkpoint=phantom", f"map={ws['map']}", f"source={src}", *args, "device=cpu"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+
+
+def test_a_video_that_ends_early_and_frames_that_change_size(ws, tmp_path, capsys):
+    avi = _video(_frames(ws["e1"], 0, 40), tmp_path / "clip.avi", "MJPG")
+    data = avi.read_bytes()
+    avi.write_bytes(data[: len(data) // 2])  # the header still declares 40 frames
+    assert main(["live", "checkpoint=phantom", f"map={ws['map']}", f"source={avi}", "every=1", "realtime=false",
+                 "device=cpu"]) == 2  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "the video ends early" in err and str(avi) in err
+
+    folder = tmp_path / "sizes"
+    folder.mkdir()
+    for k, f in enumerate(_frames(ws["e1"], 0, 6)):
+        img = cv2.imread(str(f))
+        cv2.imwrite(str(folder / f"{k:03d}.png"), img if k < 4 else cv2.resize(img, (96, 96)))
+    assert main(["live", "checkpoint=phantom", f"map={ws['map']}", f"source={folder}", "every=1", "realtime=false",
+                 "device=cpu"]) == 2  # fmt: skip
+    assert "differs from the sequence's (128x128)" in capsys.readouterr().err
+
+    wide = tmp_path / "wide"
+    wide.mkdir()
+    for k, f in enumerate(_frames(ws["e1"], 0, 3)):
+        cv2.imwrite(str(wide / f"{k:03d}.png"), cv2.resize(cv2.imread(str(f)), (256, 128)))
+    assert main(["live", "checkpoint=phantom", f"map={ws['map']}", f"source={wide}", "device=cpu"]) == 2
+    assert "allow_stretch=true" in capsys.readouterr().err
+
+
+def test_a_stalled_source_and_a_map_of_another_model(ws, tmp_path, monkeypatch):
+    def stalling(every):
+        yield 0, 0.0, np.zeros((128, 128, 3), np.uint8)
+        time.sleep(3)
+        yield 1, 0.02, np.zeros((128, 128, 3), np.uint8)
+
+    monkeypatch.setattr(live_module, "open_source", lambda *a: StreamSource("pipe", "camera", 50.0, None, stalling))
+    with pytest.raises(ColonMapperError, match="pipe: no frame for 0.5 s: the source stalled"):
+        live("phantom", "pipe", {}, str(ws["map"]), tmp_path / "stall", stall_timeout=0.5, device="cpu")
+    s = json.loads((tmp_path / "stall" / "summary.json").read_text())  # the summary is still written
+    assert s["processed"] == 1 and "stalled" in s["error"]
+    monkeypatch.undo()
+    with pytest.raises(ColonMapperError, match="map was built with descriptor model"):
+        live("phantom_v1", str(ws["e1"]), {}, str(ws["map"]), None, emit=print, device="cpu")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_the_live_page_serves_the_stream(ws, tmp_path):
+    port, out = _free_port(), tmp_path / "page"
+    cmd = [sys.executable, "-m", "colonmapper.cli", "live", "checkpoint=phantom", f"map={ws['map']}",
+           f"source={ws['e1']}", "every=5", "source_fps=100", f"serve={port}", "linger=60", f"out={out}",
+           "device=cpu"]  # fmt: skip
+    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "summary.json").is_file():
+            assert p.poll() is None and time.monotonic() < deadline, p.stderr.read() if p.poll() is not None else ""
+            time.sleep(0.2)
+        last = records(out / "frames.jsonl")[-1]
+        state = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{port}/state", timeout=10).read())
+        assert state["frame"] == last["frame"] and state["image"].startswith("data:image/jpeg;base64,")
+        assert len(state["belief"]) == load_map(ws["map"]).num_nodes and state["labels"][0] != ""
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/events", timeout=10) as ev:
+            head = [ev.readline().decode() for _ in range(2)]
+        assert head[0] == "event: frame\n" and json.loads(head[1][len("data: ") :])["frame"] == last["frame"]
+        page = urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10).read().decode()
+        assert "EventSource" in page and "http" not in page.split("<script>")[1]  # no internet assets
+        if CHROMIUM is None:
+            pytest.skip("no Chromium here (apt-get install chromium): the page's script was not run")
+        r = subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=5000",
+                            "--dump-dom", f"http://127.0.0.1:{port}/"], capture_output=True, text=True, timeout=120)  # fmt: skip
+        dom = r.stdout
+        assert f'<b id="frame-no">{last["frame"]}</b>' in dom, dom[-3000:]
+        assert f'<b id="region">{last["region"]}</b>' in dom and "stream ended" in dom
+    finally:
+        p.terminate()
+        p.wait(timeout=30)
