@@ -38,6 +38,7 @@ from colonmapper.utils import (
     atomic_path,
     check_output,
     merge_conf,
+    prepare_output_dir,
     progress,
     pyplot,
     write_json_atomic,
@@ -348,11 +349,12 @@ def link(
     truth, ``out/pr.png``; returns the summary. ``into_covis`` also writes each
     ``cluster_links.csv`` beside its ``covis.npz`` (refused where one exists: it may be a person's)."""
     conf = merge_conf(default_conf, conf)
-    out = Path(out)
-    check_output(out / "summary.json", overwrite)
     names = [Path(p).parent.name for p in covis_paths]
     if len(set(names)) != len(names):
         raise ColonMapperError(f"covis files of one sequence name given twice ({', '.join(names)})")
+    # every file it writes, checked before work; the folder claimed against a second writer
+    written = ["summary.json", "pr.png"] + [f"{n}/{f}" for n in names for f in ("cluster_links.csv", "links.json")]
+    out = prepare_output_dir(out, written, overwrite)
     if into_covis:
         for p in covis_paths:
             check_output(Path(p).parent / "cluster_links.csv", overwrite)

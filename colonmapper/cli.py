@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+import errno
 import importlib
 import sys
 import traceback
@@ -92,9 +94,23 @@ def _usage() -> str:
     return "\n".join(lines)
 
 
+MAX_MESSAGE = 400  # characters of an error line: a message quoting a huge input is cut, not printed whole
+
+#: OS errors that are the input's or the machine's, not a bug: one line, exit 2
+USER_OS_ERRORS = {errno.ENAMETOOLONG, errno.EACCES, errno.EPERM, errno.ENOSPC, errno.EROFS, errno.ENOTDIR,
+                  errno.EISDIR, errno.ELOOP, errno.EDQUOT, errno.ENOENT}  # fmt: skip
+
+
 def _one_line(e: BaseException) -> str:
     msg = str(e).strip().splitlines()
-    return msg[0] if msg else type(e).__name__
+    line = msg[0] if msg else type(e).__name__
+    return line if len(line) <= MAX_MESSAGE else line[: MAX_MESSAGE - 20] + f"... ({len(line)} characters)"
+
+
+def _user_error(e: BaseException) -> bool:
+    if isinstance(e, (ColonMapperError, FileNotFoundError, csv.Error)):
+        return True
+    return isinstance(e, OSError) and e.errno in USER_OS_ERRORS
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -120,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     from omegaconf.errors import OmegaConfBaseException
 
     from .schema import check_options
-    from .utils import setup_logging
+    from .utils import release_output_dirs, setup_logging
 
     internal_error: list[bool] = []
     failed_jobs: list[tuple[int, str, int]] = []  # (job number, its overrides, exit code) of a -m sweep
@@ -140,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
                 return
             sys.exit(code)
 
+        done: list[bool] = []
         setup_logging(bool(cfg.get("verbose", False)))
         missing = sorted(OmegaConf.missing_keys(cfg))
         if missing:
@@ -153,15 +170,16 @@ def main(argv: list[str] | None = None) -> int:
             check_options(OmegaConf.to_container(cfg, resolve=True), config_name)
             func = getattr(importlib.import_module(module), fn)
             func(cfg)
-        except (ColonMapperError, OmegaConfBaseException, FileNotFoundError) as e:
-            if verbose:
-                raise
-            print(f"colonmapper {name}: error: {_one_line(e)}", file=sys.stderr)
-            return fail(2)
+            done.append(True)
         except KeyboardInterrupt:
             print(f"colonmapper {cmd}: interrupted", file=sys.stderr)
             sys.exit(130)
-        except Exception:
+        except Exception as e:
+            if isinstance(e, OmegaConfBaseException) or _user_error(e):
+                if verbose:
+                    raise
+                print(f"colonmapper {name}: error: {_one_line(e)}", file=sys.stderr)
+                return fail(2)
             # not the input's fault: the traceback is the report, and exit 1 tells it from bad input (2)
             traceback.print_exc()
             print(
@@ -171,6 +189,9 @@ def main(argv: list[str] | None = None) -> int:
             )
             internal_error.append(True)
             return fail(1)
+        finally:
+            # the next command (or a sweep's next job) may write there; after a failure, replace what this one left
+            release_output_dirs(failed=not done)
 
     task.__name__ = cmd
     app = hydra.main(version_base=None, config_path="pkg://colonmapper.conf", config_name=config_name)(task)

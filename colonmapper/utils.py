@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import errno
 import hashlib
@@ -90,15 +91,103 @@ def check_writable(path: str | os.PathLike) -> Path:
     return path
 
 
-def prepare_output_dir(path: str | os.PathLike, results: Iterable[str] = (), overwrite: bool = False) -> Path:
-    """Check an output folder before any work: not a file, writable, none of ``results`` in it unless ``overwrite``."""
+LOCK_NAME = ".colonmapper.lock"
+_locks: set[Path] = set()  # output folders this process has claimed
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
+def claim_output_dir(path: str | os.PathLike) -> Path:
+    """One writer per output folder: a lock file holding the writer's pid, released when the command ends (or the
+    process exits). A folder another live process holds is refused; a lock left by a killed one is taken over."""
     path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    lock = path / LOCK_NAME
+    if lock.resolve() in _locks:
+        return path
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            pid = _lock_owner(lock)
+            if pid is not None:
+                raise ColonMapperError(
+                    f"{path}: another colonmapper command (pid {pid}) is writing into this folder; wait for it to "
+                    f"end or give another out="
+                ) from None
+            lock.unlink(missing_ok=True)  # left by a process that is gone
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+        _locks.add(lock.resolve())
+        return path
+    raise ColonMapperError(f"{path}: its lock file {lock} cannot be claimed")
+
+
+INTERRUPTED = "interrupted"
+
+
+def _lock_owner(lock: Path) -> int | None:
+    """The live process (not this one) that holds ``lock``; None when it is free or its writer is gone."""
+    try:
+        text = lock.read_text().strip()
+    except OSError:
+        return None
+    pid = int(text) if text.isdigit() else 0
+    return pid if pid and pid != os.getpid() and _pid_alive(pid) else None
+
+
+def interrupted_run(path: str | os.PathLike) -> bool:
+    """The folder holds the partial files of a command that failed or was killed (its lock outlived it)."""
+    lock = Path(path) / LOCK_NAME
+    return lock.is_file() and lock.resolve() not in _locks and _lock_owner(lock) is None
+
+
+def release_output_dirs(failed: bool = False) -> None:
+    """Release the folders this process holds (the CLI, when a command ends): the lock is removed, or, after a
+    failure, marked ``interrupted`` so that a rerun may replace the partial files (a kill leaves a dead pid)."""
+    for lock in list(_locks):
+        try:
+            if lock.read_text().strip() == str(os.getpid()):
+                if failed:
+                    lock.write_text(INTERRUPTED)
+                else:
+                    lock.unlink()
+        except OSError:
+            pass
+        _locks.discard(lock)
+
+
+atexit.register(release_output_dirs)
+
+
+def prepare_output_dir(path: str | os.PathLike, results: Iterable[str] = (), overwrite: bool = False) -> Path:
+    """Check an output folder before any work: a path, not a file, writable, none of ``results`` (every file the
+    command writes) in it unless ``overwrite``; then claim it (:func:`claim_output_dir`)."""
+    if path is None or not str(path).strip():
+        raise ColonMapperError("out= must name a folder (an empty out= would write into the working directory)")
+    path = Path(path)
+    if path.is_symlink() and not path.exists():
+        raise ColonMapperError(f"{path}: output is a dangling symbolic link")
     if path.exists() and not path.is_dir():
         raise ColonMapperError(f"{path}: output exists and is not a folder (out= names a folder)")
+    if path.is_dir() and (path / LOCK_NAME).is_file() and _lock_owner(path / LOCK_NAME) is not None:
+        claim_output_dir(path)  # refused: another live command writes here
+    partial = path.is_dir() and interrupted_run(path)
+    if partial:
+        logger.info("%s: the files of an interrupted run are replaced", path)
     for name in results:
-        if (path / name).exists() and not overwrite:
+        if (path / name).exists() and not (overwrite or partial):
             raise ColonMapperError(f"{path / name}: output exists; pass overwrite=true to replace it")
-    return check_writable(path)
+    return claim_output_dir(check_writable(path))
 
 
 def prepare_output_file(path: str | os.PathLike, overwrite: bool | None = False) -> Path:

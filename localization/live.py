@@ -218,6 +218,10 @@ class OnlineMapper:
         self.node_labels: list[str] = []
         self.loops: list[tuple[int, int]] = []
         self.pending: set[int] = set()  # old nodes the open node was verified to revisit
+        # every checked revisit: [frame, old node, matcher inliers, the node it joined (None: none kept)], so that
+        # another loop.min_matches can be scored without a rerun (benchmarks/live.py chooses it so)
+        self.candidates: list[list] = []
+        self._open: list[list] = []
         self._discarded = 0
 
     @property
@@ -231,8 +235,10 @@ class OnlineMapper:
             result = self.filter.step(desc)
             j = result.node
             if result.accepted and self.filter.n - 1 - j >= self.min_gap:
-                keyframes = self.builder.nodes[j].keyframes  # one view of a place can miss what another sees
-                if any(self.matcher(k, image) > self.loop_matches for k in keyframes):
+                # one view of a place can miss what another sees: the best of the node's keyframes
+                best = max((self.matcher(k, image) for k in self.builder.nodes[j].keyframes), default=0)
+                self._open.append([index, j, int(best), None])
+                if best > self.loop_matches:
                     loop = j
                     self.pending.add(j)
         self.builder.add(index, desc, image)
@@ -243,6 +249,8 @@ class OnlineMapper:
         if len(self.builder.discarded) > self._discarded:  # the open node was too short: its revisits go with it
             self._discarded = len(self.builder.discarded)
             self.pending = set()
+            self.candidates += self._open
+            self._open = []
         for node in self.builder.nodes[self.num_nodes :]:
             d = np.stack(node.descriptors)
             if self.filter is None:
@@ -253,10 +261,16 @@ class OnlineMapper:
             self.node_labels += node_labels_by_majority([np.asarray(node.frames)], self.labels)
             self.loops += [(j, new) for j in sorted(self.pending)]
             self.pending = set()
+            for c in self._open:
+                c[3] = new
+            self.candidates += self._open
+            self._open = []
 
     def finish(self) -> None:
         self.builder.finish()
         self._absorb()
+        self.candidates += self._open
+        self._open = []
 
 
 def _belief_strip(posterior: np.ndarray, bins: int = 400) -> list[float]:
@@ -427,6 +441,8 @@ def live(
         mapper.finish()
         summary["nodes"] = mapper.num_nodes
         summary["loop_closures"] = [list(e) for e in mapper.loops]
+        summary["loop_candidates"] = mapper.candidates
+        summary["loop_min_matches"] = mapper.loop_matches
         if mapper.num_nodes:
             m = assemble_map(mapper.builder.nodes, mapper.builder.edges + mapper.loops, stream.sequence,
                              mapper.config, model.fingerprint, frame_labels)  # fmt: skip

@@ -22,6 +22,8 @@ from .run import evaluate_localization, localize_descriptors, write_outputs
 
 logger = logging.getLogger(__name__)
 
+LOCALIZE_OUTPUTS = ["summary.json", "frames.csv", "table.md", "trace.npz", "pr.png", "probability.png"]
+
 
 def write_localize_pairs(path: Path, topomap, seq, ids: np.ndarray, query_desc: np.ndarray, k: int) -> Path:
     """``query map_image`` lines: each query's ``k`` most similar map images (names relative to each sequence's
@@ -61,7 +63,8 @@ def localize(
     for a local-feature matcher to verify."""
     from colonmapper.models.store import load_store, store_fingerprint
 
-    out = prepare_output_dir(out, ["summary.json"], overwrite)
+    # every file it writes is checked, not only the last (descriptor stores are caches, checked by their content)
+    out = prepare_output_dir(out, LOCALIZE_OUTPUTS + (["pairs-localize.txt"] if hloc_pairs > 0 else []), overwrite)
     if checkpoint:
         model = open_describer(checkpoint, device)  # a checkpoint (torch) or an ONNX export (no torch)
         fp, agg = model.fingerprint, model.config["aggregation"]

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from colonmapper.data.labels import REGIONS
 from colonmapper.errors import ColonMapperError
 from colonmapper.utils import load_npz, save_npz_atomic
 
@@ -68,11 +69,7 @@ def load_map(path: str | Path, fingerprint: str | None = None) -> TopoMap:
     z = load_npz(path)
     if "header" not in z:
         raise ColonMapperError(f"{path}: not a colonmapper map")
-    header = json.loads(str(z["header"]))
-    if header.get("format") != FORMAT:
-        raise ColonMapperError(f"{path}: not a colonmapper map")
-    if int(header.get("version", 0)) > VERSION:
-        raise ColonMapperError(f"{path}: map version {header['version']} is newer than this code")
+    header = check_map_header(z["header"], path)
     if fingerprint is not None and header["fingerprint"] != fingerprint:
         raise ColonMapperError(
             f"{path}: map was built with descriptor model {header['fingerprint']}, not {fingerprint};"
@@ -90,6 +87,27 @@ def load_map(path: str | Path, fingerprint: str | None = None) -> TopoMap:
         header.get("image_paths", []),
         header.get("params", {}),
     )
+
+
+def check_map_header(raw: np.ndarray, path: str | Path) -> dict:
+    """The header as a dict with a format, an integer version this code reads and a fingerprint, or one line."""
+    try:
+        header = json.loads(str(raw))
+    except ValueError:
+        raise ColonMapperError(f"{path}: map header is not JSON") from None
+    if not isinstance(header, dict) or header.get("format") != FORMAT:
+        raise ColonMapperError(f"{path}: not a colonmapper map")
+    version = header.get("version", 0)
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise ColonMapperError(f"{path}: map version {version!r} is not an integer")
+    if version > VERSION:
+        raise ColonMapperError(f"{path}: map version {version} is newer than this code")
+    if not isinstance(header.get("fingerprint"), str) or not header["fingerprint"]:
+        raise ColonMapperError(f"{path}: map header names no descriptor model (fingerprint)")
+    for key, kind in (("sequence_root", str), ("image_paths", list), ("params", dict)):
+        if key in header and not isinstance(header[key], kind):
+            raise ColonMapperError(f"{path}: map header's {key} is not a {kind.__name__}")
+    return header
 
 
 MAP_ARRAYS = ("node_ptr", "image_frames", "image_desc", "node_labels", "edges")
@@ -122,9 +140,20 @@ def check_map_arrays(z: dict[str, np.ndarray], path: str | Path) -> None:
         )
     if not np.all(np.isfinite(desc)):
         raise ColonMapperError(f"{path}: {int((~np.isfinite(desc)).any(1).sum())} image descriptors hold NaN or inf")
-    norms = np.linalg.norm(desc, axis=1)
+    norms = np.linalg.norm(desc.astype(np.float64), axis=1)  # float64: a float32 square overflows at 1e20
     if np.any(norms < 1e-6):
         raise ColonMapperError(f"{path}: {int((norms < 1e-6).sum())} image descriptors are all zero")
+    off = np.abs(norms - 1) > 1e-2  # the contract: L2-normalised rows compared by dot product
+    if np.any(off):
+        raise ColonMapperError(
+            f"{path}: {int(off.sum())} image descriptors are not L2-normalised (norm {float(norms[off][0]):.3g})"
+        )
+    unknown = sorted(set(np.asarray(z["node_labels"]).astype(str).tolist()) - set(REGIONS))
+    if unknown:
+        raise ColonMapperError(
+            f"{path}: node label '{unknown[0][:40]}' is not a region ({', '.join(REGIONS)}); map annotator text "
+            f"with label_map="
+        )
     edges = np.asarray(z["edges"]).reshape(-1, 2)
     if len(edges) and (edges.min() < 0 or edges.max() >= len(ptr) - 1):
         raise ColonMapperError(f"{path}: edges name nodes outside 0..{len(ptr) - 2}")

@@ -85,7 +85,7 @@ def map_sequence(
     under ``out`` and returns their paths, the statistics and the thresholds used."""
     from colonmapper.models.describer import describer_device, open_describer, sequence_descriptors
 
-    out = prepare_output_dir(out, ["map.npz"], overwrite)
+    out = prepare_output_dir(out, ["map.npz", "map.png", "map_stats.json"], overwrite)  # every file it writes
     model = open_describer(checkpoint, device)  # a checkpoint (torch) or an ONNX export (no torch)
     full = open_sequence(sequence, format=format)
     seq = full.subset(frames) if frames else full

@@ -10,6 +10,7 @@ import hashlib
 import os
 import re
 import shutil
+import subprocess
 from pathlib import Path
 
 import cv2
@@ -424,3 +425,80 @@ def test_a_checkpoint_that_cannot_be_written_names_the_file(ws, tmp_path, monkey
     with pytest.raises(ColonMapperError, match=r"last.pt: checkpoint could not be written \(is the disk full\?"):
         save_checkpoint(model, tmp_path / "last.pt")
     assert list(tmp_path.iterdir()) == []  # no half-written file left
+
+
+def _localize(ws, out) -> list[str]:
+    return ["localize", f"checkpoint={ws['ck']}", f"map={ws['map']}", f"sequence={ws['seq']}", f"out={out}",
+            "device=cpu"]  # fmt: skip
+
+
+def test_a_folder_another_command_writes_into_is_refused(ws, tmp_path, capfd):
+    out = tmp_path / "busy"
+    out.mkdir()
+    writer = subprocess.Popen(["sleep", "60"])
+    try:
+        (out / ".colonmapper.lock").write_text(str(writer.pid))
+        capfd.readouterr()
+        assert main(_localize(ws, out)) == 2
+        err = capfd.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"another colonmapper command (pid {writer.pid}) is writing" in err[0]
+        assert sorted(p.name for p in out.iterdir()) == [".colonmapper.lock"]  # nothing written beside it
+    finally:
+        writer.kill()
+        writer.wait()
+    # its writer is gone (killed): the folder is free again, and the partial files of that run are replaced
+    (out / "table.md").write_text("partial")
+    assert main(_localize(ws, out)) == 0 and (out / "summary.json").is_file()
+    assert (out / "table.md").read_text().startswith("| method |") and not (out / ".colonmapper.lock").exists()
+
+
+def test_every_file_a_command_writes_is_checked_not_only_the_last(ws, tmp_path, capfd):
+    out = tmp_path / "theirs"
+    out.mkdir()
+    (out / "frames.csv").write_text("somebody's table")
+    capfd.readouterr()
+    assert main(_localize(ws, out)) == 2
+    assert "frames.csv: output exists; pass overwrite=true" in capfd.readouterr().err
+    assert (out / "frames.csv").read_text() == "somebody's table" and not (out / "summary.json").exists()
+    assert main(_localize(ws, "")) == 2
+    assert "out= must name a folder" in capfd.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "header, message",
+    [
+        ("{not json", "map header is not JSON"),
+        ("[1, 2]", "not a colonmapper map"),
+        ('{"format": "colonmapper-map", "version": "abc", "fingerprint": "x"}', "map version 'abc' is not an integer"),
+        ('{"format": "colonmapper-map", "version": 1}', "names no descriptor model"),
+        ('{"format": "colonmapper-map", "version": 1, "fingerprint": "x", "params": [1]}', "params is not a dict"),
+    ],
+)
+def test_a_map_header_that_is_not_a_map_header_is_one_line(ws, tmp_path, capfd, header, message):
+    z = dict(np.load(ws["map"]))
+    z["header"] = np.array(header)
+    np.savez(tmp_path / "map.npz", **z)
+    capfd.readouterr()
+    assert main(["view", f"dir={tmp_path}"]) == 2
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0] and str(tmp_path / "map.npz") in err[0], err
+
+
+def test_descriptors_that_are_not_unit_rows_are_refused(ws, tmp_path, capfd):
+    z = dict(np.load(ws["map"]))
+    z["image_desc"] = z["image_desc"] * 1e30
+    np.savez(tmp_path / "map.npz", **z)
+    args = [a if not a.startswith("map=") else f"map={tmp_path / 'map.npz'}" for a in _localize(ws, tmp_path / "loc")]
+    assert main(args) == 2
+    assert "image descriptors are not L2-normalised (norm 1e+30)" in capfd.readouterr().err
+
+
+def test_os_level_path_errors_and_huge_messages_are_one_short_line(ws, tmp_path, capfd):
+    capfd.readouterr()
+    assert main(_localize(ws, tmp_path / ("x" * 300))) == 2  # a file name longer than the OS takes
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "File name too long" in err[0] and "Traceback" not in err[0]
+    assert main(["localize", f"checkpoint={ws['ck']}", f"map={ws['map']}", f"sequence={'/y' * 3000}",
+                 f"out={tmp_path / 'o'}", "device=cpu"]) == 2  # fmt: skip
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and len(err[0]) <= 450 and "characters)" in err[0]

@@ -92,19 +92,31 @@ def test_the_page_in_a_headless_browser_steps_frames_and_posterior(replay, tmp_p
     assert r.returncode == 0 and shot.stat().st_size > 10_000
 
 
-def test_hostile_labels_never_become_markup(replay, tmp_path):
+def test_hostile_labels_never_become_markup(replay, tmp_path, capsys):
+    import shutil as sh
+
     from colonmapper.mapping import load_map
 
     topo = load_map(replay.parent.parent / "map.npz")
     evil = "<svg/onload=x>"  # fits the map's 16-character labels
     topo.node_labels = np.array([evil] + list(topo.node_labels[1:]))
+    hostile_map = tmp_path / "hostile_map"
+    hostile_map.mkdir()
+    topo.save(hostile_map / "map.npz")
+    assert main(["view", f"dir={hostile_map}"]) == 2  # a map's labels are regions: refused on load
+    assert "node label '<svg/onload=x>' is not a region" in capsys.readouterr().err
+    # a localization's frame labels are the user's text: shown, escaped
     hostile = tmp_path / "hostile"
-    hostile.mkdir()
-    topo.save(hostile / "map.npz")
+    sh.copytree(replay.parent, hostile)
+    (hostile / "viewer.html").unlink()
+    rows = (hostile / "frames.csv").read_text().splitlines()
+    head, first = rows[0], rows[1].split(",")
+    first[1] = evil
+    (hostile / "frames.csv").write_text("\n".join([head, ",".join(first), *rows[2:]]) + "\n")
     assert main(["view", f"dir={hostile}"]) == 0
     page = (hostile / "viewer.html").read_text()
     assert "<svg" not in page and "\\u003csvg/onload=x>" in page  # the text is there, escaped inside the data
-    assert page_data(page)["nodes"][0]["label"] == evil
+    assert page_data(page)["frames"][0]["truth"] == evil
     if CHROMIUM:
         r = subprocess.run(
             [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--dump-dom", f"file://{hostile / 'viewer.html'}"],

@@ -1,0 +1,250 @@
+"""``colonmapper live`` on held-out phantom patients: latency and dropped frames of a 50 fps video localized at 1 frame
+of 5, for the demo's descriptor (ResNet-18 + GeM, 160 px) and the paper's (ResNet-50 + NetVLAD, 480x640), against the
+offline localize's cost per frame measured in the same run; and the map grown while localizing (loop-closure
+precision and recall against the phantom's ground truth, nodes against the offline mapper, the real-time factor),
+its revisit threshold chosen on a validation patient and measured on the test patients.
+
+    python benchmarks/live.py [--part latency|r50|online ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import RESULTS, report  # noqa: E402
+
+from colonmapper.conf import load_conf  # noqa: E402
+from colonmapper.data import open_sequence  # noqa: E402
+from colonmapper.evaluation.loops import loop_closure_scores  # noqa: E402
+from colonmapper.localization.live import live  # noqa: E402
+from colonmapper.localization.run import localize_descriptors  # noqa: E402
+from colonmapper.mapping import load_map, map_sequence  # noqa: E402
+from colonmapper.models.describer import describe_array, extract_all, open_describer  # noqa: E402
+from colonmapper.suite import prepare_cohort  # noqa: E402
+from colonmapper.thresholds import filter_params, resolve_thresholds  # noqa: E402
+
+VAL, TEST = [450, 451], [500, 501, 502]
+MAPPING = {"n_skip": 0, "min_matches": 10}  # the suite's canonical maps: every frame matched, SIFT at 256 px
+THRESHOLDS = [6, 8, 10, 12, 15, 20, 25, 30]  # loop.min_matches tried on the validation patient
+MIN_GAP = 10
+FILTER = load_conf("filter/default")
+SIFT = load_conf("matcher/sift")
+
+
+def write_video(
+    seq_dir: Path, frames: range, path: Path, fps: float = 50.0, size: tuple[int, int] | None = None
+) -> Path:
+    """An mp4 of phantom frames at ``fps`` (``size`` = (W, H) resizes them)."""
+    seq = open_sequence(seq_dir)
+    first = seq.read(frames[0])
+    w, h = size or (first.shape[1], first.shape[0])
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+    for k in frames:
+        img = cv2.cvtColor(seq.read(k), cv2.COLOR_RGB2BGR)
+        out.write(cv2.resize(img, (w, h), interpolation=cv2.INTER_CUBIC) if size else img)
+    out.release()
+    return path
+
+
+def offline_ms_per_frame(checkpoint: str, map_path: Path, video: Path, reject: Path, every: int) -> float:
+    """The offline path on the same frames: batched description, then the four methods; ms per frame."""
+    model = open_describer(checkpoint, "cpu")
+    topo = load_map(map_path, model.fingerprint)
+    seq = open_sequence(video).subset(f"::{every}")
+    rej = describe_array(model, np.stack([img for _, img in open_sequence(reject)]))
+    th = resolve_thresholds(model.thresholds, model.config["aggregation"])
+    t0 = time.perf_counter()
+    _, q = extract_all(model, seq)
+    localize_descriptors(topo, q, rej, filter_params(th, FILTER), th["si_threshold"])
+    return (time.perf_counter() - t0) / len(seq) * 1000
+
+
+def latency_rows(patients, tmp: Path) -> list[dict]:
+    rows = []
+    for p in patients:
+        e0, e1 = p.exploration(0), p.exploration(1)
+        mp = map_sequence("phantom", str(e0), tmp / f"map_{p.seed}", SIFT, MAPPING,
+                          frames="400:800", device="cpu", overwrite=True)["map"]  # fmt: skip
+        video = write_video(e1, range(0, 800), tmp / f"e1_{p.seed}.mp4")
+        s = live("phantom", str(video), FILTER, str(mp), tmp / f"live_{p.seed}", every=5, realtime=True,
+                 reject=str(p.reject), device="cpu", overwrite=True)  # fmt: skip
+        base = offline_ms_per_frame("phantom", mp, video, p.reject, 5)
+        rows.append(
+            {
+                "part": "latency",
+                "model": "phantom r18+GeM 160 px",
+                "patient": p.seed,
+                "video": "800 frames, 50 fps",
+                "every": 5,
+                "due": s["due"],
+                "dropped": s["dropped"],
+                "drop_rate": s["drop_rate"],
+                "latency_p50_ms": s["latency_ms"]["p50"],
+                "latency_p95_ms": s["latency_ms"]["p95"],
+                "latency_max_ms": s["latency_ms"]["max"],
+                "live_ms_per_frame": s["processing_ms_per_frame"],
+                "offline_ms_per_frame": base,
+                "live_over_offline": s["processing_ms_per_frame"] / base,
+            }
+        )
+        print(rows[-1], flush=True)
+    return rows
+
+
+def r50_rows(patient, tmp: Path) -> list[dict]:
+    """The paper's descriptor at its input, with random weights (no ImageNet here: the cost is the same)."""
+    import torch
+
+    from colonmapper.models import build_model
+    from colonmapper.models.checkpoint import save_checkpoint
+    from colonmapper.thresholds import paper_thresholds
+
+    torch.manual_seed(0)
+    conf = {**load_conf("model/r50_netvlad"), "pretrained": "none"}
+    ckpt = save_checkpoint(build_model(conf), tmp / "r50_netvlad.pt", {"benchmark": "live"},
+                           thresholds=paper_thresholds("netvlad"))  # fmt: skip
+    e0, e1 = patient.exploration(0), patient.exploration(1)
+    folder = tmp / "r50_map_frames"
+    folder.mkdir(exist_ok=True)
+    seq = open_sequence(e0)
+    for k in range(400, 424):  # a small map: describing its images at 0.8 frames/s is the cost, not the map's size
+        cv2.imwrite(str(folder / f"{k:04d}.png"), cv2.resize(cv2.cvtColor(seq.read(k), cv2.COLOR_RGB2BGR), (640, 480)))
+    mp = map_sequence(str(ckpt), str(folder), tmp / "r50_map", SIFT,
+                      {**MAPPING, "min_images": 2}, mask="none", device="cpu", overwrite=True)["map"]  # fmt: skip
+    video = write_video(e1, range(0, 250), tmp / "e1_640.mp4", size=(640, 480))
+    s = live(str(ckpt), str(video), FILTER, str(mp), tmp / "live_r50", every=5, realtime=True,
+             reject=str(patient.reject), device="cpu", overwrite=True)  # fmt: skip
+    row = {
+        "part": "r50",
+        "model": "r50+NetVLAD 480x640 (CPU)",
+        "patient": patient.seed,
+        "video": "250 frames, 50 fps",
+        "every": 5,
+        "due": s["due"],
+        "dropped": s["dropped"],
+        "drop_rate": s["drop_rate"],
+        "latency_p50_ms": s["latency_ms"]["p50"],
+        "latency_p95_ms": s["latency_ms"]["p95"],
+        "latency_max_ms": s["latency_ms"]["max"],
+        "live_ms_per_frame": s["processing_ms_per_frame"],
+    }
+    print(row, flush=True)
+    return [row]
+
+
+def wilson_lower(k: int, n: int, z: float = 1.645) -> float | None:
+    """One-sided 95 % lower bound of a proportion k/n (Wilson)."""
+    if n == 0:
+        return None
+    p = k / n
+    return (p + z * z / (2 * n) - z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))) / (1 + z * z / n)
+
+
+def edges_at(candidates: list[list], min_matches: int) -> list[tuple[int, int]]:
+    return sorted({(int(j), int(new)) for _, j, k, new in candidates if new is not None and k > min_matches})
+
+
+def online_run(p, tmp: Path) -> dict:
+    e0 = p.exploration(0)
+    out = tmp / f"slam_{p.seed}"
+    s = live("phantom", str(e0), FILTER, None, out, every=1, realtime=False, reject=str(p.reject),
+             mapping_conf=MAPPING, loop_conf={"min_gap": MIN_GAP}, device="cpu", overwrite=True)  # fmt: skip
+    grown = load_map(out / "map.npz")
+    # the offline mapper (`colonmapper map`) on the same frames with the same settings
+    offline = load_map(map_sequence("phantom", str(e0), tmp / f"offline_{p.seed}", SIFT, MAPPING, device="cpu",
+                                    overwrite=True)["map"])  # fmt: skip
+    same = bool(
+        np.array_equal(grown.node_ptr, offline.node_ptr) and np.array_equal(grown.image_frames, offline.image_frames)
+    )
+    return {"summary": s, "map": grown, "offline_nodes": offline.num_nodes, "same_nodes": same, "dir": e0}
+
+
+def online_rows(val, test, tmp: Path) -> tuple[list[dict], dict]:
+    runs = {p.seed: online_run(p, tmp) for p in val + test}
+    choice = []
+    for t in THRESHOLDS:  # on the validation patients only
+        sc = [loop_closure_scores(runs[p.seed]["map"], edges_at(runs[p.seed]["summary"]["loop_candidates"], t),
+                                  runs[p.seed]["dir"], MIN_GAP) for p in val]  # fmt: skip
+        edges, correct = sum(x["edges"] for x in sc), sum(x["correct"] for x in sc)
+        found, revisits = sum(x["revisits_found"] for x in sc), sum(x["revisit_nodes"] for x in sc)
+        choice.append({"min_matches": t, "edges": edges, "precision": correct / edges if edges else None,
+                       "recall": found / revisits if revisits else None})  # fmt: skip
+    ok = [c for c in choice if c["precision"] is not None and c["precision"] >= 0.95]
+    chosen = max(ok, key=lambda c: (c["recall"], -c["min_matches"]))["min_matches"] if ok else THRESHOLDS[-1]
+    rows = []
+    for split, patients in (("val", val), ("test", test)):
+        for p in patients:
+            r = runs[p.seed]
+            sc = loop_closure_scores(r["map"], edges_at(r["summary"]["loop_candidates"], chosen), r["dir"], MIN_GAP)
+            rows.append(
+                {
+                    "part": "online",
+                    "split": split,
+                    "patient": p.seed,
+                    "frames": r["summary"]["processed"],
+                    "nodes": r["map"].num_nodes,
+                    "offline_nodes": r["offline_nodes"],
+                    "same_nodes_as_offline": r["same_nodes"],
+                    "loop_min_matches": chosen,
+                    "loop_edges": sc["edges"],
+                    "correct": sc["correct"],
+                    "precision": sc["precision"],
+                    "revisit_nodes": sc["revisit_nodes"],
+                    "recall": sc["recall"],
+                    "realtime_factor_10fps": r["summary"]["realtime_factor"],
+                    "ms_per_frame": r["summary"]["processing_ms_per_frame"],
+                }
+            )
+    t_rows = [r for r in rows if r["split"] == "test"]
+    edges, correct = sum(r["loop_edges"] for r in t_rows), sum(r["correct"] for r in t_rows)
+    found = sum(round((r["recall"] or 0) * r["revisit_nodes"]) for r in t_rows)
+    revisits = sum(r["revisit_nodes"] for r in t_rows)
+    pooled = {
+        "loop_min_matches": chosen,
+        "chosen_on": [p.seed for p in val],
+        "choice": choice,
+        "test_edges": edges,
+        "test_precision": correct / edges if edges else None,
+        "test_precision_lower_95": wilson_lower(correct, edges),
+        "test_recall": found / revisits if revisits else None,
+    }
+    return rows, pooled
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--part", nargs="*", default=["latency", "r50", "online"], choices=["latency", "r50", "online"])
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    conf = load_conf("suite")
+    val, test = prepare_cohort(conf, VAL), prepare_cohort(conf, TEST)
+    old = json.loads((RESULTS / "live.json").read_text()) if (RESULTS / "live.json").is_file() else {}
+    keep = [r for r in old.get("rows", []) if r["part"] not in args.part]  # a part not rerun keeps its rows
+    rows, extra = list(keep), {k: v for k, v in old.items() if k in ("online",) and "online" not in args.part}
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        if "latency" in args.part:
+            rows += latency_rows(test[:2], tmp)
+        if "r50" in args.part:
+            rows += r50_rows(test[0], tmp)
+        if "online" in args.part:
+            r, extra["online"] = online_rows(val, test, tmp)
+            rows += r
+    order = {"latency": 0, "r50": 1, "online": 2}
+    rows.sort(key=lambda r: order[r["part"]])
+    report("live", rows, extra)
+
+
+if __name__ == "__main__":
+    main()
