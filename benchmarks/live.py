@@ -2,7 +2,7 @@
 of 5, for the demo's descriptor (ResNet-18 + GeM, 160 px) and the paper's (ResNet-50 + NetVLAD, 480x640), against the
 offline localize's cost per frame measured in the same run; and the map grown while localizing (loop-closure
 precision and recall against the phantom's ground truth, nodes against the offline mapper, the real-time factor),
-its revisit threshold chosen on a validation patient and measured on the test patients.
+its revisit threshold chosen on the validation patients and measured on the test patients.
 
     python benchmarks/live.py [--part latency|r50|online ...]
 """

@@ -119,7 +119,19 @@ def comparisons_extra(d: dict) -> list[str]:
     return lines
 
 
-EXTRA = {"backbones": comparisons_extra, "suite": suite_extra, "suite_val": suite_extra, "filter_selection": filter_selection_extra,
+def live_extra(d: dict) -> list[str]:
+    o = d.get("online")
+    if not o:
+        return []
+    lines = ["", f"Online mapping: `loop.min_matches` {o['loop_min_matches']} chosen on validation patients "
+             f"{', '.join(map(str, o['chosen_on']))} (the highest recall at precision >= 0.95):", ""]  # fmt: skip
+    lines += table(o["choice"])
+    lines += ["", f"Test patients pooled: {o['test_edges']} loop-closure edges, precision {_cell(o['test_precision'])} "
+              f"(one-sided 95 % lower bound {_cell(o['test_precision_lower_95'])}), recall {_cell(o['test_recall'])}."]  # fmt: skip
+    return lines
+
+
+EXTRA = {"live": live_extra, "backbones": comparisons_extra, "suite": suite_extra, "suite_val": suite_extra, "filter_selection": filter_selection_extra,
          "learning": learning_extra}  # fmt: skip
 
 

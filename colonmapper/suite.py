@@ -36,7 +36,7 @@ from colonmapper.errors import ColonMapperError
 from colonmapper.evaluation import build_groundtruth_benchmark, load_benchmark, mean_average_precision, save_benchmark
 from colonmapper.evaluation.bootstrap import describe_difference, paired_difference
 from colonmapper.evaluation.handcrafted import BagOfSiftWords
-from colonmapper.evaluation.localization_pr import pr_curve, precision_recall_at
+from colonmapper.evaluation.localization_pr import best_lag, pr_curve, precision_recall_at, shift_agreement
 from colonmapper.evaluation.retrieval import benchmark_similarity
 from colonmapper.localization import METHODS, localize_descriptors
 from colonmapper.localization.run import method_rejected
@@ -426,6 +426,16 @@ def evaluate_patient(d: Describer, p: Patient, conf: dict, cache_root: Path) -> 
                 "accepted": r["accepted"].astype(bool),
                 "rejected": np.zeros(len(frames), bool) if rej is None else np.asarray(rej, bool),
             }
+        # a spliced jump: the second half of the queries, then the first; how many steps until each method's node
+        # is within RECOVERY_NODES of the truth again
+        half = len(frames) // 2
+        order = np.r_[half : len(frames), 0:half]
+        spliced = localize_descriptors(topo, q[order], reject, params, th["si_threshold"], conf.get("si_reject", "max"))
+        true_sp = truth[f"{name}_true_node"][order]
+        for m in METHODS:
+            methods[m]["recovery_steps"] = np.asarray(
+                recovery_steps(spliced["methods"][m]["node"], true_sp, len(frames) - half)
+            )
         scores = result["scores"]
         rec["localization"][name] = {
             "labels": truth[f"{name}_labels"],
@@ -437,6 +447,18 @@ def evaluate_patient(d: Describer, p: Patient, conf: dict, cache_root: Path) -> 
         }
     rec["nodes"] = int(topo.num_nodes)
     return rec
+
+
+RECOVERY_NODES = 2  # "recovered": the reported node within this many nodes of the true one
+
+
+def recovery_steps(node: np.ndarray, true_node: np.ndarray, at: int, within: int = RECOVERY_NODES) -> int:
+    """Query steps from the jump at ``at`` until the reported node is within ``within`` nodes of a known true node
+    (the steps left, if it never is)."""
+    for t in range(at, len(node)):
+        if true_node[t] >= 0 and abs(int(node[t]) - int(true_node[t])) <= within:
+            return t - at
+    return len(node) - at
 
 
 def _in_top(scores: np.ndarray, true_node: np.ndarray, k: int) -> np.ndarray:
@@ -505,16 +527,10 @@ def lag_of(records: list[dict], experiments: tuple[str, ...], method: str, max_s
     for r in records:
         for x in experiments:
             lx = r["localization"][x]
-            node, true = lx["methods"][method]["node"], lx["true_node"]
-            for i, k in enumerate(range(-max_shift, max_shift + 1)):
-                a, b = (node[k:], true[: len(true) - k]) if k >= 0 else (node[:k], true[-k:])
-                ok = b >= 0
-                hits[i] += np.sum(a[ok] == b[ok])
-                total[i] += ok.sum()
-    agree = hits / np.maximum(total, 1)
-    shifts = np.arange(-max_shift, max_shift + 1)
-    best = int(shifts[np.lexsort((np.abs(shifts), -np.round(agree, 12)))[0]])
-    return {"lag_query_steps": best, "agreement_at_lag": float(agree.max()), "agreement_at_0": float(agree[max_shift])}
+            true = np.asarray(lx["true_node"])
+            h, n = shift_agreement(lx["methods"][method]["node"], true, true >= 0, max_shift)
+            hits, total = hits + h, total + n
+    return best_lag(hits, total)
 
 
 LOC_GROUPS: dict[str, tuple[str, ...]] = {"all": tuple(EXPERIMENTS), **{x: (x,) for x in EXPERIMENTS}}
@@ -545,6 +561,10 @@ def summarize(records: list[dict]) -> dict:
                 "recall": rc,
                 **lag_of(records, xs, m),
             }
+            steps = [int(r["localization"][x]["methods"][m]["recovery_steps"]) for r in records for x in xs
+                     if "recovery_steps" in r["localization"][x]["methods"][m]]  # fmt: skip
+            if steps:  # after a spliced jump (records of older runs have none)
+                out["localization"][g][m]["recovery_steps_median"] = float(np.median(steps))
         lx = [r["localization"][x] for r in records for x in xs]
         true_node = np.concatenate([v["true_node"] for v in lx])
         known = true_node >= 0

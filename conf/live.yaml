@@ -24,7 +24,7 @@ mask: auto            # without map=: the endoscope's mask for the matcher, as m
 loop:
   min_gap: 10         # a revisit is an answer at a node at least this many nodes older than the newest
   min_matches: null   # matcher inliers that confirm it against one of that node's keyframes (first, middle, last);
-                      # null: 1.5x mapping.min_matches (chosen on a validation patient: benchmarks/live.py)
+                      # null: 1.2x mapping.min_matches (12 at 256 px: chosen on validation patients, benchmarks/live.py)
 serve: null           # a port: serve the live page on http://127.0.0.1:PORT/
 linger: 0.0           # seconds the page keeps serving after the stream ends
 out: null             # a folder: frames.jsonl, summary.json (and map.npz when it grows); null: JSON lines on stdout

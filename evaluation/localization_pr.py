@@ -88,3 +88,30 @@ def pr_curve_public_grid(
         precision.append(tp / int(acc.sum()) if acc.any() else 1.0)
     recall, precision = np.array(recall), np.array(precision)
     return {"recall": recall, "precision": precision, "thresholds": thresholds, "area": pr_area(recall, precision)}
+
+
+def shift_agreement(reported: np.ndarray, truth: np.ndarray, valid: np.ndarray, max_shift: int = 6):
+    """For each shift k in -max_shift..max_shift: (hits, total) of "what is reported at step t equals the truth at
+    step t - k", over the steps whose truth is ``valid``. Sum them over runs, then :func:`best_lag`."""
+    reported, truth, valid = np.asarray(reported), np.asarray(truth), np.asarray(valid, bool)
+    hits, total = np.zeros(2 * max_shift + 1), np.zeros(2 * max_shift + 1)
+    for i, k in enumerate(range(-max_shift, max_shift + 1)):
+        if abs(k) >= len(truth):
+            continue
+        a, b, ok = (
+            (reported[k:], truth[: len(truth) - k], valid[: len(truth) - k])
+            if k >= 0
+            else (reported[:k], truth[-k:], valid[-k:])
+        )
+        hits[i], total[i] = np.sum(a[ok] == b[ok]), ok.sum()
+    return hits, total
+
+
+def best_lag(hits: np.ndarray, total: np.ndarray) -> dict:
+    """How many steps the reported answer trails the truth: the shift of highest agreement (ties: the smallest
+    |k|); with its agreement and the agreement at shift 0."""
+    max_shift = (len(hits) - 1) // 2
+    agree = hits / np.maximum(total, 1)
+    shifts = np.arange(-max_shift, max_shift + 1)
+    best = int(shifts[np.lexsort((np.abs(shifts), -np.round(agree, 12)))[0]])
+    return {"lag_query_steps": best, "agreement_at_lag": float(agree.max()), "agreement_at_0": float(agree[max_shift])}

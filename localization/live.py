@@ -343,9 +343,9 @@ def live(
         if mparams.get("min_matches") is None:
             mparams["min_matches"] = matcher_threshold(matcher_conf or {"name": "sift"}, matcher.name)
         config = MapperConfig(**mparams)
-        # a revisit is confirmed by more inliers than a node's next image needs (chosen on a validation patient:
+        # a revisit is confirmed by more inliers than a node's next image needs (chosen on validation patients:
         # benchmarks/live.py)
-        loop = {"min_gap": 10, "min_matches": round(1.5 * config.min_matches), **(loop_conf or {})}
+        loop = {"min_gap": 10, "min_matches": round(1.2 * config.min_matches), **(loop_conf or {})}
         mapper = OnlineMapper(matcher, config, reject_desc, params, frame_labels, loop)
     page = LivePage(serve, topomap) if serve else None
     if out is not None:

@@ -9,7 +9,13 @@ from pathlib import Path
 
 import numpy as np
 
-from colonmapper.evaluation.localization_pr import pr_curve, pr_curve_public_grid, precision_recall_at
+from colonmapper.evaluation.localization_pr import (
+    best_lag,
+    pr_curve,
+    pr_curve_public_grid,
+    precision_recall_at,
+    shift_agreement,
+)
 from colonmapper.utils import progress, save_npz_atomic, write_json_atomic, write_text_atomic
 
 from .bayes import FILTER_DEFAULTS, BayesFilter, node_scores, reject_test, single_image, single_image_rejected
@@ -116,6 +122,8 @@ def evaluate_localization(
             "recall": rc,
             # the region of the reported node, accepted or not: what the filter gets right, apart from its confidence
             "top1_accuracy": float(np.mean(pred[keep] == true[keep])) if keep.any() else float("nan"),
+            # query steps the reported region trails the labels by (the shift of best agreement; 0: no lag)
+            "lag_query_steps": best_lag(*shift_agreement(pred, true, keep))["lag_query_steps"] if keep.any() else None,
             "curve": {"recall": curve["recall"].tolist(), "precision": curve["precision"].tolist()},
         }
         if public_grid:
@@ -169,10 +177,15 @@ def write_outputs(
         row.append(f"{int(first[node])}-{int(last[node])}")  # which map frames the matched node holds
         w.writerow(row)
     write_text_atomic(out / "frames.csv", buf.getvalue(), overwrite)
-    table = ["| method | PR area | precision | recall |", "|---|---|---|---|"]
+    table = [
+        "| method | PR area | precision | recall | top-1 accuracy | lag (query steps) |",
+        "|---|---|---|---|---|---|",
+    ]
     for m in METHODS:
         s = summary[m]
-        table.append("| " + " | ".join([m] + [_num(s[k]) for k in ("pr_auc", "precision", "recall")]) + " |")
+        lag = "n/a" if s.get("lag_query_steps") is None else str(s["lag_query_steps"])
+        cells = [m] + [_num(s.get(k)) for k in ("pr_auc", "precision", "recall", "top1_accuracy")] + [lag]
+        table.append("| " + " | ".join(cells) + " |")
     write_text_atomic(out / "table.md", "\n".join(table) + "\n", overwrite)
     save_npz_atomic(
         out / "trace.npz",

@@ -273,3 +273,23 @@ def test_localization_summary_gives_top1_accuracy_beside_pr_area():
     s = evaluate_localization(topo, result, np.arange(4), labels)
     assert s["Bayes+R"]["top1_accuracy"] == pytest.approx(2 / 3)  # 'none' frames left out
     assert np.isnan(evaluate_localization(topo, result, np.arange(4), {})["SI"]["top1_accuracy"])  # no labels
+
+
+def test_the_lag_is_the_shift_at_which_reported_regions_agree_with_the_labels_best():
+    from types import SimpleNamespace
+
+    from colonmapper.evaluation.localization_pr import best_lag, shift_agreement
+    from colonmapper.localization.run import evaluate_localization
+
+    regions = ["cecum", "ascending", "transverse", "descending", "sigmoid", "rectum"]
+    truth = np.repeat(np.arange(6), 4)  # 24 query steps through 6 regions
+    late = np.r_[[0, 0], truth[:-2]]  # the answer trails the truth by 2 steps
+    assert best_lag(*shift_agreement(late, truth, np.ones(24, bool)))["lag_query_steps"] == 2
+    assert best_lag(*shift_agreement(truth, truth, np.ones(24, bool)))["lag_query_steps"] == 0
+    topo = SimpleNamespace(node_labels=np.array(regions))
+    methods = {m: {"node": late if m == "Bayes+R" else truth, "score": np.ones(24), "accepted": np.ones(24, bool)}
+               for m in ("SI", "SI+R", "Bayes", "Bayes+R")}  # fmt: skip
+    result = {"methods": methods, "rejected": np.zeros(24, bool), "rejected_si": np.zeros(24, bool)}
+    s = evaluate_localization(topo, result, np.arange(24), {t: regions[r] for t, r in enumerate(truth)})
+    assert s["Bayes+R"]["lag_query_steps"] == 2 and s["SI"]["lag_query_steps"] == 0
+    assert evaluate_localization(topo, result, np.arange(24), {})["SI"]["lag_query_steps"] is None

@@ -143,6 +143,7 @@ def test_suite_reports_every_model_per_patient_and_pooled_with_roles(suite_run):
             for method in ("SI", "SI+R", "Bayes", "Bayes+R"):
                 v = pooled["localization"][group][method]
                 assert 0.0 <= v["pr_auc"] <= 1.0 and 0.0 <= v["top1_accuracy"] <= 1.0
+                assert v["recovery_steps_median"] >= 0  # after the spliced jump
         diag = pooled["diagnostics"]["all"]
         assert 0.0 <= diag["true_node_scores_best"] <= diag["true_node_in_top7"] <= 1.0
         bayes = m["methods_compared"]["Bayes+R - SI+R.all.pr_auc"]
@@ -242,3 +243,13 @@ def test_lag_is_the_shift_that_best_aligns_reported_and_true_nodes():
     assert lag_of(rec, ("x",), "SI")["lag_query_steps"] == 0
     lag = lag_of(rec, ("x",), "Bayes")
     assert lag["lag_query_steps"] in (3, 4, 5) and lag["agreement_at_lag"] > lag["agreement_at_0"]
+
+
+def test_recovery_counts_the_steps_until_the_node_is_near_the_truth_again():
+    from colonmapper.suite import recovery_steps
+
+    true = np.r_[np.arange(10), np.arange(30, 40)]  # a jump of 20 nodes at step 10
+    node = np.r_[np.arange(10), [9, 12, 20, 29, 33, 35, 36, 37, 38, 39]]  # within 2 of the truth from step 14
+    assert recovery_steps(node, true, 10) == 4
+    assert recovery_steps(np.zeros(20, int), true, 10) == 10  # never: the steps left
+    assert recovery_steps(node, np.r_[true[:14], [-1] * 6], 10) == 10  # unknown truth never counts as recovered
