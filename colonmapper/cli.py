@@ -89,7 +89,8 @@ def _usage() -> str:
     lines += [
         "",
         "common keys: device=auto|cpu|cuda|cuda:N|mps  overwrite=false  verbose=false",
-        "'colonmapper <command> --help' lists a command's config groups and defaults.",
+        "'colonmapper <command> --help' lists a command's config groups and keys, with what each means;",
+        "'colonmapper <command> --hydra-help' is Hydra's own help.",
     ]
     return "\n".join(lines)
 
@@ -99,6 +100,49 @@ MAX_MESSAGE = 400  # characters of an error line: a message quoting a huge input
 #: OS errors that are the input's or the machine's, not a bug: one line, exit 2
 USER_OS_ERRORS = {errno.ENAMETOOLONG, errno.EACCES, errno.EPERM, errno.ENOSPC, errno.EROFS, errno.ENOTDIR,
                   errno.EISDIR, errno.ELOOP, errno.EDQUOT, errno.ENOENT}  # fmt: skip
+
+
+def _defaults_list(text: str) -> list:
+    """The ``defaults:`` entries of a command's YAML (strings and one-key mappings), read without Hydra."""
+    import yaml  # PyYAML comes with Hydra; only --help reads YAML here
+
+    return (yaml.safe_load(text) or {}).get("defaults", []) or []
+
+
+def command_help(cmd: str) -> str:
+    """A command's own help: what it does, its config groups with their options, then its keys and every group
+    default's keys with the YAML comments that explain them (Hydra's --help lists every group of the package)."""
+    from importlib.resources import files
+
+    _, _, config_name, doc = COMMANDS[cmd]
+    name = cmd.replace("_", " ")
+    conf = files("colonmapper.conf")
+    text = (conf / f"{config_name}.yaml").read_text()
+    lines = [f"colonmapper {name}: {doc}", "", f"usage: colonmapper {name} key=value ... [--cfg job] [-m]", ""]
+    groups = [e for e in _defaults_list(text) if isinstance(e, dict)]
+    if groups:
+        lines.append("config groups (group=option; a group's keys as group.key=value):")
+        for entry in groups:
+            ((group, default),) = entry.items()
+            options = sorted(f.name[:-5] for f in (conf / group).iterdir() if f.name.endswith(".yaml"))
+            lines.append(f"  {group}: {', '.join(options)}  (default: {default or 'none, optional'})")
+        lines.append("")
+    body = text.split("\n")
+    start = next((i for i, line in enumerate(body) if line.startswith("defaults:")), None)
+    if start is not None:  # the defaults list was shown as groups above
+        end = start + 1
+        while end < len(body) and body[end].startswith(("  -", "  #")):
+            end += 1
+        body = body[:start] + body[end:]
+    lines += [f"keys (conf/{config_name}.yaml):", *[f"  {line}" for line in body if line.strip()], ""]
+    for entry in groups:
+        ((group, default),) = entry.items()
+        if default and (conf / group / f"{default}.yaml").is_file() and group not in ("preset",):
+            sub = (conf / group / f"{default}.yaml").read_text().split("\n")
+            lines += [f"keys of {group}={default} (conf/{group}/{default}.yaml), as {group}.key=value:"]
+            lines += [f"  {line}" for line in sub if line.strip() and not line.startswith("# @package")] + [""]
+    lines.append("common keys: device=auto|cpu|cuda|cuda:N|mps  overwrite=false  verbose=false  seed=0")
+    return "\n".join(lines)
 
 
 def _one_line(e: BaseException) -> str:
@@ -127,6 +171,9 @@ def main(argv: list[str] | None = None) -> int:
     if cmd not in COMMANDS:
         print(f"colonmapper: unknown command '{cmd}' (see 'colonmapper --help')", file=sys.stderr)
         return 2
+    if rest[:1] in (["--help"], ["-h"]):
+        print(command_help(cmd))
+        return 0
     module, fn, config_name, _ = COMMANDS[cmd]
     verbose = any(a in ("verbose=true", "verbose=True", "+verbose=true") for a in rest)
 

@@ -93,6 +93,7 @@ def check_writable(path: str | os.PathLike) -> Path:
 
 LOCK_NAME = ".colonmapper.lock"
 _locks: set[Path] = set()  # output folders this process has claimed
+_created: set[Path] = set()  # ... and those it made: a command that fails before writing leaves no folder
 
 
 def _pid_alive(pid: int) -> bool:
@@ -109,10 +110,15 @@ def claim_output_dir(path: str | os.PathLike) -> Path:
     """One writer per output folder: a lock file holding the writer's pid, released when the command ends (or the
     process exits). A folder another live process holds is refused; a lock left by a killed one is taken over."""
     path = Path(path)
+    if os.environ.get("RANK", "0") != "0":  # a DDP worker: rank 0 holds the folder for the run
+        return path
+    created = not path.exists()
     path.mkdir(parents=True, exist_ok=True)
     lock = path / LOCK_NAME
     if lock.resolve() in _locks:
         return path
+    if created:
+        _created.add(path.resolve())
     for _ in range(2):
         try:
             fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
@@ -157,13 +163,17 @@ def release_output_dirs(failed: bool = False) -> None:
     for lock in list(_locks):
         try:
             if lock.read_text().strip() == str(os.getpid()):
-                if failed:
+                folder = lock.parent
+                if failed and any(p.name != LOCK_NAME for p in folder.iterdir()):
                     lock.write_text(INTERRUPTED)
                 else:
                     lock.unlink()
+                    if failed and folder in _created:  # nothing written: the folder goes too
+                        folder.rmdir()
         except OSError:
             pass
         _locks.discard(lock)
+        _created.discard(lock.parent)
 
 
 atexit.register(release_output_dirs)

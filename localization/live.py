@@ -28,7 +28,13 @@ from colonmapper.data import load_frame_labels, open_sequence, resolve_mask
 from colonmapper.errors import ColonMapperError
 from colonmapper.mapping import MapBuilder, MapperConfig, build_matcher, load_map, node_labels_by_majority
 from colonmapper.mapping.build import assemble_map
-from colonmapper.models.describer import describe_array, describe_frame, describer_device, open_describer
+from colonmapper.models.describer import (
+    ASPECT_TOLERANCE,
+    describe_array,
+    describe_frame,
+    describer_device,
+    open_describer,
+)
 from colonmapper.thresholds import filter_params, resolve_thresholds
 from colonmapper.utils import prepare_output_dir, write_json_atomic
 
@@ -37,7 +43,6 @@ from .bayes import BayesFilter
 logger = logging.getLogger(__name__)
 
 FOLDER_FPS = 50.0  # a frame folder carries no rate: EndoMapper's 50 fps unless source_fps says otherwise
-ASPECT_TOLERANCE = 0.02  # frames whose aspect ratio differs more from the model's input would be stretched
 
 
 @dataclass

@@ -4,7 +4,8 @@ No server and no internet: thumbnails are embedded as JPEG data URLs, the data a
 lines of plain JavaScript. A person steps (buttons, arrow keys, slider) or plays through the query frames and
 sees the frame, the Bayes+R posterior over the nodes as a bar strip, p_sum, the accepted node's images, the
 ground-truth and predicted region bands with a cursor, and the map as a strip of node thumbnails with the
-current belief on it. ``?frame=K`` in the page's address opens frame K.
+current belief on it. ``?frame=K`` in the page's address opens the sequence's frame K (the nearest answered
+one), ``?step=K`` the K-th answered frame.
 """
 
 from __future__ import annotations
@@ -191,6 +192,14 @@ document.getElementById("play").onclick = () => {
 };
 document.addEventListener("keydown", e => { if (e.key === "ArrowRight") show(t + 1); if (e.key === "ArrowLeft") show(t - 1); });
 if (!N) document.getElementById("controls").style.display = "none";
-show(+(new URLSearchParams(location.search).get("frame") || 0));
+// ?frame=K: the sequence's frame K (or the nearest answered one); ?step=K: the K-th answered frame
+const Q = new URLSearchParams(location.search);
+let start = +(Q.get("step") || 0);
+if (Q.get("frame") !== null && N) {
+  const k = +Q.get("frame");
+  start = 0;
+  D.frames.forEach((f, i) => { if (Math.abs(f.id - k) < Math.abs(D.frames[start].id - k)) start = i; });
+}
+show(start);
 </script></body></html>
 """

@@ -78,8 +78,11 @@ def build_index(
         all_rows.append(ia)
         all_cols.append(ib)
         folder = Path(path).parent
-        for a, b in read_cluster_links(folder / "cluster_links.csv", missing_ok=True):
-            all_links.append((a + c_offset, b + c_offset))
+        links = read_cluster_links(folder / "cluster_links.csv", missing_ok=True)
+        if links:  # said, so that a user knows the links were (or were not) used
+            logger.info("%s: %d cluster links read (their clusters are never each other's negatives)",
+                        folder / "cluster_links.csv", len(links))  # fmt: skip
+        all_links += [(a + c_offset, b + c_offset) for a, b in links]
         for q, pp in read_positive_pairs(folder / "positives.csv", missing_ok=True):
             if q not in pos or pp not in pos:
                 raise ColonMapperError(f"{folder / 'positives.csv'}: frame {q if q not in pos else pp} not in {path}")

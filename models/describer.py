@@ -156,6 +156,23 @@ def describe_array(describer, images: np.ndarray, batch_size: int = 32) -> np.nd
     return describe_images(describer, images, batch_size)
 
 
+ASPECT_TOLERANCE = 0.02
+
+
+def warn_aspect(sequence, input_size) -> None:
+    """Say so when frames are resized to a model input of another aspect ratio: they are squashed, not cropped."""
+    if input_size is None or not len(sequence):
+        return
+    h, w = sequence.image_shape
+    mh, mw = (int(v) for v in input_size)
+    if abs((w / h) / (mw / mh) - 1) > ASPECT_TOLERANCE:
+        logger.warning(
+            "%s: frames of %dx%d are resized to the model's input %dx%d: their aspect ratio changes (train and "
+            "describe at an input of the frames' shape, e.g. model.input_size=[%d,%d], to keep it)",
+            sequence.root, w, h, mw, mh, mh, round(mh * w / h),
+        )  # fmt: skip
+
+
 def describe_frame(describer, image: np.ndarray) -> np.ndarray:
     """(D,) descriptor of one uint8 RGB frame, resized to the model's input as the sequence loader resizes
     (``INTER_AREA``): a frame described alone gets the descriptor :func:`sequence_descriptors` gives it."""
@@ -190,6 +207,7 @@ def sequence_descriptors(
         from .checkpoint import model_fingerprint  # torch, as above
 
         fp = model_fingerprint(describer)
+    warn_aspect(sequence, getattr(describer, "input_size", None))
     return cached_store(
         store,
         fp,

@@ -75,6 +75,16 @@ def test_hydra_help_and_cfg_job():
     assert "aggregation: gem" in r.stdout and "positive: easy" in r.stdout
 
 
+def test_a_commands_help_lists_its_own_groups_and_keys_with_their_comments():
+    r = cli("live", "--help")
+    assert r.returncode == 0
+    assert "every: 5              # localize 1 frame of `every` (the paper's 1 of 5)" in r.stdout
+    assert "matcher: disk_lightglue, loftr, sift  (default: sift)" in r.stdout
+    assert "keys of filter=default (conf/filter/default.yaml)" in r.stdout and "alpha: 0.05" in r.stdout
+    r = cli("covis", "--help")
+    assert r.returncode == 0 and "augment:" not in r.stdout and "optim:" not in r.stdout  # not covis's groups
+
+
 def test_wheel_maps_folders_into_one_namespace(tmp_path):
     r = subprocess.run(
         [

@@ -66,6 +66,7 @@ def test_the_readme_recipe_runs_on_two_videos(tiny_phantom, tmp_path):
     r = cm("localize", f"checkpoint={best}", "map=map/map.npz", "sequence=next_exploration.mp4", "out=loc",
            cwd=tmp_path)  # fmt: skip
     assert "no reject images" in r.stderr and "no query frame has a region label" in r.stderr
+    assert "frames of 160x128 are resized to the model's input 64x64: their aspect ratio changes" in r.stderr
     summary = json.loads((tmp_path / "loc" / "summary.json").read_text())  # strict JSON: no NaN
     assert summary["labelled_frames"] == 0 and summary["Bayes+R"]["pr_auc"] is None
     rows = list(csv.DictReader((tmp_path / "loc" / "frames.csv").open()))

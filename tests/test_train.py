@@ -346,6 +346,11 @@ def test_a_calibration_that_cannot_be_fitted_does_not_fail_the_training(train_da
         res = trainer.train(MODEL, [str(train_data / "c0" / "covis.npz")], tmp_path, conf, None, "cpu")
     assert res["epochs"] == 1 and load_descriptor(tmp_path / "best.pt").thresholds is None
     assert "not calibrated (calibration needs at least 20" in caplog.text and "paper's thresholds" in caplog.text
+    # one video, no validation: said, and no training loss reported as an mAP
+    assert "no validation benchmark" in caplog.text and "lowest training loss" in caplog.text
+    assert res["best_val_map"] is None and res["chosen_by"] == "training loss"
+    assert res["history"][0]["val_map"] is None
+    assert load_descriptor(tmp_path / "best.pt").provenance["chosen_by"] == "training loss"
 
 
 def test_training_image_bank_is_bounded_and_returns_the_same_pixels(train_data):

@@ -67,9 +67,9 @@ CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shuti
 
 @pytest.mark.skipif(CHROMIUM is None, reason="no Chromium here (apt-get install chromium)")
 def test_the_page_in_a_headless_browser_steps_frames_and_posterior(replay, tmp_path):
-    def dom(frame: int) -> str:
+    def dom(step: int, query: str = "step") -> str:
         r = subprocess.run(
-            [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--dump-dom", f"file://{replay}?frame={frame}"],
+            [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--dump-dom", f"file://{replay}?{query}={step}"],
             capture_output=True, text=True, timeout=120,
         )  # fmt: skip
         assert r.returncode == 0, r.stderr[-2000:]
@@ -81,6 +81,9 @@ def test_the_page_in_a_headless_browser_steps_frames_and_posterior(replay, tmp_p
         f = data["frames"][k]
         assert f'data-frame="{f["id"]}"' in html  # the script ran and shows the frame asked for
         assert f'<b id="frame-id">{f["id"]}</b>' in html and f'<b id="truth">{f["truth"]}</b>' in html
+    # ?frame= is the sequence's own frame number (as frames.csv and the video count), not the answer's index
+    by_id = dom(data["frames"][5]["id"], "frame")
+    assert f'<b id="frame-id">{data["frames"][5]["id"]}</b>' in by_id
     post = [re.search(r'data-posterior="([^"]*)"', h).group(1) for h in (first, later)]
     assert post[0] != post[1]  # stepping changes the posterior shown
     shot = tmp_path / "viewer.png"

@@ -36,7 +36,7 @@ def run(cfg: DictConfig) -> None:
         monitor=monitor,
         calibrate=bool(cfg.calibrate),
     )
-    print(json.dumps({"best_val_map": res["best_val_map"], "epochs": res["epochs"]}))
+    print(json.dumps({"best_val_map": res["best_val_map"], "chosen_by": res["chosen_by"], "epochs": res["epochs"]}))
     print(
         f"wrote {cfg.out}/best.pt, last.pt, history.json, tb/"
         + (", calibration.json, calibration.png" if cfg.calibrate else "")

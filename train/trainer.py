@@ -339,6 +339,11 @@ class _Training:
                 self.val_benchmark,
                 shared,
             )
+        if self.val is None:
+            logger.warning(
+                "no validation benchmark (data.val_benchmark=...): best.pt is the epoch of lowest training loss and "
+                "nothing stops early on mAP; validate on frames the model never trains on (another exploration)"
+            )
         self.monitors = {name: load_benchmark(path) for name, path in (monitor or {}).items()}
         self.val_cache = FrameCache(None)
 
@@ -473,14 +478,16 @@ class _Training:
         self.model.eval()
         val = self.val
         val_res = evaluate_benchmark(val, model_describer(self.model, self.val_cache), "cpu") if val else None
-        val_map = val_res["mAP"] if val_res else -float(np.mean(stats.losses))
+        # what chooses best.pt: validation mAP, or without validation the training loss (never called an mAP)
+        val_map = val_res["mAP"] if val_res else None
+        score = val_map if val_res else -float(np.mean(stats.losses))
         monitored = {
             name: evaluate_benchmark(b, model_describer(self.model, self.val_cache), "cpu")
             for name, b in self.monitors.items()
         }
-        self.improved = val_map > prog.best_map
+        self.improved = score > prog.best_map
         if self.improved:
-            prog.best_map, prog.bad_epochs = val_map, 0
+            prog.best_map, prog.bad_epochs = score, 0
         else:
             prog.bad_epochs += 1
         rec = {
@@ -491,6 +498,7 @@ class _Training:
             "hardest_neg_sim": float(np.mean(np.concatenate(stats.neg_sims))),
             "val": val_res,
             "val_map": val_map,
+            "chosen_by": "validation mAP" if val_res else "training loss",
             "seconds": time.time() - t_epoch,
             "mining_seconds": stats.t_mine,
             "train_seconds": stats.t_train,
@@ -515,6 +523,7 @@ class _Training:
             "covis": [str(c) for c in self.covis_files],
             "epoch": epoch,
             "val_map": rec["val_map"],
+            "chosen_by": rec["chosen_by"],
             "val_benchmark": str(self.val_benchmark) if self.val_benchmark else None,
             "mining": self.mc,
         }
@@ -565,7 +574,9 @@ def train(
     if calibrate:
         run.calibrate()
     prog = run.progress
-    return {"best_val_map": prog.best_map, "epochs": len(prog.history), "history": prog.history}
+    chosen_by = "validation mAP" if run.val is not None else "training loss"
+    best = prog.best_map if run.val is not None else None  # without validation there is no mAP to report
+    return {"best_val_map": best, "chosen_by": chosen_by, "epochs": len(prog.history), "history": prog.history}
 
 
 def _plain_run(d: dict) -> dict:
