@@ -32,7 +32,9 @@ from _common import report  # noqa: E402
 from colonmapper.colmap_covis import default_conf as covis_default  # noqa: E402
 from colonmapper.colmap_covis import reconstruct_all  # noqa: E402
 from colonmapper.colmap_covis.covisibility import load_covis  # noqa: E402
-from colonmapper.colmap_covis.link import (  # noqa: E402
+from colonmapper.data import open_sequence, resolve_mask  # noqa: E402
+from colonmapper.evaluation.run import untrained_model  # noqa: E402
+from colonmapper.mapping.link import (  # noqa: E402
     at_threshold,
     confidence,
     default_conf,
@@ -40,8 +42,6 @@ from colonmapper.colmap_covis.link import (  # noqa: E402
     pr_figure,
     precision_recall,
 )
-from colonmapper.data import open_sequence, resolve_mask  # noqa: E402
-from colonmapper.evaluation.run import untrained_model  # noqa: E402
 from colonmapper.mapping.matchers import build_matcher  # noqa: E402
 from colonmapper.models import load_descriptor  # noqa: E402
 from colonmapper.models.networks import phantom_weights  # noqa: E402

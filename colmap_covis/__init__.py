@@ -1,6 +1,7 @@
 """COLMAP covisibility mining: pycolmap reconstruction per sequence, covisibility graphs, manual links."""
 
 from .covisibility import (
+    cluster_links_from_groundtruth,
     covisible_pairs,
     from_reconstructions,
     groundtruth_covis,
@@ -19,6 +20,7 @@ from .model_import import find_models, import_models
 from .reconstruct import default_conf, reconstruct_all, reconstruct_sequence
 
 __all__ = [
+    "cluster_links_from_groundtruth",
     "covisible_pairs",
     "from_reconstructions",
     "groundtruth_covis",

@@ -1,4 +1,4 @@
-"""CLI of ``colonmapper covis`` and ``colonmapper covis suggest``."""
+"""CLI of ``colonmapper covis`` (``covis suggest`` and ``link`` are in :mod:`colonmapper.mapping.cli`)."""
 
 from __future__ import annotations
 
@@ -10,10 +10,8 @@ from omegaconf import DictConfig, OmegaConf
 from colonmapper.errors import ColonMapperError
 from colonmapper.utils import write_json_atomic
 
-from .link import link
 from .model_import import import_models
 from .reconstruct import default_conf, reconstruct_all
-from .suggest import suggest_links
 
 logger = logging.getLogger(__name__)
 
@@ -64,38 +62,3 @@ def run(cfg: DictConfig) -> None:
             f"{len(failed)} of {len(rows)} sequences failed ({failed[0]['sequence']} first); the others are in {out}, "
             f"a rerun redoes only the failed ones"
         )
-
-
-def suggest(cfg: DictConfig) -> None:
-    """``colonmapper covis suggest``: parses and calls :func:`colonmapper.colmap_covis.suggest.suggest_links`."""
-    r = suggest_links(cfg.covis, cfg.out, cfg.checkpoint, int(cfg.top), cfg.device, bool(cfg.overwrite))
-    print(
-        f"wrote {r['csv']} and {r['images']} pair images; confirmed links go to "
-        f"a cluster_links CSV (cluster_a,cluster_b)"
-    )
-
-
-def run_link(cfg: DictConfig) -> None:
-    """``colonmapper link``: parses and calls :func:`colonmapper.colmap_covis.link.link`."""
-    covis = [cfg.covis] if isinstance(cfg.covis, str) else list(cfg.covis)
-    if not covis:
-        raise ColonMapperError("link needs covis=[covis.npz,...]")
-    s = link(
-        covis,
-        cfg.out,
-        cfg.checkpoint,
-        OmegaConf.to_container(cfg.link),
-        cfg.device,
-        into_covis=bool(cfg.into_covis),
-        overwrite=bool(cfg.overwrite),
-    )
-    for row in s["sequences"]:
-        graph = f"; map of {row['map_nodes']} nodes, {row['map_loops']} loop edge(s)" if "map_nodes" in row else ""
-        print(f"{row['name']}: {row['clusters']} clusters, {row['links']} links of {row['pairs']} pairs{graph}")
-    ev = s.get("evaluation")
-    if ev:
-        print(
-            f"against ground truth: precision {ev['precision']:.3f} recall {ev['recall']:.3f} at threshold "
-            f"{ev['threshold']:.2f} ({ev['false_links']} false, {ev['missed_links']} missed), AP {ev['ap']:.3f}"
-        )
-    print(f"wrote {cfg.out}/<sequence>/cluster_links.csv and links.json, {cfg.out}/summary.json")

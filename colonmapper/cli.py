@@ -22,19 +22,19 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
         "reconstruct sequences with COLMAP and mine covisibility",
     ),
     "covis_suggest": (
-        "colonmapper.colmap_covis.cli",
+        "colonmapper.mapping.cli",
         "suggest",
         "covis_suggest",
         "rank candidate cluster links for manual labelling (colonmapper covis suggest)",
     ),
     "link": (
-        "colonmapper.colmap_covis.cli",
+        "colonmapper.mapping.cli",
         "run_link",
         "link",
         "link the COLMAP clusters that image the same place (training's cluster_links.csv)",
     ),
     "extract": ("colonmapper.models.cli", "extract", "extract", "extract global descriptors into a store"),
-    "convert": ("colonmapper.models.cli", "convert", "convert", "import a published ColonMapper checkpoint"),
+    "convert": ("colonmapper.mapping.cli", "convert", "convert", "import a published ColonMapper checkpoint"),
     "export": ("colonmapper.models.cli", "export", "export", "export a descriptor to TorchScript"),
     "train": ("colonmapper.train.cli", "run", "train", "train a descriptor with triplet loss and mining"),
     "pretrain": (

@@ -26,7 +26,6 @@ from omegaconf import DictConfig, OmegaConf
 from colonmapper.colmap_covis import default_conf as covis_default
 from colonmapper.colmap_covis import load_covis, read_cluster_links, reconstruct_all, write_pairs_csv
 from colonmapper.colmap_covis.covisibility import cluster_links_from_groundtruth
-from colonmapper.colmap_covis.link import link_sequence
 from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence, read_labels
 from colonmapper.errors import ColonMapperError
@@ -40,6 +39,7 @@ from colonmapper.localization.run import evaluate_localization, localize_descrip
 from colonmapper.localization.viewer import write_viewer
 from colonmapper.mapping import MapperConfig, SiftMatcher, build_map, load_map
 from colonmapper.mapping.figures import map_figure
+from colonmapper.mapping.link import link_sequence
 from colonmapper.models import cached_descriptors, describe_images, load_descriptor
 from colonmapper.models.describer import open_describer
 from colonmapper.models.networks import phantom_weights

@@ -1,5 +1,5 @@
 # colonmapper link covis=[covis/SEQ/covis.npz,...] checkpoint=model.pt out=DIR
-# Which COLMAP clusters of a sequence image the same colon place (colmap_covis/link.py): what a person links by
+# Which COLMAP clusters of a sequence image the same colon place (mapping/link.py): what a person links by
 # hand for training (cluster_links.csv), decided from descriptor similarity, matcher verification and priors.
 defaults:
   - common

@@ -1,15 +1,21 @@
-"""CLI of ``colonmapper map``: parses the config and calls :mod:`colonmapper.mapping.step`."""
+"""CLI of ``colonmapper map``, ``link``, ``covis suggest`` and ``convert``: each parses its config and calls one step
+function (linking a training exploration's clusters is mapping it: descriptors, a matcher, revisits)."""
 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
 from colonmapper.errors import ColonMapperError
 from colonmapper.thresholds import describe as describe_thresholds
+from colonmapper.utils import check_output
 
+from .legacy import NotACanonicalMap, convert_public_map, is_public_map
+from .link import link
 from .step import map_canonical, map_sequence
+from .suggest import suggest_links
 
 
 def run(cfg: DictConfig) -> None:
@@ -47,3 +53,64 @@ def run(cfg: DictConfig) -> None:
     print(describe_thresholds(r["thresholds"]))
     print(json.dumps({k: v for k, v in r["stats"].items() if k not in ("matcher", "s_skip", "thresholds")}))
     print(f"wrote {r['map']} and {r['figure']}")
+
+
+def convert(cfg: DictConfig) -> None:
+    """By content: the authors' canonical map (a pickle) -> map file; ColonMapper's release (dvgl layout) or a
+    cirtorch checkpoint (Morlana et al. 2021) -> checkpoint."""
+    # torch only here: map and localize run without it (an ONNX describer)
+    from colonmapper.models.checkpoint import convert_checkpoint, read_checkpoint
+
+    check_output(cfg.out, bool(cfg.overwrite))
+    src = Path(cfg.src)
+    if not src.is_file():
+        raise ColonMapperError(f"{src}: file not found")
+    if is_public_map(src):
+        try:
+            fp = read_checkpoint(cfg.checkpoint)["fingerprint"] if cfg.get("checkpoint") else "imported"
+            out = convert_public_map(
+                src, cfg.out, fingerprint=fp, sequence_root=cfg.get("sequence_root"), overwrite=bool(cfg.overwrite)
+            )
+            print(f"wrote {out} (canonical map; descriptors of model {fp})")
+            return
+        except NotACanonicalMap:
+            pass  # a pickle, but an old-style torch file: convert it as a checkpoint
+    out, layout = convert_checkpoint(
+        src, cfg.out, arch=cfg.arch, input_size=tuple(cfg.input_size), overwrite=bool(cfg.overwrite)
+    )
+    print(f"wrote {out} ({layout} layout)")
+
+
+def suggest(cfg: DictConfig) -> None:
+    """``colonmapper covis suggest``: parses and calls :func:`colonmapper.mapping.suggest.suggest_links`."""
+    r = suggest_links(cfg.covis, cfg.out, cfg.checkpoint, int(cfg.top), cfg.device, bool(cfg.overwrite))
+    print(
+        f"wrote {r['csv']} and {r['images']} pair images; confirmed links go to "
+        f"a cluster_links CSV (cluster_a,cluster_b)"
+    )
+
+
+def run_link(cfg: DictConfig) -> None:
+    """``colonmapper link``: parses and calls :func:`colonmapper.mapping.link.link`."""
+    covis = [cfg.covis] if isinstance(cfg.covis, str) else list(cfg.covis)
+    if not covis:
+        raise ColonMapperError("link needs covis=[covis.npz,...]")
+    s = link(
+        covis,
+        cfg.out,
+        cfg.checkpoint,
+        OmegaConf.to_container(cfg.link),
+        cfg.device,
+        into_covis=bool(cfg.into_covis),
+        overwrite=bool(cfg.overwrite),
+    )
+    for row in s["sequences"]:
+        graph = f"; map of {row['map_nodes']} nodes, {row['map_loops']} loop edge(s)" if "map_nodes" in row else ""
+        print(f"{row['name']}: {row['clusters']} clusters, {row['links']} links of {row['pairs']} pairs{graph}")
+    ev = s.get("evaluation")
+    if ev:
+        print(
+            f"against ground truth: precision {ev['precision']:.3f} recall {ev['recall']:.3f} at threshold "
+            f"{ev['threshold']:.2f} ({ev['false_links']} false, {ev['missed_links']} missed), AP {ev['ap']:.3f}"
+        )
+    print(f"wrote {cfg.out}/<sequence>/cluster_links.csv and links.json, {cfg.out}/summary.json")

@@ -50,7 +50,7 @@ class SiftMatcher:
         self.mask, self.ratio, self.ransac_px, self.image_size = mask, ratio, ransac_px, image_size
         self.sift = cv2.SIFT_create(nfeatures=max_features)
         self.bf = cv2.BFMatcher(cv2.NORM_L2)
-        # least recently used first; 64 frames hold both clusters of a link's verification grid (colmap_covis/link.py)
+        # least recently used first; 64 frames hold both clusters of a link's verification grid (mapping/link.py)
         self._cache: OrderedDict[int, tuple] = OrderedDict()
 
     def _features(self, img: np.ndarray):

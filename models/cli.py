@@ -9,10 +9,9 @@ from omegaconf import DictConfig
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.hloc import image_name, write_global_descriptors
-from colonmapper.mapping.legacy import NotACanonicalMap, convert_public_map, is_public_map
 from colonmapper.utils import check_output, prepare_output_file
 
-from .checkpoint import convert_checkpoint, export_onnx, export_torchscript, load_descriptor, read_checkpoint
+from .checkpoint import export_onnx, export_torchscript, load_descriptor
 from .describer import extract_all, open_describer, sequence_descriptors
 
 HLOC_SUFFIXES = (".h5", ".hdf5")
@@ -48,29 +47,6 @@ def extract(cfg: DictConfig) -> None:
             replace=bool(cfg.overwrite),
         )
         print(f"{s}: {len(ids)} descriptors of dim {desc.shape[1]} -> {store}")
-
-
-def convert(cfg: DictConfig) -> None:
-    """By content: the authors' canonical map (a pickle) -> map file; ColonMapper's release (dvgl layout) or a
-    cirtorch checkpoint (Morlana et al. 2021) -> checkpoint."""
-    check_output(cfg.out, bool(cfg.overwrite))
-    src = Path(cfg.src)
-    if not src.is_file():
-        raise ColonMapperError(f"{src}: file not found")
-    if is_public_map(src):
-        try:
-            fp = read_checkpoint(cfg.checkpoint)["fingerprint"] if cfg.get("checkpoint") else "imported"
-            out = convert_public_map(
-                src, cfg.out, fingerprint=fp, sequence_root=cfg.get("sequence_root"), overwrite=bool(cfg.overwrite)
-            )
-            print(f"wrote {out} (canonical map; descriptors of model {fp})")
-            return
-        except NotACanonicalMap:
-            pass  # a pickle, but an old-style torch file: convert it as a checkpoint
-    out, layout = convert_checkpoint(
-        src, cfg.out, arch=cfg.arch, input_size=tuple(cfg.input_size), overwrite=bool(cfg.overwrite)
-    )
-    print(f"wrote {out} ({layout} layout)")
 
 
 def export(cfg: DictConfig) -> None:

@@ -23,6 +23,10 @@ def test_quick_demo_end_to_end(tmp_path):
         for m in ("SI", "SI+R", "Bayes", "Bayes+R"):
             assert 0 <= s["localization"][q][m]["pr_auc"] <= 1
     assert s["mapping"]["nodes"] >= 1 and s["covis"]["registered"] > 0
+    # quality, not only ranges (the demo is deterministic): the trained descriptor tells places apart better than
+    # the same network untrained
+    r = s["retrieval"]
+    assert r["trained"]["cross"]["mAP"] > r["untrained"]["cross"]["mAP"], r
     # the report's claims carry paired intervals: Bayes+R against SI+R, and the trained model against its start
     loc_diff = s["intervals"]["Bayes+R - SI+R (PR area)"]
     for q in ("intra", "cross"):

@@ -26,13 +26,11 @@ from pathlib import Path
 
 import numpy as np
 
+from colonmapper.colmap_covis import cluster_links_from_groundtruth, linked_clusters, load_covis
 from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence, read_labels, resolve_mask
 from colonmapper.errors import ColonMapperError
 from colonmapper.evaluation.metrics import average_precision
-from colonmapper.mapping import TopoMap, node_labels_by_majority, relative_image_paths
-from colonmapper.mapping.figures import REGION_COLORS
-from colonmapper.mapping.matchers import build_matcher
 from colonmapper.models.describer import describe_array, describer_device, open_describer
 from colonmapper.utils import (
     atomic_path,
@@ -45,7 +43,9 @@ from colonmapper.utils import (
     write_text_atomic,
 )
 
-from .covisibility import cluster_links_from_groundtruth, linked_clusters, load_covis
+from .figures import REGION_COLORS
+from .mapfile import TopoMap, node_labels_by_majority, relative_image_paths
+from .matchers import build_matcher
 from .suggest import tiny_image_descriptors
 
 logger = logging.getLogger(__name__)

@@ -8,11 +8,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from colonmapper.colmap_covis import load_covis
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.utils import atomic_path, check_output, write_text_atomic
-
-from .covisibility import load_covis
 
 
 def tiny_image_descriptors(imgs: np.ndarray) -> np.ndarray:

@@ -1,0 +1,92 @@
+"""The layering of docs/architecture.md as a check: a module imports only from its own layer and the layers below
+(lazy imports inside functions included). Import tools cannot read these folders (they are mapped into the
+``colonmapper`` package by ``package-dir``), so the imports are read from the source files."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+#: bottom to top; the shared core (colonmapper's own modules but the three at the top, and conf) under every stage
+LAYERS: list[tuple[str, ...]] = [
+    ("core", "conf"),
+    ("data",),
+    ("phantom",),
+    ("colmap_covis",),
+    ("mining",),
+    ("models",),
+    ("evaluation",),
+    ("train",),
+    ("mapping",),
+    ("localization",),
+    ("suite", "demo", "cli"),
+]
+TOP = {"suite", "demo", "cli"}  # modules of colonmapper/ that sit above the stages
+STAGES = [s for layer in LAYERS for s in layer if s not in ("core",) and s not in TOP]
+
+
+def layer_of(unit: str) -> int:
+    return next(i for i, layer in enumerate(LAYERS) if unit in layer)
+
+
+def unit_of_file(path: Path) -> str:
+    rel = path.relative_to(ROOT)
+    if rel.parts[0] == "colonmapper":
+        return path.stem if path.stem in TOP else "core"
+    return rel.parts[0]
+
+
+def unit_of_module(name: str) -> str | None:
+    parts = name.split(".")
+    if parts[0] != "colonmapper":
+        return None
+    if len(parts) == 1:
+        return "core"
+    if parts[1] in STAGES:
+        return parts[1]
+    return parts[1] if parts[1] in TOP else "core"
+
+
+def imports() -> list[tuple[str, str, str, int]]:
+    """(importer unit, imported unit, file, line) of every absolute colonmapper import."""
+    out = []
+    for folder in ["colonmapper", *STAGES]:
+        for f in sorted((ROOT / folder).rglob("*.py")):
+            for node in ast.walk(ast.parse(f.read_text())):
+                names = []
+                if isinstance(node, ast.ImportFrom) and node.module and not node.level:
+                    names = [node.module]
+                elif isinstance(node, ast.Import):
+                    names = [a.name for a in node.names]
+                for n in names:
+                    unit = unit_of_module(n)
+                    if unit is not None:
+                        out.append((unit_of_file(f), unit, str(f.relative_to(ROOT)), node.lineno))
+    return out
+
+
+def upward(found) -> list[str]:
+    return [f"{file}:{line}: {a} imports {b}" for a, b, file, line in found if layer_of(b) > layer_of(a)]
+
+
+def test_no_module_imports_from_a_layer_above_its_own():
+    found = imports()
+    assert len(found) > 100  # the reader sees the imports
+    bad = upward(found)
+    assert not bad, "imports against the layers (docs/architecture.md):\n" + "\n".join(bad)
+
+
+def test_no_two_stages_import_each_other():
+    pairs = {(a, b) for a, b, _, _ in imports() if a != b}
+    assert not {(a, b) for a, b in pairs if (b, a) in pairs}
+
+
+def test_the_check_catches_an_upward_import():
+    # models/cli.py once imported mapping/legacy.py, and colmap_covis/link.py mapping and evaluation
+    assert upward([("models", unit_of_module("colonmapper.mapping.legacy"), "models/cli.py", 12)])
+    assert upward([("colmap_covis", unit_of_module("colonmapper.evaluation.metrics"), "colmap_covis/link.py", 32)])
+    assert not upward([("localization", unit_of_module("colonmapper.models.describer"), "localization/live.py", 1)])
+    assert unit_of_module("colonmapper.utils") == "core" and unit_of_module("colonmapper.demo") == "demo"
+    assert layer_of("core") < layer_of("data") < layer_of("mapping") < layer_of("cli")
