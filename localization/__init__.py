@@ -2,7 +2,7 @@
 
 from .bayes import (
     DECISIONS,
-    MODEL_DEFAULTS,
+    PAPER_FILTER_THRESHOLDS,
     REJECT_RULES,
     BayesFilter,
     StepResult,
@@ -37,7 +37,7 @@ __all__ = [
     "initial_belief",
     "DECISIONS",
     "REJECT_RULES",
-    "MODEL_DEFAULTS",
+    "PAPER_FILTER_THRESHOLDS",
     "METHODS",
     "localize_descriptors",
     "localize",

@@ -20,11 +20,13 @@ DECISIONS = ("p_sum", "posterior", "window_mode")
 
 #: Paper defaults per aggregation: likelihood low-score threshold/value and single-image acceptance (from the
 #: one table of the paper's thresholds, ``colonmapper.thresholds``).
-MODEL_DEFAULTS = {agg: {k: v for k, v in th.items() if k != "s_skip"} for agg, th in PAPER_THRESHOLDS.items()}
+PAPER_FILTER_THRESHOLDS = {agg: {k: v for k, v in th.items() if k != "s_skip"} for agg, th in PAPER_THRESHOLDS.items()}
 LIKELIHOODS = ("paper", "calibrated", "tempered", "rank")
 # the CLI's filter settings (conf/localize.yaml) are the defaults below
 FILTER_DEFAULTS = load_conf("filter/default")
-_NETVLAD = MODEL_DEFAULTS["netvlad"]  # the thresholds that conf leaves to the checkpoint: the paper's NetVLAD ones
+_NETVLAD = PAPER_FILTER_THRESHOLDS[
+    "netvlad"
+]  # the thresholds that conf leaves to the checkpoint: the paper's NetVLAD ones
 
 
 def window_sum(x: np.ndarray, radius: int) -> np.ndarray:

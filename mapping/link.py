@@ -398,7 +398,8 @@ def link(
 
 
 def pr_figure(curves: dict[str, dict], path: str | Path, title: str = "cluster links") -> Path:
-    """Precision/recall curves of link confidence (one per variant), the issue's target marked."""
+    """Precision/recall curves of link confidence (one per variant); dotted: precision 0.95 and recall 0.7, the
+    operating point linking aims for (a false link removes true negatives from training)."""
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(5, 4))
     for name, c in curves.items():

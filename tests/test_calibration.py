@@ -14,7 +14,13 @@ from colonmapper.errors import ColonMapperError
 from colonmapper.localization import BayesFilter
 from colonmapper.models import DescriptorNet, load_descriptor, read_checkpoint, save_checkpoint
 from colonmapper.thresholds import PAPER_THRESHOLDS, calibrated_likelihood, paper_thresholds, resolve_thresholds
-from colonmapper.train.calibrate import calibrate, isotonic_fit, node_scores, thresholds_from_scores, youden_threshold
+from colonmapper.train.calibrate import (
+    calibrate,
+    isotonic_fit,
+    pseudo_node_scores,
+    thresholds_from_scores,
+    youden_threshold,
+)
 
 
 def _synthetic(n=4000, mu_pos=0.72, mu_neg=0.48, sd=0.06, seed=0):
@@ -55,10 +61,10 @@ def test_pseudo_node_scores_take_the_best_image():
     sim = np.array([[1.0, 0.9, 0.2, 0.3, 0.1, 0.4]])
     positive = np.array([[False, True, False, False, False, False]])
     admissible = np.array([[False, False, True, True, True, True]])
-    pos, neg = node_scores(sim, np.zeros(6, int), positive, admissible, node_size=2)
+    pos, neg = pseudo_node_scores(sim, np.zeros(6, int), positive, admissible, node_size=2)
     assert pos.tolist() == [] and neg.tolist() == [0.3, 0.4]  # the query's own node (0, 1) is skipped
     positive[0, 3] = True
-    pos, neg = node_scores(sim, np.zeros(6, int), positive, admissible, node_size=2)
+    pos, neg = pseudo_node_scores(sim, np.zeros(6, int), positive, admissible, node_size=2)
     assert pos.tolist() == [0.3] and neg.tolist() == [0.4]
 
 

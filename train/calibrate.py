@@ -109,7 +109,7 @@ def thresholds_from_scores(pos: np.ndarray, neg: np.ndarray, consecutive: np.nda
     }
 
 
-def node_scores(
+def pseudo_node_scores(
     sim: np.ndarray, seq_of: np.ndarray, positive: np.ndarray, admissible: np.ndarray, node_size: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """Positive and negative pseudo-node scores from query x image similarities (images in sequence order)."""
@@ -208,7 +208,7 @@ def calibrate(
     sim = q_desc @ desc.T
     positive = index.covisible[q_rows][:, rows].toarray() > 0
     admissible = negative_mask(index, q_rows, rows, "both")
-    pos, neg = node_scores(sim, index.seq[rows], positive, admissible, int(conf["node_size"]))
+    pos, neg = pseudo_node_scores(sim, index.seq[rows], positive, admissible, int(conf["node_size"]))
     th = thresholds_from_scores(pos, neg, consecutive, conf)
     matrix, matrix_pos = pseudo_node_matrix(sim, index.seq[rows], positive, int(conf["node_size"]), np.flatnonzero(reg))
     fit = fit_tau(matrix, matrix_pos)
