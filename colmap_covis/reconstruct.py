@@ -84,6 +84,16 @@ def _camera(seq, conf: dict) -> tuple[str, str]:
     return guessed, ""
 
 
+def _warn_camera(seq_path: str, conf: dict) -> None:
+    """On this process's console: the camera COLMAP will use when the sequence has no calibration (a 140-degree
+    fisheye estimated as SIMPLE_RADIAL changes every pose, quietly)."""
+    try:
+        seq = open_sequence(seq_path, calibration=conf["calibration"], pose_order=conf["pose_order"])
+    except ColonMapperError:
+        return  # the child reports it
+    _camera(seq, conf)
+
+
 def _param(v: float) -> str:
     """A camera parameter for COLMAP: 6 decimals as always for focal lengths and centres, 9 digits for the
     small distortion terms a fitted fisheye has."""
@@ -370,6 +380,8 @@ def reconstruct_all(
             rows[i] = {**row, "resumed": True}
             logger.info("%s: already reconstructed, skipping", s)
         else:
+            if isolate:  # the child's warnings go to its log.txt: say here what changes the result
+                _warn_camera(str(s), conf)
             todo.append((i, (str(s), str(out / n), conf, frames)))
     parallel = max(1, min(workers, len(todo)))
     if parallel > 1:  # the cores are shared between the sequences

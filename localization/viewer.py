@@ -90,12 +90,17 @@ def build_page(folder: str | Path, thumb: int = 160) -> str:
                 }
             )
         title = f"localization replay: {Path(inputs['sequence']).name} in {Path(inputs['map']).parent.name}"
+        methods = [
+            {"method": m, **{k: summary[m].get(k) for k in ("pr_auc", "top1_accuracy", "lag_query_steps")}}
+            for m in ("SI", "SI+R", "Bayes", "Bayes+R")
+            if isinstance(summary.get(m), dict)
+        ]
     elif (folder / "map.npz").is_file():
         nodes, _ = _map_nodes(folder / "map.npz", thumb)
-        frames, title = [], f"map: {folder.name} ({len(nodes)} nodes)"
+        frames, title, methods = [], f"map: {folder.name} ({len(nodes)} nodes)", []
     else:
         raise ColonMapperError(f"{folder}: neither a localization output (summary.json, trace.npz) nor a map (map.npz)")
-    data = {"title": title, "nodes": nodes, "frames": frames, "colors": REGION_COLORS}
+    data = {"title": title, "nodes": nodes, "frames": frames, "colors": REGION_COLORS, "methods": methods}
     return PAGE.replace("__TITLE__", html.escape(title)).replace("__DATA__", json.dumps(data).replace("<", "\\u003c"))
 
 
@@ -134,6 +139,7 @@ button { font-size: 14px; }
 <div>posterior over the nodes</div><canvas id="posterior" width="900" height="90"></canvas>
 <div>regions: truth (top), Bayes+R (bottom)</div><canvas id="bands" width="900" height="36"></canvas>
 <div>map</div><div id="nodes"></div>
+<table id="methods"></table>
 <script id="data" type="application/json">__DATA__</script>
 <script>
 const D = JSON.parse(document.getElementById("data").textContent);
@@ -147,6 +153,15 @@ D.nodes.forEach((n, i) => {
   d.appendChild(im); d.appendChild(document.createTextNode(`${i} ${n.label}`));        // properties, never as HTML
   strip.appendChild(d);
 });
+// each method's PR area, top-1 region accuracy and lag (query steps its regions trail the labels by)
+const table = document.getElementById("methods");
+if ((D.methods || []).length) {
+  const row = cells => { const tr = table.insertRow(); cells.forEach(c => { tr.insertCell().textContent = c; }); };
+  const f = v => (v == null) ? "n/a" : v.toFixed(3);
+  row(["method", "PR area", "top-1 accuracy", "lag (steps)"]);
+  D.methods.forEach(m => row([m.method, f(m.pr_auc), f(m.top1_accuracy),
+                              m.lag_query_steps == null ? "n/a" : String(m.lag_query_steps)]));
+}
 let t = 0, timer = null;
 const N = D.frames.length;
 const slider = document.getElementById("slider"); slider.max = Math.max(0, N - 1);

@@ -45,7 +45,8 @@ def test_the_readme_recipe_runs_on_two_videos(tiny_phantom, tmp_path):
     assert names[0] == "000000.png" and names[-1] == "000049.png" and len(names) == 50
     assert "wrote 50 frames of 160x128" in r.stdout
 
-    cm("covis", "sequences=[frames/withdrawal]", "out=covis", "workers=1", cwd=tmp_path)
+    r = cm("covis", "sequences=[frames/withdrawal]", "out=covis", "workers=1", cwd=tmp_path)
+    assert "no camera calibration found (calibration=FILE): COLMAP will estimate a SIMPLE_RADIAL camera" in r.stderr
     covis = tmp_path / "covis" / "withdrawal" / "covis.npz"
     assert covis.is_file()
 

@@ -76,6 +76,9 @@ def test_the_page_in_a_headless_browser_steps_frames_and_posterior(replay, tmp_p
         return r.stdout
 
     first, later = dom(0), dom(5)
+    summary = json.loads((replay.parent / "summary.json").read_text())
+    lag = summary["Bayes+R"]["lag_query_steps"]  # each method's top-1 accuracy and lag, beside its PR area
+    assert f"<td>Bayes+R</td><td>{summary['Bayes+R']['pr_auc']:.3f}</td>" in first and f"<td>{lag}</td>" in first
     data = page_data(replay.read_text())
     for html, k in ((first, 0), (later, 5)):
         f = data["frames"][k]
