@@ -24,6 +24,7 @@ from typing import Callable, Iterator
 import cv2
 import numpy as np
 
+from colonmapper.conf import load_conf
 from colonmapper.data import load_frame_labels, open_sequence, resolve_mask
 from colonmapper.errors import ColonMapperError
 from colonmapper.mapping import MapBuilder, MapperConfig, build_matcher, load_map, node_labels_by_majority
@@ -286,29 +287,33 @@ def _belief_strip(posterior: np.ndarray, bins: int = 400) -> list[float]:
     return [round(float(v), 4) for v in np.maximum.reduceat(posterior, edges[:-1])]
 
 
+_DEFAULTS = load_conf("live")  # the command's defaults (conf/live.yaml), the one source of these
+
+
 def live(
     checkpoint: str,
     source: str | int,
     filter_conf: dict,
     map_path: str | None = None,
     out: str | Path | None = None,
+    *,
     emit: Callable[[dict], None] | None = None,
-    every: int = 5,
-    realtime: bool = True,
-    source_fps: float | None = None,
-    format: str = "auto",
-    reject: str | None = None,
-    labels: str | None = None,
-    thresholds: str = "checkpoint",
-    stall_timeout: float = 10.0,
-    max_frames: int | None = None,
-    allow_stretch: bool = False,
+    every: int = _DEFAULTS["every"],
+    realtime: bool = _DEFAULTS["realtime"],
+    source_fps: float | None = _DEFAULTS["source_fps"],
+    format: str = _DEFAULTS["format"],
+    reject: str | None = _DEFAULTS["reject"],
+    labels: str | None = _DEFAULTS["labels"],
+    thresholds: str = _DEFAULTS["thresholds"],
+    stall_timeout: float = _DEFAULTS["stall_timeout"],
+    max_frames: int | None = _DEFAULTS["max_frames"],
+    allow_stretch: bool = _DEFAULTS["allow_stretch"],
     matcher_conf: dict | None = None,
     mapping_conf: dict | None = None,
     loop_conf: dict | None = None,
-    mask: str = "auto",
-    serve: int | None = None,
-    linger: float = 0.0,
+    mask: str = _DEFAULTS["mask"],
+    serve: int | None = _DEFAULTS["serve"],
+    linger: float = _DEFAULTS["linger"],
     device: str = "auto",
     overwrite: bool = False,
 ) -> dict:
@@ -350,7 +355,8 @@ def live(
         config = MapperConfig(**mparams)
         # a revisit is confirmed by more inliers than a node's next image needs (chosen on validation patients:
         # benchmarks/live.py)
-        loop = {"min_gap": 10, "min_matches": round(1.2 * config.min_matches), **(loop_conf or {})}
+        loop = {"min_gap": _DEFAULTS["loop"]["min_gap"], "min_matches": round(1.2 * config.min_matches),
+                **(loop_conf or {})}  # fmt: skip
         mapper = OnlineMapper(matcher, config, reject_desc, params, frame_labels, loop)
     page = LivePage(serve, topomap) if serve else None
     if out is not None:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from colonmapper.conf import load_conf
 from colonmapper.data import load_frame_labels, open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.hloc import image_name, write_pairs
@@ -35,27 +36,31 @@ def write_localize_pairs(path: Path, topomap, seq, ids: np.ndarray, query_desc: 
     return write_pairs(path, [(image_name(seq, f), map_names[j]) for f, row in zip(ids, top) for j in row])
 
 
+_DEFAULTS = load_conf("localize")  # the command's defaults (conf/localize.yaml), the one source of these
+
+
 def localize(
     map_path: str,
     sequence: str,
     out: str | Path,
     filter_conf: dict,
-    checkpoint: str | None = None,
-    descriptors: str | None = None,
-    aggregation: str = "netvlad",
-    format: str = "auto",
-    frames: str | None = "::5",
-    reject: str | None = None,
-    labels: str | None = None,
-    labels_frames: str | None = None,
-    label_map: str | None = None,
-    si_threshold: float | None = None,
-    si_reject: str = "max",
-    thresholds: str = "checkpoint",
-    public_grid: bool = False,
+    *,
+    checkpoint: str | None = _DEFAULTS["checkpoint"],
+    descriptors: str | None = _DEFAULTS["descriptors"],
+    aggregation: str = _DEFAULTS["aggregation"],
+    format: str = _DEFAULTS["format"],
+    frames: str | None = _DEFAULTS["frames"],
+    reject: str | None = _DEFAULTS["reject"],
+    labels: str | None = _DEFAULTS["labels"],
+    labels_frames: str | None = _DEFAULTS["labels_frames"],
+    label_map: str | None = _DEFAULTS["label_map"],
+    si_threshold: float | None = _DEFAULTS["si_threshold"],
+    si_reject: str = _DEFAULTS["si_reject"],
+    thresholds: str = _DEFAULTS["thresholds"],
+    public_grid: bool = _DEFAULTS["pr_public_grid"],
     device: str = "auto",
     overwrite: bool = False,
-    hloc_pairs: int = 0,
+    hloc_pairs: int = _DEFAULTS["hloc_pairs"],
 ) -> dict:
     """Localize ``sequence`` in the map with SI, SI+R, Bayes and Bayes+R; returns the summary (also written).
 

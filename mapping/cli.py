@@ -24,10 +24,10 @@ def run(cfg: DictConfig) -> None:
             cfg.checkpoint,
             cfg.canonical,
             cfg.out,
-            cfg.get("node_labels"),
-            cfg.label_map,
-            cfg.device,
-            bool(cfg.overwrite),
+            node_labels=cfg.get("node_labels"),
+            label_map=cfg.label_map,
+            device=cfg.device,
+            overwrite=bool(cfg.overwrite),
         )
         print(f"wrote {r['map']} (canonical map of {cfg.canonical}, {r['nodes']} nodes)")
         return
@@ -39,16 +39,16 @@ def run(cfg: DictConfig) -> None:
         cfg.out,
         OmegaConf.to_container(cfg.matcher),
         OmegaConf.to_container(cfg.mapping),
-        cfg.format,
-        cfg.frames,
-        cfg.mask,
-        cfg.labels,
-        cfg.labels_frames,
-        cfg.label_map,
-        cfg.get("node_labels"),
-        str(cfg.thresholds),
-        cfg.device,
-        bool(cfg.overwrite),
+        format=cfg.format,
+        frames=cfg.frames,
+        mask=cfg.mask,
+        labels=cfg.labels,
+        labels_frames=cfg.labels_frames,
+        label_map=cfg.label_map,
+        node_labels=cfg.get("node_labels"),
+        thresholds=str(cfg.thresholds),
+        device=cfg.device,
+        overwrite=bool(cfg.overwrite),
     )
     print(describe_thresholds(r["thresholds"]))
     print(json.dumps({k: v for k, v in r["stats"].items() if k not in ("matcher", "s_skip", "thresholds")}))

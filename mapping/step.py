@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 from omegaconf import OmegaConf
 
+from colonmapper.conf import load_conf
 from colonmapper.data import import_node_range_labels, load_frame_labels, open_sequence, resolve_mask
 from colonmapper.thresholds import describe as describe_thresholds
 from colonmapper.thresholds import resolve_thresholds
@@ -44,12 +45,16 @@ def apply_node_labels(topomap, path: str, label_map: str | None = None) -> None:
     topomap.node_labels = np.array([by_node.get(i, "none") for i in range(topomap.num_nodes)])
 
 
+_DEFAULTS = load_conf("map")  # the command's defaults (conf/map.yaml), the one source of these
+
+
 def map_canonical(
     checkpoint: str,
     canonical: str,
     out: str | Path,
-    node_labels: str | None = None,
-    label_map: str | None = None,
+    *,
+    node_labels: str | None = _DEFAULTS["node_labels"],
+    label_map: str | None = _DEFAULTS["label_map"],
     device: str = "auto",
     overwrite: bool = False,
 ) -> dict:
@@ -70,14 +75,15 @@ def map_sequence(
     out: str | Path,
     matcher_conf: dict,
     mapping_conf: dict,
-    format: str = "auto",
-    frames: str | None = None,
-    mask: str = "auto",
-    labels: str | None = None,
-    labels_frames: str | None = None,
-    label_map: str | None = None,
-    node_labels: str | None = None,
-    thresholds: str = "checkpoint",
+    *,
+    format: str = _DEFAULTS["format"],
+    frames: str | None = _DEFAULTS["frames"],
+    mask: str = _DEFAULTS["mask"],
+    labels: str | None = _DEFAULTS["labels"],
+    labels_frames: str | None = _DEFAULTS["labels_frames"],
+    label_map: str | None = _DEFAULTS["label_map"],
+    node_labels: str | None = _DEFAULTS["node_labels"],
+    thresholds: str = _DEFAULTS["thresholds"],
     device: str = "auto",
     overwrite: bool = False,
 ) -> dict:

@@ -83,3 +83,24 @@ def test_load_conf_composes_within_a_group_and_returns_copies():
     a = load_conf("train", "train")
     a["epochs"] = -1
     assert load_conf("train", "train")["epochs"] != -1  # a caller's change never leaks into the defaults
+
+
+def test_step_functions_take_their_options_by_keyword_with_the_yaml_defaults():
+    from colonmapper.localization.live import live
+    from colonmapper.localization.step import localize
+    from colonmapper.mapping.step import map_canonical, map_sequence
+
+    for fn, conf_name, positional, renamed in (
+        (localize, "localize", 4, {"public_grid": "pr_public_grid"}),
+        (map_sequence, "map", 5, {}),
+        (map_canonical, "map", 3, {}),
+        (live, "live", 5, {}),
+    ):
+        conf = load_conf(conf_name)
+        params = list(inspect.signature(fn).parameters.values())
+        assert all(p.kind is p.POSITIONAL_OR_KEYWORD for p in params[:positional]), fn.__name__
+        assert all(p.kind is p.KEYWORD_ONLY for p in params[positional:]), fn.__name__
+        for p in params[positional:]:
+            key = renamed.get(p.name, p.name)
+            if key in conf and key not in ("device", "overwrite"):
+                assert p.default == conf[key], (fn.__name__, p.name)  # one source: the YAML
