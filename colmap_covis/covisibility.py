@@ -25,7 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from colonmapper.errors import ColonMapperError
-from colonmapper.phantom.covisibility import covisibility, load_coverage
+from colonmapper.phantom import covisibility, load_coverage
 from colonmapper.utils import load_npz, save_npz_atomic, write_text_atomic
 
 

@@ -27,11 +27,10 @@ import numpy as np
 
 import colonmapper
 from colonmapper.conf import load_conf
-from colonmapper.data import open_sequence, resolve_mask
-from colonmapper.data.sequence import natural_key
+from colonmapper.data import natural_key, open_sequence, resolve_mask
 from colonmapper.errors import ColonMapperError
 from colonmapper.hloc import write_pairs
-from colonmapper.phantom.covisibility import covisibility, load_coverage
+from colonmapper.phantom import covisibility, load_coverage
 from colonmapper.utils import progress, write_json_atomic
 
 from .covisibility import from_reconstructions, pair_precision_recall, save_covis

@@ -23,29 +23,38 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from colonmapper.colmap_covis import (
+    cluster_links_from_groundtruth,
+    load_covis,
+    read_cluster_links,
+    reconstruct_all,
+    write_pairs_csv,
+)
 from colonmapper.colmap_covis import default_conf as covis_default
-from colonmapper.colmap_covis import load_covis, read_cluster_links, reconstruct_all, write_pairs_csv
-from colonmapper.colmap_covis.covisibility import cluster_links_from_groundtruth
 from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence, read_labels
 from colonmapper.errors import ColonMapperError
-from colonmapper.evaluation import build_groundtruth_benchmark, save_benchmark
-from colonmapper.evaluation.bootstrap import describe_difference, paired_difference
-from colonmapper.evaluation.localization_pr import pr_curve
-from colonmapper.evaluation.run import evaluate
-from colonmapper.localization import DECISIONS
-from colonmapper.localization.bayes import FILTER_DEFAULTS
-from colonmapper.localization.run import evaluate_localization, localize_descriptors, method_rejected, write_outputs
-from colonmapper.localization.viewer import write_viewer
-from colonmapper.mapping import MapperConfig, SiftMatcher, build_map, load_map
-from colonmapper.mapping.figures import map_figure
-from colonmapper.mapping.link import link_sequence
-from colonmapper.models import cached_descriptors, describe_images, load_descriptor
-from colonmapper.models.describer import open_describer
-from colonmapper.models.networks import phantom_weights
+from colonmapper.evaluation import (
+    build_groundtruth_benchmark,
+    describe_difference,
+    evaluate,
+    paired_difference,
+    pr_curve,
+    save_benchmark,
+)
+from colonmapper.localization import (
+    DECISIONS,
+    FILTER_DEFAULTS,
+    evaluate_localization,
+    localize_descriptors,
+    method_rejected,
+    write_outputs,
+    write_viewer,
+)
+from colonmapper.mapping import MapperConfig, SiftMatcher, build_map, link_sequence, load_map, map_figure
+from colonmapper.models import cached_descriptors, describe_images, load_descriptor, open_describer, phantom_weights
 from colonmapper.phantom import generate
-from colonmapper.train import train
-from colonmapper.train.pretrain import RECIPE_AUGMENT
+from colonmapper.train import RECIPE_AUGMENT, train
 
 from .suite import run_suite
 from .thresholds import describe as describe_thresholds

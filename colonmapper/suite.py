@@ -33,18 +33,31 @@ import numpy as np
 from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence, read_labels
 from colonmapper.errors import ColonMapperError
-from colonmapper.evaluation import build_groundtruth_benchmark, load_benchmark, mean_average_precision, save_benchmark
-from colonmapper.evaluation.bootstrap import describe_difference, paired_difference
-from colonmapper.evaluation.handcrafted import BagOfSiftWords
-from colonmapper.evaluation.localization_pr import best_lag, pr_curve, precision_recall_at, shift_agreement
-from colonmapper.evaluation.retrieval import benchmark_similarity
-from colonmapper.localization import METHODS, localize_descriptors
-from colonmapper.localization.run import method_rejected
+from colonmapper.evaluation import (
+    BagOfSiftWords,
+    benchmark_similarity,
+    best_lag,
+    build_groundtruth_benchmark,
+    describe_difference,
+    load_benchmark,
+    mean_average_precision,
+    paired_difference,
+    pr_curve,
+    precision_recall_at,
+    save_benchmark,
+    shift_agreement,
+)
+from colonmapper.localization import METHODS, localize_descriptors, method_rejected
 from colonmapper.mapping import MapperConfig, SiftMatcher, TopoMap, build_map
-from colonmapper.models.describer import describe_array, is_onnx, open_describer, sequence_descriptors
-from colonmapper.models.store import SHIPPED_WEIGHTS, resolve_checkpoint
-from colonmapper.phantom import covisibility, generate, load_coverage
-from colonmapper.phantom.roles import check_disjoint, seeds_in_provenance
+from colonmapper.models import (
+    SHIPPED_WEIGHTS,
+    describe_array,
+    is_onnx,
+    open_describer,
+    resolve_checkpoint,
+    sequence_descriptors,
+)
+from colonmapper.phantom import check_disjoint, covisibility, generate, load_coverage, seeds_in_provenance
 from colonmapper.thresholds import filter_params, resolve_thresholds
 from colonmapper.utils import (
     load_npz,
@@ -296,7 +309,7 @@ def open_network(entry: str, input_size: int | None, device: str, name: str) -> 
 
 def open_untrained(reference: str, input_size: int | None, device: str) -> Describer:
     """The reference checkpoint's architecture before training (random weights, seeded)."""
-    from colonmapper.evaluation.run import untrained_model  # torch: only when the untrained row is asked for
+    from colonmapper.evaluation import untrained_model  # torch: only when the untrained row is asked for
     from colonmapper.models import model_fingerprint  # as above
 
     model, name = untrained_model(str(resolve_checkpoint(reference)), device)
@@ -539,7 +552,7 @@ LOC_GROUPS: dict[str, tuple[str, ...]] = {"all": tuple(EXPERIMENTS), **{x: (x,) 
 def summarize(records: list[dict]) -> dict:
     """mAP / R@k per benchmark, and per experiment group and method PR area, top-1 accuracy and the operating
     point's precision / recall; plus the descriptor's node-score diagnostics."""
-    from colonmapper.evaluation.bootstrap import full_selection
+    from colonmapper.evaluation import full_selection
 
     sel = full_selection(lengths_of(records))
     out: dict = {"retrieval": {}, "localization": {}, "diagnostics": {}}

@@ -13,9 +13,10 @@ from .labels import (
     write_labels,
 )
 from .masks import erode_mask, estimate_mask, load_mask, resolve_mask
-from .sequence import Sequence, open_sequence, parse_frames
+from .sequence import Sequence, natural_key, open_sequence, parse_frames
 
 __all__ = [
+    "natural_key",
     "REGIONS",
     "read_labels",
     "write_labels",

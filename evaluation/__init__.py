@@ -1,4 +1,12 @@
-"""Retrieval benchmarks and metrics (mAP, recall@k); localization precision/recall curves."""
+"""Retrieval benchmarks and metrics (mAP, recall@k); localization precision/recall curves; paired intervals.
+
+``evaluate``, ``model_describer``, ``untrained_model`` (torch) and ``BagOfSiftWords`` (faiss) load on first use
+(PEP 562): localize and map import this package where torch is not installed.
+"""
+
+from __future__ import annotations
+
+import importlib
 
 from .benchmark import (
     build_groundtruth_benchmark,
@@ -7,7 +15,12 @@ from .benchmark import (
     merge_benchmarks,
     save_benchmark,
 )
+from .bootstrap import describe_difference, full_selection, paired_difference
+from .localization_pr import best_lag, pr_curve, pr_curve_public_grid, precision_recall_at, shift_agreement
 from .metrics import average_precision, mean_average_precision, recall_at_k, similarity_matrix
+from .retrieval import benchmark_similarity, evaluate_benchmark
+
+_LAZY = {"evaluate": "run", "model_describer": "run", "untrained_model": "run", "BagOfSiftWords": "handcrafted"}
 
 __all__ = [
     "average_precision",
@@ -19,4 +32,21 @@ __all__ = [
     "load_benchmark",
     "merge_benchmarks",
     "save_benchmark",
+    "describe_difference",
+    "full_selection",
+    "paired_difference",
+    "best_lag",
+    "pr_curve",
+    "pr_curve_public_grid",
+    "precision_recall_at",
+    "shift_agreement",
+    "benchmark_similarity",
+    "evaluate_benchmark",
+    *_LAZY,
 ]
+
+
+def __getattr__(name: str):
+    if name not in _LAZY:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)

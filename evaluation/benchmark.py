@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from colonmapper.colmap_covis.covisibility import load_covis, read_cluster_links, read_positive_pairs
-from colonmapper.data.labels import read_labels
+from colonmapper.colmap_covis import load_covis, read_cluster_links, read_positive_pairs
+from colonmapper.data import read_labels
 from colonmapper.errors import ColonMapperError
-from colonmapper.phantom.covisibility import covisibility, load_coverage
+from colonmapper.phantom import covisibility, load_coverage
 from colonmapper.utils import write_json_atomic
 
 FORMAT, VERSION = "colonmapper-benchmark", 1

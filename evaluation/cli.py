@@ -7,8 +7,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from colonmapper.data import open_sequence
-from colonmapper.data.sequence import parse_frames
+from colonmapper.data import open_sequence, parse_frames
 from colonmapper.errors import ColonMapperError
 from colonmapper.utils import check_output
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from colonmapper.phantom.covisibility import covisibility, load_coverage
+from colonmapper.phantom import covisibility, load_coverage
 
 
 def node_overlap(topomap, seq_dir: str | Path) -> np.ndarray:

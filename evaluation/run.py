@@ -11,8 +11,7 @@ import torch
 
 from colonmapper.data import FrameCache
 from colonmapper.errors import ColonMapperError
-from colonmapper.models import DescriptorNet, read_checkpoint
-from colonmapper.models.describer import describe_array, is_onnx, open_describer
+from colonmapper.models import DescriptorNet, describe_array, is_onnx, open_describer, read_checkpoint
 from colonmapper.utils import prepare_output_dir, resolve_device, write_json_atomic
 
 from .benchmark import load_benchmark

@@ -2,6 +2,7 @@
 
 from .bayes import (
     DECISIONS,
+    FILTER_DEFAULTS,
     PAPER_FILTER_THRESHOLDS,
     REJECT_RULES,
     BayesFilter,
@@ -18,10 +19,15 @@ from .bayes import (
     transition_matrix,
     window_sum,
 )
-from .run import METHODS, evaluate_localization, localize_descriptors
+from .run import METHODS, evaluate_localization, localize_descriptors, method_rejected, write_outputs
 from .step import localize
+from .viewer import write_viewer
 
 __all__ = [
+    "FILTER_DEFAULTS",
+    "method_rejected",
+    "write_outputs",
+    "write_viewer",
     "BayesFilter",
     "StepResult",
     "predict",

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from colonmapper.mapping.figures import REGION_COLORS
+from colonmapper.mapping import REGION_COLORS
 from colonmapper.utils import atomic_path, pyplot
 
 

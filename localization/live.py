@@ -27,9 +27,8 @@ import numpy as np
 from colonmapper.conf import load_conf
 from colonmapper.data import load_frame_labels, open_sequence, resolve_mask
 from colonmapper.errors import ColonMapperError
-from colonmapper.mapping import MapBuilder, MapperConfig, build_matcher, load_map, node_labels_by_majority
-from colonmapper.mapping.build import assemble_map
-from colonmapper.models.describer import (
+from colonmapper.mapping import MapBuilder, MapperConfig, assemble_map, build_matcher, load_map, node_labels_by_majority
+from colonmapper.models import (
     ASPECT_TOLERANCE,
     describe_array,
     describe_frame,
@@ -343,7 +342,7 @@ def live(
         bayes = BayesFilter(topomap.node_descriptors(), reject_desc, **params)
         region_of = np.asarray(topomap.node_labels)
     else:
-        from colonmapper.mapping.step import matcher_threshold  # the one rule for a matcher's min_matches
+        from colonmapper.mapping import matcher_threshold  # the one rule for a matcher's min_matches
 
         # the endoscope's mask as `map` resolves it: a file's shipped mask.png, or estimated from its frames
         area = resolve_mask(mask, stream.sequence) if stream.sequence is not None else None

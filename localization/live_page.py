@@ -9,7 +9,7 @@ import threading
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 from colonmapper.errors import ColonMapperError
-from colonmapper.mapping.figures import REGION_COLORS
+from colonmapper.mapping import REGION_COLORS
 
 from .viewer import thumbnail
 

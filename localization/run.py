@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from colonmapper.evaluation.localization_pr import (
+from colonmapper.evaluation import (
     best_lag,
     pr_curve,
     pr_curve_public_grid,

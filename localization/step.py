@@ -13,7 +13,7 @@ from colonmapper.data import load_frame_labels, open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.hloc import image_name, write_pairs
 from colonmapper.mapping import load_map
-from colonmapper.models.describer import describe_array, open_describer, sequence_descriptors
+from colonmapper.models import describe_array, open_describer, sequence_descriptors
 from colonmapper.thresholds import filter_params, resolve_thresholds
 from colonmapper.thresholds import summary as threshold_summary
 from colonmapper.utils import prepare_output_dir
@@ -66,7 +66,7 @@ def localize(
 
     ``hloc_pairs=k`` also writes ``pairs-localize.txt``: each query's k most similar map images, in hloc's format,
     for a local-feature matcher to verify."""
-    from colonmapper.models.store import load_store, store_fingerprint
+    from colonmapper.models import load_store, store_fingerprint
 
     # every file it writes is checked, not only the last (descriptor stores are caches, checked by their content)
     out = prepare_output_dir(out, LOCALIZE_OUTPUTS + (["pairs-localize.txt"] if hloc_pairs > 0 else []), overwrite)

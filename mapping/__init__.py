@@ -1,12 +1,20 @@
 """Topological mapping: node creation, matchers, the map file and its figure."""
 
-from .build import build_map, reextract
+from .build import assemble_map, build_map, reextract
+from .figures import REGION_COLORS, map_figure
+from .link import link, link_sequence
 from .mapfile import TopoMap, load_map, node_labels_by_majority, relative_image_paths
 from .matchers import MATCHERS, DiskLightGlueMatcher, LoFTRMatcher, SiftMatcher, build_matcher
 from .nodes import MapBuilder, MapperConfig, Node
-from .step import map_canonical, map_sequence
+from .step import map_canonical, map_sequence, matcher_threshold
 
 __all__ = [
+    "assemble_map",
+    "REGION_COLORS",
+    "map_figure",
+    "link",
+    "link_sequence",
+    "matcher_threshold",
     "MapBuilder",
     "MapperConfig",
     "Node",

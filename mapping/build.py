@@ -112,7 +112,7 @@ def assemble_map(
 
 def reextract(topomap: TopoMap, model, batch_size: int = 32) -> TopoMap:
     """Canonical maps: the same nodes and images, descriptors from another checkpoint."""
-    from colonmapper.models.describer import describe_array
+    from colonmapper.models import describe_array
 
     seq = open_sequence(topomap.sequence_root)
     frames = topomap.image_frames

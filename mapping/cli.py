@@ -59,7 +59,7 @@ def convert(cfg: DictConfig) -> None:
     """By content: the authors' canonical map (a pickle) -> map file; ColonMapper's release (dvgl layout) or a
     cirtorch checkpoint (Morlana et al. 2021) -> checkpoint."""
     # torch only here: map and localize run without it (an ONNX describer)
-    from colonmapper.models.checkpoint import convert_checkpoint, read_checkpoint
+    from colonmapper.models import convert_checkpoint, read_checkpoint
 
     check_output(cfg.out, bool(cfg.overwrite))
     src = Path(cfg.src)

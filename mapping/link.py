@@ -30,8 +30,8 @@ from colonmapper.colmap_covis import cluster_links_from_groundtruth, linked_clus
 from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence, read_labels, resolve_mask
 from colonmapper.errors import ColonMapperError
-from colonmapper.evaluation.metrics import average_precision
-from colonmapper.models.describer import describe_array, describer_device, open_describer
+from colonmapper.evaluation import average_precision
+from colonmapper.models import describe_array, describer_device, open_describer
 from colonmapper.utils import (
     atomic_path,
     check_output,

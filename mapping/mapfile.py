@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from colonmapper.data.labels import REGIONS
+from colonmapper.data import REGIONS
 from colonmapper.errors import ColonMapperError
 from colonmapper.utils import load_npz, save_npz_atomic
 

@@ -59,7 +59,7 @@ def map_canonical(
     overwrite: bool = False,
 ) -> dict:
     """The nodes and images of an existing map, described by another checkpoint; writes ``out/map.npz``."""
-    from colonmapper.models.describer import open_describer  # torch only for a checkpoint, not an ONNX file
+    from colonmapper.models import open_describer  # torch only for a checkpoint, not an ONNX file
 
     out = prepare_output_dir(out, ["map.npz"], overwrite)
     m = reextract(load_map(canonical), open_describer(checkpoint, device))
@@ -89,7 +89,7 @@ def map_sequence(
 ) -> dict:
     """Build a map of ``sequence``; writes ``map.npz``, ``map.png``, ``map_stats.json`` and ``descriptors.npz``
     under ``out`` and returns their paths, the statistics and the thresholds used."""
-    from colonmapper.models.describer import describer_device, open_describer, sequence_descriptors
+    from colonmapper.models import describer_device, open_describer, sequence_descriptors
 
     out = prepare_output_dir(out, ["map.npz", "map.png", "map_stats.json"], overwrite)  # every file it writes
     model = open_describer(checkpoint, device)  # a checkpoint (torch) or an ONNX export (no torch)

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from colonmapper.colmap_covis.covisibility import (
+from colonmapper.colmap_covis import (
     linked_clusters,
     load_covis,
     load_cross_covis,

@@ -31,6 +31,17 @@ _WHERE = {
     "open_describer": "describer",
     "describe_array": "describer",
     "sequence_descriptors": "describer",
+    "ASPECT_TOLERANCE": "describer",
+    "describe_frame": "describer",
+    "describer_device": "describer",
+    "is_onnx": "describer",
+    "SHIPPED_WEIGHTS": "store",
+    "resolve_checkpoint": "store",
+    "convert_checkpoint": "checkpoint",
+    "set_thresholds": "checkpoint",
+    "effective_freeze": "networks",
+    "model_settings": "networks",
+    "phantom_weights": "networks",
 }
 
 __all__ = [*_WHERE, "build_model"]

@@ -2,5 +2,14 @@
 
 from .covisibility import covisibility, load_coverage
 from .generate import default_conf, generate, generate_cohort
+from .roles import check_disjoint, seeds_in_provenance
 
-__all__ = ["generate", "generate_cohort", "default_conf", "covisibility", "load_coverage"]
+__all__ = [
+    "generate",
+    "generate_cohort",
+    "default_conf",
+    "covisibility",
+    "load_coverage",
+    "check_disjoint",
+    "seeds_in_provenance",
+]

@@ -19,8 +19,7 @@ import numpy as np
 import tifffile
 
 from colonmapper.conf import load_conf
-from colonmapper.data.labels import read_labels, write_labels
-from colonmapper.data.sequence import parse_frames
+from colonmapper.data import parse_frames, read_labels, write_labels
 from colonmapper.errors import ColonMapperError
 from colonmapper.utils import (
     _umask,

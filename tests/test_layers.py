@@ -49,8 +49,9 @@ def unit_of_module(name: str) -> str | None:
     return parts[1] if parts[1] in TOP else "core"
 
 
-def imports() -> list[tuple[str, str, str, int]]:
-    """(importer unit, imported unit, file, line) of every absolute colonmapper import."""
+def imports(modules: bool = False) -> list[tuple]:
+    """(importer unit, imported unit, file, line) of every absolute colonmapper import (``modules``: and the
+    imported module's full name)."""
     out = []
     for folder in ["colonmapper", *STAGES]:
         for f in sorted((ROOT / folder).rglob("*.py")):
@@ -63,7 +64,8 @@ def imports() -> list[tuple[str, str, str, int]]:
                 for n in names:
                     unit = unit_of_module(n)
                     if unit is not None:
-                        out.append((unit_of_file(f), unit, str(f.relative_to(ROOT)), node.lineno))
+                        row = (unit_of_file(f), unit, str(f.relative_to(ROOT)), node.lineno)
+                        out.append(row + (n,) if modules else row)
     return out
 
 
@@ -90,3 +92,13 @@ def test_the_check_catches_an_upward_import():
     assert not upward([("localization", unit_of_module("colonmapper.models.describer"), "localization/live.py", 1)])
     assert unit_of_module("colonmapper.utils") == "core" and unit_of_module("colonmapper.demo") == "demo"
     assert layer_of("core") < layer_of("data") < layer_of("mapping") < layer_of("cli")
+
+
+def test_another_stage_is_used_through_its_package():
+    """What a stage offers others is what its ``__init__.py`` exports: no reaching into another's modules."""
+    inside = [
+        f"{file}:{line}: {mod}"
+        for a, b, file, line, mod in imports(modules=True)
+        if a != b and b in STAGES and mod != f"colonmapper.{b}"
+    ]
+    assert not inside, "imports of another stage's modules:\n" + "\n".join(inside)

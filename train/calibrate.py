@@ -29,8 +29,7 @@ from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.mining import build_index, negative_mask
-from colonmapper.models import extract_sequence, load_descriptor
-from colonmapper.models.checkpoint import set_thresholds
+from colonmapper.models import extract_sequence, load_descriptor, set_thresholds
 from colonmapper.thresholds import paper_thresholds
 from colonmapper.utils import atomic_path, pyplot, write_json_atomic
 

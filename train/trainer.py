@@ -23,12 +23,16 @@ from torch.utils.tensorboard import SummaryWriter
 from colonmapper.conf import load_conf
 from colonmapper.data import FrameCache
 from colonmapper.errors import ColonMapperError
-from colonmapper.evaluation.benchmark import load_benchmark
-from colonmapper.evaluation.retrieval import evaluate_benchmark
-from colonmapper.evaluation.run import model_describer
+from colonmapper.evaluation import evaluate_benchmark, load_benchmark, model_describer
 from colonmapper.mining import MinedTriplets, build_index, mine, sample_queries
-from colonmapper.models import DescriptorNet, init_netvlad, read_checkpoint, save_checkpoint
-from colonmapper.models.networks import effective_freeze, model_settings
+from colonmapper.models import (
+    DescriptorNet,
+    effective_freeze,
+    init_netvlad,
+    model_settings,
+    read_checkpoint,
+    save_checkpoint,
+)
 from colonmapper.utils import merge_conf, prepare_output_dir, progress, resolve_device, write_json_atomic
 
 from .augment import augment, augment_conf
