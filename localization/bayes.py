@@ -30,9 +30,14 @@ _NETVLAD = PAPER_FILTER_THRESHOLDS[
 
 
 def window_sum(x: np.ndarray, radius: int) -> np.ndarray:
-    """sum_{|k-i| <= radius} x_k, truncated at the ends (no zero-padded convolution artefacts)."""
-    c = np.concatenate([[0.0], np.cumsum(x)])
+    """sum_{|k-i| <= radius} x_k, truncated at the ends: a 'same' convolution with ones, whose zero padding adds
+    nothing (the window never wraps); a cumulative sum where the map is shorter than the window."""
     n = len(x)
+    if radius == 0:
+        return np.asarray(x, np.float64).copy()
+    if n >= 2 * radius + 1:  # one C loop, no index arrays: the filter's step runs this twice per frame
+        return np.convolve(np.asarray(x, np.float64), np.ones(2 * radius + 1), mode="same")
+    c = np.concatenate([[0.0], np.cumsum(x)])
     i = np.arange(n)
     return c[np.minimum(i + radius + 1, n)] - c[np.maximum(i - radius, 0)]
 
@@ -43,13 +48,25 @@ def near_counts(n: int, m: int) -> np.ndarray:
     return np.minimum(i + m, n - 1) - np.maximum(i - m, 0) + 1
 
 
-def predict(prior: np.ndarray, alpha: float = 0.05, m: int = 2, counts: np.ndarray | None = None) -> np.ndarray:
-    """One prediction step with the linear-colon transition model, O(n)."""
-    n = len(prior)
-    counts = near_counts(n, m) if counts is None else counts
+def transition_weights(n: int, alpha: float = 0.05, m: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Per source node j: the mass it gives each node within m, and each node beyond (they depend on n only)."""
+    counts = near_counts(n, m)
     far = n - counts
     near_w = np.where(far > 0, (1 - alpha), 1.0) / counts  # with no far nodes all mass stays near
     far_w = np.where(far > 0, alpha / np.maximum(far, 1), 0.0)
+    return near_w, far_w
+
+
+def predict(
+    prior: np.ndarray,
+    alpha: float = 0.05,
+    m: int = 2,
+    counts: np.ndarray | None = None,
+    weights: tuple[np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
+    """One prediction step with the linear-colon transition model, O(n). ``weights``: :func:`transition_weights`
+    computed once for the map (``counts`` is kept for callers that pass it)."""
+    near_w, far_w = transition_weights(len(prior), alpha, m) if weights is None else weights
     a = near_w * prior
     b = far_w * prior
     return window_sum(a, m) + (b.sum() - window_sum(b, m))
@@ -262,6 +279,7 @@ class BayesFilter:
         self.tau, self.likelihood_floor, self.rank_table = tau, likelihood_floor, rank_table
         initial_belief(self.n, initial)  # refuse a bad value now, not at the first reset
         self.counts = near_counts(self.n, m)
+        self.weights = transition_weights(self.n, alpha, m)
         self.reset()
 
     def reset(self) -> None:
@@ -278,6 +296,7 @@ class BayesFilter:
         self.node_ptr = np.r_[self.node_ptr, self.node_ptr[-1] + len(descriptors)]
         self.n += 1
         self.counts = near_counts(self.n, self.m)
+        self.weights = transition_weights(self.n, self.alpha, self.m)
         self.posterior = np.r_[self.posterior * (1 - 1.0 / self.n), 1.0 / self.n]
 
     def scores(self, descriptor: np.ndarray) -> np.ndarray:
@@ -295,7 +314,7 @@ class BayesFilter:
 
     def step_scores(self, scores: np.ndarray, rejected: bool = False) -> StepResult:
         """The filter's own work given node scores: prediction, update, p_sum, decision."""
-        prior = predict(self.posterior, self.alpha, self.m, self.counts)
+        prior = predict(self.posterior, self.alpha, self.m, weights=self.weights)
         if rejected:
             post = prior
         else:
