@@ -58,7 +58,9 @@ def _imagenet_state_dict(arch: str) -> dict:
             return weights.get_state_dict(progress=False)
         except Exception:  # offline: name the file a user must place
             raise ColonMapperError(
-                f"ImageNet weights for {arch} not found: put {fname} in {torch_cache_dir()} (or use pretrained=none)"
+                f"ImageNet weights for {arch} not found: put {fname} in {torch_cache_dir()}, or start from the shipped "
+                f"phantom backbone (model=r18_gem model.pretrained=phantom) or from random weights "
+                f"(model.pretrained=none)"
             ) from None
     return torch.load(path, map_location="cpu", weights_only=True)
 

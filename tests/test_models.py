@@ -183,8 +183,10 @@ def test_missing_imagenet_weights_message(tmp_path, monkeypatch):
     monkeypatch.setattr(
         torch.hub, "load_state_dict_from_url", lambda *a, **k: (_ for _ in ()).throw(OSError("offline"))
     )
-    with pytest.raises(ColonMapperError, match=r"put resnet18-f37072fd.pth in .*checkpoints"):
+    with pytest.raises(ColonMapperError, match=r"put resnet18-f37072fd.pth in .*checkpoints") as e:
         DescriptorNet({**R18, "aggregation": "gem", "pretrained": "imagenet"})
+    # the suggestions are overrides the CLI takes (a bare pretrained=none is refused by Hydra)
+    assert "model.pretrained=phantom" in str(e.value) and "(model.pretrained=none)" in str(e.value)
 
 
 def test_imagenet_weights_load_from_the_cache(tmp_path, monkeypatch):
