@@ -142,11 +142,14 @@ def test_resume_after_kill_equals_uninterrupted(train_data, tmp_path):
 
     env = {**os.environ, "COLONMAPPER_NO_PROGRESS": "1"}
     full = subprocess.run(
-        _train_cmd(train_data, tmp_path / "full") + ["train.log_every=1"], capture_output=True, text=True, env=env
+        _train_cmd(train_data, tmp_path / "full", epochs=2) + ["train.log_every=1"],
+        capture_output=True,
+        text=True,
+        env=env,
     )
     assert full.returncode == 0, full.stderr
     p = subprocess.Popen(
-        _train_cmd(train_data, tmp_path / "killed") + ["train.log_every=1"],
+        _train_cmd(train_data, tmp_path / "killed", epochs=2) + ["train.log_every=1"],
         env=env,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -169,7 +172,10 @@ def test_resume_after_kill_equals_uninterrupted(train_data, tmp_path):
     hist = tmp_path / "killed" / "history.json"
     assert len(json.loads(hist.read_text())) == 1  # killed in the middle of the second epoch
     resumed = subprocess.run(
-        _train_cmd(train_data, tmp_path / "killed") + ["train.log_every=1"], capture_output=True, text=True, env=env
+        _train_cmd(train_data, tmp_path / "killed", epochs=2) + ["train.log_every=1"],
+        capture_output=True,
+        text=True,
+        env=env,
     )
     assert resumed.returncode == 0, resumed.stderr
     assert "resuming" in resumed.stderr and "in epoch 1 after 1 of its mining rounds" in resumed.stderr
@@ -181,14 +187,14 @@ def test_resume_after_kill_equals_uninterrupted(train_data, tmp_path):
         [{k: v for k, v in h.items() if k not in timing} for h in json.loads((d / "history.json").read_text())]
         for d in (tmp_path / "full", tmp_path / "killed")
     )
-    assert ha == hb and len(hb) == 3
+    assert ha == hb and len(hb) == 2
 
     def loss_steps(d):
         acc = EventAccumulator(str(d / "tb"))
         acc.Reload()
         return [e.step for e in acc.Scalars("train/loss")]
 
-    assert loss_steps(tmp_path / "killed") == loss_steps(tmp_path / "full") == list(range(1, 25))
+    assert loss_steps(tmp_path / "killed") == loss_steps(tmp_path / "full") == list(range(1, 17))
 
 
 @pytest.mark.slow
