@@ -128,6 +128,7 @@ def _train_cmd(train_data, out, epochs=3):
         "mining.neg_pool=120",
         "optim.lr=3e-4",
         f"train.epochs={epochs}",
+        "calibrate=false",  # these tests are about the run itself (calibration has its own tests)
         "device=cpu",
         f"out={out}",
     ]
