@@ -70,6 +70,24 @@ def offline_ms_per_frame(checkpoint: str, map_path: Path, video: Path, reject: P
     return (time.perf_counter() - t0) / len(seq) * 1000
 
 
+def stream_row(part: str, model: str, patient: int, video: str, s: dict) -> dict:
+    """A table row of one live run's summary (1 frame of 5)."""
+    return {
+        "part": part,
+        "model": model,
+        "patient": patient,
+        "video": video,
+        "every": s["every"],
+        "due": s["due"],
+        "dropped": s["dropped"],
+        "drop_rate": s["drop_rate"],
+        "latency_p50_ms": s["latency_ms"]["p50"],
+        "latency_p95_ms": s["latency_ms"]["p95"],
+        "latency_max_ms": s["latency_ms"]["max"],
+        "live_ms_per_frame": s["processing_ms_per_frame"],
+    }
+
+
 def latency_rows(patients, tmp: Path) -> list[dict]:
     rows = []
     for p in patients:
@@ -82,18 +100,7 @@ def latency_rows(patients, tmp: Path) -> list[dict]:
         base = offline_ms_per_frame("phantom", mp, video, p.reject, 5)
         rows.append(
             {
-                "part": "latency",
-                "model": "phantom r18+GeM 160 px",
-                "patient": p.seed,
-                "video": "800 frames, 50 fps",
-                "every": 5,
-                "due": s["due"],
-                "dropped": s["dropped"],
-                "drop_rate": s["drop_rate"],
-                "latency_p50_ms": s["latency_ms"]["p50"],
-                "latency_p95_ms": s["latency_ms"]["p95"],
-                "latency_max_ms": s["latency_ms"]["max"],
-                "live_ms_per_frame": s["processing_ms_per_frame"],
+                **stream_row("latency", "phantom r18+GeM 160 px", p.seed, "800 frames, 50 fps", s),
                 "offline_ms_per_frame": base,
                 "live_over_offline": s["processing_ms_per_frame"] / base,
             }
@@ -125,20 +132,7 @@ def r50_rows(patient, tmp: Path) -> list[dict]:
     video = write_video(e1, range(0, 250), tmp / "e1_640.mp4", size=(640, 480))
     s = live(str(ckpt), str(video), FILTER, str(mp), tmp / "live_r50", every=5, realtime=True,
              reject=str(patient.reject), device="cpu", overwrite=True)  # fmt: skip
-    row = {
-        "part": "r50",
-        "model": "r50+NetVLAD 480x640 (CPU)",
-        "patient": patient.seed,
-        "video": "250 frames, 50 fps",
-        "every": 5,
-        "due": s["due"],
-        "dropped": s["dropped"],
-        "drop_rate": s["drop_rate"],
-        "latency_p50_ms": s["latency_ms"]["p50"],
-        "latency_p95_ms": s["latency_ms"]["p95"],
-        "latency_max_ms": s["latency_ms"]["max"],
-        "live_ms_per_frame": s["processing_ms_per_frame"],
-    }
+    row = stream_row("r50", "r50+NetVLAD 480x640 (CPU)", patient.seed, "250 frames, 50 fps", s)
     print(row, flush=True)
     return [row]
 
