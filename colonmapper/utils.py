@@ -123,12 +123,7 @@ def claim_output_dir(path: str | os.PathLike) -> Path:
         try:
             fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
         except FileExistsError:
-            pid = _lock_owner(lock)
-            if pid is not None:
-                raise ColonMapperError(
-                    f"{path}: another colonmapper command (pid {pid}) is writing into this folder; wait for it to "
-                    f"end or give another out="
-                ) from None
+            _refuse_if_held(path)
             lock.unlink(missing_ok=True)  # left by a process that is gone
             continue
         with os.fdopen(fd, "w") as f:
@@ -149,6 +144,16 @@ def _lock_owner(lock: Path) -> int | None:
         return None
     pid = int(text) if text.isdigit() else 0
     return pid if pid and pid != os.getpid() and _pid_alive(pid) else None
+
+
+def _refuse_if_held(path: Path) -> None:
+    """One line when another live process holds ``path``'s lock."""
+    pid = _lock_owner(path / LOCK_NAME)
+    if pid is not None:
+        raise ColonMapperError(
+            f"{path}: another colonmapper command (pid {pid}) is writing into this folder; wait for it to end or "
+            f"give another out="
+        )
 
 
 def interrupted_run(path: str | os.PathLike) -> bool:
@@ -189,8 +194,8 @@ def prepare_output_dir(path: str | os.PathLike, results: Iterable[str] = (), ove
         raise ColonMapperError(f"{path}: output is a dangling symbolic link")
     if path.exists() and not path.is_dir():
         raise ColonMapperError(f"{path}: output exists and is not a folder (out= names a folder)")
-    if path.is_dir() and (path / LOCK_NAME).is_file() and _lock_owner(path / LOCK_NAME) is not None:
-        claim_output_dir(path)  # refused: another live command writes here
+    if path.is_dir():
+        _refuse_if_held(path)  # before the checks below: their files may be the other command's, half written
     partial = path.is_dir() and interrupted_run(path)
     if partial:
         logger.info("%s: the files of an interrupted run are replaced", path)

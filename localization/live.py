@@ -27,9 +27,17 @@ import numpy as np
 from colonmapper.conf import load_conf
 from colonmapper.data import load_frame_labels, open_sequence, resolve_mask
 from colonmapper.errors import ColonMapperError
-from colonmapper.mapping import MapBuilder, MapperConfig, assemble_map, build_matcher, load_map, node_labels_by_majority
+from colonmapper.mapping import (
+    MapBuilder,
+    MapperConfig,
+    assemble_map,
+    build_matcher,
+    load_map,
+    matcher_threshold,
+    node_labels_by_majority,
+)
 from colonmapper.models import (
-    ASPECT_TOLERANCE,
+    aspect_differs,
     describe_array,
     describe_frame,
     describer_device,
@@ -39,6 +47,7 @@ from colonmapper.thresholds import filter_params, resolve_thresholds
 from colonmapper.utils import prepare_output_dir, write_json_atomic
 
 from .bayes import BayesFilter
+from .live_page import LivePage
 
 logger = logging.getLogger(__name__)
 
@@ -202,13 +211,12 @@ def check_frame(image: np.ndarray, first: tuple[int, int] | None, input_size, so
         raise ColonMapperError(
             f"{source} frame {index}: size {w}x{h} differs from the stream's first frame ({first[1]}x{first[0]})"
         )
-    if first is None and input_size is not None and not stretch:
+    if first is None and input_size is not None and not stretch and aspect_differs((h, w), input_size):
         mh, mw = (int(v) for v in input_size)
-        if abs((w / h) / (mw / mh) - 1) > ASPECT_TOLERANCE:
-            raise ColonMapperError(
-                f"{source}: frames of {w}x{h} do not have the aspect ratio of the model's input ({mw}x{mh}); they "
-                f"would be stretched (allow_stretch=true accepts that, or export the model at the frames' shape)"
-            )
+        raise ColonMapperError(
+            f"{source}: frames of {w}x{h} do not have the aspect ratio of the model's input ({mw}x{mh}); they "
+            f"would be stretched (allow_stretch=true accepts that, or export the model at the frames' shape)"
+        )
     return (h, w)
 
 
@@ -254,8 +262,7 @@ class OnlineMapper:
         if len(self.builder.discarded) > self._discarded:  # the open node was too short: its revisits go with it
             self._discarded = len(self.builder.discarded)
             self.pending = set()
-            self.candidates += self._open
-            self._open = []
+            self._settle(None)
         for node in self.builder.nodes[self.num_nodes :]:
             d = np.stack(node.descriptors)
             if self.filter is None:
@@ -266,14 +273,17 @@ class OnlineMapper:
             self.node_labels += node_labels_by_majority([np.asarray(node.frames)], self.labels)
             self.loops += [(j, new) for j in sorted(self.pending)]
             self.pending = set()
-            for c in self._open:
-                c[3] = new
-            self.candidates += self._open
-            self._open = []
+            self._settle(new)
 
     def finish(self) -> None:
         self.builder.finish()
         self._absorb()
+        self._settle(None)  # checked while no node was open: they joined none
+
+    def _settle(self, node: int | None) -> None:
+        """The open node's checked revisits are done: recorded with the node they joined (None: none kept)."""
+        for c in self._open:
+            c[3] = node
         self.candidates += self._open
         self._open = []
 
@@ -321,8 +331,6 @@ def live(
     Returns the summary (also ``out/summary.json``), written at the end, after a stream error and on Ctrl-C
     (which is then raised again). Without ``map_path`` the map grows on the stream and is written to
     ``out/map.npz``."""
-    from .live_page import LivePage  # the page's server only when serve= asks for it
-
     if out is None and map_path is None:
         raise ColonMapperError("live without map= grows a map: give out=DIR to write it")
     out = prepare_output_dir(out, ["summary.json", "frames.jsonl", "map.npz"], overwrite) if out is not None else None
@@ -342,15 +350,14 @@ def live(
         bayes = BayesFilter(topomap.node_descriptors(), reject_desc, **params)
         region_of = np.asarray(topomap.node_labels)
     else:
-        from colonmapper.mapping import matcher_threshold  # the one rule for a matcher's min_matches
-
         # the endoscope's mask as `map` resolves it: a file's shipped mask.png, or estimated from its frames
         area = resolve_mask(mask, stream.sequence) if stream.sequence is not None else None
-        matcher = build_matcher(matcher_conf or {"name": "sift"}, area, device=describer_device(model))
+        matcher_conf = matcher_conf or {"name": "sift"}
+        matcher = build_matcher(matcher_conf, area, device=describer_device(model))
         mparams = dict(mapping_conf or {})
         mparams["s_skip"] = th["s_skip"] if mparams.get("s_skip") is None else mparams["s_skip"]
         if mparams.get("min_matches") is None:
-            mparams["min_matches"] = matcher_threshold(matcher_conf or {"name": "sift"}, matcher.name)
+            mparams["min_matches"] = matcher_threshold(matcher_conf, matcher.name)
         config = MapperConfig(**mparams)
         # a revisit is confirmed by more inliers than a node's next image needs (chosen on validation patients:
         # benchmarks/live.py)

@@ -76,7 +76,7 @@ class OnnxDescriber:
                 if img.shape[:2] == (h, w):
                     batch.append(img.astype(np.float32) / 255.0)
                 elif resize == "area":
-                    batch.append(cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0)
+                    batch.append(resize_to_input(img, (h, w)).astype(np.float32) / 255.0)
                 else:
                     batch.append(resize_antialiased(img.astype(np.float32) / 255.0, (h, w)))
             x = np.ascontiguousarray(np.stack(batch).transpose(0, 3, 1, 2), np.float32)
@@ -159,13 +159,27 @@ def describe_array(describer, images: np.ndarray, batch_size: int = 32) -> np.nd
 ASPECT_TOLERANCE = 0.02
 
 
+def resize_to_input(image: np.ndarray, size) -> np.ndarray:
+    """A uint8 frame at the model's input ``size`` = (H, W) as the sequence loader makes it (``INTER_AREA``): the one
+    rule, so that a frame described alone (live) gets the descriptor a batch of the sequence gives it."""
+    if size is None or image.shape[:2] == tuple(int(v) for v in size):
+        return image
+    return cv2.resize(image, (int(size[1]), int(size[0])), interpolation=cv2.INTER_AREA)
+
+
+def aspect_differs(shape: tuple[int, int], input_size) -> bool:
+    """Frames of ``shape`` = (H, W) would be squashed, not cropped, into the model's input (H, W)."""
+    (h, w), (mh, mw) = shape, (int(v) for v in input_size)
+    return abs((w / h) / (mw / mh) - 1) > ASPECT_TOLERANCE
+
+
 def warn_aspect(sequence, input_size) -> None:
     """Say so when frames are resized to a model input of another aspect ratio: they are squashed, not cropped."""
     if input_size is None or not len(sequence):
         return
     h, w = sequence.image_shape
     mh, mw = (int(v) for v in input_size)
-    if abs((w / h) / (mw / mh) - 1) > ASPECT_TOLERANCE:
+    if aspect_differs((h, w), input_size):
         logger.warning(
             "%s: frames of %dx%d are resized to the model's input %dx%d: their aspect ratio changes (train and "
             "describe at an input of the frames' shape, e.g. model.input_size=[%d,%d], to keep it)",
@@ -176,9 +190,7 @@ def warn_aspect(sequence, input_size) -> None:
 def describe_frame(describer, image: np.ndarray) -> np.ndarray:
     """(D,) descriptor of one uint8 RGB frame, resized to the model's input as the sequence loader resizes
     (``INTER_AREA``): a frame described alone gets the descriptor :func:`sequence_descriptors` gives it."""
-    size = getattr(describer, "input_size", None)
-    if size is not None and image.shape[:2] != tuple(size):
-        image = cv2.resize(image, (int(size[1]), int(size[0])), interpolation=cv2.INTER_AREA)
+    image = resize_to_input(image, getattr(describer, "input_size", None))
     return describe_array(describer, np.ascontiguousarray(image)[None], 1)[0]
 
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 
-import cv2
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
@@ -12,6 +11,7 @@ from torch.utils.data import DataLoader, Dataset
 from colonmapper.errors import ColonMapperError
 from colonmapper.utils import progress
 
+from .describer import resize_to_input
 from .describer import sequence_descriptors as cached_descriptors  # noqa: F401  (one store path for both kinds)
 from .store import load_store, sequence_identity, store_fingerprint  # noqa: F401  (re-exported)
 
@@ -29,9 +29,7 @@ class FrameDataset(Dataset):
 
     def __getitem__(self, i: int):
         fid = int(self.sequence.frame_ids[i])
-        img = self.sequence.read(fid)
-        if self.size is not None and img.shape[:2] != tuple(self.size):
-            img = cv2.resize(img, (self.size[1], self.size[0]), interpolation=cv2.INTER_AREA)
+        img = resize_to_input(self.sequence.read(fid), self.size)
         return fid, torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)
 
 
