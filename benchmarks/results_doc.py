@@ -131,7 +131,14 @@ def live_extra(d: dict) -> list[str]:
     return lines
 
 
-EXTRA = {"live": live_extra, "backbones": comparisons_extra, "suite": suite_extra, "suite_val": suite_extra, "filter_selection": filter_selection_extra,
+def transition_extra(d: dict) -> list[str]:
+    f, p = d["fitted"], d["paper"]
+    same = (f["m"], f["alpha"]) == (p["m"], p["alpha"])
+    return ["", f"Fitted: m {f['m']}, alpha {_cell(f['alpha'])} over {f['steps']} query steps of {f['walks']} walks "
+            f"({'the paper' + chr(39) + 's values: filter.transition=fitted runs as fixed for this checkpoint' if same else 'the paper: m ' + str(p['m']) + ', alpha ' + _cell(p['alpha'])})."]  # fmt: skip
+
+
+EXTRA = {"live": live_extra, "transition_fit": transition_extra, "backbones": comparisons_extra, "suite": suite_extra, "suite_val": suite_extra, "filter_selection": filter_selection_extra,
          "learning": learning_extra}  # fmt: skip
 
 

@@ -9,6 +9,9 @@ out: null              # calibration.json and calibration.png (default: beside t
 calibration:
   max_frames: 1200     # per sequence: more are subsampled evenly
   node_size: 8         # images per pseudo-node (a node's score is its best image's; the demo's maps hold 8.5 on average)
+  node_frames: 12      # transition fit: images per pseudo-node (300-frame phantom withdrawals map to 24 nodes)
+  query_step: 5        # transition fit: 1 query image of 5 (the paper's query rate)
+  min_gap: 20          # transition fit: nodes within this many images of the query are its own passage, masked
   s_skip_quantile: 0.5 # of consecutive-frame similarities
   floor: 0.01          # the calibrated likelihood stays inside [floor, 1 - floor]
   bins: 60

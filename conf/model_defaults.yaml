@@ -7,6 +7,14 @@ freeze_bn: false
 num_clusters: 64      # NetVLAD
 gem_p: 3.0            # GeM
 gem_prenorm: true     # GeM on L2-normalised local features
+mix_depth: 4          # MixVPR: feature-mixer blocks
+mix_mlp_ratio: 1.0    # MixVPR: hidden width / positions
+mix_out_channels: 256 # MixVPR: descriptor = out_channels x out_rows
+mix_out_rows: 4
+boq_dim: 128          # BoQ: local features projected to this (32 per attention head)
+boq_queries: 16       # BoQ: learned queries per block
+boq_layers: 2         # BoQ: blocks
+boq_rows: 8           # BoQ: descriptor = dim x rows
 projection: none      # none | linear
 out_dim: 256          # with projection=linear
 input_size: [480, 640]

@@ -12,7 +12,11 @@ data:
   monitor: null         # {name: benchmark.json}: held-out curves logged every epoch, never used to choose
 train:
   batch_size: 4          # queries per step (each with 1 positive and 10 negatives)
-  margin: 0.1
+  loss: triplet          # triplet (the paper's) | multisimilarity (Wang et al. 2019; pip install 'colonmapper[metric]')
+  margin: 0.1            # triplet: on L2 distances
+  ms_alpha: 2.0          # multisimilarity: positive weight (the loss's published defaults)
+  ms_beta: 50.0          # multisimilarity: negative weight
+  ms_base: 0.5           # multisimilarity: the similarity the pairs are measured against
   epochs: 30
   patience: 5
   amp: true              # CUDA only

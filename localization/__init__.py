@@ -1,5 +1,7 @@
 """Bayesian localization over a topological map, single-image baselines, figures."""
 
+from colonmapper.belief import near_counts, predict, transition_matrix, window_sum
+
 from .bayes import (
     DECISIONS,
     FILTER_DEFAULTS,
@@ -10,14 +12,10 @@ from .bayes import (
     decide,
     initial_belief,
     likelihood,
-    near_counts,
     node_scores,
-    predict,
     reject_test,
     single_image,
     single_image_rejected,
-    transition_matrix,
-    window_sum,
 )
 from .run import METHODS, evaluate_localization, localize_descriptors, method_rejected, write_outputs
 from .step import localize

@@ -128,6 +128,11 @@ def localize(
         "p_sum_threshold": params["p_sum_threshold"],
         "likelihood": params.get("likelihood", FILTER_DEFAULTS["likelihood"]),
         "tau": params.get("tau"),
+        "transition": {
+            "m": params.get("m", FILTER_DEFAULTS["m"]),
+            "alpha": params.get("alpha", FILTER_DEFAULTS["alpha"]),
+            "source": (filter_conf or {}).get("transition", FILTER_DEFAULTS["transition"]),
+        },  # fmt: skip
     }
     summary["thresholds"] = threshold_summary(th)
     summary["inputs"] = {"map": str(Path(map_path).resolve()), "sequence": str(Path(sequence).resolve()),

@@ -1,4 +1,5 @@
-"""Backbones (torchvision ResNets cropped at conv4/conv5), GeM and NetVLAD aggregation, the descriptor net."""
+"""Backbones (torchvision ResNets cropped at conv4/conv5), GeM, NetVLAD, MixVPR and BoQ aggregation, the descriptor
+net."""
 
 from __future__ import annotations
 
@@ -218,6 +219,105 @@ class NetVLAD(nn.Module):
         return vlad.flatten(1)
 
 
+class FeatureMixer(nn.Module):
+    """One MixVPR block: an MLP across the spatial positions of each channel's flattened map, with a residual."""
+
+    def __init__(self, positions: int, mlp_ratio: float = 1.0):
+        super().__init__()
+        hidden = max(1, int(round(positions * mlp_ratio)))
+        self.mlp = nn.Sequential(
+            nn.LayerNorm(positions), nn.Linear(positions, hidden), nn.ReLU(), nn.Linear(hidden, positions)
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.mlp(x)
+
+
+class MixVPR(nn.Module):
+    """MixVPR (Ali-bey et al., WACV 2023): feature maps flattened per channel, mixed by stacked MLPs over all
+    positions (a holistic, global receptive field), then projected along channels and along positions to
+    ``out_channels x out_rows``. Its MLPs need a fixed map size: the model's input size fixes it."""
+
+    def __init__(
+        self, channels: int, positions: int, depth: int = 4, mlp_ratio: float = 1.0, out_channels: int = 256,
+        out_rows: int = 4,
+    ):  # fmt: skip
+        super().__init__()
+        self.positions = positions
+        self.mix = nn.Sequential(*[FeatureMixer(positions, mlp_ratio) for _ in range(depth)])
+        self.channel_proj = nn.Linear(channels, out_channels)
+        self.row_proj = nn.Linear(positions, out_rows)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.mix(x.flatten(2))  # (B, C, HW)
+        x = self.channel_proj(x.transpose(1, 2)).transpose(1, 2)  # (B, out_channels, HW)
+        return F.normalize(self.row_proj(x).flatten(1), dim=1)
+
+
+class QueryBlock(nn.Module):
+    """One BoQ block: a transformer encoder layer refines the local features, and learned queries (after their own
+    self-attention) read them by cross-attention."""
+
+    def __init__(self, dim: int, num_queries: int, heads: int):
+        super().__init__()
+        self.encoder = nn.TransformerEncoderLayer(dim, heads, 4 * dim, dropout=0.0, batch_first=True)
+        self.queries = nn.Parameter(torch.randn(1, num_queries, dim) * 0.02)
+        self.query_attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.query_norm = nn.LayerNorm(dim)
+        self.cross_attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.out_norm = nn.LayerNorm(dim)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = self.encoder(x)
+        q = self.queries.expand(x.shape[0], -1, -1)
+        q = self.query_norm(q + self.query_attn(q, q, q, need_weights=False)[0])
+        return x, self.out_norm(self.cross_attn(q, x, x, need_weights=False)[0])
+
+
+class BoQ(nn.Module):
+    """Bag of Queries (Ali-bey et al., CVPR 2024): local features projected to ``dim``, then ``layers`` query blocks;
+    every block's query outputs are concatenated and projected to ``rows`` per feature dimension."""
+
+    def __init__(self, channels: int, dim: int = 128, num_queries: int = 16, layers: int = 2, rows: int = 8):
+        super().__init__()
+        if dim % 32:
+            raise ColonMapperError(f"boq_dim={dim}: expected a multiple of 32 (32 dimensions per attention head)")
+        self.proj = nn.Conv2d(channels, dim, kernel_size=1)
+        self.norm = nn.LayerNorm(dim)
+        self.blocks = nn.ModuleList([QueryBlock(dim, num_queries, dim // 32) for _ in range(layers)])
+        self.fc = nn.Linear(layers * num_queries, rows)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.norm(self.proj(x).flatten(2).transpose(1, 2))  # (B, HW, dim)
+        outs = []
+        for block in self.blocks:
+            x, out = block(x)
+            outs.append(out)
+        out = self.fc(torch.cat(outs, dim=1).transpose(1, 2))  # (B, dim, rows)
+        return F.normalize(out.flatten(1), dim=1)
+
+
+def feature_map_size(input_size: tuple[int, int] | list[int], crop: str) -> tuple[int, int]:
+    """(h, w) of a ResNet's features at ``crop`` for an input of ``input_size``: each stride-2 stage rounds up."""
+    stride_stages = {"layer1": 2, "layer2": 3, "layer3": 4, "layer4": 5}[crop]
+    h, w = int(input_size[0]), int(input_size[1])
+    for _ in range(stride_stages):
+        h, w = (h + 1) // 2, (w + 1) // 2
+    return h, w
+
+
+def _mixvpr(c: dict, channels: int) -> tuple[nn.Module, int]:
+    h, w = feature_map_size(c["input_size"], c["crop"])
+    out_channels, rows = int(c["mix_out_channels"]), int(c["mix_out_rows"])
+    head = MixVPR(channels, h * w, int(c["mix_depth"]), float(c["mix_mlp_ratio"]), out_channels, rows)
+    return head, out_channels * rows
+
+
+def _boq(c: dict, channels: int) -> tuple[nn.Module, int]:
+    dim, rows = int(c["boq_dim"]), int(c["boq_rows"])
+    return BoQ(channels, dim, int(c["boq_queries"]), int(c["boq_layers"]), rows), dim * rows
+
+
 def _gem(c: dict, channels: int) -> tuple[nn.Module, int]:
     return GeM(float(c["gem_p"]), prenorm=bool(c["gem_prenorm"])), channels
 
@@ -228,7 +328,15 @@ def _netvlad(c: dict, channels: int) -> tuple[nn.Module, int]:
 
 #: name -> ``build(model settings, backbone channels) -> (module, descriptor dim)``. A new aggregation is one
 #: module (B, C, H, W) -> (B, D) and one entry here (docs/architecture.md).
-AGGREGATIONS: dict[str, Callable[[dict, int], tuple[nn.Module, int]]] = {"gem": _gem, "netvlad": _netvlad}
+AGGREGATIONS: dict[str, Callable[[dict, int], tuple[nn.Module, int]]] = {
+    "gem": _gem,
+    "netvlad": _netvlad,
+    "mixvpr": _mixvpr,
+    "boq": _boq,
+}
+
+
+PROJECTIONS = ("none", "linear")
 
 
 class DescriptorNet(nn.Module):
@@ -241,9 +349,11 @@ class DescriptorNet(nn.Module):
         self.backbone, channels = build_backbone(c["arch"], c["crop"], c["pretrained"])
         freeze_backbone(self.backbone, effective_freeze(c), bool(c["freeze_bn"]))
         if c["aggregation"] not in AGGREGATIONS:
-            raise ColonMapperError(f"aggregation '{c['aggregation']}': expected {' or '.join(AGGREGATIONS)}")
+            raise ColonMapperError(f"aggregation '{c['aggregation']}': expected one of {', '.join(AGGREGATIONS)}")
         self.aggregation, dim = AGGREGATIONS[c["aggregation"]](c, channels)
         self.projection = None
+        if c["projection"] not in PROJECTIONS:
+            raise ColonMapperError(f"projection '{c['projection']}': expected one of {', '.join(PROJECTIONS)}")
         if c["projection"] == "linear":
             self.projection = nn.Linear(dim, int(c["out_dim"]))
             dim = int(c["out_dim"])

@@ -117,6 +117,8 @@ def test_calibrate_stores_thresholds_in_the_checkpoint(calibrated):
     dist = model.thresholds["distributions"]
     assert sum(dist["positive"]) == th["stats"]["positives"] > 20 and sum(dist["negative"]) > 20
     assert (d / "calibration.png").stat().st_size > 10_000 and json.loads((d / "calibration.json").read_text())
+    fit = model.thresholds["transition"]  # the tiny exploration's withdrawal revisits its entry
+    assert fit["m"] in (1, 2, 3, 4, 5) and 0 < fit["alpha"] < 1 and fit["steps"] >= 5 and fit["node_frames"] == 12
     with pytest.raises(ColonMapperError, match="already calibrated"):
         calibrate(ck, [d / "c0" / "covis.npz"], device="cpu")
 
@@ -210,3 +212,73 @@ def test_pseudo_node_matrix_masks_the_querys_own_node_and_ors_positives():
     assert pos.tolist() == [[False, True], [True, False]]
     table = fit_rank_table(scores, pos, ranks=2)
     assert table == [1.0, 0.0]  # the best-scoring node holds the positive in both queries
+
+
+def _walk(rng, n_nodes=40, steps=150, move=1, jump=0.05, sharp=0.03):
+    """A query walk whose true node moves by up to ``move`` per step (a jump anywhere with prob ``jump``); the true
+    node's score stands ``sharp`` above noisy others."""
+    node, scores, truth = n_nodes // 2, [], []
+    for _ in range(steps):
+        node = (
+            int(rng.integers(n_nodes))
+            if rng.random() < jump
+            else int(np.clip(node + rng.integers(-move, move + 1), 0, n_nodes - 1))
+        )
+        s = rng.normal(0.9, 0.01, n_nodes)
+        s[node] += sharp
+        t = np.zeros(n_nodes, bool)
+        t[node] = True
+        scores.append(s), truth.append(t)
+    return np.array(scores), np.array(truth)
+
+
+def test_fit_transition_follows_how_far_the_true_node_moves():
+    from colonmapper.train.calibrate import fit_rank_table, fit_transition
+
+    rng = np.random.default_rng(0)
+    slow = [_walk(rng, move=1) for _ in range(4)]
+    fast = [_walk(rng, move=4) for _ in range(4)]
+    fits = {}
+    for name, walks in (("slow", slow), ("fast", fast)):
+        table = fit_rank_table(np.concatenate([s for s, _ in walks]), np.concatenate([t for _, t in walks]))
+        fits[name] = fit_transition(walks, table)
+    assert fits["slow"]["m"] <= 2 < 4 <= fits["fast"]["m"]
+    assert fits["slow"]["steps"] == 600 and len(fits["slow"]["grid"]) == 25
+    best = max(g["mean_log_posterior"] for g in fits["slow"]["grid"])
+    assert fits["slow"]["mean_log_posterior"] == best
+
+
+def test_fit_transition_refuses_walks_without_revisits():
+    from colonmapper.train.calibrate import fit_transition
+
+    with pytest.raises(ColonMapperError, match="revisits"):
+        fit_transition([(np.zeros((10, 5)), np.zeros((10, 5), bool))], [0.5, 0.1])
+
+
+def test_revisit_walks_mask_the_querys_own_passage():
+    from colonmapper.train.calibrate import revisit_walks
+
+    n = 30
+    sim = np.tile(np.linspace(0, 1, n), (n, 1))
+    positive = np.eye(n, dtype=bool)
+    positive[0, 29] = True  # image 0 revisits the place of image 29
+    ((scores, truth),) = revisit_walks(sim, np.zeros(n, int), positive, np.arange(n), 5, 10, 4)
+    assert scores.shape == (3, 6)  # queries 0, 10, 20; nodes of 5 images
+    masked = np.isneginf(scores)  # nodes with an image within 4 of the query's
+    assert masked.tolist() == [
+        [i == 0 for i in range(6)],
+        [i in (1, 2) for i in range(6)],
+        [i in (3, 4) for i in range(6)],
+    ]
+    assert truth[0].tolist() == [False] * 5 + [True] and not truth[1:].any()  # own passage is never true
+
+
+def test_fitted_transition_reaches_the_filter_and_is_refused_without_a_fit():
+    from colonmapper.thresholds import filter_params
+
+    th = {**paper_thresholds("gem"), "transition": {"m": 4, "alpha": 0.1}}
+    p = filter_params(th, {"transition": "fitted", "m": 2, "alpha": 0.05})
+    assert (p["m"], p["alpha"]) == (4, 0.1) and "transition" not in p
+    assert filter_params(th, {"transition": "fixed", "m": 2})["m"] == 2
+    with pytest.raises(ColonMapperError, match="transition=fitted needs"):
+        filter_params(paper_thresholds("gem"), {"transition": "fitted"})

@@ -45,13 +45,13 @@ def test_a_library_call_gets_the_defaults_of_the_cli():
     assert pretrain_default == {k: v for k, v in pre.items() if k in pretrain_default}
 
 
-@pytest.mark.parametrize("name", ["r18_gem", "r18_netvlad", "r50_gem", "r50_netvlad"])
+@pytest.mark.parametrize("name", ["r18_gem", "r18_netvlad", "r50_gem", "r50_netvlad", "r18_mixvpr", "r18_boq"])
 def test_every_model_option_composes_the_shared_model_defaults(name):
     model = _compose("train", ["data.covis=[c.npz]", "out=o", f"model={name}"])["model"]
     assert {k: model[k] for k in MODEL_DEFAULTS if k not in ("pretrained", "input_size")} == {
         k: v for k, v in MODEL_DEFAULTS.items() if k not in ("pretrained", "input_size")
     }
-    assert model["name"] == name and model["aggregation"] in ("gem", "netvlad")
+    assert model["name"] == name and model["aggregation"] in ("gem", "netvlad", "mixvpr", "boq")
 
 
 def test_constructor_defaults_are_the_yaml_settings():

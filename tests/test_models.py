@@ -153,7 +153,7 @@ def test_torchscript_export_resizes_its_frame_size_and_refuses_others(tmp_path):
         export_torchscript(m, tmp_path / "m.ts")
 
 
-@pytest.mark.parametrize("agg", ["gem", "netvlad"])
+@pytest.mark.parametrize("agg", ["gem", "netvlad", "mixvpr", "boq"])
 def test_onnx_export_parity_with_onnxruntime(tmp_path, agg):
     import onnxruntime as ort
 
@@ -288,3 +288,25 @@ def test_checkpoint_phantom_names_the_shipped_weights():
 
     assert open_describer("phantom", "cpu").fingerprint == load_descriptor(phantom_weights()).fingerprint
     assert load_descriptor("phantom").fingerprint == load_descriptor(phantom_weights()).fingerprint
+
+
+@pytest.mark.parametrize("agg,dim", [("mixvpr", 256 * 4), ("boq", 128 * 8)])
+def test_modern_heads_describe_save_and_train(tmp_path, agg, dim):
+    m = net(aggregation=agg)
+    x = torch.rand(3, 3, 80, 96)  # resized to the model's input: the heads' fixed map size holds
+    d = m(x)
+    assert d.shape == (3, dim) == (3, m.dim) and torch.allclose(d.norm(dim=1), torch.ones(3), atol=1e-5)
+    save_checkpoint(m, tmp_path / "m.pt")
+    assert torch.allclose(load_descriptor(tmp_path / "m.pt")(x), m.eval()(x), atol=1e-6)
+    head = [p for p in m.aggregation.parameters()]
+    loss = (m.train()(x)[0] @ m(x)[1]).sum()
+    loss.backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in head)  # every head weight learns
+
+
+def test_feature_map_size_rounds_up_like_resnet_strides():
+    from colonmapper.models.networks import build_backbone, feature_map_size
+
+    backbone, _ = build_backbone("resnet18", "layer3", "none")
+    for size in ((64, 64), (80, 96), (161, 127)):
+        assert tuple(backbone(torch.rand(1, 3, *size)).shape[-2:]) == feature_map_size(size, "layer3")

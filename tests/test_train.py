@@ -401,3 +401,35 @@ def test_pretrain_on_two_explorations_trains_on_cross_pairs_and_fits_tau(tmp_pat
     assert val["kind"] == "mixed" and len(val["queries"]) >= 30  # intra and cross queries of the validation patient
     th = model.thresholds
     assert th["source"] == "calibrated" and 1e-3 < th["tau"] < 0.2 and 2 <= len(th["rank_likelihood"]) <= 30
+
+
+def test_tuple_pairs_index_each_querys_positive_and_negatives():
+    from colonmapper.train.trainer import tuple_pairs
+
+    a1, p, a2, n = (t.tolist() for t in tuple_pairs(2, 3))
+    assert (a1, p) == ([0, 5], [1, 6])  # rows of 2 + 3: query, positive, 3 negatives
+    assert (a2, n) == ([0, 0, 0, 5, 5, 5], [2, 3, 4, 7, 8, 9])
+
+
+def test_multisimilarity_loss_trains_and_is_recorded(train_data, tmp_path):
+    from pytorch_metric_learning.losses import MultiSimilarityLoss
+
+    from colonmapper.models import read_checkpoint
+    from colonmapper.train import train
+    from colonmapper.train.trainer import tuple_loss, tuple_pairs
+
+    ms = tuple_loss({"loss": "multisimilarity", "ms_alpha": 2.0, "ms_beta": 50.0, "ms_base": 0.5})
+    assert isinstance(ms, MultiSimilarityLoss) and tuple_loss({"loss": "triplet"}) is None
+    e = torch.nn.functional.normalize(torch.tensor([[1.0, 0], [1, 0.1], [0, 1], [0.9, 0.4]]), dim=1)
+    hard = ms(e, None, tuple_pairs(1, 2))  # a negative (row 3) close to the query costs more than a far one
+    e2 = e.clone()
+    e2[3] = torch.tensor([0.0, -1.0])
+    assert float(hard) > float(ms(e2, None, tuple_pairs(1, 2))) > 0
+    conf = {**CONF, "train": {"epochs": 2, "batch_size": 4, "loss": "multisimilarity"}}
+    res = train(MODEL, [str(train_data / "c0" / "covis.npz")], tmp_path, conf, str(train_data / "val.json"), "cpu",
+                resume=False)  # fmt: skip
+    h = res["history"]
+    assert all(np.isfinite(r["loss"]) and r["loss"] > 0 for r in h) and h[-1]["loss"] < h[0]["loss"]
+    assert read_checkpoint(tmp_path / "best.pt")["provenance"]["loss"] == "multisimilarity"
+    with pytest.raises(ColonMapperError, match="train.loss=contrastive"):
+        tuple_loss({"loss": "contrastive"})

@@ -11,6 +11,11 @@ What each later stage compares, and how its threshold is chosen:
   is the median negative score, the value the rule gives an unconvincing node (the paper's 0.3 / 0.5 play this role).
 - **Consecutive frames** (mapping's ``s_skip``): a frame at least as similar to the node's last image as the
   median pair of consecutive frames is redundant (``s_skip_quantile``).
+- **Transition** (``filter.transition=fitted``): each training sequence is walked as a localization would walk it, a
+  query every ``query_step`` images against the sequence's own pseudo-nodes of ``node_frames`` images with those
+  within ``min_gap`` images of the query masked (its own passage; what is left to find is the revisit, as a new
+  exploration meets a map), and ``m``, ``alpha`` are the grid pair whose filter (the fitted rank likelihood) puts the
+  most posterior mass on the covisible nodes (mean log).
 - **p(same place | score)** for ``filter.likelihood=calibrated``: isotonic regression of positive-vs-negative on
   the node score, positives and negatives weighted equally (so p = 0.5 where they are equally likely). Isotonic,
   not logistic: it only assumes that a higher score never means a less likely match, and these cosine score
@@ -25,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from colonmapper.belief import predict, rank_likelihood, transition_weights
 from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
@@ -172,6 +178,72 @@ def fit_rank_table(scores: np.ndarray, positive: np.ndarray, ranks: int = 30) ->
     return [float(v) for v in head] + [float(tail)]
 
 
+def revisit_walks(
+    sim: np.ndarray,
+    seq_of: np.ndarray,
+    positive: np.ndarray,
+    query_img: np.ndarray,
+    node_frames: int,
+    query_step: int,
+    min_gap: int,
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per sequence, its queries (1 of ``query_step``, in order) against its own pseudo-nodes of ``node_frames``
+    consecutive images: (queries, nodes) best-image scores and whether a node holds a covisible image. Nodes
+    within ``min_gap`` images of the query are masked (score -inf, never true): the query's own passage is not a
+    place a new exploration would find in a map; its revisits are. ``sim``/``positive``: queries x images, query
+    q being image ``query_img[q]``; images in sequence order."""
+    walks = []
+    for s in np.unique(seq_of):
+        imgs = np.flatnonzero(seq_of == s)
+        a, b = int(imgs[0]), int(imgs[-1]) + 1
+        lo = np.arange(a, b, node_frames)
+        hi = np.minimum(lo + node_frames, b) - 1
+        qs = np.flatnonzero((query_img >= a) & (query_img < b))[::query_step]
+        if len(qs) < 2 or len(lo) < 3:
+            continue
+        scores = np.maximum.reduceat(sim[qs][:, a:b], lo - a, axis=1).astype(np.float64)
+        truth = np.logical_or.reduceat(positive[qs][:, a:b], lo - a, axis=1)
+        q = query_img[qs][:, None]
+        own = (q >= lo[None] - min_gap) & (q <= hi[None] + min_gap)
+        scores[own], truth[own] = -np.inf, False
+        walks.append((scores, truth))
+    return walks
+
+
+M_GRID, ALPHA_GRID = (1, 2, 3, 4, 5), (0.01, 0.02, 0.05, 0.1, 0.2)
+
+
+def fit_transition(
+    walks: list[tuple[np.ndarray, np.ndarray]],
+    rank_table: list[float],
+    floor: float = 1e-3,
+    m_grid: tuple[int, ...] = M_GRID,
+    alpha_grid: tuple[float, ...] = ALPHA_GRID,
+) -> dict:
+    """The (m, alpha) of the grid under which the filter, with the rank likelihood, puts the most posterior mass on
+    the true nodes of the walks (mean log over the steps that have one; each walk starts uniform)."""
+    steps = sum(int(t.any(1).sum()) for _, t in walks)
+    if steps < 5:
+        raise ColonMapperError(f"fitting the transition needs revisits (got {steps} query steps with a true node)")
+    liks = [np.stack([rank_likelihood(row, rank_table, floor) for row in sc]) for sc, _ in walks]
+    grid = []
+    for m in m_grid:
+        for alpha in alpha_grid:
+            total = 0.0
+            for (_, truth), lik in zip(walks, liks):
+                n = truth.shape[1]
+                weights = transition_weights(n, alpha, m)
+                post = np.full(n, 1.0 / n)
+                for t in range(len(truth)):
+                    post = predict(post, alpha, m, weights=weights) * lik[t]
+                    post /= post.sum()
+                    if truth[t].any():
+                        total += float(np.log(max(post[truth[t]].sum(), 1e-12)))
+            grid.append({"m": int(m), "alpha": float(alpha), "mean_log_posterior": total / steps})
+    best = max(grid, key=lambda g: g["mean_log_posterior"])
+    return {**best, "steps": steps, "walks": len(walks), "likelihood": "rank", "grid": grid}
+
+
 def calibrate(
     checkpoint: str | Path,
     covis_files: list[str | Path],
@@ -213,6 +285,13 @@ def calibrate(
     fit = fit_tau(matrix, matrix_pos)
     th["tau"] = fit["tau"]
     th["rank_likelihood"] = fit_rank_table(matrix, matrix_pos)
+    walks = revisit_walks(sim, index.seq[rows], positive, np.flatnonzero(reg), int(conf["node_frames"]),
+                          int(conf["query_step"]), int(conf["min_gap"]))  # fmt: skip
+    try:
+        th["transition"] = fit_transition(walks, th["rank_likelihood"])
+        th["transition"].update(node_frames=int(conf["node_frames"]), query_step=int(conf["query_step"]))
+    except ColonMapperError as e:  # sequences without revisits: the rest of the calibration still holds
+        logger.warning("%s: %s; filter.transition=fitted will be refused for it", checkpoint, e)
     th["stats"]["tau_fit"] = fit
     th["aggregation"] = model.config["aggregation"]
     th["provenance"] = {

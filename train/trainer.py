@@ -85,6 +85,36 @@ def describe_bank(
     return np.concatenate(outs) if outs else np.zeros((0, model.dim), np.float32)
 
 
+LOSSES = ("triplet", "multisimilarity")
+
+
+def tuple_loss(tc: dict) -> torch.nn.Module | None:
+    """``train.loss``: ``triplet`` (the paper's margin on L2 distances, computed in the step: None here) or
+    ``multisimilarity`` (Wang et al., CVPR 2019, from pytorch-metric-learning) over each query's mined positive and
+    negatives. The miner already chose the pairs, so the loss gets them as index pairs, not class labels:
+    covisibility is not a partition into classes (A covisible with B and B with C does not make A and C a pair)."""
+    if tc["loss"] not in LOSSES:
+        raise ColonMapperError(f"train.loss={tc['loss']}: expected one of {', '.join(LOSSES)}")
+    if tc["loss"] == "triplet":
+        return None
+    try:  # an optional extra: only this loss needs it
+        from pytorch_metric_learning.losses import MultiSimilarityLoss
+    except ImportError:
+        raise ColonMapperError(
+            "train.loss=multisimilarity needs pytorch-metric-learning: pip install 'colonmapper[metric]'"
+        ) from None
+    return MultiSimilarityLoss(alpha=float(tc["ms_alpha"]), beta=float(tc["ms_beta"]), base=float(tc["ms_base"]))
+
+
+def tuple_pairs(batch: int, k: int, device: torch.device | str = "cpu") -> tuple[torch.Tensor, ...]:
+    """(anchor, positive, anchor, negative) indices of ``batch`` tuples laid out as (query, positive, k negatives)
+    rows of ``2 + k`` descriptors each: the pair form of pytorch-metric-learning's ``indices_tuple``."""
+    base = torch.arange(batch, device=device) * (2 + k)
+    a2 = base.repeat_interleave(k)
+    neg = a2 + 2 + torch.arange(k, device=device).repeat(batch)
+    return base, base + 1, a2, neg
+
+
 def _dist_info() -> tuple[int, int, int]:
     return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1)), int(os.environ.get("LOCAL_RANK", 0))
 
@@ -302,6 +332,7 @@ class _Training:
             mc["fp16_bank"] == "auto" and self.model.dim * len(self.index) * 4 > 2 * 1024**3
         )
         self.margin, self.bs, self.k = float(tc["margin"]), int(tc["batch_size"]), int(mc["num_negatives"])
+        self.loss_fn = tuple_loss(tc)
         self.checkpoint_every = int(tc["checkpoint_every"] or 0)
         q_epoch, chunk = int(mc["queries_per_epoch"]), int(mc["remine_every"])
         steps_per_epoch = sum(math.ceil(min(chunk, q_epoch - c0) / self.bs) for c0 in range(0, q_epoch, chunk))
@@ -440,7 +471,11 @@ class _Training:
                 d = self.net(x).float().view(len(sel), 2 + k, -1)
             q, p, n = d[:, :1], d[:, 1:2], d[:, 2:]
             per = F.relu(self.margin + (q - p).norm(dim=-1) - (q - n).norm(dim=-1))  # (B, k)
-            loss = per.mean()
+            loss = (
+                per.mean()
+                if self.loss_fn is None
+                else self.loss_fn(d.flatten(0, 1), None, tuple_pairs(len(sel), k, dev))
+            )
             self.optimizer.zero_grad(set_to_none=True)
             self.scaler.scale(loss).backward()
             self.scaler.step(self.optimizer)
@@ -530,6 +565,7 @@ class _Training:
             "chosen_by": rec["chosen_by"],
             "val_benchmark": str(self.val_benchmark) if self.val_benchmark else None,
             "mining": self.mc,
+            "loss": self.tc["loss"],
         }
         if self.improved:
             save_checkpoint(self.model, self.out / "best.pt", provenance=prov)

@@ -1,4 +1,6 @@
 # The Bayes filter's options (localization/bayes.py), composed by `localize` and `suite` as their `filter` block
+transition: fixed       # fixed: alpha and m below (the paper's) | fitted: the checkpoint's, fitted on its training
+                        # data by colonmapper calibrate (train/calibrate.py)
 alpha: 0.05
 m: 2
 top_k: 7
