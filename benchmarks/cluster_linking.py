@@ -35,17 +35,17 @@ from colonmapper.colmap_covis.covisibility import load_covis  # noqa: E402
 from colonmapper.data import open_sequence, resolve_mask  # noqa: E402
 from colonmapper.evaluation.run import untrained_model  # noqa: E402
 from colonmapper.mapping.link import (  # noqa: E402
-    at_threshold,
     confidence,
     default_conf,
+    link_curve,
     link_sequence,
     pr_figure,
-    precision_recall,
 )
 from colonmapper.mapping.matchers import build_matcher  # noqa: E402
 from colonmapper.models import load_descriptor  # noqa: E402
 from colonmapper.models.networks import phantom_weights  # noqa: E402
 from colonmapper.phantom import generate_cohort  # noqa: E402
+from colonmapper.pr import at_threshold  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 VARIANTS = {
@@ -126,7 +126,7 @@ def score(files: list[Path], describers: dict, matchers: dict) -> dict[str, tupl
 def row(patients: str, dname: str, vname: str, pairs: list[dict], weights: dict) -> tuple[dict, dict]:
     truth = np.array([p["truth"] for p in pairs])
     scores = np.array([confidence(p, weights) for p in pairs])
-    curve = precision_recall(scores, truth)
+    curve = link_curve(scores, truth)
     at = at_threshold(scores, truth, default_conf["threshold"])
     r95, t95 = max_recall_at(curve, 0.95)
     return {

@@ -34,6 +34,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS, report  # noqa: E402
 
+from colonmapper.conf import merge_conf  # noqa: E402
 from colonmapper.data import FrameCache  # noqa: E402
 from colonmapper.evaluation import merge_benchmarks, save_benchmark  # noqa: E402
 from colonmapper.evaluation.benchmark import build_groundtruth_benchmark  # noqa: E402
@@ -50,7 +51,6 @@ from colonmapper.train.pretrain import (
     prepare_cohort,
     pretrain,
 )
-from colonmapper.utils import merge_conf  # noqa: E402
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
 logger = logging.getLogger("learning")
@@ -372,7 +372,7 @@ def main() -> None:
     monitor = {k: str(v) for k, v in bench_files.items()}
 
     t0 = time.time()
-    pretrained = pretrain(pre_conf, out / "pretrain", "auto", monitor=monitor)
+    pretrained = pretrain(pre_conf, out / "pretrain", device="auto", monitor=monitor)
     pre_history = json.loads((out / "pretrain" / "train" / "history.json").read_text())
     times["pretrain_s"] = time.time() - t0
 
@@ -405,9 +405,9 @@ def main() -> None:
                 mconf,
                 covis,
                 run_dir,
-                conf,
-                str(val_file),
-                "auto",
+                conf=conf,
+                val_benchmark=str(val_file),
+                device="auto",
                 resume=True,
                 monitor=monitor if seed == 0 else None,
                 cross_covis=cross,

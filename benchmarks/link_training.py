@@ -86,7 +86,7 @@ def main() -> None:
     gt_mask = admissible(gt_file)
 
     def auto_links(name: str, checkpoint: str) -> list[tuple[int, int]]:
-        link([str(covis)], work / f"links_{name}", checkpoint, {}, "cpu", overwrite=True)
+        link([str(covis)], work / f"links_{name}", checkpoint=checkpoint, conf={}, device="cpu", overwrite=True)
         return read_cluster_links(work / f"links_{name}" / "exploration_00" / "cluster_links.csv")
 
     rows = []
@@ -108,13 +108,22 @@ def main() -> None:
         for seed in seeds:
             run_dir = work / f"train_{name}" if seed == 0 else work / f"train_{name}_seed{seed}"
             seed_conf = {**conf, "train": {**conf["train"], "seed": seed}}
-            train(model_conf, [str(folder)], run_dir, seed_conf, val, "cpu", resume=True, calibrate=False)
+            train(
+                model_conf,
+                [str(folder)],
+                run_dir,
+                conf=seed_conf,
+                val_benchmark=val,
+                device="cpu",
+                resume=True,
+                calibrate=False,
+            )
             res = evaluate(
                 benches,
                 [str(run_dir / "best.pt")],
                 [],
                 work / f"eval_{name}_{seed}",
-                "cpu",
+                device="cpu",
                 names=[name],
                 overwrite=True,
             )

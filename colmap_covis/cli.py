@@ -8,7 +8,7 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from colonmapper.errors import ColonMapperError
-from colonmapper.utils import write_json_atomic
+from colonmapper.outputs import write_json_atomic
 
 from .model_import import import_models
 from .reconstruct import default_conf, reconstruct_all

@@ -25,8 +25,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from colonmapper.errors import ColonMapperError
+from colonmapper.outputs import load_npz, save_npz_atomic, write_text_atomic
 from colonmapper.phantom import covisibility, load_coverage
-from colonmapper.utils import load_npz, save_npz_atomic, write_text_atomic
 
 
 def covisible_pairs(
@@ -184,14 +184,36 @@ def load_covis(path: str | Path) -> dict:
     for k in ("frame_ids", "cluster", "pairs", "shared"):
         if k not in z:
             raise ColonMapperError(f"{path}: not a covisibility file (no '{k}')")
+    if "sequence" not in z or not str(z["sequence"]):
+        raise ColonMapperError(f"{path}: no 'sequence' entry: the folder of the images it covers is not recorded")
     out = dict(z)
     out["sequence"] = str(z.get("sequence", ""))
     out["source"] = str(z.get("source", ""))
+    _check_covis(path, out)
     return out
 
 
-def pair_set(pairs: np.ndarray) -> set[tuple[int, int]]:
-    return {(int(a), int(b)) for a, b in pairs}
+def _check_covis(path: str | Path, cv: dict) -> None:
+    """Every array agrees with the frames: one cluster per frame, unique frames, pairs of listed frames."""
+    ids = np.asarray(cv["frame_ids"]).ravel()
+    if len(np.unique(ids)) != len(ids):
+        dup = int(ids[np.flatnonzero(np.bincount(np.unique(ids, return_inverse=True)[1]) > 1)[0]])
+        raise ColonMapperError(f"{path}: frame {dup} is listed twice in frame_ids")
+    if len(np.asarray(cv["cluster"]).ravel()) != len(ids):
+        raise ColonMapperError(
+            f"{path}: {len(np.asarray(cv['cluster']).ravel())} cluster entries for {len(ids)} frames"
+        )
+    pairs = np.asarray(cv["pairs"])
+    if pairs.size % 2 or (pairs.ndim == 2 and pairs.shape[1] != 2):
+        raise ColonMapperError(f"{path}: pairs must be an (n, 2) array of frame ids, got shape {pairs.shape}")
+    pairs = pairs.reshape(-1, 2)
+    if len(np.asarray(cv["shared"]).ravel()) != len(pairs):
+        raise ColonMapperError(f"{path}: {len(np.asarray(cv['shared']).ravel())} shared counts for {len(pairs)} pairs")
+    unknown = ~np.isin(pairs, ids)
+    if unknown.any():
+        row = int(np.flatnonzero(unknown.any(1))[0])
+        raise ColonMapperError(f"{path}: pair {row} ({pairs[row, 0]}, {pairs[row, 1]}) names a frame not in frame_ids")
+    cv["pairs"] = pairs
 
 
 def read_positive_pairs(path: str | Path, missing_ok: bool = False) -> list[tuple[int, int]]:
@@ -246,35 +268,6 @@ def linked_clusters(links: list[tuple[int, int]]) -> dict[int, set[int]]:
     for x in list(parent):
         comps.setdefault(find(x), set()).add(x)
     return {x: comps[find(x)] for x in parent}
-
-
-def pair_precision_recall(
-    mined: np.ndarray,
-    gt_overlap: np.ndarray,
-    gt_ids: np.ndarray,
-    registered: np.ndarray,
-    positive_overlap: float = 0.5,
-    any_overlap: float = 0.05,
-) -> tuple[float, float]:
-    """Precision: mined pairs that truly see common tissue (overlap >= any_overlap).
-    Recall: pairs of registered frames with overlap >= positive_overlap that were mined."""
-    pos = {int(f): i for i, f in enumerate(gt_ids)}
-    if len(mined):
-        ov = gt_overlap[[pos[int(a)] for a in mined[:, 0]], [pos[int(b)] for b in mined[:, 1]]]
-        precision = float(np.mean(ov >= any_overlap))
-    else:
-        precision = float("nan")
-    reg = np.array([pos[int(f)] for f in registered if int(f) in pos])
-    if len(reg) < 2:
-        return precision, float("nan")
-    sub = gt_overlap[np.ix_(reg, reg)]
-    iu = np.triu_indices(len(reg), 1)
-    want = sub[iu] >= positive_overlap
-    got = pair_set(mined)
-    rf = np.asarray(registered)[[i for i, f in enumerate(registered) if int(f) in pos]]
-    found = np.array([(int(min(rf[i], rf[j])), int(max(rf[i], rf[j]))) in got for i, j in zip(*iu)])
-    recall = float(found[want].mean()) if want.any() else float("nan")
-    return precision, recall
 
 
 def cluster_links_from_groundtruth(covis: dict, seq_dir: str | Path, overlap: float = 0.3) -> list[tuple[int, int]]:

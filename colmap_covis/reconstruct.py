@@ -30,10 +30,12 @@ from colonmapper.conf import load_conf
 from colonmapper.data import natural_key, open_sequence, resolve_mask
 from colonmapper.errors import ColonMapperError
 from colonmapper.hloc import write_pairs
+from colonmapper.outputs import write_json_atomic
 from colonmapper.phantom import covisibility, load_coverage
-from colonmapper.utils import progress, write_json_atomic
+from colonmapper.pr import pair_precision_recall
+from colonmapper.runtime import progress
 
-from .covisibility import from_reconstructions, pair_precision_recall, save_covis
+from .covisibility import from_reconstructions, save_covis
 
 logger = logging.getLogger(__name__)
 

@@ -19,7 +19,8 @@ from pathlib import Path
 
 import cv2  # noqa: F401  before pycolmap: pycolmap 4.2.1 then OpenCV aborts in feature extraction (measured)
 
-from colonmapper.utils import setup_logging, write_json_atomic
+from colonmapper.outputs import write_json_atomic
+from colonmapper.runtime import setup_logging
 
 
 def die_with_parent(parent_pid: int) -> None:

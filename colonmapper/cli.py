@@ -182,8 +182,9 @@ def main(argv: list[str] | None = None) -> int:
     from omegaconf import DictConfig, OmegaConf
     from omegaconf.errors import OmegaConfBaseException
 
+    from .outputs import release_output_dirs
+    from .runtime import setup_logging
     from .schema import check_options
-    from .utils import release_output_dirs, setup_logging
 
     internal_error: list[bool] = []
     failed_jobs: list[tuple[int, str, int]] = []  # (job number, its overrides, exit code) of a -m sweep

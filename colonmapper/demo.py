@@ -56,11 +56,13 @@ from colonmapper.models import cached_descriptors, describe_images, load_descrip
 from colonmapper.phantom import generate
 from colonmapper.train import RECIPE_AUGMENT, train
 
+from .conf import merge_conf
+from .outputs import write_json_atomic, write_text_atomic
+from .runtime import resolve_device
 from .suite import run_suite
 from .thresholds import describe as describe_thresholds
 from .thresholds import filter_params, paper_thresholds, resolve_thresholds
 from .thresholds import summary as threshold_summary
-from .utils import merge_conf, resolve_device, write_json_atomic, write_text_atomic
 
 logger = logging.getLogger("colonmapper.demo")
 BOOTSTRAP = {"samples": 2000, "block": 10, "level": 0.9, "seed": 0}  # the demo's paired intervals
@@ -245,7 +247,15 @@ def demo_training(d: DemoRun, model_conf: dict, bench_dir: Path) -> list[dict]:
     history = json.loads((train_dir / "history.json").read_text()) if (train_dir / "history.json").is_file() else []
     if len(history) < tc["epochs"]:
         covis = [str(d.out / "covis" / "exploration_00" / "covis.npz")]
-        res = train(model_conf, covis, train_dir, conf, str(bench_dir / "val.json"), str(d.dev), resume=True)
+        res = train(
+            model_conf,
+            covis,
+            train_dir,
+            conf=conf,
+            val_benchmark=str(bench_dir / "val.json"),
+            device=str(d.dev),
+            resume=True,
+        )
         history = res["history"]
     return history
 
@@ -261,7 +271,7 @@ def demo_retrieval(d: DemoRun, model_conf: dict, bench_dir: Path) -> dict:
         checkpoints,
         ["untrained", "handcrafted"],
         d.out / "retrieval",
-        str(d.dev),
+        device=str(d.dev),
         names=names,
         overwrite=True,
         input_size=int(model_conf["input_size"][0]),  # every network at the trained model's input: rows compare
@@ -484,7 +494,7 @@ def demo_suite(d: DemoRun, model_conf: dict) -> dict:
             "baselines": [],
         },  # fmt: skip
         d.out / "suite",
-        str(d.dev),
+        device=str(d.dev),
         overwrite=True,
     )
     return {

@@ -15,7 +15,7 @@ from typing import Iterable
 import numpy as np
 
 from colonmapper.errors import ColonMapperError
-from colonmapper.utils import atomic_path, write_text_atomic
+from colonmapper.outputs import atomic_path, write_text_atomic
 
 DESCRIPTOR_KEY = "global_descriptor"
 
@@ -58,6 +58,10 @@ def read_global_descriptors(path: str | Path) -> tuple[list[str], np.ndarray]:
     """(names, descriptors) of an hloc global-descriptor file, names sorted as found."""
     h5py = _h5py()
     names: list[str] = []
+    if not Path(path).is_file():
+        raise ColonMapperError(f"{path}: file not found")
+    if not h5py.is_hdf5(str(path)):
+        raise ColonMapperError(f"{path}: not an HDF5 file (hloc's global descriptors are .h5)")
     with h5py.File(str(path), "r") as fd:
 
         def visit(_, obj):

@@ -57,16 +57,10 @@ from colonmapper.models import (
     resolve_checkpoint,
     sequence_descriptors,
 )
+from colonmapper.outputs import load_npz, prepare_output_dir, save_npz_atomic, write_json_atomic, write_text_atomic
 from colonmapper.phantom import check_disjoint, covisibility, generate, load_coverage, seeds_in_provenance
+from colonmapper.runtime import resolve_device
 from colonmapper.thresholds import filter_params, resolve_thresholds
-from colonmapper.utils import (
-    load_npz,
-    prepare_output_dir,
-    resolve_device,
-    save_npz_atomic,
-    write_json_atomic,
-    write_text_atomic,
-)
 
 logger = logging.getLogger("colonmapper.suite")
 
@@ -650,11 +644,11 @@ def _check_same_input(a: Describer, b: Describer) -> None:
 
 # ---------------------------------------------------------------------------------------------------------- step
 def run_suite(
-    conf: dict | None = None, out: str | Path | None = None, device: str = "auto", overwrite: bool = False
+    conf: dict | None = None, out: str | Path | None = None, *, device: str = "auto", overwrite: bool = False
 ) -> dict:
     """Evaluate ``conf``'s models on the cohort's ``split``; writes ``suite.json``, ``table.md`` and one records file
     per model under ``out`` and returns the summary."""
-    from colonmapper.utils import merge_conf
+    from colonmapper.conf import merge_conf
 
     conf = check_conf(merge_conf(default_conf, conf))
     out = Path(out if out is not None else conf["out"])
@@ -803,6 +797,8 @@ def run(cfg) -> None:
     from omegaconf import OmegaConf
 
     conf = OmegaConf.to_container(cfg, resolve=True)
-    s = run_suite(conf, conf["out"], str(conf.get("device", "auto")), bool(conf.get("overwrite", False)))
+    s = run_suite(
+        conf, conf["out"], device=str(conf.get("device", "auto")), overwrite=bool(conf.get("overwrite", False))
+    )
     print(render_table(s), end="")
     print(f"wrote {Path(conf['out']) / 'suite.json'}")

@@ -13,7 +13,7 @@ from typing import Any
 
 from omegaconf import OmegaConf
 
-__all__ = ["load_conf"]
+__all__ = ["load_conf", "merge_conf"]
 
 
 @lru_cache(maxsize=None)
@@ -41,3 +41,9 @@ def load_conf(name: str, key: str | None = None) -> Any:
     for part in key.split(".") if key else []:
         node = node[part]
     return copy.deepcopy(node)
+
+
+def merge_conf(base: dict, override: dict | None) -> dict:
+    """``base`` with ``override`` merged in recursively (OmegaConf's merge), as plain containers."""
+    merged = OmegaConf.merge(OmegaConf.create(base), OmegaConf.create(override or {}))
+    return OmegaConf.to_container(merged)

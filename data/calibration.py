@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from colonmapper.errors import ColonMapperError
-from colonmapper.utils import write_text_atomic
+from colonmapper.outputs import write_text_atomic
 
 logger = logging.getLogger(__name__)
 

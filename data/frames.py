@@ -8,7 +8,8 @@ from pathlib import Path
 import cv2
 
 from colonmapper.errors import ColonMapperError
-from colonmapper.utils import atomic_dir, progress
+from colonmapper.outputs import atomic_dir
+from colonmapper.runtime import progress
 
 from .sequence import open_sequence
 

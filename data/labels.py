@@ -11,7 +11,7 @@ from typing import Iterable, Mapping
 import yaml
 
 from colonmapper.errors import ColonMapperError
-from colonmapper.utils import write_text_atomic
+from colonmapper.outputs import write_text_atomic
 
 #: Anatomical regions in order from the deepest point (cecum) to the anus, then the special labels.
 REGIONS: tuple[str, ...] = (

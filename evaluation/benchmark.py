@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 
 from colonmapper.colmap_covis import load_covis, read_cluster_links, read_positive_pairs
-from colonmapper.data import read_labels
+from colonmapper.data import open_sequence, read_labels
 from colonmapper.errors import ColonMapperError
+from colonmapper.outputs import write_json_atomic
 from colonmapper.phantom import covisibility, load_coverage
-from colonmapper.utils import write_json_atomic
 
 FORMAT, VERSION = "colonmapper-benchmark", 1
 
@@ -63,6 +63,16 @@ def load_benchmark(path: str | Path) -> dict:
     if not any(bench["positives"]):
         raise ColonMapperError(f"{path}: no query has a positive: its mAP would mean nothing")
     return bench
+
+
+def check_benchmark_frames(bench: dict, path: str | Path) -> None:
+    """Every query and database entry names a frame its sequence has (before any frame is described)."""
+    for s, root in enumerate(bench["sequences"]):
+        have = set(int(f) for f in open_sequence(root).frame_ids)
+        for key in ("queries", "database"):
+            for entry in bench[key]:
+                if int(entry[0]) == s and int(entry[1]) not in have:
+                    raise ColonMapperError(f"{path}: {key} entry {entry}: frame {entry[1]} is not in {root}")
 
 
 def build_groundtruth_benchmark(

@@ -9,7 +9,7 @@ from omegaconf import DictConfig
 
 from colonmapper.data import open_sequence, parse_frames
 from colonmapper.errors import ColonMapperError
-from colonmapper.utils import check_output
+from colonmapper.outputs import check_output
 
 from .benchmark import build_groundtruth_benchmark, build_paper_benchmark, save_benchmark
 from .run import evaluate
@@ -25,12 +25,12 @@ def run(cfg: DictConfig) -> None:
         cks,
         list(cfg.baselines or []),
         cfg.out,
-        cfg.device,
-        cfg.image_size,
-        list(cfg.names) if cfg.names else None,
-        bool(cfg.overwrite),
-        str(cfg.ap),
-        cfg.input_size,
+        device=cfg.device,
+        image_size=cfg.image_size,
+        names=list(cfg.names) if cfg.names else None,
+        overwrite=bool(cfg.overwrite),
+        ap=str(cfg.ap),
+        input_size=cfg.input_size,
     )
     print((Path(cfg.out) / "table.md").read_text())
     print(f"wrote {cfg.out}/table.md, table.csv, results.json")

@@ -9,10 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-
-def pr_area(recall: np.ndarray, precision: np.ndarray) -> float:
-    """Area under a PR curve given by increasing recall: precision at each recall increment (AP integration)."""
-    return float(np.sum(np.diff(np.r_[0.0, recall]) * precision))
+from colonmapper.pr import pr_area
 
 
 def pr_curve(

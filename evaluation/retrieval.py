@@ -10,7 +10,7 @@ from typing import Callable
 
 import numpy as np
 
-from colonmapper.utils import write_text_atomic
+from colonmapper.outputs import write_text_atomic
 
 from .metrics import mean_average_precision, recall_at_k, similarity_matrix
 

@@ -12,9 +12,10 @@ import torch
 from colonmapper.data import FrameCache
 from colonmapper.errors import ColonMapperError
 from colonmapper.models import DescriptorNet, describe_array, is_onnx, open_describer, read_checkpoint
-from colonmapper.utils import prepare_output_dir, resolve_device, write_json_atomic
+from colonmapper.outputs import prepare_output_dir, write_json_atomic
+from colonmapper.runtime import resolve_device
 
-from .benchmark import load_benchmark
+from .benchmark import check_benchmark_frames, load_benchmark
 from .handcrafted import BagOfSiftWords
 from .metrics import AP_MODES
 from .retrieval import evaluate_benchmark, write_table
@@ -102,6 +103,7 @@ def evaluate(
     checkpoints: list[str],
     baselines: list[str],
     out: str | Path,
+    *,
     device: str = "auto",
     image_size: int | None = None,
     names: list[str] | None = None,
@@ -117,6 +119,8 @@ def evaluate(
         raise ColonMapperError(f"ap='{ap}': expected one of {', '.join(AP_MODES)}")
     dev = resolve_device(device)
     benches = [load_benchmark(b) for b in benchmarks]
+    for bench, path in zip(benches, benchmarks):
+        check_benchmark_frames(bench, path)
     bnames = unique_names(
         [b.get("name") or Path(p).stem for b, p in zip(benches, benchmarks)],
         [Path(p).stem for p in benchmarks],

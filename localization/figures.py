@@ -7,27 +7,19 @@ from pathlib import Path
 import numpy as np
 
 from colonmapper.mapping import REGION_COLORS
-from colonmapper.utils import atomic_path, pyplot
+from colonmapper.outputs import atomic_path
+from colonmapper.pr import pr_plot
+from colonmapper.runtime import pyplot
 
 
 def pr_figure(summary: dict, out_png: str | Path) -> Path:
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(5, 4), dpi=110)
-    for m, style in zip(("SI", "SI+R", "Bayes", "Bayes+R"), ("--", ":", "-", "-")):
-        c = summary[m]["curve"]
-        ax.plot(c["recall"], c["precision"], style, label=f"{m} (area {summary[m]['pr_auc']:.2f})")
-        ax.plot([summary[m]["recall"]], [summary[m]["precision"]], "o", ms=4, color=ax.lines[-1].get_color())
-    ax.set_xlabel("recall")
-    ax.set_ylabel("precision")
-    ax.set_xlim(0, 1)
-    ax.set_ylim(0, 1.02)
-    ax.grid(alpha=0.3)
-    ax.legend(loc="lower left", fontsize=8)
-    fig.tight_layout()
-    with atomic_path(out_png) as tmp:
-        fig.savefig(tmp)
-    plt.close(fig)
-    return Path(out_png)
+    """The four methods' PR curves, each with its run-time operating point."""
+    curves = {
+        m: {**summary[m]["curve"], "label": f"{m} (area {summary[m]['pr_auc']:.2f})",
+            "point": (summary[m]["recall"], summary[m]["precision"])}
+        for m in ("SI", "SI+R", "Bayes", "Bayes+R")
+    }  # fmt: skip
+    return pr_plot(curves, out_png, styles={"SI": "--", "SI+R": ":"})
 
 
 def probability_figure(topomap, result: dict, frame_ids: np.ndarray, labels: dict[int, str], out_png) -> Path:

@@ -43,8 +43,8 @@ from colonmapper.models import (
     describer_device,
     open_describer,
 )
+from colonmapper.outputs import prepare_output_dir, write_json_atomic
 from colonmapper.thresholds import filter_params, resolve_thresholds
-from colonmapper.utils import prepare_output_dir, write_json_atomic
 
 from .bayes import BayesFilter
 from .live_page import LivePage

@@ -16,7 +16,8 @@ from colonmapper.evaluation import (
     precision_recall_at,
     shift_agreement,
 )
-from colonmapper.utils import progress, save_npz_atomic, write_json_atomic, write_text_atomic
+from colonmapper.outputs import save_npz_atomic, write_json_atomic, write_text_atomic
+from colonmapper.runtime import progress
 
 from .bayes import FILTER_DEFAULTS, BayesFilter, node_scores, reject_test, single_image, single_image_rejected
 from .figures import pr_figure, probability_figure

@@ -14,9 +14,9 @@ from colonmapper.errors import ColonMapperError
 from colonmapper.hloc import image_name, write_pairs
 from colonmapper.mapping import load_map
 from colonmapper.models import describe_array, open_describer, sequence_descriptors
+from colonmapper.outputs import prepare_output_dir
 from colonmapper.thresholds import filter_params, resolve_thresholds
 from colonmapper.thresholds import summary as threshold_summary
-from colonmapper.utils import prepare_output_dir
 
 from .bayes import FILTER_DEFAULTS
 from .run import evaluate_localization, localize_descriptors, write_outputs

@@ -23,7 +23,7 @@ import numpy as np
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.mapping import REGION_COLORS, load_map
-from colonmapper.utils import load_npz, write_text_atomic
+from colonmapper.outputs import load_npz, write_text_atomic
 
 logger = logging.getLogger(__name__)
 

@@ -9,7 +9,7 @@ import numpy as np
 
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
-from colonmapper.utils import progress
+from colonmapper.runtime import progress
 
 from .mapfile import TopoMap, node_labels_by_majority, relative_image_paths
 from .nodes import MapBuilder, MapperConfig, Node

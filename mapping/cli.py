@@ -9,8 +9,8 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from colonmapper.errors import ColonMapperError
+from colonmapper.outputs import check_output
 from colonmapper.thresholds import describe as describe_thresholds
-from colonmapper.utils import check_output
 
 from .legacy import NotACanonicalMap, convert_public_map, is_public_map
 from .link import link
@@ -98,9 +98,9 @@ def run_link(cfg: DictConfig) -> None:
     s = link(
         covis,
         cfg.out,
-        cfg.checkpoint,
-        OmegaConf.to_container(cfg.link),
-        cfg.device,
+        checkpoint=cfg.checkpoint,
+        conf=OmegaConf.to_container(cfg.link),
+        device=cfg.device,
         into_covis=bool(cfg.into_covis),
         overwrite=bool(cfg.overwrite),
     )

@@ -9,7 +9,7 @@ import numpy as np
 
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
-from colonmapper.utils import atomic_path
+from colonmapper.outputs import atomic_path
 
 REGION_COLORS = {  # RGB
     "rectum": (228, 26, 28),

@@ -27,21 +27,14 @@ from pathlib import Path
 import numpy as np
 
 from colonmapper.colmap_covis import cluster_links_from_groundtruth, linked_clusters, load_covis
-from colonmapper.conf import load_conf
+from colonmapper.conf import load_conf, merge_conf
 from colonmapper.data import open_sequence, read_labels, resolve_mask
 from colonmapper.errors import ColonMapperError
 from colonmapper.evaluation import average_precision
 from colonmapper.models import describe_array, describer_device, open_describer
-from colonmapper.utils import (
-    atomic_path,
-    check_output,
-    merge_conf,
-    prepare_output_dir,
-    progress,
-    pyplot,
-    write_json_atomic,
-    write_text_atomic,
-)
+from colonmapper.outputs import atomic_path, check_output, prepare_output_dir, write_json_atomic, write_text_atomic
+from colonmapper.pr import at_threshold, pr_plot, precision_recall
+from colonmapper.runtime import progress, pyplot
 
 from .figures import REGION_COLORS
 from .mapfile import TopoMap, node_labels_by_majority, relative_image_paths
@@ -130,31 +123,18 @@ def mirror_prior(
     return best
 
 
-def precision_recall(scores: np.ndarray, truth: np.ndarray) -> dict:
-    """The PR curve over every threshold (descending scores) and its average precision."""
-    order = np.argsort(-scores, kind="stable")
-    t = truth[order].astype(float)
-    tp = np.cumsum(t)
-    precision = tp / np.arange(1, len(t) + 1)
-    recall = tp / max(1.0, t.sum())
-    # the retrieval benchmarks' non-interpolated AP: each true link's precision, ties counted pessimistically
-    ap = average_precision(scores, np.flatnonzero(truth), "non_interpolated") if truth.any() else 0.0
-    return {"thresholds": scores[order].tolist(), "precision": precision.tolist(), "recall": recall.tolist(), "ap": ap}
+def link_curve(scores: np.ndarray, truth: np.ndarray) -> dict:
+    """The PR curve of link confidence against the true links, and its average precision (the retrieval
+    benchmarks' non-interpolated AP: each true link's precision, ties counted pessimistically)."""
+    ap = average_precision(scores, np.flatnonzero(truth), "non_interpolated") if np.asarray(truth).any() else 0.0
+    return {**precision_recall(scores, truth), "ap": ap}
 
 
-def at_threshold(scores: np.ndarray, truth: np.ndarray, threshold: float) -> dict:
-    """Precision and recall of the links a threshold keeps."""
-    kept = scores >= threshold
-    tp = int((kept & truth).sum())
-    return {
-        "threshold": float(threshold),
-        "links": int(kept.sum()),
-        "true_links": int(truth.sum()),
-        "precision": tp / max(1, int(kept.sum())) if kept.any() else 1.0,
-        "recall": tp / max(1, int(truth.sum())),
-        "false_links": int((kept & ~truth).sum()),
-        "missed_links": int((~kept & truth).sum()),
-    }
+def pr_figure(curves: dict[str, dict], path: str | Path, title: str = "cluster links") -> Path:
+    """Precision/recall curves of link confidence (one per variant); dotted: precision 0.95 and recall 0.7, the
+    operating point linking aims for (a false link removes true negatives from training)."""
+    labelled = {name: {**c, "label": f"{name} (AP {c['ap']:.2f})"} for name, c in curves.items()}
+    return pr_plot(labelled, path, title, guides=(0.95, 0.7))
 
 
 def link_sequence(
@@ -337,6 +317,7 @@ def _truth(covis: dict, overlap: float) -> set[tuple[int, int]] | None:
 def link(
     covis_paths: list[str],
     out: str | Path,
+    *,
     checkpoint: str | None = None,
     conf: dict | None = None,
     device: str = "auto",
@@ -390,30 +371,8 @@ def link(
     if scored:
         scores = np.array([p["confidence"] for p in scored])
         truth = np.array([p["truth"] for p in scored])
-        curve = precision_recall(scores, truth)
+        curve = link_curve(scores, truth)
         summary["evaluation"] = {**at_threshold(scores, truth, float(conf["threshold"])), "ap": curve["ap"]}
         pr_figure({"confidence": curve}, out / "pr.png")
     write_json_atomic(out / "summary.json", summary, overwrite=True)
     return summary
-
-
-def pr_figure(curves: dict[str, dict], path: str | Path, title: str = "cluster links") -> Path:
-    """Precision/recall curves of link confidence (one per variant); dotted: precision 0.95 and recall 0.7, the
-    operating point linking aims for (a false link removes true negatives from training)."""
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(5, 4))
-    for name, c in curves.items():
-        ax.plot(c["recall"], c["precision"], label=f"{name} (AP {c['ap']:.2f})")
-    ax.axhline(0.95, color="grey", lw=0.8, ls=":")
-    ax.axvline(0.7, color="grey", lw=0.8, ls=":")
-    ax.set_xlabel("recall")
-    ax.set_ylabel("precision")
-    ax.set_xlim(0, 1.02)
-    ax.set_ylim(0, 1.02)
-    ax.set_title(title)
-    ax.legend(fontsize=7, loc="lower left")
-    fig.tight_layout()
-    with atomic_path(path, overwrite=True) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
-    plt.close(fig)
-    return Path(path)

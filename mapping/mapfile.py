@@ -16,7 +16,7 @@ import numpy as np
 
 from colonmapper.data import REGIONS
 from colonmapper.errors import ColonMapperError
-from colonmapper.utils import load_npz, save_npz_atomic
+from colonmapper.outputs import load_npz, save_npz_atomic
 
 FORMAT, VERSION = "colonmapper-map", 1
 

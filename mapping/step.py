@@ -12,9 +12,9 @@ from omegaconf import OmegaConf
 
 from colonmapper.conf import load_conf
 from colonmapper.data import import_node_range_labels, load_frame_labels, open_sequence, resolve_mask
+from colonmapper.outputs import prepare_output_dir, write_json_atomic
 from colonmapper.thresholds import describe as describe_thresholds
 from colonmapper.thresholds import resolve_thresholds
-from colonmapper.utils import prepare_output_dir, write_json_atomic
 
 from .build import build_map, reextract
 from .figures import map_figure

@@ -11,7 +11,7 @@ import numpy as np
 from colonmapper.colmap_covis import load_covis
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
-from colonmapper.utils import atomic_path, check_output, write_text_atomic
+from colonmapper.outputs import atomic_path, check_output, write_text_atomic
 
 
 def tiny_image_descriptors(imgs: np.ndarray) -> np.ndarray:

@@ -82,6 +82,12 @@ def build_index(
         if links:  # said, so that a user knows the links were (or were not) used
             logger.info("%s: %d cluster links read (their clusters are never each other's negatives)",
                         folder / "cluster_links.csv", len(links))  # fmt: skip
+        bad = [(a, b) for a, b in links if not (0 <= a < n_cl and 0 <= b < n_cl)]
+        if bad:
+            raise ColonMapperError(
+                f"{folder / 'cluster_links.csv'}: link {bad[0][0]},{bad[0][1]} names a cluster that {path} does not "
+                f"have (its clusters are 0..{n_cl - 1})"
+            )
         all_links += [(a + c_offset, b + c_offset) for a, b in links]
         for q, pp in read_positive_pairs(folder / "positives.csv", missing_ok=True):
             if q not in pos or pp not in pos:

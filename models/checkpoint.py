@@ -12,8 +12,9 @@ import torch
 
 from colonmapper import __version__
 from colonmapper.errors import ColonMapperError
+from colonmapper.outputs import atomic_path
+from colonmapper.runtime import resolve_device
 from colonmapper.thresholds import paper_thresholds
-from colonmapper.utils import atomic_path, resolve_device
 
 from .networks import ARCHS, CHECKPOINT_FORMAT, MODEL_DEFAULTS, DescriptorNet, load_weights_file, model_settings
 from .store import ONNX_FORMAT, ONNX_META, resolve_checkpoint

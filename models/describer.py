@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from colonmapper.errors import ColonMapperError
-from colonmapper.utils import progress
+from colonmapper.runtime import progress
 
 from .store import ONNX_FORMAT, ONNX_META, cached_store, resolve_checkpoint
 

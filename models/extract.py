@@ -9,7 +9,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from colonmapper.errors import ColonMapperError
-from colonmapper.utils import progress
+from colonmapper.runtime import progress
 
 from .describer import resize_to_input
 from .describer import sequence_descriptors as cached_descriptors  # noqa: F401  (one store path for both kinds)

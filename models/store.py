@@ -13,7 +13,7 @@ from typing import Callable
 import numpy as np
 
 from colonmapper.errors import ColonMapperError
-from colonmapper.utils import load_npz, save_npz_atomic
+from colonmapper.outputs import load_npz, save_npz_atomic
 
 #: Names of the weights this package ships (``models/weights``): ``checkpoint=phantom`` anywhere a checkpoint is read.
 #: ``phantom``: ResNet-18 + GeM at 160 px pretrained on 8 phantom patients' two explorations (conf/pretrain.yaml),

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from colonmapper.errors import ColonMapperError
-from colonmapper.utils import load_npz
+from colonmapper.outputs import load_npz
 
 
 def load_coverage(seq_dir: str | Path, min_fraction: float = 0.004) -> tuple[np.ndarray, np.ndarray]:

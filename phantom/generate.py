@@ -18,21 +18,20 @@ import cv2
 import numpy as np
 import tifffile
 
-from colonmapper.conf import load_conf
+from colonmapper.conf import load_conf, merge_conf
 from colonmapper.data import parse_frames, read_labels, write_labels
 from colonmapper.errors import ColonMapperError
-from colonmapper.utils import (
+from colonmapper.outputs import (
     _umask,
     atomic_dir,
     check_output,
     load_npz,
-    merge_conf,
     prepare_output_dir,
-    progress,
     save_npz_atomic,
     write_json_atomic,
     write_text_atomic,
 )
+from colonmapper.runtime import progress
 
 from .appearance import bake_atlas, make_appearance
 from .camera import make_intrinsics

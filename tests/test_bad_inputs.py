@@ -7,6 +7,7 @@ workspace: a tiny phantom, a random ResNet-18 checkpoint, a map, a store and a b
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import re
 import shutil
@@ -79,6 +80,41 @@ def bad_map(ws, path: Path, **change) -> Path:
             z[k] = v
     np.savez(path, **z)
     return path
+
+
+def pickled_npz(path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, labels=np.array([{"a": 1}], dtype=object))
+    return path
+
+
+def bad_covis(ws, d: Path, frame_ids=None, cluster=None, pairs=None, links=None, drop=None) -> Path:
+    """The tiny phantom's ground-truth covisibility with one thing broken."""
+    from colonmapper.colmap_covis import groundtruth_covis, save_covis
+
+    src = ws["phantom"] / "exploration_00"
+    cv = groundtruth_covis(src)
+    path = save_covis(d / "cv" / "covis.npz", cv, str(src), "groundtruth")
+    z = dict(np.load(path))
+    if frame_ids == "dup":
+        z["frame_ids"] = np.r_[z["frame_ids"][:-1], z["frame_ids"][0]]
+    if cluster == "short":
+        z["cluster"] = z["cluster"][:-3]
+    if drop:
+        z.pop(drop)
+    if pairs == "unknown":
+        z["pairs"] = np.r_[z["pairs"], [[0, 123456]]]
+        z["shared"] = np.r_[z["shared"], 50]
+    np.savez(path, **z)
+    if links is not None:
+        write(path.parent / "cluster_links.csv", f"cluster_a,cluster_b\n0,{links}\n")
+    return path
+
+
+def bench_with_query(ws, d: Path, entry: list[int]) -> Path:
+    b = json.loads(ws["bench"].read_text())
+    b["queries"][0] = entry
+    return write(d / "b.json", json.dumps(b))
 
 
 def write(path: Path, data: bytes | str) -> Path:
@@ -286,6 +322,55 @@ CASES = [
         lambda w, d: write(d / "b.json", "{oops"),
         ["eval", "benchmark={file}", "checkpoints=[{ck}]", "baselines=[]", "out={tmp}/e"],
         "JSON",
+    ),
+    (
+        "benchmark naming a frame its sequence lacks",
+        lambda w, d: bench_with_query(w, d, [0, 99999]),
+        ["eval", "benchmark={file}", "checkpoints=[{ck}]", "baselines=[]", "out={tmp}/e"],
+        "frame 99999 is not in",
+    ),
+    # covisibility files and the links beside them
+    (
+        "covis with a frame listed twice",
+        lambda w, d: bad_covis(w, d, frame_ids="dup"),
+        ["train", "data.covis=[{file}]", "out={tmp}/t"],
+        "listed twice",
+    ),
+    (
+        "covis with fewer clusters than frames",
+        lambda w, d: bad_covis(w, d, cluster="short"),
+        ["train", "data.covis=[{file}]", "out={tmp}/t"],
+        "cluster entries",
+    ),
+    (
+        "covis pair naming an unknown frame",
+        lambda w, d: bad_covis(w, d, pairs="unknown"),
+        ["train", "data.covis=[{file}]", "out={tmp}/t"],
+        "not in frame_ids",
+    ),
+    (
+        "cluster link to a cluster that does not exist",
+        lambda w, d: bad_covis(w, d, links="99999"),
+        ["train", "data.covis=[{file}]", "out={tmp}/t"],
+        "cluster_links.csv: link 0,99999",
+    ),
+    (
+        "cluster link to a negative cluster",
+        lambda w, d: bad_covis(w, d, links="-5"),
+        ["train", "data.covis=[{file}]", "out={tmp}/t"],
+        "cluster_links.csv: link 0,-5",
+    ),
+    (
+        "covis without its sequence entry",
+        lambda w, d: bad_covis(w, d, drop="sequence"),
+        ["train", "data.covis=[{file}]", "out={tmp}/t"],
+        "no 'sequence' entry",
+    ),
+    (
+        "a foreign .npz of pickled objects as the map",
+        lambda w, d: pickled_npz(d / "map.npz"),
+        ["localize", CK, "map={file}", SEQ, "out={tmp}/o"],
+        "never loaded",
     ),
     # outputs: an existing file, a read-only folder, an existing result
     ("map out= an existing file", existing_file, ["map", CK, SEQ, "out={file}"], "not a folder"),

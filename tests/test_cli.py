@@ -142,7 +142,7 @@ def test_editable_import_namespace(tmp_path):
 def test_outputs_follow_the_umask(tmp_path):
     import os
 
-    from colonmapper.utils import atomic_dir, write_text_atomic
+    from colonmapper.outputs import atomic_dir, write_text_atomic
 
     old = os.umask(0o022)
     try:

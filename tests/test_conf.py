@@ -86,15 +86,30 @@ def test_load_conf_composes_within_a_group_and_returns_copies():
 
 
 def test_step_functions_take_their_options_by_keyword_with_the_yaml_defaults():
+    from colonmapper.evaluation.run import evaluate
     from colonmapper.localization.live import live
     from colonmapper.localization.step import localize
+    from colonmapper.mapping.link import link
     from colonmapper.mapping.step import map_canonical, map_sequence
+    from colonmapper.models.step import export, extract
+    from colonmapper.suite import run_suite
+    from colonmapper.train.calibrate import calibrate
+    from colonmapper.train.pretrain import pretrain
+    from colonmapper.train.trainer import train
 
     for fn, conf_name, positional, renamed in (
         (localize, "localize", 4, {"public_grid": "pr_public_grid"}),
         (map_sequence, "map", 5, {}),
         (map_canonical, "map", 3, {}),
         (live, "live", 5, {}),
+        (link, "link", 2, {}),
+        (run_suite, "suite", 2, {}),
+        (train, "train", 3, {}),
+        (evaluate, "eval", 4, {}),
+        (calibrate, "calibrate", 2, {}),
+        (pretrain, "pretrain", 2, {}),
+        (extract, "extract", 3, {}),
+        (export, "export", 2, {}),
     ):
         conf = load_conf(conf_name)
         params = list(inspect.signature(fn).parameters.values())

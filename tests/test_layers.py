@@ -90,7 +90,7 @@ def test_the_check_catches_an_upward_import():
     assert upward([("models", unit_of_module("colonmapper.mapping.legacy"), "models/cli.py", 12)])
     assert upward([("colmap_covis", unit_of_module("colonmapper.evaluation.metrics"), "colmap_covis/link.py", 32)])
     assert not upward([("localization", unit_of_module("colonmapper.models.describer"), "localization/live.py", 1)])
-    assert unit_of_module("colonmapper.utils") == "core" and unit_of_module("colonmapper.demo") == "demo"
+    assert unit_of_module("colonmapper.outputs") == "core" and unit_of_module("colonmapper.demo") == "demo"
     assert layer_of("core") < layer_of("data") < layer_of("mapping") < layer_of("cli")
 
 

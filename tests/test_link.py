@@ -15,8 +15,8 @@ from colonmapper.mapping.link import (
     confidence,
     default_conf,
     link,
+    link_curve,
     mirror_prior,
-    precision_recall,
     temporal_prior,
     verify_pairs,
 )
@@ -50,7 +50,7 @@ def test_priors_and_aggregation_are_what_they_say():
     assert aggregate_similarity(d[:2], d[1:3], top=4)[0] == pytest.approx(0.5)  # one shared image of two
     assert confidence({"descriptor": 1.0, "verification": 0.0, "temporal": None, "mirror": None},
                       {"descriptor": 1, "verification": 1, "temporal": 1, "mirror": 1}) == 0.5  # fmt: skip
-    pr = precision_recall(np.array([0.9, 0.8, 0.1]), np.array([True, False, True]))
+    pr = link_curve(np.array([0.9, 0.8, 0.1]), np.array([True, False, True]))
     assert pr["precision"] == [1.0, 0.5, 2 / 3] and pr["recall"] == [0.5, 0.5, 1.0]
     assert pr["ap"] == pytest.approx((1.0 + 2 / 3) / 2)
 
@@ -100,7 +100,7 @@ def test_verification_detects_each_image_once():
 def test_link_writes_what_training_reads_and_is_evaluated(chunked_covis, tmp_path):
     out = tmp_path / "links"
     conf = {"matcher": {"min_matches": 6}}
-    s = link([str(chunked_covis)], out, None, conf, "cpu")
+    s = link([str(chunked_covis)], out, checkpoint=None, conf=conf, device="cpu")
     csv = out / "exploration_00" / "cluster_links.csv"
     assert csv.read_text().startswith("cluster_a,cluster_b,confidence\n")
     res = json.loads((out / "exploration_00" / "links.json").read_text())
@@ -122,7 +122,7 @@ def test_link_writes_what_training_reads_and_is_evaluated(chunked_covis, tmp_pat
 
 def test_each_part_can_be_switched_off(chunked_covis, tmp_path):
     conf = {"verify": False, "temporal_prior": False, "mirror_prior": False}
-    link([str(chunked_covis)], tmp_path / "d", None, conf, "cpu")
+    link([str(chunked_covis)], tmp_path / "d", checkpoint=None, conf=conf, device="cpu")
     res = json.loads((tmp_path / "d" / "exploration_00" / "links.json").read_text())
     assert all(p["confidence"] == pytest.approx(p["descriptor"]) for p in res["pairs"])
     assert all(p["temporal"] is None and p["mirror"] is None and "inliers" not in p for p in res["pairs"])

@@ -167,7 +167,7 @@ def test_suite_reports_every_model_per_patient_and_pooled_with_roles(suite_run):
 
 
 def test_pooled_map_is_the_mean_over_every_query_of_the_records(suite_run):
-    from colonmapper.utils import load_npz
+    from colonmapper.outputs import load_npz
 
     d, s = suite_run
     rec = load_npz(d / "out" / "records" / "phantom-pretrained.npz")

@@ -36,8 +36,9 @@ from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.mining import build_index, negative_mask
 from colonmapper.models import extract_sequence, load_descriptor, set_thresholds
+from colonmapper.outputs import atomic_path, write_json_atomic
+from colonmapper.runtime import pyplot
 from colonmapper.thresholds import paper_thresholds
-from colonmapper.utils import atomic_path, pyplot, write_json_atomic
 
 logger = logging.getLogger(__name__)
 
@@ -247,6 +248,7 @@ def fit_transition(
 def calibrate(
     checkpoint: str | Path,
     covis_files: list[str | Path],
+    *,
     conf: dict | None = None,
     out_dir: str | Path | None = None,
     device: str = "auto",

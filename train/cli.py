@@ -29,9 +29,9 @@ def run(cfg: DictConfig) -> None:
         OmegaConf.to_container(cfg.model),
         covis,
         cfg.out,
-        conf,
-        cfg.data.val_benchmark,
-        cfg.device,
+        conf=conf,
+        val_benchmark=cfg.data.val_benchmark,
+        device=cfg.device,
         resume="force" if str(cfg.resume) == "force" else bool(cfg.resume),
         monitor=monitor,
         calibrate=bool(cfg.calibrate),
@@ -50,9 +50,9 @@ def run_calibrate(cfg: DictConfig) -> None:
     th = calibrate(
         cfg.checkpoint,
         covis,
-        OmegaConf.to_container(cfg.calibration),
-        cfg.out,
-        cfg.device,
+        conf=OmegaConf.to_container(cfg.calibration),
+        out_dir=cfg.out,
+        device=cfg.device,
         overwrite=bool(cfg.overwrite),
     )
     s = th["stats"]
@@ -73,5 +73,5 @@ def run_pretrain(cfg: DictConfig) -> None:
         k: OmegaConf.to_container(cfg[k]) if isinstance(cfg[k], DictConfig) else cfg[k]
         for k in ("patients", "first_seed", "explorations", "val_step", "phantom", "model", "training")
     }
-    best = pretrain(conf, cfg.out, cfg.device, resume=bool(cfg.resume))
+    best = pretrain(conf, cfg.out, device=cfg.device, resume=bool(cfg.resume))
     print(f"wrote {best}: start a training from it with model.pretrained={best}")

@@ -16,11 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from colonmapper.colmap_covis import groundtruth_covis, groundtruth_cross_covis, save_covis, save_cross_covis
-from colonmapper.conf import load_conf
+from colonmapper.conf import load_conf, merge_conf
 from colonmapper.errors import ColonMapperError
 from colonmapper.evaluation import build_groundtruth_benchmark, merge_benchmarks, save_benchmark
 from colonmapper.phantom import generate_cohort
-from colonmapper.utils import merge_conf
 
 from .trainer import train
 
@@ -69,7 +68,12 @@ def held_out_benchmark(name: str, exploration: Path, frames_per_phase: int, step
 
 
 def pretrain(
-    conf: dict | None, out: str | Path, device: str = "auto", resume: bool = True, monitor: dict[str, str] | None = None
+    conf: dict | None,
+    out: str | Path,
+    *,
+    device: str = "auto",
+    resume: bool = True,
+    monitor: dict[str, str] | None = None,
 ) -> Path:
     """Render the cohort, train, and return the path of the best checkpoint (``out/train/best.pt``);
     ``monitor`` as in :func:`colonmapper.train.train` (held-out curves).
@@ -104,9 +108,9 @@ def pretrain(
         dict(conf["model"]),
         [str(covis_file(d)) for d in train_dirs],
         out / "train",
-        conf["training"],
-        str(val_path),
-        device,
+        conf=conf["training"],
+        val_benchmark=str(val_path),
+        device=device,
         resume=resume,
         monitor=monitor,
         cross_covis=[str(cross_covis_file(d)) for d in train_dirs if not d.name.endswith("_00")] or None,

@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.tensorboard import SummaryWriter
 
-from colonmapper.conf import load_conf
+from colonmapper.conf import load_conf, merge_conf
 from colonmapper.data import FrameCache
 from colonmapper.errors import ColonMapperError
 from colonmapper.evaluation import evaluate_benchmark, load_benchmark, model_describer
@@ -33,7 +33,8 @@ from colonmapper.models import (
     read_checkpoint,
     save_checkpoint,
 )
-from colonmapper.utils import merge_conf, prepare_output_dir, progress, resolve_device, write_json_atomic
+from colonmapper.outputs import prepare_output_dir, write_json_atomic
+from colonmapper.runtime import progress, resolve_device
 
 from .augment import augment, augment_conf
 from .calibrate import calibrate as fit_thresholds
@@ -579,7 +580,14 @@ class _Training:
         if self.rank != 0 or not (self.out / "best.pt").is_file():
             return
         try:
-            fit_thresholds(self.out / "best.pt", self.covis_files, None, self.out, str(self.dev), overwrite=True)
+            fit_thresholds(
+                self.out / "best.pt",
+                self.covis_files,
+                conf=None,
+                out_dir=self.out,
+                device=str(self.dev),
+                overwrite=True,
+            )
         except ColonMapperError as e:  # the training itself succeeded: keep best.pt, say what it lacks
             logger.warning(
                 "%s not calibrated (%s): map and localize will use the paper's thresholds", self.out / "best.pt", e
@@ -590,6 +598,7 @@ def train(
     model_conf: dict,
     covis_files: list[str],
     out: str | Path,
+    *,
     conf: dict | None = None,
     val_benchmark: str | None = None,
     device: str = "auto",

@@ -1,0 +1,79 @@
+"""Step functions of ``colonmapper extract`` and ``export``: plain arguments in, what they wrote out."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from colonmapper.conf import load_conf
+from colonmapper.data import open_sequence
+from colonmapper.errors import ColonMapperError
+from colonmapper.hloc import image_name, write_global_descriptors
+from colonmapper.outputs import check_output, prepare_output_file
+
+from .describer import extract_all, open_describer, sequence_descriptors
+
+HLOC_SUFFIXES = (".h5", ".hdf5")
+_EXTRACT = load_conf("extract")
+_EXPORT = load_conf("export")
+
+
+def extract(
+    checkpoint: str,
+    sequences: str | list[str],
+    out: str | Path,
+    *,
+    format: str = _EXTRACT["format"],
+    frames: str | None = _EXTRACT["frames"],
+    store: str = _EXTRACT["store"],
+    batch_size: int = _EXTRACT["batch_size"],
+    num_workers: int | None = _EXTRACT["num_workers"],
+    device: str = "auto",
+    overwrite: bool = False,
+) -> list[dict]:
+    """Descriptors of every frame of each sequence, into a descriptor store (``.npz``, reused by map and localize)
+    or hloc's global-descriptor file (``.h5``); one store per sequence when ``out`` is a folder. Returns, per
+    sequence, the store written, its kind, the frame count and the descriptor dimension."""
+    seqs = [sequences] if isinstance(sequences, (str, Path)) else list(sequences)
+    out = Path(out)
+    kind = "hloc" if store == "auto" and out.suffix.lower() in HLOC_SUFFIXES else "npz" if store == "auto" else store
+    if kind not in ("npz", "hloc"):
+        raise ColonMapperError(f"store='{store}': expected auto, npz or hloc")
+    suffix = ".h5" if kind == "hloc" else ".npz"
+    single = len(seqs) == 1 and out.suffix.lower() in (HLOC_SUFFIXES if kind == "hloc" else (".npz",))
+    stores = [out if single else out / f"{Path(s).name}{suffix}" for s in seqs]
+    for path in stores:  # before any work: extracting everything to fail at the write costs the whole run
+        prepare_output_file(path, overwrite=None if kind == "npz" else bool(overwrite))
+    model = open_describer(checkpoint, device)  # a checkpoint or an ONNX export
+    written = []
+    for s, path in zip(seqs, stores):
+        seq = open_sequence(s, format=format, frames=frames)
+        if kind == "hloc":  # hloc's global-descriptor layout, images named as the COLMAP stage names them
+            ids, desc = extract_all(model, seq, int(batch_size), num_workers and int(num_workers))
+            write_global_descriptors(path, [image_name(seq, f) for f in ids], desc, bool(overwrite))
+        else:
+            workers = None if num_workers is None else int(num_workers)
+            ids, desc = sequence_descriptors(model, seq, path, int(batch_size), workers, replace=bool(overwrite))
+        written.append({"sequence": str(s), "store": str(path), "kind": kind, "frames": len(ids), "dim": desc.shape[1]})
+    return written
+
+
+def export(
+    checkpoint: str,
+    out: str | Path,
+    *,
+    format: str = _EXPORT["format"],
+    frame_size: tuple[int, int] | None = _EXPORT["frame_size"],
+    overwrite: bool = False,
+) -> dict:
+    """The checkpoint's extractor as ONNX or TorchScript (``auto``: by ``out``'s suffix); returns what was written."""
+    from .checkpoint import export_onnx, export_torchscript, load_descriptor  # torch: only this step needs it
+
+    fmt = ("onnx" if Path(out).suffix.lower() == ".onnx" else "torchscript") if format == "auto" else format
+    if fmt not in ("onnx", "torchscript"):
+        raise ColonMapperError(f"export: format must be auto, torchscript or onnx, got {format!r}")
+    check_output(out, bool(overwrite))
+    model = load_descriptor(checkpoint, device="cpu")
+    size = None if frame_size is None else tuple(int(v) for v in frame_size)
+    writer = export_onnx if fmt == "onnx" else export_torchscript
+    path = writer(model, out, frame_size=size, overwrite=bool(overwrite))
+    return {"out": str(path), "format": fmt, "frame_size": list(size or model.input_size), "dim": int(model.dim)}
