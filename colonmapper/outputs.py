@@ -272,7 +272,9 @@ def load_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
             return {k: z[k] for k in z.files}
     except ValueError as e:
         if "allow_pickle" in str(e):  # numpy's advice (allow_pickle=True) would run code from the file: never
-            raise ColonMapperError(f"{path}: it holds pickled Python objects, which are never loaded (unsafe)") from None
+            raise ColonMapperError(
+                f"{path}: it holds pickled Python objects, which are never loaded (unsafe)"
+            ) from None
         raise ColonMapperError(f"{path}: not a readable .npz file ({str(e)[:200]})") from None
     except Exception as e:  # corrupt zip, wrong format
         raise ColonMapperError(f"{path}: not a readable .npz file ({str(e)[:200]})") from None
