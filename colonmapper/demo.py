@@ -52,7 +52,7 @@ from colonmapper.localization import (
     write_viewer,
 )
 from colonmapper.mapping import MapperConfig, SiftMatcher, build_map, link_sequence, load_map, map_figure
-from colonmapper.models import cached_descriptors, describe_images, load_descriptor, open_describer, phantom_weights
+from colonmapper.models import describe_images, load_descriptor, open_describer, phantom_weights, sequence_descriptors
 from colonmapper.phantom import generate
 from colonmapper.train import RECIPE_AUGMENT, train
 
@@ -330,7 +330,7 @@ def demo_mapping(d: DemoRun, model, th: dict):
     seq_map = open_sequence(e1, frames=f"{n_phase}:{2 * n_phase}")
     _stage("mapping", (map_dir / "map.npz").is_file())
     if not (map_dir / "map.npz").is_file() or load_map(map_dir / "map.npz").fingerprint != model.fingerprint:
-        _, desc = cached_descriptors(model, seq_map, map_dir / "descriptors.npz")
+        _, desc = sequence_descriptors(model, seq_map, map_dir / "descriptors.npz")
         mask = np.asarray(cv2.imread(str(e1 / "mask.png"), 0))
         # SIFT inliers calibrated on the phantom (benchmarks/mapping_stats.py): 10 separate neighbours from unrelated
         # frames at 256 px, fewer pixels give proportionally fewer. The phantom moves ~5 mm between frames (a
@@ -366,7 +366,7 @@ def demo_localization(d: DemoRun, model, th: dict, topo) -> tuple[dict, dict, di
     for name, seq_path, frames in (("intra", e1, f"0:{n_phase}:5"), ("cross", e0, f"{n_phase}:{2 * n_phase}:5")):
         loc_dir = d.out / "localization" / name
         seq = open_sequence(seq_path, frames=frames)
-        ids, q = cached_descriptors(model, seq, loc_dir / "query_descriptors.npz")
+        ids, q = sequence_descriptors(model, seq, loc_dir / "query_descriptors.npz")
         labels = read_labels(Path(seq_path) / "labels.csv")
         decisions[name] = {}
         for decision in DECISIONS:  # the paper's rule (the default) first, the others beside it

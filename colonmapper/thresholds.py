@@ -67,14 +67,14 @@ def filter_params(th: dict, conf: dict | None = None) -> dict:
         params["tau"] = th.get("tau")  # fitted on the training data (colonmapper calibrate); None is refused later
     if params.get("likelihood") == "rank":
         params["rank_table"] = th.get("rank_likelihood")
-    if params.pop("transition", "fixed") == "fitted":
+    if params.get("transition") == "fitted":
         fit = th.get("transition")
         if not fit:
             raise ColonMapperError(
                 "filter.transition=fitted needs a checkpoint calibrated with its transition fit (colonmapper "
                 "calibrate overwrite=true fits one)"
             )
-        params["m"], params["alpha"] = int(fit["m"]), float(fit["alpha"])
+        params["m"], params["alpha"], params["transition"] = int(fit["m"]), float(fit["alpha"]), "fixed"
         logger.info("transition fitted on the training data: m %d, alpha %.3f", params["m"], params["alpha"])
     return params
 

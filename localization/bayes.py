@@ -138,6 +138,8 @@ class BayesFilter:
             ``tempered``: :func:`tempered_likelihood` with temperature ``tau`` over the ``top_k`` best nodes;
             ``rank``: :func:`rank_likelihood` with the checkpoint's ``rank_table``. Both floored at
             ``likelihood_floor``; ``tau`` and the table are fitted on training data by ``colonmapper calibrate``.
+        transition: ``fixed`` (``alpha`` and ``m`` as given); the options' ``fitted`` is resolved to the
+            checkpoint's values before the filter is built.
     """
 
     def __init__(
@@ -161,9 +163,15 @@ class BayesFilter:
         tau: float | None = FILTER_DEFAULTS["tau"],
         likelihood_floor: float = FILTER_DEFAULTS["likelihood_floor"],
         rank_table: Sequence[float] | None = None,
+        transition: str = FILTER_DEFAULTS["transition"],
     ):
         if len(node_descriptors) == 0:
             raise ValueError("BayesFilter needs at least one node")
+        if transition != "fixed":  # `fitted` is a checkpoint's (m, alpha): colonmapper.thresholds.filter_params
+            raise ColonMapperError(
+                f"transition='{transition}': the filter takes m and alpha; a checkpoint's fitted ones are filled in "
+                "by colonmapper.thresholds.filter_params (filter.transition=fitted in localize, suite, live)"
+            )
         self.n = len(node_descriptors)
         sizes = np.array([len(d) for d in node_descriptors])
         self.node_ptr = np.r_[0, np.cumsum(sizes)]

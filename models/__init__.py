@@ -17,7 +17,6 @@ _WHERE = {
     "model_fingerprint": "checkpoint",
     "read_checkpoint": "checkpoint",
     "save_checkpoint": "checkpoint",
-    "cached_descriptors": "extract",
     "describe_images": "extract",
     "extract_sequence": "extract",
     "load_store": "store",

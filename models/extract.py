@@ -12,7 +12,6 @@ from colonmapper.errors import ColonMapperError
 from colonmapper.runtime import progress
 
 from .describer import resize_to_input
-from .describer import sequence_descriptors as cached_descriptors  # noqa: F401  (one store path for both kinds)
 from .store import load_store, sequence_identity, store_fingerprint  # noqa: F401  (re-exported)
 
 logger = logging.getLogger(__name__)

@@ -278,7 +278,9 @@ def test_fitted_transition_reaches_the_filter_and_is_refused_without_a_fit():
 
     th = {**paper_thresholds("gem"), "transition": {"m": 4, "alpha": 0.1}}
     p = filter_params(th, {"transition": "fitted", "m": 2, "alpha": 0.05})
-    assert (p["m"], p["alpha"]) == (4, 0.1) and "transition" not in p
+    assert (p["m"], p["alpha"], p["transition"]) == (4, 0.1, "fixed")  # resolved: the filter takes numbers
     assert filter_params(th, {"transition": "fixed", "m": 2})["m"] == 2
     with pytest.raises(ColonMapperError, match="transition=fitted needs"):
         filter_params(paper_thresholds("gem"), {"transition": "fitted"})
+    with pytest.raises(ColonMapperError, match="transition='fitted'"):  # unresolved, the filter refuses it
+        BayesFilter([np.eye(4, dtype=np.float32)], transition="fitted")

@@ -69,7 +69,7 @@ def test_unknown_override_exit_2():
 
 def test_hydra_help_and_cfg_job():
     r = cli("train", "--help")
-    assert r.returncode == 0 and "model: r18_gem, r18_netvlad, r50_gem, r50_netvlad" in r.stdout
+    assert r.returncode == 0 and "model: r18_boq, r18_gem, r18_mixvpr, r18_netvlad, r50_gem, r50_netvlad" in r.stdout
     r = cli("train", "--cfg", "job", "model=r18_gem", "mining=easy")
     assert r.returncode == 0
     assert "aggregation: gem" in r.stdout and "positive: easy" in r.stdout

@@ -11,7 +11,6 @@ from colonmapper.errors import ColonMapperError
 from colonmapper.models import (
     DescriptorNet,
     NetVLAD,
-    cached_descriptors,
     convert_legacy,
     export_onnx,
     export_torchscript,
@@ -19,6 +18,7 @@ from colonmapper.models import (
     load_descriptor,
     load_store,
     save_checkpoint,
+    sequence_descriptors,
 )
 
 R18 = {"arch": "resnet18", "input_size": [64, 64], "pretrained": "none"}
@@ -209,19 +209,19 @@ def test_extraction_store_is_reused_only_for_the_same_frames(tmp_path, tiny_phan
     save_checkpoint(m, tmp_path / "m.pt")
     model = load_descriptor(tmp_path / "m.pt")
     seq = open_sequence(tiny_phantom / "exploration_00", frames="0:40:4")
-    ids, d = cached_descriptors(model, seq, tmp_path / "store.npz", num_workers=0)
+    ids, d = sequence_descriptors(model, seq, tmp_path / "store.npz", num_workers=0)
     assert ids.tolist() == list(range(0, 40, 4)) and d.shape == (10, 256)
     real = ex.extract_sequence
     calls = []
     monkeypatch.setattr(ex, "extract_sequence", lambda *a, **k: calls.append(a[1].root) or real(*a, **k))
-    ids2, d2 = cached_descriptors(model, seq, tmp_path / "store.npz")
+    ids2, d2 = sequence_descriptors(model, seq, tmp_path / "store.npz")
     assert not calls and np.allclose(d2, d)  # the same model and frames: reused
     # the same frame ids of another exploration must not reuse the first one's descriptors
     other = open_sequence(tiny_phantom / "exploration_01", frames="0:40:4")
-    _, d3 = cached_descriptors(model, other, tmp_path / "store.npz")
+    _, d3 = sequence_descriptors(model, other, tmp_path / "store.npz")
     assert calls == [other.root] and not np.allclose(d3, d)
     with pytest.raises(ColonMapperError, match="holds descriptors of another model or other frames"):
-        cached_descriptors(model, seq, tmp_path / "store.npz", replace=False)
+        sequence_descriptors(model, seq, tmp_path / "store.npz", replace=False)
     with pytest.raises(ColonMapperError, match="descriptors were made by model"):
         load_store(tmp_path / "store.npz", fingerprint="0" * 16)
 
