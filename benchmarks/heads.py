@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import shlex
 import sys
 import tempfile
 import time
@@ -113,7 +114,7 @@ def main() -> None:
             "val_seeds": load_conf("suite")["cohort"]["val_seeds"],
             "recipe": recipe,
             "details": details,
-            "command": " ".join(["python benchmarks/heads.py", *sys.argv[1:]]),
+            "command": shlex.join(["python", "benchmarks/heads.py", *sys.argv[1:]]),
         },
     )  # fmt: skip
 
