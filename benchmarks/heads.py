@@ -7,7 +7,9 @@ cross-exploration positives) with the same mining, queries, steps, learning rate
 suite on the validation patients (``split=val``): retrieval intra / cross mAP, the top-1 / top-7 gap and how often
 the true node scores best. Validation patients choose; none of these numbers is a test result. The first row is the
 shipped backbone itself, untouched. ``--rows "gem lr 2e-5,gem frozen up to layer2"`` also runs the
-fine-tuning variants (a lower learning rate, more frozen layers), written as ``--name heads_finetune``.
+fine-tuning variants (a lower learning rate, more frozen layers), written as ``--name heads_finetune``, and
+``--rows "BN statistics only (no optimiser step),gem BN statistics fixed,gem lr 2e-5 BN statistics fixed" --name
+heads_bn`` what BatchNorm statistics alone do (``model.bn_statistics=fixed`` keeps the start's).
 
     python benchmarks/heads.py [--queries 300] [--epochs 2] [--input-size 160] [--rows gem,mixvpr] [--name heads]
 """
@@ -22,14 +24,19 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+import torch
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import report  # noqa: E402
 
 from colonmapper.conf import load_conf, merge_conf  # noqa: E402
-from colonmapper.models import load_descriptor  # noqa: E402
+from colonmapper.mining import build_index  # noqa: E402
+from colonmapper.models import load_descriptor, save_checkpoint  # noqa: E402
 from colonmapper.suite import run_suite  # noqa: E402
 from colonmapper.train import train  # noqa: E402
 from colonmapper.train.pretrain import covis_file, cross_covis_file, prepare_cohort  # noqa: E402
+from colonmapper.train.trainer import ImageBank  # noqa: E402
 
 # name -> (model overrides, training overrides)
 ROWS = {
@@ -41,7 +48,11 @@ ROWS = {
     # how to fine-tune without undoing the start (the rows above all move away from it)
     "gem lr 2e-5": ({"aggregation": "gem"}, {"optim": {"lr": 2.0e-5}}),
     "gem frozen up to layer2": ({"aggregation": "gem", "freeze": "layer2"}, {}),
+    "gem BN statistics fixed": ({"aggregation": "gem", "bn_statistics": "fixed"}, {}),
+    "gem lr 2e-5 BN statistics fixed": ({"aggregation": "gem", "bn_statistics": "fixed"}, {"optim": {"lr": 2.0e-5}}),
 }
+# the same images through the start in training mode, no optimiser step: what the BatchNorm statistics alone change
+BN_DRIFT = "BN statistics only (no optimiser step)"
 DEFAULT_ROWS = ("gem", "netvlad", "mixvpr", "boq", "gem + multi-similarity")
 
 
@@ -59,6 +70,24 @@ def suite_row(name: str, checkpoint: str, out: Path, input_size: int) -> dict:
     }
 
 
+def bn_drift_row(covis: list[str], cross: list[str], size: list[int], args, out: Path) -> dict:
+    """The shipped backbone after as many training-mode forward passes as the rows' steps (batches of 8 tuples of
+    7 images, drawn from the same training images), with no optimiser step: only BatchNorm statistics move."""
+    index = build_index(covis, 1, 30, cross)
+    model = load_descriptor("phantom")
+    model.input_size = tuple(size)
+    bank = ImageBank(index, model.input_size)
+    rng = np.random.default_rng(0)
+    steps = args.epochs * -(-args.queries // 8)
+    model.train()
+    with torch.no_grad():
+        for _ in range(steps):
+            model(bank.get(rng.choice(len(index), (8, 7))).float() / 255)
+    out.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(model.eval(), out / "bn.pt")
+    return suite_row(BN_DRIFT, str(out / "bn.pt"), out / "suite", args.input_size)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--queries", type=int, default=300, help="training queries per epoch")
@@ -71,7 +100,7 @@ def main() -> None:
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
     names = [n.strip() for n in args.rows.split(",")]
-    unknown = [n for n in names if n not in ROWS]
+    unknown = [n for n in names if n not in ROWS and n != BN_DRIFT]
     if unknown:
         sys.exit(f"--rows: unknown {unknown}; expected names of {list(ROWS)}")
     pc = load_conf("pretrain")
@@ -90,6 +119,9 @@ def main() -> None:
         # the start itself, head and all, untouched: what the shipped backbone gives before any of these trainings
         rows.append(suite_row("shipped phantom backbone (no training)", "phantom", Path(tmp) / "ref", args.input_size))
         for name in names:
+            if name == BN_DRIFT:
+                rows.append(bn_drift_row(covis, cross, size, args, Path(tmp) / "bn"))
+                continue
             m_over, t_over = ROWS[name]
             model = {"arch": "resnet18", "crop": "layer3", "input_size": size, "pretrained": "phantom", **m_over}
             run_dir = Path(tmp) / name.replace(" ", "_").replace("+", "")

@@ -108,6 +108,8 @@ RULES: dict[str, Rule] = {
     "mapping.s_skip": F(-1, 1, null=True),
     "mapping.min_frame_gap": I(0),
     # training
+    "model.bn_statistics": Rule("choice", choices=("train", "fixed")),
+    "model.freeze_bn": B(),
     "train.epochs": I(1),
     "train.batch_size": I(1),
     "train.margin": F(0, lo_open=True),

@@ -4,6 +4,8 @@ crop: layer3          # the last backbone stage kept: layer1 .. layer4
 pretrained: none      # imagenet (torchvision weights in the torch cache) | none | path/to/weights.pth
 freeze: layer1        # paper: layer1 frozen (only when the backbone starts from pretrained weights)
 freeze_bn: false
+bn_statistics: train  # train (BatchNorm statistics follow the training batches) | fixed (every BatchNorm keeps the
+                      # start's statistics; its scale and shift still learn)
 num_clusters: 64      # NetVLAD
 gem_p: 3.0            # GeM
 gem_prenorm: true     # GeM on L2-normalised local features

@@ -348,6 +348,12 @@ class DescriptorNet(nn.Module):
         c = model_settings(self.config)
         self.backbone, channels = build_backbone(c["arch"], c["crop"], c["pretrained"])
         freeze_backbone(self.backbone, effective_freeze(c), bool(c["freeze_bn"]))
+        if c["bn_statistics"] not in ("train", "fixed"):
+            raise ColonMapperError(f"bn_statistics '{c['bn_statistics']}': expected train or fixed")
+        if c["bn_statistics"] == "fixed":  # every BatchNorm keeps the start's running statistics while training
+            for m in self.backbone.modules():
+                if isinstance(m, nn.BatchNorm2d):
+                    m.frozen_stats = True
         if c["aggregation"] not in AGGREGATIONS:
             raise ColonMapperError(f"aggregation '{c['aggregation']}': expected one of {', '.join(AGGREGATIONS)}")
         self.aggregation, dim = AGGREGATIONS[c["aggregation"]](c, channels)

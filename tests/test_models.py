@@ -310,3 +310,18 @@ def test_feature_map_size_rounds_up_like_resnet_strides():
     backbone, _ = build_backbone("resnet18", "layer3", "none")
     for size in ((64, 64), (80, 96), (161, 127)):
         assert tuple(backbone(torch.rand(1, 3, *size)).shape[-2:]) == feature_map_size(size, "layer3")
+
+
+def test_fixed_bn_statistics_keep_the_starts_running_stats_while_training():
+    x = torch.rand(4, 3, 64, 64)
+    for mode, changes in (("train", True), ("fixed", False)):
+        m = net(bn_statistics=mode)
+        bn = next(
+            mod for mod in m.backbone.modules() if isinstance(mod, torch.nn.BatchNorm2d) and mod.weight.requires_grad
+        )
+        before = bn.running_mean.clone()
+        m.train()(x)
+        assert (not torch.equal(before, bn.running_mean)) == changes, mode
+        assert bn.weight.requires_grad  # its scale and shift still learn
+    with pytest.raises(ColonMapperError, match="bn_statistics 'sometimes'"):
+        net(bn_statistics="sometimes")
