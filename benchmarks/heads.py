@@ -3,7 +3,8 @@ multi-similarity loss, each trained the same way from the shipped backbone, meas
 
 Every row starts from the shipped phantom backbone's convolutional weights with a new head (GeM's exponent
 included), trains on the same pretraining-cohort patients (conf/pretrain.yaml's, two explorations each with their
-cross-exploration positives) with the same mining, queries, steps, learning rate and seed, and is scored by the
+cross-exploration positives) with the same mining, queries, steps, learning rate and seed (no validation while it
+trains: its ``best.pt`` is the epoch of lowest training loss), and is scored by the
 suite on the validation patients (``split=val``): retrieval intra / cross mAP, the top-1 / top-7 gap and how often
 the true node scores best. Validation patients choose; none of these numbers is a test result. The first row is the
 shipped backbone itself, untouched. ``--rows "gem lr 2e-5,gem frozen up to layer2"`` also runs the
