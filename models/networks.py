@@ -156,9 +156,15 @@ def freeze_backbone(backbone: nn.Sequential, up_to: str | None = "layer1", freez
             for p in child.parameters():
                 p.requires_grad_(False)
             if freeze_bn:
-                for m in child.modules():
-                    if isinstance(m, nn.BatchNorm2d):
-                        m.frozen_stats = True  # DescriptorNet.train keeps these in eval mode
+                fix_bn_statistics(child)
+
+
+def fix_bn_statistics(module: nn.Module) -> None:
+    """Every BatchNorm inside ``module`` keeps its running statistics while training (``DescriptorNet.train`` keeps
+    them in eval mode); their scale and shift still learn unless frozen."""
+    for m in module.modules():
+        if isinstance(m, nn.BatchNorm2d):
+            m.frozen_stats = True
 
 
 def effective_freeze(config: dict) -> str:
@@ -243,7 +249,6 @@ class MixVPR(nn.Module):
         out_rows: int = 4,
     ):  # fmt: skip
         super().__init__()
-        self.positions = positions
         self.mix = nn.Sequential(*[FeatureMixer(positions, mlp_ratio) for _ in range(depth)])
         self.channel_proj = nn.Linear(channels, out_channels)
         self.row_proj = nn.Linear(positions, out_rows)
@@ -351,9 +356,7 @@ class DescriptorNet(nn.Module):
         if c["bn_statistics"] not in ("train", "fixed"):
             raise ColonMapperError(f"bn_statistics '{c['bn_statistics']}': expected train or fixed")
         if c["bn_statistics"] == "fixed":  # every BatchNorm keeps the start's running statistics while training
-            for m in self.backbone.modules():
-                if isinstance(m, nn.BatchNorm2d):
-                    m.frozen_stats = True
+            fix_bn_statistics(self.backbone)
         if c["aggregation"] not in AGGREGATIONS:
             raise ColonMapperError(f"aggregation '{c['aggregation']}': expected one of {', '.join(AGGREGATIONS)}")
         self.aggregation, dim = AGGREGATIONS[c["aggregation"]](c, channels)

@@ -188,6 +188,7 @@ def readonly_dir(ws, d: Path) -> Path:
 M = "map={map}"
 CK = "checkpoint={ck}"
 SEQ = "sequence={seq}"
+TRAIN_ON_FILE = ["train", "data.covis=[{file}]", "out={tmp}/t"]  # training on the broken covis file
 
 # (case id, setup(ws, tmp) -> the file the message must name (or None: the argv's first {file}), argv, message)
 CASES = [
@@ -332,37 +333,37 @@ CASES = [
     (
         "covis with a frame listed twice",
         lambda w, d: bad_covis(w, d, frame_ids="dup"),
-        ["train", "data.covis=[{file}]", "out={tmp}/t"],
+        TRAIN_ON_FILE,
         "listed twice",
     ),
     (
         "covis with fewer clusters than frames",
         lambda w, d: bad_covis(w, d, cluster="short"),
-        ["train", "data.covis=[{file}]", "out={tmp}/t"],
+        TRAIN_ON_FILE,
         "cluster entries",
     ),
     (
         "covis pair naming an unknown frame",
         lambda w, d: bad_covis(w, d, pairs="unknown"),
-        ["train", "data.covis=[{file}]", "out={tmp}/t"],
+        TRAIN_ON_FILE,
         "not in frame_ids",
     ),
     (
         "cluster link to a cluster that does not exist",
         lambda w, d: bad_covis(w, d, links="99999"),
-        ["train", "data.covis=[{file}]", "out={tmp}/t"],
+        TRAIN_ON_FILE,
         "cluster_links.csv: link 0,99999",
     ),
     (
         "cluster link to a negative cluster",
         lambda w, d: bad_covis(w, d, links="-5"),
-        ["train", "data.covis=[{file}]", "out={tmp}/t"],
+        TRAIN_ON_FILE,
         "cluster_links.csv: link 0,-5",
     ),
     (
         "covis without its sequence entry",
         lambda w, d: bad_covis(w, d, drop="sequence"),
-        ["train", "data.covis=[{file}]", "out={tmp}/t"],
+        TRAIN_ON_FILE,
         "no 'sequence' entry",
     ),
     (
