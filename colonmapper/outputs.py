@@ -154,7 +154,7 @@ def prepare_output_dir(path: str | os.PathLike, results: Iterable[str] = (), ove
         raise ColonMapperError(f"{path}: output is a dangling symbolic link")
     if path.exists() and not path.is_dir():
         raise ColonMapperError(f"{path}: output exists and is not a folder (out= names a folder)")
-    if path.is_dir():
+    if path.is_dir() and os.environ.get("RANK", "0") == "0":  # a DDP worker's folder is its rank 0's
         _refuse_if_held(path)  # before the checks below: their files may be the other command's, half written
     partial = path.is_dir() and interrupted_run(path)
     if partial:
