@@ -2,6 +2,7 @@
 # ImageNet weights; then `colonmapper train model.pretrained=DIR/train/best.pt ...`
 defaults:
   - common
+  - model: r18_gem    # every model option (conf/model_defaults.yaml); the keys below set the pretraining's
   - augment@training.augment: colonoscopy   # the recipe's augmentation (conf/augment/colonoscopy.yaml)
   - _self_
 out: ???

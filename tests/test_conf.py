@@ -43,6 +43,8 @@ def test_a_library_call_gets_the_defaults_of_the_cli():
     assert covis_default["calibration"] == covis["calibration"] and covis_default["pose_order"] == covis["pose_order"]
     pre = _compose("pretrain", ["out=o"])
     assert pretrain_default == {k: v for k, v in pre.items() if k in pretrain_default}
+    # every model option reaches pretraining from the command line (model.bn_statistics=fixed, model.freeze=...)
+    assert set(MODEL_DEFAULTS) <= set(_compose("pretrain", ["out=o", "model.bn_statistics=fixed"])["model"])
 
 
 @pytest.mark.parametrize("name", ["r18_gem", "r18_netvlad", "r50_gem", "r50_netvlad", "r18_mixvpr", "r18_boq"])

@@ -32,6 +32,8 @@ RECIPE_AUGMENT = load_conf("augment/colonoscopy")  # the recipe's augmentation
 default_conf = {
     **{k: v for k, v in load_conf("pretrain").items() if k not in ("out", "resume")},
     "training": {**load_conf("pretrain", "training"), "augment": RECIPE_AUGMENT},
+    # its model section composes conf/model/r18_gem.yaml, as the CLI does: every model option has its default
+    "model": merge_conf(load_conf("model/r18_gem"), load_conf("pretrain", "model")),
 }
 
 

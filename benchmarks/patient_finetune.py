@@ -1,0 +1,212 @@
+"""Fine-tuning on a new patient, the way a user does it: does it beat not fine-tuning on that patient?
+
+Per patient of the suite cohort (``--split val`` chooses the recipe, ``--split test`` measures it once):
+
+1. ``colonmapper covis`` on exploration 0 (COLMAP, sequential, the demo's deterministic settings): its clusters'
+   covisibility is the only supervision, no ground truth;
+2. ``colonmapper link`` with the start descriptor: the clusters it links (``cluster_links.csv``) are not negatives
+   of each other;
+3. ``colonmapper train`` from the start (the shipped phantom backbone unless ``--start``), each recipe of
+   ``--recipes``, without a validation benchmark (a user has only this patient: ``best.pt`` is the epoch of lowest
+   training loss), calibrated at the end as ``train`` does;
+4. the suite's measurement of that patient (:func:`colonmapper.suite.evaluate_patient`) for the start and for each
+   fine-tuned model.
+
+Only what exploration 0 never showed the model is reported: retrieval ``cross`` (exploration 1's withdrawal
+against exploration 0's) and localization ``cross_entry`` / ``cross_withdrawal`` (exploration 1's frames against
+exploration 0's map). ``intra`` queries are exploration 0's own frames, trained on here, so they are left out. Each
+recipe minus the start is a paired difference over the patients (patients and blocks of queries resampled), pooled.
+The suite's held-out check is bypassed on purpose: training on the patient's first exploration is the experiment.
+
+    python benchmarks/patient_finetune.py --split val --recipes "demo,bn fixed,bn fixed + augment"
+    python benchmarks/patient_finetune.py --split test --recipes "bn fixed" --name patient_finetune_test
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shlex
+import shutil
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import report  # noqa: E402
+
+from colonmapper.colmap_covis import (  # noqa: E402
+    cluster_links_from_groundtruth,
+    load_covis,
+    reconstruct_all,
+    write_pairs_csv,
+)
+from colonmapper.colmap_covis import default_conf as covis_default  # noqa: E402
+from colonmapper.conf import load_conf, merge_conf  # noqa: E402
+from colonmapper.demo import demo_train_conf  # noqa: E402
+from colonmapper.mapping import link_sequence  # noqa: E402
+from colonmapper.models import resolve_checkpoint  # noqa: E402
+from colonmapper.runtime import resolve_device  # noqa: E402
+from colonmapper.suite import compare_records, evaluate_patient, open_network, prepare_cohort, summarize  # noqa: E402
+from colonmapper.suite import default_conf as suite_default  # noqa: E402
+from colonmapper.train import RECIPE_AUGMENT, train  # noqa: E402
+
+# name -> (model overrides, training overrides) on the demo's recipe (conf/demo.yaml `train`: easy positives,
+# lr 1e-4, 4 epochs of 240 queries, layer1 frozen, no augmentation)
+RECIPES = {
+    "demo": ({}, {}),
+    "bn fixed": ({"bn_statistics": "fixed"}, {}),
+    "bn fixed + augment": ({"bn_statistics": "fixed"}, {"augment": RECIPE_AUGMENT}),
+    "bn fixed lr 2e-5": ({"bn_statistics": "fixed"}, {"optim": {"lr": 2.0e-5}}),
+    "augment": ({}, {"augment": RECIPE_AUGMENT}),
+    "hard positives, bn fixed": ({"bn_statistics": "fixed"}, {"mining": {"positive": "hard"}}),
+}
+DEVICE = str(resolve_device("auto"))
+HELD_OUT_LOC = ("cross_entry", "cross_withdrawal")
+
+
+def patient_covis(p, work: Path) -> tuple[Path, dict]:
+    """COLMAP covisibility of exploration 0 (reused when done); returns covis.npz and its summary row."""
+    colmap = {**covis_default, **load_conf("demo")["colmap"], "device": DEVICE}
+    rows = reconstruct_all([str(p.exploration(0))], work / "covis", colmap, workers=1, resume=True)
+    if "error" in rows[0]:
+        raise RuntimeError(f"patient {p.seed}: {rows[0]['error']}")
+    return work / "covis" / "exploration_00" / "covis.npz", rows[0]
+
+
+def linked_covis(covis: Path, p, start: str, folder: Path) -> tuple[Path, dict]:
+    """A copy of ``covis`` with the cluster links ``colonmapper link`` decides with the start descriptor beside it;
+    returns the copy and the links' precision / recall against the phantom's ground truth."""
+    folder.mkdir(parents=True, exist_ok=True)
+    dst = folder / "covis.npz"
+    shutil.copyfile(covis, dst)
+    cv = load_covis(dst)
+    clusters = len({int(c) for c in cv["cluster"] if c >= 0})  # -1: a frame COLMAP did not register
+    truth = set(cluster_links_from_groundtruth(cv, p.exploration(0)))
+    auto: list[tuple[int, int]] = []
+    if clusters >= 2:
+        res = link_sequence(dst, open_network(start, None, DEVICE, "start").network, {}, DEVICE)
+        auto = [(q["cluster_a"], q["cluster_b"]) for q in res["pairs"] if q["linked"]]
+    write_pairs_csv(folder / "cluster_links.csv", auto, ("cluster_a", "cluster_b"))
+    kept = set(auto)
+    return dst, {
+        "clusters": clusters,
+        "links": len(auto),
+        "links_truth": len(truth),
+        "link_precision": len(kept & truth) / len(kept) if kept else 1.0,
+        "link_recall": len(kept & truth) / len(truth) if truth else 1.0,
+    }
+
+
+def held_out_row(name: str, records: list[dict]) -> dict:
+    s = summarize(records)
+    loc = {x: s["localization"][x] for x in HELD_OUT_LOC}
+    return {
+        "row": name,
+        "cross mAP": s["retrieval"]["cross"]["mAP"],
+        "cross R@1": s["retrieval"]["cross"]["R@1"],
+        **{f"{x} Bayes+R": loc[x]["Bayes+R"]["pr_auc"] for x in HELD_OUT_LOC},
+        **{f"{x} SI+R": loc[x]["SI+R"]["pr_auc"] for x in HELD_OUT_LOC},
+        "true node best (cross)": float(
+            sum(
+                s["diagnostics"][x]["true_node_scores_best"] * s["diagnostics"][x]["frames_with_true_node"]
+                for x in HELD_OUT_LOC
+            )
+            / sum(s["diagnostics"][x]["frames_with_true_node"] for x in HELD_OUT_LOC)
+        ),  # fmt: skip
+        "top1-top7 gap (cross)": float(
+            sum(s["diagnostics"][x]["median_gap_top1_top7"] for x in HELD_OUT_LOC) / len(HELD_OUT_LOC)
+        ),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--split", choices=("val", "test"), default="val")
+    ap.add_argument("--recipes", default="demo,bn fixed", help=f"comma-separated names of {list(RECIPES)}")
+    ap.add_argument("--start", default="phantom", help="the checkpoint fine-tuning starts from")
+    ap.add_argument("--seeds", default=None, help="comma-separated patient seeds (default: the split's)")
+    ap.add_argument("--work", default=".cache/patient_finetune", help="COLMAP, links and trainings (reused)")
+    ap.add_argument("--name", default=None, help="results/<name>.json (default patient_finetune_<split>)")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    names = [n.strip() for n in args.recipes.split(",") if n.strip()]
+    unknown = [n for n in names if n not in RECIPES]
+    if unknown or not names:
+        sys.exit(f"--recipes: unknown {unknown or names}; expected names of {list(RECIPES)}")
+    conf = merge_conf(suite_default, {"split": args.split})
+    seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else None
+    patients = prepare_cohort(conf, seeds)
+    start_path = str(resolve_checkpoint(args.start))
+    start = open_network(start_path, None, DEVICE, "no fine-tuning")
+    size = list(start.input_size)
+    work = Path(args.work)
+    cache_root = Path(conf["cohort"]["dir"]) / "descriptors"
+    base_train = demo_train_conf(load_conf("demo")["train"])
+    base_model = {"arch": "resnet18", "crop": "layer3", "aggregation": start.aggregation, "input_size": size,
+                  "pretrained": start_path, "freeze": "layer1"}  # fmt: skip
+    records: dict[str, list[dict]] = {"no fine-tuning": []}
+    per_patient: dict[str, dict] = {}
+    for p in patients:
+        t0 = time.time()
+        pwork = work / f"patient_{p.seed:04d}"
+        covis, crow = patient_covis(p, pwork)
+        covis, links = linked_covis(covis, p, start_path, pwork / start.fingerprint / "covis" / "exploration_00")
+        per_patient[str(p.seed)] = {
+            "registered": crow.get("registered"),
+            "frames": crow.get("frames"),
+            "covis_seconds": crow.get("seconds"),
+            **links,
+            "recipes": {},
+        }
+        records["no fine-tuning"].append(evaluate_patient(start, p, conf, cache_root))
+        for name in names:
+            m_over, t_over = RECIPES[name]
+            run_dir = pwork / start.fingerprint / name.replace(" ", "_").replace("+", "").replace(",", "")
+            t1 = time.time()
+            res = train(merge_conf(base_model, m_over), [str(covis)], run_dir, conf=merge_conf(base_train, t_over),
+                        device=DEVICE, resume=True)  # fmt: skip
+            tuned = open_network(str(run_dir / "best.pt"), None, DEVICE, name)
+            records.setdefault(name, []).append(evaluate_patient(tuned, p, conf, cache_root))
+            per_patient[str(p.seed)]["recipes"][name] = {
+                "train_seconds": time.time() - t1,
+                "epochs": res["epochs"],
+                "final_loss": res["history"][-1]["loss"],
+                "cross mAP": summarize(records[name][-1:])["retrieval"]["cross"]["mAP"],
+            }
+        per_patient[str(p.seed)]["no fine-tuning cross mAP"] = summarize(records["no fine-tuning"][-1:])["retrieval"][
+            "cross"
+        ]["mAP"]
+        logging.info("patient %d done in %.0f s: %s", p.seed, time.time() - t0, per_patient[str(p.seed)])
+    rows = [held_out_row(n, r) for n, r in records.items()]
+    comparisons = {}
+    for name in names:
+        c = compare_records(records[name], records["no fine-tuning"], conf["bootstrap"])
+        keep = ["retrieval.cross.mAP"] + [
+            f"localization.{x}.{m}.pr_auc" for x in HELD_OUT_LOC for m in ("SI+R", "Bayes+R")
+        ]
+        comparisons[f"{name} - no fine-tuning"] = {k: c[k] for k in keep}
+        d = c["retrieval.cross.mAP"]
+        for r in rows:
+            if r["row"] == name:
+                r["cross mAP diff"] = d["difference"]
+                r["cross mAP 90% interval"] = [round(v, 4) for v in d["interval"]]
+    report(
+        args.name or f"patient_finetune_{args.split}",
+        rows,
+        {
+            "split": args.split,
+            "seeds": [p.seed for p in patients],
+            "start": {"entry": args.start, "fingerprint": start.fingerprint, "input_size": size},
+            "recipes": {n: {"model": RECIPES[n][0], "training": RECIPES[n][1]} for n in names},
+            "base": {"model": base_model, "training": base_train},
+            "comparisons": comparisons,
+            "per_patient": per_patient,
+            "bootstrap": conf["bootstrap"],
+            "command": shlex.join(["python", "benchmarks/patient_finetune.py", *sys.argv[1:]]),
+        },
+    )
+
+
+if __name__ == "__main__":
+    main()
