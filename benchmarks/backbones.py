@@ -3,6 +3,7 @@ every pair compared with the first by paired intervals (the same patients and fr
 is the question here: which model, at which input, to ship).
 
     python benchmarks/backbones.py --runs phantom@128,phantom@160,phantom@224,.cache/pretrain_v2/train/best.pt@160
+    python benchmarks/backbones.py --runs phantom@160,.cache/pretrain_v3/train/best.pt@160 --name backbones_v3
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", required=True, help="comma-separated checkpoint@input (input: a square size)")
     ap.add_argument("--names", default=None, help="comma-separated display names")
+    ap.add_argument("--name", default="backbones", help="results/<name>.json")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
     runs = [r.rsplit("@", 1) for r in args.runs.split(",")]
@@ -62,7 +64,7 @@ def main() -> None:
             lo, hi = v["interval"]
             print(f"{pair} {k}: {v['difference']:+.3f} [{lo:+.3f}, {hi:+.3f}] {v['verdict']}")
     report(
-        "backbones",
+        args.name,
         rows,
         {
             "seeds": summaries[first]["seeds"],

@@ -313,12 +313,18 @@ def main() -> None:
     phantom = dict(PHANTOM)
     model, recipe = copy.deepcopy(MODEL), copy.deepcopy(RECIPE)
     # the first shipped backbone's recipe (phantom_v1): from random weights, one exploration per patient, 96 px
+    # (every setting the shipped recipe in conf/pretrain.yaml has moved on from is pinned here)
     pre_conf: dict = {
+        "patients": 8,
         "explorations": 1,
         "val_step": 5,
         "phantom": dict(PHANTOM),
-        "model": {"input_size": [96, 96], "pretrained": "none"},
-        "training": {"mining": {"queries_per_epoch": 800, "remine_every": 800}, "optim": {"lr": 3.0e-4}},
+        "model": {"input_size": [96, 96], "pretrained": "none", "bn_statistics": "train"},
+        "training": {
+            "mining": {"queries_per_epoch": 800, "remine_every": 800},
+            "optim": {"lr": 3.0e-4},
+            "train": {"epochs": 10},
+        },
     }
     ablation = dict(ABLATION)
     seeds = {k: list(v) for k, v in SEEDS.items()}

@@ -60,6 +60,11 @@ RECIPES = {
     "bn fixed lr 2e-5": ({"bn_statistics": "fixed"}, {"optim": {"lr": 2.0e-5}}),
     "augment": ({}, {"augment": RECIPE_AUGMENT}),
     "hard positives, bn fixed": ({"bn_statistics": "fixed"}, {"mining": {"positive": "hard"}}),
+    "bn fixed + augment, 8 epochs": ({"bn_statistics": "fixed"}, {"augment": RECIPE_AUGMENT, "train": {"epochs": 8}}),
+    "bn fixed + augment, frozen up to layer2": (
+        {"bn_statistics": "fixed", "freeze": "layer2"},
+        {"augment": RECIPE_AUGMENT},
+    ),
 }
 DEVICE = str(resolve_device("auto"))
 HELD_OUT_LOC = ("cross_entry", "cross_withdrawal")

@@ -138,7 +138,7 @@ def transition_extra(d: dict) -> list[str]:
             f"({'the paper' + chr(39) + 's values: filter.transition=fitted runs as fixed for this checkpoint' if same else 'the paper: m ' + str(p['m']) + ', alpha ' + _cell(p['alpha'])})."]  # fmt: skip
 
 
-EXTRA = {"live": live_extra, "transition_fit": transition_extra, "backbones": comparisons_extra, "patient_finetune_val": comparisons_extra, "patient_finetune_test": comparisons_extra, "suite": suite_extra, "suite_val": suite_extra, "filter_selection": filter_selection_extra,
+EXTRA = {"live": live_extra, "transition_fit": transition_extra, "backbones": comparisons_extra, "backbones_v3": comparisons_extra, "patient_finetune_val": comparisons_extra, "patient_finetune_test": comparisons_extra, "claims": comparisons_extra, "suite": suite_extra, "suite_val": suite_extra, "filter_selection": filter_selection_extra,
          "learning": learning_extra}  # fmt: skip
 
 

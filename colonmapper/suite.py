@@ -282,7 +282,7 @@ def _display_name(entry: str) -> str:
 
 def open_network(entry: str, input_size: int | None, device: str, name: str) -> Describer:
     """A checkpoint or ONNX file (``phantom``: the shipped backbone), optionally at another square input."""
-    path = str(resolve_checkpoint(entry))  # `phantom`, `phantom_v1`: the shipped weights
+    path = str(resolve_checkpoint(entry))  # `phantom`, `phantom_v2`: the shipped weights
     if not Path(path).is_file():
         raise ColonMapperError(
             f"{path}: checkpoint not found (a .pt or .onnx file, or phantom / untrained / handcrafted)"

@@ -36,7 +36,7 @@ def model_settings(config: dict) -> dict:
 
 def phantom_weights() -> Path:
     """The phantom-pretrained ResNet-18 + GeM this package ships (``models/weights``, made by ``colonmapper pretrain``
-    with conf/pretrain.yaml's settings, from the first shipped backbone ``phantom_v1``)."""
+    with conf/pretrain.yaml's settings, from the one before it, ``phantom_v2``)."""
     return resolve_checkpoint("phantom")
 
 
@@ -129,7 +129,7 @@ def build_backbone(
     if pretrained == "imagenet":
         net.load_state_dict(_imagenet_state_dict(arch))
     elif pretrained not in ("none", None):
-        path = resolve_checkpoint(pretrained)  # `phantom` / `phantom_v1`: the shipped weights
+        path = resolve_checkpoint(pretrained)  # `phantom` / `phantom_v2`: the shipped weights
         payload = load_weights_file(path, "weights file")
         if isinstance(payload, dict) and payload.get("format") == CHECKPOINT_FORMAT:
             from_checkpoint = _checkpoint_backbone(payload, path, arch, crop)

@@ -16,13 +16,13 @@ from colonmapper.errors import ColonMapperError
 from colonmapper.outputs import load_npz, save_npz_atomic
 
 #: Names of the weights this package ships (``models/weights``): ``checkpoint=phantom`` anywhere a checkpoint is read.
-#: ``phantom``: ResNet-18 + GeM at 160 px pretrained on 8 phantom patients' two explorations (conf/pretrain.yaml),
-#: starting from ``phantom_v1``, the first backbone (96 px, one exploration each: README, "The phantom-pretrained backbone")
-SHIPPED_WEIGHTS = {"phantom": "phantom_r18_gem.pt", "phantom_v1": "phantom_r18_gem_v1.pt"}
+#: ``phantom``: ResNet-18 + GeM at 160 px pretrained on 16 phantom patients' two explorations (conf/pretrain.yaml),
+#: starting from ``phantom_v2``, the one before it (8 patients; README, "The phantom-pretrained backbone")
+SHIPPED_WEIGHTS = {"phantom": "phantom_r18_gem.pt", "phantom_v2": "phantom_r18_gem_v2.pt"}
 
 
 def resolve_checkpoint(path: str | Path) -> Path:
-    """A checkpoint path, or the file of a shipped name (``phantom``, ``phantom_v1``: :data:`SHIPPED_WEIGHTS`)."""
+    """A checkpoint path, or the file of a shipped name (``phantom``, ``phantom_v2``: :data:`SHIPPED_WEIGHTS`)."""
     name = str(path)
     if name in SHIPPED_WEIGHTS:
         return Path(str(files("colonmapper.models") / "weights" / SHIPPED_WEIGHTS[name]))

@@ -205,7 +205,7 @@ def test_a_stalled_source_and_a_map_of_another_model(ws, tmp_path, monkeypatch):
     assert s["processed"] == 1 and "stalled" in s["error"]
     monkeypatch.undo()
     with pytest.raises(ColonMapperError, match="map was built with descriptor model"):
-        live("phantom_v1", str(ws["e1"]), {}, str(ws["map"]), None, emit=print, device="cpu")
+        live("phantom_v2", str(ws["e1"]), {}, str(ws["map"]), None, emit=print, device="cpu")
 
 
 def _free_port() -> int:

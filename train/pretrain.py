@@ -5,7 +5,7 @@ phantom's ground-truth covisibility as positives, and trains the descriptor from
 from-scratch recipe (augmentation, warm-up and cosine decay); the last patient is held out for validation.
 ``model.pretrained=OUT/train/best.pt`` then starts any training from its backbone.
 
-    colonmapper pretrain out=pretrained patients=8
+    colonmapper pretrain out=pretrained patients=16
 """
 
 from __future__ import annotations

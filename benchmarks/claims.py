@@ -1,0 +1,207 @@
+"""The paper's claims table at the shipped backbone's budget, on the held-out test cohort: hard against easy
+positives, same- against other-sequence negatives, NetVLAD against GeM.
+
+Every row fine-tunes the shipped phantom backbone (ResNet-18 + GeM, 160 px) the same way: the pretraining cohort's
+first patients (conf/pretrain.yaml's, two explorations each with their cross-exploration positives), the same
+queries, steps and seeds, BatchNorm statistics fixed and learning rate 2e-5 (the fine-tune that cost least on the
+validation patients: benchmarks/heads.py, ``heads_bn``); the paper's recipe is hard positives, same-sequence
+negatives and GeM, and each other row changes one of them. Three seeds per row; the suite scores every
+checkpoint on the test patients (retrieval, localization, the descriptor's diagnostics). A claim is the difference
+of the seed-averaged metric, with a paired bootstrap interval (patients and blocks of frames resampled, the same
+resample for every seed) and the spread of the per-seed differences beside it. Trainings are kept in ``--work``
+and reused when the script is run again.
+
+    python benchmarks/claims.py [--queries 300] [--epochs 2] [--seeds 0,1,2] [--work .cache/claims]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import report  # noqa: E402
+
+from colonmapper.conf import load_conf, merge_conf  # noqa: E402
+from colonmapper.evaluation import paired_difference  # noqa: E402
+from colonmapper.evaluation.bootstrap import full_selection  # noqa: E402
+from colonmapper.suite import (  # noqa: E402
+    LOC_GROUPS,
+    lengths_of,
+    load_records,
+    pr_stat,
+    records_file,
+    retrieval_stat,
+    run_suite,
+)
+from colonmapper.train import train  # noqa: E402
+from colonmapper.train.pretrain import covis_file, cross_covis_file, prepare_cohort  # noqa: E402
+
+RECIPE_ROW = "paper recipe (hard, same-sequence negatives, GeM)"
+# name -> (model overrides, training overrides): one of the paper's choices changed each
+ROWS = {
+    RECIPE_ROW: ({}, {}),
+    "easy positives": ({}, {"mining": {"positive": "easy"}}),
+    "other-sequence negatives": ({}, {"mining": {"negatives": {"source": "other"}}}),
+    "NetVLAD": ({"aggregation": "netvlad", "num_clusters": 32}, {}),
+}
+# claim -> (row a, row b): the paper's claim is that a beats b
+CLAIMS = {
+    "hard - easy positives": (RECIPE_ROW, "easy positives"),
+    "same - other-sequence negatives": (RECIPE_ROW, "other-sequence negatives"),
+    "NetVLAD - GeM": ("NetVLAD", RECIPE_ROW),
+}
+METRICS = {
+    "mAP intra": lambda recs: retrieval_stat(recs, "intra"),
+    "mAP cross": lambda recs: retrieval_stat(recs, "cross"),
+    "SI+R": lambda recs: pr_stat(recs, LOC_GROUPS["all"], "SI+R"),
+    "Bayes+R": lambda recs: pr_stat(recs, LOC_GROUPS["all"], "Bayes+R"),
+}
+START = "shipped phantom backbone (no training)"
+
+
+def slug(text: str) -> str:
+    return "".join(ch if ch.isalnum() else "_" for ch in text).strip("_")
+
+
+def train_row(name: str, seed: int, recipe: dict, covis: list[str], cross: list[str], size: int, work: Path) -> Path:
+    """One fine-tuning of the shipped backbone; a finished one (its ``row.json``) is reused."""
+    run_dir = work / "runs" / slug(name) / f"seed{seed}"
+    done = run_dir / "row.json"
+    if done.is_file():
+        return run_dir / "best.pt"
+    m_over, t_over = ROWS[name]
+    model = {"arch": "resnet18", "crop": "layer3", "aggregation": "gem", "input_size": [size, size],
+             "pretrained": "phantom", "bn_statistics": "fixed", **m_over}  # fmt: skip
+    conf = merge_conf(recipe, merge_conf(t_over, {"train": {"seed": seed}}))
+    t0 = time.time()
+    res = train(model, covis, run_dir, conf=conf, device="auto", resume=True, cross_covis=cross, calibrate=False)
+    done.write_text(json.dumps({"train_s": time.time() - t0, "final_loss": res["history"][-1]["loss"],
+                                "model": model, "history": res["history"]}, indent=1))  # fmt: skip
+    logging.info("%s seed %d trained in %.0f s", name, seed, time.time() - t0)
+    return run_dir / "best.pt"
+
+
+def averaged(stat_of, runs: list[list[dict]]):
+    """The statistic averaged over seeds, every seed's records resampled by the same selection."""
+    stats = [stat_of(r) for r in runs]
+    return lambda sel: float(np.mean([s(sel) for s in stats]))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--queries", type=int, default=300, help="training queries per epoch")
+    ap.add_argument("--epochs", type=int, default=2)
+    ap.add_argument("--lr", type=float, default=2e-5)
+    ap.add_argument("--input-size", type=int, default=160)
+    ap.add_argument("--patients", type=int, default=8, help="pretraining-cohort patients to train on")
+    ap.add_argument("--seeds", default="0,1,2", help="comma-separated training seeds")
+    ap.add_argument("--name", default="claims", help="results/<name>.json")
+    ap.add_argument("--cohort", default=".cache/pretrain_cohort")
+    ap.add_argument("--work", default=".cache/claims", help="trainings and the suite's output (reused)")
+    args = ap.parse_args()
+    if args.queries < 8 or args.epochs < 1 or not 0 < args.lr < 1 or args.input_size < 32 or args.patients < 1:
+        sys.exit("--queries >= 8, --epochs >= 1, 0 < --lr < 1, --input-size >= 32, --patients >= 1")
+    try:
+        seeds = [int(s) for s in args.seeds.split(",")]
+    except ValueError:
+        sys.exit(f"--seeds {args.seeds!r}: expected comma-separated integers")
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    work = Path(args.work)
+    pc = load_conf("pretrain")
+    cohort_seeds = [int(pc["first_seed"]) + i for i in range(int(pc["patients"]) + 1)]
+    dirs = prepare_cohort(Path(args.cohort) / "phantom", cohort_seeds, pc["phantom"], 2)[: 2 * args.patients]
+    covis = [str(covis_file(d)) for d in dirs]
+    cross = [str(cross_covis_file(d)) for d in dirs if not d.name.endswith("_00")]
+    recipe = merge_conf(
+        pc["training"],
+        {"mining": {"queries_per_epoch": args.queries, "remine_every": args.queries, "positive": "hard",
+                    "negatives": {"source": "same"}},
+         "train": {"epochs": args.epochs, "patience": args.epochs}, "optim": {"lr": args.lr, "warmup_steps": 20}},
+    )  # fmt: skip
+    checkpoints, names = ["phantom"], [START]
+    for name in ROWS:
+        for seed in seeds:
+            checkpoints.append(str(train_row(name, seed, recipe, covis, cross, args.input_size, work)))
+            names.append(f"{name} / seed {seed}")
+    suite_out = work / "suite"
+    s = run_suite({"checkpoints": checkpoints, "names": names, "baselines": ["untrained"], "split": "test",
+                   "input_size": args.input_size, "compare": [[names[1], START]]}, suite_out,
+                  overwrite=True)  # fmt: skip
+    boot = s["bootstrap"]
+    kw = {k: boot[k] for k in ("samples", "block", "level", "seed")}
+    records = {n: load_records(records_file(suite_out, n)) for n in names}
+    lengths = lengths_of(records[START])  # the bootstrap's units: every model was measured on the same frames
+    full = full_selection(lengths)
+    pooled = {n: s["models"][n]["pooled"] for n in [*names, "untrained"]}
+
+    def row_of(label: str, members: list[str]) -> dict:
+        vals = {
+            "mAP intra": [pooled[n]["retrieval"]["intra"]["mAP"] for n in members],
+            "mAP cross": [pooled[n]["retrieval"]["cross"]["mAP"] for n in members],
+            "SI+R": [pooled[n]["localization"]["all"]["SI+R"]["pr_auc"] for n in members],
+            "Bayes+R": [pooled[n]["localization"]["all"]["Bayes+R"]["pr_auc"] for n in members],
+            "true node best": [pooled[n]["diagnostics"]["all"]["true_node_scores_best"] for n in members],
+            "top1-top7 gap": [pooled[n]["diagnostics"]["all"]["median_gap_top1_top7"] for n in members],
+        }
+        row = {"row": label, "seeds": len(members)}
+        for k, v in vals.items():
+            row[k] = float(np.mean(v))
+            if len(v) > 1:
+                row[f"{k} std"] = float(np.std(v, ddof=1))
+        return row
+
+    rows = [row_of("untrained", ["untrained"]), row_of(START, [START])]
+    members = {name: [f"{name} / seed {sd}" for sd in seeds] for name in ROWS}
+    rows += [row_of(name, m) for name, m in members.items()]
+    claims = {}
+    for claim, (a, b) in CLAIMS.items():
+        ra, rb = [records[n] for n in members[a]], [records[n] for n in members[b]]
+        claims[claim] = {}
+        for metric, stat_of in METRICS.items():
+            d = paired_difference(averaged(stat_of, ra), averaged(stat_of, rb), lengths, **kw)
+            per_seed = [stat_of(x)(full) - stat_of(y)(full) for x, y in zip(ra, rb)]
+            d["per_seed"] = per_seed
+            d["per_seed_std"] = float(np.std(per_seed, ddof=1)) if len(per_seed) > 1 else None
+            claims[claim][metric] = d
+            lo, hi = d["interval"]
+            print(f"{claim} {metric}: {d['difference']:+.4f} [{lo:+.4f}, {hi:+.4f}] {d['verdict']}"
+                  f" (per seed {', '.join(f'{x:+.4f}' for x in per_seed)})")  # fmt: skip
+    report(
+        args.name,
+        rows,
+        {
+            "split": "test",
+            "seeds": s["seeds"],
+            "training_seeds": seeds,
+            "budget": {
+                "queries_per_epoch": args.queries,
+                "epochs": args.epochs,
+                "lr": args.lr,
+                "input_size": [args.input_size] * 2,
+                "patients": cohort_seeds[: args.patients],
+                "start": "phantom (the shipped backbone), BatchNorm statistics fixed",
+            },  # fmt: skip
+            "recipe": recipe,
+            "comparisons": claims,
+            "train_seconds": {
+                n: [
+                    json.loads((work / "runs" / slug(n) / f"seed{sd}" / "row.json").read_text())["train_s"]
+                    for sd in seeds
+                ]
+                for n in ROWS
+            },  # fmt: skip
+            "command": shlex.join(["python", "benchmarks/claims.py", *sys.argv[1:]]),
+        },
+    )
+
+
+if __name__ == "__main__":
+    main()
