@@ -8,7 +8,9 @@ validation patients: benchmarks/heads.py, ``heads_bn``); the paper's recipe is h
 negatives and GeM, and each other row changes one of them. Three seeds per row; the suite scores every
 checkpoint on the test patients (retrieval, localization, the descriptor's diagnostics). A claim is the difference
 of the seed-averaged metric, with a paired bootstrap interval (patients and blocks of frames resampled, the same
-resample for every seed) and the spread of the per-seed differences beside it. Trainings are kept in ``--work``
+resample for every seed) and the spread of the per-seed differences beside it. Rows are not calibrated
+(``calibrate=False``: default thresholds, the paper's likelihood) while the shipped backbone is, so against the
+start only retrieval is compared; between rows, localization too. Trainings are kept in ``--work``
 and reused when the script is run again.
 
     python benchmarks/claims.py [--queries 300] [--epochs 2] [--seeds 0,1,2] [--work .cache/claims]
@@ -44,6 +46,7 @@ from colonmapper.suite import (  # noqa: E402
 from colonmapper.train import train  # noqa: E402
 from colonmapper.train.pretrain import covis_file, cross_covis_file, prepare_cohort  # noqa: E402
 
+START = "shipped phantom backbone (no training)"
 RECIPE_ROW = "paper recipe (hard, same-sequence negatives, GeM)"
 # name -> (model overrides, training overrides): one of the paper's choices changed each
 ROWS = {
@@ -52,11 +55,12 @@ ROWS = {
     "other-sequence negatives": ({}, {"mining": {"negatives": {"source": "other"}}}),
     "NetVLAD": ({"aggregation": "netvlad", "num_clusters": 32}, {}),
 }
-# claim -> (row a, row b): the paper's claim is that a beats b
+# claim -> (row a, row b): the paper's claim is that a beats b; then each row against the start it fine-tunes
 CLAIMS = {
     "hard - easy positives": (RECIPE_ROW, "easy positives"),
     "same - other-sequence negatives": (RECIPE_ROW, "other-sequence negatives"),
     "NetVLAD - GeM": ("NetVLAD", RECIPE_ROW),
+    **{f"{row} - no fine-tuning": (row, START) for row in ROWS},
 }
 METRICS = {
     "mAP intra": lambda recs: retrieval_stat(recs, "intra"),
@@ -64,7 +68,6 @@ METRICS = {
     "SI+R": lambda recs: pr_stat(recs, LOC_GROUPS["all"], "SI+R"),
     "Bayes+R": lambda recs: pr_stat(recs, LOC_GROUPS["all"], "Bayes+R"),
 }
-START = "shipped phantom backbone (no training)"
 
 
 def slug(text: str) -> str:
@@ -87,6 +90,21 @@ def train_row(name: str, seed: int, recipe: dict, covis: list[str], cross: list[
                                 "model": model, "history": res["history"]}, indent=1))  # fmt: skip
     logging.info("%s seed %d trained in %.0f s", name, seed, time.time() - t0)
     return run_dir / "best.pt"
+
+
+def reused_suite(out: Path, names: list[str], input_size: int) -> dict | None:
+    """The suite's summary in ``out`` when it measured exactly these models at this input on the test patients
+    (the trainings it scored are the ones kept in ``--work``); None when it has to run."""
+    path = out / "suite.json"
+    if not path.is_file():
+        return None
+    s = json.loads(path.read_text())
+    models = s.get("models", {})
+    sizes = {tuple(m.get("input_size") or ()) for n, m in models.items() if n != "untrained"}
+    if s.get("split") != "test" or sorted(models) != sorted(names) or sizes != {(input_size, input_size)}:
+        return None
+    logging.info("%s: the suite's measurement of these models, reused", path)
+    return s
 
 
 def averaged(stat_of, runs: list[list[dict]]):
@@ -132,9 +150,11 @@ def main() -> None:
             checkpoints.append(str(train_row(name, seed, recipe, covis, cross, args.input_size, work)))
             names.append(f"{name} / seed {seed}")
     suite_out = work / "suite"
-    s = run_suite({"checkpoints": checkpoints, "names": names, "baselines": ["untrained"], "split": "test",
-                   "input_size": args.input_size, "compare": [[names[1], START]]}, suite_out,
-                  overwrite=True)  # fmt: skip
+    s = reused_suite(suite_out, [*names, "untrained"], args.input_size)
+    if s is None:
+        s = run_suite({"checkpoints": checkpoints, "names": names, "baselines": ["untrained"], "split": "test",
+                       "input_size": args.input_size, "compare": [[names[1], START]]}, suite_out,
+                      overwrite=True)  # fmt: skip
     boot = s["bootstrap"]
     kw = {k: boot[k] for k in ("samples", "block", "level", "seed")}
     records = {n: load_records(records_file(suite_out, n)) for n in names}
@@ -161,11 +181,14 @@ def main() -> None:
     rows = [row_of("untrained", ["untrained"]), row_of(START, [START])]
     members = {name: [f"{name} / seed {sd}" for sd in seeds] for name in ROWS}
     rows += [row_of(name, m) for name, m in members.items()]
+    members[START] = [START] * len(seeds)  # one model: its seed-average is itself, paired with every seed's row
     claims = {}
     for claim, (a, b) in CLAIMS.items():
         ra, rb = [records[n] for n in members[a]], [records[n] for n in members[b]]
         claims[claim] = {}
         for metric, stat_of in METRICS.items():
+            if b == START and not metric.startswith("mAP"):
+                continue  # the start is calibrated (its thresholds, rank likelihood), the rows are not
             d = paired_difference(averaged(stat_of, ra), averaged(stat_of, rb), lengths, **kw)
             per_seed = [stat_of(x)(full) - stat_of(y)(full) for x, y in zip(ra, rb)]
             d["per_seed"] = per_seed

@@ -52,16 +52,17 @@ from colonmapper.suite import default_conf as suite_default  # noqa: E402
 from colonmapper.train import RECIPE_AUGMENT, train  # noqa: E402
 
 # name -> (model overrides, training overrides) on the demo's recipe (conf/demo.yaml `train`: easy positives,
-# lr 1e-4, 4 epochs of 240 queries, layer1 frozen, no augmentation)
+# lr 1e-4, 4 epochs of 240 queries, layer1 frozen, no augmentation); no name has a comma (--recipes splits on them)
 RECIPES = {
     "demo": ({}, {}),
     "bn fixed": ({"bn_statistics": "fixed"}, {}),
     "bn fixed + augment": ({"bn_statistics": "fixed"}, {"augment": RECIPE_AUGMENT}),
     "bn fixed lr 2e-5": ({"bn_statistics": "fixed"}, {"optim": {"lr": 2.0e-5}}),
     "augment": ({}, {"augment": RECIPE_AUGMENT}),
-    "hard positives, bn fixed": ({"bn_statistics": "fixed"}, {"mining": {"positive": "hard"}}),
-    "bn fixed + augment, 8 epochs": ({"bn_statistics": "fixed"}, {"augment": RECIPE_AUGMENT, "train": {"epochs": 8}}),
-    "bn fixed + augment, frozen up to layer2": (
+    "hard positives + bn fixed": ({"bn_statistics": "fixed"}, {"mining": {"positive": "hard"}}),
+    "bn fixed + augment lr 2e-5": ({"bn_statistics": "fixed"}, {"augment": RECIPE_AUGMENT, "optim": {"lr": 2.0e-5}}),
+    "bn fixed + augment + 8 epochs": ({"bn_statistics": "fixed"}, {"augment": RECIPE_AUGMENT, "train": {"epochs": 8}}),
+    "bn fixed + augment + frozen up to layer2": (
         {"bn_statistics": "fixed", "freeze": "layer2"},
         {"augment": RECIPE_AUGMENT},
     ),
