@@ -28,6 +28,18 @@ def machine() -> str:
     return f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}"
 
 
+def suite_metrics(pooled: dict) -> dict[str, float]:
+    """The numbers a benchmark row shows of one model's pooled suite summary (``summary["models"][name]["pooled"]``)."""
+    return {
+        "mAP intra": pooled["retrieval"]["intra"]["mAP"],
+        "mAP cross": pooled["retrieval"]["cross"]["mAP"],
+        "SI+R": pooled["localization"]["all"]["SI+R"]["pr_auc"],
+        "Bayes+R": pooled["localization"]["all"]["Bayes+R"]["pr_auc"],
+        "true node best": pooled["diagnostics"]["all"]["true_node_scores_best"],
+        "top1-top7 gap": pooled["diagnostics"]["all"]["median_gap_top1_top7"],
+    }
+
+
 def report(name: str, rows: list[dict], extra: dict | None = None) -> None:
     keys = list(dict.fromkeys(k for r in rows for k in r))
     widths = [max(len(k), *(len(_fmt(r.get(k))) for r in rows)) for k in keys]

@@ -15,7 +15,7 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import report  # noqa: E402
+from _common import report, suite_metrics  # noqa: E402
 
 from colonmapper.suite import compare_records, load_records, records_file, run_suite  # noqa: E402
 
@@ -40,19 +40,7 @@ def main() -> None:
             summaries[name] = s
             records[name] = load_records(records_file(out, name))
             m = s["models"][name]
-            p = m["pooled"]
-            rows.append(
-                {
-                    "model": name,
-                    "fingerprint": m["fingerprint"],
-                    "mAP intra": p["retrieval"]["intra"]["mAP"],
-                    "mAP cross": p["retrieval"]["cross"]["mAP"],
-                    "SI+R": p["localization"]["all"]["SI+R"]["pr_auc"],
-                    "Bayes+R": p["localization"]["all"]["Bayes+R"]["pr_auc"],
-                    "true node best": p["diagnostics"]["all"]["true_node_scores_best"],
-                    "top1-top7 gap": p["diagnostics"]["all"]["median_gap_top1_top7"],
-                }
-            )
+            rows.append({"model": name, "fingerprint": m["fingerprint"], **suite_metrics(m["pooled"])})
         first = names[0]
         boot = summaries[first]["bootstrap"]
         comparisons = {}

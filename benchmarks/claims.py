@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import report  # noqa: E402
+from _common import report, suite_metrics  # noqa: E402
 
 from colonmapper.conf import load_conf, merge_conf  # noqa: E402
 from colonmapper.evaluation import paired_difference  # noqa: E402
@@ -74,22 +74,26 @@ def slug(text: str) -> str:
     return "".join(ch if ch.isalnum() else "_" for ch in text).strip("_")
 
 
-def train_row(name: str, seed: int, recipe: dict, covis: list[str], cross: list[str], size: int, work: Path) -> Path:
-    """One fine-tuning of the shipped backbone; a finished one (its ``row.json``) is reused."""
+def train_row(
+    name: str, seed: int, recipe: dict, covis: list[str], cross: list[str], size: int, work: Path
+) -> tuple[Path, float]:
+    """One fine-tuning of the shipped backbone: its ``best.pt`` and training seconds; a finished one (its
+    ``row.json``) is reused."""
     run_dir = work / "runs" / slug(name) / f"seed{seed}"
     done = run_dir / "row.json"
     if done.is_file():
-        return run_dir / "best.pt"
+        return run_dir / "best.pt", json.loads(done.read_text())["train_s"]
     m_over, t_over = ROWS[name]
     model = {"arch": "resnet18", "crop": "layer3", "aggregation": "gem", "input_size": [size, size],
              "pretrained": "phantom", "bn_statistics": "fixed", **m_over}  # fmt: skip
     conf = merge_conf(recipe, merge_conf(t_over, {"train": {"seed": seed}}))
     t0 = time.time()
     res = train(model, covis, run_dir, conf=conf, device="auto", resume=True, cross_covis=cross, calibrate=False)
-    done.write_text(json.dumps({"train_s": time.time() - t0, "final_loss": res["history"][-1]["loss"],
+    train_s = time.time() - t0
+    done.write_text(json.dumps({"train_s": train_s, "final_loss": res["history"][-1]["loss"],
                                 "model": model, "history": res["history"]}, indent=1))  # fmt: skip
-    logging.info("%s seed %d trained in %.0f s", name, seed, time.time() - t0)
-    return run_dir / "best.pt"
+    logging.info("%s seed %d trained in %.0f s", name, seed, train_s)
+    return run_dir / "best.pt", train_s
 
 
 def reused_suite(out: Path, names: list[str], input_size: int) -> dict | None:
@@ -145,10 +149,13 @@ def main() -> None:
          "train": {"epochs": args.epochs, "patience": args.epochs}, "optim": {"lr": args.lr, "warmup_steps": 20}},
     )  # fmt: skip
     checkpoints, names = ["phantom"], [START]
+    train_seconds: dict[str, list[float]] = {}
     for name in ROWS:
         for seed in seeds:
-            checkpoints.append(str(train_row(name, seed, recipe, covis, cross, args.input_size, work)))
+            best, secs = train_row(name, seed, recipe, covis, cross, args.input_size, work)
+            checkpoints.append(str(best))
             names.append(f"{name} / seed {seed}")
+            train_seconds.setdefault(name, []).append(secs)
     suite_out = work / "suite"
     s = reused_suite(suite_out, [*names, "untrained"], args.input_size)
     if s is None:
@@ -163,16 +170,10 @@ def main() -> None:
     pooled = {n: s["models"][n]["pooled"] for n in [*names, "untrained"]}
 
     def row_of(label: str, members: list[str]) -> dict:
-        vals = {
-            "mAP intra": [pooled[n]["retrieval"]["intra"]["mAP"] for n in members],
-            "mAP cross": [pooled[n]["retrieval"]["cross"]["mAP"] for n in members],
-            "SI+R": [pooled[n]["localization"]["all"]["SI+R"]["pr_auc"] for n in members],
-            "Bayes+R": [pooled[n]["localization"]["all"]["Bayes+R"]["pr_auc"] for n in members],
-            "true node best": [pooled[n]["diagnostics"]["all"]["true_node_scores_best"] for n in members],
-            "top1-top7 gap": [pooled[n]["diagnostics"]["all"]["median_gap_top1_top7"] for n in members],
-        }
+        per_model = [suite_metrics(pooled[n]) for n in members]
         row = {"row": label, "seeds": len(members)}
-        for k, v in vals.items():
+        for k in per_model[0]:
+            v = [m[k] for m in per_model]
             row[k] = float(np.mean(v))
             if len(v) > 1:
                 row[f"{k} std"] = float(np.std(v, ddof=1))
@@ -214,13 +215,7 @@ def main() -> None:
             },  # fmt: skip
             "recipe": recipe,
             "comparisons": claims,
-            "train_seconds": {
-                n: [
-                    json.loads((work / "runs" / slug(n) / f"seed{sd}" / "row.json").read_text())["train_s"]
-                    for sd in seeds
-                ]
-                for n in ROWS
-            },  # fmt: skip
+            "train_seconds": train_seconds,
             "command": shlex.join(["python", "benchmarks/claims.py", *sys.argv[1:]]),
         },
     )
