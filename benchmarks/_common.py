@@ -40,6 +40,14 @@ def suite_metrics(pooled: dict) -> dict[str, float]:
     }
 
 
+def print_comparisons(comparisons: dict[str, dict[str, dict]]) -> None:
+    """One line per paired comparison and metric: difference [interval] verdict."""
+    for pair, metrics in comparisons.items():
+        for k, v in metrics.items():
+            lo, hi = v["interval"]
+            print(f"{pair} {k}: {v['difference']:+.3f} [{lo:+.3f}, {hi:+.3f}] {v['verdict']}")
+
+
 def report(name: str, rows: list[dict], extra: dict | None = None) -> None:
     keys = list(dict.fromkeys(k for r in rows for k in r))
     widths = [max(len(k), *(len(_fmt(r.get(k))) for r in rows)) for k in keys]

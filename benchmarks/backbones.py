@@ -15,7 +15,7 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import report, suite_metrics  # noqa: E402
+from _common import print_comparisons, report, suite_metrics  # noqa: E402
 
 from colonmapper.suite import compare_records, load_records, records_file, run_suite  # noqa: E402
 
@@ -47,10 +47,7 @@ def main() -> None:
         for name in names[1:]:
             d = compare_records(records[name], records[first], boot)
             comparisons[f"{name} - {first}"] = {k: d[k] for k in KEYS}
-    for pair, metrics in comparisons.items():
-        for k, v in metrics.items():
-            lo, hi = v["interval"]
-            print(f"{pair} {k}: {v['difference']:+.3f} [{lo:+.3f}, {hi:+.3f}] {v['verdict']}")
+    print_comparisons(comparisons)
     report(
         args.name,
         rows,

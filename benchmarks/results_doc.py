@@ -138,8 +138,9 @@ def transition_extra(d: dict) -> list[str]:
             f"({'the paper' + chr(39) + 's values: filter.transition=fitted runs as fixed for this checkpoint' if same else 'the paper: m ' + str(p['m']) + ', alpha ' + _cell(p['alpha'])})."]  # fmt: skip
 
 
-EXTRA = {"live": live_extra, "transition_fit": transition_extra, "backbones": comparisons_extra, "backbones_v3": comparisons_extra, "patient_finetune_val": comparisons_extra, "patient_finetune_test": comparisons_extra, "claims": comparisons_extra, "suite": suite_extra, "suite_val": suite_extra, "filter_selection": filter_selection_extra,
-         "learning": learning_extra}  # fmt: skip
+# a results file with paired "comparisons" and no section of its own gets comparisons_extra
+EXTRA = {"live": live_extra, "transition_fit": transition_extra, "suite": suite_extra, "suite_val": suite_extra,
+         "filter_selection": filter_selection_extra, "learning": learning_extra}  # fmt: skip
 
 
 def render(results: Path = RESULTS) -> str:
@@ -162,6 +163,8 @@ def render(results: Path = RESULTS) -> str:
         lines += table(d.get("rows") or [])
         if name in EXTRA:
             lines += EXTRA[name](d)
+        elif d.get("comparisons"):
+            lines += comparisons_extra(d)
     return "\n".join(lines) + "\n"
 
 

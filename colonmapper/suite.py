@@ -34,6 +34,7 @@ from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence, read_labels
 from colonmapper.errors import ColonMapperError
 from colonmapper.evaluation import (
+    CENTERING,
     BagOfSiftWords,
     benchmark_similarity,
     best_lag,
@@ -123,6 +124,8 @@ def check_conf(conf: dict) -> dict:
     size = conf.get("input_size")
     if size is not None and (isinstance(size, bool) or not isinstance(size, int) or size < 32):
         raise ColonMapperError(f"input_size={size!r}: expected an integer >= 32, or null (each model its own)")
+    if conf.get("center", "none") not in CENTERING:
+        raise ColonMapperError(f"center={conf.get('center')!r}: expected one of {', '.join(CENTERING)}")
     return {**conf, "cohort": c, "bootstrap": b, "split": split}
 
 
@@ -402,7 +405,7 @@ def evaluate_patient(d: Describer, p: Patient, conf: dict, cache_root: Path) -> 
     rec: dict = {"seed": p.seed, "retrieval": {}, "localization": {}}
     for b in BENCHMARKS:
         bench = load_benchmark(p.files / f"{b}.json")
-        sim = benchmark_similarity(bench, describe)
+        sim = benchmark_similarity(bench, describe, center=conf.get("center", "none"))
         _, ap = mean_average_precision(sim, bench["positives"])
         r = _per_query_recall(sim, bench["positives"])
         rec["retrieval"][b] = {"ap": ap, "R@1": r[1], "R@5": r[5], "R@10": r[10]}
@@ -705,6 +708,7 @@ def run_suite(
         "filter": dict(conf["filter"]),
         "thresholds": conf.get("thresholds"),
         "si_reject": conf.get("si_reject"),
+        "center": conf.get("center", "none"),
         "bootstrap": conf["bootstrap"],
         "models": models,
         "comparisons": comparisons,

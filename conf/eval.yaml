@@ -7,6 +7,8 @@ checkpoints: []
 names: null            # display names of the checkpoints (default: file stems)
 baselines: [untrained, handcrafted]
 ap: trapezoidal        # trapezoidal (cirtorch, Radenović et al.: the paper's) | non_interpolated
+center: none           # none (the paper's) | sequence: each descriptor minus its sequence's mean (over the benchmark's
+                       # frames of that sequence), normalised again; takes out what one exploration shares in every frame
 image_size: null       # resize frames when decoding (the model resizes anyway)
 input_size: null       # every network at one square input (compared rows should see the same input); null: each its own
 out: ???

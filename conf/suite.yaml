@@ -25,6 +25,8 @@ names: null                 # display names (default: the file stem, or the pare
 baselines: [untrained, handcrafted]
 input_size: null            # one square input for every network (e.g. 128); null: each at its own
 compare: null               # [[A,B],...] by name; null: every model against the first checkpoint
+center: none                # retrieval only: none (the paper's) | sequence (as eval: descriptors minus their
+                            # exploration's mean over the benchmark frames; localization stays uncentred)
 thresholds: checkpoint      # checkpoint | paper (as localize)
 si_reject: max              # max | top3 (as localize)
 bootstrap:

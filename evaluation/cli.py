@@ -31,6 +31,7 @@ def run(cfg: DictConfig) -> None:
         overwrite=bool(cfg.overwrite),
         ap=str(cfg.ap),
         input_size=cfg.input_size,
+        center=str(cfg.center),
     )
     print((Path(cfg.out) / "table.md").read_text())
     print(f"wrote {cfg.out}/table.md, table.csv, results.json")

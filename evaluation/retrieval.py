@@ -10,6 +10,7 @@ from typing import Callable
 
 import numpy as np
 
+from colonmapper.errors import ColonMapperError
 from colonmapper.outputs import write_text_atomic
 
 from .metrics import mean_average_precision, recall_at_k, similarity_matrix
@@ -19,8 +20,42 @@ logger = logging.getLogger(__name__)
 DescribeFn = Callable[[str, list[int]], np.ndarray]  # (sequence root, frame ids) -> (N, D) descriptors
 
 
-def benchmark_similarity(bench: dict, describe: DescribeFn, device: str = "cpu") -> np.ndarray:
-    """(queries, database) similarities of one descriptor on a benchmark, ignored entries set to -inf."""
+CENTERING = ("none", "sequence")
+
+
+def center_by_sequence(descriptors: np.ndarray, sequence: np.ndarray, counted: np.ndarray | None = None) -> np.ndarray:
+    """Each row minus the mean of its sequence's rows, L2-normalised again: what every frame of one exploration
+    shares (its light, tint, gain) is taken out before places are compared.
+
+    Args:
+        descriptors: (N, D) rows.
+        sequence: (N,) the sequence each row belongs to.
+        counted: (N,) bool, the rows each mean is taken over (default: all; e.g. a frame listed twice counted once).
+
+    Returns:
+        (N, D) float32 rows of unit norm.
+    """
+    x = np.asarray(descriptors, np.float64)
+    seq = np.asarray(sequence)
+    if x.ndim != 2 or seq.shape != (len(x),):
+        raise ColonMapperError(f"center_by_sequence: descriptors {x.shape} and sequence {seq.shape} do not match")
+    counted = np.ones(len(x), bool) if counted is None else np.asarray(counted, bool)
+    y = x.copy()
+    for s in np.unique(seq):
+        rows = seq == s
+        ref = rows & counted
+        y[rows] -= x[ref if ref.any() else rows].mean(0)
+    return (y / np.maximum(np.linalg.norm(y, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+
+def benchmark_similarity(bench: dict, describe: DescribeFn, device: str = "cpu", center: str = "none") -> np.ndarray:
+    """(queries, database) similarities of one descriptor on a benchmark, ignored entries set to -inf.
+
+    ``center="sequence"``: descriptors are centred per sequence first (:func:`center_by_sequence`, the mean over that
+    sequence's distinct benchmark frames, queries and database together).
+    """
+    if center not in CENTERING:
+        raise ColonMapperError(f"center '{center}': expected one of {', '.join(CENTERING)}")
     seqs = bench["sequences"]
 
     def gather(entries):
@@ -38,12 +73,23 @@ def benchmark_similarity(bench: dict, describe: DescribeFn, device: str = "cpu")
 
     db = gather(bench["database"])
     q = gather(bench["queries"])
+    if center == "sequence":
+        db, q = _centered(bench, db, q)
     sim = similarity_matrix(q, db, device=device).astype(np.float64)
     for i, ign in enumerate(bench.get("ignore") or []):
         keep = set(bench["positives"][i])
         drop = [j for j in ign if j not in keep]
         sim[i, drop] = -np.inf
     return sim
+
+
+def _centered(bench: dict, db: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Database and query rows centred per sequence; a frame that is both a query and in the database counts once."""
+    entries = [(int(s), int(f)) for s, f in list(bench["database"]) + list(bench["queries"])]
+    counted = np.zeros(len(entries), bool)
+    counted[sorted({e: i for i, e in reversed(list(enumerate(entries)))}.values())] = True
+    y = center_by_sequence(np.concatenate([db, q]), np.array([s for s, _ in entries]), counted)
+    return y[: len(db)], y[len(db) :]
 
 
 def retrieval_metrics(sim: np.ndarray, bench: dict, ap: str = "trapezoidal") -> dict:
@@ -63,9 +109,12 @@ def retrieval_metrics(sim: np.ndarray, bench: dict, ap: str = "trapezoidal") -> 
     }
 
 
-def evaluate_benchmark(bench: dict, describe: DescribeFn, device: str = "cpu", ap: str = "trapezoidal") -> dict:
-    """mAP and R@1/5/10 of one descriptor on one benchmark (ignored database entries are removed per query)."""
-    return retrieval_metrics(benchmark_similarity(bench, describe, device), bench, ap)
+def evaluate_benchmark(
+    bench: dict, describe: DescribeFn, device: str = "cpu", ap: str = "trapezoidal", center: str = "none"
+) -> dict:
+    """mAP and R@1/5/10 of one descriptor on one benchmark (ignored database entries are removed per query;
+    ``center``: as :func:`benchmark_similarity`)."""
+    return retrieval_metrics(benchmark_similarity(bench, describe, device, center), bench, ap)
 
 
 def write_table(

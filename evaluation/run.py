@@ -18,7 +18,7 @@ from colonmapper.runtime import resolve_device
 from .benchmark import check_benchmark_frames, load_benchmark
 from .handcrafted import BagOfSiftWords
 from .metrics import AP_MODES
-from .retrieval import evaluate_benchmark, write_table
+from .retrieval import CENTERING, evaluate_benchmark, write_table
 
 logger = logging.getLogger(__name__)
 
@@ -110,13 +110,17 @@ def evaluate(
     overwrite: bool = False,
     ap: str = "trapezoidal",
     input_size: int | None = None,
+    center: str = "none",
 ) -> list[dict]:
     """Every checkpoint and baseline on every benchmark; ``input_size`` runs every network at one square input, so
-    that compared rows see the same frames (an ONNX export of another frame size is refused)."""
+    that compared rows see the same frames (an ONNX export of another frame size is refused); ``center="sequence"``
+    centres every descriptor on its sequence's mean first (:func:`center_by_sequence`)."""
 
-    out = prepare_output_dir(out, ["table.md", "table.csv", "results.json"], overwrite)
     if ap not in AP_MODES:
         raise ColonMapperError(f"ap='{ap}': expected one of {', '.join(AP_MODES)}")
+    if center not in CENTERING:
+        raise ColonMapperError(f"center='{center}': expected one of {', '.join(CENTERING)}")
+    out = prepare_output_dir(out, ["table.md", "table.csv", "results.json"], overwrite)
     dev = resolve_device(device)
     benches = [load_benchmark(b) for b in benchmarks]
     for bench, path in zip(benches, benchmarks):
@@ -154,7 +158,7 @@ def evaluate(
     rows = []
     for name, describe in describers:
         for bname, bench in zip(bnames, benches):
-            res = evaluate_benchmark(bench, describe, "cpu", ap)
+            res = evaluate_benchmark(bench, describe, "cpu", ap, center)
             rows.append({"model": name, "benchmark": bname, **res})
             logger.info("%s on %s: mAP %.3f R@1 %.3f", name, bname, res["mAP"], res["R@1"])
     write_table(rows, out, overwrite=True, ap=ap)

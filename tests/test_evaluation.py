@@ -8,16 +8,19 @@ import numpy as np
 import pytest
 import torch
 
+from colonmapper.cli import main
 from colonmapper.errors import ColonMapperError
 from colonmapper.evaluation import (
     average_precision,
     build_groundtruth_benchmark,
+    center_by_sequence,
     load_benchmark,
     mean_average_precision,
     recall_at_k,
     save_benchmark,
 )
 from colonmapper.evaluation.retrieval import evaluate_benchmark, write_table
+from colonmapper.evaluation.run import evaluate
 
 
 def test_average_precision_hand_worked():
@@ -243,3 +246,53 @@ def test_merged_benchmarks_keep_each_querys_positives_over_the_union_of_database
     assert m["queries"] == [[1, 5], [3, 8], [3, 9]]
     assert m["positives"] == [[1], [2], []] and m["ignore"] == [[], [], [2]]
     assert [m["database"][j] for j in m["positives"][1]] == [[2, 7]]  # still b's own database frame
+
+
+def _offset_benchmark():
+    """Two explorations of 6 places; exploration 1 adds one large shared offset (its light / tint) to every frame."""
+    rng = np.random.default_rng(3)
+    places = rng.normal(size=(6, 16))
+    offset = 4.0 * rng.normal(size=16)
+    desc = {"e0": places, "e1": places + offset + 0.1 * rng.normal(size=(6, 16))}
+    bench = {
+        "sequences": ["e0", "e1"],
+        "database": [[0, f] for f in range(6)],
+        "queries": [[1, f] for f in range(6)],
+        "positives": [[f] for f in range(6)],
+    }
+
+    def describe(seq, frames):
+        x = desc[seq][frames]
+        return (x / np.linalg.norm(x, axis=1, keepdims=True)).astype(np.float32)
+
+    return bench, describe
+
+
+def test_sequence_centering_takes_out_what_an_exploration_shares():
+    bench, describe = _offset_benchmark()
+    raw = evaluate_benchmark(bench, describe)
+    centered = evaluate_benchmark(bench, describe, center="sequence")
+    assert raw["mAP"] < 0.8 and centered["mAP"] == pytest.approx(1.0)
+    # rows of unit norm, each sequence's rows summing to (almost) the zero vector before renormalising
+    x = np.r_[describe("e0", list(range(6))), describe("e1", list(range(6)))]
+    y = center_by_sequence(x, np.r_[np.zeros(6), np.ones(6)])
+    assert np.allclose(np.linalg.norm(y, axis=1), 1.0, atol=1e-6)
+    assert np.allclose(y[:6], center_by_sequence(x[:6], np.zeros(6)), atol=1e-6)  # one sequence: its own mean only
+    # a frame listed twice (query and database) counts once in its sequence's mean
+    counted = np.ones(12, bool)
+    dup = np.r_[x, x[:1]]
+    assert np.allclose(
+        center_by_sequence(dup, np.r_[np.zeros(6), np.ones(6), 0], np.r_[counted, False])[:12], y, atol=1e-6
+    )
+    with pytest.raises(ColonMapperError, match="center 'mean'"):
+        evaluate_benchmark(bench, describe, center="mean")
+    with pytest.raises(ColonMapperError, match="do not match"):
+        center_by_sequence(x, np.zeros(5))
+
+
+def test_eval_center_option_is_checked_before_any_output(tmp_path):
+    with pytest.raises(ColonMapperError, match="center='mean'"):
+        evaluate([str(tmp_path / "missing.json")], [], [], tmp_path / "out", center="mean")
+    assert not (tmp_path / "out").exists()
+    code = main(["eval", f"benchmark={tmp_path / 'missing.json'}", "center=mean", f"out={tmp_path / 'out'}"])
+    assert code == 2 and not (tmp_path / "out").exists()

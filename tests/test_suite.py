@@ -115,6 +115,7 @@ def test_seeds_a_checkpoint_trained_on_are_read_from_its_provenance():
         (["cohort.overlap=nan"], "cohort.overlap=nan"),
         (["split=train"], "split='train'"),
         (["input_size=-64"], "input_size=-64"),
+        (["center=mean"], "center='mean'"),
     ],
 )
 def test_bad_suite_options_are_one_line_before_any_work(tmp_path, capsys, args, message):
@@ -216,6 +217,19 @@ def test_unknown_checkpoint_and_mixed_inputs_are_one_line(suite_run, capsys, tmp
     )
     assert main([*base, f"checkpoints=[phantom,{wide}]"]) == 2
     assert "not the same input; pass input_size=N" in capsys.readouterr().err
+
+
+def test_sequence_centering_changes_retrieval_only(suite_run):
+    from colonmapper.suite import run_suite
+
+    d, s = suite_run
+    conf = {**tiny_conf(d / "cohort"), "baselines": [], "center": "sequence"}
+    summary = run_suite(conf, d / "centered", device="cpu")
+    assert summary["center"] == "sequence" and s["center"] == "none"
+    centered = summary["models"]["phantom-pretrained"]["pooled"]
+    plain = s["models"]["phantom-pretrained"]["pooled"]
+    assert centered["retrieval"]["cross"]["mAP"] != pytest.approx(plain["retrieval"]["cross"]["mAP"], abs=1e-6)
+    assert centered["localization"] == plain["localization"]  # the filter still sees uncentred descriptors
 
 
 def test_saved_records_load_back_to_the_same_numbers(suite_run):
