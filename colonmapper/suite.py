@@ -34,11 +34,11 @@ from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence, read_labels
 from colonmapper.errors import ColonMapperError
 from colonmapper.evaluation import (
-    CENTERING,
     BagOfSiftWords,
     benchmark_similarity,
     best_lag,
     build_groundtruth_benchmark,
+    check_center,
     describe_difference,
     load_benchmark,
     mean_average_precision,
@@ -124,8 +124,7 @@ def check_conf(conf: dict) -> dict:
     size = conf.get("input_size")
     if size is not None and (isinstance(size, bool) or not isinstance(size, int) or size < 32):
         raise ColonMapperError(f"input_size={size!r}: expected an integer >= 32, or null (each model its own)")
-    if conf.get("center", "none") not in CENTERING:
-        raise ColonMapperError(f"center={conf.get('center')!r}: expected one of {', '.join(CENTERING)}")
+    check_center(conf.get("center", "none"))
     return {**conf, "cohort": c, "bootstrap": b, "split": split}
 
 

@@ -23,6 +23,13 @@ DescribeFn = Callable[[str, list[int]], np.ndarray]  # (sequence root, frame ids
 CENTERING = ("none", "sequence")
 
 
+def check_center(center: object) -> str:
+    """``center`` if it is one of :data:`CENTERING`; else the one-line error every command that takes it gives."""
+    if center not in CENTERING:
+        raise ColonMapperError(f"center={center!r}: expected one of {', '.join(CENTERING)}")
+    return str(center)
+
+
 def center_by_sequence(descriptors: np.ndarray, sequence: np.ndarray, counted: np.ndarray | None = None) -> np.ndarray:
     """Each row minus the mean of its sequence's rows, L2-normalised again: what every frame of one exploration
     shares (its light, tint, gain) is taken out before places are compared.
@@ -54,8 +61,7 @@ def benchmark_similarity(bench: dict, describe: DescribeFn, device: str = "cpu",
     ``center="sequence"``: descriptors are centred per sequence first (:func:`center_by_sequence`, the mean over that
     sequence's distinct benchmark frames, queries and database together).
     """
-    if center not in CENTERING:
-        raise ColonMapperError(f"center '{center}': expected one of {', '.join(CENTERING)}")
+    check_center(center)
     seqs = bench["sequences"]
 
     def gather(entries):
@@ -85,10 +91,10 @@ def benchmark_similarity(bench: dict, describe: DescribeFn, device: str = "cpu",
 
 def _centered(bench: dict, db: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Database and query rows centred per sequence; a frame that is both a query and in the database counts once."""
-    entries = [(int(s), int(f)) for s, f in list(bench["database"]) + list(bench["queries"])]
+    entries = np.asarray(list(bench["database"]) + list(bench["queries"]), np.int64).reshape(-1, 2)
     counted = np.zeros(len(entries), bool)
-    counted[sorted({e: i for i, e in reversed(list(enumerate(entries)))}.values())] = True
-    y = center_by_sequence(np.concatenate([db, q]), np.array([s for s, _ in entries]), counted)
+    counted[np.unique(entries, axis=0, return_index=True)[1]] = True  # first listing of each (sequence, frame)
+    y = center_by_sequence(np.concatenate([db, q]), entries[:, 0], counted)
     return y[: len(db)], y[len(db) :]
 
 

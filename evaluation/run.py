@@ -18,7 +18,7 @@ from colonmapper.runtime import resolve_device
 from .benchmark import check_benchmark_frames, load_benchmark
 from .handcrafted import BagOfSiftWords
 from .metrics import AP_MODES
-from .retrieval import CENTERING, evaluate_benchmark, write_table
+from .retrieval import check_center, evaluate_benchmark, write_table
 
 logger = logging.getLogger(__name__)
 
@@ -118,8 +118,7 @@ def evaluate(
 
     if ap not in AP_MODES:
         raise ColonMapperError(f"ap='{ap}': expected one of {', '.join(AP_MODES)}")
-    if center not in CENTERING:
-        raise ColonMapperError(f"center='{center}': expected one of {', '.join(CENTERING)}")
+    check_center(center)
     out = prepare_output_dir(out, ["table.md", "table.csv", "results.json"], overwrite)
     dev = resolve_device(device)
     benches = [load_benchmark(b) for b in benchmarks]

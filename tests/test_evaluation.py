@@ -273,7 +273,7 @@ def test_sequence_centering_takes_out_what_an_exploration_shares():
     raw = evaluate_benchmark(bench, describe)
     centered = evaluate_benchmark(bench, describe, center="sequence")
     assert raw["mAP"] < 0.8 and centered["mAP"] == pytest.approx(1.0)
-    # rows of unit norm, each sequence's rows summing to (almost) the zero vector before renormalising
+    # rows of unit norm; a sequence is centred on its own rows only, whatever else is in the array
     x = np.r_[describe("e0", list(range(6))), describe("e1", list(range(6)))]
     y = center_by_sequence(x, np.r_[np.zeros(6), np.ones(6)])
     assert np.allclose(np.linalg.norm(y, axis=1), 1.0, atol=1e-6)
@@ -284,7 +284,7 @@ def test_sequence_centering_takes_out_what_an_exploration_shares():
     assert np.allclose(
         center_by_sequence(dup, np.r_[np.zeros(6), np.ones(6), 0], np.r_[counted, False])[:12], y, atol=1e-6
     )
-    with pytest.raises(ColonMapperError, match="center 'mean'"):
+    with pytest.raises(ColonMapperError, match="center='mean'"):
         evaluate_benchmark(bench, describe, center="mean")
     with pytest.raises(ColonMapperError, match="do not match"):
         center_by_sequence(x, np.zeros(5))
