@@ -171,6 +171,24 @@ ONLY_FOR: dict[str, tuple[str, ...]] = {
     "image_size": ("phantom",),
 }
 RULES["image_size"] = I(32)
+#: the training augmentation (conf/augment/): under ``augment`` for train, ``training.augment`` for pretrain
+AUGMENT_RULES: dict[str, Rule] = {
+    "enabled": B(),
+    "brightness": F(0, 1, hi_open=True),
+    "tint": F(0, 1, hi_open=True),
+    "contrast": F(0, 1, hi_open=True),
+    "gamma": F(0, 1, hi_open=True),
+    "specular_p": F(0, 1),
+    "specular_max": I(0),
+    "blur_p": F(0, 1),
+    "blur_sigma": F(0, lo_open=True),
+    "roll_deg": F(0, 180),
+    "scale": F(0, 1),
+}
+for _prefix, _command in (("augment", "train"), ("training.augment", "pretrain")):
+    for _key, _rule in AUGMENT_RULES.items():
+        RULES[f"{_prefix}.{_key}"] = _rule
+        ONLY_FOR[f"{_prefix}.{_key}"] = (_command,)  # demo.yaml's train.augment is a switch, not this group
 
 
 def _get(conf: Mapping, dotted: str) -> tuple[bool, Any]:

@@ -22,6 +22,7 @@ def test_each_part_changes_images_within_range():
     x = torch.rand(4, 3, 48, 48) * 0.8 + 0.1
     for part in (
         {"brightness": 0.3},
+        {"tint": 0.1},
         {"contrast": 0.3},
         {"gamma": 0.3},
         {"specular_p": 1.0},
@@ -43,6 +44,17 @@ def test_draws_differ_per_image_and_follow_the_seed():
     b = augment(x, conf)
     assert torch.equal(a, b)  # exact resume needs reproducible draws
     assert not torch.allclose(a[0], a[1])  # the two copies of one image get different draws
+
+
+def test_tint_casts_a_colour_and_brightness_does_not():
+    torch.manual_seed(0)
+    x = torch.full((64, 3, 8, 8), 0.5)
+    ratio = lambda y: y[:, 0].mean((1, 2)) / y[:, 1].mean((1, 2))  # noqa: E731
+    tinted = augment(x, augment_conf({"enabled": True, "tint": 0.1}))
+    brighter = augment(x, augment_conf({"enabled": True, "brightness": 0.3}))
+    assert torch.allclose(ratio(brighter), torch.ones(64))  # one gain for all channels
+    r = ratio(tinted)
+    assert r.std() > 0.03 and r.min() >= 0.9 / 1.1 - 1e-6 and r.max() <= 1.1 / 0.9 + 1e-6  # each channel its own
 
 
 def test_roll_keeps_the_centre_and_blur_keeps_the_mean():

@@ -1,7 +1,7 @@
 """Training augmentation for colonoscopy frames: what the light source and the scope do to the same place.
 
-Photometric: brightness, contrast and gamma (the light source's automatic gain and tissue distance),
-specular highlights (wet mucosa facing the light), blur (motion and defocus). Geometric: roll about the
+Photometric: brightness, contrast and gamma (the light source's automatic gain and tissue distance), a
+per-channel gain (white balance and tissue tint, which differ between two explorations), specular highlights (wet mucosa facing the light), blur (motion and defocus). Geometric: roll about the
 optical axis (the scope turns freely in the colon) and a small zoom. Every image of a triplet gets its own
 draw, so the network must match a place across them. All draws come from the torch generator the caller
 seeds, which keeps resume exact. ``conf/augment/*.yaml`` choose the settings; ``none`` is the paper's.
@@ -87,6 +87,8 @@ def augment(images: torch.Tensor, conf: dict) -> torch.Tensor:
             x = _gaussian_blur(x, sigma.clamp(min=1e-3))
     if conf["brightness"] > 0:
         x = x * _uniform(b, 1 - conf["brightness"], 1 + conf["brightness"], dev).view(b, 1, 1, 1)
+    if conf["tint"] > 0:  # each channel its own gain: a colour cast the descriptor must not follow
+        x = x * _uniform(b * 3, 1 - conf["tint"], 1 + conf["tint"], dev).view(b, 3, 1, 1)
     if conf["contrast"] > 0:
         mean = x.mean(dim=(1, 2, 3), keepdim=True)
         x = (x - mean) * _uniform(b, 1 - conf["contrast"], 1 + conf["contrast"], dev).view(b, 1, 1, 1) + mean

@@ -1,6 +1,7 @@
 # the paper's training: no augmentation. Every key of the augmentation, off (the other options compose this one)
 enabled: false
 brightness: 0.0      # multiplicative gain drawn in [1 - b, 1 + b]
+tint: 0.0            # per-channel gain (white balance), each channel's drawn in [1 - t, 1 + t]
 contrast: 0.0        # contrast about the image mean, factor in [1 - c, 1 + c]
 gamma: 0.0           # exponent drawn in [1 - g, 1 + g]
 specular_p: 0.0      # probability that an image gets specular highlights
