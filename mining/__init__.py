@@ -11,9 +11,11 @@ from .miner import (
     negative_pool,
     positive_pools,
     sample_queries,
+    top_up_pool,
 )
 
 __all__ = [
+    "top_up_pool",
     "TrainIndex",
     "build_index",
     "MinedTriplets",

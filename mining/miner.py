@@ -7,6 +7,7 @@ what may not be a negative (covisible, same or linked cluster, unregistered, oth
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,6 +15,8 @@ import numpy as np
 from colonmapper.errors import ColonMapperError
 
 from .index import TrainIndex
+
+logger = logging.getLogger(__name__)
 
 POSITIVE_MODES = ("easy", "semihard", "hard", "random")
 NEGATIVE_SOURCES = ("same", "other", "both")
@@ -80,6 +83,47 @@ def negative_mask(index: TrainIndex, queries: np.ndarray, pool: np.ndarray, sour
     return ok
 
 
+def top_up_pool(
+    index: TrainIndex,
+    queries: np.ndarray,
+    pool: np.ndarray,
+    ok: np.ndarray,
+    k: int,
+    extra: int,
+    source: str,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``pool`` and its mask grown by up to ``extra`` candidates for each query with fewer than ``k`` admissible ones,
+    and which queries have ``k`` (False: fewer in the whole index, e.g. a frame that sees most of its colon).
+
+    A random pool over many sequences can hold too few frames of a query's own sequence for ``source=same`` (48
+    patients, 96 sequences, a pool of 1500: about 16 a sequence, fewer once covisible frames are masked). Such a
+    query draws more from the frames it admits; the new columns are admissible for it alone, so every other query's
+    negatives are those of the pool as drawn, and a run that needed no top-up mines exactly as before.
+    """
+    keep = np.ones(len(queries), bool)
+    short = np.flatnonzero(ok.sum(1) < k)
+    if len(short) == 0:
+        return pool, ok, keep
+    registered = np.flatnonzero(index.registered)
+    added: list[np.ndarray] = []
+    served: list[int] = []
+    for i in short:
+        cand = np.setdiff1d(registered, np.concatenate([pool, *added]))
+        cand = cand[negative_mask(index, queries[i : i + 1], cand, source)[0]]
+        if int(ok[i].sum()) + len(cand) < k:
+            keep[i] = False
+            continue
+        added.append(rng.choice(cand, size=min(extra, len(cand)), replace=False))
+        served.append(int(i))
+    grown = np.zeros((len(queries), sum(len(a) for a in added)), bool)
+    start = 0
+    for i, a in zip(served, added):
+        grown[i, start : start + len(a)] = True
+        start += len(a)
+    return np.concatenate([pool, *added]), np.concatenate([ok, grown], axis=1), keep
+
+
 def choose_positive(sims: np.ndarray, mode: str) -> int:
     """Index in the pool: easy = most similar, semihard = the median, hard = least similar."""
     if mode == "easy":
@@ -109,6 +153,22 @@ def mine(
     """One refresh. ``describe(image_indices) -> (n, D)`` descriptors (one pass over the unique images)."""
     pools = positive_pools(index, queries, pos_pool, rng)
     npool = negative_pool(index, neg_pool, rng)
+    k = num_negatives
+    ok = negative_mask(index, queries, npool, source)
+    npool, ok, keep = top_up_pool(index, queries, npool, ok, k, max(neg_pool, k), source, rng)
+    if not keep.all():
+        first = int(queries[np.flatnonzero(~keep)[0]])
+        if not keep.any():
+            raise ColonMapperError(
+                f"query image {first}: fewer than {k} admissible negatives in the whole index, and so has every "
+                f"other query; use negatives.source=both or more sequences/clusters"
+            )
+        logger.warning(
+            "%d of %d queries (first: image %d) have fewer than %d admissible negatives (source=%s) in the whole "
+            "index: left out of this refresh", int((~keep).sum()), len(queries), first, k, source
+        )  # fmt: skip
+        queries, ok = queries[keep], ok[keep]
+        pools = [p for p, kept in zip(pools, keep) if kept]
     uniq = np.unique(np.concatenate([queries, npool, *pools]))
     bank = describe(uniq)
     if fp16:
@@ -117,15 +177,7 @@ def mine(
     qd = bank[[where[int(q)] for q in queries]].astype(np.float32)
     nd = bank[[where[int(p)] for p in npool]].astype(np.float32)
     sim = qd @ nd.T  # one matmul: queries x negative pool
-    ok = negative_mask(index, queries, npool, source)
     sim_masked = np.where(ok, sim, -np.inf)
-    k = num_negatives
-    if (ok.sum(1) < k).any():
-        bad = int(np.flatnonzero(ok.sum(1) < k)[0])
-        raise ColonMapperError(
-            f"query image {int(queries[bad])}: only {int(ok[bad].sum())} admissible negatives "
-            f"(need {k}); use negatives.source=both or more sequences/clusters"
-        )
     top = np.argpartition(-sim_masked, k - 1, axis=1)[:, :k]
     top_sims = np.take_along_axis(sim_masked, top, 1)
     order = np.argsort(-top_sims, axis=1)

@@ -15,7 +15,15 @@ import scipy.sparse as sp
 import torch
 
 from colonmapper.errors import ColonMapperError
-from colonmapper.mining import TrainIndex, choose_positive, mine, negative_mask, positive_pools, sample_queries
+from colonmapper.mining import (
+    TrainIndex,
+    choose_positive,
+    mine,
+    negative_mask,
+    positive_pools,
+    sample_queries,
+    top_up_pool,
+)
 
 
 def hand_index() -> TrainIndex:
@@ -67,6 +75,29 @@ def test_mine_takes_hardest_admissible_negatives():
     t = mine(idx, np.array([2]), lambda ids: bank[ids], np.random.default_rng(0), "easy", 10, 21, 3, "same")
     assert t.negatives[0][0] == 5 and set(t.negatives[0]) <= {5, 6, 7, 8, 9}
     assert t.positives[0] in (1, 3)
+
+
+def test_a_query_short_of_negatives_draws_more_from_what_it_admits():
+    idx = hand_index()
+    bank = np.eye(21, 8)[np.arange(21) % 8].astype(np.float32)
+    queries = np.array([2, 7])
+    pool = np.array([0, 1, 3, 15, 16])  # no frame of cluster 1: query 2 has no same-sequence negative, 7 has 3
+    ok = negative_mask(idx, queries, pool, "same")
+    assert ok.sum(1).tolist() == [0, 3]
+    grown, grown_ok, keep = top_up_pool(idx, queries, pool, ok, 3, 4, "same", np.random.default_rng(0))
+    assert keep.tolist() == [True, True]
+    assert grown[: len(pool)].tolist() == pool.tolist()  # the pool as drawn, then the additions
+    assert set(grown[grown_ok[0]]) <= {5, 6, 7, 8, 9} and grown_ok[0].sum() == 4
+    assert grown_ok[1].tolist() == ok[1].tolist() + [False] * 4  # query 7 needed none: its negatives are unchanged
+    # mining no longer stops: every negative is admissible for its query
+    t = mine(idx, np.array([2, 7]), lambda ids: bank[ids], np.random.default_rng(1), "easy", 10, 2, 3, "same")
+    assert set(t.negatives[0]) <= {5, 6, 7, 8, 9} and set(t.negatives[1]) <= {0, 1, 2, 3, 4}
+    # seq 1 is one cluster: query 17 has no same-sequence negative anywhere, and is left out, not the refresh
+    t = mine(idx, np.array([2, 17, 7]), lambda ids: bank[ids], np.random.default_rng(1), "easy", 10, 2, 3, "same")
+    assert t.queries.tolist() == [2, 7] and len(t.negatives) == len(t.positives) == 2
+    assert set(t.positives[1:]) <= {6, 8}
+    with pytest.raises(ColonMapperError, match="query image 2: fewer than 6 admissible negatives in the whole index"):
+        mine(idx, np.array([2]), lambda ids: bank[ids], np.random.default_rng(0), "easy", 10, 21, 6, "same")
 
 
 @pytest.fixture(scope="module")

@@ -489,6 +489,7 @@ class _Training:
                 self.writer.add_scalar("train/loss", stats.losses[-1], self.step)
                 self.writer.add_scalar("train/lr", self.optimizer.param_groups[0]["lr"], self.step)
             bar.update(len(order[b0 : b0 + bs]))
+        bar.update(len(queries) - len(mined.queries))  # queries mining left out (too few admissible negatives)
         stats.t_train += time.time() - t0
         return mined
 
