@@ -135,6 +135,7 @@ RULES: dict[str, Rule] = {
     "calibration.bins": I(2),
     "calibration.node_size": I(1),
     "calibration.max_frames": I(2),
+    "calibration.max_total_frames": I(2),
     "calibration.s_skip_quantile": F(0, 1),
     "calibration.min_pairs": I(1),
     "calibration.node_frames": I(1),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -121,6 +122,15 @@ def test_calibrate_stores_thresholds_in_the_checkpoint(calibrated):
     assert fit["m"] in (1, 2, 3, 4, 5) and 0 < fit["alpha"] < 1 and fit["steps"] >= 5 and fit["node_frames"] == 12
     with pytest.raises(ColonMapperError, match="already calibrated"):
         calibrate(ck, [d / "c0" / "covis.npz"], device="cpu")
+
+
+def test_calibration_caps_its_frames_over_all_sequences(calibrated, tmp_path):
+    # its scores are a frames x frames matrix: 48 pretraining patients (76,800 frames) would need 24 GB
+    d, ck, _, th = calibrated
+    copy = tmp_path / "m.pt"
+    shutil.copy(ck, copy)
+    capped = calibrate(copy, [d / "c0" / "covis.npz"], conf={"max_total_frames": 120}, device="cpu", overwrite=True)
+    assert capped["provenance"]["frames"] == 120 < th["provenance"]["frames"]
 
 
 def test_converted_paper_checkpoint_carries_the_papers_thresholds(tmp_path):

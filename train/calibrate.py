@@ -119,18 +119,17 @@ def pseudo_node_scores(
     sim: np.ndarray, seq_of: np.ndarray, positive: np.ndarray, admissible: np.ndarray, node_size: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """Positive and negative pseudo-node scores from query x image similarities (images in sequence order)."""
-    pos, neg = [], []
     starts = [i for i in range(len(seq_of)) if i == 0 or seq_of[i] != seq_of[i - 1] or i % node_size == 0]
-    bounds = list(zip(starts, starts[1:] + [len(seq_of)]))
-    for q in range(sim.shape[0]):
-        for a, b in bounds:
-            if a <= q < b:
-                continue  # a query's own node would be trivially similar
-            if positive[q, a:b].any():
-                pos.append(sim[q, a:b].max())
-            elif admissible[q, a:b].all():
-                neg.append(sim[q, a:b].max())
-    return np.array(pos), np.array(neg)
+    ptr = np.asarray(starts + [len(seq_of)])
+    if sim.shape[0] == 0:
+        return np.zeros(0, sim.dtype), np.zeros(0, sim.dtype)
+    # one reduction per node over every query at once (a loop over queries x nodes took minutes at 25,600 frames)
+    scores = np.maximum.reduceat(sim, ptr[:-1], axis=1)
+    has_pos = np.logical_or.reduceat(positive, ptr[:-1], axis=1)
+    all_ok = np.logical_and.reduceat(admissible, ptr[:-1], axis=1)
+    q = np.arange(sim.shape[0])
+    own = (ptr[:-1][None, :] <= q[:, None]) & (q[:, None] < ptr[1:][None, :])  # a query's own node: trivially similar
+    return scores[has_pos & ~own], scores[~has_pos & all_ok & ~own]
 
 
 def pseudo_node_matrix(
@@ -266,9 +265,10 @@ def calibrate(
         raise ColonMapperError(f"{checkpoint}: carries the paper's thresholds (overwrite=true to replace them)")
     index = build_index([str(c) for c in covis_files])
     keep, descs = [], []
+    per_sequence = min(int(conf["max_frames"]), max(2, int(conf["max_total_frames"]) // len(index.sequences)))
     for s, root in enumerate(index.sequences):
         rows = np.flatnonzero(index.seq == s)
-        rows = rows[np.linspace(0, len(rows) - 1, min(len(rows), int(conf["max_frames"]))).round().astype(int)]
+        rows = rows[np.linspace(0, len(rows) - 1, min(len(rows), per_sequence)).round().astype(int)]
         seq = open_sequence(root)
         seq.frame_ids = index.frame[rows]
         _, d = extract_sequence(model, seq)
