@@ -163,6 +163,8 @@ def render(results: Path = RESULTS) -> str:
         lines += table(d.get("rows") or [])
         if name in EXTRA:
             lines += EXTRA[name](d)
+        elif isinstance(d.get("suite"), dict):  # benchmarks/suite.py under another --name
+            lines += suite_extra(d)
         elif d.get("comparisons"):
             lines += comparisons_extra(d)
     return "\n".join(lines) + "\n"
