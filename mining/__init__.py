@@ -15,7 +15,6 @@ from .miner import (
 )
 
 __all__ = [
-    "top_up_pool",
     "TrainIndex",
     "build_index",
     "MinedTriplets",
@@ -25,6 +24,7 @@ __all__ = [
     "negative_pool",
     "positive_pools",
     "sample_queries",
+    "top_up_pool",
     "POSITIVE_MODES",
     "NEGATIVE_SOURCES",
 ]

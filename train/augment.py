@@ -1,8 +1,9 @@
 """Training augmentation for colonoscopy frames: what the light source and the scope do to the same place.
 
 Photometric: brightness, contrast and gamma (the light source's automatic gain and tissue distance), a
-per-channel gain (white balance and tissue tint, which differ between two explorations), specular highlights (wet mucosa facing the light), blur (motion and defocus). Geometric: roll about the
-optical axis (the scope turns freely in the colon) and a small zoom. Every image of a triplet gets its own
+per-channel gain (white balance and tissue tint, which differ between two explorations), specular highlights
+(wet mucosa facing the light), blur (motion and defocus). Geometric: roll about the optical axis (the scope turns
+freely in the colon) and a small zoom. Every image of a triplet gets its own
 draw, so the network must match a place across them. All draws come from the torch generator the caller
 seeds, which keeps resume exact. ``conf/augment/*.yaml`` choose the settings; ``none`` is the paper's.
 """

@@ -115,12 +115,18 @@ def thresholds_from_scores(pos: np.ndarray, neg: np.ndarray, consecutive: np.nda
     }
 
 
+def pseudo_node_bounds(seq_of: np.ndarray, node_size: int) -> np.ndarray:
+    """Pseudo-node boundaries over images in sequence order: ``node_size`` images each, never across sequences;
+    node j holds images ``ptr[j]`` to ``ptr[j + 1] - 1``."""
+    starts = [i for i in range(len(seq_of)) if i == 0 or seq_of[i] != seq_of[i - 1] or i % node_size == 0]
+    return np.asarray(starts + [len(seq_of)])
+
+
 def pseudo_node_scores(
     sim: np.ndarray, seq_of: np.ndarray, positive: np.ndarray, admissible: np.ndarray, node_size: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """Positive and negative pseudo-node scores from query x image similarities (images in sequence order)."""
-    starts = [i for i in range(len(seq_of)) if i == 0 or seq_of[i] != seq_of[i - 1] or i % node_size == 0]
-    ptr = np.asarray(starts + [len(seq_of)])
+    ptr = pseudo_node_bounds(seq_of, node_size)
     if sim.shape[0] == 0:
         return np.zeros(0, sim.dtype), np.zeros(0, sim.dtype)
     # one reduction per node over every query at once (a loop over queries x nodes took minutes at 25,600 frames)
@@ -137,8 +143,7 @@ def pseudo_node_matrix(
 ) -> tuple[np.ndarray, np.ndarray]:
     """(queries, pseudo-nodes) best-image scores and whether the node holds a covisible image; a query's own node
     (the one holding image ``query_pos[q]``) is -inf: it would be trivially similar."""
-    starts = [i for i in range(len(seq_of)) if i == 0 or seq_of[i] != seq_of[i - 1] or i % node_size == 0]
-    ptr = np.asarray(starts + [len(seq_of)])
+    ptr = pseudo_node_bounds(seq_of, node_size)
     scores = np.maximum.reduceat(sim, ptr[:-1], axis=1).astype(np.float64)
     pos = np.logical_or.reduceat(positive, ptr[:-1], axis=1)
     own = np.searchsorted(ptr, np.asarray(query_pos), side="right") - 1
