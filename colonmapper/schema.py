@@ -14,6 +14,11 @@ from typing import Any
 
 from .errors import ColonMapperError
 
+#: mining choices (colonmapper.mining uses them; here so that checking options does not import mining's stack)
+POSITIVE_MODES = ("easy", "semihard", "hard", "random")
+POSITIVE_SOURCES = ("any", "other")
+NEGATIVE_SOURCES = ("same", "other", "both")
+
 
 @dataclass(frozen=True)
 class Rule:
@@ -124,6 +129,11 @@ RULES: dict[str, Rule] = {
     "mining.neg_pool": I(1),
     "mining.num_negatives": I(1),
     "mining.pos_pool": I(1),
+    "mining.positive": Rule("choice", choices=POSITIVE_MODES),
+    "mining.positive_source": Rule("choice", choices=POSITIVE_SOURCES),
+    "mining.negatives.source": Rule("choice", choices=NEGATIVE_SOURCES),
+    "mining.gt_min_overlap": I(0, 100),
+    "mining.min_shared_points": I(1),
     # extraction, evaluation, benchmarks
     "batch_size": I(1),
     "overlap": F(0, 1, lo_open=True),
@@ -190,6 +200,10 @@ for _prefix, _command in (("augment", "train"), ("training.augment", "pretrain")
     for _key, _rule in AUGMENT_RULES.items():
         RULES[f"{_prefix}.{_key}"] = _rule
         ONLY_FOR[f"{_prefix}.{_key}"] = (_command,)  # demo.yaml's train.augment is a switch, not this group
+#: pretrain holds train's training options under ``training`` (conf/pretrain.yaml)
+for _key in [k for k in RULES if k.split(".")[0] in ("train", "optim", "mining")]:
+    RULES[f"training.{_key}"] = RULES[_key]
+    ONLY_FOR[f"training.{_key}"] = ("pretrain",)
 
 
 def _get(conf: Mapping, dotted: str) -> tuple[bool, Any]:

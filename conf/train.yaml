@@ -8,6 +8,8 @@ defaults:
   - _self_
 data:
   covis: ???
+  cross_covis: null     # [cross_covis.npz,...]: pairs across two of the training sequences (two explorations of one
+                        # patient): positives, never negatives; mining.positive_source=other trains on these alone
   val_benchmark: null   # frames the model never trains on (held-out sequences)
   monitor: null         # {name: benchmark.json}: held-out curves logged every epoch, never used to choose
 train:

@@ -1,6 +1,6 @@
 """Mining: the training index, query sampling, positive pools (easy/semihard/hard), negative pools."""
 
-from .index import TrainIndex, build_index
+from .index import POSITIVE_SOURCES, TrainIndex, build_index, restrict_positives
 from .miner import (
     NEGATIVE_SOURCES,
     POSITIVE_MODES,
@@ -17,6 +17,7 @@ from .miner import (
 __all__ = [
     "TrainIndex",
     "build_index",
+    "restrict_positives",
     "MinedTriplets",
     "mine",
     "choose_positive",
@@ -27,4 +28,5 @@ __all__ = [
     "top_up_pool",
     "POSITIVE_MODES",
     "NEGATIVE_SOURCES",
+    "POSITIVE_SOURCES",
 ]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +18,7 @@ from colonmapper.colmap_covis import (
     read_positive_pairs,
 )
 from colonmapper.errors import ColonMapperError
+from colonmapper.schema import POSITIVE_SOURCES
 
 logger = logging.getLogger(__name__)
 
@@ -138,6 +140,35 @@ def build_index(
         manual,
         linked_clusters(all_links),
     )
+
+
+def restrict_positives(index: TrainIndex, source: str) -> TrainIndex:
+    """The index with positives only from ``source``: ``any`` sequence, or only an ``other`` sequence than the query's.
+
+    ``other`` trains for what cross-sequence retrieval asks (a place seen again in another exploration): within one
+    exploration the most similar covisible image is the next frame, nearly the same picture, so an easy positive
+    teaches little about the change between explorations. Pairs it drops stay non-negatives; a frame without a
+    positive in another sequence is no longer a query.
+    """
+    if source not in POSITIVE_SOURCES:
+        raise ColonMapperError(f"mining.positive_source='{source}': expected one of {', '.join(POSITIVE_SOURCES)}")
+    if source == "any":
+        return index
+    cov = index.covisible.tocoo()
+    keep = index.seq[cov.row] != index.seq[cov.col]
+    if not keep.any():
+        raise ColonMapperError(
+            "mining.positive_source=other: no training image has a covisible image in another sequence; pass "
+            "cross-sequence covisibility (data.cross_covis) or use positive_source=any"
+        )
+    other = sp.csr_matrix((cov.data[keep], (cov.row[keep], cov.col[keep])), shape=cov.shape)
+    manual = {q: p for q, p in index.manual.items() if index.seq[q] != index.seq[p]}
+    has = np.diff(other.indptr) > 0
+    logger.info(
+        "positives from other sequences only: %d of %d images have one (%d of %d pairs kept)",
+        int(has.sum()), len(index), int(keep.sum()) // 2, cov.nnz // 2,
+    )  # fmt: skip
+    return dataclasses.replace(index, covisible=other, manual=manual)
 
 
 def _sym(r: np.ndarray, c: np.ndarray, n: int) -> sp.csr_matrix:

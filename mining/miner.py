@@ -13,13 +13,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from colonmapper.errors import ColonMapperError
+from colonmapper.schema import NEGATIVE_SOURCES, POSITIVE_MODES
 
 from .index import TrainIndex
 
 logger = logging.getLogger(__name__)
-
-POSITIVE_MODES = ("easy", "semihard", "hard", "random")
-NEGATIVE_SOURCES = ("same", "other", "both")
 
 
 @dataclass

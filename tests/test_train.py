@@ -21,6 +21,7 @@ from colonmapper.mining import (
     mine,
     negative_mask,
     positive_pools,
+    restrict_positives,
     sample_queries,
     top_up_pool,
 )
@@ -170,6 +171,32 @@ def _train_cmd(train_data, out, epochs=3):
         "device=cpu",
         f"out={out}",
     ]
+
+
+def test_train_cli_takes_cross_covis_and_trains_on_cross_pairs_alone(train_data, tiny_phantom, tmp_path):
+    """data.cross_covis reaches the training from the command line, and so does mining.positive_source (which
+    positives it keeps: test_positive_source_other_keeps_only_cross_sequence_positives_and_their_queries)."""
+    from colonmapper.colmap_covis import groundtruth_covis, groundtruth_cross_covis, save_covis, save_cross_covis
+    from colonmapper.models import read_checkpoint
+
+    e0, e1 = tiny_phantom / "exploration_00", tiny_phantom / "exploration_01"
+    save_covis(tmp_path / "c1" / "covis.npz", groundtruth_covis(e1), str(e1), "groundtruth")
+    save_cross_covis(tmp_path / "x.npz", groundtruth_cross_covis(e0, e1), "groundtruth")
+    cmd = _train_cmd(train_data, tmp_path / "run", epochs=1)
+    cmd = [c.replace("covis.npz]", f"covis.npz,{tmp_path / 'c1' / 'covis.npz'}]") for c in cmd]
+    env = {**os.environ, "COLONMAPPER_NO_PROGRESS": "1"}
+    missing = subprocess.run(cmd + [f"data.cross_covis=[{tmp_path / 'none.npz'}]"], capture_output=True, text=True)
+    assert missing.returncode == 2 and f"{tmp_path / 'none.npz'}: file not found" in missing.stderr
+    bad = subprocess.run(cmd + ["mining.positive_source=cross"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "mining.positive_source='cross': expected one of any, other" in bad.stderr
+    run = subprocess.run(
+        cmd + [f"data.cross_covis=[{tmp_path / 'x.npz'}]", "mining.positive_source=other", "verbose=true"],
+        capture_output=True, text=True, env=env,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    assert "positives from other sequences only" in run.stderr
+    settings = read_checkpoint(tmp_path / "run" / "last.pt")["extra"]["training"]["run"]
+    assert settings["cross_covis"] == [str(tmp_path / "x.npz")] and settings["mining"]["positive_source"] == "other"
 
 
 def test_resume_after_kill_equals_uninterrupted(train_data, tmp_path):
@@ -337,6 +364,40 @@ def test_resume_refuses_a_changed_run(train_data, tmp_path):
     longer = subprocess.run(_train_cmd(train_data, tmp_path / "run", epochs=2), capture_output=True, text=True, env=env)
     assert longer.returncode == 0, longer.stderr
     assert len(json.loads((tmp_path / "run" / "history.json").read_text())) == 2
+
+
+def test_an_option_added_after_a_run_started_blocks_its_resume_only_when_changed():
+    from colonmapper.train.trainer import run_differences
+
+    saved = {"mining": {"positive": "easy", "neg_pool": 100}, "optim": {"lr": 1e-4}}
+    now = {"mining": {"positive": "easy", "neg_pool": 100, "positive_source": "any"}, "optim": {"lr": 1e-4}}
+    assert run_differences(saved, now) == []  # the new option at its default: the run's own behaviour
+    now["mining"]["positive_source"] = "other"
+    assert run_differences(saved, now) == ["mining.positive_source"]
+    now["mining"]["positive_source"], now["optim"]["lr"] = "any", 1e-3
+    assert run_differences(saved, now) == ["optim.lr"]
+    assert run_differences({**saved, "extra": 1}, saved) == ["extra"]  # a key that has no default still counts
+
+
+def test_positive_source_other_keeps_only_cross_sequence_positives_and_their_queries():
+    idx = hand_index()
+    assert restrict_positives(idx, "any") is idx
+    with pytest.raises(ColonMapperError, match="positive_source=other: no training image has a covisible image in"):
+        restrict_positives(idx, "other")  # only within-sequence pairs
+    cross = idx.covisible.tolil()
+    cross[2, 16] = cross[16, 2] = True  # one place seen in both sequences
+    idx.covisible = idx.not_negative = cross.tocsr()
+    idx.manual = {3: 4, 7: 17}
+    other = restrict_positives(idx, "other")
+    assert other.covisible.nnz == 2 and other.covisible[2, 16] and other.covisible[16, 2]
+    assert other.manual == {7: 17}  # a labelled pair within one sequence is not a cross-sequence positive
+    assert other.not_negative[2, 3]  # a dropped positive is still never a negative
+    rng = np.random.default_rng(0)
+    q = sample_queries(other, 40, rng)
+    assert set(q.tolist()) == {2, 16}
+    assert all(p.tolist() == [16 if qq == 2 else 2] for qq, p in zip(q, positive_pools(other, q, 10, rng)))
+    with pytest.raises(ColonMapperError, match="mining.positive_source='cross': expected one of any, other"):
+        restrict_positives(idx, "cross")
 
 
 def test_cross_sequence_pairs_are_positives_and_never_negatives(tmp_path):

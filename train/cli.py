@@ -25,6 +25,8 @@ def run(cfg: DictConfig) -> None:
         "augment": OmegaConf.to_container(cfg.augment),
     }
     monitor = OmegaConf.to_container(cfg.data.monitor) if cfg.data.get("monitor") else None
+    cross = cfg.data.cross_covis
+    cross = [cross] if isinstance(cross, str) else list(cross or [])
     res = train(
         OmegaConf.to_container(cfg.model),
         covis,
@@ -34,6 +36,7 @@ def run(cfg: DictConfig) -> None:
         device=cfg.device,
         resume="force" if str(cfg.resume) == "force" else bool(cfg.resume),
         monitor=monitor,
+        cross_covis=cross or None,
         calibrate=bool(cfg.calibrate),
     )
     print(json.dumps({"best_val_map": res["best_val_map"], "chosen_by": res["chosen_by"], "epochs": res["epochs"]}))

@@ -24,7 +24,7 @@ from colonmapper.conf import load_conf, merge_conf
 from colonmapper.data import FrameCache
 from colonmapper.errors import ColonMapperError
 from colonmapper.evaluation import evaluate_benchmark, load_benchmark, model_describer
-from colonmapper.mining import MinedTriplets, build_index, mine, sample_queries
+from colonmapper.mining import MinedTriplets, build_index, mine, restrict_positives, sample_queries
 from colonmapper.models import (
     DescriptorNet,
     effective_freeze,
@@ -162,9 +162,19 @@ def _flat(d: dict, prefix: str = "") -> dict:
 
 
 def run_differences(saved: dict, current: dict) -> list[str]:
-    """Dotted keys whose values differ between a stored run description and this one (free keys excluded)."""
+    """Dotted keys whose values differ between a stored run description and this one (free keys excluded).
+
+    A training option the stored run does not have (added to the framework after the run started) is no difference
+    while this run sets it to its default, the behaviour that run trained with."""
     a, b = _flat(saved), _flat(current)
-    return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and not k.endswith(RESUME_FREE))
+    defaults = _flat(default_conf)
+
+    def differs(k: str) -> bool:
+        if k not in a and k in defaults and b.get(k) == defaults[k]:
+            return False
+        return a.get(k) != b.get(k) and not k.endswith(RESUME_FREE)
+
+    return sorted(k for k in set(a) | set(b) if differs(k))
 
 
 def _adam(params, oc: dict) -> torch.optim.Optimizer:
@@ -314,8 +324,9 @@ class _Training:
         )
         payload = _resumable(self.last, self.out, resume, self.run_desc)
         mc, tc = self.mc, self.tc
-        self.index = build_index(
-            covis_files, int(mc["min_shared_points"]), int(mc["gt_min_overlap"]), list(cross_covis or [])
+        self.index = restrict_positives(
+            build_index(covis_files, int(mc["min_shared_points"]), int(mc["gt_min_overlap"]), list(cross_covis or [])),
+            str(mc["positive_source"]),
         )
         self.seed = int(tc["seed"])
         torch.manual_seed(self.seed)

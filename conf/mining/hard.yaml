@@ -1,6 +1,7 @@
 # The paper's mining: 1 positive per query (hard: the least similar of 10 random covisible images), 10 hardest negatives
 positive: hard          # easy | semihard | hard
 pos_pool: 10
+positive_source: any     # any | other: positives only from another sequence than the query's (cross_covis)
 neg_pool: 5000
 num_negatives: 10
 negatives:
