@@ -167,6 +167,7 @@ def main() -> None:
         {
             "seeds": seeds,
             "input_size": args.input_size,
+            "window_mm": WINDOW_MM,
             "content_cv_mean": content_mean,
             "content": content,
             "fold_spacing_cv": folds,

@@ -138,9 +138,18 @@ def transition_extra(d: dict) -> list[str]:
             f"({'the paper' + chr(39) + 's values: filter.transition=fitted runs as fixed for this checkpoint' if same else 'the paper: m ' + str(p['m']) + ', alpha ' + _cell(p['alpha'])})."]  # fmt: skip
 
 
+def place_content_extra(d: dict) -> list[str]:
+    cv = d["content_cv_mean"]
+    lines = ["", "What the wall shows from place to place inside one segment: the coefficient of variation between "
+             f"{_cell(d.get('window_mm', 20))} mm windows (mean over segments and patients {', '.join(map(str, d['seeds']))}):", ""]  # fmt: skip
+    lines += table([{k.removeprefix("CV "): v for k, v in cv.items()}])
+    folds = ", ".join(f"{s} {_cell(v)}" for s, v in d["fold_spacing_cv"].items())
+    return lines + ["", f"Haustral fold spacing, std over mean, per patient: {folds}."]
+
+
 # a results file with paired "comparisons" and no section of its own gets comparisons_extra
 EXTRA = {"live": live_extra, "transition_fit": transition_extra, "suite": suite_extra, "suite_val": suite_extra,
-         "filter_selection": filter_selection_extra, "learning": learning_extra}  # fmt: skip
+         "filter_selection": filter_selection_extra, "learning": learning_extra, "place_content": place_content_extra}  # fmt: skip
 
 
 def render(results: Path = RESULTS) -> str:

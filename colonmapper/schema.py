@@ -146,6 +146,8 @@ RULES: dict[str, Rule] = {
     "calibration.node_size": I(1),
     "calibration.max_frames": I(2),
     "calibration.max_total_frames": I(2),
+    "calibration.max_scores": I(20),
+    "calibration.max_tau_queries": I(5),
     "calibration.s_skip_quantile": F(0, 1),
     "calibration.min_pairs": I(1),
     "calibration.node_frames": I(1),

@@ -133,6 +133,36 @@ def test_calibration_caps_its_frames_over_all_sequences(calibrated, tmp_path):
     assert capped["provenance"]["frames"] == 120 < th["provenance"]["frames"]
 
 
+def test_calibration_fits_on_at_most_max_scores_node_scores(calibrated, tmp_path):
+    # 25,600 frames give about 80 million negative node scores: all of them filled 24 GB
+    d, ck, _, th = calibrated
+    copy = tmp_path / "m.pt"
+    shutil.copy(ck, copy)
+    capped = calibrate(copy, [d / "c0" / "covis.npz"], conf={"max_scores": 50, "max_tau_queries": 10}, device="cpu",
+                       overwrite=True)  # fmt: skip
+    assert th["stats"]["negatives"] > 50 and capped["stats"]["negatives"] == 50
+    assert capped["stats"]["positives"] == min(50, th["stats"]["positives"])
+    assert capped["stats"]["tau_fit"]["queries"] <= 10 < th["stats"]["tau_fit"]["queries"]
+    assert capped["provenance"]["frames"] == th["provenance"]["frames"]  # the same frames, fewer scores
+
+
+def test_subsampled_scores_give_the_same_thresholds():
+    from colonmapper.train.calibrate import subsample
+
+    rng = np.random.default_rng(1)
+    pos, neg = rng.normal(0.8, 0.05, 20_000), rng.normal(0.7, 0.05, 200_000)
+    consecutive = rng.normal(0.95, 0.01, 1000)
+    full = thresholds_from_scores(pos, neg, consecutive)
+    sub = thresholds_from_scores(subsample(pos, 5000, rng), subsample(neg, 20_000, rng), consecutive)
+    assert abs(sub["si_threshold"] - full["si_threshold"]) < 5e-3
+    assert abs(sub["low_score"] - full["low_score"]) < 2e-3
+    x = np.linspace(0.6, 0.9, 31)
+    assert np.abs(np.interp(x, sub["likelihood"]["scores"], sub["likelihood"]["p_same"])
+                  - np.interp(x, full["likelihood"]["scores"], full["likelihood"]["p_same"])).max() < 0.05  # fmt: skip
+    small = np.arange(10.0)
+    assert subsample(small, 10, rng) is small and np.all(np.diff(subsample(small, 4, rng)) > 0)
+
+
 def test_converted_paper_checkpoint_carries_the_papers_thresholds(tmp_path):
     from colonmapper.models.checkpoint import convert_legacy
 

@@ -115,6 +115,15 @@ def thresholds_from_scores(pos: np.ndarray, neg: np.ndarray, consecutive: np.nda
     }
 
 
+def subsample(values: np.ndarray, at_most: int, rng: np.random.Generator) -> np.ndarray:
+    """``values`` itself when it holds at most ``at_most``, else that many of them drawn without replacement (in
+    their order). 25,600 frames give about 80 million negative node scores: the isotonic fit over all of them, in
+    Python, filled the memory of the 48-patient pretraining; a million place every threshold within about 1e-3."""
+    if len(values) <= at_most:
+        return values
+    return values[np.sort(rng.choice(len(values), at_most, replace=False))]
+
+
 def pseudo_node_bounds(seq_of: np.ndarray, node_size: int) -> np.ndarray:
     """Pseudo-node boundaries over images in sequence order: ``node_size`` images each, never across sequences;
     node j holds images ``ptr[j]`` to ``ptr[j + 1] - 1``."""
@@ -287,9 +296,12 @@ def calibrate(
     positive = index.covisible[q_rows][:, rows].toarray() > 0
     admissible = negative_mask(index, q_rows, rows, "both")
     pos, neg = pseudo_node_scores(sim, index.seq[rows], positive, admissible, int(conf["node_size"]))
+    rng = np.random.default_rng(0)
+    pos, neg = (subsample(v, int(conf["max_scores"]), rng) for v in (pos, neg))
     th = thresholds_from_scores(pos, neg, consecutive, conf)
     matrix, matrix_pos = pseudo_node_matrix(sim, index.seq[rows], positive, int(conf["node_size"]), np.flatnonzero(reg))
-    fit = fit_tau(matrix, matrix_pos)
+    fit_rows = np.sort(subsample(np.arange(len(matrix)), int(conf["max_tau_queries"]), rng))
+    fit = fit_tau(matrix[fit_rows], matrix_pos[fit_rows])
     th["tau"] = fit["tau"]
     th["rank_likelihood"] = fit_rank_table(matrix, matrix_pos)
     walks = revisit_walks(sim, index.seq[rows], positive, np.flatnonzero(reg), int(conf["node_frames"]),
