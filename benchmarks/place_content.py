@@ -117,7 +117,7 @@ def descriptor_row(model, data: list[dict]) -> dict:
         rows = np.flatnonzero(has)
         place += positive[rows, top[rows]].tolist()
         segment += same_seg[rows, top[rows]].tolist()
-        chance += (positive[rows] & same_seg[rows]).sum(1) / np.maximum(same_seg[rows].sum(1), 1)
+        chance += ((positive[rows] & same_seg[rows]).sum(1) / np.maximum(same_seg[rows].sum(1), 1)).tolist()
         other_place = same_seg & (d["overlap"] == 0)
         for i in rows:
             s_pos.append(sim[i, positive[i]].mean())
@@ -130,7 +130,7 @@ def descriptor_row(model, data: list[dict]) -> dict:
         "queries": len(place),
         "top-1 place": place_rate,
         "top-1 segment": segment_rate,
-        "place | segment": float(np.mean(np.array(place)[np.array(segment)])) if any(segment) else 0.0,
+        "place given segment": float(np.mean(np.array(place)[np.array(segment)])) if any(segment) else 0.0,
         "random frame of the segment": float(np.mean(chance)),
         "sim positive": float(np.mean(s_pos)),
         "sim same segment, no overlap": float(np.mean(s_seg)),

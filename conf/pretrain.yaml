@@ -4,7 +4,7 @@ defaults:
   - common
   - model: r18_gem    # every model option (conf/model_defaults.yaml); the keys below set the pretraining's
   - augment@training.augment: colonoscopy   # the recipe's augmentation (conf/augment/colonoscopy.yaml)
-  - mining@training.mining: easy            # every mining option (training.mining.*), the keys below set
+  - mining@training.mining: easy            # every mining option (training.mining.*); the keys below set the recipe
   - optim@training.optim: adam
   - _self_
 out: ???
