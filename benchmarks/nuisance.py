@@ -71,17 +71,24 @@ def measure(model, images: np.ndarray, changes: dict) -> dict[str, float]:
     return row
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def model_arguments(description: str, name: str) -> argparse.Namespace:
+    """The options of a benchmark that measures several models at one input: --checkpoints, --names, --input-size,
+    --name (its results file)."""
+    ap = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoints", default="phantom,untrained", help="comma-separated: .pt files, phantom, untrained")
     ap.add_argument("--names", default=None, help="comma-separated display names")
     ap.add_argument("--input-size", type=int, default=160, help="square network input")
-    ap.add_argument("--name", default="nuisance", help="results/<name>.json")
+    ap.add_argument("--name", default=name, help="results/<name>.json")
     args = ap.parse_args()
+    if (args.names and len(args.names.split(",")) != len(args.checkpoints.split(","))) or args.input_size < 32:
+        ap.error("--names needs one name per checkpoint; --input-size >= 32")
+    return args
+
+
+def main() -> None:
+    args = model_arguments(__doc__, "nuisance")
     checkpoints = args.checkpoints.split(",")
     names = args.names.split(",") if args.names else checkpoints
-    if len(names) != len(checkpoints) or args.input_size < 32:
-        ap.error("--names needs one name per checkpoint; --input-size >= 32")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
     patients = prepare_cohort(default_conf, list(default_conf["cohort"]["val_seeds"]))
     images = [frames_of(p) for p in patients]

@@ -20,7 +20,6 @@ per place)? Two measurements on the validation patients:
 
 from __future__ import annotations
 
-import argparse
 import logging
 import sys
 from pathlib import Path
@@ -29,7 +28,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import report  # noqa: E402
-from nuisance import open_model  # noqa: E402
+from nuisance import model_arguments, open_model  # noqa: E402
 
 from colonmapper.data import open_sequence, read_labels  # noqa: E402
 from colonmapper.models.describer import describe_array  # noqa: E402
@@ -139,12 +138,7 @@ def descriptor_row(model, data: list[dict]) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoints", default="phantom,untrained", help="comma-separated: .pt files, phantom, untrained")
-    ap.add_argument("--names", default=None, help="comma-separated display names")
-    ap.add_argument("--input-size", type=int, default=160, help="square network input")
-    ap.add_argument("--name", default="place_content", help="results/<name>.json")
-    args = ap.parse_args()
+    args = model_arguments(__doc__, "place_content")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
     conf = default_conf
     seeds = list(conf["cohort"]["val_seeds"])
