@@ -28,10 +28,17 @@ logger = logging.getLogger(__name__)
 
 RECIPE_AUGMENT = load_conf("augment/colonoscopy")  # the recipe's augmentation
 
-# conf/pretrain.yaml without what only the CLI has (out, resume); its training.augment composes RECIPE_AUGMENT
+_training = load_conf("pretrain", "training")
+# conf/pretrain.yaml without what only the CLI has (out, resume); its training.augment composes RECIPE_AUGMENT, its
+# training.mining and training.optim their groups (mining/easy, optim/adam) under the recipe's keys, as the CLI does
 default_conf = {
     **{k: v for k, v in load_conf("pretrain").items() if k not in ("out", "resume")},
-    "training": {**load_conf("pretrain", "training"), "augment": RECIPE_AUGMENT},
+    "training": {
+        **_training,
+        "augment": RECIPE_AUGMENT,
+        "mining": merge_conf(load_conf("mining/easy"), _training["mining"]),
+        "optim": merge_conf(load_conf("optim/adam"), _training["optim"]),
+    },
     # its model section composes conf/model/r18_gem.yaml, as the CLI does: every model option has its default
     "model": merge_conf(load_conf("model/r18_gem"), load_conf("pretrain", "model")),
 }
