@@ -73,12 +73,13 @@ def measure(model, images: np.ndarray, changes: dict) -> dict[str, float]:
 
 def model_arguments(description: str, name: str) -> argparse.Namespace:
     """The options of a benchmark that measures several models at one input: --checkpoints, --names, --input-size,
-    --name (its results file)."""
+    --name (its results file), --split (validation or test patients of the suite cohort)."""
     ap = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoints", default="phantom,untrained", help="comma-separated: .pt files, phantom, untrained")
     ap.add_argument("--names", default=None, help="comma-separated display names")
     ap.add_argument("--input-size", type=int, default=160, help="square network input")
     ap.add_argument("--name", default=name, help="results/<name>.json")
+    ap.add_argument("--split", default="val", choices=("val", "test"), help="the suite cohort's patients measured")
     args = ap.parse_args()
     if (args.names and len(args.names.split(",")) != len(args.checkpoints.split(","))) or args.input_size < 32:
         ap.error("--names needs one name per checkpoint; --input-size >= 32")
@@ -90,7 +91,9 @@ def main() -> None:
     checkpoints = args.checkpoints.split(",")
     names = args.names.split(",") if args.names else checkpoints
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
-    patients = prepare_cohort(default_conf, list(default_conf["cohort"]["val_seeds"]))
+    patients = prepare_cohort(
+        default_conf, list(default_conf["cohort"]["val_seeds" if args.split == "val" else "test_seeds"])
+    )
     images = [frames_of(p) for p in patients]
     changes = [nuisances(np.random.default_rng(p.seed), len(x)) for p, x in zip(patients, images)]
     rows = []

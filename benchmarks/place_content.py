@@ -1,7 +1,7 @@
 """What tells one place of the phantom's colon from another, and what a descriptor picks up of it.
 
 The issue's question: does the phantom lack what real colons give a descriptor (distinct vessel patterns or folds
-per place)? Two measurements on the validation patients:
+per place)? Two measurements on the validation patients (``--split test``: the test patients):
 
 1. Content, no network. Along each patient's colon, 20 mm windows of the texture atlas (what a frame sees of the
    wall) and of the geometry: mean albedo, fine contrast, vessel and spot coverage, radius, fold depth. Each
@@ -15,7 +15,7 @@ per place)? Two measurements on the validation patients:
    a random frame of the right segment would give. The mean similarity to positives, to other frames of the same
    segment and to other segments.
 
-    python benchmarks/place_content.py [--checkpoints phantom,untrained] [--input-size 160]
+    python benchmarks/place_content.py [--checkpoints phantom,untrained] [--input-size 160] [--split test]
 """
 
 from __future__ import annotations
@@ -141,7 +141,7 @@ def main() -> None:
     args = model_arguments(__doc__, "place_content")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
     conf = default_conf
-    seeds = list(conf["cohort"]["val_seeds"])
+    seeds = list(conf["cohort"]["val_seeds" if args.split == "val" else "test_seeds"])
     content = [r for s in seeds for r in content_rows(s)]
     keys = [k for k in content[0] if k.startswith("CV")]
     content_mean = {k: float(np.mean([r[k] for r in content])) for k in keys}
@@ -159,6 +159,7 @@ def main() -> None:
         args.name,
         rows,
         {
+            "split": args.split,
             "seeds": seeds,
             "input_size": args.input_size,
             "window_mm": WINDOW_MM,

@@ -149,7 +149,8 @@ def place_content_extra(d: dict) -> list[str]:
 
 # a results file with paired "comparisons" and no section of its own gets comparisons_extra
 EXTRA = {"live": live_extra, "transition_fit": transition_extra, "suite": suite_extra, "suite_val": suite_extra,
-         "filter_selection": filter_selection_extra, "learning": learning_extra, "place_content": place_content_extra}  # fmt: skip
+         "filter_selection": filter_selection_extra, "learning": learning_extra, "place_content": place_content_extra,
+         "place_content_test": place_content_extra}  # fmt: skip
 
 
 def render(results: Path = RESULTS) -> str:
