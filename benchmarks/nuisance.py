@@ -91,9 +91,7 @@ def main() -> None:
     checkpoints = args.checkpoints.split(",")
     names = args.names.split(",") if args.names else checkpoints
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
-    patients = prepare_cohort(
-        default_conf, list(default_conf["cohort"]["val_seeds" if args.split == "val" else "test_seeds"])
-    )
+    patients = prepare_cohort({**default_conf, "split": args.split})  # the split's patients
     images = [frames_of(p) for p in patients]
     changes = [nuisances(np.random.default_rng(p.seed), len(x)) for p, x in zip(patients, images)]
     rows = []

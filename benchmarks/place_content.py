@@ -140,13 +140,13 @@ def descriptor_row(model, data: list[dict]) -> dict:
 def main() -> None:
     args = model_arguments(__doc__, "place_content")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
-    conf = default_conf
-    seeds = list(conf["cohort"]["val_seeds" if args.split == "val" else "test_seeds"])
+    conf = {**default_conf, "split": args.split}
+    patients = prepare_cohort(conf)  # the split's patients
+    seeds = [p.seed for p in patients]
     content = [r for s in seeds for r in content_rows(s)]
     keys = [k for k in content[0] if k.startswith("CV")]
     content_mean = {k: float(np.mean([r[k] for r in content])) for k in keys}
     folds = {str(s): fold_regularity(s) for s in seeds}
-    patients = prepare_cohort(conf, seeds)
     data = [cross_arrays(p, int(conf["cohort"]["frames_per_phase"])) for p in patients]
     ckpts = args.checkpoints.split(",")
     names = args.names.split(",") if args.names else ckpts

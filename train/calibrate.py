@@ -118,7 +118,8 @@ def thresholds_from_scores(pos: np.ndarray, neg: np.ndarray, consecutive: np.nda
 def subsample(values: np.ndarray, at_most: int, rng: np.random.Generator) -> np.ndarray:
     """``values`` itself when it holds at most ``at_most``, else that many of them drawn without replacement (in
     their order). 25,600 frames give about 80 million negative node scores: the isotonic fit over all of them, in
-    Python, filled the memory of the 48-patient pretraining; a million place every threshold within about 1e-3."""
+    Python, filled the memory of the 48-patient pretraining. A random subsample leaves the thresholds where they were up
+    to sampling noise (tests/test_calibration.py: 20,000 of 200,000 scores move them by under 5e-3)."""
     if len(values) <= at_most:
         return values
     return values[np.sort(rng.choice(len(values), at_most, replace=False))]

@@ -14,8 +14,13 @@ from .pretrain import pretrain
 from .trainer import train
 
 
+def _paths(value) -> list[str]:
+    """A path option given as one path or as a list (``x.npz`` or ``[a.npz,b.npz]``; null: none)."""
+    return [value] if isinstance(value, str) else list(value or [])
+
+
 def run(cfg: DictConfig) -> None:
-    covis = [cfg.data.covis] if isinstance(cfg.data.covis, str) else list(cfg.data.covis)
+    covis = _paths(cfg.data.covis)
     if not covis:
         raise ColonMapperError("train needs data.covis=[covis.npz,...]")
     conf = {
@@ -25,8 +30,7 @@ def run(cfg: DictConfig) -> None:
         "augment": OmegaConf.to_container(cfg.augment),
     }
     monitor = OmegaConf.to_container(cfg.data.monitor) if cfg.data.get("monitor") else None
-    cross = cfg.data.cross_covis
-    cross = [cross] if isinstance(cross, str) else list(cross or [])
+    cross = _paths(cfg.data.cross_covis)
     res = train(
         OmegaConf.to_container(cfg.model),
         covis,
@@ -47,7 +51,7 @@ def run(cfg: DictConfig) -> None:
 
 
 def run_calibrate(cfg: DictConfig) -> None:
-    covis = [cfg.covis] if isinstance(cfg.covis, str) else list(cfg.covis)
+    covis = _paths(cfg.covis)
     if not covis:
         raise ColonMapperError("calibrate needs covis=[covis.npz,...]: the data the checkpoint trained on")
     th = calibrate(
