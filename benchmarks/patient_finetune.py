@@ -5,7 +5,8 @@ Per patient of the suite cohort (``--split val`` chooses the recipe, ``--split t
 1. ``colonmapper covis`` on exploration 0 (COLMAP, sequential, the demo's deterministic settings): its clusters'
    covisibility is the only supervision, no ground truth;
 2. ``colonmapper link`` with the start descriptor: the clusters it links (``cluster_links.csv``) are not negatives
-   of each other;
+   of each other; for the ``verified positives`` recipes its matcher-verified frame pairs between linked clusters
+   (``link.positive_inliers``: entry and withdrawal views of one place) are positives too (``positives.csv``);
 3. ``colonmapper train`` from the start (the shipped phantom backbone unless ``--start``), each recipe of
    ``--recipes``, without a validation benchmark (a user has only this patient: ``best.pt`` is the epoch of lowest
    training loss), calibrated at the end as ``train`` does;
@@ -53,7 +54,7 @@ from colonmapper.train import RECIPE_AUGMENT, train  # noqa: E402
 
 # name -> (model overrides, training overrides) on the demo's recipe (conf/demo.yaml `train`: easy positives,
 # lr 1e-4, 4 epochs of 240 queries, layer1 frozen, no augmentation); no name has a comma (--recipes splits on them)
-RECIPES = {
+RECIPES: dict[str, tuple[dict, dict]] = {
     "demo": ({}, {}),
     "bn fixed": ({"bn_statistics": "fixed"}, {}),
     "bn fixed + augment": ({"bn_statistics": "fixed"}, {"augment": RECIPE_AUGMENT}),
@@ -66,9 +67,36 @@ RECIPES = {
         {"bn_statistics": "fixed", "freeze": "layer2"},
         {"augment": RECIPE_AUGMENT},
     ),
+    "verified positives + bn fixed + augment lr 2e-5": (
+        {"bn_statistics": "fixed"},
+        {"augment": RECIPE_AUGMENT, "optim": {"lr": 2.0e-5}},
+    ),
+    "verified positives + bn fixed + augment": ({"bn_statistics": "fixed"}, {"augment": RECIPE_AUGMENT}),
+    "verified positives + bn fixed": ({"bn_statistics": "fixed"}, {}),
+    "dense verified positives as half the queries + bn fixed + augment lr 2e-5": (
+        {"bn_statistics": "fixed"},
+        {"augment": RECIPE_AUGMENT, "optim": {"lr": 2.0e-5}, "mining": {"labelled_share": 0.5}},
+    ),
+    "dense verified positives as half the queries + bn fixed + augment": (
+        {"bn_statistics": "fixed"},
+        {"augment": RECIPE_AUGMENT, "mining": {"labelled_share": 0.5}},
+    ),
 }
+# recipes that train on `colonmapper link`'s matcher-verified positives across entry and withdrawal too: the
+# link options that write them (positives.csv), by recipe; the inliers from the validation probe (at 15 every
+# pair of both validation patients was true by ground truth, at 11 77-97 %)
+POSITIVE_LINK = {
+    **{n: {"positive_inliers": 15, "positive_radius": 4} for n in RECIPES if n.startswith("verified positives")},
+    **{n: {"positive_inliers": 15, "positive_radius": 8} for n in RECIPES if n.startswith("dense verified")},
+}
+NO_POSITIVES = {"positive_inliers": 0, "positive_radius": 0}
 DEVICE = str(resolve_device("auto"))
 HELD_OUT_LOC = ("cross_entry", "cross_withdrawal")
+
+
+def positives_key(recipe: str | None) -> tuple:
+    """The link options of a recipe's positives, hashable (one covis copy per distinct set)."""
+    return tuple(sorted(POSITIVE_LINK.get(recipe, NO_POSITIVES).items()))
 
 
 def patient_covis(p, work: Path) -> tuple[Path, dict]:
@@ -80,9 +108,10 @@ def patient_covis(p, work: Path) -> tuple[Path, dict]:
     return work / "covis" / "exploration_00" / "covis.npz", rows[0]
 
 
-def linked_covis(covis: Path, p, start: str, folder: Path) -> tuple[Path, dict]:
-    """A copy of ``covis`` with the cluster links ``colonmapper link`` decides with the start descriptor beside it;
-    returns the copy and the links' precision / recall against the phantom's ground truth."""
+def linked_covis(covis: Path, p, start: str, folder: Path, positives: dict = NO_POSITIVES) -> tuple[Path, dict]:
+    """A copy of ``covis`` with the cluster links ``colonmapper link`` decides with the start descriptor beside it
+    and, with ``positives`` (link options), its matcher-verified positives (``positives.csv``); returns the copy and the
+    links' (and positives') precision / recall against the phantom's ground truth."""
     folder.mkdir(parents=True, exist_ok=True)
     dst = folder / "covis.npz"
     shutil.copyfile(covis, dst)
@@ -90,10 +119,14 @@ def linked_covis(covis: Path, p, start: str, folder: Path) -> tuple[Path, dict]:
     clusters = len({int(c) for c in cv["cluster"] if c >= 0})  # -1: a frame COLMAP did not register
     truth = set(cluster_links_from_groundtruth(cv, p.exploration(0)))
     auto: list[tuple[int, int]] = []
+    res: dict = {"positives": []}
+    t0 = time.time()
     if clusters >= 2:
-        res = link_sequence(dst, open_network(start, None, DEVICE, "start").network, {}, DEVICE)
+        res = link_sequence(dst, open_network(start, None, DEVICE, "start").network, positives, DEVICE)
         auto = [(q["cluster_a"], q["cluster_b"]) for q in res["pairs"] if q["linked"]]
     write_pairs_csv(folder / "cluster_links.csv", auto, ("cluster_a", "cluster_b"))
+    if positives["positive_inliers"] > 0:
+        write_pairs_csv(folder / "positives.csv", res["positives"], ("query_frame", "positive_frame"))
     kept = set(auto)
     return dst, {
         "clusters": clusters,
@@ -101,6 +134,12 @@ def linked_covis(covis: Path, p, start: str, folder: Path) -> tuple[Path, dict]:
         "links_truth": len(truth),
         "link_precision": len(kept & truth) / len(kept) if kept else 1.0,
         "link_recall": len(kept & truth) / len(truth) if truth else 1.0,
+        "link_seconds": time.time() - t0,
+        **(
+            {"positives": len(res["positives"]), "positives_precision": res.get("positives_precision")}
+            if positives["positive_inliers"] > 0
+            else {}
+        ),
     }
 
 
@@ -156,20 +195,32 @@ def main() -> None:
     for p in patients:
         t0 = time.time()
         pwork = work / f"patient_{p.seed:04d}"
-        covis, crow = patient_covis(p, pwork)
-        covis, links = linked_covis(covis, p, start_path, pwork / start.fingerprint / "covis" / "exploration_00")
-        per_patient[str(p.seed)] = {
-            "registered": crow.get("registered"),
-            "frames": crow.get("frames"),
-            "covis_seconds": crow.get("seconds"),
-            **links,
-            "recipes": {},
-        }
+        colmap_file, crow = patient_covis(p, pwork)
+        covis_by_link = {}
+        for key in sorted({positives_key(name) for name in names} | {positives_key(None)}):
+            opts = dict(key)
+            n, r = opts["positive_inliers"], opts["positive_radius"]
+            sub = "covis" if n == 0 else f"covis_positives_{n}" + (f"_r{r}" if r != 4 else "")
+            covis_by_link[key], links = linked_covis(
+                colmap_file, p, start_path, pwork / start.fingerprint / sub / "exploration_00", opts
+            )
+            if n == 0:
+                per_patient[str(p.seed)] = {
+                    "registered": crow.get("registered"),
+                    "frames": crow.get("frames"),
+                    "covis_seconds": crow.get("seconds"),
+                    **links,
+                    "recipes": {},
+                }
+            else:
+                per_patient[str(p.seed)][sub.removeprefix("covis_")] = {k: links[k] for k in ("positives", "positives_precision",
+                                                                                    "link_seconds")}  # fmt: skip
         records["no fine-tuning"].append(evaluate_patient(start, p, conf, cache_root))
         for name in names:
             m_over, t_over = RECIPES[name]
             run_dir = pwork / start.fingerprint / name.replace(" ", "_").replace("+", "").replace(",", "")
             t1 = time.time()
+            covis = covis_by_link[positives_key(name)]
             res = train(merge_conf(base_model, m_over), [str(covis)], run_dir, conf=merge_conf(base_train, t_over),
                         device=DEVICE, resume=True)  # fmt: skip
             tuned = open_network(str(run_dir / "best.pt"), None, DEVICE, name)
@@ -204,7 +255,9 @@ def main() -> None:
             "split": args.split,
             "seeds": [p.seed for p in patients],
             "start": {"entry": args.start, "fingerprint": start.fingerprint, "input_size": size},
-            "recipes": {n: {"model": RECIPES[n][0], "training": RECIPES[n][1]} for n in names},
+            "recipes": {
+                n: {"model": RECIPES[n][0], "training": RECIPES[n][1], "link": dict(positives_key(n))} for n in names
+            },
             "base": {"model": base_model, "training": base_train},
             "comparisons": comparisons,
             "per_patient": per_patient,

@@ -37,10 +37,12 @@ def table(rows: list[dict]) -> list[str]:
 
 
 def script_of(name: str) -> Path | None:
-    """The benchmark script that writes results/<name>.json (``learning_only`` is a run of ``learning.py``)."""
-    for stem in (name, name.rsplit("_", 1)[0]):
-        if (HERE / f"{stem}.py").is_file():
-            return HERE / f"{stem}.py"
+    """The benchmark script that writes results/<name>.json: the longest prefix of the name that is one
+    (``learning_only`` is a run of ``learning.py``, ``patient_finetune_verified_val`` of ``patient_finetune.py``)."""
+    parts = name.split("_")
+    for end in range(len(parts), 0, -1):
+        if (HERE / f"{'_'.join(parts[:end])}.py").is_file():
+            return HERE / f"{'_'.join(parts[:end])}.py"
     return None
 
 

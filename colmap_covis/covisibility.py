@@ -246,9 +246,9 @@ def _read_int_pairs(path, header: tuple[str, str], missing_ok: bool) -> list[tup
     return out
 
 
-def write_pairs_csv(path: str | Path, pairs, header: tuple[str, str]) -> Path:
-
-    return write_text_atomic(path, ",".join(header) + "\n" + "".join(f"{int(a)},{int(b)}\n" for a, b in pairs))
+def write_pairs_csv(path: str | Path, pairs, header: tuple[str, str], overwrite: bool = True) -> Path:
+    text = ",".join(header) + "\n" + "".join(f"{int(a)},{int(b)}\n" for a, b in pairs)
+    return write_text_atomic(path, text, overwrite=overwrite)
 
 
 def linked_clusters(links: list[tuple[int, int]]) -> dict[int, set[int]]:
@@ -290,3 +290,17 @@ def cluster_links_from_groundtruth(covis: dict, seq_dir: str | Path, overlap: fl
             if ov[np.ix_(cl == a, cl == b)].max() >= overlap:
                 links.append((int(a), int(b)))
     return links
+
+
+def pair_overlap_from_groundtruth(seq_dir: str | Path, pairs: list[tuple[int, int]]) -> np.ndarray:
+    """Ground-truth tissue overlap in [0, 1] of each frame pair of one sequence (phantom, C3VD): how a pair
+    labelled without ground truth (matcher-verified ``positives.csv``) is checked."""
+    ids, occ = load_coverage(seq_dir)
+    pos = {int(f): i for i, f in enumerate(ids)}
+    missing = [f for pair in pairs for f in pair if int(f) not in pos]
+    if missing:
+        raise ColonMapperError(f"{Path(seq_dir) / 'coverage.npz'}: no coverage of frame {missing[0]}")
+    a = occ[[pos[int(x)] for x, _ in pairs]].astype(np.float32)
+    b = occ[[pos[int(y)] for _, y in pairs]].astype(np.float32)
+    denom = np.minimum(a.sum(1), b.sum(1))
+    return np.where(denom > 0, (a * b).sum(1) / np.maximum(denom, 1), 0.0)

@@ -131,6 +131,7 @@ RULES: dict[str, Rule] = {
     "mining.pos_pool": I(1),
     "mining.positive": Rule("choice", choices=POSITIVE_MODES),
     "mining.positive_source": Rule("choice", choices=POSITIVE_SOURCES),
+    "mining.labelled_share": F(0, 1, null=True),
     "mining.negatives.source": Rule("choice", choices=NEGATIVE_SOURCES),
     "mining.gt_min_overlap": I(0, 100),
     "mining.min_shared_points": I(1),
@@ -154,6 +155,8 @@ RULES: dict[str, Rule] = {
     "calibration.query_step": I(1),
     "calibration.min_gap": I(0),
     "link.threshold": F(0, 1),
+    "link.positive_inliers": I(0),
+    "link.positive_radius": I(0),
     # live
     "every": I(1),
     "realtime": B(),

@@ -8,7 +8,7 @@ defaults:
 covis: ???              # one covis.npz per sequence (the covis stage's output)
 checkpoint: null        # .pt or .onnx; null: tiny-image descriptors (a baseline needing no model)
 out: ???                # DIR/<sequence>/cluster_links.csv and links.json, DIR/summary.json, DIR/pr.png
-into_covis: false       # true: also write cluster_links.csv beside each covis.npz (never over an existing one)
+into_covis: false       # true: also write cluster_links.csv (and positives.csv) beside each covis.npz (never over one)
 link:
   images_per_cluster: 20  # evenly spaced images describe (and verify) a cluster
   top_images: 3           # a pair's similarity: mean of the best 3 image-to-cluster similarities, both ways
@@ -22,5 +22,8 @@ link:
   mirror_sigma: 0.12      # tolerance of the mirrored position, as a fraction of a phase
   turn: auto              # the turning point: auto (the labels' cecum when labelled, else the middle) | a frame
   weights: {descriptor: 1.0, verification: 1.0, temporal: 0.5, mirror: 0.5}
+  positive_inliers: 0     # N > 0: also write positives.csv, frame pairs of linked clusters sharing >= N matcher inliers
+                          # (entry and withdrawal views of one place: training's positives across passes); 0: none
+  positive_radius: 4      # with positives: frames within 4 of each verified pair are matched too (more positives)
   threshold: 0.5          # a link is kept when its confidence (weighted mean of the parts above) reaches this
   gt_overlap: 0.3         # ground truth (phantom, C3VD): clusters sharing this much tissue are the same place

@@ -107,6 +107,9 @@ def run_link(cfg: DictConfig) -> None:
     for row in s["sequences"]:
         graph = f"; map of {row['map_nodes']} nodes, {row['map_loops']} loop edge(s)" if "map_nodes" in row else ""
         print(f"{row['name']}: {row['clusters']} clusters, {row['links']} links of {row['pairs']} pairs{graph}")
+        if "positives" in row:
+            truth = f" ({row['positives_precision']:.0%} true by ground truth)" if "positives_precision" in row else ""
+            print(f"{row['name']}: {row['positives']} matcher-verified positive frame pairs{truth}")
     ev = s.get("evaluation")
     if ev:
         print(

@@ -26,7 +26,13 @@ from pathlib import Path
 
 import numpy as np
 
-from colonmapper.colmap_covis import cluster_links_from_groundtruth, linked_clusters, load_covis
+from colonmapper.colmap_covis import (
+    cluster_links_from_groundtruth,
+    linked_clusters,
+    load_covis,
+    pair_overlap_from_groundtruth,
+    write_pairs_csv,
+)
 from colonmapper.conf import load_conf, merge_conf
 from colonmapper.data import open_sequence, read_labels, resolve_mask
 from colonmapper.errors import ColonMapperError
@@ -185,11 +191,17 @@ def link_sequence(
         )
         p["confidence"] = confidence(p, conf["weights"])
         p["linked"] = bool(p["confidence"] >= float(conf["threshold"]))
+    if conf["verify"] and int(conf["positive_inliers"]) > 0 and int(conf["positive_radius"]) > 0:
+        densify_matches(pairs, clusters, seq, matcher, int(conf["positive_radius"]), int(conf["positive_inliers"]))
     truth = _truth(covis, float(conf["gt_overlap"]))
     if truth is not None:
         for p in pairs:
             p["truth"] = (p["cluster_a"], p["cluster_b"]) in truth
     res = {"sequence": covis["sequence"], "covis": str(covis_path), "clusters": len(ids), "turn": turn, "pairs": pairs}
+    res["positives"] = verified_positives(pairs, int(conf["positive_inliers"]))
+    if truth is not None and res["positives"]:
+        overlap = pair_overlap_from_groundtruth(covis["sequence"], res["positives"])
+        res["positives_precision"] = float(np.mean(overlap >= float(conf["gt_overlap"])))
     res["_described"] = {"frames": clusters, "samples": samples, "descriptors": desc, "seq": seq}  # for the map
     return res
 
@@ -280,7 +292,8 @@ def confidence(pair: dict, weights: dict) -> float:
 
 
 def verify_pairs(pairs: list[dict], samples: dict, images: dict, matcher: Callable, conf: dict) -> None:
-    """Adds ``inliers``, ``inliers_best``, ``verified_frames`` and ``verification`` to the pairs: the matcher's
+    """Adds ``inliers``, ``inliers_best``, ``verified_frames``, ``matched_frames`` (each image's best partner above
+    ``verify_floor``: frame a, frame b, inliers) and ``verification`` to the pairs: the matcher's
     inlier counts over every image pair of each cluster's best candidates (others: 0). The descriptors cannot
     tell which images of two clusters see the same tissue (their similarities lie within 0.96-0.99), so the whole
     grid is matched and a pair's evidence is its ``verify_rank``-th best count: images next to a covisible one are
@@ -304,8 +317,64 @@ def verify_pairs(pairs: list[dict], samples: dict, images: dict, matcher: Callab
         p["inliers"] = int(ranked[min(rank, ranked.size) - 1])
         i, j = np.unravel_index(int(np.argmax(counts)), counts.shape)
         p["inliers_best"], p["verified_frames"] = int(counts[i, j]), [int(samples[a][i]), int(samples[b][j])]
+        # each image's best partner in the other cluster, above chance: the frame pairs positives come from
+        rows = [(int(samples[a][r]), int(samples[b][c]), int(counts[r, c])) for r, c in enumerate(counts.argmax(1))]
+        cols = [(int(samples[a][r]), int(samples[b][c]), int(counts[r, c])) for c, r in enumerate(counts.argmax(0))]
+        p["matched_frames"] = sorted({m for m in rows + cols if m[2] > floor})
     for p in pairs:
         p["verification"] = float(np.clip((p.get("inliers", 0) - floor) / full, 0.0, 1.0)) if full > 0 else 0.0
+
+
+def densify_matches(
+    pairs: list[dict], clusters: dict[int, np.ndarray], seq, matcher: Callable, radius: int, min_inliers: int
+) -> None:
+    """Adds to each linked pair's ``matched_frames`` the registered frames within ``radius`` frames of each of
+    its matched frame pairs (at least ``min_inliers``), matched against each other: verification sees only
+    evenly spaced images, so it finds a few anchors per place; their neighbours see the same tissue from nearby
+    poses and give training many more positives across passes for a few hundred matches per anchor."""
+    images: dict[int, np.ndarray] = {}  # one array per frame, kept: the SIFT matcher caches features by object
+
+    def image(f: int) -> np.ndarray:
+        if f not in images:
+            images[f] = seq.read(f)
+        return images[f]
+
+    jobs = []
+    for p in pairs:
+        anchors = [(a, b) for a, b, n in p.get("matched_frames", ()) if n >= min_inliers] if p["linked"] else []
+        if anchors:
+            jobs.append((p, anchors))
+    for p, anchors in progress(jobs, desc="match around verified pairs"):
+        fa, fb = clusters[p["cluster_a"]], clusters[p["cluster_b"]]
+        found = {(int(a), int(b)): int(n) for a, b, n in p["matched_frames"]}
+        verified = set(found)
+        for a0, b0 in anchors:
+            for a in fa[np.abs(fa - a0) <= radius]:
+                for b in fb[np.abs(fb - b0) <= radius]:
+                    if (int(a), int(b)) not in found:
+                        found[int(a), int(b)] = int(matcher(image(int(a)), image(int(b))))
+        p["matched_frames"] = sorted((a, b, n) for (a, b), n in found.items() if (a, b) in verified or n >= min_inliers)
+
+
+def verified_positives(pairs: list[dict], min_inliers: int) -> list[tuple[int, int]]:
+    """Frame pairs for training (``positives.csv``: query_frame, positive_frame): in every linked cluster pair,
+    each verified image and its best partner in the other cluster where they share ``min_inliers`` matcher
+    inliers, both ways. Entry and withdrawal see a place from other poses and under other light: the positives
+    COLMAP's sequential clusters lack (theirs are neighbouring frames). A frame keeps the partner it shares most
+    inliers with (training takes one labelled positive per query); none where ``min_inliers`` is 0."""
+    if min_inliers <= 0:
+        return []
+    best: dict[int, tuple[int, int]] = {}
+    for p in pairs:
+        if not p["linked"]:
+            continue
+        for fa, fb, n in p.get("matched_frames", ()):
+            if n < min_inliers:
+                continue
+            for q, pos in ((fa, fb), (fb, fa)):
+                if q not in best or n > best[q][1]:
+                    best[q] = (pos, n)
+    return [(q, best[q][0]) for q in sorted(best)]
 
 
 def _truth(covis: dict, overlap: float) -> set[tuple[int, int]] | None:
@@ -334,11 +403,13 @@ def link(
     if len(set(names)) != len(names):
         raise ColonMapperError(f"covis files of one sequence name given twice ({', '.join(names)})")
     # every file it writes, checked before work; the folder claimed against a second writer
-    written = ["summary.json", "pr.png"] + [f"{n}/{f}" for n in names for f in ("cluster_links.csv", "links.json")]
+    beside = ["cluster_links.csv"] + (["positives.csv"] if int(conf["positive_inliers"]) > 0 else [])
+    written = ["summary.json", "pr.png"] + [f"{n}/{f}" for n in names for f in (*beside, "links.json")]
     out = prepare_output_dir(out, written, overwrite)
     if into_covis:
         for p in covis_paths:
-            check_output(Path(p).parent / "cluster_links.csv", overwrite)
+            for f in beside:
+                check_output(Path(p).parent / f, overwrite)
     describer = open_describer(checkpoint, device) if checkpoint else None
     dev = "cpu" if describer is None else describer_device(describer)
     results = []
@@ -351,6 +422,11 @@ def link(
         write_text_atomic(out / name / "cluster_links.csv", csv, overwrite=True)
         if into_covis:
             write_text_atomic(Path(path).parent / "cluster_links.csv", csv, overwrite=overwrite)
+        if "positives.csv" in beside:
+            header = ("query_frame", "positive_frame")
+            write_pairs_csv(out / name / "positives.csv", res["positives"], header)
+            if into_covis:
+                write_pairs_csv(Path(path).parent / "positives.csv", res["positives"], header, overwrite=overwrite)
         described = res.pop("_described")
         if describer is not None:  # a map is queried with the model that described it
             topo = exploration_map(res, described, describer.fingerprint)
@@ -364,6 +440,10 @@ def link(
     for r in results:
         row = {"name": r["name"], "clusters": r["clusters"], "pairs": len(r["pairs"])}
         row["links"] = sum(p["linked"] for p in r["pairs"])
+        if "positives.csv" in beside:
+            row["positives"] = len(r["positives"])
+            if "positives_precision" in r:
+                row["positives_precision"] = r["positives_precision"]
         if "map_nodes" in r:
             row.update(map_nodes=r["map_nodes"], map_loops=r["map_loops"])
         summary["sequences"].append(row)

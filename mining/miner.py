@@ -29,13 +29,33 @@ class MinedTriplets:
     hardest_neg_sim: np.ndarray  # (Q,)
 
 
-def sample_queries(index: TrainIndex, n: int, rng: np.random.Generator) -> np.ndarray:
-    """Queries from reconstructed frames that have at least one positive."""
+def sample_queries(
+    index: TrainIndex, n: int, rng: np.random.Generator, labelled_share: float | None = None
+) -> np.ndarray:
+    """Queries from reconstructed frames that have at least one positive. ``labelled_share``: that share of the
+    ``n`` drawn from the frames with a labelled positive (``positives.csv``, by hand or matcher-verified across
+    entry and withdrawal), the rest from the others; None: every candidate equally likely (labelled frames are
+    then a small share: a hundred of several hundred frames of one exploration)."""
     has_pos = np.diff(index.covisible.indptr) > 0
     cand = np.flatnonzero(index.registered & has_pos)
     if len(cand) == 0:
         raise ColonMapperError("no reconstructed frame has a covisible positive: check the covisibility files")
-    return rng.choice(cand, size=n, replace=len(cand) < n)
+    if labelled_share is None:
+        return rng.choice(cand, size=n, replace=len(cand) < n)
+    if not 0.0 <= labelled_share <= 1.0:
+        raise ColonMapperError(f"mining.labelled_share={labelled_share}: expected a share in [0, 1] or null")
+    labelled = np.intersect1d(np.array(sorted(index.manual), np.int64), cand)
+    if len(labelled) == 0:
+        raise ColonMapperError(
+            f"mining.labelled_share={labelled_share}: no frame has a labelled positive (positives.csv beside the "
+            "covis files; colonmapper link link.positive_inliers=N writes matcher-verified ones)"
+        )
+    rest = np.setdiff1d(cand, labelled)
+    k = int(round(labelled_share * n)) if len(rest) else n
+    picked = [rng.choice(labelled, size=k, replace=len(labelled) < k)]
+    if n - k:
+        picked.append(rng.choice(rest, size=n - k, replace=len(rest) < n - k))
+    return rng.permutation(np.concatenate(picked))
 
 
 def positive_pools(

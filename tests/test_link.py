@@ -14,12 +14,15 @@ from colonmapper.mapping.link import (
     aggregate_similarity,
     confidence,
     default_conf,
+    densify_matches,
     link,
     link_curve,
     mirror_prior,
     temporal_prior,
+    verified_positives,
     verify_pairs,
 )
+from colonmapper.mining import build_index
 
 
 @pytest.fixture()
@@ -75,6 +78,41 @@ def test_verification_needs_more_than_one_lucky_image_pair():
     assert "inliers" not in unchosen and unchosen["verification"] == 0.0 and len(calls) == 2 * 16
     verify_pairs(pairs, samples, images, matcher, {**conf, "candidates": 2})
     assert pairs[2]["inliers"] == 15 and pairs[2]["verification"] == 0.5  # halfway from the floor to 2 x min_matches
+    # each image's best partner above the floor, from both sides
+    assert [tuple(m) for m in lucky["matched_frames"]] == [(1, 12, 60)]
+    assert [tuple(m) for m in agreed["matched_frames"]] == [(2, 21, 20), (3, 22, 20)]
+    for p, linked in zip(pairs, (True, True, False)):
+        p["linked"] = linked
+    # only linked pairs give positives, both ways, above min_inliers; a frame keeps its strongest partner
+    assert verified_positives(pairs, 20) == [(1, 12), (2, 21), (3, 22), (12, 1), (21, 2), (22, 3)]
+    assert verified_positives(pairs, 21) == [(1, 12), (12, 1)]
+    assert verified_positives(pairs, 0) == []
+    pairs[2]["linked"] = True  # (11, 20) and (12, 21) at 15: frame 12 keeps 1 (60 inliers), 21 keeps 2 (20)
+    assert dict(verified_positives(pairs, 15))[12] == 1 and dict(verified_positives(pairs, 15))[21] == 2
+    assert dict(verified_positives(pairs, 15))[11] == 20
+
+
+def test_matches_around_verified_pairs_add_positives():
+    class Frames:  # what densify reads: one image per frame id
+        def read(self, f):
+            return np.full((2, 2), f, np.int64)
+
+    def matcher(x, y):  # frames 5 + k and 25 + k see the same tissue; 9 never matches
+        a, b = int(x[0, 0]), int(y[0, 0])
+        return 20 if b - a == 20 and a != 9 else 3
+
+    clusters = {0: np.arange(0, 10), 1: np.arange(20, 30), 2: np.arange(40, 50)}
+    pairs = [
+        {"cluster_a": 0, "cluster_b": 1, "linked": True, "matched_frames": [(5, 25, 30), (0, 20, 12)]},
+        {"cluster_a": 0, "cluster_b": 2, "linked": False, "matched_frames": [(5, 45, 40)]},  # no link: untouched
+    ]
+    densify_matches(pairs, clusters, Frames(), matcher, radius=4, min_inliers=15)
+    got = [tuple(m) for m in pairs[0]["matched_frames"]]
+    # the weak anchor (12 < 15) is kept but not grown; around (5, 25) every true neighbour pair, never 9
+    assert got == [(0, 20, 12), (1, 21, 20), (2, 22, 20), (3, 23, 20), (4, 24, 20), (5, 25, 30), (6, 26, 20),
+                   (7, 27, 20), (8, 28, 20)]  # fmt: skip
+    assert pairs[1]["matched_frames"] == [(5, 45, 40)]
+    assert verified_positives(pairs, 15)[:2] == [(1, 21), (2, 22)] and len(verified_positives(pairs, 15)) == 16
 
 
 def test_verification_detects_each_image_once():
@@ -175,3 +213,27 @@ def test_with_a_checkpoint_the_exploration_becomes_a_map_localize_and_view_use(c
             "frames=150:300:10", f"out={tmp_path}/loc", "device=cpu"]  # fmt: skip
     assert main(args) == 0 and main(["view", f"dir={tmp_path}/loc"]) == 0
     assert (tmp_path / "loc" / "viewer.html").is_file()
+
+
+def test_link_writes_verified_positives_training_takes(chunked_covis, tmp_path, capsys):
+    args = ["link", f"covis=[{chunked_covis}]", f"out={tmp_path / 'l'}", "into_covis=true", "link.positive_inliers=8",
+            "link.matcher.min_matches=6"]  # fmt: skip
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    res = json.loads((tmp_path / "l" / "exploration_00" / "links.json").read_text())
+    beside = chunked_covis.parent / "positives.csv"
+    written = (tmp_path / "l" / "exploration_00" / "positives.csv").read_text()
+    assert beside.read_text() == written and written.startswith("query_frame,positive_frame\n")
+    rows = [tuple(map(int, line.split(","))) for line in written.splitlines()[1:]]
+    assert rows == [tuple(p) for p in res["positives"]] and rows, "chunks of one colon: some pairs verify"
+    cluster = load_covis(chunked_covis)["cluster"]
+    linked = {(p["cluster_a"], p["cluster_b"]) for p in res["pairs"] if p["linked"]}
+    assert all(tuple(sorted((int(cluster[q]), int(cluster[p])))) in linked for q, p in rows)  # linked clusters only
+    assert f"{len(rows)} matcher-verified positive frame pairs" in out and "true by ground truth" in out
+    assert 0.0 <= res["positives_precision"] <= 1.0
+    index = build_index([chunked_covis])  # training reads them: each query's single labelled positive
+    assert len(index.manual) == len(rows)
+    # a second run never overwrites them: the file may be a person's
+    assert main(args[:2] + [f"out={tmp_path / 'm'}"] + args[3:]) == 2
+    assert beside.read_text() == written
+    assert main(["link", f"covis=[{chunked_covis}]", f"out={tmp_path / 'n'}", "link.positive_inliers=-1"]) == 2

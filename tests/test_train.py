@@ -61,6 +61,22 @@ def test_positives_come_from_the_covisible_pool():
     assert positive_pools(idx, np.array([3]), 10, rng)[0].tolist() == [12]
 
 
+def test_labelled_share_of_the_queries():
+    idx = hand_index()
+    rng = np.random.default_rng(0)
+    with pytest.raises(ColonMapperError, match="no frame has a labelled positive"):
+        sample_queries(idx, 10, rng, labelled_share=0.5)
+    idx.manual.update({3: 12, 12: 3, 20: 1})  # 20 is unregistered: never a query
+    q = sample_queries(idx, 200, rng, labelled_share=0.5)
+    assert len(q) == 200 and (np.isin(q, [3, 12])).sum() == 100 and 20 not in q
+    assert np.isin(q[:40], [3, 12]).any() and (~np.isin(q[:40], [3, 12])).any()  # shuffled: both kinds early
+    uniform = sample_queries(idx, 2000, np.random.default_rng(1))
+    assert np.isin(uniform, [3, 12]).mean() < 0.2  # without it, 2 of the candidates
+    assert np.isin(sample_queries(idx, 30, rng, labelled_share=1.0), [3, 12]).all()
+    with pytest.raises(ColonMapperError, match=r"labelled_share=1.5"):
+        sample_queries(idx, 10, rng, labelled_share=1.5)
+
+
 def test_easy_semihard_hard_choice():
     sims = np.array([0.3, 0.9, 0.1, 0.5, 0.7])
     assert choose_positive(sims, "easy") == 1

@@ -413,7 +413,8 @@ class _Training:
         rng = np.random.default_rng([self.seed, epoch])
         torch.manual_seed(self.seed * 100_003 + epoch)
         t_epoch = time.time()
-        queries = sample_queries(self.index, int(mc["queries_per_epoch"]), rng)
+        share = mc.get("labelled_share")  # absent from runs saved before the option
+        queries = sample_queries(self.index, int(mc["queries_per_epoch"]), rng, None if share is None else float(share))
         stats, first_chunk = _EpochStats(), 0
         partial = self.progress.partial
         if partial is not None and int(partial["epoch"]) == epoch:  # continue inside the epoch, exactly

@@ -2,6 +2,7 @@
 positive: hard          # easy | semihard | hard
 pos_pool: 10
 positive_source: any     # any | other: positives only from another sequence than the query's (cross_covis)
+labelled_share: null     # share of each epoch's queries from frames with a labelled positive (positives.csv); null: uniform
 neg_pool: 5000
 num_negatives: 10
 negatives:
