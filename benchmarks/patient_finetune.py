@@ -38,8 +38,10 @@ from _common import report  # noqa: E402
 
 from colonmapper.colmap_covis import (  # noqa: E402
     cluster_links_from_groundtruth,
+    groundtruth_covis,
     load_covis,
     reconstruct_all,
+    save_covis,
     write_pairs_csv,
 )
 from colonmapper.colmap_covis import default_conf as covis_default  # noqa: E402
@@ -81,7 +83,14 @@ RECIPES: dict[str, tuple[dict, dict]] = {
         {"bn_statistics": "fixed"},
         {"augment": RECIPE_AUGMENT, "mining": {"labelled_share": 0.5}},
     ),
+    # a bound, not a user's path: exploration 0's exact ground-truth covisibility (every pair that sees common
+    # tissue, entry and withdrawal included) in place of COLMAP's; still nothing of exploration 1
+    "ground truth of exploration 0 (bound) + bn fixed + augment lr 2e-5": (
+        {"bn_statistics": "fixed"},
+        {"augment": RECIPE_AUGMENT, "optim": {"lr": 2.0e-5}},
+    ),
 }
+GROUND_TRUTH = {n for n in RECIPES if n.startswith("ground truth of exploration 0")}
 # recipes that train on `colonmapper link`'s matcher-verified positives across entry and withdrawal too: the
 # link options that write them (positives.csv), by recipe; the inliers from the validation probe (at 15 every
 # pair of both validation patients was true by ground truth, at 11 77-97 %)
@@ -106,6 +115,14 @@ def patient_covis(p, work: Path) -> tuple[Path, dict]:
     if "error" in rows[0]:
         raise RuntimeError(f"patient {p.seed}: {rows[0]['error']}")
     return work / "covis" / "exploration_00" / "covis.npz", rows[0]
+
+
+def groundtruth_file(p, work: Path) -> Path:
+    """Exploration 0's ground-truth covisibility (phantom coverage) as a covis file: the bound's supervision."""
+    path = work / "groundtruth" / "exploration_00" / "covis.npz"
+    if not path.is_file():
+        save_covis(path, groundtruth_covis(p.exploration(0)), str(p.exploration(0)), "groundtruth")
+    return path
 
 
 def linked_covis(covis: Path, p, start: str, folder: Path, positives: dict = NO_POSITIVES) -> tuple[Path, dict]:
@@ -220,7 +237,7 @@ def main() -> None:
             m_over, t_over = RECIPES[name]
             run_dir = pwork / start.fingerprint / name.replace(" ", "_").replace("+", "").replace(",", "")
             t1 = time.time()
-            covis = covis_by_link[positives_key(name)]
+            covis = groundtruth_file(p, pwork) if name in GROUND_TRUTH else covis_by_link[positives_key(name)]
             res = train(merge_conf(base_model, m_over), [str(covis)], run_dir, conf=merge_conf(base_train, t_over),
                         device=DEVICE, resume=True)  # fmt: skip
             tuned = open_network(str(run_dir / "best.pt"), None, DEVICE, name)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -205,6 +206,12 @@ def test_train_cli_takes_cross_covis_and_trains_on_cross_pairs_alone(train_data,
     assert missing.returncode == 2 and f"{tmp_path / 'none.npz'}: file not found" in missing.stderr
     bad = subprocess.run(cmd + ["mining.positive_source=cross"], capture_output=True, text=True)
     assert bad.returncode == 2 and "mining.positive_source='cross': expected one of any, other" in bad.stderr
+    share = subprocess.run(cmd + ["mining.labelled_share=1.5"], capture_output=True, text=True)
+    assert share.returncode == 2 and "mining.labelled_share" in share.stderr and not (tmp_path / "run").exists()
+    unlabelled = subprocess.run(cmd + ["mining.labelled_share=0.5"], capture_output=True, text=True, env=env)
+    assert unlabelled.returncode == 2 and "no frame has a labelled positive" in unlabelled.stderr
+    assert len(unlabelled.stderr.strip().splitlines()) == 1
+    shutil.rmtree(tmp_path / "run", ignore_errors=True)
     run = subprocess.run(
         cmd + [f"data.cross_covis=[{tmp_path / 'x.npz'}]", "mining.positive_source=other", "verbose=true"],
         capture_output=True, text=True, env=env,

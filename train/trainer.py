@@ -328,6 +328,8 @@ class _Training:
             build_index(covis_files, int(mc["min_shared_points"]), int(mc["gt_min_overlap"]), list(cross_covis or [])),
             str(mc["positive_source"]),
         )
+        if mc.get("labelled_share") is not None:  # its errors (no labelled positive) before any work
+            sample_queries(self.index, 1, np.random.default_rng(0), float(mc["labelled_share"]))
         self.seed = int(tc["seed"])
         torch.manual_seed(self.seed)
         self.model = DescriptorNet(dict(model_conf)).to(self.dev)
