@@ -89,6 +89,10 @@ RECIPES: dict[str, tuple[dict, dict]] = {
         {"bn_statistics": "fixed"},
         {"augment": RECIPE_AUGMENT, "optim": {"lr": 2.0e-5}},
     ),
+    "ground truth of exploration 0 (bound) + bn fixed + augment": (
+        {"bn_statistics": "fixed"},
+        {"augment": RECIPE_AUGMENT},
+    ),
 }
 GROUND_TRUTH = {n for n in RECIPES if n.startswith("ground truth of exploration 0")}
 # recipes that train on `colonmapper link`'s matcher-verified positives across entry and withdrawal too: the
