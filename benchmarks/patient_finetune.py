@@ -33,15 +33,19 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import report  # noqa: E402
 
 from colonmapper.colmap_covis import (  # noqa: E402
     cluster_links_from_groundtruth,
     groundtruth_covis,
+    groundtruth_cross_covis,
     load_covis,
     reconstruct_all,
     save_covis,
+    save_cross_covis,
     write_pairs_csv,
 )
 from colonmapper.colmap_covis import default_conf as covis_default  # noqa: E402
@@ -93,8 +97,15 @@ RECIPES: dict[str, tuple[dict, dict]] = {
         {"bn_statistics": "fixed"},
         {"augment": RECIPE_AUGMENT},
     ),
+    # a second bound: also exploration 1's entry, its ground truth and its pairs with exploration 0 (the change
+    # between explorations, seen on frames the retrieval queries are not: they are exploration 1's withdrawal)
+    "ground truth with exploration 1's entry (bound) + bn fixed + augment lr 2e-5": (
+        {"bn_statistics": "fixed"},
+        {"augment": RECIPE_AUGMENT, "optim": {"lr": 2.0e-5}},
+    ),
 }
 GROUND_TRUTH = {n for n in RECIPES if n.startswith("ground truth of exploration 0")}
+CROSS_ENTRY = {n for n in RECIPES if n.startswith("ground truth with exploration 1's entry")}
 # recipes that train on `colonmapper link`'s matcher-verified positives across entry and withdrawal too: the
 # link options that write them (positives.csv), by recipe; the inliers from the validation probe (at 15 every
 # pair of both validation patients was true by ground truth, at 11 77-97 %)
@@ -127,6 +138,22 @@ def groundtruth_file(p, work: Path) -> Path:
     if not path.is_file():
         save_covis(path, groundtruth_covis(p.exploration(0)), str(p.exploration(0)), "groundtruth")
     return path
+
+
+def cross_entry_files(p, work: Path, entry_frames: int) -> tuple[list[str], list[str]]:
+    """The second bound's supervision: exploration 0's ground truth, exploration 1's entry (its withdrawal
+    unregistered: never a query, positive or negative) and the pairs between them; returns (covis, cross_covis)."""
+    e0, e1 = p.exploration(0), p.exploration(1)
+    gt1 = groundtruth_covis(e1)
+    gt1["cluster"] = np.where(gt1["frame_ids"] >= entry_frames, -1, gt1["cluster"])
+    keep = (gt1["pairs"] < entry_frames).all(1)
+    c1 = work / "groundtruth" / "exploration_01_entry" / "covis.npz"
+    save_covis(c1, {**gt1, "pairs": gt1["pairs"][keep], "shared": gt1["shared"][keep]}, str(e1), "groundtruth")
+    cross = groundtruth_cross_covis(e0, e1)
+    keep = cross["pairs"][:, 1] < entry_frames
+    x = work / "groundtruth" / "cross_entry.npz"
+    save_cross_covis(x, {**cross, "pairs": cross["pairs"][keep], "shared": cross["shared"][keep]}, "groundtruth")
+    return [str(groundtruth_file(p, work)), str(c1)], [str(x)]
 
 
 def linked_covis(covis: Path, p, start: str, folder: Path, positives: dict = NO_POSITIVES) -> tuple[Path, dict]:
@@ -241,9 +268,13 @@ def main() -> None:
             m_over, t_over = RECIPES[name]
             run_dir = pwork / start.fingerprint / name.replace(" ", "_").replace("+", "").replace(",", "")
             t1 = time.time()
-            covis = groundtruth_file(p, pwork) if name in GROUND_TRUTH else covis_by_link[positives_key(name)]
-            res = train(merge_conf(base_model, m_over), [str(covis)], run_dir, conf=merge_conf(base_train, t_over),
-                        device=DEVICE, resume=True)  # fmt: skip
+            covis_files, cross = [str(covis_by_link[positives_key(name)])], None
+            if name in GROUND_TRUTH:
+                covis_files = [str(groundtruth_file(p, pwork))]
+            elif name in CROSS_ENTRY:
+                covis_files, cross = cross_entry_files(p, pwork, int(conf["cohort"]["frames_per_phase"]))
+            res = train(merge_conf(base_model, m_over), covis_files, run_dir, conf=merge_conf(base_train, t_over),
+                        device=DEVICE, resume=True, cross_covis=cross)  # fmt: skip
             tuned = open_network(str(run_dir / "best.pt"), None, DEVICE, name)
             records.setdefault(name, []).append(evaluate_patient(tuned, p, conf, cache_root))
             per_patient[str(p.seed)]["recipes"][name] = {
