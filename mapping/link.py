@@ -396,8 +396,10 @@ def link(
     """Link the clusters of every sequence; writes ``out/<sequence>/cluster_links.csv`` (cluster_a, cluster_b,
     confidence: what training reads), ``out/<sequence>/links.json`` (every pair's parts), with a checkpoint
     ``out/<sequence>/map.npz`` and ``graph.png`` (:func:`exploration_map`), ``out/summary.json`` and, with ground
-    truth, ``out/pr.png``; returns the summary. ``into_covis`` also writes each
-    ``cluster_links.csv`` beside its ``covis.npz`` (refused where one exists: it may be a person's)."""
+    truth, ``out/pr.png``; returns the summary. With ``link.positive_inliers`` > 0 also
+    ``out/<sequence>/positives.csv`` (:func:`verified_positives`). ``into_covis`` also writes each
+    ``cluster_links.csv`` (and ``positives.csv``) beside its ``covis.npz`` (refused where one exists: it may be a
+    person's)."""
     conf = merge_conf(default_conf, conf)
     names = [Path(p).parent.name for p in covis_paths]
     if len(set(names)) != len(names):
