@@ -26,7 +26,7 @@ import scipy.sparse as sp
 
 from colonmapper.errors import ColonMapperError
 from colonmapper.outputs import load_npz, save_npz_atomic, write_text_atomic
-from colonmapper.phantom import covisibility, load_coverage
+from colonmapper.phantom import covisibility, load_coverage, paired_covisibility
 
 
 def covisible_pairs(
@@ -300,7 +300,4 @@ def pair_overlap_from_groundtruth(seq_dir: str | Path, pairs: list[tuple[int, in
     missing = [f for pair in pairs for f in pair if int(f) not in pos]
     if missing:
         raise ColonMapperError(f"{Path(seq_dir) / 'coverage.npz'}: no coverage of frame {missing[0]}")
-    a = occ[[pos[int(x)] for x, _ in pairs]].astype(np.float32)
-    b = occ[[pos[int(y)] for _, y in pairs]].astype(np.float32)
-    denom = np.minimum(a.sum(1), b.sum(1))
-    return np.where(denom > 0, (a * b).sum(1) / np.maximum(denom, 1), 0.0)
+    return paired_covisibility(occ[[pos[int(x)] for x, _ in pairs]], occ[[pos[int(y)] for _, y in pairs]])

@@ -27,10 +27,22 @@ def load_coverage(seq_dir: str | Path, min_fraction: float = 0.004) -> tuple[np.
     return z["frame_ids"].astype(np.int64), occ
 
 
+def _overlap(inter: np.ndarray, size_a: np.ndarray, size_b: np.ndarray) -> np.ndarray:
+    """``|A & B| / min(|A|, |B|)``, 0 where a frame sees nothing."""
+    denom = np.minimum(size_a, size_b)
+    return np.where(denom > 0, inter / np.maximum(denom, 1), 0.0)
+
+
 def covisibility(occ_a: np.ndarray, occ_b: np.ndarray) -> np.ndarray:
     """Overlap in [0, 1] between every frame of A and of B, (Na, Nb), by one matrix product."""
     a = occ_a.astype(np.float32)
     b = occ_b.astype(np.float32)
-    inter = a @ b.T
-    denom = np.minimum(a.sum(1)[:, None], b.sum(1)[None, :])
-    return np.where(denom > 0, inter / np.maximum(denom, 1), 0.0)
+    return _overlap(a @ b.T, a.sum(1)[:, None], b.sum(1)[None, :])
+
+
+def paired_covisibility(occ_a: np.ndarray, occ_b: np.ndarray) -> np.ndarray:
+    """Overlap in [0, 1] of row i of A with row i of B, (N,): the diagonal of :func:`covisibility` without the
+    N x N product."""
+    a = occ_a.astype(np.float32)
+    b = occ_b.astype(np.float32)
+    return _overlap((a * b).sum(1), a.sum(1), b.sum(1))

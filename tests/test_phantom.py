@@ -11,7 +11,7 @@ from conftest import kill_when, render, still_alive
 
 from colonmapper.data import open_sequence
 from colonmapper.data.labels import REGIONS
-from colonmapper.phantom import covisibility, load_coverage
+from colonmapper.phantom import covisibility, load_coverage, paired_covisibility
 from colonmapper.phantom.camera import project
 
 
@@ -143,3 +143,11 @@ def test_killed_phantom_resumes_to_the_same_files(tmp_path, python_exe):
 
     assert digest(out) == digest(tmp_path / "whole")  # every frame, label and pose as an uninterrupted run's
     assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no hidden leftovers
+
+
+def test_paired_covisibility_is_the_diagonal_of_covisibility():
+    rng = np.random.default_rng(0)
+    a, b = rng.random((30, 64)) < 0.3, rng.random((30, 64)) < 0.3
+    a[3] = False  # a frame that sees nothing overlaps nothing
+    assert np.allclose(paired_covisibility(a, b), np.diag(covisibility(a, b)))
+    assert paired_covisibility(a, b)[3] == 0.0 and paired_covisibility(a, a)[0] == 1.0

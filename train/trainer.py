@@ -328,8 +328,10 @@ class _Training:
             build_index(covis_files, int(mc["min_shared_points"]), int(mc["gt_min_overlap"]), list(cross_covis or [])),
             str(mc["positive_source"]),
         )
-        if mc.get("labelled_share") is not None:  # its errors (no labelled positive) before any work
-            sample_queries(self.index, 1, np.random.default_rng(0), float(mc["labelled_share"]))
+        share = mc.get("labelled_share")  # absent from runs saved before the option
+        self.labelled_share = None if share is None else float(share)
+        if self.labelled_share is not None:  # its errors (no labelled positive) before any work
+            sample_queries(self.index, 1, np.random.default_rng(0), self.labelled_share)
         self.seed = int(tc["seed"])
         torch.manual_seed(self.seed)
         self.model = DescriptorNet(dict(model_conf)).to(self.dev)
@@ -415,8 +417,7 @@ class _Training:
         rng = np.random.default_rng([self.seed, epoch])
         torch.manual_seed(self.seed * 100_003 + epoch)
         t_epoch = time.time()
-        share = mc.get("labelled_share")  # absent from runs saved before the option
-        queries = sample_queries(self.index, int(mc["queries_per_epoch"]), rng, None if share is None else float(share))
+        queries = sample_queries(self.index, int(mc["queries_per_epoch"]), rng, self.labelled_share)
         stats, first_chunk = _EpochStats(), 0
         partial = self.progress.partial
         if partial is not None and int(partial["epoch"]) == epoch:  # continue inside the epoch, exactly
