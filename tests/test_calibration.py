@@ -18,6 +18,8 @@ from colonmapper.thresholds import PAPER_THRESHOLDS, calibrated_likelihood, pape
 from colonmapper.train.calibrate import (
     calibrate,
     isotonic_fit,
+    pseudo_node_admissible,
+    pseudo_node_matrix,
     pseudo_node_scores,
     thresholds_from_scores,
     youden_threshold,
@@ -58,15 +60,31 @@ def test_too_few_pairs_is_refused():
         thresholds_from_scores(np.ones(5), np.zeros(100), np.ones(10))
 
 
+def _node_scores(sim, positive, admissible, query_pos, node_size=2):
+    seq_of = np.zeros(sim.shape[1], int)
+    scores, pos = pseudo_node_matrix(sim, seq_of, positive, node_size, np.asarray(query_pos))
+    return pseudo_node_scores(scores, pos, pseudo_node_admissible(admissible, seq_of, node_size))
+
+
 def test_pseudo_node_scores_take_the_best_image():
     sim = np.array([[1.0, 0.9, 0.2, 0.3, 0.1, 0.4]])
     positive = np.array([[False, True, False, False, False, False]])
     admissible = np.array([[False, False, True, True, True, True]])
-    pos, neg = pseudo_node_scores(sim, np.zeros(6, int), positive, admissible, node_size=2)
+    pos, neg = _node_scores(sim, positive, admissible, [0])
     assert pos.tolist() == [] and neg.tolist() == [0.3, 0.4]  # the query's own node (0, 1) is skipped
     positive[0, 3] = True
-    pos, neg = pseudo_node_scores(sim, np.zeros(6, int), positive, admissible, node_size=2)
+    pos, neg = _node_scores(sim, positive, admissible, [0])
     assert pos.tolist() == [0.3] and neg.tolist() == [0.4]
+
+
+def test_pseudo_node_scores_skip_the_own_node_of_a_query_after_unregistered_frames():
+    # the only query is image 4 (images 0-3 precede it, as unregistered frames do): its own node is {4, 5}, whose
+    # self-score 1.0 must not become a positive; node {0, 1} (that of image 0) is an ordinary negative
+    sim = np.array([[0.2, 0.3, 0.9, 0.8, 1.0, 0.95]])
+    positive = np.array([[False, False, True, False, False, True]])
+    admissible = np.array([[True, True, False, False, False, False]])
+    pos, neg = _node_scores(sim, positive, admissible, [4])
+    assert pos.tolist() == [0.9] and neg.tolist() == [0.3]
 
 
 def test_resolve_thresholds_choices():
@@ -243,7 +261,7 @@ def test_fit_tau_recovers_the_temperature_that_generated_the_true_nodes():
 
 
 def test_pseudo_node_matrix_masks_the_querys_own_node_and_ors_positives():
-    from colonmapper.train.calibrate import fit_rank_table, pseudo_node_matrix
+    from colonmapper.train.calibrate import fit_rank_table
 
     sim = np.array([[0.9, 0.8, 0.7, 0.6], [0.1, 0.2, 0.3, 0.4]])
     positive = np.array([[False, False, True, False], [True, False, False, False]])

@@ -132,34 +132,34 @@ def pseudo_node_bounds(seq_of: np.ndarray, node_size: int) -> np.ndarray:
     return np.asarray(starts + [len(seq_of)])
 
 
-def pseudo_node_scores(
-    sim: np.ndarray, seq_of: np.ndarray, positive: np.ndarray, admissible: np.ndarray, node_size: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Positive and negative pseudo-node scores from query x image similarities (images in sequence order)."""
-    ptr = pseudo_node_bounds(seq_of, node_size)
-    if sim.shape[0] == 0:
-        return np.zeros(0, sim.dtype), np.zeros(0, sim.dtype)
-    # one reduction per node over every query at once (a loop over queries x nodes took minutes at 25,600 frames)
-    scores = np.maximum.reduceat(sim, ptr[:-1], axis=1)
-    has_pos = np.logical_or.reduceat(positive, ptr[:-1], axis=1)
-    all_ok = np.logical_and.reduceat(admissible, ptr[:-1], axis=1)
-    q = np.arange(sim.shape[0])
-    own = (ptr[:-1][None, :] <= q[:, None]) & (q[:, None] < ptr[1:][None, :])  # a query's own node: trivially similar
-    return scores[has_pos & ~own], scores[~has_pos & all_ok & ~own]
-
-
 def pseudo_node_matrix(
     sim: np.ndarray, seq_of: np.ndarray, positive: np.ndarray, node_size: int, query_pos: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """(queries, pseudo-nodes) best-image scores and whether the node holds a covisible image; a query's own node
     (the one holding image ``query_pos[q]``) is -inf: it would be trivially similar."""
     ptr = pseudo_node_bounds(seq_of, node_size)
+    # one reduction per node over every query at once (a loop over queries x nodes took minutes at 25,600 frames)
     scores = np.maximum.reduceat(sim, ptr[:-1], axis=1).astype(np.float64)
     pos = np.logical_or.reduceat(positive, ptr[:-1], axis=1)
     own = np.searchsorted(ptr, np.asarray(query_pos), side="right") - 1
     scores[np.arange(sim.shape[0]), own] = -np.inf
     pos[np.arange(sim.shape[0]), own] = False
     return scores, pos
+
+
+def pseudo_node_admissible(admissible: np.ndarray, seq_of: np.ndarray, node_size: int) -> np.ndarray:
+    """(queries, pseudo-nodes): every image of the node may be a negative of the query."""
+    ptr = pseudo_node_bounds(seq_of, node_size)
+    return np.logical_and.reduceat(admissible, ptr[:-1], axis=1)
+
+
+def pseudo_node_scores(
+    scores: np.ndarray, positive_nodes: np.ndarray, admissible_nodes: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Positive and negative pseudo-node scores of :func:`pseudo_node_matrix`'s matrix: a node with a covisible image
+    is positive, a node whose images are all admissible negatives is negative; a query's own node is neither."""
+    valid = np.isfinite(scores)
+    return scores[positive_nodes & valid], scores[~positive_nodes & admissible_nodes & valid]
 
 
 TAU_GRID = np.geomspace(5e-4, 0.2, 64)
@@ -296,11 +296,13 @@ def calibrate(
     sim = q_desc @ desc.T
     positive = index.covisible[q_rows][:, rows].toarray() > 0
     admissible = negative_mask(index, q_rows, rows, "both")
-    pos, neg = pseudo_node_scores(sim, index.seq[rows], positive, admissible, int(conf["node_size"]))
+    # query q is image np.flatnonzero(reg)[q] of `rows`: its own node is found by that position, not by q
+    matrix, matrix_pos = pseudo_node_matrix(sim, index.seq[rows], positive, int(conf["node_size"]), np.flatnonzero(reg))
+    node_ok = pseudo_node_admissible(admissible, index.seq[rows], int(conf["node_size"]))
+    pos, neg = pseudo_node_scores(matrix, matrix_pos, node_ok)
     rng = np.random.default_rng(0)
     pos, neg = (subsample(v, int(conf["max_scores"]), rng) for v in (pos, neg))
     th = thresholds_from_scores(pos, neg, consecutive, conf)
-    matrix, matrix_pos = pseudo_node_matrix(sim, index.seq[rows], positive, int(conf["node_size"]), np.flatnonzero(reg))
     fit_rows = np.sort(subsample(np.arange(len(matrix)), int(conf["max_tau_queries"]), rng))
     fit = fit_tau(matrix[fit_rows], matrix_pos[fit_rows])
     th["tau"] = fit["tau"]
