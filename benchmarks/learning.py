@@ -11,7 +11,8 @@ Patients (phantom seeds), each used for one role only:
                        exploration 1 vs withdrawal of exploration 0); the reported numbers, never used to choose
 
 Rows: untrained, handcrafted (bag of RootSIFT words), phantom-pretrained without fine-tuning, the recipe and its
-ablations (positives easy / semihard / hard, negatives same / other sequence, GeM / NetVLAD; 3 seeds each), the
+ablations (positives easy / semihard / hard, negatives same / other sequence, GeM / NetVLAD / MixVPR / BoQ, triplet /
+multi-similarity loss; 3 seeds each), the
 recipe's parts removed one at a time (augmentation, schedule, pretraining, data: 1 seed), the old demo recipe, and
 as a ceiling SIFT + RANSAC re-ranking of the recipe's top 20 (a number to compare to, not a method to ship).
 
@@ -70,13 +71,17 @@ RECIPE = {
     "train": {"epochs": 3, "batch_size": 8, "patience": 3},
     "augment": RECIPE_AUGMENT,
 }
+RECIPE_ROW = "recipe (hard, same, GeM)"
 # name -> (overrides of MODEL, overrides of RECIPE, training patients, seeds); "pretrained" stands for the backbone
 ABLATION = {
-    "recipe (hard, same, GeM)": ({}, {}, "all", 3),
+    RECIPE_ROW: ({}, {}, "all", 3),
     "easy positives": ({}, {"mining": {"positive": "easy"}}, "all", 3),
     "semihard positives": ({}, {"mining": {"positive": "semihard"}}, "all", 3),
     "other-sequence negatives": ({}, {"mining": {"negatives": {"source": "other"}}}, "all", 3),
     "NetVLAD": ({"aggregation": "netvlad", "num_clusters": 64}, {}, "all", 3),
+    "MixVPR": ({"aggregation": "mixvpr"}, {}, "all", 3),
+    "BoQ": ({"aggregation": "boq"}, {}, "all", 3),
+    "multi-similarity loss": ({}, {"train": {"loss": "multisimilarity"}}, "all", 3),
     "- augmentation": ({}, {"augment": {"enabled": False}}, "all", 1),
     "- schedule (constant lr)": ({}, {"optim": {"schedule": "constant", "warmup_steps": 0}}, "all", 1),
     "- pretraining (from scratch)": ({"pretrained": "none"}, {"optim": {"lr": 3e-4}}, "all", 1),
@@ -239,8 +244,25 @@ def choose_on_validation(results: dict[str, dict]) -> str:
     return max(results, key=lambda k: float(np.mean([r["best_val_map"] for r in results[k]["runs"]])))
 
 
-def claims(results: dict[str, dict]) -> list[dict]:
-    """The paper's training claims, each with the numbers that decide it here (mean of intra + cross mAP)."""
+# (statement, a, b): does row a beat row b? The paper's training claims ...
+PAPER_CLAIMS = (
+    ("hard positives beat easy positives", RECIPE_ROW, "easy positives"),
+    ("hard positives beat semihard positives", RECIPE_ROW, "semihard positives"),
+    ("same-sequence negatives beat other-sequence negatives", RECIPE_ROW, "other-sequence negatives"),
+    ("NetVLAD beats GeM", "NetVLAD", RECIPE_ROW),
+)
+# ... and the heads and loss this framework adds as options, each against the paper's recipe on the same budget
+OPTIONS = (
+    ("MixVPR beats GeM", "MixVPR", RECIPE_ROW),
+    ("BoQ beats GeM", "BoQ", RECIPE_ROW),
+    ("the multi-similarity loss beats the triplet loss", "multi-similarity loss", RECIPE_ROW),
+)
+
+
+def claims(results: dict[str, dict], statements: tuple = PAPER_CLAIMS) -> list[dict]:
+    """Each statement with the numbers that decide it here (mean of intra + cross mAP over seeds; it holds when the
+    difference exceeds the sum of the two rows' seed standard deviations); statements whose rows did not run are
+    left out."""
 
     def stat(name):
         runs = results[name]["runs"]
@@ -248,16 +270,9 @@ def claims(results: dict[str, dict]) -> list[dict]:
         return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0
 
     rows = []
-    for claim, a, b in (
-        ("hard positives beat easy positives", "recipe (hard, same, GeM)", "easy positives"),
-        ("hard positives beat semihard positives", "recipe (hard, same, GeM)", "semihard positives"),
-        (
-            "same-sequence negatives beat other-sequence negatives",
-            "recipe (hard, same, GeM)",
-            "other-sequence negatives",
-        ),
-        ("NetVLAD beats GeM", "NetVLAD", "recipe (hard, same, GeM)"),
-    ):
+    for claim, a, b in statements:
+        if a not in results or b not in results:
+            continue
         (ma, sa), (mb, sb) = stat(a), stat(b)
         diff = ma - mb
         verdict = "holds" if diff > sa + sb else ("reversed" if -diff > sa + sb else "within the seeds' spread")
@@ -282,7 +297,9 @@ def main() -> None:
     ap.add_argument("--only", default=None, help="comma-separated ablation names to run (default: all)")
     ap.add_argument("--figure-only", action="store_true", help="redraw docs/learning.png from results/learning.json")
     ap.add_argument(
-        "--reselect", action="store_true", help="rechoose the best configuration of results/learning.json on validation"
+        "--reselect",
+        action="store_true",
+        help="rechoose the best configuration of results/learning.json on validation and recompute its claims",
     )
     args = ap.parse_args()
     if args.reselect:
@@ -290,6 +307,8 @@ def main() -> None:
         best_name = choose_on_validation(d["ablation"])
         if best_name != d["targets"]["best"]:
             sys.exit(f"validation chooses '{best_name}', not the stored '{d['targets']['best']}': rerun the benchmark")
+        d["claims"] = claims(d["ablation"])
+        d["options"] = claims(d["ablation"], OPTIONS)
         d["targets"]["chosen_on"] = f"validation patients {d['seeds']['val']} (mean best_val_map over seeds)"
         d["targets"]["validation_mAP"] = {
             k: float(np.mean([r["best_val_map"] for r in v["runs"]])) for k, v in d["ablation"].items()
@@ -345,7 +364,8 @@ def main() -> None:
         }
         model["input_size"] = [64, 64]
         pre_conf["model"] = {"input_size": [64, 64], "pretrained": "none"}
-        ablation = {k: (m, r, d, 1) for k, (m, r, d, _) in list(ABLATION.items())[:5]}
+        # one seed each; the first five rows unless --only names others
+        ablation = {k: (m, r, d, 1) for k, (m, r, d, _) in list(ABLATION.items())[: None if args.only else 5]}
     if args.only:
         keep = set(args.only.split(","))
         unknown = keep - set(ablation)
@@ -470,7 +490,7 @@ def main() -> None:
             model_describer(load_descriptor(pretrained), cache), benches
         ),
     }
-    claim_rows = claims(results) if all(k in results for k in ("easy positives", "NetVLAD")) else []
+    claim_rows, option_rows = claims(results), claims(results, OPTIONS)
     ut, hc = baselines["untrained"], baselines["handcrafted"]
     best = results[best_name]
     targets = {
@@ -518,6 +538,7 @@ def main() -> None:
         "ceiling": ceiling,
         "separation": separation,
         "claims": claim_rows,
+        "options": option_rows,
         "targets": targets,
         "curves": curves,
         "times_s": times,
@@ -525,7 +546,7 @@ def main() -> None:
     # a partial run (--only) must not replace the full benchmark's results
     name = "learning_quick" if args.quick else ("learning_only" if args.only else "learning")
     report(name, table, payload)
-    for c in claim_rows:
+    for c in claim_rows + option_rows:
         print(f"{c['claim']}: {c['verdict']} ({c['a']} {c['mAP_sum_a']} vs {c['b']} {c['mAP_sum_b']})")
     print(json.dumps(targets))
     fig = DOCS / (f"{name}.png")

@@ -31,6 +31,7 @@ import shlex
 import shutil
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -58,69 +59,68 @@ from colonmapper.suite import compare_records, evaluate_patient, open_network, p
 from colonmapper.suite import default_conf as suite_default  # noqa: E402
 from colonmapper.train import RECIPE_AUGMENT, train  # noqa: E402
 
-# name -> (model overrides, training overrides) on the demo's recipe (conf/demo.yaml `train`: easy positives,
-# lr 1e-4, 4 epochs of 240 queries, layer1 frozen, no augmentation); no name has a comma (--recipes splits on them)
-RECIPES: dict[str, tuple[dict, dict]] = {
-    "demo": ({}, {}),
-    "bn fixed": ({"bn_statistics": "fixed"}, {}),
-    "bn fixed + augment": ({"bn_statistics": "fixed"}, {"augment": RECIPE_AUGMENT}),
-    "bn fixed lr 2e-5": ({"bn_statistics": "fixed"}, {"optim": {"lr": 2.0e-5}}),
-    "augment": ({}, {"augment": RECIPE_AUGMENT}),
-    "hard positives + bn fixed": ({"bn_statistics": "fixed"}, {"mining": {"positive": "hard"}}),
-    "bn fixed + augment lr 2e-5": ({"bn_statistics": "fixed"}, {"augment": RECIPE_AUGMENT, "optim": {"lr": 2.0e-5}}),
-    "bn fixed + augment + 8 epochs": ({"bn_statistics": "fixed"}, {"augment": RECIPE_AUGMENT, "train": {"epochs": 8}}),
-    "bn fixed + augment + frozen up to layer2": (
-        {"bn_statistics": "fixed", "freeze": "layer2"},
-        {"augment": RECIPE_AUGMENT},
-    ),
-    "verified positives + bn fixed + augment lr 2e-5": (
-        {"bn_statistics": "fixed"},
-        {"augment": RECIPE_AUGMENT, "optim": {"lr": 2.0e-5}},
-    ),
-    "verified positives + bn fixed + augment": ({"bn_statistics": "fixed"}, {"augment": RECIPE_AUGMENT}),
-    "verified positives + bn fixed": ({"bn_statistics": "fixed"}, {}),
-    "dense verified positives as half the queries + bn fixed + augment lr 2e-5": (
-        {"bn_statistics": "fixed"},
-        {"augment": RECIPE_AUGMENT, "optim": {"lr": 2.0e-5}, "mining": {"labelled_share": 0.5}},
-    ),
-    "dense verified positives as half the queries + bn fixed + augment": (
-        {"bn_statistics": "fixed"},
-        {"augment": RECIPE_AUGMENT, "mining": {"labelled_share": 0.5}},
-    ),
-    # a bound, not a user's path: exploration 0's exact ground-truth covisibility (every pair that sees common
-    # tissue, entry and withdrawal included) in place of COLMAP's; still nothing of exploration 1
-    "ground truth of exploration 0 (bound) + bn fixed + augment lr 2e-5": (
-        {"bn_statistics": "fixed"},
-        {"augment": RECIPE_AUGMENT, "optim": {"lr": 2.0e-5}},
-    ),
-    "ground truth of exploration 0 (bound) + bn fixed + augment": (
-        {"bn_statistics": "fixed"},
-        {"augment": RECIPE_AUGMENT},
-    ),
-    # a second bound: also exploration 1's entry, its ground truth and its pairs with exploration 0 (the change
-    # between explorations, seen on frames the retrieval queries are not: they are exploration 1's withdrawal)
-    "ground truth with exploration 1's entry (bound) + bn fixed + augment lr 2e-5": (
-        {"bn_statistics": "fixed"},
-        {"augment": RECIPE_AUGMENT, "optim": {"lr": 2.0e-5}},
-    ),
-}
-GROUND_TRUTH = {n for n in RECIPES if n.startswith("ground truth of exploration 0")}
-CROSS_ENTRY = {n for n in RECIPES if n.startswith("ground truth with exploration 1's entry")}
-# recipes that train on `colonmapper link`'s matcher-verified positives across entry and withdrawal too: the
-# link options that write them (positives.csv), by recipe; the inliers from the validation probe (at 15 every
-# pair of both validation patients was true by ground truth, at 11 77-97 %)
-POSITIVE_LINK = {
-    **{n: {"positive_inliers": 15, "positive_radius": 4} for n in RECIPES if n.startswith("verified positives")},
-    **{n: {"positive_inliers": 15, "positive_radius": 8} for n in RECIPES if n.startswith("dense verified")},
-}
 NO_POSITIVES = {"positive_inliers": 0, "positive_radius": 0}
+# `colonmapper link`'s matcher-verified positives across entry and withdrawal (positives.csv), at the inliers of the
+# validation probe (at 15 every pair of both validation patients was true by ground truth, at 11 77-97 %)
+VERIFIED = {"positive_inliers": 15, "positive_radius": 4}
+DENSE = {"positive_inliers": 15, "positive_radius": 8}
+DATA = ("colmap", "groundtruth", "cross_entry")
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """Model and training overrides on the demo's recipe (conf/demo.yaml `train`: easy positives, lr 1e-4, 4 epochs
+    of 240 queries, layer1 frozen, no augmentation), the supervision it trains on and the link options of its
+    positives. ``data``: ``colmap`` (the user's path: exploration 0's COLMAP covisibility and its links),
+    ``groundtruth`` (a bound: exploration 0's exact ground-truth covisibility, every pair that sees common tissue,
+    entry and withdrawal included; still nothing of exploration 1) or ``cross_entry`` (a second bound: that, and
+    exploration 1's entry with its ground truth and its pairs with exploration 0: the change between explorations,
+    seen on frames the retrieval queries are not, as they are exploration 1's withdrawal)."""
+
+    model: dict = field(default_factory=dict)
+    training: dict = field(default_factory=dict)
+    data: str = "colmap"
+    link: dict = field(default_factory=lambda: dict(NO_POSITIVES))
+
+    def __post_init__(self) -> None:
+        if self.data not in DATA:
+            raise ValueError(f"Recipe.data: {self.data!r} is not one of {DATA}")
+
+
+BN = {"bn_statistics": "fixed"}
+AUG = {"augment": RECIPE_AUGMENT}
+AUG_LOW = {"augment": RECIPE_AUGMENT, "optim": {"lr": 2.0e-5}}
+# no name has a comma (--recipes splits on them)
+RECIPES: dict[str, Recipe] = {
+    "demo": Recipe(),
+    "bn fixed": Recipe(BN),
+    "bn fixed + augment": Recipe(BN, AUG),
+    "bn fixed lr 2e-5": Recipe(BN, {"optim": {"lr": 2.0e-5}}),
+    "augment": Recipe({}, AUG),
+    "hard positives + bn fixed": Recipe(BN, {"mining": {"positive": "hard"}}),
+    "bn fixed + augment lr 2e-5": Recipe(BN, AUG_LOW),
+    "bn fixed + augment + 8 epochs": Recipe(BN, {**AUG, "train": {"epochs": 8}}),
+    "bn fixed + augment + frozen up to layer2": Recipe({**BN, "freeze": "layer2"}, AUG),
+    "verified positives + bn fixed + augment lr 2e-5": Recipe(BN, AUG_LOW, link=VERIFIED),
+    "verified positives + bn fixed + augment": Recipe(BN, AUG, link=VERIFIED),
+    "verified positives + bn fixed": Recipe(BN, link=VERIFIED),
+    "dense verified positives as half the queries + bn fixed + augment lr 2e-5": Recipe(
+        BN, {**AUG_LOW, "mining": {"labelled_share": 0.5}}, link=DENSE
+    ),
+    "dense verified positives as half the queries + bn fixed + augment": Recipe(
+        BN, {**AUG, "mining": {"labelled_share": 0.5}}, link=DENSE
+    ),
+    "ground truth of exploration 0 (bound) + bn fixed + augment lr 2e-5": Recipe(BN, AUG_LOW, "groundtruth"),
+    "ground truth of exploration 0 (bound) + bn fixed + augment": Recipe(BN, AUG, "groundtruth"),
+    "ground truth with exploration 1's entry (bound) + bn fixed + augment lr 2e-5": Recipe(BN, AUG_LOW, "cross_entry"),
+}
 DEVICE = str(resolve_device("auto"))
 HELD_OUT_LOC = ("cross_entry", "cross_withdrawal")
 
 
-def positives_key(recipe: str | None) -> tuple:
-    """The link options of a recipe's positives, hashable (one covis copy per distinct set)."""
-    return tuple(sorted(POSITIVE_LINK.get(recipe, NO_POSITIVES).items()))
+def positives_key(link: dict) -> tuple:
+    """Link options, hashable (one covis copy per distinct set)."""
+    return tuple(sorted(link.items()))
 
 
 def patient_covis(p, work: Path) -> tuple[Path, dict]:
@@ -156,20 +156,24 @@ def cross_entry_files(p, work: Path, entry_frames: int) -> tuple[list[str], list
     return [str(groundtruth_file(p, work)), str(c1)], [str(x)]
 
 
-def linked_covis(covis: Path, p, start: str, folder: Path, positives: dict = NO_POSITIVES) -> tuple[Path, dict]:
+def linked_covis(
+    covis: Path, p, start: str, folder: Path, positives: dict = NO_POSITIVES, links: list | None = None
+) -> tuple[Path, dict]:
     """A copy of ``covis`` with the cluster links ``colonmapper link`` decides with the start descriptor beside it
     and, with ``positives`` (link options), its matcher-verified positives (``positives.csv``); returns the copy and the
-    links' (and positives') precision / recall against the phantom's ground truth."""
+    links' (and positives') precision / recall against the phantom's ground truth, and the links themselves
+    (``linked``). ``links``: those of an earlier call on the same covis, written without verifying again (the
+    positive options do not change which clusters link)."""
     folder.mkdir(parents=True, exist_ok=True)
     dst = folder / "covis.npz"
     shutil.copyfile(covis, dst)
     cv = load_covis(dst)
     clusters = len({int(c) for c in cv["cluster"] if c >= 0})  # -1: a frame COLMAP did not register
     truth = set(cluster_links_from_groundtruth(cv, p.exploration(0)))
-    auto: list[tuple[int, int]] = []
+    auto: list[tuple[int, int]] = list(links or [])
     res: dict = {"positives": []}
     t0 = time.time()
-    if clusters >= 2:
+    if clusters >= 2 and (links is None or positives["positive_inliers"] > 0):
         res = link_sequence(dst, open_network(start, None, DEVICE, "start").network, positives, DEVICE)
         auto = [(q["cluster_a"], q["cluster_b"]) for q in res["pairs"] if q["linked"]]
     write_pairs_csv(folder / "cluster_links.csv", auto, ("cluster_a", "cluster_b"))
@@ -183,6 +187,7 @@ def linked_covis(covis: Path, p, start: str, folder: Path, positives: dict = NO_
         "link_precision": len(kept & truth) / len(kept) if kept else 1.0,
         "link_recall": len(kept & truth) / len(truth) if truth else 1.0,
         "link_seconds": time.time() - t0,
+        "linked": auto,
         **(
             {"positives": len(res["positives"]), "positives_precision": res.get("positives_precision")}
             if positives["positive_inliers"] > 0
@@ -244,37 +249,44 @@ def main() -> None:
         t0 = time.time()
         pwork = work / f"patient_{p.seed:04d}"
         colmap_file, crow = patient_covis(p, pwork)
-        covis_by_link = {}
-        for key in sorted({positives_key(name) for name in names} | {positives_key(None)}):
+        covis_by_link, linked = {}, None
+        # the recipes' positive options first: a link run with positives decides the same links as one without,
+        # so the plain covis copy reuses them instead of verifying every cluster pair a second time
+        keys = {positives_key(RECIPES[name].link) for name in names} - {positives_key(NO_POSITIVES)}
+        for key in [*sorted(keys), positives_key(NO_POSITIVES)]:
             opts = dict(key)
             n, r = opts["positive_inliers"], opts["positive_radius"]
             sub = "covis" if n == 0 else f"covis_positives_{n}" + (f"_r{r}" if r != 4 else "")
-            covis_by_link[key], links = linked_covis(
-                colmap_file, p, start_path, pwork / start.fingerprint / sub / "exploration_00", opts
+            covis_by_link[key], stats = linked_covis(
+                colmap_file, p, start_path, pwork / start.fingerprint / sub / "exploration_00", opts, linked
             )
+            linked = stats.pop("linked")
             if n == 0:
                 per_patient[str(p.seed)] = {
                     "registered": crow.get("registered"),
                     "frames": crow.get("frames"),
                     "covis_seconds": crow.get("seconds"),
-                    **links,
+                    **stats,
                     "recipes": {},
+                    **per_patient.get(str(p.seed), {}),
                 }
             else:
-                per_patient[str(p.seed)][sub.removeprefix("covis_")] = {k: links[k] for k in ("positives", "positives_precision",
-                                                                                    "link_seconds")}  # fmt: skip
+                per_patient.setdefault(str(p.seed), {})[sub.removeprefix("covis_")] = {
+                    k: stats[k] for k in ("positives", "positives_precision", "link_seconds")
+                }
         records["no fine-tuning"].append(evaluate_patient(start, p, conf, cache_root))
         for name in names:
-            m_over, t_over = RECIPES[name]
+            recipe = RECIPES[name]
             run_dir = pwork / start.fingerprint / name.replace(" ", "_").replace("+", "").replace(",", "")
             t1 = time.time()
-            covis_files, cross = [str(covis_by_link[positives_key(name)])], None
-            if name in GROUND_TRUTH:
+            covis_files, cross = [str(covis_by_link[positives_key(recipe.link)])], None
+            if recipe.data == "groundtruth":
                 covis_files = [str(groundtruth_file(p, pwork))]
-            elif name in CROSS_ENTRY:
+            elif recipe.data == "cross_entry":
                 covis_files, cross = cross_entry_files(p, pwork, int(conf["cohort"]["frames_per_phase"]))
-            res = train(merge_conf(base_model, m_over), covis_files, run_dir, conf=merge_conf(base_train, t_over),
-                        device=DEVICE, resume=True, cross_covis=cross)  # fmt: skip
+            res = train(merge_conf(base_model, recipe.model), covis_files, run_dir,
+                        conf=merge_conf(base_train, recipe.training), device=DEVICE, resume=True,
+                        cross_covis=cross)  # fmt: skip
             tuned = open_network(str(run_dir / "best.pt"), None, DEVICE, name)
             records.setdefault(name, []).append(evaluate_patient(tuned, p, conf, cache_root))
             per_patient[str(p.seed)]["recipes"][name] = {
@@ -308,7 +320,13 @@ def main() -> None:
             "seeds": [p.seed for p in patients],
             "start": {"entry": args.start, "fingerprint": start.fingerprint, "input_size": size},
             "recipes": {
-                n: {"model": RECIPES[n][0], "training": RECIPES[n][1], "link": dict(positives_key(n))} for n in names
+                n: {
+                    "model": RECIPES[n].model,
+                    "training": RECIPES[n].training,
+                    "data": RECIPES[n].data,
+                    "link": RECIPES[n].link,
+                }
+                for n in names
             },
             "base": {"model": base_model, "training": base_train},
             "comparisons": comparisons,

@@ -106,6 +106,9 @@ def learning_extra(d: dict) -> list[str]:
     if d.get("claims"):
         lines += ["", "The paper's training claims (sum of intra and cross mAP, mean ± std over seeds):", ""]
         lines += table(d["claims"])
+    if d.get("options"):
+        lines += ["", "The heads and loss added as options, each against the paper's recipe (the same measure):", ""]
+        lines += table(d["options"])
     if d.get("targets"):
         lines += [
             "",
