@@ -18,7 +18,7 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -n auto --maxprocesses 2 --dist loadfile tests
 
 clean:
 	rm -rf demo_out build *.egg-info

@@ -18,6 +18,7 @@ as a ceiling SIFT + RANSAC re-ranking of the recipe's top 20 (a number to compar
 
     python benchmarks/learning.py            # about 80 min on 2 cores; writes results/learning.json, docs/learning.png
     python benchmarks/learning.py --quick    # smoke test, a few minutes
+    python benchmarks/learning.py --only "MixVPR,BoQ,multi-similarity loss" --name learning_heads  # + the recipe
 """
 
 from __future__ import annotations
@@ -295,6 +296,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="smoke test: tiny cohort, 1 epoch, 1 seed")
     ap.add_argument("--out", default="benchmarks/_learning", help="cohort, checkpoints and logs (reused on a rerun)")
     ap.add_argument("--only", default=None, help="comma-separated ablation names to run (default: all)")
+    ap.add_argument("--name", default=None, help="results/<name>.json of an --only run (default learning_only)")
     ap.add_argument("--figure-only", action="store_true", help="redraw docs/learning.png from results/learning.json")
     ap.add_argument(
         "--reselect",
@@ -302,6 +304,8 @@ def main() -> None:
         help="rechoose the best configuration of results/learning.json on validation and recompute its claims",
     )
     args = ap.parse_args()
+    if args.name is not None and (not args.only or args.name == "learning" or not args.name.startswith("learning")):
+        ap.error("--name: only with --only, a name starting with 'learning' other than 'learning' itself")
     if args.reselect:
         d = json.loads((RESULTS / "learning.json").read_text())
         best_name = choose_on_validation(d["ablation"])
@@ -544,7 +548,7 @@ def main() -> None:
         "times_s": times,
     }
     # a partial run (--only) must not replace the full benchmark's results
-    name = "learning_quick" if args.quick else ("learning_only" if args.only else "learning")
+    name = "learning_quick" if args.quick else ((args.name or "learning_only") if args.only else "learning")
     report(name, table, payload)
     for c in claim_rows + option_rows:
         print(f"{c['claim']}: {c['verdict']} ({c['a']} {c['mAP_sum_a']} vs {c['b']} {c['mAP_sum_b']})")
