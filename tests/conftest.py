@@ -91,4 +91,3 @@ def snippet256(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def python_exe() -> str:
     return sys.executable
-
