@@ -249,9 +249,12 @@ def main() -> None:
         t0 = time.time()
         pwork = work / f"patient_{p.seed:04d}"
         colmap_file, crow = patient_covis(p, pwork)
-        covis_by_link, linked = {}, None
+        entry = per_patient[str(p.seed)] = {"registered": crow.get("registered"), "frames": crow.get("frames"),
+                                            "covis_seconds": crow.get("seconds"), "recipes": {}}  # fmt: skip
+        covis_by_link, linked, link_seconds = {}, None, None
         # the recipes' positive options first: a link run with positives decides the same links as one without,
-        # so the plain covis copy reuses them instead of verifying every cluster pair a second time
+        # so the plain covis copy reuses them (and reports the seconds of the run that decided them) instead of
+        # verifying every cluster pair a second time
         keys = {positives_key(RECIPES[name].link) for name in names} - {positives_key(NO_POSITIVES)}
         for key in [*sorted(keys), positives_key(NO_POSITIVES)]:
             opts = dict(key)
@@ -260,20 +263,14 @@ def main() -> None:
             covis_by_link[key], stats = linked_covis(
                 colmap_file, p, start_path, pwork / start.fingerprint / sub / "exploration_00", opts, linked
             )
+            if linked is None:
+                link_seconds = stats["link_seconds"]
             linked = stats.pop("linked")
             if n == 0:
-                per_patient[str(p.seed)] = {
-                    "registered": crow.get("registered"),
-                    "frames": crow.get("frames"),
-                    "covis_seconds": crow.get("seconds"),
-                    **stats,
-                    "recipes": {},
-                    **per_patient.get(str(p.seed), {}),
-                }
+                entry.update(stats, link_seconds=link_seconds)
             else:
-                per_patient.setdefault(str(p.seed), {})[sub.removeprefix("covis_")] = {
-                    k: stats[k] for k in ("positives", "positives_precision", "link_seconds")
-                }
+                entry[sub.removeprefix("covis_")] = {k: stats[k] for k in ("positives", "positives_precision",
+                                                                            "link_seconds")}  # fmt: skip
         records["no fine-tuning"].append(evaluate_patient(start, p, conf, cache_root))
         for name in names:
             recipe = RECIPES[name]
