@@ -1,30 +1,32 @@
-"""Rotation-averaged descriptors: does describing each frame at several rolls (0 / 180 or 0 / 90 / 180 / 270
-degrees, the descriptors averaged and normalised again) tell places apart better than one view?
+"""Rotation-averaged descriptors (``model.views``): does describing each frame at several rolls (0 / 180 or
+0 / 90 / 180 / 270 degrees, the descriptors averaged and normalised again) tell places apart better than one view?
 
 A colonoscope rolls about its axis, and the phantom's two explorations of a patient pass one place at different
 rolls; the backbone is trained with roll augmentation, but a convolutional feature is not rotation invariant. Every
 averaged row is compared with the same model on one view (paired: the same patients and queries, the suite's
 measurement and intervals). Chosen on the validation patients (``--split val``); the test patients measure it once.
+The averaged rows keep the thresholds the checkpoint was calibrated with at one view; ``--calibrated`` adds a
+checkpoint of the same weights at more views with thresholds fitted at those views (``colonmapper export
+format=checkpoint views=2``, then ``colonmapper calibrate``), compared with the one-view row too.
 
     python benchmarks/rotations.py --split val
-    python benchmarks/rotations.py --split test --views 1,4 --name rotations_test
+    python benchmarks/rotations.py --split test --views 1,2 --name rotations_test
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import logging
 import sys
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import print_comparisons, report, suite_metrics  # noqa: E402
 
 from colonmapper.conf import merge_conf  # noqa: E402
-from colonmapper.models import describe_array  # noqa: E402
+from colonmapper.models import describe_array, fingerprint, model_fingerprint, set_views  # noqa: E402
 from colonmapper.runtime import resolve_device  # noqa: E402
 from colonmapper.suite import compare_records, evaluate_patient, open_network, prepare_cohort, summarize  # noqa: E402
 from colonmapper.suite import default_conf as suite_default  # noqa: E402
@@ -33,16 +35,16 @@ logger = logging.getLogger("rotations")
 KEYS = ("retrieval.intra.mAP", "retrieval.cross.mAP", "localization.all.SI+R.pr_auc", "localization.all.Bayes+R.pr_auc")
 
 
-def rotation_averaged(model, views: int):
-    """images (N, H, W, 3) uint8 -> the mean of the descriptors of ``views`` rolls (multiples of 360 / views
-    degrees; square frames, so a quarter turn keeps the shape), normalised."""
-
-    def describe(images: np.ndarray) -> np.ndarray:
-        d = sum(describe_array(model, np.ascontiguousarray(np.rot90(images, k * 4 // views, axes=(1, 2))))
-                for k in range(views))  # fmt: skip
-        return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
-
-    return describe
+def at_views(base, views: int):
+    """The suite's describer of ``base`` (a checkpoint at one view) describing at ``views`` rolls, its thresholds
+    kept; the descriptors are cached under their own fingerprint."""
+    net = copy.deepcopy(base.network)
+    set_views(net, views)
+    net.fingerprint = model_fingerprint(net)
+    return dataclasses.replace(
+        base, name=f"{views} views", describe=lambda imgs: describe_array(net, imgs), fingerprint=net.fingerprint,
+        network=net,
+    )  # fmt: skip
 
 
 def main() -> None:
@@ -50,6 +52,9 @@ def main() -> None:
     ap.add_argument("--split", choices=("val", "test"), default="val")
     ap.add_argument("--checkpoint", default="phantom", help="the model (default: the shipped backbone)")
     ap.add_argument("--views", default="1,2,4", help="comma-separated view counts, each 1, 2 or 4; 1 is the baseline")
+    ap.add_argument(
+        "--calibrated", default=None, help="a checkpoint of the same weights at more views, calibrated there"
+    )
     ap.add_argument("--name", default=None, help="results/<name>.json (default rotations_<split>)")
     args = ap.parse_args()
     views = [int(v) for v in args.views.split(",")]
@@ -60,20 +65,27 @@ def main() -> None:
     patients = prepare_cohort(conf)
     base = open_network(args.checkpoint, None, str(resolve_device("auto")), "1 view")
     cache_root = Path(conf["cohort"]["dir"]) / "descriptors"
-    records: dict[int, list[dict]] = {}
-    for v in views:
-        d = base if v == 1 else dataclasses.replace(
-            base, name=f"{v} views", describe=rotation_averaged(base.network, v), network=None, fingerprint=None
-        )  # fmt: skip
+    describers = {v: base if v == 1 else at_views(base, v) for v in views}
+    if args.calibrated:
+        cal = open_network(args.calibrated, None, str(resolve_device("auto")), "calibrated")
+        if fingerprint(cal.network.state_dict()) != base.fingerprint or cal.network.views == 1:
+            ap.error(f"--calibrated {args.calibrated}: expected the checkpoint's weights at more than one view")
+        describers[f"{cal.network.views} views, calibrated"] = cal
+    records: dict = {}
+    for v, d in describers.items():
         records[v] = [evaluate_patient(d, p, conf, cache_root) for p in patients]
-        logger.info("%d views: %s", v, suite_metrics(summarize(records[v])))
+        logger.info("%s views: %s", v, suite_metrics(summarize(records[v])))
     rows = [{"views": v, **suite_metrics(summarize(r))} for v, r in records.items()]
     comparisons = {}
-    for v in views:
+    for v in records:
         if v != 1:
             c = compare_records(records[v], records[1], conf["bootstrap"])
-            comparisons[f"{v} views - 1 view"] = {k: c[k] for k in KEYS}
+            comparisons[f"{v} views - 1 view" if isinstance(v, int) else f"{v} - 1 view"] = {k: c[k] for k in KEYS}
     print_comparisons(comparisons)
+    calibrated = args.calibrated and {
+        "entry": args.calibrated,
+        "fingerprint": describers[list(describers)[-1]].fingerprint,
+    }
     report(
         args.name or f"rotations_{args.split}",
         rows,
@@ -81,6 +93,7 @@ def main() -> None:
             "split": args.split,
             "seeds": [p.seed for p in patients],
             "checkpoint": {"entry": args.checkpoint, "fingerprint": base.fingerprint, "input_size": base.input_size},
+            "calibrated": calibrated,
             "comparisons": comparisons,
             "bootstrap": conf["bootstrap"],
             "command": " ".join(["python benchmarks/rotations.py", *sys.argv[1:]]),

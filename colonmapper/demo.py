@@ -219,6 +219,7 @@ def demo_model_conf(d: DemoRun) -> dict:
         "input_size": [size, size],
         "pretrained": d.tc["pretrained"],
         "freeze": "layer1",
+        "views": int(d.tc["views"]),
     }
 
 

@@ -115,6 +115,9 @@ RULES: dict[str, Rule] = {
     # training
     "model.bn_statistics": Rule("choice", choices=("train", "fixed")),
     "model.freeze_bn": B(),
+    "model.views": I(1, 4),  # 1, 2 or 4: the network refuses 3
+    "views": I(1, 4, null=True),  # export
+    "train.views": I(1, 4),  # demo
     "train.epochs": I(1),
     "train.batch_size": I(1),
     "train.margin": F(0, lo_open=True),

@@ -22,4 +22,5 @@ train:
   input_size: 160       # the shipped backbone's input (benchmarks/backbones.py)
   positive: easy        # benchmarks/learning.py: hard positives undo the pretrained start on held-out patients
   pretrained: phantom   # the shipped phantom-pretrained ResNet-18 (models/weights); none: from scratch
+  views: 2              # describe at 0 and 180 degrees, as the shipped backbone does (benchmarks/rotations.py)
   augment: false

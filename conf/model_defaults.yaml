@@ -20,5 +20,7 @@ boq_rows: 8           # BoQ: descriptor = dim x rows
 projection: none      # none | linear
 out_dim: 256          # with projection=linear
 input_size: [480, 640]
+views: 1              # describe time (eval mode): the mean descriptor of the input turned by 0 / 180 degrees (2) or
+                      # by quarter turns (4, square input_size only); a colonoscope rolls, a convolution does not
 mean: [0.485, 0.456, 0.406]
 std: [0.229, 0.224, 0.225]

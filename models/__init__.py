@@ -27,6 +27,8 @@ _WHERE = {
     "build_backbone": "networks",
     "freeze_backbone": "networks",
     "init_netvlad": "networks",
+    "check_views": "networks",
+    "set_views": "networks",
     "open_describer": "describer",
     "describe_array": "describer",
     "sequence_descriptors": "describer",

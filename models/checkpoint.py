@@ -25,19 +25,22 @@ FORMAT = CHECKPOINT_FORMAT
 VERSION = 1
 
 
-def fingerprint(state_dict: dict[str, torch.Tensor]) -> str:
-    """Hash of the weights (names, shapes, values): maps and stores record it to refuse another model."""
+def fingerprint(state_dict: dict[str, torch.Tensor], views: int = 1) -> str:
+    """Hash of the weights (names, shapes, values) and of the number of rolls they describe at (``views``, other
+    than 1): maps and stores record it to refuse another model."""
     h = hashlib.sha256()
     for k in sorted(state_dict):
         t = state_dict[k].detach().cpu().contiguous()
         h.update(k.encode())
         h.update(str(tuple(t.shape)).encode())
         h.update(t.numpy().tobytes() if t.dtype != torch.bfloat16 else t.float().numpy().tobytes())
+    if int(views) != 1:  # the same weights describe differently; one view keeps the fingerprints made before
+        h.update(f"views={int(views)}".encode())
     return h.hexdigest()[:16]
 
 
 def model_fingerprint(model: torch.nn.Module) -> str:
-    return fingerprint(model.state_dict())
+    return fingerprint(model.state_dict(), getattr(model, "views", 1))
 
 
 def _plain(obj: Any) -> Any:
@@ -76,7 +79,7 @@ def save_checkpoint(
         },
         "mask": None if model.mask is None else model.mask[0, 0].cpu(),
         "descriptor_dim": int(model.dim),
-        "fingerprint": fingerprint(state),
+        "fingerprint": fingerprint(state, model.views),
         "provenance": _plain({"code_version": __version__, **(provenance or {})}),
         "state_dict": state,
     }

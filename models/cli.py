@@ -29,7 +29,16 @@ def extract(cfg: DictConfig) -> None:
 def export(cfg: DictConfig) -> None:
     frame_size = None if cfg.frame_size is None else [int(v) for v in cfg.frame_size]
     w = export_step(
-        cfg.checkpoint, cfg.out, format=str(cfg.format), frame_size=frame_size, overwrite=bool(cfg.overwrite)
+        cfg.checkpoint,
+        cfg.out,
+        format=str(cfg.format),
+        frame_size=frame_size,
+        views=None if cfg.get("views") is None else int(cfg.views),
+        overwrite=bool(cfg.overwrite),
     )
     h, wd = w["frame_size"]
-    print(f"wrote {w['out']} ({w['format']}; images (B, 3, {h}, {wd}) in [0, 1] -> descriptors (B, {w['dim']}))")
+    views = f", {w['views']} views" if w["views"] != 1 else ""
+    print(
+        f"wrote {w['out']} ({w['format']}; images (B, 3, {h}, {wd}) in [0, 1] -> descriptors (B, {w['dim']}){views}; "
+        f"fingerprint {w['fingerprint']})"
+    )

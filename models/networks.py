@@ -342,6 +342,23 @@ AGGREGATIONS: dict[str, Callable[[dict, int], tuple[nn.Module, int]]] = {
 
 
 PROJECTIONS = ("none", "linear")
+#: rolls a descriptor is averaged over at describe time: 1 (none), 2 (0 / 180 degrees), 4 (quarter turns)
+VIEWS = (1, 2, 4)
+
+
+def check_views(views: int, input_size: tuple[int, int]) -> int:
+    """``views`` as an int, or an error when it is not one of :data:`VIEWS` or quarter turns meet a non-square input."""
+    if isinstance(views, bool) or not isinstance(views, (int, np.integer)) or int(views) not in VIEWS:
+        raise ColonMapperError(f"views {views}: expected one of {', '.join(map(str, VIEWS))}")
+    if int(views) == 4 and int(input_size[0]) != int(input_size[1]):
+        raise ColonMapperError(f"views 4 (quarter turns) needs a square input_size, got {list(input_size)}")
+    return int(views)
+
+
+def set_views(model: "DescriptorNet", views: int) -> None:
+    """Describe at ``views`` rolls from now on (the weights are unchanged; the fingerprint follows the views)."""
+    model.views = check_views(views, model.input_size)
+    model.config["views"] = model.views
 
 
 class DescriptorNet(nn.Module):
@@ -369,6 +386,7 @@ class DescriptorNet(nn.Module):
         self.channels, self.dim = channels, dim
         size = c["input_size"]
         self.input_size = (int(size[0]), int(size[1]))
+        self.views = check_views(c["views"], self.input_size)
         self.register_buffer("mean", torch.tensor(c["mean"]).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(c["std"]).view(1, 3, 1, 1), persistent=False)
         mask = c.get("mask")
@@ -397,7 +415,16 @@ class DescriptorNet(nn.Module):
         return self.backbone(self.preprocess(images))
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        d = self.aggregation(self.features(images))
+        x = self.preprocess(images)
+        if self.views == 1 or self.training:  # training sees one roll per sample: its augmentation rolls them
+            return self._describe(x)
+        # the mean of the descriptors of the input turned by multiples of 360 / views degrees, one batched pass
+        turns = [torch.rot90(x, k * 4 // self.views, dims=(2, 3)) for k in range(self.views)]
+        d = self._describe(torch.cat(turns)).view(self.views, x.shape[0], -1)
+        return F.normalize(d.sum(0), dim=1)
+
+    def _describe(self, x: torch.Tensor) -> torch.Tensor:
+        d = self.aggregation(self.backbone(x))
         if self.projection is not None:
             d = self.projection(d)
         return F.normalize(d, dim=1)

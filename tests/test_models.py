@@ -325,3 +325,65 @@ def test_fixed_bn_statistics_keep_the_starts_running_stats_while_training():
         assert bn.weight.requires_grad  # its scale and shift still learn
     with pytest.raises(ColonMapperError, match="bn_statistics 'sometimes'"):
         net(bn_statistics="sometimes")
+
+
+def test_views_average_the_descriptors_of_turned_inputs_and_change_the_fingerprint(tmp_path):
+    import onnxruntime as ort
+
+    one = net()
+    x = torch.rand(3, 3, 80, 80)
+    with torch.no_grad():
+        turned = [one(torch.rot90(one.preprocess(x), k, (2, 3)) * one.std + one.mean) for k in range(4)]
+        quarter = net(views=4)
+        half = net(views=2)
+        np.testing.assert_allclose(half(x).numpy(), F.normalize(turned[0] + turned[2], dim=1).numpy(), atol=1e-5)
+        np.testing.assert_allclose(quarter(x).numpy(), F.normalize(sum(turned), dim=1).numpy(), atol=1e-5)
+        # a frame and its half turn have one descriptor: what a colonoscope's roll cannot change
+        np.testing.assert_allclose(half(x).numpy(), half(torch.rot90(x, 2, (2, 3))).numpy(), atol=1e-5)
+        assert not np.allclose(one(x).numpy(), one(torch.rot90(x, 2, (2, 3))).numpy(), atol=1e-3)
+    half.train()  # training describes one roll per sample
+    assert torch.allclose(half(x), one.train()(x), atol=1e-6)
+    half.eval()
+    save_checkpoint(half, tmp_path / "half.pt")
+    loaded = load_descriptor(tmp_path / "half.pt")
+    save_checkpoint(one.eval(), tmp_path / "one.pt")
+    assert loaded.views == 2 and loaded.fingerprint != load_descriptor(tmp_path / "one.pt").fingerprint
+    export_onnx(loaded, tmp_path / "half.onnx", frame_size=(80, 80))
+    session = ort.InferenceSession(str(tmp_path / "half.onnx"), providers=["CPUExecutionProvider"])
+    with torch.no_grad():
+        np.testing.assert_allclose(session.run(["descriptors"], {"images": x.numpy()})[0], loaded(x).numpy(), atol=1e-5)
+    with pytest.raises(ColonMapperError, match="views 3"):
+        net(views=3)
+    with pytest.raises(ColonMapperError, match="square input_size"):
+        net(views=4, input_size=[64, 80])
+
+
+def test_export_views_writes_a_checkpoint_that_describes_at_those_views_without_stale_thresholds(tmp_path, caplog):
+    import subprocess
+    import sys
+
+    from colonmapper.models.step import export
+
+    m = net()
+    save_checkpoint(m, tmp_path / "one.pt", thresholds={"source": "calibrated", "s_skip": 0.9})
+    with caplog.at_level("WARNING"):
+        w = export(str(tmp_path / "one.pt"), tmp_path / "two.pt", format="checkpoint", views=2)
+    assert "calibrated at 1 view(s)" in caplog.text and "colonmapper calibrate" in caplog.text
+    two = load_descriptor(tmp_path / "two.pt")
+    assert (w["views"], two.views, two.thresholds) == (2, 2, None)
+    assert w["fingerprint"] == two.fingerprint != load_descriptor(tmp_path / "one.pt").fingerprint
+    assert two.provenance["views_from"]["views"] == 1
+    x = torch.rand(2, 3, 64, 64)
+    with torch.no_grad():
+        np.testing.assert_allclose(two(x).numpy(), net(views=2)(x).numpy(), atol=1e-6)
+    same = export(str(tmp_path / "two.pt"), tmp_path / "same.pt", format="checkpoint")  # views kept, nothing dropped
+    assert same["fingerprint"] == two.fingerprint
+    cli = [sys.executable, "-m", "colonmapper.cli", "export", f"checkpoint={tmp_path / 'one.pt'}"]
+    for args, message in (
+        ([f"out={tmp_path / 'three.pt'}", "format=checkpoint", "views=3"], "views 3: expected one of 1, 2, 4"),
+        ([f"out={tmp_path / 'three.pt'}", "format=checkpoint", "frame_size=[64,64]"], "a checkpoint resizes"),
+        ([f"out={tmp_path / 'two.pt'}", "format=checkpoint", "views=2"], "output exists"),
+    ):
+        r = subprocess.run([*cli, *args], capture_output=True, text=True)
+        assert r.returncode == 2 and message in r.stderr, r.stderr
+    assert not (tmp_path / "three.pt").exists()

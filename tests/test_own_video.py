@@ -12,6 +12,7 @@ from pathlib import Path
 
 import cv2
 import pytest
+import torch
 
 
 def write_video(frames: list[Path], path: Path, margin: int = 16) -> Path:
@@ -53,11 +54,11 @@ def test_the_readme_recipe_runs_on_two_videos(tiny_phantom, tmp_path):
     cm("link", f"covis=[{covis}]", "checkpoint=phantom", "into_covis=true", "out=links", cwd=tmp_path)
     assert (tmp_path / "links" / "summary.json").is_file()
 
-    cm("train", f"data.covis=[{covis}]", "model=r18_gem", "model.pretrained=phantom", "model.input_size=[64,64]",
-       "mining=easy", "mining.queries_per_epoch=16", "mining.remine_every=16", "mining.neg_pool=40",
+    cm("train", f"data.covis=[{covis}]", "model=r18_gem", "model.pretrained=phantom", "model.views=2",
+       "model.input_size=[64,64]", "mining=easy", "mining.queries_per_epoch=16", "mining.remine_every=16", "mining.neg_pool=40",
        "mining.num_negatives=3", "train.epochs=1", "train.batch_size=4", "out=runs/mine", cwd=tmp_path)  # fmt: skip
     best = tmp_path / "runs" / "mine" / "best.pt"
-    assert best.is_file()
+    assert torch.load(best, weights_only=True)["config"]["views"] == 2  # describes at 0 and 180 degrees
 
     # the map straight from the video file: its figure reads the video, not a folder beside it
     r = cm("map", f"checkpoint={best}", "sequence=next_exploration.mp4", "mapping.n_skip=0",
