@@ -5,9 +5,10 @@ A colonoscope rolls about its axis, and the phantom's two explorations of a pati
 rolls; the backbone is trained with roll augmentation, but a convolutional feature is not rotation invariant. Every
 averaged row is compared with the same model on one view (paired: the same patients and queries, the suite's
 measurement and intervals). Chosen on the validation patients (``--split val``); the test patients measure it once.
-The averaged rows keep the thresholds the checkpoint was calibrated with at one view; ``--calibrated`` adds a
-checkpoint of the same weights at more views with thresholds fitted at those views (``colonmapper export
-format=checkpoint views=2``, then ``colonmapper calibrate``), compared with the one-view row too.
+Every row describes with the checkpoint's weights at its views, whatever views the checkpoint itself records (the
+shipped ``phantom`` records 2), and keeps the checkpoint's thresholds; ``--calibrated`` adds a checkpoint of the
+same weights at more views with thresholds fitted at those views (``colonmapper export format=checkpoint views=2``,
+then ``colonmapper calibrate``), compared with the one-view row too.
 
     python benchmarks/rotations.py --split val
     python benchmarks/rotations.py --split test --views 1,2 --name rotations_test
@@ -36,13 +37,13 @@ KEYS = ("retrieval.intra.mAP", "retrieval.cross.mAP", "localization.all.SI+R.pr_
 
 
 def at_views(base, views: int):
-    """The suite's describer of ``base`` (a checkpoint at one view) describing at ``views`` rolls, its thresholds
-    kept; the descriptors are cached under their own fingerprint."""
+    """The suite's describer of ``base``'s weights describing at ``views`` rolls, its thresholds kept; the
+    descriptors are cached under their own fingerprint."""
     net = copy.deepcopy(base.network)
     set_views(net, views)
     net.fingerprint = model_fingerprint(net)
     return dataclasses.replace(
-        base, name=f"{views} views", describe=lambda imgs: describe_array(net, imgs), fingerprint=net.fingerprint,
+        base, name="1 view" if views == 1 else f"{views} views", describe=lambda imgs: describe_array(net, imgs), fingerprint=net.fingerprint,
         network=net,
     )  # fmt: skip
 
@@ -63,29 +64,28 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
     conf = merge_conf(suite_default, {"split": args.split})
     patients = prepare_cohort(conf)
-    base = open_network(args.checkpoint, None, str(resolve_device("auto")), "1 view")
+    base = at_views(open_network(args.checkpoint, None, str(resolve_device("auto")), "1 view"), 1)
     cache_root = Path(conf["cohort"]["dir"]) / "descriptors"
-    describers = {v: base if v == 1 else at_views(base, v) for v in views}
+    describers = {v: at_views(base, v) for v in views}  # keyed as the rows name them: 1, 2, 4
+    calibrated = None
     if args.calibrated:
-        cal = open_network(args.calibrated, None, str(resolve_device("auto")), "calibrated")
+        cal = open_network(args.calibrated, None, str(resolve_device("auto")), "")
         if fingerprint(cal.network.state_dict()) != base.fingerprint or cal.network.views == 1:
             ap.error(f"--calibrated {args.calibrated}: expected the checkpoint's weights at more than one view")
-        describers[f"{cal.network.views} views, calibrated"] = cal
+        cal = dataclasses.replace(cal, name=f"{cal.network.views} views, calibrated")
+        describers[cal.name] = cal
+        calibrated = {"entry": args.calibrated, "fingerprint": cal.fingerprint}
     records: dict = {}
     for v, d in describers.items():
         records[v] = [evaluate_patient(d, p, conf, cache_root) for p in patients]
-        logger.info("%s views: %s", v, suite_metrics(summarize(records[v])))
+        logger.info("%s: %s", d.name, suite_metrics(summarize(records[v])))
     rows = [{"views": v, **suite_metrics(summarize(r))} for v, r in records.items()]
     comparisons = {}
-    for v in records:
+    for v, d in describers.items():
         if v != 1:
             c = compare_records(records[v], records[1], conf["bootstrap"])
-            comparisons[f"{v} views - 1 view" if isinstance(v, int) else f"{v} - 1 view"] = {k: c[k] for k in KEYS}
+            comparisons[f"{d.name} - 1 view"] = {k: c[k] for k in KEYS}
     print_comparisons(comparisons)
-    calibrated = args.calibrated and {
-        "entry": args.calibrated,
-        "fingerprint": describers[list(describers)[-1]].fingerprint,
-    }
     report(
         args.name or f"rotations_{args.split}",
         rows,
