@@ -9,6 +9,13 @@ from datetime import date
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
+# the suite's pooled metrics a paired comparison of two models reports
+SUITE_KEYS = (
+    "retrieval.intra.mAP",
+    "retrieval.cross.mAP",
+    "localization.all.SI+R.pr_auc",
+    "localization.all.Bayes+R.pr_auc",
+)
 
 
 def best_of(fn, repeat: int = 5, number: int = 1) -> float:

@@ -15,11 +15,9 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import print_comparisons, report, suite_metrics  # noqa: E402
+from _common import SUITE_KEYS, print_comparisons, report, suite_metrics  # noqa: E402
 
 from colonmapper.suite import compare_records, load_records, records_file, run_suite  # noqa: E402
-
-KEYS = ("retrieval.intra.mAP", "retrieval.cross.mAP", "localization.all.SI+R.pr_auc", "localization.all.Bayes+R.pr_auc")
 
 
 def main() -> None:
@@ -46,7 +44,7 @@ def main() -> None:
         comparisons = {}
         for name in names[1:]:
             d = compare_records(records[name], records[first], boot)
-            comparisons[f"{name} - {first}"] = {k: d[k] for k in KEYS}
+            comparisons[f"{name} - {first}"] = {k: d[k] for k in SUITE_KEYS}
     print_comparisons(comparisons)
     report(
         args.name,

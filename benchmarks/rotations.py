@@ -24,7 +24,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import print_comparisons, report, suite_metrics  # noqa: E402
+from _common import SUITE_KEYS, print_comparisons, report, suite_metrics  # noqa: E402
 
 from colonmapper.conf import merge_conf  # noqa: E402
 from colonmapper.models import describe_array, fingerprint, model_fingerprint, set_views  # noqa: E402
@@ -33,7 +33,6 @@ from colonmapper.suite import compare_records, evaluate_patient, open_network, p
 from colonmapper.suite import default_conf as suite_default  # noqa: E402
 
 logger = logging.getLogger("rotations")
-KEYS = ("retrieval.intra.mAP", "retrieval.cross.mAP", "localization.all.SI+R.pr_auc", "localization.all.Bayes+R.pr_auc")
 
 
 def at_views(base, views: int):
@@ -84,7 +83,7 @@ def main() -> None:
     for v, d in describers.items():
         if v != 1:
             c = compare_records(records[v], records[1], conf["bootstrap"])
-            comparisons[f"{d.name} - 1 view"] = {k: c[k] for k in KEYS}
+            comparisons[f"{d.name} - 1 view"] = {k: c[k] for k in SUITE_KEYS}
     print_comparisons(comparisons)
     report(
         args.name or f"rotations_{args.split}",

@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import print_comparisons, report, suite_metrics  # noqa: E402
+from _common import SUITE_KEYS, print_comparisons, report, suite_metrics  # noqa: E402
 
 from colonmapper.conf import merge_conf  # noqa: E402
 from colonmapper.models import describe_array  # noqa: E402
@@ -37,7 +37,6 @@ from colonmapper.suite import compare_records, evaluate_patient, open_network, p
 from colonmapper.suite import default_conf as suite_default  # noqa: E402
 
 logger = logging.getLogger("test_time")
-KEYS = ("retrieval.intra.mAP", "retrieval.cross.mAP", "localization.all.SI+R.pr_auc", "localization.all.Bayes+R.pr_auc")
 DEFAULT_VARIANTS = "size=192,size=224,sizes=160+224,ring=0.5,ring=0.6"
 
 
@@ -55,32 +54,35 @@ def multi_scale(nets):
     return describe
 
 
-def ring_pooled(net, radius: float, batch_size: int = 32):
-    """Centre and rim GeM (p 3, on L2-normalised local features as the shipped head) at the network's views."""
-    p = float(net.config.get("gem_p", 3.0))
+class CentreRimGeM(torch.nn.Module):
+    """GeM over the feature map's centre (within ``radius`` of its half-size) and over the rest apart, each
+    normalised, concatenated; on L2-normalised local features as the shipped head, at the config's p (3; the
+    shipped head has learned 3.002)."""
 
-    def describe(images: np.ndarray) -> np.ndarray:
-        out = []
-        with torch.no_grad():
-            for i in range(0, len(images), batch_size):
-                x = torch.from_numpy(np.ascontiguousarray(images[i : i + batch_size])).permute(0, 3, 1, 2) / 255.0
-                x = net.preprocess(x)
-                total = 0
-                for k in range(net.views):
-                    f = F.normalize(net.backbone(torch.rot90(x, k * 4 // net.views, dims=(2, 3))), dim=1)
-                    f = f.clamp(min=1e-6).pow(p)
-                    h, w = f.shape[-2:]
-                    yy, xx = torch.meshgrid(
-                        (torch.arange(h) + 0.5) / h * 2 - 1, (torch.arange(w) + 0.5) / w * 2 - 1, indexing="ij"
-                    )
-                    centre = ((xx.square() + yy.square()) < radius**2).to(f.dtype)
-                    parts = [(f * m).sum((-2, -1)) / m.sum() for m in (centre, 1 - centre)]
-                    d = torch.cat([F.normalize(g.pow(1 / p), dim=1) for g in parts], 1)
-                    total = total + F.normalize(d, dim=1)
-                out.append(F.normalize(total, dim=1).numpy())
-        return np.concatenate(out)
+    def __init__(self, radius: float, p: float, eps: float = 1e-6):
+        super().__init__()
+        self.radius, self.p, self.eps = radius, p, eps
 
-    return describe
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        f = F.normalize(x, dim=1).clamp(min=self.eps).pow(self.p)
+        h, w = f.shape[-2:]
+        rows = (torch.arange(h, device=f.device) + 0.5) / h * 2 - 1
+        cols = (torch.arange(w, device=f.device) + 0.5) / w * 2 - 1
+        yy, xx = torch.meshgrid(rows, cols, indexing="ij")
+        centre = ((xx.square() + yy.square()) < self.radius**2).to(f.dtype)
+        parts = [(f * m).sum((-2, -1)) / m.sum() for m in (centre, 1 - centre)]
+        return torch.cat([F.normalize(g.pow(1 / self.p), dim=1) for g in parts], 1)
+
+
+def ring_pooled(net, radius: float):
+    """``net`` with its GeM head replaced by :class:`CentreRimGeM`; its forward keeps the preprocessing, the views
+    and the normalisation."""
+    if net.projection is not None:
+        raise ValueError("ring pooling replaces the head of a model without a projection")
+    net = copy.deepcopy(net)
+    net.aggregation = CentreRimGeM(radius, float(net.config.get("gem_p", 3.0)))
+    net.dim = 2 * net.channels
+    return lambda images: describe_array(net, images)
 
 
 def variant(base, spec: str):
@@ -131,7 +133,7 @@ def main() -> None:
         rows.append({"variant": d.name, **suite_metrics(summarize(records))})
         logger.info("%s: %s", d.name, rows[-1])
         c = compare_records(records, reference, conf["bootstrap"])
-        comparisons[f"{d.name} - as shipped"] = {k: c[k] for k in KEYS}
+        comparisons[f"{d.name} - as shipped"] = {k: c[k] for k in SUITE_KEYS}
     print_comparisons(comparisons)
     report(
         args.name or f"test_time_{args.split}",
