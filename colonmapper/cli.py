@@ -109,6 +109,13 @@ def _defaults_list(text: str) -> list:
     return (yaml.safe_load(text) or {}).get("defaults", []) or []
 
 
+def _group_key(entry: str) -> tuple[str, str]:
+    """A defaults entry ``group@package`` as (its folder in conf/, the key it sets): ``matcher@link.matcher`` is
+    conf/matcher/ set as ``link.matcher``."""
+    folder, _, package = entry.partition("@")
+    return folder.lstrip("/"), package or folder.lstrip("/")
+
+
 def command_help(cmd: str) -> str:
     """A command's own help: what it does, its config groups with their options, then its keys and every group
     default's keys with the YAML comments that explain them (Hydra's --help lists every group of the package)."""
@@ -124,8 +131,9 @@ def command_help(cmd: str) -> str:
         lines.append("config groups (group=option; a group's keys as group.key=value):")
         for entry in groups:
             ((group, default),) = entry.items()
-            options = sorted(f.name[:-5] for f in (conf / group).iterdir() if f.name.endswith(".yaml"))
-            lines.append(f"  {group}: {', '.join(options)}  (default: {default or 'none, optional'})")
+            folder, key = _group_key(group)
+            options = sorted(f.name[:-5] for f in (conf / folder).iterdir() if f.name.endswith(".yaml"))
+            lines.append(f"  {key}: {', '.join(options)}  (default: {default or 'none, optional'})")
         lines.append("")
     body = text.split("\n")
     start = next((i for i, line in enumerate(body) if line.startswith("defaults:")), None)
@@ -137,10 +145,18 @@ def command_help(cmd: str) -> str:
     lines += [f"keys (conf/{config_name}.yaml):", *[f"  {line}" for line in body if line.strip()], ""]
     for entry in groups:
         ((group, default),) = entry.items()
-        if default and (conf / group / f"{default}.yaml").is_file() and group not in ("preset",):
-            sub = (conf / group / f"{default}.yaml").read_text().split("\n")
-            lines += [f"keys of {group}={default} (conf/{group}/{default}.yaml), as {group}.key=value:"]
+        folder, key = _group_key(group)
+        if default and (conf / folder / f"{default}.yaml").is_file() and folder not in ("preset",):
+            sub_text = (conf / folder / f"{default}.yaml").read_text()
+            sub = sub_text.split("\n")
+            lines += [f"keys of {key}={default} (conf/{folder}/{default}.yaml), as {key}.key=value:"]
             lines += [f"  {line}" for line in sub if line.strip() and not line.startswith("# @package")] + [""]
+            for inherited in _defaults_list(sub_text):  # e.g. /model_defaults@_here_: the keys every model shares
+                if isinstance(inherited, str) and inherited.endswith("@_here_"):
+                    base = inherited.lstrip("/").split("@")[0]
+                    lines += [f"keys every {key} shares (conf/{base}.yaml), as {key}.key=value:"]
+                    shared = (conf / f"{base}.yaml").read_text().split("\n")
+                    lines += [f"  {line}" for line in shared if line.strip()] + [""]
     lines.append("common keys: device=auto|cpu|cuda|cuda:N|mps  overwrite=false  verbose=false  seed=0")
     return "\n".join(lines)
 

@@ -19,6 +19,7 @@ from colonmapper.conf import load_conf
 from colonmapper.errors import ColonMapperError
 
 from .store import resolve_checkpoint
+from .timm_backbones import EFFICIENTNET_LITE, STEM_CHILDREN, build_timm_backbone, freeze_timm, is_timm_arch
 
 logger = logging.getLogger(__name__)
 
@@ -100,6 +101,15 @@ def _checkpoint_backbone(payload: dict, path: Path, arch: str, crop: str) -> dic
     if cfg.get("arch") != arch:
         raise ColonMapperError(f"{path}: a {cfg.get('arch')} checkpoint cannot start a {arch} backbone")
     have = model_settings(cfg)["crop"]
+    if is_timm_arch(arch):  # its own crops: the backbone's keys are kept whole and checked when loaded
+        if have != crop and not (arch in EFFICIENTNET_LITE and have > crop):
+            raise ColonMapperError(f"{path}: its backbone ends at {have}; this model needs {crop}")
+        last = STEM_CHILDREN + int(crop[len("blocks") :]) if arch in EFFICIENTNET_LITE else None
+        return {
+            k[len("backbone.") :]: v
+            for k, v in payload["state_dict"].items()
+            if k.startswith("backbone.") and (last is None or int(k.split(".")[1]) <= last)
+        }
     if LAYER_INDEX[have] < LAYER_INDEX[crop]:
         raise ColonMapperError(f"{path}: its backbone ends at {have}; this model needs up to {crop}")
     return {
@@ -120,8 +130,12 @@ def build_backbone(
     """
     import torchvision  # 1.1 s after torch (measured): only to build a backbone (set_thresholds, convert need none)
 
+    if is_timm_arch(arch):
+        return _build_timm(arch, crop, pretrained)
     if arch not in ARCHS:
-        raise ColonMapperError(f"arch '{arch}': expected one of {', '.join(ARCHS)}")
+        raise ColonMapperError(
+            f"arch '{arch}': expected one of {', '.join([*ARCHS, *EFFICIENTNET_LITE])} or timm:<name>"
+        )
     if crop not in ("layer3", "layer4"):
         raise ColonMapperError(f"crop '{crop}': expected layer3 (conv4) or layer4 (conv5)")
     net = getattr(torchvision.models, arch)(weights=None)
@@ -146,10 +160,42 @@ def build_backbone(
     return backbone, ARCHS[arch][0 if crop == "layer3" else 1]
 
 
-def freeze_backbone(backbone: nn.Sequential, up_to: str | None = "layer1", freeze_bn: bool = False) -> None:
-    """Freeze children up to and including ``up_to`` (paper: layer1); optionally fix their BN statistics."""
+def _build_timm(arch: str, crop: str, pretrained: str | None) -> tuple[nn.Module, int]:
+    """A timm backbone (models/timm_backbones.py) from ImageNet, nothing, a state dict file or a checkpoint."""
+    if pretrained in ("imagenet", "none", None):
+        return build_timm_backbone(arch, crop, pretrained, None)
+    path = resolve_checkpoint(pretrained)
+    payload = load_weights_file(path, "weights file")
+    if not (isinstance(payload, dict) and payload.get("format") == CHECKPOINT_FORMAT):
+        return build_timm_backbone(arch, crop, "file", path)
+    backbone, channels = build_timm_backbone(arch, crop, "none", None)
+    try:
+        backbone.load_state_dict(_checkpoint_backbone(payload, path, arch, crop), strict=True)
+    except RuntimeError as e:
+        raise ColonMapperError(
+            f"{pretrained}: backbone weights do not fit {arch} up to {crop} ({str(e).splitlines()[0][:160]})"
+        ) from None
+    return backbone, channels
+
+
+def freeze_backbone(
+    backbone: nn.Sequential, up_to: str | None = "layer1", freeze_bn: bool = False, arch: str = "resnet18"
+) -> None:
+    """Freeze children up to and including ``up_to`` (paper: layer1; ``blocksN`` / ``featN`` for timm backbones);
+    optionally fix their BN statistics."""
     if not up_to or up_to == "none":
         return
+    if is_timm_arch(arch):
+        freeze_timm(backbone, arch, up_to)
+        if freeze_bn:
+            for child in backbone.modules():
+                if not any(p.requires_grad for p in child.parameters(recurse=False)) and isinstance(
+                    child, nn.BatchNorm2d
+                ):
+                    child.frozen_stats = True
+        return
+    if up_to not in LAYER_INDEX:
+        raise ColonMapperError(f"freeze '{up_to}': expected none or one of {', '.join(LAYER_INDEX)} for {arch}")
     last = LAYER_INDEX[up_to]
     for i, child in enumerate(backbone.children()):
         if i <= last:
@@ -312,10 +358,20 @@ def feature_map_size(input_size: tuple[int, int] | list[int], crop: str) -> tupl
 
 
 def _mixvpr(c: dict, channels: int) -> tuple[nn.Module, int]:
-    h, w = feature_map_size(c["input_size"], c["crop"])
+    if is_timm_arch(c["arch"]):  # strides of timm's cuts: from one forward of the backbone at the input size
+        h, w = _timm_map_size(c)
+    else:
+        h, w = feature_map_size(c["input_size"], c["crop"])
     out_channels, rows = int(c["mix_out_channels"]), int(c["mix_out_rows"])
     head = MixVPR(channels, h * w, int(c["mix_depth"]), float(c["mix_mlp_ratio"]), out_channels, rows)
     return head, out_channels * rows
+
+
+def _timm_map_size(c: dict) -> tuple[int, int]:
+    backbone, _ = build_timm_backbone(c["arch"], c["crop"], "none", None)
+    with torch.no_grad():
+        shape = backbone.eval()(torch.zeros(1, 3, int(c["input_size"][0]), int(c["input_size"][1]))).shape
+    return int(shape[-2]), int(shape[-1])
 
 
 def _boq(c: dict, channels: int) -> tuple[nn.Module, int]:
@@ -369,7 +425,7 @@ class DescriptorNet(nn.Module):
         self.config = dict(config)
         c = model_settings(self.config)
         self.backbone, channels = build_backbone(c["arch"], c["crop"], c["pretrained"])
-        freeze_backbone(self.backbone, effective_freeze(c), bool(c["freeze_bn"]))
+        freeze_backbone(self.backbone, effective_freeze(c), bool(c["freeze_bn"]), c["arch"])
         if c["bn_statistics"] not in ("train", "fixed"):
             raise ColonMapperError(f"bn_statistics '{c['bn_statistics']}': expected train or fixed")
         if c["bn_statistics"] == "fixed":  # every BatchNorm keeps the start's running statistics while training

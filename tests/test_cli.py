@@ -69,10 +69,41 @@ def test_unknown_override_exit_2():
 
 def test_hydra_help_and_cfg_job():
     r = cli("train", "--help")
-    assert r.returncode == 0 and "model: r18_boq, r18_gem, r18_mixvpr, r18_netvlad, r50_gem, r50_netvlad" in r.stdout
+    assert r.returncode == 0 and "model: effl0_boq, effl0_gem, effl0_mixvpr, effl0_netvlad, effl2_boq, effl2_gem, effl2_mixvpr, effl2_netvlad, r18_boq, r18_gem" in r.stdout
+    assert "keys every model shares (conf/model_defaults.yaml)" in r.stdout and "views: 1" in r.stdout
     r = cli("train", "--cfg", "job", "model=r18_gem", "mining=easy")
     assert r.returncode == 0
     assert "aggregation: gem" in r.stdout and "positive: easy" in r.stdout
+
+
+EVERY_COMMAND = r"""
+import contextlib, io, sys
+from colonmapper.cli import COMMANDS, main
+bad = []
+for cmd in COMMANDS:
+    for flag in (["--help"], ["--cfg", "job"]):
+        out, err = io.StringIO(), io.StringIO()
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = main([*cmd.split("_"), *flag])
+            except SystemExit as e:
+                code = e.code
+        if code not in (0, None) or "Traceback" in err.getvalue() or not out.getvalue().strip():
+            bad.append(f"{cmd} {' '.join(flag)}: exit {code} {err.getvalue().strip()[-200:]}")
+print("\n".join(bad) or "ok")
+"""
+
+
+def test_every_commands_help_and_cfg_job_exit_0():
+    r = subprocess.run([sys.executable, "-c", EVERY_COMMAND], capture_output=True, text=True, cwd=ROOT)
+    assert r.stdout.strip() == "ok", r.stdout + r.stderr[-2000:]
+
+
+def test_a_group_with_a_package_is_listed_under_the_key_it_sets():
+    r = cli("link", "--help")
+    assert r.returncode == 0 and "link.matcher: disk_lightglue, loftr, sift  (default: sift)" in r.stdout
+    r = cli("pretrain", "--help")
+    assert r.returncode == 0 and "training.augment: colonoscopy, none" in r.stdout
 
 
 def test_a_commands_help_lists_its_own_groups_and_keys_with_their_comments():
