@@ -69,7 +69,11 @@ def test_unknown_override_exit_2():
 
 def test_hydra_help_and_cfg_job():
     r = cli("train", "--help")
-    assert r.returncode == 0 and "model: effl0_boq, effl0_gem, effl0_mixvpr, effl0_netvlad, effl2_boq, effl2_gem, effl2_mixvpr, effl2_netvlad, r18_boq, r18_gem" in r.stdout
+    assert (
+        r.returncode == 0
+        and "model: effl0_boq, effl0_gem, effl0_mixvpr, effl0_netvlad, effl2_boq, effl2_gem, effl2_mixvpr, effl2_netvlad, r18_boq, r18_gem"
+        in r.stdout
+    )
     assert "keys every model shares (conf/model_defaults.yaml)" in r.stdout and "views: 1" in r.stdout
     r = cli("train", "--cfg", "job", "model=r18_gem", "mining=easy")
     assert r.returncode == 0
