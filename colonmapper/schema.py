@@ -112,6 +112,7 @@ RULES: dict[str, Rule] = {
     "mapping.min_matches": I(0, null=True),
     "mapping.s_skip": F(-1, 1, null=True),
     "mapping.min_frame_gap": I(0),
+    "mapping.keep_last_node": B(),
     # training
     "model.bn_statistics": Rule("choice", choices=("train", "fixed")),
     "model.freeze_bn": B(),
@@ -158,19 +159,28 @@ RULES: dict[str, Rule] = {
     "calibration.query_step": I(1),
     "calibration.min_gap": I(0),
     "link.threshold": F(0, 1),
+    "link.verify": B(),
+    "link.temporal_prior": B(),
+    "link.mirror_prior": B(),
+    "link.weights.descriptor": F(0),
+    "link.weights.verification": F(0),
+    "link.weights.temporal": F(0),
+    "link.weights.mirror": F(0),
+    "into_covis": B(),
     "link.positive_inliers": I(0),
     "link.positive_radius": I(0),
     # live
     "every": I(1),
     "realtime": B(),
-    "source_fps": F(0, lo_open=True, null=True),
-    "stall_timeout": F(0, lo_open=True),
+    # bounds the clock can take (a timestamp past year 9999 overflows; 1e-12 fps is one frame per 30000 years)
+    "source_fps": F(1e-3, 1e4, null=True),
+    "stall_timeout": F(0, 86400, lo_open=True),
     "max_frames": I(1, null=True),
     "allow_stretch": B(),
     "loop.min_gap": I(1),
     "loop.min_matches": I(0, null=True),
     "serve": I(1, 65535, null=True),
-    "linger": F(0),
+    "linger": F(0, 86400),
     # the phantom
     "explorations": I(1),
     "frames_per_phase": I(10),
@@ -223,12 +233,63 @@ def _get(conf: Mapping, dotted: str) -> tuple[bool, Any]:
     return True, node
 
 
+#: keys holding an image size [height, width] (positive integers): key -> the smallest side allowed
+SIZE_KEYS = {"model.input_size": 32, "training.model.input_size": 32, "frame_size": 1}
+#: groups whose keys are exactly those of their YAML: a misspelt ``+filter.alhpa=0.1`` is refused by name
+CLOSED_GROUPS = {"filter": "filter/default", "mapping": "mapping/default"}
+#: keys holding a start:stop:step frame selection
+FRAME_SELECTIONS = ("labels_frames",)
+
+
+def _shown(value: Any) -> str:
+    return repr(value) if not isinstance(value, str) else f"'{value}'"
+
+
+def _check_size(key: str, value: Any, smallest: int) -> None:
+    if value is None and key == "frame_size":
+        return
+    ok = (
+        isinstance(value, (list, tuple))
+        and len(value) == 2
+        and all(isinstance(v, int) and not isinstance(v, bool) and v >= smallest for v in value)
+    )
+    if not ok:
+        raise ColonMapperError(f"{key}={_shown(value)}: expected [height, width], two integers >= {smallest}")
+
+
 def check_options(conf: Mapping, command: str) -> None:
-    """Every rule whose key the command's config holds; the first violation is the error."""
+    """Every rule whose key the command's config holds, then the rules between options; the first violation is
+    the error."""
     for key, rule in RULES.items():
         if key in ONLY_FOR and command not in ONLY_FOR[key]:
             continue
         present, value = _get(conf, key)
         if present and not rule.ok(value):
-            shown = repr(value) if not isinstance(value, str) else f"'{value}'"
-            raise ColonMapperError(f"{key}={shown}: expected {rule.allowed()}")
+            raise ColonMapperError(f"{key}={_shown(value)}: expected {rule.allowed()}")
+    for key, smallest in SIZE_KEYS.items():
+        present, value = _get(conf, key)
+        if present:
+            _check_size(key, list(value) if isinstance(value, (list, tuple)) else value, smallest)
+    for key in FRAME_SELECTIONS:
+        present, value = _get(conf, key)
+        if present and value is not None:
+            from colonmapper.data.labels import subsample_frames  # no torch: the labels module is plain Python
+
+            subsample_frames(str(value), f"{key}: ")
+    for group, source in CLOSED_GROUPS.items():
+        present, value = _get(conf, group)
+        if present and isinstance(value, Mapping):
+            from colonmapper.conf import load_conf  # plain YAML reading
+
+            known = set(load_conf(source))
+            unknown = sorted(set(value) - known)
+            if unknown:
+                raise ColonMapperError(
+                    f"{group}.{unknown[0]}: unknown key (expected one of {', '.join(sorted(known))})"
+                )
+    lo_present, lo = _get(conf, "mapping.min_images")
+    hi_present, hi = _get(conf, "mapping.max_images")
+    if lo_present and hi_present and lo > hi:
+        raise ColonMapperError(
+            f"mapping.min_images={lo} > mapping.max_images={hi}: no node could be kept (min_images <= max_images)"
+        )

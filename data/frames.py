@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import re
 from pathlib import Path
 
 import cv2
@@ -18,6 +19,26 @@ logger = logging.getLogger(__name__)
 IMAGE_FORMATS = ("png", "jpg")
 
 
+FRAME_NAME = re.compile(r"\d+\.(png|jpg)")
+
+
+def _check_replaceable(video: Path, out: Path, overwrite: bool) -> None:
+    """``overwrite`` replaces a folder of frames only: never the video itself, nor a folder with other files."""
+    try:
+        inside = video.resolve().is_relative_to(out.resolve())
+    except OSError:
+        inside = False
+    if inside:
+        raise ColonMapperError(f"{out}: holds the video {video.name}; give out= a folder of its own")
+    if overwrite and out.is_dir():
+        others = sorted(p.name for p in out.iterdir() if not FRAME_NAME.fullmatch(p.name))
+        if others:
+            raise ColonMapperError(
+                f"{out}: holds {len(others)} file(s) that are not frames ({others[0]}); overwrite=true replaces only a "
+                f"folder of frames: give another out="
+            )
+
+
 def extract_frames(
     video: str | Path, out: str | Path, frames: str | None = None, ext: str = "png", overwrite: bool = False
 ) -> dict:
@@ -29,8 +50,9 @@ def extract_frames(
     video = Path(video)
     if video.is_dir():
         raise ColonMapperError(f"{video}: a folder, expected a video file")
-    seq = open_sequence(video, format="video", frames=frames)
     out = Path(out)
+    _check_replaceable(video, out, overwrite)
+    seq = open_sequence(video, format="video", frames=frames)
     params = [cv2.IMWRITE_PNG_COMPRESSION, 1] if ext == "png" else [cv2.IMWRITE_JPEG_QUALITY, 95]
     with atomic_dir(out, overwrite=overwrite) as tmp:  # a killed run leaves no half folder behind
         n = 0

@@ -50,7 +50,7 @@ def _read_text(path: Path, what: str = "labels file") -> str:
     if not path.is_file():
         raise ColonMapperError(f"{path}: {what} not found")
     try:
-        return path.read_text()
+        return path.read_text(encoding="utf-8-sig")  # a spreadsheet's byte-order mark is not content
     except UnicodeDecodeError:
         raise ColonMapperError(f"{path}: {what} is not UTF-8 text") from None
 
@@ -120,7 +120,7 @@ def read_labels(
         raise ColonMapperError(f"{path}: labels file not found")
     raw: dict[int, str] = {}
     try:
-        with open(path, newline="") as f:
+        with open(path, newline="", encoding="utf-8-sig") as f:  # BOM of a spreadsheet export; csv reads CRLF
             reader = csv.reader(f)
             header = next(reader, None)
             if header is None or [h.strip() for h in header[:2]] != ["frame", "label"]:
@@ -226,7 +226,7 @@ def load_frame_labels(
     if not path.is_file():
         raise ColonMapperError(f"{path}: labels file not found")
     with open(path, "rb") as f:
-        first = f.readline().decode("utf-8", "replace").strip()
+        first = f.readline().decode("utf-8-sig", "replace").strip()
     if first.replace(" ", "").startswith("frame,label"):
         if frames:
             raise ColonMapperError(

@@ -122,6 +122,32 @@ def write(path: Path, data: bytes | str) -> Path:
     return path
 
 
+def tiny_video(path: Path, frames: int = 6) -> Path:
+    import cv2
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 10, (32, 32))
+    for i in range(frames):
+        w.write(np.full((32, 32, 3), 20 * i, np.uint8))
+    w.release()
+    return path
+
+
+def folder_of_frames_and_notes(d: Path) -> Path:
+    """A folder an earlier `frames` wrote into, where the user also keeps a file of their own."""
+    tiny_video(d / "v.mp4")
+    write(d / "keepme" / "000000.png", "x")
+    write(d / "keepme" / "notes.txt", "mine")
+    return d / "keepme"
+
+
+def calibration_beside(ws, d: Path, existing: str) -> Path:
+    """A copy of the checkpoint, a valid covis.npz, and ``existing`` (another model's calibration, or a file)."""
+    shutil.copy(ws["ck"], d / "ck.pt")
+    bad_covis(ws, d)
+    return write(d / existing, "another model's")
+
+
 def truncated_frame(ws, d: Path) -> Path:
     seq = d / "trunc"
     shutil.copytree(ws["seq"], seq)
@@ -192,6 +218,31 @@ TRAIN_ON_FILE = ["train", "data.covis=[{file}]", "out={tmp}/t"]  # training on t
 
 # (case id, setup(ws, tmp) -> the file the message must name (or None: the argv's first {file}), argv, message)
 CASES = [
+    # outputs that are not the command's to replace
+    (
+        "frames overwrite of the folder holding the video",
+        lambda w, d: tiny_video(d / "vid" / "v.mp4"),
+        ["frames", "video={file}", "out={file.parent}", "overwrite=true"],
+        "holds the video",
+    ),
+    (
+        "frames overwrite of a folder with files that are not frames",
+        lambda w, d: folder_of_frames_and_notes(d),
+        ["frames", "video={tmp}/v.mp4", "out={file}", "overwrite=true"],
+        "not frames",
+    ),
+    (
+        "calibrate beside another model's calibration.json",
+        lambda w, d: calibration_beside(w, d, "calibration.json"),
+        ["calibrate", "checkpoint={tmp}/ck.pt", "covis=[{tmp}/cv/covis.npz]"],
+        "overwrite",
+    ),
+    (
+        "calibrate out= an existing file",
+        lambda w, d: calibration_beside(w, d, "existing.txt"),
+        ["calibrate", "checkpoint={tmp}/ck.pt", "covis=[{tmp}/cv/covis.npz]", "out={file}"],
+        "not a folder",
+    ),
     # maps that are not what they claim
     (
         "map without node_ptr",

@@ -170,6 +170,17 @@ def test_labels_csv_round_trip_and_errors(tmp_path):
         read_labels(tmp_path / "bad.csv")
 
 
+def test_a_spreadsheet_saved_labels_csv_is_read(tmp_path):
+    # Excel / LibreOffice "CSV UTF-8": a byte-order mark and CRLF line ends
+    (tmp_path / "sheet.csv").write_bytes("\ufeffframe,label\r\n0,rectum\r\n1,Sigmoid\r\n".encode("utf-8"))
+    assert read_labels(tmp_path / "sheet.csv") == {0: "rectum", 1: "sigmoid"}
+    from colonmapper.data.labels import load_frame_labels
+
+    assert load_frame_labels(tmp_path / "sheet.csv") == {0: "rectum", 1: "sigmoid"}
+    (tmp_path / "authors.txt").write_bytes("\ufeff0012: transverse\r\n0013: N\r\n".encode("utf-8"))
+    assert load_frame_labels(tmp_path / "authors.txt") == {12: "transverse", 13: "none"}
+
+
 def test_public_label_formats(tmp_path):
     (tmp_path / "frames.txt").write_text("0012: transverse\n0013: N\n0014: NaN\n0015: Ascending\n")
     assert import_frame_labels(tmp_path / "frames.txt") == {12: "transverse", 13: "none", 14: "none", 15: "ascending"}

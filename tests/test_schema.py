@@ -74,6 +74,37 @@ def test_every_commands_defaults_pass_the_schema(command):
         (["phantom", "out=o", "explorations=0"], "explorations=0"),
         (["benchmark", "query=q", "database=d", "out=b.json", "overlap=2"], "overlap=2"),
         (["calibrate", "checkpoint=phantom", "covis=[c.npz]", "calibration.bins=0"], "calibration.bins=0"),
+        # values the schema once let through to the clock, the allocator or cv2
+        (["live", "checkpoint=phantom", "source=s", "source_fps=1e-12"], "source_fps=1e-12"),
+        (["live", "checkpoint=phantom", "source=s", "stall_timeout=1e300"], "stall_timeout=1e+300"),
+        (["live", "checkpoint=phantom", "source=s", "linger=1e300"], "linger=1e+300"),
+        (["export", "checkpoint=phantom", "out=o.onnx", "frame_size=big"], "frame_size='big'"),
+        (["train", "data.covis=[c.npz]", "out=o", "model.input_size=[0,0]"], "model.input_size=[0, 0]"),
+        (["train", "data.covis=[c.npz]", "out=o", "model.input_size=[-64,64]"], "model.input_size=[-64, 64]"),
+        (["train", "data.covis=[c.npz]", "out=o", "model.input_size=[64]"], "model.input_size=[64]"),
+        # booleans typed, weights non-negative, rules between options, frame selections parsed
+        (
+            ["map", "checkpoint=phantom", "sequence=s", "out=o", "mapping.keep_last_node=maybe"],
+            "keep_last_node='maybe'",
+        ),
+        (["link", "covis=[c.npz]", "out=o", "link.verify=maybe"], "link.verify='maybe'"),
+        (["link", "covis=[c.npz]", "out=o", "link.weights.descriptor=-1"], "link.weights.descriptor=-1"),
+        (
+            ["map", "checkpoint=phantom", "sequence=s", "out=o", "mapping.min_images=5", "mapping.max_images=2"],
+            "mapping.min_images=5 > mapping.max_images=2",
+        ),
+        (
+            ["live", "checkpoint=phantom", "source=s", "mapping.min_images=5", "mapping.max_images=2"],
+            "mapping.min_images=5 > mapping.max_images=2",
+        ),
+        (
+            ["localize", "checkpoint=phantom", "map=m.npz", "sequence=s", "out=o", "+filter.alhpa=0.1"],
+            "filter.alhpa: unknown key (expected one of alpha,",
+        ),
+        (
+            ["localize", "checkpoint=phantom", "map=m.npz", "sequence=s", "out=o", "labels_frames=x:y"],
+            "labels_frames: frames='x:y'",
+        ),
     ],
 )
 def test_bad_options_on_the_command_line_are_one_line_exit_2(tmp_path, capsys, monkeypatch, args, message):

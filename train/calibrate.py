@@ -36,7 +36,7 @@ from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.mining import build_index, negative_mask
 from colonmapper.models import extract_sequence, load_descriptor, set_thresholds
-from colonmapper.outputs import atomic_path, write_json_atomic
+from colonmapper.outputs import atomic_path, prepare_output_file, write_json_atomic
 from colonmapper.runtime import pyplot
 from colonmapper.thresholds import paper_thresholds
 
@@ -278,6 +278,11 @@ def calibrate(
         raise ColonMapperError(f"{checkpoint}: already calibrated (overwrite=true to fit again)")
     if stored and stored.get("source") == "paper" and not overwrite:
         raise ColonMapperError(f"{checkpoint}: carries the paper's thresholds (overwrite=true to replace them)")
+    out_dir = Path(out_dir) if out_dir else checkpoint.parent
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ColonMapperError(f"{out_dir}: output exists and is not a folder (out= names a folder)")
+    for name in ("calibration.json", "calibration.png"):  # another model's, perhaps: checked before any work
+        prepare_output_file(out_dir / name, overwrite)
     index = build_index([str(c) for c in covis_files])
     keep, descs = [], []
     per_sequence = min(int(conf["max_frames"]), max(2, int(conf["max_total_frames"]) // len(index.sequences)))
@@ -324,11 +329,10 @@ def calibrate(
         "fingerprint": model.fingerprint,
         "date": date.today().isoformat(),
     }
-    set_thresholds(checkpoint, th)
-    out_dir = Path(out_dir) if out_dir else checkpoint.parent
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out_dir / "calibration.json", th)
     calibration_figure(th, out_dir / "calibration.png")
+    set_thresholds(checkpoint, th)  # last: a run that fails before it leaves the checkpoint as it was
     logger.info(
         "%s: calibrated on %d positive / %d negative node scores: s_skip %.3f, si %.3f, low %.3f",
         checkpoint,
