@@ -181,6 +181,8 @@ RULES: dict[str, Rule] = {
     "loop.min_matches": I(0, null=True),
     "serve": I(1, 65535, null=True),
     "linger": F(0, 86400),
+    # view: thumbnail width in pixels
+    "thumb": I(16, 1024),
     # the phantom
     "explorations": I(1),
     "frames_per_phase": I(10),
@@ -198,6 +200,7 @@ ONLY_FOR: dict[str, tuple[str, ...]] = {
     "min_frame_gap": ("benchmark",),
     "input_size": ("eval", "suite"),
     "image_size": ("phantom",),
+    "thumb": ("view",),
 }
 RULES["image_size"] = I(32)
 #: the training augmentation (conf/augment/): under ``augment`` for train, ``training.augment`` for pretrain

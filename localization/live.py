@@ -14,6 +14,7 @@ matcher against one of that node's keyframes, is a revisit: a loop-closure edge 
 from __future__ import annotations
 
 import json
+import os
 import logging
 import threading
 import time
@@ -367,7 +368,9 @@ def live(
     page = LivePage(serve, topomap) if serve else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-    sink = (out / "frames.jsonl").open("w") if out is not None else None
+    # written beside, renamed into place at the end: a run that fails leaves the previous frames.jsonl whole
+    partial = out / ".frames.jsonl.partial" if out is not None else None
+    sink = partial.open("w") if partial is not None else None
 
     slot, stop = FrameSlot(), threading.Event()
     reader = threading.Thread(target=play, args=(stream, every, realtime, slot, stop), daemon=True)
@@ -465,7 +468,10 @@ def live(
                              mapper.config, model.fingerprint, frame_labels)  # fmt: skip
             m.params = {**m.params, "online": True, "loop_closures": [list(e) for e in mapper.loops]}
             summary["map"] = str(m.save(out / "map.npz", overwrite=True))
-    if out is not None:
+    if out is not None and records == 0 and error is not None:  # nothing processed: the previous run's files stay
+        partial.unlink(missing_ok=True)
+    elif out is not None:
+        os.replace(partial, out / "frames.jsonl")
         write_json_atomic(out / "summary.json", summary)
     elif emit is not None:
         emit({"summary": summary})  # the last line of the stream, Ctrl-C or not

@@ -58,28 +58,98 @@ def _map_nodes(map_path: Path, thumb: int) -> tuple[list[dict], object]:
     return nodes, topo
 
 
+#: thumbnail widths the page takes (query frames are twice as wide): past 1024 a page of hundreds of frames is GBs
+THUMB_RANGE = (16, 1024)
+
+
+def _number(v):
+    """A finite number as itself; anything else (a string, NaN) as None, which the page shows as n/a."""
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) else None
+
+
+def read_summary(path: Path) -> dict:
+    """A localization's ``summary.json`` as a dict, or one line saying what it is instead."""
+    try:
+        summary = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ColonMapperError(f"{path}: not JSON ({str(e)[:80]})") from None
+    if not isinstance(summary, dict):
+        raise ColonMapperError(f"{path}: expected a JSON object, got a {type(summary).__name__}")
+    return summary
+
+
+def read_frame_rows(path: Path, num_nodes: int, frame_ids) -> list[tuple[int, int, bool, str]]:
+    """(frame, Bayes+R node, accepted, label) per row of a localization's ``frames.csv``, each checked against the
+    map and the sequence: a hand-edited or foreign file is one line naming the row."""
+    if not path.is_file():
+        raise ColonMapperError(f"{path}: not found (the localization's per-frame answers)")
+    known = {int(f) for f in frame_ids}
+    need = ("frame", "Bayes+R_node", "Bayes+R_accepted", "label")
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as f:
+            reader = csv.DictReader(f)
+            missing = [k for k in need if k not in (reader.fieldnames or [])]
+            if missing:
+                raise ColonMapperError(f"{path}: no '{missing[0]}' column")
+            rows = []
+            for lineno, row in enumerate(reader, start=2):
+                where = f"{path}:{lineno}"
+                try:
+                    fid, node = int(row["frame"]), int(row["Bayes+R_node"])
+                except (TypeError, ValueError):
+                    raise ColonMapperError(f"{where}: frame and Bayes+R_node must be integers") from None
+                if row["Bayes+R_accepted"] not in ("0", "1"):
+                    raise ColonMapperError(f"{where}: Bayes+R_accepted '{row['Bayes+R_accepted']}': expected 0 or 1")
+                if fid not in known:
+                    raise ColonMapperError(f"{where}: frame {fid} is not a frame of the sequence")
+                if not 0 <= node < num_nodes:
+                    raise ColonMapperError(f"{where}: node {node} is not a node of the map (0 .. {num_nodes - 1})")
+                rows.append((fid, node, row["Bayes+R_accepted"] == "1", str(row["label"])))
+    except UnicodeDecodeError:
+        raise ColonMapperError(f"{path}: not UTF-8 text") from None
+    except csv.Error as e:
+        raise ColonMapperError(f"{path}: not a CSV ({e})") from None
+    return rows
+
+
+def read_trace(path: Path, num_rows: int, num_nodes: int) -> dict[str, np.ndarray]:
+    """A localization's ``trace.npz`` (p_sum, rejected, posterior per row), checked against frames.csv and the map."""
+    trace = load_npz(path)
+    for key in ("p_sum", "rejected", "posterior"):
+        if key not in trace:
+            raise ColonMapperError(f"{path}: no '{key}' array")
+    shapes = {"p_sum": (num_rows,), "rejected": (num_rows,), "posterior": (num_rows, num_nodes)}
+    for key, shape in shapes.items():
+        if tuple(np.shape(trace[key])) != shape:
+            raise ColonMapperError(
+                f"{path}: '{key}' has shape {tuple(np.shape(trace[key]))}, expected {shape} (frames.csv rows, map nodes)"
+            )
+        if key != "rejected" and not np.all(np.isfinite(np.asarray(trace[key], np.float64))):
+            raise ColonMapperError(f"{path}: '{key}' holds NaN or infinite values")
+    return trace
+
+
 def build_page(folder: str | Path, thumb: int = 160) -> str:
     """The page for a localization output (``summary.json`` + ``trace.npz``) or a map output (``map.npz``)."""
     folder = Path(folder)
+    if not isinstance(thumb, int) or isinstance(thumb, bool) or not THUMB_RANGE[0] <= thumb <= THUMB_RANGE[1]:
+        raise ColonMapperError(f"thumb={thumb!r}: expected an integer in [{THUMB_RANGE[0]}, {THUMB_RANGE[1]}] (pixels)")
     if (folder / "summary.json").is_file() and (folder / "trace.npz").is_file():
-        summary = json.loads((folder / "summary.json").read_text())
+        summary = read_summary(folder / "summary.json")
         inputs = summary.get("inputs")
-        if not inputs:
+        if not isinstance(inputs, dict) or not inputs.get("map") or not inputs.get("sequence"):
             raise ColonMapperError(f"{folder / 'summary.json'}: written before localize recorded its inputs; rerun it")
         nodes, _ = _map_nodes(Path(inputs["map"]), thumb)
-        trace = load_npz(folder / "trace.npz")
-        with open(folder / "frames.csv") as f:
-            rows = list(csv.DictReader(f))
         seq = open_sequence(inputs["sequence"], format=inputs.get("format") or "auto", frames=inputs.get("frames"))
+        rows = read_frame_rows(folder / "frames.csv", len(nodes), seq.frame_ids)
+        trace = read_trace(folder / "trace.npz", len(rows), len(nodes))
         frames = []
-        for t, row in enumerate(rows):
-            fid = int(row["frame"])
-            node, accepted = int(row["Bayes+R_node"]), bool(int(row["Bayes+R_accepted"]))
+        for t, (fid, node, accepted, label) in enumerate(rows):
             frames.append(
                 {
                     "id": fid,
                     "img": thumbnail(seq.read(fid), 2 * thumb),
-                    "truth": row["label"],
+                    "truth": label,
                     "node": node,
                     "accepted": accepted,
                     "pred": nodes[node]["label"] if accepted else "none",
@@ -90,7 +160,7 @@ def build_page(folder: str | Path, thumb: int = 160) -> str:
             )
         title = f"localization replay: {Path(inputs['sequence']).name} in {Path(inputs['map']).parent.name}"
         methods = [
-            {"method": m, **{k: summary[m].get(k) for k in ("pr_auc", "top1_accuracy", "lag_query_steps")}}
+            {"method": m, **{k: _number(summary[m].get(k)) for k in ("pr_auc", "top1_accuracy", "lag_query_steps")}}
             for m in ("SI", "SI+R", "Bayes", "Bayes+R")
             if isinstance(summary.get(m), dict)
         ]
@@ -208,9 +278,10 @@ document.addEventListener("keydown", e => { if (e.key === "ArrowRight") show(t +
 if (!N) document.getElementById("controls").style.display = "none";
 // ?frame=K: the sequence's frame K (or the nearest answered one); ?step=K: the K-th answered frame
 const Q = new URLSearchParams(location.search);
-let start = +(Q.get("step") || 0);
+const asInt = v => { const k = Number.parseInt(v, 10); return Number.isFinite(k) ? k : 0; };  // ?step=abc: the first
+let start = asInt(Q.get("step"));
 if (Q.get("frame") !== null && N) {
-  const k = +Q.get("frame");
+  const k = asInt(Q.get("frame"));
   start = 0;
   D.frames.forEach((f, i) => { if (Math.abs(f.id - k) < Math.abs(D.frames[start].id - k)) start = i; });
 }

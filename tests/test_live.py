@@ -195,6 +195,23 @@ def test_a_video_that_ends_early_and_frames_that_change_size(ws, tmp_path, capsy
     assert "allow_stretch=true" in capsys.readouterr().err
 
 
+def test_a_run_that_fails_at_its_first_frame_leaves_the_previous_run_whole(ws, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["live", "checkpoint=phantom", f"map={ws['map']}", f"source={ws['e1']}", "every=50", "realtime=false",
+                 f"out={out}", "device=cpu"]) == 0  # fmt: skip
+    before = {n: (out / n).read_bytes() for n in ("frames.jsonl", "summary.json")}
+    assert len(before["frames.jsonl"].splitlines()) == 6  # the tiny phantom: 300 frames, 1 of 50
+    wide = tmp_path / "wide"
+    wide.mkdir()
+    for k, f in enumerate(_frames(ws["e1"], 0, 3)):
+        cv2.imwrite(str(wide / f"{k:03d}.png"), cv2.resize(cv2.imread(str(f)), (256, 128)))
+    assert main(["live", "checkpoint=phantom", f"map={ws['map']}", f"source={wide}", f"out={out}", "overwrite=true",
+                 "device=cpu"]) == 2  # fmt: skip
+    assert "allow_stretch=true" in capsys.readouterr().err
+    assert {n: (out / n).read_bytes() for n in ("frames.jsonl", "summary.json")} == before
+    assert not [p.name for p in out.iterdir() if p.name.startswith(".frames")]  # no partial file left
+
+
 def test_a_stalled_source_and_a_map_of_another_model(ws, tmp_path, monkeypatch):
     def stalling(every):
         yield 0, 0.0, np.zeros((128, 128, 3), np.uint8)

@@ -129,3 +129,77 @@ def test_hostile_labels_never_become_markup(replay, tmp_path, capsys):
             capture_output=True, text=True, timeout=120,
         )  # fmt: skip
         assert r.returncode == 0 and "<svg" not in r.stdout and "&lt;svg/onload=x&gt;" in r.stdout
+
+
+def _edit_column(folder, column: str, value: str, row: int = 0) -> None:
+    lines = (folder / "frames.csv").read_text().splitlines()
+    head = lines[0].split(",")
+    cells = lines[1 + row].split(",")
+    cells[head.index(column)] = value
+    lines[1 + row] = ",".join(cells)
+    (folder / "frames.csv").write_text("\n".join(lines) + "\n")
+
+
+def _drop_column(folder, column: str) -> None:
+    lines = [line.split(",") for line in (folder / "frames.csv").read_text().splitlines()]
+    k = lines[0].index(column)
+    (folder / "frames.csv").write_text("\n".join(",".join(c[:k] + c[k + 1 :]) for c in lines) + "\n")
+
+
+def _cut_trace(folder) -> None:
+    z = dict(np.load(folder / "trace.npz"))
+    z["posterior"] = z["posterior"][:-3]
+    np.savez(folder / "trace.npz", **z)
+
+
+@pytest.mark.parametrize(
+    "edit, args, message",
+    [
+        (lambda d: _edit_column(d, "frame", "abc"), [], "frames.csv:2: frame and Bayes+R_node must be integers"),
+        (lambda d: _edit_column(d, "Bayes+R_node", "999"), [], "frames.csv:2: node 999 is not a node of the map"),
+        (lambda d: _edit_column(d, "Bayes+R_node", "-1"), [], "frames.csv:2: node -1 is not a node of the map"),
+        (lambda d: _edit_column(d, "Bayes+R_accepted", "yes"), [], "Bayes+R_accepted 'yes': expected 0 or 1"),
+        (lambda d: _edit_column(d, "frame", "151"), [], "frames.csv:2: frame 151 is not a frame of the sequence"),
+        (lambda d: _drop_column(d, "label"), [], "frames.csv: no 'label' column"),
+        (lambda d: (d / "summary.json").write_text("{not json"), [], "summary.json: not JSON"),
+        (lambda d: (d / "summary.json").write_text("[1, 2]"), [], "summary.json: expected a JSON object, got a list"),
+        (_cut_trace, [], "trace.npz: 'posterior' has shape (12, 15), expected (15, 15)"),
+        (lambda d: None, ["thumb=0"], "thumb=0: expected an integer in [16, 1024]"),
+        (lambda d: None, ["thumb=-10"], "thumb=-10"),
+        (lambda d: None, ["thumb=big"], "thumb='big'"),
+        (lambda d: None, ["thumb=100000"], "thumb=100000"),
+    ],
+)
+def test_an_edited_or_foreign_localization_is_refused_in_one_line(replay, tmp_path, capsys, edit, args, message):
+    folder = tmp_path / "loc"
+    shutil.copytree(replay.parent, folder)
+    (folder / "viewer.html").unlink()
+    edit(folder)
+    capsys.readouterr()
+    assert main(["view", f"dir={folder}", *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not (folder / "viewer.html").exists()
+
+
+def test_a_string_pr_area_is_shown_as_not_available(replay, tmp_path):
+    folder = tmp_path / "loc"
+    shutil.copytree(replay.parent, folder)
+    (folder / "viewer.html").unlink()
+    s = json.loads((folder / "summary.json").read_text())
+    s["SI"]["pr_auc"] = "high"
+    (folder / "summary.json").write_text(json.dumps(s))
+    assert main(["view", f"dir={folder}"]) == 0
+    methods = page_data((folder / "viewer.html").read_text())["methods"]
+    assert [m["pr_auc"] for m in methods if m["method"] == "SI"] == [None]
+
+
+@pytest.mark.skipif(not CHROMIUM, reason="Chromium is not installed (.ci/run installs it)")
+@pytest.mark.parametrize("query", ["?step=abc", "?step=1.5", "?frame=x", "?step=99999"])
+def test_the_page_never_throws_on_its_query_string(replay, query):
+    r = subprocess.run(
+        [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--dump-dom", f"file://{replay}{query}"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    frame = re.search(r'data-frame="(\d+)"', r.stdout)
+    assert frame is not None, r.stdout[-500:] + r.stderr[-500:]  # show() ran: a frame is on screen
