@@ -14,8 +14,8 @@ matcher against one of that node's keyframes, is a revisit: a loop-closure edge 
 from __future__ import annotations
 
 import json
-import os
 import logging
+import os
 import threading
 import time
 from dataclasses import dataclass, field
