@@ -156,12 +156,19 @@ def load_cross_covis(path: str | Path) -> dict:
     for k in ("sequences", "pairs", "shared"):
         if k not in z:
             raise ColonMapperError(f"{path}: not a cross-sequence covisibility file (no '{k}')")
-    if len(z["sequences"]) != 2:
-        raise ColonMapperError(f"{path}: expected 2 sequences, got {len(z['sequences'])}")
+    if np.asarray(z["sequences"]).ndim != 1 or len(z["sequences"]) != 2:
+        raise ColonMapperError(f"{path}: expected 2 sequences, got {np.asarray(z['sequences']).size}")
+    pairs, shared = np.asarray(z["pairs"]), np.asarray(z["shared"])
+    if pairs.ndim != 2 or pairs.shape[1] != 2 or (pairs.size and not np.issubdtype(pairs.dtype, np.integer)):
+        raise ColonMapperError(f"{path}: pairs must be an (n, 2) integer array of frame ids, got {pairs.dtype} {pairs.shape}")
+    if shared.ndim != 1 or len(shared) != len(pairs):
+        raise ColonMapperError(f"{path}: {shared.size} shared values for {len(pairs)} pairs")
+    if not np.issubdtype(shared.dtype, np.number) or not np.all(np.isfinite(shared.astype(np.float64))):
+        raise ColonMapperError(f"{path}: shared holds NaN, infinite or non-numeric values")
     return {
         "sequences": [str(v) for v in z["sequences"]],
-        "pairs": z["pairs"].reshape(-1, 2),
-        "shared": z["shared"],
+        "pairs": pairs,
+        "shared": shared,
         "source": str(z.get("source", "")),
     }
 

@@ -267,6 +267,10 @@ def load_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
     path = Path(path)
     if not path.is_file():
         raise ColonMapperError(f"{path}: file not found")
+    with open(path, "rb") as f:
+        magic = f.read(6)
+    if not magic.startswith(b"PK"):  # not a zip archive: numpy would take it for a pickle and say so
+        raise ColonMapperError(f"{path}: not a .npz file (not a zip archive of arrays)")
     try:
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}

@@ -32,6 +32,11 @@ def save_benchmark(path: str | Path, bench: dict, overwrite: bool = True) -> Pat
     return write_json_atomic(path, bench, overwrite=overwrite)
 
 
+def _is_index(v) -> bool:
+    """A non-negative integer (JSON's NaN, floats and booleans are not)."""
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
 def load_benchmark(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():
@@ -54,12 +59,16 @@ def load_benchmark(path: str | Path) -> dict:
     n_seq = len(bench["sequences"])
     for key in ("database", "queries"):
         for entry in bench[key]:
-            if not (isinstance(entry, list) and len(entry) == 2 and 0 <= int(entry[0]) < n_seq):
+            if not (isinstance(entry, list) and len(entry) == 2 and all(map(_is_index, entry)) and entry[0] < n_seq):
                 raise ColonMapperError(f"{path}: {key} entry {entry} is not [sequence index < {n_seq}, frame]")
     n_db = len(bench["database"])
-    for q, pos in enumerate(bench["positives"]):
-        if any(p < 0 or p >= n_db for p in pos):
-            raise ColonMapperError(f"{path}: query {q} has a positive outside the database")
+    for key in ("positives", "ignore"):
+        for q, items in enumerate(bench.get(key) or []):
+            if not isinstance(items, list) or not all(_is_index(p) for p in items):
+                raise ColonMapperError(f"{path}: query {q}'s {key} {str(items)[:60]} is not a list of database indices")
+            if any(p >= n_db for p in items):
+                raise ColonMapperError(f"{path}: query {q} has a {key[:-1] if key == 'positives' else key} entry "
+                                       f"outside the database")  # fmt: skip
     if not any(bench["positives"]):
         raise ColonMapperError(f"{path}: no query has a positive: its mAP would mean nothing")
     return bench

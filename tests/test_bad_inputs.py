@@ -110,6 +110,13 @@ def bad_covis(ws, d: Path, frame_ids=None, cluster=None, pairs=None, links=None,
     return path
 
 
+def bench_with_positive(ws, d: Path, value) -> Path:
+    """The benchmark with its first query's first positive replaced (JSON NaN, a float, a string)."""
+    b = json.loads(ws["bench"].read_text())
+    b["positives"][0] = [value] + b["positives"][0][1:]
+    return write(d / "b.json", json.dumps(b))
+
+
 def bench_with_query(ws, d: Path, entry: list[int]) -> Path:
     b = json.loads(ws["bench"].read_text())
     b["queries"][0] = entry
@@ -120,6 +127,16 @@ def write(path: Path, data: bytes | str) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(data.encode() if isinstance(data, str) else data)
     return path
+
+
+def bad_cross_covis(ws, d: Path, **change) -> Path:
+    """A cross-exploration covisibility file between the workspace's sequence and itself, with one thing broken."""
+    bad_covis(ws, d)
+    z = {"sequences": np.array([str(ws["seq"]), str(ws["seq"])]), "pairs": np.array([[0, 1], [2, 3], [4, 5]]),
+         "shared": np.array([40.0, 50.0, 60.0]), "source": np.array("groundtruth")}  # fmt: skip
+    z.update(change)
+    np.savez(d / "cross.npz", **z)
+    return d / "cross.npz"
 
 
 def tiny_video(path: Path, frames: int = 6) -> Path:
@@ -218,6 +235,43 @@ TRAIN_ON_FILE = ["train", "data.covis=[{file}]", "out={tmp}/t"]  # training on t
 
 # (case id, setup(ws, tmp) -> the file the message must name (or None: the argv's first {file}), argv, message)
 CASES = [
+    # cross-exploration pairs, checked like covis
+    (
+        "cross_covis with fewer shared values than pairs",
+        lambda w, d: bad_cross_covis(w, d, shared=np.array([40.0])),
+        ["train", "data.covis=[{tmp}/cv/covis.npz]", "data.cross_covis=[{file}]", "out={tmp}/o"],
+        "1 shared values for 3 pairs",
+    ),
+    (
+        "cross_covis pairs of shape (2, 4)",
+        lambda w, d: bad_cross_covis(w, d, pairs=np.arange(8).reshape(2, 4)),
+        ["train", "data.covis=[{tmp}/cv/covis.npz]", "data.cross_covis=[{file}]", "out={tmp}/o"],
+        "(n, 2) integer array",
+    ),
+    (
+        "cross_covis whose shared is all NaN",
+        lambda w, d: bad_cross_covis(w, d, shared=np.full(3, np.nan)),
+        ["train", "data.covis=[{tmp}/cv/covis.npz]", "data.cross_covis=[{file}]", "out={tmp}/o"],
+        "NaN",
+    ),
+    (
+        "cross_covis that is a text file",
+        lambda w, d: (bad_covis(w, d), write(d / "cross.npz", "frame,frame\n1,2\n"))[1],
+        ["train", "data.covis=[{tmp}/cv/covis.npz]", "data.cross_covis=[{file}]", "out={tmp}/o"],
+        "not a zip archive",
+    ),
+    (
+        "benchmark with a NaN positive",
+        lambda w, d: bench_with_positive(w, d, float("nan")),
+        ["eval", "benchmark={file}", "checkpoints=[{ck}]", "baselines=[]", "out={tmp}/e"],
+        "not a list of database indices",
+    ),
+    (
+        "benchmark with a fractional positive",
+        lambda w, d: bench_with_positive(w, d, 1.5),
+        ["eval", "benchmark={file}", "checkpoints=[{ck}]", "baselines=[]", "out={tmp}/e"],
+        "not a list of database indices",
+    ),
     # outputs that are not the command's to replace
     (
         "frames overwrite of the folder holding the video",
