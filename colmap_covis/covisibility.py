@@ -160,7 +160,9 @@ def load_cross_covis(path: str | Path) -> dict:
         raise ColonMapperError(f"{path}: expected 2 sequences, got {np.asarray(z['sequences']).size}")
     pairs, shared = np.asarray(z["pairs"]), np.asarray(z["shared"])
     if pairs.ndim != 2 or pairs.shape[1] != 2 or (pairs.size and not np.issubdtype(pairs.dtype, np.integer)):
-        raise ColonMapperError(f"{path}: pairs must be an (n, 2) integer array of frame ids, got {pairs.dtype} {pairs.shape}")
+        raise ColonMapperError(
+            f"{path}: pairs must be an (n, 2) integer array of frame ids, got {pairs.dtype} {pairs.shape}"
+        )
     if shared.ndim != 1 or len(shared) != len(pairs):
         raise ColonMapperError(f"{path}: {shared.size} shared values for {len(pairs)} pairs")
     if not np.issubdtype(shared.dtype, np.number) or not np.all(np.isfinite(shared.astype(np.float64))):

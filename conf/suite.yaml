@@ -3,6 +3,7 @@
 # bootstrap intervals for each comparison). The cohort is rendered once into cohort.dir and reused.
 defaults:
   - common
+  - /bootstrap@_here_   # conf/bootstrap.yaml: the paired intervals' resampling
   - filter: default   # the Bayes filter's options, as `localize` takes them (filter.decision=window_mode, ...)
   - _self_
   - preset: null      # preset=paper | public_code: the paper's rules / the authors' code (conf/preset/)
@@ -29,9 +30,4 @@ center: none                # retrieval only: none (the paper's) | sequence (as 
                             # exploration's mean over the benchmark frames; localization stays uncentred)
 thresholds: checkpoint      # checkpoint | paper (as localize)
 si_reject: max              # max | top3 (as localize)
-bootstrap:
-  samples: 1000
-  block: 10                 # contiguous frames (queries) per resampled block
-  level: 0.9
-  seed: 0
 out: ???

@@ -32,6 +32,8 @@ def run(cfg: DictConfig) -> None:
         ap=str(cfg.ap),
         input_size=cfg.input_size,
         center=str(cfg.center),
+        compare=cfg.compare,
+        bootstrap=dict(cfg.bootstrap),
     )
     print((Path(cfg.out) / "table.md").read_text())
     print(f"wrote {cfg.out}/table.md, table.csv, results.json")

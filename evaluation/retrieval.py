@@ -124,9 +124,14 @@ def evaluate_benchmark(
 
 
 def write_table(
-    rows: list[dict], out_dir: str | Path, overwrite: bool = True, ap: str = "trapezoidal"
+    rows: list[dict],
+    out_dir: str | Path,
+    overwrite: bool = True,
+    ap: str = "trapezoidal",
+    comparisons: list[dict] | None = None,
 ) -> tuple[Path, Path]:
-    """CSV (``model, benchmark, mAP, R@1, R@5, R@10``) and a markdown table with mAP per benchmark and their sum."""
+    """CSV (``model, benchmark, mAP, R@1, R@5, R@10``) and a markdown table with mAP per benchmark and their sum;
+    then each paired comparison (``comparisons``: :func:`colonmapper.evaluation.run.compare_rows`), with its verdict."""
     out_dir = Path(out_dir)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
@@ -159,5 +164,13 @@ def write_table(
             + " | ".join(f"{v:.3f}" for v in r1)
             + " |"
         )
+    if comparisons:
+        level = comparisons[0]["level"]
+        lines += ["", f"Paired differences of mAP ({level:.0%} block-bootstrap intervals over queries):", "",
+                  "| model | against | benchmark | difference | interval | verdict |", "|---|---|---|---|---|---|"]  # fmt: skip
+        for c in comparisons:
+            lo, hi = c["interval"]
+            lines.append(f"| {c['model']} | {c['reference']} | {c['benchmark']} | {c['difference']:+.3f} | "
+                         f"[{lo:+.3f}, {hi:+.3f}] | {c['verdict']} |")  # fmt: skip
     md_path = write_text_atomic(out_dir / "table.md", "\n".join(lines) + "\n", overwrite)
     return csv_path, md_path

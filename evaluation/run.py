@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from colonmapper.conf import load_conf
 from colonmapper.data import FrameCache
 from colonmapper.errors import ColonMapperError
 from colonmapper.models import DescriptorNet, describe_array, is_onnx, open_describer, read_checkpoint
@@ -16,6 +17,7 @@ from colonmapper.outputs import prepare_output_dir, write_json_atomic
 from colonmapper.runtime import resolve_device
 
 from .benchmark import check_benchmark_frames, load_benchmark
+from .bootstrap import paired_difference
 from .handcrafted import BagOfSiftWords
 from .metrics import AP_MODES
 from .retrieval import check_center, evaluate_benchmark, write_table
@@ -111,10 +113,14 @@ def evaluate(
     ap: str = "trapezoidal",
     input_size: int | None = None,
     center: str = "none",
+    compare: str | None = None,
+    bootstrap: dict | None = None,
 ) -> list[dict]:
     """Every checkpoint and baseline on every benchmark; ``input_size`` runs every network at one square input, so
     that compared rows see the same frames (an ONNX export of another frame size is refused); ``center="sequence"``
-    centres every descriptor on its sequence's mean first (:func:`center_by_sequence`)."""
+    centres every descriptor on its sequence's mean first (:func:`center_by_sequence`). With two or more models,
+    each is compared with ``compare`` (default: the first checkpoint) by :func:`compare_rows`."""
+    boot = {**load_conf("bootstrap", "bootstrap"), **(bootstrap or {})}
 
     if ap not in AP_MODES:
         raise ColonMapperError(f"ap='{ap}': expected one of {', '.join(AP_MODES)}")
@@ -152,6 +158,10 @@ def evaluate(
     unknown = set(baselines) - {"untrained", "handcrafted"}
     if unknown:
         raise ColonMapperError(f"unknown baseline(s) {sorted(unknown)}: expected untrained, handcrafted")
+    if compare is not None and compare not in [n for n, _ in describers]:  # before any frame is described
+        raise ColonMapperError(
+            f"compare='{compare}': not a row of this evaluation (rows: {', '.join(n for n, _ in describers)})"
+        )
     if len(describers) < 2:  # decoded frames are shared between describers only: one keeps none (memory flat)
         cache.max_bytes = 0
     rows = []
@@ -160,6 +170,44 @@ def evaluate(
             res = evaluate_benchmark(bench, describe, "cpu", ap, center)
             rows.append({"model": name, "benchmark": bname, **res})
             logger.info("%s on %s: mAP %.3f R@1 %.3f", name, bname, res["mAP"], res["R@1"])
-    write_table(rows, out, overwrite=True, ap=ap)
-    write_json_atomic(out / "results.json", rows)
+    models = list(dict.fromkeys(r["model"] for r in rows))
+    comparisons = compare_rows(rows, compare or models[0], boot) if len(models) > 1 else []
+    write_table(rows, out, overwrite=True, ap=ap, comparisons=comparisons)
+    write_json_atomic(
+        out / "results.json",
+        {"format": RESULTS_FORMAT, "version": 2, "rows": rows, "comparisons": comparisons, "bootstrap": boot},
+    )
     return rows
+
+
+RESULTS_FORMAT = "colonmapper-eval"
+
+
+def compare_rows(rows: list[dict], reference: str, boot: dict) -> list[dict]:
+    """Each model's mAP minus ``reference``'s on every benchmark, with the suite's paired bootstrap interval
+    (:func:`colonmapper.evaluation.bootstrap.paired_difference`): contiguous blocks of queries resampled, both models
+    scored on the same resample. Queries without a positive (no AP) are left out of both."""
+    by = {(r["model"], r["benchmark"]): r for r in rows}
+    models = list(dict.fromkeys(r["model"] for r in rows))
+    if reference not in models:
+        raise ColonMapperError(f"compare='{reference}': not a row of this evaluation (rows: {', '.join(models)})")
+    out = []
+    for bench in dict.fromkeys(r["benchmark"] for r in rows):
+        ref = np.array([np.nan if v is None else v for v in by[(reference, bench)]["ap_per_query"]], np.float64)
+        for model in models:
+            if model == reference:
+                continue
+            ap = np.array([np.nan if v is None else v for v in by[(model, bench)]["ap_per_query"]], np.float64)
+            keep = ~(np.isnan(ap) | np.isnan(ref))
+            a, b = ap[keep], ref[keep]
+            d = paired_difference(
+                _mean_of(a), _mean_of(b), [{bench: len(a)}], int(boot["samples"]), int(boot["block"]),
+                float(boot["level"]), int(boot["seed"]),
+            )  # fmt: skip
+            out.append({"model": model, "reference": reference, "benchmark": bench, "metric": "mAP", **d})
+    return out
+
+
+def _mean_of(values: np.ndarray):
+    """The statistic of a resample: the mean AP of the rows it drew (one patient, one sequence: the benchmark)."""
+    return lambda selection: float(np.mean(values[np.concatenate([rows for _, _, rows in selection])]))

@@ -119,6 +119,46 @@ def test_eval_with_handcrafted_and_untrained_baselines(tiny_phantom, tmp_path):
     assert all(0 <= r["mAP"] <= 1 for r in rows)
 
 
+def test_eval_compares_checkpoints_with_paired_intervals(tiny_phantom, tmp_path):
+    import json
+
+    from colonmapper.cli import main
+    from colonmapper.evaluation.bootstrap import paired_difference
+
+    e0, e1 = tiny_phantom / "exploration_00", tiny_phantom / "exploration_01"
+    save_benchmark(
+        tmp_path / "cross.json",
+        build_groundtruth_benchmark("cross", e1, np.arange(150, 300, 5), e0, np.arange(150, 300, 3)),
+    )
+    out = tmp_path / "ev"
+    # the shipped backbone against its random-weights twin: a large difference the interval must call
+    assert main(["eval", f"benchmark=[{tmp_path / 'cross.json'}]", "checkpoints=[phantom]", "names=[shipped]",
+                 "baselines=[untrained]", f"out={out}", "device=cpu", "bootstrap.samples=300"]) == 0  # fmt: skip
+    res = json.loads((out / "results.json").read_text())
+    assert res["format"] == "colonmapper-eval" and [r["model"] for r in res["rows"]] == ["shipped", "untrained"]
+    (c,) = res["comparisons"]
+    assert c["model"] == "untrained" and c["reference"] == "shipped" and c["benchmark"] == "cross"
+    maps = {r["model"]: r["mAP"] for r in res["rows"]}
+    assert c["difference"] == pytest.approx(maps["untrained"] - maps["shipped"], abs=1e-9)
+    lo, hi = c["interval"]
+    assert lo <= c["difference"] <= hi and c["verdict"] == "worse" and hi < 0
+    # the very statistic the suite's bootstrap computes, from the stored per-query APs
+    ap = {r["model"]: np.array(r["ap_per_query"], np.float64) for r in res["rows"]}
+    mean = lambda v: lambda sel: float(np.mean(v[np.concatenate([rows for _, _, rows in sel])]))  # noqa: E731
+    again = paired_difference(mean(ap["untrained"]), mean(ap["shipped"]), [{"cross": len(ap["shipped"])}], 300, 10)
+    assert again["interval"] == pytest.approx(c["interval"])
+    table = (out / "table.md").read_text()
+    assert "| untrained | shipped | cross |" in table and "| worse |" in table
+    # compare= another row, by name; a name that is no row is one line
+    assert main(["eval", f"benchmark=[{tmp_path / 'cross.json'}]", "checkpoints=[phantom]", "names=[shipped]",
+                 "baselines=[untrained]", f"out={tmp_path / 'ev2'}", "compare=untrained", "device=cpu",
+                 "bootstrap.samples=50"]) == 0  # fmt: skip
+    (c2,) = json.loads((tmp_path / "ev2" / "results.json").read_text())["comparisons"]
+    assert c2["model"] == "shipped" and c2["verdict"] == "beats"
+    assert main(["eval", f"benchmark=[{tmp_path / 'cross.json'}]", "checkpoints=[phantom]", "baselines=[untrained]",
+                 f"out={tmp_path / 'ev3'}", "compare=nobody", "device=cpu"]) == 2  # fmt: skip
+
+
 def test_eval_names_runs_by_folder_and_refuses_duplicates(tiny_phantom, tmp_path):
     import subprocess
     import sys
