@@ -51,6 +51,12 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
     ),
     "eval": ("colonmapper.evaluation.cli", "run", "eval", "retrieval mAP / recall@k of checkpoints on benchmarks"),
     "benchmark": ("colonmapper.evaluation.cli", "build", "benchmark", "build a retrieval benchmark file"),
+    "label": (
+        "colonmapper.evaluation.cli",
+        "run_label",
+        "label",
+        "label the paper's benchmark by hand on a local page (positives.csv, cluster_links.csv)",
+    ),
     "map": ("colonmapper.mapping.cli", "run", "map", "build a topological map from a sequence"),
     "localize": ("colonmapper.localization.cli", "run", "localize", "localize a sequence in a map, with P/R curves"),
     "live": (

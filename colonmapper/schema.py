@@ -181,6 +181,11 @@ RULES: dict[str, Rule] = {
     "loop.min_matches": I(0, null=True),
     "serve": I(1, 65535, null=True),
     "linger": F(0, 86400),
+    # label
+    "shortlist": I(1),
+    "candidates": I(1),
+    "port": I(0, 65535),
+    "page": B(),
     # view: thumbnail width in pixels
     "thumb": I(16, 1024),
     # the phantom
@@ -201,6 +206,10 @@ ONLY_FOR: dict[str, tuple[str, ...]] = {
     "input_size": ("eval", "suite"),
     "image_size": ("phantom",),
     "thumb": ("view",),
+    "shortlist": ("label",),
+    "candidates": ("label",),
+    "port": ("label",),
+    "page": ("label",),
 }
 RULES["image_size"] = I(32)
 #: the training augmentation (conf/augment/): under ``augment`` for train, ``training.augment`` for pretrain

@@ -74,22 +74,32 @@ class SiftMatcher:
         return feats
 
     def __call__(self, img0: np.ndarray, img1: np.ndarray) -> int:
+        return len(self.inlier_matches(img0, img1)[0])
+
+    def inlier_matches(self, img0: np.ndarray, img1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The RANSAC inliers as two (n, 2) arrays of (x, y) in each image's own pixels (what a person is shown)."""
+        none = (np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32))
         p0, d0 = self._features(img0)
         p1, d1 = self._features(img1)
         if d0 is None or d1 is None or len(p0) < 8 or len(p1) < 8:
-            return 0
+            return none
         knn = self.bf.knnMatch(d0, d1, k=2)
         good = [m[0] for m in knn if len(m) == 2 and m[0].distance < self.ratio * m[1].distance]
         if len(good) < 8:
-            return 0
+            return none
         a = p0[[m.queryIdx for m in good]]
         b = p1[[m.trainIdx for m in good]]
         F, inl = cv2.findFundamentalMat(a, b, cv2.FM_RANSAC, self.ransac_px, 0.999)
         # no model found: OpenCV then leaves the mask uninitialised (it held 217, 250, ... for 9 matches: "1188
         # inliers"), so it is no evidence at all; otherwise it holds 0/1
         if F is None or inl is None:
-            return 0
-        return int(np.count_nonzero(inl))
+            return none
+        keep = inl.ravel() > 0
+        return a[keep] * self._scale(img0), b[keep] * self._scale(img1)
+
+    def _scale(self, img: np.ndarray) -> float:
+        """Keypoints are found at ``image_size`` rows: the factor back to the image's own pixels."""
+        return img.shape[0] / self.image_size if self.image_size and img.shape[0] != self.image_size else 1.0
 
 
 def _hub_weights(load, what: str, file_name: str, option: str):
