@@ -35,7 +35,7 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
     ),
     "extract": ("colonmapper.models.cli", "extract", "extract", "extract global descriptors into a store"),
     "convert": ("colonmapper.mapping.cli", "convert", "convert", "import a published ColonMapper checkpoint"),
-    "export": ("colonmapper.models.cli", "export", "export", "export a descriptor to TorchScript"),
+    "export": ("colonmapper.models.cli", "export", "export", "export a descriptor to ONNX, TorchScript or a checkpoint at other views"),
     "train": ("colonmapper.train.cli", "run", "train", "train a descriptor with triplet loss and mining"),
     "pretrain": (
         "colonmapper.train.cli",

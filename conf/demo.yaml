@@ -11,7 +11,7 @@ reject_seed_offset: 2000  # reject images from patient seed patient_seed + this:
 suite: false            # true: also the trained model and its start on the held-out test cohort (colonmapper suite; renders it once, ~35 min)
 links: auto             # the cluster links training reads: auto (colonmapper link) | groundtruth (stands in for a person)
 colmap:
-  deterministic: true   # seeded and single-threaded: every `make demo` reproduces the README's numbers
+  deterministic: true   # seeded and single-threaded: every `make demo` reproduces the same summary.json
 train:
   queries_per_epoch: 240
   remine_every: 120

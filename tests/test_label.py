@@ -142,3 +142,63 @@ def test_a_person_in_chromium_labels_by_ground_truth_and_loses_nothing_on_reopen
     labels = Labels(out)
     assert len(labels.answers) == total and {k: labels.answers[k] for k in saved} == saved
     assert set(labels.positives()) == expected
+
+
+def readme_block(section: str) -> list[str]:
+    """The commands of the first code block under a README section, continuation lines joined."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    body = text.split(f"## {section}\n", 1)[1]
+    block = body.split("```\n", 2)[1]
+    return [line.split("  #")[0].strip() for line in block.replace("\\\n", " ").splitlines() if line.strip()]
+
+
+@pytest.mark.slow
+def test_the_readme_measure_on_your_data_commands_run_verbatim(tiny_phantom, tmp_path):
+    """COLMAP's output stands in as ground-truth clusters; a scripted person answers the page's candidates."""
+    import signal
+    import subprocess
+    import sys
+    import urllib.request
+
+    from colonmapper.models.store import resolve_checkpoint
+
+    seq = tmp_path / "frames" / "next"
+    shutil.copytree(tiny_phantom / "exploration_00", seq)
+    cv = groundtruth_covis(seq)
+    cv["cluster"] = np.where(cv["cluster"] >= 0, cv["frame_ids"] // 30, -1)
+    save_covis(tmp_path / "covis" / "next" / "covis.npz", cv, str(seq), "colmap")
+    (tmp_path / "runs" / "mine").mkdir(parents=True)
+    shutil.copy(resolve_checkpoint("phantom_v2"), tmp_path / "runs" / "mine" / "best.pt")  # "your" checkpoint
+    commands = readme_block("Measure on your data")
+    assert [c.split()[1] for c in commands] == ["label", "benchmark", "eval"]
+    for command in commands:
+        args = [*command.split()[1:], "device=cpu"]
+        if args[0] != "label":
+            r = subprocess.run([sys.executable, "-m", "colonmapper.cli", *args], cwd=tmp_path, capture_output=True,
+                               text=True)  # fmt: skip
+            assert r.returncode == 0, f"{command}\n{r.stderr[-3000:]}"
+            continue
+        p = subprocess.Popen([sys.executable, "-m", "colonmapper.cli", *args, "port=0"], cwd=tmp_path,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+        try:
+            line = p.stdout.readline()
+            assert "http://127.0.0.1:" in line, line + p.stderr.read()[-3000:]
+            url = line.split("at ")[1].split()[0]
+            state = json.loads(urllib.request.urlopen(url + "state", timeout=30).read())
+            for qi, q in enumerate(state["draft"]["queries"]):
+                for ci, c in enumerate(q["candidates"]):
+                    yes = truth(seq, q["frame"], c["frame"])
+                    body = json.dumps({"query": qi, "candidate": ci, "answer": "yes" if yes else "no"}).encode()
+                    req = urllib.request.Request(url + "answer", body, {"Content-Type": "application/json"})
+                    assert json.loads(urllib.request.urlopen(req, timeout=30).read())["answered"] > 0
+        finally:
+            p.send_signal(signal.SIGINT)
+            out, err = p.communicate(timeout=60)
+        assert p.returncode == 0, err[-3000:]
+    res = json.loads((tmp_path / "eval" / "results.json").read_text())
+    c = {x["model"]: x for x in res["comparisons"]}
+    assert set(c) == {"mine", "untrained", "handcrafted"} and all(x["reference"] == "phantom" for x in c.values())
+    assert c["untrained"]["verdict"] == "worse"  # random weights against the shipped backbone, by a wide margin
+    assert "Paired differences of mAP" in (tmp_path / "eval" / "table.md").read_text()
