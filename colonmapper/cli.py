@@ -35,7 +35,12 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
     ),
     "extract": ("colonmapper.models.cli", "extract", "extract", "extract global descriptors into a store"),
     "convert": ("colonmapper.mapping.cli", "convert", "convert", "import a published ColonMapper checkpoint"),
-    "export": ("colonmapper.models.cli", "export", "export", "export a descriptor to ONNX, TorchScript or a checkpoint at other views"),
+    "export": (
+        "colonmapper.models.cli",
+        "export",
+        "export",
+        "export a descriptor to ONNX, TorchScript or a checkpoint at other views",
+    ),
     "train": ("colonmapper.train.cli", "run", "train", "train a descriptor with triplet loss and mining"),
     "pretrain": (
         "colonmapper.train.cli",
@@ -179,6 +184,77 @@ def _user_error(e: BaseException) -> bool:
     return isinstance(e, OSError) and e.errno in USER_OS_ERRORS
 
 
+def _override_problem(config_name: str, rest: list[str]) -> str | None:
+    """Compose the config with the overrides once before Hydra runs, and say what is wrong with them in one line
+    naming the key and what it allows (Hydra's own report is several lines and a hint about HYDRA_FULL_ERROR)."""
+    if any(a in ("-m", "--multirun") for a in rest):
+        return None  # a sweep's values are lists of choices: Hydra's launcher parses them
+    overrides, flags, i = [], [], 0
+    while i < len(rest):
+        a = rest[i]
+        if a in ("--cfg", "-c", "--package", "-p"):  # a flag with a value
+            flags.append(a)
+            i += 2
+            continue
+        if a.startswith("-"):
+            flags.append(a)
+        elif not a.lstrip("+~").startswith("hydra"):
+            overrides.append(a)
+        i += 1
+    if any(f not in ("--cfg", "-c", "--package", "-p", "--resolve") for f in flags):
+        return None  # --info, --shell-completion, ...: Hydra's own
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.errors import HydraException
+
+    if GlobalHydra.instance().is_initialized():
+        GlobalHydra.instance().clear()
+    try:
+        with initialize_config_module(version_base=None, config_module="colonmapper.conf"):
+            compose(config_name, overrides=overrides)
+    except HydraException as e:
+        problem = _hydra_problem(str(e), overrides)
+        if problem.endswith("unknown key"):  # name the keys that are there
+            key = problem.split(":")[0]
+            parent, _, _ = key.rpartition(".")
+            with initialize_config_module(version_base=None, config_module="colonmapper.conf"):
+                node = compose(config_name)
+            for part in parent.split(".") if parent else []:
+                node = node.get(part) if hasattr(node, "get") else None
+            if hasattr(node, "keys"):
+                problem += f" (expected one of {', '.join(sorted(map(str, node.keys())))}; +{key}=... adds a new one)"
+        return problem
+    except Exception as e:  # an OmegaConf error while merging (a value of the wrong type): its first line
+        return _one_line(e)
+    finally:
+        GlobalHydra.instance().clear()
+    return None
+
+
+def _hydra_problem(text: str, overrides: list[str]) -> str:
+    """Hydra's multi-line error as one line: the override it is about and what would be accepted."""
+    import re
+
+    missing = re.search(r"Could not find '([^']+)/([^']+)'", text)
+    if missing:
+        group, value = missing.groups()
+        options = re.findall(r"^\t(\S+)$", text, re.M)
+        return (
+            f"{group}={value}: expected one of {', '.join(options)}" if options else f"{group}={value}: no such option"
+        )
+    key = re.search(r"Could not override '([^']+)'", text) or re.search(
+        r"Could not append to config\. An item is already at '([^']+)'", text
+    )
+    if key:
+        return f"{key.group(1)}: unknown key"
+    bad = next((o for o in overrides if o.split("=", 1)[0] in text or o in text), None)
+    if "LexerNoViableAltException" in text or "mismatched input" in text or "token recognition error" in text:
+        shown = bad or text.splitlines()[0].split(": ", 1)[-1]
+        shown = "".join(c if c.isprintable() else repr(c)[1:-1] for c in shown)  # a newline or RTL mark, as text
+        return f"{shown}: cannot be parsed as an override (quote a value with special characters: key='value')"
+    return _one_line(Exception(text))
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
@@ -263,6 +339,10 @@ def main(argv: list[str] | None = None) -> int:
             # the next command (or a sweep's next job) may write there; after a failure, replace what this one left
             release_output_dirs(failed=not done)
 
+    problem = _override_problem(config_name, rest)
+    if problem:
+        print(f"colonmapper {name}: error: {problem}", file=sys.stderr)
+        return 2
     task.__name__ = cmd
     app = hydra.main(version_base=None, config_path="pkg://colonmapper.conf", config_name=config_name)(task)
     saved = sys.argv
