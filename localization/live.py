@@ -47,7 +47,7 @@ from colonmapper.models import (
 from colonmapper.outputs import prepare_output_dir, write_json_atomic
 from colonmapper.thresholds import filter_params, resolve_thresholds
 
-from .bayes import BayesFilter
+from .bayes import BayesFilter, initial_belief
 from .live_page import LivePage
 
 logger = logging.getLogger(__name__)
@@ -334,9 +334,22 @@ def live(
     ``out/map.npz``."""
     if out is None and map_path is None:
         raise ColonMapperError("live without map= grows a map: give out=DIR to write it")
+    initial = (filter_conf or {}).get("initial", "uniform")
+    if map_path is None and initial != "uniform":
+        raise ColonMapperError(f"{source}: filter.initial={initial}: a map grown on the stream starts empty; give map=")
     out = prepare_output_dir(out, ["summary.json", "frames.jsonl", "map.npz"], overwrite) if out is not None else None
     model = open_describer(checkpoint, device)
     topomap = load_map(map_path, fingerprint=model.fingerprint) if map_path else None
+    try:
+        if topomap is not None:
+            initial_belief(topomap.num_nodes, initial)  # a start node the map lacks: before the stream opens
+    except ColonMapperError as e:
+        raise ColonMapperError(f"{map_path}: filter.{e}") from None
+    th = resolve_thresholds(getattr(model, "thresholds", None), model.config["aggregation"], thresholds)
+    try:
+        params = filter_params(th, filter_conf)  # a transition fit the checkpoint lacks is refused here
+    except ColonMapperError as e:
+        raise ColonMapperError(f"{checkpoint}: {e}") from None
     stream = open_source(source, source_fps, format)
     frame_labels = stream.labels
     if labels:
@@ -344,8 +357,6 @@ def live(
             raise ColonMapperError(f"labels={labels}: a camera stream has no frame numbers to label")
         frame_labels = load_frame_labels(labels, stream.sequence.frame_ids)
     reject_desc = describe_array(model, np.stack([img for _, img in open_sequence(reject)])) if reject else None
-    th = resolve_thresholds(getattr(model, "thresholds", None), model.config["aggregation"], thresholds)
-    params = filter_params(th, filter_conf)
     mapper = None
     if topomap is not None:
         bayes = BayesFilter(topomap.node_descriptors(), reject_desc, **params)

@@ -18,7 +18,7 @@ from colonmapper.outputs import prepare_output_dir
 from colonmapper.thresholds import filter_params, resolve_thresholds
 from colonmapper.thresholds import summary as threshold_summary
 
-from .bayes import FILTER_DEFAULTS
+from .bayes import FILTER_DEFAULTS, initial_belief
 from .run import evaluate_localization, localize_descriptors, write_outputs
 
 logger = logging.getLogger(__name__)
@@ -84,6 +84,16 @@ def localize(
             f"{descriptors}: descriptors of model {fp}, but {map_path} was built with model {topomap.fingerprint};"
             f" extract the store with the map's checkpoint"
         )
+    # the filter's options before any frame is described: a fit the checkpoint lacks, a start node the map lacks
+    th = resolve_thresholds(getattr(model, "thresholds", None), agg, thresholds)
+    try:
+        params = filter_params(th, filter_conf)
+    except ColonMapperError as e:
+        raise ColonMapperError(f"{checkpoint or descriptors}: {e}") from None
+    try:
+        initial_belief(topomap.num_nodes, params.get("initial", "uniform"))
+    except ColonMapperError as e:
+        raise ColonMapperError(f"{map_path}: filter.{e}") from None
     full = open_sequence(sequence, format=format)
     seq = full.subset(frames) if frames else full
     # labels before any work: a file naming frames the sequence lacks is refused before describing it
@@ -115,8 +125,6 @@ def localize(
         if model is None:
             raise ColonMapperError("reject images need checkpoint=... to be described")
         reject_desc = describe_array(model, np.stack([img for _, img in open_sequence(reject)]))
-    th = resolve_thresholds(getattr(model, "thresholds", None), agg, thresholds)
-    params = filter_params(th, filter_conf)
     si = si_threshold if si_threshold is not None else th["si_threshold"]
     result = localize_descriptors(topomap, q, reject_desc, params, si, si_reject)
     summary = evaluate_localization(topomap, result, ids, frame_labels, public_grid=public_grid)

@@ -272,6 +272,25 @@ CASES = [
         ["eval", "benchmark={file}", "checkpoints=[{ck}]", "baselines=[]", "out={tmp}/e"],
         "not a list of database indices",
     ),
+    # filter options refused before any frame is described
+    (
+        "localize with a start node the map lacks",
+        lambda w, d: w["map"],
+        ["localize", CK, "map={file}", SEQ, "out={tmp}/o", "filter.initial=node:999"],
+        "the map has 10 nodes",
+    ),
+    (
+        "localize with a fitted transition the checkpoint lacks",
+        lambda w, d: w["ck"],
+        ["localize", "checkpoint={file}", M, SEQ, "out={tmp}/o", "filter.transition=fitted"],
+        "needs a checkpoint calibrated",
+    ),
+    (
+        "live growing a map from a start node",
+        lambda w, d: w["seq"],
+        ["live", CK, "source={file}", "out={tmp}/o", "filter.initial=node:3"],
+        "starts empty",
+    ),
     # outputs that are not the command's to replace
     (
         "frames overwrite of the folder holding the video",
