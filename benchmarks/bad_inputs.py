@@ -28,6 +28,12 @@ SELECTION = [
     "tests/test_bad_inputs.py",
     "tests/test_schema.py",
     "tests/test_viewer.py::test_hostile_labels_never_become_markup",
+    "tests/test_viewer.py::test_an_edited_or_foreign_localization_is_refused_in_one_line",
+    "tests/test_viewer.py::test_a_string_pr_area_is_shown_as_not_available",
+    "tests/test_viewer.py::test_the_page_never_throws_on_its_query_string",
+    "tests/test_live.py::test_a_run_that_fails_at_its_first_frame_leaves_the_previous_run_whole",
+    "tests/test_data.py::test_a_spreadsheet_saved_labels_csv_is_read",
+    "tests/test_cli.py::test_every_commands_help_and_cfg_job_exit_0",
 ]
 
 
