@@ -17,6 +17,7 @@ import sqlite3
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -167,15 +168,33 @@ def _threads(conf: dict) -> int:
     return 1 if conf["deterministic"] else int(conf["num_threads"])
 
 
-def _incremental_mapping(pycolmap, db: Path, image_root: Path, sparse: Path, conf: dict, seq_path: str) -> dict:
+PROGRESS_FILE = "progress.json"  # a running sequence's step (features, matching, mapping) and images registered
+
+
+def report_step(out: Path, step: str, done: int = 0, total: int = 0) -> None:
+    """Where a sequence's reconstruction is, for the parent's progress bar (written atomically, read by polling)."""
+    write_json_atomic(out / PROGRESS_FILE, {"step": step, "done": int(done), "total": int(total)})
+
+
+def _incremental_mapping(
+    pycolmap, db: Path, image_root: Path, sparse: Path, conf: dict, seq_path: str, total: int = 0
+) -> dict:
     """COLMAP's incremental mapper with several models allowed (a colonoscopy breaks into clusters); the models
-    that registered images, by id."""
+    that registered images, by id. Each registered image is counted into ``progress.json`` (at most twice a second)."""
     opts = pycolmap.IncrementalPipelineOptions()
     opts.min_model_size = int(conf["min_model_size"])
     opts.num_threads = _threads(conf)
     opts.multiple_models = True
     sparse.mkdir(exist_ok=True)
-    recs = pycolmap.incremental_mapping(db, image_root, sparse, opts)
+    count, last = [0], [0.0]
+
+    def registered() -> None:
+        count[0] += 1
+        if time.time() - last[0] > 0.5:
+            last[0] = time.time()
+            report_step(sparse.parent, "mapping", count[0], total)
+
+    recs = pycolmap.incremental_mapping(db, image_root, sparse, opts, next_image_callback=registered)
     recs = {k: r for k, r in recs.items() if r.num_reg_images() > 0}
     if not recs:
         raise ColonMapperError(f"{seq_path}: COLMAP registered no model (too dark, too short or textureless?)")
@@ -202,8 +221,10 @@ def reconstruct_sequence(seq_path: str, out_dir: str, conf: dict, frames: str | 
         if conf["seed"] is not None:
             pycolmap.set_random_seed(int(conf["seed"]))
         reader = _reader_options(pycolmap, seq, seq_path, conf, out)
+        report_step(out, "features and matching", 0, len(names))
         _extract_and_match(pycolmap, db, Path(seq.root), names, reader, conf)
-        recs = _incremental_mapping(pycolmap, db, Path(seq.root), out / "sparse", conf, seq_path)
+        report_step(out, "mapping", 0, len(names))
+        recs = _incremental_mapping(pycolmap, db, Path(seq.root), out / "sparse", conf, seq_path, len(names))
         covis = from_reconstructions(recs, name_to_frame, seq.frame_ids, int(conf["min_shared_points"]))
         _renumber_models(out / "sparse", covis)
         save_covis(out / "covis.npz", covis, str(seq.root), "colmap")
@@ -222,9 +243,23 @@ def reconstruct_sequence(seq_path: str, out_dir: str, conf: dict, frames: str | 
         row["error"] = f"{seq_path}: {type(e).__name__}: {e}"
         logger.error("%s", row["error"])
     row["seconds"] = time.time() - t0
+    (out / PROGRESS_FILE).unlink(missing_ok=True)
     if "error" not in row:
         write_json_atomic(out / "done.json", row)
     return row
+
+
+def running_steps(folders: list[Path]) -> str:
+    """``name: mapping 120/400`` for each sequence whose ``progress.json`` says it is running (the bar's postfix)."""
+    parts = []
+    for folder in folders:
+        try:
+            p = json.loads((folder / PROGRESS_FILE).read_text())
+        except (OSError, ValueError):
+            continue
+        count = f" {p['done']}/{p['total']} registered" if p.get("step") == "mapping" and p.get("total") else ""
+        parts.append(f"{folder.name}: {p.get('step')}{count}")
+    return "; ".join(parts)
 
 
 PAIR_ID_BASE = 2147483647  # COLMAP's pair_id = image_id1 * 2^31-1 + image_id2 (image_id1 < image_id2)
@@ -392,19 +427,33 @@ def reconstruct_all(
         for i, a in todo:
             rows[i] = runner(a)
         return rows
+    folders = [Path(a[1]) for _, a in todo]
+    todo_dirs = {i: a[1] for i, a in todo}
+    stop = threading.Event()
+
+    def poll(bar) -> None:  # the step of each running sequence: a bar at 0/2 for hours tells nothing
+        while not stop.wait(2.0):
+            steps = running_steps(folders)
+            if steps:
+                bar.set_postfix_str(steps, refresh=True)
+                logger.debug("COLMAP: %s", steps)
+
     with ThreadPoolExecutor(parallel) as threads, progress(total=len(todo), desc="COLMAP sequences") as bar:
-        for (i, _), row in zip(todo, threads.map(lambda t: _run_isolated(t[1], runner), todo)):
-            rows[i] = row
-            bar.update()
-            if "error" not in row:
-                logger.info(
-                    "%s: %d/%d frames registered in %d cluster(s), %.0f s",
-                    row["name"],
-                    row["registered"],
-                    row["frames"],
-                    row["clusters"],
-                    row["seconds"],
-                )
+        watcher = threading.Thread(target=poll, args=(bar,), daemon=True)
+        watcher.start()
+        try:
+            for (i, _), row in zip(todo, threads.map(lambda t: _run_isolated(t[1], runner), todo)):
+                rows[i] = row
+                bar.update()
+                if "error" not in row:
+                    logger.info(
+                        "%s: %d/%d frames registered in %d cluster(s), %.0f s; COLMAP's log: %s",
+                        row["name"], row["registered"], row["frames"], row["clusters"], row["seconds"],
+                        Path(todo_dirs[i]) / "log.txt",
+                    )  # fmt: skip
+        finally:
+            stop.set()
+            watcher.join(timeout=5)
     return rows
 
 

@@ -217,6 +217,22 @@ def test_reconstruction_precision_and_layout(reconstructed):
     assert (cv["pairs"][:, 0] < cv["pairs"][:, 1]).all() and (cv["shared"] >= 1).all()
 
 
+def test_progress_names_the_step_and_the_images_registered(reconstructed, tmp_path):
+    from colonmapper.colmap_covis.reconstruct import report_step, running_steps
+
+    out, _, _ = reconstructed
+    d = out / "exploration_00"
+    assert not (d / "progress.json").exists()  # a finished sequence has none: only running ones are shown
+    assert (d / "log.txt").is_file()  # COLMAP's own log, kept
+    a, b = tmp_path / "entry", tmp_path / "withdrawal"
+    a.mkdir(), b.mkdir()
+    report_step(a, "mapping", 120, 400)
+    report_step(b, "features and matching", 0, 400)
+    assert running_steps([a, b, tmp_path / "missing"]) == (
+        "entry: mapping 120/400 registered; withdrawal: features and matching"
+    )
+
+
 def test_hloc_pairs_files_beside_the_model(reconstructed):
     import sqlite3
 
