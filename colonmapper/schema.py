@@ -181,6 +181,7 @@ RULES: dict[str, Rule] = {
     "loop.min_matches": I(0, null=True),
     "serve": I(1, 65535, null=True),
     "linger": F(0, 86400),
+    "warn_drop_rate": F(0, 1),
     # label
     "shortlist": I(1),
     "candidates": I(1),

@@ -81,6 +81,7 @@ def live(cfg: DictConfig) -> None:
         mask=str(cfg.mask),
         serve=cfg.serve,
         linger=float(cfg.linger),
+        warn_drop_rate=float(cfg.warn_drop_rate),
         device=cfg.device,
         overwrite=bool(cfg.overwrite),
     )

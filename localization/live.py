@@ -324,6 +324,7 @@ def live(
     mask: str = _DEFAULTS["mask"],
     serve: int | None = _DEFAULTS["serve"],
     linger: float = _DEFAULTS["linger"],
+    warn_drop_rate: float = _DEFAULTS["warn_drop_rate"],
     device: str = "auto",
     overwrite: bool = False,
 ) -> dict:
@@ -468,6 +469,12 @@ def live(
         "map": str(map_path) if map_path else None,
         "likelihood": params.get("likelihood"),
     }
+    if summary["drop_rate"] > warn_drop_rate and realtime:
+        logger.warning(
+            "%s: %.0f%% of due frames were dropped (%d of %d; %.0f ms a frame): the localizer fell behind the "
+            "stream; close other programs, raise every=, or describe with a smaller model.input_size",
+            stream.name, 100 * summary["drop_rate"], slot.dropped, due, summary["processing_ms_per_frame"] or 0,
+        )  # fmt: skip
     if mapper is not None:
         mapper.finish()
         summary["nodes"] = mapper.num_nodes

@@ -77,10 +77,11 @@ def test_a_file_plays_at_its_rate(ws, tmp_path):
     assert wall >= 1.4 and s["dropped"] == 0 and s["latency_ms"]["p95"] < 1000
 
 
-def test_behind_the_source_frames_are_dropped_not_queued(ws, tmp_path):
+def test_behind_the_source_frames_are_dropped_not_queued(ws, tmp_path, caplog):
     out = tmp_path / "behind"
     s = live("phantom", str(ws["e1"]), {}, str(ws["map"]), out, every=1, realtime=True, source_fps=3000.0,
              device="cpu")  # fmt: skip
+    assert "of due frames were dropped" in caplog.text  # said on the console, not only in summary.json
     frames = [r["frame"] for r in records(out / "frames.jsonl")]
     # 300 frames due in 0.1 s: most are dropped; each answered frame is the newest, so the skipped ones are the drops
     assert s["due"] == 300 and s["processed"] + s["dropped"] == 300 and s["dropped"] > 150
