@@ -114,13 +114,13 @@ def evaluate(
     input_size: int | None = None,
     center: str = "none",
     compare: str | None = None,
-    bootstrap: dict | None = None,
+    bootstrap: dict = load_conf("eval", "bootstrap"),  # noqa: B008 (read once; never mutated)
 ) -> list[dict]:
     """Every checkpoint and baseline on every benchmark; ``input_size`` runs every network at one square input, so
     that compared rows see the same frames (an ONNX export of another frame size is refused); ``center="sequence"``
     centres every descriptor on its sequence's mean first (:func:`center_by_sequence`). With two or more models,
     each is compared with ``compare`` (default: the first checkpoint) by :func:`compare_rows`."""
-    boot = {**load_conf("bootstrap", "bootstrap"), **(bootstrap or {})}
+    boot = {**load_conf("eval", "bootstrap"), **(bootstrap or {})}
 
     if ap not in AP_MODES:
         raise ColonMapperError(f"ap='{ap}': expected one of {', '.join(AP_MODES)}")
