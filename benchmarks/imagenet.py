@@ -18,6 +18,8 @@ import logging
 import sys
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import SUITE_KEYS, print_comparisons, report, suite_metrics  # noqa: E402
 
@@ -25,6 +27,7 @@ from colonmapper.conf import load_conf, merge_conf  # noqa: E402
 from colonmapper.models import DescriptorNet, save_checkpoint  # noqa: E402
 from colonmapper.runtime import resolve_device  # noqa: E402
 from colonmapper.suite import (  # noqa: E402
+    _descriptors,
     check_held_out,
     compare_records,
     evaluate_patient,
@@ -53,6 +56,21 @@ def untuned_checkpoint(spec: str, size: int, views: int) -> Path:
             model, path, provenance={"start": "imagenet", "trained": False, "made_by": "benchmarks/imagenet.py"}
         )
     return path
+
+
+def neighbour_overlap(a, b, patients, cache_root: Path, k: int = 10) -> float:
+    """Mean share of the k nearest database frames two describers agree on, over the cross queries (exploration 1's
+    withdrawal against exploration 0's): how much fine-tuning moved the features' notion of "near"."""
+    shares = []
+    for p in patients:
+        lists = []
+        for d in (a, b):
+            (ids0, x0), (_, x1) = _descriptors(d, p, 0, cache_root), _descriptors(d, p, 1, cache_root)
+            n = len(ids0) // 2
+            q, db = x1[n::2], x0[n::2]
+            lists.append(np.argsort(-(q @ db.T), axis=1)[:, :k])
+        shares += [len(set(u) & set(v)) / k for u, v in zip(*lists)]
+    return float(np.mean(shares))
 
 
 def main() -> None:
@@ -96,6 +114,11 @@ def main() -> None:
     for a, b in pairs:
         c = compare_records(records[a], records[b], conf["bootstrap"])
         comparisons[f"{a} - {b}"] = {k: c[k] for k in SUITE_KEYS}
+    # what fine-tuning changed in the features: the overlap of each fine-tuned model's neighbours with its start's
+    overlaps = {f"{d.name} vs {describers[0].name}": neighbour_overlap(d, describers[0], patients, cache_root)
+                for d in describers[len(starts) : len(starts) + len(finetuned)]}  # fmt: skip
+    for name, v in overlaps.items():
+        logger.info("top-10 neighbours shared, %s: %.3f", name, v)
     print_comparisons(comparisons)
     report(
         args.name or f"imagenet_{args.split}",
@@ -105,6 +128,7 @@ def main() -> None:
             "seeds": [p.seed for p in patients],
             "models": {d.name: {"entry": d.entry, "fingerprint": d.fingerprint} for d in describers},
             "comparisons": comparisons,
+            "top10_neighbours_shared": overlaps,
             "bootstrap": conf["bootstrap"],
             "command": " ".join(["python benchmarks/imagenet.py", *sys.argv[1:]]),
         },
