@@ -38,7 +38,14 @@ from colonmapper.data import open_sequence, read_labels, resolve_mask
 from colonmapper.errors import ColonMapperError
 from colonmapper.evaluation import average_precision
 from colonmapper.models import describe_array, describer_device, open_describer
-from colonmapper.outputs import atomic_path, check_output, prepare_output_dir, write_json_atomic, write_text_atomic
+from colonmapper.outputs import (
+    atomic_path,
+    check_output,
+    check_writable,
+    prepare_output_dir,
+    write_json_atomic,
+    write_text_atomic,
+)
 from colonmapper.pr import at_threshold, pr_plot, precision_recall
 from colonmapper.runtime import progress, pyplot
 
@@ -412,6 +419,7 @@ def link(
         for p in covis_paths:
             for f in beside:
                 check_output(Path(p).parent / f, overwrite)
+            check_writable(Path(p).parent / beside[0])  # a read-only covis folder: refused now, not at the end
     describer = open_describer(checkpoint, device) if checkpoint else None
     dev = "cpu" if describer is None else describer_device(describer)
     results = []

@@ -711,3 +711,25 @@ def test_os_level_path_errors_and_huge_messages_are_one_short_line(ws, tmp_path,
                  f"out={tmp_path / 'o'}", "device=cpu"]) == 2  # fmt: skip
     err = capfd.readouterr().err.strip().splitlines()
     assert len(err) == 1 and len(err[0]) <= 450 and "characters)" in err[0]
+
+
+def test_link_into_a_covis_folder_it_cannot_write_is_refused_before_work(ws, tmp_path, monkeypatch, capfd):
+    import errno
+    import importlib
+    import tempfile
+
+    link_module = importlib.import_module("colonmapper.mapping.link")  # the module (the package exports a function)
+    covis = bad_covis(ws, tmp_path)
+    real = tempfile.TemporaryFile
+
+    def read_only(*a, dir=None, **k):  # a read-only mount, as even root meets it
+        if dir is not None and Path(dir) == covis.parent:
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS))
+        return real(*a, dir=dir, **k)
+
+    monkeypatch.setattr("colonmapper.outputs.tempfile.TemporaryFile", read_only)
+    monkeypatch.setattr(link_module, "link_sequence", lambda *a, **k: pytest.fail("linking ran before the check"))
+    capfd.readouterr()
+    code = main(["link", f"covis=[{covis}]", "into_covis=true", f"out={tmp_path}/links", "device=cpu"])
+    err = capfd.readouterr().err
+    assert code == 2 and "cluster_links.csv: output not writable" in err and "Read-only file system" in err, err
