@@ -74,11 +74,19 @@ class SiftMatcher:
         return feats
 
     def __call__(self, img0: np.ndarray, img1: np.ndarray) -> int:
-        return len(self.inlier_matches(img0, img1)[0])
+        _, _, inliers = self._ransac(img0, img1)
+        return int(np.count_nonzero(inliers))
 
     def inlier_matches(self, img0: np.ndarray, img1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The RANSAC inliers as two (n, 2) arrays of (x, y) in each image's own pixels (what a person is shown)."""
-        none = (np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32))
+        a, b, inliers = self._ransac(img0, img1)
+        keep = np.zeros(len(a), bool)
+        keep[: min(len(a), len(inliers))] = inliers[: len(a)] > 0
+        return a[keep] * self._scale(img0), b[keep] * self._scale(img1)
+
+    def _ransac(self, img0: np.ndarray, img1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Ratio-test matches (keypoints at ``image_size``) and RANSAC's inlier mask (empty: no model)."""
+        none = (np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32), np.zeros(0, np.uint8))
         p0, d0 = self._features(img0)
         p1, d1 = self._features(img1)
         if d0 is None or d1 is None or len(p0) < 8 or len(p1) < 8:
@@ -94,8 +102,7 @@ class SiftMatcher:
         # inliers"), so it is no evidence at all; otherwise it holds 0/1
         if F is None or inl is None:
             return none
-        keep = inl.ravel() > 0
-        return a[keep] * self._scale(img0), b[keep] * self._scale(img1)
+        return a, b, inl.ravel()
 
     def _scale(self, img: np.ndarray) -> float:
         """Keypoints are found at ``image_size`` rows: the factor back to the image's own pixels."""
