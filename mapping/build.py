@@ -42,7 +42,7 @@ def build_map(
     secs = time.time() - t0
     if not nodes:
         raise ColonMapperError(
-            f"{sequence.root}: no node with >= {config.min_images} images; "
+            f"{getattr(sequence, 'video_path', None) or sequence.root}: no node with >= {config.min_images} images; "
             f"check the matcher threshold (min_matches={config.min_matches})"
         )
     if len(nodes) < FEW_NODES:

@@ -12,6 +12,7 @@ from omegaconf import OmegaConf
 
 from colonmapper.conf import load_conf
 from colonmapper.data import import_node_range_labels, load_frame_labels, open_sequence, resolve_mask
+from colonmapper.errors import ColonMapperError
 from colonmapper.outputs import prepare_output_dir, write_json_atomic
 from colonmapper.thresholds import describe as describe_thresholds
 from colonmapper.thresholds import resolve_thresholds
@@ -95,6 +96,12 @@ def map_sequence(
     model = open_describer(checkpoint, device)  # a checkpoint (torch) or an ONNX export (no torch)
     full = open_sequence(sequence, format=format)
     seq = full.subset(frames) if frames else full
+    min_images = int(mapping_conf.get("min_images", load_conf("mapping/default", "min_images")))
+    if len(seq) < min_images:  # before any frame is described
+        raise ColonMapperError(
+            f"{sequence}: {len(seq)} frame(s){' selected' if frames else ''}; a node needs at least "
+            f"mapping.min_images={min_images}"
+        )
     # labels before any work: a file naming frames the sequence lacks is refused before describing it
     frame_labels = (
         load_frame_labels(labels, full.frame_ids, labels_frames, label_map) if labels else (seq.labels() or {})

@@ -291,6 +291,12 @@ CASES = [
         ["live", CK, "source={file}", "out={tmp}/o", "filter.initial=node:3"],
         "starts empty",
     ),
+    (
+        "map of a one-frame video",
+        lambda w, d: tiny_video(d / "one.mp4", frames=1),
+        ["map", CK, "sequence={file}", "out={tmp}/m"],
+        "a node needs at least mapping.min_images=3",
+    ),
     # outputs that are not the command's to replace
     (
         "frames overwrite of the folder holding the video",
