@@ -166,8 +166,10 @@ def test_the_readme_measure_on_your_data_commands_run_verbatim(tiny_phantom, tmp
 
     seq = tmp_path / "frames" / "next"
     shutil.copytree(tiny_phantom / "exploration_00", seq)
-    cv = groundtruth_covis(seq)
-    cv["cluster"] = np.where(cv["cluster"] >= 0, cv["frame_ids"] // 30, -1)
+    cv = groundtruth_covis(seq)  # the withdrawal in 3 clusters: 9 queries, each verifying the default 30 candidates
+    keep = cv["frame_ids"] >= 150
+    cv = {"frame_ids": cv["frame_ids"][keep], "cluster": np.where(cv["cluster"][keep] >= 0, cv["frame_ids"][keep] // 50, -1),
+          "pairs": np.zeros((0, 2), np.int64), "shared": np.zeros(0, np.int32)}  # fmt: skip
     save_covis(tmp_path / "covis" / "next" / "covis.npz", cv, str(seq), "colmap")
     (tmp_path / "runs" / "mine").mkdir(parents=True)
     shutil.copy(resolve_checkpoint("phantom_v2"), tmp_path / "runs" / "mine" / "best.pt")  # "your" checkpoint
