@@ -57,7 +57,7 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
     "eval": ("colonmapper.evaluation.cli", "run", "eval", "retrieval mAP / recall@k of checkpoints on benchmarks"),
     "benchmark": ("colonmapper.evaluation.cli", "build", "benchmark", "build a retrieval benchmark file"),
     "label": (
-        "colonmapper.evaluation.cli",
+        "colonmapper.mapping.cli",
         "run_label",
         "label",
         "label the paper's benchmark by hand on a local page (positives.csv, cluster_links.csv)",

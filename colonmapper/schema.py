@@ -8,6 +8,7 @@ value that means nothing (``overwrite=no`` is not yes, ``filter.alpha=1.5`` is n
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -250,6 +251,8 @@ def _get(conf: Mapping, dotted: str) -> tuple[bool, Any]:
 SIZE_KEYS = {"model.input_size": 32, "training.model.input_size": 32, "frame_size": 1}
 #: groups whose keys are exactly those of their YAML: a misspelt ``+filter.alhpa=0.1`` is refused by name
 CLOSED_GROUPS = {"filter": "filter/default", "mapping": "mapping/default"}
+#: start:stop:step with each part optional, start >= 0, step >= 1 (data.labels.subsample_frames reads it)
+FRAME_SELECTION = re.compile(r"\d*(:\d*(:(0*[1-9]\d*)?)?)?")
 #: keys holding a start:stop:step frame selection
 FRAME_SELECTIONS = ("labels_frames",)
 
@@ -285,10 +288,10 @@ def check_options(conf: Mapping, command: str) -> None:
             _check_size(key, list(value) if isinstance(value, (list, tuple)) else value, smallest)
     for key in FRAME_SELECTIONS:
         present, value = _get(conf, key)
-        if present and value is not None:
-            from colonmapper.data.labels import subsample_frames  # no torch: the labels module is plain Python
-
-            subsample_frames(str(value), f"{key}: ")
+        if present and value is not None and not FRAME_SELECTION.fullmatch(str(value).strip()):
+            raise ColonMapperError(
+                f"{key}: frames='{value}': expected start:stop:step integers (start >= 0, step >= 1)"
+            )
     for group, source in CLOSED_GROUPS.items():
         present, value = _get(conf, group)
         if present and isinstance(value, Mapping):

@@ -39,18 +39,6 @@ def run(cfg: DictConfig) -> None:
     print(f"wrote {cfg.out}/table.md, table.csv, results.json")
 
 
-def run_label(cfg: DictConfig) -> None:
-    from omegaconf import OmegaConf
-
-    from .labelling import label
-
-    conf = {k: OmegaConf.to_container(v) if isinstance(v, DictConfig) else v for k, v in cfg.items()
-            if k in ("matcher", "queries_per_cluster", "shortlist", "candidates", "mask", "port")}  # fmt: skip
-    out = label(conf, str(cfg.covis), str(cfg.checkpoint), cfg.out, query_covis=cfg.query_covis,
-                device=cfg.device, overwrite=bool(cfg.overwrite), serve=bool(cfg.page))  # fmt: skip
-    print(f"wrote {out}/draft.json, answers.json, positives.csv, cluster_links.csv")
-
-
 def build(cfg: DictConfig) -> None:
     check_output(cfg.out, bool(cfg.overwrite))
     name = cfg.name or Path(cfg.out).stem  # the table's column: intra.json -> intra

@@ -346,17 +346,17 @@ def live(
             initial_belief(topomap.num_nodes, initial)  # a start node the map lacks: before the stream opens
     except ColonMapperError as e:
         raise ColonMapperError(f"{map_path}: filter.{e}") from None
-    th = resolve_thresholds(getattr(model, "thresholds", None), model.config["aggregation"], thresholds)
-    try:
-        params = filter_params(th, filter_conf)  # a transition fit the checkpoint lacks is refused here
-    except ColonMapperError as e:
-        raise ColonMapperError(f"{checkpoint}: {e}") from None
     stream = open_source(source, source_fps, format)
     frame_labels = stream.labels
     if labels:
         if stream.sequence is None:
             raise ColonMapperError(f"labels={labels}: a camera stream has no frame numbers to label")
         frame_labels = load_frame_labels(labels, stream.sequence.frame_ids)
+    th = resolve_thresholds(getattr(model, "thresholds", None), model.config["aggregation"], thresholds)
+    try:
+        params = filter_params(th, filter_conf)  # a transition fit the checkpoint lacks is refused here
+    except ColonMapperError as e:
+        raise ColonMapperError(f"{checkpoint}: {e}") from None
     reject_desc = describe_array(model, np.stack([img for _, img in open_sequence(reject)])) if reject else None
     mapper = None
     if topomap is not None:

@@ -84,6 +84,12 @@ def localize(
             f"{descriptors}: descriptors of model {fp}, but {map_path} was built with model {topomap.fingerprint};"
             f" extract the store with the map's checkpoint"
         )
+    full = open_sequence(sequence, format=format)
+    seq = full.subset(frames) if frames else full
+    # labels before any work: a file naming frames the sequence lacks is refused before describing it
+    frame_labels = (
+        load_frame_labels(labels, full.frame_ids, labels_frames, label_map) if labels else (seq.labels() or {})
+    )
     # the filter's options before any frame is described: a fit the checkpoint lacks, a start node the map lacks
     th = resolve_thresholds(getattr(model, "thresholds", None), agg, thresholds)
     try:
@@ -94,12 +100,6 @@ def localize(
         initial_belief(topomap.num_nodes, params.get("initial", "uniform"))
     except ColonMapperError as e:
         raise ColonMapperError(f"{map_path}: filter.{e}") from None
-    full = open_sequence(sequence, format=format)
-    seq = full.subset(frames) if frames else full
-    # labels before any work: a file naming frames the sequence lacks is refused before describing it
-    frame_labels = (
-        load_frame_labels(labels, full.frame_ids, labels_frames, label_map) if labels else (seq.labels() or {})
-    )
     if model is not None:
         ids, q = sequence_descriptors(model, seq, out / "query_descriptors.npz")
     else:

@@ -117,3 +117,14 @@ def run_link(cfg: DictConfig) -> None:
             f"{ev['threshold']:.2f} ({ev['false_links']} false, {ev['missed_links']} missed), AP {ev['ap']:.3f}"
         )
     print(f"wrote {cfg.out}/<sequence>/cluster_links.csv and links.json, {cfg.out}/summary.json")
+
+
+def run_label(cfg: DictConfig) -> None:
+    """``colonmapper label``: parses and calls :func:`colonmapper.mapping.labelling.label`."""
+    from .labelling import label
+
+    conf = {k: OmegaConf.to_container(v) if isinstance(v, DictConfig) else v for k, v in cfg.items()
+            if k in ("matcher", "queries_per_cluster", "shortlist", "candidates", "mask", "port")}  # fmt: skip
+    out = label(conf, str(cfg.covis), str(cfg.checkpoint), cfg.out, query_covis=cfg.query_covis,
+                device=cfg.device, overwrite=bool(cfg.overwrite), serve=bool(cfg.page))  # fmt: skip
+    print(f"wrote {out}/draft.json, answers.json, positives.csv, cluster_links.csv")
