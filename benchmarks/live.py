@@ -109,6 +109,31 @@ def latency_rows(patients, tmp: Path) -> list[dict]:
     return rows
 
 
+def busy_rows(patient, tmp: Path) -> list[dict]:
+    """The demo-sized model live beside one busy core (a pure-Python loop, as a capture program or viewer is), at
+    torch's default threads and at 1, against the same run on a quiet machine."""
+    import subprocess
+
+    e0, e1 = patient.exploration(0), patient.exploration(1)
+    mp = map_sequence("phantom", str(e0), tmp / "map_busy", SIFT, MAPPING, frames="400:800", device="cpu",
+                      overwrite=True)["map"]  # fmt: skip
+    video = write_video(e1, range(0, 800), tmp / "e1_busy.mp4")
+    rows = []
+    for beside, threads in (("quiet", None), ("one busy core", None), ("one busy core", 1)):
+        hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if beside != "quiet" else None
+        try:
+            s = live("phantom", str(video), FILTER, str(mp), tmp / "live_busy", every=5, realtime=True,
+                     reject=str(patient.reject), device="cpu", overwrite=True, threads=threads)  # fmt: skip
+        finally:
+            if hog is not None:
+                hog.kill()
+                hog.wait()
+        rows.append({**stream_row("busy", "phantom r18+GeM 160 px", patient.seed, "800 frames, 50 fps", s),
+                     "beside": beside, "threads": threads or "default"})  # fmt: skip
+        print(rows[-1], flush=True)
+    return rows
+
+
 def r50_rows(patient, tmp: Path) -> list[dict]:
     """The paper's descriptor at its input, with random weights (no ImageNet here: the cost is the same)."""
     import torch
@@ -218,7 +243,8 @@ def online_rows(val, test, tmp: Path) -> tuple[list[dict], dict]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--part", nargs="*", default=["latency", "r50", "online"], choices=["latency", "r50", "online"])
+    ap.add_argument("--part", nargs="*", default=["latency", "busy", "r50", "online"],
+                    choices=["latency", "busy", "r50", "online"])  # fmt: skip
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     conf = load_conf("suite")
@@ -230,12 +256,14 @@ def main() -> None:
         tmp = Path(d)
         if "latency" in args.part:
             rows += latency_rows(test[:2], tmp)
+        if "busy" in args.part:
+            rows += busy_rows(test[0], tmp)
         if "r50" in args.part:
             rows += r50_rows(test[0], tmp)
         if "online" in args.part:
             r, extra["online"] = online_rows(val, test, tmp)
             rows += r
-    order = {"latency": 0, "r50": 1, "online": 2}
+    order = {"latency": 0, "busy": 1, "r50": 2, "online": 3}
     rows.sort(key=lambda r: order[r["part"]])
     report("live", rows, extra)
 

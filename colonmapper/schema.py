@@ -183,6 +183,7 @@ RULES: dict[str, Rule] = {
     "serve": I(1, 65535, null=True),
     "linger": F(0, 86400),
     "warn_drop_rate": F(0, 1),
+    "threads": I(1, 256, null=True),
     # label
     "shortlist": I(1),
     "candidates": I(1),
@@ -208,6 +209,7 @@ ONLY_FOR: dict[str, tuple[str, ...]] = {
     "input_size": ("eval", "suite"),
     "image_size": ("phantom",),
     "thumb": ("view",),
+    "threads": ("live",),
     "shortlist": ("label",),
     "candidates": ("label",),
     "port": ("label",),

@@ -82,6 +82,7 @@ def live(cfg: DictConfig) -> None:
         serve=cfg.serve,
         linger=float(cfg.linger),
         warn_drop_rate=float(cfg.warn_drop_rate),
+        threads=None if cfg.threads is None else int(cfg.threads),
         device=cfg.device,
         overwrite=bool(cfg.overwrite),
     )

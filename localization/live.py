@@ -325,6 +325,7 @@ def live(
     serve: int | None = _DEFAULTS["serve"],
     linger: float = _DEFAULTS["linger"],
     warn_drop_rate: float = _DEFAULTS["warn_drop_rate"],
+    threads: int | None = _DEFAULTS["threads"],
     device: str = "auto",
     overwrite: bool = False,
 ) -> dict:
@@ -335,6 +336,12 @@ def live(
     ``out/map.npz``."""
     if out is None and map_path is None:
         raise ColonMapperError("live without map= grows a map: give out=DIR to write it")
+    restore_threads = None
+    if threads is not None:  # before the model is built: its describing then runs on this many cores
+        import torch
+
+        restore_threads = torch.get_num_threads()
+        torch.set_num_threads(int(threads))
     initial = (filter_conf or {}).get("initial", "uniform")
     if map_path is None and initial != "uniform":
         raise ColonMapperError(f"{source}: filter.initial={initial}: a map grown on the stream starts empty; give map=")
@@ -498,6 +505,10 @@ def live(
         if linger > 0 and not interrupted:
             time.sleep(linger)
         page.close()
+    if restore_threads is not None:  # a library caller's own thread count is theirs
+        import torch
+
+        torch.set_num_threads(restore_threads)
     if interrupted:
         raise KeyboardInterrupt
     if error is not None:
