@@ -265,3 +265,17 @@ def test_the_live_page_serves_the_stream(ws, tmp_path):
     finally:
         p.terminate()
         p.wait(timeout=30)
+
+
+def test_threads_sets_torch_for_the_run_and_restores_it(ws, tmp_path, monkeypatch):
+    import torch
+
+    before = torch.get_num_threads()
+    seen = []
+    real = live_module.describe_frame
+    monkeypatch.setattr(
+        live_module, "describe_frame", lambda m, img: (seen.append(torch.get_num_threads()), real(m, img))[1]
+    )
+    s = live("phantom", str(ws["e1"]), {}, str(ws["map"]), None, every=100, realtime=False, device="cpu", threads=1)
+    assert s["processed"] == 3 and seen == [1, 1, 1]  # every frame described on one thread
+    assert torch.get_num_threads() == before
