@@ -119,7 +119,7 @@ def busy_rows(patient, tmp: Path) -> list[dict]:
                       overwrite=True)["map"]  # fmt: skip
     video = write_video(e1, range(0, 800), tmp / "e1_busy.mp4")
     rows = []
-    for beside, threads in (("quiet", None), ("one busy core", None), ("one busy core", 1)):
+    for beside, threads in (("quiet", None), ("quiet", 1), ("one busy core", None), ("one busy core", 1)):
         hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if beside != "quiet" else None
         try:
             s = live("phantom", str(video), FILTER, str(mp), tmp / "live_busy", every=5, realtime=True,

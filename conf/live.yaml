@@ -13,8 +13,9 @@ source: ???           # a video file, a frame folder or a camera index (0, 1, ..
 format: auto          # as localize: auto | folder | video | c3vd | endomapper | phantom
 source_fps: null      # null: a video's own rate (a frame folder: 50 fps; a camera: what it reports)
 realtime: true        # true: a file plays at its rate and frames are dropped when behind | false: as fast as possible
-threads: null         # torch intra-op threads while live runs (null: torch's default, one per core); 1 leaves a core
-                      # to the capture program beside it (benchmarks/live.py --part busy)
+threads: 1            # torch intra-op threads while live runs (null: torch's default, one per core). On 2 cores
+                      # beside one busy process, 1 thread: p95 65 ms, nothing dropped; the default: p95 220 ms, 7.5 %
+                      # dropped; quiet, 1 thread is as fast (benchmarks/live.py --part busy, docs/results.md "live")
 warn_drop_rate: 0.05  # say so on the console when more than this share of due frames was dropped (the machine is busy)
 every: 5              # localize 1 frame of `every` (the paper's 1 of 5)
 reject: null          # folder of wall/fluid images (the paper used 25)
