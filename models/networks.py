@@ -19,7 +19,14 @@ from colonmapper.conf import load_conf
 from colonmapper.errors import ColonMapperError
 
 from .store import resolve_checkpoint
-from .timm_backbones import EFFICIENTNET_LITE, STEM_CHILDREN, build_timm_backbone, freeze_timm, is_timm_arch
+from .timm_backbones import (
+    EFFICIENTNET_LITE,
+    STEM_CHILDREN,
+    build_timm_backbone,
+    crop_index,
+    freeze_timm,
+    is_timm_arch,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -102,9 +109,9 @@ def _checkpoint_backbone(payload: dict, path: Path, arch: str, crop: str) -> dic
         raise ColonMapperError(f"{path}: a {cfg.get('arch')} checkpoint cannot start a {arch} backbone")
     have = model_settings(cfg)["crop"]
     if is_timm_arch(arch):  # its own crops: the backbone's keys are kept whole and checked when loaded
-        if have != crop and not (arch in EFFICIENTNET_LITE and have > crop):
+        if have != crop and not (arch in EFFICIENTNET_LITE and crop_index(arch, have) > crop_index(arch, crop)):
             raise ColonMapperError(f"{path}: its backbone ends at {have}; this model needs {crop}")
-        last = STEM_CHILDREN + int(crop[len("blocks") :]) if arch in EFFICIENTNET_LITE else None
+        last = STEM_CHILDREN + crop_index(arch, crop) if arch in EFFICIENTNET_LITE else None
         return {
             k[len("backbone.") :]: v
             for k, v in payload["state_dict"].items()
@@ -163,12 +170,12 @@ def build_backbone(
 def _build_timm(arch: str, crop: str, pretrained: str | None) -> tuple[nn.Module, int]:
     """A timm backbone (models/timm_backbones.py) from ImageNet, nothing, a state dict file or a checkpoint."""
     if pretrained in ("imagenet", "none", None):
-        return build_timm_backbone(arch, crop, pretrained, None)
+        return build_timm_backbone(arch, crop, pretrained)
     path = resolve_checkpoint(pretrained)
     payload = load_weights_file(path, "weights file")
     if not (isinstance(payload, dict) and payload.get("format") == CHECKPOINT_FORMAT):
-        return build_timm_backbone(arch, crop, "file", path)
-    backbone, channels = build_timm_backbone(arch, crop, "none", None)
+        return build_timm_backbone(arch, crop, state=payload, where=str(path))
+    backbone, channels = build_timm_backbone(arch, crop)
     try:
         backbone.load_state_dict(_checkpoint_backbone(payload, path, arch, crop), strict=True)
     except RuntimeError as e:
@@ -186,13 +193,9 @@ def freeze_backbone(
     if not up_to or up_to == "none":
         return
     if is_timm_arch(arch):
-        freeze_timm(backbone, arch, up_to)
-        if freeze_bn:
-            for child in backbone.modules():
-                if not any(p.requires_grad for p in child.parameters(recurse=False)) and isinstance(
-                    child, nn.BatchNorm2d
-                ):
-                    child.frozen_stats = True
+        for frozen in freeze_timm(backbone, arch, up_to):
+            if freeze_bn:
+                fix_bn_statistics(frozen)
         return
     if up_to not in LAYER_INDEX:
         raise ColonMapperError(f"freeze '{up_to}': expected none or one of {', '.join(LAYER_INDEX)} for {arch}")
@@ -368,7 +371,7 @@ def _mixvpr(c: dict, channels: int) -> tuple[nn.Module, int]:
 
 
 def _timm_map_size(c: dict) -> tuple[int, int]:
-    backbone, _ = build_timm_backbone(c["arch"], c["crop"], "none", None)
+    backbone, _ = build_timm_backbone(c["arch"], c["crop"])
     with torch.no_grad():
         shape = backbone.eval()(torch.zeros(1, 3, int(c["input_size"][0]), int(c["input_size"][1]))).shape
     return int(shape[-2]), int(shape[-1])

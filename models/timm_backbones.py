@@ -52,7 +52,7 @@ def _timm():
     return timm
 
 
-def _crop_index(arch: str, crop: str, what: str = "crop") -> int:
+def crop_index(arch: str, crop: str, what: str = "crop") -> int:
     kind = "feat" if arch.startswith(TIMM_PREFIX) else "blocks"
     found = re.fullmatch(rf"{kind}(\d)", str(crop))
     if not found:
@@ -160,25 +160,22 @@ class TimmFeatures(nn.Module):
 
 
 def build_timm_backbone(
-    arch: str, crop: str, pretrained: str | None, weights_file: Path | None
+    arch: str, crop: str, pretrained: str | None = None, state: dict | None = None, where: str = ""
 ) -> tuple[nn.Module, int]:
-    """A timm backbone cut at ``crop`` and its channels; ``weights_file`` a state dict (timm's or lukemelas' layout)
-    for ``pretrained`` other than ``imagenet`` / ``none``."""
+    """A timm backbone cut at ``crop`` and its channels: ImageNet weights for ``pretrained="imagenet"``, else
+    ``state`` (a whole-model state dict, timm's or lukemelas' layout, read from ``where``), else random."""
     timm = _timm()
-    index = _crop_index(arch, crop)
+    index = crop_index(arch, crop)
     if arch in EFFICIENTNET_LITE:
         full = timm.create_model(EFFICIENTNET_LITE[arch][0], pretrained=False)
         if index >= len(full.blocks):
             raise ColonMapperError(f"crop '{crop}': {arch} has blocks0 .. blocks{len(full.blocks) - 1}")
-        state = None
         if pretrained == "imagenet":
-            state = torch.load(package_weights_file(arch), map_location="cpu", weights_only=True)
-        elif weights_file is not None:
-            state = torch.load(weights_file, map_location="cpu", weights_only=True)
+            state, where = torch.load(package_weights_file(arch), map_location="cpu", weights_only=True), arch
         if state is not None:
             if _is_lukemelas(state):
                 state = lukemelas_to_timm(state, full.state_dict())
-            _load_into(full, state, str(weights_file or arch))
+            _load_into(full, state, where)
         backbone = nn.Sequential(full.conv_stem, full.bn1, *list(full.blocks.children())[: index + 1])
         with torch.no_grad():  # the channels of the cut: one tiny forward instead of reading each block type
             channels = int(backbone.eval()(torch.zeros(1, 3, 32, 32)).shape[1])
@@ -186,38 +183,38 @@ def build_timm_backbone(
     name = arch[len(TIMM_PREFIX) :]
     try:
         net = timm.create_model(name, pretrained=False, features_only=True, out_indices=(index,))
-        names = [
-            n.split(".")[0]
-            for n in timm.create_model(name, pretrained=False, features_only=True).feature_info.module_name()
-        ]
+        names = [info["module"] for info in net.feature_info.info]  # every entry, not only the one kept
     except Exception as e:
         raise ColonMapperError(
             f"arch '{arch}': timm cannot build it features-only at {crop} ({str(e)[:160]})"
         ) from None
     if pretrained == "imagenet":
-        full = timm.create_model(name, pretrained=False)
-        state = _timm_imagenet_state(name, full)
-        _load_into(net, state, f"timm:{name} ImageNet weights")
-    elif weights_file is not None:
-        _load_into(net, torch.load(weights_file, map_location="cpu", weights_only=True), str(weights_file))
+        state, where = _timm_imagenet_state(name, net), f"timm:{name} ImageNet weights"
+    if state is not None:
+        _load_into(net, state, where)
     return TimmFeatures(net, names), int(net.feature_info.channels()[-1])
 
 
-def freeze_timm(backbone: nn.Module, arch: str, up_to: str) -> None:
+def freeze_timm(backbone: nn.Module, arch: str, up_to: str) -> list[nn.Module]:
     """Freeze the stem and the stages up to ``up_to`` (``blocksN``; ``featN`` for ``timm:`` models: the modules up
-    to that output, by timm's feature_info). ``layer1``, the paper's ResNet freeze, means the stride-4 stages."""
+    to that output, by timm's feature_info). ``layer1``, the paper's ResNet freeze, means the stride-4 stages.
+    Returns the frozen modules."""
     if up_to == "layer1":
         up_to = "feat1" if arch.startswith(TIMM_PREFIX) else "blocks1"
-    index = _crop_index(arch, up_to, "freeze")
+    index = crop_index(arch, up_to, "freeze")
     if arch in EFFICIENTNET_LITE:
         modules = list(backbone.children())[: STEM_CHILDREN + index + 1]
-    else:
-        last = backbone.module_names[min(index, len(backbone.module_names) - 1)]
-        modules = []
-        for name, child in backbone.net.named_children():
-            modules.append(child)
-            if name == last:
-                break
+        for m in modules:
+            for p in m.parameters():
+                p.requires_grad_(False)
+        return modules
+    last = backbone.module_names[min(index, len(backbone.module_names) - 1)].split(".")[0]
+    modules = []
+    for name, child in backbone.net.named_children():
+        modules.append(child)
+        if name == last:
+            break
     for m in modules:
         for p in m.parameters():
             p.requires_grad_(False)
+    return modules
