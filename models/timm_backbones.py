@@ -208,13 +208,17 @@ def freeze_timm(backbone: nn.Module, arch: str, up_to: str) -> list[nn.Module]:
             for p in m.parameters():
                 p.requires_grad_(False)
         return modules
-    last = backbone.module_names[min(index, len(backbone.module_names) - 1)].split(".")[0]
-    modules = []
-    for name, child in backbone.net.named_children():
-        modules.append(child)
-        if name == last:
-            break
-    for m in modules:
-        for p in m.parameters():
-            p.requires_grad_(False)
-    return modules
+    # the module that ends that output, as timm names it ("stages.1") or as a features-only net flattens it
+    # ("stages_1"); every parameter up to its last one is frozen, whatever the nesting
+    last = backbone.module_names[min(index, len(backbone.module_names) - 1)]
+    named = dict(backbone.net.named_modules())
+    key = next((k for k in (last, last.replace(".", "_")) if k in named), None)
+    if key is None:
+        raise ColonMapperError(f"freeze '{up_to}' for {arch}: no module {last} in its features-only network")
+    ends = {id(p) for p in named[key].parameters()}
+    params = list(backbone.net.parameters())
+    cut = max((i for i, p in enumerate(params) if id(p) in ends), default=-1)
+    for p in params[: cut + 1]:
+        p.requires_grad_(False)
+    return [m for m in backbone.net.modules() if next(m.parameters(recurse=False), None) is not None
+            and not any(p.requires_grad for p in m.parameters(recurse=False))]  # fmt: skip

@@ -131,3 +131,25 @@ def test_any_timm_model_with_the_weights_a_user_has(tmp_path, monkeypatch):
     frozen = [n for n, p in model.backbone.named_parameters() if not p.requires_grad]
     assert any("layer1" in n for n in frozen) and not any("layer2" in n for n in frozen)
     assert model_settings(model.config)["arch"] == "timm:resnet18"
+
+
+@pytest.mark.parametrize(
+    "arch, frozen, learning",
+    [
+        ("timm:convnext_atto", {"stem_0", "stem_1", "stages_0", "stages_1"}, {"stages_2"}),  # flattened stages
+        # nested (timm's EfficientNetFeatures keeps every block, the unused later ones too)
+        ("timm:efficientnet_b0", {"conv_stem", "bn1", "blocks.0", "blocks.1"}, {f"blocks.{i}" for i in range(2, 7)}),
+    ],
+)
+def test_a_timm_freeze_stops_at_its_stage_whatever_the_nesting(arch, frozen, learning):
+    from colonmapper.models.timm_backbones import build_timm_backbone, freeze_timm
+
+    backbone, _ = build_timm_backbone(arch, "feat2" if "convnext" in arch else "feat3")
+    freeze_timm(backbone, arch, "feat1")
+
+    def unit(name: str) -> str:
+        parts = name.split(".")[1:]
+        return ".".join(parts[:2]) if parts[0] == "blocks" else parts[0]
+
+    assert {unit(n) for n, p in backbone.named_parameters() if not p.requires_grad} == frozen
+    assert {unit(n) for n, p in backbone.named_parameters() if p.requires_grad} == learning
