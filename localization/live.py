@@ -47,7 +47,7 @@ from colonmapper.models import (
 from colonmapper.outputs import prepare_output_dir, write_json_atomic
 from colonmapper.thresholds import filter_params, resolve_thresholds
 
-from .bayes import BayesFilter, initial_belief
+from .bayes import FILTER_DEFAULTS, BayesFilter, initial_belief
 from .live_page import LivePage
 
 logger = logging.getLogger(__name__)
@@ -336,14 +336,8 @@ def live(
     ``out/map.npz``."""
     if out is None and map_path is None:
         raise ColonMapperError("live without map= grows a map: give out=DIR to write it")
-    restore_threads = None
-    if threads is not None:  # before the model is built: its describing then runs on this many cores
-        import torch
-
-        restore_threads = torch.get_num_threads()
-        torch.set_num_threads(int(threads))
-    initial = (filter_conf or {}).get("initial", "uniform")
-    if map_path is None and initial != "uniform":
+    initial = (filter_conf or {}).get("initial", FILTER_DEFAULTS["initial"])
+    if map_path is None and initial != FILTER_DEFAULTS["initial"]:
         raise ColonMapperError(f"{source}: filter.initial={initial}: a map grown on the stream starts empty; give map=")
     out = prepare_output_dir(out, ["summary.json", "frames.jsonl", "map.npz"], overwrite) if out is not None else None
     model = open_describer(checkpoint, device)
@@ -396,6 +390,12 @@ def live(
     latencies, records, first, interrupted, error = [], 0, None, False, None
     t_start = time.monotonic()
     busy = 0.0
+    restore_threads = None
+    if threads is not None:  # the stream's describing runs on this many cores; restored when the stream ends
+        import torch
+
+        restore_threads = torch.get_num_threads()
+        torch.set_num_threads(int(threads))
     reader.start()
     try:
         while max_frames is None or records < max_frames:
@@ -445,6 +445,8 @@ def live(
         error = e
     finally:
         stop.set()
+        if restore_threads is not None:  # a library caller's own thread count is theirs, whatever happened
+            torch.set_num_threads(restore_threads)
         reader.join(timeout=5)
         if sink is not None:
             sink.close()
@@ -505,10 +507,6 @@ def live(
         if linger > 0 and not interrupted:
             time.sleep(linger)
         page.close()
-    if restore_threads is not None:  # a library caller's own thread count is theirs
-        import torch
-
-        torch.set_num_threads(restore_threads)
     if interrupted:
         raise KeyboardInterrupt
     if error is not None:

@@ -97,7 +97,7 @@ def localize(
     except ColonMapperError as e:
         raise ColonMapperError(f"{checkpoint or descriptors}: {e}") from None
     try:
-        initial_belief(topomap.num_nodes, params.get("initial", "uniform"))
+        initial_belief(topomap.num_nodes, params.get("initial", FILTER_DEFAULTS["initial"]))
     except ColonMapperError as e:
         raise ColonMapperError(f"{map_path}: filter.{e}") from None
     if model is not None:
