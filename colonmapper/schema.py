@@ -189,7 +189,7 @@ RULES: dict[str, Rule] = {
     "candidates": I(1),
     "port": I(0, 65535),
     "page": B(),
-    # view: thumbnail width in pixels
+    # view: thumbnail width in pixels (localization/viewer.py checks library calls by this rule too)
     "thumb": I(16, 1024),
     # the phantom
     "explorations": I(1),

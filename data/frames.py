@@ -19,7 +19,7 @@ logger = logging.getLogger(__name__)
 IMAGE_FORMATS = ("png", "jpg")
 
 
-FRAME_NAME = re.compile(r"\d+\.(png|jpg)")
+FRAME_NAME = re.compile(rf"\d+\.({'|'.join(IMAGE_FORMATS)})")  # what extract_frames writes
 
 
 def _check_replaceable(video: Path, out: Path, overwrite: bool) -> None:

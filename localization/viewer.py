@@ -24,6 +24,7 @@ from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.mapping import REGION_COLORS, load_map
 from colonmapper.outputs import load_npz, write_text_atomic
+from colonmapper.schema import RULES
 
 logger = logging.getLogger(__name__)
 
@@ -58,8 +59,9 @@ def _map_nodes(map_path: Path, thumb: int) -> tuple[list[dict], object]:
     return nodes, topo
 
 
-#: thumbnail widths the page takes (query frames are twice as wide): past 1024 a page of hundreds of frames is GBs
-THUMB_RANGE = (16, 1024)
+#: thumbnail widths the page takes (query frames are twice as wide), the schema's rule for ``thumb``: past 1024 a page
+#: of hundreds of frames is GBs
+THUMB_RULE = RULES["thumb"]
 
 
 def _number(v):
@@ -132,8 +134,9 @@ def read_trace(path: Path, num_rows: int, num_nodes: int) -> dict[str, np.ndarra
 def build_page(folder: str | Path, thumb: int = 160) -> str:
     """The page for a localization output (``summary.json`` + ``trace.npz``) or a map output (``map.npz``)."""
     folder = Path(folder)
-    if not isinstance(thumb, int) or isinstance(thumb, bool) or not THUMB_RANGE[0] <= thumb <= THUMB_RANGE[1]:
-        raise ColonMapperError(f"thumb={thumb!r}: expected an integer in [{THUMB_RANGE[0]}, {THUMB_RANGE[1]}] (pixels)")
+    if not THUMB_RULE.ok(thumb):  # a library call is checked as the command line is
+        raise ColonMapperError(f"thumb={thumb!r}: expected {THUMB_RULE.allowed()} (pixels)")
+    thumb = int(thumb)  # the rule takes 160.0 as the integer it is
     if (folder / "summary.json").is_file() and (folder / "trace.npz").is_file():
         summary = read_summary(folder / "summary.json")
         inputs = summary.get("inputs")
