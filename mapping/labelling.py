@@ -32,7 +32,7 @@ from colonmapper.colmap_covis import load_covis, write_pairs_csv
 from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence, resolve_mask
 from colonmapper.errors import ColonMapperError
-from colonmapper.models import describe_array, open_describer
+from colonmapper.models import describe_array, extract_all, open_describer
 from colonmapper.outputs import prepare_output_dir, write_json_atomic
 from colonmapper.runtime import progress
 
@@ -80,8 +80,9 @@ def build_draft(conf: dict, covis: str, checkpoint: str, query_covis: str | None
     if not queries or not len(db_frames):
         raise ColonMapperError(f"{query_covis or covis}: no registered cluster to draw queries from")
     model = open_describer(checkpoint, device)
-    db_desc = np.concatenate([describe_array(model, np.stack([db_seq.read(int(f)) for f in db_frames[i : i + 64]]))
-                              for i in range(0, len(db_frames), 64)])  # fmt: skip
+    registered = open_sequence(db["sequence"])
+    registered.frame_ids = db_frames  # the database: the registered frames, described as any sequence is
+    _, db_desc = extract_all(model, registered)
     q_desc = describe_array(model, np.stack([q_seq.read(f) for f, _ in queries]))
     matcher = build_matcher(dict(conf["matcher"]), resolve_mask(conf["mask"], db_seq), device="cpu")
     out = []

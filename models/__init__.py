@@ -31,6 +31,7 @@ _WHERE = {
     "set_views": "networks",
     "open_describer": "describer",
     "describe_array": "describer",
+    "extract_all": "describer",
     "sequence_descriptors": "describer",
     "aspect_differs": "describer",
     "resize_to_input": "describer",
