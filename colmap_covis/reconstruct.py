@@ -31,7 +31,7 @@ from colonmapper.conf import load_conf
 from colonmapper.data import natural_key, open_sequence, resolve_mask
 from colonmapper.errors import ColonMapperError
 from colonmapper.hloc import write_pairs
-from colonmapper.outputs import write_json_atomic
+from colonmapper.outputs import claim_output_dir, release_output_dir, write_json_atomic
 from colonmapper.phantom import covisibility, load_coverage
 from colonmapper.pr import pair_precision_recall
 from colonmapper.runtime import progress
@@ -423,10 +423,24 @@ def reconstruct_all(
     if parallel > 1:  # the cores are shared between the sequences
         per = {**conf, "num_threads": max(1, (os.cpu_count() or 2) // parallel)}
         todo = [(i, (a[0], a[1], per, a[3])) for i, a in todo]
-    if not isolate:
-        for i, a in todo:
-            rows[i] = runner(a)
-        return rows
+    folders = [Path(a[1]) for _, a in todo]
+    # one writer per sequence folder: the jobs of a sweep share out=, and two of them given one sequence would
+    # write one COLMAP database; a folder whose writer was killed is taken over
+    claimed: list[Path] = []
+    try:
+        for folder in folders:
+            claimed.append(claim_output_dir(folder))
+        if not isolate:
+            for i, a in todo:
+                rows[i] = runner(a)
+            return rows
+        return _reconstruct_isolated(todo, rows, parallel, runner)
+    finally:
+        for folder in claimed:
+            release_output_dir(folder, failed=not (folder / "done.json").is_file())
+
+
+def _reconstruct_isolated(todo: list, rows: list, parallel: int, runner: Callable) -> list[dict]:
     folders = [Path(a[1]) for _, a in todo]
     todo_dirs = {i: a[1] for i, a in todo}
     stop = threading.Event()

@@ -5,8 +5,13 @@ from __future__ import annotations
 import csv
 import errno
 import importlib
+import json
+import os
+import shutil
 import sys
+import tempfile
 import traceback
+from pathlib import Path
 
 from . import __version__
 from .errors import ColonMapperError
@@ -255,6 +260,81 @@ def _hydra_problem(text: str, overrides: list[str]) -> str:
     return _one_line(Exception(text))
 
 
+#: hydra/launcher=NAME -> (the Hydra plugin that provides it, the extra that installs it)
+LAUNCHERS = {
+    "joblib": ("hydra_joblib_launcher", "joblib"),
+    "submitit_local": ("hydra_submitit_launcher", "slurm"),
+    "submitit_slurm": ("hydra_submitit_launcher", "slurm"),
+    "ray": ("hydra_ray_launcher", "ray"),
+    "ray_aws": ("hydra_ray_launcher", "ray"),
+}
+
+
+def _launcher_problem(rest: list[str]) -> str | None:
+    """One line when ``hydra/launcher=NAME`` names a launcher whose plugin is not installed."""
+    from importlib.util import find_spec
+
+    for a in rest:
+        if a.startswith("hydra/launcher="):
+            launcher = a.split("=", 1)[1]
+            plugin, extra = LAUNCHERS.get(launcher, (None, None))
+            if plugin and find_spec(f"hydra_plugins.{plugin}") is None:  # another plugin's launcher: Hydra's check
+                return f"{a}: its Hydra plugin is not installed (pip install 'colonmapper[{extra}]')"
+    return None
+
+
+def register_resolvers() -> None:
+    """``${name:KEY}``, the last part of the path in key KEY: a sweep's jobs name their outputs after their
+    sequence (``out=maps/${name:sequence}``). Registered in the command's process and in each job's (a launcher
+    may run a job in another process)."""
+    from omegaconf import OmegaConf
+
+    def last_part(key: str, *, _root_) -> str:
+        value = OmegaConf.select(_root_, str(key), default=None)
+        if value is None or OmegaConf.is_config(value):
+            raise ColonMapperError(f"${{name:{key}}}: no key '{key}' holding a path")
+        return Path(str(value).rstrip("/")).name
+
+    if not OmegaConf.has_resolver("name"):
+        OmegaConf.register_new_resolver("name", last_part)
+
+
+SWEEP_RECORDS = "COLONMAPPER_SWEEP_RECORDS"  # the folder where a sweep's failed jobs leave their records
+
+
+def open_sweep_records() -> Path:
+    """A folder for the records of a sweep's failed jobs, named to the jobs by the environment (a launcher's
+    processes and Slurm jobs inherit it). In the working directory, which a cluster's jobs share, when it is
+    writable; else in the temporary folder (enough for one machine's launchers)."""
+    try:
+        folder = tempfile.mkdtemp(prefix=".colonmapper-sweep-", dir=os.getcwd())
+    except OSError:
+        folder = tempfile.mkdtemp(prefix="colonmapper-sweep-")
+    os.environ[SWEEP_RECORDS] = folder
+    return Path(folder)
+
+
+def record_failed_job(num: int, overrides: str, code: int) -> None:
+    """Called in the job's process: one small JSON file per failed job."""
+    folder = os.environ.get(SWEEP_RECORDS)
+    if folder:
+        (Path(folder) / f"{num}.json").write_text(json.dumps({"num": num, "overrides": overrides, "code": code}))
+
+
+def read_sweep_records(folder: Path | None) -> list[tuple[int, str, int]]:
+    """(job number, its overrides, exit code) of every failed job of the sweep, in job order."""
+    if folder is None:
+        return []
+    rows = [json.loads(f.read_text()) for f in folder.glob("*.json")]
+    return sorted((int(r["num"]), str(r["overrides"]), int(r["code"])) for r in rows)
+
+
+def close_sweep_records(folder: Path | None) -> None:
+    if folder is not None:
+        shutil.rmtree(folder, ignore_errors=True)
+        os.environ.pop(SWEEP_RECORDS, None)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
@@ -285,26 +365,32 @@ def main(argv: list[str] | None = None) -> int:
     from .schema import check_options
 
     internal_error: list[bool] = []
-    failed_jobs: list[tuple[int, str, int]] = []  # (job number, its overrides, exit code) of a -m sweep
     name = cmd.replace("_", " ")
 
     def task(cfg: DictConfig) -> None:
         from hydra.core.hydra_config import HydraConfig  # as above
         from hydra.types import RunMode
 
+        register_resolvers()
         hc = HydraConfig.get()
         sweeping = hc.mode == RunMode.MULTIRUN
 
         def fail(code: int) -> None:
-            # in a sweep, one failing job is reported and the next one runs; alone, it is the exit code
+            # in a sweep, one failing job is reported and the next one runs; alone, it is the exit code. A
+            # launcher may run the job in another process or on another machine: its record is a file
             if sweeping:
-                failed_jobs.append((int(hc.job.num), ",".join(hc.overrides.task), code))
+                record_failed_job(int(hc.job.num), ",".join(hc.overrides.task), code)
                 return
             sys.exit(code)
 
         done: list[bool] = []
         setup_logging(bool(cfg.get("verbose", False)))
-        missing = sorted(OmegaConf.missing_keys(cfg))
+        try:
+            missing = sorted(OmegaConf.missing_keys(cfg))  # resolves every interpolation, ${name:KEY} too
+        except OmegaConfBaseException as e:  # the resolver's own line when it raised one
+            line = _one_line(e).replace("ColonMapperError raised while resolving interpolation: ", "")
+            print(f"colonmapper {name}: error: {line}", file=sys.stderr)
+            return fail(2)
         if missing:
             print(
                 f"colonmapper {name}: error: missing required key '{missing[0]}' (pass {missing[0]}=...)",
@@ -333,13 +419,15 @@ def main(argv: list[str] | None = None) -> int:
                 f"{__version__}, not a problem with your input; please report it with the traceback above",
                 file=sys.stderr,
             )
-            internal_error.append(True)
+            if not sweeping:
+                internal_error.append(True)
             return fail(1)
         finally:
             # the next command (or a sweep's next job) may write there; after a failure, replace what this one left
             release_output_dirs(failed=not done)
 
-    problem = _override_problem(config_name, rest)
+    register_resolvers()
+    problem = _launcher_problem(rest) or _override_problem(config_name, rest)
     if problem:
         print(f"colonmapper {name}: error: {problem}", file=sys.stderr)
         return 2
@@ -347,13 +435,15 @@ def main(argv: list[str] | None = None) -> int:
     app = hydra.main(version_base=None, config_path="pkg://colonmapper.conf", config_name=config_name)(task)
     saved = sys.argv
     sys.argv = [f"colonmapper {cmd}"] + rest
+    records = open_sweep_records() if any(a in ("-m", "--multirun") for a in rest) else None
     try:
         app()
+        failed_jobs = read_sweep_records(records)
         if failed_jobs:
             for num, overrides, _ in failed_jobs:
                 print(f"colonmapper {name}: sweep job {num} ({overrides}) failed", file=sys.stderr)
             print(f"colonmapper {name}: error: {len(failed_jobs)} sweep job(s) failed (listed above)", file=sys.stderr)
-            return 1 if internal_error else 2
+            return 1 if any(code == 1 for *_, code in failed_jobs) else 2
     except SystemExit as e:
         code = e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
         if internal_error:
@@ -361,6 +451,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2 if code == 1 else code  # Hydra reports bad overrides with 1: that is bad usage
     finally:
         sys.argv = saved
+        close_sweep_records(records)
 
     return 0
 

@@ -126,19 +126,47 @@ def release_output_dirs(failed: bool = False) -> None:
     """Release the folders this process holds (the CLI, when a command ends): the lock is removed, or, after a
     failure, marked ``interrupted`` so that a rerun may replace the partial files (a kill leaves a dead pid)."""
     for lock in list(_locks):
+        _release(lock, failed)
+
+
+def release_output_dir(path: str | os.PathLike, failed: bool = False) -> None:
+    """Release one folder this process claimed (a sequence's, inside a command that goes on), as
+    :func:`release_output_dirs` does for all."""
+    lock = (Path(path) / LOCK_NAME).resolve()
+    if lock in _locks:
+        _release(lock, failed)
+
+
+def _release(lock: Path, failed: bool) -> None:
+    try:
+        if lock.read_text().strip() == str(os.getpid()):
+            folder = lock.parent
+            if failed and any(p.name != LOCK_NAME for p in folder.iterdir()):
+                lock.write_text(INTERRUPTED)
+            else:
+                lock.unlink()
+                if failed and folder in _created:  # nothing written: the folder goes too
+                    folder.rmdir()
+    except OSError:
+        pass
+    _locks.discard(lock)
+    _created.discard(lock.parent)
+
+
+@contextlib.contextmanager
+def locked_file(path: str | os.PathLike) -> Iterator[Path]:
+    """Hold an exclusive lock on ``path`` (through a ``.<name>.lock`` beside it) for a read-modify-write that
+    several processes do: the jobs of a sweep sharing one ``out=`` update its ``summary.json`` one at a time."""
+    import fcntl
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.parent / f".{path.name}.lock", "a") as f:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX)
         try:
-            if lock.read_text().strip() == str(os.getpid()):
-                folder = lock.parent
-                if failed and any(p.name != LOCK_NAME for p in folder.iterdir()):
-                    lock.write_text(INTERRUPTED)
-                else:
-                    lock.unlink()
-                    if failed and folder in _created:  # nothing written: the folder goes too
-                        folder.rmdir()
-        except OSError:
-            pass
-        _locks.discard(lock)
-        _created.discard(lock.parent)
+            yield path
+        finally:
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
 
 
 atexit.register(release_output_dirs)

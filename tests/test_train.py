@@ -287,23 +287,31 @@ def test_resume_after_kill_equals_uninterrupted(train_data, tmp_path):
 
 
 @pytest.mark.slow
-def test_ddp_two_processes_gloo(train_data, tmp_path):
-    cmd = [
-        sys.executable,
-        "-m",
-        "torch.distributed.run",
-        "--standalone",
-        "--nproc_per_node",
-        "2",
-        "-m",
-        "colonmapper.cli",
-    ] + _train_cmd(train_data, tmp_path / "ddp", epochs=1)[3:]
-    r = subprocess.run(
-        cmd, capture_output=True, text=True, env={**os.environ, "COLONMAPPER_NO_PROGRESS": "1"}, timeout=600
-    )
-    assert r.returncode == 0, r.stderr[-3000:]
+def test_ddp_two_nodes_gloo(train_data, tmp_path):
+    """The README's multi-node command, as two one-process "nodes" on this machine: two torchrun agents, static
+    rendezvous at node 0's address, the same ``-m colonmapper.cli train`` entry point; rank 0 writes the run."""
+    import socket
+
+    with socket.socket() as s:  # a free port for node 0's store
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    agents = []
+    for node in range(2):
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes=2", f"--node_rank={node}",
+               "--nproc_per_node=1", "--master_addr=127.0.0.1", f"--master_port={port}", "-m", "colonmapper.cli"]  # fmt: skip
+        cmd += _train_cmd(train_data, tmp_path / "ddp", epochs=1)[3:]
+        env = {**os.environ, "COLONMAPPER_NO_PROGRESS": "1"}
+        agents.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env))
+    try:
+        results = [(a.communicate(timeout=600), a.returncode) for a in agents]
+    finally:
+        for a in agents:
+            a.kill()
+    for (_, err), code in results:
+        assert code == 0, err[-3000:]
     hist = json.loads((tmp_path / "ddp" / "history.json").read_text())
     assert len(hist) == 1 and np.isfinite(hist[0]["loss"]) and (tmp_path / "ddp" / "best.pt").is_file()
+    assert "world size 2" in results[0][0][1], results[0][0][1][-2000:]  # both nodes took part
 
 
 def test_recipe_options_monitor_and_validation_overlap_warning(train_data, tmp_path, caplog):

@@ -199,6 +199,11 @@ def build_optimizer(params, oc: dict) -> torch.optim.Optimizer:
     return OPTIMIZERS[oc["name"]](params, oc)
 
 
+def dist_backend() -> str:
+    """NCCL between GPUs, gloo between CPUs."""
+    return "nccl" if torch.cuda.is_available() else "gloo"
+
+
 def _device(device: str) -> tuple[int, int, torch.device]:
     """(rank, world size, device): torchrun's process group when launched by it, else one process."""
     rank, world, local_rank = _dist_info()
@@ -206,7 +211,7 @@ def _device(device: str) -> tuple[int, int, torch.device]:
         return rank, world, resolve_device(device)
     import torch.distributed as dist  # only under torchrun
 
-    backend = "nccl" if torch.cuda.is_available() else "gloo"
+    backend = dist_backend()
     if not dist.is_initialized():
         dist.init_process_group(backend)
     dev = torch.device(f"cuda:{local_rank}") if backend == "nccl" else torch.device("cpu")
@@ -309,6 +314,8 @@ class _Training:
         self.rank, self.world, self.dev = _device(device)
         self.distributed, self.cuda = self.world > 1, self.dev.type == "cuda"
         self.amp = self.cuda and bool(self.tc["amp"])
+        if self.distributed and self.rank == 0:
+            logger.info("DDP: world size %d, %s backend, rank 0 on %s", self.world, dist_backend(), self.dev)
         self.out = prepare_output_dir(out)
         if self.rank == 0:
             self.out.mkdir(parents=True, exist_ok=True)
