@@ -173,6 +173,11 @@ def command_help(cmd: str) -> str:
                     lines += [f"keys every {key} shares (conf/{base}.yaml), as {key}.key=value:"]
                     shared = (conf / f"{base}.yaml").read_text().split("\n")
                     lines += [f"  {line}" for line in shared if line.strip()] + [""]
+    for entry in _defaults_list(text):  # a shared file under a key: /index@index is conf/index.yaml as index.*
+        if isinstance(entry, str) and entry.startswith("/") and "@" in entry and not entry.endswith("@_here_"):
+            base, key = entry[1:].split("@", 1)
+            lines += [f"keys of {key} (conf/{base}.yaml), as {key}.key=value:"]
+            lines += [f"  {line}" for line in (conf / f"{base}.yaml").read_text().split("\n") if line.strip()] + [""]
     lines.append("common keys: device=auto|cpu|cuda|cuda:N|mps  overwrite=false  verbose=false  seed=0")
     return "\n".join(lines)
 

@@ -2,6 +2,7 @@
 defaults:
   - common
   - filter: default   # the Bayes filter's options: conf/filter/default.yaml (filter.alpha=..., filter.decision=...)
+  - /index@index      # how map images are searched: conf/index.yaml (index.kind=auto|exact|flat|ivf|hnsw, index.k=...)
   - _self_
   - preset: null      # preset=public_code: the authors' public code's rules (docs/fidelity.md)  (after _self_: it overrides these defaults)
 checkpoint: null

@@ -57,6 +57,20 @@ def node_scores(descriptors: np.ndarray, image_desc: np.ndarray, node_ptr: np.nd
     return np.maximum.reduceat(np.asarray(descriptors, np.float32) @ image_desc.T, node_ptr[:-1], axis=-1)
 
 
+def retrieved_node_scores(scores: np.ndarray, ids: np.ndarray, node_ptr: np.ndarray) -> np.ndarray:
+    """Node scores (F, n) from each descriptor's k best map images (an index's answer, best first): a node's best
+    retrieved image, and for a node none of whose images came back, the lowest retrieved score (its true score is
+    at most that). With k >= 7 x the largest node, the top-7 nodes the likelihood keeps are exact ones."""
+    n = len(node_ptr) - 1
+    image_node = np.repeat(np.arange(n), np.diff(node_ptr))
+    found = ids >= 0
+    floor = np.where(found, scores, np.inf).min(1)
+    out = np.repeat(floor[:, None], n, 1).astype(np.float32)
+    rows = np.repeat(np.arange(len(ids)), ids.shape[1])[found.ravel()]
+    np.maximum.at(out, (rows, image_node[ids[found]]), scores[found])
+    return out
+
+
 def reject_test(scores: np.ndarray, reject_scores: np.ndarray, k: int = 3) -> bool:
     """The paper's reject node: the mean of the top-k reject-image scores beats the mean of the top-k node scores."""
     return top_mean(scores, k) < top_mean(reject_scores, k)

@@ -36,6 +36,7 @@ def run(cfg: DictConfig) -> None:
         device=cfg.device,
         overwrite=bool(cfg.overwrite),
         hloc_pairs=int(cfg.get("hloc_pairs", 0) or 0),
+        index=OmegaConf.to_container(cfg.index),
     )
     th = summary["thresholds"]
     print(describe_thresholds(th) + ("" if cfg.checkpoint else " (descriptors= carries no checkpoint thresholds)"))

@@ -16,10 +16,19 @@ from colonmapper.evaluation import (
     precision_recall_at,
     shift_agreement,
 )
+from colonmapper.index import build_index, index_conf, resolve_kind
 from colonmapper.outputs import save_npz_atomic, write_json_atomic, write_text_atomic
 from colonmapper.runtime import progress
 
-from .bayes import FILTER_DEFAULTS, BayesFilter, node_scores, reject_test, single_image, single_image_rejected
+from .bayes import (
+    FILTER_DEFAULTS,
+    BayesFilter,
+    node_scores,
+    reject_test,
+    retrieved_node_scores,
+    single_image,
+    single_image_rejected,
+)
 from .figures import pr_figure, probability_figure
 
 logger = logging.getLogger(__name__)
@@ -37,27 +46,18 @@ def localize_descriptors(
     params: dict,
     si_threshold: float,
     si_reject: str = "max",
+    index: dict | None = None,
 ) -> dict:
     """Run all four methods over the query descriptors (frames in order). Returns per-frame arrays.
 
     ``params`` go to :class:`BayesFilter` (``decision``, ``initial`` included); ``si_reject`` is the SI+R rule
     (``max``: the paper's, ``top3``: the Bayes filter's). Bayes+R rejects by the mean of the top ``reject_k``.
+    ``index`` (conf/index.yaml's keys) says how map images are searched: exact below its crossover size.
     """
     nodes = topomap.node_descriptors()
     bf = BayesFilter(nodes, None, **params)
     bfr = BayesFilter(nodes, reject_desc, **params)
-    # node scores of every frame: a matmul over all map images, then a segmented max, QUERY_CHUNK queries at a
-    # time (queries x map images at once grows with the square of a video's length: 160 MB at 20 000 frames)
-    scores_all = (
-        np.concatenate(
-            [
-                node_scores(query_desc[i : i + QUERY_CHUNK], topomap.image_desc, topomap.node_ptr)
-                for i in range(0, len(query_desc), QUERY_CHUNK)
-            ]
-        )
-        if len(query_desc)
-        else np.zeros((0, topomap.num_nodes), np.float32)
-    )
+    scores_all, index_kind = map_node_scores(topomap, query_desc, index)
     rej_k = params.get("reject_k", FILTER_DEFAULTS["reject_k"])
     n = len(query_desc)
     out = {m: {"node": np.zeros(n, int), "score": np.zeros(n), "accepted": np.zeros(n, bool)} for m in METHODS}
@@ -86,6 +86,7 @@ def localize_descriptors(
         p_sum_best[t] = r2.score
         posterior[t] = r2.posterior
     return {
+        "index": index_kind,
         "posterior": posterior,
         "methods": out,
         "rejected": rejected,
@@ -94,6 +95,25 @@ def localize_descriptors(
         "p_sum": p_sum_best,
         "scores": scores_all,
     }
+
+
+def map_node_scores(topomap, query_desc: np.ndarray, index: dict | None = None) -> tuple[np.ndarray, str]:
+    """(node scores of every query (F, n), the index kind that gave them). Exact: a matmul over all map images and
+    a segmented max, QUERY_CHUNK queries at a time (queries x map images at once grows with the square of a video's
+    length: 160 MB at 20 000 frames). Otherwise each query's ``index.k`` best images from a faiss index."""
+    conf = index_conf(index)
+    kind = resolve_kind(len(topomap.image_desc), conf)
+    if not len(query_desc):
+        return np.zeros((0, topomap.num_nodes), np.float32), kind
+    if kind == "exact":
+        parts = [
+            node_scores(query_desc[i : i + QUERY_CHUNK], topomap.image_desc, topomap.node_ptr)
+            for i in range(0, len(query_desc), QUERY_CHUNK)
+        ]
+        return np.concatenate(parts), kind
+    built = build_index(topomap.image_desc, conf)
+    scores, ids = built.search(query_desc, min(int(conf["k"]), len(topomap.image_desc)))
+    return retrieved_node_scores(scores, ids, topomap.node_ptr), kind
 
 
 def method_rejected(result: dict, method: str) -> np.ndarray | None:

@@ -12,6 +12,7 @@ from colonmapper.conf import load_conf
 from colonmapper.data import load_frame_labels, open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.hloc import image_name, write_pairs
+from colonmapper.index import index_conf
 from colonmapper.mapping import load_map
 from colonmapper.models import describe_array, open_describer, sequence_descriptors
 from colonmapper.outputs import prepare_output_dir
@@ -61,12 +62,15 @@ def localize(
     device: str = "auto",
     overwrite: bool = False,
     hloc_pairs: int = _DEFAULTS["hloc_pairs"],
+    index: dict | None = None,
 ) -> dict:
     """Localize ``sequence`` in the map with SI, SI+R, Bayes and Bayes+R; returns the summary (also written).
 
     ``hloc_pairs=k`` also writes ``pairs-localize.txt``: each query's k most similar map images, in hloc's format,
-    for a local-feature matcher to verify."""
+    for a local-feature matcher to verify. ``index``: how map images are searched (conf/index.yaml's keys)."""
     from colonmapper.models import load_store, store_fingerprint
+
+    index = index_conf(index)  # checked before any work
 
     # every file it writes is checked, not only the last (descriptor stores are caches, checked by their content)
     out = prepare_output_dir(out, LOCALIZE_OUTPUTS + (["pairs-localize.txt"] if hloc_pairs > 0 else []), overwrite)
@@ -126,9 +130,10 @@ def localize(
             raise ColonMapperError("reject images need checkpoint=... to be described")
         reject_desc = describe_array(model, np.stack([img for _, img in open_sequence(reject)]))
     si = si_threshold if si_threshold is not None else th["si_threshold"]
-    result = localize_descriptors(topomap, q, reject_desc, params, si, si_reject)
+    result = localize_descriptors(topomap, q, reject_desc, params, si, si_reject, index)
     summary = evaluate_localization(topomap, result, ids, frame_labels, public_grid=public_grid)
     summary["rules"] = {
+        "index": result["index"],
         "decision": params["decision"],
         "initial": params["initial"],
         "si_reject": si_reject,

@@ -179,6 +179,20 @@ def test_map_then_localize_commands_on_a_phantom(tiny_phantom, tmp_path):
     assert [int(r["frame"]) for r in rows] == list(range(150, 300, 5))
     for name in ("table.md", "pr.png", "probability.png"):
         assert (tmp_path / "loc" / name).is_file()
+    assert summary["rules"]["index"] == "exact"  # a small map: below index.crossover
+    # faiss's flat index, each frame's 70 best map images: the nodes the filter weighs are the same, so is every answer
+    cli(
+        "localize", f"checkpoint={ck}", f"map={tmp_path / 'map' / 'map.npz'}",
+        f"sequence={tiny_phantom / 'exploration_01'}", "frames=150:300:5", f"reject={tiny_phantom / 'reject'}",
+        "index.kind=flat", "index.k=70", f"out={tmp_path / 'loc_flat'}",
+    )  # fmt: skip
+    assert json.loads((tmp_path / "loc_flat" / "summary.json").read_text())["rules"]["index"] == "flat"
+    with open(tmp_path / "loc_flat" / "frames.csv") as f:
+        flat = list(csv.DictReader(f))
+    assert len(flat) == len(rows)
+    for a, b in zip(flat, rows):  # faiss's inner products and numpy's differ in the last float32 bit
+        assert {k: v for k, v in a.items() if "score" not in k} == {k: v for k, v in b.items() if "score" not in k}
+        assert all(abs(float(a[k]) - float(b[k])) < 1e-3 for k in a if "score" in k)
     again = subprocess.run(
         [
             sys.executable,
