@@ -65,7 +65,6 @@ from .thresholds import filter_params, paper_thresholds, resolve_thresholds
 from .thresholds import summary as threshold_summary
 
 logger = logging.getLogger("colonmapper.demo")
-BOOTSTRAP = {"samples": 2000, "block": 10, "level": 0.9, "seed": 0}  # the demo's paired intervals
 
 
 def _stage(name: str, done: bool):
@@ -85,7 +84,8 @@ class DemoRun:
     tc: dict  # the training settings
     colmap_conf: dict
     links: str  # which cluster links training reads: auto (colonmapper link) | groundtruth (stands in for a person)
-    reject_seed_offset: int = 2000
+    reject_seed_offset: int
+    bootstrap: dict  # the paired intervals' resampling (conf/bootstrap.yaml, the demo's samples)
     length_mm: float | None = None
     timings: dict = field(default_factory=dict)
 
@@ -392,7 +392,7 @@ def demo_localization(d: DemoRun, model, th: dict, topo) -> tuple[dict, dict, di
                 write_viewer(loc_dir, overwrite=True)  # a replay a person can step through
                 loc[name] = summ
         threshold_sets[name] = compare_threshold_sets(topo, q, reject, ids, labels, model)
-    loc["intervals"] = localization_intervals(frames_of, "Bayes+R", "SI+R", BOOTSTRAP)
+    loc["intervals"] = localization_intervals(frames_of, "Bayes+R", "SI+R", d.bootstrap)
     return loc, decisions, threshold_sets
 
 
@@ -407,7 +407,7 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", conf: d
     d = DemoRun(
         out, quick, resolve_device(device), int(c["patient_seed"]), int(c["image_size"]),
         int(c["frames_per_phase"]), dict(c["train"]), dict(c["colmap"]), str(c["links"]),
-        int(c["reject_seed_offset"]),
+        int(c["reject_seed_offset"]), dict(c["bootstrap"]),
     )  # fmt: skip
     if quick:  # a short colon keeps consecutive frames close with few frames
         d.image_size, d.frames_per_phase, d.length_mm = 128, 70, 380.0
@@ -435,7 +435,7 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", conf: d
     intervals = {"Bayes+R - SI+R (PR area)": loc["intervals"]}
     if "phantom-pretrained" in retrieval:
         intervals["trained - phantom-pretrained (mAP)"] = retrieval_intervals(
-            retrieval, "trained", "phantom-pretrained", BOOTSTRAP
+            retrieval, "trained", "phantom-pretrained", d.bootstrap
         )
     for m in retrieval.values():  # per-query APs were for the intervals: the summary keeps the numbers
         for v in m.values():
@@ -477,7 +477,7 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", conf: d
         "total_s": time.time() - t_start,
     }
     write_json_atomic(out / "summary.json", summary)
-    write_text_atomic(out / "report.md", render_report(summary))
+    write_text_atomic(out / "report.md", render_report(summary, d.bootstrap["level"]))
     return summary
 
 
@@ -538,7 +538,7 @@ def _links_lines(links: dict | None) -> list[str]:
     ]
 
 
-def render_report(s: dict) -> str:
+def render_report(s: dict, level: float) -> str:
     r = s["retrieval"]
     lines = [
         "# ColonMapper demo report",
@@ -632,7 +632,7 @@ def render_report(s: dict) -> str:
                 + " |"
             )
     lines += ["", "![calibration](train/calibration.png)"]
-    lines += ["", f"## Differences with their {BOOTSTRAP['level']:.0%} paired intervals", "",
+    lines += ["", f"## Differences with their {level:.0%} paired intervals", "",
               "Blocks of consecutive queries (frames) resampled; a difference is a claim only where its interval "
               "excludes 0.", "", "| difference | on | value [interval], verdict |", "|---|---|---|"]  # fmt: skip
     for what, per in s.get("intervals", {}).items():
@@ -668,7 +668,7 @@ def render_report(s: dict) -> str:
 def run(cfg: DictConfig) -> None:
     conf = {k: OmegaConf.to_container(cfg[k]) for k in ("train", "colmap")}
     conf.update({k: int(cfg[k]) for k in ("patient_seed", "image_size", "frames_per_phase", "reject_seed_offset")})
-    conf.update(links=str(cfg.links), suite=bool(cfg.suite))
+    conf.update(links=str(cfg.links), suite=bool(cfg.suite), bootstrap=OmegaConf.to_container(cfg.bootstrap))
     s = run_demo(cfg.out, bool(cfg.quick), cfg.device, conf)
-    print(render_report(s))
+    print(render_report(s, float(cfg.bootstrap.level)))
     print(f"wrote {cfg.out}/report.md and {cfg.out}/summary.json (every number above), figures under {cfg.out}/")

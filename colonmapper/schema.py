@@ -19,6 +19,11 @@ from .errors import ColonMapperError
 POSITIVE_MODES = ("easy", "semihard", "hard", "random")
 POSITIVE_SOURCES = ("any", "other")
 NEGATIVE_SOURCES = ("same", "other", "both")
+#: the Bayes filter's choices (colonmapper.localization imports them from here, the one list of each)
+DECISIONS = ("p_sum", "posterior", "window_mode")
+LIKELIHOODS = ("paper", "calibrated", "tempered", "rank")
+REJECT_RULES = ("max", "top3")
+TRANSITIONS = ("fixed", "fitted")
 
 
 @dataclass(frozen=True)
@@ -94,16 +99,16 @@ RULES: dict[str, Rule] = {
     "filter.rest": F(0, 1, lo_open=True),
     "filter.score_threshold": F(null=True),
     "filter.low_score": F(0, 1, lo_open=True, null=True),
-    "filter.likelihood": Rule("choice", choices=("paper", "calibrated", "tempered", "rank", "auto")),
+    "filter.likelihood": Rule("choice", choices=(*LIKELIHOODS, "auto")),
     "filter.tau": F(0, lo_open=True, null=True),
     "filter.likelihood_floor": F(0, 1, lo_open=True),
     "filter.reject_k": I(1),
     "filter.w": I(0),
     "filter.p_sum_threshold": F(0, 1),
-    "filter.decision": Rule("choice", choices=("p_sum", "posterior", "window_mode")),
-    "filter.transition": Rule("choice", choices=("fixed", "fitted")),
+    "filter.decision": Rule("choice", choices=DECISIONS),
+    "filter.transition": Rule("choice", choices=TRANSITIONS),
     "si_threshold": F(null=True),
-    "si_reject": Rule("choice", choices=("max", "top3")),
+    "si_reject": Rule("choice", choices=REJECT_RULES),
     "thresholds": Rule("choice", choices=("checkpoint", "paper")),
     "hloc_pairs": I(0),
     # mapping
@@ -180,6 +185,8 @@ RULES: dict[str, Rule] = {
     "allow_stretch": B(),
     "loop.min_gap": I(1),
     "loop.min_matches": I(0, null=True),
+    "loop.match_factor": F(0, lo_open=True),
+    "folder_fps": F(0, lo_open=True),
     "serve": I(1, 65535, null=True),
     "linger": F(0, 86400),
     "warn_drop_rate": F(0, 1),

@@ -1,6 +1,7 @@
 # colonmapper demo out=demo_out   (make demo)
 defaults:
   - common
+  - /bootstrap@_here_   # conf/bootstrap.yaml: the paired intervals of the report
   - _self_
 out: demo_out
 quick: false            # true: a tiny version of every stage (the test suite runs it)
@@ -24,3 +25,5 @@ train:
   pretrained: phantom   # the shipped phantom-pretrained ResNet-18 (models/weights); none: from scratch
   views: 2              # describe at 0 and 180 degrees, as the shipped backbone does (benchmarks/rotations.py)
   augment: false
+bootstrap:
+  samples: 2000         # one patient's queries: more resamples than the suite's cohort needs

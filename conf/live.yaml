@@ -11,7 +11,8 @@ checkpoint: ???       # a checkpoint, an ONNX export or `phantom` (the shipped b
 map: null             # a map.npz of this model; null: grow the map on the stream (topological SLAM)
 source: ???           # a video file, a frame folder or a camera index (0, 1, ...)
 format: auto          # as localize: auto | folder | video | c3vd | endomapper | phantom
-source_fps: null      # null: a video's own rate (a frame folder: 50 fps; a camera: what it reports)
+source_fps: null      # null: a video's own rate (a frame folder: folder_fps; a camera: what it reports)
+folder_fps: 50.0      # the rate of a frame folder, which carries none: EndoMapper's
 realtime: true        # true: a file plays at its rate and frames are dropped when behind | false: as fast as possible
 threads: 1            # torch intra-op threads while live runs (null: torch's default, one per core). On 2 cores
                       # beside one busy process, 1 thread: p95 65 ms, nothing dropped; the default: p95 220 ms, 7.5 %
@@ -28,7 +29,8 @@ mask: auto            # without map=: the endoscope's mask for the matcher, as m
 loop:
   min_gap: 10         # a revisit is an answer at a node at least this many nodes older than the newest
   min_matches: null   # matcher inliers that confirm it against one of that node's keyframes (first, middle, last);
-                      # null: 1.2x mapping.min_matches (12 at 256 px: chosen on validation patients, benchmarks/live.py)
+                      # null: match_factor x mapping.min_matches (12 at 256 px)
+  match_factor: 1.2   # with min_matches null: chosen on validation patients (benchmarks/live.py)
 serve: null           # a port: serve the live page on http://127.0.0.1:PORT/
 linger: 0.0           # seconds the page keeps serving after the stream ends
 out: null             # a folder: frames.jsonl, summary.json (and map.npz when it grows); null: JSON lines on stdout

@@ -21,14 +21,12 @@ from colonmapper.belief import (
 )
 from colonmapper.conf import load_conf
 from colonmapper.errors import ColonMapperError
+from colonmapper.schema import DECISIONS, LIKELIHOODS, REJECT_RULES
 from colonmapper.thresholds import PAPER_THRESHOLDS, calibrated_likelihood
-
-DECISIONS = ("p_sum", "posterior", "window_mode")
 
 #: Paper defaults per aggregation: likelihood low-score threshold/value and single-image acceptance (from the
 #: one table of the paper's thresholds, ``colonmapper.thresholds``).
 PAPER_FILTER_THRESHOLDS = {agg: {k: v for k, v in th.items() if k != "s_skip"} for agg, th in PAPER_THRESHOLDS.items()}
-LIKELIHOODS = ("paper", "calibrated", "tempered", "rank")
 # the CLI's filter settings (conf/localize.yaml) are the defaults below
 FILTER_DEFAULTS = load_conf("filter/default")
 _NETVLAD = PAPER_FILTER_THRESHOLDS[
@@ -279,9 +277,6 @@ class BayesFilter:
         return StepResult(post, p_sum, best, score, (score > self.p_sum_threshold) and not rejected, rejected, scores)
 
 
-REJECT_RULES = ("max", "top3")
-
-
 def single_image_rejected(scores: np.ndarray, reject_scores: np.ndarray, rule: str = "max", k: int = 3) -> bool:
     """SI+R: ``max`` (the paper: the highest score comes from the reject node) or ``top3`` (the Bayes filter's
     rule: the mean of the top-k reject scores beats the mean of the top-k node scores)."""
@@ -292,7 +287,9 @@ def single_image_rejected(scores: np.ndarray, reject_scores: np.ndarray, rule: s
     raise ColonMapperError(f"si_reject='{rule}': expected one of {', '.join(REJECT_RULES)}")
 
 
-def single_image(scores: np.ndarray, threshold: float = 0.55) -> tuple[int, float, bool]:
+def single_image(
+    scores: np.ndarray, threshold: float = PAPER_THRESHOLDS["netvlad"]["si_threshold"]
+) -> tuple[int, float, bool]:
     """The single-image baseline: best node by score, accepted above the threshold."""
     best = int(np.argmax(scores))
     return best, float(scores[best]), bool(scores[best] > threshold)

@@ -69,6 +69,7 @@ def live(cfg: DictConfig) -> None:
         every=int(cfg.every),
         realtime=bool(cfg.realtime),
         source_fps=cfg.source_fps,
+        folder_fps=float(cfg.folder_fps),
         format=str(cfg.format),
         reject=cfg.reject,
         labels=cfg.labels,

@@ -52,7 +52,7 @@ from .live_page import LivePage
 
 logger = logging.getLogger(__name__)
 
-FOLDER_FPS = 50.0  # a frame folder carries no rate: EndoMapper's 50 fps unless source_fps says otherwise
+_DEFAULTS = load_conf("live")  # the command's defaults (conf/live.yaml), the one source of these
 
 
 @dataclass
@@ -121,8 +121,11 @@ class StreamSource:
     labels: dict[int, str] = field(default_factory=dict)
 
 
-def open_source(source: str | int, fps: float | None = None, format: str = "auto") -> StreamSource:
-    """A video file, a frame folder (any format ``open_sequence`` reads) or a camera index (an integer)."""
+def open_source(
+    source: str | int, fps: float | None = None, format: str = "auto", folder_fps: float = _DEFAULTS["folder_fps"]
+) -> StreamSource:
+    """A video file, a frame folder (any format ``open_sequence`` reads) or a camera index (an integer); ``fps``
+    overrides its rate, ``folder_fps`` is the rate of a folder (which carries none) or of a video that says none."""
     text = str(source)
     if text.isdigit() and not Path(text).exists():
         return _open_camera(int(text), fps)
@@ -135,11 +138,11 @@ def open_source(source: str | int, fps: float | None = None, format: str = "auto
         cap = cv2.VideoCapture(str(path))
         own = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
         cap.release()
-        rate = fps or (own if own > 0 else FOLDER_FPS)
+        rate = fps or (own if own > 0 else float(folder_fps))
     elif seq.format == "phantom" and (path / "phantom.json").is_file():  # the phantom records its frame rate
         rate = fps or float(json.loads((path / "phantom.json").read_text())["spec"]["fps"])
     else:
-        rate = fps or FOLDER_FPS
+        rate = fps or float(folder_fps)
         if fps is None:
             logger.info("%s: a frame folder has no rate of its own: played at %g fps (source_fps=...)", path, rate)
 
@@ -297,9 +300,6 @@ def _belief_strip(posterior: np.ndarray, bins: int = 400) -> list[float]:
     return [round(float(v), 4) for v in np.maximum.reduceat(posterior, edges[:-1])]
 
 
-_DEFAULTS = load_conf("live")  # the command's defaults (conf/live.yaml), the one source of these
-
-
 def live(
     checkpoint: str,
     source: str | int,
@@ -311,6 +311,7 @@ def live(
     every: int = _DEFAULTS["every"],
     realtime: bool = _DEFAULTS["realtime"],
     source_fps: float | None = _DEFAULTS["source_fps"],
+    folder_fps: float = _DEFAULTS["folder_fps"],
     format: str = _DEFAULTS["format"],
     reject: str | None = _DEFAULTS["reject"],
     labels: str | None = _DEFAULTS["labels"],
@@ -347,7 +348,7 @@ def live(
             initial_belief(topomap.num_nodes, initial)  # a start node the map lacks: before the stream opens
     except ColonMapperError as e:
         raise ColonMapperError(f"{map_path}: filter.{e}") from None
-    stream = open_source(source, source_fps, format)
+    stream = open_source(source, source_fps, format, folder_fps)
     frame_labels = stream.labels
     if labels:
         if stream.sequence is None:
@@ -375,8 +376,9 @@ def live(
         config = MapperConfig(**mparams)
         # a revisit is confirmed by more inliers than a node's next image needs (chosen on validation patients:
         # benchmarks/live.py)
-        loop = {"min_gap": _DEFAULTS["loop"]["min_gap"], "min_matches": round(1.2 * config.min_matches),
-                **(loop_conf or {})}  # fmt: skip
+        given = {**_DEFAULTS["loop"], **{k: v for k, v in (loop_conf or {}).items() if v is not None}}
+        factor = float(given.pop("match_factor"))
+        loop = {**given, "min_matches": given["min_matches"] or round(factor * config.min_matches)}
         mapper = OnlineMapper(matcher, config, reject_desc, params, frame_labels, loop)
     page = LivePage(serve, topomap) if serve else None
     if out is not None:

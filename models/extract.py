@@ -11,7 +11,7 @@ from torch.utils.data import DataLoader, Dataset
 from colonmapper.errors import ColonMapperError
 from colonmapper.runtime import progress
 
-from .describer import resize_to_input
+from .inputs import resize_to_input
 from .store import load_store, sequence_identity, store_fingerprint  # noqa: F401  (re-exported)
 
 logger = logging.getLogger(__name__)
