@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+from pathlib import Path
 
 import pytest
 from hydra import compose, initialize_config_module
@@ -121,3 +122,52 @@ def test_step_functions_take_their_options_by_keyword_with_the_yaml_defaults():
             key = renamed.get(p.name, p.name)
             if key in conf and key not in ("device", "overwrite"):
                 assert p.default == conf[key], (fn.__name__, p.name)  # one source: the YAML
+
+
+PACKAGE_FOLDERS = ("colonmapper", "data", "phantom", "colmap_covis", "mining", "models", "train", "evaluation",
+                   "mapping", "localization")  # fmt: skip
+
+
+def shadowed_defaults() -> set[str]:
+    """Literal parameter defaults that copy a conf/ YAML value of a key of the same name: ``file function(arg=v)``."""
+    import ast
+
+    import yaml
+
+    root = Path(__file__).resolve().parents[1]
+    values: dict[str, set[str]] = {}
+
+    def leaves(node, key=""):
+        if isinstance(node, dict):
+            for k, v in node.items():
+                if k != "defaults":
+                    leaves(v, str(k))
+        elif key:
+            values.setdefault(key, set()).add(repr(node))
+
+    for f in (root / "conf").rglob("*.yaml"):
+        leaves(yaml.safe_load(f.read_text()) or {})
+    found = set()
+    for folder in PACKAGE_FOLDERS:
+        for f in sorted((root / folder).rglob("*.py")):
+            for node in ast.walk(ast.parse(f.read_text())):
+                if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    continue
+                a = node.args
+                pos = a.posonlyargs + a.args
+                pairs = list(zip(pos[len(pos) - len(a.defaults) :], a.defaults)) + list(
+                    zip(a.kwonlyargs, a.kw_defaults)
+                )
+                for arg, d in pairs:
+                    if isinstance(d, ast.Constant) and d.value is not None and not isinstance(d.value, bool):
+                        if arg.arg in values and repr(d.value) in values[arg.arg] and arg.arg != "device":
+                            found.add(f"{f.relative_to(root)} {node.name}({arg.arg}={d.value!r})")
+    return found
+
+
+def test_no_new_literal_default_copies_a_yaml_value():
+    """A default written in conf/ and again as a literal drifts: the ones that remain are listed (to be read from
+    conf/ one by one); a new one fails here. Read it from conf/ (load_conf) instead."""
+    known = set((Path(__file__).parent / "shadowed_defaults.txt").read_text().splitlines())
+    new = shadowed_defaults() - known
+    assert not new, f"literal defaults copying conf/ values: {sorted(new)}"
