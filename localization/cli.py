@@ -15,29 +15,7 @@ from .viewer import write_viewer
 
 
 def run(cfg: DictConfig) -> None:
-    summary = localize(
-        cfg.map,
-        cfg.sequence,
-        cfg.out,
-        OmegaConf.to_container(cfg.filter),
-        checkpoint=cfg.checkpoint,
-        descriptors=cfg.descriptors,
-        aggregation=str(cfg.aggregation),
-        format=cfg.format,
-        frames=cfg.frames,
-        reject=cfg.reject,
-        labels=cfg.labels,
-        labels_frames=cfg.labels_frames,
-        label_map=cfg.label_map,
-        si_threshold=cfg.si_threshold,
-        si_reject=str(cfg.si_reject),
-        thresholds=str(cfg.thresholds),
-        public_grid=bool(cfg.pr_public_grid),
-        device=cfg.device,
-        overwrite=bool(cfg.overwrite),
-        hloc_pairs=int(cfg.get("hloc_pairs", 0) or 0),
-        index=OmegaConf.to_container(cfg.index),
-    )
+    summary = localize(cfg.map, cfg.sequence, cfg.out, OmegaConf.to_container(cfg, resolve=True))
     th = summary["thresholds"]
     print(describe_thresholds(th) + ("" if cfg.checkpoint else " (descriptors= carries no checkpoint thresholds)"))
     out = Path(cfg.out)

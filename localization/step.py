@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from colonmapper.conf import load_conf
+from colonmapper.conf import compose_conf
 from colonmapper.data import load_frame_labels, open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.hloc import image_name, write_pairs
@@ -37,40 +37,21 @@ def write_localize_pairs(path: Path, topomap, seq, ids: np.ndarray, query_desc: 
     return write_pairs(path, [(image_name(seq, f), map_names[j]) for f, row in zip(ids, top) for j in row])
 
 
-_DEFAULTS = load_conf("localize")  # the command's defaults (conf/localize.yaml), the one source of these
-
-
-def localize(
-    map_path: str,
-    sequence: str,
-    out: str | Path,
-    filter_conf: dict,
-    *,
-    checkpoint: str | None = _DEFAULTS["checkpoint"],
-    descriptors: str | None = _DEFAULTS["descriptors"],
-    aggregation: str = _DEFAULTS["aggregation"],
-    format: str = _DEFAULTS["format"],
-    frames: str | None = _DEFAULTS["frames"],
-    reject: str | None = _DEFAULTS["reject"],
-    labels: str | None = _DEFAULTS["labels"],
-    labels_frames: str | None = _DEFAULTS["labels_frames"],
-    label_map: str | None = _DEFAULTS["label_map"],
-    si_threshold: float | None = _DEFAULTS["si_threshold"],
-    si_reject: str = _DEFAULTS["si_reject"],
-    thresholds: str = _DEFAULTS["thresholds"],
-    public_grid: bool = _DEFAULTS["pr_public_grid"],
-    device: str = "auto",
-    overwrite: bool = False,
-    hloc_pairs: int = _DEFAULTS["hloc_pairs"],
-    index: dict | None = None,
-) -> dict:
+def localize(map_path: str, sequence: str, out: str | Path, conf: dict | None = None) -> dict:
     """Localize ``sequence`` in the map with SI, SI+R, Bayes and Bayes+R; returns the summary (also written).
 
-    ``hloc_pairs=k`` also writes ``pairs-localize.txt``: each query's k most similar map images, in hloc's format,
-    for a local-feature matcher to verify. ``index``: how map images are searched (conf/index.yaml's keys)."""
+    ``conf``: conf/localize.yaml's keys (``checkpoint`` or ``descriptors``, ``frames``, ``reject``, ``labels``,
+    ``filter``, ``index``, ...), merged over it and checked as the command checks them. ``hloc_pairs=k`` also writes
+    ``pairs-localize.txt``: each query's k most similar map images, in hloc's format, for a matcher to verify."""
     from colonmapper.models import load_store, store_fingerprint
 
-    index = index_conf(index)  # checked before any work
+    c = compose_conf("localize", {**(conf or {}), "map": str(map_path), "sequence": str(sequence), "out": str(out)})
+    checkpoint, descriptors, aggregation = c["checkpoint"], c["descriptors"], str(c["aggregation"])
+    format, frames, reject, labels = c["format"], c["frames"], c["reject"], c["labels"]
+    si_threshold, si_reject, thresholds = c["si_threshold"], str(c["si_reject"]), str(c["thresholds"])
+    filter_conf, device, overwrite = c["filter"], c["device"], bool(c["overwrite"])
+    hloc_pairs, public_grid = int(c["hloc_pairs"] or 0), bool(c["pr_public_grid"])
+    index = index_conf(c["index"])  # checked before any work
 
     # every file it writes is checked, not only the last (descriptor stores are caches, checked by their content)
     out = prepare_output_dir(out, LOCALIZE_OUTPUTS + (["pairs-localize.txt"] if hloc_pairs > 0 else []), overwrite)
@@ -92,7 +73,9 @@ def localize(
     seq = full.subset(frames) if frames else full
     # labels before any work: a file naming frames the sequence lacks is refused before describing it
     frame_labels = (
-        load_frame_labels(labels, full.frame_ids, labels_frames, label_map) if labels else (seq.labels() or {})
+        load_frame_labels(labels, full.frame_ids, c["labels_frames"], c["label_map"])
+        if labels
+        else (seq.labels() or {})
     )
     # the filter's options before any frame is described: a fit the checkpoint lacks, a start node the map lacks
     th = resolve_thresholds(getattr(model, "thresholds", None), agg, thresholds)

@@ -91,7 +91,6 @@ def test_load_conf_composes_within_a_group_and_returns_copies():
 def test_step_functions_take_their_options_by_keyword_with_the_yaml_defaults():
     from colonmapper.evaluation.run import evaluate
     from colonmapper.localization.live import live
-    from colonmapper.localization.step import localize
     from colonmapper.mapping.link import link
     from colonmapper.mapping.step import map_canonical, map_sequence
     from colonmapper.models.step import export, extract
@@ -101,7 +100,6 @@ def test_step_functions_take_their_options_by_keyword_with_the_yaml_defaults():
     from colonmapper.train.trainer import train
 
     for fn, conf_name, positional, renamed in (
-        (localize, "localize", 4, {"public_grid": "pr_public_grid"}),
         (map_sequence, "map", 5, {}),
         (map_canonical, "map", 3, {}),
         (live, "live", 5, {}),
@@ -171,3 +169,29 @@ def test_no_new_literal_default_copies_a_yaml_value():
     known = set((Path(__file__).parent / "shadowed_defaults.txt").read_text().splitlines())
     new = shadowed_defaults() - known
     assert not new, f"literal defaults copying conf/ values: {sorted(new)}"
+
+
+@pytest.mark.parametrize("name", ["localize", "map", "link", "eval", "live", "demo", "suite", "label", "covis"])
+def test_compose_conf_is_what_the_cli_composes(name):
+    """A library call composes a command's config as Hydra does: the same keys and values, group defaults included."""
+    from omegaconf import OmegaConf
+
+    from colonmapper.conf import compose_conf
+
+    with initialize_config_module(version_base=None, config_module="colonmapper.conf"):
+        cli = OmegaConf.to_container(compose(name), resolve=False)
+    cli.pop("hydra", None)
+    required = sorted(OmegaConf.missing_keys(OmegaConf.create(cli)))
+    given = {k: "x" for k in required}  # values for the ??? keys, as a caller gives them
+    for k in required:
+        cli[k] = "x"
+    assert compose_conf(name, given) == cli
+
+
+def test_a_library_step_refuses_what_the_command_refuses(tmp_path):
+    from colonmapper.errors import ColonMapperError
+    from colonmapper.localization.step import localize
+
+    with pytest.raises(ColonMapperError, match=r"filter.alpha=1.5: expected a finite number in \[0, 1\)"):
+        localize(tmp_path / "map.npz", tmp_path, tmp_path / "out", {"filter": {"alpha": 1.5}})
+    assert not (tmp_path / "out").exists()  # refused before any work
