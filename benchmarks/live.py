@@ -95,8 +95,8 @@ def latency_rows(patients, tmp: Path) -> list[dict]:
         mp = map_sequence("phantom", str(e0), tmp / f"map_{p.seed}", SIFT, MAPPING,
                           frames="400:800", device="cpu", overwrite=True)["map"]  # fmt: skip
         video = write_video(e1, range(0, 800), tmp / f"e1_{p.seed}.mp4")
-        s = live("phantom", str(video), FILTER, str(mp), tmp / f"live_{p.seed}", every=5, realtime=True,
-                 reject=str(p.reject), device="cpu", overwrite=True)  # fmt: skip
+        s = live(str(video), tmp / f"live_{p.seed}", {"checkpoint": "phantom", "filter": FILTER, "map": str(mp),
+                 "every": 5, "realtime": True, "reject": str(p.reject), "device": "cpu", "overwrite": True})  # fmt: skip
         base = offline_ms_per_frame("phantom", mp, video, p.reject, 5)
         rows.append(
             {
@@ -122,8 +122,9 @@ def busy_rows(patient, tmp: Path) -> list[dict]:
     for beside, threads in (("quiet", None), ("quiet", 1), ("one busy core", None), ("one busy core", 1)):
         hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if beside != "quiet" else None
         try:
-            s = live("phantom", str(video), FILTER, str(mp), tmp / "live_busy", every=5, realtime=True,
-                     reject=str(patient.reject), device="cpu", overwrite=True, threads=threads)  # fmt: skip
+            s = live(str(video), tmp / "live_busy", {"checkpoint": "phantom", "filter": FILTER, "map": str(mp),
+                     "every": 5, "realtime": True, "reject": str(patient.reject), "device": "cpu", "overwrite": True,
+                     "threads": threads})  # fmt: skip
         finally:
             if hog is not None:
                 hog.kill()
@@ -155,8 +156,8 @@ def r50_rows(patient, tmp: Path) -> list[dict]:
     mp = map_sequence(str(ckpt), str(folder), tmp / "r50_map", SIFT,
                       {**MAPPING, "min_images": 2}, mask="none", device="cpu", overwrite=True)["map"]  # fmt: skip
     video = write_video(e1, range(0, 250), tmp / "e1_640.mp4", size=(640, 480))
-    s = live(str(ckpt), str(video), FILTER, str(mp), tmp / "live_r50", every=5, realtime=True,
-             reject=str(patient.reject), device="cpu", overwrite=True)  # fmt: skip
+    s = live(str(video), tmp / "live_r50", {"checkpoint": str(ckpt), "filter": FILTER, "map": str(mp), "every": 5,
+             "realtime": True, "reject": str(patient.reject), "device": "cpu", "overwrite": True})  # fmt: skip
     row = stream_row("r50", "r50+NetVLAD 480x640 (CPU)", patient.seed, "250 frames, 50 fps", s)
     print(row, flush=True)
     return [row]
@@ -177,8 +178,9 @@ def edges_at(candidates: list[list], min_matches: int) -> list[tuple[int, int]]:
 def online_run(p, tmp: Path) -> dict:
     e0 = p.exploration(0)
     out = tmp / f"slam_{p.seed}"
-    s = live("phantom", str(e0), FILTER, None, out, every=1, realtime=False, reject=str(p.reject),
-             mapping_conf=MAPPING, loop_conf={"min_gap": MIN_GAP}, device="cpu", overwrite=True)  # fmt: skip
+    s = live(str(e0), out, {"checkpoint": "phantom", "filter": FILTER, "every": 1, "realtime": False,
+             "reject": str(p.reject), "mapping": MAPPING, "loop": {"min_gap": MIN_GAP}, "device": "cpu",
+             "overwrite": True})  # fmt: skip
     grown = load_map(out / "map.npz")
     # the offline mapper (`colonmapper map`) on the same frames with the same settings
     offline = load_map(map_sequence("phantom", str(e0), tmp / f"offline_{p.seed}", SIFT, MAPPING, device="cpu",

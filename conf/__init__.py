@@ -76,6 +76,11 @@ def compose_conf(name: str, overrides: dict | None = None) -> dict:
     if "_self_" not in (raw.get("defaults") or []):
         out = merge_conf(out, own)
     conf = merge_conf(out, overrides)
+    missing = [k for k, v in conf.items() if v == "???"]
+    if missing:
+        from colonmapper.errors import ColonMapperError
+
+        raise ColonMapperError(f"{name}: missing required key '{missing[0]}' (pass {missing[0]}=...)")
     from colonmapper.schema import check_options  # the rules, beside the CLI's
 
     check_options(conf, name)

@@ -36,36 +36,7 @@ def live(cfg: DictConfig) -> None:
     def emit(record: dict) -> None:
         print(json.dumps(record), flush=True)
 
-    loop = OmegaConf.to_container(cfg.loop)
-    summary = live_step(
-        str(cfg.checkpoint),
-        cfg.source,
-        OmegaConf.to_container(cfg.filter),
-        cfg.map,
-        cfg.out,
-        emit=None if cfg.out else emit,
-        every=int(cfg.every),
-        realtime=bool(cfg.realtime),
-        source_fps=cfg.source_fps,
-        folder_fps=float(cfg.folder_fps),
-        format=str(cfg.format),
-        reject=cfg.reject,
-        labels=cfg.labels,
-        thresholds=str(cfg.thresholds),
-        stall_timeout=float(cfg.stall_timeout),
-        max_frames=cfg.max_frames,
-        allow_stretch=bool(cfg.allow_stretch),
-        matcher_conf=OmegaConf.to_container(cfg.matcher),
-        mapping_conf=OmegaConf.to_container(cfg.mapping),
-        loop_conf={k: v for k, v in loop.items() if v is not None},
-        mask=str(cfg.mask),
-        serve=cfg.serve,
-        linger=float(cfg.linger),
-        warn_drop_rate=float(cfg.warn_drop_rate),
-        threads=None if cfg.threads is None else int(cfg.threads),
-        device=cfg.device,
-        overwrite=bool(cfg.overwrite),
-    )
+    summary = live_step(cfg.source, cfg.out, OmegaConf.to_container(cfg, resolve=True), None if cfg.out else emit)
     if cfg.out:
         lat = summary["latency_ms"]["p95"]
         print(

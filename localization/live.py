@@ -25,7 +25,7 @@ from typing import Callable, Iterator
 import cv2
 import numpy as np
 
-from colonmapper.conf import load_conf
+from colonmapper.conf import compose_conf, load_conf
 from colonmapper.data import load_frame_labels, open_sequence, resolve_mask
 from colonmapper.errors import ColonMapperError
 from colonmapper.mapping import (
@@ -301,40 +301,25 @@ def _belief_strip(posterior: np.ndarray, bins: int = 400) -> list[float]:
 
 
 def live(
-    checkpoint: str,
     source: str | int,
-    filter_conf: dict,
-    map_path: str | None = None,
     out: str | Path | None = None,
-    *,
+    conf: dict | None = None,
     emit: Callable[[dict], None] | None = None,
-    every: int = _DEFAULTS["every"],
-    realtime: bool = _DEFAULTS["realtime"],
-    source_fps: float | None = _DEFAULTS["source_fps"],
-    folder_fps: float = _DEFAULTS["folder_fps"],
-    format: str = _DEFAULTS["format"],
-    reject: str | None = _DEFAULTS["reject"],
-    labels: str | None = _DEFAULTS["labels"],
-    thresholds: str = _DEFAULTS["thresholds"],
-    stall_timeout: float = _DEFAULTS["stall_timeout"],
-    max_frames: int | None = _DEFAULTS["max_frames"],
-    allow_stretch: bool = _DEFAULTS["allow_stretch"],
-    matcher_conf: dict | None = None,
-    mapping_conf: dict | None = None,
-    loop_conf: dict | None = None,
-    mask: str = _DEFAULTS["mask"],
-    serve: int | None = _DEFAULTS["serve"],
-    linger: float = _DEFAULTS["linger"],
-    warn_drop_rate: float = _DEFAULTS["warn_drop_rate"],
-    threads: int | None = _DEFAULTS["threads"],
-    device: str = "auto",
-    overwrite: bool = False,
 ) -> dict:
     """Localize ``source`` as it plays; each processed frame's record goes to ``emit`` and ``out/frames.jsonl``.
 
-    Returns the summary (also ``out/summary.json``), written at the end, after a stream error and on Ctrl-C
-    (which is then raised again). Without ``map_path`` the map grows on the stream and is written to
-    ``out/map.npz``."""
+    ``conf``: conf/live.yaml's keys (``checkpoint``, ``map``, ``filter``, ``every``, ``realtime``, ``matcher``,
+    ``mapping``, ``loop``, ...), merged over it and checked as the command checks them. Returns the summary (also
+    ``out/summary.json``), written at the end, after a stream error and on Ctrl-C (which is then raised again).
+    Without ``map`` the map grows on the stream and is written to ``out/map.npz``."""
+    c = compose_conf("live", {**(conf or {}), "source": source, "out": None if out is None else str(out)})
+    checkpoint, map_path, filter_conf, device = str(c["checkpoint"]), c["map"], c["filter"], c["device"]
+    every, realtime, source_fps, folder_fps = int(c["every"]), bool(c["realtime"]), c["source_fps"], c["folder_fps"]
+    format, reject, labels, thresholds = str(c["format"]), c["reject"], c["labels"], str(c["thresholds"])
+    stall_timeout, max_frames, allow_stretch = float(c["stall_timeout"]), c["max_frames"], bool(c["allow_stretch"])
+    matcher_conf, mapping_conf, loop_conf, mask = c["matcher"], c["mapping"], c["loop"], str(c["mask"])
+    serve, linger, warn_drop_rate, threads = c["serve"], float(c["linger"]), float(c["warn_drop_rate"]), c["threads"]
+    overwrite = bool(c["overwrite"])
     if out is None and map_path is None:
         raise ColonMapperError("live without map= grows a map: give out=DIR to write it")
     initial = (filter_conf or {}).get("initial", FILTER_DEFAULTS["initial"])

@@ -66,8 +66,8 @@ def test_live_without_drops_equals_offline_localize_frame_for_frame(ws):
 def test_a_file_plays_at_its_rate(ws, tmp_path):
     out = tmp_path / "paced"
     t0 = time.monotonic()
-    s = live("phantom", str(ws["e1"]), {}, str(ws["map"]), out, every=5, realtime=True, source_fps=25.0,
-             max_frames=8, device="cpu")  # fmt: skip
+    s = live(str(ws["e1"]), out, {"checkpoint": "phantom", "map": str(ws["map"]), "every": 5, "realtime": True,
+                                  "source_fps": 25.0, "max_frames": 8, "device": "cpu"})  # fmt: skip
     wall = time.monotonic() - t0
     recs = records(out / "frames.jsonl")
     # frame k*5 is due k*5/25 s after the first: 8 frames span 1.4 s of video, and none is answered before it is due
@@ -79,8 +79,8 @@ def test_a_file_plays_at_its_rate(ws, tmp_path):
 
 def test_behind_the_source_frames_are_dropped_not_queued(ws, tmp_path, caplog):
     out = tmp_path / "behind"
-    s = live("phantom", str(ws["e1"]), {}, str(ws["map"]), out, every=1, realtime=True, source_fps=3000.0,
-             device="cpu")  # fmt: skip
+    s = live(str(ws["e1"]), out, {"checkpoint": "phantom", "map": str(ws["map"]), "every": 1, "realtime": True,
+                                  "source_fps": 3000.0, "device": "cpu"})  # fmt: skip
     assert "of due frames were dropped" in caplog.text  # said on the console, not only in summary.json
     frames = [r["frame"] for r in records(out / "frames.jsonl")]
     # 300 frames due in 0.1 s: most are dropped; each answered frame is the newest, so the skipped ones are the drops
@@ -221,12 +221,13 @@ def test_a_stalled_source_and_a_map_of_another_model(ws, tmp_path, monkeypatch):
 
     monkeypatch.setattr(live_module, "open_source", lambda *a: StreamSource("pipe", "camera", 50.0, None, stalling))
     with pytest.raises(ColonMapperError, match="pipe: no frame for 0.5 s: the source stalled"):
-        live("phantom", "pipe", {}, str(ws["map"]), tmp_path / "stall", stall_timeout=0.5, device="cpu")
+        live("pipe", tmp_path / "stall", {"checkpoint": "phantom", "map": str(ws["map"]), "stall_timeout": 0.5,
+                                           "device": "cpu"})  # fmt: skip
     s = json.loads((tmp_path / "stall" / "summary.json").read_text())  # the summary is still written
     assert s["processed"] == 1 and "stalled" in s["error"]
     monkeypatch.undo()
     with pytest.raises(ColonMapperError, match="map was built with descriptor model"):
-        live("phantom_v2", str(ws["e1"]), {}, str(ws["map"]), None, emit=print, device="cpu")
+        live(str(ws["e1"]), None, {"checkpoint": "phantom_v2", "map": str(ws["map"]), "device": "cpu"}, emit=print)
 
 
 def _free_port() -> int:
@@ -276,6 +277,7 @@ def test_threads_sets_torch_for_the_run_and_restores_it(ws, tmp_path, monkeypatc
     monkeypatch.setattr(
         live_module, "describe_frame", lambda m, img: (seen.append(torch.get_num_threads()), real(m, img))[1]
     )
-    s = live("phantom", str(ws["e1"]), {}, str(ws["map"]), None, every=100, realtime=False, device="cpu", threads=1)
+    s = live(str(ws["e1"]), None, {"checkpoint": "phantom", "map": str(ws["map"]), "every": 100, "realtime": False,
+                                   "device": "cpu", "threads": 1})  # fmt: skip
     assert s["processed"] == 3 and seen == [1, 1, 1]  # every frame described on one thread
     assert torch.get_num_threads() == before
