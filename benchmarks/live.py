@@ -92,8 +92,8 @@ def latency_rows(patients, tmp: Path) -> list[dict]:
     rows = []
     for p in patients:
         e0, e1 = p.exploration(0), p.exploration(1)
-        mp = map_sequence("phantom", str(e0), tmp / f"map_{p.seed}", SIFT, MAPPING,
-                          frames="400:800", device="cpu", overwrite=True)["map"]  # fmt: skip
+        mp = map_sequence(str(e0), tmp / f"map_{p.seed}", {"checkpoint": "phantom", "matcher": SIFT,
+                          "mapping": MAPPING, "frames": "400:800", "device": "cpu", "overwrite": True})["map"]  # fmt: skip
         video = write_video(e1, range(0, 800), tmp / f"e1_{p.seed}.mp4")
         s = live(str(video), tmp / f"live_{p.seed}", {"checkpoint": "phantom", "filter": FILTER, "map": str(mp),
                  "every": 5, "realtime": True, "reject": str(p.reject), "device": "cpu", "overwrite": True})  # fmt: skip
@@ -115,8 +115,8 @@ def busy_rows(patient, tmp: Path) -> list[dict]:
     import subprocess
 
     e0, e1 = patient.exploration(0), patient.exploration(1)
-    mp = map_sequence("phantom", str(e0), tmp / "map_busy", SIFT, MAPPING, frames="400:800", device="cpu",
-                      overwrite=True)["map"]  # fmt: skip
+    mp = map_sequence(str(e0), tmp / "map_busy", {"checkpoint": "phantom", "matcher": SIFT, "mapping": MAPPING,
+                      "frames": "400:800", "device": "cpu", "overwrite": True})["map"]  # fmt: skip
     video = write_video(e1, range(0, 800), tmp / "e1_busy.mp4")
     rows = []
     for beside, threads in (("quiet", None), ("quiet", 1), ("one busy core", None), ("one busy core", 1)):
@@ -153,8 +153,9 @@ def r50_rows(patient, tmp: Path) -> list[dict]:
     seq = open_sequence(e0)
     for k in range(400, 424):  # a small map: describing its images at 0.8 frames/s is the cost, not the map's size
         cv2.imwrite(str(folder / f"{k:04d}.png"), cv2.resize(cv2.cvtColor(seq.read(k), cv2.COLOR_RGB2BGR), (640, 480)))
-    mp = map_sequence(str(ckpt), str(folder), tmp / "r50_map", SIFT,
-                      {**MAPPING, "min_images": 2}, mask="none", device="cpu", overwrite=True)["map"]  # fmt: skip
+    mp = map_sequence(str(folder), tmp / "r50_map", {"checkpoint": str(ckpt), "matcher": SIFT,
+                      "mapping": {**MAPPING, "min_images": 2}, "mask": "none", "device": "cpu",
+                      "overwrite": True})["map"]  # fmt: skip
     video = write_video(e1, range(0, 250), tmp / "e1_640.mp4", size=(640, 480))
     s = live(str(video), tmp / "live_r50", {"checkpoint": str(ckpt), "filter": FILTER, "map": str(mp), "every": 5,
              "realtime": True, "reject": str(patient.reject), "device": "cpu", "overwrite": True})  # fmt: skip
@@ -183,8 +184,8 @@ def online_run(p, tmp: Path) -> dict:
              "overwrite": True})  # fmt: skip
     grown = load_map(out / "map.npz")
     # the offline mapper (`colonmapper map`) on the same frames with the same settings
-    offline = load_map(map_sequence("phantom", str(e0), tmp / f"offline_{p.seed}", SIFT, MAPPING, device="cpu",
-                                    overwrite=True)["map"])  # fmt: skip
+    offline = load_map(map_sequence(str(e0), tmp / f"offline_{p.seed}", {"checkpoint": "phantom", "matcher": SIFT,
+                                    "mapping": MAPPING, "device": "cpu", "overwrite": True})["map"])  # fmt: skip
     same = bool(
         np.array_equal(grown.node_ptr, offline.node_ptr) and np.array_equal(grown.image_frames, offline.image_frames)
     )

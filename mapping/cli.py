@@ -19,37 +19,14 @@ from .suggest import suggest_links
 
 
 def run(cfg: DictConfig) -> None:
+    conf = OmegaConf.to_container(cfg, resolve=True)
     if cfg.get("canonical"):
-        r = map_canonical(
-            cfg.checkpoint,
-            cfg.canonical,
-            cfg.out,
-            node_labels=cfg.get("node_labels"),
-            label_map=cfg.label_map,
-            device=cfg.device,
-            overwrite=bool(cfg.overwrite),
-        )
+        r = map_canonical(cfg.canonical, cfg.out, conf)
         print(f"wrote {r['map']} (canonical map of {cfg.canonical}, {r['nodes']} nodes)")
         return
     if not cfg.sequence:
         raise ColonMapperError("map needs sequence=DIR (a sequence to map) or canonical=MAP.npz (a map to re-describe)")
-    r = map_sequence(
-        cfg.checkpoint,
-        cfg.sequence,
-        cfg.out,
-        OmegaConf.to_container(cfg.matcher),
-        OmegaConf.to_container(cfg.mapping),
-        format=cfg.format,
-        frames=cfg.frames,
-        mask=cfg.mask,
-        labels=cfg.labels,
-        labels_frames=cfg.labels_frames,
-        label_map=cfg.label_map,
-        node_labels=cfg.get("node_labels"),
-        thresholds=str(cfg.thresholds),
-        device=cfg.device,
-        overwrite=bool(cfg.overwrite),
-    )
+    r = map_sequence(cfg.sequence, cfg.out, conf)
     print(describe_thresholds(r["thresholds"]))
     print(json.dumps({k: v for k, v in r["stats"].items() if k not in ("matcher", "s_skip", "thresholds")}))
     print(f"wrote {r['map']} and {r['figure']}")

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 from omegaconf import OmegaConf
 
-from colonmapper.conf import load_conf
+from colonmapper.conf import compose_conf
 from colonmapper.data import import_node_range_labels, load_frame_labels, open_sequence, resolve_mask
 from colonmapper.errors import ColonMapperError
 from colonmapper.outputs import prepare_output_dir, write_json_atomic
@@ -46,57 +46,37 @@ def apply_node_labels(topomap, path: str, label_map: str | None = None) -> None:
     topomap.node_labels = np.array([by_node.get(i, "none") for i in range(topomap.num_nodes)])
 
 
-_DEFAULTS = load_conf("map")  # the command's defaults (conf/map.yaml), the one source of these
-
-
-def map_canonical(
-    checkpoint: str,
-    canonical: str,
-    out: str | Path,
-    *,
-    node_labels: str | None = _DEFAULTS["node_labels"],
-    label_map: str | None = _DEFAULTS["label_map"],
-    device: str = "auto",
-    overwrite: bool = False,
-) -> dict:
-    """The nodes and images of an existing map, described by another checkpoint; writes ``out/map.npz``."""
+def map_canonical(canonical: str, out: str | Path, conf: dict | None = None) -> dict:
+    """The nodes and images of an existing map, described by ``conf["checkpoint"]``; writes ``out/map.npz``.
+    ``conf``: conf/map.yaml's keys, merged over it and checked as the command checks them."""
     from colonmapper.models import open_describer  # torch only for a checkpoint, not an ONNX file
 
+    c = compose_conf("map", {**(conf or {}), "canonical": str(canonical), "out": str(out)})
+    overwrite = bool(c["overwrite"])
     out = prepare_output_dir(out, ["map.npz"], overwrite)
-    m = reextract(load_map(canonical), open_describer(checkpoint, device))
-    if node_labels:
-        apply_node_labels(m, node_labels, label_map)
+    m = reextract(load_map(canonical), open_describer(str(c["checkpoint"]), c["device"]))
+    if c["node_labels"]:
+        apply_node_labels(m, c["node_labels"], c["label_map"])
     m.save(out / "map.npz", overwrite=overwrite)
     return {"map": out / "map.npz", "nodes": m.num_nodes}
 
 
-def map_sequence(
-    checkpoint: str,
-    sequence: str,
-    out: str | Path,
-    matcher_conf: dict,
-    mapping_conf: dict,
-    *,
-    format: str = _DEFAULTS["format"],
-    frames: str | None = _DEFAULTS["frames"],
-    mask: str = _DEFAULTS["mask"],
-    labels: str | None = _DEFAULTS["labels"],
-    labels_frames: str | None = _DEFAULTS["labels_frames"],
-    label_map: str | None = _DEFAULTS["label_map"],
-    node_labels: str | None = _DEFAULTS["node_labels"],
-    thresholds: str = _DEFAULTS["thresholds"],
-    device: str = "auto",
-    overwrite: bool = False,
-) -> dict:
+def map_sequence(sequence: str, out: str | Path, conf: dict | None = None) -> dict:
     """Build a map of ``sequence``; writes ``map.npz``, ``map.png``, ``map_stats.json`` and ``descriptors.npz``
-    under ``out`` and returns their paths, the statistics and the thresholds used."""
+    under ``out`` and returns their paths, the statistics and the thresholds used. ``conf``: conf/map.yaml's keys
+    (``checkpoint``, ``frames``, ``matcher``, ``mapping``, ``labels``, ...), merged over it and checked as the
+    command checks them."""
     from colonmapper.models import describer_device, open_describer, sequence_descriptors
 
+    c = compose_conf("map", {**(conf or {}), "sequence": str(sequence), "out": str(out)})
+    checkpoint, format, frames, mask, device = str(c["checkpoint"]), c["format"], c["frames"], c["mask"], c["device"]
+    labels, label_map, node_labels, thresholds = c["labels"], c["label_map"], c["node_labels"], str(c["thresholds"])
+    matcher_conf, mapping_conf, overwrite = c["matcher"], c["mapping"], bool(c["overwrite"])
     out = prepare_output_dir(out, ["map.npz", "map.png", "map_stats.json"], overwrite)  # every file it writes
     model = open_describer(checkpoint, device)  # a checkpoint (torch) or an ONNX export (no torch)
     full = open_sequence(sequence, format=format)
     seq = full.subset(frames) if frames else full
-    min_images = int(mapping_conf.get("min_images", load_conf("mapping/default", "min_images")))
+    min_images = int(mapping_conf["min_images"])
     if len(seq) < min_images:  # before any frame is described
         raise ColonMapperError(
             f"{sequence}: {len(seq)} frame(s){' selected' if frames else ''}; a node needs at least "
@@ -104,7 +84,7 @@ def map_sequence(
         )
     # labels before any work: a file naming frames the sequence lacks is refused before describing it
     frame_labels = (
-        load_frame_labels(labels, full.frame_ids, labels_frames, label_map) if labels else (seq.labels() or {})
+        load_frame_labels(labels, full.frame_ids, c["labels_frames"], label_map) if labels else (seq.labels() or {})
     )
     matcher = build_matcher(matcher_conf, resolve_mask(mask, seq), device=describer_device(model))
     params = dict(mapping_conf)

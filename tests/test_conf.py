@@ -91,7 +91,6 @@ def test_load_conf_composes_within_a_group_and_returns_copies():
 def test_step_functions_take_their_options_by_keyword_with_the_yaml_defaults():
     from colonmapper.evaluation.run import evaluate
     from colonmapper.mapping.link import link
-    from colonmapper.mapping.step import map_canonical, map_sequence
     from colonmapper.models.step import export, extract
     from colonmapper.suite import run_suite
     from colonmapper.train.calibrate import calibrate
@@ -99,8 +98,6 @@ def test_step_functions_take_their_options_by_keyword_with_the_yaml_defaults():
     from colonmapper.train.trainer import train
 
     for fn, conf_name, positional, renamed in (
-        (map_sequence, "map", 5, {}),
-        (map_canonical, "map", 3, {}),
         (link, "link", 2, {}),
         (run_suite, "suite", 2, {}),
         (train, "train", 3, {}),
