@@ -120,13 +120,10 @@ def main() -> None:
             )
             res = evaluate(
                 benches,
-                [str(run_dir / "best.pt")],
-                [],
                 work / f"eval_{name}_{seed}",
-                device="cpu",
-                names=[name],
-                overwrite=True,
-            )
+                {"checkpoints": [str(run_dir / "best.pt")], "baselines": [], "device": "cpu", "names": [name],
+                 "overwrite": True},
+            )  # fmt: skip
             for bench in maps:
                 maps[bench].append(next(r["mAP"] for r in res if r["benchmark"] == bench))
             checkpoints.append(str(run_dir / "best.pt"))

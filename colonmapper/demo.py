@@ -269,13 +269,15 @@ def demo_retrieval(d: DemoRun, model_conf: dict, bench_dir: Path) -> dict:
         names.append("phantom-pretrained")
     rows = evaluate(
         [str(bench_dir / "intra.json"), str(bench_dir / "cross.json")],
-        checkpoints,
-        ["untrained", "handcrafted"],
         d.out / "retrieval",
-        device=str(d.dev),
-        names=names,
-        overwrite=True,
-        input_size=int(model_conf["input_size"][0]),  # every network at the trained model's input: rows compare
+        {
+            "checkpoints": checkpoints,
+            "baselines": ["untrained", "handcrafted"],
+            "device": str(d.dev),
+            "names": names,
+            "overwrite": True,
+            "input_size": int(model_conf["input_size"][0]),  # every network at the trained model's input
+        },
     )
     retrieval: dict = {}
     for r in rows:

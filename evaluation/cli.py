@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from colonmapper.data import open_sequence, parse_frames
 from colonmapper.errors import ColonMapperError
@@ -19,22 +19,7 @@ logger = logging.getLogger(__name__)
 
 def run(cfg: DictConfig) -> None:
     benches = [cfg.benchmark] if isinstance(cfg.benchmark, str) else list(cfg.benchmark)
-    cks = [cfg.checkpoints] if isinstance(cfg.checkpoints, str) else list(cfg.checkpoints or [])
-    evaluate(
-        benches,
-        cks,
-        list(cfg.baselines or []),
-        cfg.out,
-        device=cfg.device,
-        image_size=cfg.image_size,
-        names=list(cfg.names) if cfg.names else None,
-        overwrite=bool(cfg.overwrite),
-        ap=str(cfg.ap),
-        input_size=cfg.input_size,
-        center=str(cfg.center),
-        compare=cfg.compare,
-        bootstrap=dict(cfg.bootstrap),
-    )
+    evaluate(benches, cfg.out, OmegaConf.to_container(cfg, resolve=True))
     print((Path(cfg.out) / "table.md").read_text())
     print(f"wrote {cfg.out}/table.md, table.csv, results.json")
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from colonmapper.conf import load_conf
+from colonmapper.conf import compose_conf
 from colonmapper.data import FrameCache
 from colonmapper.errors import ColonMapperError
 from colonmapper.models import DescriptorNet, describe_array, is_onnx, open_describer, read_checkpoint
@@ -100,27 +100,17 @@ def unique_names(names: list[str], fallback: list[str], paths: list[str], what: 
     return fallback
 
 
-def evaluate(
-    benchmarks: list[str],
-    checkpoints: list[str],
-    baselines: list[str],
-    out: str | Path,
-    *,
-    device: str = "auto",
-    image_size: int | None = None,
-    names: list[str] | None = None,
-    overwrite: bool = False,
-    ap: str = "trapezoidal",
-    input_size: int | None = None,
-    center: str = "none",
-    compare: str | None = None,
-    bootstrap: dict = load_conf("eval", "bootstrap"),  # noqa: B008 (read once; never mutated)
-) -> list[dict]:
-    """Every checkpoint and baseline on every benchmark; ``input_size`` runs every network at one square input, so
-    that compared rows see the same frames (an ONNX export of another frame size is refused); ``center="sequence"``
-    centres every descriptor on its sequence's mean first (:func:`center_by_sequence`). With two or more models,
-    each is compared with ``compare`` (default: the first checkpoint) by :func:`compare_rows`."""
-    boot = {**load_conf("eval", "bootstrap"), **(bootstrap or {})}
+def evaluate(benchmarks: list[str], out: str | Path, conf: dict | None = None) -> list[dict]:
+    """Every checkpoint and baseline on every benchmark. ``conf``: conf/eval.yaml's keys (``checkpoints``,
+    ``baselines``, ``names``, ``ap``, ``center``, ``input_size``, ``compare``, ``bootstrap``, ...), merged over it
+    and checked as the command checks them. ``input_size`` runs every network at one square input, so that compared
+    rows see the same frames (an ONNX export of another frame size is refused); ``center="sequence"`` centres every
+    descriptor on its sequence's mean first (:func:`center_by_sequence`). With two or more models, each is compared
+    with ``compare`` (default: the first checkpoint) by :func:`compare_rows`."""
+    c = compose_conf("eval", {**(conf or {}), "benchmark": [str(b) for b in benchmarks], "out": str(out)})
+    checkpoints, baselines, names = list(c["checkpoints"] or []), list(c["baselines"] or []), c["names"]
+    ap, center, compare, input_size = str(c["ap"]), c["center"], c["compare"], c["input_size"]
+    image_size, device, overwrite, boot = c["image_size"], c["device"], bool(c["overwrite"]), c["bootstrap"]
 
     if ap not in AP_MODES:
         raise ColonMapperError(f"ap='{ap}': expected one of {', '.join(AP_MODES)}")

@@ -89,7 +89,6 @@ def test_load_conf_composes_within_a_group_and_returns_copies():
 
 
 def test_step_functions_take_their_options_by_keyword_with_the_yaml_defaults():
-    from colonmapper.evaluation.run import evaluate
     from colonmapper.mapping.link import link
     from colonmapper.models.step import export, extract
     from colonmapper.suite import run_suite
@@ -101,7 +100,6 @@ def test_step_functions_take_their_options_by_keyword_with_the_yaml_defaults():
         (link, "link", 2, {}),
         (run_suite, "suite", 2, {}),
         (train, "train", 3, {}),
-        (evaluate, "eval", 4, {}),
         (calibrate, "calibrate", 2, {}),
         (pretrain, "pretrain", 2, {}),
         (extract, "extract", 3, {}),

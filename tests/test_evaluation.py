@@ -109,12 +109,10 @@ def test_eval_with_handcrafted_and_untrained_baselines(tiny_phantom, tmp_path):
     )
     rows = evaluate(
         [str(tmp_path / "b.json")],
-        [str(tmp_path / "m.pt")],
-        ["untrained", "handcrafted"],
         tmp_path / "ev",
-        device="cpu",
-        names=["mine"],
-    )
+        {"checkpoints": [str(tmp_path / "m.pt")], "baselines": ["untrained", "handcrafted"], "device": "cpu",
+         "names": ["mine"]},
+    )  # fmt: skip
     assert [r["model"] for r in rows] == ["mine", "untrained", "handcrafted"]
     assert all(0 <= r["mAP"] <= 1 for r in rows)
 
@@ -332,7 +330,7 @@ def test_sequence_centering_takes_out_what_an_exploration_shares():
 
 def test_eval_center_option_is_checked_before_any_output(tmp_path):
     with pytest.raises(ColonMapperError, match="center='mean'"):
-        evaluate([str(tmp_path / "missing.json")], [], [], tmp_path / "out", center="mean")
+        evaluate([str(tmp_path / "missing.json")], tmp_path / "out", {"center": "mean"})
     assert not (tmp_path / "out").exists()
     code = main(["eval", f"benchmark={tmp_path / 'missing.json'}", "center=mean", f"out={tmp_path / 'out'}"])
     assert code == 2 and not (tmp_path / "out").exists()

@@ -92,7 +92,9 @@ def test_eval_ranks_an_onnx_file_as_its_checkpoint(exported, tiny_phantom, tmp_p
     bench = build_groundtruth_benchmark("b", e0, np.arange(150, 300, 15), e0, np.arange(0, 150, 5), min_frame_gap=20)
     save_benchmark(tmp_path / "b.json", bench)
     rows = evaluate(
-        [str(tmp_path / "b.json")], [str(ck), str(onnx)], [], tmp_path / "ev", device="cpu", names=["pt", "onnx"]
+        [str(tmp_path / "b.json")],
+        tmp_path / "ev",
+        {"checkpoints": [str(ck), str(onnx)], "baselines": [], "device": "cpu", "names": ["pt", "onnx"]},
     )
     # a random network's similarities nearly tie, so float-precision differences may swap a few ranks
     assert rows[0]["mAP"] == pytest.approx(rows[1]["mAP"], abs=5e-3)
