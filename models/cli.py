@@ -2,25 +2,15 @@
 
 from __future__ import annotations
 
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from .step import export as export_step
 from .step import extract as extract_step
 
 
 def extract(cfg: DictConfig) -> None:
-    written = extract_step(
-        cfg.checkpoint,
-        cfg.sequence if isinstance(cfg.sequence, str) else list(cfg.sequence),
-        cfg.out,
-        format=cfg.format,
-        frames=cfg.frames,
-        store=str(cfg.get("store", "auto")),
-        batch_size=int(cfg.batch_size),
-        num_workers=None if cfg.num_workers is None else int(cfg.num_workers),
-        device=cfg.device,
-        overwrite=bool(cfg.overwrite),
-    )
+    sequences = cfg.sequence if isinstance(cfg.sequence, str) else list(cfg.sequence)
+    written = extract_step(sequences, cfg.out, OmegaConf.to_container(cfg, resolve=True))
     for w in written:
         kind = " (hloc global descriptors)" if w["kind"] == "hloc" else ""
         print(f"{w['sequence']}: {w['frames']} descriptors of dim {w['dim']} -> {w['store']}{kind}")

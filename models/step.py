@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from colonmapper.conf import load_conf
+from colonmapper.conf import compose_conf, load_conf
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.hloc import image_name, write_global_descriptors
@@ -16,26 +16,19 @@ from .describer import extract_all, open_describer, sequence_descriptors
 HLOC_SUFFIXES = (".h5", ".hdf5")
 EXPORT_FORMATS = ("onnx", "torchscript", "checkpoint")
 logger = logging.getLogger(__name__)
-_EXTRACT = load_conf("extract")
 _EXPORT = load_conf("export")
 
 
-def extract(
-    checkpoint: str,
-    sequences: str | list[str],
-    out: str | Path,
-    *,
-    format: str = _EXTRACT["format"],
-    frames: str | None = _EXTRACT["frames"],
-    store: str = _EXTRACT["store"],
-    batch_size: int = _EXTRACT["batch_size"],
-    num_workers: int | None = _EXTRACT["num_workers"],
-    device: str = "auto",
-    overwrite: bool = False,
-) -> list[dict]:
+def extract(sequences: str | list[str], out: str | Path, conf: dict | None = None) -> list[dict]:
     """Descriptors of every frame of each sequence, into a descriptor store (``.npz``, reused by map and localize)
-    or hloc's global-descriptor file (``.h5``); one store per sequence when ``out`` is a folder. Returns, per
-    sequence, the store written, its kind, the frame count and the descriptor dimension."""
+    or hloc's global-descriptor file (``.h5``); one store per sequence when ``out`` is a folder. ``conf``:
+    conf/extract.yaml's keys (``checkpoint``, ``frames``, ``store``, ``batch_size``, ...), merged over it and
+    checked as the command checks them. Returns, per sequence, the store written, its kind, the frame count and the
+    descriptor dimension."""
+    given = [str(sequences)] if isinstance(sequences, (str, Path)) else [str(s) for s in sequences]
+    c = compose_conf("extract", {**(conf or {}), "sequence": given, "out": str(out)})
+    checkpoint, format, frames, store = str(c["checkpoint"]), c["format"], c["frames"], str(c["store"])
+    batch_size, num_workers, device, overwrite = int(c["batch_size"]), c["num_workers"], c["device"], c["overwrite"]
     seqs = [sequences] if isinstance(sequences, (str, Path)) else list(sequences)
     out = Path(out)
     kind = "hloc" if store == "auto" and out.suffix.lower() in HLOC_SUFFIXES else "npz" if store == "auto" else store

@@ -90,7 +90,7 @@ def test_load_conf_composes_within_a_group_and_returns_copies():
 
 def test_step_functions_take_their_options_by_keyword_with_the_yaml_defaults():
     from colonmapper.mapping.link import link
-    from colonmapper.models.step import export, extract
+    from colonmapper.models.step import export
     from colonmapper.suite import run_suite
     from colonmapper.train.calibrate import calibrate
     from colonmapper.train.pretrain import pretrain
@@ -102,7 +102,6 @@ def test_step_functions_take_their_options_by_keyword_with_the_yaml_defaults():
         (train, "train", 3, {}),
         (calibrate, "calibrate", 2, {}),
         (pretrain, "pretrain", 2, {}),
-        (extract, "extract", 3, {}),
         (export, "export", 2, {}),
     ):
         conf = load_conf(conf_name)
