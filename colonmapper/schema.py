@@ -318,3 +318,49 @@ def check_options(conf: Mapping, command: str) -> None:
         raise ColonMapperError(
             f"mapping.min_images={lo} > mapping.max_images={hi}: no node could be kept (min_images <= max_images)"
         )
+
+
+def compose_conf(name: str, overrides: dict | None = None) -> dict:
+    """A command's whole config as the CLI composes it, for a library call: ``conf/<name>.yaml`` with its defaults
+    list (``common``, each config group's default option under its key, shared files such as ``/index@index``),
+    then ``overrides`` merged over it, then checked (colonmapper/schema.py), so that a step called from Python
+    takes and refuses what the command does. Hydra's own keys are left out; a ``preset`` is the CLI's."""
+    from importlib.resources import files
+
+    from omegaconf import OmegaConf
+
+    from colonmapper.conf import load_conf, merge_conf
+
+    raw = OmegaConf.to_container(OmegaConf.load(files("colonmapper.conf") / f"{name}.yaml"), resolve=False)
+    out: dict = {}
+    own = {k: v for k, v in raw.items() if k != "defaults"}
+    for entry in raw.get("defaults", []) or []:
+        if entry == "_self_":
+            out = merge_conf(out, own)
+            continue
+        if isinstance(entry, str):  # a file: `common`, `/bootstrap@_here_`, `/index@index`
+            path, _, package = entry.lstrip("/").partition("@")
+            part = load_conf(path)
+            if path == "common":
+                part = {k: v for k, v in part.items() if k != "hydra"}
+            out = merge_conf(out, part if package in ("", "_here_") else _nest(package, part))
+            continue
+        ((group, option),) = entry.items()  # a group's default: `filter: default`, `matcher@link.matcher: sift`
+        folder, _, package = group.lstrip("/").partition("@")
+        if option is None or folder in ("preset", "hydra") or folder.startswith("override "):
+            continue
+        out = merge_conf(out, _nest(package or folder, load_conf(f"{folder}/{option}")))
+    if "_self_" not in (raw.get("defaults") or []):
+        out = merge_conf(out, own)
+    conf = merge_conf(out, overrides)
+    missing = [k for k, v in conf.items() if v == "???"]
+    if missing:
+        raise ColonMapperError(f"{name}: missing required key '{missing[0]}' (pass {missing[0]}=...)")
+    check_options(conf, name)
+    return conf
+
+
+def _nest(dotted: str, value: dict) -> dict:
+    for part in reversed(dotted.split(".")):
+        value = {part: value}
+    return value

@@ -13,7 +13,7 @@ from typing import Any
 
 from omegaconf import OmegaConf
 
-__all__ = ["compose_conf", "load_conf", "merge_conf"]
+__all__ = ["load_conf", "merge_conf"]
 
 
 @lru_cache(maxsize=None)
@@ -47,47 +47,3 @@ def merge_conf(base: dict, override: dict | None) -> dict:
     """``base`` with ``override`` merged in recursively (OmegaConf's merge), as plain containers."""
     merged = OmegaConf.merge(OmegaConf.create(base), OmegaConf.create(override or {}))
     return OmegaConf.to_container(merged)
-
-
-def compose_conf(name: str, overrides: dict | None = None) -> dict:
-    """A command's whole config as the CLI composes it, for a library call: ``conf/<name>.yaml`` with its defaults
-    list (``common``, each config group's default option under its key, shared files such as ``/index@index``),
-    then ``overrides`` merged over it, then checked (colonmapper/schema.py), so that a step called from Python
-    takes and refuses what the command does. Hydra's own keys are left out; a ``preset`` is the CLI's."""
-    raw = OmegaConf.to_container(OmegaConf.load(files(__name__) / f"{name}.yaml"), resolve=False)
-    out: dict = {}
-    own = {k: v for k, v in raw.items() if k != "defaults"}
-    for entry in raw.get("defaults", []) or []:
-        if entry == "_self_":
-            out = merge_conf(out, own)
-            continue
-        if isinstance(entry, str):  # a file: `common`, `/bootstrap@_here_`, `/index@index`
-            path, _, package = entry.lstrip("/").partition("@")
-            part = _load(path)
-            if path == "common":
-                part = {k: v for k, v in part.items() if k != "hydra"}
-            out = merge_conf(out, part if package in ("", "_here_") else _nest(package, part))
-            continue
-        ((group, option),) = entry.items()  # a group's default: `filter: default`, `matcher@link.matcher: sift`
-        folder, _, package = group.lstrip("/").partition("@")
-        if option is None or folder in ("preset", "hydra") or folder.startswith("override "):
-            continue
-        out = merge_conf(out, _nest(package or folder, _load(f"{folder}/{option}")))
-    if "_self_" not in (raw.get("defaults") or []):
-        out = merge_conf(out, own)
-    conf = merge_conf(out, overrides)
-    missing = [k for k, v in conf.items() if v == "???"]
-    if missing:
-        from colonmapper.errors import ColonMapperError
-
-        raise ColonMapperError(f"{name}: missing required key '{missing[0]}' (pass {missing[0]}=...)")
-    from colonmapper.schema import check_options  # the rules, beside the CLI's
-
-    check_options(conf, name)
-    return conf
-
-
-def _nest(dotted: str, value: dict) -> dict:
-    for part in reversed(dotted.split(".")):
-        value = {part: value}
-    return value

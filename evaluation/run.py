@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from colonmapper.conf import compose_conf
 from colonmapper.data import FrameCache
 from colonmapper.errors import ColonMapperError
 from colonmapper.models import DescriptorNet, describe_array, is_onnx, open_describer, read_checkpoint
 from colonmapper.outputs import prepare_output_dir, write_json_atomic
 from colonmapper.runtime import resolve_device
+from colonmapper.schema import compose_conf
 
 from .benchmark import check_benchmark_frames, load_benchmark
 from .bootstrap import paired_difference

@@ -25,7 +25,7 @@ from typing import Callable, Iterator
 import cv2
 import numpy as np
 
-from colonmapper.conf import compose_conf, load_conf
+from colonmapper.conf import load_conf
 from colonmapper.data import load_frame_labels, open_sequence, resolve_mask
 from colonmapper.errors import ColonMapperError
 from colonmapper.mapping import (
@@ -45,6 +45,7 @@ from colonmapper.models import (
     open_describer,
 )
 from colonmapper.outputs import prepare_output_dir, write_json_atomic
+from colonmapper.schema import compose_conf
 from colonmapper.thresholds import filter_params, resolve_thresholds
 
 from .bayes import FILTER_DEFAULTS, BayesFilter, initial_belief

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 
-from colonmapper.conf import compose_conf
 from colonmapper.data import load_frame_labels, open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.hloc import image_name, write_pairs
@@ -16,6 +15,7 @@ from colonmapper.index import index_conf
 from colonmapper.mapping import load_map
 from colonmapper.models import describe_array, open_describer, sequence_descriptors
 from colonmapper.outputs import prepare_output_dir
+from colonmapper.schema import compose_conf
 from colonmapper.thresholds import filter_params, resolve_thresholds
 from colonmapper.thresholds import summary as threshold_summary
 

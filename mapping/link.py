@@ -53,6 +53,7 @@ from .figures import REGION_COLORS
 from .mapfile import TopoMap, node_labels_by_majority, relative_image_paths
 from .matchers import build_matcher
 from .suggest import tiny_image_descriptors
+from .verifier import load_verifier, probability, resolve_verifier
 
 logger = logging.getLogger(__name__)
 
@@ -183,6 +184,7 @@ def link_sequence(
     lo, hi = float(sims.min()), float(sims.max())
     for p in pairs:
         p["descriptor"] = (p["similarity"] - lo) / (hi - lo) if hi > lo else 1.0
+    _candidate_ranks(pairs, clusters)
     if conf["verify"]:
         matcher = matcher or build_matcher(dict(conf["matcher"]), resolve_mask("auto", seq), device)
         verify_pairs(pairs, samples, images, matcher, conf)
@@ -196,8 +198,7 @@ def link_sequence(
             if conf["mirror_prior"]
             else None
         )
-        p["confidence"] = confidence(p, conf["weights"])
-        p["linked"] = bool(p["confidence"] >= float(conf["threshold"]))
+    decide(pairs, conf)
     if conf["verify"] and int(conf["positive_inliers"]) > 0 and int(conf["positive_radius"]) > 0:
         densify_matches(pairs, clusters, seq, matcher, int(conf["positive_radius"]), int(conf["positive_inliers"]))
     truth = _truth(covis, float(conf["gt_overlap"]))
@@ -285,6 +286,33 @@ def graph_figure(topomap: TopoMap, path: str | Path) -> Path:
         fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)
     return Path(path)
+
+
+def _candidate_ranks(pairs: list[dict], clusters: dict[int, np.ndarray]) -> None:
+    """Each pair's ``rank`` (1: the other cluster is the most similar to one of the two) and the clusters' sizes."""
+    by_cluster: dict[int, list[dict]] = {}
+    for p in pairs:
+        by_cluster.setdefault(p["cluster_a"], []).append(p)
+        by_cluster.setdefault(p["cluster_b"], []).append(p)
+    for ps in by_cluster.values():
+        for r, p in enumerate(sorted(ps, key=lambda q: -q["similarity"]), 1):
+            p["rank"] = min(p.get("rank", r), r)
+    for p in pairs:
+        p["size_a"], p["size_b"] = len(clusters[p["cluster_a"]]), len(clusters[p["cluster_b"]])
+
+
+def decide(pairs: list[dict], conf: dict) -> None:
+    """Each pair's ``confidence`` and ``linked``: the verifier's probability and threshold when ``conf["verifier"]``
+    names one (mapping/verifier.py), else the weighted mean of the parts against ``conf["threshold"]``."""
+    verifier = conf.get("verifier")
+    if verifier:
+        v = load_verifier(resolve_verifier(verifier)) if not isinstance(verifier, dict) else verifier
+        for p, prob in zip(pairs, probability(v, pairs)):
+            p["confidence"], p["linked"] = float(prob), bool(prob >= float(v["threshold"]))
+        return
+    for p in pairs:
+        p["confidence"] = confidence(p, conf["weights"])
+        p["linked"] = bool(p["confidence"] >= float(conf["threshold"]))
 
 
 def confidence(pair: dict, weights: dict) -> float:
@@ -408,6 +436,8 @@ def link(
     ``cluster_links.csv`` (and ``positives.csv``) beside its ``covis.npz`` (refused where one exists: it may be a
     person's)."""
     conf = merge_conf(default_conf, conf)
+    if conf.get("verifier") and not isinstance(conf["verifier"], dict):  # read and checked before any work
+        conf = {**conf, "verifier": load_verifier(resolve_verifier(conf["verifier"]))}
     names = [Path(p).parent.name for p in covis_paths]
     if len(set(names)) != len(names):
         raise ColonMapperError(f"covis files of one sequence name given twice ({', '.join(names)})")

@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 from omegaconf import OmegaConf
 
-from colonmapper.conf import compose_conf
 from colonmapper.data import import_node_range_labels, load_frame_labels, open_sequence, resolve_mask
 from colonmapper.errors import ColonMapperError
 from colonmapper.outputs import prepare_output_dir, write_json_atomic
+from colonmapper.schema import compose_conf
 from colonmapper.thresholds import describe as describe_thresholds
 from colonmapper.thresholds import resolve_thresholds
 

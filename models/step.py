@@ -5,11 +5,12 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from colonmapper.conf import compose_conf, load_conf
+from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.hloc import image_name, write_global_descriptors
 from colonmapper.outputs import check_output, prepare_output_file
+from colonmapper.schema import compose_conf
 
 from .describer import extract_all, open_describer, sequence_descriptors
 

@@ -88,6 +88,22 @@ def snippet256(tmp_path_factory) -> Path:
     )
 
 
+@pytest.fixture()
+def chunked_covis(tiny_phantom, tmp_path):
+    """exploration_00 (2 x 150 frames) cut into clusters of 20 consecutive frames, as COLMAP breaks a video."""
+    import numpy as np
+
+    from colonmapper.colmap_covis import save_covis
+
+    seq = tiny_phantom / "exploration_00"
+    ids = np.arange(300)
+    cluster = ids // 20
+    path = tmp_path / "covis" / "exploration_00" / "covis.npz"
+    pairs = np.array([[i, i + 1] for i in range(299) if cluster[i] == cluster[i + 1]])
+    save_covis(path, {"frame_ids": ids, "cluster": cluster, "pairs": pairs, "shared": np.ones(len(pairs))}, seq, "t")
+    return path
+
+
 @pytest.fixture(scope="session")
 def python_exe() -> str:
     return sys.executable

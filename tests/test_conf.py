@@ -168,7 +168,7 @@ def test_compose_conf_is_what_the_cli_composes(name):
     """A library call composes a command's config as Hydra does: the same keys and values, group defaults included."""
     from omegaconf import OmegaConf
 
-    from colonmapper.conf import compose_conf
+    from colonmapper.schema import compose_conf
 
     with initialize_config_module(version_base=None, config_module="colonmapper.conf"):
         cli = OmegaConf.to_container(compose(name), resolve=False)

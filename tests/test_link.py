@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from colonmapper.cli import main
-from colonmapper.colmap_covis import read_cluster_links, save_covis
+from colonmapper.colmap_covis import read_cluster_links
 from colonmapper.colmap_covis.covisibility import cluster_links_from_groundtruth, load_covis
 from colonmapper.mapping.link import (
     aggregate_similarity,
@@ -23,18 +23,6 @@ from colonmapper.mapping.link import (
     verify_pairs,
 )
 from colonmapper.mining import build_index
-
-
-@pytest.fixture()
-def chunked_covis(tiny_phantom, tmp_path):
-    """exploration_00 (2 x 150 frames) cut into clusters of 20 consecutive frames, as COLMAP breaks a video."""
-    seq = tiny_phantom / "exploration_00"
-    ids = np.arange(300)
-    cluster = ids // 20
-    path = tmp_path / "covis" / "exploration_00" / "covis.npz"
-    pairs = np.array([[i, i + 1] for i in range(299) if cluster[i] == cluster[i + 1]])
-    save_covis(path, {"frame_ids": ids, "cluster": cluster, "pairs": pairs, "shared": np.ones(len(pairs))}, seq, "t")
-    return path
 
 
 def test_priors_and_aggregation_are_what_they_say():

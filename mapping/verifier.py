@@ -1,0 +1,138 @@
+"""A learned link verifier: the probability that two clusters (or a frame and a map node) are one place, from the
+evidence ``link`` gathers for a candidate pair, by logistic regression fitted on training patients' ground truth.
+
+Stored as JSON (its features, their standardisation, the coefficients, and the threshold chosen on validation
+patients): no pickle, readable by anyone, a few hundred bytes beside the checkpoint it was fitted with.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from colonmapper.errors import ColonMapperError
+from colonmapper.outputs import write_json_atomic
+
+FORMAT, VERSION = "colonmapper-link-verifier", 1
+
+#: a candidate pair's evidence, as :func:`pair_features` reads it from a pair of ``link_sequence``
+FEATURES = (
+    "descriptor",  # the pair's descriptor similarity, min-max scaled over the sequence's pairs
+    "rank",  # the pair's descriptor rank among each cluster's candidates (the better of the two), log
+    "verification",  # the scaled rank-th best inlier count
+    "inliers",  # the rank-th best inlier count, log
+    "inliers_best",  # the best inlier count, log
+    "matched",  # image pairs above the chance floor (the spread of the evidence over the clusters), log
+    "temporal",  # 1: the clusters follow each other in time
+    "mirror",  # the entry/withdrawal mirror prior
+    "size_small",  # frames of the smaller cluster, log
+    "size_large",  # frames of the larger cluster, log
+)
+
+
+def pair_features(pair: dict) -> list[float]:
+    """The :data:`FEATURES` of one pair (a part the run did not compute counts 0)."""
+
+    def log(v) -> float:
+        return math.log1p(max(0.0, float(v or 0)))
+
+    sizes = sorted((int(pair.get("size_a", 0)), int(pair.get("size_b", 0))))
+    return [
+        float(pair.get("descriptor") or 0.0),
+        log(pair.get("rank", 0)),
+        float(pair.get("verification") or 0.0),
+        log(pair.get("inliers", 0)),
+        log(pair.get("inliers_best", 0)),
+        log(len(pair.get("matched_frames", ()))),
+        float(pair.get("temporal") or 0.0),
+        float(pair.get("mirror") or 0.0),
+        log(sizes[0]),
+        log(sizes[1]),
+    ]
+
+
+def fit_verifier(pairs: list[dict], truth: np.ndarray, c: float = 1.0, seed: int = 0) -> dict:
+    """Logistic regression of ``truth`` on the pairs' features (standardised; L2 strength ``1/c``, classes
+    balanced). Returns the verifier as a JSON-able dict, its ``threshold`` 0.5 until :func:`choose_threshold`."""
+    from sklearn.linear_model import LogisticRegression
+
+    x = np.array([pair_features(p) for p in pairs], np.float64)
+    y = np.asarray(truth, bool)
+    if len(x) == 0 or y.all() or not y.any():
+        raise ColonMapperError("fit_verifier: needs linked and unlinked pairs (ground truth of both kinds)")
+    mean, scale = x.mean(0), x.std(0)
+    scale[scale == 0] = 1.0
+    lr = LogisticRegression(C=c, class_weight="balanced", max_iter=1000, random_state=seed)
+    lr.fit((x - mean) / scale, y)
+    return {
+        "format": FORMAT,
+        "version": VERSION,
+        "features": list(FEATURES),
+        "mean": mean.tolist(),
+        "scale": scale.tolist(),
+        "coef": lr.coef_[0].tolist(),
+        "intercept": float(lr.intercept_[0]),
+        "threshold": 0.5,
+        "fitted_on": {"pairs": int(len(y)), "links": int(y.sum())},
+    }
+
+
+def probability(verifier: dict, pairs: list[dict]) -> np.ndarray:
+    """p(one place) of each pair."""
+    if not pairs:
+        return np.zeros(0)
+    x = np.array([pair_features(p) for p in pairs], np.float64)
+    z = ((x - np.asarray(verifier["mean"])) / np.asarray(verifier["scale"])) @ np.asarray(verifier["coef"])
+    return 1.0 / (1.0 + np.exp(-(z + float(verifier["intercept"]))))
+
+
+def choose_threshold(scores: np.ndarray, truth: np.ndarray, precision: float) -> tuple[float, float]:
+    """(the lowest threshold whose links reach ``precision``, the recall it gives): on validation patients. With
+    no threshold reaching it, (the highest score + a margin: nothing is linked, 0.0)."""
+    scores, truth = np.asarray(scores, float), np.asarray(truth, bool)
+    order = np.argsort(-scores, kind="stable")
+    tp = np.cumsum(truth[order])
+    prec = tp / np.arange(1, len(order) + 1)
+    best, thr = 0.0, float(scores.max() + 1e-6) if len(scores) else 1.0
+    for i in range(len(order)):
+        if i + 1 < len(order) and scores[order[i + 1]] == scores[order[i]]:
+            continue  # a threshold keeps every tie
+        if prec[i] >= precision and truth.sum() and tp[i] / truth.sum() >= best:
+            best, thr = float(tp[i] / truth.sum()), float(scores[order[i]])
+    return thr, best
+
+
+def save_verifier(verifier: dict, path: str | Path) -> Path:
+    return write_json_atomic(path, verifier)
+
+
+def load_verifier(path: str | Path) -> dict:
+    """A verifier JSON, checked: its format and version, and the features this code computes."""
+    path = Path(path)
+    try:
+        v = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ColonMapperError(f"{path}: not a link verifier ({e})") from None
+    if not isinstance(v, dict) or v.get("format") != FORMAT:
+        raise ColonMapperError(f"{path}: not a link verifier (format is not {FORMAT!r})")
+    if v.get("version") != VERSION:
+        raise ColonMapperError(f"{path}: link verifier version {v.get('version')}, this colonmapper reads {VERSION}")
+    if list(v.get("features", [])) != list(FEATURES):
+        raise ColonMapperError(f"{path}: its features {v.get('features')} are not this colonmapper's {list(FEATURES)}")
+    n = len(FEATURES)
+    if any(len(v.get(k, [])) != n for k in ("mean", "scale", "coef")):
+        raise ColonMapperError(f"{path}: mean, scale and coef must each hold {n} numbers")
+    if not 0.0 <= float(v.get("threshold", -1)) <= 1.0:
+        raise ColonMapperError(f"{path}: threshold must lie in [0, 1]")
+    return v
+
+
+def resolve_verifier(name: str | Path) -> Path:
+    """The verifier file ``link.verifier`` names, refused in one line when it is not there."""
+    path = Path(name)
+    if not path.is_file():
+        raise ColonMapperError(f"{path}: link verifier not found (link.verifier=FILE.json, fitted by fit_verifier)")
+    return path

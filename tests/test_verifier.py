@@ -1,0 +1,96 @@
+"""The learned link verifier (mapping/verifier.py): fitted on pairs, stored as JSON, read back the same, refused when
+it is not one, its threshold the lowest reaching the precision asked, and link deciding by it."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from colonmapper.errors import ColonMapperError
+from colonmapper.mapping.link import link
+from colonmapper.mapping.verifier import (
+    FEATURES,
+    choose_threshold,
+    fit_verifier,
+    load_verifier,
+    probability,
+    save_verifier,
+)
+
+
+def _pairs(n: int = 400, seed: int = 0) -> tuple[list[dict], np.ndarray]:
+    """Candidate pairs whose truth shows in their inlier counts and descriptor similarity, with noise."""
+    rng = np.random.default_rng(seed)
+    truth = rng.random(n) < 0.2
+    pairs = []
+    for t in truth:
+        inl = int(rng.poisson(40 if t else 6))
+        pairs.append({"descriptor": float(np.clip(rng.normal(0.7 if t else 0.4, 0.2), 0, 1)), "rank": int(rng.integers(1, 10)),
+                      "verification": min(1.0, inl / 50), "inliers": inl, "inliers_best": inl + 5,
+                      "matched_frames": [[0, 0, inl]] * int(t) * 3, "temporal": float(rng.random() < 0.3),
+                      "mirror": float(rng.random()), "size_a": 30, "size_b": 50})  # fmt: skip
+    return pairs, truth
+
+
+def test_a_fitted_verifier_separates_links_and_survives_its_json(tmp_path):
+    pairs, truth = _pairs()
+    v = fit_verifier(pairs, truth)
+    p = probability(v, pairs)
+    assert p[truth].mean() > 0.8 and p[~truth].mean() < 0.2
+    test_pairs, test_truth = _pairs(seed=1)  # pairs it was not fitted on
+    pt = probability(v, test_pairs)
+    assert np.mean((pt >= 0.5) == test_truth) > 0.9
+    path = save_verifier(v, tmp_path / "v.json")
+    back = load_verifier(path)
+    np.testing.assert_array_equal(probability(back, test_pairs), pt)
+    assert json.loads(path.read_text())["features"] == list(FEATURES)  # a JSON a person can read, no pickle
+
+
+def test_the_threshold_is_the_lowest_reaching_the_precision():
+    scores = np.array([0.9, 0.8, 0.7, 0.6, 0.5, 0.4])
+    truth = np.array([1, 1, 0, 1, 0, 0], bool)
+    assert choose_threshold(scores, truth, 0.95) == (0.8, pytest.approx(2 / 3))
+    assert choose_threshold(scores, truth, 0.7) == (0.6, 1.0)
+    thr, recall = choose_threshold(np.array([0.5, 0.5]), np.array([0, 1], bool), 0.95)  # ties kept together
+    assert recall == 0.0 and thr > 0.5
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        ({"format": "other"}, "not a link verifier"),
+        ({"version": 9}, "link verifier version 9"),
+        ({"features": ["descriptor"]}, "are not this colonmapper's"),
+        ({"coef": [1.0]}, "must each hold"),
+        ({"threshold": 2.0}, "threshold must lie in [0, 1]"),
+    ],
+)
+def test_a_broken_verifier_is_refused_in_one_line(tmp_path, edit, message):
+    pairs, truth = _pairs()
+    path = tmp_path / "v.json"
+    path.write_text(json.dumps({**fit_verifier(pairs, truth), **edit}))
+    with pytest.raises(ColonMapperError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        load_verifier(path)
+
+
+def test_fitting_needs_both_kinds_of_pair():
+    pairs, truth = _pairs()
+    with pytest.raises(ColonMapperError, match="linked and unlinked"):
+        fit_verifier(pairs, np.zeros(len(pairs), bool))
+
+
+def test_link_decides_by_the_verifier_and_refuses_a_missing_one_before_work(chunked_covis, tmp_path):
+    pairs, truth = _pairs()
+    v = {**fit_verifier(pairs, truth), "threshold": 0.3}
+    path = save_verifier(v, tmp_path / "v.json")
+    out = tmp_path / "links"
+    link([str(chunked_covis)], out, conf={"matcher": {"min_matches": 6}, "verifier": str(path)}, device="cpu")
+    res = json.loads((out / "exploration_00" / "links.json").read_text())
+    got = np.array([p["confidence"] for p in res["pairs"]])
+    np.testing.assert_allclose(got, probability(v, res["pairs"]), rtol=1e-9)
+    assert [p["linked"] for p in res["pairs"]] == list(got >= 0.3)
+    with pytest.raises(ColonMapperError, match="link verifier not found"):
+        link([str(chunked_covis)], tmp_path / "l2", conf={"verifier": str(tmp_path / "none.json")}, device="cpu")
+    assert not (tmp_path / "l2").exists()
