@@ -225,6 +225,15 @@ def check_frame(image: np.ndarray, first: tuple[int, int] | None, input_size, so
     return (h, w)
 
 
+def loop_settings(loop_conf: dict, node_matches: int) -> dict:
+    """The loop-closure settings the online mapper takes from conf/live.yaml's ``loop`` block: ``min_matches`` as
+    given (0 included), or with null ``match_factor`` x the inliers a node's next image needs."""
+    loop = {k: v for k, v in loop_conf.items() if k != "match_factor"}
+    if loop["min_matches"] is None:
+        loop["min_matches"] = round(float(loop_conf["match_factor"]) * node_matches)
+    return loop
+
+
 class OnlineMapper:
     """The node rules on the stream, the Bayes filter over the nodes closed so far, and verified loop closures."""
 
@@ -362,9 +371,7 @@ def live(
         config = MapperConfig(**mparams)
         # a revisit is confirmed by more inliers than a node's next image needs (chosen on validation patients:
         # benchmarks/live.py)
-        given = {**_DEFAULTS["loop"], **{k: v for k, v in (loop_conf or {}).items() if v is not None}}
-        factor = float(given.pop("match_factor"))
-        loop = {**given, "min_matches": given["min_matches"] or round(factor * config.min_matches)}
+        loop = loop_settings(loop_conf, config.min_matches)
         mapper = OnlineMapper(matcher, config, reject_desc, params, frame_labels, loop)
     page = LivePage(serve, topomap) if serve else None
     if out is not None:

@@ -281,3 +281,14 @@ def test_threads_sets_torch_for_the_run_and_restores_it(ws, tmp_path, monkeypatc
                                    "device": "cpu", "threads": 1})  # fmt: skip
     assert s["processed"] == 3 and seen == [1, 1, 1]  # every frame described on one thread
     assert torch.get_num_threads() == before
+
+
+def test_loop_min_matches_is_taken_as_given_and_derived_only_when_null():
+    from colonmapper.conf import load_conf
+    from colonmapper.localization.live import loop_settings
+
+    block = load_conf("live", "loop")
+    assert loop_settings({**block, "min_matches": None, "match_factor": 1.2}, 10) == {"min_gap": block["min_gap"],
+                                                                                      "min_matches": 12}  # fmt: skip
+    assert loop_settings({**block, "min_matches": 0}, 10)["min_matches"] == 0  # 0 is a setting, not "unset"
+    assert loop_settings({**block, "min_matches": 25}, 10)["min_matches"] == 25
