@@ -40,6 +40,7 @@ from colonmapper.mapping.verifier import (  # noqa: E402
 )
 from colonmapper.models import load_descriptor, phantom_weights  # noqa: E402
 from colonmapper.phantom import generate_cohort  # noqa: E402
+from colonmapper.pr import at_threshold  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / ".cache" / "link_cohort"
@@ -85,21 +86,23 @@ def with_candidates(pairs: list[dict], k: int) -> list[dict]:
     return out
 
 
+def pooled(scores: dict[int, np.ndarray], truth: dict[int, np.ndarray], threshold: float, ids) -> dict:
+    """Precision and recall of ``scores >= threshold`` over the pairs of the patients ``ids`` together."""
+    return at_threshold(np.concatenate([scores[i] for i in ids]), np.concatenate([truth[i] for i in ids]), threshold)
+
+
 def measure(scores: dict[int, np.ndarray], truth: dict[int, np.ndarray], threshold: float) -> dict:
     """Pooled precision / recall of ``scores >= threshold`` over patients, with bootstrap intervals over patients."""
 
     def pr(ids) -> tuple[float, float]:
-        s = np.concatenate([scores[i] for i in ids])
-        t = np.concatenate([truth[i] for i in ids])
-        linked = s >= threshold
-        tp = int((linked & t).sum())
-        return (tp / linked.sum() if linked.sum() else 1.0), (tp / t.sum() if t.sum() else float("nan"))
+        at = pooled(scores, truth, threshold, ids)
+        return at["precision"], at["recall"]
 
     ids = sorted(scores)
     precision, recall = pr(ids)
     rng = np.random.default_rng(0)
     boot = np.array([pr(rng.choice(ids, len(ids))) for _ in range(BOOTSTRAP)])
-    lo, hi = np.nanpercentile(boot, [2.5, 97.5], axis=0)
+    lo, hi = np.percentile(boot, [2.5, 97.5], axis=0)
     return {"precision": precision, "precision_interval": [float(lo[0]), float(hi[0])], "recall": recall,
             "recall_interval": [float(lo[1]), float(hi[1])]}  # fmt: skip
 
@@ -108,21 +111,19 @@ def paired_recall_difference(a: dict, b: dict, truth: dict, thr_a: float, thr_b:
     """Test recall of rule a minus rule b at their validation thresholds, with a bootstrap interval over patients
     (both rules scored on the same resample)."""
 
-    def recall(scores, thr, ids) -> float:
-        s = np.concatenate([scores[i] for i in ids])
-        t = np.concatenate([truth[i] for i in ids])
-        return float(((s >= thr) & t).sum() / t.sum()) if t.sum() else float("nan")
+    def diff(ids) -> float:
+        return pooled(a, truth, thr_a, ids)["recall"] - pooled(b, truth, thr_b, ids)["recall"]
 
     ids = sorted(truth)
-    diff = recall(a, thr_a, ids) - recall(b, thr_b, ids)
     rng = np.random.default_rng(0)
-    boot = []
-    for _ in range(BOOTSTRAP):
-        pick = rng.choice(ids, len(ids))
-        boot.append(recall(a, thr_a, pick) - recall(b, thr_b, pick))
-    lo, hi = np.nanpercentile(boot, [2.5, 97.5])
+    boot = [diff(rng.choice(ids, len(ids))) for _ in range(BOOTSTRAP)]
+    lo, hi = np.percentile(boot, [2.5, 97.5])
     verdict = "beats" if lo > 0 else "worse" if hi < 0 else "within noise"
-    return {"difference": round(diff, 3), "interval": [round(float(lo), 3), round(float(hi), 3)], "verdict": verdict}
+    return {
+        "difference": round(diff(ids), 3),
+        "interval": [round(float(lo), 3), round(float(hi), 3)],
+        "verdict": verdict,
+    }
 
 
 def main() -> None:

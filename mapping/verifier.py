@@ -15,6 +15,7 @@ import numpy as np
 
 from colonmapper.errors import ColonMapperError
 from colonmapper.outputs import write_json_atomic
+from colonmapper.pr import precision_recall
 
 FORMAT, VERSION = "colonmapper-link-verifier", 1
 
@@ -93,15 +94,14 @@ def choose_threshold(scores: np.ndarray, truth: np.ndarray, precision: float) ->
     """(the lowest threshold whose links reach ``precision``, the recall it gives): on validation patients. With
     no threshold reaching it, (the highest score + a margin: nothing is linked, 0.0)."""
     scores, truth = np.asarray(scores, float), np.asarray(truth, bool)
-    order = np.argsort(-scores, kind="stable")
-    tp = np.cumsum(truth[order])
-    prec = tp / np.arange(1, len(order) + 1)
+    curve = precision_recall(scores, truth)
+    ranked = curve["thresholds"]
     best, thr = 0.0, float(scores.max() + 1e-6) if len(scores) else 1.0
-    for i in range(len(order)):
-        if i + 1 < len(order) and scores[order[i + 1]] == scores[order[i]]:
+    for i, (p, r, t) in enumerate(zip(curve["precision"], curve["recall"], ranked)):
+        if i + 1 < len(ranked) and ranked[i + 1] == t:
             continue  # a threshold keeps every tie
-        if prec[i] >= precision and truth.sum() and tp[i] / truth.sum() >= best:
-            best, thr = float(tp[i] / truth.sum()), float(scores[order[i]])
+        if p >= precision and truth.any() and r >= best:
+            best, thr = float(r), float(t)
     return thr, best
 
 
