@@ -1,8 +1,9 @@
 """A database index for top-k retrieval over unit-norm descriptors: exact (a matmul) or faiss (flat, IVF, HNSW).
 
 Descriptors are compared by dot product (docs/DESIGN.md), so every index is an inner-product one. ``kind=auto``
-is exact below ``crossover`` database rows and IVF above: the size where IVF's queries became faster than the
-matmul at recall@1 >= 0.95 of exact search (``benchmarks/retrieval_scale.py``; the value is in conf/index.yaml).
+is exact below ``crossover`` database rows and IVF above: the size from which IVF answered faster than exact search
+(faiss's flat index, itself faster than the matmul) with top-1 and recall@1 >= 0.95 of exact search's
+(``benchmarks/retrieval_scale.py``; the value is in conf/index.yaml).
 GPU faiss is used when it is installed and a GPU is there (``gpu: auto``).
 """
 
