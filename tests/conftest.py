@@ -50,6 +50,15 @@ def _alive(pid: int) -> bool:
         return False
 
 
+def ctrl_c_default() -> None:
+    """``preexec_fn`` of a child the test stops with SIGINT: a shell starts background jobs with SIGINT ignored, and
+    Python then never raises KeyboardInterrupt; the child gets the default disposition back, as a terminal's Ctrl-C
+    finds it."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def kill_when(cmd: list[str], ready, timeout: float = 120.0) -> list[int]:
     """Start ``cmd``, ``kill -9`` it once ``ready()`` holds; returns the children it had then."""
     import signal

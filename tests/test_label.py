@@ -162,6 +162,8 @@ def test_the_readme_measure_on_your_data_commands_run_verbatim(tiny_phantom, tmp
     import sys
     import urllib.request
 
+    from conftest import ctrl_c_default
+
     from colonmapper.models.store import resolve_checkpoint
 
     seq = tmp_path / "frames" / "next"
@@ -183,7 +185,8 @@ def test_the_readme_measure_on_your_data_commands_run_verbatim(tiny_phantom, tmp
             assert r.returncode == 0, f"{command}\n{r.stderr[-3000:]}"
             continue
         p = subprocess.Popen([sys.executable, "-m", "colonmapper.cli", *args, "port=0"], cwd=tmp_path,
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             preexec_fn=ctrl_c_default)  # fmt: skip
         try:
             line = p.stdout.readline()
             assert "http://127.0.0.1:" in line, line + p.stderr.read()[-3000:]

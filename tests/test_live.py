@@ -140,10 +140,9 @@ def _frames(seq: Path, lo: int, hi: int) -> list[Path]:
 def test_ctrl_c_writes_the_summary(ws, tmp_path):
     cmd = [sys.executable, "-m", "colonmapper.cli", "live", "checkpoint=phantom", f"map={ws['map']}",
            f"source={ws['e1']}", "every=1", "source_fps=10", "device=cpu"]  # fmt: skip
-    # a shell starts background jobs with SIGINT ignored, and Python then never raises KeyboardInterrupt: the child
-    # gets the default disposition back, as a terminal's Ctrl-C finds it
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
+    from conftest import ctrl_c_default
+
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=ctrl_c_default)
     first = json.loads(p.stdout.readline())  # one frame answered: the stream runs
     p.send_signal(signal.SIGINT)
     rest, err = p.communicate(timeout=60)
