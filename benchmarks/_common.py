@@ -9,6 +9,7 @@ from datetime import date
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
+UNTUNED_DIR = Path(__file__).resolve().parents[1] / ".cache" / "imagenet_untuned"
 # the suite's pooled metrics a paired comparison of two models reports
 SUITE_KEYS = (
     "retrieval.intra.mAP",
@@ -72,3 +73,21 @@ def _fmt(v) -> str:
     if isinstance(v, float):
         return f"{v:.4g}"
     return "" if v is None else str(v)
+
+
+def untuned_checkpoint(spec: str, size: int, views: int) -> Path:
+    """``effl2:blocks5`` -> the untuned ImageNet network of conf/model/effl2_gem.yaml cut there, as a checkpoint
+    (written once under ``.cache/imagenet_untuned``)."""
+    from colonmapper.conf import load_conf
+    from colonmapper.models import DescriptorNet, save_checkpoint
+
+    model_name, _, crop = spec.partition(":")
+    conf = load_conf(f"model/{model_name}_gem")
+    conf.update(input_size=[size, size], views=views, **({"crop": crop} if crop else {}))
+    path = UNTUNED_DIR / f"{model_name}_{conf['crop']}_{size}px_{views}v.pt"
+    if not path.is_file():
+        model = DescriptorNet(conf).eval()
+        save_checkpoint(
+            model, path, provenance={"start": "imagenet", "trained": False, "made_by": "benchmarks/imagenet.py"}
+        )
+    return path

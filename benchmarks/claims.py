@@ -13,7 +13,13 @@ resample for every seed) and the spread of the per-seed differences beside it. R
 start only retrieval is compared; between rows, localization too. Trainings are kept in ``--work``
 and reused when the script is run again.
 
+From an ImageNet start (``--start effl2:blocks5``: EfficientNet-Lite2 from its pip package, cut after its stride-32
+stage, trained and described at 1 view) the start row is that network untuned (the paper's sense of "untrained"),
+and, as no row is calibrated, localization is compared against it too.
+
     python benchmarks/claims.py [--queries 300] [--epochs 2] [--seeds 0,1,2] [--work .cache/claims]
+    python benchmarks/claims.py --start effl2:blocks5 --lr 1e-4 --patients 4 --queries 200 \
+        --cohort .cache/pretrain_effl2 --work .cache/claims_effl2 --name claims_imagenet
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import report, suite_metrics  # noqa: E402
+from _common import report, suite_metrics, untuned_checkpoint  # noqa: E402
 
 from colonmapper.conf import load_conf, merge_conf  # noqa: E402
 from colonmapper.evaluation import paired_difference  # noqa: E402
@@ -46,7 +52,8 @@ from colonmapper.suite import (  # noqa: E402
 from colonmapper.train import train  # noqa: E402
 from colonmapper.train.pretrain import covis_file, cross_covis_file, prepare_cohort  # noqa: E402
 
-START = "shipped phantom backbone (no training)"
+START = "start"  # the claims' name for the untrained start, whichever it is
+STARTS = {"phantom": "shipped phantom backbone (no training)", "imagenet": "untuned ImageNet network (no training)"}
 RECIPE_ROW = "paper recipe (hard, same-sequence negatives, GeM)"
 # name -> (model overrides, training overrides): one of the paper's choices changed each
 ROWS = {
@@ -74,8 +81,21 @@ def slug(text: str) -> str:
     return "".join(ch if ch.isalnum() else "_" for ch in text).strip("_")
 
 
+def start_model(start: str, size: int) -> tuple[dict, str]:
+    """The model every row fine-tunes and the checkpoint of that start untrained: ``phantom`` (the shipped
+    ResNet-18 + GeM) or ``effl2:blocks5`` (an ImageNet EfficientNet-Lite from its pip package, cut at that stage,
+    described at 1 view as it trains)."""
+    if start == "phantom":
+        model = {"arch": "resnet18", "crop": "layer3", "aggregation": "gem", "pretrained": "phantom"}
+        return {**model, "input_size": [size, size], "bn_statistics": "fixed"}, "phantom"
+    name, _, crop = start.partition(":")
+    model = load_conf(f"model/{name}_gem")
+    model.update(input_size=[size, size], views=1, bn_statistics="fixed", **({"crop": crop} if crop else {}))
+    return model, str(untuned_checkpoint(start, size, 1))
+
+
 def train_row(
-    name: str, seed: int, recipe: dict, covis: list[str], cross: list[str], size: int, work: Path
+    name: str, seed: int, recipe: dict, covis: list[str], cross: list[str], base: dict, work: Path
 ) -> tuple[Path, float]:
     """One fine-tuning of the shipped backbone: its ``best.pt`` and training seconds; a finished one (its
     ``row.json``) is reused."""
@@ -84,8 +104,7 @@ def train_row(
     if done.is_file():
         return run_dir / "best.pt", json.loads(done.read_text())["train_s"]
     m_over, t_over = ROWS[name]
-    model = {"arch": "resnet18", "crop": "layer3", "aggregation": "gem", "input_size": [size, size],
-             "pretrained": "phantom", "bn_statistics": "fixed", **m_over}  # fmt: skip
+    model = {**base, **m_over}
     conf = merge_conf(recipe, merge_conf(t_over, {"train": {"seed": seed}}))
     t0 = time.time()
     res = train(model, covis, run_dir, conf=conf, device="auto", resume=True, cross_covis=cross, calibrate=False)
@@ -128,7 +147,11 @@ def main() -> None:
     ap.add_argument("--name", default="claims", help="results/<name>.json")
     ap.add_argument("--cohort", default=".cache/pretrain_cohort")
     ap.add_argument("--work", default=".cache/claims", help="trainings and the suite's output (reused)")
+    ap.add_argument("--start", default="phantom", help="phantom (the shipped backbone) or an ImageNet model:crop, e.g. "
+                    "effl2:blocks5")  # fmt: skip
     args = ap.parse_args()
+    if args.start != "phantom" and args.start.partition(":")[0] not in ("effl0", "effl2"):
+        sys.exit(f"--start {args.start!r}: expected phantom, effl0[:crop] or effl2[:crop]")
     if args.queries < 8 or args.epochs < 1 or not 0 < args.lr < 1 or args.input_size < 32 or args.patients < 1:
         sys.exit("--queries >= 8, --epochs >= 1, 0 < --lr < 1, --input-size >= 32, --patients >= 1")
     try:
@@ -138,8 +161,8 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
     work = Path(args.work)
     pc = load_conf("pretrain")
-    cohort_seeds = [int(pc["first_seed"]) + i for i in range(int(pc["patients"]) + 1)]
-    dirs = prepare_cohort(Path(args.cohort) / "phantom", cohort_seeds, pc["phantom"], 2)[: 2 * args.patients]
+    cohort_seeds = [int(pc["first_seed"]) + i for i in range(args.patients)]
+    dirs = prepare_cohort(Path(args.cohort) / "phantom", cohort_seeds, pc["phantom"], 2)
     covis = [str(covis_file(d)) for d in dirs]
     cross = [str(cross_covis_file(d)) for d in dirs if not d.name.endswith("_00")]
     recipe = merge_conf(
@@ -148,11 +171,13 @@ def main() -> None:
                     "negatives": {"source": "same"}},
          "train": {"epochs": args.epochs, "patience": args.epochs}, "optim": {"lr": args.lr, "warmup_steps": 20}},
     )  # fmt: skip
-    checkpoints, names = ["phantom"], [START]
+    start_name = STARTS["phantom" if args.start == "phantom" else "imagenet"]
+    base, start_checkpoint = start_model(args.start, args.input_size)
+    checkpoints, names = [start_checkpoint], [start_name]
     train_seconds: dict[str, list[float]] = {}
     for name in ROWS:
         for seed in seeds:
-            best, secs = train_row(name, seed, recipe, covis, cross, args.input_size, work)
+            best, secs = train_row(name, seed, recipe, covis, cross, base, work)
             checkpoints.append(str(best))
             names.append(f"{name} / seed {seed}")
             train_seconds.setdefault(name, []).append(secs)
@@ -160,12 +185,12 @@ def main() -> None:
     s = reused_suite(suite_out, [*names, "untrained"], args.input_size)
     if s is None:
         s = run_suite({"checkpoints": checkpoints, "names": names, "baselines": ["untrained"], "split": "test",
-                       "input_size": args.input_size, "compare": [[names[1], START]]}, suite_out,
+                       "input_size": args.input_size, "compare": [[names[1], start_name]]}, suite_out,
                       overwrite=True)  # fmt: skip
     boot = s["bootstrap"]
     kw = {k: boot[k] for k in ("samples", "block", "level", "seed")}
     records = {n: load_records(records_file(suite_out, n)) for n in names}
-    lengths = lengths_of(records[START])  # the bootstrap's units: every model was measured on the same frames
+    lengths = lengths_of(records[start_name])  # the bootstrap's units: every model was measured on the same frames
     full = full_selection(lengths)
     pooled = {n: s["models"][n]["pooled"] for n in [*names, "untrained"]}
 
@@ -179,17 +204,17 @@ def main() -> None:
                 row[f"{k} std"] = float(np.std(v, ddof=1))
         return row
 
-    rows = [row_of("untrained", ["untrained"]), row_of(START, [START])]
+    rows = [row_of("untrained", ["untrained"]), row_of(start_name, [start_name])]
     members = {name: [f"{name} / seed {sd}" for sd in seeds] for name in ROWS}
     rows += [row_of(name, m) for name, m in members.items()]
-    members[START] = [START] * len(seeds)  # one model: its seed-average is itself, paired with every seed's row
+    members[START] = [start_name] * len(seeds)  # one model: its seed-average is itself, paired with every seed's row
     claims = {}
     for claim, (a, b) in CLAIMS.items():
         ra, rb = [records[n] for n in members[a]], [records[n] for n in members[b]]
         claims[claim] = {}
         for metric, stat_of in METRICS.items():
-            if b == START and not metric.startswith("mAP"):
-                continue  # the start is calibrated (its thresholds, rank likelihood), the rows are not
+            if b == START and args.start == "phantom" and not metric.startswith("mAP"):
+                continue  # the shipped start is calibrated (its thresholds, rank likelihood), the rows are not
             d = paired_difference(averaged(stat_of, ra), averaged(stat_of, rb), lengths, **kw)
             per_seed = [stat_of(x)(full) - stat_of(y)(full) for x, y in zip(ra, rb)]
             d["per_seed"] = per_seed
@@ -210,8 +235,8 @@ def main() -> None:
                 "epochs": args.epochs,
                 "lr": args.lr,
                 "input_size": [args.input_size] * 2,
-                "patients": cohort_seeds[: args.patients],
-                "start": "phantom (the shipped backbone), BatchNorm statistics fixed",
+                "patients": cohort_seeds,
+                "start": f"{args.start} ({start_name}), BatchNorm statistics fixed",
             },  # fmt: skip
             "recipe": recipe,
             "comparisons": claims,

@@ -21,10 +21,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import SUITE_KEYS, print_comparisons, report, suite_metrics  # noqa: E402
+from _common import SUITE_KEYS, print_comparisons, report, suite_metrics, untuned_checkpoint  # noqa: E402
 
-from colonmapper.conf import load_conf, merge_conf  # noqa: E402
-from colonmapper.models import DescriptorNet, save_checkpoint  # noqa: E402
+from colonmapper.conf import merge_conf  # noqa: E402
 from colonmapper.runtime import resolve_device  # noqa: E402
 from colonmapper.suite import (  # noqa: E402
     _descriptors,
@@ -39,23 +38,7 @@ from colonmapper.suite import (  # noqa: E402
 from colonmapper.suite import default_conf as suite_default  # noqa: E402
 
 logger = logging.getLogger("imagenet")
-ROOT = Path(__file__).resolve().parents[1]
-UNTUNED_DIR = ROOT / ".cache" / "imagenet_untuned"
 DEFAULT_STARTS = "effl2:blocks5,effl2:blocks4,effl0:blocks5"
-
-
-def untuned_checkpoint(spec: str, size: int, views: int) -> Path:
-    """``effl2:blocks5`` -> the untuned ImageNet network of conf/model/effl2_gem.yaml cut there, as a checkpoint."""
-    model_name, _, crop = spec.partition(":")
-    conf = load_conf(f"model/{model_name}_gem")
-    conf.update(input_size=[size, size], views=views, **({"crop": crop} if crop else {}))
-    path = UNTUNED_DIR / f"{model_name}_{conf['crop']}_{size}px_{views}v.pt"
-    if not path.is_file():
-        model = DescriptorNet(conf).eval()
-        save_checkpoint(
-            model, path, provenance={"start": "imagenet", "trained": False, "made_by": "benchmarks/imagenet.py"}
-        )
-    return path
 
 
 def neighbour_overlap(a, b, patients, cache_root: Path, k: int = 10) -> float:

@@ -39,10 +39,10 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
         "link the COLMAP clusters that image the same place (training's cluster_links.csv)",
     ),
     "extract": ("colonmapper.models.cli", "extract", "extract", "extract global descriptors into a store"),
-    "convert": ("colonmapper.mapping.cli", "convert", "convert", "import a published ColonMapper checkpoint"),
+    "convert": ("colonmapper.mapping.convert", "run", "convert", "import a published ColonMapper checkpoint"),
     "export": (
-        "colonmapper.models.cli",
-        "export",
+        "colonmapper.models.export",
+        "run",
         "export",
         "export a descriptor to ONNX, TorchScript or a checkpoint at other views",
     ),

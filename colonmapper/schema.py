@@ -11,8 +11,12 @@ import math
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass
+from importlib.resources import files
 from typing import Any
 
+from omegaconf import OmegaConf
+
+from .conf import load_conf, merge_conf
 from .errors import ColonMapperError
 
 #: mining choices (colonmapper.mining uses them; here so that checking options does not import mining's stack)
@@ -304,8 +308,6 @@ def check_options(conf: Mapping, command: str) -> None:
     for group, source in CLOSED_GROUPS.items():
         present, value = _get(conf, group)
         if present and isinstance(value, Mapping):
-            from colonmapper.conf import load_conf  # plain YAML reading
-
             known = set(load_conf(source))
             unknown = sorted(set(value) - known)
             if unknown:
@@ -325,12 +327,6 @@ def compose_conf(name: str, overrides: dict | None = None) -> dict:
     list (``common``, each config group's default option under its key, shared files such as ``/index@index``),
     then ``overrides`` merged over it, then checked (colonmapper/schema.py), so that a step called from Python
     takes and refuses what the command does. Hydra's own keys are left out; a ``preset`` is the CLI's."""
-    from importlib.resources import files
-
-    from omegaconf import OmegaConf
-
-    from colonmapper.conf import load_conf, merge_conf
-
     raw = OmegaConf.to_container(OmegaConf.load(files("colonmapper.conf") / f"{name}.yaml"), resolve=False)
     out: dict = {}
     own = {k: v for k, v in raw.items() if k != "defaults"}

@@ -30,7 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from colonmapper.conf import load_conf
+from colonmapper.conf import load_conf, merge_conf
 from colonmapper.data import open_sequence, read_labels
 from colonmapper.errors import ColonMapperError
 from colonmapper.evaluation import (
@@ -40,6 +40,7 @@ from colonmapper.evaluation import (
     build_groundtruth_benchmark,
     check_center,
     describe_difference,
+    full_selection,
     load_benchmark,
     mean_average_precision,
     paired_difference,
@@ -548,8 +549,6 @@ LOC_GROUPS: dict[str, tuple[str, ...]] = {"all": tuple(EXPERIMENTS), **{x: (x,) 
 def summarize(records: list[dict]) -> dict:
     """mAP / R@k per benchmark, and per experiment group and method PR area, top-1 accuracy and the operating
     point's precision / recall; plus the descriptor's node-score diagnostics."""
-    from colonmapper.evaluation import full_selection
-
     sel = full_selection(lengths_of(records))
     out: dict = {"retrieval": {}, "localization": {}, "diagnostics": {}}
     for b in BENCHMARKS:
@@ -650,8 +649,6 @@ def run_suite(
 ) -> dict:
     """Evaluate ``conf``'s models on the cohort's ``split``; writes ``suite.json``, ``table.md`` and one records file
     per model under ``out`` and returns the summary."""
-    from colonmapper.conf import merge_conf
-
     conf = check_conf(merge_conf(default_conf, conf))
     out = Path(out if out is not None else conf["out"])
     out = prepare_output_dir(out, ["suite.json", "table.md"], overwrite)

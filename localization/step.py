@@ -13,7 +13,7 @@ from colonmapper.errors import ColonMapperError
 from colonmapper.hloc import image_name, write_pairs
 from colonmapper.index import index_conf
 from colonmapper.mapping import load_map
-from colonmapper.models import describe_array, open_describer, sequence_descriptors
+from colonmapper.models import describe_array, load_store, open_describer, sequence_descriptors, store_fingerprint
 from colonmapper.outputs import prepare_output_dir
 from colonmapper.schema import compose_conf
 from colonmapper.thresholds import filter_params, resolve_thresholds
@@ -43,8 +43,6 @@ def localize(map_path: str, sequence: str, out: str | Path, conf: dict | None = 
     ``conf``: conf/localize.yaml's keys (``checkpoint`` or ``descriptors``, ``frames``, ``reject``, ``labels``,
     ``filter``, ``index``, ...), merged over it and checked as the command checks them. ``hloc_pairs=k`` also writes
     ``pairs-localize.txt``: each query's k most similar map images, in hloc's format, for a matcher to verify."""
-    from colonmapper.models import load_store, store_fingerprint
-
     c = compose_conf("localize", {**(conf or {}), "map": str(map_path), "sequence": str(sequence), "out": str(out)})
     checkpoint, descriptors, aggregation = c["checkpoint"], c["descriptors"], str(c["aggregation"])
     format, frames, reject, labels = c["format"], c["frames"], c["reject"], c["labels"]

@@ -9,6 +9,7 @@ import numpy as np
 
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
+from colonmapper.models import describe_array
 from colonmapper.runtime import progress
 
 from .mapfile import TopoMap, node_labels_by_majority, relative_image_paths
@@ -112,8 +113,6 @@ def assemble_map(
 
 def reextract(topomap: TopoMap, model, batch_size: int = 32) -> TopoMap:
     """Canonical maps: the same nodes and images, descriptors from another checkpoint."""
-    from colonmapper.models import describe_array
-
     seq = open_sequence(topomap.sequence_root)
     frames = topomap.image_frames
     # batch by batch: a map of a long video holds thousands of images, never all decoded at once

@@ -1,18 +1,17 @@
-"""CLI of ``colonmapper map``, ``link``, ``covis suggest`` and ``convert``: each parses its config and calls one step
-function (linking a training exploration's clusters is mapping it: descriptors, a matcher, revisits)."""
+"""CLI of ``colonmapper map``, ``link``, ``covis suggest`` and ``label``: each parses its config and calls one step
+function (linking a training exploration's clusters is mapping it: descriptors, a matcher, revisits). ``convert``,
+which needs torch, is mapping/convert.py."""
 
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
 from colonmapper.errors import ColonMapperError
-from colonmapper.outputs import check_output
 from colonmapper.thresholds import describe as describe_thresholds
 
-from .legacy import NotACanonicalMap, convert_public_map, is_public_map
+from .labelling import label
 from .link import link
 from .step import map_canonical, map_sequence
 from .suggest import suggest_links
@@ -30,32 +29,6 @@ def run(cfg: DictConfig) -> None:
     print(describe_thresholds(r["thresholds"]))
     print(json.dumps({k: v for k, v in r["stats"].items() if k not in ("matcher", "s_skip", "thresholds")}))
     print(f"wrote {r['map']} and {r['figure']}")
-
-
-def convert(cfg: DictConfig) -> None:
-    """By content: the authors' canonical map (a pickle) -> map file; ColonMapper's release (dvgl layout) or a
-    cirtorch checkpoint (Morlana et al. 2021) -> checkpoint."""
-    # torch only here: map and localize run without it (an ONNX describer)
-    from colonmapper.models import convert_checkpoint, read_checkpoint
-
-    check_output(cfg.out, bool(cfg.overwrite))
-    src = Path(cfg.src)
-    if not src.is_file():
-        raise ColonMapperError(f"{src}: file not found")
-    if is_public_map(src):
-        try:
-            fp = read_checkpoint(cfg.checkpoint)["fingerprint"] if cfg.get("checkpoint") else "imported"
-            out = convert_public_map(
-                src, cfg.out, fingerprint=fp, sequence_root=cfg.get("sequence_root"), overwrite=bool(cfg.overwrite)
-            )
-            print(f"wrote {out} (canonical map; descriptors of model {fp})")
-            return
-        except NotACanonicalMap:
-            pass  # a pickle, but an old-style torch file: convert it as a checkpoint
-    out, layout = convert_checkpoint(
-        src, cfg.out, arch=cfg.arch, input_size=tuple(cfg.input_size), overwrite=bool(cfg.overwrite)
-    )
-    print(f"wrote {out} ({layout} layout)")
 
 
 def suggest(cfg: DictConfig) -> None:
@@ -98,7 +71,6 @@ def run_link(cfg: DictConfig) -> None:
 
 def run_label(cfg: DictConfig) -> None:
     """``colonmapper label``: parses and calls :func:`colonmapper.mapping.labelling.label`."""
-    from .labelling import label
 
     conf = {k: OmegaConf.to_container(v) if isinstance(v, DictConfig) else v for k, v in cfg.items()
             if k in ("matcher", "queries_per_cluster", "shortlist", "candidates", "mask", "port")}  # fmt: skip

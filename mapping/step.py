@@ -12,6 +12,7 @@ from omegaconf import OmegaConf
 
 from colonmapper.data import import_node_range_labels, load_frame_labels, open_sequence, resolve_mask
 from colonmapper.errors import ColonMapperError
+from colonmapper.models import describer_device, open_describer, sequence_descriptors
 from colonmapper.outputs import prepare_output_dir, write_json_atomic
 from colonmapper.schema import compose_conf
 from colonmapper.thresholds import describe as describe_thresholds
@@ -49,8 +50,6 @@ def apply_node_labels(topomap, path: str, label_map: str | None = None) -> None:
 def map_canonical(canonical: str, out: str | Path, conf: dict | None = None) -> dict:
     """The nodes and images of an existing map, described by ``conf["checkpoint"]``; writes ``out/map.npz``.
     ``conf``: conf/map.yaml's keys, merged over it and checked as the command checks them."""
-    from colonmapper.models import open_describer  # torch only for a checkpoint, not an ONNX file
-
     c = compose_conf("map", {**(conf or {}), "canonical": str(canonical), "out": str(out)})
     overwrite = bool(c["overwrite"])
     out = prepare_output_dir(out, ["map.npz"], overwrite)
@@ -66,8 +65,6 @@ def map_sequence(sequence: str, out: str | Path, conf: dict | None = None) -> di
     under ``out`` and returns their paths, the statistics and the thresholds used. ``conf``: conf/map.yaml's keys
     (``checkpoint``, ``frames``, ``matcher``, ``mapping``, ``labels``, ...), merged over it and checked as the
     command checks them."""
-    from colonmapper.models import describer_device, open_describer, sequence_descriptors
-
     c = compose_conf("map", {**(conf or {}), "sequence": str(sequence), "out": str(out)})
     checkpoint, format, frames, mask, device = str(c["checkpoint"]), c["format"], c["frames"], c["mask"], c["device"]
     labels, label_map, node_labels, thresholds = c["labels"], c["label_map"], c["node_labels"], str(c["thresholds"])

@@ -1,23 +1,21 @@
-"""Step functions of ``colonmapper extract`` and ``export``: plain arguments in, what they wrote out."""
+"""Step function of ``colonmapper extract``: sequences and the composed config in, the stores it wrote out (torch
+only for a checkpoint: an ONNX file describes without it). ``export`` is models/export.py."""
 
 from __future__ import annotations
 
 import logging
 from pathlib import Path
 
-from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.hloc import image_name, write_global_descriptors
-from colonmapper.outputs import check_output, prepare_output_file
+from colonmapper.outputs import prepare_output_file
 from colonmapper.schema import compose_conf
 
 from .describer import extract_all, open_describer, sequence_descriptors
 
 HLOC_SUFFIXES = (".h5", ".hdf5")
-EXPORT_FORMATS = ("onnx", "torchscript", "checkpoint")
 logger = logging.getLogger(__name__)
-_EXPORT = load_conf("export")
 
 
 def extract(sequences: str | list[str], out: str | Path, conf: dict | None = None) -> list[dict]:
@@ -52,59 +50,3 @@ def extract(sequences: str | list[str], out: str | Path, conf: dict | None = Non
             ids, desc = sequence_descriptors(model, seq, path, int(batch_size), workers, replace=bool(overwrite))
         written.append({"sequence": str(s), "store": str(path), "kind": kind, "frames": len(ids), "dim": desc.shape[1]})
     return written
-
-
-def export(
-    checkpoint: str,
-    out: str | Path,
-    *,
-    format: str = _EXPORT["format"],
-    frame_size: tuple[int, int] | None = _EXPORT["frame_size"],
-    views: int | None = _EXPORT["views"],
-    overwrite: bool = False,
-) -> dict:
-    """The checkpoint's extractor as ONNX or TorchScript (``auto``: by ``out``'s suffix), or as a checkpoint;
-    ``views`` (1, 2, 4; None: the checkpoint's) describes at that many rolls. Returns what was written.
-
-    Thresholds calibrated at other views do not fit the new scores: they are left out (``colonmapper calibrate``
-    fits them again)."""
-    from .checkpoint import export_onnx, export_torchscript, load_descriptor, model_fingerprint, save_checkpoint
-    from .networks import check_views, set_views  # torch: only this step needs it
-
-    fmt = ("onnx" if Path(out).suffix.lower() == ".onnx" else "torchscript") if format == "auto" else format
-    if fmt not in EXPORT_FORMATS:
-        raise ColonMapperError(f"export: format must be auto, {', '.join(EXPORT_FORMATS)}, got {format!r}")
-    if fmt == "checkpoint" and frame_size is not None:
-        raise ColonMapperError("export: frame_size is for onnx and torchscript; a checkpoint resizes any frame itself")
-    check_output(out, bool(overwrite))
-    model = load_descriptor(checkpoint, device="cpu")
-    if views is not None and check_views(views, model.input_size) != model.views:
-        source = {"checkpoint": str(checkpoint), "fingerprint": model.fingerprint, "views": model.views}
-        set_views(model, views)
-        model.fingerprint = model_fingerprint(model)
-        model.provenance = {**model.provenance, "views_from": source}
-        if model.thresholds:
-            logger.warning(
-                "%s: its thresholds were calibrated at %d view(s); %s leaves them out (fit them again: "
-                "colonmapper calibrate checkpoint=... covis=[...])",
-                checkpoint,
-                source["views"],
-                out,
-            )
-            model.thresholds = None
-    size = None if frame_size is None else tuple(int(v) for v in frame_size)
-    if fmt == "checkpoint":
-        path = save_checkpoint(
-            model, out, provenance=model.provenance, thresholds=model.thresholds, overwrite=bool(overwrite)
-        )
-    else:
-        writer = export_onnx if fmt == "onnx" else export_torchscript
-        path = writer(model, out, frame_size=size, overwrite=bool(overwrite))
-    return {
-        "out": str(path),
-        "format": fmt,
-        "frame_size": list(size or model.input_size),
-        "dim": int(model.dim),
-        "views": model.views,
-        "fingerprint": model.fingerprint,
-    }

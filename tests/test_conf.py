@@ -90,7 +90,6 @@ def test_load_conf_composes_within_a_group_and_returns_copies():
 
 def test_step_functions_take_their_options_by_keyword_with_the_yaml_defaults():
     from colonmapper.mapping.link import link
-    from colonmapper.models.step import export
     from colonmapper.suite import run_suite
     from colonmapper.train.calibrate import calibrate
     from colonmapper.train.pretrain import pretrain
@@ -102,7 +101,6 @@ def test_step_functions_take_their_options_by_keyword_with_the_yaml_defaults():
         (train, "train", 3, {}),
         (calibrate, "calibrate", 2, {}),
         (pretrain, "pretrain", 2, {}),
-        (export, "export", 2, {}),
     ):
         conf = load_conf(conf_name)
         params = list(inspect.signature(fn).parameters.values())
@@ -187,3 +185,17 @@ def test_a_library_step_refuses_what_the_command_refuses(tmp_path):
     with pytest.raises(ColonMapperError, match=r"filter.alpha=1.5: expected a finite number in \[0, 1\)"):
         localize(tmp_path / "map.npz", tmp_path, tmp_path / "out", {"filter": {"alpha": 1.5}})
     assert not (tmp_path / "out").exists()  # refused before any work
+
+
+def test_export_and_convert_take_their_config_and_refuse_what_the_command_refuses(tmp_path):
+    from colonmapper.errors import ColonMapperError
+    from colonmapper.mapping.convert import convert
+    from colonmapper.models.export import export
+
+    with pytest.raises(ColonMapperError, match="views=9"):
+        export(tmp_path / "model.pt", tmp_path / "out.pt", {"views": 9})
+    with pytest.raises(ColonMapperError, match="format must be auto"):
+        export(tmp_path / "model.pt", tmp_path / "out.pt", {"format": "jpeg"})
+    with pytest.raises(ColonMapperError, match="missing.pkl: file not found"):
+        convert(tmp_path / "missing.pkl", tmp_path / "map.npz")
+    assert not (tmp_path / "out.pt").exists() and not (tmp_path / "map.npz").exists()

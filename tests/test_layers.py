@@ -102,3 +102,42 @@ def test_another_stage_is_used_through_its_package():
         if a != b and b in STAGES and mod != f"colonmapper.{b}"
     ]
     assert not inside, "imports of another stage's modules:\n" + "\n".join(inside)
+
+
+#: function-level imports of the package's own modules, each for a measured reason (docs/architecture.md, "Lazy
+#: imports"): torch stays out of the ONNX path and of ``--help``; a new one needs its reason there and here
+LAZY_OWN_IMPORTS = {
+    ("colonmapper/cli.py", "main"): 3,  # --help, --version and a mistyped command answer before numpy loads
+    ("colonmapper/suite.py", "open_untrained"): 2,  # torch only when the untrained row is asked for
+    ("models/describer.py", "open_describer"): 1,  # torch only for a checkpoint (an ONNX file describes without it)
+    ("models/describer.py", "describe_array"): 1,  # as above
+    ("models/describer.py", "extract_all"): 1,  # as above
+    ("models/describer.py", "sequence_descriptors"): 1,  # as above
+    ("mapping/build.py", "reextract"): 1,  # torch only for a bare network (ONNX maps need none)
+    ("mapping/suggest.py", "suggest_links"): 1,  # torch only when a model is asked for
+}
+
+
+def lazy_own_imports() -> dict[tuple[str, str], int]:
+    """(file, function) -> how many imports of the package's own modules it makes inside its body."""
+    found: dict[tuple[str, str], set[int]] = {}
+    for folder in ["colonmapper", *STAGES]:
+        for f in sorted((ROOT / folder).rglob("*.py")):
+            for fn in ast.walk(ast.parse(f.read_text())):
+                if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    continue
+                for node in ast.walk(fn):
+                    own = (isinstance(node, ast.ImportFrom) and (node.level or (node.module or "").startswith(
+                        "colonmapper"))) or (isinstance(node, ast.Import) and any(
+                        a.name.startswith("colonmapper") for a in node.names))  # fmt: skip
+                    if own:
+                        found.setdefault((str(f.relative_to(ROOT)), fn.name), set()).add(node.lineno)
+    return {k: len(v) for k, v in found.items()}
+
+
+def test_function_level_imports_of_own_modules_are_the_listed_ones():
+    found = lazy_own_imports()
+    assert sum(found.values()) <= 12
+    assert found == LAZY_OWN_IMPORTS, "function-level imports of colonmapper modules changed: " + ", ".join(
+        f"{f}:{fn} {n}" for (f, fn), n in sorted(set(found.items()) ^ set(LAZY_OWN_IMPORTS.items()))
+    )

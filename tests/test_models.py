@@ -362,12 +362,12 @@ def test_export_views_writes_a_checkpoint_that_describes_at_those_views_without_
     import subprocess
     import sys
 
-    from colonmapper.models.step import export
+    from colonmapper.models.export import export
 
     m = net()
     save_checkpoint(m, tmp_path / "one.pt", thresholds={"source": "calibrated", "s_skip": 0.9})
     with caplog.at_level("WARNING"):
-        w = export(str(tmp_path / "one.pt"), tmp_path / "two.pt", format="checkpoint", views=2)
+        w = export(str(tmp_path / "one.pt"), tmp_path / "two.pt", {"format": "checkpoint", "views": 2})
     assert "calibrated at 1 view(s)" in caplog.text and "colonmapper calibrate" in caplog.text
     two = load_descriptor(tmp_path / "two.pt")
     assert (w["views"], two.views, two.thresholds) == (2, 2, None)
@@ -376,7 +376,7 @@ def test_export_views_writes_a_checkpoint_that_describes_at_those_views_without_
     x = torch.rand(2, 3, 64, 64)
     with torch.no_grad():
         np.testing.assert_allclose(two(x).numpy(), net(views=2)(x).numpy(), atol=1e-6)
-    same = export(str(tmp_path / "two.pt"), tmp_path / "same.pt", format="checkpoint")  # views kept, nothing dropped
+    same = export(str(tmp_path / "two.pt"), tmp_path / "same.pt", {"format": "checkpoint"})  # views kept, nothing dropped
     assert same["fingerprint"] == two.fingerprint
     cli = [sys.executable, "-m", "colonmapper.cli", "export", f"checkpoint={tmp_path / 'one.pt'}"]
     for args, message in (
