@@ -26,7 +26,7 @@ from _common import SUITE_KEYS, print_comparisons, report, suite_metrics, untune
 from colonmapper.conf import merge_conf  # noqa: E402
 from colonmapper.runtime import resolve_device  # noqa: E402
 from colonmapper.suite import (  # noqa: E402
-    _descriptors,
+    cached_descriptors,
     check_held_out,
     compare_records,
     evaluate_patient,
@@ -48,7 +48,7 @@ def neighbour_overlap(a, b, patients, cache_root: Path, k: int = 10) -> float:
     for p in patients:
         lists = []
         for d in (a, b):
-            (ids0, x0), (_, x1) = _descriptors(d, p, 0, cache_root), _descriptors(d, p, 1, cache_root)
+            (ids0, x0), (_, x1) = cached_descriptors(d, p, 0, cache_root), cached_descriptors(d, p, 1, cache_root)
             n = len(ids0) // 2
             q, db = x1[n::2], x0[n::2]
             lists.append(np.argsort(-(q @ db.T), axis=1)[:, :k])

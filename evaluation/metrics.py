@@ -57,20 +57,29 @@ def mean_average_precision(
     return (float(aps[valid].mean()) if valid.any() else float("nan")), aps
 
 
-def recall_at_k(
+def recall_per_query(
     similarity: np.ndarray, positives: Sequence[Sequence[int]], ks: Sequence[int] = (1, 5, 10)
-) -> dict[int, float]:
-    """Fraction of queries (with positives) that have a positive among their top-k, for each k."""
+) -> dict[int, np.ndarray]:
+    """Per query and k: 1.0 when a positive is among its top-k (ties pessimistic), 0.0 when not, NaN for a query
+    without positives (the suite's records keep these, to resample them)."""
     similarity = np.asarray(similarity, dtype=np.float64)
-    hits = {k: [] for k in ks}
+    out = {k: np.full(len(positives), np.nan) for k in ks}
     for q, pos in enumerate(positives):
         pos = np.unique(np.asarray(pos, dtype=np.int64))
         if len(pos) == 0:
             continue
         first = _ranks_of_positives(similarity[q], pos)[0]
         for k in ks:
-            hits[k].append(first < k)
-    return {k: (float(np.mean(v)) if v else float("nan")) for k, v in hits.items()}
+            out[k][q] = float(first < k)
+    return out
+
+
+def recall_at_k(
+    similarity: np.ndarray, positives: Sequence[Sequence[int]], ks: Sequence[int] = (1, 5, 10)
+) -> dict[int, float]:
+    """Fraction of queries (with positives) that have a positive among their top-k, for each k."""
+    per = recall_per_query(similarity, positives, ks)
+    return {k: (float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")) for k, v in per.items()}
 
 
 def similarity_matrix(queries: np.ndarray, database: np.ndarray, device: str = "cpu") -> np.ndarray:

@@ -34,6 +34,8 @@ def layer_of(unit: str) -> int:
 def unit_of_file(path: Path) -> str:
     rel = path.relative_to(ROOT)
     if rel.parts[0] == "colonmapper":
+        if len(rel.parts) > 2 and rel.parts[1] in TOP:  # a package on top (colonmapper/suite/)
+            return rel.parts[1]
         return path.stem if path.stem in TOP else "core"
     return rel.parts[0]
 
@@ -108,7 +110,7 @@ def test_another_stage_is_used_through_its_package():
 #: imports"): torch stays out of the ONNX path and of ``--help``; a new one needs its reason there and here
 LAZY_OWN_IMPORTS = {
     ("colonmapper/cli.py", "main"): 3,  # --help, --version and a mistyped command answer before numpy loads
-    ("colonmapper/suite.py", "open_untrained"): 2,  # torch only when the untrained row is asked for
+    ("colonmapper/suite/measure.py", "open_untrained"): 2,  # torch only when the untrained row is asked for
     ("models/describer.py", "open_describer"): 1,  # torch only for a checkpoint (an ONNX file describes without it)
     ("models/describer.py", "describe_array"): 1,  # as above
     ("models/describer.py", "extract_all"): 1,  # as above
