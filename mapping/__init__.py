@@ -6,7 +6,7 @@ from .link import link, link_sequence
 from .mapfile import TopoMap, load_map, node_labels_by_majority, relative_image_paths
 from .matchers import MATCHERS, DiskLightGlueMatcher, LoFTRMatcher, SiftMatcher, build_matcher
 from .nodes import MapBuilder, MapperConfig, Node
-from .step import map_canonical, map_sequence, matcher_threshold
+from .step import map_canonical, map_sequence, mapper_config, matcher_threshold
 
 __all__ = [
     "assemble_map",
@@ -14,6 +14,7 @@ __all__ = [
     "map_figure",
     "link",
     "link_sequence",
+    "mapper_config",
     "matcher_threshold",
     "MapBuilder",
     "MapperConfig",

@@ -40,6 +40,17 @@ def matcher_threshold(matcher_conf: dict, used: str) -> int:
     return int(matcher_conf["min_matches"])
 
 
+def mapper_config(mapping_conf: dict, matcher_conf: dict, matcher_name: str, thresholds: dict) -> MapperConfig:
+    """The node rules of ``mapping_conf`` (conf/mapping/*.yaml) with their nulls resolved, for ``map`` and
+    ``live`` alike: ``s_skip`` from the checkpoint's thresholds, ``min_matches`` from the matcher that runs."""
+    params = dict(mapping_conf)
+    if params.get("s_skip") is None:
+        params["s_skip"] = thresholds["s_skip"]
+    if params.get("min_matches") is None:
+        params["min_matches"] = matcher_threshold(matcher_conf, matcher_name)
+    return MapperConfig(**params)
+
+
 def apply_node_labels(topomap, path: str, label_map: str | None = None) -> None:
     """Replace the majority labels by a node-range label file (the authors' ``labels_*.txt``); nodes it
     does not name become ``none``."""
@@ -84,22 +95,18 @@ def map_sequence(sequence: str, out: str | Path, conf: dict | None = None) -> di
         load_frame_labels(labels, full.frame_ids, c["labels_frames"], label_map) if labels else (seq.labels() or {})
     )
     matcher = build_matcher(matcher_conf, resolve_mask(mask, seq), device=describer_device(model))
-    params = dict(mapping_conf)
     th = resolve_thresholds(model.thresholds, model.config["aggregation"], thresholds)
     logger.info("%s", describe_thresholds(th))
-    if params.get("s_skip") is None:
-        params["s_skip"] = th["s_skip"]
-    if params.get("min_matches") is None:
-        params["min_matches"] = matcher_threshold(matcher_conf, matcher.name)
+    config = mapper_config(mapping_conf, matcher_conf, matcher.name, th)
     _, desc = sequence_descriptors(model, seq, out / "descriptors.npz")
-    m, stats = build_map(seq, desc, matcher, MapperConfig(**params), model.fingerprint, frame_labels)
+    m, stats = build_map(seq, desc, matcher, config, model.fingerprint, frame_labels)
     if node_labels:
         apply_node_labels(m, node_labels, label_map)
         stats["regions"] = sorted(set(m.node_labels.tolist()))
         stats["node_labels"] = str(node_labels)
     # map.npz last: it is what a rerun checks, so a failure before it (a full disk) leaves nothing that refuses one
     map_figure(m, out / "map.png", sequence=full)
-    stats = {**stats, "matcher": matcher.name, "s_skip": params["s_skip"], "thresholds": th["source"]}
+    stats = {**stats, "matcher": matcher.name, "s_skip": config.s_skip, "thresholds": th["source"]}
     write_json_atomic(out / "map_stats.json", stats)
     m.save(out / "map.npz", overwrite=overwrite)
     return {"map": out / "map.npz", "figure": out / "map.png", "stats": stats, "thresholds": th}
