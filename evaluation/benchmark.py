@@ -161,6 +161,40 @@ def merge_benchmarks(name: str, benches: list[dict]) -> dict:
     }
 
 
+def _by_query(pairs) -> dict[int, set[int]]:
+    manual: dict[int, set[int]] = {}
+    for q, p in pairs:
+        manual.setdefault(q, set()).add(p)
+    return manual
+
+
+def _intra_queries(db_frames, db_cluster, db_index, links, pairs, queries_per_cluster: int, link_positives: bool, rng):
+    """The paper's intra queries: up to ``queries_per_cluster`` labelled frames per cluster, their positives in
+    other clusters, and what their ranking leaves out (their own and linked clusters' unlabelled images)."""
+    linked: dict[int, set[int]] = {}
+    for a, b in links:
+        linked.setdefault(a, set()).add(b)
+        linked.setdefault(b, set()).add(a)
+    manual = _by_query(pairs)
+    queries, positives, ignore = [], [], []
+    for c in np.unique(db_cluster):
+        members = db_frames[db_cluster == c]
+        cand = [f for f in members if int(f) in manual] or (list(members) if c in linked and link_positives else [])
+        if not cand:
+            continue
+        linked_images = {int(i) for lc in linked.get(int(c), ()) for i in np.flatnonzero(db_cluster == lc)}
+        own = set(np.flatnonzero(db_cluster == c).tolist())
+        for f in rng.choice(cand, min(queries_per_cluster, len(cand)), replace=False):
+            pos = {db_index[p] for p in manual.get(int(f), ()) if p in db_index and db_cluster[db_index[p]] != c}
+            if link_positives:
+                pos |= linked_images
+            if pos:
+                queries.append([0, int(f)])
+                positives.append(sorted(int(i) for i in pos))
+                ignore.append(sorted((own | linked_images) - pos))
+    return queries, positives, ignore
+
+
 def build_paper_benchmark(
     name: str,
     db_covis: str | Path,
@@ -183,57 +217,24 @@ def build_paper_benchmark(
 
     rng = np.random.default_rng(seed)
     A = load_covis(db_covis)
-    a_root = A["sequence"]
     reg = A["cluster"] >= 0
-    db_frames = A["frame_ids"][reg]
-    db_cluster = A["cluster"][reg]
+    db_frames, db_cluster = A["frame_ids"][reg], A["cluster"][reg]
     db_index = {int(f): i for i, f in enumerate(db_frames)}
+    database = [[0, int(f)] for f in db_frames]
     if query_covis is None:
         links = read_cluster_links(Path(db_covis).with_name("cluster_links.csv"), missing_ok=True)
         pairs = read_positive_pairs(positives_csv, missing_ok=True) if positives_csv else []
-        linked = {}
-        for a, b in links:
-            linked.setdefault(a, set()).add(b)
-            linked.setdefault(b, set()).add(a)
-        queries, positives, ignore = [], [], []
-        manual = {}
-        for q, p in pairs:
-            manual.setdefault(q, set()).add(p)
-        for c in np.unique(db_cluster):
-            members = db_frames[db_cluster == c]
-            cand = [f for f in members if int(f) in manual] or (list(members) if c in linked and link_positives else [])
-            if not cand:
-                continue
-            linked_images = {int(i) for lc in linked.get(int(c), ()) for i in np.flatnonzero(db_cluster == lc)}
-            own = set(np.flatnonzero(db_cluster == c).tolist())
-            for f in rng.choice(cand, min(queries_per_cluster, len(cand)), replace=False):
-                pos = {db_index[p] for p in manual.get(int(f), ()) if p in db_index and db_cluster[db_index[p]] != c}
-                if link_positives:
-                    pos |= linked_images
-                if pos:
-                    queries.append([0, int(f)])
-                    positives.append(sorted(int(i) for i in pos))
-                    ignore.append(sorted((own | linked_images) - pos))
+        queries, positives, ignore = _intra_queries(db_frames, db_cluster, db_index, links, pairs,
+                                                    queries_per_cluster, link_positives, rng)  # fmt: skip
         if not queries:
             raise ColonMapperError(
                 f"{db_covis}: no query has a labelled positive in another cluster (give "
                 f"positives_csv=..., or link_positives=true to use cluster links as positives)"
             )
-        return {
-            "name": name,
-            "kind": "intra",
-            "protocol": "paper",
-            "sequences": [a_root],
-            "database": [[0, int(f)] for f in db_frames],
-            "queries": queries,
-            "positives": positives,
-            "ignore": ignore,
-        }
+        return {"name": name, "kind": "intra", "protocol": "paper", "sequences": [A["sequence"]],
+                "database": database, "queries": queries, "positives": positives, "ignore": ignore}  # fmt: skip
     B = load_covis(query_covis)
-    pairs = read_positive_pairs(positives_csv) if positives_csv else []
-    manual = {}
-    for q, p in pairs:
-        manual.setdefault(q, set()).add(p)
+    manual = _by_query(read_positive_pairs(positives_csv) if positives_csv else [])
     queries, positives = [], []
     b_reg = B["cluster"] >= 0
     for c in np.unique(B["cluster"][b_reg]):
@@ -243,12 +244,5 @@ def build_paper_benchmark(
             if pos:
                 queries.append([1, int(f)])
                 positives.append(pos)
-    return {
-        "name": name,
-        "kind": "cross",
-        "protocol": "paper",
-        "sequences": [a_root, B["sequence"]],
-        "database": [[0, int(f)] for f in db_frames],
-        "queries": queries,
-        "positives": positives,
-    }
+    return {"name": name, "kind": "cross", "protocol": "paper", "sequences": [A["sequence"], B["sequence"]],
+            "database": database, "queries": queries, "positives": positives}  # fmt: skip

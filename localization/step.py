@@ -37,6 +37,39 @@ def write_localize_pairs(path: Path, topomap, seq, ids: np.ndarray, query_desc: 
     return write_pairs(path, [(image_name(seq, f), map_names[j]) for f, row in zip(ids, top) for j in row])
 
 
+def query_descriptors(model, descriptors: str | None, seq, store: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The query frames' ids and descriptors: described by ``model`` (cached in ``store``), or read from the
+    descriptor store ``descriptors``, which must hold every frame."""
+    if model is not None:
+        return sequence_descriptors(model, seq, store)
+    ids_all, d_all = load_store(descriptors)
+    pos = {int(f): i for i, f in enumerate(ids_all)}
+    missing = [int(f) for f in seq.frame_ids if int(f) not in pos]
+    if missing:
+        raise ColonMapperError(f"{descriptors}: no descriptor for frame {missing[0]}")
+    ids = seq.frame_ids
+    return ids, d_all[[pos[int(f)] for f in ids]]
+
+
+def localization_rules(result: dict, params: dict, si: float, si_reject: str, filter_conf: dict | None) -> dict:
+    """The rules a localization ran under, as its summary records them."""
+    return {
+        "index": result["index"],
+        "decision": params["decision"],
+        "initial": params["initial"],
+        "si_reject": si_reject,
+        "si_threshold": si,
+        "p_sum_threshold": params["p_sum_threshold"],
+        "likelihood": params.get("likelihood", FILTER_DEFAULTS["likelihood"]),
+        "tau": params.get("tau"),
+        "transition": {
+            "m": params.get("m", FILTER_DEFAULTS["m"]),
+            "alpha": params.get("alpha", FILTER_DEFAULTS["alpha"]),
+            "source": (filter_conf or {}).get("transition", FILTER_DEFAULTS["transition"]),
+        },  # fmt: skip
+    }
+
+
 def localize(map_path: str, sequence: str, out: str | Path, conf: dict | None = None) -> dict:
     """Localize ``sequence`` in the map with SI, SI+R, Bayes and Bayes+R; returns the summary (also written).
 
@@ -85,16 +118,7 @@ def localize(map_path: str, sequence: str, out: str | Path, conf: dict | None = 
         initial_belief(topomap.num_nodes, params.get("initial", FILTER_DEFAULTS["initial"]))
     except ColonMapperError as e:
         raise ColonMapperError(f"{map_path}: filter.{e}") from None
-    if model is not None:
-        ids, q = sequence_descriptors(model, seq, out / "query_descriptors.npz")
-    else:
-        ids_all, d_all = load_store(descriptors)
-        pos = {int(f): i for i, f in enumerate(ids_all)}
-        missing = [int(f) for f in seq.frame_ids if int(f) not in pos]
-        if missing:
-            raise ColonMapperError(f"{descriptors}: no descriptor for frame {missing[0]}")
-        ids = seq.frame_ids
-        q = d_all[[pos[int(f)] for f in ids]]
+    ids, q = query_descriptors(model, descriptors, seq, out / "query_descriptors.npz")
     if q.shape[1] != topomap.image_desc.shape[1]:
         raise ColonMapperError(
             f"{map_path}: map descriptors have dimension {topomap.image_desc.shape[1]}, the query's "
@@ -113,21 +137,7 @@ def localize(map_path: str, sequence: str, out: str | Path, conf: dict | None = 
     si = si_threshold if si_threshold is not None else th["si_threshold"]
     result = localize_descriptors(topomap, q, reject_desc, params, si, si_reject, index)
     summary = evaluate_localization(topomap, result, ids, frame_labels, public_grid=public_grid)
-    summary["rules"] = {
-        "index": result["index"],
-        "decision": params["decision"],
-        "initial": params["initial"],
-        "si_reject": si_reject,
-        "si_threshold": si,
-        "p_sum_threshold": params["p_sum_threshold"],
-        "likelihood": params.get("likelihood", FILTER_DEFAULTS["likelihood"]),
-        "tau": params.get("tau"),
-        "transition": {
-            "m": params.get("m", FILTER_DEFAULTS["m"]),
-            "alpha": params.get("alpha", FILTER_DEFAULTS["alpha"]),
-            "source": (filter_conf or {}).get("transition", FILTER_DEFAULTS["transition"]),
-        },  # fmt: skip
-    }
+    summary["rules"] = localization_rules(result, params, si, si_reject, filter_conf)
     summary["thresholds"] = threshold_summary(th)
     summary["inputs"] = {"map": str(Path(map_path).resolve()), "sequence": str(Path(sequence).resolve()),
                          "format": format, "frames": frames}  # fmt: skip

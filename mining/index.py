@@ -48,6 +48,44 @@ class TrainIndex:
         return len(self.frame)
 
 
+def labelled_beside(path: str | Path, pos: dict[int, int], n_clusters: int) -> tuple[list, dict[int, int]]:
+    """What a person labelled beside a covisibility file: its ``cluster_links.csv`` (clusters of one place) and
+    ``positives.csv`` (frame pairs, as index rows through ``pos``), checked against the file."""
+    folder = Path(path).parent
+    links = read_cluster_links(folder / "cluster_links.csv", missing_ok=True)
+    if links:  # said, so that a user knows the links were (or were not) used
+        logger.info("%s: %d cluster links read (their clusters are never each other's negatives)",
+                    folder / "cluster_links.csv", len(links))  # fmt: skip
+    bad = [(a, b) for a, b in links if not (0 <= a < n_clusters and 0 <= b < n_clusters)]
+    if bad:
+        raise ColonMapperError(
+            f"{folder / 'cluster_links.csv'}: link {bad[0][0]},{bad[0][1]} names a cluster that {path} does not "
+            f"have (its clusters are 0..{n_clusters - 1})"
+        )
+    manual = {}
+    for q, pp in read_positive_pairs(folder / "positives.csv", missing_ok=True):
+        if q not in pos or pp not in pos:
+            raise ColonMapperError(f"{folder / 'positives.csv'}: frame {q if q not in pos else pp} not in {path}")
+        manual[pos[q]] = pos[pp]
+    return links, manual
+
+
+def cross_rows(path, cx: dict, where: dict[str, int], starts: np.ndarray, frames: list) -> tuple[np.ndarray, ...]:
+    """The index rows of a cross-sequence file's pairs (its two sequences must be training sequences)."""
+    idx = []
+    for root in cx["sequences"]:
+        s = where.get(str(Path(root).resolve()))
+        if s is None:
+            raise ColonMapperError(f"{path}: sequence {root} is not among the training sequences")
+        idx.append({int(f): int(starts[s]) + i for i, f in enumerate(frames[s])})
+    try:
+        ia = np.array([idx[0][int(a)] for a in cx["pairs"][:, 0]], np.int64)
+        ib = np.array([idx[1][int(b)] for b in cx["pairs"][:, 1]], np.int64)
+    except KeyError as e:
+        raise ColonMapperError(f"{path}: frame {e.args[0]} is not in its sequence's covisibility file") from None
+    return ia, ib
+
+
 def build_index(
     covis_files: list[str | Path],
     min_shared_points: int = 1,
@@ -79,22 +117,9 @@ def build_index(
         cols.append(ib[keep])
         all_rows.append(ia)
         all_cols.append(ib)
-        folder = Path(path).parent
-        links = read_cluster_links(folder / "cluster_links.csv", missing_ok=True)
-        if links:  # said, so that a user knows the links were (or were not) used
-            logger.info("%s: %d cluster links read (their clusters are never each other's negatives)",
-                        folder / "cluster_links.csv", len(links))  # fmt: skip
-        bad = [(a, b) for a, b in links if not (0 <= a < n_cl and 0 <= b < n_cl)]
-        if bad:
-            raise ColonMapperError(
-                f"{folder / 'cluster_links.csv'}: link {bad[0][0]},{bad[0][1]} names a cluster that {path} does not "
-                f"have (its clusters are 0..{n_cl - 1})"
-            )
+        links, pairs = labelled_beside(path, pos, n_cl)
         all_links += [(a + c_offset, b + c_offset) for a, b in links]
-        for q, pp in read_positive_pairs(folder / "positives.csv", missing_ok=True):
-            if q not in pos or pp not in pos:
-                raise ColonMapperError(f"{folder / 'positives.csv'}: frame {q if q not in pos else pp} not in {path}")
-            manual[pos[q]] = pos[pp]
+        manual.update(pairs)
         seqs.append(cv["sequence"])
         seq_ids.append(np.full(len(ids), s))
         frames.append(ids)
@@ -105,17 +130,7 @@ def build_index(
     starts = np.r_[0, np.cumsum([len(f) for f in frames])]
     for path in cross_files:
         cx = load_cross_covis(path)
-        idx = []
-        for root in cx["sequences"]:
-            s = where.get(str(Path(root).resolve()))
-            if s is None:
-                raise ColonMapperError(f"{path}: sequence {root} is not among the training sequences")
-            idx.append({int(f): int(starts[s]) + i for i, f in enumerate(frames[s])})
-        try:
-            ia = np.array([idx[0][int(a)] for a in cx["pairs"][:, 0]], np.int64)
-            ib = np.array([idx[1][int(b)] for b in cx["pairs"][:, 1]], np.int64)
-        except KeyError as e:
-            raise ColonMapperError(f"{path}: frame {e.args[0]} is not in its sequence's covisibility file") from None
+        ia, ib = cross_rows(path, cx, where, starts, frames)
         thr = gt_min_overlap if cx["source"] == "groundtruth" else min_shared_points
         keep = cx["shared"] >= thr
         rows.append(ia[keep])

@@ -284,17 +284,8 @@ def calibrate(
     for name in ("calibration.json", "calibration.png"):  # another model's, perhaps: checked before any work
         prepare_output_file(out_dir / name, overwrite)
     index = build_index([str(c) for c in covis_files])
-    keep, descs = [], []
-    per_sequence = min(int(conf["max_frames"]), max(2, int(conf["max_total_frames"]) // len(index.sequences)))
-    for s, root in enumerate(index.sequences):
-        rows = np.flatnonzero(index.seq == s)
-        rows = rows[np.linspace(0, len(rows) - 1, min(len(rows), per_sequence)).round().astype(int)]
-        seq = open_sequence(root)
-        seq.frame_ids = index.frame[rows]
-        _, d = extract_sequence(model, seq)
-        keep.append(rows)
-        descs.append(d)
-    rows, desc = np.concatenate(keep), np.concatenate(descs)
+    rows, descs = sampled_descriptors(model, index, conf)
+    desc = np.concatenate(descs)
     consecutive = np.concatenate([np.sum(d[1:] * d[:-1], axis=1) for d in descs if len(d) > 1])
     reg = index.registered[rows]
     q_rows, q_desc = rows[reg], desc[reg]
@@ -321,28 +312,32 @@ def calibrate(
         logger.warning("%s: %s; filter.transition=fitted will be refused for it", checkpoint, e)
     th["stats"]["tau_fit"] = fit
     th["aggregation"] = model.config["aggregation"]
-    th["provenance"] = {
-        "covis": [str(c) for c in covis_files],
-        "frames": int(len(rows)),
-        "node_size": int(conf["node_size"]),
-        "s_skip_quantile": float(conf["s_skip_quantile"]),
-        "fingerprint": model.fingerprint,
-        "date": date.today().isoformat(),
-    }
+    th["provenance"] = {"covis": [str(c) for c in covis_files], "frames": int(len(rows)),
+                        "node_size": int(conf["node_size"]), "s_skip_quantile": float(conf["s_skip_quantile"]),
+                        "fingerprint": model.fingerprint, "date": date.today().isoformat()}  # fmt: skip
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out_dir / "calibration.json", th)
     calibration_figure(th, out_dir / "calibration.png")
     set_thresholds(checkpoint, th)  # last: a run that fails before it leaves the checkpoint as it was
-    logger.info(
-        "%s: calibrated on %d positive / %d negative node scores: s_skip %.3f, si %.3f, low %.3f",
-        checkpoint,
-        len(pos),
-        len(neg),
-        th["s_skip"],
-        th["si_threshold"],
-        th["low_score"],
-    )
+    logger.info("%s: calibrated on %d positive / %d negative node scores: s_skip %.3f, si %.3f, low %.3f",
+                checkpoint, len(pos), len(neg), th["s_skip"], th["si_threshold"], th["low_score"])  # fmt: skip
     return th
+
+
+def sampled_descriptors(model, index, conf: dict) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Up to ``max_frames`` frames per sequence, evenly spread (``max_total_frames`` in all): their rows of the
+    training index and, per sequence, their descriptors."""
+    keep, descs = [], []
+    per_sequence = min(int(conf["max_frames"]), max(2, int(conf["max_total_frames"]) // len(index.sequences)))
+    for s, root in enumerate(index.sequences):
+        rows = np.flatnonzero(index.seq == s)
+        rows = rows[np.linspace(0, len(rows) - 1, min(len(rows), per_sequence)).round().astype(int)]
+        seq = open_sequence(root)
+        seq.frame_ids = index.frame[rows]
+        _, d = extract_sequence(model, seq)
+        keep.append(rows)
+        descs.append(d)
+    return np.concatenate(keep), descs
 
 
 def calibration_figure(th: dict, path: str | Path, paper: dict | None = None) -> Path:
