@@ -107,7 +107,9 @@ def train_row(
     model = {**base, **m_over}
     conf = merge_conf(recipe, merge_conf(t_over, {"train": {"seed": seed}}))
     t0 = time.time()
-    res = train(model, covis, run_dir, conf=conf, device="auto", resume=True, cross_covis=cross, calibrate=False)
+    res = train(
+        model, covis, run_dir, conf=conf, device="auto", resume=True, data={"cross_covis": cross}, calibrate=False
+    )
     train_s = time.time() - t0
     done.write_text(json.dumps({"train_s": train_s, "final_loss": res["history"][-1]["loss"],
                                 "model": model, "history": res["history"]}, indent=1))  # fmt: skip

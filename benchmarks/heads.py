@@ -128,7 +128,7 @@ def main() -> None:
             run_dir = Path(tmp) / name.replace(" ", "_").replace("+", "")
             t0 = time.time()
             res = train(model, covis, run_dir, conf=merge_conf(recipe, t_over), device="auto", resume=False,
-                        cross_covis=cross, calibrate=False)  # fmt: skip
+                        data={"cross_covis": cross}, calibrate=False)  # fmt: skip
             train_s = time.time() - t0
             row = suite_row(name, str(run_dir / "best.pt"), Path(tmp) / "suite" / run_dir.name, args.input_size)
             row.update(dim=load_descriptor(run_dir / "best.pt").dim, **{"final loss": res["history"][-1]["loss"]},

@@ -436,11 +436,9 @@ def main() -> None:
                 covis,
                 run_dir,
                 conf=conf,
-                val_benchmark=str(val_file),
+                data={"val_benchmark": str(val_file), "monitor": monitor if seed == 0 else None, "cross_covis": cross},
                 device="auto",
                 resume=True,
-                monitor=monitor if seed == 0 else None,
-                cross_covis=cross,
             )
             secs = time.time() - t0
             ev = evaluate_describer(model_describer(load_descriptor(run_dir / "best.pt"), cache), benches)

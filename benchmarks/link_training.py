@@ -113,7 +113,7 @@ def main() -> None:
                 [str(folder)],
                 run_dir,
                 conf=seed_conf,
-                val_benchmark=val,
+                data={"val_benchmark": val},
                 device="cpu",
                 resume=True,
                 calibrate=False,

@@ -283,7 +283,7 @@ def main() -> None:
                 covis_files, cross = cross_entry_files(p, pwork, int(conf["cohort"]["frames_per_phase"]))
             res = train(merge_conf(base_model, recipe.model), covis_files, run_dir,
                         conf=merge_conf(base_train, recipe.training), device=DEVICE, resume=True,
-                        cross_covis=cross)  # fmt: skip
+                        data={"cross_covis": cross})  # fmt: skip
             tuned = open_network(str(run_dir / "best.pt"), None, DEVICE, name)
             records.setdefault(name, []).append(evaluate_patient(tuned, p, conf, cache_root))
             per_patient[str(p.seed)]["recipes"][name] = {

@@ -4,6 +4,10 @@ Stages (each reused on a rerun when its output exists): phantom -> COLMAP covisi
 exploration -> training of a small descriptor -> retrieval mAP (intra / cross) against the untrained and
 handcrafted baselines -> a map from one withdrawal -> localization of the other phase (intra) and the
 other exploration (cross) with SI, SI+R, Bayes, Bayes+R -> report.md and summary.json.
+
+It chains the steps a user runs (``covis``, ``link``, ``train``, ``eval``, ``map``, ``localize``) as hloc's pipelines
+do; what it adds is the report: the other decision rules and threshold sets beside the default, and the paired
+intervals.
 """
 
 from __future__ import annotations
@@ -18,7 +22,6 @@ from dataclasses import dataclass, field
 from datetime import date
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
@@ -46,13 +49,13 @@ from colonmapper.localization import (
     DECISIONS,
     FILTER_DEFAULTS,
     evaluate_localization,
+    localize,
     localize_descriptors,
     method_rejected,
-    write_outputs,
     write_viewer,
 )
-from colonmapper.mapping import MapperConfig, SiftMatcher, build_map, link_sequence, load_map, map_figure
-from colonmapper.models import describe_images, load_descriptor, open_describer, phantom_weights, sequence_descriptors
+from colonmapper.mapping import link_sequence, load_map, map_sequence
+from colonmapper.models import describe_array, load_descriptor, open_describer, phantom_weights, sequence_descriptors
 from colonmapper.phantom import generate
 from colonmapper.train import RECIPE_AUGMENT, train
 
@@ -253,7 +256,7 @@ def demo_training(d: DemoRun, model_conf: dict, bench_dir: Path) -> list[dict]:
             covis,
             train_dir,
             conf=conf,
-            val_benchmark=str(bench_dir / "val.json"),
+            data={"val_benchmark": str(bench_dir / "val.json")},
             device=str(d.dev),
             resume=True,
         )
@@ -325,34 +328,31 @@ def localization_intervals(frames: dict[str, dict], a: str, b: str, boot: dict) 
     return {g: paired_difference(stat(a, qs), stat(b, qs), lengths, **boot) for g, qs in groups.items()}
 
 
+#: keys ``map`` adds to its statistics that the demo's summary leaves out (it reports the thresholds on their own)
+MAP_STEP_KEYS = ("matcher", "s_skip", "thresholds")
+
+
 def demo_mapping(d: DemoRun, model, th: dict):
-    """A map of exploration_01's withdrawal with the offline SIFT matcher; returns (map, its statistics)."""
+    """A map of exploration_01's withdrawal by the ``map`` step with the SIFT matcher; returns (map, statistics)."""
     _, e1 = d.explorations
     n_phase = d.frames_per_phase
     map_dir = d.out / "map"
-    seq_map = open_sequence(e1, frames=f"{n_phase}:{2 * n_phase}")
     _stage("mapping", (map_dir / "map.npz").is_file())
     if not (map_dir / "map.npz").is_file() or load_map(map_dir / "map.npz").fingerprint != model.fingerprint:
-        _, desc = sequence_descriptors(model, seq_map, map_dir / "descriptors.npz")
-        mask = np.asarray(cv2.imread(str(e1 / "mask.png"), 0))
         # SIFT inliers calibrated on the phantom (benchmarks/mapping_stats.py): 10 separate neighbours from unrelated
         # frames at 256 px, fewer pixels give proportionally fewer. The phantom moves ~5 mm between frames (a
         # 10 frames/s video): the paper's n_skip=7 is for 25-50 frames/s, here every frame is matched (n_skip=0)
         min_matches = max(6, int(round(10 * d.image_size / 256)))
-        topo, map_stats = build_map(
-            seq_map,
-            desc,
-            SiftMatcher(mask),
-            MapperConfig(s_skip=th["s_skip"], n_skip=0, min_matches=min_matches),
-            model.fingerprint,
-            read_labels(e1 / "labels.csv"),
-        )
-        topo.save(map_dir / "map.npz", overwrite=True)
-        write_json_atomic(map_dir / "map_stats.json", map_stats)
+        map_sequence(
+            str(e1),
+            map_dir,
+            {"checkpoint": str(d.out / "train" / "best.pt"), "frames": f"{n_phase}:{2 * n_phase}",
+             "labels": str(e1 / "labels.csv"), "device": str(d.dev), "overwrite": True,
+             "mapping": {"s_skip": th["s_skip"], "n_skip": 0, "min_matches": min_matches}},
+        )  # fmt: skip
     topo = load_map(map_dir / "map.npz", model.fingerprint)
-    map_stats = json.loads((map_dir / "map_stats.json").read_text())
-    map_figure(topo, map_dir / "map.png")
-    return topo, map_stats
+    stats = json.loads((map_dir / "map_stats.json").read_text())
+    return topo, {k: v for k, v in stats.items() if k not in MAP_STEP_KEYS}
 
 
 def demo_localization(d: DemoRun, model, th: dict, topo) -> tuple[dict, dict, dict]:
@@ -361,15 +361,21 @@ def demo_localization(d: DemoRun, model, th: dict, topo) -> tuple[dict, dict, di
     rules, threshold sets)."""
     e0, e1 = d.explorations
     n_phase = d.frames_per_phase
-    rej_seq = open_sequence(d.out / "phantom" / "reject")
-    reject = describe_images(model, np.stack([img for _, img in rej_seq]))
+    reject_dir = d.out / "phantom" / "reject"
+    reject = describe_array(model, np.stack([img for _, img in open_sequence(reject_dir)]))
     params = filter_params(th)
     loc, decisions, threshold_sets, frames_of = {}, {}, {}, {}
-    map_path = str((d.out / "map" / "map.npz").resolve())
+    map_path = d.out / "map" / "map.npz"
     for name, seq_path, frames in (("intra", e1, f"0:{n_phase}:5"), ("cross", e0, f"{n_phase}:{2 * n_phase}:5")):
         loc_dir = d.out / "localization" / name
-        seq = open_sequence(seq_path, frames=frames)
-        ids, q = sequence_descriptors(model, seq, loc_dir / "query_descriptors.npz")
+        # the default rule as a user runs it: the localize step's files, then a replay a person can step through
+        loc[name] = localize(map_path, str(seq_path), loc_dir,
+                             {"checkpoint": str(d.out / "train" / "best.pt"), "frames": frames, "reject": str(reject_dir),
+                              "labels": str(Path(seq_path) / "labels.csv"), "pr_public_grid": True, "device": str(d.dev),
+                              "overwrite": True})  # fmt: skip
+        write_viewer(loc_dir, overwrite=True)
+        # the other rules and threshold sets beside it, on the descriptors the step cached
+        ids, q = sequence_descriptors(model, open_sequence(seq_path, frames=frames), loc_dir / "query_descriptors.npz")
         labels = read_labels(Path(seq_path) / "labels.csv")
         decisions[name] = {}
         for decision in DECISIONS:  # the paper's rule (the default) first, the others beside it
@@ -379,7 +385,7 @@ def demo_localization(d: DemoRun, model, th: dict, topo) -> tuple[dict, dict, di
                 m: {k: summ[m][k] for k in ("pr_auc", "pr_auc_public_grid", "precision", "recall")}
                 for m in ("Bayes", "Bayes+R")
             }
-            if decision == FILTER_DEFAULTS["decision"]:  # the default rule's outputs, viewer and intervals
+            if decision == FILTER_DEFAULTS["decision"]:  # the default rule's per-frame answers: its intervals
                 frames_of[name] = {
                     m: (
                         np.asarray(topo.node_labels)[result["methods"][m]["node"]],
@@ -389,10 +395,6 @@ def demo_localization(d: DemoRun, model, th: dict, topo) -> tuple[dict, dict, di
                     )
                     for m in ("SI+R", "Bayes+R")
                 }
-                inputs = {"map": map_path, "sequence": str(Path(seq_path).resolve()), "frames": frames}
-                write_outputs(loc_dir, topo, result, {**summ, "inputs": inputs}, ids, labels)
-                write_viewer(loc_dir, overwrite=True)  # a replay a person can step through
-                loc[name] = summ
         threshold_sets[name] = compare_threshold_sets(topo, q, reject, ids, labels, model)
     loc["intervals"] = localization_intervals(frames_of, "Bayes+R", "SI+R", d.bootstrap)
     return loc, decisions, threshold_sets

@@ -108,7 +108,7 @@ def test_step_functions_take_their_options_by_keyword_with_the_yaml_defaults():
         assert all(p.kind is p.KEYWORD_ONLY for p in params[positional:]), fn.__name__
         for p in params[positional:]:
             key = renamed.get(p.name, p.name)
-            if key in conf and key not in ("device", "overwrite"):
+            if key in conf and key not in ("device", "overwrite", "data"):  # data: the inputs, not a setting
                 assert p.default == conf[key], (fn.__name__, p.name)  # one source: the YAML
 
 

@@ -376,7 +376,9 @@ def test_export_views_writes_a_checkpoint_that_describes_at_those_views_without_
     x = torch.rand(2, 3, 64, 64)
     with torch.no_grad():
         np.testing.assert_allclose(two(x).numpy(), net(views=2)(x).numpy(), atol=1e-6)
-    same = export(str(tmp_path / "two.pt"), tmp_path / "same.pt", {"format": "checkpoint"})  # views kept, nothing dropped
+    same = export(
+        str(tmp_path / "two.pt"), tmp_path / "same.pt", {"format": "checkpoint"}
+    )  # views kept, nothing dropped
     assert same["fingerprint"] == two.fingerprint
     cli = [sys.executable, "-m", "colonmapper.cli", "export", f"checkpoint={tmp_path / 'one.pt'}"]
     for args, message in (

@@ -156,7 +156,7 @@ def test_short_training_lowers_loss_and_improves_val_map(train_data, tmp_path):
         [str(train_data / "c0" / "covis.npz")],
         tmp_path,
         conf=CONF,
-        val_benchmark=str(train_data / "val.json"),
+        data={"val_benchmark": str(train_data / "val.json")},
         device="cpu",
     )
     h = res["history"]
@@ -329,7 +329,14 @@ def test_recipe_options_monitor_and_validation_overlap_warning(train_data, tmp_p
         "augment": {"enabled": True, "roll_deg": 90.0, "brightness": 0.2, "blur_p": 0.5},
     }
     with caplog.at_level(logging.INFO, logger="colonmapper.train.trainer"):
-        res = train(MODEL, covis, tmp_path / "a", conf=conf, val_benchmark=val, device="cpu", monitor={"held_out": val})
+        res = train(
+            MODEL,
+            covis,
+            tmp_path / "a",
+            conf=conf,
+            data={"val_benchmark": val, "monitor": {"held_out": val}},
+            device="cpu",
+        )
     # the validation benchmark of this fixture is drawn from the training exploration: said so
     assert "shares" in caplog.text and "validate on held-out sequences" in caplog.text
     assert "nothing frozen: freeze=layer1 applies to pretrained weights" in caplog.text
@@ -344,7 +351,7 @@ def test_recipe_options_monitor_and_validation_overlap_warning(train_data, tmp_p
             covis,
             tmp_path / "b",
             conf={**conf, "augment": {}},
-            val_benchmark=val,
+            data={"val_benchmark": val},
             device="cpu",
         )
     assert "frozen up to layer1: it holds pretrained weights" in caplog.text
@@ -487,9 +494,7 @@ def test_a_calibration_that_cannot_be_fitted_does_not_fail_the_training(train_da
     monkeypatch.setattr(trainer, "fit_thresholds", too_few)
     conf = {**CONF, "train": {"epochs": 1, "batch_size": 4}}
     with caplog.at_level(logging.WARNING):
-        res = trainer.train(
-            MODEL, [str(train_data / "c0" / "covis.npz")], tmp_path, conf=conf, val_benchmark=None, device="cpu"
-        )
+        res = trainer.train(MODEL, [str(train_data / "c0" / "covis.npz")], tmp_path, conf=conf, data=None, device="cpu")
     assert res["epochs"] == 1 and load_descriptor(tmp_path / "best.pt").thresholds is None
     assert "not calibrated (calibration needs at least 20" in caplog.text and "paper's thresholds" in caplog.text
     # one video, no validation: said, and no training loss reported as an mAP
@@ -565,7 +570,7 @@ def test_multisimilarity_loss_trains_and_is_recorded(train_data, tmp_path):
     e2[3] = torch.tensor([0.0, -1.0])
     assert float(hard) > float(ms(e2, None, tuple_pairs(1, 2))) > 0
     conf = {**CONF, "train": {"epochs": 2, "batch_size": 4, "loss": "multisimilarity"}}
-    res = train(MODEL, [str(train_data / "c0" / "covis.npz")], tmp_path, conf=conf, val_benchmark=str(train_data / "val.json"), device="cpu",
+    res = train(MODEL, [str(train_data / "c0" / "covis.npz")], tmp_path, conf=conf, data={"val_benchmark": str(train_data / "val.json")}, device="cpu",
                 resume=False)  # fmt: skip
     h = res["history"]
     assert all(np.isfinite(r["loss"]) and r["loss"] > 0 for r in h) and h[-1]["loss"] < h[0]["loss"]

@@ -36,11 +36,9 @@ def run(cfg: DictConfig) -> None:
         covis,
         cfg.out,
         conf=conf,
-        val_benchmark=cfg.data.val_benchmark,
+        data={"val_benchmark": cfg.data.val_benchmark, "monitor": monitor, "cross_covis": cross or None},
         device=cfg.device,
         resume="force" if str(cfg.resume) == "force" else bool(cfg.resume),
-        monitor=monitor,
-        cross_covis=cross or None,
         calibrate=bool(cfg.calibrate),
     )
     print(json.dumps({"best_val_map": res["best_val_map"], "chosen_by": res["chosen_by"], "epochs": res["epochs"]}))

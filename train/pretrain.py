@@ -118,10 +118,12 @@ def pretrain(
         [str(covis_file(d)) for d in train_dirs],
         out / "train",
         conf=conf["training"],
-        val_benchmark=str(val_path),
+        data={
+            "val_benchmark": str(val_path),
+            "monitor": monitor,
+            "cross_covis": [str(cross_covis_file(d)) for d in train_dirs if not d.name.endswith("_00")] or None,
+        },
         device=device,
         resume=resume,
-        monitor=monitor,
-        cross_covis=[str(cross_covis_file(d)) for d in train_dirs if not d.name.endswith("_00")] or None,
     )
     return out / "train" / "best.pt"

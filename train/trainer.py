@@ -623,25 +623,29 @@ def train(
     out: str | Path,
     *,
     conf: dict | None = None,
-    val_benchmark: str | None = None,
+    data: dict | None = None,
     device: str = "auto",
     resume: bool | str = True,
-    monitor: dict[str, str] | None = None,
-    cross_covis: list[str] | None = None,
     calibrate: bool = True,
 ) -> dict:
     """Train a descriptor; writes ``out/best.pt``, ``out/last.pt``, ``out/history.json`` and TensorBoard events.
 
-    ``val_benchmark`` chooses ``best.pt`` and stops early; it should hold frames the model never trains on
-    (a warning says when it shares frames with the training data). ``monitor``: name -> benchmark file,
-    evaluated after every epoch into the history (learning curves on held-out data), never used to choose.
-    ``cross_covis``: pairs across two training sequences (e.g. two explorations of one patient).
+    ``data``: the training data besides ``covis_files``, conf/train.yaml's ``data`` keys. ``val_benchmark``
+    chooses ``best.pt`` and stops early; it should hold frames the model never trains on (a warning says when it
+    shares frames with the training data). ``monitor``: name -> benchmark file, evaluated after every epoch into
+    the history (learning curves on held-out data), never used to choose. ``cross_covis``: pairs across two
+    training sequences (e.g. two explorations of one patient).
     ``resume``: continue ``out/last.pt`` when it exists, refusing a run whose model, data or settings differ
     (the keys are named); ``"force"`` continues anyway with a warning; ``False`` refuses an existing run.
     ``calibrate``: fit the mapping and localization thresholds of ``best.pt`` on the training data at the end
     (:func:`colonmapper.train.calibrate.calibrate`; ``calibration.json``, ``calibration.png``).
     """
-    run = _Training(model_conf, covis_files, out, conf, val_benchmark, device, resume, monitor, cross_covis)
+    data = dict(data or {})
+    unknown = sorted(set(data) - {"covis", "val_benchmark", "monitor", "cross_covis"})
+    if unknown:
+        raise ColonMapperError(f"data.{unknown[0]}: unknown key (expected val_benchmark, monitor or cross_covis)")
+    run = _Training(model_conf, covis_files, out, conf, data.get("val_benchmark"), device, resume, data.get("monitor"),
+                    data.get("cross_covis"))  # fmt: skip
     run.run()
     if calibrate:
         run.calibrate()
