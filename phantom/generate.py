@@ -189,6 +189,38 @@ def frame_label(region: str, flags: dict, retro: float, fluid_fraction: float) -
     return region
 
 
+def _render_frames(spec: ExplorationSpec, tmp: Path, todo: list[int], results: list, workers: int, name: str):
+    """Render the frames ``todo`` into ``results`` (by frame), on ``workers`` processes; each leaves its state file
+    in ``tmp``, so that a killed run resumes."""
+    if workers > 1 and todo:
+        ctx = mp.get_context("spawn")  # fork deadlocks on threads the parent holds (cv2, Embree)
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(spec, str(tmp))) as pool:
+            for r in progress(
+                pool.imap_unordered(_render_frame, todo, chunksize=8), total=len(todo), desc=f"render {name}"
+            ):
+                results[r[0]] = r
+    elif todo:
+        _init_worker(spec, str(tmp))
+        for k in progress(todo, desc=f"render {name}"):
+            results[k] = _render_frame(k)
+
+
+def _write_frame_tables(tmp: Path, patient, traj, ids: np.ndarray, results: list) -> None:
+    """``nuisances.csv`` (each frame's phase, position and nuisances) and ``labels.csv`` (its region label)."""
+    regions = patient.region_of(traj.s)
+    labels, rows = {}, io.StringIO()
+    w = csv.writer(rows, lineterminator="\n")
+    w.writerow(["frame", "phase", "s_mm", *NUISANCES, "bubbles_or_fluid"])
+    for j, k in enumerate(ids):
+        flags = {name: bool(traj.flags[name][k]) for name in NUISANCES}
+        flags["fluid"] = bool(results[j][3])
+        labels[int(k)] = frame_label(SEGMENTS[regions[k]], flags, traj.retro[k], results[j][4])
+        phase = "entry" if traj.phase[k] == 0 else "withdrawal"
+        w.writerow([int(k), phase, f"{traj.s[k]:.2f}", *[int(flags[name]) for name in NUISANCES], int(results[j][3])])
+    write_text_atomic(tmp / "nuisances.csv", rows.getvalue())
+    write_labels(tmp / "labels.csv", labels)
+
+
 def write_exploration(spec: ExplorationSpec, out: Path, workers: int = 2, overwrite: bool = False) -> dict:
     t0 = time.time()
     patient, deform, intr, traj, renderer, pools = _build(spec)
@@ -210,17 +242,7 @@ def write_exploration(spec: ExplorationSpec, out: Path, workers: int = 2, overwr
     todo = [k for k in ids.tolist() if results[k] is None]
     if len(todo) < n:
         logger.info("%s: resuming, %d of %d frames already rendered", out, n - len(todo), n)
-    if workers > 1 and todo:
-        ctx = mp.get_context("spawn")  # fork deadlocks on threads the parent holds (cv2, Embree)
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(spec, str(tmp))) as pool:
-            for r in progress(
-                pool.imap_unordered(_render_frame, todo, chunksize=8), total=len(todo), desc=f"render {out.name}"
-            ):
-                results[r[0]] = r
-    elif todo:
-        _init_worker(spec, str(tmp))
-        for k in progress(todo, desc=f"render {out.name}"):
-            results[k] = _render_frame(k)
+    _render_frames(spec, tmp, todo, results, workers, out.name)
     # the metadata of the complete rendering, then one rename into place
     results = [results[k] for k in ids]
     poses = np.stack([r[1] for r in results])
@@ -228,25 +250,7 @@ def write_exploration(spec: ExplorationSpec, out: Path, workers: int = 2, overwr
     # pose.txt: 16 comma-separated values per frame, column-major camera-to-world (C3VD v1)
     write_text_atomic(tmp / "pose.txt", "".join(",".join(f"{v:.6f}" for v in p.T.ravel()) + "\n" for p in poses))
     write_json_atomic(tmp / "intrinsics.json", {**intr, "depth_scale_mm": 100.0 / 65535.0})
-    regions = patient.region_of(traj.s)
-    labels, rows = {}, io.StringIO()
-    w = csv.writer(rows, lineterminator="\n")
-    w.writerow(["frame", "phase", "s_mm", *NUISANCES, "bubbles_or_fluid"])
-    for j, k in enumerate(ids):
-        flags = {name: bool(traj.flags[name][k]) for name in NUISANCES}
-        flags["fluid"] = bool(results[j][3])
-        labels[int(k)] = frame_label(SEGMENTS[regions[k]], flags, traj.retro[k], results[j][4])
-        w.writerow(
-            [
-                int(k),
-                "entry" if traj.phase[k] == 0 else "withdrawal",
-                f"{traj.s[k]:.2f}",
-                *[int(flags[name]) for name in NUISANCES],
-                int(results[j][3]),
-            ]
-        )
-    write_text_atomic(tmp / "nuisances.csv", rows.getvalue())
-    write_labels(tmp / "labels.csv", labels)
+    _write_frame_tables(tmp, patient, traj, ids, results)
     save_npz_atomic(
         tmp / "coverage.npz",
         frame_ids=ids,

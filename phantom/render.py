@@ -106,6 +106,58 @@ class Renderer:
             self._tri_cache[key] = grid_triangles(rows, cols)
         return self._tri_cache[key]
 
+    def _fluid(self, s_hit: np.ndarray, t_hit: np.ndarray) -> np.ndarray:
+        """Which hit points lie in a fluid pool: pools sit on the gravity-low side of the wall (world -y is down)."""
+        fluid = np.zeros(len(s_hit), bool)
+        for s0, half in self.fluid_pools:
+            near = np.abs(s_hit - s0) < half
+            if near.any():
+                n1 = self.patient.sample(self.patient.normal1, s_hit[near])
+                n2 = self.patient.sample(self.patient.normal2, s_hit[near])
+                low = np.arctan2(-n2[:, 1], -n1[:, 1])  # angle of world-down in the ring's frame
+                dth = np.angle(np.exp(1j * (t_hit[near] - low)))
+                depth_frac = 1 - np.abs(s_hit[near] - s0) / half
+                fluid[np.flatnonzero(near)[np.abs(dth) < 0.9 * depth_frac]] = True
+        return fluid
+
+    def _sensor(self, img: np.ndarray, flags: dict[str, bool], rng: np.random.Generator) -> np.ndarray:
+        """Linear radiance (H, W, 3) to the camera's 8-bit RGB: tone curve, the frame's artefacts, noise, gamma."""
+        h, w = self.fov.shape
+        gain = 1.4 * self.app.gain * (2.6 if flags.get("overexposed") else 0.3 if flags.get("underexposed") else 1.0)
+        img = 1 - np.exp(-gain * img)  # soft tone curve, highlights saturate like a real sensor
+        if flags.get("redout"):
+            red = np.array([0.95, 0.25, 0.18], np.float32)
+            img = cv2.GaussianBlur(img, (0, 0), 12) * 0.3 + red * (0.7 + 0.1 * rng.standard_normal((h, w, 1)))
+        if flags.get("motion_blur"):
+            k = int(rng.integers(5, 13))
+            ker = np.zeros((k, k), np.float32)
+            ker[k // 2] = 1.0 / k
+            M = cv2.getRotationMatrix2D(((k - 1) / 2, (k - 1) / 2), float(rng.uniform(0, 180)), 1.0)
+            ker = cv2.warpAffine(ker, M, (k, k))
+            img = cv2.filter2D(img, -1, ker / max(ker.sum(), 1e-6))
+        bubbles = flags.get("bubbles", False)
+        if bubbles:
+            for _ in range(int(rng.integers(6, 20))):
+                c = (int(rng.uniform(0.2, 0.8) * w), int(rng.uniform(0.5, 0.95) * h))
+                rad = int(rng.uniform(0.015, 0.06) * w) + 1
+                cv2.circle(img, c, rad, (0.95, 0.93, 0.85), 1, cv2.LINE_AA)
+                cv2.circle(img, (c[0] - rad // 3, c[1] - rad // 3), max(1, rad // 4), (1, 1, 1), -1, cv2.LINE_AA)
+        img = img + rng.normal(0, 0.008, img.shape).astype(np.float32)
+        img = np.clip(img, 0, 1) ** (1 / 1.6)
+        img[~self.fov] = 0
+        return (img * 255 + 0.5).astype(np.uint8)
+
+    def _coverage(self, dist: np.ndarray, s_hit: np.ndarray, t_hit: np.ndarray, flags: dict[str, bool]) -> np.ndarray:
+        """Wall bins (along the colon x around it) seen closer than ``COVER_MAX_DIST_MM``: the ground truth's
+        covisibility."""
+        cov_mask = dist < COVER_MAX_DIST_MM
+        sb = np.clip((s_hit[cov_mask] / COVER_DS_MM).astype(int), 0, self.n_s_bins - 1)
+        tb = np.clip((t_hit[cov_mask] / (2 * np.pi) * COVER_THETA_BINS).astype(int), 0, COVER_THETA_BINS - 1)
+        coverage = np.bincount(sb * COVER_THETA_BINS + tb, minlength=self.n_s_bins * COVER_THETA_BINS)
+        if flags.get("redout"):
+            coverage[:] = 0  # nothing recognisable is visible
+        return coverage
+
     def render(
         self, pose: np.ndarray, s_cam: float, t: float, flags: dict[str, bool], rng: np.random.Generator
     ) -> FrameOutput:
@@ -153,17 +205,7 @@ class Renderer:
             borderValue=0,
         ).reshape(-1, 3)[idx]
 
-        # fluid pools sit on the gravity-low side of the wall (world -y is down)
-        fluid = np.zeros(len(idx), bool)
-        for s0, half in self.fluid_pools:
-            near = np.abs(s_hit - s0) < half
-            if near.any():
-                n1 = self.patient.sample(self.patient.normal1, s_hit[near])
-                n2 = self.patient.sample(self.patient.normal2, s_hit[near])
-                low = np.arctan2(-n2[:, 1], -n1[:, 1])  # angle of world-down in the ring's frame
-                dth = np.angle(np.exp(1j * (t_hit[near] - low)))
-                depth_frac = 1 - np.abs(s_hit[near] - s0) / half
-                fluid[np.flatnonzero(near)[np.abs(dth) < 0.9 * depth_frac]] = True
+        fluid = self._fluid(s_hit, t_hit)
         if fluid.any():
             albedo[fluid] = np.array([0.78, 0.62, 0.28], np.float32) * (0.9 + 0.1 * albedo[fluid, :1] / 0.8)
 
@@ -176,38 +218,10 @@ class Renderer:
         img[idx] = lin
         img = img.reshape(h, w, 3) * self.vignette[..., None]
 
-        gain = 1.4 * self.app.gain * (2.6 if flags.get("overexposed") else 0.3 if flags.get("underexposed") else 1.0)
-        img = 1 - np.exp(-gain * img)  # soft tone curve, highlights saturate like a real sensor
-        if flags.get("redout"):
-            red = np.array([0.95, 0.25, 0.18], np.float32)
-            img = cv2.GaussianBlur(img, (0, 0), 12) * 0.3 + red * (0.7 + 0.1 * rng.standard_normal((h, w, 1)))
-        if flags.get("motion_blur"):
-            k = int(rng.integers(5, 13))
-            ker = np.zeros((k, k), np.float32)
-            ker[k // 2] = 1.0 / k
-            M = cv2.getRotationMatrix2D(((k - 1) / 2, (k - 1) / 2), float(rng.uniform(0, 180)), 1.0)
-            ker = cv2.warpAffine(ker, M, (k, k))
-            img = cv2.filter2D(img, -1, ker / max(ker.sum(), 1e-6))
-        bubbles = flags.get("bubbles", False)
-        if bubbles:
-            for _ in range(int(rng.integers(6, 20))):
-                c = (int(rng.uniform(0.2, 0.8) * w), int(rng.uniform(0.5, 0.95) * h))
-                rad = int(rng.uniform(0.015, 0.06) * w) + 1
-                cv2.circle(img, c, rad, (0.95, 0.93, 0.85), 1, cv2.LINE_AA)
-                cv2.circle(img, (c[0] - rad // 3, c[1] - rad // 3), max(1, rad // 4), (1, 1, 1), -1, cv2.LINE_AA)
-        img = img + rng.normal(0, 0.008, img.shape).astype(np.float32)
-        img = np.clip(img, 0, 1) ** (1 / 1.6)
-        img[~self.fov] = 0
-        rgb = (img * 255 + 0.5).astype(np.uint8)
-
+        rgb = self._sensor(img, flags, rng)
         depth = np.zeros(h * w, np.float32)
         depth[idx] = dist * (self.rays.reshape(-1, 3)[idx, 2])
-        cov_mask = dist < COVER_MAX_DIST_MM
-        sb = np.clip((s_hit[cov_mask] / COVER_DS_MM).astype(int), 0, self.n_s_bins - 1)
-        tb = np.clip((t_hit[cov_mask] / (2 * np.pi) * COVER_THETA_BINS).astype(int), 0, COVER_THETA_BINS - 1)
-        coverage = np.bincount(sb * COVER_THETA_BINS + tb, minlength=self.n_s_bins * COVER_THETA_BINS)
-        if flags.get("redout"):
-            coverage[:] = 0  # nothing recognisable is visible
+        coverage = self._coverage(dist, s_hit, t_hit, flags)
         return FrameOutput(
             rgb=rgb,
             depth_mm=depth.reshape(h, w),

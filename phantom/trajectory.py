@@ -64,20 +64,9 @@ def _events(rng: np.random.Generator, n: int, rate_per_100: float, length: tuple
     return out
 
 
-def make_trajectory(
-    rng: np.random.Generator,
-    length_mm: float,
-    frames_per_phase: int,
-    cfg: TrajectoryConfig,
-    fps: float = 10.0,
-    end_margin_mm: float = 45.0,
-) -> Trajectory:
-    n = int(frames_per_phase)
-    s_start, s_end = 35.0, length_mm - end_margin_mm
-    nz = {**_PHANTOM["nuisances"], **cfg.nuisances}
+def _entry(rng: np.random.Generator, n: int, s_start: float, s_end: float, cfg: TrajectoryConfig, nz: dict):
+    """The entry: monotone but irregular progress, with turns towards the wall (wall close-ups)."""
     rate = cfg.nuisance_rate
-
-    # entry: monotone but irregular progress
     speed = np.clip(1 + _smooth_noise(rng, n, 0.8, 3), 0.05, None) * cfg.entry_speed
     s_entry = s_start + (s_end - s_start) * np.cumsum(speed) / speed.sum()
     yaw_e = _smooth_noise(rng, n, np.deg2rad(cfg.jitter_deg), 1.5)
@@ -91,7 +80,11 @@ def make_trajectory(
         pitch_e += ramp * np.deg2rad(75) * np.sin(direction)
         off_e += ramp[:, None] * 0.65 * np.array([np.sin(direction), -np.cos(direction)])[None]
 
-    # withdrawal: slower, pauses, back-and-forth, looking around; ends with a retroflexion in the rectum
+    return s_entry, yaw_e, pitch_e, off_e, wall
+
+
+def _withdrawal(rng: np.random.Generator, n: int, s_end: float, cfg: TrajectoryConfig):
+    """The withdrawal: slower, pauses, back-and-forth, looking around; ends with a retroflexion in the rectum."""
     n_retro = int(round(n * cfg.retroflexion_fraction)) if cfg.retroflexion else 0
     n_w = n - n_retro
     s_retro = 60.0
@@ -119,10 +112,12 @@ def make_trajectory(
         off_w = np.r_[off_w, np.zeros((n_retro, 2))]
         retro_w = np.r_[retro_w, bend]
 
-    s = np.r_[s_entry, s_with]
-    N = len(s)
-    roll = np.cumsum(_smooth_noise(rng, N, np.deg2rad(cfg.roll_deg) / 10, 4))
-    offset = np.clip(np.r_[off_e, off_w], -0.75, 0.75)
+    return s_with, yaw_w, pitch_w, off_w, retro_w, n_w
+
+
+def _nuisance_flags(rng, n: int, n_w: int, wall, s_entry, s_with, nz: dict, rate: float) -> dict[str, np.ndarray]:
+    """Per frame, which nuisances it shows (the entry's wall close-ups given)."""
+    N = len(s_entry) + len(s_with)
     flags = {k: np.zeros(N, bool) for k in NUISANCES}
     flags["wall_closeup"][:n] = wall
     if nz["redout"]:
@@ -136,6 +131,29 @@ def make_trajectory(
         flags["overexposed"] = _events(rng, N, 0.4 * rate, (2, 5))
     if nz["underexposed"]:
         flags["underexposed"] = _events(rng, N, 0.4 * rate, (2, 5)) & ~flags["overexposed"]
+    return flags
+
+
+def make_trajectory(
+    rng: np.random.Generator,
+    length_mm: float,
+    frames_per_phase: int,
+    cfg: TrajectoryConfig,
+    fps: float = 10.0,
+    end_margin_mm: float = 45.0,
+) -> Trajectory:
+    n = int(frames_per_phase)
+    s_start, s_end = 35.0, length_mm - end_margin_mm
+    nz = {**_PHANTOM["nuisances"], **cfg.nuisances}
+    rate = cfg.nuisance_rate
+
+    s_entry, yaw_e, pitch_e, off_e, wall = _entry(rng, n, s_start, s_end, cfg, nz)
+    s_with, yaw_w, pitch_w, off_w, retro_w, n_w = _withdrawal(rng, n, s_end, cfg)
+    s = np.r_[s_entry, s_with]
+    N = len(s)
+    roll = np.cumsum(_smooth_noise(rng, N, np.deg2rad(cfg.roll_deg) / 10, 4))
+    offset = np.clip(np.r_[off_e, off_w], -0.75, 0.75)
+    flags = _nuisance_flags(rng, n, n_w, wall, s_entry, s_with, nz, rate)
     phase = np.r_[np.zeros(n, int), np.ones(N - n, int)]
     return Trajectory(
         phase=phase,
