@@ -340,28 +340,10 @@ def close_sweep_records(folder: Path | None) -> None:
         os.environ.pop(SWEEP_RECORDS, None)
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] in ("-h", "--help", "help"):
-        print(_usage())
-        return 0
-    if argv[0] in ("--version", "-V"):
-        print(f"colonmapper {__version__}")
-        return 0
-    cmd, rest = argv[0], argv[1:]
-    if cmd == "covis" and rest[:1] == ["suggest"]:
-        cmd, rest = "covis_suggest", rest[1:]
-    if cmd not in COMMANDS:
-        print(f"colonmapper: unknown command '{cmd}' (see 'colonmapper --help')", file=sys.stderr)
-        return 2
-    if rest[:1] in (["--help"], ["-h"]):
-        print(command_help(cmd))
-        return 0
-    module, fn, config_name, _ = COMMANDS[cmd]
-    verbose = any(a in ("verbose=true", "verbose=True", "+verbose=true") for a in rest)
-
+def _command_task(cmd: str, module: str, fn: str, config_name: str, verbose: bool, internal_error: list[bool]):
+    """The function Hydra runs for ``cmd``: the composed config checked, then the stage's CLI function called; a
+    user's error is one line and exit 2, a bug its traceback and exit 1 (a sweep's job records it instead)."""
     # Hydra and a stage's module load only now: --help, --version and a mistyped command answer at once
-    import hydra
     from omegaconf import DictConfig, OmegaConf
     from omegaconf.errors import OmegaConfBaseException
 
@@ -369,7 +351,6 @@ def main(argv: list[str] | None = None) -> int:
     from .runtime import setup_logging
     from .schema import check_options
 
-    internal_error: list[bool] = []
     name = cmd.replace("_", " ")
 
     def task(cfg: DictConfig) -> None:
@@ -431,12 +412,40 @@ def main(argv: list[str] | None = None) -> int:
             # the next command (or a sweep's next job) may write there; after a failure, replace what this one left
             release_output_dirs(failed=not done)
 
+    task.__name__ = cmd
+    return task
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0
+    if argv[0] in ("--version", "-V"):
+        print(f"colonmapper {__version__}")
+        return 0
+    cmd, rest = argv[0], argv[1:]
+    if cmd == "covis" and rest[:1] == ["suggest"]:
+        cmd, rest = "covis_suggest", rest[1:]
+    if cmd not in COMMANDS:
+        print(f"colonmapper: unknown command '{cmd}' (see 'colonmapper --help')", file=sys.stderr)
+        return 2
+    if rest[:1] in (["--help"], ["-h"]):
+        print(command_help(cmd))
+        return 0
+    module, fn, config_name, _ = COMMANDS[cmd]
+    verbose = any(a in ("verbose=true", "verbose=True", "+verbose=true") for a in rest)
+
+    internal_error: list[bool] = []  # the task's verdict: a bug (exit 1), not bad input (2)
+    task = _command_task(cmd, module, fn, config_name, verbose, internal_error)
+    import hydra  # only now: --help, --version and a mistyped command answer at once
+
+    name = cmd.replace("_", " ")
     register_resolvers()
     problem = _launcher_problem(rest) or _override_problem(config_name, rest)
     if problem:
         print(f"colonmapper {name}: error: {problem}", file=sys.stderr)
         return 2
-    task.__name__ = cmd
     app = hydra.main(version_base=None, config_path="pkg://colonmapper.conf", config_name=config_name)(task)
     saved = sys.argv
     sys.argv = [f"colonmapper {cmd}"] + rest

@@ -400,6 +400,29 @@ def demo_localization(d: DemoRun, model, th: dict, topo) -> tuple[dict, dict, di
     return loc, decisions, threshold_sets
 
 
+def training_record(model_conf: dict, history: list[dict]) -> dict:
+    """The summary's training part: the model, and per epoch its loss, validation mAP and time."""
+    return {
+        "model": model_conf,
+        "epochs": len(history),
+        "best_val_map": max(h["val_map"] for h in history),
+        "history": [{k: h[k] for k in ("epoch", "loss", "val_map", "seconds")} for h in history],
+    }
+
+
+def localization_numbers(loc: dict) -> dict:
+    """The summary's localization part: per query and method, PR area (also on the authors' grid) and the
+    operating point."""
+    return {
+        k: {
+            m: {kk: v[m][kk] for kk in ("pr_auc", "pr_auc_public_grid", "precision", "recall")}
+            for m in ("SI", "SI+R", "Bayes", "Bayes+R")
+        }
+        for k, v in loc.items()
+        if k != "intervals"
+    }
+
+
 def run_demo(out: str | Path, quick: bool = False, device: str = "auto", conf: dict | None = None) -> dict:
     """The whole pipeline on a phantom patient (``conf`` over conf/demo.yaml: patient_seed, image_size,
     frames_per_phase, train, colmap); writes ``report.md`` and ``summary.json`` under ``out`` and returns the
@@ -456,23 +479,11 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", conf: d
         "phantom": json.loads((out / "phantom" / "summary.json").read_text()),
         "covis": covis_row,
         "links": links,
-        "training": {
-            "model": model_conf,
-            "epochs": len(history),
-            "best_val_map": max(h["val_map"] for h in history),
-            "history": [{k: h[k] for k in ("epoch", "loss", "val_map", "seconds")} for h in history],
-        },
+        "training": training_record(model_conf, history),
         "retrieval": retrieval,
         "mapping": map_stats,
         "thresholds": threshold_summary(th),
-        "localization": {
-            k: {
-                m: {kk: v[m][kk] for kk in ("pr_auc", "pr_auc_public_grid", "precision", "recall")}
-                for m in ("SI", "SI+R", "Bayes", "Bayes+R")
-            }
-            for k, v in loc.items()
-            if k != "intervals"
-        },
+        "localization": localization_numbers(loc),
         "intervals": intervals,
         "decision_rules": decisions,
         "threshold_sets": threshold_sets,
@@ -542,7 +553,8 @@ def _links_lines(links: dict | None) -> list[str]:
     ]
 
 
-def render_report(s: dict, level: float) -> str:
+def _report_retrieval(s: dict) -> list[str]:
+    """The retrieval table."""
     r = s["retrieval"]
     lines = [
         "# ColonMapper demo report",
@@ -559,6 +571,12 @@ def render_report(s: dict, level: float) -> str:
         lines.append(
             f"| {m} | {i['mAP']:.3f} | {c['mAP']:.3f} | {i['mAP'] + c['mAP']:.3f} | {i['R@1']:.3f} | {c['R@1']:.3f} |"
         )
+    return lines
+
+
+def _report_covis_training(s: dict) -> list[str]:
+    """COLMAP covisibility, the cluster links and the training history."""
+    lines: list[str] = []
     cv = s["covis"]
     lines += [
         "",
@@ -576,6 +594,12 @@ def render_report(s: dict, level: float) -> str:
     ]
     for h in s["training"]["history"]:
         lines.append(f"| {h['epoch']} | {h['loss']:.4f} | {h['val_map']:.3f} | {h['seconds']:.0f} |")
+    return lines
+
+
+def _report_map_localization(s: dict) -> list[str]:
+    """The map, then localization by method and by decision rule."""
+    lines: list[str] = []
     mp = s["mapping"]
     lines += [
         "",
@@ -614,6 +638,12 @@ def render_report(s: dict, level: float) -> str:
             + " | ".join(f"{r['Bayes']['pr_auc']:.3f} / {r['Bayes+R']['pr_auc']:.3f}" for r in v.values())
             + " |"
         )
+    return lines
+
+
+def _report_thresholds(s: dict) -> list[str]:
+    """The thresholds used and the threshold sets compared."""
+    lines: list[str] = []
     th = s["thresholds"]
     lines += [
         "",
@@ -636,6 +666,12 @@ def render_report(s: dict, level: float) -> str:
                 + " |"
             )
     lines += ["", "![calibration](train/calibration.png)"]
+    return lines
+
+
+def _report_intervals(s: dict, level: float) -> list[str]:
+    """The paired differences, and the held-out cohort where the suite ran."""
+    lines: list[str] = []
     lines += ["", f"## Differences with their {level:.0%} paired intervals", "",
               "Blocks of consecutive queries (frames) resampled; a difference is a claim only where its interval "
               "excludes 0.", "", "| difference | on | value [interval], verdict |", "|---|---|---|"]  # fmt: skip
@@ -654,6 +690,12 @@ def render_report(s: dict, level: float) -> str:
         for pair, metrics in su["comparisons"].items():
             for key in ("retrieval.intra.mAP", "retrieval.cross.mAP", "localization.all.Bayes+R.pr_auc"):
                 lines.append(f"- {pair}, {key}: {describe_difference(metrics[key])}")
+    return lines
+
+
+def _report_figures(s: dict) -> list[str]:
+    """The figures, the viewers and the stage times."""
+    lines: list[str] = []
     lines += [
         "",
         "![PR intra](localization/intra/pr.png) ![PR cross](localization/cross/pr.png)",
@@ -666,7 +708,14 @@ def render_report(s: dict, level: float) -> str:
         "Stage times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in s["timings_s"].items()),
         "",
     ]
-    return "\n".join(lines)
+    return lines
+
+
+def render_report(s: dict, level: float) -> str:
+    """The demo's report.md: every number of ``s`` (its summary) in tables, with the figures."""
+    sections = (_report_retrieval(s), _report_covis_training(s), _report_map_localization(s), _report_thresholds(s),
+                _report_intervals(s, level), _report_figures(s))  # fmt: skip
+    return "\n".join(line for section in sections for line in section)
 
 
 def run(cfg: DictConfig) -> None:

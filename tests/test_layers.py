@@ -109,7 +109,7 @@ def test_another_stage_is_used_through_its_package():
 #: function-level imports of the package's own modules, each for a measured reason (docs/architecture.md, "Lazy
 #: imports"): torch stays out of the ONNX path and of ``--help``; a new one needs its reason there and here
 LAZY_OWN_IMPORTS = {
-    ("colonmapper/cli.py", "main"): 3,  # --help, --version and a mistyped command answer before numpy loads
+    ("colonmapper/cli.py", "_command_task"): 3,  # --help, --version and a mistyped command answer before numpy loads
     ("colonmapper/suite/measure.py", "open_untrained"): 2,  # torch only when the untrained row is asked for
     ("models/describer.py", "open_describer"): 1,  # torch only for a checkpoint (an ONNX file describes without it)
     ("models/describer.py", "describe_array"): 1,  # as above
@@ -143,3 +143,41 @@ def test_function_level_imports_of_own_modules_are_the_listed_ones():
     assert found == LAZY_OWN_IMPORTS, "function-level imports of colonmapper modules changed: " + ", ".join(
         f"{f}:{fn} {n}" for (f, fn), n in sorted(set(found.items()) ^ set(LAZY_OWN_IMPORTS.items()))
     )
+
+
+def test_no_library_function_is_longer_than_80_lines():
+    """A function a person must read whole to change is split where its parts have names."""
+    long = []
+    for folder in ["colonmapper", *STAGES]:
+        for f in sorted((ROOT / folder).rglob("*.py")):
+            for fn in ast.walk(ast.parse(f.read_text())):
+                if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)) and fn.end_lineno - fn.lineno + 1 > 80:
+                    long.append(f"{f.relative_to(ROOT)}:{fn.lineno} {fn.name} ({fn.end_lineno - fn.lineno + 1} lines)")
+    assert not long, "functions over 80 lines: " + ", ".join(long)
+
+
+def test_no_step_function_takes_more_than_8_parameters():
+    import inspect
+
+    from colonmapper.colmap_covis import reconstruct_all
+    from colonmapper.demo import run_demo
+    from colonmapper.evaluation import evaluate
+    from colonmapper.localization import localize
+    from colonmapper.localization.live import live
+    from colonmapper.mapping import map_canonical, map_sequence
+    from colonmapper.mapping.convert import convert
+    from colonmapper.mapping.labelling import label
+    from colonmapper.mapping.link import link
+    from colonmapper.mapping.suggest import suggest_links
+    from colonmapper.models.export import export
+    from colonmapper.models.step import extract
+    from colonmapper.phantom import generate
+    from colonmapper.suite import run_suite
+    from colonmapper.train import train
+    from colonmapper.train.calibrate import calibrate
+    from colonmapper.train.pretrain import pretrain
+
+    steps = [reconstruct_all, run_demo, evaluate, localize, live, map_canonical, map_sequence, convert, label, link,
+             suggest_links, export, extract, generate, run_suite, train, calibrate, pretrain]  # fmt: skip
+    wide = {f.__name__: n for f in steps if (n := len(inspect.signature(f).parameters)) > 8}
+    assert not wide, f"step functions with more than 8 parameters: {wide}"
