@@ -22,7 +22,7 @@ import numpy as np  # noqa: E402
 from _common import report  # noqa: E402
 
 from colonmapper.colmap_covis import default_conf, reconstruct_sequence  # noqa: E402
-from colonmapper.data.calibration import (
+from colonmapper.data import (
     project_opencv_fisheye,
     read_calibration,  # noqa: E402
     scaramuzza_from_equidistant,
@@ -49,7 +49,7 @@ C3VD_CFHQ190L = [
 
 def phantom_error(fitted: list[float], true: dict) -> float:
     """Worst pixel distance between the phantom's true camera and a fitted OPENCV_FISHEYE over its FOV."""
-    from colonmapper.phantom.camera import pixel_rays, project
+    from colonmapper.phantom import pixel_rays, project
 
     rays, valid = pixel_rays(true)
     r = rays[valid].astype(np.float64)

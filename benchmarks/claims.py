@@ -38,8 +38,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import report, suite_metrics, untuned_checkpoint  # noqa: E402
 
 from colonmapper.conf import load_conf, merge_conf  # noqa: E402
-from colonmapper.evaluation import paired_difference  # noqa: E402
-from colonmapper.evaluation.bootstrap import full_selection  # noqa: E402
+from colonmapper.evaluation import (
+    full_selection,  # noqa: E402
+    paired_difference,  # noqa: E402
+)
 from colonmapper.suite import (  # noqa: E402
     LOC_GROUPS,
     lengths_of,
@@ -49,8 +51,12 @@ from colonmapper.suite import (  # noqa: E402
     retrieval_stat,
     run_suite,
 )
-from colonmapper.train import train  # noqa: E402
-from colonmapper.train.pretrain import covis_file, cross_covis_file, prepare_cohort  # noqa: E402
+from colonmapper.train import (  # noqa: E402
+    covis_file,
+    cross_covis_file,
+    prepare_cohort,
+    train,  # noqa: E402
+)
 
 START = "start"  # the claims' name for the untrained start, whichever it is
 STARTS = {"phantom": "shipped phantom backbone (no training)", "imagenet": "untuned ImageNet network (no training)"}

@@ -30,20 +30,24 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import report  # noqa: E402
 
 from colonmapper.colmap_covis import default_conf as covis_default  # noqa: E402
-from colonmapper.colmap_covis import reconstruct_all  # noqa: E402
-from colonmapper.colmap_covis.covisibility import load_covis  # noqa: E402
+from colonmapper.colmap_covis import (
+    load_covis,  # noqa: E402
+    reconstruct_all,  # noqa: E402
+)
 from colonmapper.data import open_sequence, resolve_mask  # noqa: E402
-from colonmapper.evaluation.run import untrained_model  # noqa: E402
-from colonmapper.mapping.link import (  # noqa: E402
+from colonmapper.evaluation import untrained_model  # noqa: E402
+from colonmapper.mapping import (  # noqa: E402
+    build_matcher,  # noqa: E402
     confidence,
-    default_conf,
     link_curve,
+    link_default_conf,
     link_sequence,
     pr_figure,
 )
-from colonmapper.mapping.matchers import build_matcher  # noqa: E402
-from colonmapper.models import load_descriptor  # noqa: E402
-from colonmapper.models.networks import phantom_weights  # noqa: E402
+from colonmapper.models import (
+    load_descriptor,  # noqa: E402
+    phantom_weights,  # noqa: E402
+)
 from colonmapper.phantom import generate_cohort  # noqa: E402
 from colonmapper.pr import at_threshold  # noqa: E402
 
@@ -53,7 +57,7 @@ VARIANTS = {
     "+ verification": {"descriptor": 1.0, "verification": 1.0},
     "+ verification + temporal": {"descriptor": 1.0, "verification": 1.0, "temporal": 0.5},
     "+ verification + mirror": {"descriptor": 1.0, "verification": 1.0, "mirror": 0.5},
-    "all (default)": dict(default_conf["weights"]),
+    "all (default)": dict(link_default_conf["weights"]),
 }
 
 
@@ -96,7 +100,7 @@ class SharedMatcher:
 
     def __init__(self, covis_path: Path):
         seq = open_sequence(load_covis(covis_path)["sequence"])
-        self.matcher = build_matcher(dict(default_conf["matcher"]), resolve_mask("auto", seq), "cpu")
+        self.matcher = build_matcher(dict(link_default_conf["matcher"]), resolve_mask("auto", seq), "cpu")
         self.counts: dict[tuple[bytes, bytes], int] = {}
 
     def __call__(self, img0: np.ndarray, img1: np.ndarray) -> int:
@@ -127,7 +131,7 @@ def row(patients: str, dname: str, vname: str, pairs: list[dict], weights: dict)
     truth = np.array([p["truth"] for p in pairs])
     scores = np.array([confidence(p, weights) for p in pairs])
     curve = link_curve(scores, truth)
-    at = at_threshold(scores, truth, default_conf["threshold"])
+    at = at_threshold(scores, truth, link_default_conf["threshold"])
     r95, t95 = max_recall_at(curve, 0.95)
     return {
         "patients": patients,
@@ -197,7 +201,7 @@ def main() -> None:
         rows,
         {
             "patient_sets": sets,
-            "conf": default_conf,
+            "conf": link_default_conf,
             "note": "ColonSLAM reports 0.90 precision / 0.70 recall relating submaps on EndoMapper: their data, not ours",
         },
     )

@@ -18,8 +18,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import report  # noqa: E402
 
 from colonmapper.data import open_sequence, read_labels  # noqa: E402
-from colonmapper.localization import DECISIONS  # noqa: E402
-from colonmapper.localization.run import evaluate_localization, localize_descriptors  # noqa: E402
+from colonmapper.localization import (  # noqa: E402
+    DECISIONS,  # noqa: E402
+    evaluate_localization,
+    localize_descriptors,
+)
 from colonmapper.mapping import load_map  # noqa: E402
 from colonmapper.models import describe_images, load_descriptor, load_store  # noqa: E402
 from colonmapper.thresholds import paper_thresholds  # noqa: E402

@@ -35,9 +35,13 @@ from colonmapper.conf import load_conf, merge_conf  # noqa: E402
 from colonmapper.mining import build_index  # noqa: E402
 from colonmapper.models import load_descriptor, save_checkpoint  # noqa: E402
 from colonmapper.suite import run_suite  # noqa: E402
-from colonmapper.train import train  # noqa: E402
-from colonmapper.train.pretrain import covis_file, cross_covis_file, prepare_cohort  # noqa: E402
-from colonmapper.train.trainer import ImageBank  # noqa: E402
+from colonmapper.train import (  # noqa: E402
+    ImageBank,  # noqa: E402
+    covis_file,
+    cross_covis_file,
+    prepare_cohort,
+    train,  # noqa: E402
+)
 
 # name -> (model overrides, training overrides)
 ROWS = {

@@ -38,20 +38,26 @@ from _common import RESULTS, report  # noqa: E402
 
 from colonmapper.conf import merge_conf  # noqa: E402
 from colonmapper.data import FrameCache  # noqa: E402
-from colonmapper.evaluation import merge_benchmarks, save_benchmark  # noqa: E402
-from colonmapper.evaluation.benchmark import build_groundtruth_benchmark  # noqa: E402
-from colonmapper.evaluation.retrieval import benchmark_similarity, retrieval_metrics  # noqa: E402
-from colonmapper.evaluation.run import handcrafted_describer, model_describer, untrained_model  # noqa: E402
+from colonmapper.evaluation import (  # noqa: E402  # noqa: E402  # noqa: E402
+    benchmark_similarity,
+    build_groundtruth_benchmark,  # noqa: E402
+    handcrafted_describer,
+    merge_benchmarks,
+    model_describer,
+    retrieval_metrics,
+    save_benchmark,
+    untrained_model,
+)
 from colonmapper.mapping import SiftMatcher  # noqa: E402
 from colonmapper.models import load_descriptor  # noqa: E402
-from colonmapper.train import train  # noqa: E402
-from colonmapper.train.pretrain import (
+from colonmapper.train import (
     RECIPE_AUGMENT,
     covis_file,
     cross_covis_file,
     held_out_benchmark,  # noqa: E402
     prepare_cohort,
     pretrain,
+    train,  # noqa: E402
 )
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"

@@ -34,15 +34,16 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import report  # noqa: E402
 
-from colonmapper.colmap_covis import read_cluster_links, write_pairs_csv  # noqa: E402
-from colonmapper.colmap_covis.covisibility import cluster_links_from_groundtruth, load_covis  # noqa: E402
+from colonmapper.colmap_covis import cluster_links_from_groundtruth, load_covis, read_cluster_links, write_pairs_csv  # noqa: E402  # noqa: E402
 from colonmapper.conf import load_conf  # noqa: E402
 from colonmapper.demo import demo_train_conf  # noqa: E402
-from colonmapper.evaluation.run import evaluate  # noqa: E402
-from colonmapper.mapping.link import link  # noqa: E402
+from colonmapper.evaluation import evaluate  # noqa: E402
+from colonmapper.mapping import link  # noqa: E402
 from colonmapper.mining import build_index, negative_mask  # noqa: E402
-from colonmapper.models import read_checkpoint  # noqa: E402
-from colonmapper.models.networks import phantom_weights  # noqa: E402
+from colonmapper.models import (
+    phantom_weights,  # noqa: E402
+    read_checkpoint,  # noqa: E402
+)
 from colonmapper.train import train  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -31,10 +31,14 @@ from _common import report  # noqa: E402
 
 from colonmapper.colmap_covis import default_conf as covis_default  # noqa: E402
 from colonmapper.colmap_covis import reconstruct_all  # noqa: E402
-from colonmapper.mapping.link import confidence, default_conf, link_curve, link_sequence, pr_figure  # noqa: E402
-from colonmapper.mapping.verifier import (  # noqa: E402
+from colonmapper.mapping import (  # noqa: E402  # noqa: E402
     choose_threshold,
+    confidence,
     fit_verifier,
+    link_curve,
+    link_default_conf,
+    link_sequence,
+    pr_figure,
     probability,
     save_verifier,
 )
@@ -138,14 +142,14 @@ def main() -> None:
     seeds = {k: [int(s) for s in getattr(args, k).split(",")] for k in ("train", "val", "test")}
     describer = load_descriptor(phantom_weights(), "cpu")
     pairs = {k: cohort_pairs(v, args.candidates, describer) for k, v in seeds.items()}
-    ks = sorted({min(default_conf["candidates"], args.candidates), args.candidates})
+    ks = sorted({min(link_default_conf["candidates"], args.candidates), args.candidates})
     rows, curves, verifiers, kept, differences = [], {}, {}, {}, {}
     for k in ks:
         split = {s: {i: with_candidates(p, k) for i, p in pairs[s].items()} for s in pairs}
         train = [p for ps in split["train"].values() for p in ps]
         verifier = fit_verifier(train, np.array([p["truth"] for p in train]))
         rules = {
-            "hand-set weights": lambda ps: np.array([confidence(p, default_conf["weights"]) for p in ps]),
+            "hand-set weights": lambda ps: np.array([confidence(p, link_default_conf["weights"]) for p in ps]),
             "learned verifier": lambda ps, v=verifier: probability(v, ps),
         }
         for name, rule in rules.items():

@@ -26,11 +26,13 @@ from _common import RESULTS, report  # noqa: E402
 
 from colonmapper.conf import load_conf  # noqa: E402
 from colonmapper.data import open_sequence  # noqa: E402
-from colonmapper.evaluation.loops import loop_closure_scores  # noqa: E402
-from colonmapper.localization.live import live  # noqa: E402
-from colonmapper.localization.run import localize_descriptors  # noqa: E402
+from colonmapper.evaluation import loop_closure_scores  # noqa: E402
+from colonmapper.localization import (
+    live,  # noqa: E402
+    localize_descriptors,  # noqa: E402
+)
 from colonmapper.mapping import load_map, map_sequence  # noqa: E402
-from colonmapper.models.describer import describe_array, extract_all, open_describer  # noqa: E402
+from colonmapper.models import describe_array, extract_all, open_describer  # noqa: E402
 from colonmapper.suite import prepare_cohort  # noqa: E402
 from colonmapper.thresholds import filter_params, resolve_thresholds  # noqa: E402
 
@@ -139,8 +141,7 @@ def r50_rows(patient, tmp: Path) -> list[dict]:
     """The paper's descriptor at its input, with random weights (no ImageNet here: the cost is the same)."""
     import torch
 
-    from colonmapper.models import build_model
-    from colonmapper.models.checkpoint import save_checkpoint
+    from colonmapper.models import build_model, save_checkpoint
     from colonmapper.thresholds import paper_thresholds
 
     torch.manual_seed(0)

@@ -45,7 +45,7 @@ def main(frames_per_phase: int = 300, size: int = 256) -> None:  # the demo's ph
             {"pair": f"gap {gap}", "median_inliers": float(np.median(v)), "p10_inliers": float(np.percentile(v, 10))}
         )
     # unrelated = no common tissue by ground truth (phantom coverage), not merely far apart in time
-    from colonmapper.phantom.covisibility import covisibility, load_coverage
+    from colonmapper.phantom import covisibility, load_coverage
 
     cov_ids, occ = load_coverage(e, min_fraction=0.001)
     row = {int(f): i for i, f in enumerate(cov_ids)}

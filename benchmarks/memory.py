@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from _common import RESULTS, report  # noqa: E402
 
-from colonmapper.data.labels import read_labels, write_labels  # noqa: E402
+from colonmapper.data import read_labels, write_labels  # noqa: E402
 from colonmapper.evaluation import save_benchmark  # noqa: E402
 from colonmapper.models import DescriptorNet, save_checkpoint  # noqa: E402
 from colonmapper.phantom import generate  # noqa: E402

@@ -25,8 +25,11 @@ from _common import report  # noqa: E402
 
 from colonmapper.data import open_sequence  # noqa: E402
 from colonmapper.evaluation import untrained_model  # noqa: E402
-from colonmapper.models import resolve_checkpoint  # noqa: E402
-from colonmapper.models.describer import describe_array, open_describer  # noqa: E402
+from colonmapper.models import (  # noqa: E402
+    describe_array,
+    open_describer,
+    resolve_checkpoint,  # noqa: E402
+)
 from colonmapper.suite import default_conf, prepare_cohort  # noqa: E402
 
 STEP = 8  # frames between a frame and its "a little later" neighbour

@@ -18,8 +18,14 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from _common import best_of, report  # noqa: E402
 
-from colonmapper.models import DescriptorNet, export_onnx, load_descriptor, save_checkpoint  # noqa: E402
-from colonmapper.models.describer import describe_array, open_describer  # noqa: E402
+from colonmapper.models import (  # noqa: E402  # noqa: E402
+    DescriptorNet,
+    describe_array,
+    export_onnx,
+    load_descriptor,
+    open_describer,
+    save_checkpoint,
+)
 
 
 def main() -> None:

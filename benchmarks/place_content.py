@@ -31,10 +31,14 @@ from _common import report  # noqa: E402
 from nuisance import model_arguments, open_model  # noqa: E402
 
 from colonmapper.data import open_sequence, read_labels  # noqa: E402
-from colonmapper.models.describer import describe_array  # noqa: E402
-from colonmapper.phantom.appearance import bake_atlas  # noqa: E402
-from colonmapper.phantom.covisibility import covisibility, load_coverage  # noqa: E402
-from colonmapper.phantom.geometry import SEGMENTS, make_patient  # noqa: E402
+from colonmapper.models import describe_array  # noqa: E402
+from colonmapper.phantom import (  # noqa: E402  # noqa: E402
+    SEGMENTS,
+    bake_atlas,  # noqa: E402
+    covisibility,
+    load_coverage,
+    make_patient,
+)
 from colonmapper.suite import default_conf, prepare_cohort  # noqa: E402
 
 WINDOW_MM = 20.0  # about the stretch of wall one frame sees at the phantom's 256 px, 110 degree camera

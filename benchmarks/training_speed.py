@@ -26,7 +26,7 @@ def main(size: int = 128, queries: int = 4, steps: int = 6) -> None:
     from colonmapper.colmap_covis import groundtruth_covis, save_covis
     from colonmapper.mining import build_index, mine, sample_queries
     from colonmapper.models import DescriptorNet
-    from colonmapper.train.trainer import ImageBank, describe_bank
+    from colonmapper.train import ImageBank, describe_bank
 
     tmp = Path(tempfile.mkdtemp())
     ph = render(tmp / "p", explorations=1, reject={"count": 0, "seed_offset": 1000})

@@ -22,9 +22,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import report  # noqa: E402
 
 from colonmapper.conf import load_conf  # noqa: E402
-from colonmapper.models.store import resolve_checkpoint  # noqa: E402
-from colonmapper.train.calibrate import calibrate  # noqa: E402
-from colonmapper.train.pretrain import covis_file, prepare_cohort  # noqa: E402
+from colonmapper.models import resolve_checkpoint  # noqa: E402
+from colonmapper.train import (  # noqa: E402
+    calibrate,  # noqa: E402
+    covis_file,
+    prepare_cohort,
+)
 
 
 def main() -> None:

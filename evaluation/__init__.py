@@ -18,9 +18,23 @@ from .benchmark import (
 from .bootstrap import describe_difference, full_selection, paired_difference
 from .localization_pr import best_lag, pr_curve, pr_curve_public_grid, precision_recall_at, shift_agreement
 from .metrics import average_precision, mean_average_precision, recall_at_k, recall_per_query, similarity_matrix
-from .retrieval import CENTERING, benchmark_similarity, center_by_sequence, check_center, evaluate_benchmark
+from .retrieval import (
+    CENTERING,
+    benchmark_similarity,
+    center_by_sequence,
+    check_center,
+    evaluate_benchmark,
+    retrieval_metrics,
+)
 
-_LAZY = {"evaluate": "run", "model_describer": "run", "untrained_model": "run", "BagOfSiftWords": "handcrafted"}
+_LAZY = {
+    "evaluate": "run",
+    "model_describer": "run",
+    "untrained_model": "run",
+    "handcrafted_describer": "run",
+    "BagOfSiftWords": "handcrafted",
+    "loop_closure_scores": "loops",
+}
 
 __all__ = [
     "average_precision",
@@ -46,6 +60,7 @@ __all__ = [
     "center_by_sequence",
     "check_center",
     "evaluate_benchmark",
+    "retrieval_metrics",
     *_LAZY,
 ]
 

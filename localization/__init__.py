@@ -17,11 +17,13 @@ from .bayes import (
     single_image,
     single_image_rejected,
 )
+from .live import live
 from .run import METHODS, evaluate_localization, localize_descriptors, method_rejected, write_outputs
 from .step import localize
 from .viewer import write_viewer
 
 __all__ = [
+    "live",
     "FILTER_DEFAULTS",
     "method_rejected",
     "write_outputs",
