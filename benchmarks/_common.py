@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import platform
+import sys
 import time
 from datetime import date
 from pathlib import Path
@@ -63,10 +64,20 @@ def report(name: str, rows: list[dict], extra: dict | None = None) -> None:
     print("-+-".join("-" * w for w in widths))
     for r in rows:
         print(" | ".join(_fmt(r.get(k)).ljust(w) for k, w in zip(keys, widths)))
-    RESULTS.mkdir(parents=True, exist_ok=True)
+    results = results_dir()
+    results.mkdir(parents=True, exist_ok=True)
     out = {"benchmark": name, "date": date.today().isoformat(), "machine": machine(), "rows": rows, **(extra or {})}
-    (RESULTS / f"{name}.json").write_text(json.dumps(out, indent=2) + "\n")
-    print(f"wrote {RESULTS / (name + '.json')}")
+    (results / f"{name}.json").write_text(json.dumps(out, indent=2) + "\n")
+    print(f"wrote {results / (name + '.json')}")
+
+
+def results_dir() -> Path:
+    """Where the running script's results go: ``benchmarks/results``, or an archived experiment's own ``results/``
+    (``experiments/<topic>/results``)."""
+    main = Path(getattr(sys.modules.get("__main__"), "__file__", "") or ".").resolve()
+    if main.parent.parent.name == "experiments":
+        return main.parent / "results"
+    return RESULTS
 
 
 def _fmt(v) -> str:

@@ -4,7 +4,7 @@ positives, same- against other-sequence negatives, NetVLAD against GeM.
 Every row fine-tunes the shipped phantom backbone (ResNet-18 + GeM, 160 px) the same way: the pretraining cohort's
 first patients (conf/pretrain.yaml's, two explorations each with their cross-exploration positives), the same
 queries, steps and seeds, BatchNorm statistics fixed and learning rate 2e-5 (the fine-tune that cost least on the
-validation patients: benchmarks/heads.py, ``heads_bn``); the paper's recipe is hard positives, same-sequence
+validation patients: experiments/heads/heads.py, ``heads_bn``); the paper's recipe is hard positives, same-sequence
 negatives and GeM, and each other row changes one of them. Three seeds per row; the suite scores every
 checkpoint on the test patients (retrieval, localization, the descriptor's diagnostics). A claim is the difference
 of the seed-averaged metric, with a paired bootstrap interval (patients and blocks of frames resampled, the same

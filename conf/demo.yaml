@@ -20,10 +20,10 @@ train:
   epochs: 4
   batch_size: 4
   lr: 1.0e-4
-  input_size: 160       # the shipped backbone's input (benchmarks/backbones.py)
+  input_size: 160       # the shipped backbone's input (experiments/backbones/backbones.py)
   positive: easy        # benchmarks/learning.py: hard positives undo the pretrained start on held-out patients
   pretrained: phantom   # the shipped phantom-pretrained ResNet-18 (models/weights); none: from scratch
-  views: 2              # describe at 0 and 180 degrees, as the shipped backbone does (benchmarks/rotations.py)
+  views: 2              # describe at 0 and 180 degrees, as the shipped backbone does (experiments/describe_time/rotations.py)
   augment: false
 bootstrap:
   samples: 2000         # one patient's queries: more resamples than the suite's cohort needs

@@ -26,7 +26,7 @@ model:
   aggregation: gem
   input_size: [160, 160]
   pretrained: phantom_v2
-  bn_statistics: fixed   # the start's BatchNorm statistics kept (benchmarks/heads.py: re-estimating them costs held-out mAP)
+  bn_statistics: fixed   # the start's BatchNorm statistics kept (experiments/heads/heads.py: re-estimating them costs held-out mAP)
 training:
   # easy positives: from random weights the hard ones did not fit (the loss stayed at the margin over 600 steps
   # on 4 phantom patients); easy ones do, as a curriculum before the paper's hard fine-tuning

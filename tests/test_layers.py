@@ -183,11 +183,11 @@ def test_no_step_function_takes_more_than_8_parameters():
     assert not wide, f"step functions with more than 8 parameters: {wide}"
 
 
-def test_benchmarks_use_the_stages_packages_only():
+def test_benchmarks_and_experiments_use_the_stages_packages_only():
     """A benchmark reads a stage through what its package exports (``from colonmapper.mapping import link``), as
     the stages read each other: a reach into a module is a contract the stage never offered."""
     bad = []
-    for f in sorted((ROOT / "benchmarks").glob("*.py")):
+    for f in sorted((ROOT / "benchmarks").glob("*.py")) + sorted((ROOT / "experiments").glob("*/*.py")):
         for node in ast.walk(ast.parse(f.read_text())):
             names = [node.module] if isinstance(node, ast.ImportFrom) and node.module else []
             names += [a.name for a in node.names] if isinstance(node, ast.Import) else []
@@ -198,17 +198,20 @@ def test_benchmarks_use_the_stages_packages_only():
     assert not bad, "benchmarks reaching into a stage's modules:\n" + "\n".join(bad)
 
 
-def test_every_benchmark_imports():
+def test_every_benchmark_and_experiment_imports():
     """Every name a benchmark imports exists (a renamed export breaks the benchmark, not only its next run)."""
     import importlib.util
     import sys
 
-    sys.path.insert(0, str(ROOT / "benchmarks"))
+    scripts = sorted((ROOT / "benchmarks").glob("*.py")) + sorted((ROOT / "experiments").glob("*/*.py"))
+    assert len(scripts) > 30
+    saved = list(sys.path)
     try:
-        for f in sorted((ROOT / "benchmarks").glob("*.py")):
+        for f in scripts:
+            sys.path[:] = [str(ROOT / "benchmarks"), str(f.parent), *saved]  # _common, and a study's siblings
             spec = importlib.util.spec_from_file_location(f"benchmark_{f.stem}", f)
             module = sys.modules[spec.name] = importlib.util.module_from_spec(spec)  # a dataclass looks itself up
             spec.loader.exec_module(module)
             del sys.modules[spec.name]
     finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
+        sys.path[:] = saved

@@ -33,6 +33,9 @@ def test_a_changed_number_changes_the_generated_doc(tmp_path):
 def test_each_result_names_the_benchmark_that_wrote_it():
     bench = ROOT / "benchmarks"
     assert results_doc.script_of("learning_only") == bench / "learning.py"
-    assert results_doc.script_of("patient_finetune_verified_val") == bench / "patient_finetune.py"
-    assert results_doc.script_of("backbones_v6_val") == bench / "backbones.py"
+    topic = ROOT / "experiments" / "patient_finetune"
+    assert results_doc.script_of("patient_finetune_verified_val", topic) == topic / "patient_finetune.py"
+    assert results_doc.script_of("backbones_v6_val", ROOT / "experiments" / "backbones") == (
+        ROOT / "experiments" / "backbones" / "backbones.py"
+    )
     assert results_doc.script_of("no_such_benchmark") is None

@@ -19,8 +19,8 @@ exploration 0's map). ``intra`` queries are exploration 0's own frames, trained 
 recipe minus the start is a paired difference over the patients (patients and blocks of queries resampled), pooled.
 The suite's held-out check is bypassed on purpose: training on the patient's first exploration is the experiment.
 
-    python benchmarks/patient_finetune.py --split val --recipes "demo,bn fixed,bn fixed + augment"
-    python benchmarks/patient_finetune.py --split test --recipes "bn fixed" --name patient_finetune_test
+    python experiments/patient_finetune/patient_finetune.py --split val --recipes "demo,bn fixed,bn fixed + augment"
+    python experiments/patient_finetune/patient_finetune.py --split test --recipes "bn fixed" --name patient_finetune_test
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import report  # noqa: E402
 
@@ -329,7 +330,7 @@ def main() -> None:
             "comparisons": comparisons,
             "per_patient": per_patient,
             "bootstrap": conf["bootstrap"],
-            "command": shlex.join(["python", "benchmarks/patient_finetune.py", *sys.argv[1:]]),
+            "command": shlex.join(["python", "experiments/patient_finetune/patient_finetune.py", *sys.argv[1:]]),
         },
     )
 

@@ -10,8 +10,8 @@ shipped ``phantom`` records 2), and keeps the checkpoint's thresholds; ``--calib
 same weights at more views with thresholds fitted at those views (``colonmapper export format=checkpoint views=2``,
 then ``colonmapper calibrate``), compared with the one-view row too.
 
-    python benchmarks/rotations.py --split val
-    python benchmarks/rotations.py --split test --views 1,2 --name rotations_test
+    python experiments/describe_time/rotations.py --split val
+    python experiments/describe_time/rotations.py --split test --views 1,2 --name rotations_test
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ import logging
 import sys
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import SUITE_KEYS, print_comparisons, report, suite_metrics  # noqa: E402
 
@@ -95,7 +96,7 @@ def main() -> None:
             "calibrated": calibrated,
             "comparisons": comparisons,
             "bootstrap": conf["bootstrap"],
-            "command": " ".join(["python benchmarks/rotations.py", *sys.argv[1:]]),
+            "command": " ".join(["python experiments/describe_time/rotations.py", *sys.argv[1:]]),
         },
     )
 

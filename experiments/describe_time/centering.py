@@ -6,7 +6,7 @@ specularity: a shift every frame of one exploration shares. Centring each explor
 without labels. The option was chosen on the validation patients (``--split val``); the test patients measure it
 once. Each centred row is compared with the same model uncentred (paired: same patients, same queries).
 
-    python benchmarks/centering.py            # validation, then test
+    python experiments/describe_time/centering.py            # validation, then test
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import print_comparisons, report  # noqa: E402
 
@@ -71,7 +72,7 @@ def main() -> None:
             "seeds": seeds,
             "comparisons": comparisons,
             "chosen_on": "val",
-            "command": " ".join(["python benchmarks/centering.py", *sys.argv[1:]]),
+            "command": " ".join(["python experiments/describe_time/centering.py", *sys.argv[1:]]),
         },
     )
 

@@ -15,7 +15,7 @@ per place)? Two measurements on the validation patients (``--split test``: the t
    a random frame of the right segment would give. The mean similarity to positives, to other frames of the same
    segment and to other segments.
 
-    python benchmarks/place_content.py [--checkpoints phantom,untrained] [--input-size 160] [--split test]
+    python experiments/phantom_content/place_content.py [--checkpoints phantom,untrained] [--input-size 160] [--split test]
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import report  # noqa: E402
 from nuisance import model_arguments, open_model  # noqa: E402
@@ -170,7 +171,7 @@ def main() -> None:
             "content_cv_mean": content_mean,
             "content": content,
             "fold_spacing_cv": folds,
-            "command": " ".join(["python benchmarks/place_content.py", *sys.argv[1:]]),
+            "command": " ".join(["python experiments/phantom_content/place_content.py", *sys.argv[1:]]),
         },
     )
 

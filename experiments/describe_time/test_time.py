@@ -10,8 +10,8 @@ validation patients (``--split val``); the test patients measure a choice once.
 - ``ring=F``: GeM over the feature map's centre (radius F of its half-size: the far wall, about the lumen) and over
   the rest (the near wall) apart, each normalised, concatenated: a roll of the scope moves neither.
 
-    python benchmarks/test_time.py --split val
-    python benchmarks/test_time.py --split test --variants size=224 --name test_time_test
+    python experiments/describe_time/test_time.py --split val
+    python experiments/describe_time/test_time.py --split test --variants size=224 --name test_time_test
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import SUITE_KEYS, print_comparisons, report, suite_metrics  # noqa: E402
 
@@ -144,7 +145,7 @@ def main() -> None:
             "checkpoint": {"entry": args.checkpoint, "fingerprint": base.fingerprint, "input_size": base.input_size},
             "comparisons": comparisons,
             "bootstrap": conf["bootstrap"],
-            "command": " ".join(["python benchmarks/test_time.py", *sys.argv[1:]]),
+            "command": " ".join(["python experiments/describe_time/test_time.py", *sys.argv[1:]]),
         },
     )
 

@@ -2,8 +2,8 @@
 every pair compared with the first by paired intervals (the same patients and frames; inputs may differ, which
 is the question here: which model, at which input, to ship).
 
-    python benchmarks/backbones.py --runs phantom@128,phantom@160,phantom@224,.cache/pretrain_v2/train/best.pt@160
-    python benchmarks/backbones.py --runs phantom@160,.cache/pretrain_v3/train/best.pt@160 --name backbones_v3
+    python experiments/backbones/backbones.py --runs phantom@128,phantom@160,phantom@224,.cache/pretrain_v2/train/best.pt@160
+    python experiments/backbones/backbones.py --runs phantom@160,.cache/pretrain_v3/train/best.pt@160 --name backbones_v3
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import SUITE_KEYS, print_comparisons, report, suite_metrics  # noqa: E402
 
@@ -53,7 +54,7 @@ def main() -> None:
             "seeds": summaries[first]["seeds"],
             "comparisons": comparisons,
             "pooled": {k: v["models"][k]["pooled"] for k, v in summaries.items()},
-            "command": " ".join(["python benchmarks/backbones.py", *sys.argv[1:]]),
+            "command": " ".join(["python experiments/backbones/backbones.py", *sys.argv[1:]]),
         },
     )
 

@@ -7,7 +7,7 @@ the validation patients' first exploration: the mean cosine distance (1 - d . d'
 that of the same frame changed by each nuisance, beside the distance between frames 8 apart (the same stretch of
 colon, a little later) and between any two frames of the exploration (the scale of "another place").
 
-    python benchmarks/nuisance.py [--checkpoints phantom,untrained] [--input-size 160]
+    python experiments/phantom_content/nuisance.py [--checkpoints phantom,untrained] [--input-size 160]
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import report  # noqa: E402
 
@@ -112,7 +113,7 @@ def main() -> None:
             "frames_per_patient": [len(x) for x in images],
             "input_size": args.input_size,
             "metric": "mean cosine distance 1 - d . d' (descriptors L2-normalised)",
-            "command": " ".join(["python benchmarks/nuisance.py", *sys.argv[1:]]),
+            "command": " ".join(["python experiments/phantom_content/nuisance.py", *sys.argv[1:]]),
         },
     )
 

@@ -15,7 +15,7 @@ negatives into excluded pairs (false links) and from excluded into admissible ne
 place (missed links), and the held-out mAP (the demo's intra and cross benchmarks: exploration_01), for each
 training seed (``--seeds``; the demo's is 0) and their mean.
 
-    python benchmarks/link_training.py [--demo demo_out] [--seeds 0,1]
+    python experiments/link_training/link_training.py [--demo demo_out] [--seeds 0,1]
 
 Prints a table, writes benchmarks/results/link_training.json.
 """
@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import report  # noqa: E402
 

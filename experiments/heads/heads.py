@@ -12,7 +12,7 @@ fine-tuning variants (a lower learning rate, more frozen layers), written as ``-
 ``--rows "BN statistics only (no optimiser step),gem BN statistics fixed,gem lr 2e-5 BN statistics fixed" --name
 heads_bn`` what BatchNorm statistics alone do (``model.bn_statistics=fixed`` keeps the start's).
 
-    python benchmarks/heads.py [--queries 300] [--epochs 2] [--input-size 160] [--rows gem,mixvpr] [--name heads]
+    python experiments/heads/heads.py [--queries 300] [--epochs 2] [--input-size 160] [--rows gem,mixvpr] [--name heads]
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import report  # noqa: E402
 
@@ -151,7 +152,7 @@ def main() -> None:
             "val_seeds": load_conf("suite")["cohort"]["val_seeds"],
             "recipe": recipe,
             "details": details,
-            "command": shlex.join(["python", "benchmarks/heads.py", *sys.argv[1:]]),
+            "command": shlex.join(["python", "experiments/heads/heads.py", *sys.argv[1:]]),
         },
     )  # fmt: skip
 
