@@ -219,6 +219,19 @@ def held_out_row(name: str, records: list[dict]) -> dict:
     }
 
 
+def start_model(start, start_path: str, size: list[int]) -> dict:
+    """The model a recipe fine-tunes: the start's own architecture, cut, head and views (a ResNet-18 of the
+    shipped backbone, or an ImageNet EfficientNet-Lite fine-tuned from), its weights the start, its paper-style
+    freeze (the stem and the first stage)."""
+    cfg = dict(start.network.config)
+    if str(cfg.get("arch", "resnet18")).startswith("resnet"):  # the shipped backbone: as its stored results ran
+        return {"arch": "resnet18", "crop": "layer3", "aggregation": start.aggregation, "input_size": size,
+                "pretrained": start_path, "freeze": "layer1"}  # fmt: skip
+    keep = ("arch", "crop", "aggregation", "views", "num_clusters", "gem_p", "gem_prenorm", "projection", "out_dim")
+    model = {k: cfg[k] for k in keep if k in cfg}
+    return {**model, "input_size": size, "pretrained": start_path, "freeze": "blocks1"}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--split", choices=("val", "test"), default="val")
@@ -242,8 +255,7 @@ def main() -> None:
     work = Path(args.work)
     cache_root = Path(conf["cohort"]["dir"]) / "descriptors"
     base_train = demo_train_conf(load_conf("demo")["train"])
-    base_model = {"arch": "resnet18", "crop": "layer3", "aggregation": start.aggregation, "input_size": size,
-                  "pretrained": start_path, "freeze": "layer1"}  # fmt: skip
+    base_model = start_model(start, start_path, size)
     records: dict[str, list[dict]] = {"no fine-tuning": []}
     per_patient: dict[str, dict] = {}
     for p in patients:
