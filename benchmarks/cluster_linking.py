@@ -36,14 +36,8 @@ from colonmapper.colmap_covis import (
 )
 from colonmapper.data import open_sequence, resolve_mask  # noqa: E402
 from colonmapper.evaluation import untrained_model  # noqa: E402
-from colonmapper.mapping import (  # noqa: E402
-    build_matcher,  # noqa: E402
-    confidence,
-    link_curve,
-    link_default_conf,
-    link_sequence,
-    pr_figure,
-)
+from colonmapper.linking import confidence, link_curve, link_default_conf, link_sequence, pr_figure  # noqa: E402
+from colonmapper.mapping import build_matcher  # noqa: E402
 from colonmapper.models import (
     load_descriptor,  # noqa: E402
     phantom_weights,  # noqa: E402

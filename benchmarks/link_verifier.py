@@ -31,7 +31,7 @@ from _common import report  # noqa: E402
 
 from colonmapper.colmap_covis import default_conf as covis_default  # noqa: E402
 from colonmapper.colmap_covis import reconstruct_all  # noqa: E402
-from colonmapper.mapping import (  # noqa: E402  # noqa: E402
+from colonmapper.linking import (  # noqa: E402
     choose_threshold,
     confidence,
     fit_verifier,

@@ -27,13 +27,13 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
         "reconstruct sequences with COLMAP and mine covisibility",
     ),
     "covis_suggest": (
-        "colonmapper.mapping.cli",
+        "colonmapper.linking.cli",
         "suggest",
         "covis_suggest",
         "rank candidate cluster links for manual labelling (colonmapper covis suggest)",
     ),
     "link": (
-        "colonmapper.mapping.cli",
+        "colonmapper.linking.cli",
         "run_link",
         "link",
         "link the COLMAP clusters that image the same place (training's cluster_links.csv)",
@@ -62,7 +62,7 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
     "eval": ("colonmapper.evaluation.cli", "run", "eval", "retrieval mAP / recall@k of checkpoints on benchmarks"),
     "benchmark": ("colonmapper.evaluation.cli", "build", "benchmark", "build a retrieval benchmark file"),
     "label": (
-        "colonmapper.mapping.cli",
+        "colonmapper.linking.cli",
         "run_label",
         "label",
         "label the paper's benchmark by hand on a local page (positives.csv, cluster_links.csv)",

@@ -45,6 +45,7 @@ from colonmapper.evaluation import (
     pr_curve,
     save_benchmark,
 )
+from colonmapper.linking import link_sequence
 from colonmapper.localization import (
     DECISIONS,
     FILTER_DEFAULTS,
@@ -54,7 +55,7 @@ from colonmapper.localization import (
     method_rejected,
     write_viewer,
 )
-from colonmapper.mapping import link_sequence, load_map, map_sequence
+from colonmapper.mapping import load_map, map_sequence
 from colonmapper.models import describe_array, load_descriptor, open_describer, phantom_weights, sequence_descriptors
 from colonmapper.phantom import generate
 from colonmapper.train import RECIPE_AUGMENT, train

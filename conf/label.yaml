@@ -1,5 +1,5 @@
 # colonmapper label covis=covis/SEQ/covis.npz checkpoint=phantom out=DIR [query_covis=covis/OTHER/covis.npz]
-# A local page (127.0.0.1) to label the paper's benchmark by hand (mapping/labelling.py): queries per COLMAP
+# A local page (127.0.0.1) to label the paper's benchmark by hand (linking/labelling.py): queries per COLMAP
 # cluster, candidates of other clusters (or of query_covis's sequence against covis's: cross) ranked by the
 # checkpoint and verified by the matcher; every answer saved at once to DIR/answers.json, positives.csv and
 # cluster_links.csv; a reopened page continues where it stopped. Then:

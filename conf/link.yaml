@@ -1,5 +1,5 @@
 # colonmapper link covis=[covis/SEQ/covis.npz,...] checkpoint=model.pt out=DIR
-# Which COLMAP clusters of a sequence image the same colon place (mapping/link.py): what a person links by
+# Which COLMAP clusters of a sequence image the same colon place (linking/link.py): what a person links by
 # hand for training (cluster_links.csv), decided from descriptor similarity, matcher verification and priors.
 defaults:
   - common
@@ -26,7 +26,7 @@ link:
                           # (entry and withdrawal views of one place: training's positives across passes); 0: none
   positive_radius: 4      # with positives: frames within 4 of each verified pair are matched too (more positives)
   threshold: 0.5          # a link is kept when its confidence (weighted mean of the parts above) reaches this
-  verifier: null          # a learned link verifier (a JSON file of mapping/verifier.py, fitted on labelled links)
+  verifier: null          # a learned link verifier (a JSON file of linking/verifier.py, fitted on labelled links)
                           # instead of weights/threshold; confidence is then its probability of one place. On the
                           # phantom it does not beat the weights above (benchmarks/link_verifier.py)
   gt_overlap: 0.3         # ground truth (phantom, C3VD): clusters sharing this much tissue are the same place

@@ -33,7 +33,7 @@ _LAZY = {
     "untrained_model": "run",
     "handcrafted_describer": "run",
     "BagOfSiftWords": "handcrafted",
-    "loop_closure_scores": "loops",
+    "loop_closure_scores": "loop_closures",
 }
 
 __all__ = [

@@ -2,28 +2,15 @@
 
 from .build import assemble_map, build_map, reextract
 from .figures import REGION_COLORS, map_figure
-from .link import confidence, link, link_curve, link_sequence, pr_figure
-from .link import default_conf as link_default_conf  # conf/link.yaml's link block with its matcher
 from .mapfile import TopoMap, load_map, node_labels_by_majority, relative_image_paths
 from .matchers import MATCHERS, DiskLightGlueMatcher, LoFTRMatcher, SiftMatcher, build_matcher
 from .nodes import MapBuilder, MapperConfig, Node
 from .step import map_canonical, map_sequence, mapper_config, matcher_threshold
-from .verifier import choose_threshold, fit_verifier, probability, save_verifier
 
 __all__ = [
-    "link_default_conf",
-    "choose_threshold",
-    "fit_verifier",
-    "probability",
-    "save_verifier",
-    "confidence",
-    "link_curve",
-    "pr_figure",
     "assemble_map",
     "REGION_COLORS",
     "map_figure",
-    "link",
-    "link_sequence",
     "mapper_config",
     "matcher_threshold",
     "MapBuilder",

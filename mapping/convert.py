@@ -16,7 +16,7 @@ from colonmapper.models import convert_checkpoint, read_checkpoint
 from colonmapper.outputs import check_output
 from colonmapper.schema import compose_conf
 
-from .legacy import NotACanonicalMap, convert_public_map, is_public_map
+from .public_maps import NotACanonicalMap, convert_public_map, is_public_map
 
 
 def convert(src: str | Path, out: str | Path, conf: dict | None = None) -> dict:

@@ -724,7 +724,7 @@ def test_link_into_a_covis_folder_it_cannot_write_is_refused_before_work(ws, tmp
     import importlib
     import tempfile
 
-    link_module = importlib.import_module("colonmapper.mapping.link")  # the module (the package exports a function)
+    link_module = importlib.import_module("colonmapper.linking.link")  # the module (the package exports a function)
     covis = bad_covis(ws, tmp_path)
     real = tempfile.TemporaryFile
 

@@ -369,7 +369,7 @@ def test_killed_covis_takes_its_colmap_worker_along_and_reruns(snippet256, tmp_p
 
 
 def test_suggest_links_ranks_cluster_pairs_and_never_overwrites(tiny_phantom, tmp_path):
-    from colonmapper.mapping.suggest import suggest_links
+    from colonmapper.linking.suggest import suggest_links
 
     seq = tiny_phantom / "exploration_00"
     frames = np.arange(0, 300, 3)

@@ -89,7 +89,7 @@ def test_load_conf_composes_within_a_group_and_returns_copies():
 
 
 def test_step_functions_take_their_options_by_keyword_with_the_yaml_defaults():
-    from colonmapper.mapping.link import link
+    from colonmapper.linking.link import link
     from colonmapper.suite import run_suite
     from colonmapper.train.calibrate import calibrate
     from colonmapper.train.pretrain import pretrain
@@ -113,7 +113,7 @@ def test_step_functions_take_their_options_by_keyword_with_the_yaml_defaults():
 
 
 PACKAGE_FOLDERS = ("colonmapper", "data", "phantom", "colmap_covis", "mining", "models", "train", "evaluation",
-                   "mapping", "localization")  # fmt: skip
+                   "mapping", "linking", "localization")  # fmt: skip
 
 
 def shadowed_defaults() -> set[str]:

@@ -13,7 +13,7 @@ import pytest
 from colonmapper.cli import main
 from colonmapper.colmap_covis import groundtruth_covis, pair_overlap_from_groundtruth, save_covis
 from colonmapper.errors import ColonMapperError
-from colonmapper.mapping.labelling import Labels, label, make_server
+from colonmapper.linking.labelling import Labels, label, make_server
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
 HOSTILE = "<img src=x onerror=document.title='owned'>"  # a folder name that must stay text

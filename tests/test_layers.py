@@ -20,6 +20,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("evaluation",),
     ("train",),
     ("mapping",),
+    ("linking",),
     ("localization",),
     ("suite", "demo", "cli"),
 ]
@@ -88,8 +89,8 @@ def test_no_two_stages_import_each_other():
 
 
 def test_the_check_catches_an_upward_import():
-    # models/cli.py once imported mapping/legacy.py, and colmap_covis/link.py mapping and evaluation
-    assert upward([("models", unit_of_module("colonmapper.mapping.legacy"), "models/cli.py", 12)])
+    # models/cli.py once imported mapping/public_maps.py, and colmap_covis/link.py mapping and evaluation
+    assert upward([("models", unit_of_module("colonmapper.mapping.public_maps"), "models/cli.py", 12)])
     assert upward([("colmap_covis", unit_of_module("colonmapper.evaluation.metrics"), "colmap_covis/link.py", 32)])
     assert not upward([("localization", unit_of_module("colonmapper.models.describer"), "localization/live.py", 1)])
     assert unit_of_module("colonmapper.outputs") == "core" and unit_of_module("colonmapper.demo") == "demo"
@@ -116,7 +117,7 @@ LAZY_OWN_IMPORTS = {
     ("models/describer.py", "extract_all"): 1,  # as above
     ("models/describer.py", "sequence_descriptors"): 1,  # as above
     ("mapping/build.py", "reextract"): 1,  # torch only for a bare network (ONNX maps need none)
-    ("mapping/suggest.py", "suggest_links"): 1,  # torch only when a model is asked for
+    ("linking/suggest.py", "suggest_links"): 1,  # torch only when a model is asked for
 }
 
 
@@ -162,13 +163,13 @@ def test_no_step_function_takes_more_than_8_parameters():
     from colonmapper.colmap_covis import reconstruct_all
     from colonmapper.demo import run_demo
     from colonmapper.evaluation import evaluate
+    from colonmapper.linking.labelling import label
+    from colonmapper.linking.link import link
+    from colonmapper.linking.suggest import suggest_links
     from colonmapper.localization import localize
     from colonmapper.localization.live import live
     from colonmapper.mapping import map_canonical, map_sequence
     from colonmapper.mapping.convert import convert
-    from colonmapper.mapping.labelling import label
-    from colonmapper.mapping.link import link
-    from colonmapper.mapping.suggest import suggest_links
     from colonmapper.models.export import export
     from colonmapper.models.step import extract
     from colonmapper.phantom import generate

@@ -10,7 +10,7 @@ import pytest
 from colonmapper.cli import main
 from colonmapper.colmap_covis import read_cluster_links
 from colonmapper.colmap_covis.covisibility import cluster_links_from_groundtruth, load_covis
-from colonmapper.mapping.link import (
+from colonmapper.linking.link import (
     aggregate_similarity,
     confidence,
     default_conf,

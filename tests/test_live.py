@@ -5,6 +5,7 @@ input with one line."""
 from __future__ import annotations
 
 import csv
+import importlib
 import json
 import shutil
 import signal
@@ -21,10 +22,12 @@ import pytest
 
 from colonmapper.cli import main
 from colonmapper.errors import ColonMapperError
-from colonmapper.evaluation.loops import loop_closure_scores
-from colonmapper.localization import live as live_module
+from colonmapper.evaluation import loop_closure_scores
 from colonmapper.localization.live import FrameSlot, StreamSource, live
 from colonmapper.mapping import load_map
+
+# the module (the package exports its step function under the same name)
+live_module = importlib.import_module("colonmapper.localization.live")
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
 

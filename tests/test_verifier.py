@@ -1,4 +1,4 @@
-"""The learned link verifier (mapping/verifier.py): fitted on pairs, stored as JSON, read back the same, refused when
+"""The learned link verifier (linking/verifier.py): fitted on pairs, stored as JSON, read back the same, refused when
 it is not one, its threshold the lowest reaching the precision asked, and link deciding by it."""
 
 from __future__ import annotations
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from colonmapper.errors import ColonMapperError
-from colonmapper.mapping.link import link
-from colonmapper.mapping.verifier import (
+from colonmapper.linking.link import link
+from colonmapper.linking.verifier import (
     FEATURES,
     choose_threshold,
     fit_verifier,

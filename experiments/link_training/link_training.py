@@ -39,7 +39,7 @@ from colonmapper.colmap_covis import cluster_links_from_groundtruth, load_covis,
 from colonmapper.conf import load_conf  # noqa: E402
 from colonmapper.demo import demo_train_conf  # noqa: E402
 from colonmapper.evaluation import evaluate  # noqa: E402
-from colonmapper.mapping import link  # noqa: E402
+from colonmapper.linking import link  # noqa: E402
 from colonmapper.mining import build_index, negative_mask  # noqa: E402
 from colonmapper.models import (
     phantom_weights,  # noqa: E402

@@ -53,7 +53,7 @@ from colonmapper.colmap_covis import (  # noqa: E402
 from colonmapper.colmap_covis import default_conf as covis_default  # noqa: E402
 from colonmapper.conf import load_conf, merge_conf  # noqa: E402
 from colonmapper.demo import demo_train_conf  # noqa: E402
-from colonmapper.mapping import link_sequence  # noqa: E402
+from colonmapper.linking import link_sequence  # noqa: E402
 from colonmapper.models import resolve_checkpoint  # noqa: E402
 from colonmapper.runtime import resolve_device  # noqa: E402
 from colonmapper.suite import compare_records, evaluate_patient, open_network, prepare_cohort, summarize  # noqa: E402

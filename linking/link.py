@@ -37,6 +37,7 @@ from colonmapper.conf import load_conf, merge_conf
 from colonmapper.data import open_sequence, read_labels, resolve_mask
 from colonmapper.errors import ColonMapperError
 from colonmapper.evaluation import average_precision
+from colonmapper.mapping import REGION_COLORS, TopoMap, build_matcher, node_labels_by_majority, relative_image_paths
 from colonmapper.models import describe_array, describer_device, open_describer
 from colonmapper.outputs import (
     atomic_path,
@@ -49,9 +50,6 @@ from colonmapper.outputs import (
 from colonmapper.pr import at_threshold, pr_plot, precision_recall
 from colonmapper.runtime import progress, pyplot
 
-from .figures import REGION_COLORS
-from .mapfile import TopoMap, node_labels_by_majority, relative_image_paths
-from .matchers import build_matcher
 from .suggest import tiny_image_descriptors
 from .verifier import load_verifier, probability, resolve_verifier
 

@@ -32,11 +32,10 @@ from colonmapper.colmap_covis import load_covis, write_pairs_csv
 from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence, resolve_mask
 from colonmapper.errors import ColonMapperError
+from colonmapper.mapping import build_matcher
 from colonmapper.models import describe_array, extract_all, open_describer
 from colonmapper.outputs import prepare_output_dir, write_json_atomic
 from colonmapper.runtime import progress
-
-from .matchers import build_matcher
 
 logger = logging.getLogger(__name__)
 

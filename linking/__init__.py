@@ -1,0 +1,26 @@
+"""Linking a training exploration's clusters: which COLMAP clusters image one place (``colonmapper link``), the
+candidates a person confirms (``covis suggest``, ``label``), and the verifier that decides a link."""
+
+from .labelling import label
+from .link import confidence, link, link_curve, link_sequence, pr_figure
+from .link import default_conf as link_default_conf  # conf/link.yaml's link block with its matcher
+from .suggest import suggest_links, tiny_image_descriptors
+from .verifier import choose_threshold, fit_verifier, load_verifier, probability, resolve_verifier, save_verifier
+
+__all__ = [
+    "choose_threshold",
+    "confidence",
+    "fit_verifier",
+    "label",
+    "link",
+    "link_curve",
+    "link_default_conf",
+    "link_sequence",
+    "load_verifier",
+    "pr_figure",
+    "probability",
+    "resolve_verifier",
+    "save_verifier",
+    "suggest_links",
+    "tiny_image_descriptors",
+]
