@@ -19,7 +19,7 @@ and, as no row is calibrated, localization is compared against it too.
 
     python benchmarks/claims.py [--queries 300] [--epochs 2] [--seeds 0,1,2] [--work .cache/claims]
     python benchmarks/claims.py --start effl2:blocks5 --lr 1e-4 --patients 4 --queries 200 \
-        --cohort .cache/pretrain_effl2 --work .cache/claims_effl2 --name claims_imagenet
+        --cohort .cache/pretrain_effl2 --work .cache/claims_effl2 --test-seeds 500,501,502 --name claims_imagenet
 """
 
 from __future__ import annotations
@@ -123,7 +123,7 @@ def train_row(
     return run_dir / "best.pt", train_s
 
 
-def reused_suite(out: Path, names: list[str], input_size: int) -> dict | None:
+def reused_suite(out: Path, names: list[str], input_size: int, seeds: list[int] | None = None) -> dict | None:
     """The suite's summary in ``out`` when it measured exactly these models at this input on the test patients
     (the trainings it scored are the ones kept in ``--work``); None when it has to run."""
     path = out / "suite.json"
@@ -132,7 +132,13 @@ def reused_suite(out: Path, names: list[str], input_size: int) -> dict | None:
     s = json.loads(path.read_text())
     models = s.get("models", {})
     sizes = {tuple(m.get("input_size") or ()) for n, m in models.items() if n != "untrained"}
-    if s.get("split") != "test" or sorted(models) != sorted(names) or sizes != {(input_size, input_size)}:
+    other_seeds = seeds is not None and s.get("seeds", {}).get("measured") != seeds
+    if (
+        s.get("split") != "test"
+        or sorted(models) != sorted(names)
+        or sizes != {(input_size, input_size)}
+        or other_seeds
+    ):
         return None
     logging.info("%s: the suite's measurement of these models, reused", path)
     return s
@@ -155,6 +161,7 @@ def main() -> None:
     ap.add_argument("--name", default="claims", help="results/<name>.json")
     ap.add_argument("--cohort", default=".cache/pretrain_cohort")
     ap.add_argument("--work", default=".cache/claims", help="trainings and the suite's output (reused)")
+    ap.add_argument("--test-seeds", default=None, help="comma-separated test patients (default: the suite's cohort)")
     ap.add_argument("--start", default="phantom", help="phantom (the shipped backbone) or an ImageNet model:crop, e.g. "
                     "effl2:blocks5")  # fmt: skip
     args = ap.parse_args()
@@ -190,11 +197,14 @@ def main() -> None:
             names.append(f"{name} / seed {seed}")
             train_seconds.setdefault(name, []).append(secs)
     suite_out = work / "suite"
-    s = reused_suite(suite_out, [*names, "untrained"], args.input_size)
+    test_seeds = [int(v) for v in args.test_seeds.split(",")] if args.test_seeds else None
+    s = reused_suite(suite_out, [*names, "untrained"], args.input_size, test_seeds)
     if s is None:
-        s = run_suite({"checkpoints": checkpoints, "names": names, "baselines": ["untrained"], "split": "test",
-                       "input_size": args.input_size, "compare": [[names[1], start_name]]}, suite_out,
-                      overwrite=True)  # fmt: skip
+        suite_conf = {"checkpoints": checkpoints, "names": names, "baselines": ["untrained"], "split": "test",
+                      "input_size": args.input_size, "compare": [[names[1], start_name]]}  # fmt: skip
+        if test_seeds:
+            suite_conf["cohort"] = {"test_seeds": test_seeds}
+        s = run_suite(suite_conf, suite_out, overwrite=True)
     boot = s["bootstrap"]
     kw = {k: boot[k] for k in ("samples", "block", "level", "seed")}
     records = {n: load_records(records_file(suite_out, n)) for n in names}
