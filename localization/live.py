@@ -197,9 +197,9 @@ def stream_summary(c: dict, stream: StreamSource, run: StreamRun, dropped: int, 
     }
 
 
-def open_map(c: dict, model):
-    """The map to localize in (None: grow one), its start node checked before the stream opens."""
-    map_path, initial = c["map"], (c["filter"] or {}).get("initial", FILTER_DEFAULTS["initial"])
+def open_map(c: dict, model, initial: str):
+    """The map to localize in (None: grow one), its start node ``initial`` checked before the stream opens."""
+    map_path = c["map"]
     if map_path is None:
         return None
     topomap = load_map(map_path, fingerprint=model.fingerprint)
@@ -231,7 +231,7 @@ def live(
     overwrite = bool(c["overwrite"])
     out = prepare_output_dir(out, ["summary.json", "frames.jsonl", "map.npz"], overwrite) if out is not None else None
     model = open_describer(str(c["checkpoint"]), c["device"])
-    topomap = open_map(c, model)
+    topomap = open_map(c, model, initial)
     stream = open_source(source, c["source_fps"], str(c["format"]), c["folder_fps"])
     frame_labels = stream.labels
     if c["labels"]:
