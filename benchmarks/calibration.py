@@ -26,7 +26,7 @@ from colonmapper.data import open_sequence, read_labels  # noqa: E402
 from colonmapper.demo import compare_threshold_sets  # noqa: E402
 from colonmapper.errors import ColonMapperError  # noqa: E402
 from colonmapper.mapping import MapperConfig, SiftMatcher, build_map, load_map  # noqa: E402
-from colonmapper.models import describe_images, extract_sequence, load_descriptor  # noqa: E402
+from colonmapper.models import global_descriptors, load_descriptor  # noqa: E402
 from colonmapper.phantom import generate  # noqa: E402
 from colonmapper.thresholds import paper_thresholds  # noqa: E402
 
@@ -37,7 +37,7 @@ METHODS = ("SI", "SI+R", "Bayes", "Bayes+R")
 def localize_rows(case: str, topo, model, reject, queries) -> list[dict]:
     rows = []
     for name, seq in queries:
-        ids, q = extract_sequence(model, seq)
+        ids, q = global_descriptors(model, seq)
         labels = seq.labels() or {}
         for set_name, res in compare_threshold_sets(topo, q, reject, ids, labels, model).items():
             row = {"case": case, "query": name, "thresholds": set_name}
@@ -74,7 +74,7 @@ def main() -> None:
     if not model.thresholds or model.thresholds.get("source") != "calibrated":
         sys.exit(f"{ck}: not calibrated; run `colonmapper calibrate checkpoint={ck} covis=[...]`")
     th, paper = model.thresholds, paper_thresholds(model.config["aggregation"])
-    reject_demo = describe_images(model, np.stack([img for _, img in open_sequence(demo / "phantom" / "reject")]))
+    reject_demo = global_descriptors(model, np.stack([img for _, img in open_sequence(demo / "phantom" / "reject")]))
 
     # 1. the demo's own map and queries
     ph = demo / "phantom"
@@ -107,9 +107,9 @@ def main() -> None:
         )
     e0, e1 = held / "exploration_00", held / "exploration_01"
     seq_map = open_sequence(e1, frames=f"{n}:{2 * n}")
-    _, desc = extract_sequence(model, seq_map)
+    _, desc = global_descriptors(model, seq_map)
     mask = cv2.imread(str(e1 / "mask.png"), 0)
-    reject = describe_images(model, np.stack([img for _, img in open_sequence(held / "reject")]))
+    reject = global_descriptors(model, np.stack([img for _, img in open_sequence(held / "reject")]))
     node_rows = []
     settings = [("demo setting (n_skip=0: s_skip unused)", th["s_skip"], 0)]
     settings += [

@@ -24,7 +24,7 @@ from colonmapper.localization import (  # noqa: E402
     localize_descriptors,
 )
 from colonmapper.mapping import load_map  # noqa: E402
-from colonmapper.models import describe_images, load_descriptor, load_store  # noqa: E402
+from colonmapper.models import global_descriptors, load_descriptor, load_store  # noqa: E402
 from colonmapper.thresholds import paper_thresholds  # noqa: E402
 
 
@@ -38,7 +38,7 @@ def main() -> None:
     model = load_descriptor(demo / "train" / "best.pt")
     topo = load_map(demo / "map" / "map.npz", model.fingerprint)
     th = paper_thresholds(model.config["aggregation"])  # the rules are compared under the paper's thresholds
-    reject = describe_images(model, np.stack([img for _, img in open_sequence(demo / "phantom" / "reject")]))
+    reject = global_descriptors(model, np.stack([img for _, img in open_sequence(demo / "phantom" / "reject")]))
     ends = set(range(3)) | set(range(topo.num_nodes - 3, topo.num_nodes))
     rows = []
     for case, seq in (("intra", "exploration_01"), ("cross", "exploration_00")):

@@ -27,7 +27,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=None, help="decoding processes (default: the library's choice)")
     args = ap.parse_args()
     from colonmapper.data import open_sequence
-    from colonmapper.models import DescriptorNet, load_descriptor, save_checkpoint, sequence_descriptors
+    from colonmapper.models import DescriptorNet, global_descriptors, load_descriptor, save_checkpoint
     from colonmapper.phantom import generate
 
     tmp = Path(tempfile.mkdtemp())
@@ -63,7 +63,7 @@ def main() -> None:
         bare = bare_forward()  # the baseline next to each pipeline run: the machine drifts
         store = tmp / f"store_{workers}.npz"
         t0 = time.perf_counter()
-        sequence_descriptors(model, seq, store, batch_size=args.batch, num_workers=workers)
+        global_descriptors(model, seq, store=store, batch_size=args.batch, num_workers=workers)
         pipe = len(seq) / (time.perf_counter() - t0)
         rows.append(
             {

@@ -2,19 +2,23 @@
 paper's sense of "untrained") and fine-tuned, beside the shipped phantom backbone and random weights.
 
 Each untuned start is a checkpoint this script writes (``.cache/imagenet_untuned/``: the ImageNet backbone cut at
-its stage, GeM, no training); fine-tuned models are checkpoints given with ``--finetuned NAME=PATH`` (e.g. made by
-``colonmapper pretrain model=effl2_gem ...``, whose provenance the suite checks against the cohort). Every row is
+its stage, GeM, no training); fine-tuned models are checkpoints given with ``--finetuned NAME=PATH`` (whose
+provenance the suite checks against the cohort). With ``--finetune NAME=PATH`` a missing PATH is made first by the
+recipe of docs/findings.md (``colonmapper pretrain`` of Lite2 on the pretraining cohort's ground truth, then
+``colonmapper export ... views=2``; about 50 min on 2 cores), so the command runs from a clean clone. Every row is
 paired with the first untuned start and with the shipped backbone over the same patients and queries (the suite's
 measurement and intervals). Choose on the validation patients (``--split val``); measure a choice on test once.
 
     python benchmarks/imagenet.py --split val
-    python benchmarks/imagenet.py --split test --starts effl2:blocks5 --finetuned effl2_ft=.cache/pretrain_effl2/train/best.pt
+    python benchmarks/imagenet.py --split test --starts effl2:blocks5 --finetune effl2_finetuned=.cache/effl2_ft_2v.pt
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import shutil
+import subprocess
 import sys
 from pathlib import Path
 
@@ -39,6 +43,25 @@ from colonmapper.suite import default_conf as suite_default  # noqa: E402
 
 logger = logging.getLogger("imagenet")
 DEFAULT_STARTS = "effl2:blocks5,effl2:blocks4,effl0:blocks5"
+# the fine-tuned Lite2 of docs/findings.md: 8 pretraining patients' ground-truth covisibility, easy positives,
+# 3 epochs of 500 queries at lr 1e-4 (the pretrain command's), trained at 1 view and described at 2
+FINETUNE_RECIPE = (
+    "patients=8 model=effl2_gem model.arch=efficientnet_lite2 model.crop=blocks5 model.pretrained=imagenet "
+    "model.freeze=blocks1 model.views=1 training.train.epochs=3 training.mining.queries_per_epoch=500 "
+    "training.mining.remine_every=500 training.mining.neg_pool=1000"
+).split()
+
+
+def make_finetuned(path: Path) -> None:
+    """``path`` by FINETUNE_RECIPE when it is absent (its training folder beside it, resumed if interrupted)."""
+    if path.is_file():
+        return
+    cli = shutil.which("colonmapper") or str(Path(sys.executable).parent / "colonmapper")
+    work = path.with_name(path.stem + "_train")
+    logger.info("%s is absent: fine-tuning it (about 50 min on 2 cores) in %s", path, work)
+    subprocess.run([cli, "pretrain", f"out={work}", *FINETUNE_RECIPE], check=True)
+    ckpt = work / "train" / "best.pt"
+    subprocess.run([cli, "export", f"checkpoint={ckpt}", f"out={path}", "format=checkpoint", "views=2"], check=True)
 
 
 def neighbour_overlap(a, b, patients, cache_root: Path, k: int = 10) -> float:
@@ -61,18 +84,31 @@ def main() -> None:
     ap.add_argument("--split", choices=("val", "test"), default="val")
     ap.add_argument("--starts", default=DEFAULT_STARTS, help=f"untuned model:crop, comma-separated ({DEFAULT_STARTS})")
     ap.add_argument("--finetuned", action="append", default=[], help="NAME=PATH of a fine-tuned checkpoint")
+    ap.add_argument("--finetune", action="append", default=[], help="NAME=PATH, PATH made by the recipe if absent")
     ap.add_argument("--size", type=int, default=160, help="input size of the untuned starts (the shipped backbone's)")
     ap.add_argument("--views", type=int, default=2, choices=(1, 2, 4))
+    ap.add_argument(
+        "--thresholds",
+        choices=("checkpoint", "paper"),
+        default=suite_default["thresholds"],
+        help="localization thresholds of every row: each checkpoint's own, or the paper's for its head",
+    )
     ap.add_argument("--name", default=None, help="results/<name>.json (default imagenet_<split>)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
     finetuned = []
+    for item in args.finetune:
+        name, sep, path = item.partition("=")
+        if not sep or not path.endswith(".pt"):
+            raise SystemExit(f"--finetune {item}: expected NAME=PATH.pt")
+        make_finetuned(Path(path))
+        args.finetuned.append(item)
     for item in args.finetuned:
         name, sep, path = item.partition("=")
         if not sep or not Path(path).is_file():
             raise SystemExit(f"--finetuned {item}: expected NAME=PATH of an existing checkpoint")
         finetuned.append((name, path))
-    conf = merge_conf(suite_default, {"split": args.split})
+    conf = merge_conf(suite_default, {"split": args.split, "thresholds": args.thresholds})
     patients = prepare_cohort(conf)
     device = str(resolve_device("auto"))
     starts = [s for s in args.starts.split(",") if s]
@@ -108,6 +144,7 @@ def main() -> None:
         rows,
         {
             "split": args.split,
+            "thresholds": conf["thresholds"],
             "seeds": [p.seed for p in patients],
             "models": {d.name: {"entry": d.entry, "fingerprint": d.fingerprint} for d in describers},
             "comparisons": comparisons,

@@ -32,7 +32,7 @@ from colonmapper.localization import (
     localize_descriptors,  # noqa: E402
 )
 from colonmapper.mapping import load_map, map_sequence  # noqa: E402
-from colonmapper.models import describe_array, extract_all, open_describer  # noqa: E402
+from colonmapper.models import global_descriptors, open_describer  # noqa: E402
 from colonmapper.suite import prepare_cohort  # noqa: E402
 from colonmapper.thresholds import filter_params, resolve_thresholds  # noqa: E402
 
@@ -64,10 +64,10 @@ def offline_ms_per_frame(checkpoint: str, map_path: Path, video: Path, reject: P
     model = open_describer(checkpoint, "cpu")
     topo = load_map(map_path, model.fingerprint)
     seq = open_sequence(video).subset(f"::{every}")
-    rej = describe_array(model, np.stack([img for _, img in open_sequence(reject)]))
+    rej = global_descriptors(model, np.stack([img for _, img in open_sequence(reject)]))
     th = resolve_thresholds(model.thresholds, model.config["aggregation"])
     t0 = time.perf_counter()
-    _, q = extract_all(model, seq)
+    _, q = global_descriptors(model, seq)
     localize_descriptors(topo, q, rej, filter_params(th, FILTER), th["si_threshold"])
     return (time.perf_counter() - t0) / len(seq) * 1000
 

@@ -18,10 +18,10 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from _common import best_of, report  # noqa: E402
 
-from colonmapper.models import (  # noqa: E402  # noqa: E402
+from colonmapper.models import (  # noqa: E402
     DescriptorNet,
-    describe_array,
     export_onnx,
+    global_descriptors,
     load_descriptor,
     open_describer,
     save_checkpoint,
@@ -44,9 +44,12 @@ def main() -> None:
             model = load_descriptor(ck)
             onnx = export_onnx(model, Path(tmp) / f"{arch}_{agg}.onnx")
             describer = open_describer(onnx, "cpu")
-            a, b = describe_array(model, frames, args.batch), describe_array(describer, frames, args.batch)
-            t_torch = best_of(lambda: describe_array(model, frames, args.batch), repeat=3)
-            t_onnx = best_of(lambda: describe_array(describer, frames, args.batch), repeat=3)
+            a, b = (
+                global_descriptors(model, frames, batch_size=args.batch),
+                global_descriptors(describer, frames, batch_size=args.batch),
+            )
+            t_torch = best_of(lambda: global_descriptors(model, frames, batch_size=args.batch), repeat=3)
+            t_onnx = best_of(lambda: global_descriptors(describer, frames, batch_size=args.batch), repeat=3)
             rows.append(
                 {
                     "model": f"{arch} {agg}",

@@ -24,13 +24,16 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
+from colonmapper.conf import load_conf
 from colonmapper.errors import ColonMapperError
 from colonmapper.outputs import load_npz, save_npz_atomic, write_text_atomic
 from colonmapper.phantom import covisibility, load_coverage, paired_covisibility
 
+_MIN_SHARED_POINTS = load_conf("covis", "colmap.min_shared_points")  # the paper: one shared 3D point
+
 
 def covisible_pairs(
-    image_frames: np.ndarray, image_points: list[np.ndarray], min_shared_points: int = 1
+    image_frames: np.ndarray, image_points: list[np.ndarray], min_shared_points: int = _MIN_SHARED_POINTS
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pairs of images sharing 3D points by one sparse product (images x points) @ (points x images)."""
     if len(image_frames) < 2:
@@ -60,7 +63,7 @@ def observations(rec) -> dict[str, np.ndarray]:
 
 
 def from_reconstructions(
-    recs: dict, name_to_frame: dict[str, int], all_frames: np.ndarray, min_shared_points: int = 1
+    recs: dict, name_to_frame: dict[str, int], all_frames: np.ndarray, min_shared_points: int = _MIN_SHARED_POINTS
 ) -> dict:
     """Covisibility of pycolmap reconstructions (one cluster per reconstruction)."""
     return from_observations(
@@ -72,7 +75,7 @@ def from_observations(
     models: dict[int, dict[str, np.ndarray]],
     name_to_frame: dict[str, int],
     all_frames: np.ndarray,
-    min_shared_points: int = 1,
+    min_shared_points: int = _MIN_SHARED_POINTS,
 ) -> dict:
     """Covisibility of COLMAP models given as {model index: {image name: observed 3D point ids}}."""
     cluster = np.full(len(all_frames), -1, np.int64)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
 
@@ -148,7 +149,10 @@ def names_to_frames(names: list[str], seq) -> dict[str, int]:
 
 
 def import_models(
-    seq_path: str | Path, out_dir: str | Path, model: str | Path | None = None, min_shared_points: int = 1
+    seq_path: str | Path,
+    out_dir: str | Path,
+    model: str | Path | None = None,
+    min_shared_points: int = load_conf("covis", "colmap.min_shared_points"),
 ) -> dict:
     """Covisibility of a sequence from existing COLMAP models; writes ``out_dir/covis.npz``, returns its row."""
     models = find_models(seq_path, model)

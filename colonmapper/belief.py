@@ -1,4 +1,5 @@
-"""The filter's probabilistic model, pure numpy: the linear-colon transition and the fitted likelihoods.
+"""The filter's probabilistic model, pure numpy: the linear-colon transition and every likelihood
+(the paper's top-k rule, the calibrated, tempered and rank ones).
 
 The transition ``p(S_t=i | S_t-1=j) = (1-alpha)/|N_j|`` for ``|i-j| <= m`` and ``alpha/(n-|N_j|)`` otherwise
 (``N_j`` the nodes within m of j, fewer at the map ends) is banded plus uniform, so one prediction is
@@ -13,6 +14,12 @@ from __future__ import annotations
 from typing import Sequence
 
 import numpy as np
+
+from colonmapper.conf import load_conf
+from colonmapper.errors import ColonMapperError
+
+_FILTER = load_conf("filter/default")  # the transition's alpha and m, the likelihoods' top_k, rest and floor
+_CALIBRATED_FLOOR = load_conf("calibrate", "calibration.floor")  # conf/calibrate.yaml
 
 
 def window_sum(x: np.ndarray, radius: int) -> np.ndarray:
@@ -34,7 +41,7 @@ def near_counts(n: int, m: int) -> np.ndarray:
     return np.minimum(i + m, n - 1) - np.maximum(i - m, 0) + 1
 
 
-def transition_weights(n: int, alpha: float = 0.05, m: int = 2) -> tuple[np.ndarray, np.ndarray]:
+def transition_weights(n: int, alpha: float = _FILTER["alpha"], m: int = _FILTER["m"]) -> tuple[np.ndarray, np.ndarray]:
     """Per source node j: the mass it gives each node within m, and each node beyond (they depend on n only)."""
     counts = near_counts(n, m)
     far = n - counts
@@ -45,8 +52,8 @@ def transition_weights(n: int, alpha: float = 0.05, m: int = 2) -> tuple[np.ndar
 
 def predict(
     prior: np.ndarray,
-    alpha: float = 0.05,
-    m: int = 2,
+    alpha: float = _FILTER["alpha"],
+    m: int = _FILTER["m"],
     counts: np.ndarray | None = None,
     weights: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
@@ -58,7 +65,7 @@ def predict(
     return window_sum(a, m) + (b.sum() - window_sum(b, m))
 
 
-def transition_matrix(n: int, alpha: float = 0.05, m: int = 2) -> np.ndarray:
+def transition_matrix(n: int, alpha: float = _FILTER["alpha"], m: int = _FILTER["m"]) -> np.ndarray:
     """The dense matrix T[i, j] = p(i | j), for tests and small maps only."""
     counts = near_counts(n, m)
     i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
@@ -72,7 +79,38 @@ def transition_matrix(n: int, alpha: float = 0.05, m: int = 2) -> np.ndarray:
     return T
 
 
-def tempered_likelihood(scores: np.ndarray, tau: float, floor: float = 1e-3, top_k: int | None = None) -> np.ndarray:
+def paper_likelihood(
+    scores: np.ndarray,
+    top_k: int = _FILTER["top_k"],
+    rest: float = _FILTER["rest"],
+    *,
+    score_threshold: float,
+    low_score: float,
+) -> np.ndarray:
+    """The paper's likelihood: keep the top-k node scores, the rest ``rest``; top-k scores below
+    ``score_threshold`` become ``low_score`` (the checkpoint's thresholds or the paper's for its head:
+    :mod:`colonmapper.thresholds`)."""
+    n = len(scores)
+    lik = np.full(n, rest, dtype=np.float64)
+    k = min(top_k, n)
+    top = np.argpartition(-scores, k - 1)[:k] if k < n else np.arange(n)
+    lik[top] = np.where(scores[top] < score_threshold, low_score, scores[top])
+    return lik
+
+
+def calibrated_likelihood(scores: np.ndarray, table: dict) -> np.ndarray:
+    """p(same place | node score) by the monotone fit stored in a checkpoint (``table``: ``scores``, ``p_same``),
+    kept inside [``floor``, 1 - ``floor``] so that no single frame can zero a node's belief."""
+    if not table or "scores" not in table:
+        raise ColonMapperError("likelihood=calibrated needs a calibrated checkpoint (colonmapper calibrate)")
+    floor = float(table.get("floor", _CALIBRATED_FLOOR))  # a table written before floor was stored
+    p = np.interp(scores, np.asarray(table["scores"], np.float64), np.asarray(table["p_same"], np.float64))
+    return np.clip(p, floor, 1.0 - floor)
+
+
+def tempered_likelihood(
+    scores: np.ndarray, tau: float, floor: float = _FILTER["likelihood_floor"], top_k: int | None = None
+) -> np.ndarray:
     """exp((s - max s) / tau), floored: score differences kept at the descriptor's own scale (a GeM's top scores lie
     within a few hundredths of each other, where the paper's rule makes them all alike). ``top_k``: nodes outside
     the k best get the floor. The floor keeps one frame from zeroing a node's belief."""
@@ -86,7 +124,9 @@ def tempered_likelihood(scores: np.ndarray, tau: float, floor: float = 1e-3, top
     return np.maximum(lik, floor)
 
 
-def rank_likelihood(scores: np.ndarray, table: Sequence[float], floor: float = 1e-3) -> np.ndarray:
+def rank_likelihood(
+    scores: np.ndarray, table: Sequence[float], floor: float = _FILTER["likelihood_floor"]
+) -> np.ndarray:
     """p(true node | its rank among the frame's node scores), a table fitted on training data (rank 0 the best;
     ranks past the table take its last value)."""
     table = np.asarray(table, np.float64)

@@ -56,7 +56,7 @@ from colonmapper.localization import (
     write_viewer,
 )
 from colonmapper.mapping import load_map, map_sequence
-from colonmapper.models import describe_array, load_descriptor, open_describer, phantom_weights, sequence_descriptors
+from colonmapper.models import global_descriptors, load_descriptor, open_describer, phantom_weights
 from colonmapper.phantom import generate
 from colonmapper.train import RECIPE_AUGMENT, train
 
@@ -363,7 +363,7 @@ def demo_localization(d: DemoRun, model, th: dict, topo) -> tuple[dict, dict, di
     e0, e1 = d.explorations
     n_phase = d.frames_per_phase
     reject_dir = d.out / "phantom" / "reject"
-    reject = describe_array(model, np.stack([img for _, img in open_sequence(reject_dir)]))
+    reject = global_descriptors(model, np.stack([img for _, img in open_sequence(reject_dir)]))
     params = filter_params(th)
     loc, decisions, threshold_sets, frames_of = {}, {}, {}, {}
     map_path = d.out / "map" / "map.npz"
@@ -376,7 +376,9 @@ def demo_localization(d: DemoRun, model, th: dict, topo) -> tuple[dict, dict, di
                               "overwrite": True})  # fmt: skip
         write_viewer(loc_dir, overwrite=True)
         # the other rules and threshold sets beside it, on the descriptors the step cached
-        ids, q = sequence_descriptors(model, open_sequence(seq_path, frames=frames), loc_dir / "query_descriptors.npz")
+        ids, q = global_descriptors(
+            model, open_sequence(seq_path, frames=frames), store=loc_dir / "query_descriptors.npz"
+        )
         labels = read_labels(Path(seq_path) / "labels.csv")
         decisions[name] = {}
         for decision in DECISIONS:  # the paper's rule (the default) first, the others beside it

@@ -102,7 +102,7 @@ def _exact_topk(q: np.ndarray, db: np.ndarray, k: int) -> tuple[np.ndarray, np.n
     return scores, ids
 
 
-def build_index(database: np.ndarray, conf: dict | None = None, seed: int = 0) -> Index:
+def build_index(database: np.ndarray, conf: dict | None = None, seed: int = load_conf("common", "seed")) -> Index:
     """An index over ``database`` (N, D) rows, of ``conf['kind']`` (conf/index.yaml, merged and checked).
 
     Args:

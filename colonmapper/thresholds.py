@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import logging
 
-import numpy as np
-
 from .conf import load_conf
 from .errors import ColonMapperError
 
@@ -83,13 +81,3 @@ def describe(th: dict) -> str:
     """One line saying which thresholds a run uses."""
     vals = ", ".join(f"{k} {th[k]:.3f}" for k in THRESHOLD_KEYS)
     return f"thresholds: {th.get('source', '?')} ({vals})"
-
-
-def calibrated_likelihood(scores: np.ndarray, table: dict) -> np.ndarray:
-    """p(same place | node score) by the monotone fit stored in a checkpoint (``table``: ``scores``, ``p_same``),
-    kept inside [``floor``, 1 - ``floor``] so that no single frame can zero a node's belief."""
-    if not table or "scores" not in table:
-        raise ColonMapperError("likelihood=calibrated needs a calibrated checkpoint (colonmapper calibrate)")
-    floor = float(table.get("floor", 0.01))
-    p = np.interp(scores, np.asarray(table["scores"], np.float64), np.asarray(table["p_same"], np.float64))
-    return np.clip(p, floor, 1.0 - floor)

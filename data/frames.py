@@ -8,6 +8,7 @@ from pathlib import Path
 
 import cv2
 
+from colonmapper.conf import load_conf
 from colonmapper.errors import ColonMapperError
 from colonmapper.outputs import atomic_dir
 from colonmapper.runtime import progress
@@ -40,7 +41,11 @@ def _check_replaceable(video: Path, out: Path, overwrite: bool) -> None:
 
 
 def extract_frames(
-    video: str | Path, out: str | Path, frames: str | None = None, ext: str = "png", overwrite: bool = False
+    video: str | Path,
+    out: str | Path,
+    frames: str | None = None,
+    ext: str = load_conf("frames", "ext"),
+    overwrite: bool = False,
 ) -> dict:
     """Write the video's frames (``frames``: a start:stop:step selection) to ``out/<video frame>.png``, decoding
     forward. The names carry the video's frame numbers (``000150.png`` is frame 150, counted from 0); a folder's

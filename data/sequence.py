@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 import tifffile
 
+from colonmapper.conf import load_conf
 from colonmapper.errors import ColonMapperError
 
 from .calibration import backproject, find_calibration, read_calibration
@@ -288,12 +289,12 @@ def detect_format(path: Path) -> str:
 
 def open_sequence(
     path: str | Path,
-    format: str = "auto",
+    format: str = load_conf("extract", "format"),
     frames: str | None = None,
     resize: TypingSequence[int] | None = None,
     skip_unreadable: bool = False,
     calibration: str | Path | None = None,
-    pose_order: str = "auto",
+    pose_order: str = load_conf("covis", "pose_order"),
 ) -> Sequence:
     """Open a sequence; ``format`` is one of ``auto, folder, video, c3vd, endomapper, phantom``.
 
@@ -414,7 +415,7 @@ def _numbered(path: Path, suffix: str) -> dict[int, Path]:
     return out
 
 
-def _open_c3vd(path: Path, fmt: str, pose_order: str = "auto", **kw) -> Sequence:
+def _open_c3vd(path: Path, fmt: str, pose_order: str, **kw) -> Sequence:
     color = _numbered(path, "_color.png")
     if not color:
         raise ColonMapperError(f"{path}: no '{{n}}_color.png' frames (C3VD layout)")

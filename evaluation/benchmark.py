@@ -17,10 +17,13 @@ from pathlib import Path
 import numpy as np
 
 from colonmapper.colmap_covis import load_covis, read_cluster_links, read_positive_pairs
+from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence, read_labels
 from colonmapper.errors import ColonMapperError
 from colonmapper.outputs import write_json_atomic
 from colonmapper.phantom import covisibility, load_coverage
+
+_BENCHMARK = load_conf("benchmark")  # conf/benchmark.yaml: the protocols' defaults
 
 FORMAT, VERSION = "colonmapper-benchmark", 1
 
@@ -90,8 +93,8 @@ def build_groundtruth_benchmark(
     query_frames: np.ndarray,
     db_seq: str | Path,
     db_frames: np.ndarray,
-    overlap: float = 0.5,
-    min_frame_gap: int = 50,
+    overlap: float = _BENCHMARK["overlap"],
+    min_frame_gap: int = _BENCHMARK["min_frame_gap"],
     exclude_labels: tuple[str, ...] = ("none",),
 ) -> dict:
     """Positives from ground-truth covisibility (phantom coverage) with an overlap threshold.
@@ -200,8 +203,8 @@ def build_paper_benchmark(
     db_covis: str | Path,
     query_covis: str | Path | None = None,
     positives_csv: str | Path | None = None,
-    queries_per_cluster: int = 3,
-    seed: int = 0,
+    queries_per_cluster: int = _BENCHMARK["queries_per_cluster"],
+    seed: int = load_conf("common", "seed"),
     link_positives: bool = False,
 ) -> dict:
     """The paper's protocol: 3 queries per COLMAP cluster; positives are the covisible images in *other*

@@ -12,7 +12,10 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from colonmapper.conf import load_conf
 from colonmapper.errors import ColonMapperError
+
+_BOOTSTRAP = load_conf("bootstrap", "bootstrap")  # conf/bootstrap.yaml, shared by `suite` and `eval`
 
 #: A resample: for each drawn patient, for each of its sequences, the row indices drawn (patient, sequence, rows).
 Selection = list[tuple[int, str, np.ndarray]]
@@ -42,10 +45,10 @@ def paired_difference(
     stat_a: Callable[[Selection], float],
     stat_b: Callable[[Selection], float],
     lengths: Sequence[dict[str, int]],
-    samples: int = 1000,
-    block: int = 10,
-    level: float = 0.90,
-    seed: int = 0,
+    samples: int = _BOOTSTRAP["samples"],
+    block: int = _BOOTSTRAP["block"],
+    level: float = _BOOTSTRAP["level"],
+    seed: int = _BOOTSTRAP["seed"],
 ) -> dict:
     """``stat_a - stat_b`` on all rows, with its ``level`` interval over ``samples`` paired resamples.
 

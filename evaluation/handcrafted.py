@@ -6,15 +6,26 @@ import cv2
 import faiss
 import numpy as np
 
+from colonmapper.conf import load_conf
+
+_CONF = load_conf("handcrafted")  # conf/handcrafted.yaml
+
 
 class BagOfSiftWords:
     """Vocabulary by k-means (faiss) on RootSIFT descriptors of a sample of images; tf-idf, L2-normalised."""
 
     name = "handcrafted"
 
-    def __init__(self, num_words: int = 256, image_size: int = 256, mask: np.ndarray | None = None, seed: int = 0):
+    def __init__(
+        self,
+        num_words: int = _CONF["num_words"],
+        image_size: int = _CONF["image_size"],
+        mask: np.ndarray | None = None,
+        seed: int = _CONF["seed"],
+        features: int = _CONF["features"],
+    ):
         self.num_words, self.image_size, self.mask, self.seed = num_words, image_size, mask, seed
-        self.sift = cv2.SIFT_create(nfeatures=500)
+        self.sift = cv2.SIFT_create(nfeatures=features)
         self.vocab = None
         self.idf = None
 

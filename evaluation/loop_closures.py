@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from colonmapper.conf import load_conf
 from colonmapper.phantom import covisibility, load_coverage
 
 
@@ -26,7 +27,11 @@ def node_overlap(topomap, seq_dir: str | Path) -> np.ndarray:
 
 
 def loop_closure_scores(
-    topomap, loops: list[tuple[int, int]], seq_dir: str | Path, min_gap: int, overlap: float = 0.5
+    topomap,
+    loops: list[tuple[int, int]],
+    seq_dir: str | Path,
+    min_gap: int,
+    overlap: float = load_conf("benchmark", "overlap"),
 ) -> dict:
     """Precision of the edges (a, b), and recall over the revisit nodes (every b with a true older place)."""
     ov = node_overlap(topomap, seq_dir)

@@ -15,6 +15,10 @@ from typing import Sequence
 
 import numpy as np
 
+from colonmapper.conf import load_conf
+
+_AP = load_conf("eval", "ap")  # the paper's (cirtorch's) trapezoidal rule
+
 AP_MODES = ("trapezoidal", "non_interpolated")
 
 
@@ -26,7 +30,7 @@ def _ranks_of_positives(sim_row: np.ndarray, positives: np.ndarray) -> np.ndarra
     return np.flatnonzero(is_pos[order])
 
 
-def average_precision(sim_row: np.ndarray, positives: Sequence[int], ap: str = "trapezoidal") -> float:
+def average_precision(sim_row: np.ndarray, positives: Sequence[int], ap: str = _AP) -> float:
     """AP of one query (NaN without positives); ``ap`` one of ``AP_MODES``."""
     pos = np.unique(np.asarray(positives, dtype=np.int64))
     if len(pos) == 0:
@@ -43,7 +47,7 @@ def average_precision(sim_row: np.ndarray, positives: Sequence[int], ap: str = "
 
 
 def mean_average_precision(
-    similarity: np.ndarray, positives: Sequence[Sequence[int]], ap: str = "trapezoidal"
+    similarity: np.ndarray, positives: Sequence[Sequence[int]], ap: str = _AP
 ) -> tuple[float, np.ndarray]:
     """mAP over queries with positives and the per-query AP (NaN where a query has none).
 

@@ -10,10 +10,13 @@ from typing import Callable
 
 import numpy as np
 
+from colonmapper.conf import load_conf
 from colonmapper.errors import ColonMapperError
 from colonmapper.outputs import write_text_atomic
 
 from .metrics import mean_average_precision, recall_at_k, similarity_matrix
+
+_EVAL = load_conf("eval")  # conf/eval.yaml: ap and center
 
 logger = logging.getLogger(__name__)
 
@@ -55,7 +58,9 @@ def center_by_sequence(descriptors: np.ndarray, sequence: np.ndarray, counted: n
     return (y / np.maximum(np.linalg.norm(y, axis=1, keepdims=True), 1e-12)).astype(np.float32)
 
 
-def benchmark_similarity(bench: dict, describe: DescribeFn, device: str = "cpu", center: str = "none") -> np.ndarray:
+def benchmark_similarity(
+    bench: dict, describe: DescribeFn, device: str = "cpu", center: str = _EVAL["center"]
+) -> np.ndarray:
     """(queries, database) similarities of one descriptor on a benchmark, ignored entries set to -inf.
 
     ``center="sequence"``: descriptors are centred per sequence first (:func:`center_by_sequence`, the mean over that
@@ -98,7 +103,7 @@ def _centered(bench: dict, db: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, n
     return y[: len(db)], y[len(db) :]
 
 
-def retrieval_metrics(sim: np.ndarray, bench: dict, ap: str = "trapezoidal") -> dict:
+def retrieval_metrics(sim: np.ndarray, bench: dict, ap: str = _EVAL["ap"]) -> dict:
     """mAP (``ap``: see ``metrics.AP_MODES``) and R@1/5/10 of a (queries, database) similarity matrix."""
     mAP, ap = mean_average_precision(sim, bench["positives"], ap)
     rec = recall_at_k(sim, bench["positives"], (1, 5, 10))
@@ -116,7 +121,7 @@ def retrieval_metrics(sim: np.ndarray, bench: dict, ap: str = "trapezoidal") -> 
 
 
 def evaluate_benchmark(
-    bench: dict, describe: DescribeFn, device: str = "cpu", ap: str = "trapezoidal", center: str = "none"
+    bench: dict, describe: DescribeFn, device: str = "cpu", ap: str = _EVAL["ap"], center: str = _EVAL["center"]
 ) -> dict:
     """mAP and R@1/5/10 of one descriptor on one benchmark (ignored database entries are removed per query;
     ``center``: as :func:`benchmark_similarity`)."""
@@ -127,7 +132,7 @@ def write_table(
     rows: list[dict],
     out_dir: str | Path,
     overwrite: bool = True,
-    ap: str = "trapezoidal",
+    ap: str = _EVAL["ap"],
     comparisons: list[dict] | None = None,
 ) -> tuple[Path, Path]:
     """CSV (``model, benchmark, mAP, R@1, R@5, R@10``) and a markdown table with mAP per benchmark and their sum;

@@ -9,9 +9,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from colonmapper.conf import load_conf
 from colonmapper.data import FrameCache
 from colonmapper.errors import ColonMapperError
-from colonmapper.models import DescriptorNet, describe_array, is_onnx, open_describer, read_checkpoint
+from colonmapper.models import DescriptorNet, global_descriptors, is_onnx, open_describer, read_checkpoint
 from colonmapper.outputs import prepare_output_dir, write_json_atomic
 from colonmapper.runtime import resolve_device
 from colonmapper.schema import compose_conf
@@ -25,7 +26,7 @@ from .retrieval import check_center, evaluate_benchmark, write_table
 logger = logging.getLogger(__name__)
 
 
-def model_describer(model, cache: FrameCache, batch_size: int = 32, chunk: int = 256):
+def model_describer(model, cache: FrameCache, batch_size: int = load_conf("extract", "batch_size"), chunk: int = 256):
     """Descriptors per (sequence, frames), memoised; frames are decoded ``chunk`` at a time, so a database of a
     long video is never held decoded at once."""
     memo: dict = {}
@@ -34,21 +35,21 @@ def model_describer(model, cache: FrameCache, batch_size: int = 32, chunk: int =
         todo = [f for f in frames if (seq, f) not in memo]
         for i in range(0, len(todo), chunk):
             part = todo[i : i + chunk]
-            d = describe_array(model, cache.get(seq, part), batch_size)
+            d = global_descriptors(model, cache.get(seq, part), batch_size=batch_size)
             memo.update({(seq, f): d[j] for j, f in enumerate(part)})
         return np.stack([memo[(seq, f)] for f in frames])
 
     return describe
 
 
-def handcrafted_describer(benches: list[dict], cache: FrameCache, num_words: int = 256):
+def handcrafted_describer(benches: list[dict], cache: FrameCache):
 
     fit_imgs = []
     for b in benches:
         ents = b["database"][:: max(1, len(b["database"]) // 150)]
         for s, f in ents:
             fit_imgs.append(cache.get(b["sequences"][s], [f])[0])
-    bow = BagOfSiftWords(num_words).fit(fit_imgs)
+    bow = BagOfSiftWords().fit(fit_imgs)
     return lambda seq, frames: bow.describe(list(cache.get(seq, frames)))
 
 

@@ -33,7 +33,7 @@ from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence, resolve_mask
 from colonmapper.errors import ColonMapperError
 from colonmapper.mapping import build_matcher
-from colonmapper.models import describe_array, extract_all, open_describer
+from colonmapper.models import global_descriptors, open_describer
 from colonmapper.outputs import prepare_output_dir, write_json_atomic
 from colonmapper.runtime import progress
 
@@ -81,8 +81,8 @@ def build_draft(conf: dict, covis: str, checkpoint: str, query_covis: str | None
     model = open_describer(checkpoint, device)
     registered = open_sequence(db["sequence"])
     registered.frame_ids = db_frames  # the database: the registered frames, described as any sequence is
-    _, db_desc = extract_all(model, registered)
-    q_desc = describe_array(model, np.stack([q_seq.read(f) for f, _ in queries]))
+    _, db_desc = global_descriptors(model, registered)
+    q_desc = global_descriptors(model, np.stack([q_seq.read(f) for f, _ in queries]))
     matcher = build_matcher(dict(conf["matcher"]), resolve_mask(conf["mask"], db_seq), device="cpu")
     out = []
     for (qf, qc), qd in progress(list(zip(queries, q_desc)), desc="label draft"):

@@ -38,7 +38,7 @@ from colonmapper.data import open_sequence, read_labels, resolve_mask
 from colonmapper.errors import ColonMapperError
 from colonmapper.evaluation import average_precision
 from colonmapper.mapping import REGION_COLORS, TopoMap, build_matcher, node_labels_by_majority, relative_image_paths
-from colonmapper.models import describe_array, describer_device, open_describer
+from colonmapper.models import describer_device, global_descriptors, open_describer
 from colonmapper.outputs import (
     atomic_path,
     check_output,
@@ -172,7 +172,7 @@ def link_sequence(
     if describer is None:
         desc = {c: tiny_image_descriptors(images[c]) for c in ids}
     else:
-        desc = {c: describe_array(describer, images[c]) for c in ids}
+        desc = {c: global_descriptors(describer, images[c]) for c in ids}
     pairs = []
     for i, a in enumerate(ids):
         for b in ids[i + 1 :]:

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 
 from colonmapper.colmap_covis import load_covis
+from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.outputs import atomic_path, check_output, write_text_atomic
@@ -27,7 +28,7 @@ def suggest_links(
     covis_path: str,
     out: str | Path,
     checkpoint: str | None = None,
-    top: int = 20,
+    top: int = load_conf("covis_suggest", "top"),
     device: str = "auto",
     overwrite: bool = False,
 ) -> dict:
@@ -46,9 +47,9 @@ def suggest_links(
     )
     imgs = np.stack([seq.read(int(f)) for f in sample])
     if checkpoint:
-        from colonmapper.models import describe_images, load_descriptor  # torch only when a model is asked for
+        from colonmapper.models import global_descriptors, load_descriptor  # torch only when a model is asked for
 
-        desc = describe_images(load_descriptor(checkpoint, device), imgs)
+        desc = global_descriptors(load_descriptor(checkpoint, device), imgs)
     else:
         desc = tiny_image_descriptors(imgs)
     sc = clusters[np.searchsorted(frames, sample)]

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from colonmapper.conf import load_conf
 from colonmapper.errors import ColonMapperError
 from colonmapper.outputs import write_json_atomic
 from colonmapper.pr import precision_recall
@@ -55,7 +56,7 @@ def pair_features(pair: dict) -> list[float]:
     ]
 
 
-def fit_verifier(pairs: list[dict], truth: np.ndarray, c: float = 1.0, seed: int = 0) -> dict:
+def fit_verifier(pairs: list[dict], truth: np.ndarray, c: float = 1.0, seed: int = load_conf("common", "seed")) -> dict:
     """Logistic regression of ``truth`` on the pairs' features (standardised; L2 strength ``1/c``, classes
     balanced). Returns the verifier as a JSON-able dict, its ``threshold`` 0.5 until :func:`choose_threshold`."""
     from sklearn.linear_model import LogisticRegression

@@ -1,6 +1,6 @@
 """Bayesian localization over a topological map, single-image baselines, figures."""
 
-from colonmapper.belief import near_counts, predict, transition_matrix, window_sum
+from colonmapper.belief import near_counts, paper_likelihood, predict, transition_matrix, window_sum
 
 from .bayes import (
     DECISIONS,
@@ -11,7 +11,6 @@ from .bayes import (
     StepResult,
     decide,
     initial_belief,
-    likelihood,
     node_scores,
     reject_test,
     single_image,
@@ -32,7 +31,7 @@ __all__ = [
     "StepResult",
     "predict",
     "transition_matrix",
-    "likelihood",
+    "paper_likelihood",
     "node_scores",
     "reject_test",
     "window_sum",

@@ -12,7 +12,9 @@ from typing import Sequence
 import numpy as np
 
 from colonmapper.belief import (
+    calibrated_likelihood,
     near_counts,
+    paper_likelihood,
     predict,
     rank_likelihood,
     tempered_likelihood,
@@ -22,7 +24,7 @@ from colonmapper.belief import (
 from colonmapper.conf import load_conf
 from colonmapper.errors import ColonMapperError
 from colonmapper.schema import DECISIONS, LIKELIHOODS, REJECT_RULES
-from colonmapper.thresholds import PAPER_THRESHOLDS, calibrated_likelihood
+from colonmapper.thresholds import PAPER_THRESHOLDS
 
 #: Paper defaults per aggregation: likelihood low-score threshold/value and single-image acceptance (from the
 #: one table of the paper's thresholds, ``colonmapper.thresholds``).
@@ -32,18 +34,6 @@ FILTER_DEFAULTS = load_conf("filter/default")
 _NETVLAD = PAPER_FILTER_THRESHOLDS[
     "netvlad"
 ]  # the thresholds that conf leaves to the checkpoint: the paper's NetVLAD ones
-
-
-def likelihood(
-    scores: np.ndarray, top_k: int = 7, rest: float = 0.2, score_threshold: float = 0.5, low_score: float = 0.3
-) -> np.ndarray:
-    """Keep the top-k node scores, the rest ``rest``; top-k scores below ``score_threshold`` become ``low_score``."""
-    n = len(scores)
-    lik = np.full(n, rest, dtype=np.float64)
-    k = min(top_k, n)
-    top = np.argpartition(-scores, k - 1)[:k] if k < n else np.arange(n)
-    lik[top] = np.where(scores[top] < score_threshold, low_score, scores[top])
-    return lik
 
 
 def node_scores(descriptors: np.ndarray, image_desc: np.ndarray, node_ptr: np.ndarray) -> np.ndarray:
@@ -79,7 +69,7 @@ def top_mean(x: np.ndarray, k: int = 3) -> float:
     return float(np.partition(x, len(x) - k)[len(x) - k :].mean())
 
 
-def initial_belief(n: int, initial: str = "uniform") -> np.ndarray:
+def initial_belief(n: int, initial: str = FILTER_DEFAULTS["initial"]) -> np.ndarray:
     """The belief before the first frame: ``uniform``, or ``node:K`` (the authors' scripts: every node 1/n,
     node K set to 0.9, then normalised; K may be negative, counted from the last node as Python does)."""
     p = np.full(n, 1.0 / n)
@@ -97,7 +87,7 @@ def initial_belief(n: int, initial: str = "uniform") -> np.ndarray:
     return p / p.sum()
 
 
-def decide(posterior: np.ndarray, p_sum: np.ndarray, w: int, decision: str = "p_sum") -> tuple[int, float]:
+def decide(posterior: np.ndarray, p_sum: np.ndarray, w: int, decision: str) -> tuple[int, float]:
     """Which node to report and its acceptance score.
 
     ``p_sum`` (the paper): the node of highest summed probability, scored by that sum. Its window is truncated
@@ -146,7 +136,7 @@ class BayesFilter:
         initial: ``uniform`` or ``node:K``; see :func:`initial_belief`.
         likelihood: ``paper`` (the top-k rule above); ``calibrated``: every node's score turned into
             p(same place | score) by the checkpoint's monotone fit ``likelihood_table``
-            (:func:`colonmapper.thresholds.calibrated_likelihood`), so the update multiplies probabilities;
+            (:func:`colonmapper.belief.calibrated_likelihood`), so the update multiplies probabilities;
             ``tempered``: :func:`tempered_likelihood` with temperature ``tau`` over the ``top_k`` best nodes;
             ``rank``: :func:`rank_likelihood` with the checkpoint's ``rank_table``. Both floored at
             ``likelihood_floor``; ``tau`` and the table are fitted on training data by ``colonmapper calibrate``.
@@ -267,7 +257,9 @@ class BayesFilter:
             elif self.likelihood == "rank":
                 lik = rank_likelihood(scores, self.rank_table, self.likelihood_floor)
             else:
-                lik = likelihood(scores, self.top_k, self.rest, self.score_threshold, self.low_score)
+                lik = paper_likelihood(
+                    scores, self.top_k, self.rest, score_threshold=self.score_threshold, low_score=self.low_score
+                )
             post = prior * lik
             total = post.sum()
             post = post / total if total > 0 else np.full(self.n, 1.0 / self.n)

@@ -27,7 +27,7 @@ import numpy as np
 from colonmapper.data import load_frame_labels, open_sequence, resolve_mask
 from colonmapper.errors import ColonMapperError
 from colonmapper.mapping import build_matcher, load_map, mapper_config
-from colonmapper.models import describe_array, describe_frame, describer_device, open_describer
+from colonmapper.models import describer_device, global_descriptors, open_describer
 from colonmapper.outputs import prepare_output_dir, write_json_atomic
 from colonmapper.schema import compose_conf
 from colonmapper.thresholds import filter_params, resolve_thresholds
@@ -86,7 +86,7 @@ def open_localizer(c: dict, model, topomap, stream: StreamSource, frame_labels: 
     except ColonMapperError as e:
         raise ColonMapperError(f"{c['checkpoint']}: {e}") from None
     reject = c["reject"]
-    reject_desc = describe_array(model, np.stack([img for _, img in open_sequence(reject)])) if reject else None
+    reject_desc = global_descriptors(model, np.stack([img for _, img in open_sequence(reject)])) if reject else None
     if topomap is not None:
         return MapLocalizer(topomap, reject_desc, params), params
     # the endoscope's mask as `map` resolves it: a file's shipped mask.png, or estimated from its frames
@@ -120,7 +120,7 @@ def run_stream(c: dict, model, stream: StreamSource, localizer, emit, sink, page
             t0 = time.monotonic()
             first = check_frame(frame.image, first, getattr(model, "input_size", None), stream.name, frame.index,
                                 bool(c["allow_stretch"]))  # fmt: skip
-            r, region, extra = localizer.locate(frame.index, describe_frame(model, frame.image), frame.image)
+            r, region, extra = localizer.locate(frame.index, global_descriptors(model, frame.image), frame.image)
             answer = time.monotonic()
             run.busy += answer - t0
             run.latencies.append((answer - frame.capture) * 1000)

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from colonmapper.conf import load_conf
 from colonmapper.evaluation import (
     best_lag,
     pr_curve,
@@ -45,7 +46,7 @@ def localize_descriptors(
     reject_desc: np.ndarray | None,
     params: dict,
     si_threshold: float,
-    si_reject: str = "max",
+    si_reject: str = load_conf("localize", "si_reject"),
     index: dict | None = None,
 ) -> dict:
     """Run all four methods over the query descriptors (frames in order). Returns per-frame arrays.

@@ -13,7 +13,7 @@ from colonmapper.errors import ColonMapperError
 from colonmapper.hloc import image_name, write_pairs
 from colonmapper.index import index_conf
 from colonmapper.mapping import load_map
-from colonmapper.models import describe_array, load_store, open_describer, sequence_descriptors, store_fingerprint
+from colonmapper.models import global_descriptors, load_store, open_describer, store_fingerprint
 from colonmapper.outputs import prepare_output_dir
 from colonmapper.schema import compose_conf
 from colonmapper.thresholds import filter_params, resolve_thresholds
@@ -41,7 +41,7 @@ def query_descriptors(model, descriptors: str | None, seq, store: Path) -> tuple
     """The query frames' ids and descriptors: described by ``model`` (cached in ``store``), or read from the
     descriptor store ``descriptors``, which must hold every frame."""
     if model is not None:
-        return sequence_descriptors(model, seq, store)
+        return global_descriptors(model, seq, store=store)
     ids_all, d_all = load_store(descriptors)
     pos = {int(f): i for i, f in enumerate(ids_all)}
     missing = [int(f) for f in seq.frame_ids if int(f) not in pos]
@@ -133,7 +133,7 @@ def localize(map_path: str, sequence: str, out: str | Path, conf: dict | None = 
     if reject:
         if model is None:
             raise ColonMapperError("reject images need checkpoint=... to be described")
-        reject_desc = describe_array(model, np.stack([img for _, img in open_sequence(reject)]))
+        reject_desc = global_descriptors(model, np.stack([img for _, img in open_sequence(reject)]))
     si = si_threshold if si_threshold is not None else th["si_threshold"]
     result = localize_descriptors(topomap, q, reject_desc, params, si, si_reject, index)
     summary = evaluate_localization(topomap, result, ids, frame_labels, public_grid=public_grid)

@@ -91,7 +91,10 @@ class StreamSource:
 
 
 def open_source(
-    source: str | int, fps: float | None = None, format: str = "auto", folder_fps: float = _DEFAULTS["folder_fps"]
+    source: str | int,
+    fps: float | None = None,
+    format: str = _DEFAULTS["format"],
+    folder_fps: float = _DEFAULTS["folder_fps"],
 ) -> StreamSource:
     """A video file, a frame folder (any format ``open_sequence`` reads) or a camera index (an integer); ``fps``
     overrides its rate, ``folder_fps`` is the rate of a folder (which carries none) or of a video that says none."""

@@ -20,11 +20,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.mapping import REGION_COLORS, load_map
 from colonmapper.outputs import load_npz, write_text_atomic
 from colonmapper.schema import RULES
+
+_THUMB = load_conf("view", "thumb")  # thumbnail width (conf/view.yaml)
 
 logger = logging.getLogger(__name__)
 
@@ -131,7 +134,7 @@ def read_trace(path: Path, num_rows: int, num_nodes: int) -> dict[str, np.ndarra
     return trace
 
 
-def build_page(folder: str | Path, thumb: int = 160) -> str:
+def build_page(folder: str | Path, thumb: int = _THUMB) -> str:
     """The page for a localization output (``summary.json`` + ``trace.npz``) or a map output (``map.npz``)."""
     folder = Path(folder)
     if not THUMB_RULE.ok(thumb):  # a library call is checked as the command line is
@@ -176,7 +179,9 @@ def build_page(folder: str | Path, thumb: int = 160) -> str:
     return PAGE.replace("__TITLE__", html.escape(title)).replace("__DATA__", json.dumps(data).replace("<", "\\u003c"))
 
 
-def write_viewer(folder: str | Path, out: str | Path | None = None, thumb: int = 160, overwrite: bool = False) -> Path:
+def write_viewer(
+    folder: str | Path, out: str | Path | None = None, thumb: int = _THUMB, overwrite: bool = False
+) -> Path:
     """Write the page (default ``folder/viewer.html``) and return its path."""
     out = Path(out) if out else Path(folder) / "viewer.html"
     page = build_page(folder, thumb)

@@ -7,9 +7,10 @@ import time
 
 import numpy as np
 
+from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
-from colonmapper.models import describe_array
+from colonmapper.models import global_descriptors
 from colonmapper.runtime import progress
 
 from .mapfile import TopoMap, node_labels_by_majority, relative_image_paths
@@ -111,14 +112,16 @@ def assemble_map(
     )
 
 
-def reextract(topomap: TopoMap, model, batch_size: int = 32) -> TopoMap:
+def reextract(topomap: TopoMap, model, batch_size: int = load_conf("extract", "batch_size")) -> TopoMap:
     """Canonical maps: the same nodes and images, descriptors from another checkpoint."""
     seq = open_sequence(topomap.sequence_root)
     frames = topomap.image_frames
     # batch by batch: a map of a long video holds thousands of images, never all decoded at once
     desc = np.concatenate(
         [
-            describe_array(model, np.stack([seq.read(int(f)) for f in frames[i : i + batch_size]]), batch_size)
+            global_descriptors(
+                model, np.stack([seq.read(int(f)) for f in frames[i : i + batch_size]]), batch_size=batch_size
+            )
             for i in range(0, len(frames), batch_size)
         ]
     )

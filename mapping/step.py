@@ -12,7 +12,7 @@ from omegaconf import OmegaConf
 
 from colonmapper.data import import_node_range_labels, load_frame_labels, open_sequence, resolve_mask
 from colonmapper.errors import ColonMapperError
-from colonmapper.models import describer_device, open_describer, sequence_descriptors
+from colonmapper.models import describer_device, global_descriptors, open_describer
 from colonmapper.outputs import prepare_output_dir, write_json_atomic
 from colonmapper.schema import compose_conf
 from colonmapper.thresholds import describe as describe_thresholds
@@ -98,7 +98,7 @@ def map_sequence(sequence: str, out: str | Path, conf: dict | None = None) -> di
     th = resolve_thresholds(model.thresholds, model.config["aggregation"], thresholds)
     logger.info("%s", describe_thresholds(th))
     config = mapper_config(mapping_conf, matcher_conf, matcher.name, th)
-    _, desc = sequence_descriptors(model, seq, out / "descriptors.npz")
+    _, desc = global_descriptors(model, seq, store=out / "descriptors.npz")
     m, stats = build_map(seq, desc, matcher, config, model.fingerprint, frame_labels)
     if node_labels:
         apply_node_labels(m, node_labels, label_map)

@@ -17,8 +17,11 @@ from colonmapper.colmap_covis import (
     read_cluster_links,
     read_positive_pairs,
 )
+from colonmapper.conf import load_conf
 from colonmapper.errors import ColonMapperError
 from colonmapper.schema import POSITIVE_SOURCES
+
+_MINING = load_conf("mining/hard")  # conf/mining/hard.yaml: the thresholds of a positive
 
 logger = logging.getLogger(__name__)
 
@@ -88,8 +91,8 @@ def cross_rows(path, cx: dict, where: dict[str, int], starts: np.ndarray, frames
 
 def build_index(
     covis_files: list[str | Path],
-    min_shared_points: int = 1,
-    gt_min_overlap: int = 30,
+    min_shared_points: int = _MINING["min_shared_points"],
+    gt_min_overlap: int = _MINING["gt_min_overlap"],
     cross_files: list[str | Path] = (),
 ) -> TrainIndex:
     """``min_shared_points`` for COLMAP files; ground-truth files store overlap percent, positives from ``gt_min_overlap``.

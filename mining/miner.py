@@ -12,10 +12,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from colonmapper.conf import load_conf
 from colonmapper.errors import ColonMapperError
 from colonmapper.schema import NEGATIVE_SOURCES, POSITIVE_MODES
 
 from .index import TrainIndex
+
+_MINING = load_conf("mining/hard")  # conf/mining/hard.yaml: the default mining
 
 logger = logging.getLogger(__name__)
 
@@ -161,11 +164,11 @@ def mine(
     queries: np.ndarray,
     describe,
     rng: np.random.Generator,
-    positive: str = "hard",
-    pos_pool: int = 10,
-    neg_pool: int = 5000,
-    num_negatives: int = 10,
-    source: str = "same",
+    positive: str = _MINING["positive"],
+    pos_pool: int = _MINING["pos_pool"],
+    neg_pool: int = _MINING["neg_pool"],
+    num_negatives: int = _MINING["num_negatives"],
+    source: str = _MINING["negatives"]["source"],
     fp16: bool = False,
 ) -> MinedTriplets:
     """One refresh. ``describe(image_indices) -> (n, D)`` descriptors (one pass over the unique images)."""

@@ -11,6 +11,7 @@ from typing import Any
 import torch
 
 from colonmapper import __version__
+from colonmapper.conf import load_conf
 from colonmapper.errors import ColonMapperError
 from colonmapper.outputs import atomic_path
 from colonmapper.runtime import resolve_device
@@ -25,7 +26,7 @@ FORMAT = CHECKPOINT_FORMAT
 VERSION = 1
 
 
-def fingerprint(state_dict: dict[str, torch.Tensor], views: int = 1) -> str:
+def fingerprint(state_dict: dict[str, torch.Tensor], views: int = load_conf("model_defaults", "views")) -> str:
     """Hash of the weights (names, shapes, values) and of the number of rolls they describe at (``views``, other
     than 1): maps and stores record it to refuse another model."""
     h = hashlib.sha256()
@@ -147,7 +148,7 @@ def load_descriptor(path: str | Path, device: str | torch.device = "cpu") -> Des
 def convert_legacy(
     src: str | Path,
     out: str | Path,
-    arch: str = "resnet50",
+    arch: str = load_conf("convert", "arch"),
     input_size=(480, 640),
     overwrite: bool = False,
     payload: dict | None = None,
@@ -271,7 +272,11 @@ def checkpoint_layout(payload: dict) -> str:
 
 
 def convert_checkpoint(
-    src: str | Path, out: str | Path, arch: str = "resnet50", input_size=(480, 640), overwrite: bool = False
+    src: str | Path,
+    out: str | Path,
+    arch: str = load_conf("convert", "arch"),
+    input_size=(480, 640),
+    overwrite: bool = False,
 ) -> tuple[Path, str]:
     """Import a published checkpoint, its layout chosen by content (the file is read once); returns the written
     path and the layout."""

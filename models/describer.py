@@ -1,8 +1,8 @@
 """One way to describe images, from a checkpoint (torch) or an exported ONNX file (onnxruntime, no torch).
 
 ``open_describer(path)`` gives either a :class:`DescriptorNet` or an :class:`OnnxDescriber`; both carry
-``fingerprint``, ``config``, ``thresholds``, ``input_size`` and ``dim``. :func:`describe_array` and
-:func:`sequence_descriptors` work on both. torch is imported only for a checkpoint: with an ONNX file, ``map``
+``fingerprint``, ``config``, ``thresholds``, ``input_size`` and ``dim``. :func:`global_descriptors` describes a
+frame, a batch or a sequence with both. torch is imported only for a checkpoint: with an ONNX file, ``map``
 and ``localize`` run where torch is not installed.
 """
 
@@ -14,11 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
+from colonmapper.conf import load_conf
 from colonmapper.errors import ColonMapperError
 from colonmapper.runtime import progress
 
 from .inputs import aspect_differs, resize_to_input, warn_aspect  # noqa: F401  (aspect_differs: re-exported)
 from .store import ONNX_FORMAT, ONNX_META, cached_store, resolve_checkpoint
+
+_BATCH_SIZE = load_conf("extract", "batch_size")
 
 logger = logging.getLogger(__name__)
 
@@ -62,7 +65,7 @@ class OnnxDescriber:
         self.provenance = {"onnx": str(path)}
         self.device = "cuda" if providers[0].startswith("CUDA") else "cpu"
 
-    def describe(self, images: np.ndarray, batch_size: int = 32, resize: str = "model") -> np.ndarray:
+    def describe(self, images: np.ndarray, batch_size: int = _BATCH_SIZE, resize: str = "model") -> np.ndarray:
         """(N, D) descriptors of uint8 RGB images (N, H, W, 3) of any size.
 
         ``resize="model"``: frames of another size are resized as the torch model resizes them itself
@@ -86,7 +89,7 @@ class OnnxDescriber:
             raise ColonMapperError(f"{self.path}: the model gave NaN or infinite descriptors")
         return desc
 
-    def extract(self, sequence, batch_size: int = 32) -> tuple[np.ndarray, np.ndarray]:
+    def extract(self, sequence, batch_size: int = _BATCH_SIZE) -> tuple[np.ndarray, np.ndarray]:
         """(frame_ids, descriptors) of every selected frame, decoded in order."""
         ids, descs, batch = [], [], []
         for fid, img in progress(sequence, total=len(sequence), desc=f"extract {sequence.name}"):
@@ -147,8 +150,51 @@ def describer_device(describer) -> str:
     return str(describer.mean.device)
 
 
-def describe_array(describer, images: np.ndarray, batch_size: int = 32) -> np.ndarray:
-    """(N, D) descriptors of uint8 RGB images with either kind of describer."""
+def global_descriptors(
+    describer,
+    frames,
+    *,
+    batch_size: int = _BATCH_SIZE,
+    store: str | Path | None = None,
+    num_workers: int | None = None,
+    replace: bool = True,
+):
+    """Global descriptors with either kind of describer (a :class:`DescriptorNet` or an :class:`OnnxDescriber`):
+    the one way to describe frames.
+
+    - one uint8 RGB frame ``(H, W, 3)``: its ``(D,)`` descriptor, the frame resized to the model's input as the
+      sequence loader resizes (``INTER_AREA``), so a frame described alone gets the descriptor its sequence gives;
+    - a batch ``(N, H, W, 3)`` (uint8, or float in [0, 1]): ``(N, D)``;
+    - a :class:`~colonmapper.data.Sequence`: ``(frame_ids, descriptors)`` of its selected frames. With ``store``
+      (a ``.npz`` path) they go through it: reused only when it was made by this model from these very frames
+      (:func:`cached_store`), else extracted and written; a store of another model or other frames is replaced,
+      or, with ``replace=False`` (a store the user named), refused.
+    """
+    if isinstance(frames, np.ndarray):
+        if store is not None:
+            raise ColonMapperError("global_descriptors: store= is for a sequence, not for an array of images")
+        if frames.ndim == 3:
+            image = resize_to_input(frames, getattr(describer, "input_size", None))
+            return _describe_batch(describer, np.ascontiguousarray(image)[None], 1)[0]
+        if frames.ndim != 4:
+            raise ColonMapperError(
+                f"global_descriptors: expected one (H, W, 3) frame or an (N, H, W, 3) batch, got shape {frames.shape}"
+            )
+        return _describe_batch(describer, frames, batch_size)
+    if store is None:
+        return _describe_sequence(describer, frames, batch_size, num_workers)
+    warn_aspect(frames, getattr(describer, "input_size", None))
+    return cached_store(
+        store,
+        _fingerprint(describer),
+        frames,
+        getattr(describer, "input_size", None),
+        lambda: _describe_sequence(describer, frames, batch_size, num_workers),
+        replace,
+    )
+
+
+def _describe_batch(describer, images: np.ndarray, batch_size: int) -> np.ndarray:
     if isinstance(describer, OnnxDescriber):
         return describer.describe(images, batch_size)
     from .extract import describe_images  # torch: this module stays torch-free for the ONNX path
@@ -156,15 +202,7 @@ def describe_array(describer, images: np.ndarray, batch_size: int = 32) -> np.nd
     return describe_images(describer, images, batch_size)
 
 
-def describe_frame(describer, image: np.ndarray) -> np.ndarray:
-    """(D,) descriptor of one uint8 RGB frame, resized to the model's input as the sequence loader resizes
-    (``INTER_AREA``): a frame described alone gets the descriptor :func:`sequence_descriptors` gives it."""
-    image = resize_to_input(image, getattr(describer, "input_size", None))
-    return describe_array(describer, np.ascontiguousarray(image)[None], 1)[0]
-
-
-def extract_all(describer, sequence, batch_size: int = 32, num_workers: int | None = None):
-    """(frame_ids, descriptors) of every selected frame, no store, with either kind of describer."""
+def _describe_sequence(describer, sequence, batch_size: int, num_workers: int | None) -> tuple[np.ndarray, np.ndarray]:
     if isinstance(describer, OnnxDescriber):
         return describer.extract(sequence, batch_size)
     from .extract import extract_sequence  # torch, as above
@@ -172,28 +210,10 @@ def extract_all(describer, sequence, batch_size: int = 32, num_workers: int | No
     return extract_sequence(describer, sequence, batch_size, num_workers)
 
 
-def sequence_descriptors(
-    describer,
-    sequence,
-    store: str | Path,
-    batch_size: int = 32,
-    num_workers: int | None = None,
-    replace: bool = True,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Descriptors of a sequence through its store, with either kind of describer: reused only when the store was
-    made by this model from these very frames (:func:`cached_store`); otherwise extracted and written. A store of
-    another model or other frames is replaced, or, with ``replace=False`` (a store the user named), refused."""
+def _fingerprint(describer) -> str:
     fp = getattr(describer, "fingerprint", None)
     if fp is None:  # a bare network, not a loaded checkpoint
         from .checkpoint import model_fingerprint  # torch, as above
 
         fp = model_fingerprint(describer)
-    warn_aspect(sequence, getattr(describer, "input_size", None))
-    return cached_store(
-        store,
-        fp,
-        sequence,
-        getattr(describer, "input_size", None),
-        lambda: extract_all(describer, sequence, batch_size, num_workers),
-        replace,
-    )
+    return fp

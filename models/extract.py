@@ -8,11 +8,14 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from colonmapper.conf import load_conf
 from colonmapper.errors import ColonMapperError
 from colonmapper.runtime import progress
 
 from .inputs import resize_to_input
 from .store import load_store, sequence_identity, store_fingerprint  # noqa: F401  (re-exported)
+
+_BATCH_SIZE = load_conf("extract", "batch_size")
 
 logger = logging.getLogger(__name__)
 
@@ -42,7 +45,9 @@ def _finite(desc: np.ndarray, what: str) -> np.ndarray:
     return desc
 
 
-def describe_images(model: torch.nn.Module, images: torch.Tensor | np.ndarray, batch_size: int = 32) -> np.ndarray:
+def describe_images(
+    model: torch.nn.Module, images: torch.Tensor | np.ndarray, batch_size: int = _BATCH_SIZE
+) -> np.ndarray:
     """Descriptors of uint8 (N, H, W, 3) arrays or float (N, 3, H, W) tensors in [0, 1]."""
     if isinstance(images, np.ndarray):
         images = torch.from_numpy(images).permute(0, 3, 1, 2)
@@ -59,7 +64,7 @@ def describe_images(model: torch.nn.Module, images: torch.Tensor | np.ndarray, b
 
 
 def extract_sequence(
-    model: torch.nn.Module, sequence, batch_size: int = 32, num_workers: int | None = None, amp: bool = True
+    model: torch.nn.Module, sequence, batch_size: int = _BATCH_SIZE, num_workers: int | None = None, amp: bool = True
 ) -> tuple[np.ndarray, np.ndarray]:
     """(frame_ids, descriptors) of every selected frame; AMP and channels_last on CUDA.
 

@@ -126,9 +126,7 @@ def _checkpoint_backbone(payload: dict, path: Path, arch: str, crop: str) -> dic
     }
 
 
-def build_backbone(
-    arch: str = "resnet50", crop: str = "layer3", pretrained: str = "imagenet"
-) -> tuple[nn.Sequential, int]:
+def build_backbone(arch: str, crop: str, pretrained: str) -> tuple[nn.Sequential, int]:
     """ResNet children up to ``crop`` as ``nn.Sequential`` (keys ``<i>.*``, the legacy layout); returns channels.
 
     ``pretrained``: ``imagenet`` (torchvision weights in the torch cache), ``none``, ``phantom`` (the shipped
@@ -185,9 +183,7 @@ def _build_timm(arch: str, crop: str, pretrained: str | None) -> tuple[nn.Module
     return backbone, channels
 
 
-def freeze_backbone(
-    backbone: nn.Sequential, up_to: str | None = "layer1", freeze_bn: bool = False, arch: str = "resnet18"
-) -> None:
+def freeze_backbone(backbone: nn.Sequential, up_to: str | None, freeze_bn: bool, arch: str) -> None:
     """Freeze children up to and including ``up_to`` (paper: layer1; ``blocksN`` / ``featN`` for timm backbones);
     optionally fix their BN statistics."""
     if not up_to or up_to == "none":
@@ -249,7 +245,7 @@ class GeM(nn.Module):
 class NetVLAD(nn.Module):
     """NetVLAD without a Python loop over clusters: soft-assignment, then one einsum for all residuals."""
 
-    def __init__(self, num_clusters: int = 64, dim: int = 1024, alpha: float = 100.0):
+    def __init__(self, num_clusters: int = MODEL_DEFAULTS["num_clusters"], dim: int = 1024, alpha: float = 100.0):
         super().__init__()
         self.num_clusters, self.dim, self.alpha = num_clusters, dim, alpha
         self.conv = nn.Conv2d(dim, num_clusters, kernel_size=1, bias=False)
@@ -490,7 +486,11 @@ class DescriptorNet(nn.Module):
 
 
 def init_netvlad(
-    model: DescriptorNet, images: torch.Tensor | list, num_descriptors: int = 50000, seed: int = 0, batch_size: int = 16
+    model: DescriptorNet,
+    images: torch.Tensor | list,
+    num_descriptors: int = 50000,
+    seed: int = load_conf("common", "seed"),
+    batch_size: int = 16,
 ) -> None:
     """k-means (faiss) on backbone features of training images, then NetVLAD.init_params."""
     if not isinstance(model.aggregation, NetVLAD):

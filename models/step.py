@@ -12,7 +12,7 @@ from colonmapper.hloc import image_name, write_global_descriptors
 from colonmapper.outputs import prepare_output_file
 from colonmapper.schema import compose_conf
 
-from .describer import extract_all, open_describer, sequence_descriptors
+from .describer import global_descriptors, open_describer
 
 HLOC_SUFFIXES = (".h5", ".hdf5")
 logger = logging.getLogger(__name__)
@@ -43,10 +43,14 @@ def extract(sequences: str | list[str], out: str | Path, conf: dict | None = Non
     for s, path in zip(seqs, stores):
         seq = open_sequence(s, format=format, frames=frames)
         if kind == "hloc":  # hloc's global-descriptor layout, images named as the COLMAP stage names them
-            ids, desc = extract_all(model, seq, int(batch_size), num_workers and int(num_workers))
+            ids, desc = global_descriptors(
+                model, seq, batch_size=int(batch_size), num_workers=num_workers and int(num_workers)
+            )
             write_global_descriptors(path, [image_name(seq, f) for f in ids], desc, bool(overwrite))
         else:
             workers = None if num_workers is None else int(num_workers)
-            ids, desc = sequence_descriptors(model, seq, path, int(batch_size), workers, replace=bool(overwrite))
+            ids, desc = global_descriptors(
+                model, seq, store=path, batch_size=int(batch_size), num_workers=workers, replace=bool(overwrite)
+            )
         written.append({"sequence": str(s), "store": str(path), "kind": kind, "frames": len(ids), "dim": desc.shape[1]})
     return written

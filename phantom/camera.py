@@ -4,8 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from colonmapper.conf import load_conf
 
-def make_intrinsics(model: str = "fisheye", width: int = 256, height: int = 256, fov_deg: float = 140.0) -> dict:
+_CAMERA = load_conf("phantom", "camera")  # conf/phantom.yaml
+
+
+def make_intrinsics(
+    model: str = _CAMERA["model"], width: int = 256, height: int = 256, fov_deg: float = _CAMERA["fov_deg"]
+) -> dict:
     """Intrinsics dict written as ``intrinsics.json``; also usable as a COLMAP camera.
 
     fisheye: equidistant r = f * angle, the field-of-view circle slightly inside the frame so the corners

@@ -221,7 +221,9 @@ def _write_frame_tables(tmp: Path, patient, traj, ids: np.ndarray, results: list
     write_labels(tmp / "labels.csv", labels)
 
 
-def write_exploration(spec: ExplorationSpec, out: Path, workers: int = 2, overwrite: bool = False) -> dict:
+def write_exploration(
+    spec: ExplorationSpec, out: Path, workers: int = default_conf["workers"], overwrite: bool = False
+) -> dict:
     t0 = time.time()
     patient, deform, intr, traj, renderer, pools = _build(spec)
     n_total = len(traj.s)
@@ -328,7 +330,9 @@ def write_reject_set(seed: int, count: int, image_size: int, out: Path, camera: 
     return {"path": str(out), "frames": count}
 
 
-def contact_sheet(seq_dir: Path, out_png: Path, count: int = 24, cols: int = 6, thumb: int = 160) -> Path:
+def contact_sheet(
+    seq_dir: Path, out_png: Path, count: int = 24, cols: int = 6, thumb: int = load_conf("view", "thumb")
+) -> Path:
     labels = read_labels(seq_dir / "labels.csv")
     ids = sorted(labels)
     pick = [ids[i] for i in np.linspace(0, len(ids) - 1, count).astype(int)]

@@ -13,6 +13,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.interpolate import CubicSpline
 
+from colonmapper.conf import load_conf
+
+_PHANTOM = load_conf("phantom")  # conf/phantom.yaml: the patient and its deformation
+
 #: Regions from the anus inwards (s increasing); labels are reported in REGIONS' vocabulary.
 SEGMENTS = ("rectum", "sigmoid", "descending", "transverse", "ascending", "cecum")
 #: Fraction of the total length per segment and mean radius (mm), roughly adult anatomy.
@@ -107,7 +111,7 @@ class Patient:
         return r * (1 + wave)
 
 
-def make_patient(seed: int = 7, length_mm: float | None = None, ds: float = 1.0) -> Patient:
+def make_patient(seed: int = _PHANTOM["patient"]["seed"], length_mm: float | None = None, ds: float = 1.0) -> Patient:
     rng = np.random.default_rng(seed)
     length = float(length_mm if length_mm is not None else rng.uniform(1250, 1550))
     pts = _CONTROL + rng.normal(0, 8, _CONTROL.shape) * np.r_[0, np.ones(len(_CONTROL) - 1)][:, None]
@@ -184,7 +188,10 @@ class Deformation:
 
 
 def make_deformation(
-    rng: np.random.Generator, amplitude_mm: float = 5.0, peristalsis: float = 0.04, enabled: bool = True
+    rng: np.random.Generator,
+    amplitude_mm: float = _PHANTOM["deformation"]["amplitude_mm"],
+    peristalsis: float = _PHANTOM["deformation"]["peristalsis"],
+    enabled: bool = True,
 ) -> Deformation:
     if not enabled:
         return Deformation(np.zeros((3, 2)), np.ones(3), np.zeros((3, 2)), 0.0, 1.0, 1.0)

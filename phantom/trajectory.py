@@ -139,7 +139,7 @@ def make_trajectory(
     length_mm: float,
     frames_per_phase: int,
     cfg: TrajectoryConfig,
-    fps: float = 10.0,
+    fps: float = _PHANTOM["fps"],
     end_margin_mm: float = 45.0,
 ) -> Trajectory:
     n = int(frames_per_phase)

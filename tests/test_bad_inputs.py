@@ -29,7 +29,7 @@ def ws(tiny_phantom, tmp_path_factory):
     from colonmapper.data import open_sequence
     from colonmapper.evaluation import build_groundtruth_benchmark, save_benchmark
     from colonmapper.mapping.mapfile import TopoMap
-    from colonmapper.models import DescriptorNet, load_descriptor, save_checkpoint, sequence_descriptors
+    from colonmapper.models import DescriptorNet, global_descriptors, load_descriptor, save_checkpoint
 
     d = tmp_path_factory.mktemp("bad")
     seq = d / "seq"
@@ -44,8 +44,8 @@ def ws(tiny_phantom, tmp_path_factory):
     other = save_checkpoint(DescriptorNet(conf), d / "other.pt")
     model = load_descriptor(ck)
     store, other_store = d / "store.npz", d / "other_store.npz"
-    ids, desc = sequence_descriptors(model, open_sequence(seq), store, 16, 0)
-    sequence_descriptors(load_descriptor(other), open_sequence(seq), other_store, 16, 0)
+    ids, desc = global_descriptors(model, open_sequence(seq), store=store, batch_size=16, num_workers=0)
+    global_descriptors(load_descriptor(other), open_sequence(seq), store=other_store, batch_size=16, num_workers=0)
     ptr = np.arange(0, 41, 4)
     topo = TopoMap(
         ptr, ids, desc, np.array(["rectum"] * 10), np.stack([np.arange(9), np.arange(1, 10)], 1),

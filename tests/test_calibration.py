@@ -11,10 +11,11 @@ import numpy as np
 import pytest
 import torch
 
+from colonmapper.belief import calibrated_likelihood
 from colonmapper.errors import ColonMapperError
 from colonmapper.localization import BayesFilter
 from colonmapper.models import DescriptorNet, load_descriptor, read_checkpoint, save_checkpoint
-from colonmapper.thresholds import PAPER_THRESHOLDS, calibrated_likelihood, paper_thresholds, resolve_thresholds
+from colonmapper.thresholds import PAPER_THRESHOLDS, paper_thresholds, resolve_thresholds
 from colonmapper.train.calibrate import (
     calibrate,
     isotonic_fit,

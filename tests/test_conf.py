@@ -150,15 +150,19 @@ def shadowed_defaults() -> set[str]:
                     if isinstance(d, ast.Constant) and d.value is not None and not isinstance(d.value, bool):
                         if arg.arg in values and repr(d.value) in values[arg.arg] and arg.arg != "device":
                             found.add(f"{f.relative_to(root)} {node.name}({arg.arg}={d.value!r})")
+            for node in ast.walk(ast.parse(f.read_text())):  # conf.get("key", literal): the same copy, in a body
+                if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "get":
+                    if len(node.args) == 2 and all(isinstance(a, ast.Constant) for a in node.args):
+                        key, d = (a.value for a in node.args)
+                        if d is not None and not isinstance(d, bool) and repr(d) in values.get(key, ()):
+                            found.add(f"{f.relative_to(root)}:{node.lineno} .get({key!r}, {d!r})")
     return found
 
 
-def test_no_new_literal_default_copies_a_yaml_value():
-    """A default written in conf/ and again as a literal drifts: the ones that remain are listed (to be read from
-    conf/ one by one); a new one fails here. Read it from conf/ (load_conf) instead."""
-    known = set((Path(__file__).parent / "shadowed_defaults.txt").read_text().splitlines())
-    new = shadowed_defaults() - known
-    assert not new, f"literal defaults copying conf/ values: {sorted(new)}"
+def test_no_literal_default_copies_a_yaml_value():
+    """A default written in conf/ and again as a literal drifts: read it from conf/ (load_conf) instead."""
+    found = shadowed_defaults()
+    assert not found, f"literal defaults copying conf/ values: {sorted(found)}"
 
 
 @pytest.mark.parametrize("name", ["localize", "map", "link", "eval", "live", "demo", "suite", "label", "covis"])

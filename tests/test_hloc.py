@@ -71,11 +71,11 @@ def test_extract_writes_hlocs_global_descriptor_file(tiny_phantom, model, tmp_pa
 def test_localize_writes_hloc_pairs_of_the_top_map_images(tiny_phantom, model, tmp_path):
     from colonmapper.data import open_sequence
     from colonmapper.mapping.mapfile import TopoMap
-    from colonmapper.models import load_descriptor, sequence_descriptors
+    from colonmapper.models import global_descriptors, load_descriptor
 
     net = load_descriptor(model)
     e0, e1 = tiny_phantom / "exploration_00", tiny_phantom / "exploration_01"
-    ids, desc = sequence_descriptors(net, open_sequence(e0, frames="150:190"), tmp_path / "d.npz")
+    ids, desc = global_descriptors(net, open_sequence(e0, frames="150:190"), store=tmp_path / "d.npz")
     paths = [f"{int(f):04d}_color.png" for f in ids]
     TopoMap(np.arange(0, 41, 4), ids, desc, np.array(["rectum"] * 10), np.zeros((0, 2)), net.fingerprint,
             str(e0), paths, {}).save(tmp_path / "map.npz")  # fmt: skip
@@ -84,7 +84,7 @@ def test_localize_writes_hloc_pairs_of_the_top_map_images(tiny_phantom, model, t
     assert main(args) == 0
     pairs = hloc_parse_retrieval(tmp_path / "loc" / "pairs-localize.txt")
     assert sorted(pairs) == [f"{i:04d}_color.png" for i in range(150, 200, 10)]
-    q_ids, q = sequence_descriptors(net, open_sequence(e1, frames="150:200:10"), tmp_path / "q.npz")
+    q_ids, q = global_descriptors(net, open_sequence(e1, frames="150:200:10"), store=tmp_path / "q.npz")
     for f, d in zip(q_ids, q):
         best = np.argsort(-(desc @ d), kind="stable")[:3]
         assert pairs[f"{int(f):04d}_color.png"] == [paths[j] for j in best]

@@ -113,9 +113,9 @@ LAZY_OWN_IMPORTS = {
     ("colonmapper/cli.py", "_command_task"): 3,  # --help, --version and a mistyped command answer before numpy loads
     ("colonmapper/suite/measure.py", "open_untrained"): 2,  # torch only when the untrained row is asked for
     ("models/describer.py", "open_describer"): 1,  # torch only for a checkpoint (an ONNX file describes without it)
-    ("models/describer.py", "describe_array"): 1,  # as above
-    ("models/describer.py", "extract_all"): 1,  # as above
-    ("models/describer.py", "sequence_descriptors"): 1,  # as above
+    ("models/describer.py", "_describe_batch"): 1,  # as above
+    ("models/describer.py", "_describe_sequence"): 1,  # as above
+    ("models/describer.py", "_fingerprint"): 1,  # as above
     ("mapping/build.py", "reextract"): 1,  # torch only for a bare network (ONNX maps need none)
     ("linking/suggest.py", "suggest_links"): 1,  # torch only when a model is asked for
 }

@@ -275,9 +275,9 @@ def test_threads_sets_torch_for_the_run_and_restores_it(ws, tmp_path, monkeypatc
 
     before = torch.get_num_threads()
     seen = []
-    real = live_module.describe_frame
+    real = live_module.global_descriptors
     monkeypatch.setattr(
-        live_module, "describe_frame", lambda m, img: (seen.append(torch.get_num_threads()), real(m, img))[1]
+        live_module, "global_descriptors", lambda m, img: (seen.append(torch.get_num_threads()), real(m, img))[1]
     )
     s = live(str(ws["e1"]), None, {"checkpoint": "phantom", "map": str(ws["map"]), "every": 100, "realtime": False,
                                    "device": "cpu", "threads": 1})  # fmt: skip

@@ -8,8 +8,8 @@ import pytest
 from colonmapper.evaluation.localization_pr import pr_curve, precision_recall_at
 from colonmapper.localization import (
     BayesFilter,
-    likelihood,
     near_counts,
+    paper_likelihood,
     predict,
     single_image,
     transition_matrix,
@@ -35,7 +35,7 @@ def test_transition_matches_equation(n):
 
 def test_likelihood_rules():
     s = np.array([0.95, 0.1, 0.6, 0.4, 0.45, 0.3, 0.2, 0.8, 0.7, 0.05])
-    lik = likelihood(s, top_k=7, rest=0.2, score_threshold=0.5, low_score=0.3)
+    lik = paper_likelihood(s, top_k=7, rest=0.2, score_threshold=0.5, low_score=0.3)
     top7 = np.argsort(-s)[:7]
     rest = np.setdiff1d(np.arange(10), top7)
     assert np.allclose(lik[rest], 0.2)
@@ -234,8 +234,9 @@ def test_localization_imports_without_torch():
 
 
 def test_tempered_and_rank_likelihoods_keep_score_differences_and_need_their_parameters():
+    from colonmapper.belief import rank_likelihood, tempered_likelihood
     from colonmapper.errors import ColonMapperError
-    from colonmapper.localization.bayes import BayesFilter, rank_likelihood, tempered_likelihood
+    from colonmapper.localization.bayes import BayesFilter
     from colonmapper.thresholds import filter_params, paper_thresholds
 
     s = np.array([0.97, 0.99, 0.96, 0.5])
@@ -259,7 +260,7 @@ def test_tempered_and_rank_likelihoods_keep_score_differences_and_need_their_par
 
 
 def test_rank_likelihood_by_partition_equals_the_full_sort():
-    from colonmapper.localization.bayes import rank_likelihood, tempered_likelihood
+    from colonmapper.belief import rank_likelihood, tempered_likelihood
 
     rng = np.random.default_rng(1)
     table = list(np.linspace(0.5, 0.01, 30))

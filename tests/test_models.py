@@ -14,11 +14,11 @@ from colonmapper.models import (
     convert_legacy,
     export_onnx,
     export_torchscript,
+    global_descriptors,
     init_netvlad,
     load_descriptor,
     load_store,
     save_checkpoint,
-    sequence_descriptors,
 )
 
 R18 = {"arch": "resnet18", "input_size": [64, 64], "pretrained": "none"}
@@ -209,31 +209,50 @@ def test_extraction_store_is_reused_only_for_the_same_frames(tmp_path, tiny_phan
     save_checkpoint(m, tmp_path / "m.pt")
     model = load_descriptor(tmp_path / "m.pt")
     seq = open_sequence(tiny_phantom / "exploration_00", frames="0:40:4")
-    ids, d = sequence_descriptors(model, seq, tmp_path / "store.npz", num_workers=0)
+    ids, d = global_descriptors(model, seq, store=tmp_path / "store.npz", num_workers=0)
     assert ids.tolist() == list(range(0, 40, 4)) and d.shape == (10, 256)
     real = ex.extract_sequence
     calls = []
     monkeypatch.setattr(ex, "extract_sequence", lambda *a, **k: calls.append(a[1].root) or real(*a, **k))
-    ids2, d2 = sequence_descriptors(model, seq, tmp_path / "store.npz")
+    ids2, d2 = global_descriptors(model, seq, store=tmp_path / "store.npz")
     assert not calls and np.allclose(d2, d)  # the same model and frames: reused
     # the same frame ids of another exploration must not reuse the first one's descriptors
     other = open_sequence(tiny_phantom / "exploration_01", frames="0:40:4")
-    _, d3 = sequence_descriptors(model, other, tmp_path / "store.npz")
+    _, d3 = global_descriptors(model, other, store=tmp_path / "store.npz")
     assert calls == [other.root] and not np.allclose(d3, d)
     with pytest.raises(ColonMapperError, match="holds descriptors of another model or other frames"):
-        sequence_descriptors(model, seq, tmp_path / "store.npz", replace=False)
+        global_descriptors(model, seq, store=tmp_path / "store.npz", replace=False)
     with pytest.raises(ColonMapperError, match="descriptors were made by model"):
         load_store(tmp_path / "store.npz", fingerprint="0" * 16)
 
 
+def test_global_descriptors_is_one_entry_for_a_frame_a_batch_and_a_sequence(tiny_phantom):
+    """A frame described alone, in a batch or with its sequence gets the same descriptor; bad input is refused."""
+    from colonmapper.data import open_sequence
+    from colonmapper.models.inputs import resize_to_input
+
+    model = net().eval()
+    seq = open_sequence(tiny_phantom / "exploration_00", frames="0:12:4")
+    ids, by_sequence = global_descriptors(model, seq)
+    frames = [seq.read(int(f)) for f in ids]
+    alone = np.stack([global_descriptors(model, f) for f in frames])
+    batch = global_descriptors(model, np.stack([resize_to_input(f, model.input_size) for f in frames]), batch_size=2)
+    assert ids.tolist() == [0, 4, 8] and alone.shape == (3, model.dim)
+    assert np.allclose(alone, by_sequence, atol=1e-5) and np.allclose(batch, by_sequence, atol=1e-5)
+    with pytest.raises(ColonMapperError, match="expected one .H, W, 3. frame or an .N, H, W, 3. batch"):
+        global_descriptors(model, np.zeros((64, 64), np.uint8))
+    with pytest.raises(ColonMapperError, match="store= is for a sequence"):
+        global_descriptors(model, np.zeros((1, 64, 64, 3), np.uint8), store="x.npz")
+
+
 def test_nan_weights_give_an_error_not_nan_descriptors():
-    from colonmapper.models import describe_images
+    from colonmapper.models import global_descriptors
 
     m = net()
     with torch.no_grad():
         m.backbone[0].weight.fill_(float("nan"))
     with pytest.raises(ColonMapperError, match="NaN or infinite"):
-        describe_images(m.eval(), np.zeros((2, 64, 64, 3), np.uint8))
+        global_descriptors(m.eval(), np.zeros((2, 64, 64, 3), np.uint8))
 
 
 def test_export_command_picks_the_format_by_suffix(tmp_path):

@@ -101,9 +101,9 @@ def test_eval_ranks_an_onnx_file_as_its_checkpoint(exported, tiny_phantom, tmp_p
     # eval hands raw frames to the describer: the ONNX path resizes them as the torch model does inside
     from colonmapper.data import open_sequence
     from colonmapper.models import load_descriptor
-    from colonmapper.models.describer import describe_array, open_describer
+    from colonmapper.models.describer import global_descriptors, open_describer
 
     frames = np.stack([img for _, img in open_sequence(e0, frames="150:170")])  # 128 px, the model's input 64
-    a = describe_array(load_descriptor(ck), frames)
-    b = describe_array(open_describer(onnx), frames)
+    a = global_descriptors(load_descriptor(ck), frames)
+    b = global_descriptors(open_describer(onnx), frames)
     assert np.abs(a - b).max() < 1e-5

@@ -19,7 +19,7 @@ def replay(tiny_phantom, tmp_path_factory):
 
     from colonmapper.data import open_sequence
     from colonmapper.mapping.mapfile import TopoMap
-    from colonmapper.models import DescriptorNet, load_descriptor, save_checkpoint, sequence_descriptors
+    from colonmapper.models import DescriptorNet, global_descriptors, load_descriptor, save_checkpoint
 
     d = tmp_path_factory.mktemp("view")
     torch.manual_seed(0)
@@ -27,7 +27,7 @@ def replay(tiny_phantom, tmp_path_factory):
     ck = save_checkpoint(DescriptorNet(conf), d / "m.pt")
     net = load_descriptor(ck)
     e0, e1 = tiny_phantom / "exploration_00", tiny_phantom / "exploration_01"
-    ids, desc = sequence_descriptors(net, open_sequence(e0, frames="150:300"), d / "d.npz")
+    ids, desc = global_descriptors(net, open_sequence(e0, frames="150:300"), store=d / "d.npz")
     labels = open_sequence(e0).labels()
     ptr = np.arange(0, 151, 10)
     node_labels = [labels[int(ids[i])] for i in ptr[:-1]]

@@ -35,7 +35,7 @@ from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence
 from colonmapper.errors import ColonMapperError
 from colonmapper.mining import build_index, negative_mask
-from colonmapper.models import extract_sequence, load_descriptor, set_thresholds
+from colonmapper.models import global_descriptors, load_descriptor, set_thresholds
 from colonmapper.outputs import atomic_path, prepare_output_file, write_json_atomic
 from colonmapper.runtime import pyplot
 from colonmapper.thresholds import paper_thresholds
@@ -334,7 +334,7 @@ def sampled_descriptors(model, index, conf: dict) -> tuple[np.ndarray, list[np.n
         rows = rows[np.linspace(0, len(rows) - 1, min(len(rows), per_sequence)).round().astype(int)]
         seq = open_sequence(root)
         seq.frame_ids = index.frame[rows]
-        _, d = extract_sequence(model, seq)
+        _, d = global_descriptors(model, seq)
         keep.append(rows)
         descs.append(d)
     return np.concatenate(keep), descs
@@ -343,7 +343,7 @@ def sampled_descriptors(model, index, conf: dict) -> tuple[np.ndarray, list[np.n
 def calibration_figure(th: dict, path: str | Path, paper: dict | None = None) -> Path:
     """Positive / negative node-score and consecutive-frame histograms with the chosen thresholds drawn on."""
     plt = pyplot()
-    paper = paper or paper_thresholds(th.get("aggregation", "gem"))
+    paper = paper or paper_thresholds(th["aggregation"])
     d = th["distributions"]
     edges = np.asarray(d["edges"])
     centres, width = (edges[1:] + edges[:-1]) / 2, np.diff(edges)

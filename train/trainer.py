@@ -121,7 +121,11 @@ def _dist_info() -> tuple[int, int, int]:
 
 
 def lr_factor(
-    step: int, total_steps: int, schedule: str = "constant", warmup_steps: int = 0, min_lr_ratio: float = 0.01
+    step: int,
+    total_steps: int,
+    schedule: str = default_conf["optim"]["schedule"],
+    warmup_steps: int = default_conf["optim"]["warmup_steps"],
+    min_lr_ratio: float = default_conf["optim"]["min_lr_ratio"],
 ) -> float:
     """Learning-rate multiplier at optimiser step ``step`` (0-based): linear warm-up, then constant or cosine decay."""
     if warmup_steps > 0 and step < warmup_steps:

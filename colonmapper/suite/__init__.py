@@ -107,7 +107,7 @@ def check_conf(conf: dict) -> dict:
         if len(set(seeds)) != len(seeds):
             raise ColonMapperError(f"cohort.{key}={seeds!r}: a seed is listed twice")
         c[key] = seeds
-    split = conf.get("split", "test")
+    split = conf["split"]
     if split not in ("test", "val"):
         raise ColonMapperError(f"split='{split}': expected test or val")
     if not c["test_seeds" if split == "test" else "val_seeds"]:
@@ -125,7 +125,7 @@ def check_conf(conf: dict) -> dict:
     size = conf.get("input_size")
     if size is not None and (isinstance(size, bool) or not isinstance(size, int) or size < 32):
         raise ColonMapperError(f"input_size={size!r}: expected an integer >= 32, or null (each model its own)")
-    check_center(conf.get("center", "none"))
+    check_center(conf["center"])
     return {**conf, "cohort": c, "bootstrap": b, "split": split}
 
 
@@ -189,7 +189,7 @@ def run_suite(
         "filter": dict(conf["filter"]),
         "thresholds": conf.get("thresholds"),
         "si_reject": conf.get("si_reject"),
-        "center": conf.get("center", "none"),
+        "center": conf["center"],
         "bootstrap": conf["bootstrap"],
         "models": models,
         "comparisons": comparisons,
@@ -205,9 +205,7 @@ def run(cfg) -> None:
     from omegaconf import OmegaConf
 
     conf = OmegaConf.to_container(cfg, resolve=True)
-    s = run_suite(
-        conf, conf["out"], device=str(conf.get("device", "auto")), overwrite=bool(conf.get("overwrite", False))
-    )
+    s = run_suite(conf, conf["out"], device=str(conf["device"]), overwrite=bool(conf["overwrite"]))
     print(render_table(s), end="")
     print(f"wrote {Path(conf['out']) / 'suite.json'}")
 

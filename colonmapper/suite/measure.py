@@ -21,14 +21,7 @@ from colonmapper.evaluation import (
 )
 from colonmapper.localization import METHODS, localize_descriptors, method_rejected
 from colonmapper.mapping import TopoMap
-from colonmapper.models import (
-    SHIPPED_WEIGHTS,
-    describe_array,
-    is_onnx,
-    open_describer,
-    resolve_checkpoint,
-    sequence_descriptors,
-)
+from colonmapper.models import SHIPPED_WEIGHTS, global_descriptors, is_onnx, open_describer, resolve_checkpoint
 from colonmapper.outputs import load_npz, save_npz_atomic
 from colonmapper.phantom import seeds_in_provenance
 from colonmapper.thresholds import filter_params, resolve_thresholds
@@ -75,8 +68,8 @@ def open_network(entry: str, input_size: int | None, device: str, name: str) -> 
             )
         model.input_size = (input_size, input_size)  # the network resizes every frame to it (DescriptorNet.preprocess)
     return Describer(
-        name, entry, lambda imgs: describe_array(model, imgs), getattr(model, "thresholds", None),
-        model.config.get("aggregation", "gem"), tuple(model.input_size), model.fingerprint, model,
+        name, entry, lambda imgs: global_descriptors(model, imgs), getattr(model, "thresholds", None),
+        model.config["aggregation"], tuple(model.input_size), model.fingerprint, model,
         tuple(sorted(seeds_in_provenance(getattr(model, "provenance", None)))),
     )  # fmt: skip
 
@@ -90,8 +83,8 @@ def open_untrained(reference: str, input_size: int | None, device: str) -> Descr
     if input_size is not None:
         model.input_size = (input_size, input_size)
     model.fingerprint = model_fingerprint(model)
-    return Describer(name, "untrained", lambda imgs: describe_array(model, imgs), None,
-                     model.config.get("aggregation", "gem"), tuple(model.input_size), model.fingerprint, model)  # fmt: skip
+    return Describer(name, "untrained", lambda imgs: global_descriptors(model, imgs), None,
+                     model.config["aggregation"], tuple(model.input_size), model.fingerprint, model)  # fmt: skip
 
 
 def open_handcrafted(fit_patients: list[Patient], frames_per_phase: int) -> Describer:
@@ -101,7 +94,7 @@ def open_handcrafted(fit_patients: list[Patient], frames_per_phase: int) -> Desc
         seq = open_sequence(p.exploration(0), frames=f"0:{frames_per_phase}:{max(1, frames_per_phase // 75)}")
         images += [img for _, img in seq]
     mask = np.asarray(cv2.imread(str(fit_patients[0].exploration(0) / "mask.png"), 0))
-    bow = BagOfSiftWords(256, mask=mask).fit(images)
+    bow = BagOfSiftWords(mask=mask).fit(images)
     return Describer("handcrafted", "handcrafted", lambda imgs: bow.describe(list(imgs)), None, "netvlad", None, None)
 
 
@@ -150,7 +143,7 @@ def cached_descriptors(d: Describer, p: Patient, e: int, cache_root: Path) -> tu
     if d.network is not None:
         h, w = d.input_size
         store = cache_root / f"{d.fingerprint}_{h}x{w}" / f"patient_{p.seed:04d}_exploration_{e:02d}.npz"
-        return sequence_descriptors(d.network, seq, store)
+        return global_descriptors(d.network, seq, store=store)
     ids = np.asarray(seq.frame_ids, np.int64)
     chunks = [d.describe(np.stack([seq.read(int(f)) for f in ids[i : i + 128]])) for i in range(0, len(ids), 128)]
     return ids, np.concatenate(chunks)
@@ -169,7 +162,7 @@ def evaluate_patient(d: Describer, p: Patient, conf: dict, cache_root: Path) -> 
     rec: dict = {"seed": p.seed, "retrieval": {}, "localization": {}}
     for b in BENCHMARKS:
         bench = load_benchmark(p.files / f"{b}.json")
-        sim = benchmark_similarity(bench, describe, center=conf.get("center", "none"))
+        sim = benchmark_similarity(bench, describe, center=conf["center"])
         _, ap = mean_average_precision(sim, bench["positives"])
         r = recall_per_query(sim, bench["positives"])
         rec["retrieval"][b] = {"ap": ap, "R@1": r[1], "R@5": r[5], "R@10": r[10]}
@@ -182,12 +175,12 @@ def evaluate_patient(d: Describer, p: Patient, conf: dict, cache_root: Path) -> 
     reject = None
     if p.reject.is_dir() and conf["cohort"]["reject_count"] > 0:
         reject = d.describe(np.stack([img for _, img in open_sequence(p.reject)]))
-    th = resolve_thresholds(d.thresholds, d.aggregation, conf.get("thresholds", "checkpoint"))
+    th = resolve_thresholds(d.thresholds, d.aggregation, conf["thresholds"])
     params = filter_params(th, dict(conf["filter"]))
     for name, (e, _) in EXPERIMENTS.items():
         frames = truth[f"{name}_frames"]
         q = describe(str(p.exploration(e)), frames.tolist())
-        result = localize_descriptors(topo, q, reject, params, th["si_threshold"], conf.get("si_reject", "max"))
+        result = localize_descriptors(topo, q, reject, params, th["si_threshold"], conf["si_reject"])
         node_labels = np.asarray(topo.node_labels)
         methods = {}
         for m in METHODS:
@@ -204,7 +197,7 @@ def evaluate_patient(d: Describer, p: Patient, conf: dict, cache_root: Path) -> 
         # is within RECOVERY_NODES of the truth again
         half = len(frames) // 2
         order = np.r_[half : len(frames), 0:half]
-        spliced = localize_descriptors(topo, q[order], reject, params, th["si_threshold"], conf.get("si_reject", "max"))
+        spliced = localize_descriptors(topo, q[order], reject, params, th["si_threshold"], conf["si_reject"])
         true_sp = truth[f"{name}_true_node"][order]
         for m in METHODS:
             methods[m]["recovery_steps"] = np.asarray(

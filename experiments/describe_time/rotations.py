@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import SUITE_KEYS, print_comparisons, report, suite_metrics  # noqa: E402
 
 from colonmapper.conf import merge_conf  # noqa: E402
-from colonmapper.models import describe_array, fingerprint, model_fingerprint, set_views  # noqa: E402
+from colonmapper.models import fingerprint, global_descriptors, model_fingerprint, set_views  # noqa: E402
 from colonmapper.runtime import resolve_device  # noqa: E402
 from colonmapper.suite import compare_records, evaluate_patient, open_network, prepare_cohort, summarize  # noqa: E402
 from colonmapper.suite import default_conf as suite_default  # noqa: E402
@@ -43,7 +43,7 @@ def at_views(base, views: int):
     set_views(net, views)
     net.fingerprint = model_fingerprint(net)
     return dataclasses.replace(
-        base, name="1 view" if views == 1 else f"{views} views", describe=lambda imgs: describe_array(net, imgs), fingerprint=net.fingerprint,
+        base, name="1 view" if views == 1 else f"{views} views", describe=lambda imgs: global_descriptors(net, imgs), fingerprint=net.fingerprint,
         network=net,
     )  # fmt: skip
 

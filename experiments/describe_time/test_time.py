@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import SUITE_KEYS, print_comparisons, report, suite_metrics  # noqa: E402
 
 from colonmapper.conf import merge_conf  # noqa: E402
-from colonmapper.models import describe_array  # noqa: E402
+from colonmapper.models import global_descriptors  # noqa: E402
 from colonmapper.runtime import resolve_device  # noqa: E402
 from colonmapper.suite import compare_records, evaluate_patient, open_network, prepare_cohort, summarize  # noqa: E402
 from colonmapper.suite import default_conf as suite_default  # noqa: E402
@@ -49,7 +49,7 @@ def at_size(net, size: int):
 
 def multi_scale(nets):
     def describe(images: np.ndarray) -> np.ndarray:
-        d = sum(describe_array(n, images) for n in nets)
+        d = sum(global_descriptors(n, images) for n in nets)
         return d / np.linalg.norm(d, axis=1, keepdims=True)
 
     return describe
@@ -83,7 +83,7 @@ def ring_pooled(net, radius: float):
     net = copy.deepcopy(net)
     net.aggregation = CentreRimGeM(radius, float(net.config.get("gem_p", 3.0)))
     net.dim = 2 * net.channels
-    return lambda images: describe_array(net, images)
+    return lambda images: global_descriptors(net, images)
 
 
 def variant(base, spec: str):
@@ -92,7 +92,7 @@ def variant(base, spec: str):
     try:
         if kind == "size":
             net = at_size(base.network, int(value))
-            describe = lambda images: describe_array(net, images)  # noqa: E731
+            describe = lambda images: global_descriptors(net, images)  # noqa: E731
         elif kind == "sizes":
             describe = multi_scale([at_size(base.network, int(v)) for v in value.split("+")])
         elif kind == "ring":

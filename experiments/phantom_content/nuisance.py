@@ -26,11 +26,7 @@ from _common import report  # noqa: E402
 
 from colonmapper.data import open_sequence  # noqa: E402
 from colonmapper.evaluation import untrained_model  # noqa: E402
-from colonmapper.models import (  # noqa: E402
-    describe_array,
-    open_describer,
-    resolve_checkpoint,  # noqa: E402
-)
+from colonmapper.models import global_descriptors, open_describer, resolve_checkpoint  # noqa: E402
 from colonmapper.suite import default_conf, prepare_cohort  # noqa: E402
 
 STEP = 8  # frames between a frame and its "a little later" neighbour
@@ -62,7 +58,7 @@ def open_model(name: str, input_size: int):
 
 
 def measure(model, images: np.ndarray, changes: dict) -> dict[str, float]:
-    base = describe_array(model, images)
+    base = global_descriptors(model, images)
     sims = base @ base.T
     off = sims[~np.eye(len(base), dtype=bool)]
     row = {
@@ -70,7 +66,7 @@ def measure(model, images: np.ndarray, changes: dict) -> dict[str, float]:
         "any two frames (median)": float(np.median(1 - off)),
     }
     for name, change in changes.items():
-        moved = describe_array(model, np.clip(change(images), 0, 1).astype(np.float32))
+        moved = global_descriptors(model, np.clip(change(images), 0, 1).astype(np.float32))
         row[name] = float(np.mean(1 - np.sum(moved * base, 1)))
     return row
 

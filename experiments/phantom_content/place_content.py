@@ -32,7 +32,7 @@ from _common import report  # noqa: E402
 from nuisance import model_arguments, open_model  # noqa: E402
 
 from colonmapper.data import open_sequence, read_labels  # noqa: E402
-from colonmapper.models import describe_array  # noqa: E402
+from colonmapper.models import global_descriptors  # noqa: E402
 from colonmapper.phantom import (  # noqa: E402  # noqa: E402
     SEGMENTS,
     bake_atlas,  # noqa: E402
@@ -112,7 +112,7 @@ def descriptor_row(model, data: list[dict]) -> dict:
     """Cross top-1 place and segment rates, pooled over the patients' queries with a positive."""
     place, segment, chance, s_pos, s_seg, s_other = [], [], [], [], [], []
     for d in data:
-        q, db = describe_array(model, d[1]["images"]), describe_array(model, d[0]["images"])
+        q, db = global_descriptors(model, d[1]["images"]), global_descriptors(model, d[0]["images"])
         sim = q @ db.T
         positive = d["overlap"] >= OVERLAP
         same_seg = d[1]["labels"][:, None] == d[0]["labels"][None, :]
