@@ -2,7 +2,7 @@
 
 A cohort of phantom patients (256 px, 300 frames per phase, two explorations each, as cluster_linking's held-out
 ones), each exploration reconstructed by COLMAP (deterministic). Every cluster pair of every exploration is scored
-once by ``link_sequence`` with the shipped phantom backbone, SIFT verification of each cluster's ``--candidates``
+once by ``link_sequence`` with ``--checkpoint`` (the shipped phantom backbone by default), SIFT verification of each cluster's ``--candidates``
 most similar clusters, and the priors; fewer candidates are the same scores with the pairs past that rank left
 unverified. The verifier (logistic regression, mapping/verifier.py) is fitted on the training patients; every
 rule's threshold is the lowest reaching precision 0.95 on the validation patients; the test patients measure it.
@@ -42,7 +42,7 @@ from colonmapper.linking import (  # noqa: E402
     probability,
     save_verifier,
 )
-from colonmapper.models import load_descriptor, phantom_weights  # noqa: E402
+from colonmapper.models import load_descriptor  # noqa: E402
 from colonmapper.phantom import generate_cohort  # noqa: E402
 from colonmapper.pr import at_threshold  # noqa: E402
 
@@ -52,11 +52,12 @@ PRECISION = 0.95
 BOOTSTRAP = 1000
 
 
-def cohort_pairs(seeds: list[int], candidates: int, describer) -> dict[int, list[dict]]:
-    """Every cluster pair of each patient's two explorations, scored once and kept under .cache/."""
+def cohort_pairs(seeds: list[int], candidates: int, describer, name: str = "phantom") -> dict[int, list[dict]]:
+    """Every cluster pair of each patient's two explorations, scored once per describer and kept under .cache/."""
     out = {}
     for seed in seeds:
-        cache = DATA / "pairs" / f"patient_{seed:04d}_c{candidates}.json"
+        tag = "" if name == "phantom" else f"_{name}"  # the shipped phantom backbone's files keep their first name
+        cache = DATA / "pairs" / f"patient_{seed:04d}_c{candidates}{tag}.json"
         if cache.is_file():
             out[seed] = json.loads(cache.read_text())
             continue
@@ -136,12 +137,16 @@ def main() -> None:
     ap.add_argument("--val", default="710,711")
     ap.add_argument("--test", default="720,721,722")
     ap.add_argument("--candidates", type=int, default=12, help="clusters verified per cluster (fewer are emulated)")
+    ap.add_argument(
+        "--checkpoint", default="phantom", help="the describer that ranks candidates (a shipped name or a file)"
+    )
+    ap.add_argument("--name", default="link_verifier", help="results/<name>.json and docs/<name>_pr.png")
     ap.add_argument("--save", default=None, help="write the verifier chosen on validation to this JSON file")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
     seeds = {k: [int(s) for s in getattr(args, k).split(",")] for k in ("train", "val", "test")}
-    describer = load_descriptor(phantom_weights(), "cpu")
-    pairs = {k: cohort_pairs(v, args.candidates, describer) for k, v in seeds.items()}
+    describer = load_descriptor(args.checkpoint, "cpu")
+    pairs = {k: cohort_pairs(v, args.candidates, describer, Path(args.checkpoint).stem) for k, v in seeds.items()}
     ks = sorted({min(link_default_conf["candidates"], args.candidates), args.candidates})
     rows, curves, verifiers, kept, differences = [], {}, {}, {}, {}
     for k in ks:
@@ -197,22 +202,23 @@ def main() -> None:
         for metric, d in per.items():
             lo, hi = d["interval"]
             print(f"{what}, {metric}: {d['difference']:+.3f} [{lo:+.3f}, {hi:+.3f}] {d['verdict']}")
-    pr_figure(curves, ROOT / "docs" / "link_verifier_pr.png", "cluster links, test patients")
+    pr_figure(curves, ROOT / "docs" / f"{args.name}_pr.png", "cluster links, test patients")
     learned = [r for r in rows if r["rule"] == "learned verifier"]
     best = max(learned, key=lambda r: (r["val recall"], -r["candidates"]))  # on validation; a tie: fewer matches
     if args.save:
         save_verifier({**verifiers[best["candidates"]], "fitted_on": {
             **verifiers[best["candidates"]]["fitted_on"], "patients": seeds["train"], "threshold_from": seeds["val"],
-            "candidates": best["candidates"], "describer": "phantom"}}, args.save)  # fmt: skip
+            "candidates": best["candidates"], "describer": args.checkpoint}}, args.save)  # fmt: skip
     report(
-        "link_verifier",
+        args.name,
         rows,
         {
             "seeds": seeds,
+            "checkpoint": args.checkpoint,
             "precision_target": PRECISION,
             "chosen": {"rule": best["rule"], "candidates": best["candidates"]},
             "comparisons": differences,
-            "reproduce": "python benchmarks/link_verifier.py",
+            "reproduce": " ".join(["python benchmarks/link_verifier.py", *sys.argv[1:]]),
         },
     )
 

@@ -56,7 +56,14 @@ from colonmapper.localization import (
     write_viewer,
 )
 from colonmapper.mapping import load_map, map_sequence
-from colonmapper.models import global_descriptors, load_descriptor, open_describer, phantom_weights
+from colonmapper.models import (
+    SHIPPED_WEIGHTS,
+    global_descriptors,
+    load_descriptor,
+    open_describer,
+    read_checkpoint,
+    resolve_checkpoint,
+)
 from colonmapper.phantom import generate
 from colonmapper.train import RECIPE_AUGMENT, train
 
@@ -69,6 +76,13 @@ from .thresholds import filter_params, paper_thresholds, resolve_thresholds
 from .thresholds import summary as threshold_summary
 
 logger = logging.getLogger("colonmapper.demo")
+
+
+def shipped_start(model_conf: dict) -> str | None:
+    """The shipped phantom-trained start the demo fine-tunes (a name of ``SHIPPED_WEIGHTS``), or None. Its untuned
+    row is ``phantom-pretrained`` whichever it is."""
+    start = model_conf.get("pretrained")
+    return str(start) if start in SHIPPED_WEIGHTS else None
 
 
 def _stage(name: str, done: bool):
@@ -157,7 +171,8 @@ def demo_links(d: DemoRun, model_conf: dict) -> dict:
     folder = d.out / "covis" / "exploration_00"
     covis = load_covis(folder / "covis.npz")
     truth = cluster_links_from_groundtruth(covis, d.explorations[0])
-    start = str(phantom_weights()) if model_conf.get("pretrained") == "phantom" else None
+    name = shipped_start(model_conf)
+    start = str(resolve_checkpoint(name)) if name else None
     res = link_sequence(folder / "covis.npz", open_describer(start, str(d.dev)) if start else None, {}, str(d.dev))
     res.pop("_described")
     write_json_atomic(d.out / "links" / "links.json", res)
@@ -206,8 +221,9 @@ def demo_benchmarks(d: DemoRun) -> Path:
 
 
 def demo_model_conf(d: DemoRun) -> dict:
-    """ResNet-18 + GeM at a small input from the shipped phantom-pretrained backbone on CPU (benchmarks/learning.py:
-    the best start measured); ResNet-50 + NetVLAD at 480x640 on CUDA."""
+    """On CPU the shipped start's architecture (``train.pretrained``, its backbone, cut, head and frozen stages read
+    from its checkpoint) at a small input; ResNet-18 + GeM when training from scratch; ResNet-50 + NetVLAD at
+    480x640 on CUDA."""
     if d.dev.type == "cuda" and not d.quick:
         return {
             "arch": "resnet50",
@@ -216,15 +232,12 @@ def demo_model_conf(d: DemoRun) -> dict:
             "pretrained": "none",
             "freeze": "layer1",
         }
-    size = d.tc["input_size"]
-    return {
-        "arch": "resnet18",
-        "aggregation": "gem",
-        "input_size": [size, size],
-        "pretrained": d.tc["pretrained"],
-        "freeze": "layer1",
-        "views": int(d.tc["views"]),
-    }
+    size, start = d.tc["input_size"], d.tc["pretrained"]
+    arch = {"arch": "resnet18", "aggregation": "gem", "freeze": "layer1"}
+    if start in SHIPPED_WEIGHTS:
+        c = read_checkpoint(resolve_checkpoint(start))["config"]
+        arch = {k: c[k] for k in ("arch", "crop", "aggregation", "freeze")}
+    return {**arch, "input_size": [size, size], "pretrained": start, "views": int(d.tc["views"])}
 
 
 def demo_train_conf(tc: dict) -> dict:
@@ -268,8 +281,8 @@ def demo_training(d: DemoRun, model_conf: dict, bench_dir: Path) -> list[dict]:
 def demo_retrieval(d: DemoRun, model_conf: dict, bench_dir: Path) -> dict:
     """mAP and recall@k of the trained model, its phantom-pretrained start, the untrained and handcrafted baselines."""
     checkpoints, names = [str(d.out / "train" / "best.pt")], ["trained"]
-    if model_conf["pretrained"] == "phantom":  # the start, without fine-tuning, as a row of its own
-        checkpoints.append(str(phantom_weights()))
+    if shipped_start(model_conf):  # the start, without fine-tuning, as a row of its own
+        checkpoints.append(str(resolve_checkpoint(shipped_start(model_conf))))
         names.append("phantom-pretrained")
     rows = evaluate(
         [str(bench_dir / "intra.json"), str(bench_dir / "cross.json")],
@@ -503,8 +516,8 @@ def demo_suite(d: DemoRun, model_conf: dict) -> dict:
     """The trained model and its start on the held-out test cohort (``colonmapper suite``, conf/suite.yaml), at the
     trained model's input; returns the pooled numbers and the comparison with its intervals."""
     checkpoints = [str(d.out / "train" / "best.pt")]
-    if model_conf.get("pretrained") == "phantom":
-        checkpoints.append("phantom")
+    if shipped_start(model_conf):
+        checkpoints.append(shipped_start(model_conf))
     s = run_suite(
         {
             "checkpoints": checkpoints,

@@ -22,7 +22,8 @@ train:
   lr: 1.0e-4
   input_size: 160       # the shipped backbone's input (experiments/backbones/backbones.py)
   positive: easy        # benchmarks/learning.py: hard positives undo the pretrained start on held-out patients
-  pretrained: phantom   # the shipped phantom-pretrained ResNet-18 (models/weights); none: from scratch
+  pretrained: phantom   # the shipped phantom-pretrained ResNet-18 (models/weights); phantom_effl2: the shipped Lite2
+                        # (3x slower to fine-tune here: the demo would pass 20 min); none: from scratch
   views: 2              # describe at 0 and 180 degrees, as the shipped backbone does (experiments/describe_time/rotations.py)
   augment: false
 bootstrap:

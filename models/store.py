@@ -18,7 +18,11 @@ from colonmapper.outputs import load_npz, save_npz_atomic
 #: Names of the weights this package ships (``models/weights``): ``checkpoint=phantom`` anywhere a checkpoint is read.
 #: ``phantom``: ResNet-18 + GeM at 160 px pretrained on 16 phantom patients' two explorations (conf/pretrain.yaml),
 #: starting from ``phantom_v2``, the one before it (8 patients; README, "The phantom-pretrained backbone")
-SHIPPED_WEIGHTS = {"phantom": "phantom_r18_gem.pt", "phantom_v2": "phantom_r18_gem_v2.pt"}
+SHIPPED_WEIGHTS = {
+    "phantom": "phantom_r18_gem.pt",
+    "phantom_v2": "phantom_r18_gem_v2.pt",
+    "phantom_effl2": "phantom_effl2_gem.pt",  # ImageNet Lite2 fine-tuned on phantom patients (docs/findings.md)
+}
 
 
 def resolve_checkpoint(path: str | Path) -> Path:

@@ -309,6 +309,23 @@ def test_checkpoint_phantom_names_the_shipped_weights():
     assert load_descriptor("phantom").fingerprint == load_descriptor(phantom_weights()).fingerprint
 
 
+def test_the_shipped_lite2_start_describes_and_is_calibrated(tiny_phantom):
+    """``phantom_effl2``: ImageNet EfficientNet-Lite2 fine-tuned on phantom patients, shipped with its calibrated
+    thresholds; it loads without the ImageNet package, describes at 2 views, and is a start for training."""
+    from colonmapper.data import open_sequence
+
+    model = load_descriptor("phantom_effl2")
+    assert model.config["arch"] == "efficientnet_lite2" and model.config["views"] == 2
+    assert model.thresholds["source"] == "calibrated" and model.thresholds["aggregation"] == "gem"
+    assert 0.5 < model.thresholds["si_threshold"] < 1.0 and model.thresholds["rank_likelihood"]
+    seq = open_sequence(tiny_phantom / "exploration_00", frames="0:6:3")
+    _, d = global_descriptors(model, seq)
+    assert d.shape == (2, model.dim) and np.allclose(np.linalg.norm(d, axis=1), 1, atol=1e-5)
+    start = DescriptorNet({**model.config, "pretrained": "phantom_effl2"})
+    shipped, started = model.backbone.state_dict(), start.backbone.state_dict()
+    assert shipped.keys() == started.keys() and all(torch.equal(shipped[k], started[k]) for k in shipped)
+
+
 @pytest.mark.parametrize("agg,dim", [("mixvpr", 256 * 4), ("boq", 128 * 8)])
 def test_modern_heads_describe_save_and_train(tmp_path, agg, dim):
     m = net(aggregation=agg)
