@@ -281,8 +281,9 @@ def demo_training(d: DemoRun, model_conf: dict, bench_dir: Path) -> list[dict]:
 def demo_retrieval(d: DemoRun, model_conf: dict, bench_dir: Path) -> dict:
     """mAP and recall@k of the trained model, its phantom-pretrained start, the untrained and handcrafted baselines."""
     checkpoints, names = [str(d.out / "train" / "best.pt")], ["trained"]
-    if shipped_start(model_conf):  # the start, without fine-tuning, as a row of its own
-        checkpoints.append(str(resolve_checkpoint(shipped_start(model_conf))))
+    start = shipped_start(model_conf)
+    if start:  # the start, without fine-tuning, as a row of its own
+        checkpoints.append(str(resolve_checkpoint(start)))
         names.append("phantom-pretrained")
     rows = evaluate(
         [str(bench_dir / "intra.json"), str(bench_dir / "cross.json")],
@@ -516,8 +517,9 @@ def demo_suite(d: DemoRun, model_conf: dict) -> dict:
     """The trained model and its start on the held-out test cohort (``colonmapper suite``, conf/suite.yaml), at the
     trained model's input; returns the pooled numbers and the comparison with its intervals."""
     checkpoints = [str(d.out / "train" / "best.pt")]
-    if shipped_start(model_conf):
-        checkpoints.append(shipped_start(model_conf))
+    start = shipped_start(model_conf)
+    if start:
+        checkpoints.append(start)
     s = run_suite(
         {
             "checkpoints": checkpoints,

@@ -117,7 +117,8 @@ PACKAGE_FOLDERS = ("colonmapper", "data", "phantom", "colmap_covis", "mining", "
 
 
 def shadowed_defaults() -> set[str]:
-    """Literal parameter defaults that copy a conf/ YAML value of a key of the same name: ``file function(arg=v)``."""
+    """Literals that copy a conf/ YAML value of a key of the same name: parameter defaults (``file function(arg=v)``)
+    and ``conf.get("key", v)`` fallbacks (``file:line .get(key, v)``)."""
     import ast
 
     import yaml
@@ -139,19 +140,18 @@ def shadowed_defaults() -> set[str]:
     for folder in PACKAGE_FOLDERS:
         for f in sorted((root / folder).rglob("*.py")):
             for node in ast.walk(ast.parse(f.read_text())):
-                if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-                    continue
-                a = node.args
-                pos = a.posonlyargs + a.args
-                pairs = list(zip(pos[len(pos) - len(a.defaults) :], a.defaults)) + list(
-                    zip(a.kwonlyargs, a.kw_defaults)
-                )
-                for arg, d in pairs:
-                    if isinstance(d, ast.Constant) and d.value is not None and not isinstance(d.value, bool):
-                        if arg.arg in values and repr(d.value) in values[arg.arg] and arg.arg != "device":
-                            found.add(f"{f.relative_to(root)} {node.name}({arg.arg}={d.value!r})")
-            for node in ast.walk(ast.parse(f.read_text())):  # conf.get("key", literal): the same copy, in a body
-                if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "get":
+                if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    a = node.args
+                    pos = a.posonlyargs + a.args
+                    pairs = list(zip(pos[len(pos) - len(a.defaults) :], a.defaults)) + list(
+                        zip(a.kwonlyargs, a.kw_defaults)
+                    )
+                    for arg, d in pairs:
+                        if isinstance(d, ast.Constant) and d.value is not None and not isinstance(d.value, bool):
+                            if arg.arg in values and repr(d.value) in values[arg.arg] and arg.arg != "device":
+                                found.add(f"{f.relative_to(root)} {node.name}({arg.arg}={d.value!r})")
+                elif isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "get":
+                    # conf.get("key", literal): the same copy, in a body
                     if len(node.args) == 2 and all(isinstance(a, ast.Constant) for a in node.args):
                         key, d = (a.value for a in node.args)
                         if d is not None and not isinstance(d, bool) and repr(d) in values.get(key, ()):
