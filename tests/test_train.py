@@ -285,6 +285,23 @@ def test_resume_after_kill_equals_uninterrupted(train_data, tmp_path):
 
     assert loss_steps(tmp_path / "killed") == loss_steps(tmp_path / "full") == list(range(1, 17))
 
+    # a finished run resumed with other settings is refused, nothing overwritten; more epochs of it is no change
+    before = (tmp_path / "full" / "best.pt").read_bytes()
+    changed = _train_cmd(train_data, tmp_path / "full", epochs=3) + ["train.log_every=1"]
+    changed[changed.index("optim.lr=3e-4")] = "optim.lr=1e-2"
+    r = subprocess.run(changed, capture_output=True, text=True, env=env)
+    assert r.returncode == 2 and "other settings (optim.lr)" in r.stderr and "last.pt" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert (tmp_path / "full" / "best.pt").read_bytes() == before
+    longer = subprocess.run(
+        _train_cmd(train_data, tmp_path / "full", epochs=3) + ["train.log_every=1"],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
+    assert longer.returncode == 0, longer.stderr
+    assert len(json.loads((tmp_path / "full" / "history.json").read_text())) == 3
+
 
 @pytest.mark.slow
 def test_ddp_two_nodes_gloo(train_data, tmp_path):
@@ -385,23 +402,6 @@ def test_pretrain_command_renders_a_cohort_and_trains(tmp_path):
     assert best.is_file() and f"model.pretrained={best}" in r.stdout
     # two patients: seed 1000 trains, 1001 validates
     assert sorted(p.name for p in (tmp_path / "pre" / "phantom").iterdir()) == ["patient_1000", "patient_1001"]
-
-
-def test_resume_refuses_a_changed_run(train_data, tmp_path):
-    env = {**os.environ, "COLONMAPPER_NO_PROGRESS": "1"}
-    first = subprocess.run(_train_cmd(train_data, tmp_path / "run", epochs=1), capture_output=True, text=True, env=env)
-    assert first.returncode == 0, first.stderr
-    before = (tmp_path / "run" / "best.pt").read_bytes()
-    changed = _train_cmd(train_data, tmp_path / "run", epochs=2)
-    changed[changed.index("optim.lr=3e-4")] = "optim.lr=1e-2"
-    r = subprocess.run(changed, capture_output=True, text=True, env=env)
-    assert r.returncode == 2 and "other settings (optim.lr)" in r.stderr and "last.pt" in r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1
-    assert (tmp_path / "run" / "best.pt").read_bytes() == before  # nothing overwritten
-    # more epochs of the same run is not a change
-    longer = subprocess.run(_train_cmd(train_data, tmp_path / "run", epochs=2), capture_output=True, text=True, env=env)
-    assert longer.returncode == 0, longer.stderr
-    assert len(json.loads((tmp_path / "run" / "history.json").read_text())) == 2
 
 
 def test_an_option_added_after_a_run_started_blocks_its_resume_only_when_changed():
