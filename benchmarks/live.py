@@ -27,10 +27,7 @@ from _common import RESULTS, report  # noqa: E402
 from colonmapper.conf import load_conf  # noqa: E402
 from colonmapper.data import open_sequence  # noqa: E402
 from colonmapper.evaluation import loop_closure_scores  # noqa: E402
-from colonmapper.localization import (
-    live,  # noqa: E402
-    localize_descriptors,  # noqa: E402
-)
+from colonmapper.localization import live, localize_descriptors, loop_edges  # noqa: E402
 from colonmapper.mapping import load_map, map_sequence  # noqa: E402
 from colonmapper.models import global_descriptors, open_describer  # noqa: E402
 from colonmapper.suite import prepare_cohort  # noqa: E402
@@ -38,7 +35,11 @@ from colonmapper.thresholds import filter_params, resolve_thresholds  # noqa: E4
 
 VAL, TEST = [450, 451], [500, 501, 502]
 MAPPING = {"n_skip": 0, "min_matches": 10}  # the suite's canonical maps: every frame matched, SIFT at 256 px
-THRESHOLDS = [6, 8, 10, 12, 15, 20, 25, 30]  # loop.min_matches tried on the validation patient
+THRESHOLDS = [6, 8, 10, 12, 15, 20, 25, 30]  # loop.min_matches tried on the validation patients
+CANDIDATES = [0, 1, 2, 4]  # loop.candidates tried (one run checks the most; fewer are its checks of lower rank)
+RUNS = [(1, 1, 0), (2, 3, 1), (2, 3, 2), (2, 5, 2), (3, 5, 2), (3, 8, 3)]  # (loop.run, window, radius)
+RULE_KEYS = ("candidates", "min_matches", "run", "window", "radius")
+BASELINE = {"candidates": 0, "run": 1, "window": 1, "radius": 0}  # the filter's answer, one check confirms
 MIN_GAP = 10
 FILTER = load_conf("filter/default")
 SIFT = load_conf("matcher/sift")
@@ -173,15 +174,19 @@ def wilson_lower(k: int, n: int, z: float = 1.645) -> float | None:
     return (p + z * z / (2 * n) - z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))) / (1 + z * z / n)
 
 
-def edges_at(candidates: list[list], min_matches: int) -> list[tuple[int, int]]:
-    return sorted({(int(j), int(new)) for _, j, k, new in candidates if new is not None and k > min_matches})
+def edges_at(candidates: list[list], rule: dict) -> list[tuple[int, int]]:
+    """The loop-closure edges the online mapper keeps with ``rule`` (loop.candidates, min_matches, run, window,
+    radius), from one run's recorded checks (a run checking more candidates holds the checks of one checking fewer)."""
+    return loop_edges(candidates, int(rule["min_matches"]), int(rule["run"]), int(rule["window"]),
+                      int(rule["radius"]), int(rule["candidates"]))  # fmt: skip
 
 
-def online_run(p, tmp: Path) -> dict:
+def online_run(p, tmp: Path, candidates: int) -> dict:
     e0 = p.exploration(0)
     out = tmp / f"slam_{p.seed}"
+    loop = {"min_gap": MIN_GAP, "candidates": candidates, "run": 1, "window": 1, "radius": 0}
     s = live(str(e0), out, {"checkpoint": "phantom", "filter": FILTER, "every": 1, "realtime": False,
-             "reject": str(p.reject), "mapping": MAPPING, "loop": {"min_gap": MIN_GAP}, "device": "cpu",
+             "reject": str(p.reject), "mapping": MAPPING, "loop": loop, "device": "cpu",
              "overwrite": True})  # fmt: skip
     grown = load_map(out / "map.npz")
     # the offline mapper (`colonmapper map`) on the same frames with the same settings
@@ -193,18 +198,43 @@ def online_run(p, tmp: Path) -> dict:
     return {"summary": s, "map": grown, "offline_nodes": offline.num_nodes, "same_nodes": same, "dir": e0}
 
 
+def pooled_scores(runs: dict, patients: list[int], rule: dict) -> dict:
+    sc = [loop_closure_scores(runs[s]["map"], edges_at(runs[s]["summary"]["loop_candidates"], rule), runs[s]["dir"],
+                              MIN_GAP) for s in patients]  # fmt: skip
+    edges, correct = sum(x["edges"] for x in sc), sum(x["correct"] for x in sc)
+    found, revisits = sum(x["revisits_found"] for x in sc), sum(x["revisit_nodes"] for x in sc)
+    return {"edges": edges, "correct": correct, "found": found, "revisits": revisits,
+            "precision": correct / edges if edges else None, "recall": found / revisits if revisits else None}  # fmt: skip
+
+
+def recall_interval(runs: dict, patients: list[int], rule: dict, samples: int = 1000) -> list[float]:
+    """95 % percentile interval of the pooled recall, patients resampled."""
+    rng = np.random.default_rng(0)
+    per = {s: pooled_scores(runs, [s], rule) for s in patients}
+    boot = []
+    for _ in range(samples):
+        pick = rng.choice(patients, len(patients))
+        rev = sum(per[s]["revisits"] for s in pick)
+        boot.append(sum(per[s]["found"] for s in pick) / rev if rev else 0.0)
+    return [round(float(v), 3) for v in np.percentile(boot, [2.5, 97.5])]
+
+
 def online_rows(val, test, tmp: Path) -> tuple[list[dict], dict]:
-    runs = {p.seed: online_run(p, tmp) for p in val + test}
+    runs = {p.seed: online_run(p, tmp, max(CANDIDATES)) for p in val + test}
+    vseeds = [p.seed for p in val]
     choice = []
-    for t in THRESHOLDS:  # on the validation patients only
-        sc = [loop_closure_scores(runs[p.seed]["map"], edges_at(runs[p.seed]["summary"]["loop_candidates"], t),
-                                  runs[p.seed]["dir"], MIN_GAP) for p in val]  # fmt: skip
-        edges, correct = sum(x["edges"] for x in sc), sum(x["correct"] for x in sc)
-        found, revisits = sum(x["revisits_found"] for x in sc), sum(x["revisit_nodes"] for x in sc)
-        choice.append({"min_matches": t, "edges": edges, "precision": correct / edges if edges else None,
-                       "recall": found / revisits if revisits else None})  # fmt: skip
+    for k in CANDIDATES:  # on the validation patients only
+        for run, window, radius in RUNS:
+            for t in THRESHOLDS:
+                rule = {"candidates": k, "min_matches": t, "run": run, "window": window, "radius": radius}
+                sc = pooled_scores(runs, vseeds, rule)
+                choice.append({**rule, "edges": sc["edges"], "precision": sc["precision"], "recall": sc["recall"]})
     ok = [c for c in choice if c["precision"] is not None and c["precision"] >= 0.95]
-    chosen = max(ok, key=lambda c: (c["recall"], -c["min_matches"]))["min_matches"] if ok else THRESHOLDS[-1]
+    # the highest recall; a tie: fewer candidates (less matching), then the stricter rule
+    best = max(ok, key=lambda c: (c["recall"], -c["candidates"], c["run"], c["min_matches"])) if ok else None
+    chosen = {k: best[k] for k in RULE_KEYS} if best else {**BASELINE, "min_matches": THRESHOLDS[-1]}
+    old = [c for c in ok if all(c[k] == v for k, v in BASELINE.items())]  # the filter's answer alone, one check
+    old_rule = {k: max(old, key=lambda c: (c["recall"], c["min_matches"]))[k] for k in RULE_KEYS} if old else None
     rows = []
     for split, patients in (("val", val), ("test", test)):
         for p in patients:
@@ -219,7 +249,7 @@ def online_rows(val, test, tmp: Path) -> tuple[list[dict], dict]:
                     "nodes": r["map"].num_nodes,
                     "offline_nodes": r["offline_nodes"],
                     "same_nodes_as_offline": r["same_nodes"],
-                    "loop_min_matches": chosen,
+                    "loop_rule": " ".join(f"{k}={chosen[k]}" for k in RULE_KEYS),
                     "loop_edges": sc["edges"],
                     "correct": sc["correct"],
                     "precision": sc["precision"],
@@ -229,19 +259,23 @@ def online_rows(val, test, tmp: Path) -> tuple[list[dict], dict]:
                     "ms_per_frame": r["summary"]["processing_ms_per_frame"],
                 }
             )
-    t_rows = [r for r in rows if r["split"] == "test"]
-    edges, correct = sum(r["loop_edges"] for r in t_rows), sum(r["correct"] for r in t_rows)
-    found = sum(round((r["recall"] or 0) * r["revisit_nodes"]) for r in t_rows)
-    revisits = sum(r["revisit_nodes"] for r in t_rows)
+    tseeds = [p.seed for p in test]
+    t = pooled_scores(runs, tseeds, chosen)
     pooled = {
-        "loop_min_matches": chosen,
-        "chosen_on": [p.seed for p in val],
+        "rule": chosen,
+        "chosen_on": vseeds,
         "choice": choice,
-        "test_edges": edges,
-        "test_precision": correct / edges if edges else None,
-        "test_precision_lower_95": wilson_lower(correct, edges),
-        "test_recall": found / revisits if revisits else None,
+        "timed_with_candidates": max(CANDIDATES),
+        "test_edges": t["edges"],
+        "test_precision": t["precision"],
+        "test_precision_lower_95": wilson_lower(t["correct"], t["edges"]),
+        "test_recall": t["recall"],
+        "test_recall_interval_95": recall_interval(runs, tseeds, chosen),
     }
+    if old_rule:  # the previous rule at its own validation threshold, on the same runs
+        o = pooled_scores(runs, tseeds, old_rule)
+        pooled["filter_answer_only"] = {"rule": old_rule, "test_precision": o["precision"], "test_recall": o["recall"],
+                                        "test_recall_interval_95": recall_interval(runs, tseeds, old_rule)}  # fmt: skip
     return rows, pooled
 
 

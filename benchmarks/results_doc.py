@@ -129,11 +129,30 @@ def live_extra(d: dict) -> list[str]:
     o = d.get("online")
     if not o:
         return []
-    lines = ["", f"Online mapping: `loop.min_matches` {o['loop_min_matches']} chosen on validation patients "
-             f"{', '.join(map(str, o['chosen_on']))} (the highest recall at precision >= 0.95):", ""]  # fmt: skip
-    lines += table(o["choice"])
+    if "rule" not in o:  # the older format: one threshold, the filter's answer alone
+        lines = ["", f"Online mapping: `loop.min_matches` {o['loop_min_matches']} chosen on validation patients "
+                 f"{', '.join(map(str, o['chosen_on']))} (the highest recall at precision >= 0.95):", ""]  # fmt: skip
+        lines += table(o["choice"])
+        lines += ["", f"Test patients pooled: {o['test_edges']} loop-closure edges, precision {_cell(o['test_precision'])} "
+                  f"(one-sided 95 % lower bound {_cell(o['test_precision_lower_95'])}), recall {_cell(o['test_recall'])}."]  # fmt: skip
+        return lines
+    rule = " ".join(f"`loop.{k}={v}`" for k, v in o["rule"].items())
+    ok = [c for c in o["choice"] if c["precision"] is not None and c["precision"] >= 0.95]
+    ok.sort(key=lambda c: (-c["recall"], c["candidates"]))
+    lines = ["", f"Online mapping: {rule} chosen on validation patients {', '.join(map(str, o['chosen_on']))} "
+             f"(the highest recall at precision >= 0.95 of {len(o['choice'])} rules; the 10 best of those reaching "
+             f"it; every run timed checking {o['timed_with_candidates']} candidates a frame):", ""]  # fmt: skip
+    lines += table(ok[:10])
+    lo, hi = o["test_recall_interval_95"]
     lines += ["", f"Test patients pooled: {o['test_edges']} loop-closure edges, precision {_cell(o['test_precision'])} "
-              f"(one-sided 95 % lower bound {_cell(o['test_precision_lower_95'])}), recall {_cell(o['test_recall'])}."]  # fmt: skip
+              f"(one-sided 95 % lower bound {_cell(o['test_precision_lower_95'])}), recall {_cell(o['test_recall'])} "
+              f"[{_cell(lo)}, {_cell(hi)}] (patients resampled)."]  # fmt: skip
+    old = o.get("filter_answer_only")
+    if old:
+        lo, hi = old["test_recall_interval_95"]
+        rule = " ".join(f"`{k}={v}`" for k, v in old["rule"].items())
+        lines += ["", f"The filter's answer alone ({rule}, its best on validation): test precision "
+                  f"{_cell(old['test_precision'])}, recall {_cell(old['test_recall'])} [{_cell(lo)}, {_cell(hi)}]."]  # fmt: skip
     return lines
 
 

@@ -190,6 +190,10 @@ RULES: dict[str, Rule] = {
     "loop.min_gap": I(1),
     "loop.min_matches": I(0, null=True),
     "loop.match_factor": F(0, lo_open=True),
+    "loop.candidates": I(0),
+    "loop.run": I(1),
+    "loop.window": I(1),
+    "loop.radius": I(0),
     "folder_fps": F(0, lo_open=True),
     "serve": I(1, 65535, null=True),
     "linger": F(0, 86400),
@@ -320,6 +324,10 @@ def check_options(conf: Mapping, command: str) -> None:
         raise ColonMapperError(
             f"mapping.min_images={lo} > mapping.max_images={hi}: no node could be kept (min_images <= max_images)"
         )
+    run_present, run = _get(conf, "loop.run")
+    window_present, window = _get(conf, "loop.window")
+    if run_present and window_present and run > window:
+        raise ColonMapperError(f"loop.run={run} > loop.window={window}: a run must fit its window")
 
 
 def compose_conf(name: str, overrides: dict | None = None) -> dict:

@@ -17,12 +17,14 @@ from .bayes import (
     single_image_rejected,
 )
 from .live import live
+from .online import loop_edges
 from .run import METHODS, evaluate_localization, localize_descriptors, method_rejected, write_outputs
 from .step import localize
 from .viewer import write_viewer
 
 __all__ = [
     "live",
+    "loop_edges",
     "FILTER_DEFAULTS",
     "method_rejected",
     "write_outputs",

@@ -3,6 +3,7 @@ Bayes filter over the nodes closed so far, and loop closures verified by the loc
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,62 @@ def loop_settings(loop_conf: dict, node_matches: int) -> dict:
     return loop
 
 
+def revisit_candidates(node_scores: np.ndarray, answer: int | None, oldest: int, extra: int) -> list[tuple[int, int]]:
+    """The old nodes (index < ``oldest``) a frame is checked against, as (node, rank): the filter's accepted
+    ``answer`` when it is old (rank 0), then the ``extra`` old nodes of the best descriptor scores (ranks 1, 2, ...).
+    The filter's answer alone misses a revisit its belief has not yet jumped to (it follows the walk)."""
+    if oldest <= 0:
+        return []
+    out = [(answer, 0)] if answer is not None and answer < oldest else []
+    rank = 0
+    for j in np.argsort(-np.asarray(node_scores[:oldest]), kind="stable"):
+        if rank >= extra:
+            break
+        if out and out[0] == (int(j), 0):
+            continue
+        rank += 1
+        out.append((int(j), rank))
+    return out
+
+
+def confirmed_nodes(
+    checks: Iterable[list], step: int, min_matches: int, run: int, window: int, radius: int
+) -> set[int]:
+    """The nodes that this step's passing checks confirm as revisits: a check passes with more than ``min_matches``
+    inliers, and confirms its node where passing checks of at least ``run`` of the last ``window`` steps (this one
+    included) lie within ``radius`` nodes of it. A revisit is a run of frames meeting neighbouring old places (the
+    colon is walked in order); a chance match comes alone. ``checks``: records [frame, node, inliers, joined, step, rank]."""
+    recent = [c for c in checks if step - window < int(c[4]) <= step and int(c[2]) > min_matches]
+    out = set()
+    for c in recent:
+        if int(c[4]) != step:
+            continue
+        steps = {int(o[4]) for o in recent if abs(int(o[1]) - int(c[1])) <= radius}
+        if len(steps) >= run:
+            out.add(int(c[1]))
+    return out
+
+
+def loop_edges(
+    checks: list[list], min_matches: int, run: int = 1, window: int = 1, radius: int = 0, candidates: int | None = None
+) -> list[tuple[int, int]]:
+    """The loop-closure edges (old node, the node the frame joined) the mapper keeps at these settings, from its
+    recorded checks (summary.json's ``loop_candidates``): other settings scored without a rerun. ``candidates``:
+    keep the checks a run with that ``loop.candidates`` makes (ranks up to it; None: all recorded)."""
+    if candidates is not None:
+        checks = [c for c in checks if int(c[5]) <= candidates]
+    by_step: dict[int, list[list]] = {}
+    for c in checks:
+        by_step.setdefault(int(c[4]), []).append(c)
+    edges = set()
+    for step, now in by_step.items():
+        joined = {int(c[1]): c[3] for c in now}
+        for j in confirmed_nodes(checks, step, min_matches, run, window, radius):
+            if joined[j] is not None:
+                edges.add((j, int(joined[j])))
+    return sorted(edges)
+
+
 class OnlineMapper:
     """The node rules on the stream, the Bayes filter over the nodes closed so far, and verified loop closures."""
 
@@ -28,12 +85,16 @@ class OnlineMapper:
         self.builder = MapBuilder(matcher, config, keep_keyframes=True)
         self.matcher, self.config, self.reject_desc, self.params = matcher, config, reject_desc, params
         self.labels, self.min_gap, self.loop_matches = labels, int(loop["min_gap"]), int(loop["min_matches"])
+        self.loop_k, self.loop_run = int(loop["candidates"]), int(loop["run"])
+        self.loop_window, self.loop_radius = int(loop["window"]), int(loop["radius"])
+        self._steps = 0
         self.filter: BayesFilter | None = None
         self.node_labels: list[str] = []
         self.loops: list[tuple[int, int]] = []
         self.pending: set[int] = set()  # old nodes the open node was verified to revisit
-        # every checked revisit: [frame, old node, matcher inliers, the node it joined (None: none kept)], so that
-        # another loop.min_matches can be scored without a rerun (benchmarks/live.py chooses it so)
+        # every checked revisit: [frame, old node, matcher inliers, the node it joined (None: none kept), step, rank
+        # (0: the filter's answer, k: the k-th best-scoring other old node)], so that other loop settings are scored
+        # without a rerun (loop_edges; benchmarks/live.py chooses them so)
         self.candidates: list[list] = []
         self._open: list[list] = []
         self._discarded = 0
@@ -47,14 +108,21 @@ class OnlineMapper:
         result, loop = None, None
         if self.filter is not None:
             result = self.filter.step(desc)
-            j = result.node
-            if result.accepted and self.filter.n - 1 - j >= self.min_gap:
+            oldest = self.filter.n - self.min_gap  # nodes at least min_gap older than the newest
+            answer = result.node if result.accepted else None
+            checked = []
+            for j, rank in revisit_candidates(result.node_scores, answer, oldest, self.loop_k):
                 # one view of a place can miss what another sees: the best of the node's keyframes
                 best = max((self.matcher(k, image) for k in self.builder.nodes[j].keyframes), default=0)
-                self._open.append([index, j, int(best), None])
-                if best > self.loop_matches:
-                    loop = j
-                    self.pending.add(j)
+                checked.append([index, j, int(best), None, self._steps, rank])
+            self._open += checked
+            recent = self.candidates[-(self.loop_k + 1) * self.loop_window :] + self._open  # <= k + 1 checks a step
+            found = confirmed_nodes(recent, self._steps, self.loop_matches, self.loop_run, self.loop_window,
+                                    self.loop_radius)  # fmt: skip
+            if found:
+                loop = max(found, key=lambda j: next(c[2] for c in checked if c[1] == j))
+                self.pending |= found
+        self._steps += 1
         self.builder.add(index, desc, image)
         self._absorb()
         return result, loop

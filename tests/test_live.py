@@ -125,6 +125,21 @@ def test_growing_the_map_matches_the_offline_mapper_and_closes_loops(ws, tmp_pat
     # the node open at the end closes after the last answer
     assert recs[0]["node"] is None and recs[-1]["nodes"] <= summary["nodes"] == grown.num_nodes
     assert sum(r["loop"] is not None for r in recs) >= len(loops)
+    # the recorded checks give the run's own edges back (other settings are scored from them without a rerun)
+    from colonmapper.localization import loop_edges
+
+    assert loop_edges(summary["loop_candidates"], 10) == sorted(loops)
+    # more candidates and a run of frames: the checks of rank 0 are the filter's answers, the one-candidate run's
+    # checks; the map's loops are what its records give at its settings
+    wide = ["loop.candidates=2", "loop.run=2", "loop.window=3", "loop.radius=1"]
+    assert main(["live", "checkpoint=phantom", f"source={ws['e0']}", "every=1", "realtime=false", "mapping.n_skip=0",
+                 "mapping.min_matches=6", "loop.min_gap=5", "loop.min_matches=10", *wide, f"out={tmp_path / 'wide'}",
+                 "device=cpu"]) == 0  # fmt: skip
+    checks = json.loads((tmp_path / "wide" / "summary.json").read_text())["loop_candidates"]
+    assert [c[:3] + c[4:] for c in checks if c[5] == 0] == [c[:3] + c[4:] for c in summary["loop_candidates"]]
+    assert {c[5] for c in checks} == {0, 1, 2} and len(checks) > 2 * len(summary["loop_candidates"])
+    wide_loops = [tuple(e) for e in load_map(tmp_path / "wide" / "map.npz").params["loop_closures"]]
+    assert loop_edges(checks, 10, 2, 3, 1) == sorted(wide_loops) and wide_loops
 
 
 def _video(frames: list[Path], path: Path, fourcc: str = "mp4v", fps: float = 50.0) -> Path:
@@ -290,7 +305,44 @@ def test_loop_min_matches_is_taken_as_given_and_derived_only_when_null():
     from colonmapper.localization.live import loop_settings
 
     block = load_conf("live", "loop")
-    assert loop_settings({**block, "min_matches": None, "match_factor": 1.2}, 10) == {"min_gap": block["min_gap"],
-                                                                                      "min_matches": 12}  # fmt: skip
+    derived = loop_settings({**block, "min_matches": None, "match_factor": 1.2}, 10)
+    assert derived == {**{k: v for k, v in block.items() if k != "match_factor"}, "min_matches": 12}
     assert loop_settings({**block, "min_matches": 0}, 10)["min_matches"] == 0  # 0 is a setting, not "unset"
     assert loop_settings({**block, "min_matches": 25}, 10)["min_matches"] == 25
+
+
+def test_revisit_candidates_are_the_confident_answer_then_the_best_old_nodes():
+    from colonmapper.localization.online import revisit_candidates
+
+    scores = np.array([0.2, 0.9, 0.5, 0.8, 0.95, 0.99])  # nodes 4 and 5 are too new to be revisits (oldest 4)
+    assert revisit_candidates(scores, 2, 4, 0) == [(2, 0)]  # the filter's answer alone: the paper's rule
+    assert revisit_candidates(scores, 2, 4, 2) == [(2, 0), (1, 1), (3, 2)]
+    assert revisit_candidates(scores, 1, 4, 2) == [(1, 0), (3, 1), (2, 2)]  # the answer is not checked twice
+    assert revisit_candidates(scores, None, 4, 2) == [(1, 1), (3, 2)]  # no confident answer: the best old scores
+    assert revisit_candidates(scores, 5, 4, 0) == []  # an answer among the new nodes is no revisit
+    assert revisit_candidates(scores, 2, 0, 3) == []
+
+
+def test_a_revisit_needs_a_run_of_frames_meeting_neighbouring_old_places():
+    from colonmapper.localization.online import confirmed_nodes, loop_edges
+
+    # [frame, old node, inliers, the node it joined, step, rank]: steps 0-2 meet old nodes 3, 4, 4 (a revisit walked
+    # in order); step 5 meets node 20 alone (a chance match); step 6 fails the inlier floor
+    checks = [[0, 3, 30, 40, 0, 0], [1, 4, 25, 40, 1, 0], [2, 4, 40, 41, 2, 1], [5, 20, 50, 42, 5, 0],
+              [6, 21, 5, 42, 6, 0]]  # fmt: skip
+    assert confirmed_nodes(checks, 2, 10, 1, 1, 0) == {4}  # one check: the old rule
+    assert confirmed_nodes(checks, 2, 10, 3, 3, 1) == {4}  # three steps within one node of each other
+    assert confirmed_nodes(checks, 2, 10, 3, 3, 0) == set()  # node 3 is not node 4 at radius 0
+    assert confirmed_nodes(checks, 2, 35, 2, 3, 1) == set()  # at 35 inliers only step 2 passes
+    assert loop_edges(checks, 10) == [(3, 40), (4, 40), (4, 41), (20, 42)]
+    assert loop_edges(checks, 10, candidates=0) == [(3, 40), (4, 40), (20, 42)]  # the filter's answers alone
+    assert loop_edges(checks, 10, run=2, window=3, radius=1) == [(4, 40), (4, 41)]  # the lone match is gone
+    assert loop_edges([[0, 3, 30, None, 0, 0], [1, 3, 30, None, 1, 0]], 10, 2, 2, 0) == []  # joined none: no edge
+
+
+def test_a_run_longer_than_its_window_is_refused(tmp_path, ws, capsys):
+    code = main(["live", "checkpoint=phantom", f"source={ws['e0']}", "loop.run=3", "loop.window=2",
+                 f"out={tmp_path / 'o'}", "device=cpu"])  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "loop.run=3 > loop.window=2" in err[0], err
+    assert not (tmp_path / "o" / "frames.jsonl").exists()
