@@ -18,7 +18,7 @@ from colonmapper.errors import ColonMapperError
 from colonmapper.outputs import write_json_atomic
 from colonmapper.pr import precision_recall
 
-FORMAT, VERSION = "colonmapper-link-verifier", 1
+FORMAT, VERSION = "colonmapper-link-verifier", 2
 
 #: a candidate pair's evidence, as :func:`pair_features` reads it from a pair of ``link_sequence``
 FEATURES = (
@@ -28,11 +28,31 @@ FEATURES = (
     "inliers",  # the rank-th best inlier count, log
     "inliers_best",  # the best inlier count, log
     "matched",  # image pairs above the chance floor (the spread of the evidence over the clusters), log
+    "sequence",  # matched image pairs on one run ordered in both clusters (a revisit walked in order), log
     "temporal",  # 1: the clusters follow each other in time
     "mirror",  # the entry/withdrawal mirror prior
     "size_small",  # frames of the smaller cluster, log
     "size_large",  # frames of the larger cluster, log
 )
+
+
+def sequence_run(matched: list) -> int:
+    """The most matched image pairs (frame a, frame b, inliers) on one chain ordered in both clusters, the same way
+    (a break between neighbouring views) or opposite ways (entry and withdrawal pass a place in reverse order): a
+    revisit is a run of frames meeting consecutive places, as sequence matching has it; chance matches scatter."""
+    if not matched:
+        return 0
+    pts = sorted({(int(a), int(b)) for a, b, *_ in matched})
+    best = 1
+    for sign in (1, -1):
+        run = [1] * len(pts)
+        for i, (ai, bi) in enumerate(pts):
+            for j in range(i):
+                aj, bj = pts[j]
+                if aj < ai and sign * (bi - bj) > 0:
+                    run[i] = max(run[i], run[j] + 1)
+        best = max(best, max(run))
+    return best
 
 
 def pair_features(pair: dict) -> list[float]:
@@ -49,6 +69,7 @@ def pair_features(pair: dict) -> list[float]:
         log(pair.get("inliers", 0)),
         log(pair.get("inliers_best", 0)),
         log(len(pair.get("matched_frames", ()))),
+        log(sequence_run(pair.get("matched_frames", ()))),
         float(pair.get("temporal") or 0.0),
         float(pair.get("mirror") or 0.0),
         log(sizes[0]),

@@ -94,3 +94,13 @@ def test_link_decides_by_the_verifier_and_refuses_a_missing_one_before_work(chun
     with pytest.raises(ColonMapperError, match="link verifier not found"):
         link([str(chunked_covis)], tmp_path / "l2", conf={"verifier": str(tmp_path / "none.json")}, device="cpu")
     assert not (tmp_path / "l2").exists()
+
+
+def test_sequence_run_counts_matches_ordered_in_both_clusters_either_way():
+    from colonmapper.linking.verifier import sequence_run
+
+    withdrawal = [(10, 90, 30), (12, 86, 25), (15, 80, 40), (18, 77, 20)]  # entry forward, withdrawal backward
+    assert sequence_run(withdrawal) == 4
+    assert sequence_run([(10, 20, 30), (12, 24, 25), (15, 29, 40)]) == 3  # a break between neighbouring views
+    assert sequence_run([(10, 50, 30), (12, 20, 25), (15, 70, 40), (18, 30, 20)]) == 2  # scattered: chance
+    assert sequence_run([(10, 50, 30), (10, 51, 30)]) == 1 and sequence_run([]) == 0  # one image twice is no run
