@@ -18,6 +18,7 @@ as a ceiling SIFT + RANSAC re-ranking of the recipe's top 20 (a number to compar
 
     python benchmarks/learning.py            # about 80 min on 2 cores; writes results/learning.json, docs/learning.png
     python benchmarks/learning.py --quick    # smoke test, a few minutes
+    python benchmarks/learning.py --start effl2:blocks5   # every row from the untuned ImageNet Lite2 instead
     python benchmarks/learning.py --only "MixVPR,BoQ,multi-similarity loss" --name learning_heads  # + the recipe
 """
 
@@ -34,9 +35,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS, report  # noqa: E402
+from _common import RESULTS, report, untuned_checkpoint  # noqa: E402
 
-from colonmapper.conf import merge_conf  # noqa: E402
+from colonmapper.conf import load_conf, merge_conf  # noqa: E402
 from colonmapper.data import FrameCache  # noqa: E402
 from colonmapper.evaluation import (  # noqa: E402  # noqa: E402  # noqa: E402
     benchmark_similarity,
@@ -303,6 +304,12 @@ def main() -> None:
     ap.add_argument("--out", default="benchmarks/_learning", help="cohort, checkpoints and logs (reused on a rerun)")
     ap.add_argument("--only", default=None, help="comma-separated ablation names to run (default: all)")
     ap.add_argument("--name", default=None, help="results/<name>.json of an --only run (default learning_only)")
+    ap.add_argument(
+        "--start",
+        default="scratch",
+        help="scratch (a ResNet-18 pretrained on phantom patients from random weights first) or an ImageNet start "
+        "from its pip package, model[:crop] (effl2:blocks5): every row fine-tunes it untuned (results/learning_<start>.json)",
+    )
     ap.add_argument("--figure-only", action="store_true", help="redraw docs/learning.png from results/learning.json")
     ap.add_argument(
         "--reselect",
@@ -312,6 +319,9 @@ def main() -> None:
     args = ap.parse_args()
     if args.name is not None and (not args.only or args.name == "learning" or not args.name.startswith("learning")):
         ap.error("--name: only with --only, a name starting with 'learning' other than 'learning' itself")
+    imagenet = args.start != "scratch"
+    if imagenet and args.start.partition(":")[0] not in ("effl0", "effl2"):
+        ap.error(f"--start {args.start!r}: expected scratch, effl0[:crop] or effl2[:crop]")
     if args.reselect:
         d = json.loads((RESULTS / "learning.json").read_text())
         best_name = choose_on_validation(d["ablation"])
@@ -339,6 +349,8 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
     t_start = time.time()
     out = Path(args.out) / ("quick" if args.quick else "full")
+    if imagenet:  # its own cohort copy, trainings and checkpoints: a resumed run never mixes the two starts
+        out = out.with_name(f"{out.name}_{args.start.replace(':', '_')}")
     phantom = dict(PHANTOM)
     model, recipe = copy.deepcopy(MODEL), copy.deepcopy(RECIPE)
     # the first shipped backbone's recipe (phantom_v1): from random weights, one exploration per patient, 96 px
@@ -376,6 +388,13 @@ def main() -> None:
         pre_conf["model"] = {"input_size": [64, 64], "pretrained": "none"}
         # one seed each; the first five rows unless --only names others
         ablation = {k: (m, r, d, 1) for k, (m, r, d, _) in list(ABLATION.items())[: None if args.only else 5]}
+    start_row = "phantom-pretrained, no fine-tuning"
+    if imagenet:  # the paper's start: the ImageNet network, its BatchNorm statistics kept, at 1 view as it trains
+        start_row = f"ImageNet {args.start}, no fine-tuning"
+        arch, _, crop = args.start.partition(":")
+        net = load_conf(f"model/{arch}_gem")
+        model = {"arch": net["arch"], "crop": crop or net["crop"], "aggregation": "gem", "freeze": net["freeze"],
+                 "input_size": model["input_size"], "views": 1, "bn_statistics": "fixed"}  # fmt: skip
     if args.only:
         keep = set(args.only.split(","))
         unknown = keep - set(ablation)
@@ -408,8 +427,11 @@ def main() -> None:
     monitor = {k: str(v) for k, v in bench_files.items()}
 
     t0 = time.time()
-    pretrained = pretrain(pre_conf, out / "pretrain", device="auto", monitor=monitor)
-    pre_history = json.loads((out / "pretrain" / "train" / "history.json").read_text())
+    if imagenet:
+        pretrained, pre_history = untuned_checkpoint(args.start, int(model["input_size"][0]), 1), None
+    else:
+        pretrained = pretrain(pre_conf, out / "pretrain", device="auto", monitor=monitor)
+        pre_history = json.loads((out / "pretrain" / "train" / "history.json").read_text())
     times["pretrain_s"] = time.time() - t0
 
     cache = FrameCache(None)
@@ -418,19 +440,21 @@ def main() -> None:
     baselines = {
         "untrained": evaluate_describer(model_describer(untrained_model(some_ck, "cpu")[0], cache), benches),
         "handcrafted": evaluate_describer(handcrafted_describer(list(benches.values()), cache), benches),
-        "phantom-pretrained, no fine-tuning": evaluate_describer(
-            model_describer(load_descriptor(pretrained), cache), benches
-        ),
+        start_row: evaluate_describer(model_describer(load_descriptor(pretrained), cache), benches),
     }
     times["baselines_s"] = time.time() - t0
     for name, r in baselines.items():
         logger.info("%s: intra %.3f cross %.3f", name, r["intra"], r["cross"])
 
-    results, curves = {}, {"pretraining (8 patients, from scratch)": curve(pre_history, baselines["untrained"])}
+    results, curves = {}, {}
+    if pre_history is not None:
+        curves["pretraining (8 patients, from scratch)"] = curve(pre_history, baselines["untrained"])
     for name, (m_over, r_over, data, n_seeds) in ablation.items():
         results[name] = {"runs": []}
         for seed in range(n_seeds):
             mconf = {**model, "pretrained": str(pretrained), **m_over}
+            if m_over.get("pretrained") == "none":  # random weights have no statistics worth keeping
+                mconf["bn_statistics"] = "train"
             conf = merge_conf(recipe, {**r_over, "train": {**recipe["train"], **r_over.get("train", {}), "seed": seed}})
             dirs = train_dirs[:1] if data == "one" else train_dirs
             covis = [str(covis_file(d)) for d in dirs]
@@ -470,11 +494,7 @@ def main() -> None:
                 secs,
             )
             if seed == 0:
-                start = (
-                    baselines["untrained"]
-                    if m_over.get("pretrained") == "none"
-                    else baselines["phantom-pretrained, no fine-tuning"]
-                )
+                start = baselines["untrained"] if m_over.get("pretrained") == "none" else baselines[start_row]
                 curves[name] = curve(res["history"], start)
         runs = results[name]["runs"]
         for key in ("intra", "cross"):
@@ -494,9 +514,7 @@ def main() -> None:
     separation = {
         "trained (best, seed 0)": score_overlap(best_describe, benches),
         "untrained": score_overlap(model_describer(untrained_model(some_ck, "cpu")[0], cache), benches),
-        "phantom-pretrained, no fine-tuning": score_overlap(
-            model_describer(load_descriptor(pretrained), cache), benches
-        ),
+        start_row: score_overlap(model_describer(load_descriptor(pretrained), cache), benches),
     }
     claim_rows, option_rows = claims(results), claims(results, OPTIONS)
     ut, hc = baselines["untrained"], baselines["handcrafted"]
@@ -531,6 +549,7 @@ def main() -> None:
     )
     payload = {
         "quick": args.quick,
+        "start": args.start,
         "phantom": phantom,
         "seeds": seeds,
         "roles": {
@@ -553,6 +572,8 @@ def main() -> None:
     }
     # a partial run (--only) must not replace the full benchmark's results
     name = "learning_quick" if args.quick else ((args.name or "learning_only") if args.only else "learning")
+    if imagenet and not args.name:
+        name = f"{name}_{args.start.replace(':', '_')}"
     report(name, table, payload)
     for c in claim_rows + option_rows:
         print(f"{c['claim']}: {c['verdict']} ({c['a']} {c['mAP_sum_a']} vs {c['b']} {c['mAP_sum_b']})")
