@@ -23,6 +23,7 @@ TINY = [
     "cohort.test_seeds=[910,911]",
     "cohort.val_seeds=[912]",
     "bootstrap.samples=100",
+    "input_size=96",  # every network at 96 px: describing is most of the suite's time
 ]
 
 
@@ -30,8 +31,8 @@ def tiny_conf(cohort_dir) -> dict:
     conf = {"cohort": {}, "bootstrap": {}}
     for kv in TINY:
         key, value = kv.split("=")
-        group, name = key.split(".")
-        conf[group][name] = json.loads(value)
+        group, _, name = key.rpartition(".")
+        (conf[group] if group else conf)[name] = json.loads(value)
     conf["cohort"]["dir"] = str(cohort_dir)
     return conf
 
@@ -207,7 +208,8 @@ def test_unknown_checkpoint_and_mixed_inputs_are_one_line(suite_run, capsys, tmp
     from colonmapper.models import DescriptorNet, save_checkpoint
 
     d, _ = suite_run
-    base = ["suite", *TINY, f"cohort.dir={d / 'cohort'}", "baselines=[]", f"out={tmp_path / 'o'}"]
+    own_inputs = [a for a in TINY if not a.startswith("input_size")]  # each network at its own input
+    base = ["suite", *own_inputs, f"cohort.dir={d / 'cohort'}", "baselines=[]", f"out={tmp_path / 'o'}"]
     assert main([*base, f"checkpoints=[{tmp_path / 'missing.pt'}]"]) == 2
     assert "missing.pt: checkpoint not found" in capsys.readouterr().err
     torch.manual_seed(0)
