@@ -59,7 +59,7 @@ def confirmed_nodes(
 
 
 def loop_edges(
-    checks: list[list], min_matches: int, run: int = 1, window: int = 1, radius: int = 0, candidates: int | None = None
+    checks: list[list], min_matches: int, run: int, window: int, radius: int, candidates: int | None = None
 ) -> list[tuple[int, int]]:
     """The loop-closure edges (old node, the node the frame joined) the mapper keeps at these settings, from its
     recorded checks (summary.json's ``loop_candidates``): other settings scored without a rerun. ``candidates``:

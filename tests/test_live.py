@@ -128,7 +128,7 @@ def test_growing_the_map_matches_the_offline_mapper_and_closes_loops(ws, tmp_pat
     # the recorded checks give the run's own edges back (other settings are scored from them without a rerun)
     from colonmapper.localization import loop_edges
 
-    assert loop_edges(summary["loop_candidates"], 10) == sorted(loops)
+    assert loop_edges(summary["loop_candidates"], 10, 1, 1, 0) == sorted(loops)
     # more candidates and a run of frames: the checks of rank 0 are the filter's answers, the one-candidate run's
     # checks; the map's loops are what its records give at its settings
     wide = ["loop.candidates=2", "loop.run=2", "loop.window=3", "loop.radius=1"]
@@ -334,9 +334,9 @@ def test_a_revisit_needs_a_run_of_frames_meeting_neighbouring_old_places():
     assert confirmed_nodes(checks, 2, 10, 3, 3, 1) == {4}  # three steps within one node of each other
     assert confirmed_nodes(checks, 2, 10, 3, 3, 0) == set()  # node 3 is not node 4 at radius 0
     assert confirmed_nodes(checks, 2, 35, 2, 3, 1) == set()  # at 35 inliers only step 2 passes
-    assert loop_edges(checks, 10) == [(3, 40), (4, 40), (4, 41), (20, 42)]
-    assert loop_edges(checks, 10, candidates=0) == [(3, 40), (4, 40), (20, 42)]  # the filter's answers alone
-    assert loop_edges(checks, 10, run=2, window=3, radius=1) == [(4, 40), (4, 41)]  # the lone match is gone
+    assert loop_edges(checks, 10, 1, 1, 0) == [(3, 40), (4, 40), (4, 41), (20, 42)]
+    assert loop_edges(checks, 10, 1, 1, 0, candidates=0) == [(3, 40), (4, 40), (20, 42)]  # the filter's answers
+    assert loop_edges(checks, 10, 2, 3, 1) == [(4, 40), (4, 41)]  # the lone match is gone
     assert loop_edges([[0, 3, 30, None, 0, 0], [1, 3, 30, None, 1, 0]], 10, 2, 2, 0) == []  # joined none: no edge
 
 
