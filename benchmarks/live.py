@@ -26,7 +26,7 @@ from _common import RESULTS, report  # noqa: E402
 
 from colonmapper.conf import load_conf  # noqa: E402
 from colonmapper.data import open_sequence  # noqa: E402
-from colonmapper.evaluation import loop_closure_scores  # noqa: E402
+from colonmapper.evaluation import loop_closure_scores, node_overlap  # noqa: E402
 from colonmapper.localization import live, localize_descriptors, loop_edges  # noqa: E402
 from colonmapper.mapping import load_map, map_sequence  # noqa: E402
 from colonmapper.models import global_descriptors, open_describer  # noqa: E402
@@ -195,12 +195,13 @@ def online_run(p, tmp: Path, candidates: int) -> dict:
     same = bool(
         np.array_equal(grown.node_ptr, offline.node_ptr) and np.array_equal(grown.image_frames, offline.image_frames)
     )
-    return {"summary": s, "map": grown, "offline_nodes": offline.num_nodes, "same_nodes": same, "dir": e0}
+    return {"summary": s, "map": grown, "offline_nodes": offline.num_nodes, "same_nodes": same, "dir": e0,
+            "node_ov": node_overlap(grown, e0)}  # fmt: skip
 
 
 def pooled_scores(runs: dict, patients: list[int], rule: dict) -> dict:
     sc = [loop_closure_scores(runs[s]["map"], edges_at(runs[s]["summary"]["loop_candidates"], rule), runs[s]["dir"],
-                              MIN_GAP) for s in patients]  # fmt: skip
+                              MIN_GAP, node_ov=runs[s]["node_ov"]) for s in patients]  # fmt: skip
     edges, correct = sum(x["edges"] for x in sc), sum(x["correct"] for x in sc)
     found, revisits = sum(x["revisits_found"] for x in sc), sum(x["revisit_nodes"] for x in sc)
     return {"edges": edges, "correct": correct, "found": found, "revisits": revisits,
@@ -239,7 +240,8 @@ def online_rows(val, test, tmp: Path) -> tuple[list[dict], dict]:
     for split, patients in (("val", val), ("test", test)):
         for p in patients:
             r = runs[p.seed]
-            sc = loop_closure_scores(r["map"], edges_at(r["summary"]["loop_candidates"], chosen), r["dir"], MIN_GAP)
+            edges = edges_at(r["summary"]["loop_candidates"], chosen)
+            sc = loop_closure_scores(r["map"], edges, r["dir"], MIN_GAP, node_ov=r["node_ov"])
             rows.append(
                 {
                     "part": "online",

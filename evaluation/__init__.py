@@ -34,6 +34,7 @@ _LAZY = {
     "handcrafted_describer": "run",
     "BagOfSiftWords": "handcrafted",
     "loop_closure_scores": "loop_closures",
+    "node_overlap": "loop_closures",
 }
 
 __all__ = [

@@ -32,9 +32,11 @@ def loop_closure_scores(
     seq_dir: str | Path,
     min_gap: int,
     overlap: float = load_conf("benchmark", "overlap"),
+    node_ov: np.ndarray | None = None,
 ) -> dict:
-    """Precision of the edges (a, b), and recall over the revisit nodes (every b with a true older place)."""
-    ov = node_overlap(topomap, seq_dir)
+    """Precision of the edges (a, b), and recall over the revisit nodes (every b with a true older place).
+    ``node_ov``: the map's :func:`node_overlap`, when several edge sets of one map are scored."""
+    ov = node_overlap(topomap, seq_dir) if node_ov is None else node_ov
     n = topomap.num_nodes
     older = np.arange(n)[None, :] <= np.arange(n)[:, None] - min_gap  # [b, a]: a at least min_gap nodes older
     revisits = np.flatnonzero((older & (ov >= overlap)).any(1))

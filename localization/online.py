@@ -3,6 +3,7 @@ Bayes filter over the nodes closed so far, and loop closures verified by the loc
 
 from __future__ import annotations
 
+import bisect
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -66,13 +67,14 @@ def loop_edges(
     keep the checks a run with that ``loop.candidates`` makes (ranks up to it; None: all recorded)."""
     if candidates is not None:
         checks = [c for c in checks if int(c[5]) <= candidates]
-    by_step: dict[int, list[list]] = {}
-    for c in checks:
-        by_step.setdefault(int(c[4]), []).append(c)
+    checks = sorted(checks, key=lambda c: int(c[4]))
+    steps = [int(c[4]) for c in checks]
     edges = set()
-    for step, now in by_step.items():
-        joined = {int(c[1]): c[3] for c in now}
-        for j in confirmed_nodes(checks, step, min_matches, run, window, radius):
+    for step in sorted(set(steps)):
+        # the checks of the window ending at this step (a run never looks further back)
+        recent = checks[bisect.bisect_right(steps, step - window) : bisect.bisect_right(steps, step)]
+        joined = {int(c[1]): c[3] for c in recent if int(c[4]) == step}
+        for j in confirmed_nodes(recent, step, min_matches, run, window, radius):
             if joined[j] is not None:
                 edges.add((j, int(joined[j])))
     return sorted(edges)
