@@ -220,6 +220,22 @@ def recall_interval(runs: dict, patients: list[int], rule: dict, samples: int = 
     return [round(float(v), 3) for v in np.percentile(boot, [2.5, 97.5])]
 
 
+def paired_recall(runs: dict, patients: list[int], a: dict, b: dict, samples: int = 1000) -> dict:
+    """Pooled recall of rule a minus rule b on the same maps, with a 95 % interval (patients resampled, both rules
+    on each resample)."""
+    per = {s: (pooled_scores(runs, [s], a), pooled_scores(runs, [s], b)) for s in patients}
+
+    def diff(pick) -> float:
+        rev = sum(per[s][0]["revisits"] for s in pick)
+        return (sum(per[s][0]["found"] for s in pick) - sum(per[s][1]["found"] for s in pick)) / rev if rev else 0.0
+
+    rng = np.random.default_rng(0)
+    lo, hi = np.percentile([diff(rng.choice(patients, len(patients))) for _ in range(samples)], [2.5, 97.5])
+    verdict = "beats" if lo > 0 else "worse" if hi < 0 else "within noise"
+    return {"difference": round(diff(patients), 3), "interval": [round(float(lo), 3), round(float(hi), 3)],
+            "verdict": verdict}  # fmt: skip
+
+
 def online_rows(val, test, tmp: Path) -> tuple[list[dict], dict]:
     runs = {p.seed: online_run(p, tmp, max(CANDIDATES)) for p in val + test}
     vseeds = [p.seed for p in val]
@@ -277,7 +293,8 @@ def online_rows(val, test, tmp: Path) -> tuple[list[dict], dict]:
     if old_rule:  # the previous rule at its own validation threshold, on the same runs
         o = pooled_scores(runs, tseeds, old_rule)
         pooled["filter_answer_only"] = {"rule": old_rule, "test_precision": o["precision"], "test_recall": o["recall"],
-                                        "test_recall_interval_95": recall_interval(runs, tseeds, old_rule)}  # fmt: skip
+                                        "test_recall_interval_95": recall_interval(runs, tseeds, old_rule),
+                                        "chosen_minus_this_recall": paired_recall(runs, tseeds, chosen, old_rule)}  # fmt: skip
     return rows, pooled
 
 

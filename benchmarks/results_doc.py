@@ -153,6 +153,8 @@ def live_extra(d: dict) -> list[str]:
         rule = " ".join(f"`{k}={v}`" for k, v in old["rule"].items())
         lines += ["", f"The filter's answer alone ({rule}, its best on validation): test precision "
                   f"{_cell(old['test_precision'])}, recall {_cell(old['test_recall'])} [{_cell(lo)}, {_cell(hi)}]."]  # fmt: skip
+        if "chosen_minus_this_recall" in old:
+            lines[-1] += f" Chosen rule minus it, test recall: {_interval(old['chosen_minus_this_recall'])} (95 %)."
     return lines
 
 
