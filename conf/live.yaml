@@ -31,10 +31,11 @@ loop:
   min_matches: null   # matcher inliers that confirm it against one of that node's keyframes (first, middle, last);
                       # null: match_factor x mapping.min_matches (12 at 256 px)
   match_factor: 1.2   # with min_matches null: chosen on validation patients (benchmarks/live.py)
-  candidates: 0       # old nodes checked per frame besides the filter's confident answer: the best-scoring ones
-  run: 1              # a revisit needs passing checks in `run` of the last `window` frames within `radius` nodes
-  window: 1           # of each other (a revisit is a run of frames meeting neighbouring old places); 1: one check
-  radius: 0
+  candidates: 2       # old nodes checked per frame besides the filter's confident answer: the best-scoring ones
+  run: 2              # a revisit needs passing checks in `run` of the last `window` frames within `radius` nodes
+  window: 3           # of each other (a revisit is a run of frames meeting neighbouring old places); run 1: one check
+  radius: 1           # (candidates 0, run 1: the filter's answer alone, confirmed by one check). Chosen on
+                      # validation patients (benchmarks/live.py)
 serve: null           # a port: serve the live page on http://127.0.0.1:PORT/
 linger: 0.0           # seconds the page keeps serving after the stream ends
 out: null             # a folder: frames.jsonl, summary.json (and map.npz when it grows); null: JSON lines on stdout

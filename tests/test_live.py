@@ -105,7 +105,8 @@ def test_the_slot_holds_one_frame():
 def test_growing_the_map_matches_the_offline_mapper_and_closes_loops(ws, tmp_path):
     out = tmp_path / "slam"
     assert main(["live", "checkpoint=phantom", f"source={ws['e0']}", "every=1", "realtime=false", "mapping.n_skip=0",
-                 "mapping.min_matches=6", "loop.min_gap=5", "loop.min_matches=10", f"out={out}", "device=cpu"]) == 0  # fmt: skip
+                 "mapping.min_matches=6", "loop.min_gap=5", "loop.min_matches=10", "loop.candidates=0", "loop.run=1",
+                 "loop.window=1", "loop.radius=0", f"out={out}", "device=cpu"]) == 0  # fmt: skip
     grown = load_map(out / "map.npz")
     assert main(["map", "checkpoint=phantom", f"sequence={ws['e0']}", "mapping.n_skip=0", "mapping.min_matches=6",
                  f"out={tmp_path / 'offline'}", "device=cpu"]) == 0  # fmt: skip
