@@ -6,8 +6,11 @@ import json
 import platform
 import sys
 import time
+from collections.abc import Callable, Sequence
 from datetime import date
 from pathlib import Path
+
+import numpy as np
 
 RESULTS = Path(__file__).resolve().parent / "results"
 UNTUNED_DIR = Path(__file__).resolve().parents[1] / ".cache" / "imagenet_untuned"
@@ -55,6 +58,23 @@ def print_comparisons(comparisons: dict[str, dict[str, dict]]) -> None:
         for k, v in metrics.items():
             lo, hi = v["interval"]
             print(f"{pair} {k}: {v['difference']:+.3f} [{lo:+.3f}, {hi:+.3f}] {v['verdict']}")
+
+
+def patient_resamples(ids: Sequence, stat: Callable, samples: int = 1000) -> np.ndarray:
+    """``stat`` of ``samples`` resamples of the patients ``ids`` (with replacement, seed 0): the unit of a benchmark's
+    intervals over patients (a patient's frames or pairs move together)."""
+    rng = np.random.default_rng(0)
+    return np.array([stat(rng.choice(ids, len(ids))) for _ in range(samples)])
+
+
+def patient_difference(ids: Sequence, diff: Callable, samples: int = 1000) -> dict:
+    """``diff`` (rule a minus rule b, both scored on the patients it is given) over ``ids``, with its 95 % interval
+    over patient resamples and its verdict, rounded to 3 decimals."""
+    from colonmapper.evaluation import verdict
+
+    lo, hi = np.percentile(patient_resamples(ids, diff, samples), [2.5, 97.5])
+    return {"difference": round(diff(ids), 3), "interval": [round(float(lo), 3), round(float(hi), 3)],
+            "verdict": verdict(float(lo), float(hi))}  # fmt: skip
 
 
 def report(name: str, rows: list[dict], extra: dict | None = None) -> None:

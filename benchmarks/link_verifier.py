@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import report  # noqa: E402
+from _common import patient_difference, patient_resamples, report  # noqa: E402
 
 from colonmapper.colmap_covis import default_conf as covis_default  # noqa: E402
 from colonmapper.colmap_covis import reconstruct_all  # noqa: E402
@@ -105,9 +105,7 @@ def measure(scores: dict[int, np.ndarray], truth: dict[int, np.ndarray], thresho
 
     ids = sorted(scores)
     precision, recall = pr(ids)
-    rng = np.random.default_rng(0)
-    boot = np.array([pr(rng.choice(ids, len(ids))) for _ in range(BOOTSTRAP)])
-    lo, hi = np.percentile(boot, [2.5, 97.5], axis=0)
+    lo, hi = np.percentile(patient_resamples(ids, pr, BOOTSTRAP), [2.5, 97.5], axis=0)
     return {"precision": precision, "precision_interval": [float(lo[0]), float(hi[0])], "recall": recall,
             "recall_interval": [float(lo[1]), float(hi[1])]}  # fmt: skip
 
@@ -119,16 +117,7 @@ def paired_recall_difference(a: dict, b: dict, truth: dict, thr_a: float, thr_b:
     def diff(ids) -> float:
         return pooled(a, truth, thr_a, ids)["recall"] - pooled(b, truth, thr_b, ids)["recall"]
 
-    ids = sorted(truth)
-    rng = np.random.default_rng(0)
-    boot = [diff(rng.choice(ids, len(ids))) for _ in range(BOOTSTRAP)]
-    lo, hi = np.percentile(boot, [2.5, 97.5])
-    verdict = "beats" if lo > 0 else "worse" if hi < 0 else "within noise"
-    return {
-        "difference": round(diff(ids), 3),
-        "interval": [round(float(lo), 3), round(float(hi), 3)],
-        "verdict": verdict,
-    }
+    return patient_difference(sorted(truth), diff, BOOTSTRAP)
 
 
 def main() -> None:

@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS, report  # noqa: E402
+from _common import RESULTS, patient_difference, patient_resamples, report  # noqa: E402
 
 from colonmapper.conf import load_conf  # noqa: E402
 from colonmapper.data import open_sequence  # noqa: E402
@@ -210,14 +210,13 @@ def pooled_scores(runs: dict, patients: list[int], rule: dict) -> dict:
 
 def recall_interval(runs: dict, patients: list[int], rule: dict, samples: int = 1000) -> list[float]:
     """95 % percentile interval of the pooled recall, patients resampled."""
-    rng = np.random.default_rng(0)
     per = {s: pooled_scores(runs, [s], rule) for s in patients}
-    boot = []
-    for _ in range(samples):
-        pick = rng.choice(patients, len(patients))
+
+    def recall(pick) -> float:
         rev = sum(per[s]["revisits"] for s in pick)
-        boot.append(sum(per[s]["found"] for s in pick) / rev if rev else 0.0)
-    return [round(float(v), 3) for v in np.percentile(boot, [2.5, 97.5])]
+        return sum(per[s]["found"] for s in pick) / rev if rev else 0.0
+
+    return [round(float(v), 3) for v in np.percentile(patient_resamples(patients, recall, samples), [2.5, 97.5])]
 
 
 def paired_recall(runs: dict, patients: list[int], a: dict, b: dict, samples: int = 1000) -> dict:
@@ -229,11 +228,7 @@ def paired_recall(runs: dict, patients: list[int], a: dict, b: dict, samples: in
         rev = sum(per[s][0]["revisits"] for s in pick)
         return (sum(per[s][0]["found"] for s in pick) - sum(per[s][1]["found"] for s in pick)) / rev if rev else 0.0
 
-    rng = np.random.default_rng(0)
-    lo, hi = np.percentile([diff(rng.choice(patients, len(patients))) for _ in range(samples)], [2.5, 97.5])
-    verdict = "beats" if lo > 0 else "worse" if hi < 0 else "within noise"
-    return {"difference": round(diff(patients), 3), "interval": [round(float(lo), 3), round(float(hi), 3)],
-            "verdict": verdict}  # fmt: skip
+    return patient_difference(patients, diff, samples)
 
 
 def online_rows(val, test, tmp: Path) -> tuple[list[dict], dict]:

@@ -129,13 +129,6 @@ def live_extra(d: dict) -> list[str]:
     o = d.get("online")
     if not o:
         return []
-    if "rule" not in o:  # the older format: one threshold, the filter's answer alone
-        lines = ["", f"Online mapping: `loop.min_matches` {o['loop_min_matches']} chosen on validation patients "
-                 f"{', '.join(map(str, o['chosen_on']))} (the highest recall at precision >= 0.95):", ""]  # fmt: skip
-        lines += table(o["choice"])
-        lines += ["", f"Test patients pooled: {o['test_edges']} loop-closure edges, precision {_cell(o['test_precision'])} "
-                  f"(one-sided 95 % lower bound {_cell(o['test_precision_lower_95'])}), recall {_cell(o['test_recall'])}."]  # fmt: skip
-        return lines
     rule = " ".join(f"`loop.{k}={v}`" for k, v in o["rule"].items())
     ok = [c for c in o["choice"] if c["precision"] is not None and c["precision"] >= 0.95]
     ok.sort(key=lambda c: (-c["recall"], c["candidates"]))

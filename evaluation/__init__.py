@@ -15,7 +15,7 @@ from .benchmark import (
     merge_benchmarks,
     save_benchmark,
 )
-from .bootstrap import describe_difference, full_selection, paired_difference
+from .bootstrap import describe_difference, full_selection, paired_difference, verdict
 from .localization_pr import best_lag, pr_curve, pr_curve_public_grid, precision_recall_at, shift_agreement
 from .metrics import average_precision, mean_average_precision, recall_at_k, recall_per_query, similarity_matrix
 from .retrieval import (
@@ -51,6 +51,7 @@ __all__ = [
     "describe_difference",
     "full_selection",
     "paired_difference",
+    "verdict",
     "best_lag",
     "pr_curve",
     "pr_curve_public_grid",

@@ -224,21 +224,24 @@ def test_train_cli_takes_cross_covis_and_trains_on_cross_pairs_alone(train_data,
 
 def test_resume_after_kill_equals_uninterrupted(train_data, tmp_path):
     """Killed inside an epoch (after its first mining round): the resumed run ends bitwise equal to an
-    uninterrupted one, with the same history, and TensorBoard holds each step once."""
+    uninterrupted one, with the same history, and TensorBoard holds each step once. The finished run resumed with
+    other settings is refused with nothing overwritten; with more epochs it goes on."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     from colonmapper.models import read_checkpoint
 
     env = {**os.environ, "COLONMAPPER_NO_PROGRESS": "1"}
-    full = subprocess.run(
-        _train_cmd(train_data, tmp_path / "full", epochs=2) + ["train.log_every=1"],
-        capture_output=True,
-        text=True,
-        env=env,
-    )
+
+    def cmd(run: str, epochs: int = 2) -> list[str]:
+        return _train_cmd(train_data, tmp_path / run, epochs=epochs) + ["train.log_every=1"]
+
+    def finish(command: list[str]) -> subprocess.CompletedProcess:
+        return subprocess.run(command, capture_output=True, text=True, env=env)
+
+    full = finish(cmd("full"))
     assert full.returncode == 0, full.stderr
     p = subprocess.Popen(
-        _train_cmd(train_data, tmp_path / "killed", epochs=2) + ["train.log_every=1"],
+        cmd("killed"),
         env=env,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -260,12 +263,7 @@ def test_resume_after_kill_equals_uninterrupted(train_data, tmp_path):
     p.wait()
     hist = tmp_path / "killed" / "history.json"
     assert len(json.loads(hist.read_text())) == 1  # killed in the middle of the second epoch
-    resumed = subprocess.run(
-        _train_cmd(train_data, tmp_path / "killed", epochs=2) + ["train.log_every=1"],
-        capture_output=True,
-        text=True,
-        env=env,
-    )
+    resumed = finish(cmd("killed"))
     assert resumed.returncode == 0, resumed.stderr
     assert "resuming" in resumed.stderr and "in epoch 1 after 1 of its mining rounds" in resumed.stderr
     a = read_checkpoint(tmp_path / "full" / "last.pt")["state_dict"]
@@ -287,18 +285,13 @@ def test_resume_after_kill_equals_uninterrupted(train_data, tmp_path):
 
     # a finished run resumed with other settings is refused, nothing overwritten; more epochs of it is no change
     before = (tmp_path / "full" / "best.pt").read_bytes()
-    changed = _train_cmd(train_data, tmp_path / "full", epochs=3) + ["train.log_every=1"]
+    changed = cmd("full", epochs=3)
     changed[changed.index("optim.lr=3e-4")] = "optim.lr=1e-2"
-    r = subprocess.run(changed, capture_output=True, text=True, env=env)
+    r = finish(changed)
     assert r.returncode == 2 and "other settings (optim.lr)" in r.stderr and "last.pt" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
     assert (tmp_path / "full" / "best.pt").read_bytes() == before
-    longer = subprocess.run(
-        _train_cmd(train_data, tmp_path / "full", epochs=3) + ["train.log_every=1"],
-        capture_output=True,
-        text=True,
-        env=env,
-    )
+    longer = finish(cmd("full", epochs=3))
     assert longer.returncode == 0, longer.stderr
     assert len(json.loads((tmp_path / "full" / "history.json").read_text())) == 3
 
