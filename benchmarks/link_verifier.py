@@ -2,16 +2,20 @@
 
 A cohort of phantom patients (256 px, 300 frames per phase, two explorations each, as cluster_linking's held-out
 ones), each exploration reconstructed by COLMAP (deterministic). Every cluster pair of every exploration is scored
-once by ``link_sequence`` with ``--checkpoint`` (the shipped phantom backbone by default), SIFT verification of each cluster's ``--candidates``
-most similar clusters, and the priors; fewer candidates are the same scores with the pairs past that rank left
-unverified. The verifier (logistic regression, mapping/verifier.py) is fitted on the training patients; every
-rule's threshold is the lowest reaching precision 0.95 on the validation patients; the test patients measure it.
-Intervals: a bootstrap over test patients (pairs of one patient resampled together).
+once by ``link_sequence`` with ``--checkpoint`` (the shipped phantom backbone by default), SIFT verification of each
+cluster's ``--candidates`` most similar clusters, and the priors; fewer candidates are the same scores with the pairs
+past that rank left unverified. The verifier (logistic regression, linking/verifier.py) is fitted on the training
+patients in each of the ``LEARNED`` ways (classes balanced or not, its L2 strength); every rule's threshold is the
+lowest reaching precision 0.95 on the validation patients (the hand-set rule, fitted on nothing, also on training
+and validation patients together); the learned fit and candidates with the best validation recall are chosen, and
+the same fit without the ``sequence`` feature measures what the order of the matched frames adds. The test patients
+measure every row; where recall is lost is shown by the test links' ground-truth overlap. Intervals: a bootstrap
+over test patients (pairs of one patient resampled together).
 
     python benchmarks/link_verifier.py [--train 700,701,702] [--val 710,711] [--test 720,721,722] [--candidates 12]
                                        [--save verifier.json]
 
-``--save FILE`` writes the verifier of the variant chosen on validation (``link.verifier=FILE``).
+``--save FILE`` writes the verifier chosen on validation (``link.verifier=FILE``).
 Prints a table, writes benchmarks/results/link_verifier.json and docs/link_verifier_pr.png.
 """
 
@@ -29,8 +33,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import patient_difference, patient_resamples, report  # noqa: E402
 
+from colonmapper.colmap_covis import (  # noqa: E402
+    cluster_overlap_from_groundtruth,
+    load_covis,
+    reconstruct_all,  # noqa: E402
+)
 from colonmapper.colmap_covis import default_conf as covis_default  # noqa: E402
-from colonmapper.colmap_covis import reconstruct_all  # noqa: E402
 from colonmapper.linking import (  # noqa: E402
     choose_threshold,
     confidence,
@@ -52,6 +60,26 @@ PRECISION = 0.95
 BOOTSTRAP = 1000
 
 
+def cohort_covis(seed: int) -> list[Path]:
+    """The patient's two explorations rendered and reconstructed by COLMAP (once, under .cache/): their covis.npz
+    files (an exploration COLMAP could not reconstruct is left out, with a warning)."""
+    covis_dir = DATA / "covis" / f"patient_{seed:04d}"
+    done = sorted(covis_dir.glob("exploration_*/covis.npz"))
+    if len(done) == 2:
+        return done
+    explorations = generate_cohort({"image_size": 256, "frames_per_phase": 300}, DATA / "patients", [seed], 2)
+    rows = reconstruct_all(
+        [str(e) for e in explorations], covis_dir, {**covis_default, "deterministic": True}, workers=2
+    )
+    out = []
+    for e, row in zip(explorations, rows):
+        if "error" in row:
+            logging.warning("%s: %s", e, row["error"])
+        else:
+            out.append(covis_dir / e.name / "covis.npz")
+    return out
+
+
 def cohort_pairs(seeds: list[int], candidates: int, describer, name: str = "phantom") -> dict[int, list[dict]]:
     """Every cluster pair of each patient's two explorations, scored once per describer and kept under .cache/."""
     out = {}
@@ -61,23 +89,50 @@ def cohort_pairs(seeds: list[int], candidates: int, describer, name: str = "phan
         if cache.is_file():
             out[seed] = json.loads(cache.read_text())
             continue
-        explorations = generate_cohort({"image_size": 256, "frames_per_phase": 300}, DATA / "patients", [seed], 2)
-        covis_dir = DATA / "covis" / f"patient_{seed:04d}"
-        rows = reconstruct_all(
-            [str(e) for e in explorations], covis_dir, {**covis_default, "deterministic": True}, workers=2
-        )
         pairs = []
-        for e, row in zip(explorations, rows):
-            if "error" in row:
-                logging.warning("%s: %s", e, row["error"])
-                continue
+        for covis in cohort_covis(seed):
             t0 = time.time()
-            res = link_sequence(covis_dir / e.name / "covis.npz", describer, {"candidates": candidates}, "cpu")
-            logging.info("%s: %d clusters, %d pairs, %.0f s", e, res["clusters"], len(res["pairs"]), time.time() - t0)
-            pairs += [{**p, "sequence": e.name} for p in res["pairs"]]
+            res = link_sequence(covis, describer, {"candidates": candidates}, "cpu")
+            logging.info(
+                "%s: %d clusters, %d pairs, %.0f s", covis, res["clusters"], len(res["pairs"]), time.time() - t0
+            )
+            pairs += [{**p, "sequence": covis.parent.name} for p in res["pairs"]]
         cache.parent.mkdir(parents=True, exist_ok=True)
         cache.write_text(json.dumps(pairs))
         out[seed] = pairs
+    return out
+
+
+#: the learned verifier's fits (linking/verifier.py fit_verifier options), one chosen on the validation patients
+LEARNED = {
+    "learned, balanced": {"balanced": True},
+    "learned, calibrated": {"balanced": False},
+    "learned, calibrated, C=0.1": {"balanced": False, "c": 0.1},
+}
+#: ground-truth overlap bands of the test links: where recall is lost (gt_overlap 0.3 makes a link)
+BANDS = ((0.3, 0.5), (0.5, 0.7), (0.7, 1.01))
+
+
+def cohort_overlap(seed: int, pairs: list[dict]) -> np.ndarray:
+    """Each pair's ground-truth tissue overlap (the most any two of its clusters' frames share), in pair order."""
+    per_sequence = {}
+    for covis in cohort_covis(seed):
+        c = load_covis(covis)
+        per_sequence[covis.parent.name] = cluster_overlap_from_groundtruth(c, c["sequence"])
+    return np.array([per_sequence[p["sequence"]][(p["cluster_a"], p["cluster_b"])] for p in pairs])
+
+
+def overlap_bands(kept: dict, overlap: dict[int, np.ndarray]) -> dict:
+    """Test recall of a rule at its threshold by the links' ground-truth overlap, and the overlaps of its false links."""
+    s = np.concatenate([kept["score"][i] for i in sorted(overlap)])
+    t = np.concatenate([kept["truth"][i] for i in sorted(overlap)])
+    ov = np.concatenate([overlap[i] for i in sorted(overlap)])
+    linked = s >= kept["threshold"]
+    out = {}
+    for lo, hi in BANDS:
+        band = t & (ov >= lo) & (ov < hi)
+        out[f"[{lo}, {min(hi, 1.0)}]"] = {"links": int(band.sum()), "found": int((band & linked).sum())}
+    out["false links' overlaps"] = sorted(round(float(v), 3) for v in ov[linked & ~t])
     return out
 
 
@@ -137,67 +192,92 @@ def main() -> None:
     describer = load_descriptor(args.checkpoint, "cpu")
     pairs = {k: cohort_pairs(v, args.candidates, describer, Path(args.checkpoint).stem) for k, v in seeds.items()}
     ks = sorted({min(link_default_conf["candidates"], args.candidates), args.candidates})
-    rows, curves, verifiers, kept, differences = [], {}, {}, {}, {}
-    for k in ks:
+    overlap = {i: cohort_overlap(i, pairs["test"][i]) for i in seeds["test"]}
+    rows, curves, kept, differences = [], {}, {}, {}
+
+    def evaluate(name: str, k: int, rule, threshold_from: tuple[str, ...] = ("val",), verifier=None) -> dict:
+        """One rule's row: its threshold on ``threshold_from`` patients, measured on the test patients."""
         split = {s: {i: with_candidates(p, k) for i, p in pairs[s].items()} for s in pairs}
-        train = [p for ps in split["train"].values() for p in ps]
-        verifier = fit_verifier(train, np.array([p["truth"] for p in train]))
-        rules = {
-            "hand-set weights": lambda ps: np.array([confidence(p, link_default_conf["weights"]) for p in ps]),
-            "learned verifier": lambda ps, v=verifier: probability(v, ps),
+        score = {s: {i: rule(ps) for i, ps in split[s].items()} for s in split}
+        truth = {s: {i: np.array([p["truth"] for p in ps], bool) for i, ps in split[s].items()} for s in split}
+        chosen_s = np.concatenate([v for s in threshold_from for v in score[s].values()])
+        chosen_t = np.concatenate([v for s in threshold_from for v in truth[s].values()])
+        thr, chosen_recall = choose_threshold(chosen_s, chosen_t, PRECISION)
+        test = measure(score["test"], truth["test"], thr)
+        test_s = np.concatenate(list(score["test"].values()))
+        test_t = np.concatenate(list(truth["test"].values()))
+        _, oracle = choose_threshold(test_s, test_t, PRECISION)
+        curve = link_curve(test_s, test_t)
+        curves[f"{name}, {k} candidates"] = curve
+        kept[(name, k, "+".join(threshold_from))] = {"score": score["test"], "truth": truth["test"], "threshold": thr,
+                                                      "verifier": verifier}  # fmt: skip
+        row = {
+            "rule": name,
+            "candidates": k,
+            "threshold from": "+".join(threshold_from),
+            "its threshold (P>=0.95)": round(thr, 4),
+            "its recall there": round(chosen_recall, 3),
+            "test precision": round(test["precision"], 3),
+            "test precision 95% interval": [round(v, 3) for v in test["precision_interval"]],
+            "test recall": round(test["recall"], 3),
+            "test recall 95% interval": [round(v, 3) for v in test["recall_interval"]],
+            "test AP": round(curve["ap"], 3),
+            "test recall at P>=0.95 (its own threshold)": round(oracle, 3),
+            "test links": int(test_t.sum()),
+            "test pairs": int(len(test_t)),
         }
-        for name, rule in rules.items():
-            score = {s: {i: rule(ps) for i, ps in split[s].items()} for s in split}
-            truth = {s: {i: np.array([p["truth"] for p in ps], bool) for i, ps in split[s].items()} for s in split}
-            val_s = np.concatenate(list(score["val"].values()))
-            val_t = np.concatenate(list(truth["val"].values()))
-            thr, val_recall = choose_threshold(val_s, val_t, PRECISION)
-            test = measure(score["test"], truth["test"], thr)
-            test_s = np.concatenate(list(score["test"].values()))
-            test_t = np.concatenate(list(truth["test"].values()))
-            _, oracle = choose_threshold(test_s, test_t, PRECISION)
-            curve = link_curve(test_s, test_t)
-            curves[f"{name}, {k} candidates"] = curve
-            kept[(name, k)] = (score["test"], truth["test"], thr)
-            if name == "learned verifier":
-                verifiers[k] = {**verifier, "threshold": thr}
-            rows.append(
-                {
-                    "rule": name,
-                    "candidates": k,
-                    "val threshold (P>=0.95)": round(thr, 4),
-                    "val recall": round(val_recall, 3),
-                    "test precision": round(test["precision"], 3),
-                    "test precision 95% interval": [round(v, 3) for v in test["precision_interval"]],
-                    "test recall": round(test["recall"], 3),
-                    "test recall 95% interval": [round(v, 3) for v in test["recall_interval"]],
-                    "test AP": round(curve["ap"], 3),
-                    "test recall at P>=0.95 (its own threshold)": round(oracle, 3),
-                    "test links": int(test_t.sum()),
-                    "test pairs": int(len(test_t)),
-                }
-            )
+        rows.append(row)
+        return row
+
+    def learned(k: int, **fit) -> tuple:
+        train = [p for ps in pairs["train"].values() for p in with_candidates(ps, k)]
+        v = fit_verifier(train, np.array([p["truth"] for p in train]), **fit)
+        return (lambda ps: probability(v, ps)), v
+
+    def hand_set(ps: list[dict]) -> np.ndarray:
+        return np.array([confidence(p, link_default_conf["weights"]) for p in ps])
+
     for k in ks:
-        (a, truth_t, ta), (b, _, tb) = kept[("learned verifier", k)], kept[("hand-set weights", k)]
-        differences[f"learned - hand-set, {k} candidates"] = {
-            "test recall": paired_recall_difference(a, b, truth_t, ta, tb)
-        }
+        evaluate("hand-set weights", k, hand_set)
+        evaluate("hand-set weights", k, hand_set, ("train", "val"))
+        for variant, fit in LEARNED.items():
+            rule, v = learned(k, **fit)
+            evaluate(variant, k, rule, verifier=v)
+    candidates = [r for r in rows if r["rule"] in LEARNED]
+    # on validation; a tie: fewer matches, then the variant listed first
+    best = max(candidates, key=lambda r: (r["its recall there"], -r["candidates"], -list(LEARNED).index(r["rule"])))
+    bk, bname = best["candidates"], best["rule"]
+    ablation = f"{bname}, without sequence"
+    rule, v = learned(bk, **LEARNED[bname], without=("sequence",))
+    evaluate(ablation, bk, rule, verifier=v)
+    hk = min(ks)
+
+    def compare(a: tuple, b: tuple) -> dict:
+        x, y = kept[a if len(a) == 3 else (*a, "val")], kept[b if len(b) == 3 else (*b, "val")]
+        return {"test recall": paired_recall_difference(x["score"], y["score"], x["truth"], x["threshold"],
+                                                        y["threshold"])}  # fmt: skip
+
+    differences[f"{bname} (chosen) - hand-set, {bk} candidates"] = compare((bname, bk), ("hand-set weights", bk))
+    differences[f"{bname} - {ablation}"] = compare((bname, bk), (ablation, bk))
     if len(ks) > 1:
-        (a, truth_t, ta), (b, _, tb) = kept[("learned verifier", ks[-1])], kept[("learned verifier", ks[0])]
-        differences[f"learned, {ks[-1]} - {ks[0]} candidates"] = {
-            "test recall": paired_recall_difference(a, b, truth_t, ta, tb)
-        }
+        differences[f"{bname}, {ks[-1]} - {ks[0]} candidates"] = compare((bname, ks[-1]), (bname, ks[0]))
+    differences[f"hand-set, threshold on train+val - on val, {hk} candidates"] = compare(
+        ("hand-set weights", hk, "train+val"), ("hand-set weights", hk)
+    )
     for what, per in differences.items():
         for metric, d in per.items():
             lo, hi = d["interval"]
             print(f"{what}, {metric}: {d['difference']:+.3f} [{lo:+.3f}, {hi:+.3f}] {d['verdict']}")
+    by_overlap = {
+        f"{name}, {k} candidates": overlap_bands(kept[(name, k, "val")], overlap)
+        for name, k in (("hand-set weights", hk), (bname, bk))
+    }
     pr_figure(curves, ROOT / "docs" / f"{args.name}_pr.png", "cluster links, test patients")
-    learned = [r for r in rows if r["rule"] == "learned verifier"]
-    best = max(learned, key=lambda r: (r["val recall"], -r["candidates"]))  # on validation; a tie: fewer matches
     if args.save:
-        save_verifier({**verifiers[best["candidates"]], "fitted_on": {
-            **verifiers[best["candidates"]]["fitted_on"], "patients": seeds["train"], "threshold_from": seeds["val"],
-            "candidates": best["candidates"], "describer": args.checkpoint}}, args.save)  # fmt: skip
+        chosen = kept[(bname, bk, "val")]
+        save_verifier({**chosen["verifier"], "threshold": chosen["threshold"], "fitted_on": {
+            **chosen["verifier"]["fitted_on"], "patients": seeds["train"], "threshold_from": seeds["val"],
+            "candidates": bk, "describer": args.checkpoint}}, args.save)  # fmt: skip
     report(
         args.name,
         rows,
@@ -205,9 +285,10 @@ def main() -> None:
             "seeds": seeds,
             "checkpoint": args.checkpoint,
             "precision_target": PRECISION,
-            "chosen": {"rule": best["rule"], "candidates": best["candidates"]},
+            "chosen": {"rule": bname, "candidates": bk},
             "comparisons": differences,
-            "reproduce": " ".join(["python benchmarks/link_verifier.py", *sys.argv[1:]]),
+            "by_overlap": by_overlap,
+            "command": " ".join(["python benchmarks/link_verifier.py", *sys.argv[1:]]),
         },
     )
 

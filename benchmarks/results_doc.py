@@ -125,6 +125,27 @@ def comparisons_extra(d: dict) -> list[str]:
     return lines
 
 
+def link_verifier_extra(d: dict) -> list[str]:
+    lines = comparisons_extra(d) if d.get("comparisons") else []
+    if d.get("chosen"):
+        lines += [
+            "",
+            f"Chosen on the validation patients: {d['chosen']['rule']}, {d['chosen']['candidates']} candidates.",
+        ]
+    by = d.get("by_overlap")
+    if by:
+        bands = [k for k in next(iter(by.values())) if k.startswith("[")]
+        lines += ["", "Test links found at the rule's threshold, by their ground-truth tissue overlap, and the overlaps "
+                  "of its false links (a link is an overlap of 0.3 or more):", "",
+                  "| rule | " + " | ".join(f"overlap {b}" for b in bands) + " | false links' overlaps |",
+                  "|---|" + "---|" * (len(bands) + 1)]  # fmt: skip
+        for rule, v in by.items():
+            cells = [f"{v[b]['found']} of {v[b]['links']}" for b in bands]
+            false = _cell(v["false links' overlaps"])
+            lines.append(f"| {rule} | " + " | ".join(cells) + f" | {false} |")
+    return lines
+
+
 def live_extra(d: dict) -> list[str]:
     o = d.get("online")
     if not o:
@@ -170,7 +191,8 @@ def place_content_extra(d: dict) -> list[str]:
 # a results file with paired "comparisons" and no section of its own gets comparisons_extra
 EXTRA = {"live": live_extra, "transition_fit": transition_extra, "suite": suite_extra, "suite_val": suite_extra,
          "filter_selection": filter_selection_extra, "learning": learning_extra, "place_content": place_content_extra,
-         "place_content_test": place_content_extra}  # fmt: skip
+         "place_content_test": place_content_extra, "link_verifier": link_verifier_extra,
+         "link_verifier_effl2": link_verifier_extra}  # fmt: skip
 
 
 FINDINGS = Path(__file__).resolve().parents[1] / "docs" / "findings.md"
@@ -182,7 +204,7 @@ def section(path: Path, folder: Path = HERE, level: str = "##") -> list[str]:
     name = path.stem
     script = script_of(name, folder)
     where = script.relative_to(HERE.parent).as_posix() if script else None
-    command = d.get("command") or (f"python {where}" if where else "?")
+    command = d.get("command") or d.get("reproduce") or (f"python {where}" if where else "?")
     if script is not None and folder != HERE:  # an archived study, moved from benchmarks/ with its stored command
         command = command.replace(f"benchmarks/{script.name}", where)
     lines = ["", f"{level} {name}", ""]

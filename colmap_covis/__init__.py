@@ -2,6 +2,7 @@
 
 from .covisibility import (
     cluster_links_from_groundtruth,
+    cluster_overlap_from_groundtruth,
     covisible_pairs,
     from_reconstructions,
     groundtruth_covis,
@@ -21,6 +22,7 @@ from .reconstruct import default_conf, reconstruct_all, reconstruct_sequence
 
 __all__ = [
     "cluster_links_from_groundtruth",
+    "cluster_overlap_from_groundtruth",
     "covisible_pairs",
     "from_reconstructions",
     "groundtruth_covis",

@@ -282,26 +282,26 @@ def linked_clusters(links: list[tuple[int, int]]) -> dict[int, set[int]]:
     return {x: comps[find(x)] for x in parent}
 
 
-def cluster_links_from_groundtruth(covis: dict, seq_dir: str | Path, overlap: float = 0.3) -> list[tuple[int, int]]:
-    """Cluster pairs that see the same tissue by ground truth (phantom, C3VD): what a person would link by hand.
-
-    Used where ground truth exists to stand in for manual labelling, so that the same place reconstructed
-    twice (entry and withdrawal) is never mined as a negative of itself.
-    """
-
+def cluster_overlap_from_groundtruth(covis: dict, seq_dir: str | Path) -> dict[tuple[int, int], float]:
+    """Each cluster pair's ground-truth tissue overlap (phantom, C3VD): the most any frame of one shares with any
+    frame of the other, in [0, 1], keyed (a, b) with a < b."""
     ids, occ = load_coverage(seq_dir)
     pos = {int(f): i for i, f in enumerate(ids)}
     reg = covis["cluster"] >= 0
     frames, cl = covis["frame_ids"][reg], covis["cluster"][reg]
     rows = np.array([pos[int(f)] for f in frames])
     ov = covisibility(occ[rows], occ[rows])
-    links = []
     us = np.unique(cl)
-    for i, a in enumerate(us):
-        for b in us[i + 1 :]:
-            if ov[np.ix_(cl == a, cl == b)].max() >= overlap:
-                links.append((int(a), int(b)))
-    return links
+    return {(int(a), int(b)): float(ov[np.ix_(cl == a, cl == b)].max()) for i, a in enumerate(us) for b in us[i + 1 :]}
+
+
+def cluster_links_from_groundtruth(covis: dict, seq_dir: str | Path, overlap: float = 0.3) -> list[tuple[int, int]]:
+    """Cluster pairs that see the same tissue by ground truth (phantom, C3VD): what a person would link by hand.
+
+    Used where ground truth exists to stand in for manual labelling, so that the same place reconstructed
+    twice (entry and withdrawal) is never mined as a negative of itself.
+    """
+    return [pair for pair, v in cluster_overlap_from_groundtruth(covis, seq_dir).items() if v >= overlap]
 
 
 def pair_overlap_from_groundtruth(seq_dir: str | Path, pairs: list[tuple[int, int]]) -> np.ndarray:

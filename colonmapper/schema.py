@@ -231,6 +231,21 @@ ONLY_FOR: dict[str, tuple[str, ...]] = {
     "page": ("label",),
 }
 RULES["image_size"] = I(32)
+#: a matcher's options (conf/matcher/), wherever a command composes its matcher
+MATCHER_RULES = {
+    "ratio": F(0, 1, lo_open=True),
+    "ransac_px": F(0, lo_open=True),
+    "max_features": I(8),
+    "root": B(),
+    "image_size": I(32, null=True),
+    "max_keypoints": I(8),
+    "filter_threshold": F(0, 1),
+    "confidence": F(0, 1),
+    "min_matches": I(0, null=True),
+}
+for _prefix in ("matcher", "link.matcher"):
+    for _key, _rule in MATCHER_RULES.items():
+        RULES[f"{_prefix}.{_key}"] = _rule
 #: the training augmentation (conf/augment/): under ``augment`` for train, ``training.augment`` for pretrain
 AUGMENT_RULES: dict[str, Rule] = {
     "enabled": B(),

@@ -77,29 +77,54 @@ def pair_features(pair: dict) -> list[float]:
     ]
 
 
-def fit_verifier(pairs: list[dict], truth: np.ndarray, c: float = 1.0, seed: int = load_conf("common", "seed")) -> dict:
-    """Logistic regression of ``truth`` on the pairs' features (standardised; L2 strength ``1/c``, classes
-    balanced). Returns the verifier as a JSON-able dict, its ``threshold`` 0.5 until :func:`choose_threshold`."""
+def fit_verifier(
+    pairs: list[dict],
+    truth: np.ndarray,
+    c: float = 1.0,
+    seed: int = load_conf("common", "seed"),
+    balanced: bool = True,
+    without: tuple[str, ...] = (),
+) -> dict:
+    """Logistic regression of ``truth`` on the pairs' features (standardised; L2 strength ``1/c``). ``balanced``:
+    links and non-links weigh the same in the fit (the few links are not drowned, but the probabilities are those
+    of a half-linked world); False: the pairs as they come, so the probabilities are calibrated to the training
+    patients' share of links. ``without``: features left out of the fit (their coefficients 0: what they add is
+    measured against the verifier without them). Returns the verifier as a JSON-able dict, its ``threshold`` 0.5
+    until :func:`choose_threshold`."""
     from sklearn.linear_model import LogisticRegression
 
     x = np.array([pair_features(p) for p in pairs], np.float64)
     y = np.asarray(truth, bool)
     if len(x) == 0 or y.all() or not y.any():
         raise ColonMapperError("fit_verifier: needs linked and unlinked pairs (ground truth of both kinds)")
+    unknown = sorted(set(without) - set(FEATURES))
+    if unknown:
+        raise ColonMapperError(
+            f"fit_verifier: no feature {unknown[0]!r} to leave out (features: {', '.join(FEATURES)})"
+        )
+    used = np.array([f not in without for f in FEATURES])
     mean, scale = x.mean(0), x.std(0)
     scale[scale == 0] = 1.0
-    lr = LogisticRegression(C=c, class_weight="balanced", max_iter=1000, random_state=seed)
-    lr.fit((x - mean) / scale, y)
+    lr = LogisticRegression(C=c, class_weight="balanced" if balanced else None, max_iter=1000, random_state=seed)
+    lr.fit(((x - mean) / scale)[:, used], y)
+    coef = np.zeros(len(FEATURES))
+    coef[used] = lr.coef_[0]
     return {
         "format": FORMAT,
         "version": VERSION,
         "features": list(FEATURES),
         "mean": mean.tolist(),
         "scale": scale.tolist(),
-        "coef": lr.coef_[0].tolist(),
+        "coef": coef.tolist(),
         "intercept": float(lr.intercept_[0]),
         "threshold": 0.5,
-        "fitted_on": {"pairs": int(len(y)), "links": int(y.sum())},
+        "fitted_on": {
+            "pairs": int(len(y)),
+            "links": int(y.sum()),
+            "c": float(c),
+            "balanced": bool(balanced),
+            "without": list(without),
+        },  # fmt: skip
     }
 
 

@@ -89,6 +89,8 @@ def test_every_commands_defaults_pass_the_schema(command):
         ),
         (["link", "covis=[c.npz]", "out=o", "link.verify=maybe"], "link.verify='maybe'"),
         (["link", "covis=[c.npz]", "out=o", "link.weights.descriptor=-1"], "link.weights.descriptor=-1"),
+        (["link", "covis=[c.npz]", "out=o", "link.matcher.root=yes"], "link.matcher.root='yes'"),
+        (["map", "checkpoint=phantom", "sequence=s", "out=o", "matcher.ratio=0"], "matcher.ratio=0"),
         (
             ["map", "checkpoint=phantom", "sequence=s", "out=o", "mapping.min_images=5", "mapping.max_images=2"],
             "mapping.min_images=5 > mapping.max_images=2",

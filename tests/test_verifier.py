@@ -48,6 +48,30 @@ def test_a_fitted_verifier_separates_links_and_survives_its_json(tmp_path):
     assert json.loads(path.read_text())["features"] == list(FEATURES)  # a JSON a person can read, no pickle
 
 
+def test_an_unbalanced_fit_is_calibrated_to_the_share_of_links():
+    rng = np.random.default_rng(2)  # links only partly told apart: the fit must hedge
+    truth = rng.random(600) < 0.2
+    pairs = [{"inliers": int(rng.poisson(12 if t else 8)), "descriptor": float(rng.random())} for t in truth]
+    calibrated = probability(fit_verifier(pairs, truth, balanced=False), pairs)
+    balanced = probability(fit_verifier(pairs, truth), pairs)
+    # logistic regression's fitted probabilities average to the share of links it was fitted on; weighing both
+    # kinds the same inflates them (what a threshold chosen on them must know)
+    assert abs(calibrated.mean() - truth.mean()) < 0.01
+    assert balanced.mean() > truth.mean() + 0.03
+    assert fit_verifier(pairs, truth, c=0.1, balanced=False)["fitted_on"] | {"pairs": 0} == {
+        "pairs": 0, "links": int(truth.sum()), "c": 0.1, "balanced": False, "without": []}  # fmt: skip
+
+
+def test_a_feature_left_out_weighs_nothing_and_a_wrong_name_is_refused():
+    pairs, truth = _pairs()
+    v = fit_verifier(pairs, truth, without=("inliers", "sequence"))
+    coef = dict(zip(v["features"], v["coef"]))
+    assert coef["inliers"] == coef["sequence"] == 0.0 and coef["inliers_best"] != 0.0
+    np.testing.assert_array_equal(probability(v, pairs), probability(v, [{**p, "inliers": 999} for p in pairs]))
+    with pytest.raises(ColonMapperError, match="no feature 'sequnce' to leave out"):
+        fit_verifier(pairs, truth, without=("sequnce",))
+
+
 def test_the_threshold_is_the_lowest_reaching_the_precision():
     scores = np.array([0.9, 0.8, 0.7, 0.6, 0.5, 0.4])
     truth = np.array([1, 1, 0, 1, 0, 0], bool)
