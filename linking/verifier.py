@@ -82,15 +82,17 @@ def fit_verifier(
     truth: np.ndarray,
     c: float = 1.0,
     seed: int = load_conf("common", "seed"),
-    balanced: bool = True,
+    balanced: bool = False,
     without: tuple[str, ...] = (),
 ) -> dict:
-    """Logistic regression of ``truth`` on the pairs' features (standardised; L2 strength ``1/c``). ``balanced``:
-    links and non-links weigh the same in the fit (the few links are not drowned, but the probabilities are those
-    of a half-linked world); False: the pairs as they come, so the probabilities are calibrated to the training
-    patients' share of links. ``without``: features left out of the fit (their coefficients 0: what they add is
-    measured against the verifier without them). Returns the verifier as a JSON-able dict, its ``threshold`` 0.5
-    until :func:`choose_threshold`."""
+    """Logistic regression of ``truth`` on the pairs' features (standardised; L2 strength ``1/c``).
+
+    ``balanced`` False: the pairs as they come, so the probabilities are calibrated to the training patients'
+    share of links. True: links and non-links weigh the same; the probabilities are then those of a half-linked
+    world, and a threshold for precision 0.95 lands among the few pairs near 1 (on the phantom's validation
+    patients it kept a fifth of the links against two fifths calibrated: benchmarks/link_verifier.py).
+    ``without``: features left out of the fit (coefficients 0), to measure what they add. Returns the verifier as
+    a JSON-able dict, its ``threshold`` 0.5 until :func:`choose_threshold`."""
     from sklearn.linear_model import LogisticRegression
 
     x = np.array([pair_features(p) for p in pairs], np.float64)
@@ -134,7 +136,9 @@ def probability(verifier: dict, pairs: list[dict]) -> np.ndarray:
         return np.zeros(0)
     x = np.array([pair_features(p) for p in pairs], np.float64)
     z = ((x - np.asarray(verifier["mean"])) / np.asarray(verifier["scale"])) @ np.asarray(verifier["coef"])
-    return 1.0 / (1.0 + np.exp(-(z + float(verifier["intercept"]))))
+    from scipy.special import expit  # the logistic function without overflow for pairs far from the boundary
+
+    return expit(z + float(verifier["intercept"]))
 
 
 def choose_threshold(scores: np.ndarray, truth: np.ndarray, precision: float) -> tuple[float, float]:

@@ -52,8 +52,8 @@ def test_an_unbalanced_fit_is_calibrated_to_the_share_of_links():
     rng = np.random.default_rng(2)  # links only partly told apart: the fit must hedge
     truth = rng.random(600) < 0.2
     pairs = [{"inliers": int(rng.poisson(12 if t else 8)), "descriptor": float(rng.random())} for t in truth]
-    calibrated = probability(fit_verifier(pairs, truth, balanced=False), pairs)
-    balanced = probability(fit_verifier(pairs, truth), pairs)
+    calibrated = probability(fit_verifier(pairs, truth), pairs)  # the default
+    balanced = probability(fit_verifier(pairs, truth, balanced=True), pairs)
     # logistic regression's fitted probabilities average to the share of links it was fitted on; weighing both
     # kinds the same inflates them (what a threshold chosen on them must know)
     assert abs(calibrated.mean() - truth.mean()) < 0.01
