@@ -10,6 +10,10 @@ its weights. The cohort is rendered at 256 px, so SIFT's default (``image_size: 
 resolution.
 
     python benchmarks/link_matchers.py [--patients 710,711] [--images 4] [--candidates 3] [--max-keypoints 512]
+                                       [--name link_matchers]
+
+The matcher is chosen on validation patients; ``--patients 720,721,722 --name link_matchers_test`` measures the
+choice on the test patients.
 
 Needs the link cohort of benchmarks/link_verifier.py (built here when absent; about 10 minutes a patient).
 Prints a table, writes benchmarks/results/link_matchers.json and docs/link_matchers_pr.png.
@@ -102,6 +106,7 @@ def main() -> None:
     ap.add_argument("--candidates", type=int, default=3, help="clusters verified per cluster (link.candidates)")
     ap.add_argument("--max-keypoints", type=int, default=512, help="DISK keypoints per image")
     ap.add_argument("--checkpoint", default="phantom", help="the describer that ranks candidates")
+    ap.add_argument("--name", default="link_matchers", help="results/<name>.json and docs/<name>_pr.png")
     args = ap.parse_args()
     for option in ("images", "candidates", "max_keypoints"):
         if getattr(args, option) < 1:
@@ -152,9 +157,9 @@ def main() -> None:
         for metric, d in per.items():
             lo, hi = d["interval"]
             print(f"{what}, {metric}: {d['difference']:+.3f} [{lo:+.3f}, {hi:+.3f}] {d['verdict']}")
-    pr_figure(curves, ROOT / "docs" / "link_matchers_pr.png", "matcher evidence, validation patients")
+    pr_figure(curves, ROOT / "docs" / f"{args.name}_pr.png", f"matcher evidence, patients {args.patients}")
     report(
-        "link_matchers",
+        args.name,
         rows,
         {
             "patients": seeds,
