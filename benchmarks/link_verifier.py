@@ -193,13 +193,18 @@ def main() -> None:
     pairs = {k: cohort_pairs(v, args.candidates, describer, Path(args.checkpoint).stem) for k, v in seeds.items()}
     ks = sorted({min(link_default_conf["candidates"], args.candidates), args.candidates})
     overlap = {i: cohort_overlap(i, pairs["test"][i]) for i in seeds["test"]}
+    # the pairs as each number of candidates verifies them, and their truth: shared by every rule at that number
+    split_at = {k: {s: {i: with_candidates(p, k) for i, p in pairs[s].items()} for s in pairs} for k in ks}
+    truth_at = {
+        k: {s: {i: np.array([p["truth"] for p in ps], bool) for i, ps in by.items()} for s, by in split.items()}
+        for k, split in split_at.items()
+    }
     rows, curves, kept, differences = [], {}, {}, {}
 
-    def evaluate(name: str, k: int, rule, threshold_from: tuple[str, ...] = ("val",), verifier=None) -> dict:
+    def evaluate(name: str, k: int, rule, threshold_from: tuple[str, ...] = ("val",), verifier=None) -> None:
         """One rule's row: its threshold on ``threshold_from`` patients, measured on the test patients."""
-        split = {s: {i: with_candidates(p, k) for i, p in pairs[s].items()} for s in pairs}
+        split, truth = split_at[k], truth_at[k]
         score = {s: {i: rule(ps) for i, ps in split[s].items()} for s in split}
-        truth = {s: {i: np.array([p["truth"] for p in ps], bool) for i, ps in split[s].items()} for s in split}
         chosen_s = np.concatenate([v for s in threshold_from for v in score[s].values()])
         chosen_t = np.concatenate([v for s in threshold_from for v in truth[s].values()])
         thr, chosen_recall = choose_threshold(chosen_s, chosen_t, PRECISION)
@@ -211,27 +216,27 @@ def main() -> None:
         curves[f"{name}, {k} candidates"] = curve
         kept[(name, k, "+".join(threshold_from))] = {"score": score["test"], "truth": truth["test"], "threshold": thr,
                                                       "verifier": verifier}  # fmt: skip
-        row = {
-            "rule": name,
-            "candidates": k,
-            "threshold from": "+".join(threshold_from),
-            "its threshold (P>=0.95)": round(thr, 4),
-            "its recall there": round(chosen_recall, 3),
-            "test precision": round(test["precision"], 3),
-            "test precision 95% interval": [round(v, 3) for v in test["precision_interval"]],
-            "test recall": round(test["recall"], 3),
-            "test recall 95% interval": [round(v, 3) for v in test["recall_interval"]],
-            "test AP": round(curve["ap"], 3),
-            "test recall at P>=0.95 (its own threshold)": round(oracle, 3),
-            "test links": int(test_t.sum()),
-            "test pairs": int(len(test_t)),
-        }
-        rows.append(row)
-        return row
+        rows.append(
+            {
+                "rule": name,
+                "candidates": k,
+                "threshold from": "+".join(threshold_from),
+                "its threshold (P>=0.95)": round(thr, 4),
+                "its recall there": round(chosen_recall, 3),
+                "test precision": round(test["precision"], 3),
+                "test precision 95% interval": [round(v, 3) for v in test["precision_interval"]],
+                "test recall": round(test["recall"], 3),
+                "test recall 95% interval": [round(v, 3) for v in test["recall_interval"]],
+                "test AP": round(curve["ap"], 3),
+                "test recall at P>=0.95 (its own threshold)": round(oracle, 3),
+                "test links": int(test_t.sum()),
+                "test pairs": int(len(test_t)),
+            }
+        )
 
     def learned(k: int, **fit) -> tuple:
-        train = [p for ps in pairs["train"].values() for p in with_candidates(ps, k)]
-        v = fit_verifier(train, np.array([p["truth"] for p in train]), **fit)
+        train = [p for ps in split_at[k]["train"].values() for p in ps]
+        v = fit_verifier(train, np.concatenate(list(truth_at[k]["train"].values())), **fit)
         return (lambda ps: probability(v, ps)), v
 
     def hand_set(ps: list[dict]) -> np.ndarray:
@@ -253,16 +258,19 @@ def main() -> None:
     hk = min(ks)
 
     def compare(a: tuple, b: tuple) -> dict:
-        x, y = kept[a if len(a) == 3 else (*a, "val")], kept[b if len(b) == 3 else (*b, "val")]
+        """Test recall of row ``a`` minus row ``b``, each a (rule, candidates, threshold from) key of ``kept``."""
+        x, y = kept[a], kept[b]
         return {"test recall": paired_recall_difference(x["score"], y["score"], x["truth"], x["threshold"],
                                                         y["threshold"])}  # fmt: skip
 
-    differences[f"{bname} (chosen) - hand-set, {bk} candidates"] = compare((bname, bk), ("hand-set weights", bk))
-    differences[f"{bname} - {ablation}"] = compare((bname, bk), (ablation, bk))
+    differences[f"{bname} (chosen) - hand-set, {bk} candidates"] = compare(
+        (bname, bk, "val"), ("hand-set weights", bk, "val")
+    )
+    differences[f"{bname} - {ablation}"] = compare((bname, bk, "val"), (ablation, bk, "val"))
     if len(ks) > 1:
-        differences[f"{bname}, {ks[-1]} - {ks[0]} candidates"] = compare((bname, ks[-1]), (bname, ks[0]))
+        differences[f"{bname}, {ks[-1]} - {ks[0]} candidates"] = compare((bname, ks[-1], "val"), (bname, ks[0], "val"))
     differences[f"hand-set, threshold on train+val - on val, {hk} candidates"] = compare(
-        ("hand-set weights", hk, "train+val"), ("hand-set weights", hk)
+        ("hand-set weights", hk, "train+val"), ("hand-set weights", hk, "val")
     )
     for what, per in differences.items():
         for metric, d in per.items():

@@ -204,7 +204,7 @@ def section(path: Path, folder: Path = HERE, level: str = "##") -> list[str]:
     name = path.stem
     script = script_of(name, folder)
     where = script.relative_to(HERE.parent).as_posix() if script else None
-    command = d.get("command") or d.get("reproduce") or (f"python {where}" if where else "?")
+    command = d.get("command") or (f"python {where}" if where else "?")
     if script is not None and folder != HERE:  # an archived study, moved from benchmarks/ with its stored command
         command = command.replace(f"benchmarks/{script.name}", where)
     lines = ["", f"{level} {name}", ""]

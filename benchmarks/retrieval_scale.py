@@ -150,7 +150,7 @@ def main() -> None:
             print(json.dumps(rows[-1]), flush=True)
             del index
     extra = {"queries": len(queries), "dim": int(queries.shape[1]), **verdicts(rows),
-             "reproduce": "python benchmarks/retrieval_scale.py"}  # fmt: skip
+             "command": "python benchmarks/retrieval_scale.py"}  # fmt: skip
     report("retrieval_scale", rows, extra)
     print(
         f"IVF overtakes exact search from {extra['crossover']} rows; at the largest size, passing: {extra['passing']}"

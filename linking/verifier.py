@@ -126,7 +126,7 @@ def fit_verifier(
             "c": float(c),
             "balanced": bool(balanced),
             "without": list(without),
-        },  # fmt: skip
+        },
     }
 
 

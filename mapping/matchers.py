@@ -33,6 +33,27 @@ def _mask_ok(mask: np.ndarray | None, pts: np.ndarray) -> np.ndarray:
     return mask[y, x] > 0
 
 
+class _FeatureCache:
+    """Features by image object, least recently used dropped past ``size``: one array per image is kept by the
+    callers (a node compares each incoming frame with its last image; link matches a grid of two clusters' images),
+    so each image is detected once, not once per image pair."""
+
+    def __init__(self, size: int = 64):
+        self.size, self._items = size, OrderedDict()
+
+    def get(self, img: np.ndarray):
+        hit = self._items.get(id(img))
+        if hit is None or hit[0] is not img:  # an id may be reused once its array is gone
+            return None
+        self._items.move_to_end(id(img))
+        return hit[1]
+
+    def put(self, img: np.ndarray, feats) -> None:
+        self._items[id(img)] = (img, feats)
+        if len(self._items) > self.size:
+            self._items.popitem(last=False)
+
+
 class SiftMatcher:
     """OpenCV SIFT, Lowe's ratio test, RANSAC on the fundamental matrix; the count of inliers.
 
@@ -55,14 +76,13 @@ class SiftMatcher:
         self.root = bool(root)
         self.sift = cv2.SIFT_create(nfeatures=max_features)
         self.bf = cv2.BFMatcher(cv2.NORM_L2)
-        # least recently used first; 64 frames hold both clusters of a link's verification grid (mapping/link.py)
-        self._cache: OrderedDict[int, tuple] = OrderedDict()
+        # 64 frames hold both clusters of a link's verification grid (linking/link.py)
+        self._cache = _FeatureCache(64)
 
     def _features(self, img: np.ndarray):
-        key = id(img)
-        if key in self._cache and self._cache[key][0] is img:
-            self._cache.move_to_end(key)
-            return self._cache[key][1]
+        cached = self._cache.get(img)
+        if cached is not None:
+            return cached
         gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
         if self.image_size and gray.shape[0] != self.image_size:
             scale = self.image_size / gray.shape[0]
@@ -75,9 +95,7 @@ class SiftMatcher:
             desc = np.sqrt(desc / np.maximum(desc.sum(1, keepdims=True), 1e-7)).astype(np.float32)
         pts = np.float32([k.pt for k in kp]) if kp else np.zeros((0, 2), np.float32)
         feats = (pts, desc)
-        self._cache[key] = (img, feats)
-        if len(self._cache) > 64:
-            self._cache.popitem(last=False)
+        self._cache.put(img, feats)
         return feats
 
     def __call__(self, img0: np.ndarray, img1: np.ndarray) -> int:
@@ -310,16 +328,13 @@ class DiskLightGlueMatcher:
         self.disk = self.disk.to(self.device).eval()
         self.lightglue = self.lightglue.to(self.device).eval()
         self.mask, self.max_keypoints, self.image_size = mask, int(max_keypoints), image_size
-        # by image object, least recently used first, as SiftMatcher's: a node compares each incoming frame with
-        # its last image, link matches a grid of two clusters' images (each detected once, not once per pair)
-        self._cache: OrderedDict[int, tuple] = OrderedDict()
+        self._cache = _FeatureCache(64)
 
     def _features(self, img: np.ndarray):
         """Keypoints (in pixels of ``img``) and descriptors, cached for the last 64 images."""
-        key = id(img)
-        if key in self._cache and self._cache[key][0] is img:
-            self._cache.move_to_end(key)
-            return self._cache[key][1]
+        cached = self._cache.get(img)
+        if cached is not None:
+            return cached
         rgb = np.repeat(img[..., None], 3, axis=2) if img.ndim == 2 else img
         scale = 1.0
         if self.image_size and rgb.shape[0] != self.image_size:
@@ -334,9 +349,7 @@ class DiskLightGlueMatcher:
             keep = self.torch.from_numpy(_mask_ok(m, kp.cpu().numpy())).to(self.device)
             kp, desc = kp[keep], desc[keep]
         feats = (kp, desc, (rgb.shape[1], rgb.shape[0]), scale)
-        self._cache[key] = (img, feats)
-        if len(self._cache) > 64:
-            self._cache.popitem(last=False)
+        self._cache.put(img, feats)
         return feats
 
     def matches(self, img0: np.ndarray, img1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
