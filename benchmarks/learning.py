@@ -1,5 +1,6 @@
 """Learning benchmark: does training generalise to patients the model never saw, and which of the paper's
-choices matter? ResNet-18 + GeM at 96 px on CPU, phantom patients rendered at 128 px.
+choices matter? ResNet-18 + GeM (or, with --start, an ImageNet EfficientNet-Lite) at 96 px on CPU, phantom
+patients rendered at 128 px.
 
 Patients (phantom seeds), each used for one role only:
   pretrain 1000..1008  one exploration each: the phantom-pretrained backbone (train/pretrain.py), 1008 validates it
@@ -10,7 +11,7 @@ Patients (phantom seeds), each used for one role only:
   test     300, 301    two explorations: intra (withdrawal vs entry of exploration 0) and cross (withdrawal of
                        exploration 1 vs withdrawal of exploration 0); the reported numbers, never used to choose
 
-Rows: untrained, handcrafted (bag of RootSIFT words), phantom-pretrained without fine-tuning, the recipe and its
+Rows: untrained (random weights), handcrafted (bag of RootSIFT words), the start without fine-tuning, the recipe and its
 ablations (positives easy / semihard / hard, negatives same / other sequence, GeM / NetVLAD / MixVPR / BoQ, triplet /
 multi-similarity loss; 3 seeds each), the
 recipe's parts removed one at a time (augmentation, schedule, pretraining, data: 1 seed), the old demo recipe, and
@@ -28,6 +29,7 @@ import argparse
 import copy
 import json
 import logging
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -438,7 +440,9 @@ def main() -> None:
     t0 = time.time()
     some_ck = str(pretrained)
     baselines = {
-        "untrained": evaluate_describer(model_describer(untrained_model(some_ck, "cpu")[0], cache), benches),
+        "untrained": evaluate_describer(
+            model_describer(untrained_model(some_ck, "cpu", random=True)[0], cache), benches
+        ),
         "handcrafted": evaluate_describer(handcrafted_describer(list(benches.values()), cache), benches),
         start_row: evaluate_describer(model_describer(load_descriptor(pretrained), cache), benches),
     }
@@ -513,7 +517,7 @@ def main() -> None:
     times["sift_rerank_s"] = time.time() - t0
     separation = {
         "trained (best, seed 0)": score_overlap(best_describe, benches),
-        "untrained": score_overlap(model_describer(untrained_model(some_ck, "cpu")[0], cache), benches),
+        "untrained": score_overlap(model_describer(untrained_model(some_ck, "cpu", random=True)[0], cache), benches),
         start_row: score_overlap(model_describer(load_descriptor(pretrained), cache), benches),
     }
     claim_rows, option_rows = claims(results), claims(results, OPTIONS)
@@ -548,6 +552,7 @@ def main() -> None:
         }
     )
     payload = {
+        "command": shlex.join(["python", "benchmarks/learning.py", *sys.argv[1:]]),
         "quick": args.quick,
         "start": args.start,
         "phantom": phantom,

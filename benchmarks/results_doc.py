@@ -115,6 +115,32 @@ def learning_extra(d: dict) -> list[str]:
             "",
             "Targets: " + ", ".join(f"{k} {_cell(v)}" for k, v in d["targets"].items() if k != "validation_mAP"),
         ]
+    if d.get("start", "scratch") != "scratch" and (RESULTS / "learning.json").is_file():
+        lines += starts_side_by_side(json.loads((RESULTS / "learning.json").read_text()), d)
+    return lines
+
+
+def _mean(v) -> float:
+    return v["mean"] if isinstance(v, dict) else v
+
+
+def starts_side_by_side(phantom: dict, imagenet: dict) -> list[str]:
+    """Each row of the learning benchmark from the phantom-pretrained start (``learning``) beside the same row from
+    the ImageNet start: the same patients, recipe and seeds, only the start differs."""
+    start = next(k for k in imagenet["baselines"] if k.startswith("ImageNet"))
+    starts = {"the start, no fine-tuning": ("phantom-pretrained, no fine-tuning", start)}
+    names = [k for k in ("untrained", "handcrafted") if k in phantom["baselines"] and k in imagenet["baselines"]]
+    lines = ["", "Beside the phantom-pretrained start (`learning`: the same patients, recipe and seeds; mean mAP over seeds):",
+             "", "| row | phantom start intra | ImageNet start intra | phantom start cross | ImageNet start cross |",
+             "|---|---|---|---|---|"]  # fmt: skip
+    pairs = [(n, phantom["baselines"][n], imagenet["baselines"][n]) for n in names]
+    pairs += [(row, phantom["baselines"][a], imagenet["baselines"][b]) for row, (a, b) in starts.items()]
+    pairs += [
+        (n, phantom["ablation"][n], imagenet["ablation"][n]) for n in imagenet["ablation"] if n in phantom["ablation"]
+    ]
+    for n, a, b in pairs:
+        cells = [f"{_mean(x[k]):.3f}" for k in ("intra", "cross") for x in (a, b)]
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -190,7 +216,8 @@ def place_content_extra(d: dict) -> list[str]:
 
 # a results file with paired "comparisons" and no section of its own gets comparisons_extra
 EXTRA = {"live": live_extra, "transition_fit": transition_extra, "suite": suite_extra, "suite_val": suite_extra,
-         "filter_selection": filter_selection_extra, "learning": learning_extra, "place_content": place_content_extra,
+         "filter_selection": filter_selection_extra, "learning": learning_extra,
+         "learning_effl2_blocks5": learning_extra, "place_content": place_content_extra,
          "place_content_test": place_content_extra, "link_verifier": link_verifier_extra,
          "link_verifier_effl2": link_verifier_extra}  # fmt: skip
 

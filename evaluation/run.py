@@ -53,15 +53,15 @@ def handcrafted_describer(benches: list[dict], cache: FrameCache):
     return lambda seq, frames: bow.describe(list(cache.get(seq, frames)))
 
 
-def untrained_model(checkpoint: str, device):
+def untrained_model(checkpoint: str, device, random: bool = False):
     """The same architecture as ``checkpoint`` before training: ImageNet weights where the checkpoint started from
     them and they are present, else random (a start from a file, e.g. phantom weights, is a model of its own:
-    evaluate that file as a checkpoint)."""
+    evaluate that file as a checkpoint). ``random``: random weights even where it started from ImageNet."""
 
     cfg = dict(
         open_describer(checkpoint, "cpu").config if is_onnx(checkpoint) else read_checkpoint(checkpoint)["config"]
     )
-    cfg["pretrained"] = "imagenet" if cfg.get("pretrained") == "imagenet" else "none"
+    cfg["pretrained"] = "imagenet" if cfg.get("pretrained") == "imagenet" and not random else "none"
     torch.manual_seed(0)  # the same random weights on every call, whatever the caller's RNG state
     name = "untrained"
     try:

@@ -269,6 +269,11 @@ def test_untrained_baseline_is_seeded_and_says_when_imagenet_is_missing(tmp_path
     b, _ = untrained_model(str(ck), "cpu")
     assert name == "untrained-random" and "random weights instead" in caplog.text
     assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):  # random weights asked for: no ImageNet file is looked for
+        c, name = untrained_model(str(ck), "cpu", random=True)
+    assert name == "untrained" and "random weights instead" not in caplog.text
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), c.state_dict().values()))
 
 
 def test_merged_benchmarks_keep_each_querys_positives_over_the_union_of_databases():
