@@ -438,11 +438,9 @@ def main() -> None:
 
     cache = FrameCache(None)
     t0 = time.time()
-    some_ck = str(pretrained)
+    untrained = untrained_model(str(pretrained), "cpu", random=True)[0]  # random weights of the start's architecture
     baselines = {
-        "untrained": evaluate_describer(
-            model_describer(untrained_model(some_ck, "cpu", random=True)[0], cache), benches
-        ),
+        "untrained": evaluate_describer(model_describer(untrained, cache), benches),
         "handcrafted": evaluate_describer(handcrafted_describer(list(benches.values()), cache), benches),
         start_row: evaluate_describer(model_describer(load_descriptor(pretrained), cache), benches),
     }
@@ -517,7 +515,7 @@ def main() -> None:
     times["sift_rerank_s"] = time.time() - t0
     separation = {
         "trained (best, seed 0)": score_overlap(best_describe, benches),
-        "untrained": score_overlap(model_describer(untrained_model(some_ck, "cpu", random=True)[0], cache), benches),
+        "untrained": score_overlap(model_describer(untrained, cache), benches),
         start_row: score_overlap(model_describer(load_descriptor(pretrained), cache), benches),
     }
     claim_rows, option_rows = claims(results), claims(results, OPTIONS)

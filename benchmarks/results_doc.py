@@ -126,18 +126,15 @@ def _mean(v) -> float:
 
 def starts_side_by_side(phantom: dict, imagenet: dict) -> list[str]:
     """Each row of the learning benchmark from the phantom-pretrained start (``learning``) beside the same row from
-    the ImageNet start: the same patients, recipe and seeds, only the start differs."""
-    start = next(k for k in imagenet["baselines"] if k.startswith("ImageNet"))
-    starts = {"the start, no fine-tuning": ("phantom-pretrained, no fine-tuning", start)}
-    names = [k for k in ("untrained", "handcrafted") if k in phantom["baselines"] and k in imagenet["baselines"]]
-    lines = ["", "Beside the phantom-pretrained start (`learning`: the same patients, recipe and seeds; mean mAP over seeds):",
-             "", "| row | phantom start intra | ImageNet start intra | phantom start cross | ImageNet start cross |",
+    the ImageNet start (the same patient seeds, recipe and training seeds; only the start differs)."""
+    lines = ["", "Beside the phantom-pretrained start (`learning`: the same patient seeds, recipe and training seeds, "
+             "measured with the code of its own date; mean mAP over seeds):", "",
+             "| row | phantom start intra | ImageNet start intra | phantom start cross | ImageNet start cross |",
              "|---|---|---|---|---|"]  # fmt: skip
-    pairs = [(n, phantom["baselines"][n], imagenet["baselines"][n]) for n in names]
-    pairs += [(row, phantom["baselines"][a], imagenet["baselines"][b]) for row, (a, b) in starts.items()]
-    pairs += [
-        (n, phantom["ablation"][n], imagenet["ablation"][n]) for n in imagenet["ablation"] if n in phantom["ablation"]
-    ]
+    pairs = [(n, phantom["baselines"][n], imagenet["baselines"][n]) for n in ("untrained", "handcrafted")]
+    pairs.append(("the start, no fine-tuning", phantom["baselines"]["phantom-pretrained, no fine-tuning"],
+                  imagenet["baselines"][f"ImageNet {imagenet['start']}, no fine-tuning"]))  # fmt: skip
+    pairs += [(n, phantom["ablation"][n], v) for n, v in imagenet["ablation"].items() if n in phantom["ablation"]]
     for n, a, b in pairs:
         cells = [f"{_mean(x[k]):.3f}" for k in ("intra", "cross") for x in (a, b)]
         lines.append(f"| {n} | " + " | ".join(cells) + " |")
