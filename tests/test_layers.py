@@ -200,13 +200,16 @@ def test_benchmarks_and_experiments_use_the_stages_packages_only():
 
 
 def test_every_benchmark_and_experiment_imports():
-    """Every name a benchmark imports exists (a renamed export breaks the benchmark, not only its next run)."""
+    """Every name a benchmark imports exists (a renamed export breaks the benchmark, not only its next run), and
+    none it takes from a colonmapper package is a module: a step function missing from its package's exports would
+    import as its module of the same name (``pretrain``, ``calibrate``) and fail only when called."""
     import importlib.util
     import sys
+    import types
 
     scripts = sorted((ROOT / "benchmarks").glob("*.py")) + sorted((ROOT / "experiments").glob("*/*.py"))
     assert len(scripts) > 30
-    saved = list(sys.path)
+    saved, modules = list(sys.path), []
     try:
         for f in scripts:
             sys.path[:] = [str(ROOT / "benchmarks"), str(f.parent), *saved]  # _common, and a study's siblings
@@ -214,5 +217,11 @@ def test_every_benchmark_and_experiment_imports():
             module = sys.modules[spec.name] = importlib.util.module_from_spec(spec)  # a dataclass looks itself up
             spec.loader.exec_module(module)
             del sys.modules[spec.name]
+            for node in ast.parse(f.read_text()).body:  # the module-level imports: they are its attributes
+                if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("colonmapper"):
+                    for a in node.names:
+                        if isinstance(getattr(module, a.asname or a.name), types.ModuleType):
+                            modules.append(f"{f.relative_to(ROOT)}:{node.lineno}: {node.module}.{a.name}")
     finally:
         sys.path[:] = saved
+    assert not modules, "names that import a module where a function was meant:\n" + "\n".join(modules)

@@ -1,14 +1,19 @@
 """Triplet training loop with mining, validation by mAP, exact resume, DDP and TensorBoard."""
 
-from .pretrain import RECIPE_AUGMENT, covis_file, cross_covis_file, held_out_benchmark, prepare_cohort
+# the step functions pretrain and calibrate are exported under their modules' names: without these, a
+# ``from colonmapper.train import pretrain`` gets the module and a call fails
+from .calibrate import calibrate
+from .pretrain import RECIPE_AUGMENT, covis_file, cross_covis_file, held_out_benchmark, prepare_cohort, pretrain
 from .trainer import ImageBank, default_conf, describe_bank, train
 
 __all__ = [
+    "calibrate",
     "describe_bank",
     "covis_file",
     "cross_covis_file",
     "held_out_benchmark",
     "prepare_cohort",
+    "pretrain",
     "train",
     "default_conf",
     "ImageBank",
