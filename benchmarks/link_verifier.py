@@ -8,11 +8,14 @@ past that rank left unverified. The verifier (logistic regression, linking/verif
 patients in each of the ``LEARNED`` ways (classes balanced or not, its L2 strength); every rule's threshold is the
 lowest reaching precision 0.95 on the validation patients (the hand-set rule, fitted on nothing, also on training
 and validation patients together); the learned fit and candidates with the best validation recall are chosen, and
-the same fit without the ``sequence`` feature measures what the order of the matched frames adds. The test patients
-measure every row; where recall is lost is shown by the test links' ground-truth overlap. Intervals: a bootstrap
+the same fit without the ``sequence`` feature measures what the order of the matched frames adds. The graded
+temporal prior and alignment (link.temporal_full, link.alignment) are rescored from the same pairs over ``GRID``,
+their settings chosen on the validation patients by the hand-set rule's recall at precision 0.95, then measured
+with the hand-set rule and the chosen learned fit against the rows without them (``PREVIOUS``: the settings the
+pairs were scored with). The test patients measure every row; where recall is lost is shown by the test links' ground-truth overlap. Intervals: a bootstrap
 over test patients (pairs of one patient resampled together).
 
-    python benchmarks/link_verifier.py [--train 700,701,702] [--val 710,711] [--test 720,721,722] [--candidates 12]
+    python benchmarks/link_verifier.py [--train 700,701,702] [--val 710,711,712,713] [--test 720,721,722] [--candidates 12]
                                        [--save verifier.json]
 
 ``--save FILE`` writes the verifier chosen on validation (``link.verifier=FILE``).
@@ -22,6 +25,7 @@ Prints a table, writes benchmarks/results/link_verifier.json and docs/link_verif
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import logging
 import sys
@@ -40,7 +44,9 @@ from colonmapper.colmap_covis import (  # noqa: E402
 )
 from colonmapper.colmap_covis import default_conf as covis_default  # noqa: E402
 from colonmapper.linking import (  # noqa: E402
+    add_alignment,
     choose_threshold,
+    cluster_frames,
     confidence,
     fit_verifier,
     link_curve,
@@ -49,7 +55,9 @@ from colonmapper.linking import (  # noqa: E402
     pr_figure,
     probability,
     save_verifier,
+    turning_point,
 )
+from colonmapper.linking.link import temporal_prior  # noqa: E402
 from colonmapper.models import load_descriptor  # noqa: E402
 from colonmapper.phantom import generate_cohort  # noqa: E402
 from colonmapper.pr import at_threshold  # noqa: E402
@@ -146,6 +154,55 @@ def with_candidates(pairs: list[dict], k: int) -> list[dict]:
     return out
 
 
+#: link's settings before graded temporal and alignment: what the cached pairs were scored with
+PREVIOUS = {"temporal_gap": 10, "temporal_full": 10, "run_gap": 10, "alignment": False, "threshold": 0.5,
+            "weights": {"descriptor": 1.0, "verification": 1.0, "temporal": 0.5, "mirror": 0.5, "alignment": 0.0}}  # fmt: skip
+#: the settings tried on the validation patients with the hand-set rule (the other link settings at their defaults)
+GRID = {
+    "temporal_full": (4, 5, 6),  # neighbours in time this close are surely one place
+    "temporal_gap": (6, 8, 10),  # ... and not at all from this gap on
+    "temporal": (0.5, 1.0, 2.0, 3.0),  # the temporal prior's weight
+    "mirror": (0.0, 0.5),  # the linear mirror's weight
+    "alignment": (0.0, 1.0, 1.5, 3.0),  # alignment's weight (0: off)
+    "anchor_threshold": (0.58, 0.65),
+}
+
+
+def sequence_geometry(seed: int) -> dict[str, tuple]:
+    """Each exploration's (cluster frames, turn, first frame, last frame): what the priors are computed from."""
+    out = {}
+    for covis in cohort_covis(seed):
+        c = load_covis(covis)
+        out[covis.parent.name] = (cluster_frames(c), turning_point(c["sequence"], c["frame_ids"], "auto"),
+                                  float(c["frame_ids"].min()), float(c["frame_ids"].max()))  # fmt: skip
+    return out
+
+
+def rescored(pairs: dict[int, list[dict]], geometry: dict[int, dict], conf: dict) -> dict[int, list[dict]]:
+    """The pairs with the temporal prior and alignment as ``link_sequence`` computes them with ``conf`` (copies,
+    in pair order; descriptor, verification and mirror stay as scored)."""
+    conf = {**link_default_conf, **conf}
+    out = {}
+    for seed, ps in pairs.items():
+        ps = [dict(p) for p in ps]
+        for name, (clusters, turn, start, end) in geometry[seed].items():
+            mine = [p for p in ps if p["sequence"] == name]
+            for p in mine:
+                fa, fb = clusters[p["cluster_a"]], clusters[p["cluster_b"]]
+                p["temporal"] = temporal_prior(fa, fb, int(conf["temporal_gap"]), int(conf["temporal_full"]))
+            add_alignment(mine, clusters, turn, start, end, conf)
+        out[seed] = ps
+    return out
+
+
+def grid_settings(point: dict) -> dict:
+    """link's conf for one point of :data:`GRID` (runs cut as the pairs were scored)."""
+    weights = {**PREVIOUS["weights"], **{k: point[k] for k in ("temporal", "mirror", "alignment")}}
+    return {"temporal_full": point["temporal_full"], "temporal_gap": point["temporal_gap"],
+            "run_gap": PREVIOUS["run_gap"], "alignment": point["alignment"] > 0,
+            "anchor_threshold": point["anchor_threshold"], "weights": weights}  # fmt: skip
+
+
 def pooled(scores: dict[int, np.ndarray], truth: dict[int, np.ndarray], threshold: float, ids) -> dict:
     """Precision and recall of ``scores >= threshold`` over the pairs of the patients ``ids`` together."""
     return at_threshold(np.concatenate([scores[i] for i in ids]), np.concatenate([truth[i] for i in ids]), threshold)
@@ -178,7 +235,7 @@ def paired_recall_difference(a: dict, b: dict, truth: dict, thr_a: float, thr_b:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--train", default="700,701,702")
-    ap.add_argument("--val", default="710,711")
+    ap.add_argument("--val", default="710,711,712,713")
     ap.add_argument("--test", default="720,721,722")
     ap.add_argument("--candidates", type=int, default=12, help="clusters verified per cluster (fewer are emulated)")
     ap.add_argument(
@@ -194,20 +251,31 @@ def main() -> None:
     ks = sorted({min(link_default_conf["candidates"], args.candidates), args.candidates})
     overlap = {i: cohort_overlap(i, pairs["test"][i]) for i in seeds["test"]}
     # the pairs as each number of candidates verifies them, and their truth: shared by every rule at that number
-    split_at = {k: {s: {i: with_candidates(p, k) for i, p in pairs[s].items()} for s in pairs} for k in ks}
+    geometry = {i: sequence_geometry(i) for s in seeds.values() for i in s}
+    split_at = {
+        k: {s: rescored({i: with_candidates(p, k) for i, p in pairs[s].items()}, geometry, PREVIOUS) for s in pairs}
+        for k in ks
+    }
     truth_at = {
         k: {s: {i: np.array([p["truth"] for p in ps], bool) for i, ps in by.items()} for s, by in split.items()}
         for k, split in split_at.items()
     }
     rows, curves, kept, differences = [], {}, {}, {}
 
-    def evaluate(name: str, k: int, rule, threshold_from: tuple[str, ...] = ("val",), verifier=None) -> None:
-        """One rule's row: its threshold on ``threshold_from`` patients, measured on the test patients."""
-        split, truth = split_at[k], truth_at[k]
+    def evaluate(
+        name: str, k: int, rule, threshold_from: tuple[str, ...] = ("val",), verifier=None, split=None, fixed=None
+    ) -> None:
+        """One rule's row: its threshold on ``threshold_from`` patients (or ``fixed``: as given, its recall there
+        on them), measured on the test patients (``split``: the pairs with other parts, by default those of ``k``
+        candidates)."""
+        split, truth = split or split_at[k], truth_at[k]
         score = {s: {i: rule(ps) for i, ps in split[s].items()} for s in split}
         chosen_s = np.concatenate([v for s in threshold_from for v in score[s].values()])
         chosen_t = np.concatenate([v for s in threshold_from for v in truth[s].values()])
-        thr, chosen_recall = choose_threshold(chosen_s, chosen_t, PRECISION)
+        if fixed is None:
+            thr, chosen_recall = choose_threshold(chosen_s, chosen_t, PRECISION)
+        else:
+            thr, chosen_recall = float(fixed), at_threshold(chosen_s, chosen_t, float(fixed))["recall"]
         test = measure(score["test"], truth["test"], thr)
         test_s = np.concatenate(list(score["test"].values()))
         test_t = np.concatenate(list(truth["test"].values()))
@@ -220,7 +288,7 @@ def main() -> None:
             {
                 "rule": name,
                 "candidates": k,
-                "threshold from": "+".join(threshold_from),
+                "threshold from": "+".join(threshold_from) if fixed is None else "conf/link.yaml",
                 "its threshold (P>=0.95)": round(thr, 4),
                 "its recall there": round(chosen_recall, 3),
                 "test precision": round(test["precision"], 3),
@@ -234,13 +302,13 @@ def main() -> None:
             }
         )
 
-    def learned(k: int, **fit) -> tuple:
-        train = [p for ps in split_at[k]["train"].values() for p in ps]
+    def learned(k: int, split=None, **fit) -> tuple:
+        train = [p for ps in (split or split_at[k])["train"].values() for p in ps]
         v = fit_verifier(train, np.concatenate(list(truth_at[k]["train"].values())), **fit)
         return (lambda ps: probability(v, ps)), v
 
     def hand_set(ps: list[dict]) -> np.ndarray:
-        return np.array([confidence(p, link_default_conf["weights"]) for p in ps])
+        return np.array([confidence(p, PREVIOUS["weights"]) for p in ps])
 
     for k in ks:
         evaluate("hand-set weights", k, hand_set)
@@ -256,6 +324,36 @@ def main() -> None:
     rule, v = learned(bk, **LEARNED[bname], without=("sequence",))
     evaluate(ablation, bk, rule, verifier=v)
     hk = min(ks)
+    # graded temporal prior and alignment: their settings chosen on the validation patients with the hand-set rule
+    grid = []
+    for values in itertools.product(*GRID.values()):
+        point = dict(zip(GRID, values))
+        if point["temporal_gap"] <= point["temporal_full"] or (point["alignment"] == 0 and point["anchor_threshold"]
+                                                                != GRID["anchor_threshold"][0]):  # fmt: skip
+            continue  # an empty band, or anchors for no alignment
+        conf = grid_settings(point)
+        val = rescored(split_at[hk]["val"], geometry, conf)
+        s_val = np.concatenate([[confidence(p, conf["weights"]) for p in val[i]] for i in seeds["val"]])
+        t_val = np.concatenate([truth_at[hk]["val"][i] for i in seeds["val"]])
+        grid.append({**point, "val recall at P>=0.95": round(choose_threshold(s_val, t_val, PRECISION)[1], 3)})
+    # the highest validation recall; a tie: the first in the grid's order (the smaller weights)
+    pick = max(range(len(grid)), key=lambda i: (grid[i]["val recall at P>=0.95"], -i))
+    point = {k: grid[pick][k] for k in GRID}
+    new_conf = grid_settings(point)
+    new_split = {s: rescored(split_at[hk][s], geometry, new_conf) for s in split_at[hk]}
+    graded = "hand-set, graded temporal + alignment"
+    evaluate(graded, hk, lambda ps: np.array([confidence(p, new_conf["weights"]) for p in ps]), split=new_split)
+    rule, v = learned(hk, new_split, **LEARNED[bname])
+    evaluate(f"{bname}, graded temporal + alignment", hk, rule, verifier=v, split=new_split)
+    # link's defaults as conf/link.yaml sets them, its threshold included (what `colonmapper link` does)
+    defaults = {s: rescored(split_at[hk][s], geometry, {}) for s in split_at[hk]}
+    evaluate("link's defaults", hk, lambda ps: np.array([confidence(p, link_default_conf["weights"]) for p in ps]),
+             split=defaults, fixed=link_default_conf["threshold"])  # fmt: skip
+    # what alignment adds: the chosen settings with its weight 0 (no anchors, no map), the threshold again on val
+    unaligned = grid_settings({**point, "alignment": 0.0})
+    unaligned_split = {s: rescored(split_at[hk][s], geometry, unaligned) for s in split_at[hk]}
+    evaluate("hand-set, graded temporal", hk, lambda ps: np.array([confidence(p, unaligned["weights"]) for p in ps]),
+             split=unaligned_split)  # fmt: skip
 
     def compare(a: tuple, b: tuple) -> dict:
         """Test recall of row ``a`` minus row ``b``, each a (rule, candidates, threshold from) key of ``kept``."""
@@ -272,13 +370,20 @@ def main() -> None:
     differences[f"hand-set, threshold on train+val - on val, {hk} candidates"] = compare(
         ("hand-set weights", hk, "train+val"), ("hand-set weights", hk, "val")
     )
+    differences[f"{graded} - hand-set, {hk} candidates"] = compare((graded, hk, "val"), ("hand-set weights", hk, "val"))
+    differences[f"{graded} - hand-set, graded temporal, {hk} candidates"] = compare(
+        (graded, hk, "val"), ("hand-set, graded temporal", hk, "val")
+    )
+    differences[f"{bname}, graded temporal + alignment - {bname}, {hk} candidates"] = compare(
+        (f"{bname}, graded temporal + alignment", hk, "val"), (bname, hk, "val")
+    )
     for what, per in differences.items():
         for metric, d in per.items():
             lo, hi = d["interval"]
             print(f"{what}, {metric}: {d['difference']:+.3f} [{lo:+.3f}, {hi:+.3f}] {d['verdict']}")
     by_overlap = {
         f"{name}, {k} candidates": overlap_bands(kept[(name, k, "val")], overlap)
-        for name, k in (("hand-set weights", hk), (bname, bk))
+        for name, k in (("hand-set weights", hk), (bname, bk), (graded, hk))
     }
     pr_figure(curves, ROOT / "docs" / f"{args.name}_pr.png", "cluster links, test patients")
     if args.save:
@@ -294,6 +399,7 @@ def main() -> None:
             "checkpoint": args.checkpoint,
             "precision_target": PRECISION,
             "chosen": {"rule": bname, "candidates": bk},
+            "graded": {"chosen on val": point, "conf": new_conf, "grid": grid},
             "comparisons": differences,
             "by_overlap": by_overlap,
             "command": " ".join(["python benchmarks/link_verifier.py", *sys.argv[1:]]),

@@ -155,6 +155,11 @@ def link_verifier_extra(d: dict) -> list[str]:
             "",
             f"Chosen on the validation patients: {d['chosen']['rule']}, {d['chosen']['candidates']} candidates.",
         ]
+    if d.get("graded"):
+        chosen = ", ".join(f"{k} {v}" for k, v in d["graded"]["chosen on val"].items())
+        lines += ["", f"Graded temporal prior and alignment, chosen on the validation patients by the hand-set rule's "
+                  f"recall at precision 0.95 ({len(d['graded']['grid'])} settings tried; `temporal`, `mirror`, "
+                  f"`alignment`: the parts' weights): {chosen}."]  # fmt: skip
     by = d.get("by_overlap")
     if by:
         bands = [k for k in next(iter(by.values())) if k.startswith("[")]

@@ -2,13 +2,15 @@
 candidates a person confirms (``covis suggest``, ``label``), and the verifier that decides a link."""
 
 from .labelling import label
-from .link import confidence, link, link_curve, link_sequence, pr_figure
+from .link import add_alignment, cluster_frames, confidence, link, link_curve, link_sequence, pr_figure, turning_point
 from .link import default_conf as link_default_conf  # conf/link.yaml's link block with its matcher
 from .suggest import suggest_links, tiny_image_descriptors
 from .verifier import choose_threshold, fit_verifier, load_verifier, probability, resolve_verifier, save_verifier
 
 __all__ = [
+    "add_alignment",
     "choose_threshold",
+    "cluster_frames",
     "confidence",
     "fit_verifier",
     "label",
@@ -23,4 +25,5 @@ __all__ = [
     "save_verifier",
     "suggest_links",
     "tiny_image_descriptors",
+    "turning_point",
 ]

@@ -10,11 +10,16 @@ an option whose effect ``benchmarks/cluster_linking.py`` measures:
 (b) verification by the local-feature matcher on every image pair of each cluster's best candidates: the
     ``verify_rank``-th best inlier count (one lucky image pair makes no link), above ``verify_floor`` (what
     unrelated clusters reach by chance), over twice the matcher's ``min_matches``, capped at 1;
-(c) priors of a colonoscopy: clusters with frames within ``temporal_gap`` of each other (COLMAP broke between
-    neighbouring views), and the entry/withdrawal mirror around the turning point (the cecum): a place met at
-    position p of the entry is met again near p of the withdrawal (a cluster may hold several runs of frames).
+(c) priors of a colonoscopy: clusters with frames within ``temporal_full`` of each other, less surely up to
+    ``temporal_gap`` (COLMAP broke between neighbouring views), and the entry/withdrawal mirror around the turning
+    point (the cecum): a place met at position p of the entry is met again near p of the withdrawal (a cluster may
+    hold several runs of frames, cut where they lie over ``run_gap`` frames apart);
+(d) alignment: the withdrawal does not walk back at the entry's pace (it pauses, goes back and forth), so the
+    links a first pass is sure of pin matched (entry frame, withdrawal frame) pairs, a monotone map through them
+    places every entry frame in the withdrawal, and a pair's alignment says how close its runs lie under it.
 
-A pair's confidence is the weighted mean of the enabled parts; pairs at or above ``threshold`` are links. Where
+A pair's confidence is the weighted mean of the enabled parts; pairs at or above ``threshold`` are links (with
+alignment, a first pass without it chooses the anchors). Where
 ground truth exists (the phantom's coverage, C3VD), each pair's truth and the precision/recall are reported.
 """
 
@@ -57,7 +62,7 @@ logger = logging.getLogger(__name__)
 
 #: conf/link.yaml's ``link`` block with its matcher (conf/matcher/sift.yaml)
 default_conf = {**load_conf("link", "link"), "matcher": load_conf("matcher/sift")}
-PARTS = ("descriptor", "verification", "temporal", "mirror")
+PARTS = ("descriptor", "verification", "temporal", "mirror", "alignment")
 
 
 def cluster_frames(covis: dict) -> dict[int, np.ndarray]:
@@ -108,12 +113,16 @@ def segments(frames: np.ndarray, gap: int) -> list[np.ndarray]:
     return np.split(frames, cuts)
 
 
-def temporal_prior(a: np.ndarray, b: np.ndarray, gap: int) -> float:
-    """1 when a frame of one cluster lies within ``gap`` frames of a frame of the other (COLMAP broke between
-    neighbouring views), else 0."""
+def temporal_prior(a: np.ndarray, b: np.ndarray, gap: int, full: int | None = None) -> float:
+    """How surely two clusters are one place because COLMAP broke between neighbouring views: 1 when a frame of one
+    lies within ``full`` frames of a frame of the other (views that close share tissue), falling linearly to 0 at
+    ``gap`` frames (a longer break: the scope may have turned away); ``full`` None: 1 up to ``gap``, then 0."""
     j = np.clip(np.searchsorted(b, a), 1, len(b) - 1) if len(b) > 1 else np.zeros(len(a), int)
-    nearest = np.minimum(np.abs(a - b[j]), np.abs(a - b[np.maximum(j - 1, 0)]))
-    return 1.0 if nearest.min() <= gap else 0.0
+    nearest = float(np.minimum(np.abs(a - b[j]), np.abs(a - b[np.maximum(j - 1, 0)])).min())
+    full = gap if full is None else min(int(full), gap)
+    if nearest <= full:
+        return 1.0
+    return 0.0 if nearest >= gap else float((gap - nearest) / (gap - full))
 
 
 def mirror_prior(
@@ -133,6 +142,72 @@ def mirror_prior(
             pw = (withdrawal - turn) / max(end - turn, 1.0)
             best = max(best, float(np.exp(-0.5 * ((pe - pw) / sigma) ** 2)))
     return best
+
+
+def phase_map(anchors: list[tuple[int, int]], turn: float, start: float, end: float) -> Callable:
+    """The withdrawal frame where each entry frame's place is met again: a decreasing map through the ``anchors``
+    (entry frame, withdrawal frame), the turn (met at once) and the ends (the scope leaves where it came in), by
+    isotonic regression (a wrong anchor bends the map locally instead of folding it); linear between them."""
+    from sklearn.isotonic import IsotonicRegression
+
+    pts = [(turn, turn), (start, end), *anchors]
+    x, y = np.array(pts, float).T
+    # the turn and the ends are known better than any one matched frame pair
+    weight = np.r_[len(anchors) + 1.0, len(anchors) + 1.0, np.ones(len(anchors))]
+    iso = IsotonicRegression(increasing=False).fit(x, y, sample_weight=weight)
+    xs = np.unique(x)
+    ys = iso.predict(xs)
+    return lambda f: np.interp(np.asarray(f, float), xs, ys)
+
+
+def alignment_prior(
+    a: np.ndarray, b: np.ndarray, to_withdrawal: Callable, turn: float, end: float, sigma: float, gap: int = 10
+) -> float:
+    """How close a run of one cluster in the entry, placed in the withdrawal by ``to_withdrawal``
+    (:func:`phase_map`), lies to a run of the other in the withdrawal, the best over runs: exp(-d^2 / 2 sigma^2)
+    with d the gap between the placed interval and the run (0 where they overlap) as a fraction of the withdrawal;
+    0 when no two runs lie on opposite sides of the turn."""
+    best = 0.0
+    for ra in segments(a, gap):
+        for rb in segments(b, gap):
+            ca, cb = float(np.median(ra)), float(np.median(rb))
+            if (ca - turn) * (cb - turn) >= 0:
+                continue
+            entry, withdrawal = (ra, rb) if ca < turn else (rb, ra)
+            placed = to_withdrawal(entry)
+            d = max(0.0, placed.min() - withdrawal.max(), withdrawal.min() - placed.max()) / max(end - turn, 1.0)
+            best = max(best, float(np.exp(-0.5 * (d / sigma) ** 2)))
+    return best
+
+
+def anchor_frames(pairs: list[dict], confidences: list[float], turn: float, threshold: float) -> list[tuple[int, int]]:
+    """The matched (entry frame, withdrawal frame) pairs of the pairs whose confidence reaches ``threshold``."""
+    out = []
+    for p, c in zip(pairs, confidences):
+        if c < threshold:
+            continue
+        for fa, fb, _ in p.get("matched_frames", ()):
+            if (fa - turn) * (fb - turn) < 0:
+                out.append((int(min(fa, fb)), int(max(fa, fb))))
+    return out
+
+
+def add_alignment(
+    pairs: list[dict], clusters: dict[int, np.ndarray], turn: float, start: float, end: float, conf: dict
+) -> None:
+    """Adds ``alignment`` to the pairs of one sequence (None with ``conf["alignment"]`` off): anchors from the pairs
+    the weights of the other parts are sure of (``anchor_threshold``), :func:`phase_map` through them,
+    :func:`alignment_prior` of every pair."""
+    for p in pairs:
+        p["alignment"] = None
+    if not conf["alignment"]:
+        return
+    first = [confidence(p, conf["weights"]) for p in pairs]  # alignment is None: it weighs nothing yet
+    to_withdrawal = phase_map(anchor_frames(pairs, first, turn, float(conf["anchor_threshold"])), turn, start, end)
+    sigma, gap = float(conf["alignment_sigma"]), int(conf["run_gap"])
+    for p in pairs:
+        p["alignment"] = alignment_prior(clusters[p["cluster_a"]], clusters[p["cluster_b"]], to_withdrawal, turn, end,
+                                         sigma, gap)  # fmt: skip
 
 
 def link_curve(scores: np.ndarray, truth: np.ndarray) -> dict:
@@ -190,12 +265,17 @@ def link_sequence(
     start, end = float(covis["frame_ids"].min()), float(covis["frame_ids"].max())
     for p in pairs:
         fa, fb = clusters[p["cluster_a"]], clusters[p["cluster_b"]]
-        p["temporal"] = temporal_prior(fa, fb, int(conf["temporal_gap"])) if conf["temporal_prior"] else None
+        p["temporal"] = (
+            temporal_prior(fa, fb, int(conf["temporal_gap"]), int(conf["temporal_full"]))
+            if conf["temporal_prior"]
+            else None
+        )
         p["mirror"] = (
-            mirror_prior(fa, fb, turn, start, end, float(conf["mirror_sigma"]), int(conf["temporal_gap"]))
+            mirror_prior(fa, fb, turn, start, end, float(conf["mirror_sigma"]), int(conf["run_gap"]))
             if conf["mirror_prior"]
             else None
         )
+    add_alignment(pairs, clusters, turn, start, end, conf)
     decide(pairs, conf)
     if conf["verify"] and int(conf["positive_inliers"]) > 0 and int(conf["positive_radius"]) > 0:
         densify_matches(pairs, clusters, seq, matcher, int(conf["positive_radius"]), int(conf["positive_inliers"]))

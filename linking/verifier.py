@@ -18,7 +18,7 @@ from colonmapper.errors import ColonMapperError
 from colonmapper.outputs import write_json_atomic
 from colonmapper.pr import precision_recall
 
-FORMAT, VERSION = "colonmapper-link-verifier", 2
+FORMAT, VERSION = "colonmapper-link-verifier", 3
 
 #: a candidate pair's evidence, as :func:`pair_features` reads it from a pair of ``link_sequence``
 FEATURES = (
@@ -31,6 +31,7 @@ FEATURES = (
     "sequence",  # matched image pairs on one run ordered in both clusters (a revisit walked in order), log
     "temporal",  # 1: the clusters follow each other in time
     "mirror",  # the entry/withdrawal mirror prior
+    "alignment",  # the mirror re-placed through the anchors (0 where link.alignment is off)
     "size_small",  # frames of the smaller cluster, log
     "size_large",  # frames of the larger cluster, log
 )
@@ -72,6 +73,7 @@ def pair_features(pair: dict) -> list[float]:
         log(sequence_run(pair.get("matched_frames", ()))),
         float(pair.get("temporal") or 0.0),
         float(pair.get("mirror") or 0.0),
+        float(pair.get("alignment") or 0.0),
         log(sizes[0]),
         log(sizes[1]),
     ]

@@ -12,12 +12,15 @@ from colonmapper.colmap_covis import read_cluster_links
 from colonmapper.colmap_covis.covisibility import cluster_links_from_groundtruth, load_covis
 from colonmapper.linking.link import (
     aggregate_similarity,
+    alignment_prior,
+    anchor_frames,
     confidence,
     default_conf,
     densify_matches,
     link,
     link_curve,
     mirror_prior,
+    phase_map,
     temporal_prior,
     verified_positives,
     verify_pairs,
@@ -29,6 +32,9 @@ def test_priors_and_aggregation_are_what_they_say():
     a, b = np.arange(0, 20), np.arange(25, 45)
     assert temporal_prior(a, b, 10) == 1.0 and temporal_prior(a, b, 4) == 0.0 and temporal_prior(b, a, 10) == 1.0
     assert temporal_prior(np.r_[0:5, 90:99], np.arange(40, 60), 10) == 0.0  # a cluster spanning it is not near
+    # graded: sure within `full` frames (6 apart here), falling linearly to 0 at `gap`
+    assert temporal_prior(a, b, 10, 6) == 1.0 and temporal_prior(a, b, 10, 3) == pytest.approx(4 / 7)
+    assert temporal_prior(a, b, 6, 3) == 0.0 and temporal_prior(b, a, 10, 3) == pytest.approx(4 / 7)
     # turn at 150 of 0..299: 10% into the entry (frames 120-140, centre 130 -> 0.13) mirrors 10% of the withdrawal
     entry, mirrored, elsewhere = np.arange(120, 141), np.arange(160, 181), np.arange(250, 271)
     assert mirror_prior(entry, mirrored, 150, 0, 299, 0.12) > 0.95
@@ -44,6 +50,27 @@ def test_priors_and_aggregation_are_what_they_say():
     pr = link_curve(np.array([0.9, 0.8, 0.1]), np.array([True, False, True]))
     assert pr["precision"] == [1.0, 0.5, 2 / 3] and pr["recall"] == [0.5, 0.5, 1.0]
     assert pr["ap"] == pytest.approx((1.0 + 2 / 3) / 2)
+
+
+def test_alignment_places_the_entry_where_the_anchors_say():
+    # turn at 150 of 0..299; without anchors the map is the linear mirror through the turn and the ends
+    linear = phase_map([], 150, 0, 299)
+    assert linear(150) == pytest.approx(150) and linear(0) == pytest.approx(299)
+    assert linear(75) == pytest.approx(224.5)
+    # the withdrawal paused: the place of entry frame 100 is met at 260, not 200; two matched frames pin it
+    anchored = phase_map([(100, 260), (101, 259)], 150, 0, 299)
+    assert anchored(100) == pytest.approx(260, abs=1.5) and anchored(125) == pytest.approx(205, abs=2)
+    # a wrong anchor bends the map but never folds it: it stays decreasing
+    bent = phase_map([(100, 260), (101, 259), (120, 290)], 150, 0, 299)
+    assert np.all(np.diff(bent(np.arange(0, 151))) <= 1e-9)
+    entry, met = np.arange(95, 106), np.arange(255, 266)
+    assert alignment_prior(entry, met, anchored, 150, 299, 0.035) == pytest.approx(1.0)
+    assert alignment_prior(entry, met, linear, 150, 299, 0.035) < 0.01  # the mirror alone puts them 50 frames apart
+    assert alignment_prior(met, entry, anchored, 150, 299, 0.035) == pytest.approx(1.0)  # either order
+    assert alignment_prior(entry, entry + 20, anchored, 150, 299, 0.035) == 0.0  # both before the turn
+    # anchors: the matched frames across the turn of the pairs the first pass is sure of
+    pairs = [{"matched_frames": [[100, 260, 30], [20, 40, 25]]}, {"matched_frames": [[110, 250, 40]]}]
+    assert anchor_frames(pairs, [0.9, 0.3], 150, 0.65) == [(100, 260)]
 
 
 def test_verification_needs_more_than_one_lucky_image_pair():
@@ -147,11 +174,18 @@ def test_link_writes_what_training_reads_and_is_evaluated(chunked_covis, tmp_pat
 
 
 def test_each_part_can_be_switched_off(chunked_covis, tmp_path):
-    conf = {"verify": False, "temporal_prior": False, "mirror_prior": False}
+    conf = {"verify": False, "temporal_prior": False, "mirror_prior": False, "alignment": False}
     link([str(chunked_covis)], tmp_path / "d", checkpoint=None, conf=conf, device="cpu")
     res = json.loads((tmp_path / "d" / "exploration_00" / "links.json").read_text())
     assert all(p["confidence"] == pytest.approx(p["descriptor"]) for p in res["pairs"])
     assert all(p["temporal"] is None and p["mirror"] is None and "inliers" not in p for p in res["pairs"])
+    assert all(p["alignment"] is None for p in res["pairs"])
+    # alignment on, with weight: a part in [0, 1] of every pair, and it moves the confidence
+    conf = {**conf, "alignment": True, "weights": {**default_conf["weights"], "alignment": 1.0}}
+    link([str(chunked_covis)], tmp_path / "e", checkpoint=None, conf=conf, device="cpu")
+    aligned = json.loads((tmp_path / "e" / "exploration_00" / "links.json").read_text())["pairs"]
+    assert all(0.0 <= p["alignment"] <= 1.0 for p in aligned) and any(p["alignment"] > 0.5 for p in aligned)
+    assert all(q["confidence"] == pytest.approx((q["descriptor"] + q["alignment"]) / 2) for q in aligned)
 
 
 def test_link_cli_never_overwrites_a_persons_links(chunked_covis, tmp_path, capsys):
