@@ -1,4 +1,5 @@
-"""The learned link verifier against the hand-set rule: recall at precision >= 0.95 on held-out test patients.
+"""Link rules (hand-set weights, the learned verifier, the graded temporal prior and alignment): recall at precision
+>= 0.95 on held-out test patients.
 
 A cohort of phantom patients (256 px, 300 frames per phase, two explorations each, as cluster_linking's held-out
 ones), each exploration reconstructed by COLMAP (deterministic). Every cluster pair of every exploration is scored
@@ -233,7 +234,7 @@ def paired_recall_difference(a: dict, b: dict, truth: dict, thr_a: float, thr_b:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--train", default="700,701,702")
     ap.add_argument("--val", default="710,711,712,713")
     ap.add_argument("--test", default="720,721,722")

@@ -153,7 +153,8 @@ def link_verifier_extra(d: dict) -> list[str]:
     if d.get("chosen"):
         lines += [
             "",
-            f"Chosen on the validation patients: {d['chosen']['rule']}, {d['chosen']['candidates']} candidates.",
+            f"The learned fit chosen on the validation patients: {d['chosen']['rule']}, {d['chosen']['candidates']} "
+            "candidates.",
         ]
     if d.get("graded"):
         chosen = ", ".join(f"{k} {v}" for k, v in d["graded"]["chosen on val"].items())
