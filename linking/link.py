@@ -125,6 +125,18 @@ def temporal_prior(a: np.ndarray, b: np.ndarray, gap: int, full: int | None = No
     return 0.0 if nearest >= gap else float((gap - nearest) / (gap - full))
 
 
+def opposite_runs(a: np.ndarray, b: np.ndarray, turn: float, gap: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The (entry run, withdrawal run) pairs of two clusters: a run of one before the turn and a run of the other
+    after it (by their medians), the clusters cut into runs by :func:`segments`."""
+    out = []
+    for ra in segments(a, gap):
+        for rb in segments(b, gap):
+            ca, cb = float(np.median(ra)), float(np.median(rb))
+            if (ca - turn) * (cb - turn) < 0:
+                out.append((ra, rb) if ca < turn else (rb, ra))
+    return out
+
+
 def mirror_prior(
     a: np.ndarray, b: np.ndarray, turn: float, start: float, end: float, sigma: float, gap: int = 10
 ) -> float:
@@ -132,15 +144,10 @@ def mirror_prior(
     exp(-d^2 / 2 sigma^2) with d the difference of their positions as fractions of their phases (entry from the
     turn back to the start, withdrawal from the turn on); 0 when no two runs lie on opposite sides of the turn."""
     best = 0.0
-    for ra in segments(a, gap):
-        for rb in segments(b, gap):
-            ca, cb = float(np.median(ra)), float(np.median(rb))
-            if (ca - turn) * (cb - turn) >= 0:
-                continue
-            entry, withdrawal = (ca, cb) if ca < turn else (cb, ca)
-            pe = (turn - entry) / max(turn - start, 1.0)
-            pw = (withdrawal - turn) / max(end - turn, 1.0)
-            best = max(best, float(np.exp(-0.5 * ((pe - pw) / sigma) ** 2)))
+    for entry, withdrawal in opposite_runs(a, b, turn, gap):
+        pe = (turn - float(np.median(entry))) / max(turn - start, 1.0)
+        pw = (float(np.median(withdrawal)) - turn) / max(end - turn, 1.0)
+        best = max(best, float(np.exp(-0.5 * ((pe - pw) / sigma) ** 2)))
     return best
 
 
@@ -168,15 +175,10 @@ def alignment_prior(
     with d the gap between the placed interval and the run (0 where they overlap) as a fraction of the withdrawal;
     0 when no two runs lie on opposite sides of the turn."""
     best = 0.0
-    for ra in segments(a, gap):
-        for rb in segments(b, gap):
-            ca, cb = float(np.median(ra)), float(np.median(rb))
-            if (ca - turn) * (cb - turn) >= 0:
-                continue
-            entry, withdrawal = (ra, rb) if ca < turn else (rb, ra)
-            placed = to_withdrawal(entry)
-            d = max(0.0, placed.min() - withdrawal.max(), withdrawal.min() - placed.max()) / max(end - turn, 1.0)
-            best = max(best, float(np.exp(-0.5 * (d / sigma) ** 2)))
+    for entry, withdrawal in opposite_runs(a, b, turn, gap):
+        placed = to_withdrawal(entry)
+        d = max(0.0, placed.min() - withdrawal.max(), withdrawal.min() - placed.max()) / max(end - turn, 1.0)
+        best = max(best, float(np.exp(-0.5 * (d / sigma) ** 2)))
     return best
 
 
