@@ -56,9 +56,9 @@ from colonmapper.linking import (  # noqa: E402
     pr_figure,
     probability,
     save_verifier,
+    temporal_prior,
     turning_point,
 )
-from colonmapper.linking.link import temporal_prior  # noqa: E402
 from colonmapper.models import load_descriptor  # noqa: E402
 from colonmapper.phantom import generate_cohort  # noqa: E402
 from colonmapper.pr import at_threshold  # noqa: E402

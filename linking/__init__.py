@@ -2,7 +2,17 @@
 candidates a person confirms (``covis suggest``, ``label``), and the verifier that decides a link."""
 
 from .labelling import label
-from .link import add_alignment, cluster_frames, confidence, link, link_curve, link_sequence, pr_figure, turning_point
+from .link import (
+    add_alignment,
+    cluster_frames,
+    confidence,
+    link,
+    link_curve,
+    link_sequence,
+    pr_figure,
+    temporal_prior,
+    turning_point,
+)
 from .link import default_conf as link_default_conf  # conf/link.yaml's link block with its matcher
 from .suggest import suggest_links, tiny_image_descriptors
 from .verifier import choose_threshold, fit_verifier, load_verifier, probability, resolve_verifier, save_verifier
@@ -24,6 +34,7 @@ __all__ = [
     "resolve_verifier",
     "save_verifier",
     "suggest_links",
+    "temporal_prior",
     "tiny_image_descriptors",
     "turning_point",
 ]
