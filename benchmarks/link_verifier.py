@@ -13,11 +13,11 @@ the same fit without the ``sequence`` feature measures what the order of the mat
 temporal prior and alignment (link.temporal_full, link.alignment) are rescored from the same pairs over ``GRID``,
 their settings chosen on the validation patients by the hand-set rule's recall at precision 0.95, then measured
 with the hand-set rule and the chosen learned fit against the rows without them (``PREVIOUS``: the settings the
-pairs were scored with). The test patients measure every row; where recall is lost is shown by the test links' ground-truth overlap. Intervals: a bootstrap
-over test patients (pairs of one patient resampled together).
+pairs were scored with). The test patients measure every row; where recall is lost is shown by the test links'
+ground-truth overlap. Intervals: a bootstrap over test patients (pairs of one patient resampled together).
 
-    python benchmarks/link_verifier.py [--train 700,701,702] [--val 710,711,712,713] [--test 720,721,722] [--candidates 12]
-                                       [--save verifier.json]
+    python benchmarks/link_verifier.py [--train 700,701,702] [--val 710,711,712,713] [--test 720,721,722]
+                                       [--candidates 12] [--save verifier.json]
 
 ``--save FILE`` writes the verifier chosen on validation (``link.verifier=FILE``).
 Prints a table, writes benchmarks/results/link_verifier.json and docs/link_verifier_pr.png.
@@ -46,6 +46,7 @@ from colonmapper.colmap_covis import (  # noqa: E402
 from colonmapper.colmap_covis import default_conf as covis_default  # noqa: E402
 from colonmapper.linking import (  # noqa: E402
     add_alignment,
+    add_temporal,
     choose_threshold,
     cluster_frames,
     confidence,
@@ -56,7 +57,6 @@ from colonmapper.linking import (  # noqa: E402
     pr_figure,
     probability,
     save_verifier,
-    temporal_prior,
     turning_point,
 )
 from colonmapper.models import load_descriptor  # noqa: E402
@@ -188,9 +188,7 @@ def rescored(pairs: dict[int, list[dict]], geometry: dict[int, dict], conf: dict
         ps = [dict(p) for p in ps]
         for name, (clusters, turn, start, end) in geometry[seed].items():
             mine = [p for p in ps if p["sequence"] == name]
-            for p in mine:
-                fa, fb = clusters[p["cluster_a"]], clusters[p["cluster_b"]]
-                p["temporal"] = temporal_prior(fa, fb, int(conf["temporal_gap"]), int(conf["temporal_full"]))
+            add_temporal(mine, clusters, conf)
             add_alignment(mine, clusters, turn, start, end, conf)
         out[seed] = ps
     return out

@@ -4,6 +4,7 @@ candidates a person confirms (``covis suggest``, ``label``), and the verifier th
 from .labelling import label
 from .link import (
     add_alignment,
+    add_temporal,
     cluster_frames,
     confidence,
     link,
@@ -19,6 +20,7 @@ from .verifier import choose_threshold, fit_verifier, load_verifier, probability
 
 __all__ = [
     "add_alignment",
+    "add_temporal",
     "choose_threshold",
     "cluster_frames",
     "confidence",

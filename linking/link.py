@@ -125,6 +125,15 @@ def temporal_prior(a: np.ndarray, b: np.ndarray, gap: int, full: int | None = No
     return 0.0 if nearest >= gap else float((gap - nearest) / (gap - full))
 
 
+def add_temporal(pairs: list[dict], clusters: dict[int, np.ndarray], conf: dict) -> None:
+    """Adds ``temporal`` to the pairs of one sequence: :func:`temporal_prior` with ``conf``'s gaps (None with
+    ``conf["temporal_prior"]`` off)."""
+    gap, full = int(conf["temporal_gap"]), int(conf["temporal_full"])
+    for p in pairs:
+        fa, fb = clusters[p["cluster_a"]], clusters[p["cluster_b"]]
+        p["temporal"] = temporal_prior(fa, fb, gap, full) if conf["temporal_prior"] else None
+
+
 def opposite_runs(a: np.ndarray, b: np.ndarray, turn: float, gap: int) -> list[tuple[np.ndarray, np.ndarray]]:
     """The (entry run, withdrawal run) pairs of two clusters: a run of one before the turn and a run of the other
     after it (by their medians), the clusters cut into runs by :func:`segments`."""
@@ -267,16 +276,12 @@ def link_sequence(
     start, end = float(covis["frame_ids"].min()), float(covis["frame_ids"].max())
     for p in pairs:
         fa, fb = clusters[p["cluster_a"]], clusters[p["cluster_b"]]
-        p["temporal"] = (
-            temporal_prior(fa, fb, int(conf["temporal_gap"]), int(conf["temporal_full"]))
-            if conf["temporal_prior"]
-            else None
-        )
         p["mirror"] = (
             mirror_prior(fa, fb, turn, start, end, float(conf["mirror_sigma"]), int(conf["run_gap"]))
             if conf["mirror_prior"]
             else None
         )
+    add_temporal(pairs, clusters, conf)
     add_alignment(pairs, clusters, turn, start, end, conf)
     decide(pairs, conf)
     if conf["verify"] and int(conf["positive_inliers"]) > 0 and int(conf["positive_radius"]) > 0:

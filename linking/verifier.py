@@ -29,7 +29,7 @@ FEATURES = (
     "inliers_best",  # the best inlier count, log
     "matched",  # image pairs above the chance floor (the spread of the evidence over the clusters), log
     "sequence",  # matched image pairs on one run ordered in both clusters (a revisit walked in order), log
-    "temporal",  # 1: the clusters follow each other in time
+    "temporal",  # the temporal prior: 1 for clusters within link.temporal_full frames, 0 from link.temporal_gap on
     "mirror",  # the entry/withdrawal mirror prior
     "alignment",  # the mirror re-placed through the anchors (0 where link.alignment is off)
     "size_small",  # frames of the smaller cluster, log
