@@ -10,6 +10,7 @@ its revisit threshold chosen on the validation patients and measured on the test
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import logging
 import math
@@ -25,24 +26,36 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS, patient_difference, patient_resamples, report  # noqa: E402
 
 from colonmapper.conf import load_conf  # noqa: E402
-from colonmapper.data import open_sequence  # noqa: E402
+from colonmapper.data import open_sequence, resolve_mask  # noqa: E402
 from colonmapper.evaluation import loop_closure_scores, node_overlap  # noqa: E402
-from colonmapper.localization import live, localize_descriptors, loop_edges  # noqa: E402
-from colonmapper.mapping import load_map, map_sequence  # noqa: E402
+from colonmapper.localization import live, localize_descriptors, node_scores, replay_loop_closures  # noqa: E402
+from colonmapper.mapping import build_matcher, load_map, map_sequence  # noqa: E402
 from colonmapper.models import global_descriptors, open_describer  # noqa: E402
 from colonmapper.suite import prepare_cohort  # noqa: E402
 from colonmapper.thresholds import filter_params, resolve_thresholds  # noqa: E402
 
-VAL, TEST = [450, 451], [500, 501, 502]
+VAL, TEST = [450, 451, 452, 453], [500, 501, 502]
 MAPPING = {"n_skip": 0, "min_matches": 10}  # the suite's canonical maps: every frame matched, SIFT at 256 px
-THRESHOLDS = [6, 8, 10, 12, 15, 20, 25, 30]  # loop.min_matches tried on the validation patients
-CANDIDATES = [0, 1, 2, 4]  # loop.candidates tried (one run checks the most; fewer are its checks of lower rank)
-RUNS = [(1, 1, 0), (2, 3, 1), (2, 3, 2), (2, 5, 2), (3, 5, 2), (3, 8, 3)]  # (loop.run, window, radius)
-RULE_KEYS = ("candidates", "min_matches", "run", "window", "radius")
-BASELINE = {"candidates": 0, "run": 1, "window": 1, "radius": 0}  # the filter's answer, one check confirms
+# the loop settings tried on the validation patients (replayed from one run's inliers: the node rules do not depend
+# on them); min_matches and track_matches in inliers at 256 px
+GRID = {
+    "candidates": [1, 2, 4],
+    "min_matches": [10, 12, 14],
+    "frames": [2, 3],
+    "track_nodes": [0, 4, 6, 8],
+    "track_radius": [1, 2, 3],
+    "track_matches": [8, 9, 10],
+    "track_frames": [1, 2],
+    "fill": [0, 2, 3, 4],
+}
+#: the previous rule on the same maps (the filter's answer and the 2 best-scoring old nodes checked per frame, a
+#: revisit where checks of 2 of 3 frames passed within 1 node of each other at 12 inliers): revisit nodes found per
+#: test patient, as benchmarks/results/live.json had them (the maps are the same: same nodes, same revisits)
+PREVIOUS_FOUND = {500: (12, 35), 501: (12, 28), 502: (23, 34)}
 MIN_GAP = 10
 FILTER = load_conf("filter/default")
 SIFT = load_conf("matcher/sift")
+DEFAULT_LOOP = load_conf("live", "loop")
 
 
 def write_video(
@@ -174,84 +187,127 @@ def wilson_lower(k: int, n: int, z: float = 1.645) -> float | None:
     return (p + z * z / (2 * n) - z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))) / (1 + z * z / n)
 
 
-def edges_at(candidates: list[list], rule: dict) -> list[tuple[int, int]]:
-    """The loop-closure edges the online mapper keeps with ``rule`` (loop.candidates, min_matches, run, window,
-    radius), from one run's recorded checks (a run checking more candidates holds the checks of one checking fewer)."""
-    return loop_edges(candidates, int(rule["min_matches"]), int(rule["run"]), int(rule["window"]),
-                      int(rule["radius"]), int(rule["candidates"]))  # fmt: skip
-
-
-def online_run(p, tmp: Path, candidates: int) -> dict:
+def online_run(p, tmp: Path, loop: dict | None = None, name: str = "slam") -> dict:
+    """``colonmapper live`` growing the map of exploration 0 (every frame, as fast as it goes: its real-time factor is
+    what 10 fps leaves), and the offline mapper on the same frames."""
     e0 = p.exploration(0)
-    out = tmp / f"slam_{p.seed}"
-    loop = {"min_gap": MIN_GAP, "candidates": candidates, "run": 1, "window": 1, "radius": 0}
+    out = tmp / f"{name}_{p.seed}"
     s = live(str(e0), out, {"checkpoint": "phantom", "filter": FILTER, "every": 1, "realtime": False,
-             "reject": str(p.reject), "mapping": MAPPING, "loop": loop, "device": "cpu",
+             "reject": str(p.reject), "mapping": MAPPING, "loop": loop or {}, "device": "cpu",
              "overwrite": True})  # fmt: skip
-    grown = load_map(out / "map.npz")
-    # the offline mapper (`colonmapper map`) on the same frames with the same settings
-    offline = load_map(map_sequence(str(e0), tmp / f"offline_{p.seed}", {"checkpoint": "phantom", "matcher": SIFT,
-                                    "mapping": MAPPING, "device": "cpu", "overwrite": True})["map"])  # fmt: skip
-    same = bool(
-        np.array_equal(grown.node_ptr, offline.node_ptr) and np.array_equal(grown.image_frames, offline.image_frames)
-    )
-    return {"summary": s, "map": grown, "offline_nodes": offline.num_nodes, "same_nodes": same, "dir": e0,
-            "node_ov": node_overlap(grown, e0)}  # fmt: skip
+    return {"summary": s, "map": load_map(out / "map.npz"), "dir": e0}
 
 
-def pooled_scores(runs: dict, patients: list[int], rule: dict) -> dict:
-    sc = [loop_closure_scores(runs[s]["map"], edges_at(runs[s]["summary"]["loop_candidates"], rule), runs[s]["dir"],
-                              MIN_GAP, node_ov=runs[s]["node_ov"]) for s in patients]  # fmt: skip
-    edges, correct = sum(x["edges"] for x in sc), sum(x["correct"] for x in sc)
-    found, revisits = sum(x["revisits_found"] for x in sc), sum(x["revisit_nodes"] for x in sc)
-    return {"edges": edges, "correct": correct, "found": found, "revisits": revisits,
-            "precision": correct / edges if edges else None, "recall": found / revisits if revisits else None}  # fmt: skip
+class CheckTable:
+    """What a replay needs of one grown map: each frame's descriptor scores of the nodes (the batch descriptors of
+    the frames against the map's images, as the filter scores them) and the matcher's inliers of (old node, frame),
+    matched on first use (SIFT as live runs it: same mask, the best of the node's three keyframes)."""
+
+    def __init__(self, run: dict):
+        topo, seq = run["map"], open_sequence(run["dir"])
+        self.seq, self.ptr = seq, topo.node_ptr
+        model = open_describer("phantom", "cpu")
+        _, desc = global_descriptors(model, seq)
+        self.scores = node_scores(desc, topo.image_desc, topo.node_ptr)
+        frames = [topo.image_frames[topo.node_ptr[j] : topo.node_ptr[j + 1]] for j in range(topo.num_nodes)]
+        self.keyframes = [[int(f[k]) for k in sorted({0, len(f) // 2, len(f) - 1})] for f in frames]
+        self.matcher = build_matcher(SIFT, resolve_mask("auto", seq))
+        self.images: dict[int, np.ndarray] = {}
+        self.inl: dict[tuple[int, int], int] = {}
+
+    def image(self, frame: int) -> np.ndarray:
+        if frame not in self.images:
+            self.images[frame] = self.seq.read(frame)
+            self.matcher.keep(self.images[frame])
+        return self.images[frame]
+
+    def node_scores(self, frame: int, closed: int) -> np.ndarray:
+        return self.scores[frame, :closed]
+
+    def inliers(self, node: int, frame: int) -> int:
+        key = (node, frame)
+        if key not in self.inl:
+            self.inl[key] = max(self.matcher(self.image(k), self.image(frame)) for k in self.keyframes[node])
+        return self.inl[key]
 
 
-def recall_interval(runs: dict, patients: list[int], rule: dict, samples: int = 1000) -> list[float]:
-    """95 % percentile interval of the pooled recall, patients resampled."""
-    per = {s: pooled_scores(runs, [s], rule) for s in patients}
-
-    def recall(pick) -> float:
-        rev = sum(per[s]["revisits"] for s in pick)
-        return sum(per[s]["found"] for s in pick) / rev if rev else 0.0
-
-    return [round(float(v), 3) for v in np.percentile(patient_resamples(patients, recall, samples), [2.5, 97.5])]
+def replay(run: dict, table: CheckTable, rule: dict) -> list[tuple[int, int]]:
+    settings = {**rule, "min_gap": MIN_GAP, "track_slope": DEFAULT_LOOP["track_slope"]}
+    return replay_loop_closures(settings, run["summary"]["loop_steps"], table.node_scores, table.inliers)[0]
 
 
-def paired_recall(runs: dict, patients: list[int], a: dict, b: dict, samples: int = 1000) -> dict:
-    """Pooled recall of rule a minus rule b on the same maps, with a 95 % interval (patients resampled, both rules
-    on each resample)."""
-    per = {s: (pooled_scores(runs, [s], a), pooled_scores(runs, [s], b)) for s in patients}
+def scores_of(runs: dict, patients: list[int], edges: dict) -> dict:
+    """Pooled loop-closure scores of ``edges[patient]`` over ``patients``."""
+    sc = [loop_closure_scores(runs[s]["map"], edges[s], runs[s]["dir"], MIN_GAP, node_ov=runs[s]["node_ov"])
+          for s in patients]  # fmt: skip
+    e, c = sum(x["edges"] for x in sc), sum(x["correct"] for x in sc)
+    f, r = sum(x["revisits_found"] for x in sc), sum(x["revisit_nodes"] for x in sc)
+    return {"edges": e, "correct": c, "found": f, "revisits": r, "precision": c / e if e else None,
+            "recall": f / r if r else None, "per_patient": {s: (x["revisits_found"], x["revisit_nodes"]) for s, x in
+                                                           zip(patients, sc)}}  # fmt: skip
 
-    def diff(pick) -> float:
-        rev = sum(per[s][0]["revisits"] for s in pick)
-        return (sum(per[s][0]["found"] for s in pick) - sum(per[s][1]["found"] for s in pick)) / rev if rev else 0.0
 
-    return patient_difference(patients, diff, samples)
+def pooled_recall(found: dict, pick) -> float:
+    rev = sum(found[s][1] for s in pick)
+    return sum(found[s][0] for s in pick) / rev if rev else 0.0
+
+
+def recall_interval(found: dict, samples: int = 1000) -> list[float]:
+    """95 % percentile interval of the pooled recall, patients resampled (``found``: patient -> (found, revisits))."""
+    vals = patient_resamples(list(found), lambda pick: pooled_recall(found, pick), samples)
+    return [round(float(v), 3) for v in np.percentile(vals, [2.5, 97.5])]
+
+
+def paired_recall(a: dict, b: dict, samples: int = 1000) -> dict:
+    """Pooled recall of a minus b on the same patients' maps, with a 95 % interval (patients resampled)."""
+    return patient_difference(list(a), lambda pick: pooled_recall(a, pick) - pooled_recall(b, pick), samples)
+
+
+def score_grid(runs: dict, tables: dict, patients: list[int], grid: list[dict]) -> list[dict]:
+    """Each rule's pooled edges, precision and recall on ``patients``."""
+    choice = []
+    for rule in grid:
+        sc = scores_of(runs, patients, {s: replay(runs[s], tables[s], rule) for s in patients})
+        choice.append({**rule, "edges": sc["edges"], "precision": sc["precision"], "recall": sc["recall"]})
+    return choice
+
+
+def best_rule(choice: list[dict], keep=lambda c: True) -> dict | None:
+    """The rule of the highest pooled recall at precision >= 0.95 among those ``keep`` takes; a tie: fewer checks a
+    frame (candidates, track radius), then the stricter."""
+    ok = [c for c in choice if keep(c) and c["precision"] is not None and c["precision"] >= 0.95]
+    key = lambda c: (c["recall"], -c["candidates"], -c["track_radius"], c["frames"], c["min_matches"],  # noqa: E731
+                     c["track_frames"], c["track_matches"], -c["fill"])  # fmt: skip
+    return {k: max(ok, key=key)[k] for k in GRID} if ok else None
 
 
 def online_rows(val, test, tmp: Path) -> tuple[list[dict], dict]:
-    runs = {p.seed: online_run(p, tmp, max(CANDIDATES)) for p in val + test}
-    vseeds = [p.seed for p in val]
-    choice = []
-    for k in CANDIDATES:  # on the validation patients only
-        for run, window, radius in RUNS:
-            for t in THRESHOLDS:
-                rule = {"candidates": k, "min_matches": t, "run": run, "window": window, "radius": radius}
-                sc = pooled_scores(runs, vseeds, rule)
-                choice.append({**rule, "edges": sc["edges"], "precision": sc["precision"], "recall": sc["recall"]})
-    ok = [c for c in choice if c["precision"] is not None and c["precision"] >= 0.95]
-    # the highest recall; a tie: fewer candidates (less matching), then the stricter rule
-    best = max(ok, key=lambda c: (c["recall"], -c["candidates"], c["run"], c["min_matches"])) if ok else None
-    chosen = {k: best[k] for k in RULE_KEYS} if best else {**BASELINE, "min_matches": THRESHOLDS[-1]}
-    old = [c for c in ok if all(c[k] == v for k, v in BASELINE.items())]  # the filter's answer alone, one check
-    old_rule = {k: max(old, key=lambda c: (c["recall"], c["min_matches"]))[k] for k in RULE_KEYS} if old else None
+    runs = {p.seed: online_run(p, tmp) for p in val + test}  # at conf/live.yaml's loop settings
+    for p in val + test:
+        r = runs[p.seed]
+        offline = load_map(map_sequence(str(r["dir"]), tmp / f"offline_{p.seed}", {"checkpoint": "phantom",
+                           "matcher": SIFT, "mapping": MAPPING, "device": "cpu", "overwrite": True})["map"])  # fmt: skip
+        r["offline_nodes"] = offline.num_nodes
+        r["same_nodes"] = bool(np.array_equal(r["map"].node_ptr, offline.node_ptr)
+                               and np.array_equal(r["map"].image_frames, offline.image_frames))  # fmt: skip
+        r["node_ov"] = node_overlap(r["map"], r["dir"])
+    tables = {s: CheckTable(r) for s, r in runs.items()}
+    vseeds, tseeds = [p.seed for p in val], [p.seed for p in test]
+    grid = [dict(zip(GRID, v)) for v in itertools.product(*GRID.values())]
+    grid = [g for g in grid if g["track_nodes"] or (g["track_radius"], g["track_matches"], g["track_frames"],
+                                                    g["fill"]) == (1, 8, 1, 0)]  # fmt: skip
+    choice = score_grid(runs, tables, vseeds, grid)
+    chosen = best_rule(choice)
+    no_track = best_rule(choice, lambda c: c["track_nodes"] == 0)
+    no_fill = best_rule(choice, lambda c: c["fill"] == 0)
+    default = {k: int(DEFAULT_LOOP[k]) for k in GRID if k not in ("min_matches", "track_matches")}
+    default["min_matches"] = round(DEFAULT_LOOP["match_factor"] * MAPPING["min_matches"])
+    default["track_matches"] = round(DEFAULT_LOOP["track_factor"] * MAPPING["min_matches"])
     rows = []
     for split, patients in (("val", val), ("test", test)):
         for p in patients:
             r = runs[p.seed]
-            edges = edges_at(r["summary"]["loop_candidates"], chosen)
+            edges = sorted(tuple(e) for e in r["summary"]["loop_closures"])
             sc = loop_closure_scores(r["map"], edges, r["dir"], MIN_GAP, node_ov=r["node_ov"])
             rows.append(
                 {
@@ -262,34 +318,46 @@ def online_rows(val, test, tmp: Path) -> tuple[list[dict], dict]:
                     "nodes": r["map"].num_nodes,
                     "offline_nodes": r["offline_nodes"],
                     "same_nodes_as_offline": r["same_nodes"],
-                    "loop_rule": " ".join(f"{k}={chosen[k]}" for k in RULE_KEYS),
+                    "loop_rule": "conf/live.yaml",
                     "loop_edges": sc["edges"],
                     "correct": sc["correct"],
                     "precision": sc["precision"],
                     "revisit_nodes": sc["revisit_nodes"],
                     "recall": sc["recall"],
+                    "replay_equals_run": sorted(replay(r, tables[p.seed], default)) == edges,
                     "realtime_factor_10fps": r["summary"]["realtime_factor"],
                     "ms_per_frame": r["summary"]["processing_ms_per_frame"],
                 }
             )
-    tseeds = [p.seed for p in test]
-    t = pooled_scores(runs, tseeds, chosen)
+    measured = {}
+    for name, rule in (("conf/live.yaml", default), ("chosen on val", chosen), ("no track (val-best)", no_track),
+                       ("track, no fill (val-best)", no_fill)):  # fmt: skip
+        if rule is None:
+            continue
+        t = scores_of(runs, tseeds, {s: replay(runs[s], tables[s], rule) for s in tseeds})
+        v = scores_of(runs, vseeds, {s: replay(runs[s], tables[s], rule) for s in vseeds})
+        measured[name] = {"rule": rule, "val_precision": v["precision"], "val_recall": v["recall"],
+                          "test_edges": t["edges"], "test_precision": t["precision"],
+                          "test_precision_lower_95": wilson_lower(t["correct"], t["edges"]),
+                          "test_recall": t["recall"], "test_recall_interval_95": recall_interval(t["per_patient"]),
+                          "found": t["per_patient"]}  # fmt: skip
+    base = measured["conf/live.yaml"]["found"]
+    for name, m in measured.items():
+        if name != "conf/live.yaml":
+            m["default_minus_this_recall"] = paired_recall(base, m["found"])
     pooled = {
-        "rule": chosen,
+        "rules": measured,
         "chosen_on": vseeds,
+        "chosen_is_default": chosen == default,
+        "grid": GRID,
+        "settings_tried": len(grid),
         "choice": choice,
-        "timed_with_candidates": max(CANDIDATES),
-        "test_edges": t["edges"],
-        "test_precision": t["precision"],
-        "test_precision_lower_95": wilson_lower(t["correct"], t["edges"]),
-        "test_recall": t["recall"],
-        "test_recall_interval_95": recall_interval(runs, tseeds, chosen),
+        "previous_rule": {
+            "found": PREVIOUS_FOUND,
+            "test_recall": pooled_recall(PREVIOUS_FOUND, tseeds),
+            "default_minus_this_recall": paired_recall(base, PREVIOUS_FOUND),
+        },  # fmt: skip
     }
-    if old_rule:  # the previous rule at its own validation threshold, on the same runs
-        o = pooled_scores(runs, tseeds, old_rule)
-        pooled["filter_answer_only"] = {"rule": old_rule, "test_precision": o["precision"], "test_recall": o["recall"],
-                                        "test_recall_interval_95": recall_interval(runs, tseeds, old_rule),
-                                        "chosen_minus_this_recall": paired_recall(runs, tseeds, chosen, old_rule)}  # fmt: skip
     return rows, pooled
 
 

@@ -179,25 +179,33 @@ def live_extra(d: dict) -> list[str]:
     o = d.get("online")
     if not o:
         return []
-    rule = " ".join(f"`loop.{k}={v}`" for k, v in o["rule"].items())
+    keys = list(o["grid"])
     ok = [c for c in o["choice"] if c["precision"] is not None and c["precision"] >= 0.95]
-    ok.sort(key=lambda c: (-c["recall"], c["candidates"]))
-    lines = ["", f"Online mapping: {rule} chosen on validation patients {', '.join(map(str, o['chosen_on']))} "
-             f"(the highest recall at precision >= 0.95 of {len(o['choice'])} rules; the 10 best of those reaching "
-             f"it; every run timed checking {o['timed_with_candidates']} candidates a frame):", ""]  # fmt: skip
-    lines += table(ok[:10])
-    lo, hi = o["test_recall_interval_95"]
-    lines += ["", f"Test patients pooled: {o['test_edges']} loop-closure edges, precision {_cell(o['test_precision'])} "
-              f"(one-sided 95 % lower bound {_cell(o['test_precision_lower_95'])}), recall {_cell(o['test_recall'])} "
-              f"[{_cell(lo)}, {_cell(hi)}] (patients resampled)."]  # fmt: skip
-    old = o.get("filter_answer_only")
-    if old:
-        lo, hi = old["test_recall_interval_95"]
-        rule = " ".join(f"`{k}={v}`" for k, v in old["rule"].items())
-        lines += ["", f"The filter's answer alone ({rule}, its best on validation): test precision "
-                  f"{_cell(old['test_precision'])}, recall {_cell(old['test_recall'])} [{_cell(lo)}, {_cell(hi)}]."]  # fmt: skip
-        if "chosen_minus_this_recall" in old:
-            lines[-1] += f" Chosen rule minus it, test recall: {_interval(old['chosen_minus_this_recall'])} (95 %)."
+    ok.sort(key=lambda c: (-c["recall"], c["candidates"], c["track_radius"]))
+    lines = ["", f"Online mapping, loop settings replayed on validation patients {', '.join(map(str, o['chosen_on']))} "
+             f"from each run's inliers ({o['settings_tried']} settings; the 10 of the highest recall at precision "
+             f">= 0.95; `min_matches`, `track_matches` in inliers at 256 px):", ""]  # fmt: skip
+    lines += table([{k: c[k] for k in keys + ["edges", "precision", "recall"]} for c in ok[:10]])
+    same = "the defaults of conf/live.yaml" if o["chosen_is_default"] else "not conf/live.yaml's defaults"
+    lines += ["", f"The rule chosen there is {same}. Each on the test patients (pooled; recall interval: patients "
+              "resampled; the default minus it: paired, 95 %):", "",
+              "| rule | settings | val precision | val recall | test edges | test precision (one-sided 95 % lower) "
+              "| test recall [95 %] | default minus it, test recall |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for name, m in o["rules"].items():
+        if name == "chosen on val" and o["chosen_is_default"]:
+            continue  # the defaults' row
+        settings = " ".join(f"{k} {v}" for k, v in m["rule"].items())
+        lo, hi = m["test_recall_interval_95"]
+        diff = _interval(m["default_minus_this_recall"]) if "default_minus_this_recall" in m else ""
+        lines.append(f"| {name} | {settings} | {_cell(m['val_precision'])} | {_cell(m['val_recall'])} | "
+                     f"{m['test_edges']} | {_cell(m['test_precision'])} ({_cell(m['test_precision_lower_95'])}) | "
+                     f"{_cell(m['test_recall'])} [{_cell(lo)}, {_cell(hi)}] | {diff} |")  # fmt: skip
+    prev = o.get("previous_rule")
+    if prev:
+        lines += ["", f"The previous rule (the filter's answer and the 2 best-scoring old nodes checked a frame, a "
+                  f"revisit where 2 of 3 frames' checks passed within 1 node; its own run on the same maps): test "
+                  f"recall {_cell(prev['test_recall'])}; the default minus it: "
+                  f"{_interval(prev['default_minus_this_recall'])}."]  # fmt: skip
     return lines
 
 

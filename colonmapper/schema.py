@@ -198,9 +198,13 @@ RULES: dict[str, Rule] = {
     "loop.min_matches": I(0, null=True),
     "loop.match_factor": F(0, lo_open=True),
     "loop.candidates": I(0),
-    "loop.run": I(1),
-    "loop.window": I(1),
-    "loop.radius": I(0),
+    "loop.frames": I(1),
+    "loop.track_nodes": I(0),
+    "loop.track_radius": I(0),
+    "loop.track_factor": F(0, lo_open=True),
+    "loop.track_frames": I(1),
+    "loop.track_slope": F(-1.5, 1.5),  # within the track's bound, localization.online.MAX_TRACK_SLOPE
+    "loop.fill": I(0),
     "folder_fps": F(0, lo_open=True),
     "serve": I(1, 65535, null=True),
     "linger": F(0, 86400),
@@ -346,10 +350,6 @@ def check_options(conf: Mapping, command: str) -> None:
         raise ColonMapperError(
             f"mapping.min_images={lo} > mapping.max_images={hi}: no node could be kept (min_images <= max_images)"
         )
-    run_present, run = _get(conf, "loop.run")
-    window_present, window = _get(conf, "loop.window")
-    if run_present and window_present and run > window:
-        raise ColonMapperError(f"loop.run={run} > loop.window={window}: a run must fit its window")
 
 
 def compose_conf(name: str, overrides: dict | None = None) -> dict:

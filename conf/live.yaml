@@ -27,15 +27,20 @@ max_frames: null      # stop after this many answered frames
 allow_stretch: false  # accept frames whose aspect ratio differs from the model's input (they are stretched)
 mask: auto            # without map=: the endoscope's mask for the matcher, as map takes it (auto | none | path.png)
 loop:
-  min_gap: 10         # a revisit is an answer at a node at least this many nodes older than the newest
-  min_matches: null   # matcher inliers that confirm it against one of that node's keyframes (first, middle, last);
-                      # null: match_factor x mapping.min_matches (12 at 256 px)
-  match_factor: 1.2   # with min_matches null: chosen on validation patients (benchmarks/live.py)
-  candidates: 2       # old nodes checked per frame besides the filter's confident answer: the best-scoring ones
-  run: 2              # a revisit needs passing checks in `run` of the last `window` frames within `radius` nodes
-  window: 3           # of each other (a revisit is a run of frames meeting neighbouring old places); run 1: one check
-  radius: 1           # (candidates 0, run 1: the filter's answer alone, confirmed by one check). Chosen on
-                      # validation patients (benchmarks/live.py)
+  min_gap: 10         # a revisit is of a node at least this many nodes older than the open one
+  min_matches: null   # matcher inliers that make a check pass (the best of the old node's keyframes: first, middle,
+                      # last); null: match_factor x mapping.min_matches (14 at 256 px)
+  match_factor: 1.4   # with min_matches null
+  candidates: 2       # old nodes of the best descriptor scores each frame is checked against
+  frames: 3           # a node revisits a scored candidate where this many of its frames pass (a chance match comes alone)
+  track_nodes: 8      # a revisit found predicts the next ones for this many nodes (the withdrawal walks the entry back);
+                      # 0: no track
+  track_radius: 1     # the predicted old node and this many either side are checked by every frame
+  track_factor: 1.0   # a predicted node's checks pass at track_factor x mapping.min_matches inliers (10 at 256 px)
+  track_frames: 1     # ... in this many of the node's frames
+  track_slope: -1.0   # old nodes per new node while one revisit gives no direction (-1: the withdrawal)
+  fill: 4             # nodes between two revisits at most fill + 1 apart revisit the old nodes between theirs
+                      # (0: none). All chosen on validation patients (benchmarks/live.py)
 serve: null           # a port: serve the live page on http://127.0.0.1:PORT/
 linger: 0.0           # seconds the page keeps serving after the stream ends
 out: null             # a folder: frames.jsonl, summary.json (and map.npz when it grows); null: JSON lines on stdout

@@ -17,14 +17,16 @@ from .bayes import (
     single_image_rejected,
 )
 from .live import live
-from .online import loop_edges
+from .online import LoopCloser, loop_settings, replay_loop_closures
 from .run import METHODS, evaluate_localization, localize_descriptors, method_rejected, write_outputs
 from .step import localize
 from .viewer import write_viewer
 
 __all__ = [
     "live",
-    "loop_edges",
+    "LoopCloser",
+    "loop_settings",
+    "replay_loop_closures",
     "FILTER_DEFAULTS",
     "method_rejected",
     "write_outputs",

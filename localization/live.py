@@ -7,8 +7,9 @@ the next due one arrives is dropped, never queued, so the answer is always about
 offline ``localize`` on the same frames).
 
 Without a map, the node rules run on the stream (topological SLAM): each frame is localized against the nodes built
-so far, and a confident answer at a node at least ``loop.min_gap`` nodes older, confirmed by the local-feature
-matcher against one of that node's keyframes, is a revisit: a loop-closure edge from the node the camera is in to it.
+so far and checked by the local-feature matcher against old nodes (at least ``loop.min_gap`` older): the best-scoring
+ones, and those a revisit found predicts (the withdrawal walks back through the entry in order). A node whose frames
+pass against an old node revisits it: a loop-closure edge between them (localization/online.py).
 """
 
 from __future__ import annotations

@@ -3,8 +3,7 @@ Bayes filter over the nodes closed so far, and loop closures verified by the loc
 
 from __future__ import annotations
 
-import bisect
-from collections.abc import Iterable
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -13,71 +12,124 @@ from colonmapper.mapping import MapBuilder, MapperConfig, assemble_map, node_lab
 
 from .bayes import BayesFilter
 
+#: the old walk's nodes per new node a track may follow (faster is a fit of two chance matches, not a camera)
+MAX_TRACK_SLOPE = 1.5
+
 
 def loop_settings(loop_conf: dict, node_matches: int) -> dict:
     """The loop-closure settings the online mapper takes from conf/live.yaml's ``loop`` block: ``min_matches`` as
-    given (0 included), or with null ``match_factor`` x the inliers a node's next image needs."""
-    loop = {k: v for k, v in loop_conf.items() if k != "match_factor"}
+    given (0 included), or with null ``match_factor`` x the inliers a node's next image needs; ``track_matches``
+    is ``track_factor`` x those inliers."""
+    loop = {k: v for k, v in loop_conf.items() if k not in ("match_factor", "track_factor")}
     if loop["min_matches"] is None:
         loop["min_matches"] = round(float(loop_conf["match_factor"]) * node_matches)
+    loop["track_matches"] = round(float(loop_conf["track_factor"]) * node_matches)
     return loop
 
 
-def revisit_candidates(node_scores: np.ndarray, answer: int | None, oldest: int, extra: int) -> list[tuple[int, int]]:
-    """The old nodes (index < ``oldest``) a frame is checked against, as (node, rank): the filter's accepted
-    ``answer`` when it is old (rank 0), then the ``extra`` old nodes of the best descriptor scores (ranks 1, 2, ...).
-    The filter's answer alone misses a revisit its belief has not yet jumped to (it follows the walk)."""
-    if oldest <= 0:
-        return []
-    out = [(answer, 0)] if answer is not None and answer < oldest else []
-    rank = 0
-    for j in np.argsort(-np.asarray(node_scores[:oldest]), kind="stable"):
-        if rank >= extra:
-            break
-        if out and out[0] == (int(j), 0):
-            continue
-        rank += 1
-        out.append((int(j), rank))
-    return out
+class LoopCloser:
+    """Which old nodes each frame is checked against, and, as each node closes, the old node it revisits.
+
+    A frame is checked against the ``candidates`` old nodes of the best descriptor scores, and, once a revisit was
+    found in the last ``track_nodes`` nodes, against the old node the track predicts and ``track_radius`` either
+    side: the withdrawal walks back through the entry's places in order, so the revisits found so far say where the
+    next one is (``track_slope`` old nodes per new node while one revisit gives no direction). When a node closes it
+    revisits the old node of the most inliers among those that passed: a scored candidate needs more than
+    ``min_matches`` inliers in ``frames`` of the node's frames (a chance match comes alone), a predicted one more
+    than ``track_matches`` in ``track_frames``. Nodes between two revisits at most ``fill`` + 1 apart are linked to
+    the old nodes between theirs (the views in between lost their matches, not their place).
+
+    Every check is recorded as [frame, old node, inliers, the node it joined (None: none kept), step, rank (0:
+    predicted by the track, k: the k-th best descriptor score)]."""
+
+    def __init__(self, rule: dict):
+        self.min_gap, self.min_matches = int(rule["min_gap"]), int(rule["min_matches"])
+        self.k, self.frames = int(rule["candidates"]), int(rule["frames"])
+        self.track_nodes, self.track_radius = int(rule["track_nodes"]), int(rule["track_radius"])
+        self.track_matches, self.track_frames = int(rule["track_matches"]), int(rule["track_frames"])
+        self.track_slope, self.fill = float(rule["track_slope"]), int(rule["fill"])
+        self.revisits: list[tuple[int, int]] = []  # (node, the old node it revisits), in the order found
+        self.records: list[list] = []
+        self.open: list[list] = []  # the open node's checks
+
+    def predicted(self, node: int, oldest: int) -> list[int]:
+        """The old nodes (index < ``oldest``) the track predicts ``node`` revisits: none without a recent revisit."""
+        recent = [(b, a) for b, a in self.revisits if node - b <= self.track_nodes]
+        if not recent:
+            return []
+        (b0, a0), (b1, a1) = recent[0], recent[-1]
+        slope = (a1 - a0) / (b1 - b0) if b1 != b0 else self.track_slope
+        centre = round(a1 + min(max(slope, -MAX_TRACK_SLOPE), MAX_TRACK_SLOPE) * (node - b1))
+        return [a for a in range(centre - self.track_radius, centre + self.track_radius + 1) if 0 <= a < oldest]
+
+    def candidates(self, node_scores: np.ndarray, closed: int) -> list[tuple[int, int]]:
+        """(old node, rank) a frame is checked against while node ``closed`` (the count of closed nodes) is open:
+        the track's predictions (rank 0), then the best descriptor scores not among them (ranks 1..candidates)."""
+        oldest = closed - self.min_gap
+        if oldest <= 0:
+            return []
+        out = [(a, 0) for a in self.predicted(closed, oldest)]
+        taken = {a for a, _ in out}
+        order = np.argsort(-np.asarray(node_scores[:oldest]), kind="stable")[: self.k]
+        return out + [(int(a), r + 1) for r, a in enumerate(order) if int(a) not in taken]
+
+    def check(self, frame: int, step: int, candidates: list[tuple[int, int]], inliers) -> list[int]:
+        """Record the checks of one frame (``inliers(old node) -> int``); the old nodes that passed."""
+        passed = []
+        for a, rank in candidates:
+            n = int(inliers(a))
+            self.open.append([frame, a, n, None, step, rank])
+            if n > (self.track_matches if rank == 0 else self.min_matches):
+                passed.append(a)
+        return passed
+
+    def close(self, node: int | None) -> list[tuple[int, int]]:
+        """The open node closed as ``node`` (None: it was too short to keep): its loop-closure edges (old node,
+        node), those it fills in included."""
+        checks, self.open = self.open, []
+        for c in checks:
+            c[3] = node
+        self.records += checks
+        if node is None or not checks:
+            return []
+        passes: dict[int, list[int]] = {}
+        for _, a, n, _, _, rank in checks:
+            need, frames = (self.track_matches, self.track_frames) if rank == 0 else (self.min_matches, self.frames)
+            passes.setdefault(a, [frames, 0, 0])
+            passes[a][1] += n > need
+            passes[a][2] = max(passes[a][2], n)
+        ok = [(best, a) for a, (frames, count, best) in passes.items() if count >= frames]
+        if not ok:
+            return []
+        old = max(ok)[1]
+        edges = []
+        if self.revisits and 1 < node - self.revisits[-1][0] <= self.fill + 1:
+            b0, a0 = self.revisits[-1]
+            for b in range(b0 + 1, node):
+                a = round(a0 + (old - a0) * (b - b0) / (node - b0))
+                if a <= b - self.min_gap:
+                    edges.append((a, b))
+        self.revisits.append((node, old))
+        return edges + [(old, node)]
 
 
-def confirmed_nodes(
-    checks: Iterable[list], step: int, min_matches: int, run: int, window: int, radius: int
-) -> set[int]:
-    """The nodes that this step's passing checks confirm as revisits: a check passes with more than ``min_matches``
-    inliers, and confirms its node where passing checks of at least ``run`` of the last ``window`` steps (this one
-    included) lie within ``radius`` nodes of it. A revisit is a run of frames meeting neighbouring old places (the
-    colon is walked in order); a chance match comes alone. ``checks``: records [frame, node, inliers, joined, step, rank]."""
-    recent = [c for c in checks if step - window < int(c[4]) <= step and int(c[2]) > min_matches]
-    out = set()
-    for c in recent:
-        if int(c[4]) != step:
-            continue
-        steps = {int(o[4]) for o in recent if abs(int(o[1]) - int(c[1])) <= radius}
-        if len(steps) >= run:
-            out.add(int(c[1]))
-    return out
-
-
-def loop_edges(
-    checks: list[list], min_matches: int, run: int, window: int, radius: int, candidates: int | None = None
-) -> list[tuple[int, int]]:
-    """The loop-closure edges (old node, the node the frame joined) the mapper keeps at these settings, from its
-    recorded checks (summary.json's ``loop_candidates``): other settings scored without a rerun. ``candidates``:
-    keep the checks a run with that ``loop.candidates`` makes (ranks up to it; None: all recorded)."""
-    if candidates is not None:
-        checks = [c for c in checks if int(c[5]) <= candidates]
-    checks = sorted(checks, key=lambda c: int(c[4]))
-    steps = [int(c[4]) for c in checks]
-    edges = set()
-    for step in sorted(set(steps)):
-        # the checks of the window ending at this step (a run never looks further back)
-        recent = checks[bisect.bisect_right(steps, step - window) : bisect.bisect_right(steps, step)]
-        joined = {int(c[1]): c[3] for c in recent if int(c[4]) == step}
-        for j in confirmed_nodes(recent, step, min_matches, run, window, radius):
-            if joined[j] is not None:
-                edges.add((j, int(joined[j])))
-    return sorted(edges)
+def replay_loop_closures(
+    rule: dict, steps: list[list], node_scores: Callable[[int, int], np.ndarray], inliers: Callable[[int, int], int]
+) -> tuple[list[tuple[int, int]], list[list]]:
+    """The loop closures the online mapper makes with ``rule`` (:func:`loop_settings`'s), from a run's
+    ``loop_steps`` (summary.json: [frame, nodes closed, the node it joined] per step; the node rules do not depend
+    on the loop settings) without its matching: ``node_scores(frame, closed)`` the frame's descriptor scores of the
+    first ``closed`` nodes, ``inliers(old node, frame)`` the matcher's best over that node's keyframes. Returns the
+    edges and the check records; other settings are so scored from one table of inliers."""
+    closer, edges, group = LoopCloser(rule), [], object()
+    for step, (frame, closed, joined) in enumerate(steps):
+        if joined != group and step:  # the frames of one open node run until the node it joined changes
+            edges += closer.close(group)
+        group = joined
+        checked = closer.candidates(node_scores(int(frame), int(closed)), int(closed))
+        closer.check(int(frame), step, checked, lambda a, f=int(frame): inliers(a, f))
+    edges += closer.close(None if not steps else group)
+    return edges, closer.records
 
 
 class OnlineMapper:
@@ -86,48 +138,44 @@ class OnlineMapper:
     def __init__(self, matcher, config: MapperConfig, reject_desc, params: dict, labels: dict, loop: dict):
         self.builder = MapBuilder(matcher, config, keep_keyframes=True)
         self.matcher, self.config, self.reject_desc, self.params = matcher, config, reject_desc, params
-        self.labels, self.min_gap, self.loop_matches = labels, int(loop["min_gap"]), int(loop["min_matches"])
-        self.loop_k, self.loop_run = int(loop["candidates"]), int(loop["run"])
-        self.loop_window, self.loop_radius = int(loop["window"]), int(loop["radius"])
-        self._steps = 0
+        self.labels = labels
+        self.closer = LoopCloser(loop)
         self.filter: BayesFilter | None = None
         self.node_labels: list[str] = []
         self.loops: list[tuple[int, int]] = []
-        self.pending: set[int] = set()  # old nodes the open node was verified to revisit
-        # every checked revisit: [frame, old node, matcher inliers, the node it joined (None: none kept), step, rank
-        # (0: the filter's answer, k: the k-th best-scoring other old node)], so that other loop settings are scored
-        # without a rerun (loop_edges; benchmarks/live.py chooses them so)
-        self.candidates: list[list] = []
-        self._open: list[list] = []
+        # per step [frame, nodes closed, the node it joined (None: none kept)]: replay_loop_closures' input
+        self.steps: list[list] = []
+        self._unsettled = 0  # steps of the open node
         self._discarded = 0
 
     @property
     def num_nodes(self) -> int:
         return 0 if self.filter is None else self.filter.n
 
+    @property
+    def candidates(self) -> list[list]:
+        """Every check so far (:class:`LoopCloser`'s records; the open node's joined None)."""
+        return self.closer.records + self.closer.open
+
     def step(self, index: int, desc: np.ndarray, image: np.ndarray):
-        """Localize the frame against the map so far, check a revisit, then let the node rules take it."""
-        result, loop = None, None
+        """Localize the frame against the map so far, check it against old nodes, then let the node rules take it.
+        Returns the filter's result and the old node this frame matched best among its passing checks (None)."""
+        result, seen = None, None
         if self.filter is not None:
             result = self.filter.step(desc)
-            oldest = self.filter.n - self.min_gap  # nodes at least min_gap older than the newest
-            answer = result.node if result.accepted else None
-            checked = []
-            for j, rank in revisit_candidates(result.node_scores, answer, oldest, self.loop_k):
-                # one view of a place can miss what another sees: the best of the node's keyframes
-                best = max((self.matcher(k, image) for k in self.builder.nodes[j].keyframes), default=0)
-                checked.append([index, j, int(best), None, self._steps, rank])
-            self._open += checked
-            recent = self.candidates[-(self.loop_k + 1) * self.loop_window :] + self._open  # <= k + 1 checks a step
-            found = confirmed_nodes(recent, self._steps, self.loop_matches, self.loop_run, self.loop_window,
-                                    self.loop_radius)  # fmt: skip
-            if found:
-                loop = max(found, key=lambda j: next(c[2] for c in checked if c[1] == j))
-                self.pending |= found
-        self._steps += 1
+            nodes = self.builder.nodes
+
+            def inliers(j: int) -> int:  # one view of a place can miss what another sees: the best keyframe
+                return max((self.matcher(k, image) for k in nodes[j].keyframes), default=0)
+
+            checked = self.closer.candidates(result.node_scores, self.filter.n)
+            passed = self.closer.check(index, len(self.steps), checked, inliers)
+            if passed:
+                seen = max(passed, key=lambda j: next(c[2] for c in reversed(self.closer.open) if c[1] == j))
+        self.steps.append([index, self.num_nodes, None])
         self.builder.add(index, desc, image)
         self._absorb()
-        return result, loop
+        return result, seen
 
     def locate(self, index: int, desc: np.ndarray, image: np.ndarray):
         """``step`` as the live loop takes it: (result, loop node, the region of the answer), and the record's
@@ -146,7 +194,9 @@ class OnlineMapper:
         summary["nodes"] = self.num_nodes
         summary["loop_closures"] = [list(e) for e in self.loops]
         summary["loop_candidates"] = self.candidates
-        summary["loop_min_matches"] = self.loop_matches
+        summary["loop_steps"] = self.steps
+        summary["loop_min_matches"] = self.closer.min_matches
+        summary["loop_track_matches"] = self.closer.track_matches
         if self.num_nodes:
             m = assemble_map(self.builder.nodes, self.builder.edges + self.loops, sequence, self.config, fingerprint,
                              self.labels)  # fmt: skip
@@ -154,10 +204,9 @@ class OnlineMapper:
             summary["map"] = str(m.save(out / "map.npz", overwrite=True))
 
     def _absorb(self) -> None:
-        if len(self.builder.discarded) > self._discarded:  # the open node was too short: its revisits go with it
+        if len(self.builder.discarded) > self._discarded:  # the open node was too short: its checks join none
             self._discarded = len(self.builder.discarded)
-            self.pending = set()
-            self._settle(None)
+            self._close(None)
         for node in self.builder.nodes[self.num_nodes :]:
             d = np.stack(node.descriptors)
             if self.filter is None:
@@ -166,18 +215,19 @@ class OnlineMapper:
                 self.filter.add_node(d)
             new = self.filter.n - 1
             self.node_labels += node_labels_by_majority([np.asarray(node.frames)], self.labels)
-            self.loops += [(j, new) for j in sorted(self.pending)]
-            self.pending = set()
-            self._settle(new)
+            keep = getattr(self.matcher, "keep", None)  # every later frame may be checked against its keyframes
+            for k in node.keyframes if keep is not None else ():
+                keep(k)
+            self.loops += self._close(new)
 
     def finish(self) -> None:
         self.builder.finish()
         self._absorb()
-        self._settle(None)  # checked while no node was open: they joined none
+        self._close(None)  # checked while no node was open: they joined none
 
-    def _settle(self, node: int | None) -> None:
-        """The open node's checked revisits are done: recorded with the node they joined (None: none kept)."""
-        for c in self._open:
-            c[3] = node
-        self.candidates += self._open
-        self._open = []
+    def _close(self, node: int | None) -> list[tuple[int, int]]:
+        """The open node closed as ``node`` (None: not kept): its steps joined it; its loop closures."""
+        for s in self.steps[self._unsettled :]:
+            s[2] = node
+        self._unsettled = len(self.steps)
+        return self.closer.close(node)

@@ -39,9 +39,16 @@ class _FeatureCache:
     so each image is detected once, not once per image pair."""
 
     def __init__(self, size: int = 64):
-        self.size, self._items = size, OrderedDict()
+        self.size, self._items, self._kept = size, OrderedDict(), {}
+
+    def keep(self, img: np.ndarray, feats) -> None:
+        """Hold ``img``'s features past the LRU's size (an online map's keyframes, checked again and again)."""
+        self._kept[id(img)] = (img, feats)
 
     def get(self, img: np.ndarray):
+        kept = self._kept.get(id(img))
+        if kept is not None and kept[0] is img:
+            return kept[1]
         hit = self._items.get(id(img))
         if hit is None or hit[0] is not img:  # an id may be reused once its array is gone
             return None
@@ -101,6 +108,10 @@ class SiftMatcher:
     def __call__(self, img0: np.ndarray, img1: np.ndarray) -> int:
         _, _, inliers = self._ransac(img0, img1)
         return int(np.count_nonzero(inliers))
+
+    def keep(self, img: np.ndarray) -> None:
+        """Detect ``img`` once for good: the online mapper's keyframes are matched by every later frame."""
+        self._cache.keep(img, self._features(img))
 
     def inlier_matches(self, img0: np.ndarray, img1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The RANSAC inliers as two (n, 2) arrays of (x, y) in each image's own pixels (what a person is shown)."""

@@ -102,11 +102,36 @@ def test_the_slot_holds_one_frame():
     assert slot.get(1.0, "s") is None
 
 
+def _replayed(summary: dict, args: list[str]) -> list[tuple[int, int]]:
+    """A run's loop closures replayed from its own records (the inliers it measured, the descriptor ranks it saw) at
+    the ``loop.*`` settings it ran with."""
+    import yaml
+
+    from colonmapper.conf import load_conf
+    from colonmapper.localization import loop_settings, replay_loop_closures
+
+    block = load_conf("live", "loop")
+    block.update({k.removeprefix("loop."): yaml.safe_load(v) for k, v in (a.split("=", 1) for a in args)})
+    measured = {(c[1], c[0]): c[2] for c in summary["loop_candidates"]}
+    ranks = {(c[0], c[1]): c[5] for c in summary["loop_candidates"] if c[5] > 0}
+
+    def scores(frame: int, closed: int) -> np.ndarray:  # the nodes the run scored best, in its order
+        return np.array([10.0 - ranks[(frame, j)] if (frame, j) in ranks else 0.0 for j in range(closed)])
+
+    # a node the track predicted was checked once, as rank 0: what the replay may check besides it never passed
+    inliers = lambda j, f: measured.get((j, f), 0)  # noqa: E731
+    # the floors as the run resolved them (from mapping.min_matches where null)
+    rule = {**loop_settings(block, 1), "min_matches": summary["loop_min_matches"],
+            "track_matches": summary["loop_track_matches"]}  # fmt: skip
+    return sorted(replay_loop_closures(rule, summary["loop_steps"], scores, inliers)[0])
+
+
 def test_growing_the_map_matches_the_offline_mapper_and_closes_loops(ws, tmp_path):
     out = tmp_path / "slam"
+    plain = ["loop.min_gap=5", "loop.min_matches=10", "loop.candidates=2", "loop.frames=1", "loop.track_nodes=0",
+             "loop.fill=0"]  # fmt: skip
     assert main(["live", "checkpoint=phantom", f"source={ws['e0']}", "every=1", "realtime=false", "mapping.n_skip=0",
-                 "mapping.min_matches=6", "loop.min_gap=5", "loop.min_matches=10", "loop.candidates=0", "loop.run=1",
-                 "loop.window=1", "loop.radius=0", f"out={out}", "device=cpu"]) == 0  # fmt: skip
+                 "mapping.min_matches=6", *plain, f"out={out}", "device=cpu"]) == 0  # fmt: skip
     grown = load_map(out / "map.npz")
     assert main(["map", "checkpoint=phantom", f"sequence={ws['e0']}", "mapping.n_skip=0", "mapping.min_matches=6",
                  f"out={tmp_path / 'offline'}", "device=cpu"]) == 0  # fmt: skip
@@ -126,21 +151,24 @@ def test_growing_the_map_matches_the_offline_mapper_and_closes_loops(ws, tmp_pat
     # the node open at the end closes after the last answer
     assert recs[0]["node"] is None and recs[-1]["nodes"] <= summary["nodes"] == grown.num_nodes
     assert sum(r["loop"] is not None for r in recs) >= len(loops)
-    # the recorded checks give the run's own edges back (other settings are scored from them without a rerun)
-    from colonmapper.localization import loop_edges
-
-    assert loop_edges(summary["loop_candidates"], 10, 1, 1, 0) == sorted(loops)
-    # more candidates and a run of frames: the checks of rank 0 are the filter's answers, the one-candidate run's
-    # checks; the map's loops are what its records give at its settings
-    wide = ["loop.candidates=2", "loop.run=2", "loop.window=3", "loop.radius=1"]
+    # one step a frame, each with the nodes closed when it was checked and the node it joined
+    assert [s[0] for s in summary["loop_steps"]] == [r["frame"] for r in recs]
+    assert {c[1] for c in summary["loop_candidates"]} and {c[5] for c in summary["loop_candidates"]} == {1, 2}
+    # the run's edges are a replay of its own checks (benchmarks/live.py scores other settings so)
+    assert _replayed(summary, plain) == sorted(loops)
+    # the track: once a revisit is found, the old nodes it predicts are checked too (rank 0), at a lower floor
+    tracked = [*plain[:3], "loop.frames=2", "loop.track_nodes=6", "loop.track_radius=1", "loop.fill=2"]
     assert main(["live", "checkpoint=phantom", f"source={ws['e0']}", "every=1", "realtime=false", "mapping.n_skip=0",
-                 "mapping.min_matches=6", "loop.min_gap=5", "loop.min_matches=10", *wide, f"out={tmp_path / 'wide'}",
-                 "device=cpu"]) == 0  # fmt: skip
-    checks = json.loads((tmp_path / "wide" / "summary.json").read_text())["loop_candidates"]
-    assert [c[:3] + c[4:] for c in checks if c[5] == 0] == [c[:3] + c[4:] for c in summary["loop_candidates"]]
-    assert {c[5] for c in checks} == {0, 1, 2} and len(checks) > 2 * len(summary["loop_candidates"])
-    wide_loops = [tuple(e) for e in load_map(tmp_path / "wide" / "map.npz").params["loop_closures"]]
-    assert loop_edges(checks, 10, 2, 3, 1) == sorted(wide_loops) and wide_loops
+                 "mapping.min_matches=6", *tracked, f"out={tmp_path / 'track'}", "device=cpu"]) == 0  # fmt: skip
+    t_summary = json.loads((tmp_path / "track" / "summary.json").read_text())
+    t_loops = [tuple(e) for e in load_map(tmp_path / "track" / "map.npz").params["loop_closures"]]
+    assert t_summary["loop_track_matches"] == 6 and t_loops  # track_factor 1 x mapping.min_matches
+    first = min(s for s, (_, closed, joined) in enumerate(t_summary["loop_steps"]) if joined in {b for _, b in t_loops})
+    tracked_checks = [c for c in t_summary["loop_candidates"] if c[5] == 0]
+    assert tracked_checks and all(c[4] > first for c in tracked_checks)  # the track starts at the first revisit
+    assert _replayed(t_summary, tracked) == sorted(t_loops)
+    t_scores = loop_closure_scores(load_map(tmp_path / "track" / "map.npz"), t_loops, ws["e0"], min_gap=5)
+    assert t_scores["precision"] >= 0.9
 
 
 def _video(frames: list[Path], path: Path, fourcc: str = "mp4v", fps: float = 50.0) -> Path:
@@ -306,44 +334,59 @@ def test_loop_min_matches_is_taken_as_given_and_derived_only_when_null():
     from colonmapper.localization.live import loop_settings
 
     block = load_conf("live", "loop")
-    derived = loop_settings({**block, "min_matches": None, "match_factor": 1.2}, 10)
-    assert derived == {**{k: v for k, v in block.items() if k != "match_factor"}, "min_matches": 12}
+    derived = loop_settings({**block, "min_matches": None, "match_factor": 1.2, "track_factor": 0.8}, 10)
+    kept = {k: v for k, v in block.items() if k not in ("match_factor", "track_factor")}
+    assert derived == {**kept, "min_matches": 12, "track_matches": 8}  # both follow the node's own floor
     assert loop_settings({**block, "min_matches": 0}, 10)["min_matches"] == 0  # 0 is a setting, not "unset"
     assert loop_settings({**block, "min_matches": 25}, 10)["min_matches"] == 25
 
 
-def test_revisit_candidates_are_the_confident_answer_then_the_best_old_nodes():
-    from colonmapper.localization.online import revisit_candidates
-
-    scores = np.array([0.2, 0.9, 0.5, 0.8, 0.95, 0.99])  # nodes 4 and 5 are too new to be revisits (oldest 4)
-    assert revisit_candidates(scores, 2, 4, 0) == [(2, 0)]  # the filter's answer alone: the paper's rule
-    assert revisit_candidates(scores, 2, 4, 2) == [(2, 0), (1, 1), (3, 2)]
-    assert revisit_candidates(scores, 1, 4, 2) == [(1, 0), (3, 1), (2, 2)]  # the answer is not checked twice
-    assert revisit_candidates(scores, None, 4, 2) == [(1, 1), (3, 2)]  # no confident answer: the best old scores
-    assert revisit_candidates(scores, 5, 4, 0) == []  # an answer among the new nodes is no revisit
-    assert revisit_candidates(scores, 2, 0, 3) == []
+RULE = {"min_gap": 2, "min_matches": 10, "candidates": 2, "frames": 2, "track_nodes": 3, "track_radius": 1,
+        "track_matches": 6, "track_frames": 1, "track_slope": -1.0, "fill": 2}  # fmt: skip
 
 
-def test_a_revisit_needs_a_run_of_frames_meeting_neighbouring_old_places():
-    from colonmapper.localization.online import confirmed_nodes, loop_edges
+def test_a_frame_is_checked_against_the_best_old_scores_then_the_track():
+    from colonmapper.localization import LoopCloser
 
-    # [frame, old node, inliers, the node it joined, step, rank]: steps 0-2 meet old nodes 3, 4, 4 (a revisit walked
-    # in order); step 5 meets node 20 alone (a chance match); step 6 fails the inlier floor
-    checks = [[0, 3, 30, 40, 0, 0], [1, 4, 25, 40, 1, 0], [2, 4, 40, 41, 2, 1], [5, 20, 50, 42, 5, 0],
-              [6, 21, 5, 42, 6, 0]]  # fmt: skip
-    assert confirmed_nodes(checks, 2, 10, 1, 1, 0) == {4}  # one check: the old rule
-    assert confirmed_nodes(checks, 2, 10, 3, 3, 1) == {4}  # three steps within one node of each other
-    assert confirmed_nodes(checks, 2, 10, 3, 3, 0) == set()  # node 3 is not node 4 at radius 0
-    assert confirmed_nodes(checks, 2, 35, 2, 3, 1) == set()  # at 35 inliers only step 2 passes
-    assert loop_edges(checks, 10, 1, 1, 0) == [(3, 40), (4, 40), (4, 41), (20, 42)]
-    assert loop_edges(checks, 10, 1, 1, 0, candidates=0) == [(3, 40), (4, 40), (20, 42)]  # the filter's answers
-    assert loop_edges(checks, 10, 2, 3, 1) == [(4, 40), (4, 41)]  # the lone match is gone
-    assert loop_edges([[0, 3, 30, None, 0, 0], [1, 3, 30, None, 1, 0]], 10, 2, 2, 0) == []  # joined none: no edge
+    closer = LoopCloser(RULE)
+    scores = np.array([0.2, 0.9, 0.5, 0.8, 0.95, 0.99])  # 6 nodes closed: 5 and 4 are too new (oldest 4)
+    assert closer.candidates(scores, 6) == [(1, 1), (3, 2)]  # no revisit yet: no track
+    assert closer.candidates(scores, 2) == []  # nothing old enough
+    # node 5 revisited old node 3: node 7, 2 nodes on, is predicted at 1 (the withdrawal walks back), and 0 and 2
+    closer.revisits = [(5, 3)]
+    assert closer.candidates(np.r_[scores, 0.1], 7) == [(0, 0), (1, 0), (2, 0), (4, 1)]  # node 1 is checked once
+    closer.revisits = [(6, 0), (7, 2)]  # a walk forward at 2 old nodes a node, capped at 1.5: node 9 at 2 + 2 x 1.5
+    assert [a for a, r in closer.candidates(np.zeros(9), 9) if r == 0] == [4, 5, 6]
+    closer.revisits = [(1, 0)]  # older than track_nodes: the track is lost
+    assert closer.candidates(scores, 6) == [(1, 1), (3, 2)]
 
 
-def test_a_run_longer_than_its_window_is_refused(tmp_path, ws, capsys):
-    code = main(["live", "checkpoint=phantom", f"source={ws['e0']}", "loop.run=3", "loop.window=2",
+def test_a_node_revisits_where_enough_of_its_frames_pass_and_fills_the_nodes_between():
+    from colonmapper.localization import LoopCloser
+
+    closer = LoopCloser(RULE)
+    # node 20: old node 4 passes in two frames (a revisit), old node 9 once (a chance match comes alone)
+    closer.check(100, 0, [(4, 1), (9, 2)], {4: 30, 9: 50}.get)
+    closer.check(101, 1, [(4, 1), (7, 2)], {4: 25, 7: 3}.get)
+    assert closer.close(20) == [(4, 20)] and closer.revisits == [(20, 4)]
+    assert [c[3] for c in closer.records] == [20] * 4  # each check records the node its frame joined
+    # node 21 sees nothing; node 22 passes a predicted node once at the track's floor (6 < 7 inliers)
+    closer.check(102, 2, closer.candidates(np.zeros(19), 21), lambda a: 0)
+    assert closer.close(21) == []
+    predicted = [(a, r) for a, r in closer.candidates(np.zeros(20), 22) if r == 0]
+    assert predicted == [(1, 0), (2, 0), (3, 0)]  # 4 - 1 x 2 nodes on, and one either side
+    closer.check(103, 3, predicted, {1: 0, 2: 7, 3: 5}.get)
+    # node 21 lay between two revisits: it revisits the old node between theirs
+    assert closer.close(22) == [(3, 21), (2, 22)]
+    # too short to keep: its checks join none and decide nothing
+    closer.check(104, 4, [(5, 1)], lambda a: 99)
+    closer.check(105, 5, [(5, 1)], lambda a: 99)
+    assert closer.close(None) == [] and closer.records[-1][3] is None and closer.revisits[-1] == (22, 2)
+
+
+def test_a_bad_loop_setting_is_refused(tmp_path, ws, capsys):
+    code = main(["live", "checkpoint=phantom", f"source={ws['e0']}", "loop.track_slope=3",
                  f"out={tmp_path / 'o'}", "device=cpu"])  # fmt: skip
     err = capsys.readouterr().err.strip().splitlines()
-    assert code == 2 and len(err) == 1 and "loop.run=3 > loop.window=2" in err[0], err
+    assert code == 2 and len(err) == 1 and "loop.track_slope" in err[0], err
     assert not (tmp_path / "o" / "frames.jsonl").exists()

@@ -407,3 +407,26 @@ def test_sift_counts_no_inliers_when_ransac_finds_no_model(monkeypatch):
     assert m(img, shifted) == 0
     monkeypatch.setattr(cv2, "findFundamentalMat", lambda *a, **k: (np.eye(3), (garbage > 0).astype(np.uint8)))
     assert m(img, shifted) == int((garbage > 0).sum())  # a 0/1 mask counts its ones
+
+
+def test_sift_detects_a_kept_keyframe_once_however_many_frames_pass():
+    rng = np.random.default_rng(3)
+    images = [cv2.GaussianBlur(rng.integers(0, 255, (96, 96, 3), dtype=np.uint8), (3, 3), 0) for _ in range(70)]
+    m = SiftMatcher()
+    detected = Counter()
+    sift = m.sift
+
+    class Counting:  # OpenCV's detector, counting the images it is given
+        def detectAndCompute(self, gray, mask):
+            detected[gray.tobytes()] += 1
+            return sift.detectAndCompute(gray, mask)
+
+    m.sift = Counting()
+    keyframe = images[0]
+    m.keep(keyframe)
+    for img in images[1:]:  # more frames than the LRU holds (64): an unkept image would be detected again
+        m(keyframe, img)
+    m(keyframe, images[1])
+    gray = cv2.cvtColor(keyframe, cv2.COLOR_RGB2GRAY).tobytes()
+    assert detected[gray] == 1
+    assert detected[cv2.cvtColor(images[1], cv2.COLOR_RGB2GRAY).tobytes()] == 2  # the LRU dropped it
