@@ -28,8 +28,8 @@ from _common import RESULTS, patient_difference, patient_resamples, report  # no
 from colonmapper.conf import load_conf  # noqa: E402
 from colonmapper.data import open_sequence, resolve_mask  # noqa: E402
 from colonmapper.evaluation import loop_closure_scores, node_overlap  # noqa: E402
-from colonmapper.localization import live, localize_descriptors, node_scores, replay_loop_closures  # noqa: E402
-from colonmapper.mapping import build_matcher, load_map, map_sequence  # noqa: E402
+from colonmapper.localization import live, localize_descriptors, loop_settings, node_scores, replay_loop_closures  # noqa: E402
+from colonmapper.mapping import build_matcher, keyframe_positions, load_map, map_sequence  # noqa: E402
 from colonmapper.models import global_descriptors, open_describer  # noqa: E402
 from colonmapper.suite import prepare_cohort  # noqa: E402
 from colonmapper.thresholds import filter_params, resolve_thresholds  # noqa: E402
@@ -205,12 +205,12 @@ class CheckTable:
 
     def __init__(self, run: dict):
         topo, seq = run["map"], open_sequence(run["dir"])
-        self.seq, self.ptr = seq, topo.node_ptr
+        self.seq = seq
         model = open_describer("phantom", "cpu")
         _, desc = global_descriptors(model, seq)
         self.scores = node_scores(desc, topo.image_desc, topo.node_ptr)
         frames = [topo.image_frames[topo.node_ptr[j] : topo.node_ptr[j + 1]] for j in range(topo.num_nodes)]
-        self.keyframes = [[int(f[k]) for k in sorted({0, len(f) // 2, len(f) - 1})] for f in frames]
+        self.keyframes = [[int(f[k]) for k in keyframe_positions(len(f))] for f in frames]
         self.matcher = build_matcher(SIFT, resolve_mask("auto", seq))
         self.images: dict[int, np.ndarray] = {}
         self.inl: dict[tuple[int, int], int] = {}
@@ -300,9 +300,8 @@ def online_rows(val, test, tmp: Path) -> tuple[list[dict], dict]:
     chosen = best_rule(choice)
     no_track = best_rule(choice, lambda c: c["track_nodes"] == 0)
     no_fill = best_rule(choice, lambda c: c["fill"] == 0)
-    default = {k: int(DEFAULT_LOOP[k]) for k in GRID if k not in ("min_matches", "track_matches")}
-    default["min_matches"] = round(DEFAULT_LOOP["match_factor"] * MAPPING["min_matches"])
-    default["track_matches"] = round(DEFAULT_LOOP["track_factor"] * MAPPING["min_matches"])
+    resolved = loop_settings(DEFAULT_LOOP, MAPPING["min_matches"])  # conf/live.yaml's, as live resolves them
+    default = {k: int(resolved[k]) for k in GRID}
     rows = []
     for split, patients in (("val", val), ("test", test)):
         for p in patients:

@@ -73,14 +73,14 @@ class LoopCloser:
         order = np.argsort(-np.asarray(node_scores[:oldest]), kind="stable")[: self.k]
         return out + [(int(a), r + 1) for r, a in enumerate(order) if int(a) not in taken]
 
-    def check(self, frame: int, step: int, candidates: list[tuple[int, int]], inliers) -> list[int]:
-        """Record the checks of one frame (``inliers(old node) -> int``); the old nodes that passed."""
+    def check(self, frame: int, step: int, candidates: list[tuple[int, int]], inliers) -> list[tuple[int, int]]:
+        """Record the checks of one frame (``inliers(old node) -> int``); (old node, inliers) of those that passed."""
         passed = []
         for a, rank in candidates:
             n = int(inliers(a))
             self.open.append([frame, a, n, None, step, rank])
             if n > (self.track_matches if rank == 0 else self.min_matches):
-                passed.append(a)
+                passed.append((a, n))
         return passed
 
     def close(self, node: int | None) -> list[tuple[int, int]]:
@@ -171,7 +171,7 @@ class OnlineMapper:
             checked = self.closer.candidates(result.node_scores, self.filter.n)
             passed = self.closer.check(index, len(self.steps), checked, inliers)
             if passed:
-                seen = max(passed, key=lambda j: next(c[2] for c in reversed(self.closer.open) if c[1] == j))
+                seen = max(passed, key=lambda p: p[1])[0]
         self.steps.append([index, self.num_nodes, None])
         self.builder.add(index, desc, image)
         self._absorb()

@@ -4,7 +4,7 @@ from .build import assemble_map, build_map, reextract
 from .figures import REGION_COLORS, map_figure
 from .mapfile import TopoMap, load_map, node_labels_by_majority, relative_image_paths
 from .matchers import MATCHERS, DiskLightGlueMatcher, LoFTRMatcher, SiftMatcher, build_matcher
-from .nodes import MapBuilder, MapperConfig, Node
+from .nodes import MapBuilder, MapperConfig, Node, keyframe_positions
 from .step import map_canonical, map_sequence, mapper_config, matcher_threshold
 
 __all__ = [
@@ -14,6 +14,7 @@ __all__ = [
     "mapper_config",
     "matcher_threshold",
     "MapBuilder",
+    "keyframe_positions",
     "MapperConfig",
     "Node",
     "build_map",

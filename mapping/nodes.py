@@ -61,6 +61,12 @@ class MapperConfig:
                 raise ColonMapperError(f"mapping.{key}='{getattr(self, key)}': expected {' or '.join(allowed)}")
 
 
+def keyframe_positions(size: int) -> list[int]:
+    """The positions, among a node's ``size`` images, of the keyframes online mapping verifies loop closures
+    against: the first, the middle and the last."""
+    return sorted({0, size // 2, size - 1})
+
+
 class MapBuilder:
     """The node rules over a stream of frames. ``keep_keyframes``: each kept node keeps its first, middle and last
     image (online mapping verifies loop closures against them); otherwise a closed node holds no pixels."""
@@ -91,7 +97,7 @@ class MapBuilder:
         if node is None:
             return
         if self.keep_keyframes and node.images and node.images[0] is not None:
-            node.keyframes = [node.images[k] for k in sorted({0, len(node.images) // 2, len(node.images) - 1})]
+            node.keyframes = [node.images[k] for k in keyframe_positions(len(node.images))]
         node.images = []  # only the open node's images are ever matched: a long video's map holds no pixels
         if len(node.frames) < self.cfg.min_images:
             self.discarded.append(node.frames)
