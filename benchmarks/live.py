@@ -2,9 +2,13 @@
 of 5, for the demo's descriptor (ResNet-18 + GeM, 160 px) and the paper's (ResNet-50 + NetVLAD, 480x640), against the
 offline localize's cost per frame measured in the same run; and the map grown while localizing (loop-closure
 precision and recall against the phantom's ground truth, nodes against the offline mapper, the real-time factor),
-its revisit threshold chosen on the validation patients and measured on the test patients.
+its revisit threshold chosen on the validation patients and measured on the test patients; and the learned loop
+verifier (``loop.verifier``), fitted on training patients' runs, its threshold chosen on the validation patients.
 
-    python benchmarks/live.py [--part latency|r50|online ...]
+    python benchmarks/live.py [--part latency|r50|online ...] [--save-verifier FILE] [--runs DIR]
+
+``--save-verifier FILE`` writes the loop verifier chosen on validation (``loop.verifier=FILE``); ``--runs DIR``
+keeps the online part's live runs there and reuses those already present (same patients, same conf/live.yaml).
 """
 
 from __future__ import annotations
@@ -28,13 +32,21 @@ from _common import RESULTS, patient_difference, patient_resamples, report  # no
 from colonmapper.conf import load_conf  # noqa: E402
 from colonmapper.data import open_sequence, resolve_mask  # noqa: E402
 from colonmapper.evaluation import loop_closure_scores, node_overlap  # noqa: E402
-from colonmapper.localization import live, localize_descriptors, loop_settings, node_scores, replay_loop_closures  # noqa: E402
+from colonmapper.linking import save_verifier  # noqa: E402
+from colonmapper.localization import (  # noqa: E402
+    fit_loop_verifier,
+    live,
+    localize_descriptors,
+    loop_settings,
+    node_scores,
+    replay_loop_closures,
+)
 from colonmapper.mapping import build_matcher, keyframe_positions, load_map, map_sequence  # noqa: E402
 from colonmapper.models import global_descriptors, open_describer  # noqa: E402
 from colonmapper.suite import prepare_cohort  # noqa: E402
 from colonmapper.thresholds import filter_params, resolve_thresholds  # noqa: E402
 
-VAL, TEST = [450, 451, 452, 453], [500, 501, 502]
+TRAIN, VAL, TEST = [460, 461, 462, 463, 464, 465], [450, 451, 452, 453], [500, 501, 502]
 MAPPING = {"n_skip": 0, "min_matches": 10}  # the suite's canonical maps: every frame matched, SIFT at 256 px
 # the loop settings tried on the validation patients (replayed from one run's inliers: the node rules do not depend
 # on them); min_matches and track_matches in inliers at 256 px
@@ -52,7 +64,17 @@ GRID = {
 #: revisit where checks of 2 of 3 frames passed within 1 node of each other at 12 inliers): revisit nodes found per
 #: test patient, as benchmarks/results/live.json had them (the maps are the same: same nodes, same revisits)
 PREVIOUS_FOUND = {500: (12, 35), 501: (12, 28), 502: (23, 34)}
+#: the loop verifier: its L2 strengths (fitted on the training patients' candidates, at conf/live.yaml's rule), and
+#: the candidates, track radius, fill and threshold chosen with it on the validation patients
+VERIFIER_C = [0.1, 1.0, 10.0]
+VERIFIER_GRID = {
+    "candidates": [2, 4],
+    "track_radius": [1, 2],
+    "fill": [0, 4],
+    "threshold": [round(t, 3) for t in np.arange(0.05, 0.951, 0.025)],
+}
 MIN_GAP = 10
+OVERLAP = load_conf("benchmark", "overlap")
 FILTER = load_conf("filter/default")
 SIFT = load_conf("matcher/sift")
 DEFAULT_LOOP = load_conf("live", "loop")
@@ -187,14 +209,20 @@ def wilson_lower(k: int, n: int, z: float = 1.645) -> float | None:
     return (p + z * z / (2 * n) - z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))) / (1 + z * z / n)
 
 
-def online_run(p, tmp: Path, loop: dict | None = None, name: str = "slam") -> dict:
+def online_run(p, tmp: Path, loop: dict | None = None, name: str = "slam", reuse: bool = False) -> dict:
     """``colonmapper live`` growing the map of exploration 0 (every frame, as fast as it goes: its real-time factor is
-    what 10 fps leaves), and the offline mapper on the same frames."""
+    what 10 fps leaves). ``reuse``: a run already in ``tmp`` at the same loop settings is read, not run again."""
     e0 = p.exploration(0)
     out = tmp / f"{name}_{p.seed}"
-    s = live(str(e0), out, {"checkpoint": "phantom", "filter": FILTER, "every": 1, "realtime": False,
-             "reject": str(p.reject), "mapping": MAPPING, "loop": loop or {}, "device": "cpu",
-             "overwrite": True})  # fmt: skip
+    conf = {"checkpoint": "phantom", "filter": FILTER, "every": 1, "realtime": False, "reject": str(p.reject),
+            "mapping": MAPPING, "loop": loop or {}, "device": "cpu", "overwrite": True}  # fmt: skip
+    settings = json.dumps({**conf, "loop": {**DEFAULT_LOOP, **(loop or {})}}, sort_keys=True)
+    if reuse and (out / "settings.json").is_file() and (out / "settings.json").read_text() == settings:
+        s = json.loads((out / "summary.json").read_text())
+    else:
+        (out / "inliers.json").unlink(missing_ok=True)  # a CheckTable's, of the map this run replaces
+        s = live(str(e0), out, conf)
+        (out / "settings.json").write_text(settings)
     return {"summary": s, "map": load_map(out / "map.npz"), "dir": e0}
 
 
@@ -203,8 +231,9 @@ class CheckTable:
     the frames against the map's images, as the filter scores them) and the matcher's inliers of (old node, frame),
     matched on first use (SIFT as live runs it: same mask, the best of the node's three keyframes)."""
 
-    def __init__(self, run: dict):
+    def __init__(self, run: dict, keep: Path | None = None):
         topo, seq = run["map"], open_sequence(run["dir"])
+        self.keep = keep  # a file of the inliers matched so far: read now, written by save()
         self.seq = seq
         model = open_describer("phantom", "cpu")
         _, desc = global_descriptors(model, seq)
@@ -214,6 +243,14 @@ class CheckTable:
         self.matcher = build_matcher(SIFT, resolve_mask("auto", seq))
         self.images: dict[int, np.ndarray] = {}
         self.inl: dict[tuple[int, int], int] = {}
+        if keep is not None and keep.is_file():
+            self.inl = {(int(a), int(f)): int(n) for a, f, n in json.loads(keep.read_text())}
+        for f, a, n, *_ in run["summary"]["loop_candidates"]:  # what the run matched (a replay of it reproduces it)
+            self.inl.setdefault((int(a), int(f)), int(n))
+
+    def save(self) -> None:
+        if self.keep is not None:
+            self.keep.write_text(json.dumps([[a, f, n] for (a, f), n in sorted(self.inl.items())]))
 
     def image(self, frame: int) -> np.ndarray:
         if frame not in self.images:
@@ -231,9 +268,45 @@ class CheckTable:
         return self.inl[key]
 
 
-def replay(run: dict, table: CheckTable, rule: dict) -> list[tuple[int, int]]:
+def replay(run: dict, table: CheckTable, rule: dict, verifier: dict | None = None, evidence: bool = False):
+    """The edges ``rule`` (and ``verifier``) closes on the run's map; ``evidence``: its candidates' evidence too."""
     settings = {**rule, "min_gap": MIN_GAP, "track_slope": DEFAULT_LOOP["track_slope"]}
-    return replay_loop_closures(settings, run["summary"]["loop_steps"], table.node_scores, table.inliers)[0]
+    edges, _, ev = replay_loop_closures(settings, run["summary"]["loop_steps"], table.node_scores, table.inliers,
+                                        verifier)  # fmt: skip
+    return (edges, ev) if evidence else edges
+
+
+def fit_verifiers(runs: dict, tables: dict, train: list[int], rule: dict) -> tuple[dict, dict]:
+    """The loop verifier at each of VERIFIER_C, fitted on the training patients' candidates as ``rule`` meets them
+    (truth: the node overlaps that old node in the ground truth), and what it was fitted on."""
+    evidence, truth = [], []
+    for s in train:
+        _, ev = replay(runs[s], tables[s], rule, evidence=True)
+        ov = runs[s]["node_ov"]
+        evidence += ev
+        truth += [bool(ov[a, b] >= OVERLAP) for b, a, *_ in ev]
+    fits = {c: fit_loop_verifier(evidence, truth, c=c) for c in VERIFIER_C}
+    fingerprint = open_describer("phantom", "cpu").fingerprint  # live warns when a verifier meets another model
+    for v in fits.values():
+        v["fitted_on"].update({"patients": train, "rule": rule, "mapping_min_matches": MAPPING["min_matches"],
+                               "checkpoint": "phantom", "checkpoint_fingerprint": fingerprint})  # fmt: skip
+    return fits, {"candidates": len(truth), "revisits": int(sum(truth)), "patients": train}
+
+
+def choose_verifier(runs: dict, tables: dict, val: list[int], fits: dict, default: dict) -> tuple[dict, list[dict]]:
+    """The verifier fit and the candidates, track radius, fill and threshold of the highest pooled recall at
+    precision >= 0.95 on ``val`` (a tie: the stronger regularisation, fewer checks, the higher threshold)."""
+    tried = []
+    for c, v in fits.items():
+        for cand, radius, fill, thr in itertools.product(*VERIFIER_GRID.values()):
+            rule = {**default, "candidates": cand, "track_radius": radius, "fill": fill}
+            verifier = {**v, "threshold": thr}
+            sc = scores_of(runs, val, {s: replay(runs[s], tables[s], rule, verifier) for s in val})
+            tried.append({"c": c, **rule, "threshold": thr, "edges": sc["edges"], "precision": sc["precision"],
+                          "recall": sc["recall"]})  # fmt: skip
+    ok = [t for t in tried if t["precision"] is not None and t["precision"] >= 0.95]
+    best = max(ok, key=lambda t: (t["recall"], -t["c"], -t["candidates"], -t["track_radius"], t["threshold"]))
+    return best, tried
 
 
 def scores_of(runs: dict, patients: list[int], edges: dict) -> dict:
@@ -244,23 +317,26 @@ def scores_of(runs: dict, patients: list[int], edges: dict) -> dict:
     f, r = sum(x["revisits_found"] for x in sc), sum(x["revisit_nodes"] for x in sc)
     return {"edges": e, "correct": c, "found": f, "revisits": r, "precision": c / e if e else None,
             "recall": f / r if r else None, "per_patient": {s: (x["revisits_found"], x["revisit_nodes"]) for s, x in
-                                                           zip(patients, sc)}}  # fmt: skip
+                                                           zip(patients, sc)},
+            "per_patient_edges": {s: (x["correct"], x["edges"]) for s, x in zip(patients, sc)}}  # fmt: skip
 
 
-def pooled_recall(found: dict, pick) -> float:
-    rev = sum(found[s][1] for s in pick)
-    return sum(found[s][0] for s in pick) / rev if rev else 0.0
+def pooled_share(counts: dict, pick) -> float:
+    """Pooled share over the patients ``pick`` (``counts``: patient -> (hits, of)): recall or precision."""
+    of = sum(counts[s][1] for s in pick)
+    return sum(counts[s][0] for s in pick) / of if of else 0.0
 
 
 def recall_interval(found: dict, samples: int = 1000) -> list[float]:
     """95 % percentile interval of the pooled recall, patients resampled (``found``: patient -> (found, revisits))."""
-    vals = patient_resamples(list(found), lambda pick: pooled_recall(found, pick), samples)
+    vals = patient_resamples(list(found), lambda pick: pooled_share(found, pick), samples)
     return [round(float(v), 3) for v in np.percentile(vals, [2.5, 97.5])]
 
 
-def paired_recall(a: dict, b: dict, samples: int = 1000) -> dict:
-    """Pooled recall of a minus b on the same patients' maps, with a 95 % interval (patients resampled)."""
-    return patient_difference(list(a), lambda pick: pooled_recall(a, pick) - pooled_recall(b, pick), samples)
+def paired_share(a: dict, b: dict, samples: int = 1000) -> dict:
+    """Pooled recall (or precision) of a minus b on the same patients' maps, with a 95 % interval (patients
+    resampled; ``a``, ``b``: patient -> (hits, of))."""
+    return patient_difference(list(a), lambda pick: pooled_share(a, pick) - pooled_share(b, pick), samples)
 
 
 def score_grid(runs: dict, tables: dict, patients: list[int], grid: list[dict]) -> list[dict]:
@@ -281,18 +357,22 @@ def best_rule(choice: list[dict], keep=lambda c: True) -> dict | None:
     return {k: max(ok, key=key)[k] for k in GRID} if ok else None
 
 
-def online_rows(val, test, tmp: Path) -> tuple[list[dict], dict]:
-    runs = {p.seed: online_run(p, tmp) for p in val + test}  # at conf/live.yaml's loop settings
-    for p in val + test:
+def online_rows(train, val, test, tmp: Path, reuse: bool = False, save: Path | None = None) -> tuple[list[dict], dict]:
+    runs = {p.seed: online_run(p, tmp, reuse=reuse) for p in train + val + test}  # at conf/live.yaml's loop settings
+    for p in train + val + test:
         r = runs[p.seed]
-        offline = load_map(map_sequence(str(r["dir"]), tmp / f"offline_{p.seed}", {"checkpoint": "phantom",
-                           "matcher": SIFT, "mapping": MAPPING, "device": "cpu", "overwrite": True})["map"])  # fmt: skip
+        r["node_ov"] = node_overlap(r["map"], r["dir"])
+        if p.seed in {q.seed for q in train}:  # a training patient's run only gives the verifier's candidates
+            continue
+        kept = tmp / f"offline_{p.seed}" / "map.npz"
+        offline = load_map(kept if reuse and kept.is_file() else map_sequence(str(r["dir"]), kept.parent, {
+            "checkpoint": "phantom", "matcher": SIFT, "mapping": MAPPING, "device": "cpu", "overwrite": True})["map"])  # fmt: skip
         r["offline_nodes"] = offline.num_nodes
         r["same_nodes"] = bool(np.array_equal(r["map"].node_ptr, offline.node_ptr)
                                and np.array_equal(r["map"].image_frames, offline.image_frames))  # fmt: skip
-        r["node_ov"] = node_overlap(r["map"], r["dir"])
-    tables = {s: CheckTable(r) for s, r in runs.items()}
-    vseeds, tseeds = [p.seed for p in val], [p.seed for p in test]
+    # with --runs, the inliers matched are kept beside the runs (a run reused keeps its map, so its inliers hold)
+    tables = {s: CheckTable(r, tmp / f"slam_{s}" / "inliers.json" if reuse else None) for s, r in runs.items()}
+    trseeds, vseeds, tseeds = [p.seed for p in train], [p.seed for p in val], [p.seed for p in test]
     grid = [dict(zip(GRID, v)) for v in itertools.product(*GRID.values())]
     grid = [g for g in grid if g["track_nodes"] or (g["track_radius"], g["track_matches"], g["track_frames"],
                                                     g["fill"]) == (1, 8, 1, 0)]  # fmt: skip
@@ -339,11 +419,30 @@ def online_rows(val, test, tmp: Path) -> tuple[list[dict], dict]:
                           "test_edges": t["edges"], "test_precision": t["precision"],
                           "test_precision_lower_95": wilson_lower(t["correct"], t["edges"]),
                           "test_recall": t["recall"], "test_recall_interval_95": recall_interval(t["per_patient"]),
-                          "found": t["per_patient"]}  # fmt: skip
-    base = measured["conf/live.yaml"]["found"]
+                          "found": t["per_patient"], "edges": t["per_patient_edges"]}  # fmt: skip
+    for t in tables.values():
+        t.save()
+    fits, fitted_on = fit_verifiers(runs, tables, trseeds, default)
+    pick, tried = choose_verifier(runs, tables, vseeds, fits, default)
+    verifier = {**fits[pick["c"]], "threshold": pick["threshold"]}
+    v_rule = {k: pick[k] for k in GRID}
+    if save is not None:
+        save_verifier(verifier, save)
+    t = scores_of(runs, tseeds, {s: replay(runs[s], tables[s], v_rule, verifier) for s in tseeds})
+    for table in tables.values():
+        table.save()
+    measured["learned verifier (fitted on train)"] = {
+        "rule": {**v_rule, "c": pick["c"], "threshold": pick["threshold"]}, "val_precision": pick["precision"],
+        "val_recall": pick["recall"], "test_edges": t["edges"], "test_precision": t["precision"],
+        "test_precision_lower_95": wilson_lower(t["correct"], t["edges"]), "test_recall": t["recall"],
+        "test_recall_interval_95": recall_interval(t["per_patient"]), "found": t["per_patient"],
+        "edges": t["per_patient_edges"], "coef": dict(zip(verifier["features"], [round(c, 3) for c in verifier["coef"]])),
+    }  # fmt: skip
+    base, base_edges = measured["conf/live.yaml"]["found"], measured["conf/live.yaml"]["edges"]
     for name, m in measured.items():
         if name != "conf/live.yaml":
-            m["default_minus_this_recall"] = paired_recall(base, m["found"])
+            m["default_minus_this_recall"] = paired_share(base, m["found"])
+            m["default_minus_this_precision"] = paired_share(base_edges, m["edges"])
     pooled = {
         "rules": measured,
         "chosen_on": vseeds,
@@ -351,10 +450,18 @@ def online_rows(val, test, tmp: Path) -> tuple[list[dict], dict]:
         "grid": GRID,
         "settings_tried": len(grid),
         "choice": choice,
+        "verifier": {
+            "fitted_on": fitted_on,
+            "c": VERIFIER_C,
+            "grid": VERIFIER_GRID,
+            "settings_tried": len(tried),
+            "chosen": pick,
+            "choice": tried,
+        },  # fmt: skip
         "previous_rule": {
             "found": PREVIOUS_FOUND,
-            "test_recall": pooled_recall(PREVIOUS_FOUND, tseeds),
-            "default_minus_this_recall": paired_recall(base, PREVIOUS_FOUND),
+            "test_recall": pooled_share(PREVIOUS_FOUND, tseeds),
+            "default_minus_this_recall": paired_share(base, PREVIOUS_FOUND),
         },  # fmt: skip
     }
     return rows, pooled
@@ -364,10 +471,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--part", nargs="*", default=["latency", "busy", "r50", "online"],
                     choices=["latency", "busy", "r50", "online"])  # fmt: skip
+    ap.add_argument("--save-verifier", type=Path, default=None, help="write the loop verifier chosen on validation")
+    ap.add_argument("--runs", type=Path, default=None, help="keep the online runs here and reuse those present")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     conf = load_conf("suite")
     val, test = prepare_cohort(conf, VAL), prepare_cohort(conf, TEST)
+    train = prepare_cohort(conf, TRAIN) if "online" in args.part else []
     old = json.loads((RESULTS / "live.json").read_text()) if (RESULTS / "live.json").is_file() else {}
     keep = [r for r in old.get("rows", []) if r["part"] not in args.part]  # a part not rerun keeps its rows
     rows, extra = list(keep), {k: v for k, v in old.items() if k in ("online",) and "online" not in args.part}
@@ -380,7 +490,9 @@ def main() -> None:
         if "r50" in args.part:
             rows += r50_rows(test[0], tmp)
         if "online" in args.part:
-            r, extra["online"] = online_rows(val, test, tmp)
+            runs_dir = args.runs or tmp
+            runs_dir.mkdir(parents=True, exist_ok=True)
+            r, extra["online"] = online_rows(train, val, test, runs_dir, args.runs is not None, args.save_verifier)
             rows += r
     order = {"latency": 0, "busy": 1, "r50": 2, "online": 3}
     rows.sort(key=lambda r: order[r["part"]])

@@ -190,16 +190,33 @@ def live_extra(d: dict) -> list[str]:
     lines += ["", f"The rule chosen there is {same}. Each on the test patients (pooled; recall interval: patients "
               "resampled; the default minus it: paired, 95 %):", "",
               "| rule | settings | val precision | val recall | test edges | test precision (one-sided 95 % lower) "
-              "| test recall [95 %] | default minus it, test recall |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+              "| test recall [95 %] | default minus it, test recall | default minus it, test precision |",
+              "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for name, m in o["rules"].items():
         if name == "chosen on val" and o["chosen_is_default"]:
             continue  # the defaults' row
         settings = " ".join(f"{k} {v}" for k, v in m["rule"].items())
         lo, hi = m["test_recall_interval_95"]
         diff = _interval(m["default_minus_this_recall"]) if "default_minus_this_recall" in m else ""
+        pdiff = _interval(m["default_minus_this_precision"]) if "default_minus_this_precision" in m else ""
         lines.append(f"| {name} | {settings} | {_cell(m['val_precision'])} | {_cell(m['val_recall'])} | "
                      f"{m['test_edges']} | {_cell(m['test_precision'])} ({_cell(m['test_precision_lower_95'])}) | "
-                     f"{_cell(m['test_recall'])} [{_cell(lo)}, {_cell(hi)}] | {diff} |")  # fmt: skip
+                     f"{_cell(m['test_recall'])} [{_cell(lo)}, {_cell(hi)}] | {diff} | {pdiff} |")  # fmt: skip
+    v = o.get("verifier")
+    if v:
+        f, m = v["fitted_on"], o["rules"]["learned verifier (fitted on train)"]
+        lines += ["", f"The loop verifier (`loop.verifier`): logistic regression over a candidate's evidence, fitted on "
+                  f"training patients {', '.join(map(str, f['patients']))} ({f['candidates']} candidates at "
+                  f"conf/live.yaml's rule, {f['revisits']} of them revisits in the ground truth) at L2 strengths "
+                  f"1/c, c in {v['c']}; c, the candidates, track radius, fill and threshold chosen on the validation "
+                  f"patients ({v['settings_tried']} settings; the 10 of the highest recall at precision >= 0.95):",
+                  ""]  # fmt: skip
+        vk = ["c", "candidates", "track_radius", "fill", "threshold", "edges", "precision", "recall"]
+        vok = [c for c in v["choice"] if c["precision"] is not None and c["precision"] >= 0.95]
+        vok.sort(key=lambda c: (-c["recall"], c["c"], c["candidates"], c["track_radius"], -c["threshold"]))
+        lines += table([{k: c[k] for k in vk} for c in vok[:10]])
+        coef = ", ".join(f"{k} {_cell(c)}" for k, c in m["coef"].items())
+        lines += ["", f"Its coefficients (standardised features): {coef}."]
     prev = o.get("previous_rule")
     if prev:
         lines += ["", f"The previous rule (the filter's answer and the 2 best-scoring old nodes checked a frame, a "

@@ -41,6 +41,9 @@ loop:
   track_slope: -1.0   # old nodes per new node while one revisit gives no direction (-1: the withdrawal)
   fill: 4             # nodes between two revisits at most fill + 1 apart revisit the old nodes between theirs
                       # (0: none). All chosen on validation patients (benchmarks/live.py)
+  verifier: null      # a loop verifier (JSON, benchmarks/live.py --save-verifier; `phantom`: the shipped one, for
+                      # checkpoint=phantom): a node revisits the candidate of the highest probability at its threshold,
+                      # the floors above then only shape its evidence. null: the floors decide (the learned one ties)
 serve: null           # a port: serve the live page on http://127.0.0.1:PORT/
 linger: 0.0           # seconds the page keeps serving after the stream ends
 out: null             # a folder: frames.jsonl, summary.json (and map.npz when it grows); null: JSON lines on stdout

@@ -16,7 +16,17 @@ from .link import (
 )
 from .link import default_conf as link_default_conf  # conf/link.yaml's link block with its matcher
 from .suggest import suggest_links, tiny_image_descriptors
-from .verifier import choose_threshold, fit_verifier, load_verifier, probability, resolve_verifier, save_verifier
+from .verifier import (
+    choose_threshold,
+    fit_logistic,
+    fit_verifier,
+    load_logistic,
+    load_verifier,
+    logistic_probability,
+    probability,
+    resolve_verifier,
+    save_verifier,
+)
 
 __all__ = [
     "add_alignment",
@@ -24,13 +34,16 @@ __all__ = [
     "choose_threshold",
     "cluster_frames",
     "confidence",
+    "fit_logistic",
     "fit_verifier",
     "label",
     "link",
     "link_curve",
     "link_default_conf",
     "link_sequence",
+    "load_logistic",
     "load_verifier",
+    "logistic_probability",
     "pr_figure",
     "probability",
     "resolve_verifier",

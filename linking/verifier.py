@@ -1,5 +1,7 @@
 """A learned link verifier: the probability that two clusters (or a frame and a map node) are one place, from the
 evidence ``link`` gathers for a candidate pair, by logistic regression fitted on training patients' ground truth.
+The logistic part (:func:`fit_logistic`, :func:`logistic_probability`, :func:`load_logistic`) takes any feature
+set: ``live``'s loop verifier (localization/online.py) is the same model over a candidate old node's evidence.
 
 Stored as JSON (its features, their standardisation, the coefficients, and the threshold chosen on validation
 patients): no pickle, readable by anyone, a few hundred bytes beside the checkpoint it was fitted with.
@@ -79,6 +81,64 @@ def pair_features(pair: dict) -> list[float]:
     ]
 
 
+def fit_logistic(
+    x: np.ndarray,
+    truth: np.ndarray,
+    features: tuple[str, ...],
+    kind: tuple[str, int],
+    c: float = 1.0,
+    seed: int = load_conf("common", "seed"),
+    balanced: bool = False,
+    without: tuple[str, ...] = (),
+) -> dict:
+    """Logistic regression of ``truth`` on the rows of ``x`` (one column per name of ``features``; standardised, L2
+    strength ``1/c``), as a JSON-able dict of ``kind`` (format, version). ``balanced`` and ``without``: as
+    :func:`fit_verifier` has them. Its ``threshold`` is 0.5 until :func:`choose_threshold`."""
+    from sklearn.linear_model import LogisticRegression
+
+    x, y = np.asarray(x, np.float64).reshape(len(truth), len(features)), np.asarray(truth, bool)
+    if len(x) == 0 or y.all() or not y.any():
+        raise ColonMapperError(f"{kind[0]}: needs linked and unlinked candidates to fit (ground truth of both kinds)")
+    unknown = sorted(set(without) - set(features))
+    if unknown:
+        raise ColonMapperError(f"{kind[0]}: no feature {unknown[0]!r} to leave out (features: {', '.join(features)})")
+    used = np.array([f not in without for f in features])
+    mean, scale = x.mean(0), x.std(0)
+    scale[scale == 0] = 1.0
+    lr = LogisticRegression(C=c, class_weight="balanced" if balanced else None, max_iter=1000, random_state=seed)
+    lr.fit(((x - mean) / scale)[:, used], y)
+    coef = np.zeros(len(features))
+    coef[used] = lr.coef_[0]
+    return {
+        "format": kind[0],
+        "version": kind[1],
+        "features": list(features),
+        "mean": mean.tolist(),
+        "scale": scale.tolist(),
+        "coef": coef.tolist(),
+        "intercept": float(lr.intercept_[0]),
+        "threshold": 0.5,
+        "fitted_on": {
+            "pairs": int(len(y)),
+            "links": int(y.sum()),
+            "c": float(c),
+            "balanced": bool(balanced),
+            "without": list(without),
+        },
+    }
+
+
+def logistic_probability(verifier: dict, x: np.ndarray) -> np.ndarray:
+    """p(true) of each row of ``x`` (the verifier's features as columns)."""
+    x = np.asarray(x, np.float64).reshape(-1, len(verifier["coef"]))
+    if not len(x):
+        return np.zeros(0)
+    z = ((x - np.asarray(verifier["mean"])) / np.asarray(verifier["scale"])) @ np.asarray(verifier["coef"])
+    from scipy.special import expit  # the logistic function without overflow for rows far from the boundary
+
+    return expit(z + float(verifier["intercept"]))
+
+
 def fit_verifier(
     pairs: list[dict],
     truth: np.ndarray,
@@ -95,52 +155,13 @@ def fit_verifier(
     patients it kept a fifth of the links against two fifths calibrated: benchmarks/link_verifier.py).
     ``without``: features left out of the fit (coefficients 0), to measure what they add. Returns the verifier as
     a JSON-able dict, its ``threshold`` 0.5 until :func:`choose_threshold`."""
-    from sklearn.linear_model import LogisticRegression
-
     x = np.array([pair_features(p) for p in pairs], np.float64)
-    y = np.asarray(truth, bool)
-    if len(x) == 0 or y.all() or not y.any():
-        raise ColonMapperError("fit_verifier: needs linked and unlinked pairs (ground truth of both kinds)")
-    unknown = sorted(set(without) - set(FEATURES))
-    if unknown:
-        raise ColonMapperError(
-            f"fit_verifier: no feature {unknown[0]!r} to leave out (features: {', '.join(FEATURES)})"
-        )
-    used = np.array([f not in without for f in FEATURES])
-    mean, scale = x.mean(0), x.std(0)
-    scale[scale == 0] = 1.0
-    lr = LogisticRegression(C=c, class_weight="balanced" if balanced else None, max_iter=1000, random_state=seed)
-    lr.fit(((x - mean) / scale)[:, used], y)
-    coef = np.zeros(len(FEATURES))
-    coef[used] = lr.coef_[0]
-    return {
-        "format": FORMAT,
-        "version": VERSION,
-        "features": list(FEATURES),
-        "mean": mean.tolist(),
-        "scale": scale.tolist(),
-        "coef": coef.tolist(),
-        "intercept": float(lr.intercept_[0]),
-        "threshold": 0.5,
-        "fitted_on": {
-            "pairs": int(len(y)),
-            "links": int(y.sum()),
-            "c": float(c),
-            "balanced": bool(balanced),
-            "without": list(without),
-        },
-    }
+    return fit_logistic(x, truth, FEATURES, (FORMAT, VERSION), c, seed, balanced, without)
 
 
 def probability(verifier: dict, pairs: list[dict]) -> np.ndarray:
     """p(one place) of each pair."""
-    if not pairs:
-        return np.zeros(0)
-    x = np.array([pair_features(p) for p in pairs], np.float64)
-    z = ((x - np.asarray(verifier["mean"])) / np.asarray(verifier["scale"])) @ np.asarray(verifier["coef"])
-    from scipy.special import expit  # the logistic function without overflow for pairs far from the boundary
-
-    return expit(z + float(verifier["intercept"]))
+    return logistic_probability(verifier, np.array([pair_features(p) for p in pairs], np.float64))
 
 
 def choose_threshold(scores: np.ndarray, truth: np.ndarray, precision: float) -> tuple[float, float]:
@@ -162,20 +183,20 @@ def save_verifier(verifier: dict, path: str | Path) -> Path:
     return write_json_atomic(path, verifier)
 
 
-def load_verifier(path: str | Path) -> dict:
-    """A verifier JSON, checked: its format and version, and the features this code computes."""
+def load_logistic(path: str | Path, kind: tuple[str, int], features: tuple[str, ...], what: str) -> dict:
+    """A verifier JSON of ``kind`` (format, version), checked: its features are ``features``, its numbers whole."""
     path = Path(path)
     try:
         v = json.loads(path.read_text())
     except (OSError, ValueError) as e:
-        raise ColonMapperError(f"{path}: not a link verifier ({e})") from None
-    if not isinstance(v, dict) or v.get("format") != FORMAT:
-        raise ColonMapperError(f"{path}: not a link verifier (format is not {FORMAT!r})")
-    if v.get("version") != VERSION:
-        raise ColonMapperError(f"{path}: link verifier version {v.get('version')}, this colonmapper reads {VERSION}")
-    if list(v.get("features", [])) != list(FEATURES):
-        raise ColonMapperError(f"{path}: its features {v.get('features')} are not this colonmapper's {list(FEATURES)}")
-    n = len(FEATURES)
+        raise ColonMapperError(f"{path}: not a {what} ({e})") from None
+    if not isinstance(v, dict) or v.get("format") != kind[0]:
+        raise ColonMapperError(f"{path}: not a {what} (format is not {kind[0]!r})")
+    if v.get("version") != kind[1]:
+        raise ColonMapperError(f"{path}: {what} version {v.get('version')}, this colonmapper reads {kind[1]}")
+    if list(v.get("features", [])) != list(features):
+        raise ColonMapperError(f"{path}: its features {v.get('features')} are not this colonmapper's {list(features)}")
+    n = len(features)
     if any(len(v.get(k, [])) != n for k in ("mean", "scale", "coef")):
         raise ColonMapperError(f"{path}: mean, scale and coef must each hold {n} numbers")
     if not 0.0 <= float(v.get("threshold", -1)) <= 1.0:
@@ -183,9 +204,16 @@ def load_verifier(path: str | Path) -> dict:
     return v
 
 
-def resolve_verifier(name: str | Path) -> Path:
-    """The verifier file ``link.verifier`` names, refused in one line when it is not there."""
+def load_verifier(path: str | Path) -> dict:
+    """A link verifier JSON, checked: its format and version, and the features this code computes."""
+    return load_logistic(path, (FORMAT, VERSION), FEATURES, "link verifier")
+
+
+def resolve_verifier(
+    name: str | Path, option: str = "link.verifier", what: str = "link verifier", fitted_by: str = "fit_verifier"
+) -> Path:
+    """The verifier file ``option`` names, refused in one line when it is not there."""
     path = Path(name)
     if not path.is_file():
-        raise ColonMapperError(f"{path}: link verifier not found (link.verifier=FILE.json, fitted by fit_verifier)")
+        raise ColonMapperError(f"{path}: {what} not found ({option}=FILE.json, fitted by {fitted_by})")
     return path

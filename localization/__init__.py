@@ -17,14 +17,24 @@ from .bayes import (
     single_image_rejected,
 )
 from .live import live
-from .online import LoopCloser, loop_settings, replay_loop_closures
+from .online import (
+    LOOP_FEATURES,
+    LoopCloser,
+    fit_loop_verifier,
+    load_loop_verifier,
+    loop_settings,
+    replay_loop_closures,
+)
 from .run import METHODS, evaluate_localization, localize_descriptors, method_rejected, write_outputs
 from .step import localize
 from .viewer import write_viewer
 
 __all__ = [
     "live",
+    "LOOP_FEATURES",
     "LoopCloser",
+    "fit_loop_verifier",
+    "load_loop_verifier",
     "loop_settings",
     "replay_loop_closures",
     "FILTER_DEFAULTS",

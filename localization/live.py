@@ -35,7 +35,7 @@ from colonmapper.thresholds import filter_params, resolve_thresholds
 
 from .bayes import FILTER_DEFAULTS, BayesFilter, initial_belief
 from .live_page import LivePage
-from .online import OnlineMapper, loop_settings
+from .online import OnlineMapper, load_loop_verifier, loop_settings
 from .stream import FrameSlot, StreamFrame, StreamSource, check_frame, open_source, play
 
 __all__ = ["FrameSlot", "StreamFrame", "StreamSource", "live", "loop_settings", "open_source"]
@@ -78,9 +78,9 @@ def _belief_strip(posterior: np.ndarray, bins: int = 400) -> list[float]:
     return [round(float(v), 4) for v in np.maximum.reduceat(posterior, edges[:-1])]
 
 
-def open_localizer(c: dict, model, topomap, stream: StreamSource, frame_labels: dict):
+def open_localizer(c: dict, model, topomap, stream: StreamSource, frame_labels: dict, verifier: dict | None = None):
     """The filter's parameters and what answers each frame: the map's Bayes filter, or, without a map, the online
-    mapper (its node rules resolved as ``map`` resolves them)."""
+    mapper (its node rules resolved as ``map`` resolves them; ``verifier``: its loop verifier)."""
     th = resolve_thresholds(getattr(model, "thresholds", None), model.config["aggregation"], str(c["thresholds"]))
     try:
         params = filter_params(th, c["filter"])  # a transition fit the checkpoint lacks is refused here
@@ -98,7 +98,13 @@ def open_localizer(c: dict, model, topomap, stream: StreamSource, frame_labels: 
     # a revisit is confirmed by more inliers than a node's next image needs (chosen on validation patients:
     # benchmarks/live.py)
     loop = loop_settings(c["loop"], config.min_matches)
-    return OnlineMapper(matcher, config, reject_desc, params, frame_labels, loop), params
+    fitted = (verifier or {}).get("fitted_on", {})
+    if fitted.get("checkpoint_fingerprint") not in (None, model.fingerprint):
+        logger.warning("loop.verifier was fitted with another checkpoint: its descriptor scores may not carry over")
+    if fitted.get("mapping_min_matches") not in (None, config.min_matches):
+        logger.warning("loop.verifier was fitted at mapping.min_matches %s (this run %d): its inlier counts may not "
+                       "carry over", fitted["mapping_min_matches"], config.min_matches)  # fmt: skip
+    return OnlineMapper(matcher, config, reject_desc, params, frame_labels, loop, verifier), params
 
 
 def run_stream(c: dict, model, stream: StreamSource, localizer, emit, sink, page) -> tuple[StreamRun, FrameSlot]:
@@ -229,6 +235,11 @@ def live(
     initial = (c["filter"] or {}).get("initial", FILTER_DEFAULTS["initial"])
     if c["map"] is None and initial != FILTER_DEFAULTS["initial"]:
         raise ColonMapperError(f"{source}: filter.initial={initial}: a map grown on the stream starts empty; give map=")
+    verifier = c["loop"].get("verifier")
+    if verifier and not isinstance(verifier, dict):  # read and checked before any work
+        if c["map"] is not None:
+            raise ColonMapperError(f"loop.verifier={verifier}: it decides a grown map's loop closures; leave map= out")
+        verifier = load_loop_verifier(verifier)
     overwrite = bool(c["overwrite"])
     out = prepare_output_dir(out, ["summary.json", "frames.jsonl", "map.npz"], overwrite) if out is not None else None
     model = open_describer(str(c["checkpoint"]), c["device"])
@@ -239,7 +250,7 @@ def live(
         if stream.sequence is None:
             raise ColonMapperError(f"labels={c['labels']}: a camera stream has no frame numbers to label")
         frame_labels = load_frame_labels(c["labels"], stream.sequence.frame_ids)
-    localizer, params = open_localizer(c, model, topomap, stream, frame_labels)
+    localizer, params = open_localizer(c, model, topomap, stream, frame_labels, verifier or None)
     page = LivePage(c["serve"], topomap) if c["serve"] else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)

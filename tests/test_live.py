@@ -102,9 +102,9 @@ def test_the_slot_holds_one_frame():
     assert slot.get(1.0, "s") is None
 
 
-def _replayed(summary: dict, args: list[str]) -> list[tuple[int, int]]:
-    """A run's loop closures replayed from its own records (the inliers it measured, the descriptor ranks it saw) at
-    the ``loop.*`` settings it ran with."""
+def _replayed(summary: dict, args: list[str], verifier: dict | None = None, evidence: bool = False):
+    """A run's loop closures replayed from its own records (the inliers it measured, the descriptor scores it saw)
+    at the ``loop.*`` settings it ran with (``evidence``: and its candidates' evidence)."""
     import yaml
 
     from colonmapper.conf import load_conf
@@ -113,20 +113,26 @@ def _replayed(summary: dict, args: list[str]) -> list[tuple[int, int]]:
     block = load_conf("live", "loop")
     block.update({k.removeprefix("loop."): yaml.safe_load(v) for k, v in (a.split("=", 1) for a in args)})
     measured = {(c[1], c[0]): c[2] for c in summary["loop_candidates"]}
-    ranks = {(c[0], c[1]): c[5] for c in summary["loop_candidates"] if c[5] > 0}
+    seen = {(c[0], c[1]): c[6] for c in summary["loop_candidates"]}
 
-    def scores(frame: int, closed: int) -> np.ndarray:  # the nodes the run scored best, in its order
-        return np.array([10.0 - ranks[(frame, j)] if (frame, j) in ranks else 0.0 for j in range(closed)])
+    # the scores of every node a frame checked: they hold its best scores, so the replay ranks as the run did
+    def scores(frame: int, closed: int) -> np.ndarray:
+        return np.array([seen.get((frame, j), -np.inf) for j in range(closed)])
 
     # a node the track predicted was checked once, as rank 0: what the replay may check besides it never passed
     inliers = lambda j, f: measured.get((j, f), 0)  # noqa: E731
     # the floors as the run resolved them (from mapping.min_matches where null)
     rule = {**loop_settings(block, 1), "min_matches": summary["loop_min_matches"],
             "track_matches": summary["loop_track_matches"]}  # fmt: skip
-    return sorted(replay_loop_closures(rule, summary["loop_steps"], scores, inliers)[0])
+    edges, _, ev = replay_loop_closures(rule, summary["loop_steps"], scores, inliers, verifier)
+    return (sorted(edges), ev) if evidence else sorted(edges)
 
 
 def test_growing_the_map_matches_the_offline_mapper_and_closes_loops(ws, tmp_path):
+    from colonmapper.evaluation import node_overlap
+    from colonmapper.linking import save_verifier
+    from colonmapper.localization import fit_loop_verifier
+
     out = tmp_path / "slam"
     plain = ["loop.min_gap=5", "loop.min_matches=10", "loop.candidates=2", "loop.frames=1", "loop.track_nodes=0",
              "loop.fill=0"]  # fmt: skip
@@ -154,19 +160,30 @@ def test_growing_the_map_matches_the_offline_mapper_and_closes_loops(ws, tmp_pat
     # one step a frame, each with the nodes closed when it was checked and the node it joined
     assert [s[0] for s in summary["loop_steps"]] == [r["frame"] for r in recs]
     assert {c[1] for c in summary["loop_candidates"]} and {c[5] for c in summary["loop_candidates"]} == {1, 2}
+    assert summary["loop_verifier"] is None and all(isinstance(c[6], float) for c in summary["loop_candidates"])
     # the run's edges are a replay of its own checks (benchmarks/live.py scores other settings so)
-    assert _replayed(summary, plain) == sorted(loops)
-    # the track: once a revisit is found, the old nodes it predicts are checked too (rank 0), at a lower floor
+    replayed, evidence = _replayed(summary, plain, evidence=True)
+    assert replayed == sorted(loops)
+    # a loop verifier fitted on this run's candidates (truth: the ground truth's node overlap), as
+    # benchmarks/live.py fits one on training patients, then deciding a run with the track
+    ov = node_overlap(grown, ws["e0"])
+    truth = [bool(ov[a, b] >= 0.5) for b, a, *_ in evidence]
+    assert 0 < sum(truth) < len(truth)
+    verifier = save_verifier(fit_loop_verifier(evidence, truth), tmp_path / "loop_verifier.json")
     tracked = [*plain[:3], "loop.frames=2", "loop.track_nodes=6", "loop.track_radius=1", "loop.fill=2"]
     assert main(["live", "checkpoint=phantom", f"source={ws['e0']}", "every=1", "realtime=false", "mapping.n_skip=0",
-                 "mapping.min_matches=6", *tracked, f"out={tmp_path / 'track'}", "device=cpu"]) == 0  # fmt: skip
+                 "mapping.min_matches=6", *tracked, f"loop.verifier={verifier}", f"out={tmp_path / 'track'}",
+                 "device=cpu"]) == 0  # fmt: skip
     t_summary = json.loads((tmp_path / "track" / "summary.json").read_text())
     t_loops = [tuple(e) for e in load_map(tmp_path / "track" / "map.npz").params["loop_closures"]]
-    assert t_summary["loop_track_matches"] == 6 and t_loops  # track_factor 1 x mapping.min_matches
+    assert t_summary["loop_verifier"]["threshold"] == 0.5 and t_loops
+    # the track: once a revisit is found, the old nodes it predicts are checked too (rank 0)
     first = min(s for s, (_, closed, joined) in enumerate(t_summary["loop_steps"]) if joined in {b for _, b in t_loops})
     tracked_checks = [c for c in t_summary["loop_candidates"] if c[5] == 0]
     assert tracked_checks and all(c[4] > first for c in tracked_checks)  # the track starts at the first revisit
-    assert _replayed(t_summary, tracked) == sorted(t_loops)
+    loaded = json.loads(verifier.read_text())
+    assert _replayed(t_summary, tracked, loaded) == sorted(t_loops)
+    assert _replayed(t_summary, tracked) != sorted(t_loops)  # the verifier decided, not the floors
     t_scores = loop_closure_scores(load_map(tmp_path / "track" / "map.npz"), t_loops, ws["e0"], min_gap=5)
     assert t_scores["precision"] >= 0.9
 
@@ -390,3 +407,76 @@ def test_a_bad_loop_setting_is_refused(tmp_path, ws, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "loop.track_slope" in err[0], err
     assert not (tmp_path / "o" / "frames.jsonl").exists()
+
+
+def test_a_candidates_evidence_and_a_verifier_that_decides():
+    from colonmapper.localization import LOOP_FEATURES, LoopCloser
+
+    closer = LoopCloser(RULE)
+    closer.revisits = [(18, 6)]  # node 20 is predicted at old node 4 (the withdrawal: 2 nodes back)
+    # three frames of node 20: old node 4 predicted (rank 0) in each, old node 9 scored (rank 1) once
+    closer.check(100, 0, [(4, 0), (9, 1)], {4: 12, 9: 40}.get, np.arange(30) / 30)
+    closer.check(101, 1, [(4, 0)], {4: 8}.get, np.arange(30) / 30)
+    closer.check(102, 2, [(4, 0)], {4: 3}.get, np.arange(30) / 30)
+    f = {a: dict(zip(LOOP_FEATURES, v)) for a, v in closer.candidate_features(20, closer.open).items()}
+    assert f[4]["inliers_best"] == pytest.approx(np.log1p(12)) and f[4]["inliers_second"] == pytest.approx(np.log1p(8))
+    assert f[4]["passes"] == pytest.approx(np.log1p(1)) and f[4]["passes_floor"] == pytest.approx(np.log1p(2))
+    assert (f[4]["share"], f[4]["predicted"], f[4]["track_distance"], f[4]["tracking"]) == (1.0, 1.0, 0.0, 1.0)
+    assert f[4]["rank"] == pytest.approx(np.log1p(3)) and f[4]["score"] == pytest.approx(4 / 30, abs=1e-6)
+    assert f[9]["share"] == pytest.approx(1 / 3) and f[9]["rank"] == pytest.approx(np.log1p(1))
+    assert f[9]["track_distance"] == 5 and f[9]["size"] == pytest.approx(np.log1p(3))
+    # the floors: old node 9 passed in one frame of the two needed; 4 passed its track floor (6) twice (and node 19,
+    # between two revisits, is filled in)
+    assert closer.close(20) == [(5, 19), (4, 20)]
+    # a verifier that weighs only the best inliers: 9's 40 beat 4's 12 (its threshold: both clear it)
+    n = len(LOOP_FEATURES)
+    verifier = {"mean": [0.0] * n, "scale": [1.0] * n, "coef": [1.0] + [0.0] * (n - 1), "intercept": -3.0,
+                "threshold": 0.5}  # fmt: skip
+    closer = LoopCloser(RULE, verifier)
+    closer.check(100, 0, [(4, 1), (9, 2)], {4: 12, 9: 40}.get)
+    assert closer.close(20) == [(9, 20)]
+    p9 = 1 / (1 + np.exp(3 - np.log1p(40)))
+    assert [e[:2] for e in closer.evidence] == [(20, 4), (20, 9)] and closer.evidence[1][3] == pytest.approx(p9)
+    closer.verifier = {**verifier, "threshold": 0.99}  # neither reaches it: no revisit
+    closer.check(101, 1, [(4, 1), (9, 2)], {4: 12, 9: 40}.get)
+    assert closer.close(21) == []
+
+
+def test_a_loop_verifier_file_is_checked_before_any_work(tmp_path, ws, capsys):
+    from colonmapper.linking import save_verifier
+    from colonmapper.localization import LOOP_FEATURES, fit_loop_verifier, load_loop_verifier
+
+    rng = np.random.default_rng(0)
+    evidence = [(20, a, list(rng.normal(size=len(LOOP_FEATURES)) + (a % 2)), None) for a in range(40)]
+    v = fit_loop_verifier(evidence, [a % 2 == 1 for a in range(40)])
+    path = save_verifier(v, tmp_path / "v.json")
+    assert load_loop_verifier(path)["coef"] == v["coef"] and v["format"] == "colonmapper-loop-verifier"
+    link_like = save_verifier({**v, "format": "colonmapper-link-verifier"}, tmp_path / "link.json")
+    for name, message in ((tmp_path / "none.json", "loop verifier not found"), (link_like, "not a loop verifier")):
+        code = main(["live", "checkpoint=phantom", f"source={ws['e0']}", f"loop.verifier={name}",
+                     f"out={tmp_path / 'o'}", "device=cpu"])  # fmt: skip
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and message in err[0] and str(name) in err[0], err
+    code = main(["live", "checkpoint=phantom", f"source={ws['e1']}", f"map={ws['map']}", f"loop.verifier={path}",
+                 "device=cpu"])  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "leave map= out" in err[0], err
+    assert not (tmp_path / "o").exists()
+    # fitted with another model: the run goes on, and says so
+    other = save_verifier({**v, "fitted_on": {**v["fitted_on"], "checkpoint_fingerprint": "another"}}, tmp_path / "x")
+    assert main(["live", "checkpoint=phantom", f"source={ws['e0']}", f"loop.verifier={other}", "max_frames=3",
+                 "realtime=false", f"out={tmp_path / 'o'}", "device=cpu"]) == 0  # fmt: skip
+    assert "fitted with another checkpoint" in capsys.readouterr().err
+
+
+def test_the_shipped_loop_verifier_is_fitted_on_training_patients_for_the_shipped_backbone():
+    from colonmapper.conf import load_conf
+    from colonmapper.localization import load_loop_verifier
+    from colonmapper.models import open_describer
+
+    v = load_loop_verifier("phantom")
+    cohort = load_conf("suite", "cohort")
+    held_out = set(cohort["test_seeds"]) | set(cohort["val_seeds"]) | {452, 453}  # benchmarks/live.py's val too
+    assert v["fitted_on"]["patients"] and not set(v["fitted_on"]["patients"]) & held_out
+    assert v["fitted_on"]["checkpoint_fingerprint"] == open_describer("phantom", "cpu").fingerprint
+    assert 0 < v["threshold"] < 1 and v["fitted_on"]["mapping_min_matches"] == cohort["min_matches"]
