@@ -359,10 +359,11 @@ def best_rule(choice: list[dict], keep=lambda c: True) -> dict | None:
 
 def online_rows(train, val, test, tmp: Path, reuse: bool = False, save: Path | None = None) -> tuple[list[dict], dict]:
     runs = {p.seed: online_run(p, tmp, reuse=reuse) for p in train + val + test}  # at conf/live.yaml's loop settings
+    trseeds, vseeds, tseeds = [p.seed for p in train], [p.seed for p in val], [p.seed for p in test]
     for p in train + val + test:
         r = runs[p.seed]
         r["node_ov"] = node_overlap(r["map"], r["dir"])
-        if p.seed in {q.seed for q in train}:  # a training patient's run only gives the verifier's candidates
+        if p.seed in trseeds:  # a training patient's run only gives the verifier's candidates
             continue
         kept = tmp / f"offline_{p.seed}" / "map.npz"
         offline = load_map(kept if reuse and kept.is_file() else map_sequence(str(r["dir"]), kept.parent, {
@@ -372,7 +373,6 @@ def online_rows(train, val, test, tmp: Path, reuse: bool = False, save: Path | N
                                and np.array_equal(r["map"].image_frames, offline.image_frames))  # fmt: skip
     # with --runs, the inliers matched are kept beside the runs (a run reused keeps its map, so its inliers hold)
     tables = {s: CheckTable(r, tmp / f"slam_{s}" / "inliers.json" if reuse else None) for s, r in runs.items()}
-    trseeds, vseeds, tseeds = [p.seed for p in train], [p.seed for p in val], [p.seed for p in test]
     grid = [dict(zip(GRID, v)) for v in itertools.product(*GRID.values())]
     grid = [g for g in grid if g["track_nodes"] or (g["track_radius"], g["track_matches"], g["track_frames"],
                                                     g["fill"]) == (1, 8, 1, 0)]  # fmt: skip
@@ -420,8 +420,6 @@ def online_rows(train, val, test, tmp: Path, reuse: bool = False, save: Path | N
                           "test_precision_lower_95": wilson_lower(t["correct"], t["edges"]),
                           "test_recall": t["recall"], "test_recall_interval_95": recall_interval(t["per_patient"]),
                           "found": t["per_patient"], "edges": t["per_patient_edges"]}  # fmt: skip
-    for t in tables.values():
-        t.save()
     fits, fitted_on = fit_verifiers(runs, tables, trseeds, default)
     pick, tried = choose_verifier(runs, tables, vseeds, fits, default)
     verifier = {**fits[pick["c"]], "threshold": pick["threshold"]}

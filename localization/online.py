@@ -11,6 +11,7 @@ import numpy as np
 
 from colonmapper.linking import fit_logistic, load_logistic, logistic_probability, resolve_verifier
 from colonmapper.mapping import MapBuilder, MapperConfig, assemble_map, node_labels_by_majority
+from colonmapper.models import shipped_file
 
 from .bayes import BayesFilter
 
@@ -134,7 +135,7 @@ class LoopCloser:
         for a, cs in by_old.items():
             n = sorted((c[2] for c in cs), reverse=True)
             scored = [c[5] for c in cs if c[5] > 0]
-            scores = [c[6] for c in cs if len(c) > 6 and c[6] is not None]
+            scores = [c[6] for c in cs if c[6] is not None]
             out[a] = [
                 math.log1p(n[0]),
                 math.log1p(n[1] if len(n) > 1 else 0),
@@ -217,17 +218,14 @@ def fit_loop_verifier(evidence: list[tuple], truth, c: float = 1.0, balanced: bo
     """A loop verifier (logistic regression, linking/verifier.py's model) of ``truth`` (one per candidate: does the
     node revisit that old node) on the candidates' evidence (:func:`replay_loop_closures`' third part), fitted on
     training patients; choose its ``threshold`` on validation patients (benchmarks/live.py)."""
-    x = np.array([e[2] for e in evidence], np.float64).reshape(len(evidence), len(LOOP_FEATURES))
-    return fit_logistic(x, truth, LOOP_FEATURES, LOOP_VERIFIER, c=c, balanced=balanced)
+    return fit_logistic([e[2] for e in evidence], truth, LOOP_FEATURES, LOOP_VERIFIER, c=c, balanced=balanced)
 
 
 def load_loop_verifier(name: str | Path) -> dict:
     """The loop verifier ``loop.verifier`` names (a file, or a shipped name: :data:`SHIPPED_LOOP_VERIFIERS`),
     checked (refused in one line: missing, another format)."""
     if str(name) in SHIPPED_LOOP_VERIFIERS:
-        from importlib.resources import files
-
-        name = str(files("colonmapper.models") / "weights" / SHIPPED_LOOP_VERIFIERS[str(name)])
+        name = shipped_file(SHIPPED_LOOP_VERIFIERS[str(name)])
     path = resolve_verifier(name, "loop.verifier", "loop verifier", "benchmarks/live.py --save-verifier")
     return load_logistic(path, LOOP_VERIFIER, LOOP_FEATURES, "loop verifier")
 

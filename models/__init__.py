@@ -35,6 +35,7 @@ _WHERE = {
     "is_onnx": "describer",
     "SHIPPED_WEIGHTS": "store",
     "resolve_checkpoint": "store",
+    "shipped_file": "store",
     "convert_checkpoint": "checkpoint",
     "set_thresholds": "checkpoint",
     "effective_freeze": "networks",

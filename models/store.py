@@ -25,11 +25,16 @@ SHIPPED_WEIGHTS = {
 }
 
 
+def shipped_file(name: str) -> Path:
+    """The path of a file this package ships in ``models/weights`` (checkpoints, the loop verifier)."""
+    return Path(str(files("colonmapper.models") / "weights" / name))
+
+
 def resolve_checkpoint(path: str | Path) -> Path:
     """A checkpoint path, or the file of a shipped name (``phantom``, ``phantom_v2``: :data:`SHIPPED_WEIGHTS`)."""
     name = str(path)
     if name in SHIPPED_WEIGHTS:
-        return Path(str(files("colonmapper.models") / "weights" / SHIPPED_WEIGHTS[name]))
+        return shipped_file(SHIPPED_WEIGHTS[name])
     return Path(path)
 
 
