@@ -2,10 +2,11 @@
 of 5, for the demo's descriptor (ResNet-18 + GeM, 160 px) and the paper's (ResNet-50 + NetVLAD, 480x640), against the
 offline localize's cost per frame measured in the same run; and the map grown while localizing (loop-closure
 precision and recall against the phantom's ground truth, nodes against the offline mapper, the real-time factor),
-its revisit threshold chosen on the validation patients and measured on the test patients; and the learned loop
+its revisit threshold chosen on the validation patients and measured on the test patients; the grown map's cost
+with the describer thread (``pipeline``) against one frame at a time; and the learned loop
 verifier (``loop.verifier``), fitted on training patients' runs, its threshold chosen on the validation patients.
 
-    python benchmarks/live.py [--part latency|r50|online ...] [--save-verifier FILE] [--runs DIR]
+    python benchmarks/live.py [--part latency|busy|r50|pipeline|online ...] [--save-verifier FILE] [--runs DIR]
 
 ``--save-verifier FILE`` writes the loop verifier chosen on validation (``loop.verifier=FILE``); ``--runs DIR``
 keeps the online part's live runs there and reuses those already present (same patients, same conf/live.yaml).
@@ -78,6 +79,7 @@ OVERLAP = load_conf("benchmark", "overlap")
 FILTER = load_conf("filter/default")
 SIFT = load_conf("matcher/sift")
 DEFAULT_LOOP = load_conf("live", "loop")
+PIPELINE = load_conf("live", "pipeline")
 
 
 def write_video(
@@ -209,13 +211,14 @@ def wilson_lower(k: int, n: int, z: float = 1.645) -> float | None:
     return (p + z * z / (2 * n) - z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))) / (1 + z * z / n)
 
 
-def online_run(p, tmp: Path, loop: dict | None = None, name: str = "slam", reuse: bool = False) -> dict:
+def online_run(p, tmp: Path, loop: dict | None = None, name: str = "slam", reuse: bool = False,
+               pipeline: bool = PIPELINE) -> dict:  # fmt: skip
     """``colonmapper live`` growing the map of exploration 0 (every frame, as fast as it goes: its real-time factor is
-    what 10 fps leaves). ``reuse``: a run already in ``tmp`` at the same loop settings is read, not run again."""
+    what 10 fps leaves). ``reuse``: a run already in ``tmp`` at the same settings is read, not run again."""
     e0 = p.exploration(0)
     out = tmp / f"{name}_{p.seed}"
     conf = {"checkpoint": "phantom", "filter": FILTER, "every": 1, "realtime": False, "reject": str(p.reject),
-            "mapping": MAPPING, "loop": loop or {}, "device": "cpu", "overwrite": True}  # fmt: skip
+            "mapping": MAPPING, "loop": loop or {}, "device": "cpu", "overwrite": True, "pipeline": pipeline}  # fmt: skip
     settings = json.dumps({**conf, "loop": {**DEFAULT_LOOP, **(loop or {})}}, sort_keys=True)
     if reuse and (out / "settings.json").is_file() and (out / "settings.json").read_text() == settings:
         s = json.loads((out / "summary.json").read_text())
@@ -224,6 +227,29 @@ def online_run(p, tmp: Path, loop: dict | None = None, name: str = "slam", reuse
         s = live(str(e0), out, conf)
         (out / "settings.json").write_text(settings)
     return {"summary": s, "map": load_map(out / "map.npz"), "dir": e0}
+
+
+def pipeline_rows(patients: list, tmp: Path) -> list[dict]:
+    """The grown map's real-time factor with the describer thread (``pipeline=true``) against one frame at a time,
+    the two runs of a patient back to back (in turn which first: the machine drifts); their answers compared."""
+    rows = []
+    for k, p in enumerate(patients):
+        order = (False, True) if k % 2 == 0 else (True, False)
+        runs = {on: online_run(p, tmp, name=f"pipeline_{on}", pipeline=on) for on in order}
+        frames = {on: (tmp / f"pipeline_{on}_{p.seed}" / "frames.jsonl").read_text().splitlines() for on in order}
+        same = [[json.loads(a)[f] for f in ("frame", "node", "p_sum", "loop", "nodes")] for a in frames[True]] == [
+            [json.loads(b)[f] for f in ("frame", "node", "p_sum", "loop", "nodes")] for b in frames[False]]  # fmt: skip
+        serial, piped = (runs[on]["summary"] for on in (False, True))
+        rows.append({"part": "pipeline", "patient": p.seed, "frames": piped["processed"],
+                     "serial_ms_per_frame": serial["processing_ms_per_frame"],
+                     "pipeline_ms_per_frame": piped["processing_ms_per_frame"],
+                     "serial_realtime_factor_10fps": serial["realtime_factor"],
+                     "pipeline_realtime_factor_10fps": piped["realtime_factor"],
+                     "speedup": serial["processing_ms_per_frame"] / piped["processing_ms_per_frame"],
+                     "same_answers": same, "same_loop_closures": serial["loop_closures"] == piped["loop_closures"],
+                     "first": "pipeline" if order[0] else "serial"})  # fmt: skip
+        print(rows[-1], flush=True)
+    return rows
 
 
 class CheckTable:
@@ -467,8 +493,8 @@ def online_rows(train, val, test, tmp: Path, reuse: bool = False, save: Path | N
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--part", nargs="*", default=["latency", "busy", "r50", "online"],
-                    choices=["latency", "busy", "r50", "online"])  # fmt: skip
+    ap.add_argument("--part", nargs="*", default=["latency", "busy", "r50", "pipeline", "online"],
+                    choices=["latency", "busy", "r50", "pipeline", "online"])  # fmt: skip
     ap.add_argument("--save-verifier", type=Path, default=None, help="write the loop verifier chosen on validation")
     ap.add_argument("--runs", type=Path, default=None, help="keep the online runs here and reuse those present")
     args = ap.parse_args()
@@ -487,12 +513,14 @@ def main() -> None:
             rows += busy_rows(test[0], tmp)
         if "r50" in args.part:
             rows += r50_rows(test[0], tmp)
+        if "pipeline" in args.part:
+            rows += pipeline_rows(val + test, tmp)
         if "online" in args.part:
             runs_dir = args.runs or tmp
             runs_dir.mkdir(parents=True, exist_ok=True)
             r, extra["online"] = online_rows(train, val, test, runs_dir, args.runs is not None, args.save_verifier)
             rows += r
-    order = {"latency": 0, "busy": 1, "r50": 2, "online": 3}
+    order = {"latency": 0, "busy": 1, "r50": 2, "pipeline": 3, "online": 4}
     rows.sort(key=lambda r: order[r["part"]])
     report("live", rows, extra)
 

@@ -194,6 +194,7 @@ RULES: dict[str, Rule] = {
     "stall_timeout": F(0, 86400, lo_open=True),
     "max_frames": I(1, null=True),
     "allow_stretch": B(),
+    "pipeline": B(),
     "loop.min_gap": I(1),
     "loop.min_matches": I(0, null=True),
     "loop.match_factor": F(0, lo_open=True),

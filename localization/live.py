@@ -36,7 +36,16 @@ from colonmapper.thresholds import filter_params, resolve_thresholds
 from .bayes import FILTER_DEFAULTS, BayesFilter, initial_belief
 from .live_page import LivePage
 from .online import OnlineMapper, load_loop_verifier, loop_settings
-from .stream import FrameSlot, StreamFrame, StreamSource, check_frame, open_source, play
+from .stream import (
+    DescribedFrame,
+    FrameSlot,
+    StreamFrame,
+    StreamSource,
+    check_frame,
+    describe_ahead,
+    open_source,
+    play,
+)
 
 __all__ = ["FrameSlot", "StreamFrame", "StreamSource", "live", "loop_settings", "open_source"]
 
@@ -107,31 +116,53 @@ def open_localizer(c: dict, model, topomap, stream: StreamSource, frame_labels: 
     return OnlineMapper(matcher, config, reject_desc, params, frame_labels, loop, verifier), params
 
 
-def run_stream(c: dict, model, stream: StreamSource, localizer, emit, sink, page) -> tuple[StreamRun, FrameSlot]:
-    """Play the stream and answer each frame it hands over: a record to ``emit``, ``sink`` and the page."""
+def run_stream(c: dict, model, stream: StreamSource, localizer, emit, sink, page) -> tuple[StreamRun, int]:
+    """Play the stream and answer each frame it hands over: a record to ``emit``, ``sink`` and the page. Returns what
+    the loop measured and the due frames dropped. With ``pipeline``, a describer thread between the reader and this
+    loop describes the next frame while this one is localized."""
     every, realtime, max_frames = int(c["every"]), bool(c["realtime"]), c["max_frames"]
     slot, stop, run = FrameSlot(), threading.Event(), StreamRun()
-    reader = threading.Thread(target=play, args=(stream, every, realtime, slot, stop), daemon=True)
-    first, t_start, restore_threads = None, time.monotonic(), None
+    described = FrameSlot() if c["pipeline"] else None
+    threads = [threading.Thread(target=play, args=(stream, every, realtime, slot, stop), daemon=True)]
+    first, t_start, restore_threads, last_answer = None, time.monotonic(), None, 0.0
+
+    def describe(frame: StreamFrame) -> DescribedFrame:
+        nonlocal first
+        t0 = time.monotonic()
+        first = check_frame(frame.image, first, getattr(model, "input_size", None), stream.name, frame.index,
+                            bool(c["allow_stretch"]))  # fmt: skip
+        return DescribedFrame(frame, global_descriptors(model, frame.image), t0)
+
+    if described is not None:
+        threads.append(threading.Thread(target=describe_ahead, daemon=True,
+                                        args=(slot, described, describe, realtime, stop, float(c["stall_timeout"]),
+                                              stream.name)))  # fmt: skip
+    dropped = lambda: slot.dropped + (described.dropped if described is not None else 0)  # noqa: E731
     if c["threads"] is not None:  # the stream's describing runs on this many cores; restored when the stream ends
         import torch
 
         restore_threads = torch.get_num_threads()
         torch.set_num_threads(int(c["threads"]))
-    reader.start()
+    for t in threads:
+        t.start()
     try:
         while max_frames is None or run.records < max_frames:
-            frame = slot.get(float(c["stall_timeout"]), stream.name)
-            if frame is None:
+            if described is not None:  # the describer reports a stalled source itself
+                item = described.get(None, stream.name)
+            else:
+                frame = slot.get(float(c["stall_timeout"]), stream.name)
+                item = None if frame is None else describe(frame)
+            if item is None:
                 break
-            t0 = time.monotonic()
-            first = check_frame(frame.image, first, getattr(model, "input_size", None), stream.name, frame.index,
-                                bool(c["allow_stretch"]))  # fmt: skip
-            r, region, extra = localizer.locate(frame.index, global_descriptors(model, frame.image), frame.image)
+            frame = item.frame
+            r, region, extra = localizer.locate(frame.index, item.desc, frame.image)
             answer = time.monotonic()
-            run.busy += answer - t0
+            # busy from when this answer's work could begin (its describing, or the previous answer, if later): with
+            # the pipeline, what the stream needs of the machine per frame, not each frame's own latency
+            run.busy += answer - max(item.started, last_answer)
+            last_answer = answer
             run.latencies.append((answer - frame.capture) * 1000)
-            rec = frame_record(frame, r, region, t_start, answer, run.latencies[-1], slot.dropped) | extra
+            rec = frame_record(frame, r, region, t_start, answer, run.latencies[-1], dropped()) | extra
             run.records += 1
             if emit is not None:
                 emit(rec)
@@ -147,13 +178,14 @@ def run_stream(c: dict, model, stream: StreamSource, localizer, emit, sink, page
         run.error = e
     finally:
         stop.set()
+        for t in threads:
+            t.join(timeout=5)
         if restore_threads is not None:  # a library caller's own thread count is theirs, whatever happened
             torch.set_num_threads(restore_threads)
-        reader.join(timeout=5)
         if sink is not None:
             sink.close()
     run.wall = time.monotonic() - t_start
-    return run, slot
+    return run, dropped()
 
 
 def frame_record(frame: StreamFrame, r, region, t_start: float, answer: float, latency: float, dropped: int) -> dict:
@@ -257,13 +289,13 @@ def live(
     # written beside, renamed into place at the end: a run that fails leaves the previous frames.jsonl whole
     partial = out / ".frames.jsonl.partial" if out is not None else None
     sink = partial.open("w") if partial is not None else None
-    run, slot = run_stream(c, model, stream, localizer, emit, sink, page)
-    summary = stream_summary(c, stream, run, slot.dropped, params)
+    run, dropped = run_stream(c, model, stream, localizer, emit, sink, page)
+    summary = stream_summary(c, stream, run, dropped, params)
     if summary["drop_rate"] > float(c["warn_drop_rate"]) and bool(c["realtime"]):
         logger.warning(
             "%s: %.0f%% of due frames were dropped (%d of %d; %.0f ms a frame): the localizer fell behind the "
             "stream; close other programs, raise every=, or describe with a smaller model.input_size",
-            stream.name, 100 * summary["drop_rate"], slot.dropped, summary["due"],
+            stream.name, 100 * summary["drop_rate"], dropped, summary["due"],
             summary["processing_ms_per_frame"] or 0,
         )  # fmt: skip
     localizer.close(summary, out, stream.sequence, model.fingerprint)

@@ -58,12 +58,13 @@ class FrameSlot:
             self._done, self._error = True, error
             self._cond.notify_all()
 
-    def get(self, timeout: float, source: str) -> StreamFrame | None:
-        """The next frame; None at the end of the stream; the reader's error once its frames are taken."""
-        deadline = time.monotonic() + timeout
+    def get(self, timeout: float | None, source: str) -> StreamFrame | None:
+        """The next frame; None at the end of the stream; the reader's error once its frames are taken.
+        ``timeout`` None: wait as long as the writer, which then reports its own stall, runs."""
+        deadline = None if timeout is None else time.monotonic() + timeout
         with self._cond:
             while self._frame is None and not self._done:
-                left = deadline - time.monotonic()
+                left = 0.5 if deadline is None else deadline - time.monotonic()
                 if left <= 0:
                     raise ColonMapperError(f"{source}: no frame for {timeout:g} s: the source stalled (stall_timeout)")
                 self._cond.wait(left)
@@ -178,6 +179,38 @@ def play(source: StreamSource, every: int, realtime: bool, slot: FrameSlot, stop
         slot.finish()
     except BaseException as e:  # handed to the localizer, which reports it
         slot.finish(e)
+
+
+@dataclass
+class DescribedFrame:
+    """A frame and its global descriptor, with when describing it began (monotonic seconds)."""
+
+    frame: StreamFrame
+    desc: np.ndarray
+    started: float
+
+
+def describe_ahead(
+    frames: FrameSlot,
+    described: FrameSlot,
+    describe: Callable[[StreamFrame], DescribedFrame],
+    realtime: bool,
+    stop: threading.Event,
+    stall_timeout: float,
+    source: str,
+) -> None:
+    """The describer thread: each frame the reader hands over, described, into the localizer's slot (where, playing
+    in real time, a described frame not yet taken is replaced by the next, as the reader's slot does). The descriptor
+    of frame k+1 is computed while frame k is matched: a second core's work, and the same answers."""
+    try:
+        while not stop.is_set():
+            frame = frames.get(stall_timeout, source)
+            if frame is None:
+                break
+            described.put(describe(frame), wait=not realtime, stop=stop)
+        described.finish()
+    except BaseException as e:  # handed to the localizer, which reports it
+        described.finish(e)
 
 
 def check_frame(image: np.ndarray, first: tuple[int, int] | None, input_size, source: str, index: int, stretch: bool):

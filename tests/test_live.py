@@ -52,8 +52,13 @@ def test_live_without_drops_equals_offline_localize_frame_for_frame(ws):
                  f"reject={ws['reject']}", f"out={d / 'offline'}", "device=cpu"]) == 0  # fmt: skip
     assert main(["live", "checkpoint=phantom", f"map={ws['map']}", f"source={ws['e1']}", "every=5", "realtime=false",
                  f"reject={ws['reject']}", f"out={d / 'online'}", "device=cpu"]) == 0  # fmt: skip
+    assert main(["live", "checkpoint=phantom", f"map={ws['map']}", f"source={ws['e1']}", "every=5", "realtime=false",
+                 f"reject={ws['reject']}", f"out={d / 'serial'}", "device=cpu", "pipeline=false"]) == 0  # fmt: skip
     offline = list(csv.DictReader((d / "offline" / "frames.csv").open()))
     online = records(d / "online" / "frames.jsonl")
+    # the describer thread changes when a frame is described, never what is answered
+    answer = lambda r: {k: r[k] for k in ("frame", "node", "p_sum", "accepted", "rejected", "region")}  # noqa: E731
+    assert [answer(r) for r in online] == [answer(r) for r in records(d / "serial" / "frames.jsonl")]
     assert len(online) == len(offline) == 60
     for a, b in zip(online, offline):
         assert a["frame"] == int(b["frame"])
@@ -100,6 +105,45 @@ def test_the_slot_holds_one_frame():
     assert slot.dropped == 4 and slot.get(1.0, "s").index == 4
     slot.finish()
     assert slot.get(1.0, "s") is None
+
+
+class _SlowLocalizer:
+    """A localizer whose answer takes ``seconds`` (sleeping, as native matching does, frees the GIL)."""
+
+    labels_now: list = []
+
+    def __init__(self, seconds: float):
+        self.seconds, self.seen = seconds, []
+
+    def locate(self, index: int, desc: np.ndarray, image: np.ndarray):
+        time.sleep(self.seconds)
+        self.seen.append((index, float(desc[0])))
+        return None, None, {}
+
+
+def test_the_pipeline_describes_the_next_frame_while_this_one_is_localized(monkeypatch):
+    def describe(model, image):  # as torch does, describing frees the GIL
+        time.sleep(0.04)
+        return np.array([float(image[0, 0, 0])])
+
+    monkeypatch.setattr(live_module, "global_descriptors", describe)
+
+    def frames(every):
+        for k in range(0, 20, every):
+            yield k, k / 10.0, np.full((8, 8, 3), k, np.uint8)
+
+    c = {"every": 1, "realtime": False, "max_frames": None, "threads": None, "stall_timeout": 5.0,
+         "allow_stretch": True}  # fmt: skip
+    model = type("Model", (), {"input_size": None})()
+    measured = {}
+    for pipeline in (False, True):
+        loc = _SlowLocalizer(0.04)
+        source = StreamSource("fake", "folder", 10.0, 20, frames)
+        run, dropped = live_module.run_stream({**c, "pipeline": pipeline}, model, source, loc, None, None, None)
+        assert loc.seen == [(k, float(k)) for k in range(20)] and dropped == 0 and run.error is None
+        measured[pipeline] = run.busy / run.records
+    # describing (40 ms) and localizing (40 ms) one after the other: 80 ms a frame; overlapped: about 40
+    assert measured[False] > 0.075 and measured[True] < 0.65 * measured[False], measured
 
 
 def _replayed(summary: dict, args: list[str], verifier: dict | None = None, evidence: bool = False):
