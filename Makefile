@@ -20,7 +20,7 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
-	$(PY) -m pytest -q -n auto --maxprocesses 2 --dist loadfile tests
+	$(PY) -m pytest -q -n auto --maxprocesses 2 --dist loadfile --no-loadscope-reorder --durations=15 tests
 
 clean:
 	rm -rf demo_out build *.egg-info

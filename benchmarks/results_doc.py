@@ -176,9 +176,27 @@ def link_verifier_extra(d: dict) -> list[str]:
 
 
 def live_extra(d: dict) -> list[str]:
+    lines = pipeline_summary([r for r in d.get("rows", []) if r["part"] == "pipeline"])
     o = d.get("online")
-    if not o:
+    return lines + (online_extra(o) if o else [])
+
+
+def pipeline_summary(rows: list[dict]) -> list[str]:
+    """The describer thread against one frame at a time, over the patients of the ``pipeline`` part."""
+    if not rows:
         return []
+    speedup = [r["speedup"] for r in rows]
+    slowest = min(rows, key=lambda r: r["pipeline_realtime_factor_10fps"])
+    same = sum(bool(r["same_answers"] and r["same_loop_closures"]) for r in rows)
+    return ["", f"The describer thread (`pipeline=true`): one frame at a time takes {_cell(min(speedup))} to "
+            f"{_cell(max(speedup))} times as long (each patient's two runs back to back, on the same machine); the "
+            f"slowest patient ({slowest['patient']}) runs at a real-time factor of "
+            f"{_cell(slowest['pipeline_realtime_factor_10fps'])} at 10 fps (one frame at a time: "
+            f"{_cell(slowest['serial_realtime_factor_10fps'])}). The answers, nodes and loop closures are the same "
+            f"on {same} of {len(rows)} patients."]  # fmt: skip
+
+
+def online_extra(o: dict) -> list[str]:
     keys = list(o["grid"])
     ok = [c for c in o["choice"] if c["precision"] is not None and c["precision"] >= 0.95]
     ok.sort(key=lambda c: (-c["recall"], c["candidates"], c["track_radius"]))
@@ -250,6 +268,9 @@ EXTRA = {"live": live_extra, "transition_fit": transition_extra, "suite": suite_
          "link_verifier_effl2": link_verifier_extra}  # fmt: skip
 
 
+#: results whose rows are of several parts (the ``part`` key), each with columns of its own
+BY_PART = {"live"}
+
 FINDINGS = Path(__file__).resolve().parents[1] / "docs" / "findings.md"
 
 
@@ -267,7 +288,14 @@ def section(path: Path, folder: Path = HERE, level: str = "##") -> list[str]:
     if purpose:
         lines += [purpose, ""]
     lines += [f"Measured {d.get('date', '?')} on {d.get('machine', '?')}; reproduce with `{command}`.", ""]
-    lines += table(d.get("rows") or [])
+    rows = d.get("rows") or []
+    if name in BY_PART:  # its parts measure different things: a table each, of its own columns
+        for part in dict.fromkeys(r["part"] for r in rows):
+            lines += [f"Part `{part}`:", ""] + table([{k: v for k, v in r.items() if k != "part"} for r in rows
+                                                      if r["part"] == part]) + [""]  # fmt: skip
+        lines = lines[:-1]
+    else:
+        lines += table(rows)
     if name in EXTRA:
         lines += EXTRA[name](d)
     elif isinstance(d.get("suite"), dict):  # benchmarks/suite.py under another --name

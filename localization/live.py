@@ -59,7 +59,10 @@ class MapLocalizer:
         self.filter = BayesFilter(topomap.node_descriptors(), reject_desc, **params)
         self.labels_now = np.asarray(topomap.node_labels)
 
-    def locate(self, index: int, desc: np.ndarray, image: np.ndarray):
+    def prepare(self, image: np.ndarray) -> None:
+        return None  # the filter needs the descriptor alone
+
+    def locate(self, index: int, desc: np.ndarray, image: np.ndarray, prepared=None):
         r = self.filter.step(desc)
         return r, str(self.labels_now[r.node]), {}
 
@@ -131,7 +134,7 @@ def run_stream(c: dict, model, stream: StreamSource, localizer, emit, sink, page
         t0 = time.monotonic()
         first = check_frame(frame.image, first, getattr(model, "input_size", None), stream.name, frame.index,
                             bool(c["allow_stretch"]))  # fmt: skip
-        return DescribedFrame(frame, global_descriptors(model, frame.image), t0)
+        return DescribedFrame(frame, global_descriptors(model, frame.image), t0, localizer.prepare(frame.image))
 
     if described is not None:
         threads.append(threading.Thread(target=describe_ahead, daemon=True,
@@ -155,7 +158,7 @@ def run_stream(c: dict, model, stream: StreamSource, localizer, emit, sink, page
             if item is None:
                 break
             frame = item.frame
-            r, region, extra = localizer.locate(frame.index, item.desc, frame.image)
+            r, region, extra = localizer.locate(frame.index, item.desc, frame.image, item.prepared)
             answer = time.monotonic()
             # busy from when this answer's work could begin (its describing, or the previous answer, if later): with
             # the pipeline, what the stream needs of the machine per frame, not each frame's own latency

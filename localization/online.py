@@ -284,9 +284,17 @@ class OnlineMapper:
         self._absorb()
         return result, seen
 
-    def locate(self, index: int, desc: np.ndarray, image: np.ndarray):
+    def prepare(self, image: np.ndarray):
+        """What of ``image`` can be found before its turn, in the describer's thread: the matcher's features (None
+        where the matcher finds none ahead)."""
+        ahead = getattr(self.matcher, "features_ahead", None)
+        return None if ahead is None else ahead(image)
+
+    def locate(self, index: int, desc: np.ndarray, image: np.ndarray, prepared=None):
         """``step`` as the live loop takes it: (result, loop node, the region of the answer), and the record's
-        extra fields (the map's size, the revisit found)."""
+        extra fields (the map's size, the revisit found). ``prepared``: what ``prepare`` found of ``image``."""
+        if prepared is not None:
+            self.matcher.remember(image, prepared)
         result, loop = self.step(index, desc, image)
         region = self.node_labels[result.node] if result is not None else None
         return result, region, {"nodes": self.num_nodes, "loop": loop}

@@ -35,6 +35,7 @@ class FrameSlot:
     """One frame between the reader and the localizer: never a queue that grows.
 
     ``put(wait=False)`` replaces a frame not yet taken (counted in ``dropped``); ``wait=True`` blocks until it is.
+    Once ``stop`` is set, nothing is put.
     """
 
     def __init__(self) -> None:
@@ -48,6 +49,8 @@ class FrameSlot:
         with self._cond:
             while wait and self._frame is not None and not stop.is_set():
                 self._cond.wait(0.05)
+            if stop.is_set():  # the stream ended (max_frames, Ctrl-C): not handed over, and no drop either
+                return
             if self._frame is not None:
                 self.dropped += 1
             self._frame = frame
@@ -183,11 +186,13 @@ def play(source: StreamSource, every: int, realtime: bool, slot: FrameSlot, stop
 
 @dataclass
 class DescribedFrame:
-    """A frame and its global descriptor, with when describing it began (monotonic seconds)."""
+    """A frame, its global descriptor and what the localizer prepared of it ahead (its ``prepare``), with when
+    describing it began (monotonic seconds)."""
 
     frame: StreamFrame
     desc: np.ndarray
     started: float
+    prepared: object = None
 
 
 def describe_ahead(
@@ -201,7 +206,8 @@ def describe_ahead(
 ) -> None:
     """The describer thread: each frame the reader hands over, described, into the localizer's slot (where, playing
     in real time, a described frame not yet taken is replaced by the next, as the reader's slot does). The descriptor
-    of frame k+1 is computed while frame k is matched: a second core's work, and the same answers."""
+    (and the local features) of frame k+1 are computed while frame k is matched: a second core's work, and the same
+    answers."""
     try:
         while not stop.is_set():
             frame = frames.get(stall_timeout, source)

@@ -82,6 +82,7 @@ class SiftMatcher:
         self.mask, self.ratio, self.ransac_px, self.image_size = mask, ratio, ransac_px, image_size
         self.root = bool(root)
         self.sift = cv2.SIFT_create(nfeatures=max_features)
+        self._sift_ahead = cv2.SIFT_create(nfeatures=max_features)  # features_ahead's own, for another thread
         self.bf = cv2.BFMatcher(cv2.NORM_L2)
         # 64 frames hold both clusters of a link's verification grid (linking/link.py)
         self._cache = _FeatureCache(64)
@@ -90,6 +91,19 @@ class SiftMatcher:
         cached = self._cache.get(img)
         if cached is not None:
             return cached
+        feats = self._detect(img, self.sift)
+        self._cache.put(img, feats)
+        return feats
+
+    def features_ahead(self, img: np.ndarray):
+        """``img``'s features, found beside this matcher's work in another thread (with a SIFT of their own, the
+        cache untouched); ``remember`` hands them over before ``img`` is matched. The same features either way."""
+        return self._detect(img, self._sift_ahead)
+
+    def remember(self, img: np.ndarray, feats) -> None:
+        self._cache.put(img, feats)
+
+    def _detect(self, img: np.ndarray, sift):
         gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
         if self.image_size and gray.shape[0] != self.image_size:
             scale = self.image_size / gray.shape[0]
@@ -97,13 +111,11 @@ class SiftMatcher:
         mask = self.mask
         if mask is not None and mask.shape != gray.shape:
             mask = cv2.resize(mask, gray.shape[::-1], interpolation=cv2.INTER_NEAREST)
-        kp, desc = self.sift.detectAndCompute(gray, mask)
+        kp, desc = sift.detectAndCompute(gray, mask)
         if self.root and desc is not None:
             desc = np.sqrt(desc / np.maximum(desc.sum(1, keepdims=True), 1e-7)).astype(np.float32)
         pts = np.float32([k.pt for k in kp]) if kp else np.zeros((0, 2), np.float32)
-        feats = (pts, desc)
-        self._cache.put(img, feats)
-        return feats
+        return pts, desc
 
     def __call__(self, img0: np.ndarray, img1: np.ndarray) -> int:
         _, _, inliers = self._ransac(img0, img1)

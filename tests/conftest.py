@@ -16,6 +16,18 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
         os.environ.setdefault(var, "1")
 
 
+#: the slowest test files, slowest first (`make test` prints the slowest tests): `make test` hands whole files to its
+#: two workers in collection order, so these go first and the quick ones fill in at the end, instead of one worker
+#: finishing a long file alone while the other idles
+SLOWEST_FILES = ["test_demo.py", "test_live.py", "test_train.py", "test_suite.py", "test_own_video.py",
+                 "test_label.py", "test_colmap_covis.py", "test_link.py", "test_phantom.py", "test_launchers.py"]  # fmt: skip
+
+
+def pytest_collection_modifyitems(items: list) -> None:
+    rank = {name: k for k, name in enumerate(SLOWEST_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file's own order is kept
+
+
 def render(out: Path, **conf) -> Path:
     from colonmapper.phantom import generate
 

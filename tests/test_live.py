@@ -115,7 +115,10 @@ class _SlowLocalizer:
     def __init__(self, seconds: float):
         self.seconds, self.seen = seconds, []
 
-    def locate(self, index: int, desc: np.ndarray, image: np.ndarray):
+    def prepare(self, image: np.ndarray) -> None:
+        return None
+
+    def locate(self, index: int, desc: np.ndarray, image: np.ndarray, prepared=None):
         time.sleep(self.seconds)
         self.seen.append((index, float(desc[0])))
         return None, None, {}
@@ -144,6 +147,12 @@ def test_the_pipeline_describes_the_next_frame_while_this_one_is_localized(monke
         measured[pipeline] = run.busy / run.records
     # describing (40 ms) and localizing (40 ms) one after the other: 80 ms a frame; overlapped: about 40
     assert measured[False] > 0.075 and measured[True] < 0.65 * measured[False], measured
+    # stopped at max_frames, the frame described ahead is neither answered nor counted as dropped
+    loc = _SlowLocalizer(0.01)
+    c5 = {**c, "pipeline": True, "max_frames": 5}
+    run, dropped = live_module.run_stream(c5, model, StreamSource("fake", "folder", 10.0, 20, frames), loc, None, None,
+                                          None)  # fmt: skip
+    assert run.records == 5 and dropped == 0 and [k for k, _ in loc.seen] == [0, 1, 2, 3, 4]
 
 
 def _replayed(summary: dict, args: list[str], verifier: dict | None = None, evidence: bool = False):

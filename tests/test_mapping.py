@@ -150,6 +150,24 @@ def test_sift_image_size_resizes_before_matching():
     assert small(img, np.roll(img, 2, axis=1)) > 0
 
 
+def test_sift_features_found_ahead_in_another_thread_are_the_ones_matched():
+    import threading
+
+    img, shifted = _textured(3), np.roll(_textured(3), 2, axis=1)
+    mask = np.zeros((128, 128), np.uint8)
+    mask[:, 8:120] = 255
+    m = SiftMatcher(mask, image_size=96)
+    ahead = []
+    t = threading.Thread(target=lambda: ahead.append(m.features_ahead(shifted)))
+    t.start()
+    own = SiftMatcher(mask, image_size=96)._features(shifted)  # meanwhile, this thread's SIFT
+    t.join()
+    assert np.array_equal(ahead[0][0], own[0]) and np.array_equal(ahead[0][1], own[1]) and len(own[0]) > 20
+    m.remember(shifted, ahead[0])
+    assert m._features(shifted) is ahead[0]  # handed over: not found again
+    assert m(img, shifted) == SiftMatcher(mask, image_size=96)(img, shifted) > 10
+
+
 def test_loftr_mask_really_applied(tmp_path):
     import kornia.feature as KF
     import torch
