@@ -46,13 +46,16 @@ from colonmapper.phantom import generate_cohort  # noqa: E402
 from colonmapper.pr import at_threshold  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
+# the parts at their default weights (conf/link.yaml), added one by one: each ablation keeps the others' weights
+_W = dict(link_default_conf["weights"])
 VARIANTS = {
-    "descriptor": {"descriptor": 1.0},
-    "+ verification": {"descriptor": 1.0, "verification": 1.0},
-    "+ verification + temporal": {"descriptor": 1.0, "verification": 1.0, "temporal": 0.5},
-    "+ verification + mirror": {"descriptor": 1.0, "verification": 1.0, "mirror": 0.5},
-    "all (default)": dict(link_default_conf["weights"]),
+    "descriptor": {"descriptor": _W["descriptor"]},
+    "+ verification": {k: _W[k] for k in ("descriptor", "verification")},
+    "+ verification + temporal": {k: _W[k] for k in ("descriptor", "verification", "temporal")},
+    "+ verification + mirror": {k: _W[k] for k in ("descriptor", "verification", "mirror")},
+    "all (default)": _W,
 }
+THRESHOLD = link_default_conf["threshold"]
 
 
 def max_recall_at(curve: dict, precision: float) -> tuple[float, float | None]:
@@ -125,17 +128,17 @@ def row(patients: str, dname: str, vname: str, pairs: list[dict], weights: dict)
     truth = np.array([p["truth"] for p in pairs])
     scores = np.array([confidence(p, weights) for p in pairs])
     curve = link_curve(scores, truth)
-    at = at_threshold(scores, truth, link_default_conf["threshold"])
+    at = at_threshold(scores, truth, THRESHOLD)
     r95, t95 = max_recall_at(curve, 0.95)
     return {
         "patients": patients,
         "descriptor": dname,
         "parts": vname,
         "AP": round(curve["ap"], 3),
-        "precision@0.5": round(at["precision"], 3),
-        "recall@0.5": round(at["recall"], 3),
-        "false links@0.5": at["false_links"],
-        "missed links@0.5": at["missed_links"],
+        f"precision@{THRESHOLD:g}": round(at["precision"], 3),
+        f"recall@{THRESHOLD:g}": round(at["recall"], 3),
+        f"false links@{THRESHOLD:g}": at["false_links"],
+        f"missed links@{THRESHOLD:g}": at["missed_links"],
         "recall at precision>=0.95": round(r95, 3),
         "its threshold": None if t95 is None else round(t95, 3),
     }, curve
