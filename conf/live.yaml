@@ -17,9 +17,9 @@ realtime: true        # true: a file plays at its rate and frames are dropped wh
 threads: 1            # torch intra-op threads while live runs (null: torch's default, one per core). On 2 cores
                       # beside one busy process, 1 thread: p95 65 ms, nothing dropped; the default: p95 220 ms, 7.5 %
                       # dropped; quiet, 1 thread is as fast (benchmarks/live.py --part busy, docs/results.md "live")
-pipeline: true        # describe the next frame (descriptor, SIFT features) while this one is matched and localized:
-                      # the same answers; a grown map 1.18-1.41x as fast on 2 cores (benchmarks/live.py --part
-                      # pipeline). false: one frame at a time
+pipeline: true        # without map=: describe the next frame (descriptor, SIFT features) while this one is matched:
+                      # the same answers, 1.18-1.41x as fast on 2 cores (benchmarks/live.py --part pipeline). false:
+                      # one frame at a time, as always with map= (a filter step is too quick to overlap)
 warn_drop_rate: 0.05  # say so on the console when more than this share of due frames was dropped (the machine is busy)
 every: 5              # localize 1 frame of `every` (the paper's 1 of 5)
 reject: null          # folder of wall/fluid images (the paper used 25)

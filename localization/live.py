@@ -55,6 +55,10 @@ logger = logging.getLogger(__name__)
 class MapLocalizer:
     """Localization against a given map: the Bayes filter over its nodes."""
 
+    # a filter step takes a few ms: describing the next frame beside it gains nothing, and the handoff between threads
+    # only delays the answer (p50 +5 ms on 2 cores), so a given map's frames go one at a time
+    overlaps = False
+
     def __init__(self, topomap, reject_desc, params: dict):
         self.filter = BayesFilter(topomap.node_descriptors(), reject_desc, **params)
         self.labels_now = np.asarray(topomap.node_labels)
@@ -121,11 +125,12 @@ def open_localizer(c: dict, model, topomap, stream: StreamSource, frame_labels: 
 
 def run_stream(c: dict, model, stream: StreamSource, localizer, emit, sink, page) -> tuple[StreamRun, int]:
     """Play the stream and answer each frame it hands over: a record to ``emit``, ``sink`` and the page. Returns what
-    the loop measured and the due frames dropped. With ``pipeline``, a describer thread between the reader and this
-    loop describes the next frame while this one is localized."""
+    the loop measured and the due frames dropped. With ``pipeline`` (and a localizer whose work ``overlaps``
+    describing: the online mapper's matching), a describer thread between the reader and this loop describes the next
+    frame while this one is localized."""
     every, realtime, max_frames = int(c["every"]), bool(c["realtime"]), c["max_frames"]
     slot, stop, run = FrameSlot(), threading.Event(), StreamRun()
-    described = FrameSlot() if c["pipeline"] else None
+    described = FrameSlot() if c["pipeline"] and localizer.overlaps else None
     threads = [threading.Thread(target=play, args=(stream, every, realtime, slot, stop), daemon=True)]
     first, t_start, restore_threads, last_answer = None, time.monotonic(), None, 0.0
 

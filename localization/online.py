@@ -233,6 +233,8 @@ def load_loop_verifier(name: str | Path) -> dict:
 class OnlineMapper:
     """The node rules on the stream, the Bayes filter over the nodes closed so far, and verified loop closures."""
 
+    overlaps = True  # its matching runs beside the next frame's describing (live's ``pipeline``)
+
     def __init__(
         self,
         matcher,

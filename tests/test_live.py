@@ -52,13 +52,8 @@ def test_live_without_drops_equals_offline_localize_frame_for_frame(ws):
                  f"reject={ws['reject']}", f"out={d / 'offline'}", "device=cpu"]) == 0  # fmt: skip
     assert main(["live", "checkpoint=phantom", f"map={ws['map']}", f"source={ws['e1']}", "every=5", "realtime=false",
                  f"reject={ws['reject']}", f"out={d / 'online'}", "device=cpu"]) == 0  # fmt: skip
-    assert main(["live", "checkpoint=phantom", f"map={ws['map']}", f"source={ws['e1']}", "every=5", "realtime=false",
-                 f"reject={ws['reject']}", f"out={d / 'serial'}", "device=cpu", "pipeline=false"]) == 0  # fmt: skip
     offline = list(csv.DictReader((d / "offline" / "frames.csv").open()))
     online = records(d / "online" / "frames.jsonl")
-    # the describer thread changes when a frame is described, never what is answered
-    answer = lambda r: {k: r[k] for k in ("frame", "node", "p_sum", "accepted", "rejected", "region")}  # noqa: E731
-    assert [answer(r) for r in online] == [answer(r) for r in records(d / "serial" / "frames.jsonl")]
     assert len(online) == len(offline) == 60
     for a, b in zip(online, offline):
         assert a["frame"] == int(b["frame"])
@@ -111,6 +106,7 @@ class _SlowLocalizer:
     """A localizer whose answer takes ``seconds`` (sleeping, as native matching does, frees the GIL)."""
 
     labels_now: list = []
+    overlaps = True
 
     def __init__(self, seconds: float):
         self.seconds, self.seen = seconds, []

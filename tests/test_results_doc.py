@@ -39,3 +39,22 @@ def test_each_result_names_the_benchmark_that_wrote_it():
         ROOT / "experiments" / "backbones" / "backbones.py"
     )
     assert results_doc.script_of("no_such_benchmark") is None
+
+
+def test_live_gets_a_table_per_part_and_the_pipelines_summary(tmp_path):
+    rows = [
+        {"part": "latency", "patient": 500, "latency_p50_ms": 25.0},
+        {"part": "pipeline", "patient": 450, "speedup": 1.2, "serial_realtime_factor_10fps": 1.3,
+         "pipeline_realtime_factor_10fps": 1.5, "same_answers": True, "same_loop_closures": True},
+        {"part": "pipeline", "patient": 453, "speedup": 1.4, "serial_realtime_factor_10fps": 0.9,
+         "pipeline_realtime_factor_10fps": 1.3, "same_answers": True, "same_loop_closures": False},
+    ]  # fmt: skip
+    (tmp_path / "live.json").write_text(json.dumps({"rows": rows}))
+    text = "\n".join(results_doc.section(tmp_path / "live.json", tmp_path))
+    latency, pipeline = text.split("Part `latency`:")[1].split("Part `pipeline`:")
+    assert "| patient | latency_p50_ms |" in latency and "speedup" not in latency  # its own columns, no `part`
+    assert "| patient | speedup | serial_realtime_factor_10fps |" in pipeline
+    assert "1.2 to 1.4 times as long" in pipeline and "slowest patient (453)" in pipeline
+    assert (
+        "real-time factor of 1.3 at 10 fps (one frame at a time: 0.9)" in pipeline and "on 1 of 2 patients" in pipeline
+    )
