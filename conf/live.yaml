@@ -15,8 +15,9 @@ source_fps: null      # null: a video's own rate (a frame folder: folder_fps; a 
 folder_fps: 50.0      # the rate of a frame folder, which carries none: EndoMapper's
 realtime: true        # true: a file plays at its rate and frames are dropped when behind | false: as fast as possible
 threads: 1            # torch intra-op threads while live runs (null: torch's default, one per core). On 2 cores
-                      # beside one busy process, 1 thread: p95 65 ms, nothing dropped; the default: p95 220 ms, 7.5 %
-                      # dropped; quiet, 1 thread is as fast (benchmarks/live.py --part busy, docs/results.md "live")
+                      # beside one busy process, 1 thread: p95 70 ms, nothing dropped; the default: p95 196 ms, 5 %
+                      # dropped; quiet, the default is quicker (34 against 52 ms a frame) and both keep up at 1 of 5
+                      # frames at 50 fps (benchmarks/live.py --part busy, docs/results.md "live")
 pipeline: true        # without map=: describe the next frame (descriptor, SIFT features) while this one is matched:
                       # the same answers, 1.18-1.41x as fast on 2 cores (benchmarks/live.py --part pipeline). false:
                       # one frame at a time, as always with map= (a filter step is too quick to overlap)

@@ -266,6 +266,25 @@ def test_ctrl_c_writes_the_summary(ws, tmp_path):
     assert s["interrupted"] is True and s["processed"] == 1 + len(lines) - 1 and s["processed"] < 300
 
 
+def test_ctrl_c_while_the_map_grows_stops_both_threads_and_keeps_the_map(ws, tmp_path):
+    out = tmp_path / "grown"
+    cmd = [sys.executable, "-m", "colonmapper.cli", "live", "checkpoint=phantom", f"source={ws['e0']}", "every=1",
+           "source_fps=10", "mapping.n_skip=0", "mapping.min_matches=6", f"out={out}", "device=cpu"]  # fmt: skip
+    from conftest import ctrl_c_default
+
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=ctrl_c_default)
+    partial, t0 = out / ".frames.jsonl.partial", time.monotonic()
+    while not (partial.is_file() and len(partial.read_text().splitlines()) >= 40):  # a node or more closed
+        assert p.poll() is None and time.monotonic() - t0 < 120, p.stderr.read()[-2000:] if p.poll() else "slow"
+        time.sleep(0.1)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)  # the describer and reader threads do not keep it alive
+    assert p.returncode == 130, err[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["interrupted"] is True and 40 <= s["processed"] < 300 and s["nodes"] >= 1
+    assert s["processed"] == len(records(out / "frames.jsonl")) and load_map(out / "map.npz").num_nodes == s["nodes"]
+
+
 @pytest.mark.parametrize(
     "make, args, message",
     [
