@@ -6,8 +6,9 @@ of each is scored once per describer (trained, phantom-pretrained start, untrain
 every part computed, then each variant re-weights the parts: descriptor only, + verification (SIFT), + the
 temporal prior, + the mirror prior, all. Ground truth: clusters whose frames share >= 30 % tissue.
 
-The link settings were chosen on the demo's patient; two more patients (``--heldout``, rendered and reconstructed
-like the demo's under DEMO/benchmarks/link_patients, about 6 min each the first time) say whether they carry over.
+The link settings (conf/link.yaml) were chosen on the validation patients of ``benchmarks/link_verifier.py``; the
+demo's patient and two more (``--heldout``, rendered and reconstructed like the demo's under
+DEMO/benchmarks/link_patients, about 6 min each the first time) are patients they were not chosen on.
 Matcher results are shared between describers (the same image pair is matched once).
 
     python benchmarks/cluster_linking.py [--demo demo_out] [--heldout 21,33]
@@ -166,7 +167,7 @@ def main() -> None:
     matchers: dict = {}
     rows, curves, sets = [], {}, {}
     for patients, files, variants in [
-        ("demo (settings chosen here)", demo_files, VARIANTS),
+        ("demo", demo_files, VARIANTS),
         (f"held out ({', '.join(map(str, seeds))})", heldout_files, {"all (default)": VARIANTS["all (default)"]}),
     ]:
         if not files:
