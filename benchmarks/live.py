@@ -236,9 +236,8 @@ def pipeline_rows(patients: list, tmp: Path) -> list[dict]:
     for k, p in enumerate(patients):
         order = (False, True) if k % 2 == 0 else (True, False)
         runs = {on: online_run(p, tmp, name=f"pipeline_{on}", pipeline=on) for on in order}
-        frames = {on: (tmp / f"pipeline_{on}_{p.seed}" / "frames.jsonl").read_text().splitlines() for on in order}
-        same = [[json.loads(a)[f] for f in ("frame", "node", "p_sum", "loop", "nodes")] for a in frames[True]] == [
-            [json.loads(b)[f] for f in ("frame", "node", "p_sum", "loop", "nodes")] for b in frames[False]]  # fmt: skip
+        answers = {on: [[json.loads(line)[f] for f in ("frame", "node", "p_sum", "loop", "nodes")] for line in
+                        (tmp / f"pipeline_{on}_{p.seed}" / "frames.jsonl").read_text().splitlines()] for on in order}  # fmt: skip
         serial, piped = (runs[on]["summary"] for on in (False, True))
         rows.append({"part": "pipeline", "patient": p.seed, "frames": piped["processed"],
                      "serial_ms_per_frame": serial["processing_ms_per_frame"],
@@ -246,7 +245,7 @@ def pipeline_rows(patients: list, tmp: Path) -> list[dict]:
                      "serial_realtime_factor_10fps": serial["realtime_factor"],
                      "pipeline_realtime_factor_10fps": piped["realtime_factor"],
                      "speedup": serial["processing_ms_per_frame"] / piped["processing_ms_per_frame"],
-                     "same_answers": same, "same_loop_closures": serial["loop_closures"] == piped["loop_closures"],
+                     "same_answers": answers[True] == answers[False], "same_loop_closures": serial["loop_closures"] == piped["loop_closures"],
                      "first": "pipeline" if order[0] else "serial"})  # fmt: skip
         print(rows[-1], flush=True)
     return rows

@@ -290,10 +290,9 @@ def section(path: Path, folder: Path = HERE, level: str = "##") -> list[str]:
     lines += [f"Measured {d.get('date', '?')} on {d.get('machine', '?')}; reproduce with `{command}`.", ""]
     rows = d.get("rows") or []
     if name in BY_PART:  # its parts measure different things: a table each, of its own columns
-        for part in dict.fromkeys(r["part"] for r in rows):
-            lines += [f"Part `{part}`:", ""] + table([{k: v for k, v in r.items() if k != "part"} for r in rows
-                                                      if r["part"] == part]) + [""]  # fmt: skip
-        lines = lines[:-1]
+        for n, part in enumerate(dict.fromkeys(r["part"] for r in rows)):
+            lines += ([""] if n else []) + [f"Part `{part}`:", ""]
+            lines += table([{k: v for k, v in r.items() if k != "part"} for r in rows if r["part"] == part])
     else:
         lines += table(rows)
     if name in EXTRA:
