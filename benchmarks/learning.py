@@ -186,7 +186,7 @@ def curve(history: list[dict], start: dict | None) -> list[dict]:
     """Held-out (test) mAP after each epoch against cumulative training minutes (mining + steps, no evaluation)."""
     pts = [] if start is None else [{"minutes": 0.0, "intra": start["intra"], "cross": start["cross"], "val": None}]
     t = 0.0
-    for h in history:
+    for h in (h for h in history if h["epoch"] >= 0):  # the start's validation (epoch -1) is the start point
         t += (h["mining_seconds"] + h["train_seconds"]) / 60
         mon = h.get("monitor") or {}
         pts.append(

@@ -65,7 +65,7 @@ from colonmapper.models import (
     resolve_checkpoint,
 )
 from colonmapper.phantom import generate
-from colonmapper.train import RECIPE_AUGMENT, train
+from colonmapper.train import RECIPE_AUGMENT, best_epoch_of, train
 
 from .conf import merge_conf
 from .outputs import write_json_atomic, write_text_atomic
@@ -263,7 +263,7 @@ def demo_training(d: DemoRun, model_conf: dict, bench_dir: Path) -> list[dict]:
     _stage("training", (train_dir / "best.pt").is_file() and (train_dir / "history.json").is_file())
     conf = demo_train_conf(tc)
     history = json.loads((train_dir / "history.json").read_text()) if (train_dir / "history.json").is_file() else []
-    if len(history) < tc["epochs"]:
+    if len([h for h in history if h["epoch"] >= 0]) < tc["epochs"]:
         covis = [str(d.out / "covis" / "exploration_00" / "covis.npz")]
         res = train(
             model_conf,
@@ -419,10 +419,13 @@ def demo_localization(d: DemoRun, model, th: dict, topo) -> tuple[dict, dict, di
 
 def training_record(model_conf: dict, history: list[dict]) -> dict:
     """The summary's training part: the model, and per epoch its loss, validation mAP and time."""
+    best_epoch = best_epoch_of(history)
     return {
         "model": model_conf,
-        "epochs": len(history),
+        "epochs": len([h for h in history if h["epoch"] >= 0]),
         "best_val_map": max(h["val_map"] for h in history),
+        "best_epoch": best_epoch,
+        "start_kept": best_epoch == -1,
         "history": [{k: h[k] for k in ("epoch", "loss", "val_map", "seconds")} for h in history],
     }
 
@@ -438,6 +441,53 @@ def localization_numbers(loc: dict) -> dict:
         for k, v in loc.items()
         if k != "intervals"
     }
+
+
+#: how far a pinned number may move between platforms before a fresh run disagrees with its record: float rounding
+#: (thread counts, vector units) reorders a few near-tied similarities, which moves an mAP or a PR area a little and a
+#: count by a node or a link; anything larger is a change that must update the record, with a CHANGELOG line
+RECORD_TOLERANCE = {"mAP": 0.02, "pr_auc": 0.04, "count": 2, "epoch": 0}
+
+
+def demo_numbers(summary: dict) -> dict[str, float]:
+    """The numbers a demo run is pinned by, flat (``retrieval.trained.cross.mAP`` -> value): every mAP, every PR area,
+    the node, link and registration counts, the epoch ``best.pt`` holds and each paired difference."""
+    out: dict[str, float] = {}
+    for model, per in summary["retrieval"].items():
+        for bench, r in per.items():
+            out[f"retrieval.{model}.{bench}.mAP"] = r["mAP"]
+    for query, per in summary["localization"].items():
+        for method, r in per.items():
+            out[f"localization.{query}.{method}.pr_auc"] = r["pr_auc"]
+    for what, per in summary["intervals"].items():
+        kind = "pr_auc" if "PR area" in what else "mAP"
+        for on, v in per.items():
+            out[f"intervals.{what}.{on}.{kind}"] = v["difference"]
+    out["mapping.nodes.count"] = summary["mapping"]["nodes"]
+    out["covis.registered.count"] = summary["covis"]["registered"]
+    out["links.automatic.count"] = summary["links"]["automatic"]
+    out["training.best_epoch.epoch"] = summary["training"].get("best_epoch")
+    return out
+
+
+def record_differences(record: dict[str, float], fresh: dict[str, float], tolerance: dict | None = None) -> list[str]:
+    """Where a fresh run's :func:`demo_numbers` leave its record's by more than the tolerance (one line each, naming
+    the number, both values and the tolerance); a number one side lacks is a difference too."""
+    tol = {**RECORD_TOLERANCE, **(tolerance or {})}
+    lines = []
+    for key in sorted(set(record) | set(fresh)):
+        if key not in record or key not in fresh:
+            lines.append(f"{key}: {'only in the fresh run' if key in fresh else 'missing from the fresh run'}")
+            continue
+        a, b = record[key], fresh[key]
+        if a is None or b is None:
+            if a != b:
+                lines.append(f"{key}: record {a}, fresh {b}")
+            continue
+        t = tol[key.rsplit(".", 1)[1]]
+        if abs(float(a) - float(b)) > t:
+            lines.append(f"{key}: record {a:.4f}, fresh {b:.4f} (tolerance {t})")
+    return lines
 
 
 def run_demo(out: str | Path, quick: bool = False, device: str = "auto", conf: dict | None = None) -> dict:
@@ -611,7 +661,17 @@ def _report_covis_training(s: dict) -> list[str]:
         "|---|---|---|---|",
     ]
     for h in s["training"]["history"]:
-        lines.append(f"| {h['epoch']} | {h['loss']:.4f} | {h['val_map']:.3f} | {h['seconds']:.0f} |")
+        loss = "start" if h["loss"] is None else f"{h['loss']:.4f}"
+        lines.append(f"| {h['epoch']} | {loss} | {h['val_map']:.3f} | {h['seconds']:.0f} |")
+    tr = s["training"]
+    if tr.get("start_kept"):
+        lines += ["", "No epoch beat the start on the validation patient: `best.pt` is the start (epoch -1), so the "
+                  "trained model and the phantom-pretrained start below are the same network."]  # fmt: skip
+    elif tr.get("best_epoch") is not None:
+        lines += [
+            "",
+            f"`best.pt` is epoch {tr['best_epoch']}, the best on the validation patient (epoch -1: the start).",
+        ]
     return lines
 
 

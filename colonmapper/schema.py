@@ -137,6 +137,7 @@ RULES: dict[str, Rule] = {
     "train.ms_beta": F(0, lo_open=True),
     "train.ms_base": F(-1, 1),
     "train.patience": I(1),
+    "train.validate_start": B(),
     "optim.lr": F(0, lo_open=True),
     "mining.queries_per_epoch": I(1),
     "mining.remine_every": I(1),

@@ -21,6 +21,7 @@ train:
   ms_base: 0.5           # multisimilarity: the similarity the pairs are measured against
   epochs: 30
   patience: 5
+  validate_start: true   # validate the start before the first epoch (epoch -1): best.pt stays the start unless an epoch beats it
   amp: true              # CUDA only
   seed: 0
   describe_batch: 64

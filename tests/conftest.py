@@ -89,24 +89,101 @@ def kill_when(cmd: list[str], ready, timeout: float = 120.0) -> list[int]:
     return kids
 
 
+def _source_digest(*folders: str) -> str:
+    """A digest of the Python sources of these repository folders: a cached fixture is rebuilt when its code changes."""
+    import hashlib
+
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for folder in folders:
+        for f in sorted((root / folder).rglob("*.py")) + sorted((root / folder).rglob("*.yaml")):
+            h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def shared_fixture(tmp_path_factory, name: str, key: dict, build, sources: tuple[str, ...] = ()) -> Path:
+    """A read-only fixture folder built once per test run and shared by every xdist worker: keyed by its settings
+    and the digest of the code that makes it, built by ``build(folder)`` under a file lock by the first worker that
+    asks, reused by the others (pytest-xdist's documented pattern: the workers' base temp folders share a parent)."""
+    import hashlib
+    import json
+    import shutil
+
+    from filelock import FileLock
+
+    base = tmp_path_factory.getbasetemp()
+    root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    digest = hashlib.sha256(json.dumps([key, _source_digest(*sources)], sort_keys=True).encode()).hexdigest()[:12]
+    folder = root / "shared" / f"{name}-{digest}"
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    with FileLock(str(folder) + ".lock"):
+        if not (folder / ".built").is_file():
+            shutil.rmtree(folder, ignore_errors=True)  # a build a killed worker left half made
+            build(folder)
+            (folder / ".built").write_text(json.dumps(_manifest(folder)))
+    return folder
+
+
+def _manifest(folder: Path) -> dict[str, list[int]]:
+    return {
+        str(f.relative_to(folder)): [f.stat().st_size, f.stat().st_mtime_ns]
+        for f in sorted(folder.rglob("*"))
+        if f.is_file() and f.name != ".built"
+    }
+
+
+def pytest_sessionfinish(session, exitstatus) -> None:
+    """Shared fixtures are read-only: a test that wrote into one (a file added, changed or removed) would make the
+    tests that share it depend on their order, so the run fails naming the files."""
+    import json
+
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        return  # the controller checks once, after every worker
+    factory = getattr(session.config, "_tmp_path_factory", None)
+    if factory is None:
+        return
+    base = factory.getbasetemp()
+    changed = []
+    for root in {base, base.parent}:
+        for built in (root / "shared").glob("*/.built"):
+            folder = built.parent
+            before, after = json.loads(built.read_text()), _manifest(folder)
+            changed += [f"{folder.name}/{k}" for k in sorted(set(before) | set(after)) if before.get(k) != after.get(k)]
+    if changed:
+        session.config.get_terminal_writer().line(
+            "shared test fixtures were written to (tests must copy them first): " + ", ".join(changed[:10]), red=True
+        )
+        session.exitstatus = 1
+
+
+#: what the phantom fixtures depend on besides their settings
+PHANTOM_SOURCES = ("phantom", "data", "conf")
+
+
 @pytest.fixture(scope="session")
 def tiny_phantom(tmp_path_factory) -> Path:
     """A 380 mm colon, two explorations of 2 x 150 frames at 128 px, and 6 reject images."""
-    return render(tmp_path_factory.mktemp("phantom") / "p")
+    folder = shared_fixture(tmp_path_factory, "tiny_phantom", {}, lambda f: render(f / "p"), PHANTOM_SOURCES)
+    return folder / "p"
+
+
+SNIPPET256 = {
+    "patient": {"seed": 7, "length_mm": None},
+    "explorations": 1,
+    "image_size": 256,
+    "frames_per_phase": 600,
+    "frames": "800:840",
+    "reject": {"count": 0, "seed_offset": 1000},
+}
 
 
 @pytest.fixture(scope="session")
 def snippet256(tmp_path_factory) -> Path:
     """40 withdrawal frames of a full-size patient at 256 px (600 frames per phase): COLMAP and SIFT checks."""
-    return render(
-        tmp_path_factory.mktemp("snippet") / "s",
-        patient={"seed": 7, "length_mm": None},
-        explorations=1,
-        image_size=256,
-        frames_per_phase=600,
-        frames="800:840",
-        reject={"count": 0, "seed_offset": 1000},
+    folder = shared_fixture(
+        tmp_path_factory, "snippet256", SNIPPET256, lambda f: render(f / "s", **SNIPPET256), PHANTOM_SOURCES
     )
+    return folder / "s"
 
 
 @pytest.fixture()

@@ -5,6 +5,11 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
+
+from colonmapper.demo import demo_numbers, record_differences
+
+QUICK_RECORD = Path(__file__).resolve().parent / "records" / "demo_quick.json"
 
 
 def test_quick_demo_end_to_end(tmp_path):
@@ -38,6 +43,13 @@ def test_quick_demo_end_to_end(tmp_path):
     want = s["retrieval"]["trained"]["cross"]["mAP"] - s["retrieval"]["phantom-pretrained"]["cross"]["mAP"]
     assert abs(map_diff["difference"] - want) < 1e-9
     assert "paired intervals" in (out / "report.md").read_text()
+    # the quick demo's numbers are pinned: a change that moves them fails here until the record is updated in the
+    # same commit (python benchmarks/demo_record.py --summary OUT/summary.json --record RECORD --update), with a
+    # CHANGELOG line saying why
+    record = json.loads(QUICK_RECORD.read_text())
+    moved = record_differences(record, demo_numbers(s))
+    assert not moved, "the quick demo's numbers left tests/records/demo_quick.json:\n" + "\n".join(moved)
+    assert s["training"]["history"][0]["epoch"] == -1  # the start validated before training (best.pt if unbeaten)
     for f in ("report.md", "map/map.png", "localization/intra/pr.png", "localization/cross/probability.png"):
         assert (out / f).is_file()
     # a rerun reuses every stage's output
@@ -76,3 +88,16 @@ def test_quick_demo_end_to_end(tmp_path):
     err = r3.stderr.strip().splitlines()
     assert r3.returncode == 2 and str(out / "train") in err[-1] and "other cluster links" in err[-1]
     assert csv.read_text() == before
+
+
+def test_record_differences_name_each_number_past_its_tolerance():
+    record = {"retrieval.trained.cross.mAP": 0.30, "localization.cross.SI.pr_auc": 0.40, "mapping.nodes.count": 28,
+              "training.best_epoch.epoch": 2}  # fmt: skip
+    same = {**record, "retrieval.trained.cross.mAP": 0.31, "mapping.nodes.count": 29}  # inside the tolerance
+    assert record_differences(record, same) == []
+    moved = {**record, "localization.cross.SI.pr_auc": 0.35, "mapping.nodes.count": 25, "training.best_epoch.epoch": -1}
+    lines = record_differences(record, moved)
+    assert len(lines) == 3 and lines[0].startswith("localization.cross.SI.pr_auc: record 0.4000, fresh 0.3500")
+    assert any(line.startswith("mapping.nodes.count") for line in lines)
+    missing = record_differences(record, {k: v for k, v in record.items() if k != "mapping.nodes.count"})
+    assert missing == ["mapping.nodes.count: missing from the fresh run"]

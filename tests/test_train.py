@@ -159,14 +159,43 @@ def test_short_training_lowers_loss_and_improves_val_map(train_data, tmp_path):
         data={"val_benchmark": str(train_data / "val.json")},
         device="cpu",
     )
-    h = res["history"]
+    start, h = res["history"][0], res["history"][1:]
+    # the start is validated before the first epoch: the same random weights (train seeds them as above)
+    assert start["epoch"] == -1 and start["loss"] is None and start["val_map"] == pytest.approx(before)
+    assert [r["epoch"] for r in h] == [0, 1, 2] and res["epochs"] == 3
     assert h[-1]["loss"] < h[0]["loss"]
-    assert res["best_val_map"] > before
+    assert res["best_val_map"] > before and res["best_epoch"] >= 0 and not res["start_kept"]
     best = load_descriptor(tmp_path / "best.pt")
     assert best.provenance["val_map"] == pytest.approx(res["best_val_map"])
     assert (tmp_path / "last.pt").is_file() and list((tmp_path / "tb").glob("events.*"))
     assert best.thresholds["source"] == "calibrated"  # fitted at the end of training, from its covisibility
     assert (tmp_path / "calibration.png").is_file() and (tmp_path / "calibration.json").is_file()
+
+
+def test_training_that_never_beats_its_start_keeps_the_start(train_data, tmp_path, caplog):
+    """The start is validated first (epoch -1) and is best.pt until an epoch beats it: a step size that wrecks the
+    shipped phantom start leaves best.pt the start, says so, and reports epoch -1."""
+    import logging
+
+    from colonmapper.models import DescriptorNet, read_checkpoint
+    from colonmapper.train import train
+
+    model = {"arch": "resnet18", "crop": "layer3", "aggregation": "gem", "freeze": "layer1", "input_size": [64, 64],
+             "pretrained": "phantom", "views": 1}  # fmt: skip
+    conf = {**CONF, "optim": {"lr": 0.05}, "train": {"epochs": 1, "batch_size": 4}}
+    with caplog.at_level(logging.WARNING, logger="colonmapper.train.trainer"):
+        res = train(model, [str(train_data / "c0" / "covis.npz")], tmp_path, conf=conf,
+                    data={"val_benchmark": str(train_data / "val.json")}, device="cpu", calibrate=False)  # fmt: skip
+    start, epoch0 = res["history"]
+    assert start["epoch"] == -1 and epoch0["val_map"] < start["val_map"]
+    assert res["start_kept"] and res["best_epoch"] == -1 and res["best_val_map"] == pytest.approx(start["val_map"])
+    assert "no epoch beat the start" in caplog.text
+    best = read_checkpoint(tmp_path / "best.pt")
+    assert best["provenance"]["epoch"] == -1 and best["provenance"]["start"] is True
+    fresh = DescriptorNet(model).state_dict()  # the start as built from its weights
+    assert all(torch.equal(fresh[k], best["state_dict"][k]) for k in fresh)
+    last = read_checkpoint(tmp_path / "last.pt")["state_dict"]
+    assert not torch.equal(last["backbone.6.0.conv1.weight"], best["state_dict"]["backbone.6.0.conv1.weight"])
 
 
 def _train_cmd(train_data, out, epochs=3):
@@ -262,7 +291,7 @@ def test_resume_after_kill_equals_uninterrupted(train_data, tmp_path):
     p.send_signal(signal.SIGKILL)
     p.wait()
     hist = tmp_path / "killed" / "history.json"
-    assert len(json.loads(hist.read_text())) == 1  # killed in the middle of the second epoch
+    assert [h["epoch"] for h in json.loads(hist.read_text())] == [-1, 0]  # killed in the middle of the second epoch
     resumed = finish(cmd("killed"))
     assert resumed.returncode == 0, resumed.stderr
     assert "resuming" in resumed.stderr and "in epoch 1 after 1 of its mining rounds" in resumed.stderr
@@ -274,7 +303,7 @@ def test_resume_after_kill_equals_uninterrupted(train_data, tmp_path):
         [{k: v for k, v in h.items() if k not in timing} for h in json.loads((d / "history.json").read_text())]
         for d in (tmp_path / "full", tmp_path / "killed")
     )
-    assert ha == hb and len(hb) == 2
+    assert ha == hb and [h["epoch"] for h in hb] == [-1, 0, 1]
 
     def loss_steps(d):
         acc = EventAccumulator(str(d / "tb"))
@@ -293,7 +322,7 @@ def test_resume_after_kill_equals_uninterrupted(train_data, tmp_path):
     assert (tmp_path / "full" / "best.pt").read_bytes() == before
     longer = finish(cmd("full", epochs=3))
     assert longer.returncode == 0, longer.stderr
-    assert len(json.loads((tmp_path / "full" / "history.json").read_text())) == 3
+    assert [h["epoch"] for h in json.loads((tmp_path / "full" / "history.json").read_text())] == [-1, 0, 1, 2]
 
 
 @pytest.mark.slow
@@ -320,7 +349,11 @@ def test_ddp_two_nodes_gloo(train_data, tmp_path):
     for (_, err), code in results:
         assert code == 0, err[-3000:]
     hist = json.loads((tmp_path / "ddp" / "history.json").read_text())
-    assert len(hist) == 1 and np.isfinite(hist[0]["loss"]) and (tmp_path / "ddp" / "best.pt").is_file()
+    assert (
+        [h["epoch"] for h in hist] == [-1, 0]
+        and np.isfinite(hist[-1]["loss"])
+        and (tmp_path / "ddp" / "best.pt").is_file()
+    )
     assert "world size 2" in results[0][0][1], results[0][0][1][-2000:]  # both nodes took part
 
 
@@ -350,7 +383,7 @@ def test_recipe_options_monitor_and_validation_overlap_warning(train_data, tmp_p
     # the validation benchmark of this fixture is drawn from the training exploration: said so
     assert "shares" in caplog.text and "validate on held-out sequences" in caplog.text
     assert "nothing frozen: freeze=layer1 applies to pretrained weights" in caplog.text
-    h = res["history"][0]
+    h = res["history"][-1]
     assert h["monitor"]["held_out"]["mAP"] == pytest.approx(h["val_map"])  # the same file, evaluated the same way
     assert h["lr"] == pytest.approx(3e-4 * lr_factor(h["steps"] - 1, h["steps"], "cosine", 4, 0.01))
     caplog.clear()
@@ -533,7 +566,7 @@ def test_pretrain_on_two_explorations_trains_on_cross_pairs_and_fits_tau(tmp_pat
     covis = model.provenance["covis"]
     assert len(covis) == 2 and sum("exploration_01" in c for c in covis) == 1  # both explorations of the patient
     state = json.loads((tmp_path / "train" / "history.json").read_text())
-    assert len(state) == 1
+    assert [h["epoch"] for h in state] == [-1, 0]  # the random start validated, then the one epoch
     val = json.loads((tmp_path / "val.json").read_text())
     assert val["kind"] == "mixed" and len(val["queries"]) >= 30  # intra and cross queries of the validation patient
     th = model.thresholds
@@ -565,7 +598,7 @@ def test_multisimilarity_loss_trains_and_is_recorded(train_data, tmp_path):
     conf = {**CONF, "train": {"epochs": 2, "batch_size": 4, "loss": "multisimilarity"}}
     res = train(MODEL, [str(train_data / "c0" / "covis.npz")], tmp_path, conf=conf, data={"val_benchmark": str(train_data / "val.json")}, device="cpu",
                 resume=False)  # fmt: skip
-    h = res["history"]
+    h = res["history"][1:]  # after the start's validation
     assert all(np.isfinite(r["loss"]) and r["loss"] > 0 for r in h) and h[-1]["loss"] < h[0]["loss"]
     assert read_checkpoint(tmp_path / "best.pt")["provenance"]["loss"] == "multisimilarity"
     with pytest.raises(ColonMapperError, match="train.loss=contrastive"):

@@ -4,9 +4,10 @@
 # ``from colonmapper.train import pretrain`` gets the module and a call fails
 from .calibrate import calibrate
 from .pretrain import RECIPE_AUGMENT, covis_file, cross_covis_file, held_out_benchmark, prepare_cohort, pretrain
-from .trainer import ImageBank, default_conf, describe_bank, train
+from .trainer import ImageBank, best_epoch_of, default_conf, describe_bank, train
 
 __all__ = [
+    "best_epoch_of",
     "calibrate",
     "describe_bank",
     "covis_file",

@@ -413,6 +413,8 @@ class _Training:
         return describe_bank(self.model, self.bank, indices, int(self.tc["describe_batch"]), self.dev, self.amp)
 
     def run(self) -> None:
+        if self.val is not None and bool(self.tc["validate_start"]) and not self.progress.history:
+            self.validate_start()
         for epoch in range(self.progress.epoch, int(self.tc["epochs"])):
             if self.progress.bad_epochs >= int(self.tc["patience"]):
                 break
@@ -584,6 +586,39 @@ class _Training:
         )
         return rec
 
+    def validate_start(self) -> None:
+        """The start's validation mAP as epoch -1, and the start as ``best.pt``: an epoch replaces it only by beating
+        it, so training never returns a model worse than its start on its own validation."""
+        t0 = time.time()
+        self.model.eval()
+        val_res = evaluate_benchmark(self.val, model_describer(self.model, self.val_cache), "cpu")
+        monitored = {
+            name: evaluate_benchmark(b, model_describer(self.model, self.val_cache), "cpu")
+            for name, b in self.monitors.items()
+        }
+        self.progress.best_map = val_res["mAP"]
+        rec = {
+            "epoch": -1,
+            "loss": None,
+            "val": val_res,
+            "val_map": val_res["mAP"],
+            "chosen_by": "validation mAP",
+            "seconds": time.time() - t0,
+            "mining_seconds": 0.0,
+            "train_seconds": 0.0,
+            "steps": 0,
+            "monitor": {name: {m: r[m] for m in ("mAP", "R@1")} for name, r in monitored.items()},
+        }
+        self.progress.history.append(rec)
+        logger.info("start (epoch -1): val mAP %.4f, %.0f s", val_res["mAP"], rec["seconds"])
+        if self.rank == 0:
+            prov = {"covis": [str(c) for c in self.covis_files], "epoch": -1, "val_map": rec["val_map"],
+                    "chosen_by": rec["chosen_by"], "val_benchmark": str(self.val_benchmark), "start": True}  # fmt: skip
+            save_checkpoint(self.model, self.out / "best.pt", provenance=prov)
+            write_json_atomic(self.out / "history.json", self.progress.history)
+            if self.writer is not None:
+                self.writer.add_scalar("val/mAP", val_res["mAP"], -1)
+
     def save_epoch(self, epoch: int, rec: dict, mined: MinedTriplets) -> None:
         """best.pt when validation improved, last.pt, history.json, state.json and the epoch's TensorBoard."""
         prov = {
@@ -656,7 +691,21 @@ def train(
     prog = run.progress
     chosen_by = "validation mAP" if run.val is not None else "training loss"
     best = prog.best_map if run.val is not None else None  # without validation there is no mAP to report
-    return {"best_val_map": best, "chosen_by": chosen_by, "epochs": len(prog.history), "history": prog.history}
+    trained = [h for h in prog.history if h["epoch"] >= 0]
+    best_epoch = best_epoch_of(prog.history)
+    if best_epoch == -1:
+        logger.warning("no epoch beat the start on validation (val mAP %.4f): best.pt is the start", best)
+    return {"best_val_map": best, "chosen_by": chosen_by, "epochs": len(trained), "best_epoch": best_epoch,
+            "start_kept": best_epoch == -1, "history": prog.history}  # fmt: skip
+
+
+def best_epoch_of(history: list[dict]) -> int | None:
+    """The epoch ``best.pt`` holds (-1: the start, validated before training), or None without validation: the first
+    epoch of highest validation mAP, as training keeps it (a later epoch replaces it only by beating it)."""
+    scored = [h for h in history if h.get("val_map") is not None]
+    if not scored:
+        return None
+    return max(scored, key=lambda h: (h["val_map"], -h["epoch"]))["epoch"]
 
 
 def _plain_run(d: dict) -> dict:
