@@ -17,4 +17,5 @@ shortlist: 30           # most similar images verified by the matcher per query
 candidates: 10          # of those, the ones with most inliers shown to the person
 mask: auto              # the endoscope's mask for the matcher: auto | none | a PNG
 port: 8765              # 0: any free port
+host: 127.0.0.1         # the address the page listens on; another one makes it reachable from the network
 page: true              # false: only write the draft (no page is served)

@@ -48,6 +48,7 @@ loop:
   verifier: null      # a loop verifier (JSON, benchmarks/live.py --save-verifier; `phantom`: the shipped one, for
                       # checkpoint=phantom): a node revisits the candidate of the highest probability at its threshold,
                       # the floors above then only shape its evidence. null: the floors decide (the learned one ties)
-serve: null           # a port: serve the live page on http://127.0.0.1:PORT/
+serve: null           # a port: serve the live page on http://127.0.0.1:PORT/?token=... (the URL printed on stderr)
+serve_host: 127.0.0.1 # the address the page listens on; another one makes it reachable from the network
 linger: 0.0           # seconds the page keeps serving after the stream ends
 out: null             # a folder: frames.jsonl, summary.json (and map.npz when it grows); null: JSON lines on stdout

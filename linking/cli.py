@@ -53,7 +53,7 @@ def run_label(cfg: DictConfig) -> None:
     """``colonmapper label``: parses and calls :func:`colonmapper.linking.labelling.label`."""
 
     conf = {k: OmegaConf.to_container(v) if isinstance(v, DictConfig) else v for k, v in cfg.items()
-            if k in ("matcher", "queries_per_cluster", "shortlist", "candidates", "mask", "port")}  # fmt: skip
+            if k in ("matcher", "queries_per_cluster", "shortlist", "candidates", "mask", "port", "host")}  # fmt: skip
     out = label(conf, str(cfg.covis), str(cfg.checkpoint), cfg.out, query_covis=cfg.query_covis,
                 device=cfg.device, overwrite=bool(cfg.overwrite), serve=bool(cfg.page))  # fmt: skip
     print(f"wrote {out}/draft.json, answers.json, positives.csv, cluster_links.csv")

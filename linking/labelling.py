@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import json
 import logging
+import re
+import sys
 import threading
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
@@ -32,6 +34,7 @@ from colonmapper.colmap_covis import load_covis, write_pairs_csv
 from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence, resolve_mask
 from colonmapper.errors import ColonMapperError
+from colonmapper.local_pages import PageGuard, check_host
 from colonmapper.mapping import build_matcher
 from colonmapper.models import global_descriptors, open_describer
 from colonmapper.outputs import prepare_output_dir, write_json_atomic
@@ -121,9 +124,34 @@ class Labels:
         if not isinstance(self.draft, dict) or self.draft.get("format") != DRAFT_FORMAT:
             raise ColonMapperError(f"{out / 'draft.json'}: not a labelling draft")
         stored = load_json(out / "answers.json") if (out / "answers.json").is_file() else {}
-        self.answers: dict[str, str] = {k: v for k, v in (stored.get("answers") or {}).items() if v in ANSWERS}
-        self.links: set[tuple[int, int]] = {tuple(sorted(map(int, p))) for p in stored.get("links") or []}
+        self.answers, self.links = self._stored(stored, out / "answers.json")
         self.lock = threading.Lock()
+
+    def _stored(self, stored, path: Path) -> tuple[dict[str, str], set[tuple[int, int]]]:
+        """The saved answers and links, each checked against the draft: a file of another draft, or not of this
+        shape, is refused in one line instead of being kept and counted."""
+        if not isinstance(stored, dict) or not isinstance(stored.get("answers", {}), dict):
+            raise ColonMapperError(f"{path}: expected an object with 'answers' (query:candidate -> answer) and 'links'")
+        answers = {k: v for k, v in (stored.get("answers") or {}).items() if v in ANSWERS}
+        for k in answers:
+            q, _, c = str(k).partition(":")
+            if not (q.isascii() and c.isascii() and q.isdigit() and c.isdigit() and self._in_draft(int(q), int(c))):
+                raise ColonMapperError(f"{path}: answer '{k}' names a query or candidate the draft lacks")
+        links = set()
+        for pair in stored.get("links") or []:
+            if not (isinstance(pair, list) and len(pair) == 2 and all(self._is_cluster(v) for v in pair)):
+                raise ColonMapperError(f"{path}: link {pair!r} is not two clusters of the draft")
+            links.add(tuple(sorted(int(v) for v in pair)))
+        return answers, links
+
+    def _in_draft(self, query: int, candidate: int) -> bool:
+        queries = self.draft["queries"]
+        return 0 <= query < len(queries) and 0 <= candidate < len(queries[query]["candidates"])
+
+    def _is_cluster(self, value) -> bool:
+        clusters = {int(q["cluster"]) for q in self.draft["queries"]}
+        clusters |= {int(c["cluster"]) for q in self.draft["queries"] for c in q["candidates"]}
+        return type(value) is int and value in clusters
 
     @staticmethod
     def key(query: int, candidate: int) -> str:
@@ -132,9 +160,8 @@ class Labels:
     def answer(self, query: int, candidate: int, value: str) -> dict:
         if value not in (*ANSWERS, "clear"):
             raise ColonMapperError(f"answer '{value}': expected one of {', '.join(ANSWERS)} or clear")
-        queries = self.draft["queries"]
-        if not (0 <= query < len(queries) and 0 <= candidate < len(queries[query]["candidates"])):
-            raise ColonMapperError(f"query {query}, candidate {candidate}: not in the draft")
+        if type(query) is not int or type(candidate) is not int or not self._in_draft(query, candidate):
+            raise ColonMapperError(f"query {query!r}, candidate {candidate!r}: not in the draft")
         with self.lock:
             if value == "clear":
                 self.answers.pop(self.key(query, candidate), None)
@@ -144,6 +171,10 @@ class Labels:
             return self.progress()
 
     def link(self, a: int, b: int, on: bool = True) -> dict:
+        if not (self._is_cluster(a) and self._is_cluster(b)):
+            raise ColonMapperError(f"clusters {a!r} and {b!r}: not both clusters of the draft")
+        if type(on) is not bool:
+            raise ColonMapperError(f"on={on!r}: expected true or false")
         if a == b:
             raise ColonMapperError(f"clusters {a} and {b}: a cluster is not linked to itself")
         with self.lock:
@@ -177,6 +208,15 @@ class Labels:
         return {"draft": self.draft, "answers": self.answers, "links": sorted(self.links), "progress": self.progress()}
 
 
+#: an image the page asks for: /q/<frame>.jpg (a query) or /d/<frame>.jpg (a candidate), ASCII digits only
+IMAGE_PATH = re.compile(r"/([qd])/([0-9]{1,9})\.jpg")
+MAX_BODY = 10_000  # bytes of a POST body: an answer or a link is a few dozen
+
+
+def _no_constant(name: str):
+    raise ValueError(f"{name}: not a number the page sends")
+
+
 def _jpeg(img: np.ndarray) -> bytes:
     ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
     if not ok:
@@ -184,8 +224,10 @@ def _jpeg(img: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def make_server(labels: Labels, port: int = 0) -> ThreadingHTTPServer:
-    """The page's server on 127.0.0.1 (``port`` 0: any free one): the page, the state, images, answers."""
+def make_server(labels: Labels, port: int = 0, guard: PageGuard | None = None) -> ThreadingHTTPServer:
+    """The page's server on ``guard.host`` (127.0.0.1; ``port`` 0: any free one): the page, the state, images,
+    answers, each only to a request with the guard's token, Host and Origin (:class:`PageGuard`)."""
+    guard = guard or PageGuard("127.0.0.1")
     seqs = {
         "q": open_sequence(labels.draft["query"]["sequence"]),
         "d": open_sequence(labels.draft["database"]["sequence"]),
@@ -208,38 +250,94 @@ def make_server(labels: Labels, port: int = 0) -> ThreadingHTTPServer:
         def _json(self, obj, code: int = 200) -> None:
             self._send(code, json.dumps(obj).encode(), "application/json")
 
+        def _refused(self) -> bool:
+            refusal = guard.refusal(self.command, self.path, self.headers)
+            if refusal is not None:
+                self._json({"error": refusal[1]}, refusal[0])
+            return refusal is not None
+
         def do_GET(self):
+            if self._refused():
+                return None
             path = self.path.split("?")[0]
             if path == "/":
                 return self._send(200, PAGE.encode(), "text/html; charset=utf-8")
             if path == "/state":
                 return self._json(labels.state())
-            parts = path.strip("/").split("/")
-            if len(parts) == 2 and parts[0] in seqs and parts[1].endswith(".jpg") and parts[1][:-4].isdigit():
-                frame = int(parts[1][:-4])
-                if frame in allowed[parts[0]]:
-                    return self._send(200, _jpeg(seqs[parts[0]].read(frame)), "image/jpeg")
+            image = IMAGE_PATH.fullmatch(path)
+            if image and int(image[2]) in allowed[image[1]]:
+                try:
+                    jpeg = _jpeg(seqs[image[1]].read(int(image[2])))
+                except (ColonMapperError, KeyError, IndexError, OSError) as e:  # a draft naming a frame it lacks
+                    return self._json({"error": f"frame {image[2]}: {str(e)[:160]}"}, 404)
+                return self._send(200, jpeg, "image/jpeg")
             self._json({"error": "not found"}, 404)
 
         def do_POST(self):
+            if self._refused():
+                return None
+            length = self.headers.get("Content-Length", "")
+            if not (length.isascii() and length.isdigit() and len(length) <= 6) or int(length) > MAX_BODY:
+                # never read up to an unknown or negative length: the handler would wait for the client to close
+                return self._json({"error": f"Content-Length {length[:20]!r}: expected 0 to {MAX_BODY}"}, 413)
             try:
-                body = json.loads(self.rfile.read(min(int(self.headers.get("Content-Length", 0)), 10_000)) or b"{}")
-                if self.path == "/answer":
-                    return self._json(labels.answer(int(body["query"]), int(body["candidate"]), str(body["answer"])))
-                if self.path == "/link":
-                    return self._json(labels.link(int(body["a"]), int(body["b"]), bool(body.get("on", True))))
+                body = json.loads(self.rfile.read(int(length)) or b"{}", parse_constant=_no_constant)
+                if not isinstance(body, dict):
+                    raise ColonMapperError("expected a JSON object")
+                path = self.path.split("?")[0]
+                if path == "/answer":
+                    return self._json(labels.answer(body["query"], body["candidate"], str(body["answer"])))
+                if path == "/link":
+                    return self._json(labels.link(body["a"], body["b"], body.get("on", True)))
                 self._json({"error": "not found"}, 404)
-            except (ColonMapperError, KeyError, ValueError, TypeError) as e:
+            except (ColonMapperError, KeyError, ValueError, TypeError, OverflowError) as e:
                 self._json({"error": str(e)[:200]}, 400)
 
-    return ThreadingHTTPServer(("127.0.0.1", int(port)), Handler)
+        def handle_one_request(self):
+            try:
+                super().handle_one_request()
+            except (BrokenPipeError, ConnectionResetError):  # a client that left mid-request: nothing to answer
+                self.close_connection = True
+
+    server = ThreadingHTTPServer((guard.host, int(port)), Handler)
+    guard.bound(server.server_address[1])
+    return server
+
+
+def _check_port_free(host: str, port: int) -> None:
+    import socket
+
+    if port == 0:
+        return
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server binds
+        try:
+            probe.bind((host, port))
+        except OSError as e:
+            raise ColonMapperError(
+                f"port={port}: cannot listen on {host}:{port} ({e.strerror}); port=0 takes a free one"
+            ) from None
 
 
 def label(conf: dict | None, covis: str, checkpoint: str, out: str | Path, *, query_covis: str | None = None,
           device: str = "auto", overwrite: bool = False, serve: bool = True) -> Path:  # fmt: skip
     """Make the draft (kept when there: the answers refer to it), then serve the page until Ctrl-C; returns ``out``."""
     conf = {**default_conf, **(conf or {})}
+    if query_covis is not None and Path(query_covis).resolve() == Path(covis).resolve():
+        raise ColonMapperError(f"query_covis={query_covis}: the same as covis= (leave it out for intra queries)")
+    guard = PageGuard(check_host(conf["host"], "host")) if serve else None
+    if serve:
+        _check_port_free(guard.host, int(conf["port"]))  # before any work: a taken port would strand the draft
     out = prepare_output_dir(out, ["draft.json"] if overwrite else [], overwrite)
+    if not overwrite and (out / "draft.json").is_file():
+        kept = load_json(out / "draft.json")
+        asked = (str(covis), str(query_covis or covis))
+        made = (str(kept.get("database", {}).get("covis")), str(kept.get("query", {}).get("covis")))
+        if isinstance(kept, dict) and [Path(v).resolve() for v in made] != [Path(v).resolve() for v in asked]:
+            raise ColonMapperError(
+                f"{out / 'draft.json'}: a draft of covis={made[0]} (query_covis={made[1]}), not of covis={asked[0]}; "
+                "use another out= or overwrite=true"
+            )
     if overwrite or not (out / "draft.json").is_file():
         if (out / "answers.json").is_file():
             raise ColonMapperError(
@@ -249,9 +347,8 @@ def label(conf: dict | None, covis: str, checkpoint: str, out: str | Path, *, qu
     labels = Labels(out)
     labels._save()  # positives.csv and cluster_links.csv exist from the start (empty until answered)
     if serve:
-        server = make_server(labels, int(conf["port"]))
-        host, port = server.server_address[:2]
-        print(f"label the benchmark at http://{host}:{port}/ (answers are saved as you go; Ctrl-C ends)", flush=True)
+        server = make_server(labels, int(conf["port"]), guard)
+        guard.announce("label the benchmark (answers are saved as you go; Ctrl-C ends)", sys.stdout)
         try:
             server.serve_forever()
         except KeyboardInterrupt:
@@ -294,7 +391,9 @@ button { font-size: 15px; margin: 4px; padding: 4px 12px; }
 let S = null, qi = 0, ci = 0;
 const $ = id => document.getElementById(id);
 const key = (q, c) => q + ":" + c;
-async function load() { S = await (await fetch("/state")).json(); }
+const TOKEN = new URLSearchParams(location.search).get("token") || "";
+const api = path => path + "?token=" + encodeURIComponent(TOKEN);
+async function load() { S = await (await fetch(api("/state"))).json(); }
 function firstOpen() {
   const qs = S.draft.queries;
   for (let q = 0; q < qs.length; q++) for (let c = 0; c < qs[q].candidates.length; c++)
@@ -319,7 +418,7 @@ function draw() {
   $("status").className = firstOpen() ? "" : "done";
   const qimg = $("qimg"), cimg = $("cimg");
   qimg.onload = cimg.onload = matches;
-  qimg.src = "/q/" + q.frame + ".jpg"; cimg.src = "/d/" + c.frame + ".jpg";
+  qimg.src = api("/q/" + q.frame + ".jpg"); cimg.src = api("/d/" + c.frame + ".jpg");
   matches();
 }
 function matches() {
@@ -342,7 +441,7 @@ function step(d) {
   draw();
 }
 async function post(url, body) {
-  const r = await fetch(url, {method: "POST", headers: {"Content-Type": "application/json"}, body: JSON.stringify(body)});
+  const r = await fetch(api(url), {method: "POST", headers: {"Content-Type": "application/json"}, body: JSON.stringify(body)});
   const j = await r.json();
   if (!r.ok) { $("error").textContent = j.error || "not saved"; return null; }
   $("error").textContent = ""; return j;

@@ -27,6 +27,7 @@ import numpy as np
 
 from colonmapper.data import load_frame_labels, open_sequence, resolve_mask
 from colonmapper.errors import ColonMapperError
+from colonmapper.local_pages import check_host
 from colonmapper.mapping import build_matcher, load_map, mapper_config
 from colonmapper.models import describer_device, global_descriptors, open_describer
 from colonmapper.outputs import prepare_output_dir, write_json_atomic
@@ -291,7 +292,7 @@ def live(
             raise ColonMapperError(f"labels={c['labels']}: a camera stream has no frame numbers to label")
         frame_labels = load_frame_labels(c["labels"], stream.sequence.frame_ids)
     localizer, params = open_localizer(c, model, topomap, stream, frame_labels, verifier or None)
-    page = LivePage(c["serve"], topomap) if c["serve"] else None
+    page = LivePage(c["serve"], topomap, check_host(c["serve_host"], "serve_host")) if c["serve"] else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     # written beside, renamed into place at the end: a run that fails leaves the previous frames.jsonl whole

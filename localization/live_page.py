@@ -9,6 +9,7 @@ import threading
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 from colonmapper.errors import ColonMapperError
+from colonmapper.local_pages import PageGuard
 from colonmapper.mapping import REGION_COLORS
 
 from .viewer import thumbnail
@@ -70,7 +71,8 @@ function show(e) {
   if (e.image) $("frame").src = e.image;
   draw(e);
 }
-const es = new EventSource("/events");
+const TOKEN = new URLSearchParams(location.search).get("token") || "";
+const es = new EventSource("/events?token=" + encodeURIComponent(TOKEN));
 es.addEventListener("frame", m => show(JSON.parse(m.data)));
 es.addEventListener("summary", m => {
   const s = JSON.parse(m.data);
@@ -83,10 +85,12 @@ es.addEventListener("summary", m => {
 
 
 class LivePage:
-    """A server on 127.0.0.1:``port`` in a daemon thread: ``/`` the page, ``/events`` the stream of answers (the
-    latest first, so a page opened late shows the current state), ``/state`` the latest answer as JSON."""
+    """A server on 127.0.0.1:``port`` (or ``host``) in a daemon thread: ``/`` the page, ``/events`` the stream of
+    answers (the latest first, so a page opened late shows the current state), ``/state`` the latest answer as
+    JSON; each only to a request with the page's token, Host and Origin (:class:`~colonmapper.local_pages.PageGuard`)."""
 
-    def __init__(self, port: int, topomap=None):
+    def __init__(self, port: int, topomap, host: str):
+        self.guard = guard = PageGuard(host)
         self._cond = threading.Condition()
         self._events: list[tuple[str, str]] = []  # (event name, JSON): the latest frame, then the summary
         self._version = 0
@@ -106,13 +110,17 @@ class LivePage:
                 self.wfile.write(body)
 
             def do_GET(self) -> None:
-                if self.path in ("/", "/index.html"):
+                refusal = guard.refusal(self.command, self.path, self.headers)
+                if refusal is not None:
+                    return self._send(refusal[0], "text/plain", refusal[1].encode())
+                path = self.path.split("?")[0]
+                if path in ("/", "/index.html"):
                     return self._send(200, "text/html; charset=utf-8", page)
-                if self.path == "/state":
+                if path == "/state":
                     with owner._cond:
                         latest = owner._events[0][1] if owner._events else "null"
                     return self._send(200, "application/json", latest.encode())
-                if self.path == "/events":
+                if path == "/events":
                     return self._stream()
                 return self._send(404, "text/plain", b"not found")
 
@@ -137,14 +145,15 @@ class LivePage:
                     return
 
         try:
-            self.server = ThreadingHTTPServer(("127.0.0.1", int(port)), Handler)
+            self.server = ThreadingHTTPServer((host, int(port)), Handler)
         except OSError as e:
-            raise ColonMapperError(f"serve={port}: cannot listen on 127.0.0.1:{port} ({e.strerror})") from None
+            raise ColonMapperError(f"serve={port}: cannot listen on {host}:{port} ({e.strerror})") from None
         self.server.daemon_threads = True
         self.port = self.server.server_address[1]
+        guard.bound(self.port)
         self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
         self.thread.start()
-        logger.info("live page: http://127.0.0.1:%d/", self.port)
+        guard.announce("live page")  # stderr: stdout carries the stream's JSON lines
 
     def _set(self, events: list[tuple[str, str]]) -> None:
         with self._cond:

@@ -207,6 +207,7 @@ button { font-size: 14px; }
 <div id="controls"><button id="prev">&#9664; step</button> <button id="play">play</button>
  <button id="next">step &#9654;</button> <input id="slider" type="range" min="0" value="0" style="width:400px">
  <span id="pos"></span></div>
+<div id="note" style="color:#b00"></div>
 <div id="top">
  <div id="frame"><img id="query" alt="query frame"></div>
  <div id="info"><div>frame <b id="frame-id"></b></div><div>truth <b id="truth"></b></div>
@@ -285,14 +286,25 @@ document.getElementById("play").onclick = () => {
 document.addEventListener("keydown", e => { if (e.key === "ArrowRight") show(t + 1); if (e.key === "ArrowLeft") show(t - 1); });
 if (!N) document.getElementById("controls").style.display = "none";
 // ?frame=K: the sequence's frame K (or the nearest answered one); ?step=K: the K-th answered frame
+// a number is read whole (decimal digits only, in range), never in part: ?step=0x10 or ?step=1e309 opens the first
+// frame and says why
 const Q = new URLSearchParams(location.search);
-const asInt = v => { const k = Number.parseInt(v, 10); return Number.isFinite(k) ? k : 0; };  // ?step=abc: the first
-let start = asInt(Q.get("step"));
-if (Q.get("frame") !== null && N) {
-  const k = asInt(Q.get("frame"));
+const notes = [];
+function wholeInt(name, hi) {
+  const v = Q.get(name);
+  if (v === null) return null;
+  if (/^[0-9]{1,15}$/.test(v) && Number(v) <= hi) return Number(v);
+  notes.push(`?${name}=${v}: expected an integer from 0 to ${hi}; showing the first frame`);
+  return null;
+}
+let start = wholeInt("step", Math.max(N - 1, 0)) ?? 0;
+const lastId = N ? Math.max(...D.frames.map(f => f.id)) : 0;
+const k = Q.get("frame") !== null && N ? wholeInt("frame", lastId) : null;
+if (k !== null) {
   start = 0;
   D.frames.forEach((f, i) => { if (Math.abs(f.id - k) < Math.abs(D.frames[start].id - k)) start = i; });
-}
+} else if (Q.get("frame") !== null) start = 0;
+document.getElementById("note").textContent = notes.join(" ");
 show(start);
 </script></body></html>
 """

@@ -14,6 +14,7 @@ from colonmapper.cli import main
 from colonmapper.colmap_covis import groundtruth_covis, pair_overlap_from_groundtruth, save_covis
 from colonmapper.errors import ColonMapperError
 from colonmapper.linking.labelling import Labels, label, make_server
+from colonmapper.local_pages import PageGuard
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
 HOSTILE = "<img src=x onerror=document.title='owned'>"  # a folder name that must stay text
@@ -73,6 +74,121 @@ def test_answers_are_saved_at_once_and_checked(draft, tmp_path):
         label({"port": 0}, str(draft["covis"]), "phantom", out, device="cpu", overwrite=True, serve=False)
 
 
+def test_the_page_refuses_what_another_web_page_can_send(draft, tmp_path):
+    """A foreign Origin, a rebinding Host, a missing or wrong token, a text/plain POST (no CORS preflight): each is
+    refused, and the answers on disk stay byte for byte; the same answer with the token is taken."""
+    import urllib.error
+    import urllib.request
+
+    out = tmp_path / "l"
+    shutil.copytree(draft["out"], out)
+    Labels(out).answer(0, 0, "no")
+    guard = PageGuard("127.0.0.1")
+    server = make_server(Labels(out), 0, guard)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    base, q = f"http://127.0.0.1:{server.server_address[1]}", f"?token={guard.token}"
+    body = json.dumps({"query": 0, "candidate": 0, "answer": "yes"}).encode()
+
+    def status(path: str, headers: dict, data: bytes | None = None) -> int:
+        try:
+            return urllib.request.urlopen(urllib.request.Request(base + path, data, headers), timeout=10).status
+        except urllib.error.HTTPError as e:
+            return e.code
+
+    saved = {f: (out / f).read_bytes() for f in ("answers.json", "positives.csv", "cluster_links.csv")}
+    json_type = {"Content-Type": "application/json"}
+    try:
+        assert status("/answer" + q, {**json_type, "Origin": "http://evil.example"}, body) == 403
+        assert status("/answer" + q, {**json_type, "Host": f"evil.example:{server.server_address[1]}"}, body) == 403
+        assert status("/answer", json_type, body) == 403
+        assert status("/answer?token=wrong", json_type, body) == 403
+        assert status("/answer" + q, {"Content-Type": "text/plain"}, body) == 415
+        assert status("/state", {}) == 403 and status(f"/q/{draft_frame(out)}.jpg", {}) == 403
+        assert status("/state", {"Host": "evil.example:8765", "X-ColonMapper-Token": guard.token}) == 403
+        assert {f: (out / f).read_bytes() for f in saved} == saved
+        assert status("/state" + q, {}) == 200 and status(f"/q/{draft_frame(out)}.jpg" + q, {}) == 200
+        assert status("/answer" + q, {**json_type, "Origin": base}, body) == 200  # the page itself
+        assert Labels(out).answers["0:0"] == "yes"
+    finally:
+        server.shutdown()
+        server.server_close()
+
+
+def test_hostile_requests_and_files_end_clear_with_nothing_written(draft, tmp_path):
+    """Each case filed against the page and the command: a clear refusal (or 404 / 400 / 413), the files untouched."""
+    import http.client
+    import socket
+
+    out = tmp_path / "l"
+    shutil.copytree(draft["out"], out)
+    guard = PageGuard("127.0.0.1")
+    server = make_server(Labels(out), 0, guard)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    port = server.server_address[1]
+    saved = {f: (out / f).read_bytes() for f in ("answers.json", "positives.csv", "cluster_links.csv")}
+
+    def send(method: str, path: str, body: bytes = b"", headers: dict | None = None) -> int:
+        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+        hdrs = {"Content-Type": "application/json", "Content-Length": str(len(body)), **(headers or {})}
+        conn.putrequest(method, path + ("&" if "?" in path else "?") + f"token={guard.token}")
+        for k, v in hdrs.items():
+            conn.putheader(k, v)
+        conn.endheaders(body)
+        status = conn.getresponse().status
+        conn.close()
+        return status
+
+    clusters = {q["cluster"] for q in json.loads((out / "draft.json").read_text())["queries"]}
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=10) as c:  # raw UTF-8: a superscript two
+            c.sendall(f"GET /q/\u00b2.jpg?token={guard.token} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n\r\n".encode())
+            assert c.recv(64).startswith(b"HTTP/1.0 404")
+        assert send("GET", "/q/" + "7" * 5000 + ".jpg") == 404  # past the integer digit limit
+        for body in ({"query": 1e999, "candidate": 0, "answer": "yes"}, {"query": 2.7, "candidate": 0, "answer": "yes"},
+                     {"query": True, "candidate": False, "answer": "yes"}, {"a": 998, "b": 999},
+                     {"a": min(clusters), "b": max(clusters), "on": "false"}, [1, 2]):  # fmt: skip
+            assert send("POST", "/link" if "a" in body else "/answer", json.dumps(body).encode()) == 400, body
+        assert send("POST", "/answer", b'{"query": NaN}') == 400
+        assert send("POST", "/answer", b"{}", {"Content-Length": "-1"}) == 413  # answered at once, not a hang
+        assert send("POST", "/answer", b"{}", {"Content-Length": str(10**12)}) == 413
+        with socket.create_connection(("127.0.0.1", port)) as c:  # a client that leaves mid-request
+            c.sendall(b"POST /answer?token=" + guard.token.encode() + b" HTTP/1.1\r\nHost: 127.0.0.1\r\n")
+        assert send("GET", "/state") == 200  # the server still answers
+        assert {f: (out / f).read_bytes() for f in saved} == saved
+    finally:
+        server.shutdown()
+        server.server_close()
+    # files and options refused before any work, in one line
+    bad = tmp_path / "bad"
+    shutil.copytree(draft["out"], bad)
+    (bad / "answers.json").write_text("[1, 2]")
+    with pytest.raises(ColonMapperError, match="answers.json: expected an object"):
+        Labels(bad)
+    (bad / "answers.json").write_text(json.dumps({"answers": {"99:0": "yes"}, "links": []}))
+    with pytest.raises(ColonMapperError, match="answer '99:0' names a query or candidate the draft lacks"):
+        Labels(bad)
+    (bad / "answers.json").write_text(json.dumps({"answers": {}, "links": [[998, 999]]}))
+    with pytest.raises(ColonMapperError, match="link \\[998, 999\\] is not two clusters of the draft"):
+        Labels(bad)
+    with pytest.raises(ColonMapperError, match="query_covis=.*the same as covis="):
+        label({"port": 0}, str(draft["covis"]), "phantom", tmp_path / "q", query_covis=str(draft["covis"]),
+              device="cpu", serve=False)  # fmt: skip
+    other = tmp_path / "other.npz"
+    shutil.copy(draft["covis"], other)
+    with pytest.raises(ColonMapperError, match="a draft of covis=.*not of covis="):
+        label({"port": 0}, str(other), "phantom", out, device="cpu", serve=False)
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        with pytest.raises(ColonMapperError, match=f"port={taken.getsockname()[1]}: cannot listen"):
+            label({"port": taken.getsockname()[1]}, str(draft["covis"]), "phantom", tmp_path / "new", device="cpu")
+    assert not (tmp_path / "new").exists()  # refused before the draft was made
+
+
+def draft_frame(out) -> int:
+    return int(json.loads((out / "draft.json").read_text())["queries"][0]["frame"])
+
+
 def test_label_command_writes_the_draft_and_the_benchmark_builds_from_it(draft, tmp_path):
     out = tmp_path / "cli"
     assert main(["label", f"covis={draft['covis']}", f"out={out}", "page=false", "queries_per_cluster=1",
@@ -95,9 +211,10 @@ def test_a_person_in_chromium_labels_by_ground_truth_and_loses_nothing_on_reopen
     sync_api = pytest.importorskip("playwright.sync_api", reason="pip install playwright (make test installs it)")
     out = tmp_path / "l"
     shutil.copytree(draft["out"], out)
-    server = make_server(Labels(out), 0)
+    guard = PageGuard("127.0.0.1")
+    server = make_server(Labels(out), 0, guard)
     threading.Thread(target=server.serve_forever, daemon=True).start()
-    url = f"http://127.0.0.1:{server.server_address[1]}/"
+    url = guard.url()  # the printed URL, with its token
     d = json.loads((out / "draft.json").read_text())
     total = sum(len(q["candidates"]) for q in d["queries"])
     expected = {(q["frame"], c["frame"]) for q in d["queries"] for c in q["candidates"]
@@ -157,6 +274,7 @@ def readme_block(section: str) -> list[str]:
 @pytest.mark.slow
 def test_the_readme_measure_on_your_data_commands_run_verbatim(tiny_phantom, tmp_path):
     """COLMAP's output stands in as ground-truth clusters; a scripted person answers the page's candidates."""
+    import re
     import signal
     import subprocess
     import sys
@@ -190,13 +308,13 @@ def test_the_readme_measure_on_your_data_commands_run_verbatim(tiny_phantom, tmp
         try:
             line = p.stdout.readline()
             assert "http://127.0.0.1:" in line, line + p.stderr.read()[-3000:]
-            url = line.split("at ")[1].split()[0]
-            state = json.loads(urllib.request.urlopen(url + "state", timeout=30).read())
+            base, token = re.search(r"(http://127\.0\.0\.1:\d+/)\?(token=\S+)", line).groups()
+            state = json.loads(urllib.request.urlopen(f"{base}state?{token}", timeout=30).read())
             for qi, q in enumerate(state["draft"]["queries"]):
                 for ci, c in enumerate(q["candidates"]):
                     yes = truth(seq, q["frame"], c["frame"])
                     body = json.dumps({"query": qi, "candidate": ci, "answer": "yes" if yes else "no"}).encode()
-                    req = urllib.request.Request(url + "answer", body, {"Content-Type": "application/json"})
+                    req = urllib.request.Request(f"{base}answer?{token}", body, {"Content-Type": "application/json"})
                     assert json.loads(urllib.request.urlopen(req, timeout=30).read())["answered"] > 0
         finally:
             p.send_signal(signal.SIGINT)

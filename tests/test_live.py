@@ -13,6 +13,7 @@ import socket
 import subprocess
 import sys
 import time
+import urllib.error
 import urllib.request
 from pathlib import Path
 
@@ -367,6 +368,15 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _refused(url: str, headers: dict | None = None, data: bytes | None = None) -> int:
+    """The HTTP status a request is answered with (an error status raises in urllib)."""
+    try:
+        urllib.request.urlopen(urllib.request.Request(url, data, headers or {}), timeout=10)
+    except urllib.error.HTTPError as e:
+        return e.code
+    return 200
+
+
 def test_the_live_page_serves_the_stream(ws, tmp_path):
     port, out = _free_port(), tmp_path / "page"
     cmd = [sys.executable, "-m", "colonmapper.cli", "live", "checkpoint=phantom", f"map={ws['map']}",
@@ -375,22 +385,37 @@ def test_the_live_page_serves_the_stream(ws, tmp_path):
     p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 120
+        line = ""
+        while "live page: http" not in line:  # the URL, with its token, on the console
+            line = p.stderr.readline()
+            assert line or p.poll() is None, "live ended without printing the page's URL"
+            assert time.monotonic() < deadline
+        url = line.split("live page: ")[1].strip()
+        token = url.split("?token=")[1]
+        assert url == f"http://127.0.0.1:{port}/?token={token}" and len(token) >= 24
         while not (out / "summary.json").is_file():
-            assert p.poll() is None and time.monotonic() < deadline, p.stderr.read() if p.poll() is not None else ""
+            assert p.poll() is None and time.monotonic() < deadline
             time.sleep(0.2)
+        assert token not in "".join(f.read_text(errors="replace") for f in out.iterdir() if f.is_file())
+        base, q = f"http://127.0.0.1:{port}", f"?token={token}"
         last = records(out / "frames.jsonl")[-1]
-        state = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{port}/state", timeout=10).read())
+        state = json.loads(urllib.request.urlopen(f"{base}/state{q}", timeout=10).read())
         assert state["frame"] == last["frame"] and state["image"].startswith("data:image/jpeg;base64,")
         assert len(state["belief"]) == load_map(ws["map"]).num_nodes and state["labels"][0] != ""
-        with urllib.request.urlopen(f"http://127.0.0.1:{port}/events", timeout=10) as ev:
+        with urllib.request.urlopen(f"{base}/events{q}", timeout=10) as ev:
             head = [ev.readline().decode() for _ in range(2)]
         assert head[0] == "event: frame\n" and json.loads(head[1][len("data: ") :])["frame"] == last["frame"]
-        page = urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10).read().decode()
+        page = urllib.request.urlopen(url, timeout=10).read().decode()
         assert "EventSource" in page and "http" not in page.split("<script>")[1]  # no internet assets
+        # what another web page could send: no token, a wrong one, a rebinding Host, a foreign Origin
+        assert _refused(f"{base}/state") == _refused(f"{base}/events?token=x") == 403
+        assert _refused(f"{base}/state{q}", {"Host": f"evil.example:{port}"}) == 403
+        assert _refused(f"{base}/state{q}", {"Origin": "http://evil.example"}) == 403
+        assert _refused(f"{base}/state{q}", {"Origin": f"http://127.0.0.1:{port}"}) == 200  # its own page
         if CHROMIUM is None:
             pytest.skip("no Chromium here (apt-get install chromium): the page's script was not run")
         r = subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=5000",
-                            "--dump-dom", f"http://127.0.0.1:{port}/"], capture_output=True, text=True, timeout=120)  # fmt: skip
+                            "--dump-dom", url], capture_output=True, text=True, timeout=120)  # fmt: skip
         dom = r.stdout
         assert f'<b id="frame-no">{last["frame"]}</b>' in dom, dom[-3000:]
         assert f'<b id="region">{last["region"]}</b>' in dom and "stream ended" in dom

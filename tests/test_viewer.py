@@ -195,11 +195,16 @@ def test_a_string_pr_area_is_shown_as_not_available(replay, tmp_path):
 
 
 @pytest.mark.skipif(not CHROMIUM, reason="Chromium is not installed (.ci/run installs it)")
-@pytest.mark.parametrize("query", ["?step=abc", "?step=1.5", "?frame=x", "?step=99999"])
-def test_the_page_never_throws_on_its_query_string(replay, query):
+@pytest.mark.parametrize("query", ["?step=abc", "?step=1.5", "?frame=x", "?step=99999", "?step=0x10", "?step=1e309",
+                                   "?frame=7abc", "?step=-3"])  # fmt: skip
+def test_the_page_reads_a_query_number_whole_or_opens_the_first_frame_with_a_note(replay, query):
     r = subprocess.run(
         [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--dump-dom", f"file://{replay}{query}"],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     frame = re.search(r'data-frame="(\d+)"', r.stdout)
     assert frame is not None, r.stdout[-500:] + r.stderr[-500:]  # show() ran: a frame is on screen
+    first = page_data(replay.read_text())["frames"][0]["id"]
+    assert int(frame.group(1)) == first  # never a number read in part (0x10 as 0, 1e309 as 1)
+    note = re.search(r'<div id="note"[^>]*>([^<]*)</div>', r.stdout).group(1)
+    assert "expected an integer from 0 to" in note and query.split("=")[1] in note
