@@ -243,18 +243,24 @@ def _read_int_pairs(path, header: tuple[str, str], missing_ok: bool) -> list[tup
             return []
         raise ColonMapperError(f"{path}: file not found")
     out = []
-    with open(path, newline="") as f:
-        r = csv.reader(f)
-        h = next(r, None)
-        if h is None or tuple(x.strip() for x in h[:2]) != header:
-            raise ColonMapperError(f"{path}: expected a CSV with header '{','.join(header)}'")
-        for lineno, row in enumerate(r, start=2):
-            if not row:
-                continue
-            try:
-                out.append((int(row[0]), int(row[1])))
-            except (ValueError, IndexError):
-                raise ColonMapperError(f"{path}:{lineno}: expected two integers") from None
+    try:
+        text = path.read_bytes().decode("utf-8-sig")  # a spreadsheet's UTF-8 export starts with a BOM
+    except UnicodeDecodeError:
+        raise ColonMapperError(f"{path}: not UTF-8 text (save the CSV as UTF-8)") from None
+    r = csv.reader(text.splitlines())
+    h = next(r, None)
+    if h is None or tuple(x.strip() for x in h[:2]) != header:
+        raise ColonMapperError(f"{path}: expected a CSV with header '{','.join(header)}'")
+    for lineno, row in enumerate(r, start=2):
+        if not row:
+            continue
+        try:
+            a, b = int(row[0]), int(row[1])
+        except (ValueError, IndexError):
+            raise ColonMapperError(f"{path}:{lineno}: expected two integers") from None
+        if a < 0 or b < 0:
+            raise ColonMapperError(f"{path}:{lineno}: {a},{b}: frames and clusters are numbered from 0")
+        out.append((a, b))
     return out
 
 

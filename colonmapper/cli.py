@@ -348,7 +348,7 @@ def _command_task(cmd: str, module: str, fn: str, config_name: str, verbose: boo
     from omegaconf.errors import OmegaConfBaseException
 
     from .outputs import release_output_dirs
-    from .runtime import setup_logging
+    from .runtime import set_precision, setup_logging
     from .schema import check_options
 
     name = cmd.replace("_", " ")
@@ -386,6 +386,8 @@ def _command_task(cmd: str, module: str, fn: str, config_name: str, verbose: boo
         try:
             # every option typed and range-checked before any work (colonmapper/schema.py)
             check_options(OmegaConf.to_container(cfg, resolve=True), config_name)
+            if "precision" in cfg:
+                set_precision(str(cfg.precision))  # every describer of this command runs at it
             func = getattr(importlib.import_module(module), fn)
             func(cfg)
             done.append(True)

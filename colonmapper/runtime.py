@@ -10,6 +10,8 @@ from typing import Any, Iterable
 import numpy as np
 from tqdm.auto import tqdm
 
+from colonmapper.conf import load_conf
+
 from .errors import ColonMapperError
 
 logger = logging.getLogger("colonmapper")
@@ -40,6 +42,49 @@ def resolve_device(device: str = "auto") -> "torch.device":  # noqa: F821
     if device == "cpu":
         return torch.device("cpu")
     raise ColonMapperError(f"unknown device '{device}' (expected auto, cpu, cuda, cuda:N or mps)")
+
+
+#: the precisions describing (and CPU training) may run at: ``auto`` is bfloat16 where the processor has bfloat16
+#: instructions (AVX512-BF16 or AMX), float32 elsewhere
+PRECISIONS = ("auto", "float32", "bfloat16")
+_precision: list[str] = []  # set_precision's value for this process (empty: conf/common.yaml's)
+
+
+def set_precision(value: str) -> None:
+    """The precision every describer of this process runs at (the CLI sets ``precision=`` once per command)."""
+    if value not in PRECISIONS:
+        raise ColonMapperError(f"precision={value!r}: expected one of {', '.join(PRECISIONS)}")
+    _precision[:] = [value]
+
+
+def precision_setting() -> str:
+    if not _precision:
+        _precision.append(str(load_conf("common", "precision")))
+    return _precision[0]
+
+
+def cpu_has_bf16() -> bool:
+    """Whether this processor computes bfloat16 natively (oneDNN's check: AVX512-BF16 or AMX); without, torch emulates
+    it, slower than float32."""
+    import torch
+
+    try:
+        return (
+            bool(torch.ops.mkldnn._is_mkldnn_bf16_supported()) and "AVX512" in torch.backends.cpu.get_cpu_capability()
+        )
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def cpu_autocast_dtype(precision: str | None = None):
+    """``torch.bfloat16`` when describing on the CPU should autocast (``precision``, default the process's
+    setting), else None (float32)."""
+    import torch
+
+    value = precision or precision_setting()
+    if value == "bfloat16" or (value == "auto" and cpu_has_bf16()):
+        return torch.bfloat16
+    return None
 
 
 def seed_everything(seed: int, deterministic: bool = False) -> None:

@@ -18,6 +18,7 @@ from omegaconf import OmegaConf
 
 from .conf import load_conf, merge_conf
 from .errors import ColonMapperError
+from .runtime import PRECISIONS
 
 #: mining choices (colonmapper.mining uses them; here so that checking options does not import mining's stack)
 POSITIVE_MODES = ("easy", "semihard", "hard", "random")
@@ -138,6 +139,22 @@ RULES: dict[str, Rule] = {
     "train.ms_base": F(-1, 1),
     "train.patience": I(1),
     "train.validate_start": B(),
+    "train.cpu_autocast": Rule("choice", choices=("auto", "float32", "bfloat16")),
+    "precision": Rule("choice", choices=PRECISIONS),
+    # paired intervals (eval, suite, demo: conf/bootstrap.yaml), checked before any frame is described
+    "bootstrap.samples": I(1, 100_000),
+    "bootstrap.block": I(1),
+    "bootstrap.level": F(0, 1, lo_open=True, hi_open=True),
+    "bootstrap.seed": I(0),
+    # faiss search (localize: conf/index.yaml); true / false are not numbers
+    "index.kind": Rule("choice", choices=("auto", "exact", "flat", "ivf", "hnsw")),
+    "index.k": I(1),
+    "index.crossover": I(1),
+    "index.ivf.nprobe": I(1),
+    "index.ivf.train_size": I(1),
+    "index.hnsw.m": I(2),
+    "index.hnsw.ef_construction": I(1),
+    "index.hnsw.ef_search": I(1),
     "optim.lr": F(0, lo_open=True),
     "mining.queries_per_epoch": I(1),
     "mining.remine_every": I(1),

@@ -13,6 +13,8 @@ hydra:
   job:
     chdir: false
 device: auto
+precision: auto      # describing on a CPU: auto (bfloat16 where the processor has it: AVX512-BF16 / AMX), float32,
+                     # bfloat16; descriptors are float32 and L2-normalised either way (CUDA: train.amp / AMP)
 overwrite: false
 verbose: false
 seed: 0

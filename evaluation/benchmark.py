@@ -198,6 +198,17 @@ def _intra_queries(db_frames, db_cluster, db_index, links, pairs, queries_per_cl
     return queries, positives, ignore
 
 
+def _check_pair_frames(pairs, csv_path, query_frames, db_frames, query_covis, db_covis) -> None:
+    """Every labelled pair names a frame of the query sequence and one of the database sequence: a row of another
+    sequence's frames is refused, never dropped without a word."""
+    q, d = {int(f) for f in query_frames}, {int(f) for f in db_frames}
+    for a, b in pairs:
+        if a not in q or b not in d:
+            which = f"query frame {a} is not a frame of {query_covis}" if a not in q else (
+                f"positive frame {b} is not a frame of {db_covis}")  # fmt: skip
+            raise ColonMapperError(f"{csv_path}: row {a},{b}: {which}")
+
+
 def build_paper_benchmark(
     name: str,
     db_covis: str | Path,
@@ -227,6 +238,7 @@ def build_paper_benchmark(
     if query_covis is None:
         links = read_cluster_links(Path(db_covis).with_name("cluster_links.csv"), missing_ok=True)
         pairs = read_positive_pairs(positives_csv, missing_ok=True) if positives_csv else []
+        _check_pair_frames(pairs, positives_csv, A["frame_ids"], A["frame_ids"], db_covis, db_covis)
         queries, positives, ignore = _intra_queries(db_frames, db_cluster, db_index, links, pairs,
                                                     queries_per_cluster, link_positives, rng)  # fmt: skip
         if not queries:
@@ -237,7 +249,9 @@ def build_paper_benchmark(
         return {"name": name, "kind": "intra", "protocol": "paper", "sequences": [A["sequence"]],
                 "database": database, "queries": queries, "positives": positives, "ignore": ignore}  # fmt: skip
     B = load_covis(query_covis)
-    manual = _by_query(read_positive_pairs(positives_csv) if positives_csv else [])
+    pairs = read_positive_pairs(positives_csv) if positives_csv else []
+    _check_pair_frames(pairs, positives_csv, B["frame_ids"], A["frame_ids"], query_covis, db_covis)
+    manual = _by_query(pairs)
     queries, positives = [], []
     b_reg = B["cluster"] >= 0
     for c in np.unique(B["cluster"][b_reg]):

@@ -71,6 +71,7 @@ def paired_difference(
         diffs[i] = stat_a(sel) - stat_b(sel)
     diffs = diffs[np.isfinite(diffs)]
     lo, hi = np.quantile(diffs, [(1 - level) / 2, (1 + level) / 2]) if len(diffs) else (np.nan, np.nan)
+    rows = sum(int(n) for patient in lengths for n in patient.values())
     return {
         "a": float(a),
         "b": float(b),
@@ -78,8 +79,13 @@ def paired_difference(
         "interval": [float(lo), float(hi)],
         "level": level,
         "samples": int(len(diffs)),
-        "verdict": verdict(float(lo), float(hi)),
+        # one block holds every row: each resample is the whole set again and the interval has no width
+        "verdict": TOO_FEW if rows < block else verdict(float(lo), float(hi)),
     }
+
+
+#: the verdict of an interval that rests on fewer rows (queries, frames) than one bootstrap block
+TOO_FEW = "too few queries"
 
 
 def verdict(lo: float, hi: float) -> str:

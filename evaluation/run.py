@@ -115,6 +115,11 @@ def evaluate(benchmarks: list[str], out: str | Path, conf: dict | None = None) -
 
     if ap not in AP_MODES:
         raise ColonMapperError(f"ap='{ap}': expected one of {', '.join(AP_MODES)}")
+    if not checkpoints and not baselines:
+        raise ColonMapperError(
+            f"{', '.join(map(str, benchmarks)) or 'eval'}: nothing to evaluate on it (give checkpoints=[...] "
+            "and/or baselines=[untrained,handcrafted])"
+        )
     check_center(center)
     out = prepare_output_dir(out, ["table.md", "table.csv", "results.json"], overwrite)
     dev = resolve_device(device)

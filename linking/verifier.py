@@ -197,10 +197,19 @@ def load_logistic(path: str | Path, kind: tuple[str, int], features: tuple[str, 
     if list(v.get("features", [])) != list(features):
         raise ColonMapperError(f"{path}: its features {v.get('features')} are not this colonmapper's {list(features)}")
     n = len(features)
-    if any(len(v.get(k, [])) != n for k in ("mean", "scale", "coef")):
-        raise ColonMapperError(f"{path}: mean, scale and coef must each hold {n} numbers")
-    if not 0.0 <= float(v.get("threshold", -1)) <= 1.0:
-        raise ColonMapperError(f"{path}: threshold must lie in [0, 1]")
+
+    def finite(x) -> bool:  # a JSON number (not a string, a boolean or null), finite
+        return type(x) in (int, float) and math.isfinite(x)
+
+    if any(not isinstance(v.get(k), list) or len(v[k]) != n or not all(map(finite, v[k]))
+           for k in ("mean", "scale", "coef")):  # fmt: skip
+        raise ColonMapperError(f"{path}: mean, scale and coef must each hold {n} finite numbers")
+    if any(x == 0 for x in v["scale"]):
+        raise ColonMapperError(f"{path}: a feature's scale is 0 (it would divide by zero)")
+    if not finite(v.get("intercept")):
+        raise ColonMapperError(f"{path}: intercept must be a finite number")
+    if not (finite(v.get("threshold")) and 0.0 <= v["threshold"] <= 1.0):
+        raise ColonMapperError(f"{path}: threshold must be a number in [0, 1] (it is {v.get('threshold')!r})")
     return v
 
 

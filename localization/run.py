@@ -35,6 +35,7 @@ from .figures import pr_figure, probability_figure
 logger = logging.getLogger(__name__)
 
 METHODS = ("SI", "SI+R", "Bayes", "Bayes+R")
+TOP_K_NODES = int(load_conf("filter/default", "top_k"))  # the nodes the likelihood scores (a faiss k must cover them)
 
 
 QUERY_CHUNK = 512
@@ -112,6 +113,11 @@ def map_node_scores(topomap, query_desc: np.ndarray, index: dict | None = None) 
             for i in range(0, len(query_desc), QUERY_CHUNK)
         ]
         return np.concatenate(parts), kind
+    largest = int(np.diff(topomap.node_ptr).max()) if topomap.num_nodes else 0
+    if int(conf["k"]) < TOP_K_NODES * largest and int(conf["k"]) < len(topomap.image_desc):
+        # fewer images than the top-7 nodes could hold: the likelihood's top 7 may miss nodes exact search finds
+        logger.warning("index.k=%d is below %d x the largest node's %d images: the top-%d nodes may differ from exact "
+                       "search's (conf/index.yaml)", int(conf["k"]), TOP_K_NODES, largest, TOP_K_NODES)  # fmt: skip
     built = build_index(topomap.image_desc, conf)
     scores, ids = built.search(query_desc, min(int(conf["k"]), len(topomap.image_desc)))
     return retrieved_node_scores(scores, ids, topomap.node_ptr), kind

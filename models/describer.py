@@ -191,6 +191,7 @@ def global_descriptors(
         getattr(describer, "input_size", None),
         lambda: _describe_sequence(describer, frames, batch_size, num_workers),
         replace,
+        _precision(describer),
     )
 
 
@@ -208,6 +209,14 @@ def _describe_sequence(describer, sequence, batch_size: int, num_workers: int | 
     from .extract import extract_sequence  # torch, as above
 
     return extract_sequence(describer, sequence, batch_size, num_workers)
+
+
+def _precision(describer) -> str:
+    if isinstance(describer, OnnxDescriber):
+        return "float32"
+    from .extract import describe_precision  # torch, as above
+
+    return describe_precision(describer)
 
 
 def _fingerprint(describer) -> str:

@@ -10,7 +10,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from colonmapper.conf import load_conf
 from colonmapper.errors import ColonMapperError
-from colonmapper.runtime import progress
+from colonmapper.runtime import cpu_autocast_dtype, progress
 
 from .inputs import resize_to_input
 from .store import load_store, sequence_identity, store_fingerprint  # noqa: F401  (re-exported)
@@ -45,19 +45,59 @@ def _finite(desc: np.ndarray, what: str) -> np.ndarray:
     return desc
 
 
+def describe_mode(model: torch.nn.Module, amp: bool = True) -> tuple[bool, torch.dtype | None]:
+    """(channels_last, autocast dtype) describing runs at on the model's device: channels-last everywhere (faster on
+    CUDA and on these CPUs for every shipped backbone, benchmarks/extraction_speed.py); float16 AMP on CUDA (``amp``),
+    bfloat16 on a CPU as ``precision=`` says (:func:`colonmapper.runtime.cpu_autocast_dtype`)."""
+    dev = next(model.parameters()).device
+    if dev.type == "cuda":
+        return True, torch.float16 if amp else None
+    if dev.type == "cpu":
+        return True, cpu_autocast_dtype()
+    return False, None
+
+
+def describe_precision(model: torch.nn.Module) -> str:
+    """The precision a descriptor store records (descriptors of another precision are not reused)."""
+    dtype = describe_mode(model)[1]
+    return {None: "float32", torch.float16: "float16", torch.bfloat16: "bfloat16"}[dtype]
+
+
+def _forward(model: torch.nn.Module, x: torch.Tensor, mode: tuple[bool, torch.dtype | None]) -> np.ndarray:
+    """float32, L2-normalised descriptors of a float batch in the describe mode (the head's normalisation is redone in
+    float32: a bfloat16 norm is off by up to 1e-2)."""
+    channels_last, dtype = mode
+    if channels_last and x.dim() == 4:
+        x = x.contiguous(memory_format=torch.channels_last)
+    with torch.autocast(x.device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
+        d = model(x)
+    return (
+        torch.nn.functional.normalize(d.float(), dim=-1).cpu().numpy() if dtype is not None else d.float().cpu().numpy()
+    )
+
+
+def describe_tensors(model: torch.nn.Module, images: torch.Tensor, batch_size: int = _BATCH_SIZE, amp: bool = True):
+    """Descriptors of uint8 or float (N, 3, H, W) tensors (float in [0, 1]) in :func:`describe_mode` (training's
+    mining pass and validation describe through it, as every other describer does)."""
+    return describe_images(model, images, batch_size, amp)
+
+
 def describe_images(
-    model: torch.nn.Module, images: torch.Tensor | np.ndarray, batch_size: int = _BATCH_SIZE
+    model: torch.nn.Module, images: torch.Tensor | np.ndarray, batch_size: int = _BATCH_SIZE, amp: bool = True
 ) -> np.ndarray:
-    """Descriptors of uint8 (N, H, W, 3) arrays or float (N, 3, H, W) tensors in [0, 1]."""
+    """Descriptors of uint8 (N, H, W, 3) arrays or uint8 / float (N, 3, H, W) tensors (float in [0, 1])."""
     if isinstance(images, np.ndarray):
         images = torch.from_numpy(images).permute(0, 3, 1, 2)
     dev = next(model.parameters()).device
+    mode = describe_mode(model, amp)
+    if mode[0]:
+        model = model.to(memory_format=torch.channels_last)
     out = []
     with torch.inference_mode():
         for i in range(0, len(images), batch_size):
             b = images[i : i + batch_size].to(dev)
             b = b.float() / 255.0 if b.dtype == torch.uint8 else b.float()
-            out.append(model(b).float().cpu().numpy())
+            out.append(_forward(model, b, mode))
     return (
         _finite(np.concatenate(out), "describe_images") if out else np.zeros((0, getattr(model, "dim", 0)), np.float32)
     )
@@ -66,14 +106,16 @@ def describe_images(
 def extract_sequence(
     model: torch.nn.Module, sequence, batch_size: int = _BATCH_SIZE, num_workers: int | None = None, amp: bool = True
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(frame_ids, descriptors) of every selected frame; AMP and channels_last on CUDA.
+    """(frame_ids, descriptors) of every selected frame, in :func:`describe_mode` (channels-last; AMP on CUDA,
+    bfloat16 on a CPU that has it).
 
     ``num_workers=None`` decodes in 2 loader processes beside a GPU and in-process on CPU, where the forward
     pass already occupies every core and worker processes only add contention (benchmarks/extraction_speed.py).
     """
     dev = next(model.parameters()).device
     cuda = dev.type == "cuda"
-    if cuda:
+    mode = describe_mode(model, amp)
+    if mode[0]:
         model = model.to(memory_format=torch.channels_last)
     if num_workers is None:
         num_workers = 2 if cuda else 0
@@ -89,12 +131,9 @@ def extract_sequence(
     ids = np.zeros(len(sequence), np.int64)
     desc = np.zeros((len(sequence), int(getattr(model, "dim", 0)) or 1), np.float32)
     k = 0
-    with torch.inference_mode(), torch.autocast("cuda", enabled=cuda and amp):
+    with torch.inference_mode():
         for fid, img in progress(loader, desc=f"extract {sequence.name}", total=len(loader)):
-            x = img.to(dev, non_blocking=True).float().div_(255.0)
-            if cuda:
-                x = x.contiguous(memory_format=torch.channels_last)
-            d = model(x).float().cpu().numpy()
+            d = _forward(model, img.to(dev, non_blocking=True).float().div_(255.0), mode)
             if k == 0 and d.shape[1] != desc.shape[1]:  # a model without a declared dim
                 desc = np.zeros((len(sequence), d.shape[1]), np.float32)
             desc[k : k + len(d)] = d

@@ -152,8 +152,14 @@ def build_backbone(arch: str, crop: str, pretrained: str) -> tuple[nn.Sequential
         payload = load_weights_file(path, "weights file")
         if isinstance(payload, dict) and payload.get("format") == CHECKPOINT_FORMAT:
             from_checkpoint = _checkpoint_backbone(payload, path, arch, crop)
+        elif not (isinstance(payload, dict) and all(isinstance(v, torch.Tensor) for v in payload.values())):
+            raise ColonMapperError(f"{path}: not a state dict of {arch} weights (it holds a {type(payload).__name__})")
         else:
-            net.load_state_dict(payload)
+            try:
+                net.load_state_dict(payload)
+            except RuntimeError as e:
+                first = str(e).splitlines()[0][:160]
+                raise ColonMapperError(f"{path}: its weights do not fit torchvision's {arch} ({first})") from None
     backbone = nn.Sequential(*list(net.children())[: LAYER_INDEX[crop] + 1])
     if from_checkpoint is not None:
         try:

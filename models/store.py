@@ -84,24 +84,27 @@ def cached_store(
     input_size,
     compute: Callable[[], tuple[np.ndarray, np.ndarray]],
     replace: bool = True,
+    precision: str = "float32",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Reuse ``store`` only when it was made by the model ``fingerprint`` from these very frames
-    (:func:`sequence_identity`); otherwise ``compute()`` and write it. A store made by another model or from other
-    frames is replaced, or, with ``replace=False`` (a store the user named as an output), refused."""
+    (:func:`sequence_identity`) at this ``precision`` (a store without the field was float32); otherwise
+    ``compute()`` and write it. A store made by another model, from other frames or at another precision is
+    replaced, or, with ``replace=False`` (a store the user named as an output), refused."""
     fp = fingerprint
     ident = sequence_identity(sequence, input_size)
     store = Path(store)
     if store.is_file():
         z = load_npz(store)
-        if str(z.get("fingerprint", "")) == fp and str(z.get("identity", "")) == ident:
+        same = str(z.get("fingerprint", "")) == fp and str(z.get("identity", "")) == ident
+        if same and str(z.get("precision", "float32")) == precision:
             logger.info("reusing %s (%d descriptors)", store, len(z["frame_ids"]))
             return z["frame_ids"].astype(np.int64), z["descriptors"].astype(np.float32)
         if not replace:
             raise ColonMapperError(
-                f"{store}: holds descriptors of another model or other frames "
+                f"{store}: holds descriptors of another model, other frames or another precision "
                 f"({z.get('sequence', '?')}); pass overwrite=true to replace it"
             )
-        logger.info("%s: made by another model or from other frames; extracting again", store)
+        logger.info("%s: made by another model, from other frames or at another precision; extracting again", store)
     ids, desc = compute()
     save_npz_atomic(
         store,
@@ -110,5 +113,6 @@ def cached_store(
         fingerprint=np.array(fp),
         sequence=np.array(str(sequence.root)),
         identity=np.array(ident),
+        precision=np.array(precision),
     )
     return ids, desc

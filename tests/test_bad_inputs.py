@@ -528,6 +528,12 @@ CASES = [
         "overwrite",
     ),
     (
+        "eval with nothing to evaluate",
+        lambda w, d: w["bench"],
+        ["eval", "benchmark=[{file}]", "checkpoints=[]", "baselines=[]", "out={tmp}/e"],
+        "nothing to evaluate",
+    ),
+    (
         "map over an existing map",
         lambda w, d: write(d / "m" / "map.npz", "precious"),
         ["map", CK, SEQ, "out={file.parent}"],

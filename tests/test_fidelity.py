@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pickle
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -271,6 +272,29 @@ def test_paper_protocol_positives_are_labelled_pairs(tmp_path):
     for q, pos, ign in zip(fine["queries"], fine["positives"], fine["ignore"]):
         assert pos == [{1: 9, 2: 10}[q[1]]]
         assert set(ign) == set(range(4)) | (set(range(8, 12)) - set(pos))  # linked, unlabelled: left out
+
+
+def test_a_positives_csv_is_read_as_a_spreadsheet_writes_it_and_never_loses_a_row(tmp_path):
+    """A BOM is read; UTF-16, binary bytes, negative numbers and frames the sequences lack are one line each."""
+    from colonmapper.colmap_covis import save_covis
+    from colonmapper.evaluation import build_paper_benchmark
+
+    covis = {"frame_ids": np.arange(12), "cluster": np.repeat([0, 1, 2], 4), "pairs": np.zeros((0, 2), np.int64),
+             "shared": np.zeros(0, np.int32)}  # fmt: skip
+    c = save_covis(tmp_path / "c" / "covis.npz", covis, "seq", "colmap")
+    csv = tmp_path / "pos.csv"
+    csv.write_bytes("\ufeffquery_frame,positive_frame\r\n1,9\r\n2,10\r\n".encode("utf-8"))
+    assert len(build_paper_benchmark("b", c, positives_csv=csv)["queries"]) == 2
+    for content, message in (
+        ("query_frame,positive_frame\n1,9\n".encode("utf-16"), "not UTF-8 text"),
+        (b"query_frame,positive_frame\n\xff\xfe\x00\x81,9\n", "not UTF-8 text"),
+        (b"query_frame,positive_frame\n-3,15\n", "pos.csv:2: -3,15: frames and clusters are numbered from 0"),
+        (b"query_frame,positive_frame\n1,9\n14,999\n", "row 14,999: query frame 14 is not a frame of"),
+        (b"query_frame,positive_frame\n1,999\n", "row 1,999: positive frame 999 is not a frame of"),
+    ):
+        csv.write_bytes(content)
+        with pytest.raises(ColonMapperError, match=re.escape(message)):
+            build_paper_benchmark("b", c, positives_csv=csv)
 
 
 def test_paper_preset_composes_the_papers_rules_whatever_the_defaults():

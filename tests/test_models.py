@@ -220,10 +220,43 @@ def test_extraction_store_is_reused_only_for_the_same_frames(tmp_path, tiny_phan
     other = open_sequence(tiny_phantom / "exploration_01", frames="0:40:4")
     _, d3 = global_descriptors(model, other, store=tmp_path / "store.npz")
     assert calls == [other.root] and not np.allclose(d3, d)
-    with pytest.raises(ColonMapperError, match="holds descriptors of another model or other frames"):
+    with pytest.raises(ColonMapperError, match="holds descriptors of another model, other frames or another precision"):
         global_descriptors(model, seq, store=tmp_path / "store.npz", replace=False)
     with pytest.raises(ColonMapperError, match="descriptors were made by model"):
         load_store(tmp_path / "store.npz", fingerprint="0" * 16)
+    # descriptors of another precision are not reused: the store is described again
+    from colonmapper import runtime
+
+    other_precision = "float32" if ex.describe_precision(model) == "bfloat16" else "bfloat16"
+    calls.clear()
+    monkeypatch.setattr(runtime, "_precision", [other_precision])
+    global_descriptors(model, other, store=tmp_path / "store.npz")
+    assert calls == [other.root]
+
+
+def test_bfloat16_describing_gives_float32_unit_descriptors_that_rank_as_float32_does(tiny_phantom, monkeypatch):
+    """precision=bfloat16 (auto's choice where the processor has it): channels-last and autocast inside, float32
+    L2-normalised rows out, the same neighbours as float32 for nearly every frame (benchmarks/extraction_speed.py
+    measures mAP and localization on the validation patients)."""
+    from colonmapper import runtime
+    from colonmapper.data import open_sequence
+    from colonmapper.models import describe_mode
+
+    model = load_descriptor("phantom", "cpu")
+    frames = np.stack([img for _, img in open_sequence(tiny_phantom / "exploration_00", frames="0:300:5")])
+    described = {}
+    for precision in ("float32", "bfloat16"):
+        monkeypatch.setattr(runtime, "_precision", [precision])
+        assert describe_mode(model) == (True, None if precision == "float32" else torch.bfloat16)
+        described[precision] = global_descriptors(model, frames)
+    a, b = described["float32"], described["bfloat16"]
+    assert b.dtype == np.float32 and np.allclose(np.linalg.norm(b, axis=1), 1, atol=1e-5)
+    assert (a * b).sum(1).min() > 0.99 and not np.array_equal(a, b)
+    sa, sb = a @ a.T, b @ b.T
+    np.fill_diagonal(sa, -1), np.fill_diagonal(sb, -1)
+    assert (sa.argmax(1) == sb.argmax(1)).mean() >= 0.9  # the nearest neighbour of nearly every frame unchanged
+    with pytest.raises(ColonMapperError, match="precision='half': expected one of auto, float32, bfloat16"):
+        runtime.set_precision("half")
 
 
 def test_global_descriptors_is_one_entry_for_a_frame_a_batch_and_a_sequence(tiny_phantom):
@@ -425,3 +458,18 @@ def test_export_views_writes_a_checkpoint_that_describes_at_those_views_without_
         r = subprocess.run([*cli, *args], capture_output=True, text=True)
         assert r.returncode == 2 and message in r.stderr, r.stderr
     assert not (tmp_path / "three.pt").exists()
+
+
+def test_a_weights_file_of_another_network_or_a_bare_tensor_is_one_line(tmp_path):
+    """`model.pretrained=FILE` for a ResNet-18 with a ResNet-50's state dict, or a file holding one tensor: refused
+    naming the file, as the EfficientNet path refuses them (not a traceback from load_state_dict)."""
+    import torchvision
+
+    torch.save(torchvision.models.resnet50().state_dict(), tmp_path / "r50.pth")
+    torch.save(torch.zeros(3), tmp_path / "tensor.pth")
+    with pytest.raises(ColonMapperError, match=r"r50.pth: its weights do not fit torchvision's resnet18"):
+        DescriptorNet({**R18, "aggregation": "gem", "pretrained": str(tmp_path / "r50.pth")})
+    with pytest.raises(
+        ColonMapperError, match=r"tensor.pth: not a state dict of resnet18 weights \(it holds a Tensor\)"
+    ):
+        DescriptorNet({**R18, "aggregation": "gem", "pretrained": str(tmp_path / "tensor.pth")})

@@ -13,6 +13,16 @@ from colonmapper.cli import main
 
 pytest.importorskip("onnxruntime")  # the test extra installs it; the package itself works without
 
+
+@pytest.fixture(autouse=True)
+def float32_describing(monkeypatch):
+    """The checkpoint describes in float32 here: these tests compare its descriptors with the ONNX export's to 1e-5
+    (bfloat16, auto's choice on a processor with it, is compared with float32 in test_models)."""
+    from colonmapper import runtime
+
+    monkeypatch.setattr(runtime, "_precision", ["float32"])
+
+
 # a child Python in which importing torch fails: map and localize must not need it
 NO_TORCH = """
 import sys
@@ -50,7 +60,16 @@ def test_onnx_describer_gives_the_checkpoints_descriptors(exported, tiny_phantom
     seq = tiny_phantom / "exploration_00"
     for src, name in ((ck, "pt"), (onnx, "onnx")):
         assert (
-            main(["extract", f"checkpoint={src}", f"sequence={seq}", "frames=150:200", f"out={tmp_path}/{name}.npz"])
+            main(
+                [
+                    "extract",
+                    f"checkpoint={src}",
+                    f"sequence={seq}",
+                    "frames=150:200",
+                    f"out={tmp_path}/{name}.npz",
+                    "precision=float32",
+                ]
+            )
             == 0
         )
     ids_a, a = load_store(tmp_path / "pt.npz")

@@ -75,6 +75,17 @@ def test_every_commands_defaults_pass_the_schema(command):
         (["benchmark", "query=q", "database=d", "out=b.json", "overlap=2"], "overlap=2"),
         (["calibrate", "checkpoint=phantom", "covis=[c.npz]", "calibration.bins=0"], "calibration.bins=0"),
         # values the schema once let through to the clock, the allocator or cv2
+        (["eval", "benchmark=[b.json]", "checkpoints=[phantom]", "out=o", "bootstrap.seed=-1"], "bootstrap.seed=-1"),
+        (
+            ["eval", "benchmark=[b.json]", "checkpoints=[phantom]", "out=o", "bootstrap.samples=1e12"],
+            "bootstrap.samples=1000000000000.0",
+        ),
+        (["localize", "checkpoint=phantom", "map=m.npz", "sequence=s", "out=o", "index.k=true"], "index.k=True"),
+        (
+            ["localize", "checkpoint=phantom", "map=m.npz", "sequence=s", "out=o", "index.crossover=true"],
+            "index.crossover=True",
+        ),
+        (["train", "data.covis=[c.npz]", "out=o", "precision=half"], "precision='half'"),
         (["live", "checkpoint=phantom", "source=s", "source_fps=1e-12"], "source_fps=1e-12"),
         (["live", "checkpoint=phantom", "source=s", "stall_timeout=1e300"], "stall_timeout=1e+300"),
         (["live", "checkpoint=phantom", "source=s", "linger=1e300"], "linger=1e+300"),

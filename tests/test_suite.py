@@ -71,6 +71,19 @@ def test_paired_difference_of_a_constant_shift_is_that_shift_and_beats():
     assert same["interval"] == [0.0, 0.0] and same["verdict"] == "within noise"
 
 
+def test_an_interval_on_fewer_queries_than_a_block_says_too_few_queries():
+    """9 queries in blocks of 10: every resample is the whole set, so the interval has no width whatever the
+    differences are; that is no verdict."""
+    diffs = np.array([-0.25, 0.4, 0.1, -0.1, 0.3, 0.0, 0.2, -0.05, 0.05])
+
+    def stat(sign):
+        return lambda sel: float(np.mean(np.concatenate([sign * diffs[i] for _, _, i in sel])))
+
+    d = paired_difference(stat(1.0), stat(0.0), [{"q": 9}], samples=100, block=10)
+    assert d["interval"][0] == pytest.approx(d["interval"][1]) and d["verdict"] == "too few queries"
+    assert paired_difference(stat(1.0), stat(0.0), [{"q": 9}], samples=100, block=3)["verdict"] != "too few queries"
+
+
 def test_paired_difference_of_noise_is_within_noise_and_its_interval_holds_the_estimate():
     rng = np.random.default_rng(1)
     a = [rng.normal(size=40) for _ in range(6)]

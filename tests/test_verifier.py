@@ -4,6 +4,7 @@ it is not one, its threshold the lowest reaching the precision asked, and link d
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -88,14 +89,25 @@ def test_the_threshold_is_the_lowest_reaching_the_precision():
         ({"version": 9}, "link verifier version 9"),
         ({"features": ["descriptor"]}, "are not this colonmapper's"),
         ({"coef": [1.0]}, "must each hold"),
-        ({"threshold": 2.0}, "threshold must lie in [0, 1]"),
+        ({"threshold": 2.0}, "threshold must be a number in [0, 1]"),
+        ({"threshold": "high"}, "threshold must be a number in [0, 1] (it is 'high')"),
+        ({"intercept": None}, "intercept must be a finite number"),
+        ("coef strings", "finite numbers"),
+        ("coef nan", "finite numbers"),
+        ("scale zero", "scale is 0"),
     ],
 )
 def test_a_broken_verifier_is_refused_in_one_line(tmp_path, edit, message):
     pairs, truth = _pairs()
     path = tmp_path / "v.json"
-    path.write_text(json.dumps({**fit_verifier(pairs, truth), **edit}))
-    with pytest.raises(ColonMapperError, match=message.replace("[", r"\[").replace("]", r"\]")):
+    v = fit_verifier(pairs, truth)
+    if isinstance(edit, str):  # a list edited in place: strings, NaN, a zero
+        key, how = edit.split()
+        v[key] = [{"strings": "1.0", "nan": float("nan"), "zero": 0.0}[how]] + v[key][1:]
+    else:
+        v.update(edit)
+    path.write_text(json.dumps(v))
+    with pytest.raises(ColonMapperError, match=re.escape(message)):
         load_verifier(path)
 
 

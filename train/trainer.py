@@ -27,6 +27,7 @@ from colonmapper.evaluation import evaluate_benchmark, load_benchmark, model_des
 from colonmapper.mining import MinedTriplets, build_index, mine, restrict_positives, sample_queries
 from colonmapper.models import (
     DescriptorNet,
+    describe_tensors,
     effective_freeze,
     init_netvlad,
     model_settings,
@@ -34,7 +35,7 @@ from colonmapper.models import (
     save_checkpoint,
 )
 from colonmapper.outputs import prepare_output_dir, write_json_atomic
-from colonmapper.runtime import progress, resolve_device
+from colonmapper.runtime import cpu_has_bf16, progress, resolve_device
 
 from .augment import augment, augment_conf
 from .calibrate import calibrate as fit_thresholds
@@ -76,13 +77,12 @@ def describe_bank(
     device: torch.device | str = "cpu",
     amp: bool = False,
 ) -> np.ndarray:
-    """Descriptors of bank images in large batches: the mining refresh pass (one row per index)."""
+    """Descriptors of bank images in large batches: the mining refresh pass (one row per index), in the describe
+    mode of the model's device (:func:`colonmapper.models.describe_tensors`: AMP on CUDA with ``amp``, bfloat16 on a
+    CPU as ``precision=`` says)."""
     model.eval()
-    outs = []
-    with torch.inference_mode(), torch.autocast("cuda", enabled=amp):
-        for i in range(0, len(indices), batch_size):
-            x = bank.get(indices[i : i + batch_size]).to(device, non_blocking=True).float().div_(255)
-            outs.append(model(x).float().cpu().numpy())
+    outs = [describe_tensors(model, bank.get(indices[i : i + batch_size]), batch_size, amp=amp)
+            for i in range(0, len(indices), batch_size)]  # fmt: skip
     return np.concatenate(outs) if outs else np.zeros((0, model.dim), np.float32)
 
 
@@ -318,6 +318,7 @@ class _Training:
         self.rank, self.world, self.dev = _device(device)
         self.distributed, self.cuda = self.world > 1, self.dev.type == "cuda"
         self.amp = self.cuda and bool(self.tc["amp"])
+        self.cpu_dtype = cpu_train_dtype(str(self.tc["cpu_autocast"]), model_conf, self.dev)
         if self.distributed and self.rank == 0:
             logger.info("DDP: world size %d, %s backend, rank 0 on %s", self.world, dist_backend(), self.dev)
         self.out = prepare_output_dir(out)
@@ -346,7 +347,13 @@ class _Training:
         self.seed = int(tc["seed"])
         torch.manual_seed(self.seed)
         self.model = DescriptorNet(dict(model_conf)).to(self.dev)
+        if self.dev.type == "cpu":  # channels-last steps are faster on a CPU for every backbone (training_speed.py)
+            self.model = self.model.to(memory_format=torch.channels_last)
         _log_freezing(model_conf)
+        if self.cpu_dtype is not None and self.rank == 0:
+            logger.info(
+                "training steps autocast to bfloat16 on this CPU (train.cpu_autocast=%s)", self.tc["cpu_autocast"]
+            )
         self.bank = ImageBank(self.index, self.model.input_size, float(tc["bank_max_gib"]) * 2**30)
         self.progress = _Progress.from_payload(payload, self.out)
         if payload is not None:
@@ -496,8 +503,10 @@ class _Training:
                 g["lr"] = float(oc["lr"]) * lr_factor(
                     self.step, self.total_steps, oc["schedule"], int(oc["warmup_steps"]), float(oc["min_lr_ratio"])
                 )
-            with torch.autocast("cuda", enabled=self.amp):
-                d = self.net(x).float().view(len(sel), 2 + k, -1)
+            if self.dev.type == "cpu":
+                x = x.contiguous(memory_format=torch.channels_last)
+            with torch.autocast(self.dev.type, dtype=self.cpu_dtype, enabled=self.amp or self.cpu_dtype is not None):
+                d = self.net(x).float().view(len(sel), 2 + k, -1)  # the loss in float32
             q, p, n = d[:, :1], d[:, 1:2], d[:, 2:]
             per = F.relu(self.margin + (q - p).norm(dim=-1) - (q - n).norm(dim=-1))  # (B, k)
             loss = (
@@ -573,6 +582,7 @@ class _Training:
             "train_seconds": stats.t_train,
             "steps": stats.n_steps,
             "lr": self.optimizer.param_groups[0]["lr"],
+            "step_precision": "bfloat16" if self.cpu_dtype is not None else ("float16" if self.amp else "float32"),
             "monitor": {name: {m: r[m] for m in ("mAP", "R@1")} for name, r in monitored.items()},
         }
         prog.history.append(rec)
@@ -706,6 +716,24 @@ def best_epoch_of(history: list[dict]) -> int | None:
     if not scored:
         return None
     return max(scored, key=lambda h: (h["val_map"], -h["epoch"]))["epoch"]
+
+
+#: backbones whose training steps autocast to bfloat16 under train.cpu_autocast=auto: the ResNets train 1.7x faster
+#: for it on a CPU with bfloat16 instructions, EfficientNet-Lite2 slower than channels-last alone (training_speed.py)
+BF16_TRAIN_ARCHS = ("resnet18", "resnet34", "resnet50", "resnet101")
+
+
+def cpu_train_dtype(setting: str, model_conf: dict, device: torch.device):
+    """The dtype CPU training steps autocast to (None: float32): ``train.cpu_autocast`` = auto (bfloat16 for the
+    backbones measured faster with it, where the processor has it), float32 or bfloat16."""
+    if device.type != "cpu" or setting == "float32":
+        return None
+    if setting == "bfloat16":
+        return torch.bfloat16
+    if setting != "auto":
+        raise ColonMapperError(f"train.cpu_autocast={setting!r}: expected auto, float32 or bfloat16")
+    arch = str(model_conf.get("arch", ""))
+    return torch.bfloat16 if arch in BF16_TRAIN_ARCHS and cpu_has_bf16() else None
 
 
 def _plain_run(d: dict) -> dict:

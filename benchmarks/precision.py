@@ -1,0 +1,146 @@
+"""Describing and training on a CPU at each precision and memory layout, against float32 in the default layout
+measured in the same run: every shipped backbone at its shipped input size and views, images per second and the
+ratio; and, on a finished demo's patient, retrieval mAP and localization PR area of the fast path against float32
+with paired intervals (equal within noise, or it is not a default).
+
+    python benchmarks/precision.py                       # speed of every backbone
+    python benchmarks/precision.py --demo demo_out       # + quality on the demo's benchmarks and map
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import best_of, report  # noqa: E402
+
+#: (name, checkpoint or model config) of the backbones the project ships or names in its model table
+BACKBONES = {
+    "ResNet-18 layer3 (phantom)": "phantom",
+    "EfficientNet-Lite2 blocks5 (phantom_effl2)": "phantom_effl2",
+    "ResNet-50 layer3 (the paper's)": {"arch": "resnet50", "crop": "layer3", "aggregation": "gem",
+                                       "input_size": [160, 160], "views": 2},
+    "EfficientNet-Lite0 blocks5": {"arch": "timm:tf_efficientnet_lite0", "crop": "blocks5", "aggregation": "gem",
+                                   "input_size": [160, 160], "views": 2},
+}  # fmt: skip
+MODES = {"float32": (False, False), "channels-last": (True, False), "bfloat16": (False, True), "both": (True, True)}
+
+
+def _model(spec):
+    from colonmapper.models import DescriptorNet, load_descriptor
+
+    if isinstance(spec, str):
+        return load_descriptor(spec, "cpu")
+    torch.manual_seed(0)
+    return DescriptorNet({"pretrained": "none", **spec})
+
+
+def speed_rows(describe_n: int, train_n: int) -> list[dict]:
+    rows = []
+    for name, spec in BACKBONES.items():
+        model = _model(spec)
+        h, w = model.input_size
+        x = torch.rand(describe_n, 3, h, w)
+        xt = torch.rand(train_n, 3, h, w)
+        base: dict[str, float] = {}
+        for mode, (cl, bf) in MODES.items():
+            fmt = torch.channels_last if cl else torch.contiguous_format
+            model = model.to(memory_format=fmt)
+
+            def describe():
+                with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf):
+                    model.eval()(x.contiguous(memory_format=fmt)).float()
+
+            def step():
+                model.train()
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf):
+                    d = model(xt.contiguous(memory_format=fmt)).float()
+                d.square().sum().backward()  # the loss in float32
+                model.zero_grad(set_to_none=True)
+
+            describe(), step()  # warm-up
+            t_desc, t_step = best_of(describe, repeat=3), best_of(step, repeat=3)
+            base.setdefault("describe", t_desc)
+            base.setdefault("step", t_step)
+            views = int(model.config.get("views", 1)) if hasattr(model, "config") else 1
+            rows.append({"part": "speed", "backbone": name, "input": f"{h}x{w}", "views": views, "mode": mode,
+                         "describe_img_s": describe_n / t_desc, "describe_speedup": base["describe"] / t_desc,
+                         "train_step_img_s": train_n / t_step, "train_speedup": base["step"] / t_step})  # fmt: skip
+            print(rows[-1], flush=True)
+    return rows
+
+
+def quality_rows(demo: Path) -> list[dict]:
+    """mAP of the demo's trained model on its intra / cross benchmarks and its localizations' PR areas, float32
+    against bfloat16 (the same frames, the same map), each difference with its paired interval."""
+    from colonmapper import runtime
+    from colonmapper.data import FrameCache
+    from colonmapper.evaluation import load_benchmark, model_describer, paired_difference
+    from colonmapper.evaluation.retrieval import evaluate_benchmark
+    from colonmapper.localization import localize
+    from colonmapper.models import load_descriptor
+
+    model = load_descriptor(demo / "train" / "best.pt", "cpu")
+    ap: dict[str, dict[str, list]] = {}
+    frames: dict[str, dict] = {}
+    tmp = Path(tempfile.mkdtemp())
+    for precision in ("float32", "bfloat16"):
+        runtime.set_precision(precision)
+        for bench in ("intra", "cross"):
+            r = evaluate_benchmark(load_benchmark(demo / "benchmarks" / f"{bench}.json"),
+                                   model_describer(model, FrameCache(None)))  # fmt: skip
+            ap.setdefault(bench, {})[precision] = [np.nan if v is None else v for v in r["ap_per_query"]]
+        for query, (seq, sel) in {
+            "intra": ("exploration_01", "0:300:5"),
+            "cross": ("exploration_00", "300:600:5"),
+        }.items():
+            out = tmp / f"{precision}_{query}"
+            localize(demo / "map" / "map.npz", str(demo / "phantom" / seq), out,
+                     {"checkpoint": str(demo / "train" / "best.pt"), "frames": sel, "reject": str(demo / "phantom" / "reject"),
+                      "labels": str(demo / "phantom" / seq / "labels.csv"), "device": "cpu", "overwrite": True})  # fmt: skip
+            frames.setdefault(query, {})[precision] = json.loads((out / "summary.json").read_text())
+    runtime.set_precision("auto")
+    rows = []
+    for bench, per in ap.items():
+
+        def mean(key):
+            return lambda sel: float(np.nanmean([per[key][i] for _, _, idx in sel for i in idx]))
+
+        d = paired_difference(mean("bfloat16"), mean("float32"), [{bench: len(per["float32"])}])
+        rows.append({"part": "quality", "metric": f"mAP {bench}", "float32": float(np.nanmean(per["float32"])),
+                     "bfloat16": float(np.nanmean(per["bfloat16"])), "difference": d["difference"],
+                     "interval": d["interval"], "verdict": d["verdict"]})  # fmt: skip
+    for query, per in frames.items():
+        for method in ("SI+R", "Bayes+R"):
+            a, b = per["bfloat16"][method]["pr_auc"], per["float32"][method]["pr_auc"]
+            rows.append({"part": "quality", "metric": f"{method} PR area {query}", "float32": b, "bfloat16": a,
+                         "difference": a - b})  # fmt: skip
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--describe", type=int, default=32, help="images per describe call")
+    ap.add_argument("--train", type=int, default=16, help="images per training step")
+    ap.add_argument("--demo", type=Path, help="a finished demo's folder: quality of bfloat16 against float32")
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    from colonmapper.runtime import cpu_has_bf16
+
+    rows = speed_rows(args.describe, args.train)
+    if args.demo:
+        rows += quality_rows(args.demo)
+    command = "python benchmarks/precision.py" + (f" --demo {args.demo}" if args.demo else "")
+    report("precision", rows, {"command": command, "cpu_has_bf16": cpu_has_bf16()})
+
+
+if __name__ == "__main__":
+    main()
