@@ -82,8 +82,7 @@ def quality_rows(demo: Path) -> list[dict]:
     against bfloat16 (the same frames, the same map), each difference with its paired interval."""
     from colonmapper import runtime
     from colonmapper.data import FrameCache
-    from colonmapper.evaluation import load_benchmark, model_describer, paired_difference
-    from colonmapper.evaluation.retrieval import evaluate_benchmark
+    from colonmapper.evaluation import evaluate_benchmark, load_benchmark, model_describer, paired_difference
     from colonmapper.localization import localize
     from colonmapper.models import load_descriptor
 

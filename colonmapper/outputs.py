@@ -54,6 +54,16 @@ def check_writable(path: str | os.PathLike) -> Path:
 LOCK_NAME = ".colonmapper.lock"
 _locks: set[Path] = set()  # output folders this process has claimed
 _created: set[Path] = set()  # ... and those it made: a command that fails before writing leaves no folder
+_found: dict[Path, dict] = {}  # ... and what each held when claimed: a failure that wrote nothing marks nothing
+
+
+def _entries(folder: Path) -> dict[str, tuple[int, int]]:
+    """The folder's entries (size, mtime) but its lock: what a command wrote there changes them."""
+    try:
+        with os.scandir(folder) as it:
+            return {e.name: (e.stat().st_size, e.stat().st_mtime_ns) for e in it if e.name != LOCK_NAME}
+    except OSError:
+        return {}
 
 
 def _pid_alive(pid: int) -> bool:
@@ -89,6 +99,7 @@ def claim_output_dir(path: str | os.PathLike) -> Path:
         with os.fdopen(fd, "w") as f:
             f.write(str(os.getpid()))
         _locks.add(lock.resolve())
+        _found[lock.resolve()] = _entries(path)
         return path
     raise ColonMapperError(f"{path}: its lock file {lock} cannot be claimed")
 
@@ -141,7 +152,10 @@ def _release(lock: Path, failed: bool) -> None:
     try:
         if lock.read_text().strip() == str(os.getpid()):
             folder = lock.parent
-            if failed and any(p.name != LOCK_NAME for p in folder.iterdir()):
+            # marked resumable only where this command wrote: a command refused before its work (a bad option, a
+            # missing input) leaves another command's finished outputs as they were, not "interrupted"
+            wrote = _entries(folder) != _found.get(lock, {})
+            if failed and wrote and any(p.name != LOCK_NAME for p in folder.iterdir()):
                 lock.write_text(INTERRUPTED)
             else:
                 lock.unlink()
@@ -151,6 +165,7 @@ def _release(lock: Path, failed: bool) -> None:
         pass
     _locks.discard(lock)
     _created.discard(lock.parent)
+    _found.pop(lock, None)
 
 
 @contextlib.contextmanager

@@ -120,6 +120,9 @@ def shared_fixture(tmp_path_factory, name: str, key: dict, build, sources: tuple
         if not (folder / ".built").is_file():
             shutil.rmtree(folder, ignore_errors=True)  # a build a killed worker left half made
             build(folder)
+            from colonmapper.outputs import release_output_dirs
+
+            release_output_dirs()  # the build's output locks: a later command's failure must not mark them
             (folder / ".built").write_text(json.dumps(_manifest(folder)))
     return folder
 
@@ -186,8 +189,7 @@ def snippet256(tmp_path_factory) -> Path:
     return folder / "s"
 
 
-@pytest.fixture()
-def chunked_covis(tiny_phantom, tmp_path):
+def make_chunked_covis(tiny_phantom: Path, folder: Path) -> Path:
     """exploration_00 (2 x 150 frames) cut into clusters of 20 consecutive frames, as COLMAP breaks a video."""
     import numpy as np
 
@@ -196,12 +198,45 @@ def chunked_covis(tiny_phantom, tmp_path):
     seq = tiny_phantom / "exploration_00"
     ids = np.arange(300)
     cluster = ids // 20
-    path = tmp_path / "covis" / "exploration_00" / "covis.npz"
+    path = folder / "covis" / "exploration_00" / "covis.npz"
     pairs = np.array([[i, i + 1] for i in range(299) if cluster[i] == cluster[i + 1]])
     save_covis(path, {"frame_ids": ids, "cluster": cluster, "pairs": pairs, "shared": np.ones(len(pairs))}, seq, "t")
     return path
 
 
+@pytest.fixture()
+def chunked_covis(tiny_phantom, tmp_path):
+    """:func:`make_chunked_covis` in the test's own folder (a test may write beside it)."""
+    return make_chunked_covis(tiny_phantom, tmp_path)
+
+
 @pytest.fixture(scope="session")
 def python_exe() -> str:
     return sys.executable
+
+
+class CliResult:
+    """What a finished ``colonmapper`` command gave: its exit code and its captured stdout / stderr (the fields of
+    ``subprocess.CompletedProcess`` the tests read)."""
+
+    def __init__(self, returncode: int, stdout: str, stderr: str):
+        self.returncode, self.stdout, self.stderr = returncode, stdout, stderr
+
+
+@pytest.fixture()
+def run_cli(capfd, monkeypatch):
+    """``run_cli(*args, cwd=None)``: the ``colonmapper`` command run by its own entry point (``colonmapper.cli.main``)
+    in the test's process: the same composition, checks, exit codes and output as the console command, without a new
+    interpreter importing torch for each call (3-4 s of CPU each). Tests of signals, kills and fresh imports keep
+    their subprocesses."""
+    from colonmapper.cli import main
+
+    def run(*args: str, cwd: Path | None = None) -> CliResult:
+        if cwd is not None:
+            monkeypatch.chdir(cwd)
+        capfd.readouterr()
+        code = main(list(args))
+        out, err = capfd.readouterr()
+        return CliResult(code, out, err)
+
+    return run

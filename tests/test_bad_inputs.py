@@ -673,6 +673,25 @@ def test_a_folder_another_command_writes_into_is_refused(ws, tmp_path, capfd):
     assert (out / "table.md").read_text().startswith("| method |") and not (out / ".colonmapper.lock").exists()
 
 
+def test_a_command_that_fails_before_writing_never_marks_another_commands_folder(ws, tmp_path, capfd):
+    """A map folder, then a label command refused in it (its mask is missing): the folder is left as it was, so the next
+    map into it without overwrite=true is refused whole instead of replacing part of the old map."""
+    out = tmp_path / "F"
+    assert main(["map", f"checkpoint={ws['ck']}", f"sequence={ws['seq']}", f"out={out}", "mapping.n_skip=0",
+                 "device=cpu"]) == 0  # fmt: skip
+    before = snapshot(out)
+    from colonmapper.colmap_covis import groundtruth_covis, save_covis
+
+    src = ws["phantom"] / "exploration_00"
+    covis = save_covis(tmp_path / "cv" / "covis.npz", groundtruth_covis(src), str(src), "groundtruth")
+    capfd.readouterr()
+    assert main(["label", f"covis={covis}", f"checkpoint={ws['ck']}", "page=false", "mask=/nonexistent/mask.png",
+                 f"out={out}", "device=cpu"]) == 2  # fmt: skip
+    assert not (out / ".colonmapper.lock").exists() and snapshot(out) == before
+    assert main(["map", f"checkpoint={ws['ck']}", f"sequence={ws['seq']}", f"out={out}", "device=cpu"]) == 2
+    assert "overwrite" in capfd.readouterr().err and snapshot(out) == before
+
+
 def test_every_file_a_command_writes_is_checked_not_only_the_last(ws, tmp_path, capfd):
     out = tmp_path / "theirs"
     out.mkdir()

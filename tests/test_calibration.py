@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -202,11 +200,11 @@ def test_converted_paper_checkpoint_carries_the_papers_thresholds(tmp_path):
         calibrate(out, [], device="cpu")
 
 
-def test_map_and_localize_say_which_thresholds_they_use(calibrated, tiny_phantom, tmp_path):
+def test_map_and_localize_say_which_thresholds_they_use(calibrated, tiny_phantom, tmp_path, run_cli):
     d, ck, _, th = calibrated
 
     def cli(*args):
-        r = subprocess.run([sys.executable, "-m", "colonmapper.cli", *args], capture_output=True, text=True)
+        r = run_cli(*args)
         assert r.returncode == 0, r.stderr[-2000:]
         return r.stdout
 

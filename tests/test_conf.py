@@ -38,7 +38,7 @@ def test_a_library_call_gets_the_defaults_of_the_cli():
     assert calibrate_default == _compose("calibrate", ["checkpoint=c", "covis=[c]"])["calibration"]
     phantom = _compose("phantom", ["out=o"])
     assert phantom_default == {k: v for k, v in phantom.items() if k in phantom_default}
-    assert set(phantom) - set(phantom_default) == {"out", "device", "overwrite", "verbose", "seed"}
+    assert set(phantom) - set(phantom_default) == {"out", "device", "precision", "overwrite", "verbose", "seed"}
     covis = _compose("covis", ["sequences=[s]", "out=o"])
     assert {k: covis_default[k] for k in covis["colmap"]} == covis["colmap"]
     assert covis_default["calibration"] == covis["calibration"] and covis_default["pose_order"] == covis["pose_order"]

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 from colonmapper.demo import demo_numbers, record_differences
@@ -12,13 +10,9 @@ from colonmapper.demo import demo_numbers, record_differences
 QUICK_RECORD = Path(__file__).resolve().parent / "records" / "demo_quick.json"
 
 
-def test_quick_demo_end_to_end(tmp_path):
+def test_quick_demo_end_to_end(tmp_path, run_cli):
     out = tmp_path / "demo"
-    r = subprocess.run(
-        [sys.executable, "-m", "colonmapper.cli", "demo", f"out={out}", "quick=true", "device=cpu"],
-        capture_output=True,
-        text=True,
-    )
+    r = run_cli("demo", f"out={out}", "quick=true", "device=cpu")
     assert r.returncode == 0, r.stderr[-3000:]
     s = json.loads((out / "summary.json").read_text())
     for model in ("trained", "untrained", "handcrafted"):
@@ -53,11 +47,7 @@ def test_quick_demo_end_to_end(tmp_path):
     for f in ("report.md", "map/map.png", "localization/intra/pr.png", "localization/cross/probability.png"):
         assert (out / f).is_file()
     # a rerun reuses every stage's output
-    r2 = subprocess.run(
-        [sys.executable, "-m", "colonmapper.cli", "demo", f"out={out}", "quick=true", "device=cpu"],
-        capture_output=True,
-        text=True,
-    )
+    r2 = run_cli("demo", f"out={out}", "quick=true", "device=cpu")
     assert r2.returncode == 0 and "reusing existing output" in r2.stderr
     links = s["links"]  # the automatic links, measured against the phantom's ground truth
     assert links["trained_on"] == "auto" and 0 <= links["precision"] <= 1 and 0 <= links["recall"] <= 1
@@ -71,20 +61,7 @@ def test_quick_demo_end_to_end(tmp_path):
     assert len(truth) == links["groundtruth"] and truth != set(read_cluster_links(csv))  # the next run's are other
     # the ground-truth stand-in on the same out: the finished model read the automatic links, so it is refused
     before = csv.read_text()
-    r3 = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "colonmapper.cli",
-            "demo",
-            f"out={out}",
-            "quick=true",
-            "device=cpu",
-            "links=groundtruth",
-        ],
-        capture_output=True,
-        text=True,
-    )
+    r3 = run_cli("demo", f"out={out}", "quick=true", "device=cpu", "links=groundtruth")
     err = r3.stderr.strip().splitlines()
     assert r3.returncode == 2 and str(out / "train") in err[-1] and "other cluster links" in err[-1]
     assert csv.read_text() == before

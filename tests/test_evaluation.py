@@ -157,31 +157,13 @@ def test_eval_compares_checkpoints_with_paired_intervals(tiny_phantom, tmp_path)
                  f"out={tmp_path / 'ev3'}", "compare=nobody", "device=cpu"]) == 2  # fmt: skip
 
 
-def test_eval_names_runs_by_folder_and_refuses_duplicates(tiny_phantom, tmp_path):
-    import subprocess
-    import sys
-
+def test_eval_names_runs_by_folder_and_refuses_duplicates(tiny_phantom, tmp_path, run_cli):
     from colonmapper.models import DescriptorNet, save_checkpoint
 
     e0 = tiny_phantom / "exploration_00"
     for name in ("intra", "cross"):  # both built without a name: columns from their file stems
-        r = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "colonmapper.cli",
-                "benchmark",
-                "protocol=groundtruth",
-                f"query={e0}",
-                f"database={e0}",
-                "query_frames=150:300:10",
-                "database_frames=0:150:5",
-                f"out={tmp_path / (name + '.json')}",
-                "min_frame_gap=20",
-            ],
-            capture_output=True,
-            text=True,
-        )
+        r = run_cli("benchmark", "protocol=groundtruth", f"query={e0}", f"database={e0}", "query_frames=150:300:10",
+                    "database_frames=0:150:5", f"out={tmp_path / (name + '.json')}", "min_frame_gap=20")  # fmt: skip
         assert r.returncode == 0, r.stderr
     for run in ("a", "b"):
         torch.manual_seed(ord(run))
@@ -189,28 +171,12 @@ def test_eval_names_runs_by_folder_and_refuses_duplicates(tiny_phantom, tmp_path
             DescriptorNet({"arch": "resnet18", "aggregation": "gem", "input_size": [64, 64]}),
             tmp_path / "runs" / run / "best.pt",
         )
-    cmd = [
-        sys.executable,
-        "-m",
-        "colonmapper.cli",
-        "eval",
-        f"benchmark=[{tmp_path}/intra.json,{tmp_path}/cross.json]",
-        "baselines=[]",
-        "device=cpu",
-    ]
-    r = subprocess.run(
-        cmd + [f"checkpoints=[{tmp_path}/runs/a/best.pt,{tmp_path}/runs/b/best.pt]", f"out={tmp_path / 't'}"],
-        capture_output=True,
-        text=True,
-    )
+    cmd = ["eval", f"benchmark=[{tmp_path}/intra.json,{tmp_path}/cross.json]", "baselines=[]", "device=cpu"]
+    r = run_cli(*cmd, f"checkpoints=[{tmp_path}/runs/a/best.pt,{tmp_path}/runs/b/best.pt]", f"out={tmp_path / 't'}")
     assert r.returncode == 0, r.stderr
     rows = {(x["model"], x["benchmark"]) for x in csv.DictReader(open(tmp_path / "t" / "table.csv"))}
     assert rows == {("a", "intra"), ("a", "cross"), ("b", "intra"), ("b", "cross")}
-    r = subprocess.run(
-        cmd + [f"checkpoints=[{tmp_path}/runs/a/best.pt,{tmp_path}/runs/a/best.pt]", f"out={tmp_path / 't2'}"],
-        capture_output=True,
-        text=True,
-    )
+    r = run_cli(*cmd, f"checkpoints=[{tmp_path}/runs/a/best.pt,{tmp_path}/runs/a/best.pt]", f"out={tmp_path / 't2'}")
     assert r.returncode == 2 and "given twice" in r.stderr and not (tmp_path / "t2").exists()
 
 

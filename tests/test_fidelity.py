@@ -5,7 +5,6 @@ from __future__ import annotations
 import pickle
 import re
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -181,15 +180,11 @@ def _canonical_map(tmp_path: Path, n=4, k=3, d=16) -> Path:
     return path
 
 
-def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "colonmapper.cli", *args], capture_output=True, text=True)
-
-
-def test_convert_canonical_map_and_refuse_code(tmp_path):
+def test_convert_canonical_map_and_refuse_code(tmp_path, run_cli):
     from colonmapper.mapping import load_map
 
     src = _canonical_map(tmp_path)
-    r = _cli("convert", f"src={src}", f"out={tmp_path / 'map.npz'}")
+    r = run_cli("convert", f"src={src}", f"out={tmp_path / 'map.npz'}")
     assert r.returncode == 0, r.stderr
     m = load_map(tmp_path / "map.npz")
     assert m.num_nodes == 4 and m.image_frames.tolist()[:4] == [0, 1, 2, 10]
@@ -203,17 +198,17 @@ def test_convert_canonical_map_and_refuse_code(tmp_path):
 
     evil = tmp_path / "evil.pkl"
     evil.write_bytes(pickle.dumps({"node_ids": [0], "images": [["0.png"]], "descriptors": [Evil()]}))
-    r = _cli("convert", f"src={evil}", f"out={tmp_path / 'evil.npz'}")
+    r = run_cli("convert", f"src={evil}", f"out={tmp_path / 'evil.npz'}")
     assert r.returncode == 2 and "refusing to load 'subprocess.call'" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "evil.pkl" in r.stderr
     assert not (tmp_path / "pwned").exists() and not (tmp_path / "evil.npz").exists()
     cut = tmp_path / "cut.pkl"
     cut.write_bytes(src.read_bytes()[:200])
-    r = _cli("convert", f"src={cut}", f"out={tmp_path / 'cut.npz'}")
+    r = run_cli("convert", f"src={cut}", f"out={tmp_path / 'cut.npz'}")
     assert r.returncode == 2 and "cut.pkl: not a readable canonical map" in r.stderr
 
 
-def test_cirtorch_checkpoint_parity(tmp_path):
+def test_cirtorch_checkpoint_parity(tmp_path, run_cli):
     import torch.nn.functional as F
     import torchvision
 
@@ -236,7 +231,7 @@ def test_cirtorch_checkpoint_parity(tmp_path):
         "outputdim": 512,
     }
     torch.save({"epoch": 30, "meta": meta, "state_dict": sd, "min_loss": 0.1}, tmp_path / "midl.pth")
-    r = _cli("convert", f"src={tmp_path / 'midl.pth'}", f"out={tmp_path / 'midl.pt'}", "input_size=[64,64]")
+    r = run_cli("convert", f"src={tmp_path / 'midl.pth'}", f"out={tmp_path / 'midl.pt'}", "input_size=[64,64]")
     assert r.returncode == 0 and "cirtorch layout" in r.stdout, r.stderr
     model = load_descriptor(tmp_path / "midl.pt")
     x = torch.rand(2, 3, 64, 64)
@@ -246,7 +241,7 @@ def test_cirtorch_checkpoint_parity(tmp_path):
         assert torch.allclose(model(x), want, atol=1e-5)
     sd["whiten.weight"] = torch.zeros(512, 512)
     torch.save({"meta": {**meta, "whitening": True}, "state_dict": sd}, tmp_path / "wh.pth")
-    r = _cli("convert", f"src={tmp_path / 'wh.pth'}", f"out={tmp_path / 'wh.pt'}")
+    r = run_cli("convert", f"src={tmp_path / 'wh.pth'}", f"out={tmp_path / 'wh.pt'}")
     assert r.returncode == 2 and "wh.pth: whitening" in r.stderr
 
 

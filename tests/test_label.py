@@ -323,5 +323,7 @@ def test_the_readme_measure_on_your_data_commands_run_verbatim(tiny_phantom, tmp
     res = json.loads((tmp_path / "eval" / "results.json").read_text())
     c = {x["model"]: x for x in res["comparisons"]}
     assert set(c) == {"mine", "untrained", "handcrafted"} and all(x["reference"] == "phantom" for x in c.values())
-    assert c["untrained"]["verdict"] == "worse"  # random weights against the shipped backbone, by a wide margin
+    # random weights against the shipped backbone, by a wide margin; but 9 labelled queries are fewer than one
+    # bootstrap block (10): every resample is the whole set, so eval gives no verdict instead of a zero-width one
+    assert c["untrained"]["difference"] < -0.05 and c["untrained"]["verdict"] == "too few queries"
     assert "Paired differences of mAP" in (tmp_path / "eval" / "table.md").read_text()

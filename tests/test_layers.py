@@ -116,6 +116,7 @@ LAZY_OWN_IMPORTS = {
     ("models/describer.py", "_describe_batch"): 1,  # as above
     ("models/describer.py", "_describe_sequence"): 1,  # as above
     ("models/describer.py", "_fingerprint"): 1,  # as above
+    ("models/describer.py", "_precision"): 1,  # as above
     ("mapping/build.py", "reextract"): 1,  # torch only for a bare network (ONNX maps need none)
     ("linking/suggest.py", "suggest_links"): 1,  # torch only when a model is asked for
 }

@@ -150,10 +150,28 @@ def test_verification_detects_each_image_once():
     assert all("inliers" in p for p in pairs) and len(detections) == 18  # 3 x 36 matches, 18 images
 
 
-def test_link_writes_what_training_reads_and_is_evaluated(chunked_covis, tmp_path):
-    out = tmp_path / "links"
-    conf = {"matcher": {"min_matches": 6}}
-    s = link([str(chunked_covis)], out, checkpoint=None, conf=conf, device="cpu")
+@pytest.fixture(scope="module")
+def verified(tiny_phantom, tmp_path_factory):
+    """One verified linking of the chunked exploration, as the CLI runs it (into the covis folder, with the
+    verified positives): what two tests read, verified once (the SIFT grid is most of link's time)."""
+    import contextlib
+    import io
+
+    from conftest import make_chunked_covis
+
+    d = tmp_path_factory.mktemp("verified")
+    covis = make_chunked_covis(tiny_phantom, d)
+    args = ["link", f"covis=[{covis}]", f"out={d / 'l'}", "into_covis=true", "link.positive_inliers=8",
+            "link.matcher.min_matches=6"]  # fmt: skip
+    stdout = io.StringIO()
+    with contextlib.redirect_stdout(stdout):
+        assert main(args) == 0
+    return {"covis": covis, "out": d / "l", "args": args, "stdout": stdout.getvalue()}
+
+
+def test_link_writes_what_training_reads_and_is_evaluated(verified):
+    out, chunked_covis = verified["out"], verified["covis"]
+    s = json.loads((out / "summary.json").read_text())
     csv = out / "exploration_00" / "cluster_links.csv"
     assert csv.read_text().startswith("cluster_a,cluster_b,confidence\n")
     res = json.loads((out / "exploration_00" / "links.json").read_text())
@@ -237,14 +255,11 @@ def test_with_a_checkpoint_the_exploration_becomes_a_map_localize_and_view_use(c
     assert (tmp_path / "loc" / "viewer.html").is_file()
 
 
-def test_link_writes_verified_positives_training_takes(chunked_covis, tmp_path, capsys):
-    args = ["link", f"covis=[{chunked_covis}]", f"out={tmp_path / 'l'}", "into_covis=true", "link.positive_inliers=8",
-            "link.matcher.min_matches=6"]  # fmt: skip
-    assert main(args) == 0
-    out = capsys.readouterr().out
-    res = json.loads((tmp_path / "l" / "exploration_00" / "links.json").read_text())
+def test_link_writes_verified_positives_training_takes(verified, tmp_path, capsys):
+    chunked_covis, args, out = verified["covis"], verified["args"], verified["stdout"]
+    res = json.loads((verified["out"] / "exploration_00" / "links.json").read_text())
     beside = chunked_covis.parent / "positives.csv"
-    written = (tmp_path / "l" / "exploration_00" / "positives.csv").read_text()
+    written = (verified["out"] / "exploration_00" / "positives.csv").read_text()
     assert beside.read_text() == written and written.startswith("query_frame,positive_frame\n")
     rows = [tuple(map(int, line.split(","))) for line in written.splitlines()[1:]]
     assert rows == [tuple(p) for p in res["positives"]] and rows, "chunks of one colon: some pairs verify"

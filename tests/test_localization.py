@@ -123,13 +123,11 @@ def test_near_counts():
     assert near_counts(6, 2).tolist() == [3, 4, 5, 5, 4, 3]
 
 
-def test_map_then_localize_commands_on_a_phantom(tiny_phantom, tmp_path):
+def test_map_then_localize_commands_on_a_phantom(tiny_phantom, tmp_path, run_cli):
     """The user's path: a checkpoint, `colonmapper map` on one withdrawal, `colonmapper localize` of the other
     exploration with the reject set; every output file, the four methods, and the model's skip threshold."""
     import csv
     import json
-    import subprocess
-    import sys
 
     import torch
 
@@ -143,7 +141,7 @@ def test_map_then_localize_commands_on_a_phantom(tiny_phantom, tmp_path):
     )
 
     def cli(*args):
-        r = subprocess.run([sys.executable, "-m", "colonmapper.cli", *args], capture_output=True, text=True)
+        r = run_cli(*args)
         assert r.returncode == 0, r.stderr[-2000:]
         return r
 
@@ -193,20 +191,8 @@ def test_map_then_localize_commands_on_a_phantom(tiny_phantom, tmp_path):
     for a, b in zip(flat, rows):  # faiss's inner products and numpy's differ in the last float32 bit
         assert {k: v for k, v in a.items() if "score" not in k} == {k: v for k, v in b.items() if "score" not in k}
         assert all(abs(float(a[k]) - float(b[k])) < 1e-3 for k in a if "score" in k)
-    again = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "colonmapper.cli",
-            "localize",
-            f"checkpoint={ck}",
-            f"map={tmp_path / 'map' / 'map.npz'}",
-            f"sequence={tiny_phantom / 'exploration_01'}",
-            f"out={tmp_path / 'loc'}",
-        ],
-        capture_output=True,
-        text=True,
-    )
+    again = run_cli("localize", f"checkpoint={ck}", f"map={tmp_path / 'map' / 'map.npz'}",
+                    f"sequence={tiny_phantom / 'exploration_01'}", f"out={tmp_path / 'loc'}")  # fmt: skip
     assert again.returncode == 2 and "overwrite" in again.stderr  # never overwrites a result
 
 

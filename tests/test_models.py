@@ -288,47 +288,21 @@ def test_nan_weights_give_an_error_not_nan_descriptors():
         global_descriptors(m.eval(), np.zeros((2, 64, 64, 3), np.uint8))
 
 
-def test_export_command_picks_the_format_by_suffix(tmp_path):
-    import subprocess
-    import sys
-
+def test_export_command_picks_the_format_by_suffix(tmp_path, run_cli):
     import onnxruntime as ort
 
     m = net()
     save_checkpoint(m, tmp_path / "model.pt")
     x = torch.rand(2, 3, 72, 90)
     for out in ("m.onnx", "m.ts"):
-        r = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "colonmapper.cli",
-                "export",
-                f"checkpoint={tmp_path / 'model.pt'}",
-                f"out={tmp_path / out}",
-                "frame_size=[72,90]",
-            ],
-            capture_output=True,
-            text=True,
-        )
+        r = run_cli("export", f"checkpoint={tmp_path / 'model.pt'}", f"out={tmp_path / out}", "frame_size=[72,90]")
         assert r.returncode == 0, r.stderr
         assert f"images (B, 3, 72, 90) in [0, 1] -> descriptors (B, {m.dim})" in r.stdout
     onnx_desc = ort.InferenceSession(str(tmp_path / "m.onnx")).run(None, {"images": x.numpy()})[0]
     np.testing.assert_allclose(onnx_desc, m(x).detach().numpy(), atol=1e-5)
     assert torch.allclose(torch.jit.load(str(tmp_path / "m.ts"))(x), m(x), atol=1e-5)
     before = (tmp_path / "m.ts").read_bytes()
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "colonmapper.cli",
-            "export",
-            f"checkpoint={tmp_path / 'model.pt'}",
-            f"out={tmp_path / 'm.ts'}",
-        ],
-        capture_output=True,
-        text=True,
-    )
+    r = run_cli("export", f"checkpoint={tmp_path / 'model.pt'}", f"out={tmp_path / 'm.ts'}")
     assert r.returncode == 2 and "output exists" in r.stderr
     assert (tmp_path / "m.ts").read_bytes() == before
 
@@ -427,10 +401,9 @@ def test_views_average_the_descriptors_of_turned_inputs_and_change_the_fingerpri
         net(views=4, input_size=[64, 80])
 
 
-def test_export_views_writes_a_checkpoint_that_describes_at_those_views_without_stale_thresholds(tmp_path, caplog):
-    import subprocess
-    import sys
-
+def test_export_views_writes_a_checkpoint_that_describes_at_those_views_without_stale_thresholds(
+    tmp_path, caplog, run_cli
+):
     from colonmapper.models.export import export
 
     m = net()
@@ -449,13 +422,13 @@ def test_export_views_writes_a_checkpoint_that_describes_at_those_views_without_
         str(tmp_path / "two.pt"), tmp_path / "same.pt", {"format": "checkpoint"}
     )  # views kept, nothing dropped
     assert same["fingerprint"] == two.fingerprint
-    cli = [sys.executable, "-m", "colonmapper.cli", "export", f"checkpoint={tmp_path / 'one.pt'}"]
+    cli = ["export", f"checkpoint={tmp_path / 'one.pt'}"]
     for args, message in (
         ([f"out={tmp_path / 'three.pt'}", "format=checkpoint", "views=3"], "views 3: expected one of 1, 2, 4"),
         ([f"out={tmp_path / 'three.pt'}", "format=checkpoint", "frame_size=[64,64]"], "a checkpoint resizes"),
         ([f"out={tmp_path / 'two.pt'}", "format=checkpoint", "views=2"], "output exists"),
     ):
-        r = subprocess.run([*cli, *args], capture_output=True, text=True)
+        r = run_cli(*cli, *args)
         assert r.returncode == 2 and message in r.stderr, r.stderr
     assert not (tmp_path / "three.pt").exists()
 

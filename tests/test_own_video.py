@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
-import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import pytest
 import torch
+
+from colonmapper.cli import main
 
 
 def write_video(frames: list[Path], path: Path, margin: int = 16) -> Path:
@@ -27,15 +28,30 @@ def write_video(frames: list[Path], path: Path, margin: int = 16) -> Path:
     return path
 
 
-def cm(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    r = subprocess.run([sys.executable, "-m", "colonmapper.cli", *args, "device=cpu"], cwd=cwd, capture_output=True,
-                       text=True)  # fmt: skip
-    assert r.returncode == 0, f"colonmapper {args[0]} failed:\n{r.stderr[-3000:]}"
-    return r
+@dataclass
+class Ran:
+    stdout: str
+    stderr: str
+
+
+@pytest.fixture()
+def cm(capfd, monkeypatch):
+    """``colonmapper ARGS device=cpu`` run in the test's process from ``cwd`` (the CLI's own entry point: the same
+    composition, checks and output as the console command, without a fresh interpreter importing torch each time)."""
+
+    def run(*args: str, cwd: Path) -> Ran:
+        monkeypatch.chdir(cwd)
+        capfd.readouterr()
+        code = main([*args, "device=cpu"])
+        out, err = capfd.readouterr()
+        assert code == 0, f"colonmapper {args[0]} failed:\n{err[-3000:]}"
+        return Ran(out, err)
+
+    return run
 
 
 @pytest.mark.slow
-def test_the_readme_recipe_runs_on_two_videos(tiny_phantom, tmp_path):
+def test_the_readme_recipe_runs_on_two_videos(tiny_phantom, tmp_path, cm):
     e0 = sorted((tiny_phantom / "exploration_00").glob("*_color.png"), key=lambda p: int(p.name.split("_")[0]))
     e1 = sorted((tiny_phantom / "exploration_01").glob("*_color.png"), key=lambda p: int(p.name.split("_")[0]))
     train_video = write_video(e0[150:200], tmp_path / "withdrawal.mp4")

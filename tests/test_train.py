@@ -262,7 +262,10 @@ def test_resume_after_kill_equals_uninterrupted(train_data, tmp_path):
     env = {**os.environ, "COLONMAPPER_NO_PROGRESS": "1"}
 
     def cmd(run: str, epochs: int = 2) -> list[str]:
-        return _train_cmd(train_data, tmp_path / run, epochs=epochs) + ["train.log_every=1"]
+        # two mining rounds of 8 queries an epoch (a kill between them is inside the epoch), 4 steps an epoch
+        small = {"mining.queries_per_epoch=32": "mining.queries_per_epoch=16", "mining.remine_every=16":
+                 "mining.remine_every=8", "mining.neg_pool=120": "mining.neg_pool=60"}  # fmt: skip
+        return [small.get(a, a) for a in _train_cmd(train_data, tmp_path / run, epochs=epochs)] + ["train.log_every=1"]
 
     def finish(command: list[str]) -> subprocess.CompletedProcess:
         return subprocess.run(command, capture_output=True, text=True, env=env)
@@ -310,7 +313,7 @@ def test_resume_after_kill_equals_uninterrupted(train_data, tmp_path):
         acc.Reload()
         return [e.step for e in acc.Scalars("train/loss")]
 
-    assert loss_steps(tmp_path / "killed") == loss_steps(tmp_path / "full") == list(range(1, 17))
+    assert loss_steps(tmp_path / "killed") == loss_steps(tmp_path / "full") == list(range(1, 9))
 
     # a finished run resumed with other settings is refused, nothing overwritten; more epochs of it is no change
     before = (tmp_path / "full" / "best.pt").read_bytes()
