@@ -6,6 +6,8 @@ same commit (``--update``), with a CHANGELOG line saying why.
     python benchmarks/demo_record.py                        # runs the demo into demo_out (reusing its stages), compares
     python benchmarks/demo_record.py --summary demo_out/summary.json   # compares a finished run
     python benchmarks/demo_record.py --summary demo_out/summary.json --update   # the run becomes the record
+    python benchmarks/demo_record.py --summary OUT/summary.json --record tests/records/demo_quick.json --update
+                                                            # the quick demo's record (the test's, `quick=true`)
 """
 
 from __future__ import annotations
@@ -52,9 +54,13 @@ def main() -> None:
         }
         for k in sorted(set(record) | set(fresh))
     ]
-    command = "python benchmarks/demo_record.py" + (f" --summary {args.summary}" if args.summary else "")
-    report("demo_record", rows, {"command": command, "outside_tolerance": differences,
-                                 "demo_total_s": summary.get("total_s")})  # fmt: skip
+    if args.record.resolve() == RECORD.resolve():  # the full demo's record: its comparison is a results file
+        command = "python benchmarks/demo_record.py"  # a fresh `make demo`, compared (--summary: a finished one)
+        report("demo_record", rows, {"command": command, "outside_tolerance": differences,
+                                     "demo_total_s": summary.get("total_s")})  # fmt: skip
+    else:  # another record (the quick demo's, tests/records/): the table only
+        for r in rows:
+            print(f"{r['number']}: record {r['record']}, fresh {r['fresh']}")
     if differences:
         print("outside the record's tolerance:\n  " + "\n  ".join(differences))
         sys.exit(1)

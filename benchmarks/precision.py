@@ -27,7 +27,7 @@ BACKBONES = {
     "EfficientNet-Lite2 blocks5 (phantom_effl2)": "phantom_effl2",
     "ResNet-50 layer3 (the paper's)": {"arch": "resnet50", "crop": "layer3", "aggregation": "gem",
                                        "input_size": [160, 160], "views": 2},
-    "EfficientNet-Lite0 blocks5": {"arch": "timm:tf_efficientnet_lite0", "crop": "blocks5", "aggregation": "gem",
+    "EfficientNet-Lite0 blocks5": {"arch": "efficientnet_lite0", "crop": "blocks5", "aggregation": "gem",
                                    "input_size": [160, 160], "views": 2},
 }  # fmt: skip
 MODES = {"float32": (False, False), "channels-last": (True, False), "bfloat16": (False, True), "both": (True, True)}

@@ -269,7 +269,7 @@ EXTRA = {"live": live_extra, "transition_fit": transition_extra, "suite": suite_
 
 
 #: results whose rows are of several parts (the ``part`` key), each with columns of its own
-BY_PART = {"live"}
+BY_PART = {"live", "precision"}
 
 FINDINGS = Path(__file__).resolve().parents[1] / "docs" / "findings.md"
 

@@ -255,12 +255,9 @@ def _read_int_pairs(path, header: tuple[str, str], missing_ok: bool) -> list[tup
         if not row:
             continue
         try:
-            a, b = int(row[0]), int(row[1])
+            out.append((int(row[0]), int(row[1])))
         except (ValueError, IndexError):
             raise ColonMapperError(f"{path}:{lineno}: expected two integers") from None
-        if a < 0 or b < 0:
-            raise ColonMapperError(f"{path}:{lineno}: {a},{b}: frames and clusters are numbered from 0")
-        out.append((a, b))
     return out
 
 

@@ -282,9 +282,16 @@ def _launcher_problem(rest: list[str]) -> str | None:
     for a in rest:
         if a.startswith("hydra/launcher="):
             launcher = a.split("=", 1)[1]
+            if launcher not in LAUNCHERS and launcher != "basic":  # Hydra's own answer is a page of search paths
+                return f"{a}: unknown launcher (expected basic, {', '.join(LAUNCHERS)})"
             plugin, extra = LAUNCHERS.get(launcher, (None, None))
             if plugin and find_spec(f"hydra_plugins.{plugin}") is None:  # another plugin's launcher: Hydra's check
                 return f"{a}: its Hydra plugin is not installed (pip install 'colonmapper[{extra}]')"
+        if a.startswith("hydra.launcher.n_jobs="):
+            value = a.split("=", 1)[1]
+            # joblib: a positive count, or -1 (every core) and below; 0 makes joblib raise deep in the sweep
+            if not (value.lstrip("-").isdigit() and int(value) != 0):
+                return f"{a}: expected a positive number of jobs (or -1: one per core)"
     return None
 
 

@@ -43,6 +43,8 @@ def index_conf(conf: dict | None = None) -> dict:
             raise ColonMapperError(f"index.hnsw.{k}={v!r}: expected a positive integer")
     if merged["gpu"] not in ("auto", True, False):
         raise ColonMapperError(f"index.gpu={merged['gpu']!r}: expected auto, true or false")
+    if merged["gpu"] is True:
+        _to_gpu(None, True)  # required and absent: refused here, before any frame is described
     return merged
 
 
@@ -163,6 +165,6 @@ def _to_gpu(index: Any, gpu: bool | str) -> Any:
     available = hasattr(faiss, "StandardGpuResources") and faiss.get_num_gpus() > 0
     if gpu is True and not available:
         raise ColonMapperError("index.gpu=true: faiss has no GPU here (install faiss-gpu on a machine with CUDA)")
-    if available and gpu in (True, "auto"):
+    if available and gpu in (True, "auto") and index is not None:
         return faiss.index_cpu_to_gpu(faiss.StandardGpuResources(), 0, index)
     return index

@@ -23,7 +23,8 @@ train:
   patience: 5
   validate_start: true   # validate the start before the first epoch (epoch -1): best.pt stays the start unless an epoch beats it
   amp: true              # CUDA only
-  cpu_autocast: auto     # CPU steps: auto (bfloat16 for ResNets where the processor has it), float32, bfloat16; loss in float32
+  cpu_autocast: float32  # CPU steps (channels-last either way): float32 | bfloat16 | auto (bfloat16 for ResNets where the
+                         # processor has it: 1.7x a step, but the demo's one run validated lower, so not the default)
   seed: 0
   describe_batch: 64
   tb_triplets: 4

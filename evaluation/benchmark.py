@@ -229,6 +229,8 @@ def build_paper_benchmark(
     ``positives_csv`` with columns ``query_frame,positive_frame`` (query in B, positive in A).
     """
 
+    if positives_csv and not Path(positives_csv).is_file():
+        raise ColonMapperError(f"{positives_csv}: file not found (positives_csv=, the labelled pairs)")
     rng = np.random.default_rng(seed)
     A = load_covis(db_covis)
     reg = A["cluster"] >= 0

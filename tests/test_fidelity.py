@@ -283,13 +283,15 @@ def test_a_positives_csv_is_read_as_a_spreadsheet_writes_it_and_never_loses_a_ro
     for content, message in (
         ("query_frame,positive_frame\n1,9\n".encode("utf-16"), "not UTF-8 text"),
         (b"query_frame,positive_frame\n\xff\xfe\x00\x81,9\n", "not UTF-8 text"),
-        (b"query_frame,positive_frame\n-3,15\n", "pos.csv:2: -3,15: frames and clusters are numbered from 0"),
+        (b"query_frame,positive_frame\n-3,15\n", "row -3,15: query frame -3 is not a frame of"),
         (b"query_frame,positive_frame\n1,9\n14,999\n", "row 14,999: query frame 14 is not a frame of"),
         (b"query_frame,positive_frame\n1,999\n", "row 1,999: positive frame 999 is not a frame of"),
     ):
         csv.write_bytes(content)
         with pytest.raises(ColonMapperError, match=re.escape(message)):
             build_paper_benchmark("b", c, positives_csv=csv)
+    with pytest.raises(ColonMapperError, match=re.escape(f"{tmp_path / 'none.csv'}: file not found")):
+        build_paper_benchmark("b", c, positives_csv=tmp_path / "none.csv")  # not an error about covis.npz
 
 
 def test_paper_preset_composes_the_papers_rules_whatever_the_defaults():

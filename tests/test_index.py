@@ -81,6 +81,17 @@ def test_bad_index_options_are_one_line(conf, message):
     assert str(e.value) == message
 
 
+def test_a_required_gpu_that_is_not_there_is_refused_with_the_options():
+    """index.gpu=true without a GPU faiss: refused when the options are checked (before localize describes a frame)."""
+    import faiss
+
+    if hasattr(faiss, "StandardGpuResources") and faiss.get_num_gpus() > 0:
+        pytest.skip("faiss has a GPU here")
+    with pytest.raises(ColonMapperError, match="index.gpu=true: faiss has no GPU here"):
+        index_conf({"gpu": True})
+    assert index_conf({"gpu": "auto"})["gpu"] == "auto"
+
+
 def test_retrieved_node_scores_keep_the_best_nodes():
     rng = np.random.default_rng(1)
     sizes = rng.integers(3, 11, 40)

@@ -272,7 +272,7 @@ def readme_block(section: str) -> list[str]:
 
 
 @pytest.mark.slow
-def test_the_readme_measure_on_your_data_commands_run_verbatim(tiny_phantom, tmp_path):
+def test_the_readme_measure_on_your_data_commands_run_verbatim(tiny_phantom, tmp_path, run_cli):
     """COLMAP's output stands in as ground-truth clusters; a scripted person answers the page's candidates."""
     import re
     import signal
@@ -297,9 +297,8 @@ def test_the_readme_measure_on_your_data_commands_run_verbatim(tiny_phantom, tmp
     assert [c.split()[1] for c in commands] == ["label", "benchmark", "eval"]
     for command in commands:
         args = [*command.split()[1:], "device=cpu"]
-        if args[0] != "label":
-            r = subprocess.run([sys.executable, "-m", "colonmapper.cli", *args], cwd=tmp_path, capture_output=True,
-                               text=True)  # fmt: skip
+        if args[0] != "label":  # the label page is stopped by Ctrl-C: only it needs a process of its own
+            r = run_cli(*args, cwd=tmp_path)
             assert r.returncode == 0, f"{command}\n{r.stderr[-3000:]}"
             continue
         p = subprocess.Popen([sys.executable, "-m", "colonmapper.cli", *args, "port=0"], cwd=tmp_path,

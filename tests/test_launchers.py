@@ -121,6 +121,25 @@ def test_a_missing_launcher_plugin_is_one_line(python_exe, tmp_path):
     )
 
 
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("hydra/launcher=jooblib", "hydra/launcher=jooblib: unknown launcher (expected basic, joblib,"),
+        (
+            "hydra.launcher.n_jobs=0",
+            "hydra.launcher.n_jobs=0: expected a positive number of jobs (or -1: one per core)",
+        ),
+    ],
+)
+def test_a_misspelt_launcher_or_no_jobs_is_one_line_before_any_work(tmp_path, capfd, override, message):
+    from colonmapper.cli import main
+
+    capfd.readouterr()
+    assert main(["covis", "-m", "sequences=[x]", f"out={tmp_path / 'o'}", "hydra/launcher=joblib", override]) == 2
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0] and not (tmp_path / "o").exists()
+
+
 def test_two_sweeps_on_one_sequence_do_not_share_its_folder(two_sequences, tmp_path):
     from colonmapper.colmap_covis import default_conf, reconstruct_all
     from colonmapper.errors import ColonMapperError

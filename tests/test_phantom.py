@@ -115,21 +115,22 @@ def test_nuisances_are_flagged(tiny_phantom):
     assert rows.sum(0)[[0, 3]].min() > 0  # wall close-ups and motion blur occur in a 300-frame exploration
 
 
-def test_killed_phantom_resumes_to_the_same_files(tmp_path, python_exe):
+def test_killed_phantom_resumes_to_the_same_files(tmp_path, python_exe, run_cli):
     import hashlib
-    import subprocess
     import time
 
     args = ["patient.length_mm=380", "image_size=64", "frames_per_phase=100", "explorations=2", "reject.count=3"]
-    cli = [python_exe, "-m", "colonmapper.cli", "phantom"]
-    subprocess.run([*cli, f"out={tmp_path / 'whole'}", *args], check=True, capture_output=True)
+    cli = [python_exe, "-m", "colonmapper.cli", "phantom"]  # the killed run is a process of its own
+    assert run_cli("phantom", f"out={tmp_path / 'whole'}", *args).returncode == 0
     out = tmp_path / "killed"
     partial = out / ".exploration_01.partial"
     kids = kill_when([*cli, f"out={out}", *args], lambda: len(list(partial.glob("*_state.npz"))) >= 20)
-    time.sleep(3)
+    deadline = time.monotonic() + 3
+    while still_alive(kids) and time.monotonic() < deadline:
+        time.sleep(0.1)
     assert kids and not still_alive(kids)  # the render workers did not outlive it
     assert (out / "exploration_00" / "phantom.json").is_file() and not (out / "summary.json").exists()
-    r = subprocess.run([*cli, f"out={out}", *args], capture_output=True, text=True)
+    r = run_cli("phantom", f"out={out}", *args)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "already rendered" in r.stderr and "resuming" in r.stderr
 

@@ -219,7 +219,7 @@ def _train_cmd(train_data, out, epochs=3):
     ]
 
 
-def test_train_cli_takes_cross_covis_and_trains_on_cross_pairs_alone(train_data, tiny_phantom, tmp_path):
+def test_train_cli_takes_cross_covis_and_trains_on_cross_pairs_alone(train_data, tiny_phantom, tmp_path, run_cli):
     """data.cross_covis reaches the training from the command line, and so does mining.positive_source (which
     positives it keeps: test_positive_source_other_keeps_only_cross_sequence_positives_and_their_queries)."""
     from colonmapper.colmap_covis import groundtruth_covis, groundtruth_cross_covis, save_covis, save_cross_covis
@@ -230,28 +230,26 @@ def test_train_cli_takes_cross_covis_and_trains_on_cross_pairs_alone(train_data,
     save_cross_covis(tmp_path / "x.npz", groundtruth_cross_covis(e0, e1), "groundtruth")
     cmd = _train_cmd(train_data, tmp_path / "run", epochs=1)
     cmd = [c.replace("covis.npz]", f"covis.npz,{tmp_path / 'c1' / 'covis.npz'}]") for c in cmd]
-    env = {**os.environ, "COLONMAPPER_NO_PROGRESS": "1"}
-    missing = subprocess.run(cmd + [f"data.cross_covis=[{tmp_path / 'none.npz'}]"], capture_output=True, text=True)
+    missing = run_cli(*(cmd + [f"data.cross_covis=[{tmp_path / 'none.npz'}]"])[3:])
     assert missing.returncode == 2 and f"{tmp_path / 'none.npz'}: file not found" in missing.stderr
-    bad = subprocess.run(cmd + ["mining.positive_source=cross"], capture_output=True, text=True)
+    bad = run_cli(*(cmd + ["mining.positive_source=cross"])[3:])
     assert bad.returncode == 2 and "mining.positive_source='cross': expected one of any, other" in bad.stderr
-    share = subprocess.run(cmd + ["mining.labelled_share=1.5"], capture_output=True, text=True)
+    share = run_cli(*(cmd + ["mining.labelled_share=1.5"])[3:])
     assert share.returncode == 2 and "mining.labelled_share" in share.stderr and not (tmp_path / "run").exists()
-    unlabelled = subprocess.run(cmd + ["mining.labelled_share=0.5"], capture_output=True, text=True, env=env)
+    unlabelled = run_cli(*(cmd + ["mining.labelled_share=0.5"])[3:])
     assert unlabelled.returncode == 2 and "no frame has a labelled positive" in unlabelled.stderr
     assert len(unlabelled.stderr.strip().splitlines()) == 1
     shutil.rmtree(tmp_path / "run", ignore_errors=True)
-    run = subprocess.run(
-        cmd + [f"data.cross_covis=[{tmp_path / 'x.npz'}]", "mining.positive_source=other", "verbose=true"],
-        capture_output=True, text=True, env=env,
-    )  # fmt: skip
+    run = run_cli(
+        *(cmd + [f"data.cross_covis=[{tmp_path / 'x.npz'}]", "mining.positive_source=other", "verbose=true"])[3:]
+    )
     assert run.returncode == 0, run.stderr
     assert "positives from other sequences only" in run.stderr
     settings = read_checkpoint(tmp_path / "run" / "last.pt")["extra"]["training"]["run"]
     assert settings["cross_covis"] == [str(tmp_path / "x.npz")] and settings["mining"]["positive_source"] == "other"
 
 
-def test_resume_after_kill_equals_uninterrupted(train_data, tmp_path):
+def test_resume_after_kill_equals_uninterrupted(train_data, tmp_path, run_cli):
     """Killed inside an epoch (after its first mining round): the resumed run ends bitwise equal to an
     uninterrupted one, with the same history, and TensorBoard holds each step once. The finished run resumed with
     other settings is refused with nothing overwritten; with more epochs it goes on."""
@@ -267,8 +265,9 @@ def test_resume_after_kill_equals_uninterrupted(train_data, tmp_path):
                  "mining.remine_every=8", "mining.neg_pool=120": "mining.neg_pool=60"}  # fmt: skip
         return [small.get(a, a) for a in _train_cmd(train_data, tmp_path / run, epochs=epochs)] + ["train.log_every=1"]
 
-    def finish(command: list[str]) -> subprocess.CompletedProcess:
-        return subprocess.run(command, capture_output=True, text=True, env=env)
+    def finish(command: list[str]):
+        """A run to its end, in this process (only the killed run needs one of its own)."""
+        return run_cli(*command[3:])
 
     full = finish(cmd("full"))
     assert full.returncode == 0, full.stderr
@@ -406,12 +405,8 @@ def test_recipe_options_monitor_and_validation_overlap_warning(train_data, tmp_p
     assert not torch.equal(a["backbone.6.0.conv1.weight"], b["backbone.6.0.conv1.weight"])  # layer3 trained
 
 
-def test_pretrain_command_renders_a_cohort_and_trains(tmp_path):
-    env = {**os.environ, "COLONMAPPER_NO_PROGRESS": "1"}
+def test_pretrain_command_renders_a_cohort_and_trains(tmp_path, run_cli):
     cmd = [
-        sys.executable,
-        "-m",
-        "colonmapper.cli",
         "pretrain",
         f"out={tmp_path / 'pre'}",
         "patients=1",
@@ -425,7 +420,7 @@ def test_pretrain_command_renders_a_cohort_and_trains(tmp_path):
         "training.train.epochs=1",
         "device=cpu",
     ]
-    r = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    r = run_cli(*cmd)
     assert r.returncode == 0, r.stderr[-2000:]
     best = tmp_path / "pre" / "train" / "best.pt"
     assert best.is_file() and f"model.pretrained={best}" in r.stdout
