@@ -305,7 +305,10 @@ def register_resolvers() -> None:
         value = OmegaConf.select(_root_, str(key), default=None)
         if value is None or OmegaConf.is_config(value):
             raise ColonMapperError(f"${{name:{key}}}: no key '{key}' holding a path")
-        return Path(str(value).rstrip("/")).name
+        name = Path(str(value).rstrip("/")).name
+        if name in ("", ".", ".."):  # `seqA/..` would name the folder above the sweep's outputs
+            raise ColonMapperError(f"${{name:{key}}}: {key}={value!r} ends in no folder name; name the sequence itself")
+        return name
 
     if not OmegaConf.has_resolver("name"):
         OmegaConf.register_new_resolver("name", last_part)

@@ -169,7 +169,7 @@ def test_a_broken_summary_is_refused_before_work(python_exe, tmp_path, two_seque
     assert not (out / "seq_a").exists()
 
 
-def test_sweep_jobs_name_their_outputs_after_their_sequence(tiny_phantom, python_exe, tmp_path):
+def test_sweep_jobs_name_their_outputs_after_their_sequence(tiny_phantom, python_exe, tmp_path, capfd):
     a, b = tiny_phantom / "exploration_00", tiny_phantom / "exploration_01"
     r = subprocess.run(
         [python_exe, "-m", "colonmapper.cli", "benchmark", "-m", "protocol=groundtruth", f"query={a},{b}",
@@ -189,3 +189,9 @@ def test_sweep_jobs_name_their_outputs_after_their_sequence(tiny_phantom, python
         r.returncode == 2
         and r.stderr.strip() == "colonmapper benchmark: error: ${name:sequence}: no key 'sequence' holding a path"
     )
+    # a path ending in `..` names no folder: refused, never an output one level up
+    from colonmapper.cli import main
+
+    capfd.readouterr()
+    assert main(["map", "checkpoint=phantom", f"sequence={a}/..", f"out={tmp_path}/maps/${{name:sequence}}"]) == 2
+    assert "ends in no folder name" in capfd.readouterr().err and not (tmp_path / "maps").exists()
