@@ -38,6 +38,8 @@ SELECTION = [
     "tests/test_models.py::test_a_weights_file_of_another_network_or_a_bare_tensor_is_one_line",
     "tests/test_suite.py::test_an_interval_on_fewer_queries_than_a_block_says_too_few_queries",
     "tests/test_launchers.py::test_a_misspelt_launcher_or_no_jobs_is_one_line_before_any_work",
+    "tests/test_live.py::test_a_loop_verifier_with_nan_coefficients_or_a_zero_scale_is_refused",
+    "tests/test_index.py::test_a_required_gpu_that_is_not_there_is_refused_with_the_options",
     "tests/test_bad_inputs.py::test_a_command_that_fails_before_writing_never_marks_another_commands_folder",
     "tests/test_live.py::test_a_run_that_fails_at_its_first_frame_leaves_the_previous_run_whole",
     "tests/test_data.py::test_a_spreadsheet_saved_labels_csv_is_read",

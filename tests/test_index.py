@@ -106,3 +106,21 @@ def test_retrieved_node_scores_keep_the_best_nodes():
         top = np.argsort(-row_full)[:7]
         np.testing.assert_allclose(row_part[top], row_full[top], rtol=1e-6)  # the likelihood's 7 nodes, exact
         assert (row_part >= row_full - 1e-6).all()  # a node not retrieved gets a bound, never less than its score
+
+
+def test_a_faiss_k_below_seven_times_the_largest_node_is_said(caplog):
+    """index.k=1 on nodes of up to 10 images: the likelihood's top 7 nodes may then differ from exact search's."""
+    from types import SimpleNamespace
+
+    from colonmapper.localization.run import map_node_scores
+
+    rng = np.random.default_rng(0)
+    images = _unit(rng.standard_normal((60, 16)))
+    topomap = SimpleNamespace(image_desc=images, node_ptr=np.arange(0, 61, 10), num_nodes=6)
+    with caplog.at_level("WARNING"):
+        map_node_scores(topomap, images[:3], {"kind": "flat", "k": 1})
+    assert "index.k=1 is below 7 x the largest node's 10 images" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        map_node_scores(topomap, images[:3], {"kind": "flat", "k": 60})
+    assert "index.k" not in caplog.text

@@ -573,3 +573,31 @@ def test_the_shipped_loop_verifier_is_fitted_on_training_patients_for_the_shippe
     assert v["fitted_on"]["patients"] and not set(v["fitted_on"]["patients"]) & held_out
     assert v["fitted_on"]["checkpoint_fingerprint"] == open_describer("phantom", "cpu").fingerprint
     assert 0 < v["threshold"] < 1 and v["fitted_on"]["mapping_min_matches"] == cohort["min_matches"]
+
+
+def test_a_loop_verifier_with_nan_coefficients_or_a_zero_scale_is_refused(tmp_path):
+    """No loop closure could pass such a verifier: it is one line when live opens it, not a run without closures."""
+    from colonmapper.localization import load_loop_verifier
+
+    v = load_loop_verifier("phantom")
+    for edit, message in (({"coef": [float("nan")] + v["coef"][1:]}, "finite numbers"),
+                          ({"scale": [0.0] + v["scale"][1:]}, "scale is 0")):  # fmt: skip
+        path = tmp_path / "v.json"
+        path.write_text(json.dumps({**v, **edit}))
+        with pytest.raises(ColonMapperError, match=message):
+            load_loop_verifier(path)
+
+
+def test_a_page_on_another_address_says_it_is_reachable_from_the_network(caplog, capsys):
+    from colonmapper.local_pages import PageGuard, check_host
+
+    guard = PageGuard("0.0.0.0", 8000)
+    with caplog.at_level("WARNING"):
+        guard.announce("live page")
+    assert f"http://0.0.0.0:8000/?token={guard.token}" in capsys.readouterr().err
+    assert "reachable from the network" in caplog.text and guard.token not in caplog.text  # never into a log
+    caplog.clear()
+    PageGuard("127.0.0.1", 8000).announce("live page")
+    assert "reachable" not in caplog.text
+    with pytest.raises(ColonMapperError, match="serve_host='http://x': expected an address"):
+        check_host("http://x", "serve_host")
