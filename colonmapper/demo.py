@@ -65,7 +65,7 @@ from colonmapper.models import (
     resolve_checkpoint,
 )
 from colonmapper.phantom import generate
-from colonmapper.train import RECIPE_AUGMENT, best_epoch_of, train
+from colonmapper.train import RECIPE_AUGMENT, best_epoch_of, train, trained_epochs
 
 from .conf import merge_conf
 from .outputs import write_json_atomic, write_text_atomic
@@ -263,7 +263,7 @@ def demo_training(d: DemoRun, model_conf: dict, bench_dir: Path) -> list[dict]:
     _stage("training", (train_dir / "best.pt").is_file() and (train_dir / "history.json").is_file())
     conf = demo_train_conf(tc)
     history = json.loads((train_dir / "history.json").read_text()) if (train_dir / "history.json").is_file() else []
-    if len([h for h in history if h["epoch"] >= 0]) < tc["epochs"]:
+    if trained_epochs(history) < tc["epochs"]:
         covis = [str(d.out / "covis" / "exploration_00" / "covis.npz")]
         res = train(
             model_conf,
@@ -422,7 +422,7 @@ def training_record(model_conf: dict, history: list[dict]) -> dict:
     best_epoch = best_epoch_of(history)
     return {
         "model": model_conf,
-        "epochs": len([h for h in history if h["epoch"] >= 0]),
+        "epochs": trained_epochs(history),
         "best_val_map": max(h["val_map"] for h in history),
         "best_epoch": best_epoch,
         "start_kept": best_epoch == -1,

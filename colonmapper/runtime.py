@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import random
@@ -63,6 +64,7 @@ def precision_setting() -> str:
     return _precision[0]
 
 
+@functools.lru_cache(maxsize=1)
 def cpu_has_bf16() -> bool:
     """Whether this processor computes bfloat16 natively (oneDNN's check: AVX512-BF16 or AMX); without, torch emulates
     it, slower than float32."""

@@ -123,6 +123,10 @@ class Labels:
         self.draft = load_json(out / "draft.json")
         if not isinstance(self.draft, dict) or self.draft.get("format") != DRAFT_FORMAT:
             raise ColonMapperError(f"{out / 'draft.json'}: not a labelling draft")
+        queries = self.draft["queries"]
+        self.clusters = {int(q["cluster"]) for q in queries} | {
+            int(c["cluster"]) for q in queries for c in q["candidates"]
+        }
         stored = load_json(out / "answers.json") if (out / "answers.json").is_file() else {}
         self.answers, self.links = self._stored(stored, out / "answers.json")
         self.lock = threading.Lock()
@@ -149,9 +153,7 @@ class Labels:
         return 0 <= query < len(queries) and 0 <= candidate < len(queries[query]["candidates"])
 
     def _is_cluster(self, value) -> bool:
-        clusters = {int(q["cluster"]) for q in self.draft["queries"]}
-        clusters |= {int(c["cluster"]) for q in self.draft["queries"] for c in q["candidates"]}
-        return type(value) is int and value in clusters
+        return type(value) is int and value in self.clusters
 
     @staticmethod
     def key(query: int, candidate: int) -> str:

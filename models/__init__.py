@@ -29,7 +29,7 @@ _WHERE = {
     "set_views": "networks",
     "open_describer": "describer",
     "global_descriptors": "describer",
-    "describe_tensors": "extract",
+    "describe_images": "extract",
     "describe_mode": "extract",
     "aspect_differs": "inputs",
     "resize_to_input": "inputs",

@@ -76,16 +76,11 @@ def _forward(model: torch.nn.Module, x: torch.Tensor, mode: tuple[bool, torch.dt
     )
 
 
-def describe_tensors(model: torch.nn.Module, images: torch.Tensor, batch_size: int = _BATCH_SIZE, amp: bool = True):
-    """Descriptors of uint8 or float (N, 3, H, W) tensors (float in [0, 1]) in :func:`describe_mode` (training's
-    mining pass and validation describe through it, as every other describer does)."""
-    return describe_images(model, images, batch_size, amp)
-
-
 def describe_images(
     model: torch.nn.Module, images: torch.Tensor | np.ndarray, batch_size: int = _BATCH_SIZE, amp: bool = True
 ) -> np.ndarray:
-    """Descriptors of uint8 (N, H, W, 3) arrays or uint8 / float (N, 3, H, W) tensors (float in [0, 1])."""
+    """Descriptors of uint8 (N, H, W, 3) arrays or uint8 / float (N, 3, H, W) tensors (float in [0, 1]), in
+    :func:`describe_mode` (training's mining pass describes through it, as every other describer does)."""
     if isinstance(images, np.ndarray):
         images = torch.from_numpy(images).permute(0, 3, 1, 2)
     dev = next(model.parameters()).device

@@ -145,13 +145,12 @@ def pytest_sessionfinish(session, exitstatus) -> None:
     factory = getattr(session.config, "_tmp_path_factory", None)
     if factory is None:
         return
-    base = factory.getbasetemp()
     changed = []
-    for root in {base, base.parent}:
-        for built in (root / "shared").glob("*/.built"):
-            folder = built.parent
-            before, after = json.loads(built.read_text()), _manifest(folder)
-            changed += [f"{folder.name}/{k}" for k in sorted(set(before) | set(after)) if before.get(k) != after.get(k)]
+    # the workers build under their base's parent, which is this (the controller's) base; one process builds under its own
+    for built in (factory.getbasetemp() / "shared").glob("*/.built"):
+        folder = built.parent
+        before, after = json.loads(built.read_text()), _manifest(folder)
+        changed += [f"{folder.name}/{k}" for k in sorted(set(before) | set(after)) if before.get(k) != after.get(k)]
     if changed:
         session.config.get_terminal_writer().line(
             "shared test fixtures were written to (tests must copy them first): " + ", ".join(changed[:10]), red=True

@@ -4,7 +4,7 @@
 # ``from colonmapper.train import pretrain`` gets the module and a call fails
 from .calibrate import calibrate
 from .pretrain import RECIPE_AUGMENT, covis_file, cross_covis_file, held_out_benchmark, prepare_cohort, pretrain
-from .trainer import ImageBank, best_epoch_of, default_conf, describe_bank, train
+from .trainer import ImageBank, best_epoch_of, default_conf, describe_bank, train, trained_epochs
 
 __all__ = [
     "best_epoch_of",
@@ -16,6 +16,7 @@ __all__ = [
     "prepare_cohort",
     "pretrain",
     "train",
+    "trained_epochs",
     "default_conf",
     "ImageBank",
     "RECIPE_AUGMENT",

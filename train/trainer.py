@@ -27,7 +27,7 @@ from colonmapper.evaluation import evaluate_benchmark, load_benchmark, model_des
 from colonmapper.mining import MinedTriplets, build_index, mine, restrict_positives, sample_queries
 from colonmapper.models import (
     DescriptorNet,
-    describe_tensors,
+    describe_images,
     effective_freeze,
     init_netvlad,
     model_settings,
@@ -70,18 +70,13 @@ class ImageBank:
 
 
 def describe_bank(
-    model: torch.nn.Module,
-    bank: ImageBank,
-    indices: np.ndarray,
-    batch_size: int = 64,
-    device: torch.device | str = "cpu",
-    amp: bool = False,
+    model: torch.nn.Module, bank: ImageBank, indices: np.ndarray, batch_size: int = 64, amp: bool = False
 ) -> np.ndarray:
     """Descriptors of bank images in large batches: the mining refresh pass (one row per index), in the describe
-    mode of the model's device (:func:`colonmapper.models.describe_tensors`: AMP on CUDA with ``amp``, bfloat16 on a
+    mode of the model's device (:func:`colonmapper.models.describe_images`: AMP on CUDA with ``amp``, bfloat16 on a
     CPU as ``precision=`` says)."""
     model.eval()
-    outs = [describe_tensors(model, bank.get(indices[i : i + batch_size]), batch_size, amp=amp)
+    outs = [describe_images(model, bank.get(indices[i : i + batch_size]), batch_size, amp=amp)
             for i in range(0, len(indices), batch_size)]  # fmt: skip
     return np.concatenate(outs) if outs else np.zeros((0, model.dim), np.float32)
 
@@ -417,7 +412,7 @@ class _Training:
         self.val_cache = FrameCache(None)
 
     def describe(self, indices: np.ndarray) -> np.ndarray:
-        return describe_bank(self.model, self.bank, indices, int(self.tc["describe_batch"]), self.dev, self.amp)
+        return describe_bank(self.model, self.bank, indices, int(self.tc["describe_batch"]), self.amp)
 
     def run(self) -> None:
         if self.val is not None and bool(self.tc["validate_start"]) and not self.progress.history:
@@ -553,16 +548,10 @@ class _Training:
     def validate(self, epoch: int, stats: _EpochStats, t_epoch: float) -> dict:
         """Validation mAP (the loss where there is no benchmark), the monitors, early stopping; the epoch record."""
         prog = self.progress
-        self.model.eval()
-        val = self.val
-        val_res = evaluate_benchmark(val, model_describer(self.model, self.val_cache), "cpu") if val else None
+        val_res, monitored = self.evaluate_held_out()
         # what chooses best.pt: validation mAP, or without validation the training loss (never called an mAP)
         val_map = val_res["mAP"] if val_res else None
         score = val_map if val_res else -float(np.mean(stats.losses))
-        monitored = {
-            name: evaluate_benchmark(b, model_describer(self.model, self.val_cache), "cpu")
-            for name, b in self.monitors.items()
-        }
         self.improved = score > prog.best_map
         if self.improved:
             prog.best_map, prog.bad_epochs = score, 0
@@ -600,12 +589,7 @@ class _Training:
         """The start's validation mAP as epoch -1, and the start as ``best.pt``: an epoch replaces it only by beating
         it, so training never returns a model worse than its start on its own validation."""
         t0 = time.time()
-        self.model.eval()
-        val_res = evaluate_benchmark(self.val, model_describer(self.model, self.val_cache), "cpu")
-        monitored = {
-            name: evaluate_benchmark(b, model_describer(self.model, self.val_cache), "cpu")
-            for name, b in self.monitors.items()
-        }
+        val_res, monitored = self.evaluate_held_out()
         self.progress.best_map = val_res["mAP"]
         rec = {
             "epoch": -1,
@@ -622,16 +606,21 @@ class _Training:
         self.progress.history.append(rec)
         logger.info("start (epoch -1): val mAP %.4f, %.0f s", val_res["mAP"], rec["seconds"])
         if self.rank == 0:
-            prov = {"covis": [str(c) for c in self.covis_files], "epoch": -1, "val_map": rec["val_map"],
-                    "chosen_by": rec["chosen_by"], "val_benchmark": str(self.val_benchmark), "start": True}  # fmt: skip
-            save_checkpoint(self.model, self.out / "best.pt", provenance=prov)
+            save_checkpoint(self.model, self.out / "best.pt", provenance={**self.provenance(-1, rec), "start": True})
             write_json_atomic(self.out / "history.json", self.progress.history)
             if self.writer is not None:
                 self.writer.add_scalar("val/mAP", val_res["mAP"], -1)
 
-    def save_epoch(self, epoch: int, rec: dict, mined: MinedTriplets) -> None:
-        """best.pt when validation improved, last.pt, history.json, state.json and the epoch's TensorBoard."""
-        prov = {
+    def evaluate_held_out(self) -> tuple[dict | None, dict]:
+        """The validation benchmark's result (None without one) and each monitor's, of the model as it is now."""
+        self.model.eval()
+        describe = model_describer(self.model, self.val_cache)
+        val_res = evaluate_benchmark(self.val, describe, "cpu") if self.val is not None else None
+        return val_res, {name: evaluate_benchmark(b, describe, "cpu") for name, b in self.monitors.items()}
+
+    def provenance(self, epoch: int, rec: dict) -> dict:
+        """What a checkpoint of this run records about where its weights come from."""
+        return {
             "covis": [str(c) for c in self.covis_files],
             "epoch": epoch,
             "val_map": rec["val_map"],
@@ -640,6 +629,10 @@ class _Training:
             "mining": self.mc,
             "loss": self.tc["loss"],
         }
+
+    def save_epoch(self, epoch: int, rec: dict, mined: MinedTriplets) -> None:
+        """best.pt when validation improved, last.pt, history.json, state.json and the epoch's TensorBoard."""
+        prov = self.provenance(epoch, rec)
         if self.improved:
             save_checkpoint(self.model, self.out / "best.pt", provenance=prov)
         extra = self.progress.extra(self.optimizer, self.run_desc, epoch, None)
@@ -701,12 +694,16 @@ def train(
     prog = run.progress
     chosen_by = "validation mAP" if run.val is not None else "training loss"
     best = prog.best_map if run.val is not None else None  # without validation there is no mAP to report
-    trained = [h for h in prog.history if h["epoch"] >= 0]
     best_epoch = best_epoch_of(prog.history)
     if best_epoch == -1:
         logger.warning("no epoch beat the start on validation (val mAP %.4f): best.pt is the start", best)
-    return {"best_val_map": best, "chosen_by": chosen_by, "epochs": len(trained), "best_epoch": best_epoch,
-            "start_kept": best_epoch == -1, "history": prog.history}  # fmt: skip
+    return {"best_val_map": best, "chosen_by": chosen_by, "epochs": trained_epochs(prog.history),
+            "best_epoch": best_epoch, "start_kept": best_epoch == -1, "history": prog.history}  # fmt: skip
+
+
+def trained_epochs(history: list[dict]) -> int:
+    """The epochs a history holds, not counting the start's validation (epoch -1)."""
+    return sum(h["epoch"] >= 0 for h in history)
 
 
 def best_epoch_of(history: list[dict]) -> int | None:
