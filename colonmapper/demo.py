@@ -64,7 +64,7 @@ from colonmapper.models import (
     read_checkpoint,
     resolve_checkpoint,
 )
-from colonmapper.phantom import generate
+from colonmapper.phantom import generate, recorded_version
 from colonmapper.train import RECIPE_AUGMENT, best_epoch_of, train, trained_epochs
 
 from .conf import merge_conf
@@ -105,6 +105,7 @@ class DemoRun:
     reject_seed_offset: int
     bootstrap: dict  # the paired intervals' resampling (conf/bootstrap.yaml, the demo's samples)
     length_mm: float | None = None
+    phantom_version: int = 1  # 1: the texture phantom; 2: the anatomical one (docs/phantom.md)
     timings: dict = field(default_factory=dict)
 
     @property
@@ -123,6 +124,13 @@ def demo_phantom(d: DemoRun) -> None:
     """A patient (two explorations and a reject set), and a second, small one that only validates (it chooses
     best.pt): never a frame the model trains on or is tested on."""
     ph, val_ph = d.out / "phantom", d.out / "phantom_val"
+    for folder in (ph, val_ph):
+        done = json.loads((folder / "summary.json").read_text()) if (folder / "summary.json").is_file() else None
+        if done and recorded_version(done) != d.phantom_version:
+            raise ColonMapperError(
+                f"{folder}: holds a version-{recorded_version(done)} phantom, this demo asks for version"
+                f" {d.phantom_version}: use another out"
+            )
     _stage("phantom", (ph / "summary.json").is_file())
     if not (ph / "summary.json").is_file():
         generate(
@@ -132,6 +140,7 @@ def demo_phantom(d: DemoRun) -> None:
                 "image_size": d.image_size,
                 "frames_per_phase": d.frames_per_phase,
                 "reject": {"count": 25 if not d.quick else 6, "seed_offset": d.reject_seed_offset},
+                "version": d.phantom_version,
             },
             ph,
             overwrite=True,
@@ -144,6 +153,7 @@ def demo_phantom(d: DemoRun) -> None:
                 "image_size": 128,
                 "frames_per_phase": d.frames_per_phase // 2,
                 "reject": {"count": 0, "seed_offset": 1000},
+                "version": d.phantom_version,
             },
             val_ph,
             overwrite=True,
@@ -501,7 +511,7 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", conf: d
     d = DemoRun(
         out, quick, resolve_device(device), int(c["patient_seed"]), int(c["image_size"]),
         int(c["frames_per_phase"]), dict(c["train"]), dict(c["colmap"]), str(c["links"]),
-        int(c["reject_seed_offset"]), dict(c["bootstrap"]),
+        int(c["reject_seed_offset"]), dict(c["bootstrap"]), phantom_version=int(c["phantom_version"]),
     )  # fmt: skip
     if quick:  # a short colon keeps consecutive frames close with few frames
         d.image_size, d.frames_per_phase, d.length_mm = 128, 70, 380.0
@@ -576,6 +586,7 @@ def demo_suite(d: DemoRun, model_conf: dict) -> dict:
             "names": ["trained", "phantom-pretrained"][: len(checkpoints)],
             "input_size": int(model_conf["input_size"][0]),
             "baselines": [],
+            "cohort": {"phantom_version": d.phantom_version},
         },  # fmt: skip
         d.out / "suite",
         device=str(d.dev),
@@ -798,7 +809,12 @@ def render_report(s: dict, level: float) -> str:
 
 def run(cfg: DictConfig) -> None:
     conf = {k: OmegaConf.to_container(cfg[k]) for k in ("train", "colmap")}
-    conf.update({k: int(cfg[k]) for k in ("patient_seed", "image_size", "frames_per_phase", "reject_seed_offset")})
+    conf.update(
+        {
+            k: int(cfg[k])
+            for k in ("patient_seed", "image_size", "frames_per_phase", "reject_seed_offset", "phantom_version")
+        }
+    )
     conf.update(links=str(cfg.links), suite=bool(cfg.suite), bootstrap=OmegaConf.to_container(cfg.bootstrap))
     s = run_demo(cfg.out, bool(cfg.quick), cfg.device, conf)
     print(render_report(s, float(cfg.bootstrap.level)))

@@ -238,6 +238,10 @@ RULES: dict[str, Rule] = {
     "thumb": I(16, 1024),
     # the phantom
     "explorations": I(1),
+    "version": I(1, 2),
+    "phantom_version": I(1, 2),
+    "phantom.version": I(1, 2),
+    "cohort.phantom_version": I(1, 2),
     "frames_per_phase": I(10),
     "fps": F(0, lo_open=True),
     "patients": I(1),
@@ -245,6 +249,7 @@ RULES: dict[str, Rule] = {
 #: keys some commands use with another meaning: checked only for these commands
 ONLY_FOR: dict[str, tuple[str, ...]] = {
     "explorations": ("phantom", "pretrain"),
+    "version": ("phantom",),
     "frames_per_phase": ("phantom", "demo"),
     "fps": ("phantom",),
     "patients": ("pretrain",),

@@ -6,6 +6,7 @@ defaults:
 out: demo_out
 quick: false            # true: a tiny version of every stage (the test suite runs it)
 patient_seed: 7
+phantom_version: 1      # 1: the texture phantom; 2: the anatomical phantom (docs/phantom.md)
 image_size: 256
 frames_per_phase: 300
 reject_seed_offset: 2000  # reject images from patient seed patient_seed + this: a patient no model trains on (phantom/roles.py)

@@ -3,6 +3,7 @@ defaults:
   - common
   - _self_
 out: ???
+version: 1            # 1: the texture phantom; 2: the anatomical phantom (docs/phantom.md: its sources and realism)
 patient:
   seed: 7
   length_mm: null

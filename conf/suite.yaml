@@ -20,6 +20,11 @@ cohort:
   overlap: 0.5              # ground-truth overlap that makes a retrieval positive (and a node the true node)
   length_mm: null           # null: each patient's own colon length (tests use a short one)
   min_matches: 10           # SIFT inliers that add a frame to a node at 256 px (benchmarks/mapping_stats.py)
+  phantom_version: 1        # 1: the texture phantom; 2: the anatomical phantom, whose dir and seeds are v2's below
+  v2:                       # the anatomical phantom's cohort: seeds disjoint from every version-1 cohort
+    dir: .cache/suite_cohort_v2
+    test_seeds: [800, 801, 802, 803, 804, 805]
+    val_seeds: [750, 751]
 split: test                 # test: the held-out patients | val: the validation patients (choose settings there)
 checkpoints: [phantom]      # .pt / .onnx files, `phantom` (the shipped backbone), `untrained`, `handcrafted`
 names: null                 # display names (default: the file stem, or the parent folder for best.pt)

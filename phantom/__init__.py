@@ -1,11 +1,13 @@
 """Procedural colon phantom with exact ground truth: geometry, texture, trajectories, rendering."""
 
+from .anatomy import FOLD_HEIGHT, KHASHAB_FLEXURES, TOTAL_LENGTH
 from .appearance import bake_atlas
 from .camera import pixel_rays, project
 from .covisibility import covisibility, load_coverage, paired_covisibility
-from .generate import default_conf, generate, generate_cohort
+from .examination import factor_table
+from .generate import UNVERSIONED, default_conf, examination_of, generate, generate_cohort, recorded_version
 from .geometry import SEGMENTS, make_patient
-from .roles import check_disjoint, seeds_in_provenance
+from .roles import RESERVED, check_disjoint, seeds_in_provenance
 
 __all__ = [
     "SEGMENTS",
@@ -21,4 +23,12 @@ __all__ = [
     "load_coverage",
     "check_disjoint",
     "seeds_in_provenance",
+    "RESERVED",
+    "UNVERSIONED",
+    "recorded_version",
+    "examination_of",
+    "factor_table",
+    "FOLD_HEIGHT",
+    "KHASHAB_FLEXURES",
+    "TOTAL_LENGTH",
 ]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
 import logging
@@ -33,9 +34,12 @@ from colonmapper.outputs import (
 )
 from colonmapper.runtime import progress
 
+from .anatomy import anatomy_record, make_anatomical_patient
 from .appearance import bake_atlas, make_appearance
 from .camera import make_intrinsics
+from .examination import examine
 from .geometry import SEGMENTS, make_deformation, make_patient
+from .mucosa import bake_mucosa, draw_preparation, make_exam_appearance
 from .render import COVER_DS_MM, COVER_THETA_BINS, Renderer, camera_pose
 from .trajectory import NUISANCES, TrajectoryConfig, make_trajectory
 
@@ -61,21 +65,71 @@ class ExplorationSpec:
     length_mm: float | None = None
     frames: str | None = None
     extra: dict = field(default_factory=dict)
+    version: int = 1  # 1: the texture phantom; 2: the anatomical phantom (phantom/anatomy.py, docs/phantom.md)
+
+
+#: The mesh's ring spacing (mm) and columns at 256 px, per phantom version: version 2's folds are thin shelves.
+MESH = {1: (1.5, 128), 2: (1.0, 160)}
+
+
+def examination_of(seed: int, exploration: int, version: int = 2):
+    """The scene exploration ``exploration`` of patient ``seed`` renders, with the default deformation and
+    appearance settings: (colon, deformation, atlas, appearance, gravity, record)."""
+    rng = np.random.default_rng([seed, 2, exploration])
+    return _scene(seed, version, rng, default_conf["deformation"], default_conf["appearance"])
+
+
+def _scene(
+    seed: int,
+    version: int,
+    rng: np.random.Generator,
+    deformation: dict,
+    appearance: dict,
+    length_mm: float | None = None,
+):
+    """A patient as one exploration sees it: (colon, deformation, atlas, appearance, gravity, record).
+
+    Version 1 is the texture phantom, drawn exactly as it always was; version 2 draws the anatomical patient
+    (fixed by ``seed``) and one examination of it from ``rng``."""
+    if version == 1:
+        patient = make_patient(seed, length_mm)
+        atlas = bake_atlas(np.random.default_rng([seed, 1]), patient.length)
+        deform = make_deformation(rng, **deformation)
+        app = make_appearance(rng, **appearance)
+        return patient, deform, atlas, app, None, {}
+    patient = make_anatomical_patient(seed, length_mm)
+    atlas = bake_mucosa(np.random.default_rng([seed, 21]), patient)
+    base = make_deformation(rng, **deformation)
+    colon, deform, exam, prep = examine(
+        patient,
+        rng,
+        base,
+        atlas.shape,
+        atlas.ds,
+        lambda scores: draw_preparation(rng, patient, atlas.shape, atlas.ds, scores),
+    )
+    app = make_exam_appearance(rng, prep)
+    if not appearance.get("vary", True):
+        app.tint[:] = 1.0
+    record = {"anatomy": anatomy_record(patient), "examination": exam.record(), "_pools": exam.fluid_pools}
+    return colon, deform, atlas, app, exam.gravity, record
 
 
 def _build(spec: ExplorationSpec):
     """Everything a worker needs, rebuilt deterministically from the spec (cheap: ~1 s)."""
-    patient = make_patient(spec.patient_seed, spec.length_mm)
-    atlas = bake_atlas(np.random.default_rng([spec.patient_seed, 1]), patient.length)
     rng = np.random.default_rng([spec.patient_seed, 2, spec.index])
-    deform = make_deformation(rng, **spec.deformation)
-    app = make_appearance(rng, **spec.appearance)
+    patient, deform, atlas, app, gravity, record = _scene(
+        spec.patient_seed, spec.version, rng, spec.deformation, spec.appearance, spec.length_mm
+    )
     intr = make_intrinsics(spec.camera["model"], spec.image_size, spec.image_size, spec.camera["fov_deg"])
     pools = np.zeros((0, 2))
-    if spec.nuisances["fluid"] and spec.fluid_pools > 0:
+    if spec.version == 2:
+        pools = record.pop("_pools") if spec.nuisances["fluid"] and spec.fluid_pools > 0 else pools
+    elif spec.nuisances["fluid"] and spec.fluid_pools > 0:
         pools = np.stack(
             [rng.uniform(200, patient.length - 120, spec.fluid_pools), rng.uniform(15, 30, spec.fluid_pools)], 1
         )
+    record.pop("_pools", None)
     tcfg = TrajectoryConfig(**{**spec.trajectory, "nuisances": spec.nuisances, "nuisance_rate": spec.nuisance_rate})
     cecum_len = patient.length - patient.boundaries[5]
     traj = make_trajectory(
@@ -83,17 +137,50 @@ def _build(spec: ExplorationSpec):
     )  # the deepest point reaches the cecum
     # mesh resolution follows the image: a pixel never spans many triangles nor a triangle many pixels
     scale = min(1.0, spec.image_size / 256)
-    renderer = Renderer(
+    renderer = _renderer(patient, deform, atlas, app, intr, pools, gravity, spec.version, scale)
+    if spec.version == 2:
+        rate = record["examination"]["lens_events_per_100_frames"] * spec.nuisance_rate
+        renderer.lens_spots = lens_events(np.random.default_rng([spec.patient_seed, 5, spec.index]), len(traj.s), rate)
+    return patient, deform, intr, traj, renderer, pools, record
+
+
+#: A file the phantom wrote before it recorded its version came from the texture phantom.
+UNVERSIONED = 1
+
+
+def recorded_version(meta: dict | None) -> int | None:
+    """The phantom version a summary.json / phantom.json / reject.json records (None: no such file)."""
+    return None if meta is None else int(meta.get("phantom_version", UNVERSIONED))
+
+
+def generator_fingerprint(version: int) -> str:
+    """A digest of the source files that generate ``version`` (recorded in every file the phantom writes): two
+    renders with one fingerprint came from the same generator."""
+    names = {
+        1: ("geometry", "appearance", "camera", "trajectory", "render", "generate"),
+        2: ("geometry", "appearance", "camera", "trajectory", "render", "generate", "anatomy", "mucosa", "examination"),
+    }[version]
+    h = hashlib.sha1()
+    for name in names:
+        h.update((Path(__file__).parent / f"{name}.py").read_bytes())
+    return f"v{version}-{h.hexdigest()[:12]}"
+
+
+def _renderer(patient, deform, atlas, app, intr: dict, pools: np.ndarray, gravity, version: int, scale: float):
+    """The version's mesh at ``scale`` of its 256 px resolution (never below half)."""
+    ring_step, n_theta = MESH[version]
+    return Renderer(
         patient,
         deform,
         atlas,
         app,
         intr,
         fluid_pools=pools,
-        ring_step=1.5 / max(scale, 0.5),
-        n_theta=int(128 * max(scale, 0.5)),
+        ring_step=ring_step / max(scale, 0.5),
+        n_theta=int(n_theta * max(scale, 0.5)),
+        gravity=gravity,
+        version=version,
     )
-    return patient, deform, intr, traj, renderer, pools
 
 
 _WORKER: dict = {}
@@ -112,13 +199,32 @@ def _init_worker(spec: ExplorationSpec, out_dir: str) -> None:
     _WORKER["spec"], _WORKER["out"] = spec, Path(out_dir)
 
 
+def lens_events(rng: np.random.Generator, n: int, rate_per_100: float) -> dict[int, tuple]:
+    """Frames whose lens carries mucus or debris (version 2): frame -> (x, y, radius, dark), 5-25 frames each."""
+    spots: dict[int, tuple] = {}
+    for _ in range(int(rng.poisson(rate_per_100 * n / 100))):
+        a, length = int(rng.integers(0, max(1, n - 1))), int(rng.integers(5, 26))
+        spot = (
+            float(rng.uniform(0.2, 0.8)),
+            float(rng.uniform(0.2, 0.8)),
+            float(rng.uniform(0.06, 0.2)),
+            bool(rng.random() < 0.4),
+        )
+        for k in range(a, min(n, a + length)):
+            spots[k] = spot
+    return spots
+
+
 def _render_frame(k: int):
-    patient, deform, intr, traj, renderer, pools = _WORKER["built"]
+    patient, deform, intr, traj, renderer, pools, _ = _WORKER["built"]
     spec, out = _WORKER["spec"], _WORKER["out"]
     rng = np.random.default_rng([spec.patient_seed, 3, spec.index, k])
     flags = {n: bool(v[k]) for n, v in traj.flags.items()}
     near_pool = bool(len(pools)) and bool(np.any(np.abs(traj.s[k] - pools[:, 0]) < pools[:, 1] + 20))
     flags["bubbles"] = near_pool and rng.random() < 0.5
+    spot = getattr(renderer, "lens_spots", {}).get(k)
+    if spot:
+        flags["lens_spot"] = spot
     pose = camera_pose(
         patient, deform, traj.s[k], traj.offset[k], traj.yaw[k], traj.pitch[k], traj.roll[k], traj.retro[k]
     )
@@ -225,7 +331,7 @@ def write_exploration(
     spec: ExplorationSpec, out: Path, workers: int = default_conf["workers"], overwrite: bool = False
 ) -> dict:
     t0 = time.time()
-    patient, deform, intr, traj, renderer, pools = _build(spec)
+    patient, deform, intr, traj, renderer, pools, record = _build(spec)
     n_total = len(traj.s)
 
     ids = parse_frames(spec.frames, n_total)
@@ -275,6 +381,9 @@ def write_exploration(
         "segments": list(SEGMENTS),
         "fluid_pools_mm": pools.tolist(),
         "spec": asdict(spec),
+        "phantom_version": spec.version,
+        "generator": generator_fingerprint(spec.version),
+        **record,
     }
     write_json_atomic(tmp / "phantom.json", meta)
     for k in ids.tolist():
@@ -289,17 +398,18 @@ def write_exploration(
     return {"path": str(out), "frames": n, "phases": phases, "seconds": secs}
 
 
-def write_reject_set(seed: int, count: int, image_size: int, out: Path, camera: dict, overwrite: bool = False) -> dict:
+def write_reject_set(
+    seed: int, count: int, image_size: int, out: Path, camera: dict, overwrite: bool = False, *, version: int
+) -> dict:
     """Wall close-ups, red-outs and fluid of another patient, for the localization reject node."""
-    patient = make_patient(seed)
-    atlas = bake_atlas(np.random.default_rng([seed, 1]), patient.length)
     rng = np.random.default_rng([seed, 4])
-    deform = make_deformation(rng)
-    app = make_appearance(rng)
+    patient, deform, atlas, app, gravity, _ = _scene(
+        seed, version, rng, default_conf["deformation"] if version == 2 else {}, {}
+    )
     camera = merge_conf(default_conf["camera"], camera)
     intr = make_intrinsics(camera["model"], image_size, image_size, camera["fov_deg"])
     pools = np.stack([np.linspace(200, patient.length - 150, 8), np.full(8, 30.0)], 1)
-    renderer = Renderer(patient, deform, atlas, app, intr, fluid_pools=pools)
+    renderer = _renderer(patient, deform, atlas, app, intr, pools, gravity, version, 1.0)
     with atomic_dir(out, overwrite=overwrite) as tmp:
         kinds = []
         for k in range(count):
@@ -326,7 +436,15 @@ def write_reject_set(seed: int, count: int, image_size: int, out: Path, camera: 
             fr = renderer.render(pose, s, 0.0, flags, rng)
             cv2.imwrite(str(tmp / f"reject_{k:03d}.png"), cv2.cvtColor(fr.rgb, cv2.COLOR_RGB2BGR))
             kinds.append(kind)
-        write_json_atomic(tmp / "reject.json", {"patient_seed": seed, "kinds": kinds})
+        write_json_atomic(
+            tmp / "reject.json",
+            {
+                "patient_seed": seed,
+                "kinds": kinds,
+                "phantom_version": version,
+                "generator": generator_fingerprint(version),
+            },
+        )
     return {"path": str(out), "frames": count}
 
 
@@ -365,6 +483,9 @@ def generate(conf: dict, out: str | Path, overwrite: bool = False) -> dict:
     clean_leftovers(out)
     seed = int(conf["patient"]["seed"])
     size = int(conf["image_size"])
+    version = int(conf["version"])
+    if version not in MESH:
+        raise ColonMapperError(f"phantom version must be one of {sorted(MESH)} (got {version})")
     sequences = []
     for e in range(int(conf["explorations"])):
         spec = ExplorationSpec(
@@ -382,6 +503,7 @@ def generate(conf: dict, out: str | Path, overwrite: bool = False) -> dict:
             fps=float(conf["fps"]),
             length_mm=conf["patient"]["length_mm"],
             frames=conf.get("frames"),
+            version=version,
         )
         folder = out / f"exploration_{e:02d}"
         info = None if overwrite else finished_exploration(spec, folder)
@@ -393,7 +515,12 @@ def generate(conf: dict, out: str | Path, overwrite: bool = False) -> dict:
     rej = None
     rej_seed, rej_count = seed + int(conf["reject"]["seed_offset"]), int(conf["reject"]["count"])
     done = _read_json(out / "reject" / "reject.json") if not overwrite else None
-    if done and done.get("patient_seed") == rej_seed and len(done.get("kinds", [])) == rej_count:
+    if (
+        done
+        and done.get("patient_seed") == rej_seed
+        and len(done.get("kinds", [])) == rej_count
+        and recorded_version(done) == version
+    ):
         rej = {"path": str(out / "reject"), "frames": rej_count}  # rendered before an interruption
     elif rej_count > 0:
         rej = write_reject_set(
@@ -403,6 +530,7 @@ def generate(conf: dict, out: str | Path, overwrite: bool = False) -> dict:
             out / "reject",
             dict(conf["camera"]),
             overwrite,
+            version=version,
         )
     if sequences:
         contact_sheet(out / sequences[0]["name"], out / "contact_sheet.png")
@@ -410,6 +538,8 @@ def generate(conf: dict, out: str | Path, overwrite: bool = False) -> dict:
     secs = time.time() - t0
     summary = {
         "patient_seed": seed,
+        "phantom_version": version,
+        "generator": generator_fingerprint(version),
         "image_size": size,
         "sequences": sequences,
         "reject": rej,
@@ -429,7 +559,8 @@ def generate_cohort(conf: dict, out: str | Path, seeds: list[int], explorations:
     dirs = []
     for seed in seeds:
         pdir = out / f"patient_{int(seed):04d}"
-        if not (pdir / "summary.json").is_file():
+        done = _read_json(pdir / "summary.json")
+        if recorded_version(done) != int(conf.get("version", default_conf["version"])):
             generate(
                 {
                     **conf,

@@ -222,14 +222,21 @@ def tube_window(
     t: float,
     ring_step: float = 1.5,
     n_theta: int = 128,
+    attached: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Vertices (R, T+1, 3), normals (R, T+1, 3) and material coordinates of the tube between s_lo and s_hi.
 
     The seam column is duplicated (theta = 0 and 2*pi) so that barycentric interpolation of theta never wraps.
+    ``attached``: rings at multiples of ``ring_step`` (phantom version 2), so a thin fold is sampled at the same
+    tissue in every frame instead of shimmering as the window moves.
     """
     s_lo = max(0.0, s_lo)
     s_hi = min(patient.length, s_hi)
+    if attached:
+        s_lo = np.ceil(s_lo / ring_step) * ring_step
     s = np.arange(s_lo, s_hi + 1e-6, ring_step)
+    if attached and s_hi - s[-1] > 1e-6:
+        s = np.r_[s, s_hi]  # the last ring at the window's end: at the cecal pole it closes the colon
     theta = np.linspace(0, 2 * np.pi, n_theta + 1)
     c = deformed_centre(patient, deform, s)
     n1 = patient.sample(patient.normal1, s)

@@ -86,13 +86,21 @@ class Renderer:
         ring_step: float = 1.5,
         n_theta: int = 128,
         window_mm: tuple[float, float] = (110.0, 230.0),
+        gravity: np.ndarray | None = None,
+        *,
+        version: int,
     ):
         self.patient, self.deform, self.app, self.intr = patient, deform, appearance, intrinsics
         self.albedo = appearance.albedo_atlas(atlas)
+        self.albedo_cols = self.albedo.shape[1]
+        if version >= 2:  # the seam column repeated: bilinear texturing across theta = 0 reads tissue, not black
+            self.albedo = np.ascontiguousarray(np.concatenate([self.albedo, self.albedo[:, :1]], axis=1))
         self.atlas_ds = atlas.ds
         self.rays, self.fov = pixel_rays(intrinsics)
         self.ring_step, self.n_theta, self.window = ring_step, n_theta, window_mm
         self.fluid_pools = np.zeros((0, 2)) if fluid_pools is None else np.asarray(fluid_pools)
+        # version 2: the examination's gravity; rings attached to the tissue
+        self.gravity, self.attached_rings = gravity, version >= 2
         h, w = self.fov.shape
         yy, xx = np.mgrid[0:h, 0:w]
         rr = np.hypot((xx - intrinsics["cx"]) / (w / 2), (yy - intrinsics["cy"]) / (h / 2))
@@ -114,7 +122,10 @@ class Renderer:
             if near.any():
                 n1 = self.patient.sample(self.patient.normal1, s_hit[near])
                 n2 = self.patient.sample(self.patient.normal2, s_hit[near])
-                low = np.arctan2(-n2[:, 1], -n1[:, 1])  # angle of world-down in the ring's frame
+                if self.gravity is None:
+                    low = np.arctan2(-n2[:, 1], -n1[:, 1])  # angle of world-down in the ring's frame
+                else:
+                    low = np.arctan2(n2 @ self.gravity, n1 @ self.gravity)
                 dth = np.angle(np.exp(1j * (t_hit[near] - low)))
                 depth_frac = 1 - np.abs(s_hit[near] - s0) / half
                 fluid[np.flatnonzero(near)[np.abs(dth) < 0.9 * depth_frac]] = True
@@ -135,6 +146,14 @@ class Renderer:
             M = cv2.getRotationMatrix2D(((k - 1) / 2, (k - 1) / 2), float(rng.uniform(0, 180)), 1.0)
             ker = cv2.warpAffine(ker, M, (k, k))
             img = cv2.filter2D(img, -1, ker / max(ker.sum(), 1e-6))
+        lens = flags.get("lens_spot")
+        if lens:  # mucus or debris on the lens (version 2): a soft, translucent blot
+            x, y, rad, dark = lens
+            blot = np.zeros((h, w), np.float32)
+            cv2.circle(blot, (int(x * w), int(y * h)), max(2, int(rad * w)), 1.0, -1, cv2.LINE_AA)
+            blot = cv2.GaussianBlur(blot, (0, 0), max(1.0, rad * w / 3))[..., None]
+            colour = np.array([0.35, 0.25, 0.1], np.float32) if dark else np.array([0.92, 0.9, 0.82], np.float32)
+            img = img * (1 - 0.75 * blot) + 0.75 * blot * (cv2.GaussianBlur(img, (0, 0), 6) * 0.4 + 0.6 * colour)
         bubbles = flags.get("bubbles", False)
         if bubbles:
             for _ in range(int(rng.integers(6, 20))):
@@ -162,7 +181,14 @@ class Renderer:
         self, pose: np.ndarray, s_cam: float, t: float, flags: dict[str, bool], rng: np.random.Generator
     ) -> FrameOutput:
         verts, normals, S, TH = tube_window(
-            self.patient, self.deform, s_cam - self.window[0], s_cam + self.window[1], t, self.ring_step, self.n_theta
+            self.patient,
+            self.deform,
+            s_cam - self.window[0],
+            s_cam + self.window[1],
+            t,
+            self.ring_step,
+            self.n_theta,
+            self.attached_rings,
         )
         rows, cols = S.shape
         tris = self._triangles(rows, cols)
@@ -193,7 +219,7 @@ class Renderer:
         # texture lookup through the atlas
         map_x = np.full(h * w, -1, np.float32)
         map_y = np.full(h * w, -1, np.float32)
-        cols_a = self.albedo.shape[1]
+        cols_a = self.albedo_cols
         map_x[idx] = (t_hit / (2 * np.pi) * cols_a) % cols_a
         map_y[idx] = s_hit / self.atlas_ds
         albedo = cv2.remap(

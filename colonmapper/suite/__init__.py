@@ -100,6 +100,16 @@ def check_conf(conf: dict) -> dict:
     length = c.get("length_mm")
     if length is not None and (isinstance(length, bool) or not isinstance(length, (int, float)) or not length >= 200):
         raise ColonMapperError(f"cohort.length_mm={length!r}: expected null (the patient's own) or a length >= 200 mm")
+    version = c["phantom_version"]
+    if isinstance(version, bool) or version not in (1, 2):
+        raise ColonMapperError(f"cohort.phantom_version={version!r}: expected 1 (texture) or 2 (anatomical)")
+    c["phantom_version"] = int(version)
+    if version == 2:  # the anatomical phantom's cohort has its own folder and patients
+        v2 = dict(c.get("v2") or {})
+        missing = [k for k in ("dir", "test_seeds", "val_seeds") if k not in v2]
+        if missing:
+            raise ColonMapperError(f"cohort.v2 lacks {', '.join(missing)}: phantom_version=2 reads them there")
+        c.update({k: v2[k] for k in ("dir", "test_seeds", "val_seeds")})
     for key in ("test_seeds", "val_seeds"):
         seeds = list(c[key] or [])
         if not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds):

@@ -12,6 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from colonmapper.conf import load_conf
 from colonmapper.data import open_sequence, read_labels
 from colonmapper.errors import ColonMapperError
 from colonmapper.evaluation import (
@@ -20,7 +21,7 @@ from colonmapper.evaluation import (
 )
 from colonmapper.mapping import MapperConfig, SiftMatcher, build_map
 from colonmapper.outputs import save_npz_atomic, write_json_atomic
-from colonmapper.phantom import check_disjoint, covisibility, generate, load_coverage
+from colonmapper.phantom import RESERVED, UNVERSIONED, check_disjoint, covisibility, generate, load_coverage
 
 logger = logging.getLogger("colonmapper.suite")
 
@@ -35,8 +36,10 @@ EXPERIMENTS = {"intra": (0, 0), "cross_entry": (1, 0), "cross_withdrawal": (1, 1
 #: the cohort settings a patient's files depend on: a cohort folder made with others is refused, never reused
 COHORT_KEYS = (
     "image_size", "frames_per_phase", "reject_offset", "reject_count", "retrieval_step", "query_step", "overlap",
-    "min_matches", "length_mm",
+    "min_matches", "length_mm", "phantom_version",
 )  # fmt: skip
+#: a cohort recorded before a key existed was built with its value here
+KEY_BEFORE_RECORDED = {"phantom_version": UNVERSIONED}
 
 
 def cohort_roles(c: dict) -> dict[str, list[int]]:
@@ -47,6 +50,17 @@ def cohort_roles(c: dict) -> dict[str, list[int]]:
         "a suite validation patient": list(c["val_seeds"]),
         "suite reject images": [s + off for s in list(c["test_seeds"]) + list(c["val_seeds"])],
     }
+
+
+def cohort_reserved(c: dict) -> dict[str, list[int]]:
+    """Seeds a cohort's patients must not take: the project's training roles, and for the anatomical phantom
+    every version-1 cohort too (a version-2 cohort is new patients, not old seeds re-rendered)."""
+    reserved = {k: list(v) for k, v in RESERVED.items()}
+    if int(c["phantom_version"]) == 2:
+        v1 = load_conf("suite", "cohort")
+        reserved["a version-1 suite test patient"] = list(v1["test_seeds"])
+        reserved["a version-1 suite validation patient"] = list(v1["val_seeds"])
+    return reserved
 
 
 @dataclass
@@ -80,10 +94,10 @@ def prepare_patient(seed: int, c: dict, root: Path) -> Patient:
     record = p.files / "settings.json"
     if record.is_file():
         old = json.loads(record.read_text())
-        diff = sorted(k for k in COHORT_KEYS if old.get(k) != settings[k])
+        diff = sorted(k for k in COHORT_KEYS if old.get(k, KEY_BEFORE_RECORDED.get(k)) != settings[k])
         if diff:
             raise ColonMapperError(
-                f"{p.root}: built with other cohort settings ({', '.join(f'{k} {old.get(k)} != {settings[k]}' for k in diff)});"
+                f"{p.root}: built with other cohort settings ({', '.join(f'{k} {old.get(k, KEY_BEFORE_RECORDED.get(k))} != {settings[k]}' for k in diff)});"
                 f" use another cohort.dir"
             )
     n = c["frames_per_phase"]
@@ -95,6 +109,7 @@ def prepare_patient(seed: int, c: dict, root: Path) -> Patient:
                 "image_size": c["image_size"],
                 "frames_per_phase": n,
                 "reject": {"count": c["reject_count"], "seed_offset": c["reject_offset"]},
+                "version": c["phantom_version"],
             },
             p.root,
         )
@@ -157,7 +172,7 @@ def build_canonical_nodes(p: Patient, c: dict) -> None:
 def prepare_cohort(conf: dict, seeds: list[int] | None = None) -> list[Patient]:
     """The patients of ``conf``'s split (or ``seeds``), rendered and built where missing, after the role check."""
     c = conf["cohort"]
-    check_disjoint(cohort_roles(c))
+    check_disjoint(cohort_roles(c), cohort_reserved(c))
     root = Path(c["dir"])
     root.mkdir(parents=True, exist_ok=True)
     seeds = seeds if seeds is not None else c["test_seeds" if conf["split"] == "test" else "val_seeds"]
