@@ -6,7 +6,8 @@ its revisit threshold chosen on the validation patients and measured on the test
 with the describer thread (``pipeline``) against one frame at a time; and the learned loop
 verifier (``loop.verifier``), fitted on training patients' runs, its threshold chosen on the validation patients.
 
-    python benchmarks/live.py [--part latency|busy|r50|pipeline|online ...] [--save-verifier FILE] [--runs DIR]
+    python benchmarks/live.py [--part latency|busy|r50|pipeline|online|precision ...] [--save-verifier FILE]
+        [--runs DIR]
 
 ``--save-verifier FILE`` writes the loop verifier chosen on validation (``loop.verifier=FILE``); ``--runs DIR``
 keeps the online part's live runs there and reuses those already present (same patients, same conf/live.yaml).
@@ -490,16 +491,51 @@ def online_rows(train, val, test, tmp: Path, reuse: bool = False, save: Path | N
     return rows, pooled
 
 
+def precision_rows(patient, tmp: Path) -> list[dict]:
+    """The shipped model live at ``precision=float32`` against ``auto`` (bfloat16 where the processor has it), on a
+    quiet machine and beside one busy core: each run's latency in the same process, same map and video."""
+    import subprocess
+
+    from colonmapper import runtime
+
+    e0, e1 = patient.exploration(0), patient.exploration(1)
+    mp = map_sequence(str(e0), tmp / "map_precision", {"checkpoint": "phantom", "matcher": SIFT, "mapping": MAPPING,
+                      "frames": "400:800", "device": "cpu", "overwrite": True})["map"]  # fmt: skip
+    video = write_video(e1, range(0, 800), tmp / "e1_precision.mp4")
+    rows = []
+    for beside in ("quiet", "one busy core"):
+        for precision in ("float32", "auto"):
+            runtime.set_precision(precision)
+            hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if beside != "quiet" else None
+            try:
+                s = live(str(video), tmp / "live_precision", {"checkpoint": "phantom", "filter": FILTER, "map": str(mp),
+                         "every": 5, "realtime": True, "reject": str(patient.reject), "device": "cpu",
+                         "overwrite": True})  # fmt: skip
+            finally:
+                runtime.set_precision("auto")
+                if hog is not None:
+                    hog.kill()
+                    hog.wait()
+            rows.append({**stream_row("precision", "phantom r18+GeM 160 px", patient.seed, "800 frames, 50 fps", s),
+                         "beside": beside, "precision": precision})  # fmt: skip
+            print(rows[-1], flush=True)
+        f32, auto = rows[-2], rows[-1]
+        auto["p95_vs_float32"] = auto["latency_p95_ms"] / f32["latency_p95_ms"]
+        auto["meets_a_third_lower"] = auto["p95_vs_float32"] <= 2 / 3
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--part", nargs="*", default=["latency", "busy", "r50", "pipeline", "online"],
-                    choices=["latency", "busy", "r50", "pipeline", "online"])  # fmt: skip
+    ap.add_argument("--part", nargs="*", default=["latency", "busy", "r50", "pipeline", "online", "precision"],
+                    choices=["latency", "busy", "r50", "pipeline", "online", "precision"])  # fmt: skip
     ap.add_argument("--save-verifier", type=Path, default=None, help="write the loop verifier chosen on validation")
     ap.add_argument("--runs", type=Path, default=None, help="keep the online runs here and reuse those present")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     conf = load_conf("suite")
-    val, test = prepare_cohort(conf, VAL), prepare_cohort(conf, TEST)
+    val = prepare_cohort(conf, VAL)
+    test = prepare_cohort(conf, TEST) if set(args.part) - {"precision"} else []
     train = prepare_cohort(conf, TRAIN) if "online" in args.part else []
     old = json.loads((RESULTS / "live.json").read_text()) if (RESULTS / "live.json").is_file() else {}
     keep = [r for r in old.get("rows", []) if r["part"] not in args.part]  # a part not rerun keeps its rows
@@ -514,12 +550,14 @@ def main() -> None:
             rows += r50_rows(test[0], tmp)
         if "pipeline" in args.part:
             rows += pipeline_rows(val + test, tmp)
+        if "precision" in args.part:
+            rows += precision_rows(val[0], tmp)
         if "online" in args.part:
             runs_dir = args.runs or tmp
             runs_dir.mkdir(parents=True, exist_ok=True)
             r, extra["online"] = online_rows(train, val, test, runs_dir, args.runs is not None, args.save_verifier)
             rows += r
-    order = {"latency": 0, "busy": 1, "r50": 2, "pipeline": 3, "online": 4}
+    order = {"latency": 0, "busy": 1, "r50": 2, "pipeline": 3, "online": 4, "precision": 5}
     rows.sort(key=lambda r: order[r["part"]])
     report("live", rows, extra)
 

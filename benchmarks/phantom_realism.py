@@ -27,6 +27,7 @@ from _common import machine, report  # noqa: E402
 ROOT = Path(__file__).resolve().parent.parent
 DOC = ROOT / "docs" / "phantom.md"
 IMAGES = ROOT / "docs" / "phantom"
+RESULT = Path(__file__).resolve().parent / "results" / "phantom_realism.json"
 
 
 def measured_fold_heights(seed: int, exam: int) -> tuple[dict[str, list[float]], dict]:
@@ -48,8 +49,18 @@ def measured_fold_heights(seed: int, exam: int) -> tuple[dict[str, list[float]],
     return out, record
 
 
+def acute_flexures(centre: np.ndarray, ds: float, half_window_mm: float, min_gap_mm: float = 90.0) -> int:
+    """Bends where the centreline turns by more than 90 degrees between ``half_window_mm`` before and after (the
+    limbs of an acute-angle flexure), counted once per ``min_gap_mm``."""
+    k = int(half_window_mm / ds)
+    t = np.gradient(centre, axis=0)
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    acute = np.flatnonzero(np.sum(t[: -2 * k] * t[2 * k :], axis=1) < 0) + k
+    return int(np.sum(np.diff(np.r_[-1e9, acute * ds]) >= min_gap_mm))
+
+
 def anatomy_rows(seeds: list[int]) -> tuple[list[dict], list[dict], dict]:
-    from colonmapper.phantom import FOLD_HEIGHT, KHASHAB_FLEXURES, TOTAL_LENGTH
+    from colonmapper.phantom import FOLD_HEIGHT, KHASHAB_FLEXURES, TOTAL_LENGTH, make_anatomical_patient
 
     per_patient, exams = [], []
     heights: dict[str, list[float]] = {}
@@ -65,8 +76,10 @@ def anatomy_rows(seeds: list[int]) -> tuple[list[dict], list[dict], dict]:
                           "transverse_sag_mm": ex["transverse_sag_mm"], "sigmoid_shift_mm": ex["sigmoid_shift_mm"],
                           "fluid_pools": len(ex["fluid_pools_mm"])})  # fmt: skip
         an = rec["anatomy"]
+        p = make_anatomical_patient(seed)
         per_patient.append({"patient": seed, "length_mm": an["length_mm"], **an["segment_lengths_mm"],
                             "acute_flexures": len(an["acute_flexures_mm"]),
+                            "acute_flexures_75mm": acute_flexures(p.centre, p.ds, 75.0),
                             "folds": sum(len(v) for v in an["fold_heights_mm"].values()),
                             "landmarks": ", ".join(sorted({m["kind"] for m in an["landmarks"]}))})  # fmt: skip
     fold_rows = []
@@ -80,16 +93,19 @@ def anatomy_rows(seeds: list[int]) -> tuple[list[dict], list[dict], dict]:
                           "nearest measured segment"})  # fmt: skip
     lengths = np.array([r["length_mm"] for r in per_patient])
     flex = np.array([r["acute_flexures"] for r in per_patient])
+    flex75 = np.array([r["acute_flexures_75mm"] for r in per_patient])
     totals = np.array([r["boston_total"] for r in exams])
     summary = {
         "length_mm": [float(lengths.mean()), float(lengths.std())], "length_source_mm": list(TOTAL_LENGTH[:2]),
         "acute_flexures": [float(flex.mean()), float(flex.std())],
         "acute_flexures_source_per_m": KHASHAB_FLEXURES,
         "acute_flexures_per_m": float((flex / (lengths / 1000)).mean()),
+        "acute_flexures_75mm": [float(flex75.mean()), float(flex75.std())],
+        "acute_flexures_75mm_per_m": float((flex75 / (lengths / 1000)).mean()),
         "boston_total": [float(totals.mean()), float(totals.std())], "boston_source": [6.0, 1.6],
         "distension_range": [float(min(r["distension_mean"] for r in exams)),
                              float(max(r["distension_mean"] for r in exams))],
-        "positions": {p: sum(r["position"] == p for r in exams) for p in sorted({r["position"] for r in exams})},
+        "positions": {str(p): sum(r["position"] == p for r in exams) for p in sorted({r["position"] for r in exams})},
     }  # fmt: skip
     return fold_rows, per_patient, {"exams": exams, **summary}
 
@@ -127,7 +143,7 @@ def contact_sheet(v1: Path, v2: Path, out_png: Path, places: int = 6) -> list[fl
         columns.append(np.concatenate(tiles, 0))
         where.append(round(s_mm, 1))
     out_png.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(out_png), np.concatenate(columns, 1))
+    cv2.imwrite(str(out_png), np.concatenate(columns, 1), [cv2.IMWRITE_JPEG_QUALITY, 90])
     return where
 
 
@@ -151,12 +167,13 @@ def sift_counts(folder: Path, step: int = 4) -> dict:
 
 def colmap_share(tmp: Path, frames_per_phase: int = 300) -> dict:
     """COLMAP on a version-2 withdrawal as `colonmapper covis` runs it: the share of its frames registered."""
+    from colonmapper.colmap_covis import default_conf as covis_default
     from colonmapper.colmap_covis import reconstruct_all
     from colonmapper.phantom import generate
 
     generate({"version": 2, "patient": {"seed": 7}, "image_size": 256, "frames_per_phase": frames_per_phase,
               "explorations": 1, "reject": {"count": 0, "seed_offset": 1000}, "workers": 2}, tmp / "p", overwrite=True)  # fmt: skip
-    rows = reconstruct_all([str(tmp / "p" / "exploration_00")], tmp / "covis", {"deterministic": False},
+    rows = reconstruct_all([str(tmp / "p" / "exploration_00")], tmp / "covis", {**covis_default, "device": "cpu"},
                            frames=f"{frames_per_phase}:{2 * frames_per_phase}", workers=1, resume=False)  # fmt: skip
     row = rows[0]
     return {"frames": frames_per_phase, "registered": int(row.get("registered", 0)),
@@ -169,7 +186,9 @@ def write_doc(fold_rows, per_patient, summary, sift, colmap, sheet_places) -> No
 
     def tab(rows: list[dict]) -> list[str]:
         keys = list(dict.fromkeys(k for r in rows for k in r))
-        fmt = lambda v: f"{v:.3g}" if isinstance(v, float) else ("" if v is None else str(v))  # noqa: E731
+        fmt = lambda v: (
+            (f"{v:.0f}" if abs(v) >= 100 else f"{v:.3g}") if isinstance(v, float) else ("" if v is None else str(v))
+        )  # noqa: E731
         return ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)] + [
             "| " + " | ".join(fmt(r.get(k)) for k in keys) + " |" for r in rows
         ]
@@ -182,7 +201,7 @@ def write_doc(fold_rows, per_patient, summary, sift, colmap, sheet_places) -> No
         "`phantom.version=2` (`colonmapper phantom version=2`, `demo phantom_version=2`, `suite cohort.phantom_version=2`,",
         "`pretrain phantom.version=2`) renders a colon specified from anatomy and endoscopy: places told apart by their",
         "folds, vessels and landmarks, and two explorations of one patient that differ as two colonoscopies do. Version",
-        "1 (the texture phantom) stays as it was, byte for byte (tests/test_phantom.py). The generator is frozen: a",
+        "1 (the texture phantom) stays as it was, byte for byte (tests/test_phantom_v2.py). The generator is frozen: a",
         "test pins a small render's digest, and a change to it is a new version, with every measurement redone.",
         "",
         f"Measured {summary['date']} on {summary['machine']}.",
@@ -204,10 +223,14 @@ def write_doc(fold_rows, per_patient, summary, sift, colmap, sheet_places) -> No
         "",
         f"Length {summary['length_mm'][0]:.0f} +- {summary['length_mm'][1]:.0f} mm (source: "
         f"{summary['length_source_mm'][0]:.0f} +- {summary['length_source_mm'][1]:.0f}); acute flexures "
-        f"{summary['acute_flexures'][0]:.1f} +- {summary['acute_flexures'][1]:.1f} per colon, "
-        f"{summary['acute_flexures_per_m']:.1f} per metre (source: {summary['acute_flexures_source_per_m']:.1f} per "
-        "metre, Khashab 2009). Fewer than the source: bends tighter than 1.15 lumen radii are smoothed so the tube",
-        "never folds through itself, and some drawn loops open up to less than 90 degrees.",
+        f"{summary['acute_flexures'][0]:.1f} +- {summary['acute_flexures'][1]:.1f} per colon turning over 90 degrees"
+        f" within 40 mm each side ({summary['acute_flexures_per_m']:.1f} per metre), "
+        f"{summary['acute_flexures_75mm'][0]:.1f} +- {summary['acute_flexures_75mm'][1]:.1f} within 75 mm each side "
+        f"({summary['acute_flexures_75mm_per_m']:.1f} per metre); the source: "
+        f"{summary['acute_flexures_source_per_m']:.1f} per metre (Khashab 2009, CT colonography, which names no",
+        "window). Fewer than the source: bends tighter than 1.15 lumen radii are smoothed so the tube never folds",
+        "through itself, which opens some drawn loops to less than 90 degrees; version 2 keeps this (its generator",
+        "is frozen) and a later version can draw tighter flexures with a finer mesh.",
         "",
         "## Examinations: preparation, distension, mobility, position",
         "",
@@ -222,7 +245,7 @@ def write_doc(fold_rows, per_patient, summary, sift, colmap, sheet_places) -> No
         "Rows: version 1 exploration 0 and 1, version 2 exploration 0 and 1 (patient seed 7); columns: withdrawal",
         f"frames at the same fraction of the colon ({', '.join(f'{p:.0f}' for p in sheet_places)} mm of version 1).",
         "",
-        "![contact sheet](phantom/contact_sheet.png)",
+        "![contact sheet](phantom/contact_sheet.jpg)",
         "",
         "## Features and reconstruction",
         "",
@@ -243,7 +266,11 @@ def write_doc(fold_rows, per_patient, summary, sift, colmap, sheet_places) -> No
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--no-colmap", action="store_true", help="skip the COLMAP reconstruction (minutes)")
+    parser.add_argument(
+        "--no-colmap",
+        action="store_true",
+        help="skip the COLMAP reconstruction (minutes): the last run's stays when its generator is this one",
+    )
     args = parser.parse_args()
     from colonmapper.conf import load_conf
 
@@ -253,12 +280,18 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp())
     r1 = render_pair(1, tmp / "v1", 80)
     r2 = render_pair(2, tmp / "v2", 80)
-    places = contact_sheet(r1, r2, IMAGES / "contact_sheet.png")
+    places = contact_sheet(r1, r2, IMAGES / "contact_sheet.jpg")
     sift = {}
     for v, root in ((1, r1), (2, r2)):
         counts = [sift_counts(root / f"exploration_{e:02d}") for e in (0, 1)]
         sift[v] = {k: float(np.mean([c[k] for c in counts])) for k in counts[0]}
-    colmap = None if args.no_colmap else colmap_share(tmp / "colmap")
+    from colonmapper.phantom import generator_fingerprint
+
+    generator = generator_fingerprint(2)
+    colmap = None if args.no_colmap else {**colmap_share(tmp / "colmap"), "generator": generator}
+    if colmap is None:  # the last run's reconstruction, when it was of this very generator
+        old = json.loads(RESULT.read_text()) if RESULT.is_file() else {}
+        colmap = old.get("colmap") if (old.get("colmap") or {}).get("generator") == generator else None
     summary.update(date=__import__("datetime").date.today().isoformat(), machine=machine())
     write_doc(fold_rows, per_patient, summary, sift, colmap, places)
     report("phantom_realism", fold_rows, {"patients": per_patient, "summary": summary, "sift": sift, "colmap": colmap})

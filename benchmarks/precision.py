@@ -5,6 +5,7 @@ with paired intervals (equal within noise, or it is not a default).
 
     python benchmarks/precision.py                       # speed of every backbone
     python benchmarks/precision.py --demo demo_out       # + quality on the demo's benchmarks and map
+    python benchmarks/precision.py --suite-val           # + quality on the suite's validation patients
 """
 
 from __future__ import annotations
@@ -124,11 +125,38 @@ def quality_rows(demo: Path) -> list[dict]:
     return rows
 
 
+def suite_rows(split: str = "val") -> list[dict]:
+    """The shipped backbone on the suite's ``split`` patients described in float32 and in bfloat16 (two suite runs,
+    the same frames and maps): every retrieval mAP and localization PR area, bfloat16 minus float32 with the
+    suite's paired interval (patients and blocks of frames resampled)."""
+    from colonmapper import runtime
+    from colonmapper.suite import compare_records, default_conf, load_records, records_file, run_suite
+
+    tmp = Path(tempfile.mkdtemp())
+    records = {}
+    for precision in ("float32", "bfloat16"):
+        runtime.set_precision(precision)
+        out = tmp / precision
+        run_suite({"checkpoints": ["phantom"], "baselines": [], "split": split}, out, device="cpu", overwrite=True)
+        records[precision] = load_records(records_file(out, "phantom"))
+    runtime.set_precision("auto")
+    diffs = compare_records(records["bfloat16"], records["float32"], default_conf["bootstrap"])
+    rows = []
+    for metric, d in diffs.items():
+        if metric.startswith("retrieval") or metric.endswith(("SI+R.pr_auc", "Bayes+R.pr_auc")):
+            rows.append({"part": f"quality, suite {split} patients", "metric": metric, "difference": d["difference"],
+                         "interval": d["interval"], "verdict": d["verdict"]})  # fmt: skip
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--describe", type=int, default=32, help="images per describe call")
     ap.add_argument("--train", type=int, default=16, help="images per training step")
     ap.add_argument("--demo", type=Path, help="a finished demo's folder: quality of bfloat16 against float32")
+    ap.add_argument(
+        "--suite-val", action="store_true", help="quality on the suite's validation patients (renders them once)"
+    )
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -137,7 +165,10 @@ def main() -> None:
     rows = speed_rows(args.describe, args.train)
     if args.demo:
         rows += quality_rows(args.demo)
+    if args.suite_val:
+        rows += suite_rows("val")
     command = "python benchmarks/precision.py" + (f" --demo {args.demo}" if args.demo else "")
+    command += " --suite-val" if args.suite_val else ""
     report("precision", rows, {"command": command, "cpu_has_bf16": cpu_has_bf16()})
 
 

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from datetime import date
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
@@ -50,12 +51,13 @@ from colonmapper.localization import (
     DECISIONS,
     FILTER_DEFAULTS,
     evaluate_localization,
+    localization_validator,
     localize,
     localize_descriptors,
     method_rejected,
     write_viewer,
 )
-from colonmapper.mapping import load_map, map_sequence
+from colonmapper.mapping import canonical_nodes, load_map, map_sequence
 from colonmapper.models import (
     SHIPPED_WEIGHTS,
     global_descriptors,
@@ -106,6 +108,7 @@ class DemoRun:
     bootstrap: dict  # the paired intervals' resampling (conf/bootstrap.yaml, the demo's samples)
     length_mm: float | None = None
     phantom_version: int = 1  # 1: the texture phantom; 2: the anatomical one (docs/phantom.md)
+    validate_localization: bool = True  # best.pt chosen by validation mAP and localization
     timings: dict = field(default_factory=dict)
 
     @property
@@ -266,9 +269,39 @@ def demo_train_conf(tc: dict) -> dict:
     }
 
 
+#: SIFT inliers that add a frame to a validation node: the validation patient renders at 128 px, and 10 inliers
+#: at 256 px (benchmarks/mapping_stats.py) give proportionally fewer
+VAL_MIN_MATCHES = 6
+
+
+def demo_validators(d: DemoRun, model_conf: dict, bench_dir: Path) -> dict:
+    """Bayes+R's PR area localizing the validation patient's entry on nodes of its withdrawal (SIFT, built once):
+    best.pt is chosen by what the demo measures as well as by retrieval (conf/demo.yaml ``validate_localization``)."""
+    if not d.validate_localization:
+        return {}
+    val = d.out / "phantom_val" / "exploration_00"
+    n = d.frames_per_phase // 2
+    labels = read_labels(val / "labels.csv")
+    nodes_file = bench_dir / "val_nodes.npz"
+    if not nodes_file.is_file():
+        mask = np.asarray(cv2.imread(str(val / "mask.png"), cv2.IMREAD_GRAYSCALE))
+        try:
+            nodes, _ = canonical_nodes(open_sequence(val, frames=f"{n}:{2 * n}"), mask, labels, VAL_MIN_MATCHES)
+        except ColonMapperError as e:  # the quick demo's 35 frames a phase at 128 px make no node of 3 images
+            logger.warning("no localization validation (%s): best.pt is chosen by validation mAP", e)
+            return {}
+        nodes.save(nodes_file, overwrite=True)
+    start = shipped_start(model_conf)
+    stored = read_checkpoint(resolve_checkpoint(start)).get("thresholds") if start else None
+    th = resolve_thresholds(stored, model_conf["aggregation"])  # the start's: fixed over the epochs
+    validate = localization_validator(load_map(nodes_file), val, list(range(0, n, 5)), labels, th,
+                                      reject=d.out / "phantom" / "reject")  # fmt: skip
+    return {"localization": validate}
+
+
 def demo_training(d: DemoRun, model_conf: dict, bench_dir: Path) -> list[dict]:
-    """Train (or resume) the descriptor on exploration_00's covisibility, validated on the other patient;
-    returns the history."""
+    """Train (or resume) the descriptor on exploration_00's covisibility, validated on the other patient (retrieval
+    mAP and localization); returns the history."""
     tc, train_dir = d.tc, d.out / "train"
     _stage("training", (train_dir / "best.pt").is_file() and (train_dir / "history.json").is_file())
     conf = demo_train_conf(tc)
@@ -283,6 +316,7 @@ def demo_training(d: DemoRun, model_conf: dict, bench_dir: Path) -> list[dict]:
             data={"val_benchmark": str(bench_dir / "val.json")},
             device=str(d.dev),
             resume=True,
+            validators=demo_validators(d, model_conf, bench_dir),
         )
         history = res["history"]
     return history
@@ -430,13 +464,21 @@ def demo_localization(d: DemoRun, model, th: dict, topo) -> tuple[dict, dict, di
 def training_record(model_conf: dict, history: list[dict]) -> dict:
     """The summary's training part: the model, and per epoch its loss, validation mAP and time."""
     best_epoch = best_epoch_of(history)
+    best = next(h for h in history if h["epoch"] == best_epoch)
     return {
         "model": model_conf,
         "epochs": trained_epochs(history),
-        "best_val_map": max(h["val_map"] for h in history),
+        "best_val_map": best["val_map"],
         "best_epoch": best_epoch,
         "start_kept": best_epoch == -1,
-        "history": [{k: h[k] for k in ("epoch", "loss", "val_map", "seconds")} for h in history],
+        "chosen_by": best.get("chosen_by", "validation mAP"),
+        "history": [
+            {
+                **{k: h[k] for k in ("epoch", "loss", "val_map", "seconds")},
+                "val_localization": (h.get("validation_scores") or {}).get("localization"),
+            }
+            for h in history
+        ],  # fmt: skip
     }
 
 
@@ -512,6 +554,7 @@ def run_demo(out: str | Path, quick: bool = False, device: str = "auto", conf: d
         out, quick, resolve_device(device), int(c["patient_seed"]), int(c["image_size"]),
         int(c["frames_per_phase"]), dict(c["train"]), dict(c["colmap"]), str(c["links"]),
         int(c["reject_seed_offset"]), dict(c["bootstrap"]), phantom_version=int(c["phantom_version"]),
+        validate_localization=bool(c["validate_localization"]),
     )  # fmt: skip
     if quick:  # a short colon keeps consecutive frames close with few frames
         d.image_size, d.frames_per_phase, d.length_mm = 128, 70, 380.0
@@ -668,20 +711,23 @@ def _report_covis_training(s: dict) -> list[str]:
         "",
         "## Training",
         "",
-        "| epoch | loss | val mAP | seconds |",
-        "|---|---|---|---|",
+        "| epoch | loss | val mAP | val Bayes+R PR area | seconds |",
+        "|---|---|---|---|---|",
     ]
     for h in s["training"]["history"]:
         loss = "start" if h["loss"] is None else f"{h['loss']:.4f}"
-        lines.append(f"| {h['epoch']} | {loss} | {h['val_map']:.3f} | {h['seconds']:.0f} |")
+        loc = "" if h.get("val_localization") is None else f"{h['val_localization']:.3f}"
+        lines.append(f"| {h['epoch']} | {loss} | {h['val_map']:.3f} | {loc} | {h['seconds']:.0f} |")
     tr = s["training"]
     if tr.get("start_kept"):
-        lines += ["", "No epoch beat the start on the validation patient: `best.pt` is the start (epoch -1), so the "
-                  "trained model and the phantom-pretrained start below are the same network."]  # fmt: skip
+        lines += ["", f"No epoch beat the start on the validation patient ({tr.get('chosen_by', 'validation mAP')}): "
+                  "`best.pt` is the start (epoch -1), so the trained model and the phantom-pretrained start below "
+                  "are the same network."]  # fmt: skip
     elif tr.get("best_epoch") is not None:
         lines += [
             "",
-            f"`best.pt` is epoch {tr['best_epoch']}, the best on the validation patient (epoch -1: the start).",
+            f"`best.pt` is epoch {tr['best_epoch']}, the best on the validation patient by {tr.get('chosen_by', 'validation mAP')}"
+            " (their mean; epoch -1: the start).",
         ]
     return lines
 
@@ -815,7 +861,8 @@ def run(cfg: DictConfig) -> None:
             for k in ("patient_seed", "image_size", "frames_per_phase", "reject_seed_offset", "phantom_version")
         }
     )
-    conf.update(links=str(cfg.links), suite=bool(cfg.suite), bootstrap=OmegaConf.to_container(cfg.bootstrap))
+    conf.update(links=str(cfg.links), suite=bool(cfg.suite), bootstrap=OmegaConf.to_container(cfg.bootstrap),
+                validate_localization=bool(cfg.validate_localization))  # fmt: skip
     s = run_demo(cfg.out, bool(cfg.quick), cfg.device, conf)
     print(render_report(s, float(cfg.bootstrap.level)))
     print(f"wrote {cfg.out}/report.md and {cfg.out}/summary.json (every number above), figures under {cfg.out}/")

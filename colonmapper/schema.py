@@ -140,6 +140,7 @@ RULES: dict[str, Rule] = {
     "train.patience": I(1),
     "train.validate_start": B(),
     "train.cpu_autocast": Rule("choice", choices=("auto", "float32", "bfloat16")),
+    "train.cpu_layout": Rule("choice", choices=("channels_last", "contiguous")),
     "precision": Rule("choice", choices=PRECISIONS),
     # paired intervals (eval, suite, demo: conf/bootstrap.yaml), checked before any frame is described
     "bootstrap.samples": I(1, 100_000),
@@ -240,6 +241,7 @@ RULES: dict[str, Rule] = {
     "explorations": I(1),
     "version": I(1, 2),
     "phantom_version": I(1, 2),
+    "validate_localization": B(),
     "phantom.version": I(1, 2),
     "cohort.phantom_version": I(1, 2),
     "frames_per_phase": I(10),

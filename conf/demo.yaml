@@ -10,6 +10,7 @@ phantom_version: 1      # 1: the texture phantom; 2: the anatomical phantom (doc
 image_size: 256
 frames_per_phase: 300
 reject_seed_offset: 2000  # reject images from patient seed patient_seed + this: a patient no model trains on (phantom/roles.py)
+validate_localization: true  # best.pt chosen by the validation patient's mAP and Bayes+R PR area (their mean)
 suite: false            # true: also the trained model and its start on the held-out test cohort (colonmapper suite; renders it once, ~35 min)
 links: auto             # the cluster links training reads: auto (colonmapper link) | groundtruth (stands in for a person)
 colmap:

@@ -18,6 +18,7 @@ val_step: 2            # validation queries: 1 withdrawal frame of val_step (int
 # from phantom_v1: explorations=1 val_step=5 phantom.image_size=128 phantom.frames_per_phase=250
 # model.input_size=[96,96] model.pretrained=none, mining 800 queries, lr 3e-4: 13 min from random weights)
 phantom:
+  version: 1           # 2: the anatomical phantom (docs/phantom.md; give it seeds of its own: first_seed=600)
   image_size: 160
   frames_per_phase: 200
 model:

@@ -23,8 +23,10 @@ train:
   patience: 5
   validate_start: true   # validate the start before the first epoch (epoch -1): best.pt stays the start unless an epoch beats it
   amp: true              # CUDA only
-  cpu_autocast: float32  # CPU steps (channels-last either way): float32 | bfloat16 | auto (bfloat16 for ResNets where the
-                         # processor has it: 1.7x a step, but the demo's one run validated lower, so not the default)
+  cpu_autocast: float32  # CPU steps: float32 | bfloat16 | auto (bfloat16 for ResNets where the processor has it:
+                         # 1.7x a step, but the demo's one run validated lower, so not the default)
+  cpu_layout: channels_last  # CPU steps' memory layout: channels_last (faster for every shipped backbone,
+                         # benchmarks/precision.py) | contiguous (the default layout)
   seed: 0
   describe_batch: 64
   tb_triplets: 4

@@ -27,10 +27,12 @@ from .online import (
 )
 from .run import METHODS, evaluate_localization, localize_descriptors, method_rejected, write_outputs
 from .step import localize
+from .validation import localization_validator
 from .viewer import write_viewer
 
 __all__ = [
     "live",
+    "localization_validator",
     "LOOP_FEATURES",
     "LoopCloser",
     "fit_loop_verifier",

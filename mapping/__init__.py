@@ -1,6 +1,6 @@
 """Topological mapping: node creation, matchers, the map file and its figure."""
 
-from .build import assemble_map, build_map, reextract
+from .build import assemble_map, build_map, canonical_nodes, reextract
 from .figures import REGION_COLORS, map_figure
 from .mapfile import TopoMap, load_map, node_labels_by_majority, relative_image_paths
 from .matchers import MATCHERS, DiskLightGlueMatcher, LoFTRMatcher, SiftMatcher, build_matcher
@@ -18,6 +18,7 @@ __all__ = [
     "MapperConfig",
     "Node",
     "build_map",
+    "canonical_nodes",
     "reextract",
     "TopoMap",
     "load_map",

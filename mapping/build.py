@@ -14,6 +14,7 @@ from colonmapper.models import global_descriptors
 from colonmapper.runtime import progress
 
 from .mapfile import TopoMap, node_labels_by_majority, relative_image_paths
+from .matchers import SiftMatcher
 from .nodes import MapBuilder, MapperConfig, Node
 
 logger = logging.getLogger(__name__)
@@ -141,3 +142,14 @@ def reextract(topomap: TopoMap, model, batch_size: int = load_conf("extract", "b
         topomap.image_paths,
         topomap.params,
     )
+
+
+def canonical_nodes(
+    sequence, mask: np.ndarray | None, labels: dict[int, str] | None, min_matches: int, name: str = "canonical"
+) -> tuple[TopoMap, dict]:
+    """Nodes no descriptor decides: every frame matched to its node by SIFT (``n_skip=0``, ``s_skip=1.0``), so any
+    model can be measured on the same nodes (the suite's canonical maps, the demo's validation map). The map's
+    descriptors are zeros: describe its ``image_frames`` with the model to localize on it."""
+    zeros = np.zeros((len(sequence), 1), np.float32)  # the descriptors only decide skips, and n_skip=0 never skips
+    config = MapperConfig(s_skip=1.0, n_skip=0, min_matches=int(min_matches))
+    return build_map(sequence, zeros, SiftMatcher(mask), config, name, labels)

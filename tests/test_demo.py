@@ -14,6 +14,7 @@ def test_quick_demo_end_to_end(tmp_path, run_cli):
     out = tmp_path / "demo"
     r = run_cli("demo", f"out={out}", "quick=true", "device=cpu")
     assert r.returncode == 0, r.stderr[-3000:]
+    log = r.stderr
     s = json.loads((out / "summary.json").read_text())
     for model in ("trained", "untrained", "handcrafted"):
         for bench in ("intra", "cross"):
@@ -44,6 +45,10 @@ def test_quick_demo_end_to_end(tmp_path, run_cli):
     moved = record_differences(record, demo_numbers(s))
     assert not moved, "the quick demo's numbers left tests/records/demo_quick.json:\n" + "\n".join(moved)
     assert s["training"]["history"][0]["epoch"] == -1  # the start validated before training (best.pt if unbeaten)
+    # the validation patient's localization chooses best.pt too where it can (make demo); the quick demo's 35 frames a
+    # phase at 128 px make no SIFT node, so it says so and chooses by retrieval alone
+    assert s["training"]["chosen_by"] == "validation mAP"
+    assert "no localization validation" in log and "val Bayes+R PR area" in (out / "report.md").read_text()
     for f in ("report.md", "map/map.png", "localization/intra/pr.png", "localization/cross/probability.png"):
         assert (out / f).is_file()
     # a rerun reuses every stage's output

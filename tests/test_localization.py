@@ -294,3 +294,45 @@ def test_the_lag_is_the_shift_at_which_reported_regions_agree_with_the_labels_be
     s = evaluate_localization(topo, result, np.arange(24), {t: regions[r] for t, r in enumerate(truth)})
     assert s["Bayes+R"]["lag_query_steps"] == 2 and s["SI"]["lag_query_steps"] == 0
     assert evaluate_localization(topo, result, np.arange(24), {})["SI"]["lag_query_steps"] is None
+
+
+def test_a_localization_validator_scores_descriptors_by_their_pr_area(tiny_phantom):
+    """The validator train(validators=...) takes: descriptors that know where each frame is localize the entry on
+    SIFT nodes of the withdrawal far better than random ones; bad set-ups are refused before any epoch."""
+    import csv
+
+    import cv2
+
+    from colonmapper.data import open_sequence, read_labels
+    from colonmapper.errors import ColonMapperError
+    from colonmapper.localization import localization_validator
+    from colonmapper.mapping import canonical_nodes
+    from colonmapper.thresholds import paper_thresholds
+
+    seq = tiny_phantom / "exploration_00"
+    labels = read_labels(seq / "labels.csv")
+    mask = cv2.imread(str(seq / "mask.png"), cv2.IMREAD_GRAYSCALE)
+    nodes, _ = canonical_nodes(open_sequence(seq, frames="150:300"), mask, labels, 6)
+    assert nodes.num_nodes >= 3 and int(nodes.image_frames.min()) >= 150
+    s_mm = {int(r["frame"]): float(r["s_mm"]) for r in csv.DictReader((seq / "nuisances.csv").open())}
+    centres = np.linspace(0, 380, 64)
+    rng = np.random.default_rng(0)
+
+    def oracle(sequence: str, frames: list[int]) -> np.ndarray:
+        if sequence != str(seq):  # the reject images: like nothing in the colon
+            return rng.normal(size=(len(frames), 64)) * 0.05
+        d = np.exp(-(((centres[None] - np.array([s_mm[f] for f in frames])[:, None]) / 15) ** 2))
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    def random(sequence: str, frames: list[int]) -> np.ndarray:
+        d = rng.normal(size=(len(frames), 64))
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    th = paper_thresholds("gem")
+    validate = localization_validator(nodes, seq, list(range(0, 150, 5)), labels, th, reject=tiny_phantom / "reject")
+    good, bad = validate(oracle), validate(random)
+    assert 0.0 <= bad < good <= 1.0 and good > 0.5 and good - bad > 0.25
+    with pytest.raises(ColonMapperError, match="needs reject images"):
+        localization_validator(nodes, seq, list(range(0, 150, 5)), labels, th)
+    with pytest.raises(ColonMapperError, match="none of the validation queries has a region label"):
+        localization_validator(nodes, seq, list(range(0, 150, 5)), {}, th, reject=tiny_phantom / "reject")

@@ -157,3 +157,13 @@ def test_a_cohort_or_patient_of_the_other_version_is_not_reused(tmp_path):
 def test_the_version_option_is_checked_before_work(run_cli, tmp_path):
     r = run_cli("phantom", f"out={tmp_path / 'p'}", "version=3")
     assert r.returncode != 0 and "version" in r.stderr and not (tmp_path / "p").exists()
+
+
+def test_the_demo_refuses_a_folder_of_the_other_phantom_version(tmp_path):
+    from colonmapper.demo import run_demo
+
+    (tmp_path / "phantom").mkdir()
+    (tmp_path / "phantom" / "summary.json").write_text(json.dumps({"patient_seed": 7}))  # before versions: 1
+    with pytest.raises(ColonMapperError, match="holds a version-1 phantom, this demo asks for version 2"):
+        run_demo(tmp_path, quick=True, conf={"phantom_version": 2})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["phantom"]  # nothing written

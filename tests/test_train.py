@@ -163,6 +163,7 @@ def test_short_training_lowers_loss_and_improves_val_map(train_data, tmp_path):
     # the start is validated before the first epoch: the same random weights (train seeds them as above)
     assert start["epoch"] == -1 and start["loss"] is None and start["val_map"] == pytest.approx(before)
     assert [r["epoch"] for r in h] == [0, 1, 2] and res["epochs"] == 3
+    assert {r["step_layout"] for r in h} == {"channels_last"}  # train.cpu_layout's default on a CPU, recorded
     assert h[-1]["loss"] < h[0]["loss"]
     assert res["best_val_map"] > before and res["best_epoch"] >= 0 and not res["start_kept"]
     best = load_descriptor(tmp_path / "best.pt")
@@ -182,12 +183,13 @@ def test_training_that_never_beats_its_start_keeps_the_start(train_data, tmp_pat
 
     model = {"arch": "resnet18", "crop": "layer3", "aggregation": "gem", "freeze": "layer1", "input_size": [64, 64],
              "pretrained": "phantom", "views": 1}  # fmt: skip
-    conf = {**CONF, "optim": {"lr": 0.05}, "train": {"epochs": 1, "batch_size": 4}}
+    conf = {**CONF, "optim": {"lr": 0.05}, "train": {"epochs": 1, "batch_size": 4, "cpu_layout": "contiguous"}}
     with caplog.at_level(logging.WARNING, logger="colonmapper.train.trainer"):
         res = train(model, [str(train_data / "c0" / "covis.npz")], tmp_path, conf=conf,
                     data={"val_benchmark": str(train_data / "val.json")}, device="cpu", calibrate=False)  # fmt: skip
     start, epoch0 = res["history"]
     assert start["epoch"] == -1 and epoch0["val_map"] < start["val_map"]
+    assert epoch0["step_layout"] == "contiguous"  # train.cpu_layout=contiguous: the default layout, recorded
     assert res["start_kept"] and res["best_epoch"] == -1 and res["best_val_map"] == pytest.approx(start["val_map"])
     assert "no epoch beat the start" in caplog.text
     best = read_checkpoint(tmp_path / "best.pt")
@@ -601,3 +603,29 @@ def test_multisimilarity_loss_trains_and_is_recorded(train_data, tmp_path):
     assert read_checkpoint(tmp_path / "best.pt")["provenance"]["loss"] == "multisimilarity"
     with pytest.raises(ColonMapperError, match="train.loss=contrastive"):
         tuple_loss({"loss": "contrastive"})
+
+
+def test_validators_choose_best_pt_with_the_validation_map(train_data, tmp_path):
+    """A validator's score joins the validation mAP in choosing best.pt (their mean): a score that falls after the
+    start keeps the start even where retrieval alone would have taken an epoch; the history records both."""
+    from colonmapper.train import train
+
+    calls = []
+
+    def falling(describe) -> float:  # 0.9 for the start, then 0.0: what a localization that training wrecks gives
+        assert callable(describe)  # the model as it is now: describe(sequence, frames)
+        calls.append(len(calls))
+        return 0.9 if len(calls) == 1 else 0.0
+
+    torch.manual_seed(0)
+    res = train(MODEL, [str(train_data / "c0" / "covis.npz")], tmp_path, conf={**CONF, "train": {"epochs": 2, "batch_size": 4}},
+                data={"val_benchmark": str(train_data / "val.json")}, device="cpu", calibrate=False,
+                validators={"falling": falling})  # fmt: skip
+    start, *epochs = res["history"]
+    assert len(calls) == 3 and start["validation_scores"] == {"falling": 0.9}
+    assert all(h["validation_scores"] == {"falling": 0.0} for h in epochs)
+    assert start["selection_score"] == pytest.approx((start["val_map"] + 0.9) / 2)
+    assert max(h["val_map"] for h in epochs) > start["val_map"]  # retrieval alone would have taken an epoch
+    assert res["best_epoch"] == -1 and res["start_kept"]
+    assert res["chosen_by"] == "validation mAP and validation falling"
+    assert res["best_val_map"] == pytest.approx(start["val_map"])

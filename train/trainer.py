@@ -12,6 +12,7 @@ import logging
 import math
 import os
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -304,8 +305,11 @@ class _EpochStats:
 class _Training:
     """One training run's set-up, epochs, validation and checkpoints (:func:`train` calls them in order)."""
 
-    def __init__(self, model_conf, covis_files, out, conf, val_benchmark, device, resume, monitor, cross_covis):
+    def __init__(
+        self, model_conf, covis_files, out, conf, val_benchmark, device, resume, monitor, cross_covis, validators
+    ):
         conf = merge_conf(default_conf, conf)
+        self.validators = dict(validators or {})
         self.conf, self.model_conf = conf, model_conf
         self.mc, self.oc, self.tc = conf["mining"], conf["optim"], conf["train"]
         self.aug = augment_conf(conf["augment"])
@@ -342,7 +346,9 @@ class _Training:
         self.seed = int(tc["seed"])
         torch.manual_seed(self.seed)
         self.model = DescriptorNet(dict(model_conf)).to(self.dev)
-        if self.dev.type == "cpu":  # channels-last steps are faster on a CPU for every backbone (training_speed.py)
+        # channels-last steps are faster on a CPU for every shipped backbone (benchmarks/precision.py)
+        self.channels_last = self.dev.type == "cpu" and str(tc["cpu_layout"]) == "channels_last"
+        if self.channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)
         _log_freezing(model_conf)
         if self.cpu_dtype is not None and self.rank == 0:
@@ -415,7 +421,8 @@ class _Training:
         return describe_bank(self.model, self.bank, indices, int(self.tc["describe_batch"]), self.amp)
 
     def run(self) -> None:
-        if self.val is not None and bool(self.tc["validate_start"]) and not self.progress.history:
+        validated = self.val is not None or bool(self.validators)
+        if validated and bool(self.tc["validate_start"]) and not self.progress.history:
             self.validate_start()
         for epoch in range(self.progress.epoch, int(self.tc["epochs"])):
             if self.progress.bad_epochs >= int(self.tc["patience"]):
@@ -498,7 +505,7 @@ class _Training:
                 g["lr"] = float(oc["lr"]) * lr_factor(
                     self.step, self.total_steps, oc["schedule"], int(oc["warmup_steps"]), float(oc["min_lr_ratio"])
                 )
-            if self.dev.type == "cpu":
+            if self.channels_last:
                 x = x.contiguous(memory_format=torch.channels_last)
             with torch.autocast(self.dev.type, dtype=self.cpu_dtype, enabled=self.amp or self.cpu_dtype is not None):
                 d = self.net(x).float().view(len(sel), 2 + k, -1)  # the loss in float32
@@ -548,10 +555,11 @@ class _Training:
     def validate(self, epoch: int, stats: _EpochStats, t_epoch: float) -> dict:
         """Validation mAP (the loss where there is no benchmark), the monitors, early stopping; the epoch record."""
         prog = self.progress
-        val_res, monitored = self.evaluate_held_out()
-        # what chooses best.pt: validation mAP, or without validation the training loss (never called an mAP)
+        val_res, monitored, scores = self.evaluate_held_out()
+        # what chooses best.pt: validation (mAP and the validators' scores), or without any the training loss
         val_map = val_res["mAP"] if val_res else None
-        score = val_map if val_res else -float(np.mean(stats.losses))
+        selection, chosen_by = self.selection(val_res, scores)
+        score = selection if selection is not None else -float(np.mean(stats.losses))
         self.improved = score > prog.best_map
         if self.improved:
             prog.best_map, prog.bad_epochs = score, 0
@@ -565,38 +573,54 @@ class _Training:
             "hardest_neg_sim": float(np.mean(np.concatenate(stats.neg_sims))),
             "val": val_res,
             "val_map": val_map,
-            "chosen_by": "validation mAP" if val_res else "training loss",
+            "validation_scores": scores,
+            "selection_score": selection,
+            "chosen_by": chosen_by,
             "seconds": time.time() - t_epoch,
             "mining_seconds": stats.t_mine,
             "train_seconds": stats.t_train,
             "steps": stats.n_steps,
             "lr": self.optimizer.param_groups[0]["lr"],
             "step_precision": "bfloat16" if self.cpu_dtype is not None else ("float16" if self.amp else "float32"),
+            "step_layout": "channels_last" if self.channels_last else "contiguous",
             "monitor": {name: {m: r[m] for m in ("mAP", "R@1")} for name, r in monitored.items()},
         }
         prog.history.append(rec)
         logger.info(
-            "epoch %d: loss %.4f, val mAP %s, %.0f s (mining %.0f s)",
+            "epoch %d: loss %.4f, val mAP %s%s, %.0f s (mining %.0f s)",
             epoch,
             rec["loss"],
             f"{val_map:.4f}" if val_res else "n/a",
+            "".join(f", {name} {v:.4f}" for name, v in scores.items()),
             rec["seconds"],
             stats.t_mine,
         )
         return rec
 
+    def selection(self, val_res: dict | None, scores: dict[str, float]) -> tuple[float | None, str]:
+        """The number that chooses ``best.pt`` and what it is: the validation mAP, averaged with each validator's
+        score (``train(validators=...)``, e.g. a localization PR area on a validation map) where there are any."""
+        parts = ([val_res["mAP"]] if val_res else []) + list(scores.values())
+        names = (["validation mAP"] if val_res else []) + [f"validation {name}" for name in scores]
+        if not parts:
+            return None, "training loss"
+        return float(np.mean(parts)), (" and ".join(names) if len(names) < 3 else ", ".join(names))
+
     def validate_start(self) -> None:
         """The start's validation mAP as epoch -1, and the start as ``best.pt``: an epoch replaces it only by beating
         it, so training never returns a model worse than its start on its own validation."""
         t0 = time.time()
-        val_res, monitored = self.evaluate_held_out()
-        self.progress.best_map = val_res["mAP"]
+        val_res, monitored, scores = self.evaluate_held_out()
+        selection, chosen_by = self.selection(val_res, scores)
+        self.progress.best_map = selection
         rec = {
             "epoch": -1,
             "loss": None,
             "val": val_res,
-            "val_map": val_res["mAP"],
-            "chosen_by": "validation mAP",
+            "val_map": val_res["mAP"] if val_res else None,
+            "validation_scores": scores,
+            "selection_score": selection,
+            "chosen_by": chosen_by,
             "seconds": time.time() - t0,
             "mining_seconds": 0.0,
             "train_seconds": 0.0,
@@ -604,19 +628,22 @@ class _Training:
             "monitor": {name: {m: r[m] for m in ("mAP", "R@1")} for name, r in monitored.items()},
         }
         self.progress.history.append(rec)
-        logger.info("start (epoch -1): val mAP %.4f, %.0f s", val_res["mAP"], rec["seconds"])
+        logger.info("start (epoch -1): %s %.4f, %.0f s", chosen_by, selection, rec["seconds"])
         if self.rank == 0:
             save_checkpoint(self.model, self.out / "best.pt", provenance={**self.provenance(-1, rec), "start": True})
             write_json_atomic(self.out / "history.json", self.progress.history)
-            if self.writer is not None:
+            if self.writer is not None and val_res:
                 self.writer.add_scalar("val/mAP", val_res["mAP"], -1)
 
-    def evaluate_held_out(self) -> tuple[dict | None, dict]:
-        """The validation benchmark's result (None without one) and each monitor's, of the model as it is now."""
+    def evaluate_held_out(self) -> tuple[dict | None, dict, dict[str, float]]:
+        """The validation benchmark's result (None without one), each monitor's and each validator's score, of the
+        model as it is now."""
         self.model.eval()
         describe = model_describer(self.model, self.val_cache)
         val_res = evaluate_benchmark(self.val, describe, "cpu") if self.val is not None else None
-        return val_res, {name: evaluate_benchmark(b, describe, "cpu") for name, b in self.monitors.items()}
+        monitored = {name: evaluate_benchmark(b, describe, "cpu") for name, b in self.monitors.items()}
+        scores = {name: float(validate(describe)) for name, validate in self.validators.items()}
+        return val_res, monitored, scores
 
     def provenance(self, epoch: int, rec: dict) -> dict:
         """What a checkpoint of this run records about where its weights come from."""
@@ -669,6 +696,7 @@ def train(
     device: str = "auto",
     resume: bool | str = True,
     calibrate: bool = True,
+    validators: Mapping[str, Callable[[Callable[[str, list[int]], np.ndarray]], float]] | None = None,
 ) -> dict:
     """Train a descriptor; writes ``out/best.pt``, ``out/last.pt``, ``out/history.json`` and TensorBoard events.
 
@@ -681,24 +709,31 @@ def train(
     (the keys are named); ``"force"`` continues anyway with a warning; ``False`` refuses an existing run.
     ``calibrate``: fit the mapping and localization thresholds of ``best.pt`` on the training data at the end
     (:func:`colonmapper.train.calibrate.calibrate`; ``calibration.json``, ``calibration.png``).
+    ``validators``: name -> a function of ``describe(sequence, frames) -> descriptors`` (the model as it is now)
+    returning a score in [0, 1], higher better: a stage above training (the demo's localization of a validation
+    map) measures what retrieval mAP does not, and ``best.pt`` is chosen by the mean of the validation mAP and
+    these scores, the start included.
     """
     data = dict(data or {})
     unknown = sorted(set(data) - {"covis", "val_benchmark", "monitor", "cross_covis"})
     if unknown:
         raise ColonMapperError(f"data.{unknown[0]}: unknown key (expected val_benchmark, monitor or cross_covis)")
     run = _Training(model_conf, covis_files, out, conf, data.get("val_benchmark"), device, resume, data.get("monitor"),
-                    data.get("cross_covis"))  # fmt: skip
+                    data.get("cross_covis"), validators)  # fmt: skip
     run.run()
     if calibrate:
         run.calibrate()
     prog = run.progress
-    chosen_by = "validation mAP" if run.val is not None else "training loss"
-    best = prog.best_map if run.val is not None else None  # without validation there is no mAP to report
     best_epoch = best_epoch_of(prog.history)
+    best_rec = next((h for h in prog.history if h["epoch"] == best_epoch), None) if best_epoch is not None else None
+    chosen_by = best_rec["chosen_by"] if best_rec else "training loss"
+    best = best_rec["val_map"] if best_rec else None  # without validation there is no mAP to report
     if best_epoch == -1:
-        logger.warning("no epoch beat the start on validation (val mAP %.4f): best.pt is the start", best)
+        logger.warning("no epoch beat the start on validation (%s %.4f): best.pt is the start", chosen_by,
+                       best_rec["selection_score"] if best_rec.get("selection_score") is not None else best)  # fmt: skip
     return {"best_val_map": best, "chosen_by": chosen_by, "epochs": trained_epochs(prog.history),
-            "best_epoch": best_epoch, "start_kept": best_epoch == -1, "history": prog.history}  # fmt: skip
+            "best_epoch": best_epoch, "start_kept": best_epoch == -1, "history": prog.history,
+            "best_validation_scores": (best_rec or {}).get("validation_scores") or {}}  # fmt: skip
 
 
 def trained_epochs(history: list[dict]) -> int:
@@ -708,11 +743,16 @@ def trained_epochs(history: list[dict]) -> int:
 
 def best_epoch_of(history: list[dict]) -> int | None:
     """The epoch ``best.pt`` holds (-1: the start, validated before training), or None without validation: the first
-    epoch of highest validation mAP, as training keeps it (a later epoch replaces it only by beating it)."""
-    scored = [h for h in history if h.get("val_map") is not None]
+    epoch of highest selection score (validation mAP, with the validators' scores where there were any), as training
+    keeps it (a later epoch replaces it only by beating it)."""
+
+    def score(h: dict) -> float | None:
+        return h.get("selection_score", h.get("val_map"))  # histories from before the validators: mAP chose
+
+    scored = [h for h in history if score(h) is not None]
     if not scored:
         return None
-    return max(scored, key=lambda h: (h["val_map"], -h["epoch"]))["epoch"]
+    return max(scored, key=lambda h: (score(h), -h["epoch"]))["epoch"]
 
 
 #: backbones whose training steps autocast to bfloat16 under train.cpu_autocast=auto: the ResNets train 1.7x faster

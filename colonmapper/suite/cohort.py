@@ -19,7 +19,7 @@ from colonmapper.evaluation import (
     build_groundtruth_benchmark,
     save_benchmark,
 )
-from colonmapper.mapping import MapperConfig, SiftMatcher, build_map
+from colonmapper.mapping import canonical_nodes
 from colonmapper.outputs import save_npz_atomic, write_json_atomic
 from colonmapper.phantom import RESERVED, UNVERSIONED, check_disjoint, covisibility, generate, load_coverage
 
@@ -138,12 +138,7 @@ def build_canonical_nodes(p: Patient, c: dict) -> None:
     seq = open_sequence(e0, frames=f"{n}:{2 * n}")
     mask = np.asarray(cv2.imread(str(e0 / "mask.png"), 0))
     labels0 = read_labels(e0 / "labels.csv")
-    # the descriptors only decide skips, and n_skip=0 never skips: zeros keep any model out of the node cut
-    zeros = np.zeros((len(seq), 1), np.float32)
-    topo, stats = build_map(
-        seq, zeros, SiftMatcher(mask), MapperConfig(s_skip=1.0, n_skip=0, min_matches=c["min_matches"]), "canonical",
-        labels0,
-    )  # fmt: skip
+    topo, stats = canonical_nodes(seq, mask, labels0, c["min_matches"])
     ids_m, occ_m = load_coverage(e0)
     row_m = {int(f): i for i, f in enumerate(ids_m)}
     img_occ = occ_m[[row_m[int(f)] for f in topo.image_frames]]
