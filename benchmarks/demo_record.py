@@ -8,6 +8,8 @@ same commit (``--update``), with a CHANGELOG line saying why.
     python benchmarks/demo_record.py --summary demo_out/summary.json --update   # the run becomes the record
     python benchmarks/demo_record.py --summary OUT/summary.json --record tests/records/demo_quick.json --update
                                                             # the quick demo's record (the test's, `quick=true`)
+    python benchmarks/demo_record.py --phantom-version 2    # the demo on the anatomical phantom, against its own
+                                                            # record (records/demo_full_v2.json, results/demo_record_v2.json)
 """
 
 from __future__ import annotations
@@ -22,19 +24,26 @@ from _common import report
 
 from colonmapper.demo import RECORD_TOLERANCE, demo_numbers, record_differences
 
-RECORD = Path(__file__).resolve().parent / "records" / "demo_full.json"
+RECORDS = {1: Path(__file__).resolve().parent / "records" / "demo_full.json",
+           2: Path(__file__).resolve().parent / "records" / "demo_full_v2.json"}  # fmt: skip
+RESULT_NAMES = {1: "demo_record", 2: "demo_record_v2"}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--summary", type=Path, help="a finished demo's summary.json (default: run the demo into --out)")
-    ap.add_argument("--out", type=Path, default=Path("demo_out"))
-    ap.add_argument("--record", type=Path, default=RECORD)
+    ap.add_argument("--out", type=Path, default=None, help="default: demo_out (demo_v2_out for --phantom-version 2)")
+    ap.add_argument("--phantom-version", type=int, choices=sorted(RECORDS), default=1)
+    ap.add_argument("--record", type=Path, default=None, help="default: the version's full-demo record")
     ap.add_argument("--update", action="store_true", help="write the run's numbers as the record")
     args = ap.parse_args()
+    version = args.phantom_version
+    args.record = args.record or RECORDS[version]
+    args.out = args.out or Path("demo_out" if version == 1 else "demo_v2_out")
     summary_path = args.summary
     if summary_path is None:
-        subprocess.run([sys.executable, "-m", "colonmapper.cli", "demo", f"out={args.out}"], check=True)
+        subprocess.run([sys.executable, "-m", "colonmapper.cli", "demo", f"out={args.out}",
+                        f"phantom_version={version}"], check=True)  # fmt: skip
         summary_path = args.out / "summary.json"
     summary = json.loads(summary_path.read_text())
     fresh = demo_numbers(summary)
@@ -54,10 +63,10 @@ def main() -> None:
         }
         for k in sorted(set(record) | set(fresh))
     ]
-    if args.record.resolve() == RECORD.resolve():  # the full demo's record: its comparison is a results file
-        command = "python benchmarks/demo_record.py"  # a fresh `make demo`, compared (--summary: a finished one)
-        report("demo_record", rows, {"command": command, "outside_tolerance": differences,
-                                     "demo_total_s": summary.get("total_s")})  # fmt: skip
+    if args.record.resolve() == RECORDS[version].resolve():  # a full demo's record: its comparison is a results file
+        command = "python benchmarks/demo_record.py" + (f" --phantom-version {version}" if version != 1 else "")
+        report(RESULT_NAMES[version], rows, {"command": command, "outside_tolerance": differences,
+                                             "demo_total_s": summary.get("total_s")})  # fmt: skip
     else:  # another record (the quick demo's, tests/records/): the table only
         for r in rows:
             print(f"{r['number']}: record {r['record']}, fresh {r['fresh']}")

@@ -43,37 +43,60 @@ def _model(spec):
     return DescriptorNet({"pretrained": "none", **spec})
 
 
-def speed_rows(describe_n: int, train_n: int) -> list[dict]:
+def speed_rows(describe_n: int, train_n: int, rounds: int = 5) -> list[dict]:
+    """Each backbone's describe and train step in every mode, the modes interleaved round by round (the best of
+    ``rounds`` each), so that a slow spell of the machine falls on every mode alike; plus the describe path itself
+    (``describe_images`` at ``precision=auto``: channels-last, bfloat16, BatchNorm folded), from uint8 frames."""
+    from colonmapper import runtime
+    from colonmapper.models import describe_images
+
     rows = []
     for name, spec in BACKBONES.items():
         model = _model(spec)
         h, w = model.input_size
         x = torch.rand(describe_n, 3, h, w)
         xt = torch.rand(train_n, 3, h, w)
-        base: dict[str, float] = {}
-        for mode, (cl, bf) in MODES.items():
+        frames = (x.permute(0, 2, 3, 1).numpy() * 255).astype(np.uint8)
+
+        def describe(cl: bool, bf: bool) -> None:
             fmt = torch.channels_last if cl else torch.contiguous_format
-            model = model.to(memory_format=fmt)
+            m = model.to(memory_format=fmt).eval()
+            with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf):
+                m(x.contiguous(memory_format=fmt)).float()
 
-            def describe():
-                with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf):
-                    model.eval()(x.contiguous(memory_format=fmt)).float()
+        def step(cl: bool, bf: bool) -> None:
+            fmt = torch.channels_last if cl else torch.contiguous_format
+            m = model.to(memory_format=fmt).train()
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf):
+                d = m(xt.contiguous(memory_format=fmt)).float()
+            d.square().sum().backward()  # the loss in float32
+            m.zero_grad(set_to_none=True)
 
-            def step():
-                model.train()
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf):
-                    d = model(xt.contiguous(memory_format=fmt)).float()
-                d.square().sum().backward()  # the loss in float32
-                model.zero_grad(set_to_none=True)
+        def describe_path() -> None:
+            runtime.set_precision("auto")
+            describe_images(model.eval(), frames)
 
-            describe(), step()  # warm-up
-            t_desc, t_step = best_of(describe, repeat=3), best_of(step, repeat=3)
-            base.setdefault("describe", t_desc)
-            base.setdefault("step", t_step)
-            views = int(model.config.get("views", 1)) if hasattr(model, "config") else 1
-            rows.append({"part": "speed", "backbone": name, "input": f"{h}x{w}", "views": views, "mode": mode,
-                         "describe_img_s": describe_n / t_desc, "describe_speedup": base["describe"] / t_desc,
-                         "train_step_img_s": train_n / t_step, "train_speedup": base["step"] / t_step})  # fmt: skip
+        timed = {mode: [] for mode in (*MODES, "describe path")}
+        stepped = {mode: [] for mode in MODES}
+        for r in range(rounds + 1):  # round 0 warms every mode up
+            for mode, (cl, bf) in MODES.items():
+                t_d = best_of(lambda: describe(cl, bf), repeat=1)
+                t_s = best_of(lambda: step(cl, bf), repeat=1)
+                if r:
+                    timed[mode].append(t_d), stepped[mode].append(t_s)
+            t_p = best_of(describe_path, repeat=1)
+            if r:
+                timed["describe path"].append(t_p)
+        views = int(model.config.get("views", 1)) if hasattr(model, "config") else 1
+        base_d, base_s = min(timed["float32"]), min(stepped["float32"])
+        for mode in timed:
+            t_d = min(timed[mode])
+            row = {"part": "speed", "backbone": name, "input": f"{h}x{w}", "views": views, "mode": mode,
+                   "describe_img_s": describe_n / t_d, "describe_speedup": base_d / t_d}  # fmt: skip
+            if mode in stepped:
+                t_s = min(stepped[mode])
+                row |= {"train_step_img_s": train_n / t_s, "train_speedup": base_s / t_s}
+            rows.append(row)
             print(rows[-1], flush=True)
     return rows
 
@@ -137,8 +160,8 @@ def suite_rows(split: str = "val") -> list[dict]:
     for precision in ("float32", "bfloat16"):
         runtime.set_precision(precision)
         out = tmp / precision
-        run_suite({"checkpoints": ["phantom"], "baselines": [], "split": split}, out, device="cpu", overwrite=True)
-        records[precision] = load_records(records_file(out, "phantom"))
+        s = run_suite({"checkpoints": ["phantom"], "baselines": [], "split": split}, out, device="cpu", overwrite=True)
+        records[precision] = load_records(records_file(out, next(iter(s["models"]))))
     runtime.set_precision("auto")
     diffs = compare_records(records["bfloat16"], records["float32"], default_conf["bootstrap"])
     rows = []

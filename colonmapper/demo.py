@@ -57,7 +57,7 @@ from colonmapper.localization import (
     method_rejected,
     write_viewer,
 )
-from colonmapper.mapping import canonical_nodes, load_map, map_sequence
+from colonmapper.mapping import TopoMap, canonical_nodes, load_map, map_sequence
 from colonmapper.models import (
     SHIPPED_WEIGHTS,
     global_descriptors,
@@ -70,7 +70,7 @@ from colonmapper.phantom import generate, recorded_version
 from colonmapper.train import RECIPE_AUGMENT, best_epoch_of, train, trained_epochs
 
 from .conf import merge_conf
-from .outputs import write_json_atomic, write_text_atomic
+from .outputs import load_npz, save_npz_atomic, write_json_atomic, write_text_atomic
 from .runtime import resolve_device
 from .suite import run_suite
 from .thresholds import describe as describe_thresholds
@@ -290,11 +290,16 @@ def demo_validators(d: DemoRun, model_conf: dict, bench_dir: Path) -> dict:
         except ColonMapperError as e:  # the quick demo's 35 frames a phase at 128 px make no node of 3 images
             logger.warning("no localization validation (%s): best.pt is chosen by validation mAP", e)
             return {}
-        nodes.save(nodes_file, overwrite=True)
+        # the nodes, not a map: no model described them (a map file holds descriptors)
+        save_npz_atomic(nodes_file, node_ptr=nodes.node_ptr, image_frames=nodes.image_frames,
+                        node_labels=np.asarray(nodes.node_labels, "U16"), edges=nodes.edges)  # fmt: skip
+    z = load_npz(nodes_file)
+    nodes = TopoMap(z["node_ptr"], z["image_frames"], np.zeros((len(z["image_frames"]), 1), np.float32),
+                    z["node_labels"], z["edges"], "validation nodes", str(val))  # fmt: skip
     start = shipped_start(model_conf)
     stored = read_checkpoint(resolve_checkpoint(start)).get("thresholds") if start else None
     th = resolve_thresholds(stored, model_conf["aggregation"])  # the start's: fixed over the epochs
-    validate = localization_validator(load_map(nodes_file), val, list(range(0, n, 5)), labels, th,
+    validate = localization_validator(nodes, val, list(range(0, n, 5)), labels, th,
                                       reject=d.out / "phantom" / "reject")  # fmt: skip
     return {"localization": validate}
 

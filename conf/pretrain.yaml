@@ -11,6 +11,7 @@ out: ???
 resume: true
 patients: 16           # training patients; one more is rendered for validation
 first_seed: 1000       # patient seeds first_seed .. first_seed + patients (the demo's patient is 7)
+first_seed_v2: 600     # the same with phantom.version=2: the anatomical phantom's own pretraining patients
 explorations: 2        # per patient: the ground-truth pairs between a patient's two explorations are positives too
 val_step: 2            # validation queries: 1 withdrawal frame of val_step (intra and cross of the validation patient)
 # the shipped backbone (models/weights/phantom_r18_gem.pt) is this recipe, 45 min on 2 CPU cores (+3 min rendering),
@@ -18,7 +19,7 @@ val_step: 2            # validation queries: 1 withdrawal frame of val_step (int
 # from phantom_v1: explorations=1 val_step=5 phantom.image_size=128 phantom.frames_per_phase=250
 # model.input_size=[96,96] model.pretrained=none, mining 800 queries, lr 3e-4: 13 min from random weights)
 phantom:
-  version: 1           # 2: the anatomical phantom (docs/phantom.md; give it seeds of its own: first_seed=600)
+  version: 1           # 2: the anatomical phantom (docs/phantom.md), patients from first_seed_v2
   image_size: 160
   frames_per_phase: 200
 model:

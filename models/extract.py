@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import copy
 import logging
+import weakref
 
 import numpy as np
 import torch
@@ -63,6 +65,61 @@ def describe_precision(model: torch.nn.Module) -> str:
     return {None: "float32", torch.float16: "float16", torch.bfloat16: "bfloat16"}[dtype]
 
 
+#: the folded copy of each model describing uses, with the versions of the weights it was folded from
+_FOLDED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _fold_into(conv: torch.nn.Conv2d, bn: torch.nn.BatchNorm2d) -> None:
+    """``bn`` (eval mode: its running statistics) folded into the weights and bias of ``conv``, which feeds it."""
+    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+    bias = conv.bias if conv.bias is not None else torch.zeros_like(bn.running_mean)
+    conv.weight = torch.nn.Parameter((conv.weight * scale.view(-1, 1, 1, 1)).detach(), requires_grad=False)
+    conv.bias = torch.nn.Parameter(((bias - bn.running_mean) * scale + bn.bias).detach(), requires_grad=False)
+
+
+def _fold_children(module: torch.nn.Module) -> int:
+    """Every plain BatchNorm2d registered right after the Conv2d it normalises, folded into it and replaced by an
+    identity (subclasses such as timm's BatchNormAct2d carry an activation: they stay)."""
+    folded = 0
+    names = list(module._modules)
+    for i, name in enumerate(names):
+        child = module._modules[name]
+        prev = module._modules[names[i - 1]] if i else None
+        if type(child) is torch.nn.BatchNorm2d and isinstance(prev, torch.nn.Conv2d) and child.track_running_stats:
+            _fold_into(prev, child)
+            module._modules[name] = torch.nn.Identity()
+            folded += 1
+        elif child is not None:
+            folded += _fold_children(child)
+    return folded
+
+
+def inference_model(model: torch.nn.Module) -> torch.nn.Module:
+    """The model as describing runs it: each BatchNorm folded into the convolution before it (one pass over the
+    activations fewer a layer; a few per cent on ResNet-18 here: benchmarks/precision.py, "describe path"),
+    kept only when it gives the model's own descriptors on a probe batch (to 1e-4); the model itself when it is
+    training (its BatchNorm uses batch statistics) or nothing folds. Cached until the weights change."""
+    if model.training:
+        return model
+    key = tuple(t._version for t in (*model.parameters(), *model.buffers()))
+    hit = _FOLDED.get(model)
+    if hit is not None and hit[0] == key:
+        return hit[1]
+    folded = copy.deepcopy(model)
+    result = model
+    if _fold_children(folded):
+        size = getattr(model, "input_size", None) or (64, 64)
+        dev = next(model.parameters()).device
+        probe = torch.rand(2, 3, *size, generator=torch.Generator().manual_seed(0)).to(dev)
+        with torch.inference_mode():
+            same = torch.allclose(model(probe).float(), folded(probe).float(), atol=1e-4, rtol=1e-4)
+        result = folded if same else model
+        if not same:
+            logger.debug("BatchNorm folding changed the descriptors: describing with the model as it is")
+    _FOLDED[model] = (key, result)
+    return result
+
+
 def _forward(model: torch.nn.Module, x: torch.Tensor, mode: tuple[bool, torch.dtype | None]) -> np.ndarray:
     """float32, L2-normalised descriptors of a float batch in the describe mode (the head's normalisation is redone in
     float32: a bfloat16 norm is off by up to 1e-2)."""
@@ -85,6 +142,7 @@ def describe_images(
         images = torch.from_numpy(images).permute(0, 3, 1, 2)
     dev = next(model.parameters()).device
     mode = describe_mode(model, amp)
+    model = inference_model(model)
     if mode[0]:
         model = model.to(memory_format=torch.channels_last)
     out = []
@@ -110,6 +168,7 @@ def extract_sequence(
     dev = next(model.parameters()).device
     cuda = dev.type == "cuda"
     mode = describe_mode(model, amp)
+    model = inference_model(model)
     if mode[0]:
         model = model.to(memory_format=torch.channels_last)
     if num_workers is None:

@@ -22,6 +22,9 @@ RESERVED: dict[str, tuple[int, ...]] = {
     "pretraining of the shipped backbone (conf/pretrain.yaml)": tuple(
         range(int(_pretrain["first_seed"]), int(_pretrain["first_seed"]) + int(_pretrain["patients"]) + 1)
     ),
+    "pretraining on the anatomical phantom (conf/pretrain.yaml first_seed_v2)": tuple(
+        range(int(_pretrain["first_seed_v2"]), int(_pretrain["first_seed_v2"]) + int(_pretrain["patients"]) + 1)
+    ),
     "the demo's training patient (conf/demo.yaml)": (int(_demo["patient_seed"]),),
     "the demo's validation patient": (int(_demo["patient_seed"]) + 1,),
     "the demo's reject images": (int(_demo["patient_seed"]) + int(_demo["reject_seed_offset"]),),

@@ -446,3 +446,42 @@ def test_a_weights_file_of_another_network_or_a_bare_tensor_is_one_line(tmp_path
         ColonMapperError, match=r"tensor.pth: not a state dict of resnet18 weights \(it holds a Tensor\)"
     ):
         DescriptorNet({**R18, "aggregation": "gem", "pretrained": str(tmp_path / "tensor.pth")})
+
+
+def test_describing_folds_batchnorm_into_its_convolutions_without_changing_a_descriptor():
+    """inference_model: every Conv2d -> BatchNorm2d pair of a ResNet folded (the model itself untouched), the same
+    float32 descriptors, reused until the weights change, never for a model in training mode."""
+    from colonmapper import runtime
+    from colonmapper.models import describe_images
+    from colonmapper.models.extract import inference_model
+
+    torch.manual_seed(0)
+    model = DescriptorNet({"arch": "resnet18", "aggregation": "gem", "input_size": [64, 64], "pretrained": "none"})
+    model.eval()
+    for m in model.modules():  # BatchNorm statistics that are not the identity, so folding has something to do
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.2, 0.2), m.running_var.uniform_(0.5, 2.0), m.weight.data.uniform_(0.5, 1.5)
+    folded = inference_model(model)
+    assert folded is not model and not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded.modules())
+    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules()) > 10  # the model keeps its own
+    x = torch.rand(4, 3, 64, 64)
+    with torch.inference_mode():
+        assert torch.allclose(model(x), folded(x), atol=1e-5)
+    assert inference_model(model) is folded  # cached
+    with torch.no_grad():
+        next(model.parameters()).mul_(1.01)  # an optimiser step: the copy is stale
+    again = inference_model(model)
+    assert again is not folded
+    with torch.inference_mode():
+        assert torch.allclose(model(x), again(x), atol=1e-5)
+    model.train()
+    assert inference_model(model) is model  # training BatchNorm uses batch statistics: nothing folds
+    model.eval()
+    runtime.set_precision("float32")
+    try:
+        imgs = (np.random.default_rng(0).random((3, 64, 64, 3)) * 255).astype(np.uint8)
+        with torch.inference_mode():
+            want = F.normalize(model(torch.from_numpy(imgs).permute(0, 3, 1, 2).float() / 255), dim=-1).numpy()
+        assert np.allclose(describe_images(model, imgs), want, atol=1e-5)
+    finally:
+        runtime.set_precision("auto")

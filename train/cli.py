@@ -76,7 +76,7 @@ def run_calibrate(cfg: DictConfig) -> None:
 def run_pretrain(cfg: DictConfig) -> None:
     conf = {
         k: OmegaConf.to_container(cfg[k]) if isinstance(cfg[k], DictConfig) else cfg[k]
-        for k in ("patients", "first_seed", "explorations", "val_step", "phantom", "model", "training")
+        for k in ("patients", "first_seed", "first_seed_v2", "explorations", "val_step", "phantom", "model", "training")
     }
     best = pretrain(conf, cfg.out, device=cfg.device, resume=bool(cfg.resume))
     print(f"wrote {best}: start a training from it with model.pretrained={best}")

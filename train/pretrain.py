@@ -94,7 +94,8 @@ def pretrain(
     n_expl = int(conf.get("explorations", 1))
     if n_expl not in (1, 2):
         raise ColonMapperError(f"explorations={n_expl}: expected 1 or 2")
-    seeds = [int(conf["first_seed"]) + i for i in range(int(conf["patients"]) + 1)]
+    first = int(conf["first_seed_v2"] if int(conf["phantom"]["version"]) == 2 else conf["first_seed"])
+    seeds = [first + i for i in range(int(conf["patients"]) + 1)]
     dirs = prepare_cohort(out / "phantom", seeds, conf["phantom"], n_expl)
     train_dirs, val_dirs = dirs[:-n_expl], dirs[-n_expl:]
     n = int(conf["phantom"]["frames_per_phase"])
