@@ -318,10 +318,12 @@ def demo_training(d: DemoRun, model_conf: dict, bench_dir: Path) -> list[dict]:
             covis,
             train_dir,
             conf=conf,
-            data={"val_benchmark": str(bench_dir / "val.json")},
+            data={
+                "val_benchmark": str(bench_dir / "val.json"),
+                "validators": demo_validators(d, model_conf, bench_dir),
+            },
             device=str(d.dev),
             resume=True,
-            validators=demo_validators(d, model_conf, bench_dir),
         )
         history = res["history"]
     return history

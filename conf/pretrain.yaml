@@ -11,7 +11,7 @@ out: ???
 resume: true
 patients: 16           # training patients; one more is rendered for validation
 first_seed: 1000       # patient seeds first_seed .. first_seed + patients (the demo's patient is 7)
-first_seed_v2: 600     # the same with phantom.version=2: the anatomical phantom's own pretraining patients
+first_seed_v2: 3000    # the same with phantom.version=2: the anatomical phantom's own pretraining patients
 explorations: 2        # per patient: the ground-truth pairs between a patient's two explorations are positives too
 val_step: 2            # validation queries: 1 withdrawal frame of val_step (intra and cross of the validation patient)
 # the shipped backbone (models/weights/phantom_r18_gem.pt) is this recipe, 45 min on 2 CPU cores (+3 min rendering),

@@ -1,5 +1,5 @@
 """Localization as a validation score for training: a labelled validation sequence localized on a map whose nodes
-no model decides, its PR area the score (``train(validators=...)`` chooses ``best.pt`` with it)."""
+no model decides, its PR area the score (``train(data={"validators": ...})`` chooses ``best.pt`` with it)."""
 
 from __future__ import annotations
 

@@ -297,7 +297,7 @@ def test_the_lag_is_the_shift_at_which_reported_regions_agree_with_the_labels_be
 
 
 def test_a_localization_validator_scores_descriptors_by_their_pr_area(tiny_phantom):
-    """The validator train(validators=...) takes: descriptors that know where each frame is localize the entry on
+    """The validator train(data={"validators": ...}) takes: descriptors that know where each frame is localize the entry on
     SIFT nodes of the withdrawal far better than random ones; bad set-ups are refused before any epoch."""
     import csv
 

@@ -619,8 +619,8 @@ def test_validators_choose_best_pt_with_the_validation_map(train_data, tmp_path)
 
     torch.manual_seed(0)
     res = train(MODEL, [str(train_data / "c0" / "covis.npz")], tmp_path, conf={**CONF, "train": {"epochs": 2, "batch_size": 4}},
-                data={"val_benchmark": str(train_data / "val.json")}, device="cpu", calibrate=False,
-                validators={"falling": falling})  # fmt: skip
+                data={"val_benchmark": str(train_data / "val.json"), "validators": {"falling": falling}},
+                device="cpu", calibrate=False)  # fmt: skip
     start, *epochs = res["history"]
     assert len(calls) == 3 and start["validation_scores"] == {"falling": 0.9}
     assert all(h["validation_scores"] == {"falling": 0.0} for h in epochs)

@@ -599,7 +599,7 @@ class _Training:
 
     def selection(self, val_res: dict | None, scores: dict[str, float]) -> tuple[float | None, str]:
         """The number that chooses ``best.pt`` and what it is: the validation mAP, averaged with each validator's
-        score (``train(validators=...)``, e.g. a localization PR area on a validation map) where there are any."""
+        score (``train(data={"validators": ...})``, e.g. a localization PR area on a validation map) where there are any."""
         parts = ([val_res["mAP"]] if val_res else []) + list(scores.values())
         names = (["validation mAP"] if val_res else []) + [f"validation {name}" for name in scores]
         if not parts:
@@ -696,7 +696,6 @@ def train(
     device: str = "auto",
     resume: bool | str = True,
     calibrate: bool = True,
-    validators: Mapping[str, Callable[[Callable[[str, list[int]], np.ndarray]], float]] | None = None,
 ) -> dict:
     """Train a descriptor; writes ``out/best.pt``, ``out/last.pt``, ``out/history.json`` and TensorBoard events.
 
@@ -709,15 +708,18 @@ def train(
     (the keys are named); ``"force"`` continues anyway with a warning; ``False`` refuses an existing run.
     ``calibrate``: fit the mapping and localization thresholds of ``best.pt`` on the training data at the end
     (:func:`colonmapper.train.calibrate.calibrate`; ``calibration.json``, ``calibration.png``).
-    ``validators``: name -> a function of ``describe(sequence, frames) -> descriptors`` (the model as it is now)
+    ``data["validators"]``: name -> a function of ``describe(sequence, frames) -> descriptors`` (the model as it is now)
     returning a score in [0, 1], higher better: a stage above training (the demo's localization of a validation
     map) measures what retrieval mAP does not, and ``best.pt`` is chosen by the mean of the validation mAP and
     these scores, the start included.
     """
     data = dict(data or {})
-    unknown = sorted(set(data) - {"covis", "val_benchmark", "monitor", "cross_covis"})
+    unknown = sorted(set(data) - {"covis", "val_benchmark", "monitor", "cross_covis", "validators"})
     if unknown:
-        raise ColonMapperError(f"data.{unknown[0]}: unknown key (expected val_benchmark, monitor or cross_covis)")
+        raise ColonMapperError(
+            f"data.{unknown[0]}: unknown key (expected val_benchmark, monitor, cross_covis or validators)"
+        )
+    validators: Mapping[str, Callable] = data.get("validators") or {}
     run = _Training(model_conf, covis_files, out, conf, data.get("val_benchmark"), device, resume, data.get("monitor"),
                     data.get("cross_covis"), validators)  # fmt: skip
     run.run()
