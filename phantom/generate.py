@@ -193,9 +193,10 @@ def _read_json(path: Path):
         return None
 
 
-def _init_worker(spec: ExplorationSpec, out_dir: str) -> None:
+def _init_worker(spec: ExplorationSpec, out_dir: str, built: tuple | None = None) -> None:
+    """A render process's scene; ``built``: the one this process already built for ``spec`` (no second build)."""
     cv2.setNumThreads(1)
-    _WORKER["built"] = _build(spec)
+    _WORKER["built"] = built if built is not None else _build(spec)
     _WORKER["spec"], _WORKER["out"] = spec, Path(out_dir)
 
 
@@ -295,7 +296,9 @@ def frame_label(region: str, flags: dict, retro: float, fluid_fraction: float) -
     return region
 
 
-def _render_frames(spec: ExplorationSpec, tmp: Path, todo: list[int], results: list, workers: int, name: str):
+def _render_frames(
+    spec: ExplorationSpec, tmp: Path, todo: list[int], results: list, workers: int, name: str, built: tuple
+):
     """Render the frames ``todo`` into ``results`` (by frame), on ``workers`` processes; each leaves its state file
     in ``tmp``, so that a killed run resumes."""
     if workers > 1 and todo:
@@ -306,7 +309,7 @@ def _render_frames(spec: ExplorationSpec, tmp: Path, todo: list[int], results: l
             ):
                 results[r[0]] = r
     elif todo:
-        _init_worker(spec, str(tmp))
+        _init_worker(spec, str(tmp), built)  # in this process: the scene write_exploration built
         for k in progress(todo, desc=f"render {name}"):
             results[k] = _render_frame(k)
 
@@ -331,7 +334,8 @@ def write_exploration(
     spec: ExplorationSpec, out: Path, workers: int = default_conf["workers"], overwrite: bool = False
 ) -> dict:
     t0 = time.time()
-    patient, deform, intr, traj, renderer, pools, record = _build(spec)
+    built = _build(spec)
+    patient, deform, intr, traj, renderer, pools, record = built
     n_total = len(traj.s)
 
     ids = parse_frames(spec.frames, n_total)
@@ -350,7 +354,7 @@ def write_exploration(
     todo = [k for k in ids.tolist() if results[k] is None]
     if len(todo) < n:
         logger.info("%s: resuming, %d of %d frames already rendered", out, n - len(todo), n)
-    _render_frames(spec, tmp, todo, results, workers, out.name)
+    _render_frames(spec, tmp, todo, results, workers, out.name, built)
     # the metadata of the complete rendering, then one rename into place
     results = [results[k] for k in ids]
     poses = np.stack([r[1] for r in results])
