@@ -122,14 +122,16 @@ def _build(spec: ExplorationSpec):
         spec.patient_seed, spec.version, rng, spec.deformation, spec.appearance, spec.length_mm
     )
     intr = make_intrinsics(spec.camera["model"], spec.image_size, spec.image_size, spec.camera["fov_deg"])
+    exam_pools = record.pop("_pools", None)  # version 2: where this examination's gravity puts the fluid
     pools = np.zeros((0, 2))
-    if spec.version == 2:
-        pools = record.pop("_pools") if spec.nuisances["fluid"] and spec.fluid_pools > 0 else pools
-    elif spec.nuisances["fluid"] and spec.fluid_pools > 0:
-        pools = np.stack(
-            [rng.uniform(200, patient.length - 120, spec.fluid_pools), rng.uniform(15, 30, spec.fluid_pools)], 1
+    if spec.nuisances["fluid"] and spec.fluid_pools > 0:
+        pools = (
+            exam_pools
+            if spec.version == 2
+            else np.stack(
+                [rng.uniform(200, patient.length - 120, spec.fluid_pools), rng.uniform(15, 30, spec.fluid_pools)], 1
+            )
         )
-    record.pop("_pools", None)
     tcfg = TrajectoryConfig(**{**spec.trajectory, "nuisances": spec.nuisances, "nuisance_rate": spec.nuisance_rate})
     cecum_len = patient.length - patient.boundaries[5]
     traj = make_trajectory(
@@ -223,7 +225,7 @@ def _render_frame(k: int):
     flags = {n: bool(v[k]) for n, v in traj.flags.items()}
     near_pool = bool(len(pools)) and bool(np.any(np.abs(traj.s[k] - pools[:, 0]) < pools[:, 1] + 20))
     flags["bubbles"] = near_pool and rng.random() < 0.5
-    spot = getattr(renderer, "lens_spots", {}).get(k)
+    spot = renderer.lens_spots.get(k)
     if spot:
         flags["lens_spot"] = spot
     pose = camera_pose(

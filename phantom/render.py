@@ -101,6 +101,7 @@ class Renderer:
         self.fluid_pools = np.zeros((0, 2)) if fluid_pools is None else np.asarray(fluid_pools)
         # version 2: the examination's gravity; rings attached to the tissue
         self.gravity, self.attached_rings = gravity, version >= 2
+        self.lens_spots: dict[int, tuple] = {}  # version 2: frame -> mucus or debris on the lens (generate.lens_events)
         h, w = self.fov.shape
         yy, xx = np.mgrid[0:h, 0:w]
         rr = np.hypot((xx - intrinsics["cx"]) / (w / 2), (yy - intrinsics["cy"]) / (h / 2))

@@ -94,10 +94,11 @@ def prepare_patient(seed: int, c: dict, root: Path) -> Patient:
     record = p.files / "settings.json"
     if record.is_file():
         old = json.loads(record.read_text())
-        diff = sorted(k for k in COHORT_KEYS if old.get(k, KEY_BEFORE_RECORDED.get(k)) != settings[k])
+        built = {k: old.get(k, KEY_BEFORE_RECORDED.get(k)) for k in COHORT_KEYS}
+        diff = sorted(k for k in COHORT_KEYS if built[k] != settings[k])
         if diff:
             raise ColonMapperError(
-                f"{p.root}: built with other cohort settings ({', '.join(f'{k} {old.get(k, KEY_BEFORE_RECORDED.get(k))} != {settings[k]}' for k in diff)});"
+                f"{p.root}: built with other cohort settings ({', '.join(f'{k} {built[k]} != {settings[k]}' for k in diff)});"
                 f" use another cohort.dir"
             )
     n = c["frames_per_phase"]
